@@ -1,0 +1,55 @@
+"""racjax: the robust arm configuration (RAC) measure of manipulators on flexible bases.
+
+float64 by default: importing racjax enables ``jax_enable_x64`` so that every public entry
+point computes in double precision unless given float32 inputs (``robot.astype(jnp.float32)``).
+"""
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+from .arm_angle import (  # noqa: E402
+    arm_angle_ik,
+    arm_angle_of,
+    detect_arm,
+    elbow_position,
+    other_branch,
+    shoulder_frame,
+)
+from .dynamics import (  # noqa: E402
+    coriolis_centrifugal,
+    gravity_torque,
+    kinetic_energy,
+    mass_matrix,
+    potential_energy,
+)
+from .grid import GridResult, measure_on_grid  # noqa: E402
+from .kinematics import (  # noqa: E402
+    forward_kinematics,
+    joint_positions,
+    tip_jacobian,
+    tip_position,
+)
+from .measure import (  # noqa: E402
+    passivity_index,
+    positive_real_conditions,
+    rac_measure,
+    rank_one_measure,
+    measure_from_modes,
+    measure_from_residue,
+)
+from .modal import Modes, modal_analysis, modal_transfer_matrix, state_space_matrices, transfer_matrix  # noqa: E402
+from .model import Robot  # noqa: E402
+from .urdf import load_urdf, paper_config, paper_robot, parse_urdf  # noqa: E402
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "GridResult", "Modes", "Robot", "measure_on_grid", "arm_angle_ik", "arm_angle_of", "coriolis_centrifugal", "detect_arm",
+    "elbow_position", "forward_kinematics", "gravity_torque", "joint_positions",
+    "kinetic_energy", "load_urdf", "mass_matrix", "measure_from_modes", "measure_from_residue",
+    "modal_analysis", "modal_transfer_matrix", "other_branch", "paper_config", "paper_robot",
+    "parse_urdf", "passivity_index", "positive_real_conditions", "potential_energy",
+    "rac_measure", "rank_one_measure", "shoulder_frame", "state_space_matrices", "tip_jacobian",
+    "tip_position", "transfer_matrix", "__version__",
+]

@@ -1,0 +1,1 @@
+"""Sub-commands of the ``racjax`` CLI, one module each (see :mod:`racjax.cli`)."""

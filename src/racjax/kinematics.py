@@ -1,0 +1,98 @@
+"""Forward kinematics and Jacobians of one configuration (pure; vmap at the call site).
+
+Frame-encoding names: ``W_R_i`` is the rotation of joint frame i in the world W, ``W_p_i``
+the position of its origin. All positions in m, angles in rad.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .model import Robot
+
+
+def axis_angle_matrix(axis: jax.Array, angle: jax.Array) -> jax.Array:
+    """Rodrigues: (3,) unit axis, scalar angle (rad) -> (3, 3) rotation."""
+    x, y, z = axis
+    c, s = jnp.cos(angle), jnp.sin(angle)
+    C = 1.0 - c
+    return jnp.array([
+        [c + x * x * C, x * y * C - z * s, x * z * C + y * s],
+        [y * x * C + z * s, c + y * y * C, y * z * C - x * s],
+        [z * x * C - y * s, z * y * C + x * s, c + z * z * C],
+    ])
+
+
+class Frames(NamedTuple):
+    """World poses of the joint frames of one configuration.
+
+    W_R: (N, 3, 3) orientation of joint frame i (after its rotation q_i).
+    W_p: (N, 3) origin of joint frame i, m.
+    W_axis: (N, 3) joint axis i in the world (unit).
+    W_com: (N, 3) centre of mass of link i, m.
+    W_tip: (3,) tip point, m.
+    W_R_tip: (3, 3) tip frame orientation.
+    """
+
+    W_R: jax.Array
+    W_p: jax.Array
+    W_axis: jax.Array
+    W_com: jax.Array
+    W_tip: jax.Array
+    W_R_tip: jax.Array
+
+
+def forward_kinematics(robot: Robot, q: jax.Array) -> Frames:
+    """World frames of every joint, link centre of mass and the tip. q: (N,) rad."""
+    W_R = jnp.eye(3, dtype=q.dtype)
+    W_p = jnp.zeros(3, q.dtype)
+    Rs, ps = [], []
+    for i in range(robot.num_joints):  # static unroll: N is small and fixed
+        W_p = W_p + W_R @ robot.origin_xyz[i]
+        W_R = W_R @ robot.origin_rot[i] @ axis_angle_matrix(robot.axis[i], q[i])
+        Rs.append(W_R)
+        ps.append(W_p)
+    W_R = jnp.stack(Rs)
+    W_p = jnp.stack(ps)
+    W_axis = jnp.einsum("nij,nj->ni", W_R, robot.axis)
+    W_com = W_p + jnp.einsum("nij,nj->ni", W_R, robot.link_com)
+    W_tip = W_p[-1] + W_R[-1] @ robot.tip_xyz
+    return Frames(W_R, W_p, W_axis, W_com, W_tip, W_R[-1] @ robot.tip_rot)
+
+
+def tip_position(robot: Robot, q: jax.Array) -> jax.Array:
+    """(3,) tip position r(q) in the world, m."""
+    return forward_kinematics(robot, q).W_tip
+
+
+def point_jacobian(frames: Frames, point: jax.Array, upto: int) -> jax.Array:
+    """(3, N) linear-velocity Jacobian of a world point rigidly attached to link ``upto``.
+
+    Column j is ``W_axis_j x (point - W_p_j)`` for j <= upto and zero beyond (serial chain).
+    """
+    n = frames.W_p.shape[0]
+    cols = jnp.cross(frames.W_axis, point[None, :] - frames.W_p)
+    mask = (jnp.arange(n) <= upto)[:, None]
+    return jnp.where(mask, cols, 0.0).T
+
+
+def angular_jacobian(frames: Frames, upto: int) -> jax.Array:
+    """(3, N) angular-velocity Jacobian of link ``upto``."""
+    n = frames.W_p.shape[0]
+    mask = (jnp.arange(n) <= upto)[:, None]
+    return jnp.where(mask, frames.W_axis, 0.0).T
+
+
+def tip_jacobian(robot: Robot, q: jax.Array) -> jax.Array:
+    """(3, N) tip Jacobian J = dr/dq^T in the world frame, m/rad (eq. 10's J)."""
+    frames = forward_kinematics(robot, q)
+    return point_jacobian(frames, frames.W_tip, robot.num_joints - 1)
+
+
+def joint_positions(robot: Robot, q: jax.Array) -> jax.Array:
+    """(N + 1, 3) joint origins followed by the tip: a stick figure of the arm, m."""
+    frames = forward_kinematics(robot, q)
+    return jnp.concatenate([frames.W_p, frames.W_tip[None]], axis=0)
