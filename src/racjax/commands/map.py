@@ -1,0 +1,157 @@
+"""``racjax map``: evaluate the RAC measure over a grid of tips x arm angles into HDF5.
+
+With only ``--out`` it maps the paper robot over the default workspace of
+:func:`racjax.mapping.default_grid` (a cube of half-width l2 + l3 = 0.55 m around the shoulder,
+23 points per axis, 36 arm angles: 438 012 evaluations).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import re
+import shlex
+
+from ..cli import CliError
+from ..mapping import (
+    DEFAULT_ANGLES,
+    DEFAULT_CHUNK_EVALUATIONS,
+    DEFAULT_POINTS,
+    GridSpec,
+    default_grid,
+    map_workspace,
+    parse_axis,
+    require_arm_angle_ik,
+)
+from ..model import Robot
+
+# let "--x -0.35:0.75:23" through (argparse otherwise takes "-0.35:..." for an option)
+_NEGATIVE_VALUE = re.compile(r"^-(\d|\.\d)")
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "map", help="map the RAC measure over a workspace grid into HDF5",
+        description="Evaluate the RAC measure for every tip of an (x, y, z) grid times K arm "
+        "angles and write the map to HDF5 (resumable: run the same command again after an "
+        "interruption). Ranges are START:STOP:NUM (inclusive linspace, m) or one VALUE. "
+        f"Defaults: paper robot; a cube of half-width l2 + l3 around the shoulder, "
+        f"{DEFAULT_POINTS} points per axis; {DEFAULT_ANGLES} arm angles.")
+    p.add_argument("--robot", default="paper", help="'paper' (default) or a URDF file")
+    p.add_argument("--passive", action="append", default=[], metavar="NAME=KP,KV[,REST]",
+                   help="passive joint: stiffness N m/rad, damping N m s/rad, rest angle rad "
+                   "(repeatable; replaces the paper's waist parameters)")
+    p.add_argument("--tip", default=None, help="tip frame (URDF link; default 'tip')")
+    for axis in "xyz":
+        p.add_argument(f"--{axis}", metavar="START:STOP:NUM",
+                       help=f"tip {axis} range, m (default: around the shoulder)")
+    p.add_argument("--angles", default=str(DEFAULT_ANGLES), metavar="K",
+                   help=f"number of arm angles 2 pi k / K (default {DEFAULT_ANGLES})")
+    p.add_argument("--store-all", action="store_true",
+                   help="also store measure (x, y, z, arm_angle, mode)")
+    p.add_argument("--chunk", default=None, metavar="N",
+                   help=f"tips per chunk (default about {DEFAULT_CHUNK_EVALUATIONS} / K)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar or summary line")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing map or unfinished job of a different job")
+    p.add_argument("--out", required=True, metavar="FILE.h5", help="output map")
+    if hasattr(p, "_negative_number_matcher"):
+        p._negative_number_matcher = _NEGATIVE_VALUE
+    p.set_defaults(func=run)
+
+
+def parse_passive(items: list[str]) -> dict[str, tuple[float, ...]]:
+    """``["waist=3e4,2"]`` -> ``{"waist": (3e4, 2.0)}``; CliError on bad syntax or numbers."""
+    out: dict[str, tuple[float, ...]] = {}
+    for item in items:
+        name, sep, values = item.partition("=")
+        try:
+            numbers = tuple(float(v) for v in values.split(","))
+        except ValueError:
+            numbers = ()
+        if not sep or not name or len(numbers) not in (2, 3) or not all(
+                math.isfinite(v) for v in numbers):
+            raise CliError(f"--passive {item!r}: expected NAME=KP,KV[,REST] with finite numbers")
+        if name in out:
+            raise CliError(f"--passive: joint {name!r} given twice")
+        out[name] = numbers
+    return out
+
+
+def load_robot(spec: str, passive: list[str], tip: str | None) -> Robot:
+    """The robot of ``--robot/--passive/--tip`` (CliError on a bad file or parameters)."""
+    from ..urdf import load_urdf, paper_config, paper_robot, parse_urdf
+
+    params = parse_passive(passive)
+    try:
+        if spec == "paper":
+            if not params and tip is None:
+                return paper_robot()
+            from importlib import resources
+
+            cfg = paper_config()
+            text = resources.files("racjax").joinpath("data", cfg["urdf"]).read_text()
+            return parse_urdf(text, passive=params or cfg["passive"], tip=tip or cfg["tip"],
+                              gravity=cfg["gravity"], source="paper_robot.urdf")
+        return load_urdf(spec, passive=params or None, tip=tip or "tip")
+    except ValueError as exc:
+        raise CliError(str(exc).splitlines()[0]) from None
+
+
+def grid_from_args(robot: Robot, args: argparse.Namespace) -> GridSpec:
+    try:
+        angles = int(args.angles)
+    except ValueError:
+        raise CliError(f"--angles {args.angles!r}: expected an integer K >= 1") from None
+    if angles < 1:
+        raise CliError(f"--angles {angles}: need at least 1 arm angle")
+    base = default_grid(robot, num_angles=angles)
+    try:
+        axes = {a: parse_axis(getattr(args, a), a) if getattr(args, a) is not None
+                else getattr(base, a) for a in "xyz"}
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    return GridSpec(**axes, num_angles=angles)
+
+
+def canonical_command(args: argparse.Namespace, grid: GridSpec) -> str:
+    """The explicit command line that reproduces this job (defaults filled in)."""
+    words = ["racjax", "map", "--robot", args.robot]
+    for item in args.passive:
+        words += ["--passive", item]
+    if args.tip:
+        words += ["--tip", args.tip]
+    for a in "xyz":
+        words.append(f"--{a}={getattr(grid, a).text()}")
+    words += ["--angles", str(grid.num_angles)]
+    words += [flag for flag, on in (("--store-all", args.store_all), ("--quiet", args.quiet),
+                                    ("--overwrite", args.overwrite)) if on]
+    if args.chunk is not None:
+        words += ["--chunk", str(args.chunk)]
+    return shlex.join(words + ["--out", args.out])
+
+
+def run(args: argparse.Namespace) -> int:
+    chunk = None
+    if args.chunk is not None:
+        try:
+            chunk = int(args.chunk)
+        except ValueError:
+            chunk = 0
+        if chunk < 1:
+            raise CliError(f"--chunk {args.chunk!r}: expected an integer >= 1 (tips per chunk)")
+    robot = load_robot(args.robot, args.passive, args.tip)
+    try:
+        require_arm_angle_ik(robot)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    grid = grid_from_args(robot, args)
+    try:
+        report = map_workspace(robot, grid, args.out, store_all=args.store_all, chunk=chunk,
+                               overwrite=args.overwrite, progress=not args.quiet,
+                               command=canonical_command(args, grid))
+    except ValueError as exc:  # MapFileError, unreachable grid
+        raise CliError(str(exc)) from None
+    if not args.quiet:
+        print(report.message)
+    return 0

@@ -1,0 +1,674 @@
+"""Workspace maps: an (x, y, z) grid of tips times K arm angles, evaluated in chunks into HDF5.
+
+The job
+-------
+:class:`GridSpec` is the grid: inclusive linspaces of tip positions (m, world frame) and K
+arm angles ``psi_k = 2 pi k / K`` (rad, ``[0, 2 pi)``; psi = 0 puts the elbow lowest, see
+``../shared/reference-model.md``). :func:`map_workspace` cuts the grid into tiles of whole
+z columns ("chunks"), evaluates each tile through :func:`racjax.measure_on_grid` (jit + vmap),
+reduces it with :func:`summarise_chunk` and writes it to the file, so memory is bounded by
+one tile whatever the grid size; ``store_all`` also keeps the full (x, y, z, arm_angle, mode)
+measure, still written tile by tile.
+
+Crash consistency and resume
+----------------------------
+The job writes to ``OUT.partial``; ``OUT`` itself appears only when the map is complete
+(root attribute ``complete = 1``, then an atomic ``os.replace``), so a reader can never
+mistake an unfinished map for a finished one. Per tile: write the data, flush, set
+``progress/done[tile] = 1``, flush again, so a set flag always follows data that reached the
+OS. A stopped job (Ctrl-C, kill -9) started again with the same job computes only the tiles
+not flagged done. On resume the partial file is opened and every done tile of the (x, y, z)
+variables is read back; if that fails (an HDF5 file killed mid-write can be damaged) the
+partial file is discarded with a message and the job starts over. "Same job" means the same
+:func:`job_fingerprint`: robot (URDF text, tip frame, gravity, passive-joint parameters),
+grid, number of arm angles, ``store_all``, precision. A different job into an existing file
+(complete or partial) is refused unless ``overwrite``; the old complete file is replaced only
+when the new one is complete.
+
+Test hook (tests only): ``RACJAX_TEST_STOP="N:MODE"`` stops after N tiles of this run, MODE
+``interrupt`` (raise KeyboardInterrupt), ``exit`` (``os._exit(137)``, as kill -9) or ``mid``
+(``os._exit(137)`` after writing tile N + 1's data but before its done flag).
+"""
+
+from __future__ import annotations
+
+import datetime
+import hashlib
+import itertools
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import h5py
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from .arm_angle import arm_angle_ik, arm_lengths, find_arm_structure, shoulder_frame
+from .grid import GridResult, measure_on_grid
+from .model import Robot
+
+LAYOUT_VERSION = 1
+PARTIAL_SUFFIX = ".partial"
+#: default evaluations (tips x arm angles) per chunk
+DEFAULT_CHUNK_EVALUATIONS = 2**16
+#: default grid: points per axis over the shoulder-centred box of half-width l2 + l3
+DEFAULT_POINTS = 23
+DEFAULT_ANGLES = 36
+XYZ_VARIABLES = ("best_arm_angle", "best_measure", "worst_arm_angle", "worst_measure",
+                 "best_joint_angles", "best_natural_frequency", "reachable")
+ARM_ANGLE_CONVENTION = ("psi = 0: elbow lowest (reference direction -z, or +y when the "
+                        "shoulder->tip line is vertical); psi grows right-handed about the "
+                        "shoulder->tip line; psi_k = 2 pi k / K")
+OBJECTIVE = "best/worst: highest/lowest RAC measure of mode 0 over the K arm angles"
+
+
+#: what h5py raises on damaged, truncated or foreign files
+_READ_ERRORS = (OSError, KeyError, ValueError, TypeError, RuntimeError)
+
+
+class MapFileError(ValueError):
+    """An output file conflict or an unreadable map file (message names the file)."""
+
+
+# -- the grid -----------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Axis:
+    """Inclusive linspace ``start..stop`` with ``num`` points, m."""
+
+    start: float
+    stop: float
+    num: int
+
+    def values(self) -> np.ndarray:
+        return np.linspace(self.start, self.stop, self.num)
+
+    def text(self) -> str:
+        return f"{self.start!r}:{self.stop!r}:{self.num}"
+
+
+def parse_axis(text: str, name: str = "range") -> Axis:
+    """``"START:STOP:NUM"`` (inclusive linspace) or ``"VALUE"`` (one point) -> :class:`Axis`.
+
+    Raises ValueError for non-numbers, NaN/inf, NUM < 1, START > STOP, START == STOP with
+    NUM > 1, and START != STOP with NUM = 1.
+    """
+    parts = text.split(":")
+    if len(parts) == 1:
+        parts = [parts[0], parts[0], "1"]
+    if len(parts) != 3:
+        raise ValueError(f"--{name} {text!r}: expected START:STOP:NUM or a single VALUE")
+    try:
+        start, stop = float(parts[0]), float(parts[1])
+    except ValueError:
+        raise ValueError(f"--{name} {text!r}: START and STOP must be numbers (m)") from None
+    try:
+        num = int(parts[2])
+    except ValueError:
+        raise ValueError(f"--{name} {text!r}: NUM must be an integer") from None
+    if not (math.isfinite(start) and math.isfinite(stop)):
+        raise ValueError(f"--{name} {text!r}: START and STOP must be finite")
+    if num < 1:
+        raise ValueError(f"--{name} {text!r}: NUM must be >= 1 (the range is empty)")
+    if start > stop:
+        raise ValueError(f"--{name} {text!r}: START > STOP; write the range ascending")
+    if num > 1 and start == stop:
+        raise ValueError(f"--{name} {text!r}: START == STOP with NUM > 1 repeats one point")
+    if num == 1 and start != stop:
+        raise ValueError(f"--{name} {text!r}: NUM = 1 needs START == STOP (or write one VALUE)")
+    return Axis(start, stop, num)
+
+
+@dataclass(frozen=True)
+class GridSpec:
+    """Tip grid x, y, z (m, world frame) times ``num_angles`` arm angles in [0, 2 pi)."""
+
+    x: Axis
+    y: Axis
+    z: Axis
+    num_angles: int
+
+    def __post_init__(self):
+        if int(self.num_angles) < 1:
+            raise ValueError(f"--angles {self.num_angles}: need at least 1 arm angle")
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return (self.x.num, self.y.num, self.z.num)
+
+    @property
+    def num_tips(self) -> int:
+        return self.x.num * self.y.num * self.z.num
+
+    @property
+    def num_evaluations(self) -> int:
+        return self.num_tips * self.num_angles
+
+    def arm_angles(self) -> np.ndarray:
+        """(K,) arm angles 2 pi k / K, rad."""
+        return 2.0 * np.pi * np.arange(self.num_angles) / self.num_angles
+
+    def as_dict(self) -> dict:
+        return {a: {"start": getattr(self, a).start, "stop": getattr(self, a).stop,
+                    "num": getattr(self, a).num} for a in "xyz"} | {
+            "num_angles": self.num_angles}
+
+
+def default_grid(robot: Robot, points: int = DEFAULT_POINTS,
+                 num_angles: int = DEFAULT_ANGLES) -> GridSpec:
+    """Cube centred on the shoulder with half-width l2 + l3 (the reach), ``points`` per axis.
+
+    For the paper robot (shoulder (0.2, 0, 0) m, reach 0.55 m): x -0.35..0.75, y and z
+    -0.55..0.55, 23 points (0.05 m spacing, containing the paper's r_d = (0.2, 0.4, -0.2)).
+    """
+    s = np.asarray(shoulder_frame(robot)[0])
+    reach = float(sum(np.asarray(v) for v in arm_lengths(robot)))
+    axes = [Axis(round(float(c) - reach, 9), round(float(c) + reach, 9), points) for c in s]
+    return GridSpec(*axes, num_angles=num_angles)
+
+
+def require_arm_angle_ik(robot: Robot) -> None:
+    """ValueError (saying why, and what to use instead) unless the robot has an arm-angle IK."""
+    if len(robot.arm_joints) == 4:
+        return
+    why = find_arm_structure(robot)
+    why = why if isinstance(why, str) else "arm_joints not set (load with arm='auto')"
+    raise ValueError(f"robot {robot.name!r} has no arm-angle IK ({why}); maps need one. For a "
+                     "general redundant chain use the projected-gradient resolver "
+                     "(racjax.resolve_redundancy)")
+
+
+def count_geometrically_reachable(robot: Robot, grid: GridSpec) -> int:
+    """Tips with |l2 - l3| < |r - s| < l2 + l3 (cheap, one x plane at a time)."""
+    s = np.asarray(shoulder_frame(robot)[0])
+    l2, l3 = (float(v) for v in arm_lengths(robot))
+    dy2 = (grid.y.values() - s[1])[:, None] ** 2 + (grid.z.values() - s[2])[None, :] ** 2
+    count = 0
+    for x in grid.x.values():
+        dist = np.sqrt((x - s[0]) ** 2 + dy2)
+        count += int(np.count_nonzero((dist > abs(l2 - l3)) & (dist < l2 + l3)))
+    return count
+
+
+# -- tiles --------------------------------------------------------------------------------------
+def tile_shape(shape: tuple[int, int, int], tips_per_chunk: int) -> tuple[int, int, int]:
+    """Tile of at most ``tips_per_chunk`` tips: whole z columns first, then y, then x."""
+    n = max(1, int(tips_per_chunk))
+    nx, ny, nz = shape
+    cz = min(nz, n)
+    cy = min(ny, max(1, n // cz))
+    cx = min(nx, max(1, n // (cz * cy)))
+    return (cx, cy, cz)
+
+
+def tiles(shape: tuple[int, int, int], tile: tuple[int, int, int]) -> list[tuple[slice, ...]]:
+    """The (x, y, z) slices of every tile, C order (tile index = position in this list)."""
+    starts = itertools.product(*(range(0, n, c) for n, c in zip(shape, tile)))
+    return [tuple(slice(i, min(i + c, n)) for i, c, n in zip(start, tile, shape))
+            for start in starts]
+
+
+def tile_tips(grid: GridSpec, sl: tuple[slice, ...]) -> np.ndarray:
+    """(T, 3) tips of one tile, C order over (x, y, z), m."""
+    xs, ys, zs = (a.values()[s] for a, s in zip((grid.x, grid.y, grid.z), sl))
+    return np.stack(np.meshgrid(xs, ys, zs, indexing="ij"), axis=-1).reshape(-1, 3)
+
+
+# -- per-chunk reduction ------------------------------------------------------------------------
+class ChunkSummary(NamedTuple):
+    """Per-tip fields of one chunk of T tips (the file's (x, y, z) variables, flattened).
+
+    best_arm_angle, worst_arm_angle: (T,) rad; best_measure, worst_measure: (T,) m/N (mode 0);
+    best_joint_angles: (T, N) rad, canonical branch; best_natural_frequency: (T, m) rad/s;
+    reachable: (T,) uint8, 1 where some arm angle is reachable and non-singular.
+    All NaN where ``reachable`` is 0.
+    """
+
+    best_arm_angle: np.ndarray
+    best_measure: np.ndarray
+    worst_arm_angle: np.ndarray
+    worst_measure: np.ndarray
+    best_joint_angles: np.ndarray
+    best_natural_frequency: np.ndarray
+    reachable: np.ndarray
+
+
+_ik_batch = jax.jit(jax.vmap(arm_angle_ik, in_axes=(None, 0, 0)))
+
+
+def summarise_chunk(robot: Robot, tips: np.ndarray, arm_angles: np.ndarray,
+                    result: GridResult) -> ChunkSummary:
+    """Reduce a chunk of (T tips, K arm angles) to the best / worst arm angle per tip.
+
+    Args:
+        robot: the mapped robot (for the IK of the best configuration).
+        tips: (T, 3) m; arm_angles: (K,) rad.
+        result: :class:`racjax.GridResult` of ``measure_on_grid(robot, tips, arm_angles)``.
+
+    "Best" is the highest mode-0 measure over the valid angles, "worst" the lowest (ties: the
+    first angle). The one place to extend with other objectives.
+    """
+    w0 = np.asarray(result.measure)[..., 0]
+    ok = np.asarray(result.valid) & np.isfinite(w0)
+    reachable = ok.any(axis=1)
+    ib = np.argmax(np.where(ok, w0, -np.inf), axis=1)
+    iw = np.argmin(np.where(ok, w0, np.inf), axis=1)
+    rows = np.arange(w0.shape[0])
+    nan = np.nan
+    psi_best = np.where(reachable, arm_angles[ib], nan)
+    q, _ = _ik_batch(robot, jnp.asarray(tips, robot.dtype),
+                     jnp.asarray(np.where(reachable, psi_best, 0.0), robot.dtype))
+    return ChunkSummary(
+        best_arm_angle=psi_best,
+        best_measure=np.where(reachable, w0[rows, ib], nan),
+        worst_arm_angle=np.where(reachable, arm_angles[iw], nan),
+        worst_measure=np.where(reachable, w0[rows, iw], nan),
+        best_joint_angles=np.where(reachable[:, None], np.asarray(q), nan),
+        best_natural_frequency=np.where(reachable[:, None],
+                                        np.asarray(result.omega)[rows, ib], nan),
+        reachable=reachable.astype(np.uint8),
+    )
+
+
+# -- job identity -------------------------------------------------------------------------------
+def job_description(robot: Robot, grid: GridSpec, store_all: bool) -> dict:
+    """Everything that determines the map's data (JSON-able); its hash is the fingerprint."""
+    return {
+        "layout_version": LAYOUT_VERSION,
+        "robot_urdf_sha256": hashlib.sha256(robot.urdf.encode()).hexdigest(),
+        "tip_frame": robot.tip_name,
+        "gravity": [float(g) for g in np.asarray(robot.gravity)],
+        "passive_joints": robot.passive_parameters(),
+        "arm_joints": [robot.joint_names[i] for i in robot.arm_joints],
+        "grid": grid.as_dict(),
+        "store_all": bool(store_all),
+        "precision": str(np.dtype(robot.dtype)),
+    }
+
+
+def job_fingerprint(description: dict) -> str:
+    """sha256 of the canonical JSON of :func:`job_description`."""
+    return hashlib.sha256(json.dumps(description, sort_keys=True).encode()).hexdigest()
+
+
+def _differences(a: dict, b: dict) -> str:
+    keys = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+    return ", ".join(keys) or "fingerprint"
+
+
+# -- file layout --------------------------------------------------------------------------------
+_COORDS = {
+    "x": ("m", "tip position x (world frame, lateral)"),
+    "y": ("m", "tip position y (world frame, forward)"),
+    "z": ("m", "tip position z (world frame, up)"),
+    "arm_angle": ("rad", "arm angle psi (0: elbow lowest, right-handed about shoulder->tip)"),
+    "mode": ("1", "vibration mode index (0: lowest natural frequency)"),
+    "joint": ("1", "joint name, chain order"),
+}
+_VARIABLES = {  # name: (dims, units, long_name)
+    "measure": (("x", "y", "z", "arm_angle", "mode"), "m/N",
+                "RAC measure w_i (eq. 22); NaN where unreachable or singular"),
+    "best_arm_angle": (("x", "y", "z"), "rad", "arm angle of the highest mode-0 RAC measure"),
+    "best_measure": (("x", "y", "z"), "m/N", "highest mode-0 RAC measure over the arm angles"),
+    "worst_arm_angle": (("x", "y", "z"), "rad", "arm angle of the lowest mode-0 RAC measure"),
+    "worst_measure": (("x", "y", "z"), "m/N", "lowest mode-0 RAC measure over the arm angles"),
+    "best_joint_angles": (("x", "y", "z", "joint"), "rad",
+                          ("joint angles at the best arm angle (canonical branch, passive "
+                           "joints at equilibrium)")),
+    "best_natural_frequency": (("x", "y", "z", "mode"), "rad/s",
+                               "natural frequencies at the best arm angle"),
+    "reachable": (("x", "y", "z"), "1",
+                  "1 where some arm angle is reachable and non-singular, else 0"),
+}
+
+
+def _create_file(path: str, robot: Robot, grid: GridSpec, store_all: bool,
+                 tile: tuple[int, int, int], description: dict, command: str) -> h5py.File:
+    f = h5py.File(path, "w")
+    coords = {"x": grid.x.values(), "y": grid.y.values(), "z": grid.z.values(),
+              "arm_angle": grid.arm_angles(), "mode": np.arange(robot.num_passive),
+              "joint": np.array(robot.joint_names, dtype=object)}
+    for dimid, (name, values) in enumerate(coords.items()):
+        dtype = h5py.string_dtype() if values.dtype == object else values.dtype
+        ds = f.create_dataset(name, data=values, dtype=dtype)
+        ds.make_scale(name)
+        ds.attrs["units"], ds.attrs["long_name"] = _COORDS[name]
+        ds.attrs["_Netcdf4Dimid"] = np.int32(dimid)
+    sizes = {k: len(v) for k, v in coords.items()}
+    for name, (dims, units, long_name) in _VARIABLES.items():
+        if name == "measure" and not store_all:
+            continue
+        shape = tuple(sizes[d] for d in dims)
+        dtype = np.uint8 if name == "reachable" else robot.dtype
+        ds = f.create_dataset(name, shape=shape, dtype=dtype, chunks=tile + shape[3:],
+                              compression="gzip", shuffle=True,
+                              fillvalue=255 if name == "reachable" else np.nan)
+        for k, d in enumerate(dims):
+            ds.dims[k].attach_scale(f[d])
+        ds.attrs["units"], ds.attrs["long_name"] = units, long_name
+        if name == "reachable":
+            ds.attrs["flag_values"] = np.array([0, 1], np.uint8)
+            ds.attrs["flag_meanings"] = "unreachable reachable"
+    from . import __version__
+
+    attrs = {
+        "title": "racjax RAC workspace map", "racjax_version": __version__,
+        "command": command, "created": _now(), "robot_name": robot.name,
+        "robot_urdf": robot.urdf, "tip_frame": robot.tip_name,
+        "passive_joints": json.dumps(robot.passive_parameters()),
+        "gravity": json.dumps([float(g) for g in np.asarray(robot.gravity)]),
+        "precision": str(np.dtype(robot.dtype)), "grid": json.dumps(grid.as_dict()),
+        "arm_angle_convention": ARM_ANGLE_CONVENTION, "objective": OBJECTIVE,
+        "job": json.dumps(description, sort_keys=True),
+        "job_fingerprint": job_fingerprint(description), "layout_version": LAYOUT_VERSION,
+        "complete": np.int8(0),
+    }
+    f.attrs.update(attrs)
+    progress = f.create_group("progress")
+    done = progress.create_dataset("done", data=np.zeros(len(tiles(grid.shape, tile)), np.uint8))
+    done.attrs["tile_shape"] = np.array(tile, np.int64)
+    done.attrs["long_name"] = "1 where the chunk (tile of the x, y, z grid) is written"
+    f.flush()
+    return f
+
+
+def _now() -> str:
+    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+
+
+def _read_fingerprint(path: str) -> tuple[str, dict, bool]:
+    """(fingerprint, job description, complete) of a map file; MapFileError if unreadable."""
+    try:
+        with h5py.File(path, "r") as f:
+            return (str(f.attrs["job_fingerprint"]), json.loads(f.attrs["job"]),
+                    bool(f.attrs.get("complete", 0)))
+    except _READ_ERRORS as exc:  # not HDF5, truncated, or not a racjax map
+        raise MapFileError(f"{path} is not a readable racjax map ({exc.__class__.__name__}: "
+                           f"{exc})") from None
+
+
+def _verify_partial(f: h5py.File) -> np.ndarray:
+    """The done mask, after reading back every done tile of the (x, y, z) variables."""
+    done = f["progress/done"][...].astype(bool)
+    tile = tuple(int(c) for c in f["progress/done"].attrs["tile_shape"])
+    shape = f["reachable"].shape
+    for k, sl in enumerate(tiles(shape, tile)):
+        if not done[k]:
+            continue
+        reach = f["reachable"][sl]
+        if not np.isin(reach, (0, 1)).all():
+            raise MapFileError(f"chunk {k} is flagged done but its data is missing")
+        for name in XYZ_VARIABLES[:-1]:
+            f[name][sl]
+    return done
+
+
+# -- the job ------------------------------------------------------------------------------------
+class MapReport(NamedTuple):
+    """What :func:`map_workspace` did: chunks computed now / already on disk, evaluations."""
+
+    path: str
+    chunks_total: int
+    chunks_computed: int
+    chunks_reused: int
+    evaluations: int
+    seconds: float
+    message: str
+
+
+def _test_hook() -> tuple[int, str] | None:
+    spec = os.environ.get("RACJAX_TEST_STOP")
+    if not spec:
+        return None
+    n, mode = spec.split(":")
+    return int(n), mode
+
+
+def _open_job(out: str, partial: str, robot: Robot, grid: GridSpec, store_all: bool,
+              tile: tuple[int, int, int], overwrite: bool, command: str,
+              log: Callable[[str], None]) -> tuple[h5py.File, np.ndarray]:
+    description = job_description(robot, grid, store_all)
+    fingerprint = job_fingerprint(description)
+    if os.path.exists(partial) and not overwrite:
+        try:
+            fp, old, _ = _read_fingerprint(partial)
+        except MapFileError as exc:
+            log(f"racjax: {exc}; discarding it and starting over")
+            fp = None
+        if fp is not None and fp != fingerprint:
+            raise MapFileError(f"{partial} holds an unfinished different job (differs in: "
+                               f"{_differences(old, description)}); use --overwrite to "
+                               "discard it, or choose another --out")
+        if fp == fingerprint:
+            try:
+                f = h5py.File(partial, "r+")
+                try:
+                    done = _verify_partial(f)
+                    stored = tuple(int(c) for c in f["progress/done"].attrs["tile_shape"])
+                except BaseException:
+                    f.close()
+                    raise
+            except _READ_ERRORS as exc:
+                log(f"racjax: the unfinished map {partial} is damaged ({exc}); starting over")
+            else:
+                if stored != tile:
+                    log(f"racjax: resuming with the file's chunk shape {stored} "
+                        f"(not {tile} from --chunk)")
+                return f, done
+    if os.path.exists(partial):
+        os.remove(partial)
+    f = _create_file(partial, robot, grid, store_all, tile, description, command)
+    return f, f["progress/done"][...].astype(bool)
+
+
+def map_workspace(robot: Robot, grid: GridSpec, out: str | os.PathLike, *,
+                  store_all: bool = False, chunk: int | None = None, overwrite: bool = False,
+                  progress: bool = True, command: str = "",
+                  log: Callable[[str], None] | None = None) -> MapReport:
+    """Evaluate the RAC measure over ``grid`` and write (or resume) the HDF5 map ``out``.
+
+    Args:
+        robot: a model with an arm-angle IK (float64 for maps meant to be compared).
+        grid: tips and number of arm angles.
+        out: the map file; the job works in ``out + ".partial"`` until complete.
+        store_all: also store ``measure`` (x, y, z, arm_angle, mode).
+        chunk: tips per chunk (default: about 65536 / K, at least 1).
+        overwrite: replace an existing map or unfinished job of another grid/robot.
+        progress: tqdm bar on stderr (evaluations, rate, ETA).
+        command: the command line, stored as the ``command`` attribute.
+        log: where notes go (default: stderr).
+
+    Raises:
+        MapFileError: ``out`` or its partial file holds a different job (and not
+            ``overwrite``), or ``out`` exists and is not a readable racjax map.
+        ValueError: no arm-angle IK, or no tip of the grid within the arm's reach.
+    """
+    log = log or (lambda msg: print(msg, file=sys.stderr))
+    out = os.fspath(out)
+    partial = out + PARTIAL_SUFFIX
+    require_arm_angle_ik(robot)
+    parent = os.path.dirname(os.path.abspath(out))
+    if not os.path.isdir(parent):
+        raise MapFileError(f"--out {out}: directory {parent} does not exist")
+    description = job_description(robot, grid, store_all)
+    if os.path.exists(out) and not overwrite:
+        fp, old, complete = _read_fingerprint(out)
+        if fp == job_fingerprint(description) and complete:
+            return MapReport(out, 0, 0, 0, 0, 0.0, f"{out} already holds this complete map; "
+                             "nothing to do")
+        raise MapFileError(f"{out} exists and holds a different map (differs in: "
+                           f"{_differences(old, description)}); use --overwrite to replace "
+                           "it, or choose another --out")
+    if count_geometrically_reachable(robot, grid) == 0:
+        s = np.asarray(shoulder_frame(robot)[0])
+        l2, l3 = (float(v) for v in arm_lengths(robot))
+        raise ValueError(f"no tip of the grid is within reach: the arm reaches distances "
+                         f"{abs(l2 - l3):.4g} to {l2 + l3:.4g} m from the shoulder "
+                         f"({s[0]:.4g}, {s[1]:.4g}, {s[2]:.4g}) m")
+    K = grid.num_angles
+    chunk = max(1, DEFAULT_CHUNK_EVALUATIONS // K) if chunk is None else int(chunk)
+    if chunk < 1:
+        raise ValueError(f"--chunk {chunk}: must be >= 1")
+    tile = tile_shape(grid.shape, chunk)
+    f, done = _open_job(out, partial, robot, grid, store_all, tile, overwrite, command, log)
+    t0 = time.perf_counter()
+    hook = _test_hook()
+    with f:
+        tile = tuple(int(c) for c in f["progress/done"].attrs["tile_shape"])
+        slices = tiles(grid.shape, tile)
+        angles = grid.arm_angles()
+        padded = int(np.prod(tile))
+        reused = int(done.sum())
+        todo = [k for k in range(len(slices)) if not done[k]]
+        done_evals = sum(_tile_size(slices[k]) for k in range(len(slices)) if done[k]) * K
+        bar = tqdm(total=grid.num_evaluations, initial=done_evals, unit="eval",
+                   unit_scale=True, disable=not progress, desc="racjax map", file=sys.stderr,
+                   dynamic_ncols=True, smoothing=0.1)
+        with bar:
+            for count, k in enumerate(todo):
+                if hook and hook[0] == count and hook[1] in ("interrupt", "exit"):
+                    if hook[1] == "exit":
+                        os._exit(137)
+                    raise KeyboardInterrupt
+                _write_tile(f, robot, grid, slices[k], angles, padded, store_all)
+                f.flush()
+                if hook and hook[0] == count and hook[1] == "mid":
+                    os._exit(137)
+                f["progress/done"][k] = 1
+                f.flush()
+                bar.update(_tile_size(slices[k]) * K)
+        f.attrs["complete"] = np.int8(1)
+        f.attrs["completed"] = _now()
+    os.replace(partial, out)
+    seconds = time.perf_counter() - t0
+    evals = sum(_tile_size(slices[k]) for k in todo) * K
+    rate = evals / seconds if seconds > 0 else float("nan")
+    return MapReport(out, len(slices), len(todo), reused, evals, seconds,
+                     f"wrote {out}: {len(todo)} chunks computed ({evals} evaluations, "
+                     f"{rate:.3g}/s), {reused} resumed from disk")
+
+
+def _tile_size(sl: tuple[slice, ...]) -> int:
+    return int(np.prod([s.stop - s.start for s in sl]))
+
+
+def _write_tile(f: h5py.File, robot: Robot, grid: GridSpec, sl: tuple[slice, ...],
+                angles: np.ndarray, padded: int, store_all: bool) -> None:
+    tips = tile_tips(grid, sl)
+    n = tips.shape[0]
+    # pad to the full tile so one compilation serves every tile (edge tiles included)
+    block = np.concatenate([tips, np.repeat(tips[-1:], padded - n, axis=0)])
+    result = measure_on_grid(robot, block, angles, chunk=padded)
+    result = GridResult(*(np.asarray(a)[:n] for a in result))
+    summary = summarise_chunk(robot, tips, angles, result)
+    shape = tuple(s.stop - s.start for s in sl)
+    for name, values in summary._asdict().items():
+        f[name][sl] = values.reshape(shape + values.shape[1:])
+    if store_all:
+        f["measure"][sl] = result.measure.reshape(shape + result.measure.shape[1:])
+
+
+# -- reading ------------------------------------------------------------------------------------
+def resolve_map_path(path: str | os.PathLike) -> str:
+    """``path``, or ``path.partial`` when only the unfinished job exists; MapFileError if none."""
+    path = os.fspath(path)
+    if os.path.exists(path):
+        return path
+    if os.path.exists(path + PARTIAL_SUFFIX):
+        return path + PARTIAL_SUFFIX
+    raise MapFileError(f"{path}: no such map file")
+
+
+def open_map(path: str | os.PathLike) -> h5py.File:
+    """Open a map (complete or partial) read-only; MapFileError if it is not a racjax map."""
+    path = resolve_map_path(path)
+    try:
+        f = h5py.File(path, "r")
+    except _READ_ERRORS as exc:
+        raise MapFileError(f"{path} is not a readable HDF5 file ({exc})") from None
+    if "job_fingerprint" not in f.attrs or "best_measure" not in f:
+        f.close()
+        raise MapFileError(f"{path} is not a racjax map (no job_fingerprint / best_measure)")
+    return f
+
+
+def iter_blocks(ds: h5py.Dataset, max_elements: int = 2**22) -> Iterator[np.ndarray]:
+    """Blocks of whole x planes of an (x, y, z, ...) dataset, each <= ``max_elements``."""
+    per_plane = max(1, int(np.prod(ds.shape[1:])))
+    step = max(1, max_elements // per_plane)
+    for i in range(0, ds.shape[0], step):
+        yield ds[i:i + step]
+
+
+def map_summary(path: str | os.PathLike) -> dict:
+    """Summary of a map file (streamed, bounded memory): metadata, progress, value ranges."""
+    with open_map(path) as f:
+        done = f["progress/done"][...].astype(bool)
+        attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
+        stats: dict = {}
+        n_reach = n_seen = 0
+        for block in iter_blocks(f["reachable"]):
+            n_reach += int(np.count_nonzero(block == 1))
+            n_seen += int(np.count_nonzero(block != 255))
+        for name in ("best_measure", "worst_measure", "best_arm_angle",
+                     "best_natural_frequency"):
+            lo, hi = np.inf, -np.inf
+            for block in iter_blocks(f[name]):
+                vals = block[..., 0] if block.ndim == 4 else block
+                vals = vals[np.isfinite(vals)]
+                if vals.size:
+                    lo, hi = min(lo, vals.min()), max(hi, vals.max())
+            stats[name] = (float(lo), float(hi), str(f[name].attrs["units"])) if hi >= lo \
+                else None
+        return {
+            "path": f.filename, "attrs": attrs, "complete": bool(attrs.get("complete", 0)),
+            "grid": json.loads(attrs["grid"]), "joints": [j.decode() if isinstance(j, bytes)
+                                                          else j for j in f["joint"][...]],
+            "chunks_done": int(done.sum()), "chunks_total": int(done.size),
+            "tips_computed": n_seen, "tips_reachable": n_reach,
+            "variables": sorted(k for k in f if isinstance(f[k], h5py.Dataset)),
+            "stats": stats, "size_bytes": os.path.getsize(f.filename),
+        }
+
+
+class MapSlice(NamedTuple):
+    """One plane of a map: ``axis`` fixed at ``value`` (the nearest grid value to ``requested``).
+
+    h, v: names of the plane's horizontal and vertical axes; h_values (H,), v_values (V,) m;
+    fields: name -> (H, V) array (NaN where unreachable or not yet computed); units: name -> str.
+    """
+
+    axis: str
+    value: float
+    requested: float
+    h: str
+    v: str
+    h_values: np.ndarray
+    v_values: np.ndarray
+    fields: dict
+    units: dict
+    attrs: dict
+
+
+def read_slice(path: str | os.PathLike, axis: str = "z", value: float | None = None,
+               names: tuple[str, ...] = ("best_measure", "best_arm_angle", "reachable")
+               ) -> MapSlice:
+    """The plane ``axis = value`` (nearest grid value; the middle one when value is None)."""
+    if axis not in ("x", "y", "z"):
+        raise ValueError(f"slice axis must be x, y or z, got {axis!r}")
+    with open_map(path) as f:
+        coords = f[axis][...]
+        k = len(coords) // 2 if value is None else int(np.argmin(np.abs(coords - value)))
+        others = [a for a in "xyz" if a != axis]
+        index = tuple(k if a == axis else slice(None) for a in "xyz")
+        fields = {n: f[n][index] for n in names}
+        attrs = {k2: (v.decode() if isinstance(v, bytes) else v) for k2, v in f.attrs.items()}
+        return MapSlice(axis, float(coords[k]), float(coords[k] if value is None else value),
+                        others[0], others[1], f[others[0]][...], f[others[1]][...], fields,
+                        {n: str(f[n].attrs["units"]) for n in names}, attrs)

@@ -1,0 +1,86 @@
+"""Figures of workspace maps: heat maps of one plane of an HDF5 map (:mod:`racjax.mapping`).
+
+The best RAC measure (m/N, <= 0; 0 is the robust arm configuration) uses a sequential colormap;
+the best arm angle uses the cyclic ``twilight`` colormap over [0, 2 pi), so psi = 0 and
+psi = 2 pi get the same colour. Unreachable (or not yet computed) cells are drawn grey and
+named in a legend.
+"""
+
+from __future__ import annotations
+
+import os
+
+import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
+from matplotlib.patches import Patch
+
+from .mapping import MapSlice, read_slice
+
+UNREACHABLE_COLOUR = "0.78"
+AXIS_NAMES = {"x": "x (lateral)", "y": "y (forward)", "z": "z (up)"}
+
+
+def _edges(values: np.ndarray) -> np.ndarray:
+    """Cell edges (n + 1,) around grid values (n,), m; a single value gets a 0.02 m cell."""
+    if len(values) == 1:
+        return np.array([values[0] - 0.01, values[0] + 0.01])
+    mid = 0.5 * (values[1:] + values[:-1])
+    return np.concatenate([[2 * values[0] - mid[0]], mid, [2 * values[-1] - mid[-1]]])
+
+
+def plot_slice(data: MapSlice, title: str | None = None) -> Figure:
+    """Two heat maps of a :class:`~racjax.mapping.MapSlice`: best measure and best arm angle."""
+    reach = data.fields["reachable"] == 1
+    he, ve = _edges(data.h_values), _edges(data.v_values)
+    # a bare Figure (no pyplot): no GUI backend is touched and nothing global is left open
+    fig = Figure(figsize=(12.5, 5.4), layout="constrained")
+    axes = fig.subplots(1, 2)
+    panels = (
+        ("best_measure", "best RAC measure $w_1$ (mode 0)", "viridis", None, None),
+        ("best_arm_angle", r"best arm angle $\psi$", "twilight", 0.0, 2 * np.pi),
+    )
+    for ax, (name, label, cmap_name, vmin, vmax) in zip(axes, panels):
+        cmap = matplotlib.colormaps[cmap_name].copy()
+        cmap.set_bad(UNREACHABLE_COLOUR)
+        values = np.ma.masked_where(~reach | ~np.isfinite(data.fields[name]), data.fields[name])
+        mesh = ax.pcolormesh(he, ve, values.T, cmap=cmap, vmin=vmin, vmax=vmax,
+                             shading="flat")
+        bar = fig.colorbar(mesh, ax=ax, shrink=0.9)
+        bar.set_label(f"{label} ({data.units[name]})")
+        if name == "best_arm_angle":
+            bar.set_ticks(np.linspace(0, 2 * np.pi, 5))
+            bar.set_ticklabels(["0", r"$\pi/2$", r"$\pi$", r"$3\pi/2$", r"$2\pi$"])
+        ax.set_xlabel(f"{AXIS_NAMES[data.h]} (m)")
+        ax.set_ylabel(f"{AXIS_NAMES[data.v]} (m)")
+        ax.set_aspect("equal")
+        ax.set_title(label)
+        ax.legend(handles=[Patch(facecolor=UNREACHABLE_COLOUR, edgecolor="0.4",
+                                 label="unreachable")], loc="upper right", fontsize=8,
+                  framealpha=0.9)
+    taken = f"{data.axis} = {data.value:.4g} m"
+    if not np.isclose(data.value, data.requested, rtol=0, atol=1e-12):
+        taken += f" (nearest grid plane to {data.requested:.4g} m)"
+    robot = data.attrs.get("robot_name", "robot")
+    fig.suptitle(title or f"RAC map of {robot}, slice {taken}; "
+                 f"{int(reach.sum())}/{reach.size} cells reachable")
+    return fig
+
+
+def plot_map(path: str | os.PathLike, axis: str = "z", value: float | None = None,
+             out: str | os.PathLike | None = None, dpi: int = 120) -> tuple[Figure, MapSlice]:
+    """Read the plane ``axis = value`` (nearest grid plane) of a map and draw it.
+
+    Args:
+        path: HDF5 map written by :func:`racjax.mapping.map_workspace`.
+        axis, value: the plane, m (value None: the middle plane).
+        out: PNG (or any Matplotlib format) to write; None: only return the figure.
+
+    Returns:
+        (figure, the :class:`~racjax.mapping.MapSlice` drawn, whose ``value`` is the plane taken)
+    """
+    data = read_slice(path, axis, value)
+    fig = plot_slice(data)
+    if out is not None:
+        fig.savefig(os.fspath(out), dpi=dpi)
+    return fig, data
