@@ -1,0 +1,77 @@
+"""Regression: the extremes of the paper's Fig. 3 / Fig. 4 for r_d = [0.2, 0.4, -0.2].
+
+Expected values are those of ../shared/reference-model.md (an independent computation of the
+paper's example): best / worst paper-theta4 3.55 / 6.26 rad (paper: 3.58 / 6.22), w_best
+-2.6e-4, w_worst -0.148 m/N, base-mode omega ~297 / ~313 rad/s. The paper's theta4 is on the
+other shoulder branch: paper theta4 = canonical theta4 + pi (mod 2 pi).
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import racjax
+
+TIP = jnp.array([0.2, 0.4, -0.2])
+PSI = jnp.linspace(-np.pi, np.pi, 3601)  # 0.1 degree
+_measure = jax.jit(racjax.rac_measure)
+
+
+def _sweep(robot):
+    def one(psi):
+        q, ok = racjax.arm_angle_ik(robot, TIP, psi)
+        modes = racjax.modal_analysis(robot, q)
+        return q, ok, racjax.rac_measure(robot, q)[0], modes.omega[0], modes.singular
+    return jax.jit(jax.vmap(one))(PSI)
+
+
+@pytest.fixture(scope="module")
+def sweep(paper):
+    q, ok, w, omega, singular = (np.asarray(x) for x in _sweep(paper))
+    assert ok.all() and not singular.any() and np.isfinite(w).all()
+    best, worst = int(np.argmax(w)), int(np.argmin(w))
+    return paper, q, w, omega, best, worst
+
+
+def _paper_theta4(robot, q):
+    other = np.asarray(racjax.other_branch(robot, jnp.asarray(q)))
+    return float(np.mod(other[robot.arm_joints[2]], 2 * np.pi))
+
+
+def test_paper_theta4_of_extremes(sweep):
+    robot, q, _, _, best, worst = sweep
+    assert abs(_paper_theta4(robot, q[best]) - 3.55) <= 0.02
+    assert abs(_paper_theta4(robot, q[worst]) - 6.26) <= 0.02
+    # paper theta4 = canonical theta4 + pi (mod 2 pi)
+    for k in (best, worst):
+        np.testing.assert_allclose(_paper_theta4(robot, q[k]),
+                                   np.mod(q[k][robot.arm_joints[2]] + np.pi, 2 * np.pi),
+                                   atol=1e-12)
+
+
+def test_measure_of_extremes(sweep):
+    _, _, w, _, best, worst = sweep
+    np.testing.assert_allclose(w[best], -2.6e-4, rtol=0.10)
+    np.testing.assert_allclose(w[worst], -0.148, rtol=0.01)
+    assert w[best] / w[worst] < 0.003  # "equals the upper limit zero" on the paper's plot
+
+
+def test_natural_frequency_of_extremes(sweep):
+    _, _, _, omega, best, worst = sweep
+    assert abs(omega[best] - 297.0) <= 1.0
+    assert abs(omega[worst] - 313.0) <= 1.0
+
+
+def test_tip_reached_along_sweep(sweep):
+    robot, q, _, _, _, _ = sweep
+    tips = np.array([racjax.tip_position(robot, jnp.asarray(x)) for x in q[::600]])
+    np.testing.assert_allclose(tips, np.broadcast_to(TIP, tips.shape), atol=1e-12)
+
+
+def test_measure_same_on_both_branches(sweep):
+    robot, q, w, _, best, worst = sweep
+    for k in (best, worst, 17):
+        other = racjax.other_branch(robot, jnp.asarray(q[k]))
+        np.testing.assert_allclose(_measure(robot, other)[0], w[k], rtol=1e-9,
+                                   atol=1e-15)
