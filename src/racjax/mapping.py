@@ -80,14 +80,18 @@ class MapFileError(ValueError):
 # -- the grid -----------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Axis:
-    """Inclusive linspace ``start..stop`` with ``num`` points, m."""
+    """Inclusive linspace ``start..stop`` with ``num`` points, m.
+
+    Values are rounded to 1e-12 m, so ``0.1:0.5:3`` gives exactly 0.3 (not 0.30000000000000004)
+    and labelled selection (``ds.sel(y=0.3)``) works.
+    """
 
     start: float
     stop: float
     num: int
 
     def values(self) -> np.ndarray:
-        return np.linspace(self.start, self.stop, self.num)
+        return np.round(np.linspace(self.start, self.stop, self.num), 12)
 
     def text(self) -> str:
         return f"{self.start!r}:{self.stop!r}:{self.num}"

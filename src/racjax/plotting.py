@@ -37,7 +37,8 @@ def plot_slice(data: MapSlice, title: str | None = None) -> Figure:
     fig = Figure(figsize=(12.5, 5.4), layout="constrained")
     axes = fig.subplots(1, 2)
     panels = (
-        ("best_measure", "best RAC measure $w_1$ (mode 0)", "viridis", None, None),
+        # vmax 0: the top of the scale is always the robust arm configuration itself
+        ("best_measure", "best RAC measure $w_1$ (mode 0)", "viridis", None, 0.0),
         ("best_arm_angle", r"best arm angle $\psi$", "twilight", 0.0, 2 * np.pi),
     )
     for ax, (name, label, cmap_name, vmin, vmax) in zip(axes, panels):

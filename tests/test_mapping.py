@@ -1,0 +1,315 @@
+"""Workspace maps: HDF5 layout (xarray/h5netcdf), best/worst fields against a per-configuration
+oracle, resume after Ctrl-C / kill -9 / damage, bounded memory.
+
+All maps here share one tiny grid shape (3 x 3 x 2 tips, 6 arm angles, 4-tip chunks) so the
+jitted kernel compiles once per session (tests/test_cli.py uses the same shape).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import tracemalloc
+
+import h5py
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import racjax
+from racjax import mapping
+from racjax.mapping import Axis, GridSpec, map_workspace
+
+GRID = GridSpec(Axis(0.0, 0.4, 3), Axis(0.1, 0.5, 3), Axis(-0.3, 0.1, 2), num_angles=6)
+CHUNK = 4  # tips per chunk -> tiles (1, 2, 2): 6 chunks
+VARIABLES = ("best_arm_angle", "best_measure", "worst_arm_angle", "worst_measure",
+             "best_joint_angles", "best_natural_frequency", "reachable", "measure")
+CLI_GRID = ["--x", "0:0.4:3", "--y", "0.1:0.5:3", "--z", "-0.3:0.1:2", "--angles", "6",
+            "--chunk", "4", "--store-all", "--quiet"]
+
+
+def _read_all(path) -> dict[str, np.ndarray]:
+    with h5py.File(path, "r") as f:
+        return {k: f[k][...] for k in VARIABLES if k in f}
+
+
+def _assert_same(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for k, value in a.items():
+        np.testing.assert_array_equal(value, b[k], err_msg=k)  # NaN == NaN here
+
+
+@pytest.fixture(scope="session")
+def tiny_map(tmp_path_factory, paper):
+    """An uninterrupted tiny map with --store-all (path, report)."""
+    out = tmp_path_factory.mktemp("map") / "tiny.h5"
+    report = map_workspace(paper, GRID, out, store_all=True, chunk=CHUNK, progress=False,
+                           command="test")
+    return out, report
+
+
+@pytest.fixture(scope="session")
+def tiny_data(tiny_map):
+    return _read_all(tiny_map[0])
+
+
+# -- layout -------------------------------------------------------------------------------------
+def test_file_opens_with_xarray_as_labelled_dataset(tiny_map, paper):
+    xr = pytest.importorskip("xarray")
+    path, report = tiny_map
+    assert report.chunks_total == 6 and report.chunks_computed == 6
+    assert not os.path.exists(str(path) + ".partial")
+    with xr.open_dataset(path, engine="h5netcdf") as ds:
+        np.testing.assert_allclose(ds.x, [0.0, 0.2, 0.4], atol=1e-15)
+        np.testing.assert_allclose(ds.y, [0.1, 0.3, 0.5], atol=1e-15)
+        np.testing.assert_allclose(ds.z, [-0.3, 0.1], atol=1e-15)
+        np.testing.assert_allclose(ds.arm_angle, np.arange(6) * np.pi / 3, atol=1e-15)
+        assert list(ds.joint.values) == list(paper.joint_names)
+        assert list(ds["mode"].values) == [0]
+        assert ds.measure.dims == ("x", "y", "z", "arm_angle", "mode")
+        for name in ("best_arm_angle", "best_measure", "worst_arm_angle", "worst_measure",
+                     "reachable"):
+            assert ds[name].dims == ("x", "y", "z"), name
+        assert ds.best_joint_angles.dims == ("x", "y", "z", "joint")
+        assert ds.best_natural_frequency.dims == ("x", "y", "z", "mode")
+        units = {"x": "m", "y": "m", "z": "m", "arm_angle": "rad", "measure": "m/N",
+                 "best_measure": "m/N", "worst_measure": "m/N", "best_arm_angle": "rad",
+                 "worst_arm_angle": "rad", "best_joint_angles": "rad",
+                 "best_natural_frequency": "rad/s", "reachable": "1"}
+        for name, unit in units.items():
+            assert ds[name].attrs["units"] == unit, name
+        for name in list(ds.variables):
+            assert ds[name].attrs.get("long_name"), name
+        assert ds.reachable.dtype == np.uint8
+        # labelled selection works like on any netCDF map
+        assert ds.best_measure.sel(x=0.2, y=0.3, z=0.1).shape == ()
+        a = ds.attrs
+        assert a["racjax_version"] == racjax.__version__ and a["command"] == "test"
+        assert a["robot_urdf"] == paper.urdf and a["precision"] == "float64"
+        assert a["complete"] == 1 and a["created"].startswith("20")
+        assert '"stiffness": 30000.0' in a["passive_joints"] and a["job_fingerprint"]
+
+
+def test_chunked_gzip_shuffle_aligned_to_chunks(tiny_map):
+    with h5py.File(tiny_map[0], "r") as f:
+        for name in VARIABLES:
+            ds = f[name]
+            assert ds.compression == "gzip" and ds.shuffle, name
+            assert ds.chunks[:3] == (1, 2, 2) and ds.chunks[3:] == ds.shape[3:], name
+        assert f["progress/done"][...].tolist() == [1] * 6
+
+
+# -- values against an independent per-configuration oracle -------------------------------------
+@jax.jit
+def _oracle_one(robot, tip, psi):
+    q, ok = racjax.arm_angle_ik(robot, tip, psi)
+    q = jnp.where(ok, q, robot.rest_configuration())
+    return q, ok, racjax.rac_measure(robot, q), racjax.modal_analysis(robot, q).omega
+
+
+def test_best_and_worst_equal_a_loop_over_rac_measure(tiny_data, paper):
+    """Every cell: argmax / argmin over a Python loop of rac_measure(arm_angle_ik(...))."""
+    d = tiny_data
+    angles = GRID.arm_angles()
+    checked = 0
+    for i, x in enumerate(GRID.x.values()):
+        for j, y in enumerate(GRID.y.values()):
+            for k, z in enumerate(GRID.z.values()):
+                tip = jnp.array([x, y, z])
+                rows = [_oracle_one(paper, tip, psi) for psi in angles]
+                w = np.array([float(r[2][0]) if bool(r[1]) else np.nan for r in rows])
+                omega = [np.asarray(r[3]) for r in rows]
+                np.testing.assert_allclose(d["measure"][i, j, k, :, 0], w, rtol=1e-9,
+                                           atol=1e-15, equal_nan=True)
+                if np.all(np.isnan(w)):
+                    assert d["reachable"][i, j, k] == 0
+                    assert np.isnan(d["best_measure"][i, j, k])
+                    continue
+                checked += 1
+                assert d["reachable"][i, j, k] == 1
+                ib, iw = np.nanargmax(w), np.nanargmin(w)
+                np.testing.assert_allclose(d["best_measure"][i, j, k], w[ib], rtol=1e-9,
+                                           atol=1e-15)
+                np.testing.assert_allclose(d["worst_measure"][i, j, k], w[iw], rtol=1e-9,
+                                           atol=1e-15)
+                # the stored angles must attain those values (robust to exact ties)
+                kb = int(np.argmin(np.abs(angles - d["best_arm_angle"][i, j, k])))
+                kw = int(np.argmin(np.abs(angles - d["worst_arm_angle"][i, j, k])))
+                assert angles[kb] == d["best_arm_angle"][i, j, k]
+                np.testing.assert_allclose(w[kb], w[ib], rtol=1e-9, atol=1e-15)
+                np.testing.assert_allclose(w[kw], w[iw], rtol=1e-9, atol=1e-15)
+                np.testing.assert_allclose(d["best_joint_angles"][i, j, k], rows[kb][0],
+                                           atol=1e-12)
+                np.testing.assert_allclose(d["best_natural_frequency"][i, j, k], omega[kb],
+                                           rtol=1e-9)
+                q = d["best_joint_angles"][i, j, k]
+                np.testing.assert_allclose(racjax.tip_position(paper, jnp.asarray(q)), tip,
+                                           atol=1e-12)
+    assert checked >= 10  # the grid is mostly reachable
+
+
+def test_summarise_chunk_on_constructed_results(paper):
+    """Hand-built measures: NaN / invalid entries are skipped, ties take the first angle."""
+    tips = np.array([[0.2, 0.4, -0.2], [0.2, 0.3, -0.1], [0.1, 0.4, -0.2], [5.0, 5.0, 5.0]])
+    angles = np.array([0.0, 1.0, 2.0, 3.0])
+    w = np.array([[-3.0, -1.0, -2.0, -4.0],      # best 1.0, worst 3.0
+                  [-1.0, np.nan, -1.0, -5.0],    # tie at 0.0 and 2.0 -> 0.0; NaN skipped
+                  [-0.5, -2.0, -9.0, -0.1],      # angle 3 invalid -> best 0.0, worst 1.0
+                  [np.nan] * 4])                 # nothing valid
+    valid = np.array([[1, 1, 1, 1], [1, 0, 1, 1], [1, 1, 0, 0], [0, 0, 0, 0]], bool)
+    w[2, 2] = -9.0  # invalid entries carry numbers here on purpose: valid must win
+    omega = 100.0 + 10.0 * np.arange(16.0).reshape(4, 4, 1)
+    s = mapping.summarise_chunk(paper, tips, angles,
+                                racjax.GridResult(w[..., None], omega, valid))
+    nan = np.nan
+    np.testing.assert_array_equal(s.best_arm_angle, [1.0, 0.0, 0.0, nan])
+    np.testing.assert_array_equal(s.best_measure, [-1.0, -1.0, -0.5, nan])
+    np.testing.assert_array_equal(s.worst_arm_angle, [3.0, 3.0, 1.0, nan])
+    np.testing.assert_array_equal(s.worst_measure, [-4.0, -5.0, -2.0, nan])
+    np.testing.assert_array_equal(s.reachable, [1, 1, 1, 0])
+    np.testing.assert_array_equal(s.best_natural_frequency[:, 0], [110.0, 140.0, 180.0, nan])
+    q0, _ = racjax.arm_angle_ik(paper, jnp.asarray(tips[0]), 1.0)
+    np.testing.assert_allclose(s.best_joint_angles[0], q0, atol=1e-14)
+    assert np.all(np.isnan(s.best_joint_angles[3]))
+
+
+# -- resume -------------------------------------------------------------------------------------
+def test_interrupted_then_resumed_equals_uninterrupted(tmp_path, paper, tiny_data, monkeypatch):
+    out = tmp_path / "m.h5"
+    monkeypatch.setenv("RACJAX_TEST_STOP", "2:interrupt")
+    with pytest.raises(KeyboardInterrupt):
+        map_workspace(paper, GRID, out, store_all=True, chunk=CHUNK, progress=False)
+    assert not out.exists()  # never mistakable for a complete map
+    partial = str(out) + ".partial"
+    with h5py.File(partial, "r") as f:
+        assert f.attrs["complete"] == 0 and f["progress/done"][...].sum() == 2
+    summary = mapping.map_summary(out)  # readers find the unfinished job and say so
+    assert not summary["complete"] and summary["chunks_done"] == 2
+    monkeypatch.delenv("RACJAX_TEST_STOP")
+    report = map_workspace(paper, GRID, out, store_all=True, chunk=CHUNK, progress=False)
+    assert (report.chunks_computed, report.chunks_reused) == (4, 2)
+    assert not os.path.exists(partial)
+    _assert_same(_read_all(out), tiny_data)
+    again = map_workspace(paper, GRID, out, store_all=True, chunk=CHUNK, progress=False)
+    assert again.chunks_computed == 0 and "nothing to do" in again.message
+
+
+def test_kill9_mid_chunk_then_resume_via_cli(tmp_path, tiny_data):
+    """A process killed (os._exit) after writing chunk 2's data but before its done flag."""
+    out = tmp_path / "k.h5"
+    env = dict(os.environ, RACJAX_TEST_STOP="1:mid", JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, "-m", "racjax", "map", *CLI_GRID, "--out", str(out)],
+                          env=env, capture_output=True, text=True, timeout=120, check=False)
+    assert proc.returncode == 137, proc.stderr
+    assert not out.exists()
+    with h5py.File(str(out) + ".partial", "r") as f:
+        assert f["progress/done"][...].tolist() == [1, 0, 0, 0, 0, 0]
+    from racjax.cli import main
+
+    assert main(["map", *CLI_GRID, "--out", str(out)]) == 0
+    _assert_same(_read_all(out), tiny_data)
+
+
+def test_damaged_partial_is_discarded_with_a_message(tmp_path, paper, tiny_data, monkeypatch):
+    out = tmp_path / "d.h5"
+    monkeypatch.setenv("RACJAX_TEST_STOP", "3:interrupt")
+    with pytest.raises(KeyboardInterrupt):
+        map_workspace(paper, GRID, out, store_all=True, chunk=CHUNK, progress=False)
+    monkeypatch.delenv("RACJAX_TEST_STOP")
+    partial = str(out) + ".partial"
+    shutil.copy(partial, tmp_path / "good.partial")
+    with open(partial, "r+b") as fh:  # truncated, as by a crash while the file grew
+        fh.truncate(os.path.getsize(partial) // 2)
+    notes: list[str] = []
+    report = map_workspace(paper, GRID, out, store_all=True, chunk=CHUNK, progress=False,
+                           log=notes.append)
+    assert report.chunks_computed == 6 and len(notes) == 1
+    assert "starting over" in notes[0] and partial in notes[0]
+    _assert_same(_read_all(out), tiny_data)
+    # a done flag whose data never arrived (fill values) is caught as well
+    out.unlink()
+    shutil.copy(tmp_path / "good.partial", partial)
+    with h5py.File(partial, "r+") as f:
+        f["progress/done"][5] = 1
+    notes.clear()
+    report = map_workspace(paper, GRID, out, store_all=True, chunk=CHUNK, progress=False,
+                           log=notes.append)
+    assert report.chunks_computed == 6 and "damaged" in notes[0]
+    _assert_same(_read_all(out), tiny_data)
+
+
+def test_resume_keeps_the_files_chunking(tmp_path, paper, tiny_data, monkeypatch):
+    out = tmp_path / "c.h5"
+    monkeypatch.setenv("RACJAX_TEST_STOP", "1:interrupt")
+    with pytest.raises(KeyboardInterrupt):
+        map_workspace(paper, GRID, out, store_all=True, chunk=CHUNK, progress=False)
+    monkeypatch.delenv("RACJAX_TEST_STOP")
+    notes: list[str] = []
+    report = map_workspace(paper, GRID, out, store_all=True, chunk=2, progress=False,
+                           log=notes.append)
+    assert report.chunks_computed == 5 and "chunk shape (1, 2, 2)" in notes[0]
+    _assert_same(_read_all(out), tiny_data)
+
+
+# -- memory -------------------------------------------------------------------------------------
+def test_memory_stays_bounded_by_one_chunk(tmp_path, paper, monkeypatch):
+    """Stub kernel, 40^3 tips x 200 angles (12.8 M evaluations, a 102 MB measure array if held
+    whole): traced peak memory stays a few MB and no call sees more than one chunk."""
+    calls = []
+
+    def stub(robot, tips, arm_angles, chunk=4096):
+        calls.append(len(tips))
+        w = -np.abs(np.sin(tips[:, :1] + arm_angles[None, :]))[..., None]
+        return racjax.GridResult(w, 300.0 + w, np.ones(w.shape[:2], bool))
+
+    monkeypatch.setattr(mapping, "measure_on_grid", stub)
+    grid = GridSpec(Axis(0.0, 0.4, 40), Axis(0.0, 0.4, 40), Axis(-0.4, 0.0, 40), 200)
+    tracemalloc.start()
+    report = map_workspace(paper, grid, tmp_path / "big.h5", progress=False)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    per_chunk = mapping.DEFAULT_CHUNK_EVALUATIONS // 200
+    assert report.evaluations == 12_800_000 and max(calls) <= per_chunk
+    assert peak < 16e6, peak
+    with h5py.File(tmp_path / "big.h5", "r") as f:
+        expected = (-np.abs(np.sin(f["x"][7] + f["arm_angle"][...]))).max()
+        np.testing.assert_allclose(f["best_measure"][7, 3, 5], expected, rtol=1e-15)
+
+
+# -- grid spec ----------------------------------------------------------------------------------
+@pytest.mark.parametrize("text", ["1:2", "a:1:3", "0:1:x", "0:1:0", "nan:1:3", "0:inf:3",
+                                  "1:0:3", "0:0:3", "0:1:1", "", "1:2:3:4"])
+def test_parse_axis_refuses(text):
+    with pytest.raises(ValueError, match="--x"):
+        mapping.parse_axis(text, "x")
+
+
+def test_parse_axis_accepts():
+    assert mapping.parse_axis("-0.35:0.75:23", "x") == Axis(-0.35, 0.75, 23)
+    assert mapping.parse_axis("-0.2", "z") == Axis(-0.2, -0.2, 1)
+    assert mapping.parse_axis("0.1:0.1:1", "z").values().tolist() == [0.1]
+
+
+def test_default_grid_and_tiles(paper):
+    g = mapping.default_grid(paper)
+    assert (g.x, g.y, g.z) == (Axis(-0.35, 0.75, 23), Axis(-0.55, 0.55, 23),
+                               Axis(-0.55, 0.55, 23))
+    assert g.num_angles == 36 and g.num_evaluations == 438_012
+    np.testing.assert_allclose(g.y.values()[19], 0.4, atol=1e-12)  # the paper's r_d is on it
+    shape = (5, 4, 3)
+    for n in (1, 2, 5, 12, 13, 60, 1000):
+        tile = mapping.tile_shape(shape, n)
+        assert np.prod(tile) <= max(n, 1)
+        covered = np.zeros(shape, int)
+        for sl in mapping.tiles(shape, tile):
+            covered[sl] += 1
+        assert (covered == 1).all()
+
+
+def test_geometric_reach_count(paper):
+    g = GridSpec(Axis(0.2, 0.2, 1), Axis(0.0, 0.0, 1), Axis(-0.6, 0.6, 13), 1)
+    # |z| from the shoulder (0.2, 0, 0): reachable strictly between 0.05 and 0.55 m
+    assert mapping.count_geometrically_reachable(paper, g) == 10
