@@ -1,0 +1,230 @@
+"""measure_on_grid (fast kernel and generic route) against the per-configuration reference.
+
+Oracle: ``racjax.arm_angle_ik`` + ``racjax.modal_analysis`` + ``racjax.measure_from_modes`` per
+(tip, arm angle), vmapped over flattened pairs here (independent of racjax.grid and of the
+fast kernel's reduction). Robots: the paper robot; the same with changed masses, centres of
+mass, full inertia tensors, a rotated elbow frame, an offset tip and a non-zero passive
+equilibrium; and a paper arm on a 2-joint flexible base (m = 2). Shapes are padded to one size
+per robot so that each jitted function compiles once.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import racjax
+from racjax.fast_kernel import fast_path_reason
+from racjax.grid import measure_chunks, resolve_method
+
+T_PAD, K_PAD, P_PAD = 64, 8, 512
+RTOL = 1e-10
+
+
+@jax.jit
+def _oracle(robot, tips, psis):
+    """Per-pair reference: tips (P, 3), psis (P,) -> measure (P, m), omega (P, m), valid (P,)."""
+
+    def one(tip, psi):
+        q, reachable = racjax.arm_angle_ik(robot, tip, psi)
+        modes = racjax.modal_analysis(robot, jnp.where(reachable, q, robot.rest_configuration()))
+        return racjax.measure_from_modes(modes), modes.omega, reachable & ~modes.singular
+
+    return jax.vmap(one)(tips, psis)
+
+
+def oracle(robot, tips, angles):
+    """Reference on the (T, K) grid, computed pair by pair (padded to P_PAD pairs)."""
+    T, K = len(tips), len(angles)
+    pt = np.repeat(np.asarray(tips), K, axis=0)
+    pp = np.tile(np.asarray(angles), T)
+    P = pt.shape[0]
+    assert P <= P_PAD
+    pt = np.concatenate([pt, np.repeat(pt[-1:], P_PAD - P, axis=0)])
+    pp = np.concatenate([pp, np.repeat(pp[-1:], P_PAD - P)])
+    w, om, ok = (np.asarray(x)[:P] for x in _oracle(robot, jnp.asarray(pt), jnp.asarray(pp)))
+    m = robot.num_passive
+    return w.reshape(T, K, m), om.reshape(T, K, m), ok.reshape(T, K)
+
+
+def grid(robot, tips, angles, **kw):
+    """measure_on_grid with tips padded to T_PAD and angles to K_PAD (one compilation)."""
+    T, K = len(tips), len(angles)
+    tips = np.concatenate([tips, np.repeat(tips[-1:], T_PAD - T, axis=0)])
+    angles = np.concatenate([angles, np.repeat(angles[-1:], K_PAD - K)])
+    res = racjax.measure_on_grid(robot, tips, angles, **kw)
+    return res.measure[:T, :K], res.omega[:T, :K], res.valid[:T, :K]
+
+
+def sample_tips(robot, n, seed):
+    """Tips around the shoulder at distances from 0 to beyond reach, plus special points."""
+    rng = np.random.default_rng(seed)
+    s = np.asarray(racjax.shoulder_frame(robot)[0])
+    l2 = np.linalg.norm(np.asarray(robot.origin_xyz[robot.arm_joints[3]]))
+    l3 = np.linalg.norm(np.asarray(robot.tip_xyz))
+    dirs = rng.normal(size=(n, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    radii = rng.uniform(0.0, 1.15 * (l2 + l3), size=n)
+    special = np.array([
+        s,                                                   # at the shoulder: unreachable
+        s + [0.0, 0.0, -0.8 * (l2 + l3)],                    # straight down: fallback basis
+        s + [0.0, 0.0, 0.7 * (l2 + l3)],                     # straight up
+        s + [0.0, 0.0, 0.5 * abs(l2 - l3)],                  # too close to the shoulder
+        s + [0.0, 1.05 * (l2 + l3), 0.0],                    # too far
+    ])
+    return np.concatenate([special, s + radii[:, None] * dirs])
+
+
+def assert_matches(got, ref, m):
+    w, om, ok = got
+    w_ref, om_ref, ok_ref = ref
+    np.testing.assert_array_equal(ok, ok_ref)
+    assert np.all(np.isnan(w[~ok])) and np.all(np.isnan(om[~ok]))
+    assert np.all(np.isfinite(w[ok])) and np.all(np.isfinite(om[ok]))
+    assert w.shape[-1] == om.shape[-1] == m
+    scale = np.abs(w_ref[ok_ref]).max()
+    np.testing.assert_allclose(w[ok], w_ref[ok_ref], rtol=RTOL, atol=1e-12 * scale)
+    np.testing.assert_allclose(om[ok], om_ref[ok_ref], rtol=RTOL)
+
+
+ANGLES = np.linspace(-np.pi, np.pi, K_PAD, endpoint=False) + 0.1
+
+
+def _rot(axis, angle):
+    return np.asarray(racjax.kinematics.axis_angle_matrix(jnp.asarray(axis, float), angle))
+
+
+@pytest.fixture(scope="module")
+def modified(paper):
+    """Paper robot with other masses, off-axis centres of mass, full inertia tensors, a rotated
+    elbow frame, an offset tip and a non-zero passive equilibrium."""
+    el = paper.arm_joints[3]
+    s3 = paper.arm_joints[2]
+    mass = np.asarray(paper.link_mass).copy()
+    com = np.asarray(paper.link_com).copy()
+    inertia = np.asarray(paper.link_inertia).copy()
+    mass[[0, s3, el]] = [14.0, 5.5, 3.2]
+    com[0] = [0.05, -0.03, 0.1]
+    com[s3] = [0.01, -0.02, -0.12]
+    com[el] = [-0.015, 0.01, 0.14]
+    for i, (ax, ang) in zip((0, s3, el), (([1, 2, 3], 0.4), ([0, 1, 1], 0.7), ([1, 0, 2], -0.5))):
+        R = _rot(np.asarray(ax) / np.linalg.norm(ax), ang)
+        inertia[i] = R @ inertia[i] @ R.T
+    origin_rot = np.asarray(paper.origin_rot).copy()
+    origin_rot[el] = _rot([0.0, 0.0, 1.0], 0.3)  # keeps the elbow axis normal to the links
+    return paper.replace(
+        link_mass=jnp.asarray(mass), link_com=jnp.asarray(com),
+        link_inertia=jnp.asarray(inertia), origin_rot=jnp.asarray(origin_rot),
+        tip_xyz=jnp.asarray([0.03, 0.0, 0.25]), equilibrium=jnp.asarray([0.4]),
+        stiffness=jnp.asarray([4.1e4]))
+
+
+@pytest.fixture(scope="module")
+def base2(paper):
+    """The paper's arm on a 2-joint flexible base: waist (z) then a massive tilt joint (x)
+    with a non-zero equilibrium; m = 2."""
+    text = paper.urdf
+    old = '<joint name="shoulder_x" type="continuous">\n    <parent link="torso"/>'
+    assert old in text
+    extra = """<joint name="tilt" type="revolute">
+    <parent link="torso"/>
+    <child link="girdle"/>
+    <origin xyz="0.05 0.01 0.1" rpy="0 0 0.2"/>
+    <axis xyz="1 0 0"/>
+    <limit lower="-1" upper="1" effort="0" velocity="0"/>
+  </joint>
+  <link name="girdle">
+    <inertial>
+      <origin xyz="0.08 0 0.05" rpy="0 0 0"/>
+      <mass value="4.0"/>
+      <inertia ixx="0.02" ixy="0.001" ixz="0" iyy="0.03" iyz="0" izz="0.025"/>
+    </inertial>
+  </link>
+  <joint name="shoulder_x" type="continuous">
+    <parent link="girdle"/>"""
+    text = text.replace(old, extra)
+    robot = racjax.parse_urdf(text, passive={"waist": (3.0e4, 2.0), "tilt": (5.0e4, 3.0, 0.05)})
+    assert robot.num_passive == 2 and len(robot.arm_joints) == 4
+    return robot
+
+
+def test_paper_matches_reference(paper):
+    tips = sample_tips(paper, 40, seed=0)
+    got = grid(paper, tips, ANGLES)
+    ref = oracle(paper, tips, ANGLES)
+    assert_matches(got, ref, 1)
+    assert 10 < ref[2].any(axis=1).sum() < len(tips) - 3  # both reachable and unreachable tips
+    assert not ref[2][[0, 3, 4]].any() and ref[2][[1, 2]].all()
+
+
+def test_modified_robot_matches_reference(modified):
+    assert fast_path_reason(modified) is None
+    tips = sample_tips(modified, 40, seed=1)
+    assert_matches(grid(modified, tips, ANGLES), oracle(modified, tips, ANGLES), 1)
+
+
+def test_two_passive_joints_match_reference(base2):
+    assert resolve_method(base2) == "fast"
+    tips = sample_tips(base2, 40, seed=2)
+    got = grid(base2, tips, ANGLES)
+    ref = oracle(base2, tips, ANGLES)
+    assert_matches(got, ref, 2)
+    assert np.all(np.diff(got[1][got[2]], axis=-1) > 0)  # modes ascending in frequency
+
+
+def test_generic_route_and_chunking(paper):
+    tips = sample_tips(paper, 40, seed=3)
+    fast = grid(paper, tips, ANGLES)
+    generic = grid(paper, tips, ANGLES, method="generic")
+    assert_matches(fast, generic, 1)
+    chunked = racjax.measure_on_grid(paper, tips, ANGLES, chunk=32)  # 2 chunks, last padded
+    for a, b in zip(chunked, fast):
+        np.testing.assert_array_equal(a, b)
+    blocks = list(measure_chunks(paper, tips, ANGLES, chunk=32))
+    assert [(a, b) for a, b, _ in blocks] == [(0, 32), (32, len(tips))]
+
+
+def test_gimbal_lock_is_regular_in_fast_kernel(paper):
+    """At the Euler gimbal lock (shoulder_y = pi/2) the generic route flags the configuration
+    singular (its Euler-rate M_aa is singular); the fast kernel, in angular-velocity coordinates,
+    returns the value that is continuous with the neighbouring arm angles."""
+    q = jnp.array([0.0, 0.3, np.pi / 2, 0.4, 2.0])
+    tip = np.asarray(racjax.tip_position(paper, q))
+    psi = float(racjax.arm_angle_of(paper, q))
+    delta = 1e-3
+    angles = psi + delta * np.array([0.0, -1.0, 1.0, -2.0, 2.0])
+    w_ref, _, ok_ref = oracle(paper, tip[None], angles)
+    w, _, ok = grid(paper, tip[None], angles)
+    assert not ok_ref[0, 0] and ok_ref[0, 1:].all()  # generic: singular at the lock only
+    assert ok.all()
+    np.testing.assert_allclose(w[0, 1:], w_ref[0, 1:], rtol=1e-7)
+    # Continuity: Richardson extrapolation of the generic neighbours to psi (error O(delta^4)).
+    mean1 = 0.5 * (w_ref[0, 1] + w_ref[0, 2])
+    mean2 = 0.5 * (w_ref[0, 3] + w_ref[0, 4])
+    np.testing.assert_allclose(w[0, 0], (4.0 * mean1 - mean2) / 3.0, rtol=1e-6)
+
+
+def test_float32(paper):
+    tips = sample_tips(paper, 40, seed=4)
+    w64, om64, ok64 = grid(paper, tips, ANGLES)
+    w32, om32, ok32 = grid(paper.astype(jnp.float32), tips, ANGLES)
+    assert w32.dtype == np.float32
+    both = ok64 & ok32
+    assert both.sum() > 0.95 * ok64.sum()
+    scale = np.abs(w64[both]).max()
+    np.testing.assert_allclose(w32[both], w64[both], rtol=1e-3, atol=1e-4 * scale)
+    np.testing.assert_allclose(om32[both], om64[both], rtol=1e-4)
+
+
+def test_method_selection(paper):
+    heavy_gimbal = paper.replace(link_mass=paper.link_mass.at[paper.arm_joints[0]].set(0.5))
+    assert "gimbal" in fast_path_reason(heavy_gimbal)
+    assert resolve_method(heavy_gimbal) == "generic"
+    with pytest.raises(ValueError, match="method='fast'"):
+        racjax.measure_on_grid(heavy_gimbal, np.zeros((1, 3)), [0.0], method="fast")
+    with pytest.raises(ValueError, match="method must be"):
+        racjax.measure_on_grid(paper, np.zeros((1, 3)), [0.0], method="quick")
+    with pytest.raises(ValueError, match="tips must have shape"):
+        racjax.measure_on_grid(paper, np.zeros((2, 2)), [0.0])
+    empty = racjax.measure_on_grid(paper, np.zeros((0, 3)), [0.0, 1.0])
+    assert empty.measure.shape == (0, 2, 1) and empty.valid.shape == (0, 2)
