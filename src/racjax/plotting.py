@@ -42,8 +42,7 @@ def plot_slice(data: MapSlice, title: str | None = None) -> Figure:
         ("best_arm_angle", r"best arm angle $\psi$", "twilight", 0.0, 2 * np.pi),
     )
     for ax, (name, label, cmap_name, vmin, vmax) in zip(axes, panels):
-        cmap = matplotlib.colormaps[cmap_name].copy()
-        cmap.set_bad(UNREACHABLE_COLOUR)
+        cmap = matplotlib.colormaps[cmap_name].with_extremes(bad=UNREACHABLE_COLOUR)
         values = np.ma.masked_where(~reach | ~np.isfinite(data.fields[name]), data.fields[name])
         mesh = ax.pcolormesh(he, ve, values.T, cmap=cmap, vmin=vmin, vmax=vmax,
                              shading="flat")

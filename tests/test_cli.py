@@ -1,0 +1,228 @@
+"""The ``racjax map / info / plot`` commands: every bad-input path exits 2 with one line and
+loses nothing; info and plot produce their output. Maps use the tiny grid shape of
+tests/test_mapping.py (one compilation per session)."""
+
+from __future__ import annotations
+
+import hashlib
+
+import h5py
+import numpy as np
+import pytest
+
+from racjax.cli import build_parser, main
+
+GRID = ["--x", "0:0.4:3", "--y", "0.1:0.5:3", "--z", "-0.3:0.1:2", "--angles", "6",
+        "--chunk", "4", "--quiet"]
+PAPER = "src/racjax/data/paper_robot.urdf"
+
+
+def _digest(path) -> str:
+    return hashlib.sha256(open(path, "rb").read()).hexdigest()
+
+
+@pytest.fixture(scope="session")
+def cli_map(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "map.h5"
+    assert main(["map", *GRID, "--out", str(out)]) == 0
+    return out
+
+
+def _fails(capsys, argv, *needles) -> str:
+    """Run argv: exit code 2 and a single stderr line containing every needle."""
+    try:
+        rc = main(argv)
+    except SystemExit as exc:  # argparse errors
+        rc = exc.code
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("racjax: error: "), err
+    for needle in needles:
+        assert needle in lines[0], lines[0]
+    return lines[0]
+
+
+# -- map: bad input -----------------------------------------------------------------------------
+@pytest.mark.parametrize(("option", "value", "needle"), [
+    ("--x", "0:1", "START:STOP:NUM"), ("--y", "a:1:3", "numbers"), ("--z", "0:1:0", ">= 1"),
+    ("--x", "nan:1:3", "finite"), ("--x", "1:0:3", "ascending"), ("--z", "0:0:3", "repeats"),
+    ("--z", "0:1:2.5", "integer"), ("--angles", "0", "at least 1"),
+    ("--angles", "many", "integer"), ("--chunk", "0", "--chunk"),
+])
+def test_map_refuses_bad_ranges(capsys, tmp_path, option, value, needle):
+    out = tmp_path / "m.h5"
+    args = ["map", *GRID, f"{option}={value}", "--out", str(out)]
+    _fails(capsys, args, needle)
+    assert not out.exists() and not (tmp_path / "m.h5.partial").exists()
+
+
+def test_map_refuses_a_grid_out_of_reach(capsys, tmp_path):
+    out = tmp_path / "far.h5"
+    _fails(capsys, ["map", "--x", "2:3:4", "--y", "2:3:4", "--z", "0", "--out", str(out)],
+           "no tip of the grid is within reach", "0.55")
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(("passive", "needle"), [
+    ("waist", "NAME=KP,KV"), ("waist=1", "NAME=KP,KV"), ("waist=a,b", "NAME=KP,KV"),
+    ("waist=1,nan", "finite"), ("elbw=1,2", "elbw"), ("waist=-5,2", "stiffness"),
+])
+def test_map_refuses_bad_passive(capsys, tmp_path, passive, needle):
+    _fails(capsys, ["map", *GRID, "--passive", passive, "--out", str(tmp_path / "m.h5")],
+           needle)
+
+
+def test_map_refuses_duplicate_passive(capsys, tmp_path):
+    _fails(capsys, ["map", *GRID, "--passive", "waist=1e4,2", "--passive", "waist=2e4,2",
+                    "--out", str(tmp_path / "m.h5")], "twice")
+
+
+def test_map_refuses_bad_robot_files(capsys, tmp_path):
+    out = str(tmp_path / "m.h5")
+    _fails(capsys, ["map", "--robot", str(tmp_path / "none.urdf"), "--passive", "waist=1,2",
+                    "--out", out], "cannot read robot file")
+    bad = tmp_path / "bad.urdf"
+    bad.write_text("<robot name='r'><link name='a'>")
+    _fails(capsys, ["map", "--robot", str(bad), "--passive", "waist=1,2", "--out", out],
+           "malformed XML")
+    _fails(capsys, ["map", "--robot", PAPER, "--out", out], "passive")  # URDF needs --passive
+    _fails(capsys, ["map", *GRID, "--tip", "hand", "--out", out], "tip frame 'hand'")
+
+
+def test_map_refuses_a_robot_without_arm_angle_ik(capsys, tmp_path):
+    from conftest import ARM7_URDF
+
+    _fails(capsys, ["map", "--robot", str(ARM7_URDF), "--passive", "waist=3e4,2",
+                    "--passive", "tilt=5e4,3", "--out", str(tmp_path / "m.h5")],
+           "no arm-angle IK", "projected-gradient resolver")
+
+
+def test_map_refuses_a_missing_output_directory(capsys, tmp_path):
+    _fails(capsys, ["map", *GRID, "--out", str(tmp_path / "no" / "m.h5")], "does not exist")
+
+
+def test_map_requires_out(capsys):
+    _fails(capsys, ["map", *GRID], "--out")
+
+
+# -- map: existing files ------------------------------------------------------------------------
+def test_existing_files_are_refused_and_kept(capsys, tmp_path, cli_map):
+    digest = _digest(cli_map)
+    # the same job: nothing to do, file untouched
+    assert main(["map", *GRID, "--out", str(cli_map)]) == 0
+    assert _digest(cli_map) == digest
+    # a different job into the same file
+    _fails(capsys, ["map", *GRID, "--z=-0.4:0.0:2", "--out", str(cli_map)],
+           "different map", "grid", "--overwrite")
+    assert _digest(cli_map) == digest
+    # a file that is not a map
+    other = tmp_path / "notes.h5"
+    other.write_text("my notes")
+    _fails(capsys, ["map", *GRID, "--out", str(other)], "not a readable racjax map")
+    assert other.read_text() == "my notes"
+    # an unfinished different job
+    partial = tmp_path / "p.h5.partial"
+    with h5py.File(cli_map, "r") as src, h5py.File(partial, "w") as dst:
+        dst.attrs.update(dict(src.attrs))
+        dst.attrs["job"] = src.attrs["job"].replace('"num_angles": 6', '"num_angles": 7')
+        dst.attrs["job_fingerprint"] = "0" * 64
+    _fails(capsys, ["map", *GRID, "--out", str(tmp_path / "p.h5")], "unfinished different job",
+           "grid")
+    assert partial.exists()
+
+
+def test_overwrite_replaces_a_different_map(capsys, tmp_path, cli_map):
+    out = tmp_path / "o.h5"
+    out.write_bytes(cli_map.read_bytes())
+    assert main(["map", *GRID, "--z=-0.4:0.0:2", "--overwrite", "--out", str(out)]) == 0
+    with h5py.File(out, "r") as f:
+        np.testing.assert_allclose(f["z"][...], [-0.4, 0.0])
+        assert f.attrs["complete"] == 1 and "--overwrite" in f.attrs["command"]
+
+
+def test_negative_ranges_parse_without_equals_sign():
+    args = build_parser().parse_args(["map", "--x", "-0.35:0.75:23", "--z", "-0.2",
+                                      "--out", "m.h5"])
+    assert (args.x, args.z) == ("-0.35:0.75:23", "-0.2")
+
+
+def test_map_defaults_are_the_documented_workspace():
+    from racjax.commands.map import grid_from_args, load_robot
+
+    args = build_parser().parse_args(["map", "--out", "m.h5"])
+    robot = load_robot(args.robot, args.passive, args.tip)
+    grid = grid_from_args(robot, args)
+    assert [(a.start, a.stop, a.num) for a in (grid.x, grid.y, grid.z)] == [
+        (-0.35, 0.75, 23), (-0.55, 0.55, 23), (-0.55, 0.55, 23)]
+    assert grid.num_angles == 36 and args.robot == "paper"
+
+
+def test_passive_override_changes_the_robot():
+    from racjax.commands.map import load_robot
+
+    robot = load_robot("paper", ["waist=1e4,5,0.1"], None)
+    assert robot.passive_parameters() == {
+        "waist": {"stiffness": 1e4, "damping": 5.0, "equilibrium": 0.1}}
+
+
+# -- info ---------------------------------------------------------------------------------------
+def test_info_summarises_a_map(capsys, cli_map):
+    assert main(["info", str(cli_map)]) == 0
+    text = capsys.readouterr().out
+    with h5py.File(cli_map, "r") as f:
+        reach = f["reachable"][...]
+        best = f["best_measure"][...]
+    n = int(reach.sum())
+    assert "[complete]" in text and "rac_paper_arm" in text and "waist (kp 30000" in text
+    assert f"reachable  {n} of 18 computed tips ({100 * n / 18:.1f} %)" in text
+    assert f"{np.nanmin(best):.6g} .. {np.nanmax(best):.6g} m/N" in text
+    assert "6/6 chunks (100.0 %)" in text and "18 tips x 6 = 108 evaluations" in text
+
+
+def test_info_reports_an_unfinished_job(capsys, tmp_path, monkeypatch):
+    out = tmp_path / "u.h5"
+    monkeypatch.setenv("RACJAX_TEST_STOP", "2:interrupt")
+    assert main(["map", *GRID, "--out", str(out)]) == 130
+    capsys.readouterr()
+    monkeypatch.delenv("RACJAX_TEST_STOP")
+    assert main(["info", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "UNFINISHED" in text and "2/6 chunks" in text and "6 of 18 tips computed" in text
+
+
+def test_info_refuses_missing_or_foreign_files(capsys, tmp_path):
+    _fails(capsys, ["info", str(tmp_path / "none.h5")], "no such map file")
+    junk = tmp_path / "junk.h5"
+    junk.write_bytes(b"\x89HDF\r\n\x1a\n garbage")
+    _fails(capsys, ["info", str(junk)], "junk.h5")
+    with h5py.File(tmp_path / "plain.h5", "w") as f:
+        f["a"] = 1
+    _fails(capsys, ["info", str(tmp_path / "plain.h5")], "not a racjax map")
+
+
+# -- plot ---------------------------------------------------------------------------------------
+def test_plot_writes_a_png_of_the_nearest_slice(capsys, tmp_path, cli_map):
+    png = tmp_path / "map.png"
+    assert main(["plot", str(cli_map), "--slice", "z=-0.2", "--out", str(png)]) == 0
+    out = capsys.readouterr().out
+    assert "z = -0.3 m (nearest grid plane to -0.2)" in out
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
+    from racjax.plotting import plot_map
+
+    fig, data = plot_map(cli_map, "y", 0.3)
+    assert data.value == 0.3 and data.fields["best_measure"].shape == (3, 2)
+    assert [ax.get_xlabel() for ax in fig.axes[:2]] == ["x (lateral) (m)"] * 2
+    labels = [ax.get_ylabel() for ax in fig.axes[2:]]
+    assert any("(m/N)" in s for s in labels) and any("(rad)" in s for s in labels)
+
+
+@pytest.mark.parametrize("spec", ["w=0.1", "z", "z=abc", "z=nan"])
+def test_plot_refuses_bad_slices(capsys, tmp_path, cli_map, spec):
+    _fails(capsys, ["plot", str(cli_map), "--slice", spec, "--out", str(tmp_path / "p.png")],
+           "--slice")
+
+
+def test_plot_refuses_a_missing_map(capsys, tmp_path):
+    _fails(capsys, ["plot", str(tmp_path / "none.h5"), "--out", str(tmp_path / "p.png")],
+           "no such map file")
