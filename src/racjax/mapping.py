@@ -41,6 +41,7 @@ import os
 import sys
 import time
 from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -57,7 +58,7 @@ from .model import Robot
 LAYOUT_VERSION = 1
 PARTIAL_SUFFIX = ".partial"
 #: default evaluations (tips x arm angles) per chunk
-DEFAULT_CHUNK_EVALUATIONS = 2**16
+DEFAULT_CHUNK_EVALUATIONS = 2**17
 #: default grid: points per axis over the shoulder-centred box of half-width l2 + l3
 DEFAULT_POINTS = 23
 DEFAULT_ANGLES = 36
@@ -259,11 +260,12 @@ def summarise_chunk(robot: Robot, tips: np.ndarray, arm_angles: np.ndarray,
     first angle). The one place to extend with other objectives.
     """
     w0 = np.asarray(result.measure)[..., 0]
-    ok = np.asarray(result.valid) & np.isfinite(w0)
-    reachable = ok.any(axis=1)
-    ib = np.argmax(np.where(ok, w0, -np.inf), axis=1)
+    ok = np.asarray(result.valid) & ~np.isnan(w0)
+    best_score = np.where(ok, w0, -np.inf)
+    ib = np.argmax(best_score, axis=1)
     iw = np.argmin(np.where(ok, w0, np.inf), axis=1)
     rows = np.arange(w0.shape[0])
+    reachable = best_score[rows, ib] > -np.inf  # argmax lands on a valid angle when one exists
     nan = np.nan
     psi_best = np.where(reachable, arm_angles[ib], nan)
     q, _ = _ik_batch(robot, jnp.asarray(tips, robot.dtype),
@@ -482,7 +484,7 @@ def map_workspace(robot: Robot, grid: GridSpec, out: str | os.PathLike, *,
         grid: tips and number of arm angles.
         out: the map file; the job works in ``out + ".partial"`` until complete.
         store_all: also store ``measure`` (x, y, z, arm_angle, mode).
-        chunk: tips per chunk (default: about 65536 / K, at least 1).
+        chunk: tips per chunk (default: about 131072 / K, at least 1).
         overwrite: replace an existing map or unfinished job of another grid/robot.
         progress: tqdm bar on stderr (evaluations, rate, ETA).
         command: the command line, stored as the ``command`` attribute.
@@ -534,19 +536,30 @@ def map_workspace(robot: Robot, grid: GridSpec, out: str | os.PathLike, *,
         bar = tqdm(total=grid.num_evaluations, initial=done_evals, unit="eval",
                    unit_scale=True, disable=not progress, desc="racjax map", file=sys.stderr,
                    dynamic_ncols=True, smoothing=0.1)
-        with bar:
+        # The kernel of chunk k + 1 runs while a writer thread reduces and stores chunk k
+        # (XLA and HDF5 release the GIL). One writer keeps the stores in order; leaving the
+        # `with` waits for it, so an interrupt never abandons a half-flagged chunk.
+        with bar, ThreadPoolExecutor(max_workers=1) as writer:
+            pending: list = []  # the chunk being stored: (future, evaluations)
+
+            def wait_for_store() -> None:
+                if pending:
+                    future, n = pending.pop()
+                    future.result()  # re-raises a failed store
+                    bar.update(n)
+
             for count, k in enumerate(todo):
                 if hook and hook[0] == count and hook[1] in ("interrupt", "exit"):
+                    wait_for_store()
                     if hook[1] == "exit":
                         os._exit(137)
                     raise KeyboardInterrupt
-                _write_tile(f, robot, grid, slices[k], angles, padded, store_all)
-                f.flush()
-                if hook and hook[0] == count and hook[1] == "mid":
-                    os._exit(137)
-                f["progress/done"][k] = 1
-                f.flush()
-                bar.update(_tile_size(slices[k]) * K)
+                tips, result = _compute_tile(robot, grid, slices[k], angles, padded)
+                wait_for_store()
+                mid = bool(hook and hook[0] == count and hook[1] == "mid")
+                pending.append((writer.submit(_store_tile, f, k, robot, slices[k], tips, angles,
+                                              result, store_all, mid), len(tips) * K))
+            wait_for_store()
         f.attrs["complete"] = np.int8(1)
         f.attrs["completed"] = _now()
     os.replace(partial, out)
@@ -562,20 +575,31 @@ def _tile_size(sl: tuple[slice, ...]) -> int:
     return int(np.prod([s.stop - s.start for s in sl]))
 
 
-def _write_tile(f: h5py.File, robot: Robot, grid: GridSpec, sl: tuple[slice, ...],
-                angles: np.ndarray, padded: int, store_all: bool) -> None:
+def _compute_tile(robot: Robot, grid: GridSpec, sl: tuple[slice, ...], angles: np.ndarray,
+                  padded: int) -> tuple[np.ndarray, GridResult]:
+    """(tips (T, 3), their GridResult) for one tile."""
     tips = tile_tips(grid, sl)
     n = tips.shape[0]
     # pad to the full tile so one compilation serves every tile (edge tiles included)
     block = np.concatenate([tips, np.repeat(tips[-1:], padded - n, axis=0)])
     result = measure_on_grid(robot, block, angles, chunk=padded)
-    result = GridResult(*(np.asarray(a)[:n] for a in result))
+    return tips, GridResult(*(np.asarray(a)[:n] for a in result))
+
+
+def _store_tile(f: h5py.File, k: int, robot: Robot, sl: tuple[slice, ...], tips: np.ndarray,
+                angles: np.ndarray, result: GridResult, store_all: bool, mid: bool) -> None:
+    """Write chunk k's fields, flush, then flag it done and flush (crash-consistent order)."""
     summary = summarise_chunk(robot, tips, angles, result)
     shape = tuple(s.stop - s.start for s in sl)
     for name, values in summary._asdict().items():
         f[name][sl] = values.reshape(shape + values.shape[1:])
     if store_all:
         f["measure"][sl] = result.measure.reshape(shape + result.measure.shape[1:])
+    f.flush()
+    if mid:  # test hook: killed between a chunk's data and its done flag
+        os._exit(137)
+    f["progress/done"][k] = 1
+    f.flush()
 
 
 # -- reading ------------------------------------------------------------------------------------
