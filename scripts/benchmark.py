@@ -391,12 +391,28 @@ def numpy_batch(robot, k, tips, psis):
 MEMORY_CHILD = r"""
 import json, resource, sys, numpy as np, racjax
 from racjax.grid import measure_chunks
+
+
+def peak_mib():
+    # VmHWM: this process's own high-water RSS. ru_maxrss is the fallback; on Linux it can
+    # carry the forking parent's high-water mark across exec, so it is only an upper bound.
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 mode, T, K = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
 robot = racjax.paper_robot()
 rng = np.random.default_rng(0)
 tips = np.array([0.2, 0.0, 0.0]) + rng.uniform(-0.5, 0.5, size=(T, 3))
 psi = np.linspace(-np.pi, np.pi, K, endpoint=False)
-base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+racjax.measure_on_grid(robot, tips[:8], psi)  # compile first: count the runtime in "before"
+base = peak_mib()
 if mode == "full":  # the whole (T, K, m) result in memory
     res = racjax.measure_on_grid(robot, tips, psi)
     n_valid = int(res.valid.sum())
@@ -406,9 +422,9 @@ else:  # streamed: best measure per tip, as a mapper reduces each chunk
     for a, b, res in measure_chunks(robot, tips, psi):
         best[a:b] = np.nanmax(np.where(res.valid, res.measure[..., 0], -np.inf), axis=1)
         n_valid += int(res.valid.sum())
-peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-print(json.dumps({"evaluations": T * K, "valid": n_valid, "peak_mib": peak / 1024,
-                  "before_mib": base / 1024}))
+print(json.dumps({"evaluations": T * K, "valid": n_valid, "peak_mib": peak_mib(),
+                  "before_mib": base,
+                  "ru_maxrss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
 """
 
 
@@ -469,6 +485,20 @@ def main(argv=None) -> int:
     print(f"robot: {robot.name} (N = {robot.num_joints}, m = {robot.num_passive}), float64, "
           f"median of {repeats} after warm-up\n", flush=True)
 
+    # Peak memory first, while this process is still small (children inherit ru_maxrss).
+    if not args.no_memory:
+        print("peak resident memory of a fresh process (VmHWM; includes the JAX runtime):")
+        K = 64
+        for mode, T in (("full", (1 << 15) if quick else (1 << 17)),
+                        ("streamed", (1 << 17) if quick else 1562500)):
+            r = peak_memory(mode, T, K)
+            what = ("measure_on_grid, whole result kept" if mode == "full" else
+                    "measure_chunks, best per tip kept (mapper-style)")
+            print(f"  {what}: {r['evaluations']:.3g} evaluations -> peak RSS "
+                  f"{r['peak_mib']:.0f} MiB (after imports and compilation "
+                  f"{r['before_mib']:.0f} MiB; ru_maxrss {r['ru_maxrss_mib']:.0f} MiB)",
+                  flush=True)
+        print()
     # Accuracy column: every route against the generic per-configuration racjax path
     # (arm_angle_ik + modal_analysis) on a common sample of (tip, arm angle) pairs.
     n_check = 64 if quick else 128
@@ -538,16 +568,6 @@ def main(argv=None) -> int:
         print(f"| {name} | {rate:.3g} | {rate / fast_rate:.2g} | {diff:.1e} | {evals} evaluations"
               f"{', ' + note if note else ''} |")
 
-    if not args.no_memory:
-        print("\npeak resident memory (ru_maxrss of a fresh process; includes ~the JAX runtime):")
-        K = 64
-        for mode, T in (("full", (1 << 15) if quick else (1 << 17)),
-                        ("streamed", (1 << 17) if quick else 1562500)):
-            r = peak_memory(mode, T, K)
-            what = ("measure_on_grid, whole result kept" if mode == "full" else
-                    "measure_chunks, best per tip kept (mapper-style)")
-            print(f"  {what}: {r['evaluations']:.3g} evaluations -> peak {r['peak_mib']:.0f} MiB"
-                  f" (after imports {r['before_mib']:.0f} MiB)", flush=True)
     return 0
 
 
