@@ -9,7 +9,6 @@ import pytest
 import scipy.linalg as sla
 
 import racjax
-from racjax.modal import JACOBIAN_RCOND_MIN, MASS_RCOND_MIN, partition
 
 pin = pytest.importorskip("pinocchio")
 

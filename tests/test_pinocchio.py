@@ -97,7 +97,7 @@ def compared(request):
     robot = request.getfixturevalue(request.param)
     qs = _configs(robot, seed=1 if request.param == "paper" else 2)
     vs = np.random.default_rng(3).normal(0.0, 2.0, size=qs.shape)
-    mine = dict(zip("r J M g h".split(), (np.asarray(x) for x in _ours(robot, qs, vs))))
+    mine = dict(zip(["r", "J", "M", "g", "h"], (np.asarray(x) for x in _ours(robot, qs, vs))))
     return robot, mine, _oracle(robot, qs, vs)
 
 

@@ -22,18 +22,26 @@ def _safe_norm(x: jax.Array) -> jax.Array:
 
 
 def rank_one_measure(c: jax.Array, b: jax.Array) -> jax.Array:
-    """lambda_min(R + R^T) for R = -c b^T, c and b (..., 3): cancellation-free.
+    """lambda_min(R + R^T) for R = -c b^T, c and b (..., 3) -> (...): cancellation-free.
 
-    ``w = -(c.b) - |c||b|``; where ``c.b < 0`` (near the RAC, w -> 0) the two terms cancel, so
-    there the exact equivalent ``w = -|c x b|^2 / (|c||b| - c.b)`` is used. Both branches are
-    evaluated with safe denominators so reverse-mode gradients stay finite.
+    ``w = -(c.b) - |c||b| <= 0``; where ``c.b < 0`` (near the RAC, w -> 0) the two terms cancel,
+    so there the exact equivalent ``w = -|c x b|^2 / (|c||b| - c.b)`` is used. Its relative
+    error is ~eps / sin(angle(-c, b)), the conditioning of w itself (the plain formula's is
+    ~eps / angle^2). For exactly anti-parallel c, b (R symmetric PSD) w is 0 up to
+    ~eps^2 |c||b| (an FMA-contracted cross product may leave a rounding residue). c and b are
+    scaled by their largest component first, so tiny or huge residues neither underflow nor
+    overflow. Both branches use safe denominators so reverse-mode gradients stay finite.
     """
+    sc = jnp.max(jnp.abs(c), axis=-1, keepdims=True)
+    sb = jnp.max(jnp.abs(b), axis=-1, keepdims=True)
+    c = c / jnp.where(sc > 0, sc, 1.0)
+    b = b / jnp.where(sb > 0, sb, 1.0)
     cb = jnp.sum(c * b, axis=-1)
     norms = _safe_norm(c) * _safe_norm(b)
     cross2 = jnp.sum(jnp.cross(c, b) ** 2, axis=-1)
     near = cb < 0
     den = jnp.where(near, norms - cb, 1.0)
-    return jnp.where(near, -cross2 / den, -cb - norms)
+    return (sc * sb)[..., 0] * jnp.where(near, -cross2 / den, -cb - norms)
 
 
 def measure_from_residue(residue: jax.Array) -> jax.Array:
@@ -102,7 +110,7 @@ def passivity_index(modes: Modes, frequencies: jax.Array) -> PassivityIndex:
     s = 1j * jnp.asarray(frequencies)[:, None]
     den = s**2 + 2.0 * modes.zeta * modes.omega * s + modes.omega**2  # (F, m)
     G_i = (s / den)[..., None, None] * modes.residues  # (F, m, 3, 3)
-    herm = lambda G: G + jnp.conj(jnp.swapaxes(G, -1, -2))  # noqa: E731
+    herm = lambda G: G + jnp.conj(jnp.swapaxes(G, -1, -2))
     per_mode = jnp.linalg.eigvalsh(herm(G_i))[..., 0]
     G = jnp.sum(G_i, axis=1) + modes.rigid_residue / s[..., None]
     total = jnp.linalg.eigvalsh(herm(G))[..., 0]
