@@ -344,9 +344,9 @@ def fast_chunk(robot: Robot, tips: jax.Array, cos_psi: jax.Array, sin_psi: jax.A
     if m == 1:
         Sv = S[0][0]
         good = okk & (Sv > 0)
-        Ssafe = jnp.where(good, Sv, 1.0)
-        w = _rank_one(c_vec[0], b_vec[0]) / Ssafe
-        om = jnp.sqrt(k["stiffness"][0] / Ssafe)
+        inv_S = 1.0 / jnp.where(good, Sv, 1.0)  # phi^2: R = -(c phi)(b phi)^T
+        w = _rank_one(c_vec[0], b_vec[0]) * inv_S
+        om = jnp.sqrt(k["stiffness"][0] * inv_S)
         nan = jnp.asarray(jnp.nan, tips.dtype)
         return (jnp.where(good, w, nan)[..., None], jnp.where(good, om, nan)[..., None], good)
     # m > 1: K phi = omega^2 S phi via the symmetric K^-1/2 S K^-1/2 (as modal.reduced_modes).
