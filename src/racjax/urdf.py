@@ -122,18 +122,32 @@ def _parse_passive(passive: PassiveSpec | None):
         raise ValueError("passive: at least one passive visco-elastic joint is required "
                          "(e.g. passive={'waist': (3.0e4, 2.0)})")
     out = {}
+    keys = ("stiffness", "damping", "equilibrium")
     for name, value in spec.items():
         if isinstance(value, Mapping):
-            kp = value.get("stiffness")
+            unknown = [k for k in value if k not in keys]
+            if unknown:
+                raise ValueError(f"passive joint {name!r}: unknown key(s) {unknown}; expected "
+                                 f"{', '.join(keys)}")
+            if "stiffness" not in value:
+                raise ValueError(f"passive joint {name!r}: stiffness is required")
+            kp = value["stiffness"]
             kv = value.get("damping", 0.0)
             rest = value.get("equilibrium", 0.0)
         else:
-            value = tuple(value)
+            try:
+                value = tuple(value)
+            except TypeError:
+                value = (value,)
             if len(value) not in (2, 3):
                 raise ValueError(f"passive joint {name!r}: expected (stiffness, damping"
                                  f"[, equilibrium]), got {value!r}")
             kp, kv, rest = (*value, 0.0)[:3]
-        kp, kv, rest = float(kp), float(kv), float(rest)
+        try:
+            kp, kv, rest = float(kp), float(kv), float(rest)
+        except (TypeError, ValueError):
+            raise ValueError(f"passive joint {name!r}: stiffness, damping and equilibrium must "
+                             f"be numbers, got {(kp, kv, rest)!r}") from None
         if not (np.isfinite(kp) and kp > 0):
             raise ValueError(f"passive joint {name!r}: stiffness must be > 0, got {kp}")
         if not (np.isfinite(kv) and kv >= 0):
@@ -175,6 +189,11 @@ def parse_urdf(text: str, passive: PassiveSpec | None = None, tip: str = "tip",
         if jtype not in SUPPORTED_JOINTS:
             raise ValueError(f"{what} has type {jtype!r}: racjax supports only "
                              f"{', '.join(SUPPORTED_JOINTS)} joints")
+        if jname in parent_of.values():
+            raise ValueError(f"{what} is defined twice")
+        if joint.find("mimic") is not None:
+            raise ValueError(f"{what} has a <mimic> coupling, which racjax cannot represent "
+                             "(every joint is an independent coordinate)")
         parent_el, child_el = joint.find("parent"), joint.find("child")
         if parent_el is None or child_el is None:
             raise ValueError(f"{what} lacks <parent> or <child>")
@@ -268,7 +287,7 @@ def parse_urdf(text: str, passive: PassiveSpec | None = None, tip: str = "tip",
     order = [joint_names[i] for i in passive_index]
     kp, kv, rest = (np.array([passive_spec[n][k] for n in order]) for k in range(3))
     name = root.get("name") or "robot"
-    as_array = lambda x: jnp.asarray(np.asarray(x, dtype=np.float64))  # noqa: E731
+    as_array = lambda x: jnp.asarray(np.asarray(x, dtype=np.float64))
     robot = Robot(
         origin_xyz=as_array(origin_xyz), origin_rot=as_array(origin_rot), axis=as_array(axes),
         link_mass=as_array([c[0] for c in composite]),
@@ -299,8 +318,9 @@ def _with_arm(robot: Robot, arm: str | Sequence[str] | None) -> Robot:
     found = find_arm_structure(robot)
     declared = tuple(robot.joint_names.index(n) for n in names)
     if isinstance(found, str):
-        raise ValueError(f"declared arm joints {names!r} do not form a spherical shoulder and "
-                         f"an elbow: {found}")
+        raise ValueError(  # noqa: TRY004 - a bad value, not a bad type
+            f"declared arm joints {names!r} do not form a spherical shoulder and an elbow: "
+            f"{found}")
     if found != declared:
         raise ValueError(f"declared arm joints {names!r} differ from the chain's shoulder-elbow "
                          f"joints {tuple(robot.joint_names[i] for i in found)!r}")

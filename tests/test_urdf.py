@@ -1,0 +1,270 @@
+"""URDF loader: every refusal raises a ValueError that names the offending element."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import racjax
+
+INERTIAL = """<inertial><origin xyz="0 0 0.1" rpy="0 0 0"/><mass value="{m}"/>
+      <inertia ixx="{i}" ixy="0" ixz="0" iyy="{i}" iyz="0" izz="{i}"/></inertial>"""
+
+BASE = """<?xml version="1.0"?>
+<robot name="mini">
+  <link name="world"/>
+  <joint name="base" type="continuous">
+    <parent link="world"/><child link="l1"/>
+    <origin xyz="0 0 0" rpy="0 0 0"/><axis xyz="0 0 1"/>
+  </joint>
+  <link name="l1">L1_INERTIAL</link>
+  <joint name="shoulder" type="revolute">
+    <parent link="l1"/><child link="l2"/>
+    <origin xyz="0 0 0.3" rpy="0 0 0"/><axis xyz="0 1 0"/>
+    <limit lower="-1" upper="1" effort="1" velocity="1"/>
+  </joint>
+  <link name="l2">L2_INERTIAL</link>
+  <joint name="tip_joint" type="fixed">
+    <parent link="l2"/><child link="tip"/><origin xyz="0 0 0.4"/>
+  </joint>
+  <link name="tip"/>
+</robot>
+"""
+PASSIVE = {"base": (1.0e4, 1.0)}
+
+
+def urdf(**replace):
+    text = BASE.replace("L1_INERTIAL", INERTIAL.format(m=5.0, i=0.1))
+    text = text.replace("L2_INERTIAL", INERTIAL.format(m=2.0, i=0.02))
+    for old, new in replace.items():
+        old = old.replace("__", " ")
+        assert old in text, old
+        text = text.replace(old, new)
+    return text
+
+
+def parse(text, **kw):
+    kw.setdefault("passive", PASSIVE)
+    kw.setdefault("arm", None)
+    return racjax.parse_urdf(text, **kw)
+
+
+def refused(text, match, **kw):
+    with pytest.raises(ValueError, match=match):
+        parse(text, **kw)
+
+
+def test_minimal_chain_loads():
+    robot = parse(urdf())
+    assert robot.joint_names == ("base", "shoulder")
+    assert robot.passive_index == (0,) and robot.active_index == (1,)
+    np.testing.assert_allclose(robot.tip_xyz, [0, 0, 0.4])
+    np.testing.assert_allclose(robot.lower, [-np.inf, -1.0])
+    np.testing.assert_allclose(robot.upper, [np.inf, 1.0])
+    assert robot.link_mass.dtype == jnp.float64
+
+
+def test_passive_as_mapping_with_equilibrium():
+    robot = parse(urdf(), passive={"base": {"stiffness": 2e4, "damping": 3.0,
+                                            "equilibrium": 0.1}})
+    np.testing.assert_allclose(robot.stiffness, [2e4])
+    np.testing.assert_allclose(robot.damping, [3.0])
+    np.testing.assert_allclose(robot.rest_configuration(), [0.1, 0.0])
+
+
+def test_fixed_link_mass_folded_into_moving_link():
+    text = urdf(**{'<link name="tip"/>': f'<link name="tip">{INERTIAL.format(m=1.0, i=0.01)}'
+                                        '</link>'})
+    robot = parse(text)
+    np.testing.assert_allclose(robot.link_mass, [5.0, 3.0])
+    np.testing.assert_allclose(robot.link_com[1], [0, 0, (2.0 * 0.1 + 1.0 * 0.5) / 3.0])
+
+
+def test_malformed_xml():
+    refused(urdf()[:-20], r"mini_file: malformed XML", source="mini_file")
+
+
+def test_root_not_robot():
+    refused("<model/>", r"root element is <model>")
+
+
+@pytest.mark.parametrize("jtype", ["prismatic", "floating", "planar", "ball"])
+def test_unsupported_joint_type(jtype):
+    refused(urdf(**{'"shoulder"__type="revolute"': f'"shoulder" type="{jtype}"'}),
+            rf"joint 'shoulder' has type '{jtype}'")
+
+
+def test_branching_tree():
+    extra = """<joint name="branch" type="fixed"><parent link="l1"/><child link="side"/></joint>
+  <link name="side"/>
+</robot>"""
+    refused(urdf(**{"</robot>": extra}), r"link 'l1' has 2 child joints .*branch")
+
+
+def test_two_roots():
+    refused(urdf(**{"</robot>": '<link name="orphan"/></robot>'}), r"one root link.*orphan")
+
+
+def test_two_parents():
+    extra = """<link name="w2"/><joint name="again" type="fixed">
+  <parent link="w2"/><child link="l2"/></joint></robot>"""
+    refused(urdf(**{"</robot>": extra}), r"link 'l2' has two parent joints")
+
+
+def test_duplicate_link():
+    refused(urdf(**{'<link name="tip"/>': '<link name="tip"/><link name="tip"/>'}),
+            r"link 'tip' is defined twice")
+
+
+def test_duplicate_joint():
+    extra = """<joint name="shoulder" type="fixed"><parent link="tip"/><child link="t2"/></joint>
+  <link name="t2"/></robot>"""
+    refused(urdf(**{"</robot>": extra}), r"joint 'shoulder' is defined twice")
+
+
+def test_mimic_joint():
+    refused(urdf(**{'<axis xyz="0 1 0"/>': '<axis xyz="0 1 0"/><mimic joint="base"/>'}),
+            r"joint 'shoulder' has a <mimic> coupling")
+
+
+def test_joint_names_unknown_link():
+    refused(urdf(**{'<child link="l2"/>': '<child link="nowhere"/>'}),
+            r"joint 'shoulder' names unknown child link 'nowhere'")
+
+
+def test_joint_without_child():
+    refused(urdf(**{'<child link="l2"/>': ""}), r"joint 'shoulder' lacks <parent> or <child>")
+
+
+def test_moving_link_without_inertial():
+    refused(urdf(**{INERTIAL.format(m=2.0, i=0.02): ""}),
+            r"link 'l2', moved by joint 'shoulder', has no <inertial>")
+
+
+def test_negative_mass():
+    refused(urdf(**{'<mass value="2.0"/>': '<mass value="-2.0"/>'}),
+            r"link 'l2' <inertial> has negative mass")
+
+
+def test_zero_mass_with_inertia():
+    refused(urdf(**{'<mass value="2.0"/>': '<mass value="0"/>'}),
+            r"link 'l2' <inertial> has mass 0 but a non-zero inertia")
+
+
+def test_zero_mass_zero_inertia_accepted():
+    text = urdf(**{INERTIAL.format(m=2.0, i=0.02): INERTIAL.format(m=0, i=0)})
+    np.testing.assert_allclose(parse(text).link_mass, [5.0, 0.0])
+
+
+def test_inertia_violates_triangle_inequality():
+    bad = '<inertia ixx="0.01" ixy="0" ixz="0" iyy="0.01" iyz="0" izz="0.05"/>'
+    refused(urdf(**{'<inertia ixx="0.02" ixy="0" ixz="0" iyy="0.02" iyz="0" izz="0.02"/>': bad}),
+            r"link 'l2' <inertial> inertia is not physical.*triangle")
+
+
+def test_inertia_not_positive_semidefinite():
+    bad = '<inertia ixx="0.02" ixy="0.05" ixz="0" iyy="0.02" iyz="0" izz="0.02"/>'
+    refused(urdf(**{'<inertia ixx="0.02" ixy="0" ixz="0" iyy="0.02" iyz="0" izz="0.02"/>': bad}),
+            r"link 'l2' <inertial> inertia is not physical")
+
+
+def test_inertia_missing_component():
+    refused(urdf(**{'iyz="0" izz="0.02"': 'iyz="0"'}), r"link 'l2' <inertial> <inertia> lacks izz")
+
+
+def test_inertial_without_mass():
+    refused(urdf(**{'<mass value="2.0"/>': ""}), r"link 'l2' <inertial> has no <mass")
+
+
+def test_unparsable_number():
+    refused(urdf(**{'<origin xyz="0 0 0.3"': '<origin xyz="0 zero 0.3"'}),
+            r"joint 'shoulder' origin xyz: cannot parse")
+    refused(urdf(**{'<origin xyz="0 0 0.3"': '<origin xyz="0 0.3"'}),
+            r"joint 'shoulder' origin xyz: expected 3 finite numbers")
+
+
+def test_zero_axis():
+    refused(urdf(**{'<axis xyz="0 1 0"/>': '<axis xyz="0 0 0"/>'}),
+            r"joint 'shoulder' has a zero axis")
+
+
+def test_limit_lower_above_upper():
+    refused(urdf(**{'lower="-1" upper="1"': 'lower="1" upper="-1"'}),
+            r"joint 'shoulder' has limit lower 1.0 > upper -1.0")
+
+
+def test_unknown_tip():
+    refused(urdf(), r"tip frame 'hand' is not a link", tip="hand")
+
+
+def test_joint_beyond_tip():
+    refused(urdf(), r"joint 'shoulder' moves links beyond the tip frame 'l1'", tip="l1")
+
+
+def test_no_moving_joint():
+    text = urdf(**{'"base"__type="continuous"': '"base" type="fixed"',
+                   '"shoulder"__type="revolute"': '"shoulder" type="fixed"'})
+    refused(text, r"no revolute or continuous joint", passive={"x": (1.0, 0.0)})
+
+
+@pytest.mark.parametrize("passive, match", [
+    (None, r"passive: at least one passive"),
+    ({}, r"passive: at least one passive"),
+    ({"elbow": (1e4, 1.0)}, r"passive joint\(s\) \['elbow'\] not among the moving joints"),
+    ({"base": (1e4,)}, r"passive joint 'base': expected \(stiffness, damping"),
+    ({"base": (0.0, 1.0)}, r"passive joint 'base': stiffness must be > 0"),
+    ({"base": (-5.0, 1.0)}, r"passive joint 'base': stiffness must be > 0"),
+    ({"base": (1e4, -1.0)}, r"passive joint 'base': damping must be >= 0"),
+    ({"base": (1e4, 1.0, float("nan"))}, r"passive joint 'base': equilibrium must be finite"),
+    ({"base": {"damping": 1.0}}, r"passive joint 'base': stiffness is required"),
+    ({"base": {"stiffnes": 1e4}}, r"passive joint 'base': unknown key\(s\) \['stiffnes'\]"),
+    ({"base": 3e4}, r"passive joint 'base': expected \(stiffness, damping"),
+    ({"base": ("stiff", 1.0)}, r"passive joint 'base': stiffness, damping and equilibrium must"),
+])
+def test_bad_passive(passive, match):
+    refused(urdf(), match, passive=passive)
+
+
+def test_unreadable_file(tmp_path):
+    with pytest.raises(ValueError, match=r"cannot read robot file '.*missing.urdf'"):
+        racjax.load_urdf(tmp_path / "missing.urdf", passive=PASSIVE)
+    binary = tmp_path / "binary.urdf"
+    binary.write_bytes(b"\xff\xfe\x00<robot>")
+    with pytest.raises(ValueError, match=r"robot file '.*binary.urdf' is not UTF-8"):
+        racjax.load_urdf(binary, passive=PASSIVE)
+
+
+def test_load_urdf_file(tmp_path):
+    path = tmp_path / "mini.urdf"
+    path.write_text(urdf())
+    robot = racjax.load_urdf(path, passive=PASSIVE, arm=None)
+    assert robot.joint_names == ("base", "shoulder") and robot.urdf == urdf()
+
+
+def test_arm_detected_on_paper_robot(paper):
+    assert paper.arm_joints == (1, 2, 3, 4)
+
+
+def test_declared_arm(paper):
+    names = ("shoulder_x", "shoulder_y", "shoulder_rot", "elbow")
+    robot = racjax.parse_urdf(paper.urdf, passive={"waist": (3e4, 2.0)}, arm=names)
+    assert robot.arm_joints == (1, 2, 3, 4)
+
+
+@pytest.mark.parametrize("arm, match", [
+    ("everything", r"arm must be 'auto', None or four joint names, got 'everything'"),
+    (("shoulder_x", "shoulder_y", "elbow"), r"arm must name four joints"),
+    (("shoulder_x", "shoulder_y", "shoulder_rot", "wrist"), r"unknown: \['wrist'\]"),
+    (("shoulder_y", "shoulder_x", "shoulder_rot", "elbow"),
+     r"declared arm joints .* differ from the chain's shoulder-elbow joints"),
+])
+def test_declared_arm_invalid(paper, arm, match):
+    with pytest.raises(ValueError, match=match):
+        racjax.parse_urdf(paper.urdf, passive={"waist": (3e4, 2.0)}, arm=arm)
+
+
+def test_declared_arm_on_chain_without_shoulder(arm7):
+    with pytest.raises(ValueError, match=r"declared arm joints .* do not form a spherical "
+                                         r"shoulder and an elbow: the chain has 7 active"):
+        racjax.parse_urdf(arm7.urdf, passive={"waist": (3e4, 2.0), "tilt": (5e4, 3.0)},
+                          arm=("j1", "j2", "j3", "j4"))
+    assert arm7.arm_joints == ()
