@@ -9,6 +9,7 @@ import pytest
 import scipy.linalg as sla
 
 import racjax
+from racjax.modal import partition
 
 pin = pytest.importorskip("pinocchio")
 
@@ -221,3 +222,64 @@ def test_nonproportional_damping_is_close(arm7):
 def test_method_name_checked(paper):
     with pytest.raises(ValueError, match="method"):
         racjax.modal_analysis(paper, paper.rest_configuration(), method="eig")
+
+
+# -- singular configurations ---------------------------------------------------------------
+def _paper_singular_batch():
+    """12 paper configurations: 4 singular, 6 near-singular, 2 healthy (batch of N_CONFIGS)."""
+    base = np.array([0.0, 0.3, 0.2, 0.4, 1.0])
+    rows = []
+    for t3 in (np.pi / 2, -np.pi / 2):  # shoulder gimbal lock: shoulder_x || shoulder_rot
+        rows.append(base.copy())
+        rows[-1][2] = t3
+    for t5 in (np.pi, 0.0):  # straight elbow, forearm folded onto the upper arm
+        rows.append(base.copy())
+        rows[-1][4] = t5
+    for eps in (1e-2, 1e-3, 1e-4):
+        rows.append(base.copy())
+        rows[-1][2] = np.pi / 2 - eps
+    for eps in (1e-3, 1e-4, 1e-5):
+        rows.append(base.copy())
+        rows[-1][4] = np.pi - eps
+    rows += [base, base + 0.1]
+    return np.array(rows)
+
+
+def test_singular_configurations_flagged(paper):
+    qs = _paper_singular_batch()
+    assert qs.shape[0] == N_CONFIGS
+    for modes in (reduced(paper, qs), state_space(paper, qs)):
+        flag = np.asarray(modes.singular)
+        assert list(flag) == [True] * 4 + [False] * 8
+        for field in ("omega", "zeta", "residues", "rigid_residue", "c", "b"):
+            x = np.asarray(getattr(modes, field))
+            assert np.isnan(x[:4]).all(), field
+        for field in ("omega", "zeta", "residues", "rigid_residue"):
+            assert np.isfinite(np.asarray(getattr(modes, field))[4:]).all(), field
+    w = np.asarray(jax.vmap(racjax.measure_from_modes)(reduced(paper, qs)))
+    assert np.isnan(w[:4]).all() and np.isfinite(w[4:]).all() and np.all(w[4:] < 0)
+
+
+def test_near_singular_values_are_accurate(paper):
+    """Just outside the thresholds both routes agree and w varies smoothly toward the limit."""
+    qs = _paper_singular_batch()
+    red, ss = reduced(paper, qs), state_space(paper, qs)
+    np.testing.assert_allclose(red.omega[4:], ss.omega[4:], rtol=1e-7)
+    np.testing.assert_allclose(red.residues[4:], ss.residues[4:], rtol=1e-6,
+                               atol=1e-8 * np.abs(np.asarray(ss.residues[4:])).max())
+    w = np.asarray(jax.vmap(racjax.measure_from_modes)(red))[:, 0]
+    gimbal, elbow = w[4:7], w[7:10]  # eps = 1e-2, 1e-3, 1e-4 / 1e-3, 1e-4, 1e-5
+    for seq in (gimbal, elbow):
+        steps = np.abs(np.diff(seq))
+        assert steps[1] < steps[0]  # converging, no blow-up near the threshold
+
+
+def test_partition_blocks(arm7):
+    q = jnp.asarray(arm7_configs(arm7, 1, 9)[0])
+    blocks = partition(arm7, q)
+    M, J = racjax.mass_matrix(arm7, q), racjax.tip_jacobian(arm7, q)
+    np.testing.assert_array_equal(blocks.M_pp, M[:2, :2])
+    np.testing.assert_array_equal(blocks.M_pa, M[:2, 2:])
+    np.testing.assert_array_equal(blocks.M_aa, M[2:, 2:])
+    np.testing.assert_array_equal(blocks.J_p, J[:, :2])
+    np.testing.assert_array_equal(blocks.J_v, J[:, 2:])
