@@ -30,6 +30,7 @@ from .kinematics import (  # noqa: E402
     tip_jacobian,
     tip_position,
 )
+from .mapping import GridSpec, map_summary, map_workspace, read_slice, summarise_chunk  # noqa: E402
 from .measure import (  # noqa: E402
     passivity_index,
     positive_real_conditions,
@@ -52,4 +53,5 @@ __all__ = [
     "parse_urdf", "passivity_index", "positive_real_conditions", "potential_energy",
     "rac_measure", "rank_one_measure", "shoulder_frame", "state_space_matrices", "tip_jacobian",
     "tip_position", "transfer_matrix", "__version__",
+    "GridSpec", "map_summary", "map_workspace", "read_slice", "summarise_chunk",
 ]
