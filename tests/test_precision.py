@@ -1,0 +1,100 @@
+"""float32 against float64 over 1000 random reachable (tip, arm angle) of the paper robot.
+
+Measured on this sample (README "Precision"), float32 IK + modes + measure vs float64:
+relative error of w median 5e-7, 99th percentile 1.4e-5, max 5.7e-4; of omega max 1.4e-4;
+absolute error of w where |w| < 1e-3 m/N max 1.5e-8 m/N. The tail sits near the shoulder
+gimbal lock, where the error grows like eps32 / rcond(M_aa) (rcond 4.8e-4 for the worst one).
+The bounds asserted here are a few times above those measurements.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import racjax
+from racjax.modal import partition, singularity_thresholds
+
+N = 1000
+
+
+def _evaluate(robot, tip, psi):
+    q, ok = racjax.arm_angle_ik(robot, tip, psi)
+    modes = racjax.modal_analysis(robot, q)
+    blocks = partition(robot, q)
+    ev = jnp.linalg.eigvalsh(blocks.M_aa)
+    sv = jnp.linalg.svd(blocks.J_v, compute_uv=False)
+    return (q, ok, racjax.measure_from_modes(modes), modes.omega, modes.singular,
+            ev[0] / ev[-1], sv[-1] / sv[0])
+
+
+evaluate = jax.jit(jax.vmap(_evaluate, in_axes=(None, 0, 0)))
+measure_at = jax.jit(jax.vmap(lambda r, q: (racjax.rac_measure(r, q),
+                                            racjax.modal_analysis(r, q).omega),
+                              in_axes=(None, 0)))
+
+
+@pytest.fixture(scope="module")
+def sample(paper):
+    rng = np.random.default_rng(2024)
+    d = rng.normal(size=(N, 3))
+    d *= (rng.uniform(0.06, 0.54, N) / np.linalg.norm(d, axis=1))[:, None]  # |l2-l3|..l2+l3
+    tips = np.array([0.2, 0.0, 0.0]) + d
+    psi = rng.uniform(-np.pi, np.pi, N)
+    r32 = paper.astype(jnp.float32)
+    out64 = [np.asarray(x) for x in evaluate(paper, jnp.asarray(tips), jnp.asarray(psi))]
+    out32 = [np.asarray(x) for x in evaluate(r32, jnp.asarray(tips, jnp.float32),
+                                             jnp.asarray(psi, jnp.float32))]
+    cast = [np.asarray(x) for x in measure_at(r32, jnp.asarray(out64[0], jnp.float32))]
+    return out64, out32, cast
+
+
+def test_float64_by_default(paper, sample):
+    out64, _, _ = sample
+    assert paper.dtype == jnp.float64 and out64[2].dtype == np.float64
+    assert out64[1].all() and not out64[4].any()
+
+
+def test_float32_stays_float32(paper, sample):
+    _, out32, cast = sample
+    assert paper.astype(jnp.float32).dtype == jnp.float32
+    assert all(x.dtype == np.float32 for x in (out32[0], out32[2], out32[3], cast[0], cast[1]))
+    assert out32[1].all() and not out32[4].any()  # all reachable, none flagged singular
+
+
+def _errors(w32, om32, w64, om64):
+    w32, om32 = w32[:, 0].astype(float), om32[:, 0].astype(float)
+    w64, om64 = w64[:, 0], om64[:, 0]
+    rel_w = np.abs(w32 - w64) / np.abs(w64)
+    rel_om = np.abs(om32 - om64) / om64
+    near = np.abs(w64) < 1e-3
+    return rel_w, rel_om, np.abs(w32 - w64)[near], near.sum()
+
+
+@pytest.mark.parametrize("route", ["end_to_end", "measure_only"])
+def test_float32_accuracy(sample, route):
+    """end_to_end: IK + modes + measure in float32; measure_only: float64 IK, q cast."""
+    out64, out32, cast = sample
+    w32, om32 = (out32[2], out32[3]) if route == "end_to_end" else cast
+    rel_w, rel_om, abs_near, n_near = _errors(w32, om32, out64[2], out64[3])
+    assert np.isfinite(rel_w).all()
+    assert n_near >= 10  # the sample reaches the RAC region (w -> 0)
+    assert rel_w.max() < 1.5e-3
+    assert np.quantile(rel_w, 0.99) < 5e-5 and np.median(rel_w) < 3e-6
+    # the tail is the conditioning of M_aa near the shoulder gimbal lock
+    eps32 = float(np.finfo(np.float32).eps)
+    assert np.all(rel_w <= 1e-4 + 10 * eps32 / out64[5])
+    assert rel_om.max() < 5e-4
+    assert abs_near.max() < 1e-7
+    # cancellation-free near w = 0: the relative error does not blow up as |w| -> 0
+    smallest = np.argsort(np.abs(out64[2][:, 0]))[:10]
+    assert rel_w[smallest].max() < 1e-4
+
+
+def test_healthy_workspace_not_flagged(paper, sample):
+    """The singularity thresholds leave a wide margin over the paper's reachable workspace."""
+    out64, out32, _ = sample
+    m64, j64 = singularity_thresholds(jnp.float64)
+    m32, j32 = singularity_thresholds(jnp.float32)
+    assert out64[5].min() > 100 * m64 and out64[6].min() > 100 * j64
+    assert out32[5].min() > m32 and out32[6].min() > j32
