@@ -59,7 +59,8 @@ def format_summary(s: dict) -> str:
               "best_natural_frequency": "best-config frequency (mode 0)"}
     for name, label in labels.items():
         st = s["stats"].get(name)
-        text = "no reachable tip" if st is None else f"{st[0]:.6g} .. {st[1]:.6g} {st[2]}"
+        text = ("no reachable tip" if st is None else  # + 0.0 prints -0.0 as 0
+                f"{st[0] + 0.0:.6g} .. {st[1] + 0.0:.6g} {st[2]}")
         lines.append(f"  {label:<32} {text}")
     lines.append(f"variables  {', '.join(s['variables'])}")
     lines.append(f"precision  {a.get('precision', '?')}; file {s['size_bytes'] / 1e6:.3g} MB; "
