@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import racjax
-from racjax.fast_kernel import fast_path_reason
+from racjax.fast_kernel import _eigh2, fast_path_reason
 from racjax.grid import measure_chunks, resolve_method
 
 T_PAD, K_PAD, P_PAD = 64, 8, 512
@@ -172,16 +172,39 @@ def test_two_passive_joints_match_reference(base2):
     assert np.all(np.diff(got[1][got[2]], axis=-1) > 0)  # modes ascending in frequency
 
 
+def test_eigh2_closed_form():
+    """The fast kernel's closed-form 2 x 2 symmetric eigenproblem against numpy.linalg.eigh."""
+    rng = np.random.default_rng(5)
+    A = rng.normal(size=(200, 2, 2))
+    A = A @ np.swapaxes(A, -1, -2) + 1e-3 * np.eye(2)
+    A[:5] = [[[1.0, 0.0], [0.0, 1.0]], [[2.0, 0.0], [0.0, 1.0]], [[1.0, 0.0], [0.0, 2.0]],
+             [[1.0, 1e-9], [1e-9, 1.0]], [[3.0, -1.0], [-1.0, 3.0]]]
+    mu, U = _eigh2(jnp.asarray(A[:, 0, 0]), jnp.asarray(A[:, 0, 1]), jnp.asarray(A[:, 1, 1]))
+    mu_ref, U_ref = np.linalg.eigh(A)
+    np.testing.assert_allclose(np.stack(mu, -1), mu_ref[:, ::-1], rtol=1e-13, atol=1e-15)
+    for mode, ref_col in ((0, 1), (1, 0)):
+        u = np.stack(U[mode], -1)
+        np.testing.assert_allclose(np.linalg.norm(u, axis=-1), 1.0, rtol=1e-14)
+        np.testing.assert_allclose(np.abs(np.sum(u * U_ref[:, :, ref_col], -1))[1:], 1.0,
+                                   rtol=1e-12)  # [0] is a double eigenvalue: any basis
+        np.testing.assert_allclose(np.einsum("bij,bj->bi", A, u), np.stack(mu, -1)[:, mode,
+                                   None] * u, atol=1e-12)
+
+
 def test_generic_route_and_chunking(paper):
     tips = sample_tips(paper, 40, seed=3)
     fast = grid(paper, tips, ANGLES)
     generic = grid(paper, tips, ANGLES, method="generic")
     assert_matches(fast, generic, 1)
-    chunked = racjax.measure_on_grid(paper, tips, ANGLES, chunk=32)  # 2 chunks, last padded
-    for a, b in zip(chunked, fast):
-        np.testing.assert_array_equal(a, b)
-    blocks = list(measure_chunks(paper, tips, ANGLES, chunk=32))
-    assert [(a, b) for a, b, _ in blocks] == [(0, 32), (32, len(tips))]
+    # Chunking: 2 chunks of T_PAD tips (the last one padded) give the same as one call each.
+    more = np.concatenate([tips, sample_tips(paper, 30, seed=6)])
+    chunked = racjax.measure_on_grid(paper, more, ANGLES, chunk=T_PAD)
+    second = grid(paper, more[T_PAD:], ANGLES)
+    for a, b, c in zip(chunked, fast, second):
+        np.testing.assert_array_equal(a[: len(tips)], b)
+        np.testing.assert_array_equal(a[T_PAD:], c)
+    blocks = list(measure_chunks(paper, more, ANGLES, chunk=T_PAD))
+    assert [(a, b) for a, b, _ in blocks] == [(0, T_PAD), (T_PAD, len(more))]
 
 
 def test_gimbal_lock_is_regular_in_fast_kernel(paper):

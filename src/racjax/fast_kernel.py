@@ -299,11 +299,14 @@ def _rank_one(c, b):
     return jnp.where(near, -_dot(cx, cx) / jnp.where(near, norms - cb, 1.0), -cb - norms)
 
 
-def fast_chunk(robot: Robot, tips: jax.Array, cos_psi: jax.Array, sin_psi: jax.Array):
+def fast_chunk(robot: Robot, tips: jax.Array, cos_psi: jax.Array, sin_psi: jax.Array,
+               eig: str = "auto"):
     """RAC measure for tips (B, 3) m x arm angles given by cos_psi, sin_psi (K,).
 
     Returns (measure (B, K, m) m/N, omega (B, K, m) rad/s, valid (B, K) bool), NaN where not
-    valid. Pure jnp: jit it (``fast_chunk_jit``); runs unchanged on CPU and GPU.
+    valid. Pure jnp: jit it (``fast_chunk_jit``, ``eig`` static); runs unchanged on CPU and GPU.
+    ``eig``: the m x m eigenproblem for m > 1, ``"auto"`` (closed form for m = 2, batched
+    ``eigh`` beyond) or ``"eigh"`` (always batched ``eigh``; for checking the closed form).
     """
     k = _robot_constants(robot)
     t = _per_tip(k, tips)
@@ -349,26 +352,59 @@ def fast_chunk(robot: Robot, tips: jax.Array, cos_psi: jax.Array, sin_psi: jax.A
         om = jnp.sqrt(k["stiffness"][0] * inv_S)
         nan = jnp.asarray(jnp.nan, tips.dtype)
         return (jnp.where(good, w, nan)[..., None], jnp.where(good, om, nan)[..., None], good)
-    # m > 1: K phi = omega^2 S phi via the symmetric K^-1/2 S K^-1/2 (as modal.reduced_modes).
+    # m > 1: K phi = omega^2 S phi via the symmetric K^-1/2 S K^-1/2 (as modal.reduced_modes):
+    # eigenvalues mu = 1/omega^2, taken in descending order (omega ascending).
     kis = 1.0 / jnp.sqrt(k["stiffness"])
-    Smat = jnp.stack([jnp.stack([S[i][j] for j in range(m)], -1) for i in range(m)], -2)
-    Ssym = kis[:, None] * Smat * kis[None, :]
-    good = okk & jnp.all(jnp.isfinite(Ssym), axis=(-1, -2))
-    Ssym = jnp.where(good[..., None, None], Ssym, jnp.eye(m, dtype=tips.dtype))
-    mu, U = jnp.linalg.eigh(Ssym)
-    mu, U = mu[..., ::-1], U[..., ::-1]
-    good = good & (mu[..., -1] > 0)
-    mu = jnp.where(good[..., None], mu, 1.0)
-    phi = kis[:, None] * U / jnp.sqrt(mu)[..., None, :]  # (B, K, m_joint, m_mode)
+    nan = jnp.asarray(jnp.nan, tips.dtype)
+    if m == 2 and eig == "auto":
+        mu, U = _eigh2(S[0][0] * kis[0] ** 2, S[0][1] * kis[0] * kis[1], S[1][1] * kis[1] ** 2)
+        good = okk & jnp.isfinite(mu[1]) & (mu[1] > 0)
+        mu = [jnp.where(good, x, 1.0) for x in mu]
+        phi = [[kis[j] * U[mode][j] / jnp.sqrt(mu[mode]) for mode in range(2)]
+               for j in range(2)]
+        om = jnp.stack([1.0 / jnp.sqrt(x) for x in mu], -1)
+    else:
+        Smat = jnp.stack([jnp.stack([S[i][j] for j in range(m)], -1) for i in range(m)], -2)
+        Ssym = kis[:, None] * Smat * kis[None, :]
+        good = okk & jnp.all(jnp.isfinite(Ssym), axis=(-1, -2))
+        Ssym = jnp.where(good[..., None, None], Ssym, jnp.eye(m, dtype=tips.dtype))
+        mu_a, U_a = jnp.linalg.eigh(Ssym)
+        mu_a, U_a = mu_a[..., ::-1], U_a[..., ::-1]
+        good = good & (mu_a[..., -1] > 0)
+        mu_a = jnp.where(good[..., None], mu_a, 1.0)
+        phi_a = kis[:, None] * U_a / jnp.sqrt(mu_a)[..., None, :]  # (B, K, joint, mode)
+        phi = [[phi_a[..., j, mode] for mode in range(m)] for j in range(m)]
+        om = 1.0 / jnp.sqrt(mu_a)
     ws = []
     for mode in range(m):
-        cm = tuple(sum(c_vec[j][i] * phi[..., j, mode] for j in range(m)) for i in range(3))
-        bm = tuple(sum(b_vec[j][i] * phi[..., j, mode] for j in range(m)) for i in range(3))
+        cm = tuple(sum(c_vec[j][i] * phi[j][mode] for j in range(m)) for i in range(3))
+        bm = tuple(sum(b_vec[j][i] * phi[j][mode] for j in range(m)) for i in range(3))
         ws.append(_rank_one(cm, bm))
-    nan = jnp.asarray(jnp.nan, tips.dtype)
     w = jnp.where(good[..., None], jnp.stack(ws, -1), nan)
-    om = jnp.where(good[..., None], 1.0 / jnp.sqrt(mu), nan)
-    return w, om, good
+    return w, jnp.where(good[..., None], om, nan), good
 
 
-fast_chunk_jit = jax.jit(fast_chunk)
+def _eigh2(p, r, q):
+    """Eigen-decomposition of the symmetric [[p, r], [r, q]] without LAPACK or trigonometry.
+
+    Returns ([mu_hi, mu_lo], [u_hi, u_lo]) with unit eigenvectors u = (u_0, u_1); the
+    eigenvector of mu_hi is taken from the better conditioned of (mu_hi - q, r) and
+    (r, mu_hi - p); a (numerically) double eigenvalue gets the coordinate axes.
+    """
+    half = 0.5 * (p - q)
+    dlt = jnp.sqrt(half * half + r * r)
+    mean = 0.5 * (p + q)
+    mu_hi = mean + dlt
+    mu_lo = jnp.where(mu_hi != 0, (p * q - r * r) / jnp.where(mu_hi != 0, mu_hi, 1.0), mean - dlt)
+    first = half >= 0
+    x = jnp.where(first, half + dlt, r)
+    y = jnp.where(first, r, dlt - half)
+    norm = jnp.sqrt(x * x + y * y)
+    degenerate = norm <= 1e-300
+    inv = 1.0 / jnp.where(degenerate, 1.0, norm)
+    x = jnp.where(degenerate, 1.0, x * inv)
+    y = jnp.where(degenerate, 0.0, y * inv)
+    return [mu_hi, mu_lo], [(x, y), (-y, x)]
+
+
+fast_chunk_jit = jax.jit(fast_chunk, static_argnames=("eig",))
