@@ -24,7 +24,9 @@ Why it is exact (each step is checked against the generic route in tests/test_gr
    the arm, rotate by -psi. Every per-(tip, psi) input is therefore ``y0 + cos(psi) y1 +
    sin(psi) y2`` with per-tip vectors y0, y1, y2, and cos/sin are per arm angle.
 
-Per (tip, psi) and m = 1 this leaves ~60 flops, two square roots and two divisions.
+Per (tip, psi) and m = 1 this leaves ~60 flops, two square roots and two divisions. For m > 1
+the m x m problem K phi = omega^2 S phi is solved per (tip, psi): in closed form for m = 2
+(:func:`_eigh2`), by batched ``jnp.linalg.eigh`` for m > 2 (slower, same formulas).
 
 Requirements (:func:`fast_path_reason` says why a robot does not qualify): ``arm_joints`` set,
 all passive joints before the shoulder (joints 0..m-1), and massless gimbal links between the
