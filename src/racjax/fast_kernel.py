@@ -36,11 +36,11 @@ by massless frames).
 Singular flags (the fast and generic routes differ only here; see :func:`fast_chunk`):
     * unreachable tip: same strict test as :func:`racjax.arm_angle_ik`;
     * J_v rank deficiency (straight or folded elbow): sigma_min/sigma_max of J_v in the
-      coordinates above <= :data:`racjax.modal.JACOBIAN_RCOND_MIN`; the generic route measures
-      J_v in Euler-rate coordinates, so the two flags differ in a thin band at the workspace
-      boundary;
+      coordinates above <= the Jacobian threshold of :func:`racjax.modal.singularity_thresholds`
+      (by precision); the generic route measures J_v in Euler-rate coordinates, so the two
+      flags differ in a thin band at the workspace boundary;
     * M_aa degenerate (only for pathological inertias): smallest LDL^T pivot <=
-      :data:`racjax.modal.MASS_RCOND_MIN` x largest diagonal entry;
+      the mass threshold of the same function x largest diagonal entry;
     * NOT the Euler gimbal lock of the shoulder joints, which the generic route flags (there its
       Euler-rate M_aa is singular) but which is a coordinate artefact: the physical
       configuration and its measure are regular there and the kernel returns the continuous value.
@@ -54,7 +54,7 @@ import numpy as np
 
 from .arm_angle import REFERENCE_DOWN, REFERENCE_FALLBACK
 from .kinematics import angular_jacobian, forward_kinematics, point_jacobian
-from .modal import JACOBIAN_RCOND_MIN, MASS_RCOND_MIN
+from .modal import singularity_thresholds
 from .model import Robot
 
 # ------------------------------------------------------------------------------------------
@@ -239,7 +239,8 @@ def _per_tip(k: dict, tips: jax.Array):
             L[i][j] = (M[i][j] - sum(L[i][p] * L[j][p] * D[p] for p in range(j))) / D[j]
     diag_max = jnp.maximum(jnp.maximum(M[0][0], M[1][1]), jnp.maximum(M[2][2], M[3][3]))
     piv_min = jnp.minimum(jnp.minimum(D[0], D[1]), jnp.minimum(D[2], D[3]))
-    bad_mass = piv_min <= MASS_RCOND_MIN * diag_max
+    mass_min, jac_min = singularity_thresholds(dtype)
+    bad_mass = ~(piv_min > mass_min * diag_max)  # NaN counts as singular
     # X = M^-1 C_V (4, 3) by forward / diagonal / backward substitution.
     X = [[None] * 3 for _ in range(4)]
     for c in range(3):
@@ -269,7 +270,7 @@ def _per_tip(k: dict, tips: jax.Array):
     root = jnp.sqrt(jnp.maximum(tr * tr - 4.0 * det, 0.0))
     lam_min = jnp.minimum(2.0 * det / (tr + root), dist**2)
     lam_max = 0.5 * (tr + root)
-    bad_jac = lam_min <= (JACOBIAN_RCOND_MIN**2) * lam_max
+    bad_jac = ~(lam_min > (jac_min**2) * lam_max)  # no cancellation: det uses alpha
     ok = reachable & ~bad_mass & ~bad_jac
     return {"n": n, "u": uu, "v": vv, "n_u": n_u, "u_u": u_u, "v_u": v_u, "r_u": r_u, "H": H,
             "A": Aa, "ok": ok, "reachable": reachable}
