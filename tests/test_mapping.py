@@ -256,7 +256,7 @@ def test_resume_keeps_the_files_chunking(tmp_path, paper, tiny_data, monkeypatch
 
 # -- memory -------------------------------------------------------------------------------------
 def test_memory_stays_bounded_by_one_chunk(tmp_path, paper, monkeypatch):
-    """Stub kernel, 32^3 tips x 200 angles (6.6 M evaluations, a 52 MB measure array if held
+    """Stub kernel, 24^3 tips x 200 angles (2.8 M evaluations, 44 MB of measure and omega if held
     whole): traced peak memory stays a few MB and no call sees more than one chunk."""
     calls = []
 
@@ -266,14 +266,14 @@ def test_memory_stays_bounded_by_one_chunk(tmp_path, paper, monkeypatch):
         return racjax.GridResult(w, 300.0 + w, np.ones(w.shape[:2], bool))
 
     monkeypatch.setattr(mapping, "measure_on_grid", stub)
-    grid = GridSpec(Axis(0.0, 0.4, 32), Axis(0.0, 0.4, 32), Axis(-0.4, 0.0, 32), 200)
+    grid = GridSpec(Axis(0.0, 0.4, 24), Axis(0.0, 0.4, 24), Axis(-0.4, 0.0, 24), 200)
     tracemalloc.start()
     report = map_workspace(paper, grid, tmp_path / "big.h5", progress=False)
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
     per_chunk = mapping.DEFAULT_CHUNK_EVALUATIONS // 200
-    assert report.evaluations == 6_553_600 and max(calls) <= per_chunk
-    assert peak < 16e6, peak
+    assert report.evaluations == 2_764_800 and max(calls) <= per_chunk
+    assert peak < 12e6, peak
     with h5py.File(tmp_path / "big.h5", "r") as f:
         expected = (-np.abs(np.sin(f["x"][7] + f["arm_angle"][...]))).max()
         np.testing.assert_allclose(f["best_measure"][7, 3, 5], expected, rtol=1e-15)

@@ -32,6 +32,8 @@ def _edges(values: np.ndarray) -> np.ndarray:
 def plot_slice(data: MapSlice, title: str | None = None) -> Figure:
     """Two heat maps of a :class:`~racjax.mapping.MapSlice`: best measure and best arm angle."""
     reach = data.fields["reachable"] == 1
+    complete = bool(data.attrs.get("complete", 0))
+    grey = "unreachable" if complete else "unreachable or not yet computed"
     he, ve = _edges(data.h_values), _edges(data.v_values)
     # a bare Figure (no pyplot): no GUI backend is touched and nothing global is left open
     fig = Figure(figsize=(12.5, 5.4), layout="constrained")
@@ -56,14 +58,14 @@ def plot_slice(data: MapSlice, title: str | None = None) -> Figure:
         ax.set_aspect("equal")
         ax.set_title(label)
         ax.legend(handles=[Patch(facecolor=UNREACHABLE_COLOUR, edgecolor="0.4",
-                                 label="unreachable")], loc="upper right", fontsize=8,
+                                 label=grey)], loc="upper right", fontsize=8,
                   framealpha=0.9)
     taken = f"{data.axis} = {data.value:.4g} m"
     if not np.isclose(data.value, data.requested, rtol=0, atol=1e-12):
         taken += f" (nearest grid plane to {data.requested:.4g} m)"
     robot = data.attrs.get("robot_name", "robot")
-    fig.suptitle(title or f"RAC map of {robot}, slice {taken}; "
-                 f"{int(reach.sum())}/{reach.size} cells reachable")
+    fig.suptitle(title or f"RAC map of {robot}{'' if complete else ' (UNFINISHED)'}, slice "
+                 f"{taken}; {int(reach.sum())}/{reach.size} cells reachable")
     return fig
 
 

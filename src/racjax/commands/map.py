@@ -152,6 +152,8 @@ def run(args: argparse.Namespace) -> int:
                                command=canonical_command(args, grid))
     except ValueError as exc:  # MapFileError, unreachable grid
         raise CliError(str(exc)) from None
+    except OSError as exc:  # cannot create or write the file (the partial file is kept)
+        raise CliError(f"--out {args.out}: {exc}") from None
     if not args.quiet:
         print(report.message)
     return 0
