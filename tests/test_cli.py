@@ -226,3 +226,25 @@ def test_plot_refuses_bad_slices(capsys, tmp_path, cli_map, spec):
 def test_plot_refuses_a_missing_map(capsys, tmp_path):
     _fails(capsys, ["plot", str(tmp_path / "none.h5"), "--out", str(tmp_path / "p.png")],
            "no such map file")
+
+
+def test_a_job_being_written_by_another_process_is_left_alone(capsys, tmp_path):
+    import subprocess
+    import sys
+
+    partial = tmp_path / "busy.h5.partial"
+    code = ("import h5py, sys, time; f = h5py.File(sys.argv[1], 'w'); "
+            "print('ready', flush=True); time.sleep(60)")
+    holder = subprocess.Popen(
+        [sys.executable, "-c", code, str(partial)],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "ready"
+        out = str(tmp_path / "busy.h5")
+        for extra in ([], ["--overwrite"]):
+            _fails(capsys, ["map", *GRID, *extra, "--out", out], "another process")
+            assert partial.exists()
+        _fails(capsys, ["info", out], "another process")
+    finally:
+        holder.kill()
+        holder.wait()

@@ -71,11 +71,15 @@ OBJECTIVE = "best/worst: highest/lowest RAC measure of mode 0 over the K arm ang
 
 
 #: what h5py raises on damaged, truncated or foreign files
-_READ_ERRORS = (OSError, KeyError, ValueError, TypeError, RuntimeError)
+_READ_ERRORS = (OSError, KeyError, ValueError, TypeError, RuntimeError, IndexError)
 
 
 class MapFileError(ValueError):
     """An output file conflict or an unreadable map file (message names the file)."""
+
+
+class MapInUseError(MapFileError):
+    """The file is open for writing in another process (HDF5 file lock)."""
 
 
 # -- the grid -----------------------------------------------------------------------------------
@@ -388,12 +392,23 @@ def _now() -> str:
     return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
 
 
+def _open_h5(path: str, mode: str) -> h5py.File:
+    """h5py.File, with HDF5's lock conflict (another process writing it) as a MapFileError."""
+    try:
+        return h5py.File(path, mode)
+    except BlockingIOError:
+        raise MapInUseError(f"{path} is open for writing in another process (a racjax map of "
+                           "it still running?); wait for it or stop it") from None
+
+
 def _read_fingerprint(path: str) -> tuple[str, dict, bool]:
     """(fingerprint, job description, complete) of a map file; MapFileError if unreadable."""
     try:
-        with h5py.File(path, "r") as f:
+        with _open_h5(path, "r") as f:
             return (str(f.attrs["job_fingerprint"]), json.loads(f.attrs["job"]),
                     bool(f.attrs.get("complete", 0)))
+    except MapInUseError:
+        raise
     except _READ_ERRORS as exc:  # not HDF5, truncated, or not a racjax map
         raise MapFileError(f"{path} is not a readable racjax map ({exc.__class__.__name__}: "
                            f"{exc})") from None
@@ -444,6 +459,8 @@ def _open_job(out: str, partial: str, robot: Robot, grid: GridSpec, store_all: b
     if os.path.exists(partial) and not overwrite:
         try:
             fp, old, _ = _read_fingerprint(partial)
+        except MapInUseError:
+            raise
         except MapFileError as exc:
             log(f"racjax: {exc}; discarding it and starting over")
             fp = None
@@ -453,13 +470,15 @@ def _open_job(out: str, partial: str, robot: Robot, grid: GridSpec, store_all: b
                                "discard it, or choose another --out")
         if fp == fingerprint:
             try:
-                f = h5py.File(partial, "r+")
+                f = _open_h5(partial, "r+")
                 try:
                     done = _verify_partial(f)
                     stored = tuple(int(c) for c in f["progress/done"].attrs["tile_shape"])
                 except BaseException:
                     f.close()
                     raise
+            except MapInUseError:
+                raise
             except _READ_ERRORS as exc:
                 log(f"racjax: the unfinished map {partial} is damaged ({exc}); starting over")
             else:
@@ -468,6 +487,12 @@ def _open_job(out: str, partial: str, robot: Robot, grid: GridSpec, store_all: b
                         f"(not {tile} from --chunk)")
                 return f, done
     if os.path.exists(partial):
+        try:
+            _open_h5(partial, "r").close()  # refuse to delete another process's running job
+        except MapInUseError:
+            raise
+        except _READ_ERRORS:
+            pass
         os.remove(partial)
     f = _create_file(partial, robot, grid, store_all, tile, description, command)
     return f, f["progress/done"][...].astype(bool)
@@ -617,7 +642,9 @@ def open_map(path: str | os.PathLike) -> h5py.File:
     """Open a map (complete or partial) read-only; MapFileError if it is not a racjax map."""
     path = resolve_map_path(path)
     try:
-        f = h5py.File(path, "r")
+        f = _open_h5(path, "r")
+    except MapInUseError:
+        raise
     except _READ_ERRORS as exc:
         raise MapFileError(f"{path} is not a readable HDF5 file ({exc})") from None
     if "job_fingerprint" not in f.attrs or "best_measure" not in f:
