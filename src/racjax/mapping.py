@@ -384,6 +384,7 @@ def _create_file(path: str, robot: Robot, grid: GridSpec, store_all: bool,
     done = progress.create_dataset("done", data=np.zeros(len(tiles(grid.shape, tile)), np.uint8))
     done.attrs["tile_shape"] = np.array(tile, np.int64)
     done.attrs["long_name"] = "1 where the chunk (tile of the x, y, z grid) is written"
+    done.attrs["units"] = "1"
     f.flush()
     return f
 
@@ -583,7 +584,8 @@ def map_workspace(robot: Robot, grid: GridSpec, out: str | os.PathLike, *,
                 wait_for_store()
                 mid = bool(hook and hook[0] == count and hook[1] == "mid")
                 pending.append((writer.submit(_store_tile, f, k, robot, slices[k], tips, angles,
-                                              result, store_all, mid), len(tips) * K))
+                                              result, store_all, mid),
+                                _tile_size(slices[k]) * K))
             wait_for_store()
         f.attrs["complete"] = np.int8(1)
         f.attrs["completed"] = _now()
@@ -602,24 +604,27 @@ def _tile_size(sl: tuple[slice, ...]) -> int:
 
 def _compute_tile(robot: Robot, grid: GridSpec, sl: tuple[slice, ...], angles: np.ndarray,
                   padded: int) -> tuple[np.ndarray, GridResult]:
-    """(tips (T, 3), their GridResult) for one tile."""
+    """(tips (P, 3), their GridResult) for one tile padded to P = ``padded`` tips.
+
+    Padding (repeats of the last tip) keeps every shape fixed, so the kernel and the IK of
+    :func:`summarise_chunk` compile once for all tiles, edge tiles included.
+    """
     tips = tile_tips(grid, sl)
-    n = tips.shape[0]
-    # pad to the full tile so one compilation serves every tile (edge tiles included)
-    block = np.concatenate([tips, np.repeat(tips[-1:], padded - n, axis=0)])
-    result = measure_on_grid(robot, block, angles, chunk=padded)
-    return tips, GridResult(*(np.asarray(a)[:n] for a in result))
+    block = np.concatenate([tips, np.repeat(tips[-1:], padded - tips.shape[0], axis=0)])
+    return block, measure_on_grid(robot, block, angles, chunk=padded)
 
 
 def _store_tile(f: h5py.File, k: int, robot: Robot, sl: tuple[slice, ...], tips: np.ndarray,
                 angles: np.ndarray, result: GridResult, store_all: bool, mid: bool) -> None:
     """Write chunk k's fields, flush, then flag it done and flush (crash-consistent order)."""
-    summary = summarise_chunk(robot, tips, angles, result)
     shape = tuple(s.stop - s.start for s in sl)
+    n = int(np.prod(shape))
+    summary = summarise_chunk(robot, tips, angles, result)
     for name, values in summary._asdict().items():
-        f[name][sl] = values.reshape(shape + values.shape[1:])
+        f[name][sl] = values[:n].reshape(shape + values.shape[1:])
     if store_all:
-        f["measure"][sl] = result.measure.reshape(shape + result.measure.shape[1:])
+        measure = np.asarray(result.measure)[:n]
+        f["measure"][sl] = measure.reshape(shape + measure.shape[1:])
     f.flush()
     if mid:  # test hook: killed between a chunk's data and its done flag
         os._exit(137)
