@@ -54,4 +54,20 @@ __all__ = [
     "rac_measure", "rank_one_measure", "shoulder_frame", "state_space_matrices", "tip_jacobian",
     "tip_position", "transfer_matrix", "__version__",
     "GridSpec", "map_summary", "map_workspace", "read_slice", "summarise_chunk",
+    "ClosedLoopEigen", "Simulation", "closed_loop_eigenvalues", "release_state", "simulate",
+    "stability_margin",
 ]
+
+# The closed-loop simulation imports diffrax: load it lazily (racjax.reproduce is a module).
+_LAZY = {"ClosedLoopEigen": "simulation", "Simulation": "simulation",
+         "closed_loop_eigenvalues": "simulation", "release_state": "simulation",
+         "simulate": "simulation", "stability_margin": "simulation"}
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        module = importlib.import_module(f".{_LAZY[name]}", __name__)
+        return getattr(module, name)
+    raise AttributeError(f"module 'racjax' has no attribute {name!r}")

@@ -169,7 +169,7 @@ def refine_extrema(robot: Robot, tips, psi0, maximise, steps: int = 8,
 
 
 def local_maxima(values: np.ndarray) -> np.ndarray:
-    """Indices of the strict local maxima of a periodic sequence (plateaus: first index)."""
+    """Indices of the local maxima of a periodic sequence (a plateau counts once, last index)."""
     v = np.where(np.isfinite(values), values, -np.inf)
     left, right = np.roll(v, 1), np.roll(v, -1)
     return np.flatnonzero((v >= left) & (v > right) & np.isfinite(values))
