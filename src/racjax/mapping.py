@@ -592,10 +592,9 @@ def map_workspace(robot: Robot, grid: GridSpec, out: str | os.PathLike, *,
     os.replace(partial, out)
     seconds = time.perf_counter() - t0
     evals = sum(_tile_size(slices[k]) for k in todo) * K
-    rate = evals / seconds if seconds > 0 else float("nan")
     return MapReport(out, len(slices), len(todo), reused, evals, seconds,
-                     f"wrote {out}: {len(todo)} chunks computed ({evals} evaluations, "
-                     f"{rate:.3g}/s), {reused} resumed from disk")
+                     f"wrote {out}: {len(todo)} chunks computed ({evals} evaluations in "
+                     f"{seconds:.1f} s, JIT compilation included), {reused} resumed from disk")
 
 
 def _tile_size(sl: tuple[slice, ...]) -> int:
