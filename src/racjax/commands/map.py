@@ -53,7 +53,8 @@ def register(subparsers) -> None:
                    help=f"tips per chunk (default about {DEFAULT_CHUNK_EVALUATIONS} / K)")
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary line")
     p.add_argument("--overwrite", action="store_true",
-                   help="replace an existing map or unfinished job of a different job")
+                   help="replace whatever map or unfinished job is at --out (the old map "
+                   "stays until the new one is complete)")
     p.add_argument("--out", required=True, metavar="FILE.h5", help="output map")
     if hasattr(p, "_negative_number_matcher"):
         p._negative_number_matcher = _NEGATIVE_VALUE
