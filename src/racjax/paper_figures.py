@@ -129,11 +129,11 @@ def fig5_elbow_circle(res: dict):
         arm = proj(conf["sticks"][s1:])
         ax2.plot(*arm.T, "-o", color=color, lw=2.5, ms=4, label=f"{name}, θ4 = "
                  f"{conf['theta4']:.2f} rad")
-    ax2.plot(*proj(np.array([0.0, 0.0, 0.0])), "o", color="0.45", label="waist axis")
+    ax2.plot(*proj(np.array([0.0, 0.0, 0.0])), "o", color="0.45", label="waist (origin)")
     ax2.plot(0, 0, "k*", ms=10, label="shoulder and r_d (on the view axis)")
     ax2.set_aspect("equal")
-    ax2.set_xlabel("along v = n × u (m)")
-    ax2.set_ylabel("up, along −u (m)")
+    ax2.set_xlabel("along −v = −n × u (m; here +x, lateral)")
+    ax2.set_ylabel("along −u (m; up, ⟂ shoulder → r_d)")
     ax2.grid(alpha=0.3)
     ax2.legend(fontsize=8, loc="lower left")
     ax2.set_title("view along the shoulder → r_d line")
@@ -255,7 +255,7 @@ def fig10_stability_margin(res: dict):
     axw.set_ylabel("RAC measure w₁ (m/N)", color="tab:green")
     h1, l1 = ax1.get_legend_handles_labels()
     h2, l2 = axw.get_legend_handles_labels()
-    ax1.legend(h1 + h2, l1 + l2, fontsize=8, loc="upper left", framealpha=0.9)
+    ax1.legend(h1 + h2, l1 + l2, fontsize=8, loc="lower center", framealpha=0.9)
     ax1.set_title("stability in the (θ4, α) plane")
     sc = ax2.scatter(mg["measure"], mg["margin"], c=mg["theta4"], cmap="hsv", s=14,
                      vmin=0, vmax=2 * np.pi)
