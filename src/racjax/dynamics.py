@@ -8,7 +8,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .kinematics import angular_jacobian, forward_kinematics, point_jacobian
+from .kinematics import forward_kinematics, link_jacobians
 from .model import Robot
 
 
@@ -18,12 +18,10 @@ def mass_matrix(robot: Robot, q: jax.Array) -> jax.Array:
     ``M = sum_i m_i Jc_i^T Jc_i + Jw_i^T (W_R_i I_i W_R_i^T) Jw_i`` over the links.
     """
     frames = forward_kinematics(robot, q)
-    M = jnp.zeros((robot.num_joints, robot.num_joints), q.dtype)
-    for i in range(robot.num_joints):
-        Jc = point_jacobian(frames, frames.W_com[i], i)
-        Jw = angular_jacobian(frames, i)
-        W_I = frames.W_R[i] @ robot.link_inertia[i] @ frames.W_R[i].T
-        M = M + robot.link_mass[i] * Jc.T @ Jc + Jw.T @ W_I @ Jw
+    Jc, Jw = link_jacobians(frames)  # (N, 3, N) each
+    W_I = frames.W_R @ robot.link_inertia @ jnp.swapaxes(frames.W_R, -1, -2)
+    M = (jnp.einsum("i,iaj,iak->jk", robot.link_mass, Jc, Jc)
+         + jnp.einsum("iaj,iab,ibk->jk", Jw, W_I, Jw))
     return 0.5 * (M + M.T)
 
 
@@ -35,12 +33,8 @@ def potential_energy(robot: Robot, q: jax.Array) -> jax.Array:
 
 def gravity_torque(robot: Robot, q: jax.Array) -> jax.Array:
     """(N,) g(q) = dV/dq, the joint torque that holds the arm against gravity, N m."""
-    frames = forward_kinematics(robot, q)
-    tau = jnp.zeros(robot.num_joints, q.dtype)
-    for i in range(robot.num_joints):
-        Jc = point_jacobian(frames, frames.W_com[i], i)
-        tau = tau - robot.link_mass[i] * Jc.T @ robot.gravity
-    return tau
+    Jc, _ = link_jacobians(forward_kinematics(robot, q))
+    return -jnp.einsum("i,iaj,a->j", robot.link_mass, Jc, robot.gravity)
 
 
 def coriolis_centrifugal(robot: Robot, q: jax.Array, qd: jax.Array) -> jax.Array:

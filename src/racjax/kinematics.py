@@ -15,15 +15,19 @@ from .model import Robot
 
 
 def axis_angle_matrix(axis: jax.Array, angle: jax.Array) -> jax.Array:
-    """Rodrigues: (3,) unit axis, scalar angle (rad) -> (3, 3) rotation."""
-    x, y, z = axis
-    c, s = jnp.cos(angle), jnp.sin(angle)
-    C = 1.0 - c
-    return jnp.array([
-        [c + x * x * C, x * y * C - z * s, x * z * C + y * s],
-        [y * x * C + z * s, c + y * y * C, y * z * C - x * s],
-        [z * x * C - y * s, z * y * C + x * s, c + z * z * C],
-    ])
+    """Rodrigues: unit axis (..., 3), angle (...) rad -> rotation (..., 3, 3).
+
+    ``R = cos(q) I + sin(q) [a]_x + (1 - cos(q)) a a^T``; batched over leading axes.
+    """
+    axis = jnp.asarray(axis)
+    angle = jnp.asarray(angle, axis.dtype)
+    c, s = jnp.cos(angle)[..., None, None], jnp.sin(angle)[..., None, None]
+    x, y, z = axis[..., 0], axis[..., 1], axis[..., 2]
+    zero = jnp.zeros_like(x)
+    skew = jnp.stack([jnp.stack([zero, -z, y], -1), jnp.stack([z, zero, -x], -1),
+                      jnp.stack([-y, x, zero], -1)], -2)
+    outer = axis[..., :, None] * axis[..., None, :]
+    return c * jnp.eye(3, dtype=axis.dtype) + s * skew + (1.0 - c) * outer
 
 
 class Frames(NamedTuple):
@@ -47,12 +51,14 @@ class Frames(NamedTuple):
 
 def forward_kinematics(robot: Robot, q: jax.Array) -> Frames:
     """World frames of every joint, link centre of mass and the tip. q: (N,) rad."""
-    W_R = jnp.eye(3, dtype=q.dtype)
-    W_p = jnp.zeros(3, q.dtype)
+    # parent_R_i for all joints at once; only the composition along the chain is sequential
+    local_R = robot.origin_rot @ axis_angle_matrix(robot.axis, q)  # (N, 3, 3)
+    W_R = jnp.eye(3, dtype=local_R.dtype)
+    W_p = jnp.zeros(3, local_R.dtype)
     Rs, ps = [], []
     for i in range(robot.num_joints):  # static unroll: N is small and fixed
         W_p = W_p + W_R @ robot.origin_xyz[i]
-        W_R = W_R @ robot.origin_rot[i] @ axis_angle_matrix(robot.axis[i], q[i])
+        W_R = W_R @ local_R[i]
         Rs.append(W_R)
         ps.append(W_p)
     W_R = jnp.stack(Rs)
@@ -84,6 +90,20 @@ def angular_jacobian(frames: Frames, upto: int) -> jax.Array:
     n = frames.W_p.shape[0]
     mask = (jnp.arange(n) <= upto)[:, None]
     return jnp.where(mask, frames.W_axis, 0.0).T
+
+
+def link_jacobians(frames: Frames) -> tuple[jax.Array, jax.Array]:
+    """All links at once: (N, 3, N) CoM linear Jacobians and (N, 3, N) angular Jacobians.
+
+    ``Jc[i]`` is :func:`point_jacobian` of link i's centre of mass, ``Jw[i]`` is
+    :func:`angular_jacobian` of link i (joint j moves link i when j <= i).
+    """
+    n = frames.W_p.shape[0]
+    moves = (jnp.arange(n)[None, :] <= jnp.arange(n)[:, None])[..., None]  # [i, j, 1]
+    lever = frames.W_com[:, None, :] - frames.W_p[None, :, :]  # [i, j, 3]
+    Jc = jnp.where(moves, jnp.cross(frames.W_axis[None, :, :], lever), 0.0)
+    Jw = jnp.where(moves, frames.W_axis[None, :, :], 0.0)
+    return jnp.swapaxes(Jc, 1, 2), jnp.swapaxes(Jw, 1, 2)
 
 
 def tip_jacobian(robot: Robot, q: jax.Array) -> jax.Array:

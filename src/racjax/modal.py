@@ -28,7 +28,6 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 
 from .dynamics import mass_matrix
 from .kinematics import tip_jacobian
@@ -126,16 +125,17 @@ def reduced_modes(robot: Robot, q: jax.Array) -> Modes:
     # leaking into neighbouring (vmapped) configurations.
     n = blocks.M_aa.shape[0]
     M_aa = jnp.where(singular, jnp.eye(n, dtype=q.dtype), blocks.M_aa)
-    chol = jsl.cho_factor(M_aa, lower=True)
-    X_p = jsl.cho_solve(chol, blocks.M_pa.T)  # M_aa^-1 M_ap, (n, m)
-    X_v = jsl.cho_solve(chol, blocks.J_v.T)  # M_aa^-1 J_v^T, (n, 3)
-    G = blocks.J_v @ X_p  # (3, m)
-    S = blocks.M_pp - blocks.M_pa @ X_p  # (m, m)
-    S = 0.5 * (S + S.T)
-    R0 = blocks.J_v @ X_v
-    R0 = 0.5 * (R0 + R0.T)
-    kp, kv = robot.stiffness, robot.damping
+    # M_aa = L L^T; with Y = L^-1 [M_ap, J_v^T] every product below is a Gram matrix, so S and
+    # R0 come out exactly symmetric (R0 also PSD) and one triangular solve serves them all.
+    L = jnp.linalg.cholesky(M_aa)
     m = robot.num_passive
+    Y = jax.lax.linalg.triangular_solve(L, jnp.concatenate([blocks.M_pa.T, blocks.J_v.T], 1),
+                                        left_side=True, lower=True)
+    Y_p, Y_v = Y[:, :m], Y[:, m:]  # L^-1 M_ap (n, m), L^-1 J_v^T (n, 3)
+    G = Y_v.T @ Y_p  # J_v M_aa^-1 M_ap, (3, m)
+    S = blocks.M_pp - Y_p.T @ Y_p  # Schur complement, (m, m)
+    R0 = Y_v.T @ Y_v  # J_v M_aa^-1 J_v^T, (3, 3)
+    kp, kv = robot.stiffness, robot.damping
     if m == 1:
         s = S[0, 0]
         omega = jnp.sqrt(kp / s)
