@@ -132,8 +132,8 @@ def fig5_elbow_circle(res: dict):
     ax2.plot(*proj(np.array([0.0, 0.0, 0.0])), "o", color="0.45", label="waist (origin)")
     ax2.plot(0, 0, "k*", ms=10, label="shoulder and r_d (on the view axis)")
     ax2.set_aspect("equal")
-    ax2.set_xlabel("along −v = −n × u (m; here +x, lateral)")
-    ax2.set_ylabel("along −u (m; up, ⟂ shoulder → r_d)")
+    ax2.set_xlabel("along −v = −n × u (m; here +x)")
+    ax2.set_ylabel("along −u (m; up, normal to shoulder → r_d)")
     ax2.grid(alpha=0.3)
     ax2.legend(fontsize=8, loc="lower left")
     ax2.set_title("view along the shoulder → r_d line")
@@ -157,7 +157,7 @@ def _error_figure(res: dict, name: str, title: str):
     tail = sim.t >= sim.t[-1] - 0.05 * (sim.t[-1] - sim.t[0])
     ref = err[tail].max() * np.exp(lam * (sim.t - sim.t[-1]))  # anchored at the end envelope
     ax2.semilogy(sim.t, 1e3 * ref, "--", color=WORST if lam > 0 else BEST, lw=1,
-                 label=f"∝ exp({lam:.2f} t): slowest linearised mode")
+                 label=f"∝ exp({lam:.2f} t): max Re λ of the linearised loop")
     ax2.set_ylim(1e3 * max(err.min() / 3, 1e-12), 1e3 * max(err.max(), ref.max()) * 3)
     ax2.set_xlabel("time t (s)")
     ax2.set_ylabel("|tip error| (mm)")
