@@ -38,7 +38,7 @@ def quick(tmp_path_factory):
 
 
 def test_reproduce_writes_every_figure_and_summary(quick):
-    out, s, elapsed = quick
+    out, s, _ = quick
     for name in FIGURES:
         for ext in ("png", "pdf"):
             assert (out / f"{name}.{ext}").stat().st_size > 5_000, name

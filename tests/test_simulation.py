@@ -107,7 +107,7 @@ def test_eigenvalues_against_literal_scipy(paper, q_best, q_worst):
 
 
 def test_self_motion_basis_is_the_tip_preserving_active_motion(paper, q_best):
-    M, D_c, K_c = (np.asarray(x) for x in sim._loop_parts(
+    _, D_c, K_c = (np.asarray(x) for x in sim._loop_parts(
         paper, jnp.asarray(q_best), sim.gain_matrix(KP), sim.gain_matrix(KV)))
     Nn, W = sim.self_motion_basis(K_c, D_c)
     assert Nn.shape == (5, 1) and W.shape == (5, 4)
