@@ -1,6 +1,19 @@
+"""Shared fixtures: the paper robot, the m = 2 test robot arm7, and the independent oracle.
+
+The oracle builds M and J with Pinocchio from the same URDF text and evaluates eqs. 8-17 of
+the paper literally with NumPy/SciPy (no racjax code involved).
+"""
+
+import os
 from pathlib import Path
+from types import SimpleNamespace
+
+# The test suite is dominated by XLA compile time of many small programs; LLVM optimisation
+# level 0 halves it without changing results (set XLA_FLAGS yourself to override).
+os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0")
 
 import jax
+import numpy as np
 import pytest
 
 jax.config.update("jax_enable_x64", True)
@@ -24,3 +37,88 @@ def arm7():
     import racjax
 
     return racjax.load_urdf(ARM7_URDF, passive=ARM7_PASSIVE, tip="tip")
+
+
+# -- the independent oracle ------------------------------------------------------------------
+def _pin_M_J(robot, q):
+    """(M (N, N), J (3, N)) by Pinocchio at racjax configuration q (N,), racjax joint order."""
+    import pinocchio as pin
+
+    model = pin.buildModelFromXML(robot.urdf)
+    data = model.createData()
+    qp = np.zeros(model.nq)
+    for k, name in enumerate(robot.joint_names):
+        jm = model.joints[model.getJointId(name)]
+        if jm.nq == 2:  # continuous joint: (cos, sin)
+            qp[jm.idx_q:jm.idx_q + 2] = np.cos(q[k]), np.sin(q[k])
+        else:
+            qp[jm.idx_q] = q[k]
+    perm = [model.joints[model.getJointId(n)].idx_v for n in robot.joint_names]
+    M = pin.crba(model, data, qp)
+    M = np.triu(M) + np.triu(M, 1).T
+    fid = model.getFrameId(robot.tip_name)
+    J = pin.computeFrameJacobian(model, data, qp, fid, pin.LOCAL_WORLD_ALIGNED)[:3]
+    return M[np.ix_(perm, perm)], J[:, perm]
+
+
+def _literal_abc(M, J, passive, kp, kv):
+    """A (eq. 8), B (eq. 9), C (eq. 10) with state x = (qd, q - q_d)."""
+    N = M.shape[0]
+    active = [i for i in range(N) if i not in passive]
+    D = np.zeros((N, N))
+    K = np.zeros((N, N))
+    D[passive, passive] = kv
+    K[passive, passive] = kp
+    Minv = np.linalg.inv(M)
+    A = np.block([[-Minv @ D, -Minv @ K], [np.eye(N), np.zeros((N, N))]])
+    sel = np.zeros((N, len(active)))
+    sel[active, np.arange(len(active))] = 1.0
+    B = np.vstack([Minv @ sel @ J[:, active].T, np.zeros((N, 3))])
+    C = np.hstack([np.zeros((3, N)), J])
+    return A, B, C
+
+
+def _literal_modes(M, J, passive, kp, kv):
+    """(omega (m,), zeta (m,), R (m, 3, 3), R0 (3, 3)) by eqs. 12-17 with scipy.linalg.eig."""
+    import scipy.linalg as sla
+
+    m = len(passive)
+    A, B, C = _literal_abc(M, J, passive, kp, kv)
+    lam, VL, VR = sla.eig(A, left=True, right=True)
+    # 2n poles at 0 (rigid mode, Jordan blocks) and m conjugate pairs; keep Im > 0 of the pairs
+    vib = [k for k in np.argsort(-np.abs(lam))[: 2 * m] if lam[k].imag > 0]
+    assert len(vib) == m
+    out = []
+    for k in vib:
+        u = VR[:, k]
+        v_star = VL[:, k].conj() / (VL[:, k].conj() @ u)  # row of U^-1 (eq. 13)
+        R = -2.0 * np.real(np.conj(lam[k]) * np.outer(C @ u, v_star @ B))  # eq. 17
+        out.append((abs(lam[k]), -lam[k].real / abs(lam[k]), R))
+    out.sort(key=lambda t: t[0])
+    active = [i for i in range(M.shape[0]) if i not in passive]
+    J_v = J[:, active]
+    R0 = J_v @ np.linalg.solve(M[np.ix_(active, active)], J_v.T)  # eq. 16
+    return (np.array([o[0] for o in out]), np.array([o[1] for o in out]),
+            np.array([o[2] for o in out]), R0)
+
+
+def _robot_abc(robot, q):
+    M, J = _pin_M_J(robot, np.asarray(q))
+    return _literal_abc(M, J, list(robot.passive_index), np.asarray(robot.stiffness),
+                        np.asarray(robot.damping))
+
+
+def _robot_modes(robot, q):
+    M, J = _pin_M_J(robot, np.asarray(q))
+    return _literal_modes(M, J, list(robot.passive_index), np.asarray(robot.stiffness),
+                          np.asarray(robot.damping))
+
+
+@pytest.fixture(scope="session")
+def oracle():
+    """Pinocchio + NumPy/SciPy reference: pin_M_J, literal_abc, literal_modes, robot_abc,
+    robot_modes (see the functions above)."""
+    pytest.importorskip("pinocchio")
+    return SimpleNamespace(pin_M_J=_pin_M_J, literal_abc=_literal_abc,
+                           literal_modes=_literal_modes, robot_abc=_robot_abc,
+                           robot_modes=_robot_modes)

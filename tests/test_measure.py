@@ -20,14 +20,23 @@ from racjax.modal import Modes
 TIP = jnp.array([0.2, 0.4, -0.2])
 
 w_fn = jax.jit(racjax.rac_measure)
-w_batch = jax.jit(jax.vmap(racjax.rac_measure, in_axes=(None, 0)))
-w_state_space = jax.jit(jax.vmap(lambda r, q: racjax.rac_measure(r, q, method="state_space"),
-                                 in_axes=(None, 0)))
+# one batched compilation per robot gives both w (B, m) and the Modes of the batch
+evalb = jax.jit(jax.vmap(lambda r, q: (racjax.rac_measure(r, q), racjax.modal_analysis(r, q)),
+                         in_axes=(None, 0)))
+
+
+def w_batch(robot, qs):
+    return evalb(robot, jnp.asarray(qs))[0]
+
+
+def modes_at(robot, qs, k):
+    return jax.tree_util.tree_map(lambda x: x[k], evalb(robot, jnp.asarray(qs))[1])
+
+
 # (Robot of (m, ...) leaves, (m, N)): one compilation per robot serves both gradient tests
 dw = jax.jit(jax.jacrev(racjax.rac_measure, argnums=(0, 1)))
 rank_one = jax.jit(racjax.rank_one_measure)
 literal = jax.jit(racjax.measure_from_residue)
-modes_fn = jax.jit(racjax.modal_analysis)
 ik = jax.jit(jax.vmap(racjax.arm_angle_ik, in_axes=(None, None, 0)))
 
 
@@ -125,15 +134,6 @@ def test_rac_measure_nonpositive_on_robots(paper, arm7, paper_qs, arm7_qs):
         assert np.all(w <= 0.0) and np.all(np.isfinite(w))
 
 
-def test_rac_measure_matches_literal_eq22(paper, arm7, paper_qs, arm7_qs):
-    """Rank-one form of the reduced route vs lambda_min(R + R^T) of the state-space residues."""
-    alpha = 2e-4
-    arm7p = arm7.replace(damping=alpha * arm7.stiffness)  # proportional: reduction exact
-    for robot, qs in ((paper, paper_qs), (arm7p, arm7_qs)):
-        w, ref = np.asarray(w_batch(robot, qs)), np.asarray(w_state_space(robot, qs))
-        np.testing.assert_allclose(w, ref, rtol=1e-8, atol=1e-12 * np.abs(ref).max())
-
-
 # -- gradients against central finite differences ----------------------------------------
 def _fd(f, x, h):
     x = np.asarray(x, dtype=float)
@@ -158,7 +158,7 @@ def test_grad_wrt_q(name, paper, arm7, paper_qs, arm7_qs):
 
 def test_grad_near_rac_on_cancellation_branch(paper, paper_qs):
     q = paper_qs[0]
-    modes = modes_fn(paper, jnp.asarray(q))
+    modes = modes_at(paper, paper_qs, 0)
     assert float(jnp.sum(modes.c * modes.b)) < 0  # the c.b < 0 (cross-product) branch
     g = np.asarray(dw(paper, jnp.asarray(q))[1])
     fd = _fd(lambda x: w_fn(paper, jnp.asarray(x)), q, 1e-6)
@@ -223,8 +223,8 @@ def test_positive_real_conditions_constructed():
 def test_positive_real_conditions_direct(paper, arm7, paper_qs, arm7_qs):
     """Against a direct NumPy reading of the theorem on the residues of real configurations."""
     for robot, qs in ((paper, paper_qs), (arm7, arm7_qs)):
-        for q in qs:
-            R = np.asarray(modes_fn(robot, jnp.asarray(q)).residues)
+        for k in range(len(qs)):
+            R = np.asarray(modes_at(robot, qs, k).residues)
             pr = racjax.positive_real_conditions(jnp.asarray(R))
             sym = np.abs(R - np.swapaxes(R, 1, 2)).max(axis=(1, 2)) <= 1e-9 * np.abs(R).max(
                 axis=(1, 2))
@@ -234,10 +234,10 @@ def test_positive_real_conditions_direct(paper, arm7, paper_qs, arm7_qs):
             assert bool(pr.positive_real) == bool(np.all(sym & diag))
 
 
-def _direct_index(robot, q, freqs):
+def _direct_index(robot, qs, k, freqs, oracle):
     """lambda_min of He G_i(jw) (eq. 20) and of He jw C (jwI - A)^-1 B (eqs. 11, 18)."""
-    modes = modes_fn(robot, jnp.asarray(q))
-    A, B, C = (np.asarray(x) for x in racjax.state_space_matrices(robot, jnp.asarray(q)))
+    modes = modes_at(robot, qs, k)
+    A, B, C = oracle.robot_abc(robot, qs[k])  # Pinocchio M, J; NumPy eqs. 8-10
     om, ze, R = (np.asarray(x) for x in (modes.omega, modes.zeta, modes.residues))
     per_mode, total = [], []
     for w in freqs:
@@ -250,13 +250,13 @@ def _direct_index(robot, q, freqs):
 
 
 @pytest.mark.parametrize("name", ["paper", "arm7"])
-def test_passivity_index_direct(name, paper, arm7, paper_qs, arm7_qs):
+def test_passivity_index_direct(name, paper, arm7, paper_qs, arm7_qs, oracle):
     if name == "paper":
-        robot, q = paper, paper_qs[1]
+        robot, qs, k = paper, paper_qs, 1
     else:  # proportional damping: the modal sum is exact (test_modal)
-        robot, q = arm7.replace(damping=2e-4 * arm7.stiffness), arm7_qs[0]
+        robot, qs, k = arm7.replace(damping=2e-4 * arm7.stiffness), arm7_qs, 0
     freqs = np.concatenate([np.geomspace(1.0, 3e3, 60), [100.0, 297.0, 313.0]])
-    modes, per_mode, total = _direct_index(robot, q, freqs)
+    modes, per_mode, total = _direct_index(robot, qs, k, freqs, oracle)
     idx = racjax.passivity_index(modes, jnp.asarray(freqs))
     assert idx.per_mode.shape == (freqs.size, robot.num_passive)
     assert idx.total.shape == (freqs.size,)

@@ -1,79 +1,18 @@
 """Modal analysis (eqs. 8-17): reduced route vs the literal state-space route vs a plain
-NumPy/SciPy implementation of the paper's equations written here, with M and J from Pinocchio.
+NumPy/SciPy implementation of the paper's equations with M and J from Pinocchio (the
+``oracle`` fixture of conftest.py).
 """
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import scipy.linalg as sla
 
 import racjax
 from racjax.modal import partition
 
-pin = pytest.importorskip("pinocchio")
-
 RTOL = 1e-9
 N_CONFIGS = 12
-
-
-# -- the oracle: eqs. 8-17 literally, NumPy/SciPy, M and J from Pinocchio ---------------------
-def pin_M_J(robot, q):
-    model = pin.buildModelFromXML(robot.urdf)
-    data = model.createData()
-    qp = np.zeros(model.nq)
-    for k, name in enumerate(robot.joint_names):
-        jm = model.joints[model.getJointId(name)]
-        if jm.nq == 2:
-            qp[jm.idx_q:jm.idx_q + 2] = np.cos(q[k]), np.sin(q[k])
-        else:
-            qp[jm.idx_q] = q[k]
-    perm = [model.joints[model.getJointId(n)].idx_v for n in robot.joint_names]
-    M = pin.crba(model, data, qp)
-    M = np.triu(M) + np.triu(M, 1).T
-    fid = model.getFrameId(robot.tip_name)
-    J = pin.computeFrameJacobian(model, data, qp, fid, pin.LOCAL_WORLD_ALIGNED)[:3]
-    return M[np.ix_(perm, perm)], J[:, perm]
-
-
-def literal_abc(M, J, passive, kp, kv):
-    """A (8), B (9), C (10) with state x = (qd, q - q_d)."""
-    N = M.shape[0]
-    active = [i for i in range(N) if i not in passive]
-    D = np.zeros((N, N))
-    K = np.zeros((N, N))
-    D[passive, passive] = kv
-    K[passive, passive] = kp
-    Minv = np.linalg.inv(M)
-    A = np.block([[-Minv @ D, -Minv @ K], [np.eye(N), np.zeros((N, N))]])
-    sel = np.zeros((N, len(active)))
-    sel[active, np.arange(len(active))] = 1.0
-    B = np.vstack([Minv @ sel @ J[:, active].T, np.zeros((N, 3))])
-    C = np.hstack([np.zeros((3, N)), J])
-    return A, B, C
-
-
-def literal_modes(M, J, passive, kp, kv):
-    """(omega (m,), zeta (m,), R (m, 3, 3), R0 (3, 3)) by eqs. 12-17 with scipy.linalg.eig."""
-    m = len(passive)
-    A, B, C = literal_abc(M, J, passive, kp, kv)
-    lam, VL, VR = sla.eig(A, left=True, right=True)
-    # 2n poles at 0 (rigid mode, Jordan blocks) and m conjugate pairs; keep Im > 0 of the pairs
-    vib = np.argsort(-np.abs(lam))[: 2 * m]
-    vib = [k for k in vib if lam[k].imag > 0]
-    assert len(vib) == m
-    out = []
-    for k in vib:
-        u = VR[:, k]
-        v_star = VL[:, k].conj() / (VL[:, k].conj() @ u)  # row of U^-1 (eq. 13)
-        R = -2.0 * np.real(np.conj(lam[k]) * np.outer(C @ u, v_star @ B))  # eq. 17
-        out.append((abs(lam[k]), -lam[k].real / abs(lam[k]), R))
-    out.sort(key=lambda t: t[0])
-    active = [i for i in range(M.shape[0]) if i not in passive]
-    J_v = J[:, active]
-    R0 = J_v @ np.linalg.solve(M[np.ix_(active, active)], J_v.T)  # eq. 16
-    return (np.array([o[0] for o in out]), np.array([o[1] for o in out]),
-            np.array([o[2] for o in out]), R0)
 
 
 # -- configurations ---------------------------------------------------------------------------
@@ -107,6 +46,8 @@ def _modes(method):
 reduced = _modes("reduced")
 state_space = _modes("state_space")
 transfer = jax.jit(racjax.transfer_matrix)
+abc = jax.jit(racjax.state_space_matrices)
+measure = jax.jit(jax.vmap(racjax.measure_from_modes))
 modal_transfer = jax.jit(racjax.modal_transfer_matrix)
 ik = jax.jit(racjax.arm_angle_ik)
 
@@ -150,12 +91,19 @@ def test_reduced_equals_state_space(case):
         _close(red.rigid_residue[k], ss.rigid_residue[k])
 
 
-def test_reduced_equals_literal_scipy(case):
+def test_measure_both_routes(case):
+    """Rank-one w of the reduced route vs lambda_min(R + R^T) of the state-space residues."""
+    _, _, _, red, ss = case
+    w, w_lit = np.asarray(measure(red)), np.asarray(measure(ss))
+    assert np.all(np.isnan(np.asarray(ss.c)))  # the state-space route takes the eq. 22 path
+    np.testing.assert_allclose(w, w_lit, rtol=1e-8, atol=1e-12 * np.abs(w_lit).max())
+    assert np.all(w <= 0)
+
+
+def test_reduced_equals_literal_scipy(case, oracle):
     name, robot, qs, red, _ = case
-    kp, kv = np.asarray(robot.stiffness), np.asarray(robot.damping)
     for k, q in enumerate(qs):
-        M, J = pin_M_J(robot, q)
-        omega, zeta, R, R0 = literal_modes(M, J, list(robot.passive_index), kp, kv)
+        omega, zeta, R, R0 = oracle.robot_modes(robot, q)
         _close(red.omega[k], omega)
         if name == "arm7_undamped":
             np.testing.assert_array_equal(np.asarray(red.zeta[k]), 0.0)
@@ -184,14 +132,12 @@ def test_modes_ordered(case):
 S_VALUES = [3.0 + 40.0j, 0.5 + 150.0j, 20.0 + 300.0j, -2.0 + 1000.0j, 80.0 - 250.0j, 5.0 + 0.0j]
 
 
-def test_modal_sum_equals_transfer_matrix(case):
+def test_modal_sum_equals_transfer_matrix(case, oracle):
     _, robot, qs, red, _ = case
     modes0 = jax.tree_util.tree_map(lambda x: x[0], red)
-    kp, kv = np.asarray(robot.stiffness), np.asarray(robot.damping)
     for k in (0, 1):
         modes = jax.tree_util.tree_map(lambda x, k=k: x[k], red)
-        M, J = pin_M_J(robot, qs[k])
-        A, B, C = literal_abc(M, J, list(robot.passive_index), kp, kv)
+        A, B, C = oracle.robot_abc(robot, qs[k])
         for s in S_VALUES:
             direct = C @ np.linalg.solve(s * np.eye(A.shape[0]) - A, B)   # eq. 11, NumPy
             _close(transfer(robot, jnp.asarray(qs[k]), s), direct)
@@ -199,13 +145,9 @@ def test_modal_sum_equals_transfer_matrix(case):
     assert modes0.omega.shape == (robot.num_passive,)
 
 
-def test_state_space_matrices_match_literal(arm7):
+def test_state_space_matrices_match_literal(arm7, oracle):
     q = arm7_configs(arm7, 1, 5)[0]
-    A, B, C = racjax.state_space_matrices(arm7, jnp.asarray(q))
-    M, J = pin_M_J(arm7, q)
-    for mine, ref in zip((A, B, C), literal_abc(M, J, list(arm7.passive_index),
-                                                np.asarray(arm7.stiffness),
-                                                np.asarray(arm7.damping))):
+    for mine, ref in zip(abc(arm7, jnp.asarray(q)), oracle.robot_abc(arm7, q)):
         _close(mine, ref)
 
 
@@ -256,7 +198,7 @@ def test_singular_configurations_flagged(paper):
             assert np.isnan(x[:4]).all(), field
         for field in ("omega", "zeta", "residues", "rigid_residue"):
             assert np.isfinite(np.asarray(getattr(modes, field))[4:]).all(), field
-    w = np.asarray(jax.vmap(racjax.measure_from_modes)(reduced(paper, qs)))
+    w = np.asarray(measure(reduced(paper, qs)))
     assert np.isnan(w[:4]).all() and np.isfinite(w[4:]).all() and np.all(w[4:] < 0)
 
 
@@ -267,7 +209,7 @@ def test_near_singular_values_are_accurate(paper):
     np.testing.assert_allclose(red.omega[4:], ss.omega[4:], rtol=1e-7)
     np.testing.assert_allclose(red.residues[4:], ss.residues[4:], rtol=1e-6,
                                atol=1e-8 * np.abs(np.asarray(ss.residues[4:])).max())
-    w = np.asarray(jax.vmap(racjax.measure_from_modes)(red))[:, 0]
+    w = np.asarray(measure(red))[:, 0]
     gimbal, elbow = w[4:7], w[7:10]  # eps = 1e-2, 1e-3, 1e-4 / 1e-3, 1e-4, 1e-5
     for seq in (gimbal, elbow):
         steps = np.abs(np.diff(seq))

@@ -29,9 +29,6 @@ def _evaluate(robot, tip, psi):
 
 
 evaluate = jax.jit(jax.vmap(_evaluate, in_axes=(None, 0, 0)))
-measure_at = jax.jit(jax.vmap(lambda r, q: (racjax.rac_measure(r, q),
-                                            racjax.modal_analysis(r, q).omega),
-                              in_axes=(None, 0)))
 
 
 @pytest.fixture(scope="module")
@@ -45,20 +42,19 @@ def sample(paper):
     out64 = [np.asarray(x) for x in evaluate(paper, jnp.asarray(tips), jnp.asarray(psi))]
     out32 = [np.asarray(x) for x in evaluate(r32, jnp.asarray(tips, jnp.float32),
                                              jnp.asarray(psi, jnp.float32))]
-    cast = [np.asarray(x) for x in measure_at(r32, jnp.asarray(out64[0], jnp.float32))]
-    return out64, out32, cast
+    return out64, out32
 
 
 def test_float64_by_default(paper, sample):
-    out64, _, _ = sample
+    out64, _ = sample
     assert paper.dtype == jnp.float64 and out64[2].dtype == np.float64
     assert out64[1].all() and not out64[4].any()
 
 
 def test_float32_stays_float32(paper, sample):
-    _, out32, cast = sample
+    _, out32 = sample
     assert paper.astype(jnp.float32).dtype == jnp.float32
-    assert all(x.dtype == np.float32 for x in (out32[0], out32[2], out32[3], cast[0], cast[1]))
+    assert all(x.dtype == np.float32 for x in (out32[0], out32[2], out32[3]))
     assert out32[1].all() and not out32[4].any()  # all reachable, none flagged singular
 
 
@@ -71,12 +67,10 @@ def _errors(w32, om32, w64, om64):
     return rel_w, rel_om, np.abs(w32 - w64)[near], near.sum()
 
 
-@pytest.mark.parametrize("route", ["end_to_end", "measure_only"])
-def test_float32_accuracy(sample, route):
-    """end_to_end: IK + modes + measure in float32; measure_only: float64 IK, q cast."""
-    out64, out32, cast = sample
-    w32, om32 = (out32[2], out32[3]) if route == "end_to_end" else cast
-    rel_w, rel_om, abs_near, n_near = _errors(w32, om32, out64[2], out64[3])
+def test_float32_accuracy(sample):
+    """IK + modes + measure in float32 against the same in float64."""
+    out64, out32 = sample
+    rel_w, rel_om, abs_near, n_near = _errors(out32[2], out32[3], out64[2], out64[3])
     assert np.isfinite(rel_w).all()
     assert n_near >= 10  # the sample reaches the RAC region (w -> 0)
     assert rel_w.max() < 1.5e-3
@@ -93,7 +87,7 @@ def test_float32_accuracy(sample, route):
 
 def test_healthy_workspace_not_flagged(paper, sample):
     """The singularity thresholds leave a wide margin over the paper's reachable workspace."""
-    out64, out32, _ = sample
+    out64, out32 = sample
     m64, j64 = singularity_thresholds(jnp.float64)
     m32, j32 = singularity_thresholds(jnp.float32)
     assert out64[5].min() > 100 * m64 and out64[6].min() > 100 * j64

@@ -12,6 +12,7 @@ from .kinematics import forward_kinematics, link_jacobians
 from .model import Robot
 
 
+@jax.jit
 def mass_matrix(robot: Robot, q: jax.Array) -> jax.Array:
     """(N, N) joint-space inertia matrix M(q), kg m^2.
 
@@ -25,18 +26,21 @@ def mass_matrix(robot: Robot, q: jax.Array) -> jax.Array:
     return 0.5 * (M + M.T)
 
 
+@jax.jit
 def potential_energy(robot: Robot, q: jax.Array) -> jax.Array:
     """Gravitational potential energy (scalar, J) relative to the world origin."""
     frames = forward_kinematics(robot, q)
     return -jnp.sum(robot.link_mass * (frames.W_com @ robot.gravity))
 
 
+@jax.jit
 def gravity_torque(robot: Robot, q: jax.Array) -> jax.Array:
     """(N,) g(q) = dV/dq, the joint torque that holds the arm against gravity, N m."""
     Jc, _ = link_jacobians(forward_kinematics(robot, q))
     return -jnp.einsum("i,iaj,a->j", robot.link_mass, Jc, robot.gravity)
 
 
+@jax.jit
 def coriolis_centrifugal(robot: Robot, q: jax.Array, qd: jax.Array) -> jax.Array:
     """(N,) h(q, qd) = Mdot(q, qd) qd - 1/2 d(qd^T M(q) qd)/dq, N m (Christoffel form)."""
     _, Mdot = jax.jvp(lambda x: mass_matrix(robot, x), (q,), (qd,))
@@ -44,6 +48,7 @@ def coriolis_centrifugal(robot: Robot, q: jax.Array, qd: jax.Array) -> jax.Array
     return Mdot @ qd - 0.5 * dKdq
 
 
+@jax.jit
 def kinetic_energy(robot: Robot, q: jax.Array, qd: jax.Array) -> jax.Array:
     """1/2 qd^T M(q) qd (scalar, J)."""
     return 0.5 * qd @ mass_matrix(robot, q) @ qd

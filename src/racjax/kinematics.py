@@ -49,6 +49,7 @@ class Frames(NamedTuple):
     W_R_tip: jax.Array
 
 
+@jax.jit
 def forward_kinematics(robot: Robot, q: jax.Array) -> Frames:
     """World frames of every joint, link centre of mass and the tip. q: (N,) rad."""
     # parent_R_i for all joints at once; only the composition along the chain is sequential
@@ -69,6 +70,7 @@ def forward_kinematics(robot: Robot, q: jax.Array) -> Frames:
     return Frames(W_R, W_p, W_axis, W_com, W_tip, W_R[-1] @ robot.tip_rot)
 
 
+@jax.jit
 def tip_position(robot: Robot, q: jax.Array) -> jax.Array:
     """(3,) tip position r(q) in the world, m."""
     return forward_kinematics(robot, q).W_tip
@@ -106,12 +108,14 @@ def link_jacobians(frames: Frames) -> tuple[jax.Array, jax.Array]:
     return jnp.swapaxes(Jc, 1, 2), jnp.swapaxes(Jw, 1, 2)
 
 
+@jax.jit
 def tip_jacobian(robot: Robot, q: jax.Array) -> jax.Array:
     """(3, N) tip Jacobian J = dr/dq^T in the world frame, m/rad (eq. 10's J)."""
     frames = forward_kinematics(robot, q)
     return point_jacobian(frames, frames.W_tip, robot.num_joints - 1)
 
 
+@jax.jit
 def joint_positions(robot: Robot, q: jax.Array) -> jax.Array:
     """(N + 1, 3) joint origins followed by the tip: a stick figure of the arm, m."""
     frames = forward_kinematics(robot, q)

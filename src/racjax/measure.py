@@ -6,6 +6,7 @@ configuration of mode i (R_i symmetric positive semi-definite). Units of R_i: m/
 
 from __future__ import annotations
 
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -21,6 +22,7 @@ def _safe_norm(x: jax.Array) -> jax.Array:
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
 
 
+@jax.jit
 def rank_one_measure(c: jax.Array, b: jax.Array) -> jax.Array:
     """lambda_min(R + R^T) for R = -c b^T, c and b (..., 3) -> (...): cancellation-free.
 
@@ -44,11 +46,13 @@ def rank_one_measure(c: jax.Array, b: jax.Array) -> jax.Array:
     return (sc * sb)[..., 0] * jnp.where(near, -cross2 / den, -cb - norms)
 
 
+@jax.jit
 def measure_from_residue(residue: jax.Array) -> jax.Array:
     """Eq. 22 literally, lambda_min(R + R^T), for residues (..., 3, 3) of any rank."""
     return jnp.linalg.eigvalsh(residue + jnp.swapaxes(residue, -1, -2))[..., 0]
 
 
+@jax.jit
 def measure_from_modes(modes: Modes) -> jax.Array:
     """(m,) RAC measure from a :class:`~racjax.modal.Modes` (rank-one form when available)."""
     w_rank_one = rank_one_measure(modes.c, modes.b)
@@ -58,6 +62,7 @@ def measure_from_modes(modes: Modes) -> jax.Array:
     return jnp.where(modes.singular, jnp.nan, w)
 
 
+@partial(jax.jit, static_argnames=("method",))
 def rac_measure(robot: Robot, q: jax.Array, method: str = "reduced") -> jax.Array:
     """RAC measure w_i(q) of eq. 22 for each vibration mode, shape (m,), m/N.
 
@@ -81,6 +86,7 @@ class PositiveRealness(NamedTuple):
     positive_real: jax.Array
 
 
+@jax.jit
 def positive_real_conditions(residues: jax.Array, tol: float = 1e-9) -> PositiveRealness:
     """Test the theorem's conditions 1 and 2 on residues (m, 3, 3)."""
     scale = jnp.max(jnp.abs(residues), axis=(-1, -2))
@@ -101,6 +107,7 @@ class PassivityIndex(NamedTuple):
     total: jax.Array
 
 
+@jax.jit
 def passivity_index(modes: Modes, frequencies: jax.Array) -> PassivityIndex:
     """Hermitian-part minimum eigenvalue of G(jw) at frequencies (F,) rad/s.
 

@@ -24,6 +24,7 @@ every output is NaN. Thresholds: :data:`MASS_RCOND_MIN`, :data:`JACOBIAN_RCOND_M
 
 from __future__ import annotations
 
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -84,6 +85,7 @@ class Partition(NamedTuple):
     J_v: jax.Array  # (3, n)
 
 
+@jax.jit
 def partition(robot: Robot, q: jax.Array) -> Partition:
     """Blocks of M(q) and J(q) for the passive and active joints."""
     M = mass_matrix(robot, q)
@@ -155,6 +157,7 @@ def reduced_modes(robot: Robot, q: jax.Array) -> Modes:
     return _mask(Modes(omega, zeta, residues, R0, c, b, singular))
 
 
+@jax.jit
 def state_space_matrices(robot: Robot, q: jax.Array):
     """A (2N, 2N), B (2N, 3), C (3, 2N) of eqs. 8-10 with state x = (qd, q - q_d)."""
     M = mass_matrix(robot, q)
@@ -199,6 +202,7 @@ def state_space_modes(robot: Robot, q: jax.Array) -> Modes:
                        singular))
 
 
+@partial(jax.jit, static_argnames=("method",))
 def modal_analysis(robot: Robot, q: jax.Array, method: str = "reduced") -> Modes:
     """Natural frequencies, damping ratios and residues of P(s, q) (eq. 15) at one configuration.
 
@@ -218,6 +222,7 @@ def modal_analysis(robot: Robot, q: jax.Array, method: str = "reduced") -> Modes
     raise ValueError(f"method must be 'reduced' or 'state_space', got {method!r}")
 
 
+@jax.jit
 def transfer_matrix(robot: Robot, q: jax.Array, s: jax.Array) -> jax.Array:
     """(3, 3) complex P(s) = C (sI - A)^-1 B of eq. 11 at one complex frequency s."""
     A, B, C = state_space_matrices(robot, q)
@@ -225,6 +230,7 @@ def transfer_matrix(robot: Robot, q: jax.Array, s: jax.Array) -> jax.Array:
     return C @ jnp.linalg.solve(s * eye - A, B.astype(eye.dtype))
 
 
+@jax.jit
 def modal_transfer_matrix(modes: Modes, s: jax.Array) -> jax.Array:
     """(3, 3) complex P(s) rebuilt from the modal sum of eq. 15."""
     den = s**2 + 2.0 * modes.zeta * modes.omega * s + modes.omega**2
