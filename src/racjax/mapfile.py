@@ -35,8 +35,11 @@ from .model import Robot
 if TYPE_CHECKING:
     from .mapping import GridSpec
 
-#: gzip level of the map's datasets (1-9; see :func:`_create_file`)
-GZIP_LEVEL = 4
+#: gzip level of the map's datasets (with shuffle). Measured (scripts/map_benchmark.py, 40^3 tips
+#: x 100 angles, --store-all, 51 MB of float64 measure): level 1 -> 19.3 MB, 0.74 s CPU; level 4
+#: (h5py's default) -> 18.9 MB, 0.84 s; level 6 -> 18.8 MB, 0.93 s. float64 mantissas hardly
+#: compress, so the cheapest level costs 2 % in size; summary-only maps are ~1 MB either way.
+GZIP_LEVEL = 1
 
 LAYOUT_VERSION = 1
 PARTIAL_SUFFIX = ".partial"

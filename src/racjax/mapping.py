@@ -40,6 +40,7 @@ import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from functools import partial
 from typing import NamedTuple
 
 import h5py
@@ -48,8 +49,10 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
+from . import grid as _grid
 from .arm_angle import arm_angle_ik, arm_lengths, find_arm_structure, shoulder_frame
-from .grid import GridResult, measure_on_grid
+from .fast_kernel import fast_chunk
+from .grid import GridResult, _generic_chunk, measure_on_grid, resolve_method
 from .mapfile import (  # noqa: F401  (re-exported: the file layout and readers live there)
     _READ_ERRORS,
     ARM_ANGLE_CONVENTION,
@@ -77,8 +80,13 @@ from .mapfile import (  # noqa: F401  (re-exported: the file layout and readers 
 )
 from .model import Robot
 
-#: default evaluations (tips x arm angles) per chunk
-DEFAULT_CHUNK_EVALUATIONS = 2**17
+#: default evaluations (tips x arm angles) per chunk on the fused fast route, where only
+#: per-tip results reach the host (scripts/map_benchmark.py: 2**19 halves the per-chunk overhead
+#: of 2**17; the device buffers are a few (P, K) arrays of 4 MB)
+DEFAULT_CHUNK_EVALUATIONS = 2**19
+#: ... on the generic route (vmapped 5 x 5 LAPACK, ~1e5 evaluations/s) and the reference route
+#: (full (P, K, m) arrays on the host); both keep the older, smaller chunks
+SMALL_CHUNK_EVALUATIONS = 2**17
 #: default grid: points per axis over the shoulder-centred box of half-width l2 + l3
 DEFAULT_POINTS = 23
 DEFAULT_ANGLES = 36
@@ -236,6 +244,42 @@ class ChunkSummary(NamedTuple):
 _ik_batch = jax.jit(jax.vmap(arm_angle_ik, in_axes=(None, 0, 0)))
 
 
+def reduce_arm_angles(robot: Robot, tips: jax.Array, arm_angles: jax.Array, measure: jax.Array,
+                      omega: jax.Array, valid: jax.Array) -> ChunkSummary:
+    """Pure-jnp core of :func:`summarise_chunk` (jit-able, fused into the mapper's kernel).
+
+    Args: tips (T, 3) m; arm_angles (K,) rad; measure, omega (T, K, m); valid (T, K) bool.
+    Returns a :class:`ChunkSummary` of jax arrays (fields and shapes as documented there).
+    """
+    w0 = measure[..., 0]
+    ok = valid & ~jnp.isnan(w0)
+    best_score = jnp.where(ok, w0, -jnp.inf)
+    ib = jnp.argmax(best_score, axis=1)  # first maximum, as numpy
+    iw = jnp.argmin(jnp.where(ok, w0, jnp.inf), axis=1)
+
+    def at(x, i):  # x[t, i[t]] for (T, K) or (T, K, m) x
+        idx = i.reshape(i.shape + (1,) * (x.ndim - 1))
+        return jnp.take_along_axis(x, idx, axis=1)[:, 0]
+
+    reachable = at(best_score, ib) > -jnp.inf  # argmax lands on a valid angle when one exists
+    nan = jnp.asarray(jnp.nan, measure.dtype)
+    psi_best = jnp.where(reachable, arm_angles[ib], jnp.nan)
+    q, _ = jax.vmap(arm_angle_ik, in_axes=(None, 0, 0))(
+        robot, tips.astype(robot.dtype), jnp.where(reachable, psi_best, 0.0).astype(robot.dtype))
+    return ChunkSummary(
+        best_arm_angle=psi_best,
+        best_measure=jnp.where(reachable, at(w0, ib), nan),
+        worst_arm_angle=jnp.where(reachable, arm_angles[iw], jnp.nan),
+        worst_measure=jnp.where(reachable, at(w0, iw), nan),
+        best_joint_angles=jnp.where(reachable[:, None], q, jnp.nan),
+        best_natural_frequency=jnp.where(reachable[:, None], at(omega, ib), nan),
+        reachable=reachable.astype(jnp.uint8),
+    )
+
+
+_reduce_jit = jax.jit(reduce_arm_angles)
+
+
 def summarise_chunk(robot: Robot, tips: np.ndarray, arm_angles: np.ndarray,
                     result: GridResult) -> ChunkSummary:
     """Reduce a chunk of (T tips, K arm angles) to the best / worst arm angle per tip.
@@ -245,30 +289,35 @@ def summarise_chunk(robot: Robot, tips: np.ndarray, arm_angles: np.ndarray,
         tips: (T, 3) m; arm_angles: (K,) rad.
         result: :class:`racjax.GridResult` of ``measure_on_grid(robot, tips, arm_angles)``.
 
+    Returns:
+        :class:`ChunkSummary` of numpy arrays.
+
     "Best" is the highest mode-0 measure over the valid angles, "worst" the lowest (ties: the
-    first angle). The one place to extend with other objectives.
+    first angle). The one place to extend with other objectives (:func:`reduce_arm_angles`,
+    which the mapper fuses with the kernel: see :func:`_summarise_tile`).
     """
-    w0 = np.asarray(result.measure)[..., 0]
-    ok = np.asarray(result.valid) & ~np.isnan(w0)
-    best_score = np.where(ok, w0, -np.inf)
-    ib = np.argmax(best_score, axis=1)
-    iw = np.argmin(np.where(ok, w0, np.inf), axis=1)
-    rows = np.arange(w0.shape[0])
-    reachable = best_score[rows, ib] > -np.inf  # argmax lands on a valid angle when one exists
-    nan = np.nan
-    psi_best = np.where(reachable, arm_angles[ib], nan)
-    q, _ = _ik_batch(robot, jnp.asarray(tips, robot.dtype),
-                     jnp.asarray(np.where(reachable, psi_best, 0.0), robot.dtype))
-    return ChunkSummary(
-        best_arm_angle=psi_best,
-        best_measure=np.where(reachable, w0[rows, ib], nan),
-        worst_arm_angle=np.where(reachable, arm_angles[iw], nan),
-        worst_measure=np.where(reachable, w0[rows, iw], nan),
-        best_joint_angles=np.where(reachable[:, None], np.asarray(q), nan),
-        best_natural_frequency=np.where(reachable[:, None],
-                                        np.asarray(result.omega)[rows, ib], nan),
-        reachable=reachable.astype(np.uint8),
-    )
+    out = _reduce_jit(robot, jnp.asarray(tips, robot.dtype),
+                      jnp.asarray(np.asarray(arm_angles, np.float64)),
+                      jnp.asarray(result.measure), jnp.asarray(result.omega),
+                      jnp.asarray(result.valid, bool))
+    return ChunkSummary(*(np.asarray(x) for x in out))
+
+
+@partial(jax.jit, static_argnames=("route", "store_all"))
+def _summarise_tile(robot: Robot, tips: jax.Array, arm_angles: jax.Array, cos_psi: jax.Array,
+                    sin_psi: jax.Array, route: str, store_all: bool):
+    """Kernel + :func:`reduce_arm_angles` in one XLA program for one padded tile.
+
+    tips (P, 3) m; arm_angles, cos_psi, sin_psi (K,) (cos/sin computed on the host exactly as
+    :func:`racjax.grid.measure_chunks` does, so the values equal ``measure_on_grid``'s).
+    Returns (ChunkSummary of (P, ...) arrays, measure (P, K, m) if ``store_all`` else None):
+    only per-tip results leave the device unless the full measure is stored.
+    """
+    if route == "fast":
+        w, om, ok = fast_chunk(robot, tips, cos_psi, sin_psi)
+    else:
+        w, om, ok = _generic_chunk(robot, tips, arm_angles.astype(robot.dtype))
+    return reduce_arm_angles(robot, tips, arm_angles, w, om, ok), (w if store_all else None)
 
 
 # -- job identity -------------------------------------------------------------------------------
@@ -371,7 +420,8 @@ def map_workspace(robot: Robot, grid: GridSpec, out: str | os.PathLike, *,
         grid: tips and number of arm angles.
         out: the map file; the job works in ``out + ".partial"`` until complete.
         store_all: also store ``measure`` (x, y, z, arm_angle, mode).
-        chunk: tips per chunk (default: about 131072 / K, at least 1).
+        chunk: tips per chunk (default: about 524288 / K on the fast route, 131072 / K
+            otherwise; at least 1).
         overwrite: replace an existing map or unfinished job of another grid/robot.
         progress: tqdm bar on stderr (evaluations, rate, ETA).
         command: the command line, stored as the ``command`` attribute.
@@ -405,7 +455,11 @@ def map_workspace(robot: Robot, grid: GridSpec, out: str | os.PathLike, *,
                          f"{abs(l2 - l3):.4g} to {l2 + l3:.4g} m from the shoulder "
                          f"({s[0]:.4g}, {s[1]:.4g}, {s[2]:.4g}) m")
     K = grid.num_angles
-    chunk = max(1, DEFAULT_CHUNK_EVALUATIONS // K) if chunk is None else int(chunk)
+    if chunk is None:
+        fused_fast = not _reference_route() and resolve_method(robot, "auto") == "fast"
+        chunk = max(1, (DEFAULT_CHUNK_EVALUATIONS if fused_fast else SMALL_CHUNK_EVALUATIONS)
+                    // K)
+    chunk = int(chunk)
     if chunk < 1:
         raise ValueError(f"--chunk {chunk}: must be >= 1")
     tile = tile_shape(grid.shape, chunk)
@@ -416,16 +470,18 @@ def map_workspace(robot: Robot, grid: GridSpec, out: str | os.PathLike, *,
         tile = tuple(int(c) for c in f["progress/done"].attrs["tile_shape"])
         slices = tiles(grid.shape, tile)
         angles = grid.arm_angles()
-        padded = int(np.prod(tile))
+        padded = _padded_tips(int(np.prod(tile)), chunk)
+        evaluate = _tile_evaluator(robot, angles, padded, store_all)
         reused = int(done.sum())
         todo = [k for k in range(len(slices)) if not done[k]]
         done_evals = sum(_tile_size(slices[k]) for k in range(len(slices)) if done[k]) * K
         bar = tqdm(total=grid.num_evaluations, initial=done_evals, unit="eval",
                    unit_scale=True, disable=not progress, desc="racjax map", file=sys.stderr,
                    dynamic_ncols=True, smoothing=0.1)
-        # The kernel of chunk k + 1 runs while a writer thread reduces and stores chunk k
-        # (XLA and HDF5 release the GIL). One writer keeps the stores in order; leaving the
-        # `with` waits for it, so an interrupt never abandons a half-flagged chunk.
+        # The kernel of chunk k + 1 runs (dispatched asynchronously) while a writer thread
+        # fetches and stores chunk k (XLA and HDF5 release the GIL); at most two chunks are in
+        # flight. One writer keeps the stores in order; leaving the `with` waits for it, so an
+        # interrupt never abandons a half-flagged chunk.
         with bar, ThreadPoolExecutor(max_workers=1) as writer:
             pending: list = []  # the chunk being stored: (future, evaluations)
 
@@ -441,11 +497,10 @@ def map_workspace(robot: Robot, grid: GridSpec, out: str | os.PathLike, *,
                     if hook[1] == "exit":
                         os._exit(137)
                     raise KeyboardInterrupt
-                tips, result = _compute_tile(robot, grid, slices[k], angles, padded)
+                fetch = evaluate(_padded_tile_tips(grid, slices[k], padded))
                 wait_for_store()
                 mid = bool(hook and hook[0] == count and hook[1] == "mid")
-                pending.append((writer.submit(_store_tile, f, k, robot, slices[k], tips, angles,
-                                              result, store_all, mid),
+                pending.append((writer.submit(_store_tile, f, k, slices[k], fetch, mid),
                                 _tile_size(slices[k]) * K))
             wait_for_store()
         f.attrs["complete"] = np.int8(1)
@@ -462,29 +517,71 @@ def _tile_size(sl: tuple[slice, ...]) -> int:
     return int(np.prod([s.stop - s.start for s in sl]))
 
 
-def _compute_tile(robot: Robot, grid: GridSpec, sl: tuple[slice, ...], angles: np.ndarray,
-                  padded: int) -> tuple[np.ndarray, GridResult]:
-    """(tips (P, 3), their GridResult) for one tile padded to P = ``padded`` tips.
+def _padded_tips(tile_tips: int, chunk: int) -> int:
+    """Tips per kernel call P >= ``tile_tips``: the fixed ``chunk`` for tiles of more than half
+    a chunk (every large grid with the same K and chunk shares one compilation, also across
+    runs through the persistent cache), else the next power of two (small grids stay cheap)."""
+    if 2 * tile_tips > chunk:
+        return max(tile_tips, chunk)
+    return 1 << max(0, (tile_tips - 1).bit_length())
 
-    Padding (repeats of the last tip) keeps every shape fixed, so the kernel and the IK of
-    :func:`summarise_chunk` compile once for all tiles, edge tiles included.
-    """
+
+def _padded_tile_tips(grid: GridSpec, sl: tuple[slice, ...], padded: int) -> np.ndarray:
+    """(P, 3) tips of one tile padded to P = ``padded`` by repeating the last tip, so every
+    kernel call has the same shape (one compilation for all tiles, edge tiles included)."""
     tips = tile_tips(grid, sl)
-    block = np.concatenate([tips, np.repeat(tips[-1:], padded - tips.shape[0], axis=0)])
-    return block, measure_on_grid(robot, block, angles, chunk=padded)
+    return np.concatenate([tips, np.repeat(tips[-1:], padded - tips.shape[0], axis=0)])
 
 
-def _store_tile(f: h5py.File, k: int, robot: Robot, sl: tuple[slice, ...], tips: np.ndarray,
-                angles: np.ndarray, result: GridResult, store_all: bool, mid: bool) -> None:
-    """Write chunk k's fields, flush, then flag it done and flush (crash-consistent order)."""
+def _reference_route() -> bool:
+    """True when ``racjax.mapping.measure_on_grid`` has been replaced (tests stub the kernel)."""
+    return measure_on_grid is not _grid.measure_on_grid
+
+
+Fetch = Callable[[], tuple[ChunkSummary, "np.ndarray | None"]]
+
+
+def _tile_evaluator(robot: Robot, angles: np.ndarray, padded: int,
+                    store_all: bool) -> Callable[[np.ndarray], Fetch]:
+    """``evaluate(tips (P, 3)) -> fetch``; ``fetch()`` gives (ChunkSummary, measure or None) as
+    numpy arrays of P rows.
+
+    Fused route (default): :func:`_summarise_tile`, dispatched asynchronously, so the call
+    returns at once and ``fetch`` (in the writer thread) waits for the device; only per-tip
+    results (plus the (P, K, m) measure with ``store_all``) are copied to the host.
+    Reference route, taken when ``racjax.mapping.measure_on_grid`` has been replaced (tests
+    stub the kernel that way): ``measure_on_grid`` then :func:`summarise_chunk`. Both give the
+    same numbers: the same kernel, cos/sin of the arm angles and reduction.
+    """
+    if _reference_route():
+        def reference(tips: np.ndarray) -> Fetch:
+            result = measure_on_grid(robot, tips, angles, chunk=padded)
+            return lambda: (summarise_chunk(robot, tips, angles, result),
+                            np.asarray(result.measure) if store_all else None)
+        return reference
+    route = resolve_method(robot, "auto")
+    dtype = robot.dtype
+    psi = np.asarray(angles, np.float64)
+    args = (jnp.asarray(psi), jnp.asarray(np.cos(psi), dtype), jnp.asarray(np.sin(psi), dtype))
+
+    def fused(tips: np.ndarray) -> Fetch:
+        summary, measure = _summarise_tile(robot, jnp.asarray(tips, dtype), *args, route=route,
+                                           store_all=store_all)
+        return lambda: (ChunkSummary(*(np.asarray(x) for x in summary)),
+                        None if measure is None else np.asarray(measure))
+    return fused
+
+
+def _store_tile(f: h5py.File, k: int, sl: tuple[slice, ...], fetch: Fetch, mid: bool) -> None:
+    """Fetch chunk k's results, write its fields, flush, then flag it done and flush
+    (crash-consistent order)."""
     shape = tuple(s.stop - s.start for s in sl)
     n = int(np.prod(shape))
-    summary = summarise_chunk(robot, tips, angles, result)
+    summary, measure = fetch()
     for name, values in summary._asdict().items():
         f[name][sl] = values[:n].reshape(shape + values.shape[1:])
-    if store_all:
-        measure = np.asarray(result.measure)[:n]
-        f["measure"][sl] = measure.reshape(shape + measure.shape[1:])
+    if measure is not None:
+        f["measure"][sl] = measure[:n].reshape(shape + measure.shape[1:])
     f.flush()
     if mid:  # test hook: killed between a chunk's data and its done flag
         os._exit(137)
