@@ -155,8 +155,8 @@ def test_nonproportional_damping_is_close(arm7):
     """arm7's own damping (2, 3) is not proportional: the reduction is approximate there."""
     qs = arm7_configs(arm7, N_CONFIGS, 13)
     red, ss = reduced(arm7, qs), state_space(arm7, qs)
-    np.testing.assert_allclose(red.omega, ss.omega, rtol=1e-6)
-    np.testing.assert_allclose(red.zeta, ss.zeta, rtol=1e-2)
+    np.testing.assert_allclose(red.omega, ss.omega, rtol=1e-7)  # measured 1.4e-8
+    np.testing.assert_allclose(red.zeta, ss.zeta, rtol=1e-7)  # 1.7e-8; residues 2.7e-4
     scale = np.abs(np.asarray(ss.residues)).max()
     np.testing.assert_allclose(red.residues, ss.residues, atol=1e-3 * scale)
 

@@ -109,10 +109,15 @@ class PassivityIndex(NamedTuple):
 
 @jax.jit
 def passivity_index(modes: Modes, frequencies: jax.Array) -> PassivityIndex:
-    """Hermitian-part minimum eigenvalue of G(jw) at frequencies (F,) rad/s.
+    """Hermitian-part minimum eigenvalue of G(jw) at frequencies (F,) rad/s (non-zero).
 
-    G(jw) + G^T(-jw) is the Hermitian part 2 He G(jw) since G has real coefficients. A
-    configuration is a RAC for mode i when ``per_mode[:, i]`` is 0 at every frequency.
+    G(jw) + G^T(-jw) is the Hermitian part 2 He G(jw) since G has real coefficients; units
+    m/(N s). A configuration is a RAC for mode i when ``per_mode[:, i]`` is 0 at every
+    frequency. For a rank-one R_i = -c b^T and zeta_i > 0, ``per_mode[:, i] <= 0`` everywhere
+    and its minimum over all frequencies is exactly ``w_i / (2 zeta_i omega_i)``, reached at
+    w = omega_i: G_i(jw) = R_i / (2 zeta_i omega_i + j beta(w)) and the minimum eigenvalue is
+    decreasing in Re of that factor (checked in tests/test_measure.py). The rigid term R_0 / s
+    is skew-Hermitian on the imaginary axis and does not contribute to ``total``.
     """
     s = 1j * jnp.asarray(frequencies)[:, None]
     den = s**2 + 2.0 * modes.zeta * modes.omega * s + modes.omega**2  # (F, m)
