@@ -117,7 +117,19 @@ class Robot:
         return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), self)
 
     def replace(self, **changes) -> Robot:
-        """A copy with some fields replaced (leaves are converted to arrays of the same dtype)."""
+        """A copy with some fields replaced.
+
+        Numeric leaves given as lists, floats or NumPy arrays become JAX arrays of the replaced
+        leaf's dtype; JAX arrays (and tracers, inside jit/grad/vmap) are kept as they are.
+        """
+        unknown = [k for k in changes if k not in _DATA_FIELDS + _META_FIELDS]
+        if unknown:
+            raise ValueError(f"Robot has no field(s) {unknown}")
+        for name in _DATA_FIELDS:
+            if name in changes and not isinstance(changes[name], jax.Array):
+                old = getattr(self, name)
+                dtype = getattr(old, "dtype", None)
+                changes[name] = jnp.asarray(changes[name], dtype=dtype)
         return dataclasses.replace(self, **changes)
 
     def passive_parameters(self) -> dict[str, dict[str, float]]:
