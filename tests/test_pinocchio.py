@@ -61,9 +61,11 @@ def _configs(robot, seed):
 @jax.jit
 def _ours(robot, qs, vs):
     def one(q, v):
+        frames = racjax.forward_kinematics(robot, q)
         return (racjax.tip_position(robot, q), racjax.tip_jacobian(robot, q),
                 racjax.mass_matrix(robot, q), racjax.gravity_torque(robot, q),
-                racjax.coriolis_centrifugal(robot, q, v))
+                racjax.coriolis_centrifugal(robot, q, v), frames.W_R, frames.W_p,
+                racjax.kinetic_energy(robot, q, v), racjax.potential_energy(robot, q))
     return jax.vmap(one)(qs, vs)
 
 
@@ -72,7 +74,7 @@ def _oracle(robot, qs, vs):
     data = model.createData()
     fid = model.getFrameId(robot.tip_name)
     perm = _v_perm(model, robot)
-    out = {k: [] for k in ("r", "J", "M", "g", "h")}
+    out = {k: [] for k in ("r", "J", "M", "g", "h", "R", "p", "T", "V")}
     for q, v in zip(qs, vs):
         qp = _pin_q(model, robot, q)
         vp = np.zeros(model.nv)
@@ -89,6 +91,11 @@ def _oracle(robot, qs, vs):
         out["g"].append(g[perm].copy())
         h = pin.rnea(model, data, qp, vp, np.zeros(model.nv)) - g
         out["h"].append(h[perm].copy())
+        joints = [model.getJointId(n) for n in robot.joint_names]
+        out["R"].append(np.array([data.oMi[j].rotation for j in joints]))
+        out["p"].append(np.array([data.oMi[j].translation for j in joints]))
+        out["T"].append(pin.computeKineticEnergy(model, data, qp, vp))
+        out["V"].append(pin.computePotentialEnergy(model, data, qp))
     return {k: np.array(v) for k, v in out.items()}
 
 
@@ -97,7 +104,8 @@ def compared(request):
     robot = request.getfixturevalue(request.param)
     qs = _configs(robot, seed=1 if request.param == "paper" else 2)
     vs = np.random.default_rng(3).normal(0.0, 2.0, size=qs.shape)
-    mine = dict(zip(["r", "J", "M", "g", "h"], (np.asarray(x) for x in _ours(robot, qs, vs))))
+    keys = ["r", "J", "M", "g", "h", "R", "p", "T", "V"]
+    mine = dict(zip(keys, (np.asarray(x) for x in _ours(robot, qs, vs))))
     return robot, mine, _oracle(robot, qs, vs)
 
 
@@ -136,6 +144,20 @@ def test_coriolis_centrifugal(compared):
     _, mine, ref = compared
     for a, b in zip(mine["h"], ref["h"]):
         _close(a, b, rtol=1e-9)
+
+
+def test_joint_frames(compared):
+    _, mine, ref = compared
+    for k in range(N_CONFIGS):
+        _close(mine["R"][k], ref["R"][k])
+        _close(mine["p"][k], ref["p"][k])
+
+
+def test_energies(compared):
+    _, mine, ref = compared
+    _close(mine["T"], ref["T"])
+    # potential energy: both relative to the world origin (V = -sum m_i g . com_i)
+    _close(mine["V"], ref["V"])
 
 
 def test_total_mass_matches_urdf(paper, arm7):
