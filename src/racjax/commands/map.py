@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import re
 import shlex
 
@@ -17,6 +18,7 @@ from ..mapping import (
     DEFAULT_ANGLES,
     DEFAULT_CHUNK_EVALUATIONS,
     DEFAULT_POINTS,
+    SMALL_CHUNK_EVALUATIONS,
     GridSpec,
     default_grid,
     map_workspace,
@@ -50,7 +52,8 @@ def register(subparsers) -> None:
     p.add_argument("--store-all", action="store_true",
                    help="also store measure (x, y, z, arm_angle, mode)")
     p.add_argument("--chunk", default=None, metavar="N",
-                   help=f"tips per chunk (default about {DEFAULT_CHUNK_EVALUATIONS} / K)")
+                   help=f"tips per chunk (default about {DEFAULT_CHUNK_EVALUATIONS} / K, or "
+                   f"{SMALL_CHUNK_EVALUATIONS} / K for robots off the fast kernel)")
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary line")
     p.add_argument("--overwrite", action="store_true",
                    help="replace whatever map or unfinished job is at --out (the old map "
@@ -132,7 +135,41 @@ def canonical_command(args: argparse.Namespace, grid: GridSpec) -> str:
     return shlex.join(words + ["--out", args.out])
 
 
+#: environment variable: a directory for JAX's persistent compilation cache, or 0/off/no/false
+#: to disable it (default: $XDG_CACHE_HOME/racjax/jax, i.e. ~/.cache/racjax/jax)
+CACHE_ENV = "RACJAX_JAX_CACHE"
+
+
+def enable_compilation_cache() -> str | None:
+    """Turn on JAX's persistent compilation cache for this process; returns its directory.
+
+    The map kernel's XLA compilation takes several seconds and dominates short jobs; with the
+    cache a second run (any grid with the same K and chunk, which share one padded tile shape)
+    loads the compiled program instead. Skipped (None) when :data:`CACHE_ENV` disables it, when
+    JAX already has a cache directory (``JAX_COMPILATION_CACHE_DIR``; left as is), or when the
+    directory cannot be created.
+    """
+    import jax
+
+    setting = os.environ.get(CACHE_ENV, "").strip()
+    if setting.lower() in ("0", "off", "no", "false", "none"):
+        return None
+    if jax.config.jax_compilation_cache_dir:
+        return jax.config.jax_compilation_cache_dir
+    if not setting:
+        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"),
+                                                                ".cache")
+        setting = os.path.join(base, "racjax", "jax")
+    try:
+        os.makedirs(setting, exist_ok=True)
+    except OSError:
+        return None
+    jax.config.update("jax_compilation_cache_dir", setting)
+    return setting
+
+
 def run(args: argparse.Namespace) -> int:
+    enable_compilation_cache()  # before anything compiles
     chunk = None
     if args.chunk is not None:
         try:
