@@ -10,8 +10,9 @@ R_i and rigid residue R_0 of eq. 15:
       G = J_v M_aa^-1 M_ap (3, m),   S = M_pp - M_pa M_aa^-1 M_ap (m, m)
 
   Exact for m = 1 with any damping and for m > 1 with proportional damping (D_pp a combination
-  of S and K_pp); otherwise modal damping is approximated by phi_i^T D_pp phi_i. No general
-  eigendecomposition: differentiable with jax.grad and runs on GPU. Each residue is rank one,
+  of S and K_pp); otherwise modal damping is approximated by phi_i^T D_pp phi_i. One Cholesky
+  factorisation of M_aa and, for m > 1, a symmetric m x m eigh; no general eigendecomposition:
+  differentiable with jax.grad and runs on GPU. Each residue is rank one,
   ``R_i = -c_i b_i^T`` with ``c_i = (J_p - G) phi_i`` and ``b_i = G phi_i``.
 * ``method="state_space"``: the literal route of the paper: A, B, C of eqs. 8-10, eigenvalues
   with right and left eigenvectors (``jnp.linalg.eig``, CPU only, not differentiable),
@@ -19,7 +20,8 @@ R_i and rigid residue R_0 of eq. 15:
 
 Singular configurations (M_aa ill-conditioned, e.g. the gimbal lock of an Euler-angle
 shoulder, or J_v rank-deficient, e.g. a straight elbow) are flagged: ``singular`` is True and
-every output is NaN. Thresholds: :data:`MASS_RCOND_MIN`, :data:`JACOBIAN_RCOND_MIN`.
+every output is NaN. Thresholds by precision: :func:`singularity_thresholds`
+(:data:`MASS_RCOND_MIN`, :data:`JACOBIAN_RCOND_MIN` for float64, the ``_F32`` ones below).
 """
 
 from __future__ import annotations
