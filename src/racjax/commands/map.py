@@ -165,6 +165,8 @@ def enable_compilation_cache() -> str | None:
     except OSError:
         return None
     jax.config.update("jax_compilation_cache_dir", setting)
+    # also the many small eager programs of model set-up (~25 ms to compile, ~9 ms to load)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return setting
 
 
