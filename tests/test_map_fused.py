@@ -1,0 +1,39 @@
+"""The mapper's fused route (kernel + best/worst reduction + IK in one XLA program) against the
+reference route (``measure_on_grid`` then ``summarise_chunk`` on the host): bitwise equal."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+
+from racjax import grid, mapping
+from racjax.mapping import Axis, GridSpec, map_workspace
+
+GRID = GridSpec(Axis(0.0, 0.4, 3), Axis(0.1, 0.5, 3), Axis(-0.3, 0.1, 2), num_angles=6)
+NAMES = mapping.XYZ_VARIABLES + ("measure",)
+
+
+def _map(path, robot) -> dict:
+    map_workspace(robot, GRID, path, store_all=True, chunk=4, progress=False)
+    with h5py.File(path, "r") as f:
+        return {k: f[k][...] for k in NAMES}
+
+
+def test_fused_route_equals_reference_route(tmp_path, paper, monkeypatch):
+    fused = _map(tmp_path / "fused.h5", paper)
+    assert not mapping._reference_route()
+    # any replacement of mapping.measure_on_grid selects the reference route
+    monkeypatch.setattr(mapping, "measure_on_grid",
+                        lambda *a, **k: grid.measure_on_grid(*a, **k))
+    assert mapping._reference_route()
+    reference = _map(tmp_path / "reference.h5", paper)
+    for k in NAMES:
+        np.testing.assert_array_equal(fused[k], reference[k], err_msg=k)
+    assert np.isfinite(fused["best_measure"]).sum() >= 10
+
+
+def test_padded_tips():
+    assert mapping._padded_tips(1280, 1310) == 1310  # large tiles: the fixed chunk
+    assert mapping._padded_tips(1400, 1310) == 1400  # a resumed file's larger tile
+    assert mapping._padded_tips(18, 21845) == 32  # small grids: next power of two
+    assert mapping._padded_tips(1, 5) == 1
