@@ -167,8 +167,6 @@ def enable_compilation_cache() -> str | None:
     jax.config.update("jax_compilation_cache_dir", setting)
     # also the many small eager programs of model set-up (~25 ms to compile, ~9 ms to load)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    if jax.config.jax_compilation_cache_max_size in (None, -1):
-        jax.config.update("jax_compilation_cache_max_size", 256 * 2**20)  # LRU, bytes
     return setting
 
 
