@@ -37,3 +37,20 @@ def test_padded_tips():
     assert mapping._padded_tips(1400, 1310) == 1400  # a resumed file's larger tile
     assert mapping._padded_tips(18, 21845) == 32  # small grids: next power of two
     assert mapping._padded_tips(1, 5) == 1
+
+
+def test_custom_summarise_gets_the_chunks_grid_result(paper):
+    """A post-processing ``summarise`` (signature of summarise_chunk) sees the GridResult."""
+    angles = GRID.arm_angles()
+    tips = mapping._padded_tile_tips(GRID, mapping.tiles(GRID.shape, (1, 2, 2))[0], 4)
+    seen = []
+
+    def summarise(robot, tips, arm_angles, result):
+        seen.append(result.measure.shape)
+        return mapping.summarise_chunk(robot, tips, arm_angles, result)
+
+    custom, _ = mapping._tile_evaluator(paper, angles, 4, False, summarise)(tips)()
+    fused, _ = mapping._tile_evaluator(paper, angles, 4, False)(tips)()
+    assert seen == [(4, 6, 1)]
+    for a, b in zip(custom, fused):
+        np.testing.assert_array_equal(a, b)

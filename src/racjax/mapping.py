@@ -5,10 +5,13 @@ The job
 :class:`GridSpec` is the grid: inclusive linspaces of tip positions (m, world frame) and K
 arm angles ``psi_k = 2 pi k / K`` (rad, ``[0, 2 pi)``; psi = 0 puts the elbow lowest, see
 ``../shared/reference-model.md``). :func:`map_workspace` cuts the grid into tiles of whole
-z columns ("chunks"), evaluates each tile through :func:`racjax.measure_on_grid` (jit + vmap),
-reduces it with :func:`summarise_chunk` and writes it to the file, so memory is bounded by
-one tile whatever the grid size; ``store_all`` also keeps the full (x, y, z, arm_angle, mode)
-measure, still written tile by tile.
+z columns ("chunks"), evaluates each tile with the kernel of :func:`racjax.measure_on_grid`,
+reduces it over the arm angles (:func:`summarise_chunk`, whose jnp core
+:func:`reduce_arm_angles` is fused with the kernel and the IK of the best configuration into
+one XLA program, :func:`_summarise_tile`, so only per-tip results reach the host) and writes it
+to the file, so memory is bounded by one tile whatever the grid size; ``store_all`` also keeps
+the full (x, y, z, arm_angle, mode) measure, still written tile by tile. The file layout and
+the readers are in :mod:`racjax.mapfile` (re-exported here).
 
 Crash consistency and resume
 ----------------------------
@@ -541,8 +544,9 @@ def _reference_route() -> bool:
 Fetch = Callable[[], tuple[ChunkSummary, "np.ndarray | None"]]
 
 
-def _tile_evaluator(robot: Robot, angles: np.ndarray, padded: int,
-                    store_all: bool) -> Callable[[np.ndarray], Fetch]:
+def _tile_evaluator(robot: Robot, angles: np.ndarray, padded: int, store_all: bool,
+                    summarise: Callable[..., ChunkSummary] | None = None
+                    ) -> Callable[[np.ndarray], Fetch]:
     """``evaluate(tips (P, 3)) -> fetch``; ``fetch()`` gives (ChunkSummary, measure or None) as
     numpy arrays of P rows.
 
@@ -550,13 +554,17 @@ def _tile_evaluator(robot: Robot, angles: np.ndarray, padded: int,
     returns at once and ``fetch`` (in the writer thread) waits for the device; only per-tip
     results (plus the (P, K, m) measure with ``store_all``) are copied to the host.
     Reference route, taken when ``racjax.mapping.measure_on_grid`` has been replaced (tests
-    stub the kernel that way): ``measure_on_grid`` then :func:`summarise_chunk`. Both give the
-    same numbers: the same kernel, cos/sin of the arm angles and reduction.
+    stub the kernel that way) or when a ``summarise`` other than :func:`summarise_chunk` is
+    given (same signature; e.g. a post-processing of the chunk's GridResult): ``measure_on_grid``
+    then ``summarise`` in the writer thread. Both routes give the same numbers with the default
+    reduction: the same kernel, cos/sin of the arm angles and reduction (tests/test_map_fused.py).
     """
-    if _reference_route():
+    if _reference_route() or (summarise is not None and summarise is not summarise_chunk):
+        summarise = summarise or summarise_chunk
+
         def reference(tips: np.ndarray) -> Fetch:
             result = measure_on_grid(robot, tips, angles, chunk=padded)
-            return lambda: (summarise_chunk(robot, tips, angles, result),
+            return lambda: (summarise(robot, tips, angles, result),
                             np.asarray(result.measure) if store_all else None)
         return reference
     route = resolve_method(robot, "auto")
