@@ -42,6 +42,9 @@ from .measure import (  # noqa: E402
 from .modal import Modes, modal_analysis, modal_transfer_matrix, state_space_matrices, transfer_matrix  # noqa: E402
 from .model import Robot  # noqa: E402
 from .urdf import load_urdf, paper_config, paper_robot, parse_urdf  # noqa: E402
+from .limits import JointLimits, human_like_limits, urdf_limits, within_limits  # noqa: E402
+from .objectives import Objective  # noqa: E402
+from .resolver import ArmAngleResult, best_arm_angle  # noqa: E402
 
 __version__ = "0.1.0"
 
@@ -56,6 +59,8 @@ __all__ = [
     "GridSpec", "map_summary", "map_workspace", "read_slice", "summarise_chunk",
     "ClosedLoopEigen", "Simulation", "closed_loop_eigenvalues", "release_state", "simulate",
     "stability_margin",
+    "ArmAngleResult", "JointLimits", "Objective", "best_arm_angle", "human_like_limits",
+    "urdf_limits", "within_limits",
 ]
 
 # The closed-loop simulation imports diffrax: load it lazily (racjax.reproduce is a module).

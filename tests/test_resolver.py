@@ -1,0 +1,274 @@
+"""best_arm_angle against an independent dense sweep refined by SciPy's bounded Brent search.
+
+The reference evaluates the measure through the generic route (arm_angle_ik + modal_analysis +
+rac_measure, vmapped or one configuration at a time), never through the resolver's fused kernel
+or its Newton iteration.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.optimize import minimize_scalar
+
+import racjax
+from racjax import resolver
+from racjax.limits import human_like_limits, within_limits
+
+N_RANDOM = 115
+PAPER_TIP = [0.2, 0.4, -0.2]
+SEGMENT = np.linspace([0.2, 0.1, -0.1], [0.2, 0.3, -0.4], 10)
+UNREACHABLE = [[0.2, 0.0, 0.0], [2.0, 0.0, 0.0]]
+DENSE = 1024
+TIE = 1e-12
+
+
+def _measure(robot, tip, psi):
+    q, ok = racjax.arm_angle_ik(robot, tip, psi)
+    w = racjax.rac_measure(robot, jnp.where(ok, q, robot.rest_configuration()))[0]
+    return jnp.where(ok, w, jnp.nan)
+
+
+@pytest.fixture(scope="module")
+def ref_fns(paper):
+    dense = jax.jit(jax.vmap(jax.vmap(lambda t, p: _measure(paper, t, p), (None, 0)), (0, None)))
+    single = jax.jit(lambda t, p: _measure(paper, t, p))
+    slope = jax.jit(jax.grad(lambda t, p: _measure(paper, t, p), argnums=1))
+    return dense, single, slope
+
+
+def random_tips(robot, n, seed):
+    """Reachable tips: shoulder distance in (|l2 - l3| + 0.03, l2 + l3 - 0.03), any direction."""
+    rng = np.random.default_rng(seed)
+    s = np.asarray(racjax.shoulder_frame(robot)[0])
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return s + d * rng.uniform(0.08, 0.52, size=(n, 1))
+
+
+def _wrap(x):
+    return np.pi - np.mod(np.pi - x, 2 * np.pi)
+
+
+def polish(slope, tip, psi, sign, width=2e-6):
+    """Bisection on the sign of dw/dpsi (generic route, jax.grad) in psi +- width: function
+    values alone cannot locate a smooth extremum better than ~sqrt(eps) relative."""
+    a, b = psi - width, psi + width
+    ga = sign * float(slope(tip, a))
+    if not (ga > 0 and sign * float(slope(tip, b)) < 0):
+        return psi  # no sign change: keep the Brent result
+    for _ in range(60):
+        mid = 0.5 * (a + b)
+        if sign * float(slope(tip, mid)) > 0:
+            a = mid
+        else:
+            b = mid
+    return 0.5 * (a + b)
+
+
+def reference(fns, dense_vals, tip, sign):
+    """All local optima of sign * w from the dense sweep, refined by bounded Brent on an
+    offset variable (so SciPy's relative tolerance acts on a small number), then polished by
+    bisection on the slope."""
+    _, single, slope = fns
+    K = dense_vals.size
+    h = 2 * np.pi / K
+    grid = -np.pi + h * np.arange(K)
+    f = sign * dense_vals
+    peaks = [i for i in range(K) if f[i] >= f[i - 1] and f[i] > f[(i + 1) % K]]
+    out = []
+    for i in peaks:
+        c = grid[i]
+        res = minimize_scalar(lambda u, c=c: -sign * float(single(tip, c + u)), bounds=(-h, h),
+                              method="bounded", options={"xatol": 1e-13, "maxiter": 500})
+        p = polish(slope, tip, c + res.x, sign)
+        assert abs(p - (c + res.x)) < 1e-6
+        out.append((sign * float(single(tip, p)), _wrap(p)))
+    return sorted(out, reverse=True)
+
+
+@pytest.fixture(scope="module")
+def accuracy_case(paper, ref_fns):
+    """One batch of 128 tips (one compilation): random, the paper's, its segment, unreachable."""
+    dense = ref_fns[0]
+    tips = np.concatenate([random_tips(paper, N_RANDOM, seed=4), [PAPER_TIP], SEGMENT,
+                           UNREACHABLE])
+    all_res = racjax.best_arm_angle(paper, tips)
+    n = N_RANDOM + 1 + len(SEGMENT)
+    tips = tips[:n]
+    res = type(all_res)(*(x[:n] for x in all_res))
+    psi = -np.pi + 2 * np.pi / DENSE * np.arange(DENSE)
+    vals = np.asarray(dense(jnp.asarray(tips), jnp.asarray(psi)))
+    keep = np.all(np.isfinite(vals), axis=1)  # drop tips whose circle meets a gimbal lock
+    tips, vals = tips[keep], vals[keep]
+    res = type(res)(*(x[keep] for x in res))
+    refs = []
+    for t, v in zip(tips, vals):
+        tj = jnp.asarray(t)
+        refs.append((reference(ref_fns, v, tj, 1.0), reference(ref_fns, v, tj, -1.0)))
+    return tips, res, refs, type(all_res)(*(x[-2:] for x in all_res))
+
+
+def test_best_matches_dense_golden_reference(accuracy_case):
+    tips, res, refs, _ = accuracy_case
+    assert len(tips) >= 100
+    assert res.valid.all() and res.converged.all()
+    n_checked = 0
+    for i, (peaks, _) in enumerate(refs):
+        (w1, p1) = peaks[0]
+        tie = len(peaks) > 1 and abs(peaks[0][0] - peaks[1][0]) <= TIE
+        if tie:
+            assert res.ambiguous[i]
+            ok = [abs(_wrap(res.arm_angle[i] - p)) <= 1e-8 for _, p in peaks[:2]]
+            assert any(ok)
+            continue
+        assert abs(_wrap(res.arm_angle[i] - p1)) <= 1e-8, (i, res.arm_angle[i], p1)
+        assert abs(res.measure[i] - w1) <= 1e-12, (i, res.measure[i], w1)
+        n_checked += 1
+    assert n_checked >= 100
+
+
+def prominence(vals, p1, p2):
+    """Height of the lower of two peaks (angles p1, p2) above the higher of the two saddles
+    between them, from a dense sweep vals (K,) on -pi + 2 pi k / K."""
+    K = vals.size
+    i1, i2 = (int(np.round((_wrap(p) + np.pi) / (2 * np.pi) * K)) % K for p in (p1, p2))
+    a, b = sorted((i1, i2))
+    arc1 = vals[a:b + 1].min()
+    arc2 = np.concatenate([vals[b:], vals[:a + 1]]).min()
+    return min(vals[i1], vals[i2]) - max(arc1, arc2)
+
+
+def test_second_peak_and_worst_match_reference(accuracy_case, ref_fns):
+    tips, res, refs, _ = accuracy_case
+    psi = -np.pi + 2 * np.pi / DENSE * np.arange(DENSE)
+    vals = np.asarray(ref_fns[0](jnp.asarray(tips), jnp.asarray(psi)))
+    n_second = 0
+    for i, (peaks, troughs) in enumerate(refs):
+        w_min, p_min = troughs[0]
+        assert abs(res.worst_measure[i] - (-w_min)) <= 1e-12
+        if len(troughs) == 1 or abs(troughs[0][0] - troughs[1][0]) > 1e-9:
+            assert abs(_wrap(res.worst_arm_angle[i] - p_min)) <= 1e-8
+        if len(peaks) < 2:
+            assert not res.second_valid[i] and np.isnan(res.second_arm_angle[i])
+            continue
+        # The bracket resolves peaks that stand out by more than a few per cent of the range
+        # (a shallow shoulder between two bracket points is not seen: documented limitation).
+        span = vals[i].max() - vals[i].min()
+        clear = prominence(vals[i], peaks[0][1], peaks[1][1]) > 0.05 * span
+        unique = len(peaks) == 2 or abs(peaks[1][0] - peaks[2][0]) > TIE
+        if clear and unique and not res.ambiguous[i]:
+            assert res.second_valid[i]
+            assert abs(_wrap(res.second_arm_angle[i] - peaks[1][1])) <= 1e-8
+            assert abs(res.second_measure[i] - peaks[1][0]) <= 1e-12
+            assert res.second_measure[i] < res.measure[i]
+            n_second += 1
+    assert n_second >= 30  # most tips have the paper's two robustness peaks
+
+
+def test_configuration_and_gradient_at_best(paper, accuracy_case, ref_fns):
+    tips, res, _, _ = accuracy_case
+    fk = jax.jit(jax.vmap(lambda q: racjax.tip_position(paper, q)))
+    np.testing.assert_allclose(np.asarray(fk(jnp.asarray(res.q))), tips, atol=1e-12)
+    psi_of = jax.jit(jax.vmap(lambda q: racjax.arm_angle_of(paper, q)))
+    np.testing.assert_allclose(_wrap(np.asarray(psi_of(jnp.asarray(res.q))) - res.arm_angle),
+                               0.0, atol=1e-9)
+    # Stationary with finite derivatives (generic route, jax.grad), also where the peak is
+    # nearly a RAC (w -> 0).
+    _, _, slope = ref_fns
+    for t, p in zip(tips, res.arm_angle):
+        tj = jnp.asarray(t)
+        g = float(slope(tj, p))
+        curv = (float(slope(tj, p + 1e-5)) - float(slope(tj, p - 1e-5))) / 2e-5
+        assert np.isfinite(g) and np.isfinite(curv) and curv <= 0
+        assert abs(g) <= 1e-9 * max(1.0, abs(curv))
+    assert np.min(np.abs(res.measure)) < 1e-5  # the sample does contain near-RAC peaks
+
+
+def test_derivatives_match_jax_grad_hessian_and_fd(paper, ref_fns):
+    """Nested jvp == jax.grad / jax.hessian; and finite differences of the generic route."""
+    _, single, slope = ref_fns
+    tips = random_tips(paper, 3, seed=11)
+    psi = np.array([[-2.0, 0.3, 1.1]] * 3)
+    m = resolver._measure_fn(paper, jnp.asarray(tips), "fast")
+    F = lambda p: m(p)[0][..., 0]
+    f, g, h, t = (np.asarray(x) for x in resolver._derivatives(F, jnp.asarray(psi), 3))
+    scalar = lambda p, i, j: F(jnp.asarray(psi).at[i, j].set(p))[i, j]
+    for i in range(3):
+        for j in range(3):
+            assert np.isclose(float(jax.grad(scalar)(psi[i, j], i, j)), g[i, j], rtol=1e-12)
+            assert np.isclose(float(jax.hessian(scalar)(psi[i, j], i, j)), h[i, j], rtol=1e-12)
+            tj, p, e = jnp.asarray(tips[i]), psi[i, j], 1e-4
+            fp, f0, fm = (float(single(tj, p + d)) for d in (e, 0.0, -e))
+            assert np.isclose(f0, f[i, j], rtol=1e-11)
+            assert np.isclose(float(slope(tj, p)), g[i, j], rtol=1e-9, atol=1e-14)
+            assert np.isclose((fp - 2 * f0 + fm) / e**2, h[i, j], rtol=1e-3, atol=1e-7)
+            gp, gm = float(slope(tj, p + e)), float(slope(tj, p - e))
+            assert np.isclose((gp - 2 * g[i, j] + gm) / e**2, t[i, j], rtol=1e-3, atol=1e-6)
+
+
+def test_paper_tip_fig3(accuracy_case):
+    tips, res, _, _ = accuracy_case
+    i = int(np.flatnonzero(np.all(tips == PAPER_TIP, axis=1))[0])
+    theta4 = np.mod(res.q[i, 3] + np.pi, 2 * np.pi)  # paper branch: canonical + pi
+    assert abs(theta4 - 3.547) < 2e-3
+    assert abs(res.measure[i] + 2.6e-4) < 1e-5
+    assert abs(res.natural_frequency[i, 0] - 297.5) < 0.5
+    assert abs(res.worst_measure[i] + 0.1477) < 1e-4
+
+
+def test_unreachable_tips_and_errors(paper, arm7, accuracy_case):
+    res = accuracy_case[3]
+    assert not res.valid.any() and np.isnan(res.arm_angle).all() and np.isnan(res.q).all()
+    assert not res.best_feasible_valid.any()
+    with pytest.raises(ValueError, match="arm-angle IK"):
+        racjax.best_arm_angle(arm7, np.zeros((1, 3)))
+    with pytest.raises(ValueError, match="tips"):
+        racjax.best_arm_angle(paper, np.zeros(4))
+    with pytest.raises(ValueError, match="limits"):
+        racjax.best_arm_angle(paper, np.zeros((1, 3)), limits="elbow")
+
+
+@pytest.fixture(scope="module")
+def segment():
+    return SEGMENT
+
+
+def test_human_limits_best_feasible(paper, segment, ref_fns):
+    dense = ref_fns[0]
+    lim = human_like_limits(paper)
+    res = racjax.best_arm_angle(paper, segment, limits="human")
+    assert res.valid.all() and res.best_feasible_valid.all()
+    # The paper: the "elbow in" optimum of r_d8..r_d10 is out of a human's reach.
+    assert not res.best_within_limits[7] and not res.best_within_limits[8]
+    assert res.best_within_limits[:4].all()
+    q_f = jnp.asarray(res.best_feasible_q)
+    assert np.all(np.asarray(within_limits(lim, q_f, tol=1e-12)))
+    tip_f = np.asarray(jax.vmap(lambda q: racjax.tip_position(paper, q))(q_f))
+    np.testing.assert_allclose(tip_f, segment, atol=1e-12)
+    assert np.all(res.best_feasible_measure <= res.measure + 1e-15)
+    same = res.best_within_limits
+    np.testing.assert_array_equal(res.best_feasible_arm_angle[same], res.arm_angle[same])
+    # Independent check: dense sweep, feasibility of either joint branch.
+    psi = -np.pi + 2 * np.pi / DENSE * np.arange(DENSE)
+    vals = np.asarray(dense(jnp.asarray(segment), jnp.asarray(psi)))
+    ik = jax.jit(jax.vmap(jax.vmap(lambda t, p: racjax.arm_angle_ik(paper, t, p)[0],
+                                   (None, 0)), (0, None)))
+    q = ik(jnp.asarray(segment), jnp.asarray(psi))
+    q2 = jax.vmap(jax.vmap(lambda x: racjax.other_branch(paper, x)))(q)
+    feas = np.asarray(within_limits(lim, q) | within_limits(lim, q2))
+    best_dense = np.max(np.where(feas, vals, -np.inf), axis=1)
+    assert np.all(res.best_feasible_measure >= best_dense - 1e-12)
+    assert np.all(res.best_feasible_measure <= best_dense + 1e-4)  # only boundary refinement
+    # Where the best is infeasible, the best feasible is the other peak or an arc boundary.
+    for i in np.flatnonzero(~same):
+        assert res.best_feasible_measure[i] < res.measure[i]
+
+
+def test_generic_measure_route_agrees(paper, segment):
+    psi = jnp.asarray(np.array([[-2.5, 0.1, 2.0]] * 4))
+    fast = resolver._measure_fn(paper, jnp.asarray(segment[:4]), "fast")(psi)
+    gen = jax.jit(lambda p: resolver._measure_fn(paper, jnp.asarray(segment[:4]), "generic")(p))(
+        psi)
+    np.testing.assert_allclose(np.asarray(gen[0]), np.asarray(fast[0]), rtol=1e-10)
+    np.testing.assert_allclose(np.asarray(gen[1]), np.asarray(fast[1]), rtol=1e-10)
