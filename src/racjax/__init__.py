@@ -45,6 +45,7 @@ from .urdf import load_urdf, paper_config, paper_robot, parse_urdf  # noqa: E402
 from .limits import JointLimits, human_like_limits, urdf_limits, within_limits  # noqa: E402
 from .objectives import Objective  # noqa: E402
 from .resolver import ArmAngleResult, best_arm_angle  # noqa: E402
+from .projected import RedundancyResult, resolve_redundancy  # noqa: E402
 
 __version__ = "0.1.0"
 
@@ -60,7 +61,7 @@ __all__ = [
     "ClosedLoopEigen", "Simulation", "closed_loop_eigenvalues", "release_state", "simulate",
     "stability_margin",
     "ArmAngleResult", "JointLimits", "Objective", "best_arm_angle", "human_like_limits",
-    "urdf_limits", "within_limits",
+    "urdf_limits", "within_limits", "RedundancyResult", "resolve_redundancy",
 ]
 
 # The closed-loop simulation imports diffrax: load it lazily (racjax.reproduce is a module).

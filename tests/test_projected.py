@@ -1,0 +1,96 @@
+"""resolve_redundancy: tip constraint, stationarity, monotonicity, limits; agreement with the
+arm-angle resolver on the paper robot; the m = 2 arm7 with redundancy 4."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import racjax
+from racjax.limits import human_like_limits, within_limits
+from racjax.projected import arm_angle_starts, random_starts, resolve_redundancy
+
+GTOL = 1e-10
+
+
+def _tip_error(robot, res, tips):
+    fk = jax.vmap(lambda q: racjax.tip_position(robot, q))
+    return np.linalg.norm(np.asarray(fk(jnp.asarray(res.q))) - tips, axis=1)
+
+
+def _check_common(robot, res, tips, limits=None):
+    assert res.converged.all()
+    assert np.all(_tip_error(robot, res, tips) <= 1e-10)
+    assert np.all(res.residual <= 1e-10)
+    assert np.all(res.projected_gradient <= GTOL)
+    assert np.all(res.measure >= res.start_measure)
+    p = list(robot.passive_index)
+    np.testing.assert_array_equal(res.q[:, p], np.broadcast_to(robot.equilibrium, (len(tips),
+                                                                                  len(p))))
+    if limits is not None:
+        assert np.all(np.asarray(within_limits(limits, jnp.asarray(res.q))))
+
+
+@pytest.fixture(scope="module")
+def paper_tips():
+    """The paper's r_d1..r_d10 (section V)."""
+    return np.linspace([0.2, 0.1, -0.1], [0.2, 0.3, -0.4], 10)
+
+
+def test_agrees_with_arm_angle_resolver(paper, paper_tips):
+    res = resolve_redundancy(paper, paper_tips, arm_angle_starts(paper, paper_tips, 8))
+    _check_common(paper, res, paper_tips)
+    ref = racjax.best_arm_angle(paper, paper_tips)
+    np.testing.assert_allclose(res.measure, ref.measure, rtol=1e-9, atol=1e-13)
+    psi = np.asarray(jax.vmap(lambda q: racjax.arm_angle_of(paper, q))(jnp.asarray(res.q)))
+    dpsi = np.pi - np.mod(np.pi - (psi - ref.arm_angle), 2 * np.pi)
+    assert np.all(np.abs(dpsi) <= 1e-6)
+    # The chosen start is the best of the converged ones.
+    assert res.all_converged.mean() > 0.8
+    assert np.all(np.where(res.all_converged, res.all_measure, -np.inf)
+                  <= res.measure[:, None] + 1e-15)
+
+
+def test_human_limits_respected(paper, paper_tips):
+    lim = human_like_limits(paper)
+    starts = arm_angle_starts(paper, paper_tips, 8)
+    res = resolve_redundancy(paper, paper_tips, starts, limits="human")
+    ok = res.converged
+    assert ok.sum() >= 8
+    assert np.all(np.asarray(within_limits(lim, jnp.asarray(res.all_q[ok]), tol=0.0)))
+    assert np.all(_tip_error(paper, res, paper_tips)[ok] <= 1e-10)
+    assert np.all(res.measure[ok] >= res.start_measure[ok])
+    ref = racjax.best_arm_angle(paper, paper_tips, limits="human")
+    # A local, feasible result can not beat the best feasible arm angle.
+    assert np.all(res.measure[ok] <= ref.best_feasible_measure[ok] + 1e-9)
+
+
+@pytest.fixture(scope="module")
+def arm7_case(arm7):
+    rng = np.random.default_rng(7)
+    q = random_starts(arm7, 3, 1, seed=3)[:, 0]
+    tips = np.asarray(jax.vmap(lambda x: racjax.tip_position(arm7, x))(jnp.asarray(q)))
+    starts = random_starts(arm7, 3, 3, seed=int(rng.integers(1000)))
+    starts[:, 0] = q  # one start on the target already
+    return tips, starts
+
+
+def test_arm7_redundancy_four(arm7, arm7_case):
+    tips, starts = arm7_case
+    assert arm7.num_passive == 2 and len(arm7.active_index) - 3 == 4
+    res = resolve_redundancy(arm7, tips, starts)
+    _check_common(arm7, res, tips)
+    assert res.mode_measure.shape == (3, 2)
+    # Lexicographic (default): the objective is the lowest-frequency mode's measure.
+    np.testing.assert_array_equal(res.measure, res.mode_measure[:, 0])
+    # The start on target: never worse than its own measure.
+    w_start = np.asarray(jax.vmap(lambda x: racjax.rac_measure(arm7, x))(
+        jnp.asarray(starts[:, 0])))[:, 0]
+    assert np.all(res.all_measure[:, 0] >= w_start - 1e-15)
+
+
+def test_errors(paper):
+    with pytest.raises(ValueError, match="q0"):
+        resolve_redundancy(paper, [0.2, 0.4, -0.2], np.zeros(3))
+    with pytest.raises(ValueError, match="tip"):
+        resolve_redundancy(paper, np.zeros((2, 2)), np.zeros(5))
