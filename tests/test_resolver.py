@@ -272,3 +272,30 @@ def test_generic_measure_route_agrees(paper, segment):
         psi)
     np.testing.assert_allclose(np.asarray(gen[0]), np.asarray(fast[0]), rtol=1e-10)
     np.testing.assert_allclose(np.asarray(gen[1]), np.asarray(fast[1]), rtol=1e-10)
+
+
+def test_map_refine_writes_refined_fields(paper, tmp_path):
+    import h5py
+
+    from racjax.mapping import Axis, GridSpec, map_workspace
+
+    grid = GridSpec(Axis(0.15, 0.3, 4), Axis(0.1, 0.4, 2), Axis(-0.3, -0.1, 2), 12)
+    out = tmp_path / "refined.h5"
+    map_workspace(paper, grid, out, progress=False, refine=True, limits="human")
+    with h5py.File(out) as f:
+        tips = np.stack(np.meshgrid(f["x"][:], f["y"][:], f["z"][:], indexing="ij"),
+                        -1).reshape(-1, 3)
+        got = {k: f[k][:].reshape(len(tips), -1).squeeze(-1) for k in
+               ("best_arm_angle", "best_measure", "second_measure", "worst_measure",
+                "best_feasible_measure", "best_within_limits")}
+        assert f["best_feasible_arm_angle"].attrs["units"] == "rad"
+    ref = racjax.best_arm_angle(paper, tips, limits="human")
+    np.testing.assert_array_equal(got["best_measure"], ref.measure)
+    np.testing.assert_array_equal(got["best_arm_angle"], np.mod(ref.arm_angle, 2 * np.pi))
+    np.testing.assert_array_equal(got["second_measure"], ref.second_measure)
+    np.testing.assert_array_equal(got["worst_measure"], ref.worst_measure)
+    np.testing.assert_array_equal(got["best_feasible_measure"], ref.best_feasible_measure)
+    np.testing.assert_array_equal(got["best_within_limits"] == 1, ref.best_within_limits)
+    # Refined: at least as good as the best of the map's 12 arm angles.
+    coarse = racjax.measure_on_grid(paper, tips, 2 * np.pi * np.arange(12) / 12).measure[..., 0]
+    assert np.all(got["best_measure"] >= np.nanmax(coarse, axis=1) - 1e-15)

@@ -324,9 +324,11 @@ def _summarise_tile(robot: Robot, tips: jax.Array, arm_angles: jax.Array, cos_ps
 
 
 # -- job identity -------------------------------------------------------------------------------
-def job_description(robot: Robot, grid: GridSpec, store_all: bool) -> dict:
-    """Everything that determines the map's data (JSON-able); its hash is the fingerprint."""
-    return {
+def job_description(robot: Robot, grid: GridSpec, store_all: bool,
+                    refine: dict | None = None) -> dict:
+    """Everything that determines the map's data (JSON-able); its hash is the fingerprint.
+    ``refine``: :func:`racjax.resolver.refine_description` of a --refine job (else absent)."""
+    description = {
         "layout_version": LAYOUT_VERSION,
         "robot_urdf_sha256": hashlib.sha256(robot.urdf.encode()).hexdigest(),
         "tip_frame": robot.tip_name,
@@ -337,6 +339,9 @@ def job_description(robot: Robot, grid: GridSpec, store_all: bool) -> dict:
         "store_all": bool(store_all),
         "precision": str(np.dtype(robot.dtype)),
     }
+    if refine is not None:
+        description["refine"] = refine
+    return description
 
 
 def _differences(a: dict, b: dict) -> str:
@@ -367,8 +372,9 @@ def _test_hook() -> tuple[int, str] | None:
 
 def _open_job(out: str, partial: str, robot: Robot, grid: GridSpec, store_all: bool,
               tile: tuple[int, int, int], overwrite: bool, command: str,
-              log: Callable[[str], None]) -> tuple[h5py.File, np.ndarray]:
-    description = job_description(robot, grid, store_all)
+              log: Callable[[str], None], refine: dict | None = None
+              ) -> tuple[h5py.File, np.ndarray]:
+    description = job_description(robot, grid, store_all, refine)
     fingerprint = job_fingerprint(description)
     if os.path.exists(partial) and not overwrite:
         try:
@@ -415,7 +421,8 @@ def _open_job(out: str, partial: str, robot: Robot, grid: GridSpec, store_all: b
 def map_workspace(robot: Robot, grid: GridSpec, out: str | os.PathLike, *,
                   store_all: bool = False, chunk: int | None = None, overwrite: bool = False,
                   progress: bool = True, command: str = "",
-                  log: Callable[[str], None] | None = None) -> MapReport:
+                  log: Callable[[str], None] | None = None, refine: bool = False,
+                  limits=None) -> MapReport:
     """Evaluate the RAC measure over ``grid`` and write (or resume) the HDF5 map ``out``.
 
     Args:
@@ -429,6 +436,10 @@ def map_workspace(robot: Robot, grid: GridSpec, out: str | os.PathLike, *,
         progress: tqdm bar on stderr (evaluations, rate, ETA).
         command: the command line, stored as the ``command`` attribute.
         log: where notes go (default: stderr).
+        refine: best / worst refined by :func:`racjax.best_arm_angle` (Newton on psi, not the
+            nearest of the K angles), plus ``second_arm_angle`` / ``second_measure`` /
+            ``ambiguous``; with ``limits`` (None, "urdf", "human" or (lower, upper)) also
+            ``best_within_limits`` and ``best_feasible_arm_angle`` / ``_measure``.
 
     Raises:
         MapFileError: ``out`` or its partial file holds a different job (and not
@@ -442,7 +453,10 @@ def map_workspace(robot: Robot, grid: GridSpec, out: str | os.PathLike, *,
     parent = os.path.dirname(os.path.abspath(out))
     if not os.path.isdir(parent):
         raise MapFileError(f"--out {out}: directory {parent} does not exist")
-    description = job_description(robot, grid, store_all)
+    from . import resolver as _resolver  # --refine (imported here: resolver imports grid)
+
+    refine_job = _resolver.refine_description(robot, limits) if refine else None
+    description = job_description(robot, grid, store_all, refine_job)
     if os.path.exists(out) and not overwrite:
         fp, old, complete = _read_fingerprint(out)
         if fp == job_fingerprint(description) and complete:
@@ -466,7 +480,19 @@ def map_workspace(robot: Robot, grid: GridSpec, out: str | os.PathLike, *,
     if chunk < 1:
         raise ValueError(f"--chunk {chunk}: must be >= 1")
     tile = tile_shape(grid.shape, chunk)
-    f, done = _open_job(out, partial, robot, grid, store_all, tile, overwrite, command, log)
+    f, done = _open_job(out, partial, robot, grid, store_all, tile, overwrite, command, log,
+                        refine_job)
+    if refine:  # the datasets --refine adds (created on a fresh file, present on resume)
+        for name, (units, long_name) in _resolver.refined_variable_names(
+                refine_job["limits"] is not None).items():
+            if name not in f:
+                ref = f["best_measure"]
+                ds = f.create_dataset(name, shape=ref.shape, dtype=ref.dtype, chunks=ref.chunks,
+                                      compression="gzip", compression_opts=GZIP_LEVEL,
+                                      shuffle=True, fillvalue=np.nan)
+                for k, d in enumerate(("x", "y", "z")):
+                    ds.dims[k].attach_scale(f[d])
+                ds.attrs["units"], ds.attrs["long_name"] = units, long_name
     t0 = time.perf_counter()
     hook = _test_hook()
     with f:
@@ -474,7 +500,8 @@ def map_workspace(robot: Robot, grid: GridSpec, out: str | os.PathLike, *,
         slices = tiles(grid.shape, tile)
         angles = grid.arm_angles()
         padded = _padded_tips(int(np.prod(tile)), chunk)
-        evaluate = _tile_evaluator(robot, angles, padded, store_all)
+        summarise = _resolver.make_refine_summary(limits) if refine else None
+        evaluate = _tile_evaluator(robot, angles, padded, store_all, summarise)
         reused = int(done.sum())
         todo = [k for k in range(len(slices)) if not done[k]]
         done_evals = sum(_tile_size(slices[k]) for k in range(len(slices)) if done[k]) * K

@@ -291,7 +291,7 @@ def _resolve_chunk(robot: Robot, tips: jax.Array, lower, upper, *, route: str,
     measure = _measure_fn(robot, tips, route)
     h = TWO_PI / K
     grid = jnp.broadcast_to(-jnp.pi + h * jnp.arange(K, dtype=dtype), (B, K))
-    w_grid, _, _ = measure(grid)
+    w_grid, om_grid, good_grid = measure(grid)
     f_grid = objective.primary(w_grid)
     f_grid = jnp.where(jnp.isnan(f_grid), -jnp.inf, f_grid)
     f_prev, f_next = jnp.roll(f_grid, 1, axis=1), jnp.roll(f_grid, -1, axis=1)
@@ -315,12 +315,14 @@ def _resolve_chunk(robot: Robot, tips: jax.Array, lower, upper, *, route: str,
     active = jnp.concatenate([peak_ok, trough_ok], axis=1)
     x, conv, iters = _newton(F, x0, centre - h, centre + h, active, xtol, num_iter, early_exit)
     w_ref, om_ref, good_ref = measure(x)
-    f_ref = F(x)
+    f_ref = sign * objective.primary(w_ref)
     # Keep the bracket point if the refinement did not improve on it (never worse than the grid).
     better = jnp.isfinite(f_ref) & (f_ref >= f0)
     x = jnp.where(better, x, centre)
     f_ref = jnp.where(better, f_ref, f0)
-    w_c, om_c, good_c = measure(centre)
+    w_c = jnp.take_along_axis(w_grid, idx[..., None], axis=1)
+    om_c = jnp.take_along_axis(om_grid, idx[..., None], axis=1)
+    good_c = _take_rows(good_grid, idx)
     w_ref = jnp.where(better[..., None], w_ref, w_c)
     om_ref = jnp.where(better[..., None], om_ref, om_c)
     good_ref = jnp.where(better, good_ref, good_c)
@@ -497,3 +499,82 @@ def best_arm_angle(robot: Robot, tips, *, num_bracket: int = 24, num_peaks: int 
         parts = [{k: v[:0] for k, v in parts[0].items()}]
     fields = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     return ArmAngleResult(**{name: fields[name] for name in ArmAngleResult._fields})
+
+
+# ------------------------------------------------------------------------------------------
+# racjax map --refine: post-processing of a map chunk (racjax.mapping's ``summarise`` hook)
+
+#: extra (x, y, z) variables a refined map holds: name -> (units, long_name)
+REFINED_VARIABLES = {
+    "second_arm_angle": ("rad", "arm angle of the second robustness peak (refined)"),
+    "second_measure": ("m/N", "objective at the second robustness peak (refined)"),
+    "ambiguous": ("1", "1 where best and second peak are equal within the tie tolerance"),
+}
+#: extra variables of a refined map with joint limits
+FEASIBLE_VARIABLES = {
+    "best_within_limits": ("1", "1 where the best configuration is inside the joint limits"),
+    "best_feasible_arm_angle": ("rad", "arm angle of the best configuration inside the limits"),
+    "best_feasible_measure": ("m/N", "objective of the best configuration inside the limits"),
+}
+
+
+class RefinedSummary(NamedTuple):
+    """The mapper's per-tip fields (racjax.mapping.ChunkSummary) refined by best_arm_angle,
+    plus the second peak (and the best feasible configuration with limits, in ``extra``)."""
+
+    best_arm_angle: np.ndarray
+    best_measure: np.ndarray
+    worst_arm_angle: np.ndarray
+    worst_measure: np.ndarray
+    best_joint_angles: np.ndarray
+    best_natural_frequency: np.ndarray
+    reachable: np.ndarray
+    second_arm_angle: np.ndarray
+    second_measure: np.ndarray
+    ambiguous: np.ndarray
+
+
+def refine_description(robot: Robot, limits=None) -> dict:
+    """JSON-able identity of a --refine job (part of the map's job fingerprint)."""
+    lim = resolve_limits(robot, limits)
+    return {"resolver": "arm-angle", "objective": "lexicographic",
+            "limits": None if lim is None else [
+                [v if np.isfinite(v) else None for v in np.asarray(b).tolist()]
+                for b in (lim.lower, lim.upper)]}
+
+
+def refined_variable_names(limits_given: bool) -> dict:
+    """{name: (units, long_name)} of the datasets a refined map adds."""
+    return {**REFINED_VARIABLES, **(FEASIBLE_VARIABLES if limits_given else {})}
+
+
+def make_refine_summary(limits=None):
+    """A ``summarise(robot, tips, arm_angles, result)`` for racjax.mapping: best and worst from
+    :func:`best_arm_angle` (refined; arm angles reported in the map's [0, 2 pi) convention),
+    the second peak, and with ``limits`` the best feasible configuration."""
+
+    def summarise(robot: Robot, tips, arm_angles, result):
+        res = best_arm_angle(robot, np.asarray(tips), limits=limits)
+        to_map = lambda a: np.mod(a, TWO_PI)  # NaN stays NaN
+        ok = res.valid
+        fields = {
+            "best_arm_angle": to_map(res.arm_angle), "best_measure": res.measure,
+            "worst_arm_angle": to_map(res.worst_arm_angle), "worst_measure": res.worst_measure,
+            "best_joint_angles": res.q, "best_natural_frequency": res.natural_frequency,
+            "reachable": ok.astype(np.uint8),
+            "second_arm_angle": to_map(res.second_arm_angle),
+            "second_measure": res.second_measure,
+            "ambiguous": res.ambiguous.astype(res.measure.dtype),
+        }
+        if limits is not None:
+            extra = {
+                "best_within_limits": np.where(ok, res.best_within_limits, np.nan),
+                "best_feasible_arm_angle": to_map(res.best_feasible_arm_angle),
+                "best_feasible_measure": res.best_feasible_measure,
+            }
+            names = tuple(fields) + tuple(extra)
+            return NamedTuple("RefinedFeasibleSummary",
+                              [(n, np.ndarray) for n in names])(**fields, **extra)
+        return RefinedSummary(**fields)
+
+    return summarise

@@ -59,6 +59,12 @@ def register(subparsers) -> None:
                    help="replace whatever map or unfinished job is at --out (the old map "
                    "stays until the new one is complete)")
     p.add_argument("--out", required=True, metavar="FILE.h5", help="output map")
+    p.add_argument("--refine", action="store_true",
+                   help="refine best / worst by Newton steps on the arm angle "
+                        "(racjax.best_arm_angle) and add the second robustness peak")
+    p.add_argument("--limits", default=None, choices=("urdf", "human"),
+                   help="with --refine: joint limits (URDF <limit> tags or the human-like "
+                        "preset of the paper robot); adds best_feasible_* fields")
     if hasattr(p, "_negative_number_matcher"):
         p._negative_number_matcher = _NEGATIVE_VALUE
     p.set_defaults(func=run)
@@ -132,6 +138,10 @@ def canonical_command(args: argparse.Namespace, grid: GridSpec) -> str:
                                     ("--overwrite", args.overwrite)) if on]
     if args.chunk is not None:
         words += ["--chunk", str(args.chunk)]
+    if getattr(args, "refine", False):
+        words.append("--refine")
+    if getattr(args, "limits", None):
+        words += ["--limits", args.limits]
     return shlex.join(words + ["--out", args.out])
 
 
@@ -187,9 +197,12 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from None
     grid = grid_from_args(robot, args)
     try:
+        if args.limits and not args.refine:
+            raise CliError("--limits needs --refine")
         report = map_workspace(robot, grid, args.out, store_all=args.store_all, chunk=chunk,
                                overwrite=args.overwrite, progress=not args.quiet,
-                               command=canonical_command(args, grid))
+                               command=canonical_command(args, grid), refine=args.refine,
+                               limits=args.limits)
     except ValueError as exc:  # MapFileError, unreachable grid
         raise CliError(str(exc)) from None
     except OSError as exc:  # cannot create or write the file (the partial file is kept)
