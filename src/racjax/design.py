@@ -1,0 +1,285 @@
+"""Design gradients of the optimal RAC measure, by the envelope theorem.
+
+For a tip r_d and robot parameters p (the numeric leaves of :class:`~racjax.Robot`: link masses,
+centres of mass, inertias, link offsets, stiffness, damping, ...), the best measure over the
+self-motion circle is
+
+    w*(r_d; p) = max_psi w(IK(r_d, psi; p); p),
+
+the objective of eq. 23 with the arm angle psi as the redundancy coordinate. At an interior,
+isolated maximum psi*(p), d w / d psi = 0, so the total derivative is the partial one
+(envelope theorem):
+
+    d w* / d p = d/dp w(IK(r_d, psi*, p); p)   with psi* held fixed.
+
+:func:`optimal_measure_grad` evaluates exactly that: one ``jax.grad`` with respect to the robot
+pytree at the resolved optimum. It does not differentiate through optimiser iterations, so it
+costs one reverse pass per tip whatever resolver found psi*. It is exact where w* is
+differentiable: the best peak must be isolated (not tied with the second peak, where w* has a
+kink) and the configuration regular.
+
+Only the parametrisation matters through IK: a change of link length moves the elbow circle, and
+psi is a coordinate on that moving circle; the envelope theorem holds for any smooth
+parametrisation of the self-motion set.
+
+Measure units: m/N. For robots with several passive joints (m > 1) the objective is the
+measure of one mode, ``mode`` (0 = lowest natural frequency, the paper's priority).
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .arm_angle import arm_angle_ik
+from .measure import measure_from_modes
+from .modal import modal_analysis
+from .model import Robot
+
+TWO_PI = 2.0 * np.pi
+
+
+def wrap_angle(x: jax.Array) -> jax.Array:
+    """Angle(s) wrapped into [-pi, pi]; exact (unchanged bits) for inputs already in (-pi, pi)."""
+    return x - TWO_PI * jnp.round(x / TWO_PI)
+
+
+def arm_angle_objective(robot: Robot, tip: jax.Array, psi: jax.Array, mode: int = 0) -> jax.Array:
+    """w_mode at the configuration IK(tip (3,) m, psi rad): scalar, m/N; NaN where invalid.
+
+    Differentiable in ``robot`` (every numeric leaf), ``tip`` and ``psi``.
+    """
+    q, reachable = arm_angle_ik(robot, tip, psi)
+    modes = modal_analysis(robot, jnp.where(reachable, q, robot.rest_configuration()))
+    w = measure_from_modes(modes)[mode]
+    return jnp.where(reachable & ~modes.singular, w, jnp.nan)
+
+
+class OptimalMeasure(NamedTuple):
+    """Best (and second-best) local peak of w over the arm-angle circle, per tip.
+
+    arm_angle: (T,) psi* in (-pi, pi], rad.
+    measure: (T,) w* = w(psi*), m/N (NaN where the tip is unreachable).
+    second_arm_angle: (T,) arm angle of the best other local peak, rad (NaN when w has one peak).
+    second_measure: (T,) its measure, m/N (NaN when there is no second peak).
+    valid: (T,) bool, reachable tip with a finite optimum.
+    """
+
+    arm_angle: np.ndarray
+    measure: np.ndarray
+    second_arm_angle: np.ndarray
+    second_measure: np.ndarray
+    valid: np.ndarray
+
+
+def _refine_peak(robot: Robot, tip, psi0, curvature0, radius0, steps: int, mode: int):
+    """Safeguarded Newton ascent on the periodic psi from psi0 (trust radius radius0, rad).
+
+    The slope f' comes from forward-mode ``jax.jvp`` (exact); the curvature f'' starts from the
+    sweep's parabola (curvature0) and is then updated by secants of the exact slopes, which
+    keeps the compiled graph first order (order-1.6 convergence instead of 2, same fixed
+    point f' = 0). A step that lowers f is refused and the trust radius shrinks.
+    """
+    one = jnp.ones((), jnp.result_type(psi0))
+
+    def f_df(psi):
+        return jax.jvp(lambda p: arm_angle_objective(robot, tip, p, mode), (psi,), (one,))
+
+    def body(_, state):
+        psi, fv, g, h, radius = state
+        step = jnp.where(h < 0, -g / jnp.where(h < 0, h, -1.0), jnp.sign(g) * radius)
+        step = jnp.clip(step, -radius, radius)
+        cand = wrap_angle(psi + step)
+        fc, gc = f_df(cand)
+        moved = step != 0
+        h_new = jnp.where(moved & jnp.isfinite(gc), (gc - g) / jnp.where(moved, step, 1.0), h)
+        ok = fc >= fv  # False for NaN: never leave the valid set
+        return (jnp.where(ok, cand, psi), jnp.where(ok, fc, fv), jnp.where(ok, gc, g), h_new,
+                jnp.where(ok, radius, 0.25 * radius))
+
+    f0, g0 = f_df(psi0)
+    psi, fv, *_ = jax.lax.fori_loop(0, steps, body, (psi0, f0, g0, curvature0, radius0))
+    return psi, fv
+
+
+_objective_pairs = jax.jit(jax.vmap(arm_angle_objective, in_axes=(None, 0, 0, None)),
+                          static_argnums=3)
+
+
+def objective_on_pairs(robot: Robot, tips, arm_angles, mode: int = 0,
+                       chunk: int = 4096) -> np.ndarray:
+    """w_mode at the pairs (tips[i] (3,) m, arm_angles[i] rad): (P, 3), (P,) -> (P,) m/N.
+
+    NaN where the pair is unreachable or singular. Jitted in padded chunks of ``chunk`` pairs.
+    """
+    tips = np.asarray(tips, dtype=np.float64).reshape(-1, 3)
+    psi = np.asarray(arm_angles, dtype=np.float64).reshape(-1)
+    if psi.shape[0] != tips.shape[0]:
+        raise ValueError(f"arm_angles has {psi.shape[0]} entries for {tips.shape[0]} tips")
+    _check_mode(robot, mode)
+    return np.asarray(_in_chunks(lambda t, p: _objective_pairs(robot, t, p, mode), robot,
+                                 chunk, tips, psi))
+
+
+@partial(jax.jit, static_argnames=("steps", "mode"))
+def _refine_batch(robot: Robot, tips, psi0, curvature0, radius, steps: int, mode: int):
+    """Refine starts psi0 (B, S) with curvatures (B, S) for tips (B, 3) -> (psi, f) (B, S)."""
+    per_start = jax.vmap(lambda tip, p0, c0: _refine_peak(robot, tip, p0, c0, radius, steps,
+                                                          mode), in_axes=(None, 0, 0))
+    return jax.vmap(per_start)(tips, psi0, curvature0)
+
+
+def optimal_measure(robot: Robot, tips, *, num_angles: int = 180, newton_steps: int = 12,
+                    mode: int = 0, chunk: int = 16) -> OptimalMeasure:
+    """Best arm angle and best measure w* per tip: dense sweep + safeguarded Newton on psi.
+
+    The sweep samples w over ``num_angles`` arm angles; its best sample and its best other
+    local maximum are refined by Newton steps on psi (slopes by ``jax.jvp``); the higher of the
+    two refined peaks is the optimum, the other the second peak.
+
+    Args:
+        robot: a model with an arm-angle IK.
+        tips: (T, 3) tip positions, m, world frame.
+        num_angles: sweep resolution over [-pi, pi) (peaks narrower than 2 pi / num_angles may
+            be missed).
+        newton_steps: Newton (secant-curvature) iterations per peak.
+        mode: the mode whose measure is maximised (0 = lowest natural frequency).
+        chunk: tips per jitted refinement call (padded to it: one compilation for all sizes).
+
+    Returns:
+        :class:`OptimalMeasure` with (T,) arrays.
+    """
+    tips = np.asarray(tips, dtype=np.float64).reshape(-1, 3)
+    _check_mode(robot, mode)
+    T, K = tips.shape[0], int(num_angles)
+    if K < 3:
+        raise ValueError(f"num_angles must be >= 3, got {num_angles}")
+    grid = np.linspace(-np.pi, np.pi, K, endpoint=False)
+    step = TWO_PI / K
+    w = objective_on_pairs(robot, np.repeat(tips, K, axis=0), np.tile(grid, T), mode)
+    w = w.reshape(T, K)
+    w = np.where(np.isnan(w), -np.inf, w)
+    # local maxima of the periodic sampled curve: the best sample and the best other peak
+    before, after = np.roll(w, 1, axis=1), np.roll(w, -1, axis=1)
+    peak = (w >= before) & (w > after) & np.isfinite(w)
+    rows = np.arange(T)
+    k1 = np.argmax(w, axis=1)
+    other = np.where(peak & (np.arange(K) != k1[:, None]), w, -np.inf)
+    k2 = np.argmax(other, axis=1)
+    has2 = np.isfinite(other[rows, k2])
+    k = np.stack([k1, k2], axis=1)
+    with np.errstate(invalid="ignore"):
+        curv = (w[rows[:, None], (k + 1) % K] - 2.0 * w[rows[:, None], k]
+                + w[rows[:, None], k - 1]) / step**2
+    curv = np.where(np.isfinite(curv), curv, 0.0)
+    psi, f = _in_chunks(lambda t, p, c: _refine_batch(robot, t, p, c, step, newton_steps, mode),
+                        robot, chunk, tips, grid[k], curv)
+    psi, f = np.asarray(psi), np.asarray(f)
+    f = np.where(np.isnan(f), -np.inf, f)
+    f[:, 1] = np.where(has2, f[:, 1], -np.inf)
+    order = np.argsort(-f, axis=1, kind="stable")  # refinement may reorder near-equal peaks
+    psi, f = np.take_along_axis(psi, order, 1), np.take_along_axis(f, order, 1)
+    valid = np.isfinite(f[:, 0])
+    has2 = np.isfinite(f[:, 1]) & (np.abs(np.angle(np.exp(1j * (psi[:, 1] - psi[:, 0]))))
+                                   > 0.5 * step)
+    nan = np.nan
+    return OptimalMeasure(np.where(valid, psi[:, 0], nan), np.where(valid, f[:, 0], nan),
+                          np.where(has2, psi[:, 1], nan), np.where(has2, f[:, 1], nan), valid)
+
+
+def _in_chunks(fn, robot: Robot, chunk: int, *arrays):
+    """fn over fixed-size blocks of the leading axis (the last block padded, so that one
+    compilation serves every call with the same chunk), outputs concatenated (pytrees too)."""
+    T = arrays[0].shape[0]
+    outs = []
+    for start in range(0, T, chunk):
+        blocks = []
+        for a in arrays:
+            block = a[start:start + chunk]
+            pad = chunk - block.shape[0]
+            if pad:
+                block = np.concatenate([block, np.repeat(block[-1:], pad, axis=0)])
+            blocks.append(jnp.asarray(block, robot.dtype))
+        n = min(chunk, T - start)
+        outs.append(jax.tree_util.tree_map(lambda x, n=n: x[:n], fn(*blocks)))
+    return jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *outs)
+
+
+def _check_mode(robot: Robot, mode: int) -> None:
+    if not 0 <= mode < robot.num_passive:
+        raise ValueError(f"mode must be in [0, {robot.num_passive}) for robot {robot.name!r} "
+                         f"with {robot.num_passive} passive joint(s), got {mode}")
+
+
+class OptimalMeasureGrad(NamedTuple):
+    """w* and its gradient with respect to the robot's numeric leaves.
+
+    measure: (T,) w* per tip, or () its mean over tips (``reduce="mean"``), m/N.
+    arm_angle: (T,) the optima psi* at which the gradient was taken, rad.
+    grad: a :class:`~racjax.Robot` whose leaves hold d w* / d leaf (same units as w* per unit of
+        the leaf), with a leading (T,) axis when ``reduce="none"``. Static metadata copied.
+    """
+
+    measure: jax.Array
+    arm_angle: jax.Array
+    grad: Robot
+
+
+def _value_and_grad_one(robot: Robot, tip, psi, mode: int):
+    return jax.value_and_grad(lambda r: arm_angle_objective(r, tip, psi, mode))(robot)
+
+
+_value_and_grad = jax.jit(jax.vmap(_value_and_grad_one, in_axes=(None, 0, 0, None)),
+                          static_argnums=3)
+
+
+def optimal_measure_grad(robot: Robot, tips, arm_angles=None, *, reduce: str = "mean",
+                         mode: int = 0, num_angles: int = 180,
+                         chunk: int = 16) -> OptimalMeasureGrad:
+    """Gradient of the optimal measure w*(tip; robot) with respect to the robot pytree.
+
+    Envelope theorem (module docstring): ``jax.grad`` of w(IK(tip, psi*, robot), robot) with the
+    optimum psi* held fixed.
+
+    Args:
+        robot: a model with an arm-angle IK; its numeric leaves are the design parameters.
+        tips: (T, 3) tip positions, m, world frame.
+        arm_angles: (T,) optima psi*, rad, if already resolved (they must be interior maxima of
+            w over psi for the result to be d w*/d p); by default resolved here by
+            :func:`optimal_measure`.
+        reduce: ``"mean"`` (gradient of the mean of w* over tips) or ``"none"`` (per tip).
+        mode: mode whose measure is the objective (0 = lowest natural frequency).
+        num_angles: sweep resolution when resolving psi*.
+        chunk: tips per jitted call (padded to it).
+
+    Returns:
+        :class:`OptimalMeasureGrad`.
+
+    Raises:
+        ValueError: bad ``reduce`` / ``mode`` / shapes, or (``reduce="mean"``) an unreachable or
+            singular tip, named by its index.
+    """
+    if reduce not in ("mean", "none"):
+        raise ValueError(f"reduce must be 'mean' or 'none', got {reduce!r}")
+    _check_mode(robot, mode)
+    tips = np.asarray(tips, dtype=np.float64).reshape(-1, 3)
+    if arm_angles is None:
+        arm_angles = optimal_measure(robot, tips, num_angles=num_angles, mode=mode,
+                                     chunk=chunk).arm_angle
+    arm_angles = np.asarray(arm_angles, dtype=np.float64).reshape(-1)
+    if arm_angles.shape[0] != tips.shape[0]:
+        raise ValueError(f"arm_angles has {arm_angles.shape[0]} entries for {tips.shape[0]} tips")
+    w, g = _in_chunks(lambda t, p: _value_and_grad(robot, t, p, mode), robot, chunk, tips,
+                      arm_angles)
+    if reduce == "none":
+        return OptimalMeasureGrad(w, jnp.asarray(arm_angles), g)
+    bad = np.flatnonzero(~np.isfinite(np.asarray(w)))
+    if bad.size:
+        raise ValueError(f"tips {bad[:10].tolist()} (of {tips.shape[0]}) are unreachable or "
+                         "singular: no optimal measure to differentiate")
+    return OptimalMeasureGrad(jnp.mean(w), jnp.asarray(arm_angles),
+                              jax.tree_util.tree_map(lambda x: jnp.mean(x, axis=0), g))
