@@ -9,9 +9,6 @@ import tempfile
 from pathlib import Path
 from types import SimpleNamespace
 
-# The test suite is dominated by XLA compile time of many small programs; LLVM optimisation
-# level 0 halves it without changing results (set XLA_FLAGS yourself to override).
-os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0")
 # keep hypothesis' caches out of the repository
 os.environ.setdefault("HYPOTHESIS_STORAGE_DIRECTORY",
                       os.path.join(tempfile.gettempdir(), "racjax-hypothesis"))
