@@ -13,6 +13,13 @@ from types import SimpleNamespace
 os.environ.setdefault("HYPOTHESIS_STORAGE_DIRECTORY",
                       os.path.join(tempfile.gettempdir(), "racjax-hypothesis"))
 
+# the same XLA workaround as racjax/__init__.py, before anything starts JAX's backend
+if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                               " --xla_cpu_multi_thread_eigen=false").strip()
+# tests never write the user's persistent compilation cache
+os.environ.setdefault("RACJAX_JAX_CACHE", "off")
+
 import jax
 import numpy as np
 import pytest

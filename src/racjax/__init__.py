@@ -4,7 +4,17 @@ float64 by default: importing racjax enables ``jax_enable_x64`` so that every pu
 point computes in double precision unless given float32 inputs (``robot.astype(jnp.float32)``).
 """
 
-import jax
+import os
+
+# XLA's multi-threaded Eigen intra-op pool can deadlock on CPU (a vmapped program then waits
+# forever at 0 % CPU; seen here with jaxlib 0.10.2 on 2 cores, and reported upstream). racjax
+# turns it off unless the user's XLA_FLAGS already decide; it must happen before JAX starts
+# its backend. See README "Troubleshooting".
+if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                               " --xla_cpu_multi_thread_eigen=false").strip()
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
