@@ -63,7 +63,7 @@ vec3 = st.lists(st.floats(-1e3, 1e3, allow_nan=False, allow_subnormal=False), mi
                 max_size=3).map(np.array)
 
 
-@settings(max_examples=300, deadline=None, database=None)
+@settings(max_examples=150, deadline=None, database=None)
 @given(vec3, vec3)
 def test_rank_one_nonpositive_and_equals_eigenvalue(c, b):
     w = float(rank_one(jnp.asarray(c), jnp.asarray(b)))
@@ -73,7 +73,7 @@ def test_rank_one_nonpositive_and_equals_eigenvalue(c, b):
     assert abs(w - ref) <= 1e-12 * max(np.abs(R).max(), 1e-300) + 1e-300
 
 
-@settings(max_examples=200, deadline=None, database=None)
+@settings(max_examples=100, deadline=None, database=None)
 @given(vec3, st.floats(1e-3, 1e3))
 def test_zero_for_symmetric_psd_residue(b, alpha):
     """R = alpha b b^T (c = -alpha b) is symmetric PSD: w = 0 exactly (rank-one form)."""

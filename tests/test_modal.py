@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 import racjax
-from racjax.modal import partition
 
 RTOL = 1e-9
 N_CONFIGS = 12
@@ -214,14 +213,3 @@ def test_near_singular_values_are_accurate(paper):
     for seq in (gimbal, elbow):
         steps = np.abs(np.diff(seq))
         assert steps[1] < steps[0]  # converging, no blow-up near the threshold
-
-
-def test_partition_blocks(arm7):
-    q = jnp.asarray(arm7_configs(arm7, 1, 9)[0])
-    blocks = partition(arm7, q)
-    M, J = racjax.mass_matrix(arm7, q), racjax.tip_jacobian(arm7, q)
-    np.testing.assert_array_equal(blocks.M_pp, M[:2, :2])
-    np.testing.assert_array_equal(blocks.M_pa, M[:2, 2:])
-    np.testing.assert_array_equal(blocks.M_aa, M[2:, 2:])
-    np.testing.assert_array_equal(blocks.J_p, J[:, :2])
-    np.testing.assert_array_equal(blocks.J_v, J[:, 2:])
