@@ -50,20 +50,17 @@ def _wrap(x):
     return np.pi - np.mod(np.pi - x, 2 * np.pi)
 
 
-def polish(slope, tip, psi, sign, width=2e-6):
-    """Bisection on the sign of dw/dpsi (generic route, jax.grad) in psi +- width: function
+def polish(slope, tip, psi, sign, width=1e-7):
+    """Secant iteration on dw/dpsi (generic route, jax.grad) from psi -+ width: function
     values alone cannot locate a smooth extremum better than ~sqrt(eps) relative."""
-    a, b = psi - width, psi + width
-    ga = sign * float(slope(tip, a))
-    if not (ga > 0 and sign * float(slope(tip, b)) < 0):
-        return psi  # no sign change: keep the Brent result
-    for _ in range(60):
-        mid = 0.5 * (a + b)
-        if sign * float(slope(tip, mid)) > 0:
-            a = mid
-        else:
-            b = mid
-    return 0.5 * (a + b)
+    x0, x1 = psi - width, psi + width
+    g0, g1 = float(slope(tip, x0)), float(slope(tip, x1))
+    for _ in range(6):
+        if g1 == g0:
+            break
+        x0, x1 = x1, x1 - g1 * (x1 - x0) / (g1 - g0)
+        g0, g1 = g1, float(slope(tip, x1))
+    return x1
 
 
 def reference(fns, dense_vals, tip, sign):
@@ -80,7 +77,7 @@ def reference(fns, dense_vals, tip, sign):
     for i in peaks:
         c = grid[i]
         res = minimize_scalar(lambda u, c=c: -sign * float(single(tip, c + u)), bounds=(-h, h),
-                              method="bounded", options={"xatol": 1e-13, "maxiter": 500})
+                              method="bounded", options={"xatol": 1e-10, "maxiter": 500})
         p = polish(slope, tip, c + res.x, sign)
         assert abs(p - (c + res.x)) < 1e-6
         out.append((sign * float(single(tip, p)), _wrap(p)))
@@ -192,12 +189,18 @@ def test_derivatives_match_jax_grad_hessian_and_fd(paper, ref_fns):
     psi = np.array([[-2.0, 0.3, 1.1]] * 3)
     m = resolver._measure_fn(paper, jnp.asarray(tips), "fast")
     F = lambda p: m(p)[0][..., 0]
-    f, g, h, t = (np.asarray(x) for x in resolver._derivatives(F, jnp.asarray(psi), 3))
-    scalar = lambda p, i, j: F(jnp.asarray(psi).at[i, j].set(p))[i, j]
+    f, g, h, t = (np.asarray(x) for x in jax.jit(
+        lambda p: resolver._derivatives(F, p, 3))(jnp.asarray(psi)))
+    # F is elementwise, so the gradient of its sum is the vector of per-entry derivatives
+    # and its Hessian is diagonal.
+    total = lambda p: jnp.sum(F(p))
+    g_ad = np.asarray(jax.jit(jax.grad(total))(jnp.asarray(psi)))
+    h_ad = np.asarray(jax.jit(jax.hessian(total))(jnp.asarray(psi))).reshape(9, 9)
+    np.testing.assert_allclose(g_ad, g, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(np.diag(h_ad).reshape(3, 3), h, rtol=1e-12, atol=1e-15)
+    assert np.all(h_ad - np.diag(np.diag(h_ad)) == 0)
     for i in range(3):
         for j in range(3):
-            assert np.isclose(float(jax.grad(scalar)(psi[i, j], i, j)), g[i, j], rtol=1e-12)
-            assert np.isclose(float(jax.hessian(scalar)(psi[i, j], i, j)), h[i, j], rtol=1e-12)
             tj, p, e = jnp.asarray(tips[i]), psi[i, j], 1e-4
             fp, f0, fm = (float(single(tj, p + d)) for d in (e, 0.0, -e))
             assert np.isclose(f0, f[i, j], rtol=1e-11)

@@ -39,6 +39,9 @@ from .measure import rac_measure
 from .model import Robot
 from .objectives import Objective, as_objective, select
 
+#: Gauss-Newton steps that bring each start onto its tip before the ascent
+START_RETURN_ITERS = 60
+
 
 class RedundancyResult(NamedTuple):
     """Result of :func:`resolve_redundancy` (NumPy arrays; T tips, S starts, N joints, m modes).
@@ -97,12 +100,16 @@ def _single(robot: Robot, objective: Objective, tip, q0, lower, upper, gtol, res
     def residual(qa):
         return tip - tip_position(robot, full(qa))
 
-    def gn_return(qa, free):
+    def gn_return(qa, free, iters=return_iters):
         def step(_, x):
             P = _pinv_rows(jac(x), free)
-            return jnp.clip(x + P @ residual(x), lo, hi)
+            dq = P @ residual(x)
+            # Far from the target (a start), limit the step to 0.5 rad: plain Gauss-Newton
+            # overshoots there; near it the full step is taken (quadratic convergence).
+            dq = dq * jnp.minimum(1.0, 0.5 / jnp.maximum(jnp.linalg.norm(dq), 1e-300))
+            return jnp.clip(x + dq, lo, hi)
 
-        return jax.lax.fori_loop(0, return_iters, step, qa)
+        return jax.lax.fori_loop(0, iters, step, qa)
 
     def direction(qa):
         g = jax.grad(lambda x: objective.primary(f_modes(x)))(qa)
@@ -117,7 +124,8 @@ def _single(robot: Robot, objective: Objective, tip, q0, lower, upper, gtol, res
             free = free & ~((at_lo & (d < 0)) | (at_hi & (d > 0)))
         return d, free, g
 
-    qa0 = gn_return(jnp.clip(q0[a_idx], lo, hi), jnp.ones(a_idx.size, bool))
+    qa0 = gn_return(jnp.clip(q0[a_idx], lo, hi), jnp.ones(a_idx.size, bool),
+                    START_RETURN_ITERS)
     f0 = f(qa0)
     d0, free0, _ = direction(qa0)
 
@@ -197,7 +205,8 @@ def resolve_redundancy(robot: Robot, tip, q0, *, objective: Objective | str | No
         tip: (3,) or (T, 3) desired tip positions, world frame, m.
         q0: start configurations (N,), (S, N) shared by all tips, or (T, S, N), rad; their
             passive entries are ignored (held at equilibrium). Each start is first returned
-            onto its tip by Gauss-Newton steps.
+            onto its tip by :data:`START_RETURN_ITERS` Gauss-Newton steps (starts that do not
+            reach it stay unconverged).
         objective: mode priority (:mod:`racjax.objectives`; default lexicographic).
         limits: None, "urdf", "human" or (lower, upper) (N,) rad: box for the active joints.
         gtol: stationarity tolerance on the projected-gradient norm, m/N/rad.

@@ -51,7 +51,7 @@ from .objectives import Objective, as_objective, select, ties
 
 TWO_PI = 2.0 * np.pi
 #: batch size of the second pass for tips that need more than ``fast_iter`` refinement steps
-REPAIR_BATCH = 64
+REPAIR_BATCH = 256
 #: bracket width (rad) at which a bisection-only refinement counts as converged
 BRACKET_TOL = 1e-12
 
@@ -480,24 +480,22 @@ def best_arm_angle(robot: Robot, tips, *, num_bracket: int = 24, num_peaks: int 
 
     parts = []
     for start in range(0, T, chunk):
-        block = tips[start:start + chunk]
-        part = run(block, chunk, min(fast_iter, max_iter))
-        # The few tips whose refinement needs more than ``fast_iter`` steps (bisection
-        # fallbacks) are redone with ``max_iter`` on a small batch, so that the main pass runs
-        # a short fixed loop.
-        rows = np.flatnonzero(part["unconverged"])
-        if rows.size and max_iter > fast_iter:
-            size = min(chunk, REPAIR_BATCH)
-            for r0 in range(0, rows.size, size):
-                sub = rows[r0:r0 + size]
-                redo = run(block[sub], size, max_iter, early_exit=True)
-                for k in part:
-                    part[k][sub] = redo[k]
-        parts.append(part)
+        parts.append(run(tips[start:start + chunk], chunk, min(fast_iter, max_iter)))
     if not parts:
         parts.append(run(np.zeros((1, 3), robot.dtype), 1, 0))
         parts = [{k: v[:0] for k, v in parts[0].items()}]
     fields = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    # The few tips whose refinement needs more than ``fast_iter`` steps (bisection fallbacks)
+    # are redone with ``max_iter`` (early exit) in batches, so that the main pass runs a short
+    # fixed loop.
+    rows = np.flatnonzero(fields["unconverged"])
+    if rows.size and max_iter > fast_iter:
+        size = min(chunk, REPAIR_BATCH)
+        for r0 in range(0, rows.size, size):
+            sub = rows[r0:r0 + size]
+            redo = run(tips[sub], size, max_iter, early_exit=True)
+            for k, values in fields.items():
+                values[sub] = redo[k]
     return ArmAngleResult(**{name: fields[name] for name in ArmAngleResult._fields})
 
 
