@@ -40,7 +40,10 @@ def paper_tips():
 def test_agrees_with_arm_angle_resolver(paper, paper_tips):
     res = resolve_redundancy(paper, paper_tips, arm_angle_starts(paper, paper_tips, 8))
     _check_common(paper, res, paper_tips)
-    ref = racjax.best_arm_angle(paper, paper_tips)
+    # 128 rows: the batch size of tests/test_resolver.py, so the session compiles it once.
+    padded = np.concatenate([paper_tips, np.repeat(paper_tips[-1:], 128 - len(paper_tips), 0)])
+    ref = racjax.best_arm_angle(paper, padded)
+    ref = type(ref)(*(x[:len(paper_tips)] for x in ref))
     np.testing.assert_allclose(res.measure, ref.measure, rtol=1e-9, atol=1e-13)
     psi = np.asarray(jax.vmap(lambda q: racjax.arm_angle_of(paper, q))(jnp.asarray(res.q)))
     dpsi = np.pi - np.mod(np.pi - (psi - ref.arm_angle), 2 * np.pi)
