@@ -25,11 +25,11 @@ import time
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-import racjax  # noqa: E402
-from racjax.design import optimal_measure, optimal_measure_grad  # noqa: E402
+import racjax
+from racjax.design import optimal_measure, optimal_measure_grad
 
 # region of the workspace: 4 x 4 x 4 tips around r_d = [0.2, 0.4, -0.2] (the accuracy box)
 REGION = np.array([[0.12, 0.28], [0.28, 0.44], [-0.24, -0.08]])

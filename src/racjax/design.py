@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .arm_angle import arm_angle_ik
+from .fast_kernel import fast_chunk, fast_path_reason
 from .measure import measure_from_modes
 from .modal import modal_analysis
 from .model import Robot
@@ -48,15 +49,29 @@ def wrap_angle(x: jax.Array) -> jax.Array:
     return x - TWO_PI * jnp.round(x / TWO_PI)
 
 
-def arm_angle_objective(robot: Robot, tip: jax.Array, psi: jax.Array, mode: int = 0) -> jax.Array:
+def arm_angle_objective(robot: Robot, tip: jax.Array, psi: jax.Array, mode: int = 0,
+                        fast: bool = False) -> jax.Array:
     """w_mode at the configuration IK(tip (3,) m, psi rad): scalar, m/N; NaN where invalid.
 
-    Differentiable in ``robot`` (every numeric leaf), ``tip`` and ``psi``.
+    Differentiable in ``robot`` (every numeric leaf), ``tip`` and ``psi``. ``fast`` (static):
+    use the fused kernel of :mod:`racjax.fast_kernel` (pure elementwise jnp, no LAPACK calls;
+    only for robots where ``fast_path_reason(robot)`` is None, see :func:`use_fast`), else the
+    arm-angle IK + :func:`racjax.modal_analysis`.
     """
+    if fast:
+        psi = jnp.asarray(psi, robot.dtype)
+        w, _, ok = fast_chunk(robot, jnp.asarray(tip, robot.dtype)[None],
+                              jnp.cos(psi)[None], jnp.sin(psi)[None])
+        return jnp.where(ok[0, 0], w[0, 0, mode], jnp.nan)
     q, reachable = arm_angle_ik(robot, tip, psi)
     modes = modal_analysis(robot, jnp.where(reachable, q, robot.rest_configuration()))
     w = measure_from_modes(modes)[mode]
     return jnp.where(reachable & ~modes.singular, w, jnp.nan)
+
+
+def use_fast(robot: Robot) -> bool:
+    """Whether :func:`arm_angle_objective` may take the fused kernel for this (concrete) robot."""
+    return fast_path_reason(robot) is None
 
 
 class OptimalMeasure(NamedTuple):
@@ -76,7 +91,8 @@ class OptimalMeasure(NamedTuple):
     valid: np.ndarray
 
 
-def _refine_peak(robot: Robot, tip, psi0, curvature0, radius0, steps: int, mode: int):
+def _refine_peak(robot: Robot, tip, psi0, curvature0, radius0, steps: int, mode: int,
+                 fast: bool):
     """Safeguarded Newton ascent on the periodic psi from psi0 (trust radius radius0, rad).
 
     The slope f' comes from forward-mode ``jax.jvp`` (exact); the curvature f'' starts from the
@@ -87,7 +103,7 @@ def _refine_peak(robot: Robot, tip, psi0, curvature0, radius0, steps: int, mode:
     one = jnp.ones((), jnp.result_type(psi0))
 
     def f_df(psi):
-        return jax.jvp(lambda p: arm_angle_objective(robot, tip, p, mode), (psi,), (one,))
+        return jax.jvp(lambda p: arm_angle_objective(robot, tip, p, mode, fast), (psi,), (one,))
 
     def body(_, state):
         psi, fv, g, h, radius = state
@@ -106,8 +122,8 @@ def _refine_peak(robot: Robot, tip, psi0, curvature0, radius0, steps: int, mode:
     return psi, fv
 
 
-_objective_pairs = jax.jit(jax.vmap(arm_angle_objective, in_axes=(None, 0, 0, None)),
-                          static_argnums=3)
+_objective_pairs = jax.jit(jax.vmap(arm_angle_objective, in_axes=(None, 0, 0, None, None)),
+                          static_argnums=(3, 4))
 
 
 def objective_on_pairs(robot: Robot, tips, arm_angles, mode: int = 0,
@@ -121,23 +137,27 @@ def objective_on_pairs(robot: Robot, tips, arm_angles, mode: int = 0,
     if psi.shape[0] != tips.shape[0]:
         raise ValueError(f"arm_angles has {psi.shape[0]} entries for {tips.shape[0]} tips")
     _check_mode(robot, mode)
-    return np.asarray(_in_chunks(lambda t, p: _objective_pairs(robot, t, p, mode), robot,
+    fast = use_fast(robot)
+    return np.asarray(_in_chunks(lambda t, p: _objective_pairs(robot, t, p, mode, fast), robot,
                                  chunk, tips, psi))
 
 
-@partial(jax.jit, static_argnames=("steps", "mode"))
-def _refine_batch(robot: Robot, tips, psi0, curvature0, radius, steps: int, mode: int):
+@partial(jax.jit, static_argnames=("steps", "mode", "fast"))
+def _refine_batch(robot: Robot, tips, psi0, curvature0, radius, steps: int, mode: int,
+                  fast: bool):
     """Refine starts psi0 (B, S) with curvatures (B, S) for tips (B, 3) -> (psi, f) (B, S)."""
     per_start = jax.vmap(lambda tip, p0, c0: _refine_peak(robot, tip, p0, c0, radius, steps,
-                                                          mode), in_axes=(None, 0, 0))
+                                                          mode, fast), in_axes=(None, 0, 0))
     return jax.vmap(per_start)(tips, psi0, curvature0)
 
 
 def optimal_measure(robot: Robot, tips, *, num_angles: int = 180, newton_steps: int = 12,
-                    mode: int = 0, chunk: int = 16) -> OptimalMeasure:
-    """Best arm angle and best measure w* per tip: dense sweep + safeguarded Newton on psi.
+                    mode: int = 0, chunk: int = 16, method: str = "resolver") -> OptimalMeasure:
+    """Best arm angle and best measure w* per tip.
 
-    The sweep samples w over ``num_angles`` arm angles; its best sample and its best other
+    ``method="resolver"`` (default): :func:`racjax.best_arm_angle` (bracket + Newton/Halley,
+    fast kernel; objective mode 0 only, so ``mode`` must be 0 there). ``method="sweep"``: the
+    independent route of this module, kept as a cross-check: the sweep samples w over ``num_angles`` arm angles; its best sample and its best other
     local maximum are refined by Newton steps on psi (slopes by ``jax.jvp``); the higher of the
     two refined peaks is the optimum, the other the second peak.
 
@@ -149,12 +169,24 @@ def optimal_measure(robot: Robot, tips, *, num_angles: int = 180, newton_steps: 
         newton_steps: Newton (secant-curvature) iterations per peak.
         mode: the mode whose measure is maximised (0 = lowest natural frequency).
         chunk: tips per jitted refinement call (padded to it: one compilation for all sizes).
+        method: ``"resolver"`` or ``"sweep"`` (above).
 
     Returns:
         :class:`OptimalMeasure` with (T,) arrays.
     """
     tips = np.asarray(tips, dtype=np.float64).reshape(-1, 3)
     _check_mode(robot, mode)
+    if method == "resolver" and mode == 0:
+        from .resolver import best_arm_angle
+
+        r = best_arm_angle(robot, tips)
+        second = np.asarray(r.second_valid, bool)
+        return OptimalMeasure(np.asarray(r.arm_angle), np.asarray(r.measure),
+                              np.where(second, r.second_arm_angle, np.nan),
+                              np.where(second, r.second_measure, np.nan),
+                              np.asarray(r.valid, bool))
+    if method not in ("resolver", "sweep"):
+        raise ValueError(f"method must be 'resolver' or 'sweep', got {method!r}")
     T, K = tips.shape[0], int(num_angles)
     if K < 3:
         raise ValueError(f"num_angles must be >= 3, got {num_angles}")
@@ -176,8 +208,9 @@ def optimal_measure(robot: Robot, tips, *, num_angles: int = 180, newton_steps: 
         curv = (w[rows[:, None], (k + 1) % K] - 2.0 * w[rows[:, None], k]
                 + w[rows[:, None], k - 1]) / step**2
     curv = np.where(np.isfinite(curv), curv, 0.0)
-    psi, f = _in_chunks(lambda t, p, c: _refine_batch(robot, t, p, c, step, newton_steps, mode),
-                        robot, chunk, tips, grid[k], curv)
+    fast = use_fast(robot)
+    psi, f = _in_chunks(lambda t, p, c: _refine_batch(robot, t, p, c, step, newton_steps, mode,
+                                                      fast), robot, chunk, tips, grid[k], curv)
     psi, f = np.asarray(psi), np.asarray(f)
     f = np.where(np.isnan(f), -np.inf, f)
     f[:, 1] = np.where(has2, f[:, 1], -np.inf)
@@ -229,12 +262,12 @@ class OptimalMeasureGrad(NamedTuple):
     grad: Robot
 
 
-def _value_and_grad_one(robot: Robot, tip, psi, mode: int):
-    return jax.value_and_grad(lambda r: arm_angle_objective(r, tip, psi, mode))(robot)
+def _value_and_grad_one(robot: Robot, tip, psi, mode: int, fast: bool):
+    return jax.value_and_grad(lambda r: arm_angle_objective(r, tip, psi, mode, fast))(robot)
 
 
-_value_and_grad = jax.jit(jax.vmap(_value_and_grad_one, in_axes=(None, 0, 0, None)),
-                          static_argnums=3)
+_value_and_grad = jax.jit(jax.vmap(_value_and_grad_one, in_axes=(None, 0, 0, None, None)),
+                          static_argnums=(3, 4))
 
 
 def optimal_measure_grad(robot: Robot, tips, arm_angles=None, *, reduce: str = "mean",
@@ -273,7 +306,8 @@ def optimal_measure_grad(robot: Robot, tips, arm_angles=None, *, reduce: str = "
     arm_angles = np.asarray(arm_angles, dtype=np.float64).reshape(-1)
     if arm_angles.shape[0] != tips.shape[0]:
         raise ValueError(f"arm_angles has {arm_angles.shape[0]} entries for {tips.shape[0]} tips")
-    w, g = _in_chunks(lambda t, p: _value_and_grad(robot, t, p, mode), robot, chunk, tips,
+    fast = use_fast(robot)
+    w, g = _in_chunks(lambda t, p: _value_and_grad(robot, t, p, mode, fast), robot, chunk, tips,
                       arm_angles)
     if reduce == "none":
         return OptimalMeasureGrad(w, jnp.asarray(arm_angles), g)
