@@ -15,23 +15,23 @@ import racjax
 
 TIP = jnp.array([0.2, 0.4, -0.2])
 PSI = jnp.linspace(-np.pi, np.pi, 3601)  # 0.1 degree
-_measure = jax.jit(racjax.rac_measure)
 
 
 def _sweep(robot):
     def one(psi):
         q, ok = racjax.arm_angle_ik(robot, TIP, psi)
         modes = racjax.modal_analysis(robot, q)
-        return q, ok, racjax.rac_measure(robot, q)[0], modes.omega[0], modes.singular
+        w_other = racjax.rac_measure(robot, racjax.other_branch(robot, q))[0]
+        return q, ok, racjax.rac_measure(robot, q)[0], modes.omega[0], modes.singular, w_other
     return jax.jit(jax.vmap(one))(PSI)
 
 
 @pytest.fixture(scope="module")
 def sweep(paper):
-    q, ok, w, omega, singular = (np.asarray(x) for x in _sweep(paper))
+    q, ok, w, omega, singular, w_other = (np.asarray(x) for x in _sweep(paper))
     assert ok.all() and not singular.any() and np.isfinite(w).all()
     best, worst = int(np.argmax(w)), int(np.argmin(w))
-    return paper, q, w, omega, best, worst
+    return paper, q, w, omega, best, worst, w_other
 
 
 def _paper_theta4(robot, q):
@@ -40,7 +40,7 @@ def _paper_theta4(robot, q):
 
 
 def test_paper_theta4_of_extremes(sweep):
-    robot, q, _, _, best, worst = sweep
+    robot, q, _, _, best, worst, _ = sweep
     assert abs(_paper_theta4(robot, q[best]) - 3.55) <= 0.02
     assert abs(_paper_theta4(robot, q[worst]) - 6.26) <= 0.02
     # paper theta4 = canonical theta4 + pi (mod 2 pi)
@@ -51,27 +51,25 @@ def test_paper_theta4_of_extremes(sweep):
 
 
 def test_measure_of_extremes(sweep):
-    _, _, w, _, best, worst = sweep
+    _, _, w, _, best, worst, _ = sweep
     np.testing.assert_allclose(w[best], -2.6e-4, rtol=0.10)
     np.testing.assert_allclose(w[worst], -0.148, rtol=0.01)
     assert w[best] / w[worst] < 0.003  # "equals the upper limit zero" on the paper's plot
 
 
 def test_natural_frequency_of_extremes(sweep):
-    _, _, _, omega, best, worst = sweep
+    _, _, _, omega, best, worst, _ = sweep
     assert abs(omega[best] - 297.0) <= 1.0
     assert abs(omega[worst] - 313.0) <= 1.0
 
 
 def test_tip_reached_along_sweep(sweep):
-    robot, q, _, _, _, _ = sweep
+    robot, q, *_ = sweep
     tips = np.array([racjax.tip_position(robot, jnp.asarray(x)) for x in q[::600]])
     np.testing.assert_allclose(tips, np.broadcast_to(TIP, tips.shape), atol=1e-12)
 
 
 def test_measure_same_on_both_branches(sweep):
-    robot, q, w, _, best, worst = sweep
-    for k in (best, worst, 17):
-        other = racjax.other_branch(robot, jnp.asarray(q[k]))
-        np.testing.assert_allclose(_measure(robot, other)[0], w[k], rtol=1e-9,
-                                   atol=1e-15)
+    _, _, w, _, best, worst, w_other = sweep
+    np.testing.assert_allclose(w_other, w, rtol=1e-9, atol=1e-15)
+    assert w_other[best] > -3e-4 and w_other[worst] < -0.14
