@@ -25,7 +25,7 @@ LEAVES = [
 
 @pytest.fixture(scope="module")
 def optimum(paper):
-    return optimal_measure(paper, TIPS)
+    return optimal_measure(paper, TIPS, method="sweep")
 
 
 def test_optimum_against_dense_sweep(paper, optimum):
@@ -60,8 +60,8 @@ def test_envelope_gradient_against_reoptimised_finite_differences(paper, optimum
     out = optimal_measure_grad(paper, TIPS, optimum.arm_angle)
     np.testing.assert_allclose(float(out.measure), optimum.measure.mean(), rtol=1e-14)
     for leaf, index, h in LEAVES:
-        plus = optimal_measure(_perturbed(paper, leaf, index, h), TIPS).measure.mean()
-        minus = optimal_measure(_perturbed(paper, leaf, index, -h), TIPS).measure.mean()
+        plus = optimal_measure(_perturbed(paper, leaf, index, h), TIPS, method="sweep").measure.mean()
+        minus = optimal_measure(_perturbed(paper, leaf, index, -h), TIPS, method="sweep").measure.mean()
         fd = (plus - minus) / (2 * h)
         analytic = float(np.asarray(getattr(out.grad, leaf))[index])
         if leaf in ("stiffness", "damping"):
@@ -80,7 +80,7 @@ def test_per_tip_and_mean_agree(paper, optimum):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b).mean(axis=0), rtol=1e-12,
                                    atol=1e-300)
     # resolving inside gives the same result as passing the optimum
-    inside = optimal_measure_grad(paper, TIPS[:1], reduce="none")
+    inside = optimal_measure_grad(paper, TIPS[:1], reduce="none", method="sweep")
     np.testing.assert_allclose(np.asarray(inside.grad.link_com)[0],
                                np.asarray(per.grad.link_com)[0], rtol=1e-6)
     assert inside.grad.joint_names == paper.joint_names  # a Robot-shaped pytree

@@ -61,7 +61,7 @@ def test_hdf5_round_trip_at_nodes(mapped, paper):
     # best measure; the stored best angle is the refined optimum to within the map's sampling
     w_fresh = jax.vmap(racjax.rac_measure, in_axes=(None, 0))(paper, res.q)[:, 0]
     np.testing.assert_allclose(np.asarray(w_fresh), w_file.reshape(-1), rtol=1e-9, atol=1e-16)
-    opt = optimal_measure(paper, nodes)
+    opt = optimal_measure(paper, nodes, method="sweep")
     single = ~np.isfinite(opt.second_measure) | (opt.second_measure < opt.measure - 1e-3)
     assert single.sum() >= 20
     half_step = np.pi / MAP_ANGLES
@@ -79,7 +79,7 @@ def refined_table(paper):
     """Refined optima at 4 cm spacing (5 x 5 x 5 nodes) over the box of the accuracy study."""
     axes = [np.linspace(lo, hi, 5) for lo, hi in BOX]
     nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-    opt = optimal_measure(paper, nodes)
+    opt = optimal_measure(paper, nodes, method="sweep")
     return LookupTable.from_arrays(paper, *axes, opt.arm_angle.reshape(5, 5, 5),
                                    opt.measure.reshape(5, 5, 5))
 
@@ -91,7 +91,7 @@ def test_off_grid_accuracy_within_reported_error(refined_table, paper):
     rng = np.random.default_rng(7)
     tips = rng.uniform(BOX[:, 0], BOX[:, 1], (60, 3))
     res = refined_table(tips)
-    opt = optimal_measure(paper, tips)
+    opt = optimal_measure(paper, tips, method="sweep")
     assert np.all(np.asarray(res.valid))
     calm = (np.asarray(res.flags) & FLAG_PEAK_SWITCH) == 0
     assert calm.sum() >= 40

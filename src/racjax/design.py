@@ -271,8 +271,8 @@ _value_and_grad = jax.jit(jax.vmap(_value_and_grad_one, in_axes=(None, 0, 0, Non
 
 
 def optimal_measure_grad(robot: Robot, tips, arm_angles=None, *, reduce: str = "mean",
-                         mode: int = 0, num_angles: int = 180,
-                         chunk: int = 16) -> OptimalMeasureGrad:
+                         mode: int = 0, num_angles: int = 180, chunk: int = 16,
+                         method: str = "resolver") -> OptimalMeasureGrad:
     """Gradient of the optimal measure w*(tip; robot) with respect to the robot pytree.
 
     Envelope theorem (module docstring): ``jax.grad`` of w(IK(tip, psi*, robot), robot) with the
@@ -288,6 +288,7 @@ def optimal_measure_grad(robot: Robot, tips, arm_angles=None, *, reduce: str = "
         mode: mode whose measure is the objective (0 = lowest natural frequency).
         num_angles: sweep resolution when resolving psi*.
         chunk: tips per jitted call (padded to it).
+        method: how psi* is resolved when not given (:func:`optimal_measure`).
 
     Returns:
         :class:`OptimalMeasureGrad`.
@@ -302,7 +303,7 @@ def optimal_measure_grad(robot: Robot, tips, arm_angles=None, *, reduce: str = "
     tips = np.asarray(tips, dtype=np.float64).reshape(-1, 3)
     if arm_angles is None:
         arm_angles = optimal_measure(robot, tips, num_angles=num_angles, mode=mode,
-                                     chunk=chunk).arm_angle
+                                     chunk=chunk, method=method).arm_angle
     arm_angles = np.asarray(arm_angles, dtype=np.float64).reshape(-1)
     if arm_angles.shape[0] != tips.shape[0]:
         raise ValueError(f"arm_angles has {arm_angles.shape[0]} entries for {tips.shape[0]} tips")
