@@ -110,12 +110,44 @@ _VARIABLES = {  # name: (dims, units, long_name)
 }
 
 
+#: variables of a ``--resolver projected-gradient`` map (no arm_angle coordinate): per tip, the
+#: best of S starts of :func:`racjax.resolve_redundancy` (name: (dims, units, long_name))
+PROJECTED_VARIABLES = {
+    "best_measure": (("x", "y", "z"), "m/N",
+                     ("objective (lowest-frequency-first: mode-0 RAC measure) of the best "
+                     "configuration found by projected gradient ascent")),
+    "best_joint_angles": (("x", "y", "z", "joint"), "rad",
+                          ("joint angles of the best configuration (passive joints at "
+                          "equilibrium)")),
+    "best_natural_frequency": (("x", "y", "z", "mode"), "rad/s",
+                               "natural frequencies at the best configuration"),
+    "reachable": (("x", "y", "z"), "1",
+                  "1 where the resolver converged with tip residual <= 1e-8 m, else 0"),
+    "converged": (("x", "y", "z"), "1",
+                  "1 where the chosen start converged (projected gradient below tolerance)"),
+    "tip_residual": (("x", "y", "z"), "m", "|r(q) - r_d| of the chosen start"),
+    "projected_gradient_norm": (("x", "y", "z"), "m/N/rad",
+                                "norm of the projected gradient at the chosen start"),
+}
+PROJECTED_OBJECTIVE = ("best: highest objective (lowest-frequency-first) over S seeded random "
+                       "starts of projected gradient ascent on the self-motion set")
+_FLAGS = ("reachable", "converged")
+
+
+def job_resolver(description: dict) -> str:
+    """"arm-angle" or "projected-gradient" (the ``resolver`` entry of a job description)."""
+    return description.get("resolver", {}).get("name", "arm-angle")
+
+
 def _create_file(path: str, robot: Robot, grid: GridSpec, store_all: bool,
                  tile: tuple[int, int, int], description: dict, command: str) -> h5py.File:
+    projected = job_resolver(description) == "projected-gradient"
     f = h5py.File(path, "w")
     coords = {"x": grid.x.values(), "y": grid.y.values(), "z": grid.z.values(),
               "arm_angle": grid.arm_angles(), "mode": np.arange(robot.num_passive),
               "joint": np.array(robot.joint_names, dtype=object)}
+    if projected:
+        del coords["arm_angle"]
     for dimid, (name, values) in enumerate(coords.items()):
         dtype = h5py.string_dtype() if values.dtype == object else values.dtype
         ds = f.create_dataset(name, data=values, dtype=dtype)
@@ -123,20 +155,22 @@ def _create_file(path: str, robot: Robot, grid: GridSpec, store_all: bool,
         ds.attrs["units"], ds.attrs["long_name"] = _COORDS[name]
         ds.attrs["_Netcdf4Dimid"] = np.int32(dimid)
     sizes = {k: len(v) for k, v in coords.items()}
-    for name, (dims, units, long_name) in _VARIABLES.items():
+    for name, (dims, units, long_name) in (PROJECTED_VARIABLES if projected
+                                           else _VARIABLES).items():
         if name == "measure" and not store_all:
             continue
         shape = tuple(sizes[d] for d in dims)
-        dtype = np.uint8 if name == "reachable" else robot.dtype
+        dtype = np.uint8 if name in _FLAGS else robot.dtype
         ds = f.create_dataset(name, shape=shape, dtype=dtype, chunks=tile + shape[3:],
                               compression="gzip", compression_opts=GZIP_LEVEL, shuffle=True,
-                              fillvalue=255 if name == "reachable" else np.nan)
+                              fillvalue=255 if name in _FLAGS else np.nan)
         for k, d in enumerate(dims):
             ds.dims[k].attach_scale(f[d])
         ds.attrs["units"], ds.attrs["long_name"] = units, long_name
-        if name == "reachable":
+        if name in _FLAGS:
             ds.attrs["flag_values"] = np.array([0, 1], np.uint8)
-            ds.attrs["flag_meanings"] = "unreachable reachable"
+            ds.attrs["flag_meanings"] = ("unreachable reachable" if name == "reachable"
+                                         else "not_converged converged")
     from . import __version__
 
     attrs = {
@@ -147,10 +181,15 @@ def _create_file(path: str, robot: Robot, grid: GridSpec, store_all: bool,
         "gravity": json.dumps([float(g) for g in np.asarray(robot.gravity)]),
         "precision": str(np.dtype(robot.dtype)), "grid": json.dumps(grid.as_dict()),
         "arm_angle_convention": ARM_ANGLE_CONVENTION, "objective": OBJECTIVE,
+        "resolver": job_resolver(description),
         "job": json.dumps(description, sort_keys=True),
         "job_fingerprint": job_fingerprint(description), "layout_version": LAYOUT_VERSION,
         "complete": np.int8(0),
     }
+    if projected:
+        del attrs["arm_angle_convention"]
+        attrs["objective"] = PROJECTED_OBJECTIVE
+        attrs["starts"] = np.int64(description["resolver"]["starts"])
     f.attrs.update(attrs)
     progress = f.create_group("progress")
     done = progress.create_dataset("done", data=np.zeros(len(tiles(grid.shape, tile)), np.uint8))
@@ -198,8 +237,9 @@ def _verify_partial(f: h5py.File) -> np.ndarray:
         reach = f["reachable"][sl]
         if not np.isin(reach, (0, 1)).all():
             raise MapFileError(f"chunk {k} is flagged done but its data is missing")
-        for name in XYZ_VARIABLES[:-1]:
-            f[name][sl]
+        for name in (*XYZ_VARIABLES[:-1], *PROJECTED_VARIABLES):
+            if name in f and name not in _FLAGS:
+                f[name][sl]
     return done
 
 # -- reading ------------------------------------------------------------------------------------
@@ -247,7 +287,9 @@ def map_summary(path: str | os.PathLike) -> dict:
             n_reach += int(np.count_nonzero(block == 1))
             n_seen += int(np.count_nonzero(block != 255))
         for name in ("best_measure", "worst_measure", "best_arm_angle",
-                     "best_natural_frequency"):
+                     "best_natural_frequency", "tip_residual", "projected_gradient_norm"):
+            if name not in f:  # arm-angle fields of projected-gradient maps and vice versa
+                continue
             lo, hi = np.inf, -np.inf
             for block in iter_blocks(f[name]):
                 vals = block[..., 0] if block.ndim == 4 else block

@@ -63,6 +63,7 @@ from .mapfile import (  # noqa: F401  (re-exported: the file layout and readers 
     LAYOUT_VERSION,
     OBJECTIVE,
     PARTIAL_SUFFIX,
+    PROJECTED_VARIABLES,
     XYZ_VARIABLES,
     MapFileError,
     MapInUseError,
@@ -81,6 +82,7 @@ from .mapfile import (  # noqa: F401  (re-exported: the file layout and readers 
     tile_shape,
     tiles,
 )
+from .modal import modal_analysis
 from .model import Robot
 
 #: default evaluations (tips x arm angles) per chunk on the fused fast route, where only
@@ -93,6 +95,14 @@ SMALL_CHUNK_EVALUATIONS = 2**17
 #: default grid: points per axis over the shoulder-centred box of half-width l2 + l3
 DEFAULT_POINTS = 23
 DEFAULT_ANGLES = 36
+#: the mapper's redundancy resolvers: K-angle sweep (robots with an arm-angle IK) or
+#: :func:`racjax.resolve_redundancy` from S starts per tip (any redundant chain)
+RESOLVERS = ("arm-angle", "projected-gradient")
+#: projected-gradient maps: starts per tip, their seed, tips per chunk, reach tolerance (m)
+DEFAULT_STARTS = 8
+PROJECTED_SEED = 0
+PROJECTED_CHUNK = 64
+REACH_TOL = 1e-8
 
 
 # -- the grid -----------------------------------------------------------------------------------
@@ -201,9 +211,10 @@ def require_arm_angle_ik(robot: Robot) -> None:
         return
     why = find_arm_structure(robot)
     why = why if isinstance(why, str) else "arm_joints not set (load with arm='auto')"
-    raise ValueError(f"robot {robot.name!r} has no arm-angle IK ({why}); maps need one. For a "
-                     "general redundant chain use the projected-gradient resolver "
-                     "(racjax.resolve_redundancy)")
+    raise ValueError(f"robot {robot.name!r} has no arm-angle IK ({why}); arm-angle maps need "
+                     "one. For a general redundant chain use the projected-gradient resolver "
+                     "(racjax map --resolver projected-gradient --starts S with explicit "
+                     "--x/--y/--z; racjax.resolve_redundancy)")
 
 
 def count_geometrically_reachable(robot: Robot, grid: GridSpec) -> int:
@@ -323,11 +334,76 @@ def _summarise_tile(robot: Robot, tips: jax.Array, arm_angles: jax.Array, cos_ps
     return reduce_arm_angles(robot, tips, arm_angles, w, om, ok), (w if store_all else None)
 
 
+# -- the projected-gradient resolver's per-tile evaluation ---------------------------------------
+class ProjectedSummary(NamedTuple):
+    """Per-tip fields of a projected-gradient map (:data:`racjax.mapfile.PROJECTED_VARIABLES`).
+
+    best_measure: (T,) objective (lowest-frequency-first: mode-0 RAC measure), m/N;
+    best_joint_angles: (T, N) rad; best_natural_frequency: (T, m) rad/s; reachable: (T,) uint8,
+    1 where the chosen start converged with tip residual <= :data:`REACH_TOL` (the three best_*
+    fields are NaN where it is 0); converged: (T,) uint8; tip_residual: (T,) m;
+    projected_gradient_norm: (T,) m/N/rad (the last three kept for every tip, as diagnostics).
+    """
+
+    best_measure: np.ndarray
+    best_joint_angles: np.ndarray
+    best_natural_frequency: np.ndarray
+    reachable: np.ndarray
+    converged: np.ndarray
+    tip_residual: np.ndarray
+    projected_gradient_norm: np.ndarray
+
+
+_omega_batch = jax.jit(jax.vmap(lambda robot, q: modal_analysis(robot, q).omega,
+                                in_axes=(None, 0)))
+
+
+def projected_description(starts: int, seed: int = PROJECTED_SEED) -> dict:
+    """JSON-able identity of a projected-gradient job (part of the map's job fingerprint)."""
+    return {"name": "projected-gradient", "starts": int(starts), "seed": int(seed),
+            "start_distribution": "racjax.projected.random_starts (uniform in [-pi, pi])",
+            "objective": "lexicographic", "gtol": 1e-10, "residual_tol": 1e-10,
+            "reach_tol": REACH_TOL, "max_iter": 500}
+
+
+def summarise_projected(robot: Robot, tips: np.ndarray, starts: np.ndarray,
+                        job: dict) -> ProjectedSummary:
+    """:func:`racjax.resolve_redundancy` of tips (T, 3) m from the shared starts (S, N) rad,
+    reduced to the map's per-tip fields (:class:`ProjectedSummary`, numpy arrays)."""
+    from .projected import resolve_redundancy
+
+    res = resolve_redundancy(robot, tips, starts, objective=job["objective"], gtol=job["gtol"],
+                             residual_tol=job["residual_tol"], max_iter=job["max_iter"])
+    ok = res.converged & (res.residual <= job["reach_tol"]) & np.isfinite(res.measure)
+    omega = np.asarray(_omega_batch(robot, jnp.asarray(res.q, robot.dtype)))
+    return ProjectedSummary(
+        best_measure=np.where(ok, res.measure, np.nan),
+        best_joint_angles=np.where(ok[:, None], res.q, np.nan),
+        best_natural_frequency=np.where(ok[:, None], omega, np.nan),
+        reachable=ok.astype(np.uint8), converged=res.converged.astype(np.uint8),
+        tip_residual=res.residual, projected_gradient_norm=res.projected_gradient)
+
+
+def _projected_tile_evaluator(robot: Robot, job: dict) -> Callable[[np.ndarray], Fetch]:
+    """``evaluate(tips (P, 3)) -> fetch`` for projected-gradient maps: every tip starts from the
+    same S seeded starts, so a tip's result does not depend on the tiling (resume-safe)."""
+    from .projected import random_starts
+
+    starts = random_starts(robot, 1, job["starts"], seed=job["seed"])[0]
+
+    def evaluate(tips: np.ndarray) -> Fetch:
+        summary = summarise_projected(robot, tips, starts, job)
+        return lambda: (summary, None)
+    return evaluate
+
+
 # -- job identity -------------------------------------------------------------------------------
 def job_description(robot: Robot, grid: GridSpec, store_all: bool,
-                    refine: dict | None = None) -> dict:
+                    refine: dict | None = None, resolver: dict | None = None) -> dict:
     """Everything that determines the map's data (JSON-able); its hash is the fingerprint.
-    ``refine``: :func:`racjax.resolver.refine_description` of a --refine job (else absent)."""
+    ``refine``: :func:`racjax.resolver.refine_description` of a --refine job (else absent);
+    ``resolver``: :func:`projected_description` of a projected-gradient job (absent: the
+    arm-angle sweep, so older arm-angle maps keep their fingerprints)."""
     description = {
         "layout_version": LAYOUT_VERSION,
         "robot_urdf_sha256": hashlib.sha256(robot.urdf.encode()).hexdigest(),
@@ -341,6 +417,8 @@ def job_description(robot: Robot, grid: GridSpec, store_all: bool,
     }
     if refine is not None:
         description["refine"] = refine
+    if resolver is not None:
+        description["resolver"] = resolver
     return description
 
 
@@ -372,9 +450,9 @@ def _test_hook() -> tuple[int, str] | None:
 
 def _open_job(out: str, partial: str, robot: Robot, grid: GridSpec, store_all: bool,
               tile: tuple[int, int, int], overwrite: bool, command: str,
-              log: Callable[[str], None], refine: dict | None = None
-              ) -> tuple[h5py.File, np.ndarray]:
-    description = job_description(robot, grid, store_all, refine)
+              log: Callable[[str], None], refine: dict | None = None,
+              resolver: dict | None = None) -> tuple[h5py.File, np.ndarray]:
+    description = job_description(robot, grid, store_all, refine, resolver)
     fingerprint = job_fingerprint(description)
     if os.path.exists(partial) and not overwrite:
         try:
@@ -422,7 +500,8 @@ def map_workspace(robot: Robot, grid: GridSpec, out: str | os.PathLike, *,
                   store_all: bool = False, chunk: int | None = None, overwrite: bool = False,
                   progress: bool = True, command: str = "",
                   log: Callable[[str], None] | None = None, refine: bool = False,
-                  limits=None) -> MapReport:
+                  limits=None, resolver: str = "arm-angle",
+                  starts: int = DEFAULT_STARTS) -> MapReport:
     """Evaluate the RAC measure over ``grid`` and write (or resume) the HDF5 map ``out``.
 
     Args:
@@ -440,6 +519,11 @@ def map_workspace(robot: Robot, grid: GridSpec, out: str | os.PathLike, *,
             nearest of the K angles), plus ``second_arm_angle`` / ``second_measure`` /
             ``ambiguous``; with ``limits`` (None, "urdf", "human" or (lower, upper)) also
             ``best_within_limits`` and ``best_feasible_arm_angle`` / ``_measure``.
+        resolver: "arm-angle" (the K-angle sweep above) or "projected-gradient":
+            :func:`racjax.resolve_redundancy` per tip from ``starts`` seeded random starts
+            (any redundant chain, no arm-angle IK needed; ``grid.num_angles`` is ignored, there
+            is no arm_angle coordinate; fields :class:`ProjectedSummary`; not with
+            ``store_all``, ``refine`` or ``limits``; default chunk :data:`PROJECTED_CHUNK`).
 
     Raises:
         MapFileError: ``out`` or its partial file holds a different job (and not
@@ -449,14 +533,26 @@ def map_workspace(robot: Robot, grid: GridSpec, out: str | os.PathLike, *,
     log = log or (lambda msg: print(msg, file=sys.stderr))
     out = os.fspath(out)
     partial = out + PARTIAL_SUFFIX
-    require_arm_angle_ik(robot)
+    if resolver not in RESOLVERS:
+        raise ValueError(f"--resolver {resolver!r}: expected one of {', '.join(RESOLVERS)}")
+    projected = resolver == "projected-gradient"
+    if projected:
+        if store_all or refine or limits is not None:
+            raise ValueError("--store-all, --refine and --limits apply to the arm-angle "
+                             "resolver only, not to --resolver projected-gradient")
+        if int(starts) < 1:
+            raise ValueError(f"--starts {starts}: need at least 1 start per tip")
+        grid = GridSpec(grid.x, grid.y, grid.z, num_angles=1)
+    else:
+        require_arm_angle_ik(robot)
+    resolver_job = projected_description(starts) if projected else None
     parent = os.path.dirname(os.path.abspath(out))
     if not os.path.isdir(parent):
         raise MapFileError(f"--out {out}: directory {parent} does not exist")
     from . import resolver as _resolver  # --refine (imported here: resolver imports grid)
 
     refine_job = _resolver.refine_description(robot, limits) if refine else None
-    description = job_description(robot, grid, store_all, refine_job)
+    description = job_description(robot, grid, store_all, refine_job, resolver_job)
     if os.path.exists(out) and not overwrite:
         fp, old, complete = _read_fingerprint(out)
         if fp == job_fingerprint(description) and complete:
@@ -465,13 +561,15 @@ def map_workspace(robot: Robot, grid: GridSpec, out: str | os.PathLike, *,
         raise MapFileError(f"{out} exists and holds a different map (differs in: "
                            f"{_differences(old, description)}); use --overwrite to replace "
                            "it, or choose another --out")
-    if count_geometrically_reachable(robot, grid) == 0:
+    if not projected and count_geometrically_reachable(robot, grid) == 0:
         s = np.asarray(shoulder_frame(robot)[0])
         l2, l3 = (float(v) for v in arm_lengths(robot))
         raise ValueError(f"no tip of the grid is within reach: the arm reaches distances "
                          f"{abs(l2 - l3):.4g} to {l2 + l3:.4g} m from the shoulder "
                          f"({s[0]:.4g}, {s[1]:.4g}, {s[2]:.4g}) m")
-    K = grid.num_angles
+    K = resolver_job["starts"] if projected else grid.num_angles  # evaluations per tip
+    if chunk is None and projected:
+        chunk = PROJECTED_CHUNK
     if chunk is None:
         fused_fast = not _reference_route() and resolve_method(robot, "auto") == "fast"
         chunk = max(1, (DEFAULT_CHUNK_EVALUATIONS if fused_fast else SMALL_CHUNK_EVALUATIONS)
@@ -481,7 +579,7 @@ def map_workspace(robot: Robot, grid: GridSpec, out: str | os.PathLike, *,
         raise ValueError(f"--chunk {chunk}: must be >= 1")
     tile = tile_shape(grid.shape, chunk)
     f, done = _open_job(out, partial, robot, grid, store_all, tile, overwrite, command, log,
-                        refine_job)
+                        refine_job, resolver_job)
     if refine:  # the datasets --refine adds (created on a fresh file, present on resume)
         for name, (units, long_name) in _resolver.refined_variable_names(
                 refine_job["limits"] is not None).items():
@@ -501,11 +599,12 @@ def map_workspace(robot: Robot, grid: GridSpec, out: str | os.PathLike, *,
         angles = grid.arm_angles()
         padded = _padded_tips(int(np.prod(tile)), chunk)
         summarise = _resolver.make_refine_summary(limits) if refine else None
-        evaluate = _tile_evaluator(robot, angles, padded, store_all, summarise)
+        evaluate = (_projected_tile_evaluator(robot, resolver_job) if projected else
+                    _tile_evaluator(robot, angles, padded, store_all, summarise))
         reused = int(done.sum())
         todo = [k for k in range(len(slices)) if not done[k]]
         done_evals = sum(_tile_size(slices[k]) for k in range(len(slices)) if done[k]) * K
-        bar = tqdm(total=grid.num_evaluations, initial=done_evals, unit="eval",
+        bar = tqdm(total=grid.num_tips * K, initial=done_evals, unit="eval",
                    unit_scale=True, disable=not progress, desc="racjax map", file=sys.stderr,
                    dynamic_ncols=True, smoothing=0.1)
         # The kernel of chunk k + 1 runs (dispatched asynchronously) while a writer thread

@@ -45,7 +45,10 @@ def format_summary(s: dict) -> str:
          f"tip frame {a.get('tip_frame', '?')!r}"),
         f"passive    {passive}",
         f"grid       {_axis(g, 'x')}; {_axis(g, 'y')}; {_axis(g, 'z')}",
-        (f"angles     {K} arm angles 2 pi k / {K} rad  ->  {tips} tips x {K} = {tips * K} "
+        (f"resolver   projected-gradient, {a.get('starts', '?')} seeded starts per tip "
+         f"(racjax.resolve_redundancy), {tips} tips"
+         if a.get("resolver") == "projected-gradient" else
+         f"angles     {K} arm angles 2 pi k / {K} rad  ->  {tips} tips x {K} = {tips * K} "
          "evaluations"),
         (f"progress   {s['chunks_done']}/{s['chunks_total']} chunks ({pct:.1f} %), "
          f"{s['tips_computed']} of {tips} tips computed"),
@@ -56,8 +59,11 @@ def format_summary(s: dict) -> str:
                      f"({100 * frac:.1f} %)")
     labels = {"best_measure": "best measure (mode 0)", "worst_measure": "worst measure",
               "best_arm_angle": "best arm angle",
-              "best_natural_frequency": "best-config frequency (mode 0)"}
+              "best_natural_frequency": "best-config frequency (mode 0)",
+              "tip_residual": "tip residual", "projected_gradient_norm": "projected gradient"}
     for name, label in labels.items():
+        if name not in s["stats"]:  # not a field of this map's resolver
+            continue
         st = s["stats"].get(name)
         text = ("no reachable tip" if st is None else  # + 0.0 prints -0.0 as 0
                 f"{st[0] + 0.0:.6g} .. {st[1] + 0.0:.6g} {st[2]}")

@@ -18,6 +18,9 @@ from ..mapping import (
     DEFAULT_ANGLES,
     DEFAULT_CHUNK_EVALUATIONS,
     DEFAULT_POINTS,
+    DEFAULT_STARTS,
+    PROJECTED_CHUNK,
+    RESOLVERS,
     SMALL_CHUNK_EVALUATIONS,
     GridSpec,
     default_grid,
@@ -65,6 +68,14 @@ def register(subparsers) -> None:
     p.add_argument("--limits", default=None, choices=("urdf", "human"),
                    help="with --refine: joint limits (URDF <limit> tags or the human-like "
                         "preset of the paper robot); adds best_feasible_* fields")
+    p.add_argument("--resolver", default="arm-angle", choices=RESOLVERS,
+                   help="arm-angle (default: sweep of K arm angles; needs an arm-angle IK) or "
+                        "projected-gradient (racjax.resolve_redundancy from --starts seeded "
+                        "starts per tip; any redundant chain; needs --x, --y and --z; "
+                        f"default chunk {PROJECTED_CHUNK} tips)")
+    p.add_argument("--starts", default=str(DEFAULT_STARTS), metavar="S",
+                   help=f"with --resolver projected-gradient: starts per tip (default "
+                        f"{DEFAULT_STARTS})")
     if hasattr(p, "_negative_number_matcher"):
         p._negative_number_matcher = _NEGATIVE_VALUE
     p.set_defaults(func=run)
@@ -115,7 +126,15 @@ def grid_from_args(robot: Robot, args: argparse.Namespace) -> GridSpec:
         raise CliError(f"--angles {args.angles!r}: expected an integer K >= 1") from None
     if angles < 1:
         raise CliError(f"--angles {angles}: need at least 1 arm angle")
-    base = default_grid(robot, num_angles=angles)
+    if getattr(args, "resolver", "arm-angle") == "projected-gradient":
+        missing = [f"--{a}" for a in "xyz" if getattr(args, a) is None]
+        if missing:  # the default box is built around the shoulder of an arm-angle arm
+            raise CliError(f"--resolver projected-gradient needs explicit tip ranges "
+                           f"(missing {', '.join(missing)})")
+        angles = 1  # no arm-angle coordinate
+        base = None
+    else:
+        base = default_grid(robot, num_angles=angles)
     try:
         axes = {a: parse_axis(getattr(args, a), a) if getattr(args, a) is not None
                 else getattr(base, a) for a in "xyz"}
@@ -133,7 +152,11 @@ def canonical_command(args: argparse.Namespace, grid: GridSpec) -> str:
         words += ["--tip", args.tip]
     for a in "xyz":
         words.append(f"--{a}={getattr(grid, a).text()}")
-    words += ["--angles", str(grid.num_angles)]
+    projected = getattr(args, "resolver", "arm-angle") == "projected-gradient"
+    if projected:
+        words += ["--resolver", "projected-gradient", "--starts", str(args.starts)]
+    else:
+        words += ["--angles", str(grid.num_angles)]
     words += [flag for flag, on in (("--store-all", args.store_all), ("--quiet", args.quiet),
                                     ("--overwrite", args.overwrite)) if on]
     if args.chunk is not None:
@@ -191,8 +214,18 @@ def run(args: argparse.Namespace) -> int:
         if chunk < 1:
             raise CliError(f"--chunk {args.chunk!r}: expected an integer >= 1 (tips per chunk)")
     robot = load_robot(args.robot, args.passive, args.tip)
+    projected = args.resolver == "projected-gradient"
     try:
-        require_arm_angle_ik(robot)
+        starts = int(args.starts)
+    except ValueError:
+        starts = 0
+    if starts < 1:
+        raise CliError(f"--starts {args.starts!r}: expected an integer S >= 1 (starts per tip)")
+    if projected and (args.refine or args.limits or args.store_all):
+        raise CliError("--refine, --limits and --store-all apply to --resolver arm-angle only")
+    try:
+        if not projected:
+            require_arm_angle_ik(robot)
     except ValueError as exc:
         raise CliError(str(exc)) from None
     grid = grid_from_args(robot, args)
@@ -202,7 +235,7 @@ def run(args: argparse.Namespace) -> int:
         report = map_workspace(robot, grid, args.out, store_all=args.store_all, chunk=chunk,
                                overwrite=args.overwrite, progress=not args.quiet,
                                command=canonical_command(args, grid), refine=args.refine,
-                               limits=args.limits)
+                               limits=args.limits, resolver=args.resolver, starts=starts)
     except ValueError as exc:  # MapFileError, unreachable grid
         raise CliError(str(exc)) from None
     except OSError as exc:  # cannot create or write the file (the partial file is kept)
