@@ -56,6 +56,8 @@ from .limits import JointLimits, human_like_limits, urdf_limits, within_limits  
 from .objectives import Objective  # noqa: E402
 from .resolver import ArmAngleResult, best_arm_angle  # noqa: E402
 from .projected import RedundancyResult, resolve_redundancy  # noqa: E402
+from .lookup import LookupResult, LookupTable  # noqa: E402
+from .design import OptimalMeasure, OptimalMeasureGrad, optimal_measure, optimal_measure_grad  # noqa: E402
 
 __version__ = "0.1.0"
 
@@ -72,6 +74,8 @@ __all__ = [
     "stability_margin",
     "ArmAngleResult", "JointLimits", "Objective", "best_arm_angle", "human_like_limits",
     "urdf_limits", "within_limits", "RedundancyResult", "resolve_redundancy",
+    "LookupResult", "LookupTable", "OptimalMeasure", "OptimalMeasureGrad", "optimal_measure",
+    "optimal_measure_grad",
 ]
 
 # The closed-loop simulation imports diffrax: load it lazily (racjax.reproduce is a module).
