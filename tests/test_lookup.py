@@ -86,8 +86,8 @@ def refined_table(paper):
 
 def test_off_grid_accuracy_within_reported_error(refined_table, paper):
     # README, "Lookup tables and design gradients", 4 cm row (over points not flagged as peak
-    # switches): median / p95 |dpsi| 1.8e-3 / 9.8e-3 rad, p95 |dw| 3.4e-3 m/N, p95 loss
-    # 2.6e-6 m/N. A sample of 60 points stays within 1.5 times those.
+    # switches): median / p95 |dpsi| 1.8e-3 / 1.0e-2 rad, p95 |dw| 3.0e-3 m/N, p95 loss
+    # 3.2e-6 m/N. A sample of 60 points stays within 1.5 times those.
     rng = np.random.default_rng(7)
     tips = rng.uniform(BOX[:, 0], BOX[:, 1], (60, 3))
     res = refined_table(tips)
@@ -97,15 +97,15 @@ def test_off_grid_accuracy_within_reported_error(refined_table, paper):
     assert calm.sum() >= 40
     dpsi = np.abs(wrap(np.asarray(res.arm_angle) - opt.arm_angle))[calm]
     dw = np.abs(np.asarray(res.measure) - opt.measure)[calm]
-    assert np.median(dpsi) < 1.5 * 1.8e-3 and np.percentile(dpsi, 95) < 1.5 * 9.8e-3
-    assert np.percentile(dw, 95) < 1.5 * 3.4e-3
+    assert np.median(dpsi) < 1.5 * 1.8e-3 and np.percentile(dpsi, 95) < 1.5 * 1.0e-2
+    assert np.percentile(dw, 95) < 1.5 * 3.0e-3
     assert np.median(dpsi) > 1e-5  # interpolation error is real: not comparing a node with itself
     # the tip is exact whatever the angle error
     reached = jax.vmap(racjax.tip_position, in_axes=(None, 0))(paper, res.q)
     np.testing.assert_allclose(np.asarray(reached), tips, atol=1e-12)
     # using the table's angle costs a little robustness, never gains any
     loss = opt.measure - objective_on_pairs(paper, tips, res.arm_angle)
-    assert np.all(loss >= -1e-15) and np.percentile(loss[calm], 95) < 1.5 * 2.6e-6
+    assert np.all(loss >= -1e-15) and np.percentile(loss[calm], 95) < 1.5 * 3.2e-6
 
 
 def synthetic(paper, psi, w=None, reachable=None, threshold=np.pi / 2):
