@@ -106,6 +106,10 @@ def test_other_starts_is_another_job_and_info_works(pg_map, capsys, tmp_path):
     text = capsys.readouterr().out
     assert "4 seeded starts per tip" in text and "reachable  2 of 4" in text
     assert "arm angle" not in text
+    # racjax plot draws best arm angles, which this map has not: refused with one line
+    assert main(["plot", str(pg_map), "--slice", "z=1.2", "--out",
+                 str(tmp_path / "p.png")]) == 2
+    assert "has no variable best_arm_angle" in capsys.readouterr().err
 
 
 def test_cli_refusals(capsys, tmp_path):

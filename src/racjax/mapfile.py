@@ -13,6 +13,9 @@ this module owns what is on disk:
 * readers (:func:`open_map`, :func:`map_summary`, :func:`read_slice`) that accept complete and
   unfinished (``.partial``) maps with bounded memory.
 
+Maps of ``--resolver projected-gradient`` have no ``arm_angle`` coordinate and the variables
+of :data:`PROJECTED_VARIABLES` instead (root attributes ``resolver``, ``starts``).
+
 Everything here is re-exported by :mod:`racjax.mapping` (``from racjax.mapping import ...``
 keeps working).
 """
@@ -339,6 +342,10 @@ def read_slice(path: str | os.PathLike, axis: str = "z", value: float | None = N
         k = len(coords) // 2 if value is None else int(np.argmin(np.abs(coords - value)))
         others = [a for a in "xyz" if a != axis]
         index = tuple(k if a == axis else slice(None) for a in "xyz")
+        missing = [n for n in names if n not in f]
+        if missing:  # e.g. best_arm_angle of a projected-gradient map
+            raise MapFileError(f"{f.filename} has no variable {', '.join(missing)} (a "
+                               f"{f.attrs.get('resolver', 'arm-angle')} map)")
         fields = {n: f[n][index] for n in names}
         attrs = {k2: (v.decode() if isinstance(v, bytes) else v) for k2, v in f.attrs.items()}
         return MapSlice(axis, float(coords[k]), float(coords[k] if value is None else value),

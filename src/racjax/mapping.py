@@ -28,6 +28,11 @@ grid, number of arm angles, ``store_all``, precision. A different job into an ex
 (complete or partial) is refused unless ``overwrite``; the old complete file is replaced only
 when the new one is complete.
 
+Projected-gradient maps (``resolver="projected-gradient"``, robots without an arm-angle IK):
+the same job loop with another per-tile evaluator, :func:`_projected_tile_evaluator`
+(:func:`racjax.resolve_redundancy` from S seeded starts per tip, :class:`ProjectedSummary`);
+the resolver, S, the seed and the tolerances join the fingerprint.
+
 Test hook (tests only): ``RACJAX_TEST_STOP="N:MODE"`` stops after N tiles of this run, MODE
 ``interrupt`` (raise KeyboardInterrupt), ``exit`` (``os._exit(137)``, as kill -9) or ``mid``
 (``os._exit(137)`` after writing tile N + 1's data but before its done flag).

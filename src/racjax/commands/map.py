@@ -2,7 +2,8 @@
 
 With only ``--out`` it maps the paper robot over the default workspace of
 :func:`racjax.mapping.default_grid` (a cube of half-width l2 + l3 = 0.55 m around the shoulder,
-23 points per axis, 36 arm angles: 438 012 evaluations).
+23 points per axis, 36 arm angles: 438 012 evaluations). ``--resolver projected-gradient
+--starts S`` maps robots without an arm-angle IK (:func:`racjax.resolve_redundancy` per tip).
 """
 
 from __future__ import annotations
