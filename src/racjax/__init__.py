@@ -14,11 +14,11 @@ if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
                                " --xla_cpu_multi_thread_eigen=false").strip()
 
-import jax  # noqa: E402
+import jax
 
 jax.config.update("jax_enable_x64", True)
 
-from .arm_angle import (  # noqa: E402
+from .arm_angle import (
     arm_angle_ik,
     arm_angle_of,
     detect_arm,
@@ -26,56 +26,108 @@ from .arm_angle import (  # noqa: E402
     other_branch,
     shoulder_frame,
 )
-from .dynamics import (  # noqa: E402
+from .design import OptimalMeasure, OptimalMeasureGrad, optimal_measure, optimal_measure_grad
+from .dynamics import (
     coriolis_centrifugal,
     gravity_torque,
     kinetic_energy,
     mass_matrix,
     potential_energy,
 )
-from .grid import GridResult, measure_on_grid  # noqa: E402
-from .kinematics import (  # noqa: E402
+from .grid import GridResult, measure_on_grid
+from .kinematics import (
     forward_kinematics,
     joint_positions,
     tip_jacobian,
     tip_position,
 )
-from .mapping import GridSpec, map_summary, map_workspace, read_slice, summarise_chunk  # noqa: E402
-from .measure import (  # noqa: E402
+from .limits import JointLimits, human_like_limits, urdf_limits, within_limits
+from .lookup import LookupResult, LookupTable
+from .mapping import GridSpec, map_summary, map_workspace, read_slice, summarise_chunk
+from .measure import (
+    measure_from_modes,
+    measure_from_residue,
     passivity_index,
     positive_real_conditions,
     rac_measure,
     rank_one_measure,
-    measure_from_modes,
-    measure_from_residue,
 )
-from .modal import Modes, modal_analysis, modal_transfer_matrix, state_space_matrices, transfer_matrix  # noqa: E402
-from .model import Robot  # noqa: E402
-from .urdf import load_urdf, paper_config, paper_robot, parse_urdf  # noqa: E402
-from .limits import JointLimits, human_like_limits, urdf_limits, within_limits  # noqa: E402
-from .objectives import Objective  # noqa: E402
-from .resolver import ArmAngleResult, best_arm_angle  # noqa: E402
-from .projected import RedundancyResult, resolve_redundancy  # noqa: E402
-from .lookup import LookupResult, LookupTable  # noqa: E402
-from .design import OptimalMeasure, OptimalMeasureGrad, optimal_measure, optimal_measure_grad  # noqa: E402
+from .modal import (
+    Modes,
+    modal_analysis,
+    modal_transfer_matrix,
+    state_space_matrices,
+    transfer_matrix,
+)
+from .model import Robot
+from .objectives import Objective
+from .projected import RedundancyResult, resolve_redundancy
+from .resolver import ArmAngleResult, best_arm_angle
+from .urdf import load_urdf, paper_config, paper_robot, parse_urdf
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "GridResult", "Modes", "Robot", "measure_on_grid", "arm_angle_ik", "arm_angle_of", "coriolis_centrifugal", "detect_arm",
-    "elbow_position", "forward_kinematics", "gravity_torque", "joint_positions",
-    "kinetic_energy", "load_urdf", "mass_matrix", "measure_from_modes", "measure_from_residue",
-    "modal_analysis", "modal_transfer_matrix", "other_branch", "paper_config", "paper_robot",
-    "parse_urdf", "passivity_index", "positive_real_conditions", "potential_energy",
-    "rac_measure", "rank_one_measure", "shoulder_frame", "state_space_matrices", "tip_jacobian",
-    "tip_position", "transfer_matrix", "__version__",
-    "GridSpec", "map_summary", "map_workspace", "read_slice", "summarise_chunk",
-    "ClosedLoopEigen", "Simulation", "closed_loop_eigenvalues", "release_state", "simulate",
-    "stability_margin",
-    "ArmAngleResult", "JointLimits", "Objective", "best_arm_angle", "human_like_limits",
-    "urdf_limits", "within_limits", "RedundancyResult", "resolve_redundancy",
-    "LookupResult", "LookupTable", "OptimalMeasure", "OptimalMeasureGrad", "optimal_measure",
+    "ArmAngleResult",
+    "ClosedLoopEigen",
+    "GridResult",
+    "GridSpec",
+    "JointLimits",
+    "LookupResult",
+    "LookupTable",
+    "Modes",
+    "Objective",
+    "OptimalMeasure",
+    "OptimalMeasureGrad",
+    "RedundancyResult",
+    "Robot",
+    "Simulation",
+    "__version__",
+    "arm_angle_ik",
+    "arm_angle_of",
+    "best_arm_angle",
+    "closed_loop_eigenvalues",
+    "coriolis_centrifugal",
+    "detect_arm",
+    "elbow_position",
+    "forward_kinematics",
+    "gravity_torque",
+    "human_like_limits",
+    "joint_positions",
+    "kinetic_energy",
+    "load_urdf",
+    "map_summary",
+    "map_workspace",
+    "mass_matrix",
+    "measure_from_modes",
+    "measure_from_residue",
+    "measure_on_grid",
+    "modal_analysis",
+    "modal_transfer_matrix",
+    "optimal_measure",
     "optimal_measure_grad",
+    "other_branch",
+    "paper_config",
+    "paper_robot",
+    "parse_urdf",
+    "passivity_index",
+    "positive_real_conditions",
+    "potential_energy",
+    "rac_measure",
+    "rank_one_measure",
+    "read_slice",
+    "release_state",
+    "resolve_redundancy",
+    "shoulder_frame",
+    "simulate",
+    "stability_margin",
+    "state_space_matrices",
+    "summarise_chunk",
+    "tip_jacobian",
+    "tip_position",
+    "transfer_matrix",
+    "urdf_limits",
+    "within_limits",
 ]
 
 # The closed-loop simulation imports diffrax: load it lazily (racjax.reproduce is a module).

@@ -168,7 +168,7 @@ def arm_angle_ik(robot: Robot, tip: jax.Array, psi: jax.Array) -> tuple[jax.Arra
 def other_branch(robot: Robot, q: jax.Array) -> jax.Array:
     """The same physical configuration on the other shoulder branch (t1+pi, pi-t2, t3+pi)."""
     s1, s2, s3, _ = _require_arm(robot)
-    wrap = lambda x: jnp.arctan2(jnp.sin(x), jnp.cos(x))  # noqa: E731
+    wrap = lambda x: jnp.arctan2(jnp.sin(x), jnp.cos(x))
     return q.at[s1].set(wrap(q[s1] + jnp.pi)).at[s2].set(wrap(jnp.pi - q[s2])).at[s3].set(
         wrap(q[s3] + jnp.pi))
 
