@@ -18,12 +18,17 @@ PSI = jnp.linspace(-np.pi, np.pi, 3601)  # 0.1 degree
 
 
 def _sweep(robot):
+    # One modal analysis per compiled program: independent batched LAPACK calls in one vmapped
+    # program can deadlock jaxlib 0.10.2's CPU runtime (README "Troubleshooting").
     def one(psi):
         q, ok = racjax.arm_angle_ik(robot, TIP, psi)
         modes = racjax.modal_analysis(robot, q)
-        w_other = racjax.rac_measure(robot, racjax.other_branch(robot, q))[0]
-        return q, ok, racjax.rac_measure(robot, q)[0], modes.omega[0], modes.singular, w_other
-    return jax.jit(jax.vmap(one))(PSI)
+        return q, ok, racjax.measure_from_modes(modes)[0], modes.omega[0], modes.singular
+
+    q, ok, w, omega, singular = jax.jit(jax.vmap(one))(PSI)
+    other = jax.jit(jax.vmap(lambda x: racjax.other_branch(robot, x)))(q)
+    w_other = jax.jit(jax.vmap(lambda x: racjax.rac_measure(robot, x)[0]))(other)
+    return q, ok, w, omega, singular, w_other
 
 
 @pytest.fixture(scope="module")
