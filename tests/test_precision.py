@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import racjax
-from racjax.modal import partition, singularity_thresholds
+from racjax.modal import _after, partition, singularity_thresholds
 
 N = 1000
 
@@ -22,8 +22,10 @@ def _evaluate(robot, tip, psi):
     q, ok = racjax.arm_angle_ik(robot, tip, psi)
     modes = racjax.modal_analysis(robot, q)
     blocks = partition(robot, q)
-    ev = jnp.linalg.eigvalsh(blocks.M_aa)
-    sv = jnp.linalg.svd(blocks.J_v, compute_uv=False)
+    # chain the LAPACK calls by data dependency: independent batched LAPACK kernels in one
+    # program can deadlock jaxlib's CPU runtime (README "Troubleshooting")
+    ev = jnp.linalg.eigvalsh(_after(blocks.M_aa, modes.omega))
+    sv = jnp.linalg.svd(_after(blocks.J_v, ev), compute_uv=False)
     return (q, ok, racjax.measure_from_modes(modes), modes.omega, modes.singular,
             ev[0] / ev[-1], sv[-1] / sv[0])
 
