@@ -20,10 +20,10 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import time
 
 import jax
 import numpy as np
+from benchmark import timed  # scripts/benchmark.py: median wall time after a warm-up
 
 import racjax
 
@@ -52,14 +52,6 @@ def random_tips(robot, n: int, seed: int = 0) -> np.ndarray:
     return s + d * rng.uniform(0.08, 0.52, size=(n, 1))
 
 
-def timed(fn, repeats: int) -> float:
-    fn()  # compile / warm up
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
 
 
 def main(argv=None) -> int:
