@@ -302,80 +302,111 @@ def _rank_one(c, b):
     return jnp.where(near, -_dot(cx, cx) / jnp.where(near, norms - cb, 1.0), -cb - norms)
 
 
-def fast_chunk(robot: Robot, tips: jax.Array, cos_psi: jax.Array, sin_psi: jax.Array,
-               eig: str = "auto"):
-    """RAC measure for tips (B, 3) m x arm angles given by cos_psi, sin_psi (K,).
+def tip_coefficients(robot: Robot, tips: jax.Array) -> dict:
+    """Per-tip coefficients of the per-(tip, psi) inputs (module docstring, step 3).
 
-    Returns (measure (B, K, m) m/N, omega (B, K, m) rad/s, valid (B, K) bool), NaN where not
-    valid. Pure jnp: jit it (``fast_chunk_jit``, ``eig`` static); runs unchanged on CPU and GPU.
-    ``eig``: the m x m eigenproblem for m > 1, ``"auto"`` (closed form for m = 2, batched
-    ``eigh`` beyond) or ``"eigh"`` (always batched ``eigh``; for checking the closed form).
+    Every per-(tip, psi) input is a trigonometric polynomial of psi with per-tip coefficients:
+    c_j, b_j (3-vectors, j < m) are ``y0 + cos(psi) y1 + sin(psi) y2`` and the reduced passive
+    mass S_ij is ``e0 + c e1 + s e2 + c^2 e11 + s^2 e22 + c s e12`` (m/N per unit passive
+    rate, as the generic route's S).
+
+    Args:
+        robot: a model for which :func:`fast_path_reason` is None.
+        tips: (B, 3) desired tip positions, world frame, m.
+
+    Returns:
+        {"c": [m][3 (y0, y1, y2)][3 components] arrays (B,), "b": the same, "S": {(i, j), i <= j:
+        6-tuple of (B,) as above}, "ok": (B,) bool (reachable and regular), "stiffness": (B, m)
+        N/m (the robot's, repeated)}: a pytree whose leaves all have the leading tip axis, so
+        ``jax.tree.map(lambda a: a[rows], coef)`` selects tips.
     """
     k = _robot_constants(robot)
     t = _per_tip(k, tips)
     m = robot.num_passive
-    cp, sp = cos_psi[None, :], sin_psi[None, :]
     Ht, At, r_u = t["H"], t["A"], t["r_u"]
     IminusH = [[(1.0 if i == j else 0.0) - Ht[i][j] for j in range(3)] for i in range(3)]
-    Omega, V = k["Omega"], k["V"]
-    ok = t["ok"]
     # Per passive joint j: coefficients (per tip) of c_j, b_j and A V_j in (1, cos, sin).
     cs, bs, Vs, AVs = [], [], [], []
     for j in range(m):
-        Vy = _rotating(t, _const_vec(V[j]))
-        Oy = _rotating(t, _const_vec(Omega[j]))
+        Vy = _rotating(t, _const_vec(k["V"][j]))
+        Oy = _rotating(t, _const_vec(k["Omega"][j]))
         cs.append([_lin(IminusH, y) for y in Vy])
         bs.append([_add(_cross(oy, r_u), _lin(Ht, vy)) for oy, vy in zip(Oy, Vy)])
         Vs.append(Vy)
         AVs.append([_lin(At, y) for y in Vy])
+    # S_ij(psi) = S_base_ij + (V_i0 + c V_i1 + s V_i2)^T A (V_j0 + c V_j1 + s V_j2).
+    S = {}
+    for i in range(m):
+        for j in range(i, m):
+            e = [[_dot(Vs[i][p], AVs[j][q]) for q in range(3)] for p in range(3)]
+            S[i, j] = (k["M_pp_base"][i, j] + e[0][0], e[0][1] + e[1][0], e[0][2] + e[2][0],
+                       e[1][1], e[2][2], e[1][2] + e[2][1])
+    stiffness = jnp.broadcast_to(k["stiffness"], (tips.shape[0], m))
+    return {"c": cs, "b": bs, "S": S, "ok": t["ok"], "stiffness": stiffness}
 
-    def expand(coef):  # (y0, y1, y2) per tip -> vector of (B, K)
-        y0, y1, y2 = coef
+
+def psi_stage(coef: dict, cos_psi: jax.Array, sin_psi: jax.Array, eig: str = "auto"):
+    """RAC measure from per-tip coefficients at arm angles given by their cos and sin.
+
+    Args:
+        coef: :func:`tip_coefficients` of B tips (leaves (B,)).
+        cos_psi, sin_psi: arrays broadcastable against (B, 1): (1, K) for K arm angles shared by
+            all tips (the sweep of :func:`fast_chunk`), (B, Q) for per-tip angles (the Newton
+            iterations of :mod:`racjax.resolver`).
+        eig: the m x m eigenproblem for m > 1, ``"auto"`` (closed form for m = 2, batched
+            ``eigh`` beyond) or ``"eigh"`` (always batched ``eigh``; for checking the closed
+            form).
+
+    Returns:
+        (measure (B, Q, m) m/N, omega (B, Q, m) rad/s, valid (B, Q) bool), NaN where not valid.
+    """
+    m = len(coef["c"])
+    cp, sp = cos_psi, sin_psi
+    dtype = jnp.result_type(cp)
+    stiffness = coef["stiffness"][:, None, :]  # (B, 1, m)
+
+    def expand(y):  # (y0, y1, y2) per tip -> vector of (B, Q)
+        y0, y1, y2 = y
         return tuple(y0[i][:, None] + cp * y1[i][:, None] + sp * y2[i][:, None] for i in range(3))
 
-    # S_ij(psi) = S_base_ij + (V_i0 + c V_i1 + s V_i2)^T A (V_j0 + c V_j1 + s V_j2).
     c2, s2, csp = cp * cp, sp * sp, cp * sp
     S = [[None] * m for _ in range(m)]
     for i in range(m):
         for j in range(i, m):
-            e = [[_dot(Vs[i][p], AVs[j][q]) for q in range(3)] for p in range(3)]
-            S[i][j] = S[j][i] = (k["M_pp_base"][i, j] + e[0][0][:, None]
-                                 + cp * (e[0][1] + e[1][0])[:, None]
-                                 + sp * (e[0][2] + e[2][0])[:, None]
-                                 + c2 * e[1][1][:, None] + s2 * e[2][2][:, None]
-                                 + csp * (e[1][2] + e[2][1])[:, None])
-    c_vec = [expand(cs[j]) for j in range(m)]
-    b_vec = [expand(bs[j]) for j in range(m)]
-    okk = ok[:, None]
+            e0, e1, e2, e11, e22, e12 = (x[:, None] for x in coef["S"][i, j])
+            S[i][j] = S[j][i] = e0 + cp * e1 + sp * e2 + c2 * e11 + s2 * e22 + csp * e12
+    c_vec = [expand(coef["c"][j]) for j in range(m)]
+    b_vec = [expand(coef["b"][j]) for j in range(m)]
+    okk = coef["ok"][:, None]
+    nan = jnp.asarray(jnp.nan, dtype)
     if m == 1:
         Sv = S[0][0]
         good = okk & (Sv > 0)
         inv_S = 1.0 / jnp.where(good, Sv, 1.0)  # phi^2: R = -(c phi)(b phi)^T
         w = _rank_one(c_vec[0], b_vec[0]) * inv_S
-        om = jnp.sqrt(k["stiffness"][0] * inv_S)
-        nan = jnp.asarray(jnp.nan, tips.dtype)
+        om = jnp.sqrt(stiffness[..., 0] * inv_S)
         return (jnp.where(good, w, nan)[..., None], jnp.where(good, om, nan)[..., None], good)
     # m > 1: K phi = omega^2 S phi via the symmetric K^-1/2 S K^-1/2 (as modal.reduced_modes):
     # eigenvalues mu = 1/omega^2, taken in descending order (omega ascending).
-    kis = 1.0 / jnp.sqrt(k["stiffness"])
-    nan = jnp.asarray(jnp.nan, tips.dtype)
+    kis = 1.0 / jnp.sqrt(stiffness)
     if m == 2 and eig == "auto":
-        mu, U = _eigh2(S[0][0] * kis[0] ** 2, S[0][1] * kis[0] * kis[1], S[1][1] * kis[1] ** 2)
+        k0, k1 = kis[..., 0], kis[..., 1]
+        mu, U = _eigh2(S[0][0] * k0**2, S[0][1] * k0 * k1, S[1][1] * k1**2)
         good = okk & jnp.isfinite(mu[1]) & (mu[1] > 0)
         mu = [jnp.where(good, x, 1.0) for x in mu]
-        phi = [[kis[j] * U[mode][j] / jnp.sqrt(mu[mode]) for mode in range(2)]
+        phi = [[kis[..., j] * U[mode][j] / jnp.sqrt(mu[mode]) for mode in range(2)]
                for j in range(2)]
         om = jnp.stack([1.0 / jnp.sqrt(x) for x in mu], -1)
     else:
         Smat = jnp.stack([jnp.stack([S[i][j] for j in range(m)], -1) for i in range(m)], -2)
-        Ssym = kis[:, None] * Smat * kis[None, :]
+        Ssym = kis[..., :, None] * Smat * kis[..., None, :]
         good = okk & jnp.all(jnp.isfinite(Ssym), axis=(-1, -2))
-        Ssym = jnp.where(good[..., None, None], Ssym, jnp.eye(m, dtype=tips.dtype))
+        Ssym = jnp.where(good[..., None, None], Ssym, jnp.eye(m, dtype=dtype))
         mu_a, U_a = jnp.linalg.eigh(Ssym)
         mu_a, U_a = mu_a[..., ::-1], U_a[..., ::-1]
         good = good & (mu_a[..., -1] > 0)
         mu_a = jnp.where(good[..., None], mu_a, 1.0)
-        phi_a = kis[:, None] * U_a / jnp.sqrt(mu_a)[..., None, :]  # (B, K, joint, mode)
+        phi_a = kis[..., :, None] * U_a / jnp.sqrt(mu_a)[..., None, :]  # (B, Q, joint, mode)
         phi = [[phi_a[..., j, mode] for mode in range(m)] for j in range(m)]
         om = 1.0 / jnp.sqrt(mu_a)
     ws = []
@@ -385,6 +416,17 @@ def fast_chunk(robot: Robot, tips: jax.Array, cos_psi: jax.Array, sin_psi: jax.A
         ws.append(_rank_one(cm, bm))
     w = jnp.where(good[..., None], jnp.stack(ws, -1), nan)
     return w, jnp.where(good[..., None], om, nan), good
+
+
+def fast_chunk(robot: Robot, tips: jax.Array, cos_psi: jax.Array, sin_psi: jax.Array,
+               eig: str = "auto"):
+    """RAC measure for tips (B, 3) m x arm angles given by cos_psi, sin_psi (K,).
+
+    Returns (measure (B, K, m) m/N, omega (B, K, m) rad/s, valid (B, K) bool), NaN where not
+    valid. Pure jnp: jit it (``fast_chunk_jit``, ``eig`` static); runs unchanged on CPU and GPU.
+    ``eig``: as :func:`psi_stage`.
+    """
+    return psi_stage(tip_coefficients(robot, tips), cos_psi[None, :], sin_psi[None, :], eig)
 
 
 def _eigh2(p, r, q):

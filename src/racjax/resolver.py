@@ -50,8 +50,11 @@ from .model import Robot
 from .objectives import Objective, as_objective, select, ties
 
 TWO_PI = 2.0 * np.pi
-#: batch size of the second pass for tips that need more than ``fast_iter`` refinement steps
-REPAIR_BATCH = 256
+#: candidate extrema per tip refined in the main pass (most tips have at most 2 peaks and 2
+#: troughs; further candidates go to the second pass). Affects speed only, not results.
+SLOTS = 4
+#: candidates per call of the second pass (those not converged after ``fast_iter`` steps)
+REPAIR_BATCH = 1024
 #: bracket width (rad) at which a bisection-only refinement counts as converged
 BRACKET_TOL = 1e-12
 
@@ -107,95 +110,36 @@ def _wrap(x: jax.Array) -> jax.Array:
 
 
 # ------------------------------------------------------------------------------------------
-# measure at per-tip arm angles psi (B, Q)
+# the measure at per-tip arm angles
 
 
-def _fast_coefficients(robot: Robot, k: dict, t: dict) -> dict:
-    """Per-tip coefficients of c_j, b_j and S in (1, cos psi, sin psi) (fast kernel stages).
+def _measure_context(robot: Robot, tips: jax.Array, route: str):
+    """What the measure at arm angles of these tips needs: a pytree with a leading tip axis
+    (per-tip coefficients of the fused kernel, or the tips themselves for the generic route),
+    so that ``jax.tree.map(lambda a: a[rows], ctx)`` selects tips."""
+    return fk.tip_coefficients(robot, tips) if route == "fast" else tips
 
-    The per-(tip, psi) inputs of :func:`racjax.fast_kernel.fast_chunk` are trigonometric
-    polynomials of psi with per-tip coefficients; computing these once per tip keeps the
-    Newton iterations at a few dozen flops per step.
+
+def _measure(robot: Robot, route: str, ctx, psi: jax.Array):
+    """Measure at per-tip arm angles psi (B, Q), or (1, Q) shared by all B tips of ``ctx``.
+
+    Returns (w (B, Q, m) m/N, omega (B, Q, m) rad/s, good (B, Q)), NaN where not valid.
     """
-    m = robot.num_passive
-    Ht, At, r_u = t["H"], t["A"], t["r_u"]
-    IminusH = [[(1.0 if i == j else 0.0) - Ht[i][j] for j in range(3)] for i in range(3)]
-    cs, bs, Vs, AVs = [], [], [], []
-    for j in range(m):
-        Vy = fk._rotating(t, fk._const_vec(k["V"][j]))
-        Oy = fk._rotating(t, fk._const_vec(k["Omega"][j]))
-        cs.append([fk._lin(IminusH, y) for y in Vy])
-        bs.append([fk._add(fk._cross(oy, r_u), fk._lin(Ht, vy)) for oy, vy in zip(Oy, Vy)])
-        Vs.append(Vy)
-        AVs.append([fk._lin(At, y) for y in Vy])
-    S = {}
-    for i in range(m):
-        for j in range(i, m):
-            e = [[fk._dot(Vs[i][p], AVs[j][q]) for q in range(3)] for p in range(3)]
-            S[i, j] = (k["M_pp_base"][i, j] + e[0][0], e[0][1] + e[1][0], e[0][2] + e[2][0],
-                       e[1][1], e[2][2], e[1][2] + e[2][1])
-    return {"c": cs, "b": bs, "S": S, "ok": t["ok"], "stiffness": k["stiffness"]}
-
-
-def _fast_psi_stage(m: int, coef: dict, cp: jax.Array, sp: jax.Array):
-    """Fused kernel at per-tip angles: cp, sp (B, Q) -> (w (B, Q, m), omega, good (B, Q)).
-
-    The per-(tip, psi) stage of :func:`racjax.fast_kernel.fast_chunk` with angles that differ
-    per tip (there they are shared by all tips); ``coef`` from :func:`_fast_coefficients`.
-    """
-    cs, bs = coef["c"], coef["b"]
-
-    def expand(coef):
-        y0, y1, y2 = coef
-        return tuple(y0[i][:, None] + cp * y1[i][:, None] + sp * y2[i][:, None]
-                     for i in range(3))
-
-    c2, s2, csp = cp * cp, sp * sp, cp * sp
-    S = [[None] * m for _ in range(m)]
-    for i in range(m):
-        for j in range(i, m):
-            e0, e1, e2, e11, e22, e12 = (x[:, None] for x in coef["S"][i, j])
-            S[i][j] = S[j][i] = e0 + cp * e1 + sp * e2 + c2 * e11 + s2 * e22 + csp * e12
-    c_vec = [expand(cs[j]) for j in range(m)]
-    b_vec = [expand(bs[j]) for j in range(m)]
-    okk = coef["ok"][:, None]
-    nan = jnp.asarray(jnp.nan, cp.dtype)
-    if m == 1:
-        Sv = S[0][0]
-        good = okk & (Sv > 0)
-        Ssafe = jnp.where(good, Sv, 1.0)
-        w = fk._rank_one(c_vec[0], b_vec[0]) / Ssafe
-        om = jnp.sqrt(coef["stiffness"][0] / Ssafe)
-        return (jnp.where(good, w, nan)[..., None], jnp.where(good, om, nan)[..., None], good)
-    kis = 1.0 / jnp.sqrt(coef["stiffness"])
-    Smat = jnp.stack([jnp.stack([S[i][j] for j in range(m)], -1) for i in range(m)], -2)
-    Ssym = kis[:, None] * Smat * kis[None, :]
-    good = okk & jnp.all(jnp.isfinite(Ssym), axis=(-1, -2))
-    Ssym = jnp.where(good[..., None, None], Ssym, jnp.eye(m, dtype=cp.dtype))
-    mu, U = jnp.linalg.eigh(Ssym)
-    mu, U = mu[..., ::-1], U[..., ::-1]
-    good = good & (mu[..., -1] > 0)
-    mu = jnp.where(good[..., None], mu, 1.0)
-    phi = kis[:, None] * U / jnp.sqrt(mu)[..., None, :]
-    ws = []
-    for mode in range(m):
-        cm = tuple(sum(c_vec[j][i] * phi[..., j, mode] for j in range(m)) for i in range(3))
-        bm = tuple(sum(b_vec[j][i] * phi[..., j, mode] for j in range(m)) for i in range(3))
-        ws.append(fk._rank_one(cm, bm))
-    w = jnp.where(good[..., None], jnp.stack(ws, -1), nan)
-    om = jnp.where(good[..., None], 1.0 / jnp.sqrt(mu), nan)
-    return w, om, good
+    if route == "fast":
+        return fk.psi_stage(ctx, jnp.cos(psi), jnp.sin(psi))
+    psi = jnp.broadcast_to(psi, (ctx.shape[0], psi.shape[1]))
+    per = jax.vmap(jax.vmap(evaluate, in_axes=(None, None, 0)), in_axes=(None, 0, 0))
+    return per(robot, ctx, psi)
 
 
 def _measure_fn(robot: Robot, tips: jax.Array, route: str):
-    """A function psi (B, Q) -> (w (B, Q, m), omega (B, Q, m), good (B, Q)) for these tips."""
-    if route == "fast":
-        k = fk._robot_constants(robot)
-        coef = _fast_coefficients(robot, k, fk._per_tip(k, tips))
-        m = robot.num_passive
-        return lambda psi: _fast_psi_stage(m, coef, jnp.cos(psi), jnp.sin(psi))
-    per = jax.vmap(jax.vmap(evaluate, in_axes=(None, None, 0)), in_axes=(None, 0, 0))
-    return lambda psi: per(robot, tips, psi)
+    """psi (B, Q) -> (w (B, Q, m), omega (B, Q, m), good (B, Q)) for these tips (B, 3)."""
+    ctx = _measure_context(robot, tips, route)
+    return lambda psi: _measure(robot, route, ctx, psi)
+
+
+# ------------------------------------------------------------------------------------------
+# safeguarded Halley refinement
 
 
 def _derivatives(F, x: jax.Array, order: int = 2) -> tuple:
@@ -213,14 +157,28 @@ def _derivatives(F, x: jax.Array, order: int = 2) -> tuple:
     return tuple(out)
 
 
-def _newton(F, x0, lo, hi, active, xtol: float, num_iter: int, early_exit: bool = False):
-    """Safeguarded Halley / Newton for max F on [lo, hi] (module docstring), arrays (B, Q).
+class _Search(NamedTuple):
+    """State of the safeguarded refinement of candidate extrema, arrays (B, C).
+
+    x: current angle (rad, not wrapped); lo, hi: bracket of the root of F'; done: converged
+    (or not active); iterations: steps taken.
+    """
+
+    x: jax.Array
+    lo: jax.Array
+    hi: jax.Array
+    done: jax.Array
+    iterations: jax.Array
+
+
+def _newton(F, s: _Search, xtol: float, num_iter: int, early_exit: bool = False) -> _Search:
+    """Safeguarded Halley / Newton steps for max F on [lo, hi] (module docstring).
 
     ``num_iter`` iterations: a fixed fori_loop (no per-iteration reduction over the batch) or,
-    with ``early_exit``, a while_loop that stops once every entry has converged. Entries that
-    are not ``active`` or have converged stay put. An entry has converged after a
-    step shorter than ``xtol`` (with cubic convergence its error is then far below xtol).
-    Returns (x, converged, iterations per entry).
+    with ``early_exit``, a while_loop that stops once every entry is done. Entries that are
+    done stay put. An entry is done after a step shorter than ``xtol`` (with cubic
+    convergence its error is then far below xtol) or when its bracket is narrower than
+    ``BRACKET_TOL``.
     """
 
     def body(_, state):
@@ -239,18 +197,18 @@ def _newton(F, x0, lo, hi, active, xtol: float, num_iter: int, early_exit: bool 
         use_step = concave & (xn >= lo) & (xn <= hi)
         finished = (use_step & (jnp.abs(step) <= xtol)) | (hi - lo <= BRACKET_TOL)
         xn = jnp.where(use_step, xn, 0.5 * (lo + hi))
-        return (jnp.where(done, x, xn), lo, hi, done | finished,
-                n + (~done).astype(jnp.int32))
+        return _Search(jnp.where(done, x, xn), jnp.where(done, state.lo, lo),
+                       jnp.where(done, state.hi, hi), done | finished,
+                       n + (~done).astype(jnp.int32))
 
-    init = (x0, lo, hi, ~active, jnp.zeros(x0.shape, jnp.int32))
     if early_exit:
-        def cond(state):
-            return (jnp.max(state[4]) < num_iter) & ~jnp.all(state[3])
+        start = s.iterations
 
-        x, lo, hi, done, n = jax.lax.while_loop(cond, lambda st: body(0, st), init)
-    else:
-        x, lo, hi, done, n = jax.lax.fori_loop(0, num_iter, body, init)
-    return x, done & active, n
+        def cond(state):
+            return (jnp.max(state.iterations - start) < num_iter) & ~jnp.all(state.done)
+
+        return jax.lax.while_loop(cond, lambda st: body(0, st), s)
+    return jax.lax.fori_loop(0, num_iter, body, s)
 
 
 def _parabola_vertex(fm, f0, fp, h):
@@ -265,7 +223,7 @@ def _feasibility(robot: Robot, limits: JointLimits, tips: jax.Array, psi: jax.Ar
     """Limit margin (B, Q) (best of the two joint branches) and the feasible branch's q."""
     ik = jax.vmap(jax.vmap(lambda tip, p: arm_angle_ik(robot, tip, p)[0], in_axes=(None, 0)),
                   in_axes=(0, 0))
-    q = ik(tips, psi)
+    q = ik(tips, jnp.broadcast_to(psi, (tips.shape[0], psi.shape[1])))
     q_other = jax.vmap(jax.vmap(lambda x: other_branch(robot, x)))(q)
     m1, m2 = limit_margin(limits, q), limit_margin(limits, q_other)
     margin = jnp.maximum(m1, m2)
@@ -278,55 +236,149 @@ def _take(x, idx):
     return jnp.take_along_axis(x, idx.reshape(idx.shape + (1,) * (x.ndim - 1)), axis=1)[:, 0]
 
 
-@partial(jax.jit, static_argnames=("route", "num_bracket", "num_peaks", "objective", "xtol",
-                                   "num_iter", "tie_tol", "num_boundaries",
-                                   "early_exit", "num_troughs"))
-def _resolve_chunk(robot: Robot, tips: jax.Array, lower, upper, *, route: str,
-                   num_bracket: int, num_peaks: int, objective: Objective, xtol: float,
-                   num_iter: int, tie_tol: float, num_boundaries: int,
-                   early_exit: bool = False, num_troughs: int = 4):
+def _take_rows(x, idx):
+    """x (B, K) at indices idx (B, Q) -> (B, Q)."""
+    return jnp.take_along_axis(x, idx, axis=1)
+
+
+def _largest(values: jax.Array, n: int):
+    """The n largest entries of each row of values (B, K), descending: (values, indices),
+    both (B, n); -inf values where a row has fewer finite entries.
+
+    Repeated argmax: for the few entries needed here several times cheaper than
+    ``jax.lax.top_k`` on XLA:CPU (measured: 0.11 vs 1.9 us per row of 24 for n = 4).
+    """
+    col = jnp.arange(values.shape[1])[None, :]
+    vals, idx = [], []
+    for _ in range(n):
+        i = jnp.argmax(values, axis=1)
+        vals.append(_take(values, i))
+        idx.append(i)
+        values = jnp.where(col == i[:, None], -jnp.inf, values)
+    return jnp.stack(vals, 1), jnp.stack(idx, 1)
+
+
+# ------------------------------------------------------------------------------------------
+# the three stages of best_arm_angle (module docstring): bracket + refine, repair, select
+
+
+def _objective_of(objective: Objective, robot: Robot, route: str, ctx, sign):
+    """F(psi) = sign * objective(measure(psi)), arrays (B, C)."""
+    return lambda psi: sign * objective.primary(_measure(robot, route, ctx, psi)[0])
+
+
+@partial(jax.jit, static_argnames=("route", "num_bracket", "num_peaks", "num_troughs",
+                                   "objective", "xtol", "num_iter", "num_slots"))
+def _bracket_and_refine(robot: Robot, tips: jax.Array, *, route: str, num_bracket: int,
+                        num_peaks: int, num_troughs: int, objective: Objective, xtol: float,
+                        num_iter: int, num_slots: int) -> dict:
+    """Stage 1: bracket on K arm angles, candidates (P peaks then NW troughs, C = P + NW per
+    tip), ``num_iter`` fixed refinement steps for up to ``num_slots`` of them per tip. Returns
+    a dict of device arrays (the search state (B, C) and what stage 3 needs)."""
     dtype = robot.dtype
-    B, K, P = tips.shape[0], num_bracket, min(num_peaks, num_bracket)
-    NW = min(num_troughs, num_bracket)
-    measure = _measure_fn(robot, tips, route)
+    K, P, NW = num_bracket, min(num_peaks, num_bracket), min(num_troughs, num_bracket)
+    ctx = _measure_context(robot, tips, route)
     h = TWO_PI / K
-    grid = jnp.broadcast_to(-jnp.pi + h * jnp.arange(K, dtype=dtype), (B, K))
-    w_grid, om_grid, good_grid = measure(grid)
+    grid = (-jnp.pi + h * jnp.arange(K, dtype=dtype))[None, :]  # shared by all tips
+    w_grid, om_grid, good_grid = _measure(robot, route, ctx, grid)
     f_grid = objective.primary(w_grid)
     f_grid = jnp.where(jnp.isnan(f_grid), -jnp.inf, f_grid)
     f_prev, f_next = jnp.roll(f_grid, 1, axis=1), jnp.roll(f_grid, -1, axis=1)
     is_peak = (f_grid >= f_prev) & (f_grid > f_next) & (f_grid > -jnp.inf)
-    peak_val, peak_idx = jax.lax.top_k(jnp.where(is_peak, f_grid, -jnp.inf), P)
-    peak_ok = peak_val > -jnp.inf
+    peak_val, peak_idx = _largest(jnp.where(is_peak, f_grid, -jnp.inf), P)
     is_trough = (f_grid <= f_prev) & (f_grid < f_next) & (f_grid > -jnp.inf)
-    trough_val, trough_idx = jax.lax.top_k(jnp.where(is_trough, -f_grid, -jnp.inf), NW)
-    trough_ok = trough_val > -jnp.inf
-    idx = jnp.concatenate([peak_idx, trough_idx], axis=1)  # (B, P + NW)
-    sign = jnp.concatenate([jnp.ones(P, dtype), -jnp.ones(NW, dtype)])
-    fm = sign * _take_rows(f_grid, (idx - 1) % K)
+    trough_val, trough_idx = _largest(jnp.where(is_trough, -f_grid, -jnp.inf), NW)
+    idx = jnp.concatenate([peak_idx, trough_idx], axis=1)  # (B, C)
+    active = jnp.concatenate([peak_val, trough_val], axis=1) > -jnp.inf
+    sign = jnp.concatenate([jnp.ones(P, dtype), -jnp.ones(NW, dtype)])[None, :]
     f0 = sign * _take_rows(f_grid, idx)
+    fm = sign * _take_rows(f_grid, (idx - 1) % K)
     fp = sign * _take_rows(f_grid, (idx + 1) % K)
-    centre = _take_rows(grid, idx)
+    centre = grid[0][idx]
     x0 = centre + _parabola_vertex(fm, f0, fp, h)
+    search = _Search(x0, centre - h, centre + h, ~active, jnp.zeros(x0.shape, jnp.int32))
+    # The first S active candidates of each tip are refined in S slots (a fixed loop over
+    # (B, S)); the others (tips with more than S extrema: few) are left to stage 2.
+    S = min(num_slots, P + NW)
+    count = jnp.sum(active, axis=1)
+    rank = jnp.cumsum(active, axis=1) - 1
+    slot = jnp.stack([jnp.argmax(active & (rank == k), axis=1) for k in range(S)], 1)
+    used = jnp.arange(S)[None, :] < count[:, None]
+    sub = _Search(*(jnp.take_along_axis(a, slot, axis=1) for a in search))
+    sub = sub._replace(done=sub.done | ~used)
+    slot_sign = jnp.take_along_axis(jnp.broadcast_to(sign, active.shape), slot, axis=1)
+    sub = _newton(_objective_of(objective, robot, route, ctx, slot_sign), sub, xtol, num_iter)
+    rows = jnp.arange(tips.shape[0])[:, None]
+    dest = jnp.where(used, slot, P + NW)  # out of range: dropped
+    search = _Search(*(a.at[rows, dest].set(b, mode="drop") for a, b in zip(search, sub)))
+    take = lambda a: jnp.take_along_axis(a, idx[..., None], axis=1)
+    return {"ctx": ctx, "search": search, "active": active, "sign": sign, "centre": centre,
+            "f0": f0, "w_c": take(w_grid), "om_c": take(om_grid),
+            "good_c": _take_rows(good_grid, idx), "f_grid": f_grid}
 
-    def F(psi):
-        return sign * objective.primary(measure(psi)[0])
 
-    active = jnp.concatenate([peak_ok, trough_ok], axis=1)
-    x, conv, iters = _newton(F, x0, centre - h, centre + h, active, xtol, num_iter, early_exit)
-    w_ref, om_ref, good_ref = measure(x)
+@partial(jax.jit, static_argnames=("route", "objective", "xtol", "num_iter"))
+def _continue_refinement(robot: Robot, ctx, search: _Search, sign, rows, cols, *, route: str,
+                         objective: Objective, xtol: float, num_iter: int) -> _Search:
+    """Stage 2: up to ``num_iter`` more steps (early exit) for the candidates (rows, cols)
+    (n,) of ``search`` (B, C), one candidate per row; returns the updated (B, C) state.
+    Repeated (row, col) pairs (padding) are allowed: they compute the same values."""
+    sub_ctx = jax.tree.map(lambda a: a[rows], ctx)
+    sub = _Search(*(a[rows, cols][:, None] for a in search))
+    F = _objective_of(objective, robot, route, sub_ctx, sign[0, cols][:, None])
+    sub = _newton(F, sub, xtol, num_iter, early_exit=True)
+    return _Search(*(a.at[rows, cols].set(b[:, 0]) for a, b in zip(search, sub)))
+
+
+def _repair(robot: Robot, stage: dict, *, route: str, objective: Objective, xtol: float,
+            num_iter: int) -> dict:
+    """Candidates not converged in stage 1 (those beyond the slots, and slow ones: bisection
+    fallbacks mostly) get up to ``num_iter`` more steps, flattened to one candidate per row, in
+    rounds of growing step budgets (4, 8, 16, ...), so that the long tail of slow candidates
+    does not hold up the many that need a few steps."""
+    search = stage["search"]
+    budget = 4
+    while num_iter > 0:
+        rows, cols = np.nonzero(np.asarray(stage["active"] & ~search.done))
+        if rows.size == 0:
+            break
+        steps = min(budget, num_iter)
+        for r0 in range(0, rows.size, REPAIR_BATCH):
+            r, c = rows[r0:r0 + REPAIR_BATCH], cols[r0:r0 + REPAIR_BATCH]
+            size = min(REPAIR_BATCH, max(16, 1 << (r.size - 1).bit_length()))  # few shapes
+            search = _continue_refinement(robot, stage["ctx"], search, stage["sign"],
+                                          np.resize(r, size), np.resize(c, size), route=route,
+                                          objective=objective, xtol=xtol, num_iter=steps)
+        num_iter -= steps
+        budget *= 2
+    return {**stage, "search": search}
+
+
+@partial(jax.jit, static_argnames=("route", "num_peaks", "objective", "tie_tol",
+                                   "num_boundaries", "num_bracket"))
+def _select(robot: Robot, tips: jax.Array, stage: dict, lower, upper, *, route: str,
+            num_bracket: int, num_peaks: int, objective: Objective, tie_tol: float,
+            num_boundaries: int) -> dict:
+    """Stage 3: the refined candidates -> best, second, worst (and best feasible): the fields
+    of :class:`ArmAngleResult` plus ``unconverged`` (B,)."""
+    dtype = robot.dtype
+    B, K = tips.shape[0], num_bracket
+    P = min(num_peaks, K)
+    ctx, s, active, sign = stage["ctx"], stage["search"], stage["active"], stage["sign"]
+    centre, f0 = stage["centre"], stage["f0"]
+    x = s.x
+    w_ref, om_ref, good_ref = _measure(robot, route, ctx, x)
     f_ref = sign * objective.primary(w_ref)
     # Keep the bracket point if the refinement did not improve on it (never worse than the grid).
     better = jnp.isfinite(f_ref) & (f_ref >= f0)
     x = jnp.where(better, x, centre)
     f_ref = jnp.where(better, f_ref, f0)
-    w_c = jnp.take_along_axis(w_grid, idx[..., None], axis=1)
-    om_c = jnp.take_along_axis(om_grid, idx[..., None], axis=1)
-    good_c = _take_rows(good_grid, idx)
-    w_ref = jnp.where(better[..., None], w_ref, w_c)
-    om_ref = jnp.where(better[..., None], om_ref, om_c)
-    good_ref = jnp.where(better, good_ref, good_c)
+    w_ref = jnp.where(better[..., None], w_ref, stage["w_c"])
+    om_ref = jnp.where(better[..., None], om_ref, stage["om_c"])
+    good_ref = jnp.where(better, good_ref, stage["good_c"])
+    conv = s.done & active
     psi = _wrap(x)
+    peak_ok, trough_ok = active[:, :P], active[:, P:]
     # Peaks: drop refined duplicates (two bracket maxima that converged to the same point).
     pk_psi, pk_w, pk_ok = psi[:, :P], w_ref[:, :P], peak_ok & good_ref[:, :P]
     for a in range(1, P):
@@ -348,7 +400,7 @@ def _resolve_chunk(robot: Robot, tips: jax.Array, lower, upper, *, route: str,
         "mode_measure": jnp.where(best_ok[:, None], w_best, nan),
         "natural_frequency": jnp.where(best_ok[:, None], _take(om_ref[:, :P], i_best), nan),
         "valid": best_ok,
-        "iterations": jnp.max(iters, axis=1),
+        "iterations": jnp.max(s.iterations, axis=1),
         "unconverged": jnp.any(active & ~conv, axis=1),
         "converged": best_ok & _take(conv[:, :P] & better[:, :P], i_best),
         "second_arm_angle": jnp.where(second_ok, _take(pk_psi, i_second), nan),
@@ -369,16 +421,18 @@ def _resolve_chunk(robot: Robot, tips: jax.Array, lower, upper, *, route: str,
             out["best_feasible_" + name] = out[name]
         return out
     limits = JointLimits(lower, upper)
+    h = TWO_PI / K
+    grid = (-jnp.pi + h * jnp.arange(K, dtype=dtype))[None, :]
+    f_grid = stage["f_grid"]
     # Candidates: refined peaks, arc boundaries, the best feasible bracket point.
     marg_pk, q_pk = _feasibility(robot, limits, tips, pk_psi)
     marg_grid, _ = _feasibility(robot, limits, tips, grid)
     feas_grid = marg_grid >= 0
     change = feas_grid != jnp.roll(feas_grid, -1, axis=1)  # between k and k + 1
     score = jnp.maximum(f_grid, jnp.roll(f_grid, -1, axis=1))
-    nb = min(num_boundaries, K)
-    _, bidx = jax.lax.top_k(jnp.where(change, score, -jnp.inf), nb)
+    _, bidx = _largest(jnp.where(change, score, -jnp.inf), min(num_boundaries, K))
     b_ok = _take_rows(change, bidx)
-    a_lo = _take_rows(grid, bidx)
+    a_lo = grid[0][bidx]
     inside_lo = _take_rows(feas_grid, bidx)  # the feasible end is lo (else hi = lo + h)
 
     def bisect(_, ab):
@@ -391,11 +445,11 @@ def _resolve_chunk(robot: Robot, tips: jax.Array, lower, upper, *, route: str,
     lo_b, hi_b = jax.lax.fori_loop(0, 40, bisect, (a_lo, a_lo + h))
     b_psi = _wrap(jnp.where(inside_lo, lo_b, hi_b))  # the feasible end
     marg_b, q_b = _feasibility(robot, limits, tips, b_psi)
-    w_b, _, good_b = measure(b_psi)
+    w_b, _, good_b = _measure(robot, route, ctx, b_psi)
     g_idx = jnp.argmax(jnp.where(feas_grid, f_grid, -jnp.inf), axis=1)[:, None]
-    g_psi = _take_rows(grid, g_idx)
+    g_psi = grid[0][g_idx]
     marg_g, q_g = _feasibility(robot, limits, tips, g_psi)
-    w_g, _, good_g = measure(g_psi)
+    w_g, _, good_g = _measure(robot, route, ctx, g_psi)
     cand_psi = jnp.concatenate([pk_psi, b_psi, _wrap(g_psi)], axis=1)
     cand_w = jnp.concatenate([pk_w, w_b, w_g], axis=1)
     cand_q = jnp.concatenate([q_pk, q_b, q_g], axis=1)
@@ -411,15 +465,10 @@ def _resolve_chunk(robot: Robot, tips: jax.Array, lower, upper, *, route: str,
     return out
 
 
-def _take_rows(x, idx):
-    """x (B, K) at indices idx (B, Q) -> (B, Q)."""
-    return jnp.take_along_axis(x, idx, axis=1)
-
-
 def best_arm_angle(robot: Robot, tips, *, num_bracket: int = 24, num_peaks: int = 4,
                    num_troughs: int = 4,
                    objective: Objective | str | None = None, limits=None,
-                   tie_tol: float = 1e-12, xtol: float = 1e-7, fast_iter: int = 4,
+                   tie_tol: float = 1e-12, xtol: float = 1e-7, fast_iter: int = 3,
                    max_iter: int = 60,
                    num_boundaries: int = 4, chunk: int = 8192,
                    method: str = "auto") -> ArmAngleResult:
@@ -440,8 +489,9 @@ def best_arm_angle(robot: Robot, tips, *, num_bracket: int = 24, num_peaks: int 
         tie_tol: best and second peak within this (m/N) are flagged ``ambiguous``.
         xtol: a refinement step shorter than this (rad) ends the iteration (the error after
             it is far smaller: Halley steps converge cubically).
-        fast_iter: refinement iterations of the main pass (fixed loop).
-        max_iter: iterations for the tips that did not converge in ``fast_iter``.
+        fast_iter: refinement steps of every candidate (a fixed loop over the whole chunk).
+        max_iter: most steps in all; candidates not converged after ``fast_iter`` continue
+            (flattened to one per row, early exit) up to this.
         num_boundaries: feasible-arc boundaries refined per tip (with limits).
         chunk: tips per jitted call (the last chunk is padded).
         method: ``"auto"``, ``"fast"`` or ``"generic"`` measure route (:mod:`racjax.grid`).
@@ -455,6 +505,8 @@ def best_arm_angle(robot: Robot, tips, *, num_bracket: int = 24, num_peaks: int 
         raise ValueError(f"num_bracket must be >= 3, got {num_bracket}")
     if num_peaks < 1:
         raise ValueError(f"num_peaks must be >= 1, got {num_peaks}")
+    if fast_iter < 0 or max_iter < 0:
+        raise ValueError(f"fast_iter and max_iter must be >= 0, got {fast_iter}, {max_iter}")
     objective = as_objective(objective)
     lim = resolve_limits(robot, limits)
     route = resolve_method(robot, method)
@@ -465,39 +517,28 @@ def best_arm_angle(robot: Robot, tips, *, num_bracket: int = 24, num_peaks: int 
     chunk = max(1, min(chunk, 1 << max(0, (T - 1).bit_length())))
     lower = None if lim is None else lim.lower
     upper = None if lim is None else lim.upper
-    kw = {"route": route, "num_bracket": int(num_bracket), "num_peaks": int(num_peaks),
-          "num_troughs": max(1, int(num_troughs)), "objective": objective,
-          "xtol": float(xtol), "tie_tol": float(tie_tol),
-          "num_boundaries": int(num_boundaries)}
+    fast_iter = min(fast_iter, max_iter)
+    common = {"route": route, "objective": objective, "xtol": float(xtol)}
+    bracket = {"num_bracket": int(num_bracket), "num_peaks": int(num_peaks)}
 
-    def run(block: np.ndarray, size: int, num_iter: int, early_exit: bool = False) -> dict:
+    def run(block: np.ndarray) -> dict:
         n = block.shape[0]
-        if n < size:
-            block = np.concatenate([block, np.repeat(block[-1:], size - n, 0)])
-        out = _resolve_chunk(robot, jnp.asarray(block), lower, upper, num_iter=num_iter,
-                             early_exit=early_exit, **kw)
+        if n < chunk:
+            block = np.concatenate([block, np.repeat(block[-1:], chunk - n, 0)])
+        block = jnp.asarray(block)
+        stage = _bracket_and_refine(robot, block, num_troughs=max(1, int(num_troughs)),
+                                    num_iter=fast_iter, num_slots=SLOTS, **common,
+                                    **bracket)
+        stage = _repair(robot, stage, num_iter=max_iter - fast_iter, **common)
+        out = _select(robot, block, stage, lower, upper, route=route, objective=objective,
+                      tie_tol=float(tie_tol), num_boundaries=int(num_boundaries), **bracket)
         return {k: np.array(v[:n]) for k, v in out.items()}
 
-    parts = []
-    for start in range(0, T, chunk):
-        parts.append(run(tips[start:start + chunk], chunk, min(fast_iter, max_iter)))
+    parts = [run(tips[start:start + chunk]) for start in range(0, T, chunk)]
     if not parts:
-        parts.append(run(np.zeros((1, 3), robot.dtype), 1, 0))
-        parts = [{k: v[:0] for k, v in parts[0].items()}]
+        parts = [{k: v[:0] for k, v in run(np.zeros((1, 3), robot.dtype)).items()}]
     fields = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-    # The few tips whose refinement needs more than ``fast_iter`` steps (bisection fallbacks)
-    # are redone with ``max_iter`` (early exit) in batches, so that the main pass runs a short
-    # fixed loop.
-    rows = np.flatnonzero(fields["unconverged"])
-    if rows.size and max_iter > fast_iter:
-        size = min(chunk, REPAIR_BATCH)
-        for r0 in range(0, rows.size, size):
-            sub = rows[r0:r0 + size]
-            redo = run(tips[sub], size, max_iter, early_exit=True)
-            for k, values in fields.items():
-                values[sub] = redo[k]
     return ArmAngleResult(**{name: fields[name] for name in ArmAngleResult._fields})
-
 
 # ------------------------------------------------------------------------------------------
 # racjax map --refine: post-processing of a map chunk (racjax.mapping's ``summarise`` hook)
