@@ -92,6 +92,21 @@ def test_arm7_redundancy_four(arm7, arm7_case):
     assert np.all(res.all_measure[:, 0] >= w_start - 1e-15)
 
 
+def test_arm7_optimum_is_a_rac_by_the_literal_oracle(arm7, arm7_case, oracle):
+    """With redundancy 4 the lowest mode's measure reaches its bound 0 (a RAC: the residue
+    R_1 = -c b^T with c anti-parallel to b takes two conditions). Checked independently: the
+    literal state space of eqs. 8-17 (Pinocchio M, J; SciPy eig; damping included) has a
+    positive semi-definite R_1 + R_1^T there, to rounding, while the starts do not."""
+    tips, starts = arm7_case
+    res = resolve_redundancy(arm7, tips, starts)
+    for q_opt, q_start in zip(res.q, starts[:, 0]):
+        _, _, R, _ = oracle.robot_modes(arm7, q_opt)
+        scale = np.abs(R[0]).max()
+        assert np.linalg.eigvalsh(R[0] + R[0].T)[0] >= -1e-6 * scale
+        _, _, R, _ = oracle.robot_modes(arm7, q_start)
+        assert np.linalg.eigvalsh(R[0] + R[0].T)[0] < -1e-2 * np.abs(R[0]).max()
+
+
 def test_errors(paper):
     with pytest.raises(ValueError, match="q0"):
         resolve_redundancy(paper, [0.2, 0.4, -0.2], np.zeros(3))

@@ -125,6 +125,24 @@ def test_best_matches_dense_golden_reference(accuracy_case):
     assert n_checked >= 100
 
 
+def test_batching_of_the_refinement_does_not_change_results(paper, accuracy_case,
+                                                             monkeypatch):
+    """One refinement slot and one main-pass step send most candidates through the flattened
+    second pass: the same iteration, so the same results (to rounding)."""
+    tips, res, _, _ = accuracy_case
+    monkeypatch.setattr(resolver, "SLOTS", 1)
+    other = racjax.best_arm_angle(paper, tips, fast_iter=1)
+    for name in ("arm_angle", "second_arm_angle", "worst_arm_angle"):
+        np.testing.assert_allclose(getattr(other, name), getattr(res, name), rtol=0,
+                                   atol=1e-11, err_msg=name)
+    for name in ("measure", "second_measure", "worst_measure"):
+        np.testing.assert_allclose(getattr(other, name), getattr(res, name), rtol=0,
+                                   atol=1e-15, err_msg=name)
+    np.testing.assert_array_equal(other.valid, res.valid)
+    np.testing.assert_array_equal(other.converged, res.converged)
+    assert np.mean(other.iterations == res.iterations) >= 0.99
+
+
 def prominence(vals, p1, p2):
     """Height of the lower of two peaks (angles p1, p2) above the higher of the two saddles
     between them, from a dense sweep vals (K,) on -pi + 2 pi k / K."""

@@ -10,23 +10,30 @@ psi (../shared/reference-model.md). :func:`best_arm_angle` finds, per tip,
 * the worst arm angle (global minimum);
 * with joint limits: whether the best is feasible and the best feasible configuration.
 
-Method, batched over tips (every step is a fused structure-of-arrays computation):
+Method, batched over tips (every step is a fused structure-of-arrays computation), in three
+jitted stages:
 
 1. Bracket: the objective on K equally spaced arm angles (``num_bracket``); the local maxima
-   of that periodic sequence (the ``num_peaks`` highest) and its minimum are kept.
-2. Refinement: safeguarded Newton iteration for dF/dpsi = 0 inside the bracket
-   [psi_k - h, psi_k + h] around each, started at the vertex of the parabola through the three
-   grid values. First and second derivatives come from forward-mode automatic differentiation
-   (nested ``jax.jvp``; for a scalar angle the same numbers as ``jax.grad`` / ``jax.hessian``,
-   tests check that). A Newton step is taken only where F'' < 0 (a maximum; > 0 for the
-   worst) and it lands strictly inside the current bracket, which shrinks with the sign of F';
-   otherwise the step is a bisection. Stop when the step is below ``xtol`` (rad).
-3. Selection of best / second among the refined peaks by the :mod:`racjax.objectives` rule.
-4. Limits (:mod:`racjax.limits`): a configuration is feasible when either joint branch lies
-   in the box. The best feasible configuration is the best of: the refined peaks that are
-   feasible, the boundaries of the feasible arcs found on the bracket (located by bisection on
-   the limit margin), and the best feasible bracket point. Feasible arcs narrower than the
-   bracket spacing can be missed.
+   of that periodic sequence (the ``num_peaks`` highest) and its local minima (the
+   ``num_troughs`` lowest) are the candidates. Refinement: safeguarded Halley iteration for
+   dF/dpsi = 0 inside the bracket [psi_k - h, psi_k + h] around each, started at the vertex of
+   the parabola through the three grid values. Derivatives up to third order come from
+   forward-mode automatic differentiation (nested ``jax.jvp``; for a scalar angle the same
+   numbers as ``jax.grad`` / ``jax.hessian``, tests check that). A step is taken only where
+   F'' < 0 (a maximum; the worst is a maximum of -F) and it lands inside the current bracket,
+   which shrinks with the sign of F'; otherwise the step is a bisection. A candidate has
+   converged after a step below ``xtol`` (rad). This stage runs ``fast_iter`` steps for the
+   first ``SLOTS`` (4) candidates of each tip, as one fixed loop over (tips, slots).
+2. Second pass: the candidates beyond the slots (tips with 3 or 4 peaks) and those not yet
+   converged continue, flattened to one candidate per row, with early exit, until ``max_iter``
+   steps. Stages 1-2 only change how the work is batched: every candidate gets the same
+   iteration (the results agree to rounding; a test checks).
+3. Selection of best / second among the refined peaks by the :mod:`racjax.objectives` rule and
+   of the worst among the troughs. Limits (:mod:`racjax.limits`): a configuration is feasible
+   when either joint branch lies in the box. The best feasible configuration is the best of:
+   the refined peaks that are feasible, the boundaries of the feasible arcs found on the
+   bracket (located by bisection on the limit margin), and the best feasible bracket point.
+   Feasible arcs narrower than the bracket spacing can be missed.
 
 The measure comes from the fused kernel of :mod:`racjax.fast_kernel` (``method="fast"``, the
 default when it applies) or from :func:`racjax.arm_angle_ik` + :func:`racjax.modal_analysis`
@@ -194,8 +201,12 @@ def _newton(F, s: _Search, xtol: float, num_iter: int, early_exit: bool = False)
         den = 1.0 + 0.5 * newton * t / h_safe
         step = jnp.where(den > 0.5, newton / jnp.where(den > 0.5, den, 1.0), newton)
         xn = x + step
-        use_step = concave & (xn >= lo) & (xn <= hi)
-        finished = (use_step & (jnp.abs(step) <= xtol)) | (hi - lo <= BRACKET_TOL)
+        # A short step from a concave point has converged even if rounding puts it just
+        # outside the bracket (at the root F' is rounding noise, and XLA may evaluate it in
+        # two fusions with different signs: then the bracket update and the step disagree).
+        small = concave & (jnp.abs(step) <= xtol)
+        use_step = small | (concave & (xn >= lo) & (xn <= hi))
+        finished = small | (hi - lo <= BRACKET_TOL)
         xn = jnp.where(use_step, xn, 0.5 * (lo + hi))
         return _Search(jnp.where(done, x, xn), jnp.where(done, state.lo, lo),
                        jnp.where(done, state.hi, hi), done | finished,
