@@ -11,6 +11,10 @@ compiles) of:
   tips per second a sweep would need for the same |delta psi| <= 1e-8 rad accuracy
   (spacing 2e-8 rad: pi / 1e-8 evaluations per tip), i.e. without any refinement.
 
+* with ``--stages``: microseconds per tip of each stage of one 8192-tip chunk (the private
+  stages of racjax.resolver: bracket + candidates, the main-pass refinement steps, the second
+  pass, selection + IK).
+
 The accuracy of the refined result against a dense sweep refined by golden section is checked
 by tests/test_resolver.py, not here.
 """
@@ -59,6 +63,7 @@ def main(argv=None) -> int:
     ap.add_argument("--tips", type=int, default=1 << 16)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--sweep-angles", type=int, default=1024)
+    ap.add_argument("--stages", action="store_true", help="also time the stages of one chunk")
     args = ap.parse_args(argv)
     print(machine())
     robot = racjax.paper_robot()
@@ -86,7 +91,41 @@ def main(argv=None) -> int:
           f"evaluations/s; for |dpsi| <= 1e-8 rad a sweep needs {need:.2e} angles per tip = "
           f"{evals / need:.3e} tips/s ({evals / need / (args.tips / t_ref):.1e} x the "
           "refined rate)")
+    if args.stages:
+        stages(robot, tips[:8192], args.repeats)
     return 0
+
+
+def stages(robot, tips, repeats: int) -> None:
+    """Per-stage cost of best_arm_angle's defaults on one chunk (us per tip)."""
+    from racjax import resolver as rs
+    from racjax.objectives import as_objective
+
+    tips = jax.numpy.asarray(tips)
+    common = {"route": "fast", "objective": as_objective(None), "xtol": 1e-7}
+    bracket = {"num_bracket": 24, "num_peaks": 4}
+
+    def stage1(steps):
+        return rs._bracket_and_refine(robot, tips, num_troughs=4, num_iter=steps,
+                                      num_slots=rs.SLOTS, **common, **bracket)
+
+    block = lambda f: (lambda: jax.block_until_ready(f()))
+    first = stage1(3)
+    second = rs._repair(robot, first, num_iter=57, **common)
+    times = {
+        "bracket + candidates (0 steps)": timed(block(lambda: stage1(0)), repeats),
+        "stage 1 with 3 steps": timed(block(lambda: stage1(3)), repeats),
+        "second pass": timed(block(lambda: rs._repair(robot, first, num_iter=57,
+                                                      **common)["search"]), repeats),
+        "selection + IK": timed(block(lambda: rs._select(
+            robot, tips, second, None, None, route="fast", objective=common["objective"],
+            tie_tol=1e-12, num_boundaries=4, **bracket)), repeats),
+    }
+    pending = int(np.sum(np.asarray(first["active"] & ~first["search"].done)))
+    print(f"stages of one chunk of {tips.shape[0]} tips ({pending} candidates left to the "
+          "second pass):")
+    for name, t in times.items():
+        print(f"  {name}: {t / tips.shape[0] * 1e6:.2f} us per tip")
 
 
 if __name__ == "__main__":
