@@ -180,6 +180,19 @@ def test_info_summarises_a_map(capsys, cli_map):
     assert "6/6 chunks (100.0 %)" in text and "18 tips x 6 = 108 evaluations" in text
 
 
+def test_info_into_a_closed_pipe_exits_quietly(cli_map, monkeypatch):
+    """``racjax info map.h5 | head``: the reader leaves early; exit 141, no traceback."""
+    import io
+    import sys
+
+    class ClosedPipe(io.StringIO):
+        def write(self, text):
+            raise BrokenPipeError(32, "Broken pipe")
+
+    monkeypatch.setattr(sys, "stdout", ClosedPipe())
+    assert main(["info", str(cli_map)]) == 141
+
+
 def test_info_reports_an_unfinished_job(capsys, tmp_path, monkeypatch):
     out = tmp_path / "u.h5"
     monkeypatch.setenv("RACJAX_TEST_STOP", "2:interrupt")

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 #: command modules, in the order ``racjax --help`` lists them
@@ -58,6 +59,12 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write("racjax: interrupted; completed work is saved, run the same command "
                          "again to resume\n")
         return 130
+    except BrokenPipeError:  # e.g. ``racjax info map.h5 | head``: the reader left early
+        try:  # no second error when Python flushes stdout at exit
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except (OSError, ValueError):
+            pass
+        return 141  # as a shell reports SIGPIPE (128 + 13)
 
 
 if __name__ == "__main__":
