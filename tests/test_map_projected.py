@@ -106,10 +106,17 @@ def test_other_starts_is_another_job_and_info_works(pg_map, capsys, tmp_path):
     text = capsys.readouterr().out
     assert "4 seeded starts per tip" in text and "reachable  2 of 4" in text
     assert "arm angle" not in text
-    # racjax plot draws best arm angles, which this map has not: refused with one line
-    assert main(["plot", str(pg_map), "--slice", "z=1.2", "--out",
-                 str(tmp_path / "p.png")]) == 2
-    assert "has no variable best_arm_angle" in capsys.readouterr().err
+    # racjax plot: best measure and the lowest natural frequency (no arm angle in this map)
+    png = tmp_path / "p.png"
+    assert main(["plot", str(pg_map), "--slice", "z=1.2", "--out", str(png)]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    from racjax.plotting import plot_map
+
+    fig, data = plot_map(pg_map, "z", 1.2)
+    assert set(data.fields) == {"best_measure", "best_natural_frequency", "reachable"}
+    labels = [ax.get_ylabel() for ax in fig.axes[2:]]
+    assert any("(m/N)" in s for s in labels) and any("(rad/s)" in s for s in labels)
+    assert "cells converged" in fig.get_suptitle()
 
 
 def test_cli_refusals(capsys, tmp_path):
