@@ -53,6 +53,7 @@ from . import fast_kernel as fk
 from .arm_angle import arm_angle_ik, other_branch
 from .grid import evaluate, resolve_method
 from .limits import JointLimits, limit_margin, resolve_limits
+from .mapfile import XYZ_VARIABLES
 from .model import Robot
 from .objectives import Objective, as_objective, select, ties
 
@@ -568,20 +569,21 @@ FEASIBLE_VARIABLES = {
 }
 
 
-class RefinedSummary(NamedTuple):
-    """The mapper's per-tip fields (racjax.mapping.ChunkSummary) refined by best_arm_angle,
-    plus the second peak (and the best feasible configuration with limits, in ``extra``)."""
+def _summary_type(name: str, extra: dict, doc: str):
+    """A NamedTuple of (T, ...) arrays: the map's per-tip fields (mapfile.XYZ_VARIABLES, the
+    fields of racjax.mapping.ChunkSummary) followed by ``extra``'s names."""
+    cls = NamedTuple(name, [(n, np.ndarray) for n in (*XYZ_VARIABLES, *extra)])
+    cls.__doc__ = doc
+    return cls
 
-    best_arm_angle: np.ndarray
-    best_measure: np.ndarray
-    worst_arm_angle: np.ndarray
-    worst_measure: np.ndarray
-    best_joint_angles: np.ndarray
-    best_natural_frequency: np.ndarray
-    reachable: np.ndarray
-    second_arm_angle: np.ndarray
-    second_measure: np.ndarray
-    ambiguous: np.ndarray
+
+RefinedSummary = _summary_type(
+    "RefinedSummary", REFINED_VARIABLES,
+    "The mapper's per-tip fields (racjax.mapping.ChunkSummary) refined by best_arm_angle, "
+    "plus the second peak.")
+RefinedFeasibleSummary = _summary_type(
+    "RefinedFeasibleSummary", {**REFINED_VARIABLES, **FEASIBLE_VARIABLES},
+    "RefinedSummary plus the best configuration within the joint limits.")
 
 
 def refine_description(robot: Robot, limits=None) -> dict:
@@ -622,9 +624,7 @@ def make_refine_summary(limits=None):
                 "best_feasible_arm_angle": to_map(res.best_feasible_arm_angle),
                 "best_feasible_measure": res.best_feasible_measure,
             }
-            names = tuple(fields) + tuple(extra)
-            return NamedTuple("RefinedFeasibleSummary",
-                              [(n, np.ndarray) for n in names])(**fields, **extra)
+            return RefinedFeasibleSummary(**fields, **extra)
         return RefinedSummary(**fields)
 
     return summarise
