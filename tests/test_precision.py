@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import racjax
-from racjax.modal import _after, partition, singularity_thresholds
+from racjax.modal import partition, run_after, singularity_thresholds
 
 N = 1000
 
@@ -24,8 +24,8 @@ def _evaluate(robot, tip, psi):
     blocks = partition(robot, q)
     # chain the LAPACK calls by data dependency: independent batched LAPACK kernels in one
     # program can deadlock jaxlib's CPU runtime (README "Troubleshooting")
-    ev = jnp.linalg.eigvalsh(_after(blocks.M_aa, modes.omega))
-    sv = jnp.linalg.svd(_after(blocks.J_v, ev), compute_uv=False)
+    ev = jnp.linalg.eigvalsh(run_after(blocks.M_aa, modes.omega))
+    sv = jnp.linalg.svd(run_after(blocks.J_v, ev), compute_uv=False)
     return (q, ok, racjax.measure_from_modes(modes), modes.omega, modes.singular,
             ev[0] / ev[-1], sv[-1] / sv[0])
 

@@ -12,7 +12,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .modal import Modes, modal_analysis
+from .modal import Modes, modal_analysis, run_after
 from .model import Robot
 
 
@@ -125,5 +125,6 @@ def passivity_index(modes: Modes, frequencies: jax.Array) -> PassivityIndex:
     herm = lambda G: G + jnp.conj(jnp.swapaxes(G, -1, -2))
     per_mode = jnp.linalg.eigvalsh(herm(G_i))[..., 0]
     G = jnp.sum(G_i, axis=1) + modes.rigid_residue / s[..., None]
-    total = jnp.linalg.eigvalsh(herm(G))[..., 0]
+    # one batched LAPACK call after the other (the jaxlib CPU deadlock of modal.run_after)
+    total = jnp.linalg.eigvalsh(herm(run_after(G, per_mode)))[..., 0]
     return PassivityIndex(per_mode, total)

@@ -97,11 +97,15 @@ def partition(robot: Robot, q: jax.Array) -> Partition:
     return Partition(M[p][:, p], M[p][:, a], M[a][:, a], J[:, p], J[:, a])
 
 
-def _after(x: jax.Array, dependency: jax.Array) -> jax.Array:
+def run_after(x: jax.Array, dependency: jax.Array) -> jax.Array:
     """x, made data-dependent on ``dependency`` (NaN where its first element is NaN).
 
     Orders independent LAPACK custom calls of one program (an ``optimization_barrier`` does
-    not survive to the CPU runtime's scheduling); see :func:`singularity_flag`.
+    not survive to the CPU runtime's scheduling): on jaxlib 0.10.2's CPU backend two
+    independent batched LAPACK kernels of one vmapped program may start at once and each
+    wait for the other's share of the intra-op thread pool (a deadlock; see
+    :func:`singularity_flag`). Use it in your own jitted programs that vmap two independent
+    modal analyses or other LAPACK calls: ``b = run_after(b, a_result)`` before the second.
     """
     return jnp.where(jnp.isnan(jnp.real(dependency.ravel()[0])), jnp.nan, x)
 
@@ -118,8 +122,8 @@ def singularity_flag(M_aa: jax.Array, J_v: jax.Array) -> jax.Array:
     # Run the two LAPACK calls one after the other: when a vmapped program holds two
     # independent batched LAPACK kernels, XLA's CPU runtime may start both at once and each
     # waits for the other's share of the 2-thread intra-op pool (jaxlib 0.10.2 ParallelBatchMap
-    # deadlock, seen here). _after makes the SVD depend on the eigenvalues.
-    J_v = _after(J_v, ev_m)
+    # deadlock, seen here). run_after makes the SVD depend on the eigenvalues.
+    J_v = run_after(J_v, ev_m)
     sv_j = jnp.linalg.svd(J_v, compute_uv=False)
     bad_m = ~(ev_m[0] > mass_min * ev_m[-1])  # NaN input counts as singular
     bad_j = ~(sv_j[-1] > jac_min * sv_j[0])
@@ -196,7 +200,7 @@ def state_space_modes(robot: Robot, q: jax.Array) -> Modes:
     A, B, C = state_space_matrices(robot, q)
     m = robot.num_passive
     lam, U = jnp.linalg.eig(A)
-    lam_t, W = jnp.linalg.eig(_after(A.T, lam))  # one LAPACK call at a time (_after)
+    lam_t, W = jnp.linalg.eig(run_after(A.T, lam))  # one LAPACK call at a time (run_after)
     # The 2m vibration poles are the non-zero ones; keep the upper half-plane member of each pair.
     order = jnp.argsort(-jnp.abs(lam))[: 2 * m]
     upper = order[jnp.argsort(-jnp.imag(lam[order]))][:m]
@@ -211,7 +215,7 @@ def state_space_modes(robot: Robot, q: jax.Array) -> Modes:
     zeta = -jnp.real(lam_k) / omega
     sort = jnp.argsort(omega)
     blocks = partition(robot, q)
-    singular = singularity_flag(_after(blocks.M_aa, lam_t), blocks.J_v)
+    singular = singularity_flag(run_after(blocks.M_aa, lam_t), blocks.J_v)
     M_aa = jnp.where(singular, jnp.eye(blocks.M_aa.shape[0], dtype=q.dtype), blocks.M_aa)
     R0 = blocks.J_v @ jnp.linalg.solve(M_aa, blocks.J_v.T)
     nan = jnp.full((m, 3), jnp.nan, q.dtype)

@@ -36,6 +36,7 @@ import numpy as np
 from .kinematics import tip_jacobian, tip_position
 from .limits import JointLimits, resolve_limits
 from .measure import rac_measure
+from .modal import run_after
 from .model import Robot
 from .objectives import Objective, as_objective, select
 
@@ -114,7 +115,10 @@ def _single(robot: Robot, objective: Objective, tip, q0, lower, upper, gtol, res
     def direction(qa):
         g = jax.grad(lambda x: objective.primary(f_modes(x)))(qa)
         g = jnp.where(jnp.isfinite(g), g, 0.0)
-        J = jac(qa)
+        # run_after: the projection's LAPACK solves run after the gradient's (jaxlib CPU
+        # deadlock of independent batched LAPACK calls, see racjax.modal.run_after); g is never
+        # NaN here, so the values are unchanged.
+        J = run_after(jac(qa), g)
         free = jnp.ones_like(qa, dtype=bool)
         at_lo, at_hi = qa <= lo, qa >= hi
         d = g
@@ -127,7 +131,7 @@ def _single(robot: Robot, objective: Objective, tip, q0, lower, upper, gtol, res
     qa0 = gn_return(jnp.clip(q0[a_idx], lo, hi), jnp.ones(a_idx.size, bool),
                     START_RETURN_ITERS)
     f0 = f(qa0)
-    d0, free0, _ = direction(qa0)
+    d0, free0, _ = direction(run_after(qa0, f0))  # f0 is never NaN: ordering only
 
     def ok_point(x):
         return jnp.linalg.norm(residual(x)) <= residual_tol
