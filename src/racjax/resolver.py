@@ -329,12 +329,12 @@ def _bracket_and_refine(robot: Robot, tips: jax.Array, *, route: str, num_bracke
             "good_c": _take_rows(good_grid, idx), "f_grid": f_grid}
 
 
-@partial(jax.jit, static_argnames=("route", "objective", "xtol", "num_iter"))
-def _continue_refinement(robot: Robot, ctx, search: _Search, sign, rows, cols, *, route: str,
-                         objective: Objective, xtol: float, num_iter: int) -> _Search:
-    """Stage 2: up to ``num_iter`` more steps (early exit) for the candidates (rows, cols)
-    (n,) of ``search`` (B, C), one candidate per row; returns the updated (B, C) state.
-    Repeated (row, col) pairs (padding) are allowed: they compute the same values."""
+@partial(jax.jit, static_argnames=("route", "objective", "xtol"))
+def _continue_refinement(robot: Robot, ctx, search: _Search, sign, rows, cols, num_iter, *,
+                         route: str, objective: Objective, xtol: float) -> _Search:
+    """Stage 2: up to ``num_iter`` (traced) more steps (early exit) for the candidates
+    (rows, cols) (n,) of ``search`` (B, C), one candidate per row; returns the updated (B, C)
+    state. Repeated (row, col) pairs (padding) are allowed: they compute the same values."""
     sub_ctx = jax.tree.map(lambda a: a[rows], ctx)
     sub = _Search(*(a[rows, cols][:, None] for a in search))
     F = _objective_of(objective, robot, route, sub_ctx, sign[0, cols][:, None])
@@ -356,11 +356,15 @@ def _repair(robot: Robot, stage: dict, *, route: str, objective: Objective, xtol
             break
         steps = min(budget, num_iter)
         for r0 in range(0, rows.size, REPAIR_BATCH):
-            r, c = rows[r0:r0 + REPAIR_BATCH], cols[r0:r0 + REPAIR_BATCH]
-            size = min(REPAIR_BATCH, max(16, 1 << (r.size - 1).bit_length()))  # few shapes
-            search = _continue_refinement(robot, stage["ctx"], search, stage["sign"],
-                                          np.resize(r, size), np.resize(c, size), route=route,
-                                          objective=objective, xtol=xtol, num_iter=steps)
+            # two shapes (padded by repeating entries), so two compilations serve every call:
+            # the later rounds hold few candidates
+            n = min(REPAIR_BATCH, rows.size - r0)
+            size = REPAIR_BATCH // 8 if n <= REPAIR_BATCH // 8 else REPAIR_BATCH
+            r = np.resize(rows[r0:r0 + n], size)
+            c = np.resize(cols[r0:r0 + n], size)
+            search = _continue_refinement(robot, stage["ctx"], search, stage["sign"], r, c,
+                                          np.int32(steps), route=route, objective=objective,
+                                          xtol=xtol)
         num_iter -= steps
         budget *= 2
     return {**stage, "search": search}
