@@ -537,7 +537,8 @@ def best_arm_angle(robot: Robot, tips, *, num_bracket: int = 24, num_peaks: int 
     common = {"route": route, "objective": objective, "xtol": float(xtol)}
     bracket = {"num_bracket": int(num_bracket), "num_peaks": int(num_peaks)}
 
-    def run(block: np.ndarray) -> dict:
+    def start(block: np.ndarray):
+        """Dispatch stage 1 of one chunk (asynchronous)."""
         n = block.shape[0]
         if n < chunk:
             block = np.concatenate([block, np.repeat(block[-1:], chunk - n, 0)])
@@ -545,14 +546,26 @@ def best_arm_angle(robot: Robot, tips, *, num_bracket: int = 24, num_peaks: int 
         stage = _bracket_and_refine(robot, block, num_troughs=max(1, int(num_troughs)),
                                     num_iter=fast_iter, num_slots=SLOTS, **common,
                                     **bracket)
+        return n, block, stage
+
+    def finish(n: int, block: jax.Array, stage: dict) -> dict:
+        """Stages 2 and 3 of one chunk; NumPy fields of its n tips."""
         stage = _repair(robot, stage, num_iter=max_iter - fast_iter, **common)
         out = _select(robot, block, stage, lower, upper, route=route, objective=objective,
                       tie_tol=float(tie_tol), num_boundaries=int(num_boundaries), **bracket)
-        return {k: np.array(v[:n]) for k, v in out.items()}
+        return {k: np.asarray(v)[:n] for k, v in out.items()}
 
-    parts = [run(tips[start:start + chunk]) for start in range(0, T, chunk)]
+    # One chunk ahead: stage 1 of chunk k + 1 runs while the host waits for chunk k.
+    parts, ahead = [], None
+    for s0 in range(0, T, chunk):
+        nxt = start(tips[s0:s0 + chunk])
+        if ahead is not None:
+            parts.append(finish(*ahead))
+        ahead = nxt
+    if ahead is not None:
+        parts.append(finish(*ahead))
     if not parts:
-        parts = [{k: v[:0] for k, v in run(np.zeros((1, 3), robot.dtype)).items()}]
+        parts = [{k: v[:0] for k, v in finish(*start(np.zeros((1, 3), robot.dtype))).items()}]
     fields = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     return ArmAngleResult(**{name: fields[name] for name in ArmAngleResult._fields})
 
