@@ -47,6 +47,37 @@ def arm7():
     return racjax.load_urdf(ARM7_URDF, passive=ARM7_PASSIVE, tip="tip")
 
 
+@pytest.fixture(scope="session")
+def base2(paper):
+    """The paper's arm on a 2-joint flexible base: waist (z) then a massive tilt joint (x)
+    with a non-zero equilibrium; m = 2."""
+    import racjax
+
+    text = paper.urdf
+    old = '<joint name="shoulder_x" type="continuous">\n    <parent link="torso"/>'
+    assert old in text
+    extra = """<joint name="tilt" type="revolute">
+    <parent link="torso"/>
+    <child link="girdle"/>
+    <origin xyz="0.05 0.01 0.1" rpy="0 0 0.2"/>
+    <axis xyz="1 0 0"/>
+    <limit lower="-1" upper="1" effort="0" velocity="0"/>
+  </joint>
+  <link name="girdle">
+    <inertial>
+      <origin xyz="0.08 0 0.05" rpy="0 0 0"/>
+      <mass value="4.0"/>
+      <inertia ixx="0.02" ixy="0.001" ixz="0" iyy="0.03" iyz="0" izz="0.025"/>
+    </inertial>
+  </link>
+  <joint name="shoulder_x" type="continuous">
+    <parent link="girdle"/>"""
+    text = text.replace(old, extra)
+    robot = racjax.parse_urdf(text, passive={"waist": (3.0e4, 2.0), "tilt": (5.0e4, 3.0, 0.05)})
+    assert robot.num_passive == 2 and len(robot.arm_joints) == 4
+    return robot
+
+
 # -- the independent oracle ------------------------------------------------------------------
 def _pin_M_J(robot, q):
     """(M (N, N), J (3, N)) by Pinocchio at racjax configuration q (N,), racjax joint order."""

@@ -71,6 +71,26 @@ def test_envelope_gradient_against_reoptimised_finite_differences(paper, optimum
             np.testing.assert_allclose(analytic, fd, rtol=1e-5, err_msg=f"{leaf}{index}")
 
 
+def test_envelope_gradient_with_two_passive_joints(base2):
+    """m = 2 (the paper's arm on a waist + tilt base): the gradient of the lowest mode's
+    optimal measure against re-optimised central differences. Unlike m = 1, w_1 depends on
+    the stiffness ratio, so the stiffness gradients are non-zero."""
+    shoulder = np.asarray(racjax.shoulder_frame(base2)[0])
+    tips = shoulder + np.array([[0.05, 0.3, -0.15]])
+    opt = optimal_measure(base2, tips, method="sweep")
+    assert opt.valid.all()
+    assert np.all(opt.measure - np.nan_to_num(opt.second_measure, nan=-np.inf) > 1e-4)
+    out = optimal_measure_grad(base2, tips, opt.arm_angle)
+    for leaf, index, h in [("link_mass", (5,), 1e-4), ("link_com", (4, 2), 1e-5),
+                           ("stiffness", (1,), 10.0), ("equilibrium", (1,), 1e-5)]:
+        plus = optimal_measure(_perturbed(base2, leaf, index, h), tips, method="sweep").measure
+        minus = optimal_measure(_perturbed(base2, leaf, index, -h), tips, method="sweep").measure
+        fd = float((plus - minus).mean() / (2 * h))
+        analytic = float(np.asarray(getattr(out.grad, leaf))[index])
+        assert abs(analytic) > 1e-12, (leaf, analytic)
+        np.testing.assert_allclose(analytic, fd, rtol=1e-4, err_msg=f"{leaf}{index}")
+
+
 def test_per_tip_and_mean_agree(paper, optimum):
     mean = optimal_measure_grad(paper, TIPS, optimum.arm_angle)
     per = optimal_measure_grad(paper, TIPS, optimum.arm_angle, reduce="none")
@@ -79,6 +99,24 @@ def test_per_tip_and_mean_agree(paper, optimum):
     for a, b in zip(jax.tree_util.tree_leaves(mean.grad), jax.tree_util.tree_leaves(per.grad)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b).mean(axis=0), rtol=1e-12,
                                    atol=1e-300)
+    # The fused kernel's reverse pass gives the generic route's gradient, except for the
+    # parameters its structure fixes (fast_kernel module docstring): the mass and inertia of
+    # the massless shoulder gimbal links (1, 2) and the offsets of the 2nd and 3rd shoulder
+    # axes (joints 2, 3: the axes meet in one point). It never reads them, so its derivative
+    # there is 0. The generic route (the default) has the gimbal links' derivative; the axis
+    # offsets are not seen by the arm-angle IK either (design module docstring).
+    fast = optimal_measure_grad(paper, TIPS, optimum.arm_angle, reduce="none", route="fast")
+    np.testing.assert_allclose(np.asarray(fast.measure), np.asarray(per.measure), rtol=1e-12)
+    fixed = {"link_mass": [1, 2], "link_inertia": [1, 2], "origin_xyz": [2, 3]}
+    for name in ("link_mass", "link_com", "link_inertia", "origin_xyz", "tip_xyz"):
+        a, b = np.asarray(getattr(fast.grad, name)), np.asarray(getattr(per.grad, name))
+        if name in fixed:
+            idx = fixed[name]
+            assert np.all(a[:, idx] == 0) and np.all(np.abs(b[:, idx]).max(0) > 1e-6), name
+            a, b = np.delete(a, idx, axis=1), np.delete(b, idx, axis=1)
+        if name == "link_inertia":  # symmetric tensor: only the symmetric part is defined
+            a, b = (0.5 * (x + np.swapaxes(x, -1, -2)) for x in (a, b))
+        np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-10 * np.abs(b).max(), err_msg=name)
     # resolving inside gives the same result as passing the optimum
     inside = optimal_measure_grad(paper, TIPS[:1], reduce="none", method="sweep")
     np.testing.assert_allclose(np.asarray(inside.grad.link_com)[0],

@@ -119,35 +119,6 @@ def modified(paper):
         stiffness=jnp.asarray([4.1e4]))
 
 
-@pytest.fixture(scope="module")
-def base2(paper):
-    """The paper's arm on a 2-joint flexible base: waist (z) then a massive tilt joint (x)
-    with a non-zero equilibrium; m = 2."""
-    text = paper.urdf
-    old = '<joint name="shoulder_x" type="continuous">\n    <parent link="torso"/>'
-    assert old in text
-    extra = """<joint name="tilt" type="revolute">
-    <parent link="torso"/>
-    <child link="girdle"/>
-    <origin xyz="0.05 0.01 0.1" rpy="0 0 0.2"/>
-    <axis xyz="1 0 0"/>
-    <limit lower="-1" upper="1" effort="0" velocity="0"/>
-  </joint>
-  <link name="girdle">
-    <inertial>
-      <origin xyz="0.08 0 0.05" rpy="0 0 0"/>
-      <mass value="4.0"/>
-      <inertia ixx="0.02" ixy="0.001" ixz="0" iyy="0.03" iyz="0" izz="0.025"/>
-    </inertial>
-  </link>
-  <joint name="shoulder_x" type="continuous">
-    <parent link="girdle"/>"""
-    text = text.replace(old, extra)
-    robot = racjax.parse_urdf(text, passive={"waist": (3.0e4, 2.0), "tilt": (5.0e4, 3.0, 0.05)})
-    assert robot.num_passive == 2 and len(robot.arm_joints) == 4
-    return robot
-
-
 def test_paper_matches_reference(paper):
     tips = sample_tips(paper, 40, seed=0)
     got = grid(paper, tips, ANGLES)

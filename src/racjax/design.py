@@ -22,6 +22,12 @@ Only the parametrisation matters through IK: a change of link length moves the e
 psi is a coordinate on that moving circle; the envelope theorem holds for any smooth
 parametrisation of the self-motion set.
 
+Parameters the arm-angle IK assumes (zero offsets between the three shoulder axes: joints 2
+and 3 of the paper robot) are not seen by the IK, so the gradient with respect to them is that
+of w at a configuration whose tip moves, not d w*/d p at a fixed tip: do not use those
+entries. The fused kernel (``route="fast"``) also assumes massless gimbal links and returns 0
+for their mass and inertia; the default generic route differentiates them exactly.
+
 Measure units: m/N. For robots with several passive joints (m > 1) the objective is the
 measure of one mode, ``mode`` (0 = lowest natural frequency, the paper's priority).
 """
@@ -37,6 +43,7 @@ import numpy as np
 
 from .arm_angle import arm_angle_ik
 from .fast_kernel import fast_chunk, fast_path_reason
+from .grid import resolve_method
 from .measure import measure_from_modes
 from .modal import modal_analysis
 from .model import Robot
@@ -272,7 +279,8 @@ _value_and_grad = jax.jit(jax.vmap(_value_and_grad_one, in_axes=(None, 0, 0, Non
 
 def optimal_measure_grad(robot: Robot, tips, arm_angles=None, *, reduce: str = "mean",
                          mode: int = 0, num_angles: int = 180, chunk: int = 16,
-                         method: str = "resolver") -> OptimalMeasureGrad:
+                         method: str = "resolver", route: str = "generic"
+                         ) -> OptimalMeasureGrad:
     """Gradient of the optimal measure w*(tip; robot) with respect to the robot pytree.
 
     Envelope theorem (module docstring): ``jax.grad`` of w(IK(tip, psi*, robot), robot) with the
@@ -289,6 +297,13 @@ def optimal_measure_grad(robot: Robot, tips, arm_angles=None, *, reduce: str = "
         num_angles: sweep resolution when resolving psi*.
         chunk: tips per jitted call (padded to it).
         method: how psi* is resolved when not given (:func:`optimal_measure`).
+        route: the measure that is differentiated: ``"generic"`` (default: arm-angle IK +
+            :func:`racjax.modal_analysis`) or ``"fast"`` (the fused kernel, where it applies;
+            ``"auto"`` picks it then). Both give the same gradient except for the leaves the
+            fused kernel does not model (module docstring; tests compare them). The reverse
+            pass of the generic route is the smaller program: on the paper robot, 2 cores,
+            ``scripts/design_gradient_benchmark.py`` measured 5.5 s vs 26.3 s for the first
+            call and 1.9e4 vs 5.6e3 tips/s after it.
 
     Returns:
         :class:`OptimalMeasureGrad`.
@@ -307,7 +322,7 @@ def optimal_measure_grad(robot: Robot, tips, arm_angles=None, *, reduce: str = "
     arm_angles = np.asarray(arm_angles, dtype=np.float64).reshape(-1)
     if arm_angles.shape[0] != tips.shape[0]:
         raise ValueError(f"arm_angles has {arm_angles.shape[0]} entries for {tips.shape[0]} tips")
-    fast = use_fast(robot)
+    fast = resolve_method(robot, route) == "fast"
     w, g = _in_chunks(lambda t, p: _value_and_grad(robot, t, p, mode, fast), robot, chunk, tips,
                       arm_angles)
     if reduce == "none":
