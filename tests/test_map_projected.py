@@ -117,6 +117,11 @@ def test_other_starts_is_another_job_and_info_works(pg_map, capsys, tmp_path):
     labels = [ax.get_ylabel() for ax in fig.axes[2:]]
     assert any("(m/N)" in s for s in labels) and any("(rad/s)" in s for s in labels)
     assert "cells converged" in fig.get_suptitle()
+    # arm7's optima are RACs to rounding (w ~ -1e-19): the panel says so instead of a scale
+    # of noise
+    ok = data.fields["reachable"] == 1
+    assert ok.any() and np.all(np.abs(data.fields["best_measure"][ok]) <= 1e-12)
+    assert "every cell a RAC" in fig.axes[0].get_title()
 
 
 def test_cli_refusals(capsys, tmp_path):

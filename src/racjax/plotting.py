@@ -21,6 +21,8 @@ from .mapping import MapSlice, open_map, read_slice
 
 UNREACHABLE_COLOUR = "0.78"
 AXIS_NAMES = {"x": "x (lateral)", "y": "y (forward)", "z": "z (up)"}
+#: a best measure this close to 0 (m/N) is drawn as a RAC: |w| at rounding level
+RAC_TOL = 1e-12
 #: the two panels per map kind: (variable, label, colormap, vmin, vmax); vmax 0 for the measure:
 #: the top of the scale is always the robust arm configuration itself
 PANELS = {
@@ -60,6 +62,11 @@ def plot_slice(data: MapSlice, title: str | None = None) -> Figure:
         if field.ndim == 3:  # (H, V, mode): the lowest mode
             field = field[..., 0]
         values = np.ma.masked_where(~reach | ~np.isfinite(field), field)
+        panel_title = label
+        if name == "best_measure" and values.count() and np.ma.min(values) >= -RAC_TOL:
+            # every cell a RAC (e.g. redundancy > 1): a scale of rounding noise would mislead
+            vmin = -RAC_TOL
+            panel_title = f"{label}\nevery cell a RAC: |w| <= {RAC_TOL:g} m/N"
         mesh = ax.pcolormesh(he, ve, values.T, cmap=cmap, vmin=vmin, vmax=vmax,
                              shading="flat")
         bar = fig.colorbar(mesh, ax=ax, shrink=0.9)
@@ -70,7 +77,7 @@ def plot_slice(data: MapSlice, title: str | None = None) -> Figure:
         ax.set_xlabel(f"{AXIS_NAMES[data.h]} (m)")
         ax.set_ylabel(f"{AXIS_NAMES[data.v]} (m)")
         ax.set_aspect("equal")
-        ax.set_title(label)
+        ax.set_title(panel_title)
         ax.legend(handles=[Patch(facecolor=UNREACHABLE_COLOUR, edgecolor="0.4",
                                  label=grey)], loc="upper right", fontsize=8,
                   framealpha=0.9)
