@@ -320,3 +320,36 @@ def test_map_refine_writes_refined_fields(paper, tmp_path):
     # Refined: at least as good as the best of the map's 12 arm angles.
     coarse = racjax.measure_on_grid(paper, tips, 2 * np.pi * np.arange(12) / 12).measure[..., 0]
     assert np.all(got["best_measure"] >= np.nanmax(coarse, axis=1) - 1e-15)
+
+
+@pytest.mark.parametrize("kind", ["lexicographic", "weighted", "min"])
+def test_two_passive_joints_against_a_dense_generic_sweep(base2, kind):
+    """m = 2 (the paper's arm on a waist + tilt base; fused kernel with the closed-form 2 x 2
+    eigen-solve): the best of each objective against a dense sweep of the generic route
+    (arm_angle_ik + modal_analysis with LAPACK eigh) refined by bounded Brent."""
+    from racjax.objectives import as_objective
+
+    objective = as_objective(kind)
+    s = np.asarray(racjax.shoulder_frame(base2)[0])
+    tips = s + np.array([[0.05, 0.3, -0.15], [0.2, 0.1, -0.25], [-0.1, 0.25, 0.05],
+                         [0.15, 0.2, 0.2]])
+    res = racjax.best_arm_angle(base2, tips, objective=objective)
+    assert res.valid.all() and res.mode_measure.shape == (4, 2)
+    psi = -np.pi + 2 * np.pi / DENSE * np.arange(DENSE)
+    dense = racjax.measure_on_grid(base2, tips, psi, method="generic").measure  # (T, K, 2)
+    f = np.asarray(objective.primary(jnp.asarray(dense)))
+    single = jax.jit(lambda t, p: objective.primary(racjax.rac_measure(
+        base2, racjax.arm_angle_ik(base2, t, p)[0])))
+    h = 2 * np.pi / DENSE
+    for i, tip in enumerate(jnp.asarray(tips)):
+        k = int(np.nanargmax(f[i]))
+        ref = minimize_scalar(lambda u, t=tip, c=psi[k]: -float(single(t, c + u)),
+                              bounds=(-h, h), method="bounded",
+                              options={"xatol": 1e-10, "maxiter": 500})
+        w_ref = -ref.fun
+        assert res.measure[i] >= w_ref - 1e-12, (kind, i, res.measure[i], w_ref)
+        assert res.measure[i] <= w_ref + 1e-9, (kind, i, res.measure[i], w_ref)
+        if kind != "min":  # smooth objective: the angle too (min has kinks at mode crossings)
+            assert abs(_wrap(res.arm_angle[i] - (psi[k] + ref.x))) <= 1e-5
+        np.testing.assert_allclose(objective.primary(jnp.asarray(res.mode_measure[i])),
+                                   res.measure[i], rtol=1e-14)
