@@ -10,7 +10,10 @@ fixed random off-grid points and compared with the refined optimum there:
 * loss: w*(tip) - w(IK(tip, psi_table)), m/N, the robustness a controller gives away by using
   the table's angle instead of the exact optimum (>= 0).
 
-Also measures the query throughput for a batch of 1e5 tips. Prints a Markdown table.
+Points flagged as peak switches are compared twice in the same run: with the nodes' second
+peaks (the table interpolates along both peaks and takes the better) and without (the nearest
+corner's angle).
+Also measures the query throughput for a batch of 1e5 tips. Prints Markdown tables.
 Run: ``python scripts/lookup_accuracy.py [--points 2000] [--seed 0]`` (about 1-2 min).
 """
 
@@ -25,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import racjax
-from racjax.design import arm_angle_objective, optimal_measure
+from racjax.design import arm_angle_objective
 from racjax.lookup import FLAG_PEAK_SWITCH, LookupTable
 
 BOX = np.array([[0.12, 0.28], [0.28, 0.44], [-0.24, -0.08]])  # m
@@ -33,12 +36,10 @@ SPACINGS_CM = (8, 4, 2, 1)
 
 
 def resolve(robot, tips):
-    """Refined best arm angle and measure per tip (the resolver when it exists)."""
-    if hasattr(racjax, "best_arm_angle"):
-        out = racjax.best_arm_angle(robot, tips)
-        return np.asarray(out.arm_angle), np.asarray(out.measure)
-    out = optimal_measure(robot, tips)
-    return out.arm_angle, out.measure
+    """Refined best arm angle and measure, second-peak angle and measure per tip."""
+    out = racjax.best_arm_angle(robot, tips)
+    return tuple(np.asarray(x) for x in (out.arm_angle, out.measure, out.second_arm_angle,
+                                         out.second_measure))
 
 
 _objective = jax.jit(jax.vmap(arm_angle_objective, in_axes=(None, 0, 0)))
@@ -53,19 +54,23 @@ def main() -> None:
     rng = np.random.default_rng(args.seed)
     tests = rng.uniform(BOX[:, 0], BOX[:, 1], (args.points, 3))
     t0 = time.perf_counter()
-    psi_ref, w_ref = resolve(robot, tests)
+    psi_ref, w_ref, _, _ = resolve(robot, tests)
     print(f"resolved {args.points} test points in {time.perf_counter() - t0:.1f} s")
-    rows = []
+    rows, switch_rows = [], []
     table = None
     for h_cm in SPACINGS_CM:
         n = round((BOX[0, 1] - BOX[0, 0]) * 100 / h_cm) + 1
         axes = [np.linspace(lo, hi, n) for lo, hi in BOX]
         nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
         t0 = time.perf_counter()
-        psi_n, w_n = resolve(robot, nodes)
+        psi_n, w_n, psi2_n, w2_n = resolve(robot, nodes)
         build = time.perf_counter() - t0
-        table = LookupTable.from_arrays(robot, *axes, psi_n.reshape(n, n, n),
+        plain = LookupTable.from_arrays(robot, *axes, psi_n.reshape(n, n, n),
                                         w_n.reshape(n, n, n))
+        table = LookupTable.from_arrays(robot, *axes, psi_n.reshape(n, n, n),
+                                        w_n.reshape(n, n, n),
+                                        second_arm_angle=psi2_n.reshape(n, n, n),
+                                        second_measure=w2_n.reshape(n, n, n))
         res = table(tests)
         psi_t, w_t = np.asarray(res.arm_angle), np.asarray(res.measure)
         switch = (np.asarray(res.flags) & FLAG_PEAK_SWITCH) != 0
@@ -75,6 +80,13 @@ def main() -> None:
         loss = w_ref - w_at
         ok = np.asarray(res.valid) & np.isfinite(psi_ref)
         calm = ok & ~switch
+        flagged = ok & switch
+        if flagged.any():
+            psi_p = np.asarray(plain(tests).arm_angle)
+            loss_p = w_ref - np.asarray(_objective(robot, jnp.asarray(tests), jnp.asarray(psi_p)))
+            switch_rows.append((h_cm, flagged.sum(), *np.percentile(loss_p[flagged], [50, 95]),
+                                loss_p[flagged].max(), *np.percentile(loss[flagged], [50, 95]),
+                                loss[flagged].max()))
         rows.append((h_cm, n, build, ok.sum(), switch[ok].sum(),
                      *np.percentile(dpsi[calm], [50, 95]), dpsi[ok].max(),
                      *np.percentile(dw[calm], [50, 95]), *np.percentile(loss[calm], [50, 95]),
@@ -100,6 +112,14 @@ def main() -> None:
         print(f"| {h} cm | {n} | {build:.1f} | {nok} | {nsw} | {p50:.2e} | {p95:.2e} | "
               f"{pmax:.2e} | {w50:.2e} | {w95:.2e} | {l50:.2e} | {l95:.2e} | {lmax:.2e} |")
     print("\n(median and p95 over points not flagged as peak switches; max over all points)")
+    print("\nPoints flagged as peak switches, loss (m/N): nearest corner's angle vs the better "
+          "of the two peaks interpolated with the nodes' second peaks")
+    print("| spacing | flagged | nearest corner median / p95 / max | second peaks median / p95 / "
+          "max |")
+    print("|---|---|---|---|")
+    for (h, nf, a50, a95, amax, b50, b95, bmax) in switch_rows:
+        print(f"| {h} cm | {nf} | {a50:.2e} / {a95:.2e} / {amax:.2e} | {b50:.2e} / {b95:.2e} / "
+              f"{bmax:.2e} |")
 
 
 if __name__ == "__main__":

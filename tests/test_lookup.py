@@ -81,7 +81,9 @@ def refined_table(paper):
     nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
     opt = optimal_measure(paper, nodes, method="sweep")
     return LookupTable.from_arrays(paper, *axes, opt.arm_angle.reshape(5, 5, 5),
-                                   opt.measure.reshape(5, 5, 5))
+                                   opt.measure.reshape(5, 5, 5),
+                                   second_arm_angle=opt.second_arm_angle.reshape(5, 5, 5),
+                                   second_measure=opt.second_measure.reshape(5, 5, 5))
 
 
 def test_off_grid_accuracy_within_reported_error(refined_table, paper):
@@ -106,14 +108,27 @@ def test_off_grid_accuracy_within_reported_error(refined_table, paper):
     # using the table's angle costs a little robustness, never gains any
     loss = opt.measure - objective_on_pairs(paper, tips, res.arm_angle)
     assert np.all(loss >= -1e-15) and np.percentile(loss[calm], 95) < 1.5 * 3.2e-6
+    # At the peak switches the second peaks help (README: median loss 1.0e-6 vs 1.4e-4 at
+    # 4 cm): compared with the same table without them (the nearest corner's angle).
+    plain = LookupTable.from_arrays(paper, np.asarray(refined_table.x),
+                                    np.asarray(refined_table.y), np.asarray(refined_table.z),
+                                    np.asarray(refined_table.best_arm_angle),
+                                    np.asarray(refined_table.best_measure))
+    loss_plain = opt.measure - objective_on_pairs(paper, tips, plain(tips).arm_angle)
+    flagged = ~calm
+    assert flagged.sum() >= 5 and np.all(loss_plain[calm] == loss[calm])
+    assert np.median(loss[flagged]) < 1e-5 < np.median(loss_plain[flagged])
+    assert loss[flagged].max() < loss_plain[flagged].max()
 
 
-def synthetic(paper, psi, w=None, reachable=None, threshold=np.pi / 2):
+def synthetic(paper, psi, w=None, reachable=None, threshold=np.pi / 2, second=None,
+              second_w=None):
     """A 2 x 2 x 2 table over x [0.18, 0.22], y [0.38, 0.42], z [-0.22, -0.18] m."""
     psi = np.asarray(psi, float)
     w = -1e-3 * np.ones_like(psi) if w is None else np.asarray(w, float)
     axes = [np.array([0.18, 0.22]), np.array([0.38, 0.42]), np.array([-0.22, -0.18])]
-    return LookupTable.from_arrays(paper, *axes, psi, w, reachable, threshold), axes
+    return LookupTable.from_arrays(paper, *axes, psi, w, reachable, threshold, second,
+                                   second_w), axes
 
 
 def test_trilinear_matches_scipy_away_from_the_seam(paper):
@@ -166,6 +181,43 @@ def test_peak_switch_uses_the_nearest_cell_and_flags(paper):
     np.testing.assert_allclose(float(r2.arm_angle[0]), 1.0 + 0.3 * wrap(-3.0), atol=1e-13)
 
 
+def test_peak_switch_follows_the_nearest_peak_with_second_peaks(paper):
+    """With second-peak angles the switching corners contribute the nearest corner's peak:
+    the angle is interpolated along that peak (still flagged); a corner without a near second
+    peak falls back to the nearest corner's angle."""
+    psi, second = np.empty((2, 2, 2)), np.empty((2, 2, 2))
+    psi[0], second[0] = 1.0, -1.8  # x0 corners: best on peak A (1.0), second on peak B
+    psi[1], second[1] = -2.0, 1.2  # x1 corners: best on peak B (-2.0), second on peak A
+    table, _ = synthetic(paper, psi, second=second)
+    tips = np.array([[0.18 + 0.04 * t, 0.41, -0.19] for t in (0.3, 0.7)])
+    res = table(tips)
+    assert np.all(np.asarray(res.flags) == FLAG_PEAK_SWITCH)
+    np.testing.assert_allclose(np.asarray(res.arm_angle),
+                               [1.0 + 0.3 * (1.2 - 1.0), -2.0 + 0.3 * (-1.8 + 2.0)], atol=1e-13)
+    # at the nodes the stored best comes back unchanged
+    np.testing.assert_array_equal(np.asarray(table(np.array([[0.18, 0.38, -0.22],
+                                                             [0.22, 0.38, -0.22]])).arm_angle),
+                                  [1.0, -2.0])
+    # with the second peaks' measures the better interpolated peak is taken: at t = 0.3 peak
+    # A (near x0) interpolates to 0.7 (-3e-3) + 0.3 (-6e-3), peak B to 0.7 (-3.5e-3) +
+    # 0.3 (-1e-3), which is higher: B, interpolated from x0's second peak -1.8
+    w, second_w = np.empty((2, 2, 2)), np.empty((2, 2, 2))
+    w[0], second_w[0] = -3e-3, -3.5e-3
+    w[1], second_w[1] = -1e-3, -6e-3
+    both, _ = synthetic(paper, psi, w, second=second, second_w=second_w)
+    r = both(tips)
+    np.testing.assert_allclose(np.asarray(r.arm_angle), [-1.8 + 0.3 * (-2.0 + 1.8),
+                                                         -2.0 + 0.3 * (-1.8 + 2.0)], atol=1e-13)
+    np.testing.assert_allclose(np.asarray(r.measure), [0.7 * -3e-3 + 0.3 * -1e-3,
+                                                       0.3 * -3e-3 + 0.7 * -1e-3], rtol=1e-12)
+    # one switching corner without a near second peak: peak A is incomplete; without second
+    # measures peak B is not taken either: the nearest corner's angle
+    second[1, 1, 1] = np.nan
+    partial_table, _ = synthetic(paper, psi, second=second)
+    r = partial_table(tips[:1])
+    assert float(r.arm_angle[0]) == 1.0 and int(r.flags[0]) == FLAG_PEAK_SWITCH
+
+
 def test_outside_clamp_and_unreachable(paper):
     table, _ = synthetic(paper, np.full((2, 2, 2), 0.4))
     out = np.array([[0.25, 0.40, -0.20]])
@@ -203,6 +255,26 @@ def test_jit_vmap_and_loop_agree(refined_table):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_hdf5_second_peaks_are_read_when_the_map_has_them(mapped, tmp_path):
+    """A ``racjax map --refine`` file has ``second_arm_angle`` in [0, 2 pi) and
+    ``second_measure``: read (angles wrapped); a map without them gives NaN."""
+    path, table = mapped
+    assert np.all(np.isnan(np.asarray(table.second_arm_angle)))
+    copy = tmp_path / "refined.h5"
+    copy.write_bytes(path.read_bytes())
+    with h5py.File(copy, "a") as f:
+        shape = f["best_measure"].shape
+        second = np.random.default_rng(5).uniform(0, 2 * np.pi, shape)
+        second[0, 0, 0] = np.nan
+        f["second_arm_angle"] = second
+        f["second_measure"] = np.where(np.isnan(second), np.nan, -0.05)
+    back = LookupTable.from_hdf5(copy)
+    got = np.asarray(back.second_arm_angle)
+    assert np.isnan(got[0, 0, 0]) and np.isnan(np.asarray(back.second_measure)[0, 0, 0])
+    np.testing.assert_allclose(got.ravel()[1:], wrap(second).ravel()[1:], atol=1e-12)
+    assert np.all(np.asarray(back.second_measure).ravel()[1:] == -0.05)
+
+
 def test_npz_round_trip(refined_table, tmp_path):
     path = tmp_path / "table.npz"
     refined_table.to_npz(path)
@@ -211,7 +283,9 @@ def test_npz_round_trip(refined_table, tmp_path):
         assert raw["reachable"].dtype == np.uint8 and raw["best_measure"].shape == (5, 5, 5)
         np.testing.assert_array_equal(raw["x"], np.asarray(refined_table.x))
     back = LookupTable.from_npz(path)
-    for name in ("x", "y", "z", "best_arm_angle", "best_measure", "reachable"):
+    assert np.isfinite(np.asarray(back.second_arm_angle)).sum() >= 20
+    for name in ("x", "y", "z", "best_arm_angle", "best_measure", "reachable",
+                 "second_arm_angle", "second_measure"):
         np.testing.assert_array_equal(np.asarray(getattr(back, name)),
                                       np.asarray(getattr(refined_table, name)))
     tips = np.array([[0.203, 0.411, -0.197], [0.5, 0.5, 0.5], [0.15, 0.3, -0.1]])

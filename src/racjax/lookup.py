@@ -15,9 +15,18 @@ node's stored values bit for bit):
 * Peak switch: when some corner's best angle differs from the nearest corner's by more than
   ``switch_threshold`` (circular distance, default pi/2), the corners hold their best on
   different robustness peaks (the switch between r_d7 and r_d8 of the paper). Averaging the two
-  would land between the peaks, on a poor configuration; the nearest corner's angle is used and
-  the point is flagged :data:`FLAG_PEAK_SWITCH`. The measure is still interpolated (w* is
-  continuous across a switch: it is the upper envelope of the peaks).
+  would land between the peaks, on a poor configuration. The point is flagged
+  :data:`FLAG_PEAK_SWITCH`. Without second-peak data the nearest corner's angle is used as it
+  is. Where the table holds the nodes' second robustness peaks (``second_arm_angle``,
+  ``second_measure``: from a ``racjax map --refine`` file or given to
+  :meth:`LookupTable.from_arrays`), each corner's value on either peak is known: peak A is the
+  nearest corner's best peak (a corner contributes whichever of its best and second angles is
+  within the threshold of the nearest corner's), peak B the other one. Angle and measure are
+  interpolated along each peak that every taking-part corner has, and the peak with the higher
+  interpolated measure is taken (w* is the upper envelope of the two); a peak some corner lacks
+  is not used, peak B only with known second measures, and with neither the nearest corner's
+  angle is used. The reported measure is
+  always the interpolated best measure (w* is continuous across a switch).
 * Outside the grid: NaN and :data:`FLAG_OUTSIDE`, or, with ``clamp=True``, the values at the
   nearest point of the grid box (still flagged; the IK uses the true tip).
 * A taking-part corner that is unreachable, or a tip the IK cannot reach: NaN and
@@ -38,6 +47,9 @@ x, y, z             (nx,), (ny,), (nz,) grid coordinates, m, world frame, strict
 best_arm_angle      (nx, ny, nz)        best arm angle psi*, rad, in [-pi, pi]; NaN unreachable
 best_measure        (nx, ny, nz)        best RAC measure w* (mode 0), m/N; NaN unreachable
 reachable           (nx, ny, nz) uint8  1 where the node holds a valid optimum, else 0
+second_arm_angle    (nx, ny, nz)        arm angle of the second robustness peak, rad; NaN
+                                        where none (optional key: absent = all NaN)
+second_measure      (nx, ny, nz)        measure at the second peak, m/N (optional, as above)
 switch_threshold    ()                  peak-switch threshold, rad
 robot_urdf          () str              URDF text of the robot
 tip_frame           () str              name of the tip link
@@ -113,6 +125,10 @@ class LookupTable:
         best_arm_angle: (nx, ny, nz) psi* per node, rad, in [-pi, pi]; NaN where unreachable.
         best_measure: (nx, ny, nz) w* per node, m/N; NaN where unreachable.
         reachable: (nx, ny, nz) bool, the node holds a valid optimum.
+        second_arm_angle: (nx, ny, nz) angle of the second robustness peak per node, rad, in
+            [-pi, pi]; NaN where there is none or it is unknown (then peak switches use the
+            nearest corner's angle).
+        second_measure: (nx, ny, nz) measure at the second peak, m/N; NaN where unknown.
         robot: the :class:`~racjax.Robot` (with an arm-angle IK) for the joint angles.
 
     Static:
@@ -126,17 +142,23 @@ class LookupTable:
     best_arm_angle: jax.Array
     best_measure: jax.Array
     reachable: jax.Array
+    second_arm_angle: jax.Array
+    second_measure: jax.Array
     robot: Robot
     switch_threshold: float = DEFAULT_SWITCH_THRESHOLD
 
     # -- construction -----------------------------------------------------------------------
     @classmethod
     def from_arrays(cls, robot: Robot, x, y, z, best_arm_angle, best_measure, reachable=None,
-                    switch_threshold: float = DEFAULT_SWITCH_THRESHOLD) -> LookupTable:
+                    switch_threshold: float = DEFAULT_SWITCH_THRESHOLD,
+                    second_arm_angle=None, second_measure=None) -> LookupTable:
         """A table from NumPy-like arrays (shapes as in the class docstring).
 
         ``reachable`` defaults to "angle and measure finite"; nodes with a non-finite angle or
         measure count as unreachable whatever it says. Angles are wrapped into [-pi, pi].
+        ``second_arm_angle``, ``second_measure`` (optional, NaN where a node has no second
+        peak): let queries at peak switches interpolate along the robustness peaks and take
+        the better one (module docstring).
 
         Raises:
             ValueError: axes not 1-D strictly increasing finite, mismatched shapes, a robot
@@ -155,7 +177,10 @@ class LookupTable:
         shape = tuple(c.size for c in axes)
         psi = np.asarray(best_arm_angle, dtype=np.float64)
         w = np.asarray(best_measure, dtype=np.float64)
-        for name, a in (("best_arm_angle", psi), ("best_measure", w)):
+        psi2, w2 = (np.full(shape, np.nan) if a is None else np.asarray(a, dtype=np.float64)
+                    for a in (second_arm_angle, second_measure))
+        for name, a in (("best_arm_angle", psi), ("best_measure", w),
+                        ("second_arm_angle", psi2), ("second_measure", w2)):
             if a.shape != shape:
                 raise ValueError(f"lookup table {name}: shape {a.shape} does not match the grid "
                                  f"(x, y, z) = {shape}")
@@ -172,17 +197,22 @@ class LookupTable:
         if not (np.isfinite(switch_threshold) and 0 < switch_threshold <= np.pi):
             raise ValueError(f"switch_threshold must be in (0, pi] rad, got {switch_threshold}")
         psi = np.where(ok, np.asarray(_wrap(jnp.asarray(psi))), np.nan)
+        psi2 = np.where(ok & np.isfinite(psi2), np.asarray(_wrap(jnp.asarray(psi2))), np.nan)
+        w2 = np.where(np.isfinite(psi2), w2, np.nan)
         w = np.where(ok, w, np.nan)
         dt = robot.dtype
         return cls(*(jnp.asarray(c, dt) for c in axes), jnp.asarray(psi, dt),
-                   jnp.asarray(w, dt), jnp.asarray(ok), robot, float(switch_threshold))
+                   jnp.asarray(w, dt), jnp.asarray(ok), jnp.asarray(psi2, dt),
+                   jnp.asarray(w2, dt), robot, float(switch_threshold))
 
     @classmethod
     def from_hdf5(cls, path: str | os.PathLike, robot: Robot | None = None,
                   switch_threshold: float = DEFAULT_SWITCH_THRESHOLD) -> LookupTable:
         """A table from a complete ``racjax map`` HDF5 file (layout of :mod:`racjax.mapping`).
 
-        Reads ``x``, ``y``, ``z``, ``best_arm_angle``, ``best_measure``, ``reachable``; the
+        Reads ``x``, ``y``, ``z``, ``best_arm_angle``, ``best_measure``, ``reachable`` (and
+        ``second_arm_angle``, ``second_measure`` where the map was refined: ``racjax map
+        --refine``); the
         robot is rebuilt from the root attributes ``robot_urdf``, ``tip_frame``,
         ``passive_joints`` (JSON) and ``gravity`` (JSON) unless given. The map's best angles
         are those it stores (the sampled maximum of K arm angles, or refined values where the
@@ -205,11 +235,14 @@ class LookupTable:
                 raise ValueError(f"{path}: the map is incomplete (its job has not finished)")
             data = {n: f[n][...] for n in ("x", "y", "z", "best_arm_angle", "best_measure",
                                            "reachable")}
+            second = [f[n][...] if n in f else None
+                      for n in ("second_arm_angle", "second_measure")]
             attrs = {k: _text(v) for k, v in f.attrs.items()}
         if robot is None:
             robot = _robot_from_attrs(attrs, path)
         return cls.from_arrays(robot, data["x"], data["y"], data["z"], data["best_arm_angle"],
-                               data["best_measure"], data["reachable"] == 1, switch_threshold)
+                               data["best_measure"], data["reachable"] == 1, switch_threshold,
+                               *second)
 
     @classmethod
     def from_npz(cls, path: str | os.PathLike, robot: Robot | None = None) -> LookupTable:
@@ -232,7 +265,8 @@ class LookupTable:
             robot = _robot_from_attrs(attrs, path)
         return cls.from_arrays(robot, data["x"], data["y"], data["z"], data["best_arm_angle"],
                                data["best_measure"], data["reachable"] == 1,
-                               float(data["switch_threshold"]))
+                               float(data["switch_threshold"]), data.get("second_arm_angle"),
+                               data.get("second_measure"))
 
     def to_npz(self, path: str | os.PathLike) -> None:
         """Write the standalone ``.npz`` (layout in the module docstring; no pickled objects)."""
@@ -247,6 +281,8 @@ class LookupTable:
             best_arm_angle=np.asarray(self.best_arm_angle, np.float64),
             best_measure=np.asarray(self.best_measure, np.float64),
             reachable=np.asarray(self.reachable).astype(np.uint8),
+            second_arm_angle=np.asarray(self.second_arm_angle, np.float64),
+            second_measure=np.asarray(self.second_measure, np.float64),
             switch_threshold=np.array(self.switch_threshold, np.float64),
             robot_urdf=np.array(r.urdf), tip_frame=np.array(r.tip_name),
             passive_joints=np.array(json.dumps(r.passive_parameters())),
@@ -297,7 +333,8 @@ def _robot_from_attrs(attrs: dict, source: str) -> Robot:
 
 jax.tree_util.register_dataclass(
     LookupTable, data_fields=["x", "y", "z", "best_arm_angle", "best_measure", "reachable",
-                              "robot"], meta_fields=["switch_threshold"])
+                              "second_arm_angle", "second_measure", "robot"],
+    meta_fields=["switch_threshold"])
 
 
 def _axis_cell(c: jax.Array, p: jax.Array):
@@ -312,6 +349,31 @@ def _axis_cell(c: jax.Array, p: jax.Array):
     i0 = jnp.clip(jnp.searchsorted(c, p, side="right") - 1, 0, n - 2)
     t = jnp.clip((p - c[i0]) / (c[i0 + 1] - c[i0]), 0.0, 1.0)
     return i0, i0 + 1, t, inside
+
+
+def _switch_angle(table: LookupTable, ix, iy, iz, weight, takes_part, nearest) -> jax.Array:
+    """The angle at a peak switch from the corners' two peaks (module docstring), rad."""
+    thr = table.switch_threshold
+    psi1, w1 = table.best_arm_angle[ix, iy, iz], table.best_measure[ix, iy, iz]
+    psi2, w2 = table.second_arm_angle[ix, iy, iz], table.second_measure[ix, iy, iz]
+    psi_ref = psi1[nearest]
+    d1, d2 = _wrap(psi1 - psi_ref), _wrap(psi2 - psi_ref)
+    # peak A (the nearest corner's best): each corner's best or second, whichever is near
+    from1 = jnp.abs(d1) <= thr
+    from2 = ~from1 & (jnp.abs(d2) <= thr)  # NaN compares False: no second peak
+    a_ok = jnp.all(~takes_part | from1 | from2)
+    psi_a = psi_ref + jnp.sum(jnp.where(takes_part, weight * jnp.where(from1, d1, d2), 0.0))
+    w_a = jnp.sum(jnp.where(takes_part, weight * jnp.where(from1, w1, w2), 0.0))
+    # peak B: each corner's other value
+    b_psi, b_w = jnp.where(from1, psi2, psi1), jnp.where(from1, w2, w1)
+    ref_b = b_psi[nearest]
+    d_b = _wrap(b_psi - ref_b)
+    b_ok = jnp.all(~takes_part | (jnp.abs(d_b) <= thr)) & jnp.isfinite(ref_b)
+    psi_b = ref_b + jnp.sum(jnp.where(takes_part, weight * d_b, 0.0))
+    w_b = jnp.sum(jnp.where(takes_part, weight * b_w, 0.0))
+    # B needs known measures (NaN second measures: B is never taken)
+    take_b = b_ok & jnp.isfinite(w_b) & (~a_ok | (w_b > w_a))
+    return _wrap(jnp.where(take_b, psi_b, jnp.where(a_ok, psi_a, psi_ref)))
 
 
 def query(table: LookupTable, tip: jax.Array, clamp: bool = False) -> LookupResult:
@@ -342,10 +404,11 @@ def query(table: LookupTable, tip: jax.Array, clamp: bool = False) -> LookupResu
     nearest = jnp.argmax(weight)
     psi_ref = psi_c[nearest]
     delta = _wrap(psi_c - psi_ref)
-    switch = jnp.any(takes_part & (jnp.abs(delta) > table.switch_threshold))
+    thr = table.switch_threshold
+    switch = jnp.any(takes_part & (jnp.abs(delta) > thr))
     unreachable = jnp.any(takes_part & ~ok_c)
-    psi = psi_ref + jnp.sum(jnp.where(takes_part, weight * delta, 0.0))
-    psi = _wrap(jnp.where(switch, psi_ref, psi))
+    psi = _wrap(psi_ref + jnp.sum(jnp.where(takes_part, weight * delta, 0.0)))
+    psi = jnp.where(switch, _switch_angle(table, ix, iy, iz, weight, takes_part, nearest), psi)
     measure = jnp.sum(jnp.where(takes_part, weight * w_c, 0.0))
     q, ik_ok = arm_angle_ik(table.robot, tip, jnp.where(unreachable, 0.0, psi))
     unreachable = unreachable | ~ik_ok
