@@ -353,3 +353,15 @@ def test_two_passive_joints_against_a_dense_generic_sweep(base2, kind):
             assert abs(_wrap(res.arm_angle[i] - (psi[k] + ref.x))) <= 1e-5
         np.testing.assert_allclose(objective.primary(jnp.asarray(res.mode_measure[i])),
                                    res.measure[i], rtol=1e-14)
+
+
+def test_float32_converges_at_its_own_resolution(paper, accuracy_case):
+    """float32: the step tolerance follows the precision (sqrt(eps)), so the refinement ends
+    in a few steps instead of running to max_iter on rounding noise; results close to float64."""
+    tips, res64, _, _ = accuracy_case
+    res32 = racjax.best_arm_angle(paper.astype(jnp.float32), tips.astype(np.float32))
+    assert res32.arm_angle.dtype == np.float32 and res32.valid.all()
+    assert res32.iterations.max() < 20 and res32.converged.mean() >= 0.97
+    dpsi = np.abs(_wrap(res32.arm_angle.astype(np.float64) - res64.arm_angle))
+    assert np.median(dpsi) < 1e-5 and dpsi.max() < 1e-2
+    assert np.max(np.abs(res32.measure - res64.measure)) < 1e-5

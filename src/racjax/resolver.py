@@ -63,8 +63,14 @@ TWO_PI = 2.0 * np.pi
 SLOTS = 4
 #: candidates per call of the second pass (those not converged after ``fast_iter`` steps)
 REPAIR_BATCH = 1024
-#: bracket width (rad) at which a bisection-only refinement counts as converged
+#: bracket width (rad) at which a bisection-only refinement counts as converged (float64; at
+#: least 10 eps pi in lower precision, see _bracket_tol)
 BRACKET_TOL = 1e-12
+
+
+def _bracket_tol(dtype) -> float:
+    """BRACKET_TOL, or the angle resolution near pi where that is coarser (float32)."""
+    return max(BRACKET_TOL, 10.0 * float(jnp.finfo(dtype).eps) * np.pi)
 
 
 class ArmAngleResult(NamedTuple):
@@ -207,7 +213,7 @@ def _newton(F, s: _Search, xtol: float, num_iter: int, early_exit: bool = False)
         # two fusions with different signs: then the bracket update and the step disagree).
         small = concave & (jnp.abs(step) <= xtol)
         use_step = small | (concave & (xn >= lo) & (xn <= hi))
-        finished = small | (hi - lo <= BRACKET_TOL)
+        finished = small | (hi - lo <= _bracket_tol(x.dtype))
         xn = jnp.where(use_step, xn, 0.5 * (lo + hi))
         return _Search(jnp.where(done, x, xn), jnp.where(done, state.lo, lo),
                        jnp.where(done, state.hi, hi), done | finished,
@@ -504,7 +510,9 @@ def best_arm_angle(robot: Robot, tips, *, num_bracket: int = 24, num_peaks: int 
             (:func:`racjax.limits.resolve_limits`).
         tie_tol: best and second peak within this (m/N) are flagged ``ambiguous``.
         xtol: a refinement step shorter than this (rad) ends the iteration (the error after
-            it is far smaller: Halley steps converge cubically).
+            it is far smaller: Halley steps converge cubically). At least sqrt(eps) of the
+            robot's precision is used (3.5e-4 rad in float32, where F' at the root is rounding
+            noise above 1e-7; float64 keeps the default).
         fast_iter: refinement steps of every candidate (a fixed loop over the whole chunk).
         max_iter: most steps in all; candidates not converged after ``fast_iter`` continue
             (flattened to one per row, early exit) up to this.
@@ -534,7 +542,8 @@ def best_arm_angle(robot: Robot, tips, *, num_bracket: int = 24, num_peaks: int 
     lower = None if lim is None else lim.lower
     upper = None if lim is None else lim.upper
     fast_iter = min(fast_iter, max_iter)
-    common = {"route": route, "objective": objective, "xtol": float(xtol)}
+    xtol = max(float(xtol), float(np.sqrt(np.finfo(robot.dtype).eps)))
+    common = {"route": route, "objective": objective, "xtol": xtol}
     bracket = {"num_bracket": int(num_bracket), "num_peaks": int(num_peaks)}
 
     def start(block: np.ndarray):
