@@ -48,6 +48,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm.auto import tqdm
 
 from . import fast_kernel as fk
 from .arm_angle import arm_angle_ik, other_branch
@@ -493,7 +494,7 @@ def best_arm_angle(robot: Robot, tips, *, num_bracket: int = 24, num_peaks: int 
                    tie_tol: float = 1e-12, xtol: float = 1e-7, fast_iter: int = 3,
                    max_iter: int = 60,
                    num_boundaries: int = 4, chunk: int = 8192,
-                   method: str = "auto") -> ArmAngleResult:
+                   method: str = "auto", progress: bool = False) -> ArmAngleResult:
     """Best, second-best and worst arm angle per tip, refined by Newton steps (eq. 23).
 
     Args:
@@ -519,6 +520,7 @@ def best_arm_angle(robot: Robot, tips, *, num_bracket: int = 24, num_peaks: int 
         num_boundaries: feasible-arc boundaries refined per tip (with limits).
         chunk: tips per jitted call (the last chunk is padded).
         method: ``"auto"``, ``"fast"`` or ``"generic"`` measure route (:mod:`racjax.grid`).
+        progress: a tqdm bar on stderr (tips, rate, ETA) for long batches.
 
     Returns:
         :class:`ArmAngleResult` of NumPy arrays.
@@ -566,13 +568,17 @@ def best_arm_angle(robot: Robot, tips, *, num_bracket: int = 24, num_peaks: int 
 
     # One chunk ahead: stage 1 of chunk k + 1 runs while the host waits for chunk k.
     parts, ahead = [], None
+    bar = tqdm(total=T, unit="tip", desc="best_arm_angle", disable=not progress)
     for s0 in range(0, T, chunk):
         nxt = start(tips[s0:s0 + chunk])
         if ahead is not None:
             parts.append(finish(*ahead))
+            bar.update(len(parts[-1]["valid"]))
         ahead = nxt
     if ahead is not None:
         parts.append(finish(*ahead))
+        bar.update(len(parts[-1]["valid"]))
+    bar.close()
     if not parts:
         parts = [{k: v[:0] for k, v in finish(*start(np.zeros((1, 3), robot.dtype))).items()}]
     fields = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
