@@ -322,6 +322,36 @@ def test_map_refine_writes_refined_fields(paper, tmp_path):
     assert np.all(got["best_measure"] >= np.nanmax(coarse, axis=1) - 1e-15)
 
 
+def test_map_refine_with_an_objective(base2, tmp_path, capsys):
+    """``racjax map --refine --objective min`` on an m = 2 robot: the map holds
+    best_arm_angle's values for that objective, says so, and is another job than the
+    default; without --refine the option is refused."""
+    import h5py
+
+    from racjax.cli import main
+    from racjax.mapping import Axis, GridSpec, map_workspace
+
+    s = np.asarray(racjax.shoulder_frame(base2)[0])
+    grid = GridSpec(Axis(s[0], s[0] + 0.1, 2), Axis(s[1] + 0.3, s[1] + 0.3, 1),
+                    Axis(s[2] - 0.15, s[2] + 0.05, 2), 12)
+    out = tmp_path / "min.h5"
+    map_workspace(base2, grid, out, progress=False, refine=True, objective="min")
+    with h5py.File(out) as f:
+        tips = np.stack(np.meshgrid(f["x"][:], f["y"][:], f["z"][:], indexing="ij"),
+                        -1).reshape(-1, 3)
+        best = f["best_measure"][:].reshape(-1)
+        assert "objective 'min'" in f.attrs["objective"]
+    ref = racjax.best_arm_angle(base2, tips, objective="min")
+    np.testing.assert_array_equal(best, ref.measure)
+    np.testing.assert_array_equal(ref.measure, np.min(ref.mode_measure, axis=1))
+    with pytest.raises(ValueError, match="differs in"):
+        map_workspace(base2, grid, out, progress=False, refine=True)
+    with pytest.raises(ValueError, match="needs refine"):
+        map_workspace(base2, grid, tmp_path / "x.h5", progress=False, objective="weighted")
+    assert main(["map", "--objective", "min", "--out", str(tmp_path / "y.h5")]) == 2
+    assert "--objective min needs --refine" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("kind", ["lexicographic", "weighted", "min"])
 def test_two_passive_joints_against_a_dense_generic_sweep(base2, kind):
     """m = 2 (the paper's arm on a waist + tilt base; fused kernel with the closed-form 2 x 2

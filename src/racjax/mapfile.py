@@ -193,6 +193,11 @@ def _create_file(path: str, robot: Robot, grid: GridSpec, store_all: bool,
         del attrs["arm_angle_convention"]
         attrs["objective"] = PROJECTED_OBJECTIVE
         attrs["starts"] = np.int64(description["resolver"]["starts"])
+    kind = (description.get("refine") or description.get("resolver") or {}).get(
+        "objective", "lexicographic")
+    if kind != "lexicographic":  # best/worst measure are that objective's values
+        attrs["objective"] = (f"{attrs['objective']}; objective {kind!r} over the modes "
+                              "(racjax.objectives), not lowest-frequency-first")
     f.attrs.update(attrs)
     progress = f.create_group("progress")
     done = progress.create_dataset("done", data=np.zeros(len(tiles(grid.shape, tile)), np.uint8))

@@ -89,6 +89,7 @@ from .mapfile import (  # noqa: F401  (re-exported: the file layout and readers 
 )
 from .modal import modal_analysis
 from .model import Robot
+from .objectives import KINDS
 
 #: default evaluations (tips x arm angles) per chunk on the fused fast route, where only
 #: per-tip results reach the host (scripts/map_benchmark.py: 2**19 halves the per-chunk overhead
@@ -363,11 +364,12 @@ _omega_batch = jax.jit(jax.vmap(lambda robot, q: modal_analysis(robot, q).omega,
                                 in_axes=(None, 0)))
 
 
-def projected_description(starts: int, seed: int = PROJECTED_SEED) -> dict:
+def projected_description(starts: int, seed: int = PROJECTED_SEED,
+                          objective: str = "lexicographic") -> dict:
     """JSON-able identity of a projected-gradient job (part of the map's job fingerprint)."""
     return {"name": "projected-gradient", "starts": int(starts), "seed": int(seed),
             "start_distribution": "racjax.projected.random_starts (uniform in [-pi, pi])",
-            "objective": "lexicographic", "gtol": 1e-10, "residual_tol": 1e-10,
+            "objective": objective, "gtol": 1e-10, "residual_tol": 1e-10,
             "reach_tol": REACH_TOL, "max_iter": 500}
 
 
@@ -506,7 +508,7 @@ def map_workspace(robot: Robot, grid: GridSpec, out: str | os.PathLike, *,
                   progress: bool = True, command: str = "",
                   log: Callable[[str], None] | None = None, refine: bool = False,
                   limits=None, resolver: str = "arm-angle",
-                  starts: int = DEFAULT_STARTS) -> MapReport:
+                  starts: int = DEFAULT_STARTS, objective: str = "lexicographic") -> MapReport:
     """Evaluate the RAC measure over ``grid`` and write (or resume) the HDF5 map ``out``.
 
     Args:
@@ -529,6 +531,11 @@ def map_workspace(robot: Robot, grid: GridSpec, out: str | os.PathLike, *,
             (any redundant chain, no arm-angle IK needed; ``grid.num_angles`` is ignored, there
             is no arm_angle coordinate; fields :class:`ProjectedSummary`; not with
             ``store_all``, ``refine`` or ``limits``; default chunk :data:`PROJECTED_CHUNK`).
+        objective: mode priority for m > 1 (:mod:`racjax.objectives`: "lexicographic",
+            the default, lowest frequency first; "weighted"; "min") of the refined or
+            projected-gradient best and worst (then ``best_measure`` / ``worst_measure`` hold
+            that objective); part of the job fingerprint. The plain sweep keeps the mode-0
+            best (ValueError otherwise).
 
     Raises:
         MapFileError: ``out`` or its partial file holds a different job (and not
@@ -550,13 +557,18 @@ def map_workspace(robot: Robot, grid: GridSpec, out: str | os.PathLike, *,
         grid = GridSpec(grid.x, grid.y, grid.z, num_angles=1)
     else:
         require_arm_angle_ik(robot)
-    resolver_job = projected_description(starts) if projected else None
+    if objective not in KINDS:
+        raise ValueError(f"objective must be one of {KINDS}, got {objective!r}")
+    if objective != "lexicographic" and not (refine or projected):
+        raise ValueError("an objective other than lexicographic needs refine=True or the "
+                         "projected-gradient resolver (the plain sweep keeps the mode-0 best)")
+    resolver_job = projected_description(starts, objective=objective) if projected else None
     parent = os.path.dirname(os.path.abspath(out))
     if not os.path.isdir(parent):
         raise MapFileError(f"--out {out}: directory {parent} does not exist")
     from . import resolver as _resolver  # --refine (imported here: resolver imports grid)
 
-    refine_job = _resolver.refine_description(robot, limits) if refine else None
+    refine_job = _resolver.refine_description(robot, limits, objective) if refine else None
     description = job_description(robot, grid, store_all, refine_job, resolver_job)
     if os.path.exists(out) and not overwrite:
         fp, old, complete = _read_fingerprint(out)
@@ -603,7 +615,7 @@ def map_workspace(robot: Robot, grid: GridSpec, out: str | os.PathLike, *,
         slices = tiles(grid.shape, tile)
         angles = grid.arm_angles()
         padded = _padded_tips(int(np.prod(tile)), chunk)
-        summarise = _resolver.make_refine_summary(limits) if refine else None
+        summarise = _resolver.make_refine_summary(limits, objective) if refine else None
         evaluate = (_projected_tile_evaluator(robot, resolver_job) if projected else
                     _tile_evaluator(robot, angles, padded, store_all, summarise))
         reused = int(done.sum())

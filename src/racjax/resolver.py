@@ -618,10 +618,10 @@ RefinedFeasibleSummary = _summary_type(
     "RefinedSummary plus the best configuration within the joint limits.")
 
 
-def refine_description(robot: Robot, limits=None) -> dict:
+def refine_description(robot: Robot, limits=None, objective: str = "lexicographic") -> dict:
     """JSON-able identity of a --refine job (part of the map's job fingerprint)."""
     lim = resolve_limits(robot, limits)
-    return {"resolver": "arm-angle", "objective": "lexicographic",
+    return {"resolver": "arm-angle", "objective": objective,
             "limits": None if lim is None else [
                 [v if np.isfinite(v) else None for v in np.asarray(b).tolist()]
                 for b in (lim.lower, lim.upper)]}
@@ -632,13 +632,13 @@ def refined_variable_names(limits_given: bool) -> dict:
     return {**REFINED_VARIABLES, **(FEASIBLE_VARIABLES if limits_given else {})}
 
 
-def make_refine_summary(limits=None):
+def make_refine_summary(limits=None, objective: str = "lexicographic"):
     """A ``summarise(robot, tips, arm_angles, result)`` for racjax.mapping: best and worst from
     :func:`best_arm_angle` (refined; arm angles reported in the map's [0, 2 pi) convention),
     the second peak, and with ``limits`` the best feasible configuration."""
 
     def summarise(robot: Robot, tips, arm_angles, result):
-        res = best_arm_angle(robot, np.asarray(tips), limits=limits)
+        res = best_arm_angle(robot, np.asarray(tips), limits=limits, objective=objective)
         to_map = lambda a: np.mod(a, TWO_PI)  # NaN stays NaN
         ok = res.valid
         fields = {

@@ -30,6 +30,7 @@ from ..mapping import (
     require_arm_angle_ik,
 )
 from ..model import Robot
+from ..objectives import KINDS
 
 # let "--x -0.35:0.75:23" through (argparse otherwise takes "-0.35:..." for an option)
 _NEGATIVE_VALUE = re.compile(r"^-(\d|\.\d)")
@@ -74,6 +75,10 @@ def register(subparsers) -> None:
                         "projected-gradient (racjax.resolve_redundancy from --starts seeded "
                         "starts per tip; any redundant chain; needs --x, --y and --z; "
                         f"default chunk {PROJECTED_CHUNK} tips)")
+    p.add_argument("--objective", default="lexicographic", choices=KINDS,
+                   help="with --refine or --resolver projected-gradient, for m > 1 passive "
+                        "joints: lexicographic (default: lowest natural frequency first), "
+                        "weighted (sum of the modes' measures) or min (the least robust mode)")
     p.add_argument("--starts", default=str(DEFAULT_STARTS), metavar="S",
                    help=f"with --resolver projected-gradient: starts per tip (default "
                         f"{DEFAULT_STARTS})")
@@ -166,6 +171,8 @@ def canonical_command(args: argparse.Namespace, grid: GridSpec) -> str:
         words.append("--refine")
     if getattr(args, "limits", None):
         words += ["--limits", args.limits]
+    if getattr(args, "objective", "lexicographic") != "lexicographic":
+        words += ["--objective", args.objective]
     return shlex.join(words + ["--out", args.out])
 
 
@@ -233,10 +240,14 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.limits and not args.refine:
             raise CliError("--limits needs --refine")
+        if args.objective != "lexicographic" and not (args.refine or projected):
+            raise CliError(f"--objective {args.objective} needs --refine or --resolver "
+                           "projected-gradient (the plain sweep keeps the mode-0 best)")
         report = map_workspace(robot, grid, args.out, store_all=args.store_all, chunk=chunk,
                                overwrite=args.overwrite, progress=not args.quiet,
                                command=canonical_command(args, grid), refine=args.refine,
-                               limits=args.limits, resolver=args.resolver, starts=starts)
+                               limits=args.limits, resolver=args.resolver, starts=starts,
+                               objective=args.objective)
     except ValueError as exc:  # MapFileError, unreachable grid
         raise CliError(str(exc)) from None
     except OSError as exc:  # cannot create or write the file (the partial file is kept)
