@@ -344,6 +344,9 @@ def test_map_refine_with_an_objective(base2, tmp_path, capsys):
     ref = racjax.best_arm_angle(base2, tips, objective="min")
     np.testing.assert_array_equal(best, ref.measure)
     np.testing.assert_array_equal(ref.measure, np.min(ref.mode_measure, axis=1))
+    assert main(["info", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "objective  min over the modes" in text and "best objective (min)" in text
     with pytest.raises(ValueError, match="differs in"):
         map_workspace(base2, grid, out, progress=False, refine=True)
     with pytest.raises(ValueError, match="needs refine"):

@@ -57,7 +57,17 @@ def format_summary(s: dict) -> str:
         frac = s["tips_reachable"] / s["tips_computed"]
         lines.append(f"reachable  {s['tips_reachable']} of {s['tips_computed']} computed tips "
                      f"({100 * frac:.1f} %)")
-    labels = {"best_measure": "best measure (mode 0)", "worst_measure": "worst measure",
+    try:
+        job = json.loads(a.get("job", "{}"))
+    except ValueError:
+        job = {}
+    kind = (job.get("refine") or job.get("resolver") or {}).get("objective", "lexicographic")
+    if kind != "lexicographic":
+        lines.append(f"objective  {kind} over the modes (racjax.objectives): best and worst "
+                     "measure are its values")
+    best = "best measure (mode 0)" if kind == "lexicographic" else f"best objective ({kind})"
+    worst = "worst measure" if kind == "lexicographic" else f"worst objective ({kind})"
+    labels = {"best_measure": best, "worst_measure": worst,
               "best_arm_angle": "best arm angle",
               "best_natural_frequency": "best-config frequency (mode 0)",
               "tip_residual": "tip residual", "projected_gradient_norm": "projected gradient"}
