@@ -25,8 +25,8 @@ node's stored values bit for bit):
   interpolated along each peak that every taking-part corner has, and the peak with the higher
   interpolated measure is taken (w* is the upper envelope of the two); a peak some corner lacks
   is not used, peak B only with known second measures, and with neither the nearest corner's
-  angle is used. The reported measure is
-  always the interpolated best measure (w* is continuous across a switch).
+  angle is used. The reported measure is always the interpolated best measure (w* is
+  continuous across a switch).
 * Outside the grid: NaN and :data:`FLAG_OUTSIDE`, or, with ``clamp=True``, the values at the
   nearest point of the grid box (still flagged; the IK uses the true tip).
 * A taking-part corner that is unreachable, or a tip the IK cannot reach: NaN and

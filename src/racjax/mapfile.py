@@ -142,6 +142,13 @@ def job_resolver(description: dict) -> str:
     return description.get("resolver", {}).get("name", "arm-angle")
 
 
+def job_objective(description: dict) -> str:
+    """The mode-priority objective (racjax.objectives) of a refined or projected-gradient job
+    description; "lexicographic" for the plain sweep and for jobs that predate the option."""
+    job = description.get("refine") or description.get("resolver") or {}
+    return job.get("objective", "lexicographic")
+
+
 def _create_file(path: str, robot: Robot, grid: GridSpec, store_all: bool,
                  tile: tuple[int, int, int], description: dict, command: str) -> h5py.File:
     projected = job_resolver(description) == "projected-gradient"
@@ -193,8 +200,7 @@ def _create_file(path: str, robot: Robot, grid: GridSpec, store_all: bool,
         del attrs["arm_angle_convention"]
         attrs["objective"] = PROJECTED_OBJECTIVE
         attrs["starts"] = np.int64(description["resolver"]["starts"])
-    kind = (description.get("refine") or description.get("resolver") or {}).get(
-        "objective", "lexicographic")
+    kind = job_objective(description)
     if kind != "lexicographic":  # best/worst measure are that objective's values
         attrs["objective"] = (f"{attrs['objective']}; objective {kind!r} over the modes "
                               "(racjax.objectives), not lowest-frequency-first")

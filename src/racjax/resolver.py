@@ -281,6 +281,12 @@ def _largest(values: jax.Array, n: int):
 # the three stages of best_arm_angle (module docstring): bracket + refine, repair, select
 
 
+def _bracket_grid(K: int, dtype):
+    """Spacing h (rad) and the K bracket angles -pi + h k, (1, K): shared by all tips."""
+    h = TWO_PI / K
+    return h, (-jnp.pi + h * jnp.arange(K, dtype=dtype))[None, :]
+
+
 def _objective_of(objective: Objective, robot: Robot, route: str, ctx, sign):
     """F(psi) = sign * objective(measure(psi)), arrays (B, C)."""
     return lambda psi: sign * objective.primary(_measure(robot, route, ctx, psi)[0])
@@ -297,8 +303,7 @@ def _bracket_and_refine(robot: Robot, tips: jax.Array, *, route: str, num_bracke
     dtype = robot.dtype
     K, P, NW = num_bracket, min(num_peaks, num_bracket), min(num_troughs, num_bracket)
     ctx = _measure_context(robot, tips, route)
-    h = TWO_PI / K
-    grid = (-jnp.pi + h * jnp.arange(K, dtype=dtype))[None, :]  # shared by all tips
+    h, grid = _bracket_grid(K, dtype)
     w_grid, om_grid, good_grid = _measure(robot, route, ctx, grid)
     f_grid = objective.primary(w_grid)
     f_grid = jnp.where(jnp.isnan(f_grid), -jnp.inf, f_grid)
@@ -383,7 +388,7 @@ def _select(robot: Robot, tips: jax.Array, stage: dict, lower, upper, *, route: 
             num_bracket: int, num_peaks: int, objective: Objective, tie_tol: float,
             num_boundaries: int) -> dict:
     """Stage 3: the refined candidates -> best, second, worst (and best feasible): the fields
-    of :class:`ArmAngleResult` plus ``unconverged`` (B,)."""
+    of :class:`ArmAngleResult`."""
     dtype = robot.dtype
     B, K = tips.shape[0], num_bracket
     P = min(num_peaks, K)
@@ -424,7 +429,6 @@ def _select(robot: Robot, tips: jax.Array, stage: dict, lower, upper, *, route: 
         "natural_frequency": jnp.where(best_ok[:, None], _take(om_ref[:, :P], i_best), nan),
         "valid": best_ok,
         "iterations": jnp.max(s.iterations, axis=1),
-        "unconverged": jnp.any(active & ~conv, axis=1),
         "converged": best_ok & _take(conv[:, :P] & better[:, :P], i_best),
         "second_arm_angle": jnp.where(second_ok, _take(pk_psi, i_second), nan),
         "second_mode_measure": jnp.where(second_ok[:, None], w_second, nan),
@@ -444,8 +448,7 @@ def _select(robot: Robot, tips: jax.Array, stage: dict, lower, upper, *, route: 
             out["best_feasible_" + name] = out[name]
         return out
     limits = JointLimits(lower, upper)
-    h = TWO_PI / K
-    grid = (-jnp.pi + h * jnp.arange(K, dtype=dtype))[None, :]
+    h, grid = _bracket_grid(K, dtype)
     f_grid = stage["f_grid"]
     # Candidates: refined peaks, arc boundaries, the best feasible bracket point.
     marg_pk, q_pk = _feasibility(robot, limits, tips, pk_psi)
@@ -514,9 +517,10 @@ def best_arm_angle(robot: Robot, tips, *, num_bracket: int = 24, num_peaks: int 
             it is far smaller: Halley steps converge cubically). At least sqrt(eps) of the
             robot's precision is used (3.5e-4 rad in float32, where F' at the root is rounding
             noise above 1e-7; float64 keeps the default).
-        fast_iter: refinement steps of every candidate (a fixed loop over the whole chunk).
-        max_iter: most steps in all; candidates not converged after ``fast_iter`` continue
-            (flattened to one per row, early exit) up to this.
+        fast_iter: refinement steps of the main pass (a fixed loop over the first ``SLOTS``
+            candidates of every tip).
+        max_iter: most steps in all; the other candidates and those not converged after
+            ``fast_iter`` continue (flattened to one per row, early exit) up to this.
         num_boundaries: feasible-arc boundaries refined per tip (with limits).
         chunk: tips per jitted call (the last chunk is padded).
         method: ``"auto"``, ``"fast"`` or ``"generic"`` measure route (:mod:`racjax.grid`).
@@ -566,21 +570,19 @@ def best_arm_angle(robot: Robot, tips, *, num_bracket: int = 24, num_peaks: int 
                       tie_tol=float(tie_tol), num_boundaries=int(num_boundaries), **bracket)
         return {k: np.asarray(v)[:n] for k, v in out.items()}
 
+    if T == 0:
+        empty = finish(*start(np.zeros((1, 3), robot.dtype)))
+        return ArmAngleResult(**{name: empty[name][:0] for name in ArmAngleResult._fields})
     # One chunk ahead: stage 1 of chunk k + 1 runs while the host waits for chunk k.
-    parts, ahead = [], None
+    parts = []
     bar = tqdm(total=T, unit="tip", desc="best_arm_angle", disable=not progress)
-    for s0 in range(0, T, chunk):
-        nxt = start(tips[s0:s0 + chunk])
-        if ahead is not None:
-            parts.append(finish(*ahead))
-            bar.update(len(parts[-1]["valid"]))
-        ahead = nxt
-    if ahead is not None:
+    ahead = start(tips[:chunk])
+    for s0 in range(chunk, T + chunk, chunk):
+        nxt = start(tips[s0:s0 + chunk]) if s0 < T else None
         parts.append(finish(*ahead))
         bar.update(len(parts[-1]["valid"]))
+        ahead = nxt
     bar.close()
-    if not parts:
-        parts = [{k: v[:0] for k, v in finish(*start(np.zeros((1, 3), robot.dtype))).items()}]
     fields = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     return ArmAngleResult(**{name: fields[name] for name in ArmAngleResult._fields})
 

@@ -6,6 +6,7 @@ import argparse
 import json
 
 from ..cli import CliError
+from ..mapfile import job_objective
 
 
 def register(subparsers) -> None:
@@ -61,7 +62,7 @@ def format_summary(s: dict) -> str:
         job = json.loads(a.get("job", "{}"))
     except ValueError:
         job = {}
-    kind = (job.get("refine") or job.get("resolver") or {}).get("objective", "lexicographic")
+    kind = job_objective(job)
     if kind != "lexicographic":
         lines.append(f"objective  {kind} over the modes (racjax.objectives): best and worst "
                      "measure are its values")

@@ -211,24 +211,25 @@ def enable_compilation_cache() -> str | None:
     return setting
 
 
+def _positive_int(text: str, message: str) -> int:
+    """int(text) when it is an integer >= 1, else CliError(message)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise CliError(message)
+    return value
+
+
 def run(args: argparse.Namespace) -> int:
     enable_compilation_cache()  # before anything compiles
-    chunk = None
-    if args.chunk is not None:
-        try:
-            chunk = int(args.chunk)
-        except ValueError:
-            chunk = 0
-        if chunk < 1:
-            raise CliError(f"--chunk {args.chunk!r}: expected an integer >= 1 (tips per chunk)")
+    chunk = None if args.chunk is None else _positive_int(
+        args.chunk, f"--chunk {args.chunk!r}: expected an integer >= 1 (tips per chunk)")
     robot = load_robot(args.robot, args.passive, args.tip)
     projected = args.resolver == "projected-gradient"
-    try:
-        starts = int(args.starts)
-    except ValueError:
-        starts = 0
-    if starts < 1:
-        raise CliError(f"--starts {args.starts!r}: expected an integer S >= 1 (starts per tip)")
+    starts = _positive_int(
+        args.starts, f"--starts {args.starts!r}: expected an integer S >= 1 (starts per tip)")
     if projected and (args.refine or args.limits or args.store_all):
         raise CliError("--refine, --limits and --store-all apply to --resolver arm-angle only")
     try:
