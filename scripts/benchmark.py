@@ -5,7 +5,7 @@ Every evaluation includes the arm-angle IK, the dynamics (M, J) and the measure 
 the natural frequency, in float64, for the paper's robot (any shoulder-elbow URDF with
 ``--urdf``/``--passive``). Routes:
 
-* racjax fast: ``measure_on_grid(method="fast")``, the fused kernel of racjax.fast_kernel;
+* racjax fast: ``measure_on_grid(method="fast")``, the fused kernel of racjax.batch.fast_kernel;
 * racjax generic: ``measure_on_grid(method="generic")``, jit(vmap(arm_angle_ik + modal_analysis));
 * Pinocchio: per configuration, scalar IK + ``pin.crba`` + ``pin.computeJointJacobians`` /
   ``pin.getFrameJacobian`` + the closed form of ../shared/reference-model.md;
@@ -82,8 +82,12 @@ class ArmConstants:
         s1, s2, s3, el = robot.arm_joints
         s, W_R_base = (np.asarray(x) for x in racjax.shoulder_frame(robot))
         self.s, self.W_R_base = s, W_R_base
-        self.u0, self.R_e, self.a_e, self.f0 = (lv["origin_xyz"][el], lv["origin_rot"][el],
-                                                lv["axis"][el], lv["tip_xyz"])
+        self.u0, self.R_e, self.a_e, self.f0 = (
+            lv["origin_xyz"][el],
+            lv["origin_rot"][el],
+            lv["axis"][el],
+            lv["tip_xyz"],
+        )
         self.l2, self.l3 = np.linalg.norm(self.u0), np.linalg.norm(self.f0)
         u_e = self.R_e.T @ self.u0
         self.along = (self.a_e @ u_e) * (self.a_e @ self.f0)
@@ -103,8 +107,9 @@ class ArmConstants:
         self.WE_cols = tuple(tuple(float(x) for x in WE[:, i]) for i in range(3))
         self.E_cols = tuple(tuple(float(x) for x in self.E[:, i]) for i in range(3))
         self.R_e_rows = tuple(tuple(float(x) for x in row) for row in self.R_e)
-        self.s_t, self.u0_t, self.f0_t, self.a_e_t = (tuple(float(x) for x in v) for v in
-                                                      (s, self.u0, self.f0, self.a_e))
+        self.s_t, self.u0_t, self.f0_t, self.a_e_t = (
+            tuple(float(x) for x in v) for v in (s, self.u0, self.f0, self.a_e)
+        )
         self.q5_offset = math.atan2(self.B, self.A)
         self.rho = math.hypot(self.A, self.B)
 
@@ -133,8 +138,11 @@ def ik_batch(k: ArmConstants, tips: np.ndarray, psi: np.ndarray):
     dist = np.linalg.norm(d, axis=-1)
     ok = (dist > abs(k.l2 - k.l3)) & (dist < k.l2 + k.l3)
     n = d / dist[:, None]
-    g = np.where((np.linalg.norm(np.cross(n, [0.0, 0.0, -1.0]), axis=-1) < 1e-6)[:, None],
-                 [0.0, 1.0, 0.0], [0.0, 0.0, -1.0])
+    g = np.where(
+        (np.linalg.norm(np.cross(n, [0.0, 0.0, -1.0]), axis=-1) < 1e-6)[:, None],
+        [0.0, 1.0, 0.0],
+        [0.0, 0.0, -1.0],
+    )
     u = _normalise(g - np.sum(g * n, -1, keepdims=True) * n)
     v = np.cross(n, u)
     a = (k.l2**2 - k.l3**2 + dist**2) / (2.0 * dist)
@@ -144,10 +152,15 @@ def ik_batch(k: ArmConstants, tips: np.ndarray, psi: np.ndarray):
     rho = math.hypot(k.A, k.B)
     q5 = math.atan2(k.B, k.A) - np.arccos(np.clip(rhs / rho, -1.0, 1.0))
     q5 = np.arctan2(np.sin(q5), np.cos(q5))
-    body_tip = k.u0 + np.einsum("ij,bjk,k->bi", k.R_e, _rodrigues(k.a_e, np.cos(q5),
-                                                                  np.sin(q5)), k.f0)
-    R_sh = np.einsum("ji,bjk,blk->bil", k.W_R_base, _triad(e - k.s, d),
-                     _triad(np.broadcast_to(k.u0, body_tip.shape), body_tip))
+    body_tip = k.u0 + np.einsum(
+        "ij,bjk,k->bi", k.R_e, _rodrigues(k.a_e, np.cos(q5), np.sin(q5)), k.f0
+    )
+    R_sh = np.einsum(
+        "ji,bjk,blk->bil",
+        k.W_R_base,
+        _triad(e - k.s, d),
+        _triad(np.broadcast_to(k.u0, body_tip.shape), body_tip),
+    )
     Q = np.einsum("ji,bjk,kl->bil", k.E, R_sh, k.E)
     t2 = np.arctan2(Q[:, 0, 2], np.hypot(Q[:, 0, 0], Q[:, 0, 1]))
     t1 = np.arctan2(-Q[:, 1, 2], Q[:, 2, 2])
@@ -171,7 +184,7 @@ def _vnorm(x):
 
 
 def _vtriad(x, y):
-    """Columns (t1, t2, t3) of racjax.arm_angle._triad, as three tuples."""
+    """Columns (t1, t2, t3) of racjax.ik.arm_angle._triad, as three tuples."""
     t1 = _vnorm(x)
     yt = _vdot(y, t1)
     t2 = _vnorm((y[0] - yt * t1[0], y[1] - yt * t1[1], y[2] - yt * t1[2]))
@@ -300,8 +313,9 @@ class PinocchioPeer:
         M = np.triu(M) + np.triu(M, 1).T
         pin.computeJointJacobians(self.model, self.data, qp)
         pin.updateFramePlacements(self.model, self.data)
-        J = pin.getFrameJacobian(self.model, self.data, self.fid,
-                                 pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)[:3]
+        J = pin.getFrameJacobian(
+            self.model, self.data, self.fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        )[:3]
         return M[np.ix_(self.perm, self.perm)], J[:, self.perm]
 
 
@@ -363,8 +377,9 @@ def numpy_batch(robot, k, tips, psis):
     Rs, ps = [], []
     for i in range(N):
         W_p = W_p + W_R @ lv["origin_xyz"][i]
-        W_R = W_R @ lv["origin_rot"][i] @ _rodrigues(lv["axis"][i], np.cos(q[:, i]),
-                                                      np.sin(q[:, i]))
+        W_R = (
+            W_R @ lv["origin_rot"][i] @ _rodrigues(lv["axis"][i], np.cos(q[:, i]), np.sin(q[:, i]))
+        )
         Rs.append(W_R)
         ps.append(W_p)
     W_R = np.stack(Rs, 1)  # (B, N, 3, 3)
@@ -377,8 +392,9 @@ def numpy_batch(robot, k, tips, psis):
         Jc = np.cross(W_axis[:, : i + 1], W_com[:, i, None] - W_p[:, : i + 1])  # (B, i+1, 3)
         Jw = W_axis[:, : i + 1]
         W_I = W_R[:, i] @ lv["link_inertia"][i] @ np.swapaxes(W_R[:, i], -1, -2)
-        M[:, : i + 1, : i + 1] += (lv["link_mass"][i] * Jc @ np.swapaxes(Jc, -1, -2)
-                                   + Jw @ W_I @ np.swapaxes(Jw, -1, -2))
+        M[:, : i + 1, : i + 1] += lv["link_mass"][i] * Jc @ np.swapaxes(
+            Jc, -1, -2
+        ) + Jw @ W_I @ np.swapaxes(Jw, -1, -2)
     J = np.swapaxes(np.cross(W_axis, W_tip[:, None] - W_p), -1, -2)  # (B, 3, N)
     M = np.where(ok[:, None, None], M, np.eye(N))
     w, om = closed_form(k, M, J)
@@ -390,7 +406,7 @@ def numpy_batch(robot, k, tips, psis):
 
 MEMORY_CHILD = r"""
 import json, resource, sys, numpy as np, racjax
-from racjax.grid import measure_chunks
+from racjax.batch.grid import measure_chunks
 
 
 def peak_mib():
@@ -429,8 +445,12 @@ print(json.dumps({"evaluations": T * K, "valid": n_valid, "peak_mib": peak_mib()
 
 
 def peak_memory(mode: str, T: int, K: int) -> dict:
-    out = subprocess.run([sys.executable, "-c", MEMORY_CHILD, mode, str(T), str(K)],
-                         capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [sys.executable, "-c", MEMORY_CHILD, mode, str(T), str(K)],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -458,9 +478,14 @@ def machine() -> dict:
         pin_version = "not installed"
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     return {
-        "cpu": cpu, "cores": cores, "jax_device": str(jax.devices()[0]),
-        "python": platform.python_version(), "jax": jax.__version__,
-        "numpy": np.__version__, "scipy": scipy.__version__, "pinocchio": pin_version,
+        "cpu": cpu,
+        "cores": cores,
+        "jax_device": str(jax.devices()[0]),
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "numpy": np.__version__,
+        "scipy": scipy.__version__,
+        "pinocchio": pin_version,
         "racjax": racjax.__version__,
         "load": " ".join(f"{x:.2f}" for x in os.getloadavg()),
     }
@@ -480,24 +505,36 @@ def main(argv=None) -> int:
     info = machine()
     print(f"# racjax benchmark, {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC")
     print("machine: {cpu}, {cores} cores, load {load}; jax device {jax_device}".format(**info))
-    print("versions: python {python}, jax {jax}, numpy {numpy}, scipy {scipy}, pinocchio "
-          "{pinocchio}, racjax {racjax}".format(**info))
-    print(f"robot: {robot.name} (N = {robot.num_joints}, m = {robot.num_passive}), float64, "
-          f"median of {repeats} after warm-up\n", flush=True)
+    print(
+        "versions: python {python}, jax {jax}, numpy {numpy}, scipy {scipy}, pinocchio "
+        "{pinocchio}, racjax {racjax}".format(**info)
+    )
+    print(
+        f"robot: {robot.name} (N = {robot.num_joints}, m = {robot.num_passive}), float64, "
+        f"median of {repeats} after warm-up\n",
+        flush=True,
+    )
 
     # Peak memory first, while this process is still small (children inherit ru_maxrss).
     if not args.no_memory:
         print("peak resident memory of a fresh process (VmHWM; includes the JAX runtime):")
         K = 64
-        for mode, T in (("full", (1 << 15) if quick else (1 << 17)),
-                        ("streamed", (1 << 17) if quick else 1562500)):
+        for mode, T in (
+            ("full", (1 << 15) if quick else (1 << 17)),
+            ("streamed", (1 << 17) if quick else 1562500),
+        ):
             r = peak_memory(mode, T, K)
-            what = ("measure_on_grid, whole result kept" if mode == "full" else
-                    "measure_chunks, best per tip kept (mapper-style)")
-            print(f"  {what}: {r['evaluations']:.3g} evaluations -> peak RSS "
-                  f"{r['peak_mib']:.0f} MiB (after imports and compilation "
-                  f"{r['before_mib']:.0f} MiB; ru_maxrss {r['ru_maxrss_mib']:.0f} MiB)",
-                  flush=True)
+            what = (
+                "measure_on_grid, whole result kept"
+                if mode == "full"
+                else "measure_chunks, best per tip kept (mapper-style)"
+            )
+            print(
+                f"  {what}: {r['evaluations']:.3g} evaluations -> peak RSS "
+                f"{r['peak_mib']:.0f} MiB (after imports and compilation "
+                f"{r['before_mib']:.0f} MiB; ru_maxrss {r['ru_maxrss_mib']:.0f} MiB)",
+                flush=True,
+            )
         print()
     # Accuracy column: every route against the generic per-configuration racjax path
     # (arm_angle_ik + modal_analysis) on a common sample of (tip, arm angle) pairs.
@@ -506,8 +543,12 @@ def main(argv=None) -> int:
     psi_c = np.random.default_rng(2).uniform(-np.pi, np.pi, n_check)
 
     def per_pair(method):
-        return np.array([racjax.measure_on_grid(robot, t[None], [p], method=method)
-                         .measure[0, 0, 0] for t, p in zip(tips_c, psi_c)])
+        return np.array(
+            [
+                racjax.measure_on_grid(robot, t[None], [p], method=method).measure[0, 0, 0]
+                for t, p in zip(tips_c, psi_c)
+            ]
+        )
 
     ref = per_pair("generic")
 
@@ -519,22 +560,32 @@ def main(argv=None) -> int:
     def report(name, evals, seconds, diff, note=""):
         rate = evals / seconds
         rows.append((name, evals, seconds, rate, diff, note))
-        print(f"  {name}: {rate:.3g} evaluations/s ({evals} in {seconds * 1e3:.1f} ms)",
-              flush=True)
+        print(f"  {name}: {rate:.3g} evaluations/s ({evals} in {seconds * 1e3:.1f} ms)", flush=True)
 
     # racjax fast
     T, K = (8192, 64) if quick else (32768, 64)
     tips = reachable_tips(robot, T, seed=0)
     psi = arm_angles(K)
     sec = timed(lambda: racjax.measure_on_grid(robot, tips, psi, method="fast"), repeats)
-    report("racjax fast kernel (measure_on_grid)", T * K, sec, rel_diff(per_pair("fast")),
-           f"{T} tips x {K} angles")
+    report(
+        "racjax fast kernel (measure_on_grid)",
+        T * K,
+        sec,
+        rel_diff(per_pair("fast")),
+        f"{T} tips x {K} angles",
+    )
     # racjax generic
     Tg, Kg = (256, 16) if quick else (1024, 16)
-    sec = timed(lambda: racjax.measure_on_grid(robot, tips[:Tg], psi[::4][:Kg],
-                                               method="generic"), repeats)
-    report("racjax generic jit(vmap) (method='generic')", Tg * Kg, sec, 0.0,
-           "5x5 matrix code per pair; the accuracy reference")
+    sec = timed(
+        lambda: racjax.measure_on_grid(robot, tips[:Tg], psi[::4][:Kg], method="generic"), repeats
+    )
+    report(
+        "racjax generic jit(vmap) (method='generic')",
+        Tg * Kg,
+        sec,
+        0.0,
+        "5x5 matrix code per pair; the accuracy reference",
+    )
     # Pinocchio
     try:
         peer = PinocchioPeer(robot)
@@ -545,28 +596,47 @@ def main(argv=None) -> int:
         tp, pp = reachable_tips(robot, n, seed=3), np.random.default_rng(4).uniform(-3, 3, n)
         sec = timed(lambda: pinocchio_closed_form(k, peer, tp, pp), repeats)
         w, _ = pinocchio_closed_form(k, peer, tips_c, psi_c)
-        report("Pinocchio CRBA + Jacobian + closed form", n, sec, rel_diff(w[:, 0]),
-               "one configuration per call")
+        report(
+            "Pinocchio CRBA + Jacobian + closed form",
+            n,
+            sec,
+            rel_diff(w[:, 0]),
+            "one configuration per call",
+        )
         n = 100 if quick else 400
         sec = timed(lambda: scipy_state_space(k, peer, tp[:n], pp[:n]), repeats)
         w, _ = scipy_state_space(k, peer, tips_c, psi_c)
-        report("SciPy state space, eqs. 8-17 (scipy.linalg.eig)", n, sec, rel_diff(w[:, 0]),
-               "one configuration per call; M, J from Pinocchio")
+        report(
+            "SciPy state space, eqs. 8-17 (scipy.linalg.eig)",
+            n,
+            sec,
+            rel_diff(w[:, 0]),
+            "one configuration per call; M, J from Pinocchio",
+        )
     # NumPy batch
     nb = 16384 if quick else 65536
     tb, pb = reachable_tips(robot, nb, seed=5), np.random.default_rng(6).uniform(-3, 3, nb)
     sec = timed(lambda: numpy_batch(robot, k, tb, pb), repeats)
     w, _ = numpy_batch(robot, k, tips_c, psi_c)
-    report("NumPy batch (np.linalg over (B, 4, 4))", nb, sec, rel_diff(w[:, 0]),
-           "vectorised over pairs")
+    report(
+        "NumPy batch (np.linalg over (B, 4, 4))",
+        nb,
+        sec,
+        rel_diff(w[:, 0]),
+        "vectorised over pairs",
+    )
 
-    print("\n| route | evaluations / s | relative to racjax fast | max rel. diff of w vs "
-          "generic | workload |")
+    print(
+        "\n| route | evaluations / s | relative to racjax fast | max rel. diff of w vs "
+        "generic | workload |"
+    )
     print("|---|---:|---:|---:|---|")
     fast_rate = rows[0][3]
     for name, evals, seconds, rate, diff, note in rows:
-        print(f"| {name} | {rate:.3g} | {rate / fast_rate:.2g} | {diff:.1e} | {evals} evaluations"
-              f"{', ' + note if note else ''} |")
+        print(
+            f"| {name} | {rate:.3g} | {rate / fast_rate:.2g} | {diff:.1e} | {evals} evaluations"
+            f"{', ' + note if note else ''} |"
+        )
 
     return 0
 

@@ -35,6 +35,7 @@ def main(argv=None) -> int:
     tips, psi = tips[ok], psi[ok]
     grads = {}
     for route in ("generic", "fast"):
+
         def call(route=route):
             out = racjax.optimal_measure_grad(robot, tips, psi, reduce="none", route=route)
             jax.block_until_ready(out.grad.link_mass)
@@ -44,12 +45,16 @@ def main(argv=None) -> int:
         grads[route] = call()
         first = time.perf_counter() - t0
         rest = timed(call, args.repeats)
-        print(f"{route:8s}: first call {first:.1f} s (compile included), then {rest * 1e3:.1f} ms"
-              f" for {len(tips)} tips = {len(tips) / rest:.3g} tips/s (median of "
-              f"{args.repeats})")
+        print(
+            f"{route:8s}: first call {first:.1f} s (compile included), then {rest * 1e3:.1f} ms"
+            f" for {len(tips)} tips = {len(tips) / rest:.3g} tips/s (median of "
+            f"{args.repeats})"
+        )
     a, b = (np.asarray(grads[r].grad.link_com) for r in ("fast", "generic"))
-    print(f"max |fast - generic| of d w*/d link_com: {np.abs(a - b).max():.2e} "
-          f"(max |generic| {np.abs(b).max():.2e})")
+    print(
+        f"max |fast - generic| of d w*/d link_com: {np.abs(a - b).max():.2e} "
+        f"(max |generic| {np.abs(b).max():.2e})"
+    )
     return 0
 
 

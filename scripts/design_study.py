@@ -82,18 +82,25 @@ def main() -> None:
     robot = robot0
     t0 = time.perf_counter()
     W, g = objective_and_grad(robot, name, tips)
-    print(f"parameter {name} ({unit}); region {len(tips)} tips, "
-          f"x {REGION[0]}, y {REGION[1]}, z {REGION[2]} m")
-    print(f"{'step':>4} {name + ' (' + unit + ')':>20} {'mean w* (m/N)':>15} "
-          f"{'dW/dp (m/N/' + unit + ')':>20} {'predicted dW':>13}")
+    print(
+        f"parameter {name} ({unit}); region {len(tips)} tips, "
+        f"x {REGION[0]}, y {REGION[1]}, z {REGION[2]} m"
+    )
+    print(
+        f"{'step':>4} {name + ' (' + unit + ')':>20} {'mean w* (m/N)':>15} "
+        f"{'dW/dp (m/N/' + unit + ')':>20} {'predicted dW':>13}"
+    )
     print(f"{0:>4} {value_of(robot, name):>20.6f} {W:>15.6e} {g:>20.6e} {'':>13}")
     history = [(value_of(robot, name), W)]
     step_cap = max_step
     for k in range(1, args.steps + 1):
         while True:
             p = value_of(robot, name)
-            p_new = float(np.clip(p + np.clip(g * step_cap / max(abs(g), 1e-300), -step_cap,
-                                                 step_cap), lo, hi))
+            p_new = float(
+                np.clip(
+                    p + np.clip(g * step_cap / max(abs(g), 1e-300), -step_cap, step_cap), lo, hi
+                )
+            )
             trial = with_value(robot, name, p_new)
             W_new, g_new = objective_and_grad(trial, name, tips)
             if W_new > W or step_cap < 1e-4 * max_step:
@@ -106,37 +113,59 @@ def main() -> None:
         if p_new in (lo, hi):
             print(f"     reached the bound {p_new} {unit}")
             break
-    print(f"mean w*: {history[0][1]:.6e} -> {history[-1][1]:.6e} m/N "
-          f"({name} {history[0][0]:.4f} -> {history[-1][0]:.4f} {unit}); "
-          f"{time.perf_counter() - t0:.1f} s")
+    print(
+        f"mean w*: {history[0][1]:.6e} -> {history[-1][1]:.6e} m/N "
+        f"({name} {history[0][0]:.4f} -> {history[-1][0]:.4f} {unit}); "
+        f"{time.perf_counter() - t0:.1f} s"
+    )
     # before / after maps over the slice
     xs, ys, before = slice_map(robot0, args.slice_z, args.map_points)
     _, _, after = slice_map(robot, args.slice_z, args.map_points)
     finite = np.concatenate([before[np.isfinite(before)], after[np.isfinite(after)]])
     vmin = np.percentile(finite, 2)
     fig, axs = plt.subplots(1, 3, figsize=(15, 4.6), constrained_layout=True)
-    titles = (f"before: {name} = {history[0][0]:.4f} {unit}",
-              f"after: {name} = {history[-1][0]:.4f} {unit}", "after - before")
+    titles = (
+        f"before: {name} = {history[0][0]:.4f} {unit}",
+        f"after: {name} = {history[-1][0]:.4f} {unit}",
+        "after - before",
+    )
     cmap = plt.get_cmap("viridis").with_extremes(bad="0.8")
     for ax, data, title in zip(axs, (before, after, after - before), titles):
         if title.startswith("after -"):
             lim = np.nanmax(np.abs(data))
-            im = ax.pcolormesh(xs, ys, data.T, cmap=plt.get_cmap("RdBu").with_extremes(
-                bad="0.8"), vmin=-lim, vmax=lim, shading="nearest")
+            im = ax.pcolormesh(
+                xs,
+                ys,
+                data.T,
+                cmap=plt.get_cmap("RdBu").with_extremes(bad="0.8"),
+                vmin=-lim,
+                vmax=lim,
+                shading="nearest",
+            )
         else:
-            im = ax.pcolormesh(xs, ys, data.T, cmap=cmap, vmin=vmin, vmax=0.0,
-                               shading="nearest")
-        ax.add_patch(plt.Rectangle((REGION[0, 0], REGION[1, 0]), np.ptp(REGION[0]),
-                                   np.ptp(REGION[1]), fill=False, ec="r", lw=1.2))
+            im = ax.pcolormesh(xs, ys, data.T, cmap=cmap, vmin=vmin, vmax=0.0, shading="nearest")
+        ax.add_patch(
+            plt.Rectangle(
+                (REGION[0, 0], REGION[1, 0]),
+                np.ptp(REGION[0]),
+                np.ptp(REGION[1]),
+                fill=False,
+                ec="r",
+                lw=1.2,
+            )
+        )
         ax.set(title=title, xlabel="x (m)", ylabel="y (m)", aspect="equal")
         fig.colorbar(im, ax=ax, label="best measure w* (m/N)")
-    fig.suptitle(f"best RAC measure over z = {args.slice_z} m (grey: unreachable; red box: "
-                 "design region)")
+    fig.suptitle(
+        f"best RAC measure over z = {args.slice_z} m (grey: unreachable; red box: design region)"
+    )
     path = os.path.join(args.out, f"design_{name}.png")
     fig.savefig(path, dpi=120)
     print(f"wrote {path}")
-    print(f"slice z = {args.slice_z}: mean w* over reachable cells "
-          f"{np.nanmean(before):.4e} -> {np.nanmean(after):.4e} m/N")
+    print(
+        f"slice z = {args.slice_z}: mean w* over reachable cells "
+        f"{np.nanmean(before):.4e} -> {np.nanmean(after):.4e} m/N"
+    )
 
 
 if __name__ == "__main__":

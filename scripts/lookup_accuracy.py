@@ -29,7 +29,7 @@ import numpy as np
 
 import racjax
 from racjax.design import arm_angle_objective
-from racjax.lookup import FLAG_PEAK_SWITCH, LookupTable
+from racjax.maps.lookup import FLAG_PEAK_SWITCH, LookupTable
 
 BOX = np.array([[0.12, 0.28], [0.28, 0.44], [-0.24, -0.08]])  # m
 SPACINGS_CM = (8, 4, 2, 1)
@@ -38,8 +38,10 @@ SPACINGS_CM = (8, 4, 2, 1)
 def resolve(robot, tips):
     """Refined best arm angle and measure, second-peak angle and measure per tip."""
     out = racjax.best_arm_angle(robot, tips)
-    return tuple(np.asarray(x) for x in (out.arm_angle, out.measure, out.second_arm_angle,
-                                         out.second_measure))
+    return tuple(
+        np.asarray(x)
+        for x in (out.arm_angle, out.measure, out.second_arm_angle, out.second_measure)
+    )
 
 
 _objective = jax.jit(jax.vmap(arm_angle_objective, in_axes=(None, 0, 0)))
@@ -65,12 +67,15 @@ def main() -> None:
         t0 = time.perf_counter()
         psi_n, w_n, psi2_n, w2_n = resolve(robot, nodes)
         build = time.perf_counter() - t0
-        plain = LookupTable.from_arrays(robot, *axes, psi_n.reshape(n, n, n),
-                                        w_n.reshape(n, n, n))
-        table = LookupTable.from_arrays(robot, *axes, psi_n.reshape(n, n, n),
-                                        w_n.reshape(n, n, n),
-                                        second_arm_angle=psi2_n.reshape(n, n, n),
-                                        second_measure=w2_n.reshape(n, n, n))
+        plain = LookupTable.from_arrays(robot, *axes, psi_n.reshape(n, n, n), w_n.reshape(n, n, n))
+        table = LookupTable.from_arrays(
+            robot,
+            *axes,
+            psi_n.reshape(n, n, n),
+            w_n.reshape(n, n, n),
+            second_arm_angle=psi2_n.reshape(n, n, n),
+            second_measure=w2_n.reshape(n, n, n),
+        )
         res = table(tests)
         psi_t, w_t = np.asarray(res.arm_angle), np.asarray(res.measure)
         switch = (np.asarray(res.flags) & FLAG_PEAK_SWITCH) != 0
@@ -84,13 +89,30 @@ def main() -> None:
         if flagged.any():
             psi_p = np.asarray(plain(tests).arm_angle)
             loss_p = w_ref - np.asarray(_objective(robot, jnp.asarray(tests), jnp.asarray(psi_p)))
-            switch_rows.append((h_cm, flagged.sum(), *np.percentile(loss_p[flagged], [50, 95]),
-                                loss_p[flagged].max(), *np.percentile(loss[flagged], [50, 95]),
-                                loss[flagged].max()))
-        rows.append((h_cm, n, build, ok.sum(), switch[ok].sum(),
-                     *np.percentile(dpsi[calm], [50, 95]), dpsi[ok].max(),
-                     *np.percentile(dw[calm], [50, 95]), *np.percentile(loss[calm], [50, 95]),
-                     loss[ok].max()))
+            switch_rows.append(
+                (
+                    h_cm,
+                    flagged.sum(),
+                    *np.percentile(loss_p[flagged], [50, 95]),
+                    loss_p[flagged].max(),
+                    *np.percentile(loss[flagged], [50, 95]),
+                    loss[flagged].max(),
+                )
+            )
+        rows.append(
+            (
+                h_cm,
+                n,
+                build,
+                ok.sum(),
+                switch[ok].sum(),
+                *np.percentile(dpsi[calm], [50, 95]),
+                dpsi[ok].max(),
+                *np.percentile(dw[calm], [50, 95]),
+                *np.percentile(loss[calm], [50, 95]),
+                loss[ok].max(),
+            )
+        )
     # throughput: 1e5 queries in one batch (after compilation)
     big = jnp.asarray(rng.uniform(BOX[:, 0], BOX[:, 1], (100_000, 3)))
     jax.block_until_ready(table(big))
@@ -100,26 +122,40 @@ def main() -> None:
         jax.block_until_ready(table(big))
         reps.append(time.perf_counter() - t0)
     rate = 1e5 / np.median(reps)
-    print(f"\nmachine: {platform.machine()} {platform.processor() or ''}, jax {jax.__version__}, "
-          f"{jax.devices()[0].platform}, float64")
-    print(f"query throughput (batch of 1e5, median of 5): {rate:.3g} queries/s "
-          f"({1e6 / rate:.2f} us per query)\n")
-    print("| spacing | nodes/axis | build (s) | test pts | peak-switch flagged | "
-          "median dpsi (rad) | p95 dpsi (rad) | max dpsi (rad) | median dw (m/N) | "
-          "p95 dw (m/N) | median loss (m/N) | p95 loss (m/N) | max loss (m/N) |")
+    print(
+        f"\nmachine: {platform.machine()} {platform.processor() or ''}, jax {jax.__version__}, "
+        f"{jax.devices()[0].platform}, float64"
+    )
+    print(
+        f"query throughput (batch of 1e5, median of 5): {rate:.3g} queries/s "
+        f"({1e6 / rate:.2f} us per query)\n"
+    )
+    print(
+        "| spacing | nodes/axis | build (s) | test pts | peak-switch flagged | "
+        "median dpsi (rad) | p95 dpsi (rad) | max dpsi (rad) | median dw (m/N) | "
+        "p95 dw (m/N) | median loss (m/N) | p95 loss (m/N) | max loss (m/N) |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for (h, n, build, nok, nsw, p50, p95, pmax, w50, w95, l50, l95, lmax) in rows:
-        print(f"| {h} cm | {n} | {build:.1f} | {nok} | {nsw} | {p50:.2e} | {p95:.2e} | "
-              f"{pmax:.2e} | {w50:.2e} | {w95:.2e} | {l50:.2e} | {l95:.2e} | {lmax:.2e} |")
+    for h, n, build, nok, nsw, p50, p95, pmax, w50, w95, l50, l95, lmax in rows:
+        print(
+            f"| {h} cm | {n} | {build:.1f} | {nok} | {nsw} | {p50:.2e} | {p95:.2e} | "
+            f"{pmax:.2e} | {w50:.2e} | {w95:.2e} | {l50:.2e} | {l95:.2e} | {lmax:.2e} |"
+        )
     print("\n(median and p95 over points not flagged as peak switches; max over all points)")
-    print("\nPoints flagged as peak switches, loss (m/N): nearest corner's angle vs the better "
-          "of the two peaks interpolated with the nodes' second peaks")
-    print("| spacing | flagged | nearest corner median / p95 / max | second peaks median / p95 / "
-          "max |")
+    print(
+        "\nPoints flagged as peak switches, loss (m/N): nearest corner's angle vs the better "
+        "of the two peaks interpolated with the nodes' second peaks"
+    )
+    print(
+        "| spacing | flagged | nearest corner median / p95 / max | second peaks median / p95 / "
+        "max |"
+    )
     print("|---|---|---|---|")
-    for (h, nf, a50, a95, amax, b50, b95, bmax) in switch_rows:
-        print(f"| {h} cm | {nf} | {a50:.2e} / {a95:.2e} / {amax:.2e} | {b50:.2e} / {b95:.2e} / "
-              f"{bmax:.2e} |")
+    for h, nf, a50, a95, amax, b50, b95, bmax in switch_rows:
+        print(
+            f"| {h} cm | {nf} | {a50:.2e} / {a95:.2e} / {amax:.2e} | {b50:.2e} / {b95:.2e} / "
+            f"{bmax:.2e} |"
+        )
 
 
 if __name__ == "__main__":

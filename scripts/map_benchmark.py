@@ -10,7 +10,7 @@ HDF5 write (gzip + shuffle). Two measurements:
   memory (``ru_maxrss`` of the child). The first run uses an empty JAX persistent compilation
   cache ("cold": the kernel's XLA compilation included); the next ``--repeats`` runs find it
   filled ("warm", the normal case once a kernel shape has been compiled on the machine).
-* in-process steady state: :func:`racjax.mapping.map_workspace` after a warm-up map with the
+* in-process steady state: :func:`racjax.maps.runner.map_workspace` after a warm-up map with the
   same number of arm angles (same padded tile shape, so no compilation in the timed runs).
 
 Medians over the repeats; machine, versions and the load average (the machine may be shared)
@@ -32,7 +32,7 @@ import time
 
 import numpy as np
 
-#: the default workspace box of the paper robot (racjax.mapping.default_grid), m
+#: the default workspace box of the paper robot (racjax.maps.runner.default_grid), m
 BOX = {"x": (-0.35, 0.75), "y": (-0.55, 0.55), "z": (-0.55, 0.55)}
 
 
@@ -61,8 +61,12 @@ def load() -> str:
 def run_cli(args: list[str], env: dict) -> dict:
     """One ``racjax map`` subprocess: wall s, CPU s, peak RSS bytes."""
     t0 = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, "-m", "racjax", "map", *args], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "racjax", "map", *args],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
     _, status, usage = os.wait4(proc.pid, 0)
     wall = time.perf_counter() - t0
     err = proc.stderr.read().decode()
@@ -71,17 +75,25 @@ def run_cli(args: list[str], env: dict) -> dict:
     proc.returncode = os.waitstatus_to_exitcode(status)
     if proc.returncode != 0:
         raise SystemExit(f"racjax map failed ({proc.returncode}): {err.strip()}")
-    return {"wall": wall, "cpu": usage.ru_utime + usage.ru_stime,
-            "rss": usage.ru_maxrss * 1024}
+    return {"wall": wall, "cpu": usage.ru_utime + usage.ru_stime, "rss": usage.ru_maxrss * 1024}
 
 
 def cli_benchmark(points: int, angles: int, repeats: int, store_all: bool, tmp: str) -> list:
     out = os.path.join(tmp, "cli.h5")
     cache = os.path.join(tmp, "jax-cache")
-    env = dict(os.environ, RACJAX_JAX_CACHE=cache, JAX_PLATFORMS=os.environ.get(
-        "JAX_PLATFORMS", "cpu"))
-    args = [*axis_args(points), "--angles", str(angles), "--quiet", "--overwrite",
-            *(["--store-all"] if store_all else []), "--out", out]
+    env = dict(
+        os.environ, RACJAX_JAX_CACHE=cache, JAX_PLATFORMS=os.environ.get("JAX_PLATFORMS", "cpu")
+    )
+    args = [
+        *axis_args(points),
+        "--angles",
+        str(angles),
+        "--quiet",
+        "--overwrite",
+        *(["--store-all"] if store_all else []),
+        "--out",
+        out,
+    ]
     rows = []
     for label, n in (("cold cache", 1), ("warm cache", repeats)):
         runs = []
@@ -94,34 +106,49 @@ def cli_benchmark(points: int, angles: int, repeats: int, store_all: bool, tmp: 
     return rows
 
 
-def inprocess_benchmark(points: int, angles: int, repeats: int, store_all: bool,
-                        gzip_levels: list[int], tmp: str) -> list:
+def inprocess_benchmark(
+    points: int, angles: int, repeats: int, store_all: bool, gzip_levels: list[int], tmp: str
+) -> list:
     import racjax  # noqa: F401  (float64)
-    from racjax import mapfile
-    from racjax.mapping import GridSpec, map_workspace, parse_axis
-    from racjax.urdf import paper_robot
+    from racjax.maps import mapfile
+    from racjax.maps.runner import GridSpec, map_workspace, parse_axis
+    from racjax.model.urdf import paper_robot
 
     robot = paper_robot()
 
     def grid(n: int) -> GridSpec:
-        return GridSpec(*(parse_axis(f"{lo}:{hi}:{n}", a) for a, (lo, hi) in BOX.items()),
-                        num_angles=angles)
+        return GridSpec(
+            *(parse_axis(f"{lo}:{hi}:{n}", a) for a, (lo, hi) in BOX.items()), num_angles=angles
+        )
 
     rows = []
     for level in gzip_levels:
         mapfile.GZIP_LEVEL = level
         out = os.path.join(tmp, f"inproc-{level}.h5")
         # warm-up: a grid of at least one full tile has the same padded shape -> compiled once
-        map_workspace(robot, grid(max(2, min(points, 24))), os.path.join(tmp, "warm.h5"),
-                      store_all=store_all, overwrite=True, progress=False)
+        map_workspace(
+            robot,
+            grid(max(2, min(points, 24))),
+            os.path.join(tmp, "warm.h5"),
+            store_all=store_all,
+            overwrite=True,
+            progress=False,
+        )
         runs = []
         for _ in range(repeats):
             before = load()
             t0, c0 = time.perf_counter(), time.process_time()
-            report = map_workspace(robot, grid(points), out, store_all=store_all,
-                                   overwrite=True, progress=False)
-            runs.append({"wall": time.perf_counter() - t0, "cpu": time.process_time() - c0,
-                         "evals": report.evaluations, "load": f"{before} -> {load()}"})
+            report = map_workspace(
+                robot, grid(points), out, store_all=store_all, overwrite=True, progress=False
+            )
+            runs.append(
+                {
+                    "wall": time.perf_counter() - t0,
+                    "cpu": time.process_time() - c0,
+                    "evals": report.evaluations,
+                    "load": f"{before} -> {load()}",
+                }
+            )
         rows.append((level, runs, os.path.getsize(out)))
     return rows
 
@@ -132,9 +159,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--angles", type=int, default=100, help="arm angles K (default 100)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--store-all", action="store_true", help="also store the full measure")
-    ap.add_argument("--gzip", default=None,
-                    help="comma-separated gzip levels for the in-process runs (default: "
-                    "racjax.mapfile.GZIP_LEVEL)")
+    ap.add_argument(
+        "--gzip",
+        default=None,
+        help="comma-separated gzip levels for the in-process runs (default: "
+        "racjax.maps.mapfile.GZIP_LEVEL)",
+    )
     ap.add_argument("--skip-cli", action="store_true")
     ap.add_argument("--skip-inprocess", action="store_true")
     args = ap.parse_args(argv)
@@ -143,43 +173,57 @@ def main(argv: list[str] | None = None) -> int:
     import jax
 
     import racjax
-    from racjax import mapfile
+    from racjax.maps import mapfile
 
     evals = args.points**3 * args.angles
-    print(f"machine: {cpu_model()}, {os.cpu_count()} CPUs, {platform.system()} "
-          f"{platform.release()}; load average (1/5/15 min) at start {load()}")
-    print(f"versions: Python {platform.python_version()}, jax {jax.__version__}, numpy "
-          f"{np.__version__}, h5py {h5py.__version__}, racjax {racjax.__version__}")
-    print(f"job: paper robot, {args.points}^3 tips x {args.angles} arm angles = {evals:.3g} "
-          f"evaluations, float64, {'--store-all' if args.store_all else 'summary fields'}, "
-          f"gzip level {mapfile.GZIP_LEVEL}; medians of {args.repeats} repeats\n")
+    print(
+        f"machine: {cpu_model()}, {os.cpu_count()} CPUs, {platform.system()} "
+        f"{platform.release()}; load average (1/5/15 min) at start {load()}"
+    )
+    print(
+        f"versions: Python {platform.python_version()}, jax {jax.__version__}, numpy "
+        f"{np.__version__}, h5py {h5py.__version__}, racjax {racjax.__version__}"
+    )
+    print(
+        f"job: paper robot, {args.points}^3 tips x {args.angles} arm angles = {evals:.3g} "
+        f"evaluations, float64, {'--store-all' if args.store_all else 'summary fields'}, "
+        f"gzip level {mapfile.GZIP_LEVEL}; medians of {args.repeats} repeats\n"
+    )
     with tempfile.TemporaryDirectory(prefix="racjax-map-bench-") as tmp:
         if not args.skip_cli:
-            print("| racjax map (CLI, subprocess) | wall s | evaluations/s | CPU s | "
-                  "peak RSS | file | load avg |")
+            print(
+                "| racjax map (CLI, subprocess) | wall s | evaluations/s | CPU s | "
+                "peak RSS | file | load avg |"
+            )
             print("|---|---|---|---|---|---|---|")
-            for label, runs, size in cli_benchmark(args.points, args.angles, args.repeats,
-                                                   args.store_all, tmp):
+            for label, runs, size in cli_benchmark(
+                args.points, args.angles, args.repeats, args.store_all, tmp
+            ):
                 wall = float(np.median([r["wall"] for r in runs]))
                 cpu = float(np.median([r["cpu"] for r in runs]))
                 rss = max(r["rss"] for r in runs)
-                print(f"| {label} | {wall:.2f} | {evals / wall:.3g} | {cpu:.2f} | "
-                      f"{rss / 2**30:.2f} GiB | {size / 1e6:.1f} MB | {runs[-1]['load']} |")
+                print(
+                    f"| {label} | {wall:.2f} | {evals / wall:.3g} | {cpu:.2f} | "
+                    f"{rss / 2**30:.2f} GiB | {size / 1e6:.1f} MB | {runs[-1]['load']} |"
+                )
             print()
         if not args.skip_inprocess:
-            levels = ([int(v) for v in args.gzip.split(",")] if args.gzip
-                      else [mapfile.GZIP_LEVEL])
-            print("| map_workspace (in process, compiled) | wall s | evaluations/s | CPU s | "
-                  "evaluations/CPU s | file | load avg |")
+            levels = [int(v) for v in args.gzip.split(",")] if args.gzip else [mapfile.GZIP_LEVEL]
+            print(
+                "| map_workspace (in process, compiled) | wall s | evaluations/s | CPU s | "
+                "evaluations/CPU s | file | load avg |"
+            )
             print("|---|---|---|---|---|---|---|")
-            for level, runs, size in inprocess_benchmark(args.points, args.angles,
-                                                         args.repeats, args.store_all, levels,
-                                                         tmp):
+            for level, runs, size in inprocess_benchmark(
+                args.points, args.angles, args.repeats, args.store_all, levels, tmp
+            ):
                 wall = float(np.median([r["wall"] for r in runs]))
                 cpu = float(np.median([r["cpu"] for r in runs]))
                 n = runs[0]["evals"]
-                print(f"| gzip {level} | {wall:.2f} | {n / wall:.3g} | {cpu:.2f} | "
-                      f"{n / cpu:.3g} | {size / 1e6:.1f} MB | {runs[-1]['load']} |")
+                print(
+                    f"| gzip {level} | {wall:.2f} | {n / wall:.3g} | {cpu:.2f} | "
+                    f"{n / cpu:.3g} | {size / 1e6:.1f} MB | {runs[-1]['load']} |"
+                )
     print(f"\nload average at end {load()}")
     return 0
 

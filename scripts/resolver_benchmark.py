@@ -12,7 +12,7 @@ compiles) of:
   (spacing 2e-8 rad: pi / 1e-8 evaluations per tip), i.e. without any refinement.
 
 * with ``--stages``: microseconds per tip of each stage of one 8192-tip chunk (the private
-  stages of racjax.resolver: bracket + candidates, the main-pass refinement steps, the second
+  stages of racjax.redundancy.resolver: bracket + candidates, the main-pass refinement steps, the second
   pass, selection + IK).
 
 The accuracy of the refined result against a dense sweep refined by golden section is checked
@@ -41,10 +41,12 @@ def machine() -> str:
         cpu = names[0] if names else cpu
     except OSError:
         pass
-    return (f"{platform.platform()}; {cpu}; {os.cpu_count()} logical CPUs; load average "
-            f"{', '.join(f'{x:.2f}' for x in load)}\npython {platform.python_version()}, jax "
-            f"{jax.__version__}, numpy {np.__version__}, racjax {racjax.__version__}, "
-            f"backend {jax.default_backend()}, x64 {jax.config.jax_enable_x64}")
+    return (
+        f"{platform.platform()}; {cpu}; {os.cpu_count()} logical CPUs; load average "
+        f"{', '.join(f'{x:.2f}' for x in load)}\npython {platform.python_version()}, jax "
+        f"{jax.__version__}, numpy {np.__version__}, racjax {racjax.__version__}, "
+        f"backend {jax.default_backend()}, x64 {jax.config.jax_enable_x64}"
+    )
 
 
 def random_tips(robot, n: int, seed: int = 0) -> np.ndarray:
@@ -54,8 +56,6 @@ def random_tips(robot, n: int, seed: int = 0) -> np.ndarray:
     d = rng.normal(size=(n, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     return s + d * rng.uniform(0.08, 0.52, size=(n, 1))
-
-
 
 
 def main(argv=None) -> int:
@@ -76,10 +76,12 @@ def main(argv=None) -> int:
 
     t_ref = timed(refined, args.repeats)
     res = state["res"]
-    print(f"refined best arm angle: {args.tips} tips in {t_ref:.3f} s (median of "
-          f"{args.repeats}) = {args.tips / t_ref:.3e} tips/s; valid {res.valid.mean():.3f}, "
-          f"converged {res.converged[res.valid].mean():.5f}, refinement steps median "
-          f"{np.median(res.iterations):.0f} max {res.iterations.max()}")
+    print(
+        f"refined best arm angle: {args.tips} tips in {t_ref:.3f} s (median of "
+        f"{args.repeats}) = {args.tips / t_ref:.3e} tips/s; valid {res.valid.mean():.3f}, "
+        f"converged {res.converged[res.valid].mean():.5f}, refinement steps median "
+        f"{np.median(res.iterations):.0f} max {res.iterations.max()}"
+    )
 
     K = args.sweep_angles
     n_sweep = max(1, min(args.tips, (1 << 22) // K))
@@ -87,10 +89,12 @@ def main(argv=None) -> int:
     t_sw = timed(lambda: racjax.measure_on_grid(robot, tips[:n_sweep], psi), args.repeats)
     evals = n_sweep * K / t_sw
     need = np.pi / 1e-8
-    print(f"dense sweep: {n_sweep} tips x {K} angles in {t_sw:.3f} s = {evals:.3e} "
-          f"evaluations/s; for |dpsi| <= 1e-8 rad a sweep needs {need:.2e} angles per tip = "
-          f"{evals / need:.3e} tips/s ({evals / need / (args.tips / t_ref):.1e} x the "
-          "refined rate)")
+    print(
+        f"dense sweep: {n_sweep} tips x {K} angles in {t_sw:.3f} s = {evals:.3e} "
+        f"evaluations/s; for |dpsi| <= 1e-8 rad a sweep needs {need:.2e} angles per tip = "
+        f"{evals / need:.3e} tips/s ({evals / need / (args.tips / t_ref):.1e} x the "
+        "refined rate)"
+    )
     if args.stages:
         stages(robot, tips[:8192], args.repeats)
     return 0
@@ -98,32 +102,50 @@ def main(argv=None) -> int:
 
 def stages(robot, tips, repeats: int) -> None:
     """Per-stage cost of best_arm_angle's defaults on one chunk (us per tip)."""
-    from racjax import resolver as rs
-    from racjax.objectives import as_objective
+    from racjax.rac.objectives import as_objective
+    from racjax.redundancy import resolver as rs
 
     tips = jax.numpy.asarray(tips)
     common = {"route": "fast", "objective": as_objective(None), "xtol": 1e-7}
     bracket = {"num_bracket": 24, "num_peaks": 4}
 
     def stage1(steps):
-        return rs._bracket_and_refine(robot, tips, num_troughs=4, num_iter=steps,
-                                      num_slots=rs.SLOTS, **common, **bracket)
+        return rs._bracket_and_refine(
+            robot, tips, num_troughs=4, num_iter=steps, num_slots=rs.SLOTS, **common, **bracket
+        )
 
-    block = lambda f: (lambda: jax.block_until_ready(f()))
+    block = lambda f: lambda: jax.block_until_ready(f())
     first = stage1(3)
     second = rs._repair(robot, first, num_iter=57, **common)
     times = {
         "bracket + candidates (0 steps)": timed(block(lambda: stage1(0)), repeats),
         "stage 1 with 3 steps": timed(block(lambda: stage1(3)), repeats),
-        "second pass": timed(block(lambda: rs._repair(robot, first, num_iter=57,
-                                                      **common)["search"]), repeats),
-        "selection + IK": timed(block(lambda: rs._select(
-            robot, tips, second, None, None, route="fast", objective=common["objective"],
-            tie_tol=1e-12, num_boundaries=4, **bracket)), repeats),
+        "second pass": timed(
+            block(lambda: rs._repair(robot, first, num_iter=57, **common)["search"]), repeats
+        ),
+        "selection + IK": timed(
+            block(
+                lambda: rs._select(
+                    robot,
+                    tips,
+                    second,
+                    None,
+                    None,
+                    route="fast",
+                    objective=common["objective"],
+                    tie_tol=1e-12,
+                    num_boundaries=4,
+                    **bracket,
+                )
+            ),
+            repeats,
+        ),
     }
     pending = int(np.sum(np.asarray(first["active"] & ~first["search"].done)))
-    print(f"stages of one chunk of {tips.shape[0]} tips ({pending} candidates left to the "
-          "second pass):")
+    print(
+        f"stages of one chunk of {tips.shape[0]} tips ({pending} candidates left to the "
+        "second pass):"
+    )
     for name, t in times.items():
         print(f"  {name}: {t / tips.shape[0] * 1e6:.2f} us per tip")
 

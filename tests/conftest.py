@@ -10,13 +10,15 @@ from pathlib import Path
 from types import SimpleNamespace
 
 # keep hypothesis' caches out of the repository
-os.environ.setdefault("HYPOTHESIS_STORAGE_DIRECTORY",
-                      os.path.join(tempfile.gettempdir(), "racjax-hypothesis"))
+os.environ.setdefault(
+    "HYPOTHESIS_STORAGE_DIRECTORY", os.path.join(tempfile.gettempdir(), "racjax-hypothesis")
+)
 
 # the same XLA workaround as racjax/__init__.py, before anything starts JAX's backend
 if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
-                               " --xla_cpu_multi_thread_eigen=false").strip()
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false"
+    ).strip()
 # tests never write the user's persistent compilation cache
 os.environ.setdefault("RACJAX_JAX_CACHE", "off")
 
@@ -89,7 +91,7 @@ def _pin_M_J(robot, q):
     for k, name in enumerate(robot.joint_names):
         jm = model.joints[model.getJointId(name)]
         if jm.nq == 2:  # continuous joint: (cos, sin)
-            qp[jm.idx_q:jm.idx_q + 2] = np.cos(q[k]), np.sin(q[k])
+            qp[jm.idx_q : jm.idx_q + 2] = np.cos(q[k]), np.sin(q[k])
         else:
             qp[jm.idx_q] = q[k]
     perm = [model.joints[model.getJointId(n)].idx_v for n in robot.joint_names]
@@ -137,20 +139,26 @@ def _literal_modes(M, J, passive, kp, kv):
     active = [i for i in range(M.shape[0]) if i not in passive]
     J_v = J[:, active]
     R0 = J_v @ np.linalg.solve(M[np.ix_(active, active)], J_v.T)  # eq. 16
-    return (np.array([o[0] for o in out]), np.array([o[1] for o in out]),
-            np.array([o[2] for o in out]), R0)
+    return (
+        np.array([o[0] for o in out]),
+        np.array([o[1] for o in out]),
+        np.array([o[2] for o in out]),
+        R0,
+    )
 
 
 def _robot_abc(robot, q):
     M, J = _pin_M_J(robot, np.asarray(q))
-    return _literal_abc(M, J, list(robot.passive_index), np.asarray(robot.stiffness),
-                        np.asarray(robot.damping))
+    return _literal_abc(
+        M, J, list(robot.passive_index), np.asarray(robot.stiffness), np.asarray(robot.damping)
+    )
 
 
 def _robot_modes(robot, q):
     M, J = _pin_M_J(robot, np.asarray(q))
-    return _literal_modes(M, J, list(robot.passive_index), np.asarray(robot.stiffness),
-                          np.asarray(robot.damping))
+    return _literal_modes(
+        M, J, list(robot.passive_index), np.asarray(robot.stiffness), np.asarray(robot.damping)
+    )
 
 
 @pytest.fixture(scope="session")
@@ -158,6 +166,10 @@ def oracle():
     """Pinocchio + NumPy/SciPy reference: pin_M_J, literal_abc, literal_modes, robot_abc,
     robot_modes (see the functions above)."""
     pytest.importorskip("pinocchio")
-    return SimpleNamespace(pin_M_J=_pin_M_J, literal_abc=_literal_abc,
-                           literal_modes=_literal_modes, robot_abc=_robot_abc,
-                           robot_modes=_robot_modes)
+    return SimpleNamespace(
+        pin_M_J=_pin_M_J,
+        literal_abc=_literal_abc,
+        literal_modes=_literal_modes,
+        robot_abc=_robot_abc,
+        robot_modes=_robot_modes,
+    )

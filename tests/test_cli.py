@@ -10,10 +10,21 @@ import h5py
 import numpy as np
 import pytest
 
-from racjax.cli import build_parser, main
+from racjax.cli.main import build_parser, main
 
-GRID = ["--x", "0:0.4:3", "--y", "0.1:0.5:3", "--z", "-0.3:0.1:2", "--angles", "6",
-        "--chunk", "4", "--quiet"]
+GRID = [
+    "--x",
+    "0:0.4:3",
+    "--y",
+    "0.1:0.5:3",
+    "--z",
+    "-0.3:0.1:2",
+    "--angles",
+    "6",
+    "--chunk",
+    "4",
+    "--quiet",
+]
 PAPER = "src/racjax/data/paper_robot.urdf"
 
 
@@ -44,12 +55,21 @@ def _fails(capsys, argv, *needles) -> str:
 
 
 # -- map: bad input -----------------------------------------------------------------------------
-@pytest.mark.parametrize(("option", "value", "needle"), [
-    ("--x", "0:1", "START:STOP:NUM"), ("--y", "a:1:3", "numbers"), ("--z", "0:1:0", ">= 1"),
-    ("--x", "nan:1:3", "finite"), ("--x", "1:0:3", "ascending"), ("--z", "0:0:3", "repeats"),
-    ("--z", "0:1:2.5", "integer"), ("--angles", "0", "at least 1"),
-    ("--angles", "many", "integer"), ("--chunk", "0", "--chunk"),
-])
+@pytest.mark.parametrize(
+    ("option", "value", "needle"),
+    [
+        ("--x", "0:1", "START:STOP:NUM"),
+        ("--y", "a:1:3", "numbers"),
+        ("--z", "0:1:0", ">= 1"),
+        ("--x", "nan:1:3", "finite"),
+        ("--x", "1:0:3", "ascending"),
+        ("--z", "0:0:3", "repeats"),
+        ("--z", "0:1:2.5", "integer"),
+        ("--angles", "0", "at least 1"),
+        ("--angles", "many", "integer"),
+        ("--chunk", "0", "--chunk"),
+    ],
+)
 def test_map_refuses_bad_ranges(capsys, tmp_path, option, value, needle):
     out = tmp_path / "m.h5"
     args = ["map", *GRID, f"{option}={value}", "--out", str(out)]
@@ -59,33 +79,61 @@ def test_map_refuses_bad_ranges(capsys, tmp_path, option, value, needle):
 
 def test_map_refuses_a_grid_out_of_reach(capsys, tmp_path):
     out = tmp_path / "far.h5"
-    _fails(capsys, ["map", "--x", "2:3:4", "--y", "2:3:4", "--z", "0", "--out", str(out)],
-           "no tip of the grid is within reach", "0.55")
+    _fails(
+        capsys,
+        ["map", "--x", "2:3:4", "--y", "2:3:4", "--z", "0", "--out", str(out)],
+        "no tip of the grid is within reach",
+        "0.55",
+    )
     assert not out.exists()
 
 
-@pytest.mark.parametrize(("passive", "needle"), [
-    ("waist", "NAME=KP,KV"), ("waist=1", "NAME=KP,KV"), ("waist=a,b", "NAME=KP,KV"),
-    ("waist=1,nan", "finite"), ("elbw=1,2", "elbw"), ("waist=-5,2", "stiffness"),
-])
+@pytest.mark.parametrize(
+    ("passive", "needle"),
+    [
+        ("waist", "NAME=KP,KV"),
+        ("waist=1", "NAME=KP,KV"),
+        ("waist=a,b", "NAME=KP,KV"),
+        ("waist=1,nan", "finite"),
+        ("elbw=1,2", "elbw"),
+        ("waist=-5,2", "stiffness"),
+    ],
+)
 def test_map_refuses_bad_passive(capsys, tmp_path, passive, needle):
-    _fails(capsys, ["map", *GRID, "--passive", passive, "--out", str(tmp_path / "m.h5")],
-           needle)
+    _fails(capsys, ["map", *GRID, "--passive", passive, "--out", str(tmp_path / "m.h5")], needle)
 
 
 def test_map_refuses_duplicate_passive(capsys, tmp_path):
-    _fails(capsys, ["map", *GRID, "--passive", "waist=1e4,2", "--passive", "waist=2e4,2",
-                    "--out", str(tmp_path / "m.h5")], "twice")
+    _fails(
+        capsys,
+        [
+            "map",
+            *GRID,
+            "--passive",
+            "waist=1e4,2",
+            "--passive",
+            "waist=2e4,2",
+            "--out",
+            str(tmp_path / "m.h5"),
+        ],
+        "twice",
+    )
 
 
 def test_map_refuses_bad_robot_files(capsys, tmp_path):
     out = str(tmp_path / "m.h5")
-    _fails(capsys, ["map", "--robot", str(tmp_path / "none.urdf"), "--passive", "waist=1,2",
-                    "--out", out], "cannot read robot file")
+    _fails(
+        capsys,
+        ["map", "--robot", str(tmp_path / "none.urdf"), "--passive", "waist=1,2", "--out", out],
+        "cannot read robot file",
+    )
     bad = tmp_path / "bad.urdf"
     bad.write_text("<robot name='r'><link name='a'>")
-    _fails(capsys, ["map", "--robot", str(bad), "--passive", "waist=1,2", "--out", out],
-           "malformed XML")
+    _fails(
+        capsys,
+        ["map", "--robot", str(bad), "--passive", "waist=1,2", "--out", out],
+        "malformed XML",
+    )
     _fails(capsys, ["map", "--robot", PAPER, "--out", out], "passive")  # URDF needs --passive
     _fails(capsys, ["map", *GRID, "--tip", "hand", "--out", out], "tip frame 'hand'")
 
@@ -93,9 +141,22 @@ def test_map_refuses_bad_robot_files(capsys, tmp_path):
 def test_map_refuses_a_robot_without_arm_angle_ik(capsys, tmp_path):
     from conftest import ARM7_URDF
 
-    _fails(capsys, ["map", "--robot", str(ARM7_URDF), "--passive", "waist=3e4,2",
-                    "--passive", "tilt=5e4,3", "--out", str(tmp_path / "m.h5")],
-           "no arm-angle IK", "projected-gradient resolver")
+    _fails(
+        capsys,
+        [
+            "map",
+            "--robot",
+            str(ARM7_URDF),
+            "--passive",
+            "waist=3e4,2",
+            "--passive",
+            "tilt=5e4,3",
+            "--out",
+            str(tmp_path / "m.h5"),
+        ],
+        "no arm-angle IK",
+        "projected-gradient resolver",
+    )
 
 
 def test_map_refuses_a_missing_output_directory(capsys, tmp_path):
@@ -113,8 +174,13 @@ def test_existing_files_are_refused_and_kept(capsys, tmp_path, cli_map):
     assert main(["map", *GRID, "--out", str(cli_map)]) == 0
     assert _digest(cli_map) == digest
     # a different job into the same file
-    _fails(capsys, ["map", *GRID, "--z=-0.4:0.0:2", "--out", str(cli_map)],
-           "different map", "grid", "--overwrite")
+    _fails(
+        capsys,
+        ["map", *GRID, "--z=-0.4:0.0:2", "--out", str(cli_map)],
+        "different map",
+        "grid",
+        "--overwrite",
+    )
     assert _digest(cli_map) == digest
     # a file that is not a map
     other = tmp_path / "notes.h5"
@@ -127,8 +193,9 @@ def test_existing_files_are_refused_and_kept(capsys, tmp_path, cli_map):
         dst.attrs.update(dict(src.attrs))
         dst.attrs["job"] = src.attrs["job"].replace('"num_angles": 6', '"num_angles": 7')
         dst.attrs["job_fingerprint"] = "0" * 64
-    _fails(capsys, ["map", *GRID, "--out", str(tmp_path / "p.h5")], "unfinished different job",
-           "grid")
+    _fails(
+        capsys, ["map", *GRID, "--out", str(tmp_path / "p.h5")], "unfinished different job", "grid"
+    )
     assert partial.exists()
 
 
@@ -142,28 +209,33 @@ def test_overwrite_replaces_a_different_map(capsys, tmp_path, cli_map):
 
 
 def test_negative_ranges_parse_without_equals_sign():
-    args = build_parser().parse_args(["map", "--x", "-0.35:0.75:23", "--z", "-0.2",
-                                      "--out", "m.h5"])
+    args = build_parser().parse_args(
+        ["map", "--x", "-0.35:0.75:23", "--z", "-0.2", "--out", "m.h5"]
+    )
     assert (args.x, args.z) == ("-0.35:0.75:23", "-0.2")
 
 
 def test_map_defaults_are_the_documented_workspace():
-    from racjax.commands.map import grid_from_args, load_robot
+    from racjax.cli.map import grid_from_args, load_robot
 
     args = build_parser().parse_args(["map", "--out", "m.h5"])
     robot = load_robot(args.robot, args.passive, args.tip)
     grid = grid_from_args(robot, args)
     assert [(a.start, a.stop, a.num) for a in (grid.x, grid.y, grid.z)] == [
-        (-0.35, 0.75, 23), (-0.55, 0.55, 23), (-0.55, 0.55, 23)]
+        (-0.35, 0.75, 23),
+        (-0.55, 0.55, 23),
+        (-0.55, 0.55, 23),
+    ]
     assert grid.num_angles == 36 and args.robot == "paper"
 
 
 def test_passive_override_changes_the_robot():
-    from racjax.commands.map import load_robot
+    from racjax.cli.map import load_robot
 
     robot = load_robot("paper", ["waist=1e4,5,0.1"], None)
     assert robot.passive_parameters() == {
-        "waist": {"stiffness": 1e4, "damping": 5.0, "equilibrium": 0.1}}
+        "waist": {"stiffness": 1e4, "damping": 5.0, "equilibrium": 0.1}
+    }
 
 
 # -- info ---------------------------------------------------------------------------------------
@@ -232,13 +304,17 @@ def test_plot_writes_a_png_of_the_nearest_slice(capsys, tmp_path, cli_map):
 
 @pytest.mark.parametrize("spec", ["w=0.1", "z", "z=abc", "z=nan"])
 def test_plot_refuses_bad_slices(capsys, tmp_path, cli_map, spec):
-    _fails(capsys, ["plot", str(cli_map), "--slice", spec, "--out", str(tmp_path / "p.png")],
-           "--slice")
+    _fails(
+        capsys, ["plot", str(cli_map), "--slice", spec, "--out", str(tmp_path / "p.png")], "--slice"
+    )
 
 
 def test_plot_refuses_a_missing_map(capsys, tmp_path):
-    _fails(capsys, ["plot", str(tmp_path / "none.h5"), "--out", str(tmp_path / "p.png")],
-           "no such map file")
+    _fails(
+        capsys,
+        ["plot", str(tmp_path / "none.h5"), "--out", str(tmp_path / "p.png")],
+        "no such map file",
+    )
 
 
 def test_a_job_being_written_by_another_process_is_left_alone(capsys, tmp_path):
@@ -246,11 +322,13 @@ def test_a_job_being_written_by_another_process_is_left_alone(capsys, tmp_path):
     import sys
 
     partial = tmp_path / "busy.h5.partial"
-    code = ("import h5py, sys, time; f = h5py.File(sys.argv[1], 'w'); "
-            "print('ready', flush=True); time.sleep(60)")
+    code = (
+        "import h5py, sys, time; f = h5py.File(sys.argv[1], 'w'); "
+        "print('ready', flush=True); time.sleep(60)"
+    )
     holder = subprocess.Popen(
-        [sys.executable, "-c", code, str(partial)],
-        stdout=subprocess.PIPE, text=True)
+        [sys.executable, "-c", code, str(partial)], stdout=subprocess.PIPE, text=True
+    )
     try:
         assert holder.stdout.readline().strip() == "ready"
         out = str(tmp_path / "busy.h5")

@@ -17,9 +17,15 @@ TIPS = np.array([[0.2, 0.4, -0.2], [0.24, 0.36, -0.16], [0.16, 0.42, -0.24]])
 # an inertia entry, the torso mass; stiffness and damping (w is independent of both for m = 1:
 # R_1 = -(J_p - G) G^T / S)
 LEAVES = [
-    ("link_mass", (4,), 1e-4), ("link_com", (4, 2), 1e-5), ("link_com", (3, 2), 1e-5),
-    ("origin_xyz", (4, 2), 1e-5), ("tip_xyz", (2,), 1e-5), ("link_inertia", (4, 0, 0), 1e-5),
-    ("link_mass", (0,), 1e-4), ("stiffness", (0,), 1.0), ("damping", (0,), 1e-3),
+    ("link_mass", (4,), 1e-4),
+    ("link_com", (4, 2), 1e-5),
+    ("link_com", (3, 2), 1e-5),
+    ("origin_xyz", (4, 2), 1e-5),
+    ("tip_xyz", (2,), 1e-5),
+    ("link_inertia", (4, 0, 0), 1e-5),
+    ("link_mass", (0,), 1e-4),
+    ("stiffness", (0,), 1.0),
+    ("damping", (0,), 1e-3),
 ]
 
 
@@ -46,8 +52,9 @@ def test_optimum_against_dense_sweep(paper, optimum):
     # stationary: d w / d psi = 0 at psi* (central difference, O(delta^2) = 1e-12 error)
     delta = 1e-6
     pairs = np.concatenate([TIPS, TIPS])
-    w = objective_on_pairs(paper, pairs, np.concatenate([optimum.arm_angle + delta,
-                                                         optimum.arm_angle - delta]))
+    w = objective_on_pairs(
+        paper, pairs, np.concatenate([optimum.arm_angle + delta, optimum.arm_angle - delta])
+    )
     slope = (w[:3] - w[3:]) / (2 * delta)
     assert np.all(np.abs(slope) < 1e-7)
 
@@ -60,8 +67,12 @@ def test_envelope_gradient_against_reoptimised_finite_differences(paper, optimum
     out = optimal_measure_grad(paper, TIPS, optimum.arm_angle)
     np.testing.assert_allclose(float(out.measure), optimum.measure.mean(), rtol=1e-14)
     for leaf, index, h in LEAVES:
-        plus = optimal_measure(_perturbed(paper, leaf, index, h), TIPS, method="sweep").measure.mean()
-        minus = optimal_measure(_perturbed(paper, leaf, index, -h), TIPS, method="sweep").measure.mean()
+        plus = optimal_measure(
+            _perturbed(paper, leaf, index, h), TIPS, method="sweep"
+        ).measure.mean()
+        minus = optimal_measure(
+            _perturbed(paper, leaf, index, -h), TIPS, method="sweep"
+        ).measure.mean()
         fd = (plus - minus) / (2 * h)
         analytic = float(np.asarray(getattr(out.grad, leaf))[index])
         if leaf in ("stiffness", "damping"):
@@ -81,8 +92,12 @@ def test_envelope_gradient_with_two_passive_joints(base2):
     assert opt.valid.all()
     assert np.all(opt.measure - np.nan_to_num(opt.second_measure, nan=-np.inf) > 1e-4)
     out = optimal_measure_grad(base2, tips, opt.arm_angle)
-    for leaf, index, h in [("link_mass", (5,), 1e-4), ("link_com", (4, 2), 1e-5),
-                           ("stiffness", (1,), 10.0), ("equilibrium", (1,), 1e-5)]:
+    for leaf, index, h in [
+        ("link_mass", (5,), 1e-4),
+        ("link_com", (4, 2), 1e-5),
+        ("stiffness", (1,), 10.0),
+        ("equilibrium", (1,), 1e-5),
+    ]:
         plus = optimal_measure(_perturbed(base2, leaf, index, h), tips, method="sweep").measure
         minus = optimal_measure(_perturbed(base2, leaf, index, -h), tips, method="sweep").measure
         fd = float((plus - minus).mean() / (2 * h))
@@ -97,8 +112,9 @@ def test_per_tip_and_mean_agree(paper, optimum):
     assert per.measure.shape == (3,) and per.grad.link_mass.shape == (3, paper.num_joints)
     np.testing.assert_allclose(np.asarray(per.measure), optimum.measure, rtol=1e-14)
     for a, b in zip(jax.tree_util.tree_leaves(mean.grad), jax.tree_util.tree_leaves(per.grad)):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b).mean(axis=0), rtol=1e-12,
-                                   atol=1e-300)
+        np.testing.assert_allclose(
+            np.asarray(a), np.asarray(b).mean(axis=0), rtol=1e-12, atol=1e-300
+        )
     # The fused kernel's reverse pass gives the generic route's gradient, except for the
     # parameters its structure fixes (fast_kernel module docstring): the mass and inertia of
     # the massless shoulder gimbal links (1, 2) and the offsets of the 2nd and 3rd shoulder
@@ -119,8 +135,9 @@ def test_per_tip_and_mean_agree(paper, optimum):
         np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-10 * np.abs(b).max(), err_msg=name)
     # resolving inside gives the same result as passing the optimum
     inside = optimal_measure_grad(paper, TIPS[:1], reduce="none", method="sweep")
-    np.testing.assert_allclose(np.asarray(inside.grad.link_com)[0],
-                               np.asarray(per.grad.link_com)[0], rtol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(inside.grad.link_com)[0], np.asarray(per.grad.link_com)[0], rtol=1e-6
+    )
     assert inside.grad.joint_names == paper.joint_names  # a Robot-shaped pytree
 
 

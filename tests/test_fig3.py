@@ -50,9 +50,11 @@ def test_paper_theta4_of_extremes(sweep):
     assert abs(_paper_theta4(robot, q[worst]) - 6.26) <= 0.02
     # paper theta4 = canonical theta4 + pi (mod 2 pi)
     for k in (best, worst):
-        np.testing.assert_allclose(_paper_theta4(robot, q[k]),
-                                   np.mod(q[k][robot.arm_joints[2]] + np.pi, 2 * np.pi),
-                                   atol=1e-12)
+        np.testing.assert_allclose(
+            _paper_theta4(robot, q[k]),
+            np.mod(q[k][robot.arm_joints[2]] + np.pi, 2 * np.pi),
+            atol=1e-12,
+        )
 
 
 def test_measure_of_extremes(sweep):

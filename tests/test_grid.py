@@ -1,7 +1,7 @@
 """measure_on_grid (fast kernel and generic route) against the per-configuration reference.
 
 Oracle: ``racjax.arm_angle_ik`` + ``racjax.modal_analysis`` + ``racjax.measure_from_modes`` per
-(tip, arm angle), vmapped over flattened pairs here (independent of racjax.grid and of the
+(tip, arm angle), vmapped over flattened pairs here (independent of racjax.batch.grid and of the
 fast kernel's reduction). Robots: the paper robot; the same with changed masses, centres of
 mass, full inertia tensors, a rotated elbow frame, an offset tip and a non-zero passive
 equilibrium; and a paper arm on a 2-joint flexible base (m = 2). Shapes are padded to one size
@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 import racjax
-from racjax.fast_kernel import _eigh2, fast_path_reason
-from racjax.grid import measure_chunks, resolve_method
+from racjax.batch.fast_kernel import _eigh2, fast_path_reason
+from racjax.batch.grid import measure_chunks, resolve_method
 
 T_PAD, K_PAD, P_PAD = 64, 8, 512
 RTOL = 1e-10
@@ -65,13 +65,15 @@ def sample_tips(robot, n, seed):
     dirs = rng.normal(size=(n, 3))
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     radii = rng.uniform(0.0, 1.15 * (l2 + l3), size=n)
-    special = np.array([
-        s,                                                   # at the shoulder: unreachable
-        s + [0.0, 0.0, -0.8 * (l2 + l3)],                    # straight down: fallback basis
-        s + [0.0, 0.0, 0.7 * (l2 + l3)],                     # straight up
-        s + [0.0, 0.0, 0.5 * abs(l2 - l3)],                  # too close to the shoulder
-        s + [0.0, 1.05 * (l2 + l3), 0.0],                    # too far
-    ])
+    special = np.array(
+        [
+            s,  # at the shoulder: unreachable
+            s + [0.0, 0.0, -0.8 * (l2 + l3)],  # straight down: fallback basis
+            s + [0.0, 0.0, 0.7 * (l2 + l3)],  # straight up
+            s + [0.0, 0.0, 0.5 * abs(l2 - l3)],  # too close to the shoulder
+            s + [0.0, 1.05 * (l2 + l3), 0.0],  # too far
+        ]
+    )
     return np.concatenate([special, s + radii[:, None] * dirs])
 
 
@@ -91,7 +93,7 @@ ANGLES = np.linspace(-np.pi, np.pi, K_PAD, endpoint=False) + 0.1
 
 
 def _rot(axis, angle):
-    return np.asarray(racjax.kinematics.axis_angle_matrix(jnp.asarray(axis, float), angle))
+    return np.asarray(racjax.rbd.kinematics.axis_angle_matrix(jnp.asarray(axis, float), angle))
 
 
 @pytest.fixture(scope="module")
@@ -113,10 +115,14 @@ def modified(paper):
     origin_rot = np.asarray(paper.origin_rot).copy()
     origin_rot[el] = _rot([0.0, 0.0, 1.0], 0.3)  # keeps the elbow axis normal to the links
     return paper.replace(
-        link_mass=jnp.asarray(mass), link_com=jnp.asarray(com),
-        link_inertia=jnp.asarray(inertia), origin_rot=jnp.asarray(origin_rot),
-        tip_xyz=jnp.asarray([0.03, 0.0, 0.25]), equilibrium=jnp.asarray([0.4]),
-        stiffness=jnp.asarray([4.1e4]))
+        link_mass=jnp.asarray(mass),
+        link_com=jnp.asarray(com),
+        link_inertia=jnp.asarray(inertia),
+        origin_rot=jnp.asarray(origin_rot),
+        tip_xyz=jnp.asarray([0.03, 0.0, 0.25]),
+        equilibrium=jnp.asarray([0.4]),
+        stiffness=jnp.asarray([4.1e4]),
+    )
 
 
 def test_paper_matches_reference(paper):
@@ -148,18 +154,25 @@ def test_eigh2_closed_form():
     rng = np.random.default_rng(5)
     A = rng.normal(size=(200, 2, 2))
     A = A @ np.swapaxes(A, -1, -2) + 1e-3 * np.eye(2)
-    A[:5] = [[[1.0, 0.0], [0.0, 1.0]], [[2.0, 0.0], [0.0, 1.0]], [[1.0, 0.0], [0.0, 2.0]],
-             [[1.0, 1e-9], [1e-9, 1.0]], [[3.0, -1.0], [-1.0, 3.0]]]
+    A[:5] = [
+        [[1.0, 0.0], [0.0, 1.0]],
+        [[2.0, 0.0], [0.0, 1.0]],
+        [[1.0, 0.0], [0.0, 2.0]],
+        [[1.0, 1e-9], [1e-9, 1.0]],
+        [[3.0, -1.0], [-1.0, 3.0]],
+    ]
     mu, U = _eigh2(jnp.asarray(A[:, 0, 0]), jnp.asarray(A[:, 0, 1]), jnp.asarray(A[:, 1, 1]))
     mu_ref, U_ref = np.linalg.eigh(A)
     np.testing.assert_allclose(np.stack(mu, -1), mu_ref[:, ::-1], rtol=1e-13, atol=1e-15)
     for mode, ref_col in ((0, 1), (1, 0)):
         u = np.stack(U[mode], -1)
         np.testing.assert_allclose(np.linalg.norm(u, axis=-1), 1.0, rtol=1e-14)
-        np.testing.assert_allclose(np.abs(np.sum(u * U_ref[:, :, ref_col], -1))[1:], 1.0,
-                                   rtol=1e-12)  # [0] is a double eigenvalue: any basis
-        np.testing.assert_allclose(np.einsum("bij,bj->bi", A, u), np.stack(mu, -1)[:, mode,
-                                   None] * u, atol=1e-12)
+        np.testing.assert_allclose(
+            np.abs(np.sum(u * U_ref[:, :, ref_col], -1))[1:], 1.0, rtol=1e-12
+        )  # [0] is a double eigenvalue: any basis
+        np.testing.assert_allclose(
+            np.einsum("bij,bj->bi", A, u), np.stack(mu, -1)[:, mode, None] * u, atol=1e-12
+        )
 
 
 def test_generic_route_and_chunking(paper):

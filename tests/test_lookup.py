@@ -11,14 +11,14 @@ from scipy.interpolate import RegularGridInterpolator
 
 import racjax
 from racjax.design import objective_on_pairs, optimal_measure
-from racjax.lookup import (
+from racjax.maps.lookup import (
     FLAG_OUTSIDE,
     FLAG_PEAK_SWITCH,
     FLAG_UNREACHABLE,
     LookupTable,
     query,
 )
-from racjax.mapping import GridSpec, map_workspace, parse_axis
+from racjax.maps.runner import GridSpec, map_workspace, parse_axis
 
 # the tip grid of the mapped file: 3 x 3 x 3 nodes, 4 cm apart, around r_d = [0.2, 0.4, -0.2]
 MAP_AXES = ("0.16:0.24:3", "0.36:0.44:3", "-0.24:-0.16:3")
@@ -31,7 +31,7 @@ def wrap(x):
 
 @pytest.fixture(scope="module")
 def mapped(tmp_path_factory, paper):
-    """A real ``racjax map`` file (the mapper of racjax.mapping) and the table read from it."""
+    """A real ``racjax map`` file (the mapper of racjax.maps.runner) and the table read from it."""
     path = tmp_path_factory.mktemp("lookup") / "map.h5"
     grid = GridSpec(*(parse_axis(a, n) for a, n in zip(MAP_AXES, "xyz")), MAP_ANGLES)
     map_workspace(paper, grid, path, progress=False, log=lambda msg: None)
@@ -55,8 +55,7 @@ def test_hdf5_round_trip_at_nodes(mapped, paper):
     # exact: a query at a node returns the node's stored values (angle modulo 2 pi)
     np.testing.assert_array_equal(np.asarray(res.arm_angle), wrap(psi_file).reshape(-1))
     np.testing.assert_array_equal(np.asarray(res.measure), w_file.reshape(-1))
-    np.testing.assert_allclose(np.asarray(res.q), q_file.reshape(-1, paper.num_joints),
-                               atol=1e-12)
+    np.testing.assert_allclose(np.asarray(res.q), q_file.reshape(-1, paper.num_joints), atol=1e-12)
     # and against fresh computations: the measure at the returned configuration is the stored
     # best measure; the stored best angle is the refined optimum to within the map's sampling
     w_fresh = jax.vmap(racjax.rac_measure, in_axes=(None, 0))(paper, res.q)[:, 0]
@@ -80,10 +79,14 @@ def refined_table(paper):
     axes = [np.linspace(lo, hi, 5) for lo, hi in BOX]
     nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
     opt = optimal_measure(paper, nodes, method="sweep")
-    return LookupTable.from_arrays(paper, *axes, opt.arm_angle.reshape(5, 5, 5),
-                                   opt.measure.reshape(5, 5, 5),
-                                   second_arm_angle=opt.second_arm_angle.reshape(5, 5, 5),
-                                   second_measure=opt.second_measure.reshape(5, 5, 5))
+    return LookupTable.from_arrays(
+        paper,
+        *axes,
+        opt.arm_angle.reshape(5, 5, 5),
+        opt.measure.reshape(5, 5, 5),
+        second_arm_angle=opt.second_arm_angle.reshape(5, 5, 5),
+        second_measure=opt.second_measure.reshape(5, 5, 5),
+    )
 
 
 def test_off_grid_accuracy_within_reported_error(refined_table, paper):
@@ -110,10 +113,14 @@ def test_off_grid_accuracy_within_reported_error(refined_table, paper):
     assert np.all(loss >= -1e-15) and np.percentile(loss[calm], 95) < 1.5 * 3.2e-6
     # At the peak switches the second peaks help (README: median loss 1.0e-6 vs 1.4e-4 at
     # 4 cm): compared with the same table without them (the nearest corner's angle).
-    plain = LookupTable.from_arrays(paper, np.asarray(refined_table.x),
-                                    np.asarray(refined_table.y), np.asarray(refined_table.z),
-                                    np.asarray(refined_table.best_arm_angle),
-                                    np.asarray(refined_table.best_measure))
+    plain = LookupTable.from_arrays(
+        paper,
+        np.asarray(refined_table.x),
+        np.asarray(refined_table.y),
+        np.asarray(refined_table.z),
+        np.asarray(refined_table.best_arm_angle),
+        np.asarray(refined_table.best_measure),
+    )
     loss_plain = opt.measure - objective_on_pairs(paper, tips, plain(tips).arm_angle)
     flagged = ~calm
     assert flagged.sum() >= 5 and np.all(loss_plain[calm] == loss[calm])
@@ -121,14 +128,14 @@ def test_off_grid_accuracy_within_reported_error(refined_table, paper):
     assert loss[flagged].max() < loss_plain[flagged].max()
 
 
-def synthetic(paper, psi, w=None, reachable=None, threshold=np.pi / 2, second=None,
-              second_w=None):
+def synthetic(paper, psi, w=None, reachable=None, threshold=np.pi / 2, second=None, second_w=None):
     """A 2 x 2 x 2 table over x [0.18, 0.22], y [0.38, 0.42], z [-0.22, -0.18] m."""
     psi = np.asarray(psi, float)
     w = -1e-3 * np.ones_like(psi) if w is None else np.asarray(w, float)
     axes = [np.array([0.18, 0.22]), np.array([0.38, 0.42]), np.array([-0.22, -0.18])]
-    return LookupTable.from_arrays(paper, *axes, psi, w, reachable, threshold, second,
-                                   second_w), axes
+    return LookupTable.from_arrays(
+        paper, *axes, psi, w, reachable, threshold, second, second_w
+    ), axes
 
 
 def test_trilinear_matches_scipy_away_from_the_seam(paper):
@@ -138,10 +145,12 @@ def test_trilinear_matches_scipy_away_from_the_seam(paper):
     table, axes = synthetic(paper, psi, w)
     tips = rng.uniform([0.18, 0.38, -0.22], [0.22, 0.42, -0.18], (25, 3))
     res = table(tips)
-    np.testing.assert_allclose(np.asarray(res.arm_angle),
-                               RegularGridInterpolator(axes, psi)(tips), rtol=0, atol=1e-13)
-    np.testing.assert_allclose(np.asarray(res.measure),
-                               RegularGridInterpolator(axes, w)(tips), rtol=1e-12)
+    np.testing.assert_allclose(
+        np.asarray(res.arm_angle), RegularGridInterpolator(axes, psi)(tips), rtol=0, atol=1e-13
+    )
+    np.testing.assert_allclose(
+        np.asarray(res.measure), RegularGridInterpolator(axes, w)(tips), rtol=1e-12
+    )
 
 
 def test_seam_interpolates_the_short_way(paper):
@@ -192,12 +201,14 @@ def test_peak_switch_follows_the_nearest_peak_with_second_peaks(paper):
     tips = np.array([[0.18 + 0.04 * t, 0.41, -0.19] for t in (0.3, 0.7)])
     res = table(tips)
     assert np.all(np.asarray(res.flags) == FLAG_PEAK_SWITCH)
-    np.testing.assert_allclose(np.asarray(res.arm_angle),
-                               [1.0 + 0.3 * (1.2 - 1.0), -2.0 + 0.3 * (-1.8 + 2.0)], atol=1e-13)
+    np.testing.assert_allclose(
+        np.asarray(res.arm_angle), [1.0 + 0.3 * (1.2 - 1.0), -2.0 + 0.3 * (-1.8 + 2.0)], atol=1e-13
+    )
     # at the nodes the stored best comes back unchanged
-    np.testing.assert_array_equal(np.asarray(table(np.array([[0.18, 0.38, -0.22],
-                                                             [0.22, 0.38, -0.22]])).arm_angle),
-                                  [1.0, -2.0])
+    np.testing.assert_array_equal(
+        np.asarray(table(np.array([[0.18, 0.38, -0.22], [0.22, 0.38, -0.22]])).arm_angle),
+        [1.0, -2.0],
+    )
     # with the second peaks' measures the better interpolated peak is taken: at t = 0.3 peak
     # A (near x0) interpolates to 0.7 (-3e-3) + 0.3 (-6e-3), peak B to 0.7 (-3.5e-3) +
     # 0.3 (-1e-3), which is higher: B, interpolated from x0's second peak -1.8
@@ -206,10 +217,12 @@ def test_peak_switch_follows_the_nearest_peak_with_second_peaks(paper):
     w[1], second_w[1] = -1e-3, -6e-3
     both, _ = synthetic(paper, psi, w, second=second, second_w=second_w)
     r = both(tips)
-    np.testing.assert_allclose(np.asarray(r.arm_angle), [-1.8 + 0.3 * (-2.0 + 1.8),
-                                                         -2.0 + 0.3 * (-1.8 + 2.0)], atol=1e-13)
-    np.testing.assert_allclose(np.asarray(r.measure), [0.7 * -3e-3 + 0.3 * -1e-3,
-                                                       0.3 * -3e-3 + 0.7 * -1e-3], rtol=1e-12)
+    np.testing.assert_allclose(
+        np.asarray(r.arm_angle), [-1.8 + 0.3 * (-2.0 + 1.8), -2.0 + 0.3 * (-1.8 + 2.0)], atol=1e-13
+    )
+    np.testing.assert_allclose(
+        np.asarray(r.measure), [0.7 * -3e-3 + 0.3 * -1e-3, 0.3 * -3e-3 + 0.7 * -1e-3], rtol=1e-12
+    )
     # one switching corner without a near second peak: peak A is incomplete; without second
     # measures peak B is not taken either: the nearest corner's angle
     second[1, 1, 1] = np.nan
@@ -237,8 +250,9 @@ def test_outside_clamp_and_unreachable(paper):
     assert int(res.flags[0]) == FLAG_UNREACHABLE and np.isnan(float(res.measure[0]))
     assert int(res.flags[1]) == 0 and bool(res.valid[1])
     # a tip beyond the arm's reach inside the grid box
-    far = LookupTable.from_arrays(paper, [0.2, 0.3], [0.5, 0.7], [-0.2, 0.0],
-                                  np.zeros((2, 2, 2)), np.zeros((2, 2, 2)))
+    far = LookupTable.from_arrays(
+        paper, [0.2, 0.3], [0.5, 0.7], [-0.2, 0.0], np.zeros((2, 2, 2)), np.zeros((2, 2, 2))
+    )
     assert int(far(np.array([0.3, 0.7, 0.0])).flags) == FLAG_UNREACHABLE
 
 
@@ -284,10 +298,19 @@ def test_npz_round_trip(refined_table, tmp_path):
         np.testing.assert_array_equal(raw["x"], np.asarray(refined_table.x))
     back = LookupTable.from_npz(path)
     assert np.isfinite(np.asarray(back.second_arm_angle)).sum() >= 20
-    for name in ("x", "y", "z", "best_arm_angle", "best_measure", "reachable",
-                 "second_arm_angle", "second_measure"):
-        np.testing.assert_array_equal(np.asarray(getattr(back, name)),
-                                      np.asarray(getattr(refined_table, name)))
+    for name in (
+        "x",
+        "y",
+        "z",
+        "best_arm_angle",
+        "best_measure",
+        "reachable",
+        "second_arm_angle",
+        "second_measure",
+    ):
+        np.testing.assert_array_equal(
+            np.asarray(getattr(back, name)), np.asarray(getattr(refined_table, name))
+        )
     tips = np.array([[0.203, 0.411, -0.197], [0.5, 0.5, 0.5], [0.15, 0.3, -0.1]])
     for a, b in zip(back(tips), refined_table(tips)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

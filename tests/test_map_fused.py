@@ -7,7 +7,7 @@ import h5py
 import numpy as np
 
 from racjax import grid, mapping
-from racjax.mapping import Axis, GridSpec, map_workspace
+from racjax.maps.runner import Axis, GridSpec, map_workspace
 
 GRID = GridSpec(Axis(0.0, 0.4, 3), Axis(0.1, 0.5, 3), Axis(-0.3, 0.1, 2), num_angles=6)
 NAMES = mapping.XYZ_VARIABLES + ("measure",)
@@ -23,8 +23,7 @@ def test_fused_route_equals_reference_route(tmp_path, paper, monkeypatch):
     fused = _map(tmp_path / "fused.h5", paper)
     assert not mapping._reference_route()
     # any replacement of mapping.measure_on_grid selects the reference route
-    monkeypatch.setattr(mapping, "measure_on_grid",
-                        lambda *a, **k: grid.measure_on_grid(*a, **k))
+    monkeypatch.setattr(mapping, "measure_on_grid", lambda *a, **k: grid.measure_on_grid(*a, **k))
     assert mapping._reference_route()
     reference = _map(tmp_path / "reference.h5", paper)
     for k in NAMES:

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 import racjax
-from racjax.cli import main
-from racjax.objectives import Objective
+from racjax.cli.main import main
+from racjax.rac.objectives import Objective
 
 xr = pytest.importorskip("xarray")
 
@@ -25,9 +25,26 @@ GRID = ["--x", "0.2:0.4:2", "--y", "-0.2", "--z", "1.2:6.5:2"]
 def _args(out, *extra):
     from conftest import ARM7_URDF
 
-    return ["map", "--robot", str(ARM7_URDF), "--passive", "waist=3e4,2", "--passive",
-            "tilt=5e4,3", "--resolver", "projected-gradient", "--starts", "4", *GRID,
-            "--chunk", "2", "--quiet", *extra, "--out", str(out)]
+    return [
+        "map",
+        "--robot",
+        str(ARM7_URDF),
+        "--passive",
+        "waist=3e4,2",
+        "--passive",
+        "tilt=5e4,3",
+        "--resolver",
+        "projected-gradient",
+        "--starts",
+        "4",
+        *GRID,
+        "--chunk",
+        "2",
+        "--quiet",
+        *extra,
+        "--out",
+        str(out),
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -48,8 +65,15 @@ def test_map_is_a_labelled_dataset_without_arm_angle(pg_map, arm7):
     assert ds.best_joint_angles.dims == ("x", "y", "z", "joint")
     assert ds.best_natural_frequency.dims == ("x", "y", "z", "mode")
     assert list(ds.joint.values) == list(arm7.joint_names) and ds.sizes["mode"] == 2
-    for name in ("best_measure", "best_joint_angles", "best_natural_frequency", "reachable",
-                 "converged", "tip_residual", "projected_gradient_norm"):
+    for name in (
+        "best_measure",
+        "best_joint_angles",
+        "best_natural_frequency",
+        "reachable",
+        "converged",
+        "tip_residual",
+        "projected_gradient_norm",
+    ):
         assert ds[name].attrs["units"] and ds[name].attrs["long_name"], name
     assert ds.reachable.dtype == np.uint8 and ds.converged.dtype == np.uint8
     job = json.loads(ds.attrs["job"])
@@ -128,8 +152,7 @@ def test_cli_refusals(capsys, tmp_path):
     from conftest import ARM7_URDF
 
     out = str(tmp_path / "m.h5")
-    base = ["map", "--robot", str(ARM7_URDF), "--passive", "waist=3e4,2", "--passive",
-            "tilt=5e4,3"]
+    base = ["map", "--robot", str(ARM7_URDF), "--passive", "waist=3e4,2", "--passive", "tilt=5e4,3"]
     assert main([*base, "--out", out]) == 2
     assert "--resolver projected-gradient" in capsys.readouterr().err
     assert main([*base, "--resolver", "projected-gradient", "--out", out]) == 2

@@ -20,15 +20,35 @@ import numpy as np
 import pytest
 
 import racjax
-from racjax import mapping
-from racjax.mapping import Axis, GridSpec, map_workspace
+from racjax.maps import runner as mapping
+from racjax.maps.runner import Axis, GridSpec, map_workspace
 
 GRID = GridSpec(Axis(0.0, 0.4, 3), Axis(0.1, 0.5, 3), Axis(-0.3, 0.1, 2), num_angles=6)
 CHUNK = 4  # tips per chunk -> tiles (1, 2, 2): 6 chunks
-VARIABLES = ("best_arm_angle", "best_measure", "worst_arm_angle", "worst_measure",
-             "best_joint_angles", "best_natural_frequency", "reachable", "measure")
-CLI_GRID = ["--x", "0:0.4:3", "--y", "0.1:0.5:3", "--z", "-0.3:0.1:2", "--angles", "6",
-            "--chunk", "4", "--store-all", "--quiet"]
+VARIABLES = (
+    "best_arm_angle",
+    "best_measure",
+    "worst_arm_angle",
+    "worst_measure",
+    "best_joint_angles",
+    "best_natural_frequency",
+    "reachable",
+    "measure",
+)
+CLI_GRID = [
+    "--x",
+    "0:0.4:3",
+    "--y",
+    "0.1:0.5:3",
+    "--z",
+    "-0.3:0.1:2",
+    "--angles",
+    "6",
+    "--chunk",
+    "4",
+    "--store-all",
+    "--quiet",
+]
 
 
 def _read_all(path) -> dict[str, np.ndarray]:
@@ -46,8 +66,9 @@ def _assert_same(a: dict, b: dict) -> None:
 def tiny_map(tmp_path_factory, paper):
     """An uninterrupted tiny map with --store-all (path, report)."""
     out = tmp_path_factory.mktemp("map") / "tiny.h5"
-    report = map_workspace(paper, GRID, out, store_all=True, chunk=CHUNK, progress=False,
-                           command="test")
+    report = map_workspace(
+        paper, GRID, out, store_all=True, chunk=CHUNK, progress=False, command="test"
+    )
     return out, report
 
 
@@ -70,15 +91,30 @@ def test_file_opens_with_xarray_as_labelled_dataset(tiny_map, paper):
         assert list(ds.joint.values) == list(paper.joint_names)
         assert list(ds["mode"].values) == [0]
         assert ds.measure.dims == ("x", "y", "z", "arm_angle", "mode")
-        for name in ("best_arm_angle", "best_measure", "worst_arm_angle", "worst_measure",
-                     "reachable"):
+        for name in (
+            "best_arm_angle",
+            "best_measure",
+            "worst_arm_angle",
+            "worst_measure",
+            "reachable",
+        ):
             assert ds[name].dims == ("x", "y", "z"), name
         assert ds.best_joint_angles.dims == ("x", "y", "z", "joint")
         assert ds.best_natural_frequency.dims == ("x", "y", "z", "mode")
-        units = {"x": "m", "y": "m", "z": "m", "arm_angle": "rad", "measure": "m/N",
-                 "best_measure": "m/N", "worst_measure": "m/N", "best_arm_angle": "rad",
-                 "worst_arm_angle": "rad", "best_joint_angles": "rad",
-                 "best_natural_frequency": "rad/s", "reachable": "1"}
+        units = {
+            "x": "m",
+            "y": "m",
+            "z": "m",
+            "arm_angle": "rad",
+            "measure": "m/N",
+            "best_measure": "m/N",
+            "worst_measure": "m/N",
+            "best_arm_angle": "rad",
+            "worst_arm_angle": "rad",
+            "best_joint_angles": "rad",
+            "best_natural_frequency": "rad/s",
+            "reachable": "1",
+        }
         for name, unit in units.items():
             assert ds[name].attrs["units"] == unit, name
         for name in list(ds.variables):
@@ -122,8 +158,9 @@ def test_best_and_worst_equal_a_loop_over_rac_measure(tiny_data, paper):
                 rows = [_oracle_one(paper, tip, psi) for psi in angles]
                 w = np.array([float(r[2][0]) if bool(r[1]) else np.nan for r in rows])
                 omega = [np.asarray(r[3]) for r in rows]
-                np.testing.assert_allclose(d["measure"][i, j, k, :, 0], w, rtol=1e-9,
-                                           atol=1e-15, equal_nan=True)
+                np.testing.assert_allclose(
+                    d["measure"][i, j, k, :, 0], w, rtol=1e-9, atol=1e-15, equal_nan=True
+                )
                 if np.all(np.isnan(w)):
                     assert d["reachable"][i, j, k] == 0
                     assert np.isnan(d["best_measure"][i, j, k])
@@ -131,23 +168,24 @@ def test_best_and_worst_equal_a_loop_over_rac_measure(tiny_data, paper):
                 checked += 1
                 assert d["reachable"][i, j, k] == 1
                 ib, iw = np.nanargmax(w), np.nanargmin(w)
-                np.testing.assert_allclose(d["best_measure"][i, j, k], w[ib], rtol=1e-9,
-                                           atol=1e-15)
-                np.testing.assert_allclose(d["worst_measure"][i, j, k], w[iw], rtol=1e-9,
-                                           atol=1e-15)
+                np.testing.assert_allclose(d["best_measure"][i, j, k], w[ib], rtol=1e-9, atol=1e-15)
+                np.testing.assert_allclose(
+                    d["worst_measure"][i, j, k], w[iw], rtol=1e-9, atol=1e-15
+                )
                 # the stored angles must attain those values (robust to exact ties)
                 kb = int(np.argmin(np.abs(angles - d["best_arm_angle"][i, j, k])))
                 kw = int(np.argmin(np.abs(angles - d["worst_arm_angle"][i, j, k])))
                 assert angles[kb] == d["best_arm_angle"][i, j, k]
                 np.testing.assert_allclose(w[kb], w[ib], rtol=1e-9, atol=1e-15)
                 np.testing.assert_allclose(w[kw], w[iw], rtol=1e-9, atol=1e-15)
-                np.testing.assert_allclose(d["best_joint_angles"][i, j, k], rows[kb][0],
-                                           atol=1e-12)
-                np.testing.assert_allclose(d["best_natural_frequency"][i, j, k], omega[kb],
-                                           rtol=1e-9)
+                np.testing.assert_allclose(d["best_joint_angles"][i, j, k], rows[kb][0], atol=1e-12)
+                np.testing.assert_allclose(
+                    d["best_natural_frequency"][i, j, k], omega[kb], rtol=1e-9
+                )
                 q = d["best_joint_angles"][i, j, k]
-                np.testing.assert_allclose(racjax.tip_position(paper, jnp.asarray(q)), tip,
-                                           atol=1e-12)
+                np.testing.assert_allclose(
+                    racjax.tip_position(paper, jnp.asarray(q)), tip, atol=1e-12
+                )
     assert checked >= 10  # the grid is mostly reachable
 
 
@@ -155,15 +193,18 @@ def test_summarise_chunk_on_constructed_results(paper):
     """Hand-built measures: NaN / invalid entries are skipped, ties take the first angle."""
     tips = np.array([[0.2, 0.4, -0.2], [0.2, 0.3, -0.1], [0.1, 0.4, -0.2], [5.0, 5.0, 5.0]])
     angles = np.array([0.0, 1.0, 2.0, 3.0])
-    w = np.array([[-3.0, -1.0, -2.0, -4.0],      # best 1.0, worst 3.0
-                  [-1.0, np.nan, -1.0, -5.0],    # tie at 0.0 and 2.0 -> 0.0; NaN skipped
-                  [-0.5, -2.0, -9.0, -0.1],      # angle 3 invalid -> best 0.0, worst 1.0
-                  [np.nan] * 4])                 # nothing valid
+    w = np.array(
+        [
+            [-3.0, -1.0, -2.0, -4.0],  # best 1.0, worst 3.0
+            [-1.0, np.nan, -1.0, -5.0],  # tie at 0.0 and 2.0 -> 0.0; NaN skipped
+            [-0.5, -2.0, -9.0, -0.1],  # angle 3 invalid -> best 0.0, worst 1.0
+            [np.nan] * 4,
+        ]
+    )  # nothing valid
     valid = np.array([[1, 1, 1, 1], [1, 0, 1, 1], [1, 1, 0, 0], [0, 0, 0, 0]], bool)
     w[2, 2] = -9.0  # invalid entries carry numbers here on purpose: valid must win
     omega = 100.0 + 10.0 * np.arange(16.0).reshape(4, 4, 1)
-    s = mapping.summarise_chunk(paper, tips, angles,
-                                racjax.GridResult(w[..., None], omega, valid))
+    s = mapping.summarise_chunk(paper, tips, angles, racjax.GridResult(w[..., None], omega, valid))
     nan = np.nan
     np.testing.assert_array_equal(s.best_arm_angle, [1.0, 0.0, 0.0, nan])
     np.testing.assert_array_equal(s.best_measure, [-1.0, -1.0, -0.5, nan])
@@ -201,13 +242,19 @@ def test_kill9_mid_chunk_then_resume_via_cli(tmp_path, tiny_data):
     """A process killed (os._exit) after writing chunk 2's data but before its done flag."""
     out = tmp_path / "k.h5"
     env = dict(os.environ, RACJAX_TEST_STOP="1:mid", JAX_PLATFORMS="cpu")
-    proc = subprocess.run([sys.executable, "-m", "racjax", "map", *CLI_GRID, "--out", str(out)],
-                          env=env, capture_output=True, text=True, timeout=120, check=False)
+    proc = subprocess.run(
+        [sys.executable, "-m", "racjax", "map", *CLI_GRID, "--out", str(out)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
     assert proc.returncode == 137, proc.stderr
     assert not out.exists()
     with h5py.File(str(out) + ".partial", "r") as f:
         assert f["progress/done"][...].tolist() == [1, 0, 0, 0, 0, 0]
-    from racjax.cli import main
+    from racjax.cli.main import main
 
     assert main(["map", *CLI_GRID, "--out", str(out)]) == 0
     _assert_same(_read_all(out), tiny_data)
@@ -224,8 +271,9 @@ def test_damaged_partial_is_discarded_with_a_message(tmp_path, paper, tiny_data,
     with open(partial, "r+b") as fh:  # truncated, as by a crash while the file grew
         fh.truncate(os.path.getsize(partial) // 2)
     notes: list[str] = []
-    report = map_workspace(paper, GRID, out, store_all=True, chunk=CHUNK, progress=False,
-                           log=notes.append)
+    report = map_workspace(
+        paper, GRID, out, store_all=True, chunk=CHUNK, progress=False, log=notes.append
+    )
     assert report.chunks_computed == 6 and len(notes) == 1
     assert "starting over" in notes[0] and partial in notes[0]
     _assert_same(_read_all(out), tiny_data)
@@ -235,8 +283,9 @@ def test_damaged_partial_is_discarded_with_a_message(tmp_path, paper, tiny_data,
     with h5py.File(partial, "r+") as f:
         f["progress/done"][5] = 1
     notes.clear()
-    report = map_workspace(paper, GRID, out, store_all=True, chunk=CHUNK, progress=False,
-                           log=notes.append)
+    report = map_workspace(
+        paper, GRID, out, store_all=True, chunk=CHUNK, progress=False, log=notes.append
+    )
     assert report.chunks_computed == 6 and "damaged" in notes[0]
     _assert_same(_read_all(out), tiny_data)
 
@@ -248,8 +297,9 @@ def test_resume_keeps_the_files_chunking(tmp_path, paper, tiny_data, monkeypatch
         map_workspace(paper, GRID, out, store_all=True, chunk=CHUNK, progress=False)
     monkeypatch.delenv("RACJAX_TEST_STOP")
     notes: list[str] = []
-    report = map_workspace(paper, GRID, out, store_all=True, chunk=2, progress=False,
-                           log=notes.append)
+    report = map_workspace(
+        paper, GRID, out, store_all=True, chunk=2, progress=False, log=notes.append
+    )
     assert report.chunks_computed == 5 and "chunk shape (1, 2, 2)" in notes[0]
     _assert_same(_read_all(out), tiny_data)
 
@@ -280,8 +330,22 @@ def test_memory_stays_bounded_by_one_chunk(tmp_path, paper, monkeypatch):
 
 
 # -- grid spec ----------------------------------------------------------------------------------
-@pytest.mark.parametrize("text", ["1:2", "a:1:3", "0:1:x", "0:1:0", "nan:1:3", "0:inf:3",
-                                  "1:0:3", "0:0:3", "0:1:1", "", "1:2:3:4"])
+@pytest.mark.parametrize(
+    "text",
+    [
+        "1:2",
+        "a:1:3",
+        "0:1:x",
+        "0:1:0",
+        "nan:1:3",
+        "0:inf:3",
+        "1:0:3",
+        "0:0:3",
+        "0:1:1",
+        "",
+        "1:2:3:4",
+    ],
+)
 def test_parse_axis_refuses(text):
     with pytest.raises(ValueError, match="--x"):
         mapping.parse_axis(text, "x")
@@ -295,8 +359,7 @@ def test_parse_axis_accepts():
 
 def test_default_grid_and_tiles(paper):
     g = mapping.default_grid(paper)
-    assert (g.x, g.y, g.z) == (Axis(-0.35, 0.75, 23), Axis(-0.55, 0.55, 23),
-                               Axis(-0.55, 0.55, 23))
+    assert (g.x, g.y, g.z) == (Axis(-0.35, 0.75, 23), Axis(-0.55, 0.55, 23), Axis(-0.55, 0.55, 23))
     assert g.num_angles == 36 and g.num_evaluations == 438_012
     np.testing.assert_allclose(g.y.values()[19], 0.4, atol=1e-12)  # the paper's r_d is on it
     shape = (5, 4, 3)

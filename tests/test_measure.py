@@ -15,14 +15,17 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import racjax
-from racjax.modal import Modes
+from racjax.rac.modal import Modes
 
 TIP = jnp.array([0.2, 0.4, -0.2])
 
 w_fn = jax.jit(racjax.rac_measure)
 # one batched compilation per robot gives both w (B, m) and the Modes of the batch
-evalb = jax.jit(jax.vmap(lambda r, q: (racjax.rac_measure(r, q), racjax.modal_analysis(r, q)),
-                         in_axes=(None, 0)))
+evalb = jax.jit(
+    jax.vmap(
+        lambda r, q: (racjax.rac_measure(r, q), racjax.modal_analysis(r, q)), in_axes=(None, 0)
+    )
+)
 
 
 def w_batch(robot, qs):
@@ -59,8 +62,9 @@ def arm7_qs(arm7):
 
 
 # -- w <= 0, w = 0 exactly for symmetric PSD residues -------------------------------------
-vec3 = st.lists(st.floats(-1e3, 1e3, allow_nan=False, allow_subnormal=False), min_size=3,
-                max_size=3).map(np.array)
+vec3 = st.lists(
+    st.floats(-1e3, 1e3, allow_nan=False, allow_subnormal=False), min_size=3, max_size=3
+).map(np.array)
 
 
 @settings(max_examples=150, deadline=None, database=None)
@@ -94,8 +98,9 @@ def test_strictly_negative_unless_antiparallel():
         c, b = rng.normal(size=3), rng.normal(size=3)
         assert float(rank_one(jnp.asarray(c), jnp.asarray(b))) < 0.0
         c2 = 2.0 * b  # parallel but not anti-parallel: R = -2 b b^T, negative definite part
-        np.testing.assert_allclose(float(rank_one(jnp.asarray(c2), jnp.asarray(b))),
-                                   -4.0 * b @ b, rtol=1e-14)
+        np.testing.assert_allclose(
+            float(rank_one(jnp.asarray(c2), jnp.asarray(b))), -4.0 * b @ b, rtol=1e-14
+        )
 
 
 def _decimal_w(c, b):
@@ -195,9 +200,11 @@ def test_singular_in_batch_does_not_poison_neighbours(paper, paper_qs):
     qs[1, 2] = np.pi / 2  # shoulder gimbal lock
     w = np.asarray(w_batch(paper, qs))
     assert np.isnan(w[1]).all() and np.isfinite(np.delete(w, 1, axis=0)).all()
-    np.testing.assert_allclose(np.delete(w, 1, axis=0),
-                               np.delete(np.asarray(w_batch(paper, paper_qs)), 1, axis=0),
-                               rtol=1e-14)
+    np.testing.assert_allclose(
+        np.delete(w, 1, axis=0),
+        np.delete(np.asarray(w_batch(paper, paper_qs)), 1, axis=0),
+        rtol=1e-14,
+    )
     _, g_q = dw(paper, jnp.asarray(qs[1]))  # NaN there, but no exception
     assert np.isnan(np.asarray(g_q)).all() or np.isfinite(np.asarray(g_q)).all()
 
@@ -227,7 +234,8 @@ def test_positive_real_conditions_direct(paper, arm7, paper_qs, arm7_qs):
             R = np.asarray(modes_at(robot, qs, k).residues)
             pr = racjax.positive_real_conditions(jnp.asarray(R))
             sym = np.abs(R - np.swapaxes(R, 1, 2)).max(axis=(1, 2)) <= 1e-9 * np.abs(R).max(
-                axis=(1, 2))
+                axis=(1, 2)
+            )
             diag = np.all(np.diagonal(R, axis1=1, axis2=2) > 0, axis=1)
             assert list(np.asarray(pr.symmetric)) == list(sym)
             assert list(np.asarray(pr.positive_diagonal)) == list(diag)
@@ -260,8 +268,9 @@ def test_passivity_index_direct(name, paper, arm7, paper_qs, arm7_qs, oracle):
     idx = racjax.passivity_index(modes, jnp.asarray(freqs))
     assert idx.per_mode.shape == (freqs.size, robot.num_passive)
     assert idx.total.shape == (freqs.size,)
-    np.testing.assert_allclose(idx.per_mode, per_mode, rtol=1e-9,
-                               atol=1e-9 * np.abs(per_mode).max())
+    np.testing.assert_allclose(
+        idx.per_mode, per_mode, rtol=1e-9, atol=1e-9 * np.abs(per_mode).max()
+    )
     np.testing.assert_allclose(idx.total, total, rtol=1e-7, atol=1e-9 * np.abs(total).max())
 
 
@@ -282,13 +291,17 @@ def test_passivity_index_min_over_frequency_is_w_over_2_zeta_omega():
     rng = np.random.default_rng(4)
     for k in range(40):
         b = rng.normal(size=3)
-        c = rng.normal(size=3) if k % 2 else -1.3 * b + 10.0 ** rng.uniform(-6, 0) * rng.normal(
-            size=3)
+        c = (
+            rng.normal(size=3)
+            if k % 2
+            else -1.3 * b + 10.0 ** rng.uniform(-6, 0) * rng.normal(size=3)
+        )
         omega, zeta = 10 ** rng.uniform(1.5, 3), 10 ** rng.uniform(-4, -1)
         modes = _modes_of(c, b, [omega], [zeta])
         band = omega * (1 + np.linspace(-30 * zeta, 30 * zeta, 601))
-        freqs = np.sort(np.concatenate([np.geomspace(omega / 100, omega * 100, 400), band,
-                                        [omega]]))
+        freqs = np.sort(
+            np.concatenate([np.geomspace(omega / 100, omega * 100, 400), band, [omega]])
+        )
         idx = np.asarray(racjax.passivity_index(modes, jnp.asarray(freqs)).per_mode[:, 0])
         w = float(racjax.rank_one_measure(jnp.asarray(c), jnp.asarray(b)))
         bound = w / (2 * zeta * omega)

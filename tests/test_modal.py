@@ -38,8 +38,9 @@ def arm7_configs(robot, n, seed):
 
 
 def _modes(method):
-    return jax.jit(jax.vmap(lambda r, q: racjax.modal_analysis(r, q, method=method),
-                            in_axes=(None, 0)))
+    return jax.jit(
+        jax.vmap(lambda r, q: racjax.modal_analysis(r, q, method=method), in_axes=(None, 0))
+    )
 
 
 reduced = _modes("reduced")
@@ -53,8 +54,9 @@ ik = jax.jit(racjax.arm_angle_ik)
 
 def _close(actual, expected, rtol=RTOL):
     expected = np.asarray(expected)
-    np.testing.assert_allclose(np.asarray(actual), expected, rtol=rtol,
-                               atol=rtol * np.abs(expected).max())
+    np.testing.assert_allclose(
+        np.asarray(actual), expected, rtol=rtol, atol=rtol * np.abs(expected).max()
+    )
 
 
 CASES = ["paper", "arm7_undamped", "arm7_proportional"]
@@ -116,8 +118,7 @@ def test_reduced_equals_literal_scipy(case, oracle):
 def test_residues_rank_one_and_factors(case):
     _, _, _, red, _ = case
     R = np.asarray(red.residues)
-    np.testing.assert_allclose(R, -np.einsum("nik,nil->nikl", red.c, red.b), rtol=1e-14,
-                               atol=1e-16)
+    np.testing.assert_allclose(R, -np.einsum("nik,nil->nikl", red.c, red.b), rtol=1e-14, atol=1e-16)
     sv = np.linalg.svd(R, compute_uv=False)
     assert np.all(sv[..., 1] <= 1e-12 * sv[..., 0])
 
@@ -138,9 +139,9 @@ def test_modal_sum_equals_transfer_matrix(case, oracle):
         modes = jax.tree_util.tree_map(lambda x, k=k: x[k], red)
         A, B, C = oracle.robot_abc(robot, qs[k])
         for s in S_VALUES:
-            direct = C @ np.linalg.solve(s * np.eye(A.shape[0]) - A, B)   # eq. 11, NumPy
+            direct = C @ np.linalg.solve(s * np.eye(A.shape[0]) - A, B)  # eq. 11, NumPy
             _close(transfer(robot, jnp.asarray(qs[k]), s), direct)
-            _close(modal_transfer(modes, s), direct)         # eq. 15
+            _close(modal_transfer(modes, s), direct)  # eq. 15
     assert modes0.omega.shape == (robot.num_passive,)
 
 
@@ -206,8 +207,12 @@ def test_near_singular_values_are_accurate(paper):
     qs = _paper_singular_batch()
     red, ss = reduced(paper, qs), state_space(paper, qs)
     np.testing.assert_allclose(red.omega[4:], ss.omega[4:], rtol=1e-7)
-    np.testing.assert_allclose(red.residues[4:], ss.residues[4:], rtol=1e-6,
-                               atol=1e-8 * np.abs(np.asarray(ss.residues[4:])).max())
+    np.testing.assert_allclose(
+        red.residues[4:],
+        ss.residues[4:],
+        rtol=1e-6,
+        atol=1e-8 * np.abs(np.asarray(ss.residues[4:])).max(),
+    )
     w = np.asarray(measure(red))[:, 0]
     gimbal, elbow = w[4:7], w[7:10]  # eps = 1e-2, 1e-3, 1e-4 / 1e-3, 1e-4, 1e-5
     for seq in (gimbal, elbow):

@@ -1,15 +1,19 @@
-"""Mode-priority objectives (m > 1) behave as documented in racjax.objectives."""
+"""Mode-priority objectives (m > 1) behave as documented in racjax.rac.objectives."""
 
 import numpy as np
 import pytest
 
-from racjax.objectives import Objective, as_objective, select, ties
+from racjax.rac.objectives import Objective, as_objective, select, ties
 
 # Candidates (P = 4, m = 2): w_1 is the lowest-frequency mode.
-W = np.array([[-1.0e-3, -5.0e-1],    # best w_1 by a hair
-              [-1.0e-3 - 1e-12, -1.0e-2],  # w_1 within tol of the best, much better w_2
-              [-2.0e-2, -1.0e-4],    # best w_2, poor w_1
-              [-5.0e-3, -5.0e-3]])   # best minimum over modes
+W = np.array(
+    [
+        [-1.0e-3, -5.0e-1],  # best w_1 by a hair
+        [-1.0e-3 - 1e-12, -1.0e-2],  # w_1 within tol of the best, much better w_2
+        [-2.0e-2, -1.0e-4],  # best w_2, poor w_1
+        [-5.0e-3, -5.0e-3],
+    ]
+)  # best minimum over modes
 
 
 def test_lexicographic_is_default_and_uses_tolerance():
@@ -28,8 +32,9 @@ def test_weighted_and_min():
     assert int(select(Objective("weighted", weights=(1.0, 0.0)), W)) == 0
     assert int(select(Objective("min"), W)) == 3
     np.testing.assert_allclose(np.asarray(Objective("min").primary(W)), W.min(axis=1))
-    np.testing.assert_allclose(np.asarray(Objective("weighted", weights=(2.0, 1.0)).primary(W)),
-                               2 * W[:, 0] + W[:, 1])
+    np.testing.assert_allclose(
+        np.asarray(Objective("weighted", weights=(2.0, 1.0)).primary(W)), 2 * W[:, 0] + W[:, 1]
+    )
 
 
 def test_nan_and_validity_rank_last():

@@ -32,7 +32,7 @@ def _pin_q(model, robot, q):
         j = model.getJointId(name)
         iq, nq = model.joints[j].idx_q, model.joints[j].nq
         if nq == 2:  # continuous: (cos, sin)
-            qp[iq:iq + 2] = np.cos(q[k]), np.sin(q[k])
+            qp[iq : iq + 2] = np.cos(q[k]), np.sin(q[k])
         else:
             assert nq == 1
             qp[iq] = q[k]
@@ -47,8 +47,9 @@ def _v_perm(model, robot):
 def _close(actual, expected, rtol=RTOL):
     """Elementwise rtol, with an absolute floor of rtol times the array's largest entry."""
     expected = np.asarray(expected)
-    np.testing.assert_allclose(np.asarray(actual), expected, rtol=rtol,
-                               atol=rtol * max(np.abs(expected).max(), 1e-300))
+    np.testing.assert_allclose(
+        np.asarray(actual), expected, rtol=rtol, atol=rtol * max(np.abs(expected).max(), 1e-300)
+    )
 
 
 def _configs(robot, seed):
@@ -62,10 +63,18 @@ def _configs(robot, seed):
 def _ours(robot, qs, vs):
     def one(q, v):
         frames = racjax.forward_kinematics(robot, q)
-        return (racjax.tip_position(robot, q), racjax.tip_jacobian(robot, q),
-                racjax.mass_matrix(robot, q), racjax.gravity_torque(robot, q),
-                racjax.coriolis_centrifugal(robot, q, v), frames.W_R, frames.W_p,
-                racjax.kinetic_energy(robot, q, v), racjax.potential_energy(robot, q))
+        return (
+            racjax.tip_position(robot, q),
+            racjax.tip_jacobian(robot, q),
+            racjax.mass_matrix(robot, q),
+            racjax.gravity_torque(robot, q),
+            racjax.coriolis_centrifugal(robot, q, v),
+            frames.W_R,
+            frames.W_p,
+            racjax.kinetic_energy(robot, q, v),
+            racjax.potential_energy(robot, q),
+        )
+
     return jax.vmap(one)(qs, vs)
 
 

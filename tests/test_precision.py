@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import racjax
-from racjax.modal import partition, run_after, singularity_thresholds
+from racjax.rac.modal import partition, run_after, singularity_thresholds
 
 N = 1000
 
@@ -26,8 +26,15 @@ def _evaluate(robot, tip, psi):
     # program can deadlock jaxlib's CPU runtime (README "Troubleshooting")
     ev = jnp.linalg.eigvalsh(run_after(blocks.M_aa, modes.omega))
     sv = jnp.linalg.svd(run_after(blocks.J_v, ev), compute_uv=False)
-    return (q, ok, racjax.measure_from_modes(modes), modes.omega, modes.singular,
-            ev[0] / ev[-1], sv[-1] / sv[0])
+    return (
+        q,
+        ok,
+        racjax.measure_from_modes(modes),
+        modes.omega,
+        modes.singular,
+        ev[0] / ev[-1],
+        sv[-1] / sv[0],
+    )
 
 
 evaluate = jax.jit(jax.vmap(_evaluate, in_axes=(None, 0, 0)))
@@ -42,8 +49,10 @@ def sample(paper):
     psi = rng.uniform(-np.pi, np.pi, N)
     r32 = paper.astype(jnp.float32)
     out64 = [np.asarray(x) for x in evaluate(paper, jnp.asarray(tips), jnp.asarray(psi))]
-    out32 = [np.asarray(x) for x in evaluate(r32, jnp.asarray(tips, jnp.float32),
-                                             jnp.asarray(psi, jnp.float32))]
+    out32 = [
+        np.asarray(x)
+        for x in evaluate(r32, jnp.asarray(tips, jnp.float32), jnp.asarray(psi, jnp.float32))
+    ]
     return out64, out32
 
 

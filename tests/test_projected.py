@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 import racjax
-from racjax.limits import human_like_limits, within_limits
-from racjax.projected import arm_angle_starts, random_starts, resolve_redundancy
+from racjax.model.limits import human_like_limits, within_limits
+from racjax.redundancy.projected import arm_angle_starts, random_starts, resolve_redundancy
 
 GTOL = 1e-10
 
@@ -25,8 +25,9 @@ def _check_common(robot, res, tips, limits=None):
     assert np.all(res.projected_gradient <= GTOL)
     assert np.all(res.measure >= res.start_measure)
     p = list(robot.passive_index)
-    np.testing.assert_array_equal(res.q[:, p], np.broadcast_to(robot.equilibrium, (len(tips),
-                                                                                  len(p))))
+    np.testing.assert_array_equal(
+        res.q[:, p], np.broadcast_to(robot.equilibrium, (len(tips), len(p)))
+    )
     if limits is not None:
         assert np.all(np.asarray(within_limits(limits, jnp.asarray(res.q))))
 
@@ -43,15 +44,16 @@ def test_agrees_with_arm_angle_resolver(paper, paper_tips):
     # 128 rows: the batch size of tests/test_resolver.py, so the session compiles it once.
     padded = np.concatenate([paper_tips, np.repeat(paper_tips[-1:], 128 - len(paper_tips), 0)])
     ref = racjax.best_arm_angle(paper, padded)
-    ref = type(ref)(*(x[:len(paper_tips)] for x in ref))
+    ref = type(ref)(*(x[: len(paper_tips)] for x in ref))
     np.testing.assert_allclose(res.measure, ref.measure, rtol=1e-9, atol=1e-13)
     psi = np.asarray(jax.vmap(lambda q: racjax.arm_angle_of(paper, q))(jnp.asarray(res.q)))
     dpsi = np.pi - np.mod(np.pi - (psi - ref.arm_angle), 2 * np.pi)
     assert np.all(np.abs(dpsi) <= 1e-6)
     # The chosen start is the best of the converged ones.
     assert res.all_converged.mean() > 0.8
-    assert np.all(np.where(res.all_converged, res.all_measure, -np.inf)
-                  <= res.measure[:, None] + 1e-15)
+    assert np.all(
+        np.where(res.all_converged, res.all_measure, -np.inf) <= res.measure[:, None] + 1e-15
+    )
 
 
 def test_human_limits_respected(paper, paper_tips):
@@ -87,8 +89,9 @@ def test_arm7_redundancy_four(arm7, arm7_case):
     # Lexicographic (default): the objective is the lowest-frequency mode's measure.
     np.testing.assert_array_equal(res.measure, res.mode_measure[:, 0])
     # The start on target: never worse than its own measure.
-    w_start = np.asarray(jax.vmap(lambda x: racjax.rac_measure(arm7, x))(
-        jnp.asarray(starts[:, 0])))[:, 0]
+    w_start = np.asarray(
+        jax.vmap(lambda x: racjax.rac_measure(arm7, x))(jnp.asarray(starts[:, 0]))
+    )[:, 0]
     assert np.all(res.all_measure[:, 0] >= w_start - 1e-15)
 
 

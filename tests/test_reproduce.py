@@ -18,11 +18,19 @@ import pytest
 import scipy.stats
 
 import racjax
-from racjax import reproduce as rp
-from racjax.cli import main
+from racjax.cli.main import main
+from racjax.paper import reproduce as rp
 
-FIGURES = ("fig3_measure", "fig4_frequency", "fig5_elbow_circle", "fig6_error_best",
-           "fig7_error_worst", "fig8_segment", "fig9_segment_measure", "fig10_stability_margin")
+FIGURES = (
+    "fig3_measure",
+    "fig4_frequency",
+    "fig5_elbow_circle",
+    "fig6_error_best",
+    "fig7_error_worst",
+    "fig8_segment",
+    "fig9_segment_measure",
+    "fig10_stability_margin",
+)
 
 
 @pytest.fixture(scope="module")
@@ -42,9 +50,19 @@ def test_reproduce_writes_every_figure_and_summary(quick):
     for name in FIGURES:
         for ext in ("png", "pdf"):
             assert (out / f"{name}.{ext}").stat().st_size > 5_000, name
-    for key in ("best_theta4", "worst_theta4", "best_measure", "worst_measure", "best_omega",
-                "worst_omega", "best_stable", "worst_stable", "best_final_error",
-                "worst_final_error", "segment"):
+    for key in (
+        "best_theta4",
+        "worst_theta4",
+        "best_measure",
+        "worst_measure",
+        "best_omega",
+        "worst_omega",
+        "best_stable",
+        "worst_stable",
+        "best_final_error",
+        "worst_final_error",
+        "segment",
+    ):
         assert key in s, key
     assert len(s["segment"]) == 10
     for g in s["segment"]:
@@ -106,8 +124,14 @@ def test_newton_refinement_reaches_the_dense_grid_optimum(paper):
     sw = rp.sweep(paper, [tip], 90)
     i = int(np.nanargmax(sw["measure"][0]))
     j = int(np.nanargmin(sw["measure"][0]))
-    psi, w = rp.refine_extrema(paper, [tip, tip], [sw["psi"][i], sw["psi"][j]], [True, False],
-                               steps=8, max_step=2 * np.pi / 90)
+    psi, w = rp.refine_extrema(
+        paper,
+        [tip, tip],
+        [sw["psi"][i], sw["psi"][j]],
+        [True, False],
+        steps=8,
+        max_step=2 * np.pi / 90,
+    )
     # dense local grids around each refined angle (independent of the Newton steps)
     for k, sign in ((0, 1.0), (1, -1.0)):
         local = psi[k] + np.linspace(-0.02, 0.02, 401)
@@ -124,8 +148,11 @@ def test_paper_theta4_is_the_other_branch(paper):
         other = np.asarray(racjax.other_branch(paper, q))
         assert np.isclose(np.mod(other[3], 2 * np.pi), rp.paper_theta4(paper, q))
         # both branches are the same physical configuration
-        np.testing.assert_allclose(racjax.tip_position(paper, jnp.asarray(other)),
-                                   racjax.tip_position(paper, q), atol=1e-12)
+        np.testing.assert_allclose(
+            racjax.tip_position(paper, jnp.asarray(other)),
+            racjax.tip_position(paper, q),
+            atol=1e-12,
+        )
 
 
 def test_spearman_matches_scipy_with_ties():
@@ -145,7 +172,7 @@ def test_local_maxima_and_growth_rate():
 
 
 def test_simulate_best_keyword_uses_the_refined_optimum(paper):
-    from racjax.commands.simulate import resolve_arm_angle
+    from racjax.cli.simulate import resolve_arm_angle
 
     psi = resolve_arm_angle(paper, np.array(rp.FIG3_TIP), "best", sweep_points=90)
     q, _ = jax.jit(racjax.arm_angle_ik)(paper, jnp.asarray(rp.FIG3_TIP), psi)

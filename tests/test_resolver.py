@@ -12,8 +12,8 @@ import pytest
 from scipy.optimize import minimize_scalar
 
 import racjax
-from racjax import resolver
-from racjax.limits import human_like_limits, within_limits
+from racjax.model.limits import human_like_limits, within_limits
+from racjax.redundancy import resolver
 
 N_RANDOM = 115
 PAPER_TIP = [0.2, 0.4, -0.2]
@@ -76,8 +76,12 @@ def reference(fns, dense_vals, tip, sign):
     out = []
     for i in peaks:
         c = grid[i]
-        res = minimize_scalar(lambda u, c=c: -sign * float(single(tip, c + u)), bounds=(-h, h),
-                              method="bounded", options={"xatol": 1e-10, "maxiter": 500})
+        res = minimize_scalar(
+            lambda u, c=c: -sign * float(single(tip, c + u)),
+            bounds=(-h, h),
+            method="bounded",
+            options={"xatol": 1e-10, "maxiter": 500},
+        )
         p = polish(slope, tip, c + res.x, sign)
         assert abs(p - (c + res.x)) < 1e-6
         out.append((sign * float(single(tip, p)), _wrap(p)))
@@ -88,8 +92,7 @@ def reference(fns, dense_vals, tip, sign):
 def accuracy_case(paper, ref_fns):
     """One batch of 128 tips (one compilation): random, the paper's, its segment, unreachable."""
     dense = ref_fns[0]
-    tips = np.concatenate([random_tips(paper, N_RANDOM, seed=4), [PAPER_TIP], SEGMENT,
-                           UNREACHABLE])
+    tips = np.concatenate([random_tips(paper, N_RANDOM, seed=4), [PAPER_TIP], SEGMENT, UNREACHABLE])
     all_res = racjax.best_arm_angle(paper, tips)
     n = N_RANDOM + 1 + len(SEGMENT)
     tips = tips[:n]
@@ -125,19 +128,20 @@ def test_best_matches_dense_golden_reference(accuracy_case):
     assert n_checked >= 100
 
 
-def test_batching_of_the_refinement_does_not_change_results(paper, accuracy_case,
-                                                             monkeypatch):
+def test_batching_of_the_refinement_does_not_change_results(paper, accuracy_case, monkeypatch):
     """One refinement slot and one main-pass step send most candidates through the flattened
     second pass: the same iteration, so the same results (to rounding)."""
     tips, res, _, _ = accuracy_case
     monkeypatch.setattr(resolver, "SLOTS", 1)
     other = racjax.best_arm_angle(paper, tips, fast_iter=1)
     for name in ("arm_angle", "second_arm_angle", "worst_arm_angle"):
-        np.testing.assert_allclose(getattr(other, name), getattr(res, name), rtol=0,
-                                   atol=1e-11, err_msg=name)
+        np.testing.assert_allclose(
+            getattr(other, name), getattr(res, name), rtol=0, atol=1e-11, err_msg=name
+        )
     for name in ("measure", "second_measure", "worst_measure"):
-        np.testing.assert_allclose(getattr(other, name), getattr(res, name), rtol=0,
-                                   atol=1e-15, err_msg=name)
+        np.testing.assert_allclose(
+            getattr(other, name), getattr(res, name), rtol=0, atol=1e-15, err_msg=name
+        )
     np.testing.assert_array_equal(other.valid, res.valid)
     np.testing.assert_array_equal(other.converged, res.converged)
     assert np.mean(other.iterations == res.iterations) >= 0.99
@@ -149,8 +153,8 @@ def prominence(vals, p1, p2):
     K = vals.size
     i1, i2 = (int(np.round((_wrap(p) + np.pi) / (2 * np.pi) * K)) % K for p in (p1, p2))
     a, b = sorted((i1, i2))
-    arc1 = vals[a:b + 1].min()
-    arc2 = np.concatenate([vals[b:], vals[:a + 1]]).min()
+    arc1 = vals[a : b + 1].min()
+    arc2 = np.concatenate([vals[b:], vals[: a + 1]]).min()
     return min(vals[i1], vals[i2]) - max(arc1, arc2)
 
 
@@ -186,8 +190,9 @@ def test_configuration_and_gradient_at_best(paper, accuracy_case, ref_fns):
     fk = jax.jit(jax.vmap(lambda q: racjax.tip_position(paper, q)))
     np.testing.assert_allclose(np.asarray(fk(jnp.asarray(res.q))), tips, atol=1e-12)
     psi_of = jax.jit(jax.vmap(lambda q: racjax.arm_angle_of(paper, q)))
-    np.testing.assert_allclose(_wrap(np.asarray(psi_of(jnp.asarray(res.q))) - res.arm_angle),
-                               0.0, atol=1e-9)
+    np.testing.assert_allclose(
+        _wrap(np.asarray(psi_of(jnp.asarray(res.q))) - res.arm_angle), 0.0, atol=1e-9
+    )
     # Stationary with finite derivatives (generic route, jax.grad), also where the peak is
     # nearly a RAC (w -> 0).
     _, _, slope = ref_fns
@@ -207,8 +212,9 @@ def test_derivatives_match_jax_grad_hessian_and_fd(paper, ref_fns):
     psi = np.array([[-2.0, 0.3, 1.1]] * 3)
     m = resolver._measure_fn(paper, jnp.asarray(tips), "fast")
     F = lambda p: m(p)[0][..., 0]
-    f, g, h, t = (np.asarray(x) for x in jax.jit(
-        lambda p: resolver._derivatives(F, p, 3))(jnp.asarray(psi)))
+    f, g, h, t = (
+        np.asarray(x) for x in jax.jit(lambda p: resolver._derivatives(F, p, 3))(jnp.asarray(psi))
+    )
     # F is elementwise, so the gradient of its sum is the vector of per-entry derivatives
     # and its Hessian is diagonal.
     total = lambda p: jnp.sum(F(p))
@@ -273,8 +279,9 @@ def test_human_limits_best_feasible(paper, segment, ref_fns):
     # Independent check: dense sweep, feasibility of either joint branch.
     psi = -np.pi + 2 * np.pi / DENSE * np.arange(DENSE)
     vals = np.asarray(dense(jnp.asarray(segment), jnp.asarray(psi)))
-    ik = jax.jit(jax.vmap(jax.vmap(lambda t, p: racjax.arm_angle_ik(paper, t, p)[0],
-                                   (None, 0)), (0, None)))
+    ik = jax.jit(
+        jax.vmap(jax.vmap(lambda t, p: racjax.arm_angle_ik(paper, t, p)[0], (None, 0)), (0, None))
+    )
     q = ik(jnp.asarray(segment), jnp.asarray(psi))
     q2 = jax.vmap(jax.vmap(lambda x: racjax.other_branch(paper, x)))(q)
     feas = np.asarray(within_limits(lim, q) | within_limits(lim, q2))
@@ -290,7 +297,8 @@ def test_generic_measure_route_agrees(paper, segment):
     psi = jnp.asarray(np.array([[-2.5, 0.1, 2.0]] * 4))
     fast = resolver._measure_fn(paper, jnp.asarray(segment[:4]), "fast")(psi)
     gen = jax.jit(lambda p: resolver._measure_fn(paper, jnp.asarray(segment[:4]), "generic")(p))(
-        psi)
+        psi
+    )
     np.testing.assert_allclose(np.asarray(gen[0]), np.asarray(fast[0]), rtol=1e-10)
     np.testing.assert_allclose(np.asarray(gen[1]), np.asarray(fast[1]), rtol=1e-10)
 
@@ -298,17 +306,26 @@ def test_generic_measure_route_agrees(paper, segment):
 def test_map_refine_writes_refined_fields(paper, tmp_path):
     import h5py
 
-    from racjax.mapping import Axis, GridSpec, map_workspace
+    from racjax.maps.runner import Axis, GridSpec, map_workspace
 
     grid = GridSpec(Axis(0.15, 0.3, 4), Axis(0.1, 0.4, 2), Axis(-0.3, -0.1, 2), 12)
     out = tmp_path / "refined.h5"
     map_workspace(paper, grid, out, progress=False, refine=True, limits="human")
     with h5py.File(out) as f:
-        tips = np.stack(np.meshgrid(f["x"][:], f["y"][:], f["z"][:], indexing="ij"),
-                        -1).reshape(-1, 3)
-        got = {k: f[k][:].reshape(len(tips), -1).squeeze(-1) for k in
-               ("best_arm_angle", "best_measure", "second_measure", "worst_measure",
-                "best_feasible_measure", "best_within_limits")}
+        tips = np.stack(np.meshgrid(f["x"][:], f["y"][:], f["z"][:], indexing="ij"), -1).reshape(
+            -1, 3
+        )
+        got = {
+            k: f[k][:].reshape(len(tips), -1).squeeze(-1)
+            for k in (
+                "best_arm_angle",
+                "best_measure",
+                "second_measure",
+                "worst_measure",
+                "best_feasible_measure",
+                "best_within_limits",
+            )
+        }
         assert f["best_feasible_arm_angle"].attrs["units"] == "rad"
     ref = racjax.best_arm_angle(paper, tips, limits="human")
     np.testing.assert_array_equal(got["best_measure"], ref.measure)
@@ -328,17 +345,22 @@ def test_map_refine_with_an_objective(base2, tmp_path, capsys):
     default; without --refine the option is refused."""
     import h5py
 
-    from racjax.cli import main
-    from racjax.mapping import Axis, GridSpec, map_workspace
+    from racjax.cli.main import main
+    from racjax.maps.runner import Axis, GridSpec, map_workspace
 
     s = np.asarray(racjax.shoulder_frame(base2)[0])
-    grid = GridSpec(Axis(s[0], s[0] + 0.1, 2), Axis(s[1] + 0.3, s[1] + 0.3, 1),
-                    Axis(s[2] - 0.15, s[2] + 0.05, 2), 12)
+    grid = GridSpec(
+        Axis(s[0], s[0] + 0.1, 2),
+        Axis(s[1] + 0.3, s[1] + 0.3, 1),
+        Axis(s[2] - 0.15, s[2] + 0.05, 2),
+        12,
+    )
     out = tmp_path / "min.h5"
     map_workspace(base2, grid, out, progress=False, refine=True, objective="min")
     with h5py.File(out) as f:
-        tips = np.stack(np.meshgrid(f["x"][:], f["y"][:], f["z"][:], indexing="ij"),
-                        -1).reshape(-1, 3)
+        tips = np.stack(np.meshgrid(f["x"][:], f["y"][:], f["z"][:], indexing="ij"), -1).reshape(
+            -1, 3
+        )
         best = f["best_measure"][:].reshape(-1)
         assert "objective 'min'" in f.attrs["objective"]
     ref = racjax.best_arm_angle(base2, tips, objective="min")
@@ -360,32 +382,40 @@ def test_two_passive_joints_against_a_dense_generic_sweep(base2, kind):
     """m = 2 (the paper's arm on a waist + tilt base; fused kernel with the closed-form 2 x 2
     eigen-solve): the best of each objective against a dense sweep of the generic route
     (arm_angle_ik + modal_analysis with LAPACK eigh) refined by bounded Brent."""
-    from racjax.objectives import as_objective
+    from racjax.rac.objectives import as_objective
 
     objective = as_objective(kind)
     s = np.asarray(racjax.shoulder_frame(base2)[0])
-    tips = s + np.array([[0.05, 0.3, -0.15], [0.2, 0.1, -0.25], [-0.1, 0.25, 0.05],
-                         [0.15, 0.2, 0.2]])
+    tips = s + np.array(
+        [[0.05, 0.3, -0.15], [0.2, 0.1, -0.25], [-0.1, 0.25, 0.05], [0.15, 0.2, 0.2]]
+    )
     res = racjax.best_arm_angle(base2, tips, objective=objective)
     assert res.valid.all() and res.mode_measure.shape == (4, 2)
     psi = -np.pi + 2 * np.pi / DENSE * np.arange(DENSE)
     dense = racjax.measure_on_grid(base2, tips, psi, method="generic").measure  # (T, K, 2)
     f = np.asarray(objective.primary(jnp.asarray(dense)))
-    single = jax.jit(lambda t, p: objective.primary(racjax.rac_measure(
-        base2, racjax.arm_angle_ik(base2, t, p)[0])))
+    single = jax.jit(
+        lambda t, p: objective.primary(
+            racjax.rac_measure(base2, racjax.arm_angle_ik(base2, t, p)[0])
+        )
+    )
     h = 2 * np.pi / DENSE
     for i, tip in enumerate(jnp.asarray(tips)):
         k = int(np.nanargmax(f[i]))
-        ref = minimize_scalar(lambda u, t=tip, c=psi[k]: -float(single(t, c + u)),
-                              bounds=(-h, h), method="bounded",
-                              options={"xatol": 1e-10, "maxiter": 500})
+        ref = minimize_scalar(
+            lambda u, t=tip, c=psi[k]: -float(single(t, c + u)),
+            bounds=(-h, h),
+            method="bounded",
+            options={"xatol": 1e-10, "maxiter": 500},
+        )
         w_ref = -ref.fun
         assert res.measure[i] >= w_ref - 1e-12, (kind, i, res.measure[i], w_ref)
         assert res.measure[i] <= w_ref + 1e-9, (kind, i, res.measure[i], w_ref)
         if kind != "min":  # smooth objective: the angle too (min has kinks at mode crossings)
             assert abs(_wrap(res.arm_angle[i] - (psi[k] + ref.x))) <= 1e-5
-        np.testing.assert_allclose(objective.primary(jnp.asarray(res.mode_measure[i])),
-                                   res.measure[i], rtol=1e-14)
+        np.testing.assert_allclose(
+            objective.primary(jnp.asarray(res.mode_measure[i])), res.measure[i], rtol=1e-14
+        )
 
 
 def test_float32_converges_at_its_own_resolution(paper, accuracy_case):

@@ -19,7 +19,7 @@ import scipy.linalg
 
 import racjax
 from racjax import simulation as sim
-from racjax.cli import main
+from racjax.cli.main import main
 
 TIP = np.array([0.2, 0.4, -0.2])
 PSI_BEST, PSI_WORST = 1.920, -1.580  # near the Fig. 3 extremes (checked in test_reproduce)
@@ -56,8 +56,9 @@ def test_forward_mode_coriolis_matches_dynamics(paper):
 
 def test_rest_state_is_an_equilibrium(paper, q_best):
     x = jnp.concatenate([jnp.asarray(q_best), jnp.zeros(5)])
-    xdot = jax.jit(sim.closed_loop_rhs)(paper, x, jnp.asarray(TIP), sim.gain_matrix(KP),
-                                        sim.gain_matrix(KV))
+    xdot = jax.jit(sim.closed_loop_rhs)(
+        paper, x, jnp.asarray(TIP), sim.gain_matrix(KP), sim.gain_matrix(KV)
+    )
     np.testing.assert_allclose(xdot, 0.0, atol=1e-9)
 
 
@@ -86,8 +87,9 @@ def _literal_eigenvalues(paper, q):
     B = np.zeros((N, 3))
     B[1:] = J[:, 1:].T  # J_v^T: q_p at equilibrium, so J_v is the active block of J
     Kc, Dc = K + KP * B @ J, D + KV * B @ J
-    A = np.block([[np.zeros((N, N)), np.eye(N)],
-                  [-np.linalg.solve(M, Kc), -np.linalg.solve(M, Dc)]])
+    A = np.block(
+        [[np.zeros((N, N)), np.eye(N)], [-np.linalg.solve(M, Kc), -np.linalg.solve(M, Dc)]]
+    )
     return scipy.linalg.eigvals(A)
 
 
@@ -107,8 +109,12 @@ def test_eigenvalues_against_literal_scipy(paper, q_best, q_worst):
 
 
 def test_self_motion_basis_is_the_tip_preserving_active_motion(paper, q_best):
-    _, D_c, K_c = (np.asarray(x) for x in sim._loop_parts(
-        paper, jnp.asarray(q_best), sim.gain_matrix(KP), sim.gain_matrix(KV)))
+    _, D_c, K_c = (
+        np.asarray(x)
+        for x in sim._loop_parts(
+            paper, jnp.asarray(q_best), sim.gain_matrix(KP), sim.gain_matrix(KV)
+        )
+    )
     Nn, W = sim.self_motion_basis(K_c, D_c)
     assert Nn.shape == (5, 1) and W.shape == (5, 4)
     J = np.asarray(_jac(paper, jnp.asarray(q_best)))
@@ -120,8 +126,9 @@ def test_self_motion_basis_is_the_tip_preserving_active_motion(paper, q_best):
 def test_stability_margin_brackets_the_loss_of_stability(paper, q_best, q_worst):
     a_worst = sim.stability_margin(paper, q_worst, KP, KV)
     assert 1e-3 < a_worst < 1.0  # the paper's gains (alpha = 1) destabilise the worst case
-    below, above = sim.max_real_over_gains(paper, q_worst, KP, KV,
-                                           [a_worst * 0.999, a_worst * 1.001])
+    below, above = sim.max_real_over_gains(
+        paper, q_worst, KP, KV, [a_worst * 0.999, a_worst * 1.001]
+    )
     assert below < 0 < above
     lower = sim.max_real_over_gains(paper, q_worst, KP, KV, np.geomspace(1e-3, a_worst, 20)[:-1])
     assert np.all(lower < 0)
@@ -151,8 +158,7 @@ def test_nonlinear_release_agrees_with_linearisation_to_second_order(paper, q_be
     for a in (1e-3, 2e-3):
         q0 = np.asarray(sim.release_state(paper, q_best, a * np.array([1.0, 1.0, -1.0])))
         dq = q0 - q_best
-        run = sim.simulate(paper, TIP, q0, duration=0.1, samples=SAMPLES, rtol=1e-11,
-                           atol=1e-13)
+        run = sim.simulate(paper, TIP, q0, duration=0.1, samples=SAMPLES, rtol=1e-11, atol=1e-13)
         lin = _linear_response(paper, q_best, dq, run.t)
         x_nl = np.concatenate([run.q - q_best, run.qd], axis=1)
         scale = np.abs(lin).max()
@@ -170,23 +176,52 @@ def test_energy_of_the_free_undamped_arm_is_conserved(paper, q_best):
     robot = paper.replace(damping=jnp.zeros(1))
     q0 = q_best + np.array([0.02, 0.1, -0.1, 0.2, 0.1])
     qd0 = np.array([1.0, 0.5, -0.5, 1.0, -1.0])
-    run = sim.simulate(robot, TIP, q0, qd0, duration=0.1, samples=SAMPLES, controlled=False,
-                       rtol=1e-11, atol=1e-13, stop_error=10.0)
+    run = sim.simulate(
+        robot,
+        TIP,
+        q0,
+        qd0,
+        duration=0.1,
+        samples=SAMPLES,
+        controlled=False,
+        rtol=1e-11,
+        atol=1e-13,
+        stop_error=10.0,
+    )
     energy = np.asarray(_energy(robot, jnp.asarray(run.q), jnp.asarray(run.qd)))
     kinetic = np.asarray(_kinetic(robot, jnp.asarray(run.q), jnp.asarray(run.qd)))
     assert kinetic.max() - kinetic.min() > 0.1 * kinetic.max()  # energy really is exchanged
     assert np.abs(energy - energy[0]).max() < 1e-8 * kinetic.max()
     # with the waist damping the energy only decreases
-    run_d = sim.simulate(paper, TIP, q0, qd0, duration=0.1, samples=SAMPLES, controlled=False,
-                         rtol=1e-11, atol=1e-13, stop_error=10.0)
+    run_d = sim.simulate(
+        paper,
+        TIP,
+        q0,
+        qd0,
+        duration=0.1,
+        samples=SAMPLES,
+        controlled=False,
+        rtol=1e-11,
+        atol=1e-13,
+        stop_error=10.0,
+    )
     e_d = np.asarray(_energy(paper, jnp.asarray(run_d.q), jnp.asarray(run_d.qd)))
     assert np.all(np.diff(e_d) < 1e-9 * kinetic.max()) and e_d[-1] < e_d[0]
 
 
 def test_run_stops_at_the_error_bound(paper, q_best):
     """The free arm falls under gravity: the run ends once |r - r_d| exceeds stop_error."""
-    run = sim.simulate(paper, TIP, q_best, duration=0.1, samples=SAMPLES, controlled=False,
-                       stop_error=0.01, rtol=1e-6, atol=1e-8)
+    run = sim.simulate(
+        paper,
+        TIP,
+        q_best,
+        duration=0.1,
+        samples=SAMPLES,
+        controlled=False,
+        stop_error=0.01,
+        rtol=1e-6,
+        atol=1e-8,
+    )
     assert run.stats["terminated"] and run.stats["result"] == "event_occurred"
     err = np.linalg.norm(run.tip_error, axis=1)
     assert 10 < run.t.size < SAMPLES and np.all(np.isfinite(run.q))
@@ -197,15 +232,39 @@ def test_run_stops_at_the_error_bound(paper, q_best):
 
 def test_cli_simulate_writes_hdf5_and_plot(tmp_path, capsys):
     out = tmp_path / "sim.h5"
-    rc = main(["simulate", "--robot", "paper", "--tip", "0.2", "0.4", "-0.2", "--arm-angle",
-               str(PSI_BEST), "--duration", "0.05", "--samples", str(SAMPLES), "--rtol", "1e-6",
-               "--atol", "1e-8", "--out", str(out), "--plot"])
+    rc = main(
+        [
+            "simulate",
+            "--robot",
+            "paper",
+            "--tip",
+            "0.2",
+            "0.4",
+            "-0.2",
+            "--arm-angle",
+            str(PSI_BEST),
+            "--duration",
+            "0.05",
+            "--samples",
+            str(SAMPLES),
+            "--rtol",
+            "1e-6",
+            "--atol",
+            "1e-8",
+            "--out",
+            str(out),
+            "--plot",
+        ]
+    )
     assert rc == 0
     assert "stable" in capsys.readouterr().out
     with h5py.File(out, "r") as f:
-        for name, unit, shape in (("t", "s", (SAMPLES,)), ("q", "rad", (SAMPLES, 5)),
-                                  ("qd", "rad/s", (SAMPLES, 5)),
-                                  ("tip_error", "m", (SAMPLES, 3))):
+        for name, unit, shape in (
+            ("t", "s", (SAMPLES,)),
+            ("q", "rad", (SAMPLES, 5)),
+            ("qd", "rad/s", (SAMPLES, 5)),
+            ("tip_error", "m", (SAMPLES, 3)),
+        ):
             assert f[name].shape == shape and f[name].attrs["units"] == unit
         assert f["t"][-1] == pytest.approx(0.05)
         np.testing.assert_allclose(f.attrs["r_d"], TIP)
@@ -215,11 +274,14 @@ def test_cli_simulate_writes_hdf5_and_plot(tmp_path, capsys):
     assert (tmp_path / "sim.png").stat().st_size > 10_000
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["--arm-angle", "sideways"], "--arm-angle"),
-    (["--tip", "0.2", "2.0", "-0.2"], "reach"),
-    (["--duration", "-1"], "--duration"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--arm-angle", "sideways"], "--arm-angle"),
+        (["--tip", "0.2", "2.0", "-0.2"], "reach"),
+        (["--duration", "-1"], "--duration"),
+    ],
+)
 def test_cli_simulate_errors(tmp_path, capsys, argv, message):
     rc = main(["simulate", "--out", str(tmp_path / "x.h5"), "--arm-angle", "0.5", *argv])
     assert rc == 2

@@ -18,8 +18,10 @@ def test_robot_replace_and_astype(paper):
     np.testing.assert_array_equal(r.stiffness, [1e4])
     assert r.joint_names == paper.joint_names and paper.damping[0] == 2.0  # original untouched
     r32 = paper.astype(jnp.float32)
-    assert all(getattr(r32, f).dtype == jnp.float32 for f in ("origin_xyz", "link_mass",
-                                                              "stiffness", "gravity"))
+    assert all(
+        getattr(r32, f).dtype == jnp.float32
+        for f in ("origin_xyz", "link_mass", "stiffness", "gravity")
+    )
     try:
         paper.replace(mass=1.0)
     except ValueError as exc:

@@ -64,16 +64,16 @@ def test_minimal_chain_loads():
 
 
 def test_passive_as_mapping_with_equilibrium():
-    robot = parse(urdf(), passive={"base": {"stiffness": 2e4, "damping": 3.0,
-                                            "equilibrium": 0.1}})
+    robot = parse(urdf(), passive={"base": {"stiffness": 2e4, "damping": 3.0, "equilibrium": 0.1}})
     np.testing.assert_allclose(robot.stiffness, [2e4])
     np.testing.assert_allclose(robot.damping, [3.0])
     np.testing.assert_allclose(robot.rest_configuration(), [0.1, 0.0])
 
 
 def test_fixed_link_mass_folded_into_moving_link():
-    text = urdf(**{'<link name="tip"/>': f'<link name="tip">{INERTIAL.format(m=1.0, i=0.01)}'
-                                        '</link>'})
+    text = urdf(
+        **{'<link name="tip"/>': f'<link name="tip">{INERTIAL.format(m=1.0, i=0.01)}</link>'}
+    )
     robot = parse(text)
     np.testing.assert_allclose(robot.link_mass, [5.0, 3.0])
     np.testing.assert_allclose(robot.link_com[1], [0, 0, (2.0 * 0.1 + 1.0 * 0.5) / 3.0])
@@ -89,8 +89,10 @@ def test_root_not_robot():
 
 @pytest.mark.parametrize("jtype", ["prismatic", "floating", "planar", "ball"])
 def test_unsupported_joint_type(jtype):
-    refused(urdf(**{'"shoulder"__type="revolute"': f'"shoulder" type="{jtype}"'}),
-            rf"joint 'shoulder' has type '{jtype}'")
+    refused(
+        urdf(**{'"shoulder"__type="revolute"': f'"shoulder" type="{jtype}"'}),
+        rf"joint 'shoulder' has type '{jtype}'",
+    )
 
 
 def test_branching_tree():
@@ -111,8 +113,10 @@ def test_two_parents():
 
 
 def test_duplicate_link():
-    refused(urdf(**{'<link name="tip"/>': '<link name="tip"/><link name="tip"/>'}),
-            r"link 'tip' is defined twice")
+    refused(
+        urdf(**{'<link name="tip"/>': '<link name="tip"/><link name="tip"/>'}),
+        r"link 'tip' is defined twice",
+    )
 
 
 def test_duplicate_joint():
@@ -122,13 +126,17 @@ def test_duplicate_joint():
 
 
 def test_mimic_joint():
-    refused(urdf(**{'<axis xyz="0 1 0"/>': '<axis xyz="0 1 0"/><mimic joint="base"/>'}),
-            r"joint 'shoulder' has a <mimic> coupling")
+    refused(
+        urdf(**{'<axis xyz="0 1 0"/>': '<axis xyz="0 1 0"/><mimic joint="base"/>'}),
+        r"joint 'shoulder' has a <mimic> coupling",
+    )
 
 
 def test_joint_names_unknown_link():
-    refused(urdf(**{'<child link="l2"/>': '<child link="nowhere"/>'}),
-            r"joint 'shoulder' names unknown child link 'nowhere'")
+    refused(
+        urdf(**{'<child link="l2"/>': '<child link="nowhere"/>'}),
+        r"joint 'shoulder' names unknown child link 'nowhere'",
+    )
 
 
 def test_joint_without_child():
@@ -136,18 +144,24 @@ def test_joint_without_child():
 
 
 def test_moving_link_without_inertial():
-    refused(urdf(**{INERTIAL.format(m=2.0, i=0.02): ""}),
-            r"link 'l2', moved by joint 'shoulder', has no <inertial>")
+    refused(
+        urdf(**{INERTIAL.format(m=2.0, i=0.02): ""}),
+        r"link 'l2', moved by joint 'shoulder', has no <inertial>",
+    )
 
 
 def test_negative_mass():
-    refused(urdf(**{'<mass value="2.0"/>': '<mass value="-2.0"/>'}),
-            r"link 'l2' <inertial> has negative mass")
+    refused(
+        urdf(**{'<mass value="2.0"/>': '<mass value="-2.0"/>'}),
+        r"link 'l2' <inertial> has negative mass",
+    )
 
 
 def test_zero_mass_with_inertia():
-    refused(urdf(**{'<mass value="2.0"/>': '<mass value="0"/>'}),
-            r"link 'l2' <inertial> has mass 0 but a non-zero inertia")
+    refused(
+        urdf(**{'<mass value="2.0"/>': '<mass value="0"/>'}),
+        r"link 'l2' <inertial> has mass 0 but a non-zero inertia",
+    )
 
 
 def test_zero_mass_zero_inertia_accepted():
@@ -157,14 +171,18 @@ def test_zero_mass_zero_inertia_accepted():
 
 def test_inertia_violates_triangle_inequality():
     bad = '<inertia ixx="0.01" ixy="0" ixz="0" iyy="0.01" iyz="0" izz="0.05"/>'
-    refused(urdf(**{'<inertia ixx="0.02" ixy="0" ixz="0" iyy="0.02" iyz="0" izz="0.02"/>': bad}),
-            r"link 'l2' <inertial> inertia is not physical.*triangle")
+    refused(
+        urdf(**{'<inertia ixx="0.02" ixy="0" ixz="0" iyy="0.02" iyz="0" izz="0.02"/>': bad}),
+        r"link 'l2' <inertial> inertia is not physical.*triangle",
+    )
 
 
 def test_inertia_not_positive_semidefinite():
     bad = '<inertia ixx="0.02" ixy="0.05" ixz="0" iyy="0.02" iyz="0" izz="0.02"/>'
-    refused(urdf(**{'<inertia ixx="0.02" ixy="0" ixz="0" iyy="0.02" iyz="0" izz="0.02"/>': bad}),
-            r"link 'l2' <inertial> inertia is not physical")
+    refused(
+        urdf(**{'<inertia ixx="0.02" ixy="0" ixz="0" iyy="0.02" iyz="0" izz="0.02"/>': bad}),
+        r"link 'l2' <inertial> inertia is not physical",
+    )
 
 
 def test_inertia_missing_component():
@@ -176,20 +194,27 @@ def test_inertial_without_mass():
 
 
 def test_unparsable_number():
-    refused(urdf(**{'<origin xyz="0 0 0.3"': '<origin xyz="0 zero 0.3"'}),
-            r"joint 'shoulder' origin xyz: cannot parse")
-    refused(urdf(**{'<origin xyz="0 0 0.3"': '<origin xyz="0 0.3"'}),
-            r"joint 'shoulder' origin xyz: expected 3 finite numbers")
+    refused(
+        urdf(**{'<origin xyz="0 0 0.3"': '<origin xyz="0 zero 0.3"'}),
+        r"joint 'shoulder' origin xyz: cannot parse",
+    )
+    refused(
+        urdf(**{'<origin xyz="0 0 0.3"': '<origin xyz="0 0.3"'}),
+        r"joint 'shoulder' origin xyz: expected 3 finite numbers",
+    )
 
 
 def test_zero_axis():
-    refused(urdf(**{'<axis xyz="0 1 0"/>': '<axis xyz="0 0 0"/>'}),
-            r"joint 'shoulder' has a zero axis")
+    refused(
+        urdf(**{'<axis xyz="0 1 0"/>': '<axis xyz="0 0 0"/>'}), r"joint 'shoulder' has a zero axis"
+    )
 
 
 def test_limit_lower_above_upper():
-    refused(urdf(**{'lower="-1" upper="1"': 'lower="1" upper="-1"'}),
-            r"joint 'shoulder' has limit lower 1.0 > upper -1.0")
+    refused(
+        urdf(**{'lower="-1" upper="1"': 'lower="1" upper="-1"'}),
+        r"joint 'shoulder' has limit lower 1.0 > upper -1.0",
+    )
 
 
 def test_unknown_tip():
@@ -201,25 +226,35 @@ def test_joint_beyond_tip():
 
 
 def test_no_moving_joint():
-    text = urdf(**{'"base"__type="continuous"': '"base" type="fixed"',
-                   '"shoulder"__type="revolute"': '"shoulder" type="fixed"'})
+    text = urdf(
+        **{
+            '"base"__type="continuous"': '"base" type="fixed"',
+            '"shoulder"__type="revolute"': '"shoulder" type="fixed"',
+        }
+    )
     refused(text, r"no revolute or continuous joint", passive={"x": (1.0, 0.0)})
 
 
-@pytest.mark.parametrize("passive, match", [
-    (None, r"passive: at least one passive"),
-    ({}, r"passive: at least one passive"),
-    ({"elbow": (1e4, 1.0)}, r"passive joint\(s\) \['elbow'\] not among the moving joints"),
-    ({"base": (1e4,)}, r"passive joint 'base': expected \(stiffness, damping"),
-    ({"base": (0.0, 1.0)}, r"passive joint 'base': stiffness must be > 0"),
-    ({"base": (-5.0, 1.0)}, r"passive joint 'base': stiffness must be > 0"),
-    ({"base": (1e4, -1.0)}, r"passive joint 'base': damping must be >= 0"),
-    ({"base": (1e4, 1.0, float("nan"))}, r"passive joint 'base': equilibrium must be finite"),
-    ({"base": {"damping": 1.0}}, r"passive joint 'base': stiffness is required"),
-    ({"base": {"stiffnes": 1e4}}, r"passive joint 'base': unknown key\(s\) \['stiffnes'\]"),
-    ({"base": 3e4}, r"passive joint 'base': expected \(stiffness, damping"),
-    ({"base": ("stiff", 1.0)}, r"passive joint 'base': stiffness, damping and equilibrium must"),
-])
+@pytest.mark.parametrize(
+    "passive, match",
+    [
+        (None, r"passive: at least one passive"),
+        ({}, r"passive: at least one passive"),
+        ({"elbow": (1e4, 1.0)}, r"passive joint\(s\) \['elbow'\] not among the moving joints"),
+        ({"base": (1e4,)}, r"passive joint 'base': expected \(stiffness, damping"),
+        ({"base": (0.0, 1.0)}, r"passive joint 'base': stiffness must be > 0"),
+        ({"base": (-5.0, 1.0)}, r"passive joint 'base': stiffness must be > 0"),
+        ({"base": (1e4, -1.0)}, r"passive joint 'base': damping must be >= 0"),
+        ({"base": (1e4, 1.0, float("nan"))}, r"passive joint 'base': equilibrium must be finite"),
+        ({"base": {"damping": 1.0}}, r"passive joint 'base': stiffness is required"),
+        ({"base": {"stiffnes": 1e4}}, r"passive joint 'base': unknown key\(s\) \['stiffnes'\]"),
+        ({"base": 3e4}, r"passive joint 'base': expected \(stiffness, damping"),
+        (
+            {"base": ("stiff", 1.0)},
+            r"passive joint 'base': stiffness, damping and equilibrium must",
+        ),
+    ],
+)
 def test_bad_passive(passive, match):
     refused(urdf(), match, passive=passive)
 
@@ -250,21 +285,32 @@ def test_declared_arm(paper):
     assert robot.arm_joints == (1, 2, 3, 4)
 
 
-@pytest.mark.parametrize("arm, match", [
-    ("everything", r"arm must be 'auto', None or four joint names, got 'everything'"),
-    (("shoulder_x", "shoulder_y", "elbow"), r"arm must name four joints"),
-    (("shoulder_x", "shoulder_y", "shoulder_rot", "wrist"), r"unknown: \['wrist'\]"),
-    (("shoulder_y", "shoulder_x", "shoulder_rot", "elbow"),
-     r"declared arm joints .* differ from the chain's shoulder-elbow joints"),
-])
+@pytest.mark.parametrize(
+    "arm, match",
+    [
+        ("everything", r"arm must be 'auto', None or four joint names, got 'everything'"),
+        (("shoulder_x", "shoulder_y", "elbow"), r"arm must name four joints"),
+        (("shoulder_x", "shoulder_y", "shoulder_rot", "wrist"), r"unknown: \['wrist'\]"),
+        (
+            ("shoulder_y", "shoulder_x", "shoulder_rot", "elbow"),
+            r"declared arm joints .* differ from the chain's shoulder-elbow joints",
+        ),
+    ],
+)
 def test_declared_arm_invalid(paper, arm, match):
     with pytest.raises(ValueError, match=match):
         racjax.parse_urdf(paper.urdf, passive={"waist": (3e4, 2.0)}, arm=arm)
 
 
 def test_declared_arm_on_chain_without_shoulder(arm7):
-    with pytest.raises(ValueError, match=r"declared arm joints .* do not form a spherical "
-                                         r"shoulder and an elbow: the chain has 7 active"):
-        racjax.parse_urdf(arm7.urdf, passive={"waist": (3e4, 2.0), "tilt": (5e4, 3.0)},
-                          arm=("j1", "j2", "j3", "j4"))
+    with pytest.raises(
+        ValueError,
+        match=r"declared arm joints .* do not form a spherical "
+        r"shoulder and an elbow: the chain has 7 active",
+    ):
+        racjax.parse_urdf(
+            arm7.urdf,
+            passive={"waist": (3e4, 2.0), "tilt": (5e4, 3.0)},
+            arm=("j1", "j2", "j3", "j4"),
+        )
     assert arm7.arm_joints == ()

@@ -11,40 +11,31 @@ import os
 # turns it off unless the user's XLA_FLAGS already decide; it must happen before JAX starts
 # its backend. See README "Troubleshooting".
 if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
-                               " --xla_cpu_multi_thread_eigen=false").strip()
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false"
+    ).strip()
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
 
-from .arm_angle import (
+from ._version import __version__
+from .batch.grid import GridResult, measure_on_grid
+from .design import OptimalMeasure, OptimalMeasureGrad, optimal_measure, optimal_measure_grad
+from .ik.arm_angle import (
     arm_angle_ik,
     arm_angle_of,
-    detect_arm,
     elbow_position,
     other_branch,
     shoulder_frame,
 )
-from .design import OptimalMeasure, OptimalMeasureGrad, optimal_measure, optimal_measure_grad
-from .dynamics import (
-    coriolis_centrifugal,
-    gravity_torque,
-    kinetic_energy,
-    mass_matrix,
-    potential_energy,
-)
-from .grid import GridResult, measure_on_grid
-from .kinematics import (
-    forward_kinematics,
-    joint_positions,
-    tip_jacobian,
-    tip_position,
-)
-from .limits import JointLimits, human_like_limits, urdf_limits, within_limits
-from .lookup import LookupResult, LookupTable
-from .mapping import GridSpec, map_summary, map_workspace, read_slice, summarise_chunk
-from .measure import (
+from .maps.lookup import LookupResult, LookupTable
+from .maps.runner import GridSpec, map_summary, map_workspace, read_slice, summarise_chunk
+from .model.limits import JointLimits, human_like_limits, urdf_limits, within_limits
+from .model.robot import Robot
+from .model.structure import detect_arm
+from .model.urdf import load_urdf, paper_config, paper_robot, parse_urdf
+from .rac.measure import (
     measure_from_modes,
     measure_from_residue,
     passivity_index,
@@ -52,20 +43,29 @@ from .measure import (
     rac_measure,
     rank_one_measure,
 )
-from .modal import (
+from .rac.modal import (
     Modes,
     modal_analysis,
     modal_transfer_matrix,
     state_space_matrices,
     transfer_matrix,
 )
-from .model import Robot
-from .objectives import Objective
-from .projected import RedundancyResult, resolve_redundancy
-from .resolver import ArmAngleResult, best_arm_angle
-from .urdf import load_urdf, paper_config, paper_robot, parse_urdf
-
-__version__ = "0.1.0"
+from .rac.objectives import Objective
+from .rbd.dynamics import (
+    coriolis_centrifugal,
+    gravity_torque,
+    kinetic_energy,
+    mass_matrix,
+    potential_energy,
+)
+from .rbd.kinematics import (
+    forward_kinematics,
+    joint_positions,
+    tip_jacobian,
+    tip_position,
+)
+from .redundancy.projected import RedundancyResult, resolve_redundancy
+from .redundancy.resolver import ArmAngleResult, best_arm_angle
 
 __all__ = [
     "ArmAngleResult",
@@ -130,10 +130,15 @@ __all__ = [
     "within_limits",
 ]
 
-# The closed-loop simulation imports diffrax: load it lazily (racjax.reproduce is a module).
-_LAZY = {"ClosedLoopEigen": "simulation", "Simulation": "simulation",
-         "closed_loop_eigenvalues": "simulation", "release_state": "simulation",
-         "simulate": "simulation", "stability_margin": "simulation"}
+# The closed-loop simulation imports diffrax: load it lazily (racjax.paper.reproduce is a module).
+_LAZY = {
+    "ClosedLoopEigen": "simulation",
+    "Simulation": "simulation",
+    "closed_loop_eigenvalues": "simulation",
+    "release_state": "simulation",
+    "simulate": "simulation",
+    "stability_margin": "simulation",
+}
 
 
 def __getattr__(name):

@@ -41,12 +41,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .arm_angle import arm_angle_ik
-from .fast_kernel import fast_chunk, fast_path_reason
-from .grid import resolve_method
-from .measure import measure_from_modes
-from .modal import modal_analysis
-from .model import Robot
+from .batch.fast_kernel import fast_chunk, fast_path_reason
+from .batch.grid import resolve_method
+from .ik.arm_angle import arm_angle_ik
+from .model.robot import Robot
+from .rac.measure import measure_from_modes
+from .rac.modal import modal_analysis
 
 TWO_PI = 2.0 * np.pi
 
@@ -56,19 +56,21 @@ def wrap_angle(x: jax.Array) -> jax.Array:
     return x - TWO_PI * jnp.round(x / TWO_PI)
 
 
-def arm_angle_objective(robot: Robot, tip: jax.Array, psi: jax.Array, mode: int = 0,
-                        fast: bool = False) -> jax.Array:
+def arm_angle_objective(
+    robot: Robot, tip: jax.Array, psi: jax.Array, mode: int = 0, fast: bool = False
+) -> jax.Array:
     """w_mode at the configuration IK(tip (3,) m, psi rad): scalar, m/N; NaN where invalid.
 
     Differentiable in ``robot`` (every numeric leaf), ``tip`` and ``psi``. ``fast`` (static):
-    use the fused kernel of :mod:`racjax.fast_kernel` (pure elementwise jnp, no LAPACK calls;
+    use the fused kernel of :mod:`racjax.batch.fast_kernel` (pure elementwise jnp, no LAPACK calls;
     only for robots where ``fast_path_reason(robot)`` is None, see :func:`use_fast`), else the
     arm-angle IK + :func:`racjax.modal_analysis`.
     """
     if fast:
         psi = jnp.asarray(psi, robot.dtype)
-        w, _, ok = fast_chunk(robot, jnp.asarray(tip, robot.dtype)[None],
-                              jnp.cos(psi)[None], jnp.sin(psi)[None])
+        w, _, ok = fast_chunk(
+            robot, jnp.asarray(tip, robot.dtype)[None], jnp.cos(psi)[None], jnp.sin(psi)[None]
+        )
         return jnp.where(ok[0, 0], w[0, 0, mode], jnp.nan)
     q, reachable = arm_angle_ik(robot, tip, psi)
     modes = modal_analysis(robot, jnp.where(reachable, q, robot.rest_configuration()))
@@ -98,8 +100,7 @@ class OptimalMeasure(NamedTuple):
     valid: np.ndarray
 
 
-def _refine_peak(robot: Robot, tip, psi0, curvature0, radius0, steps: int, mode: int,
-                 fast: bool):
+def _refine_peak(robot: Robot, tip, psi0, curvature0, radius0, steps: int, mode: int, fast: bool):
     """Safeguarded Newton ascent on the periodic psi from psi0 (trust radius radius0, rad).
 
     The slope f' comes from forward-mode ``jax.jvp`` (exact); the curvature f'' starts from the
@@ -121,20 +122,27 @@ def _refine_peak(robot: Robot, tip, psi0, curvature0, radius0, steps: int, mode:
         moved = step != 0
         h_new = jnp.where(moved & jnp.isfinite(gc), (gc - g) / jnp.where(moved, step, 1.0), h)
         ok = fc >= fv  # False for NaN: never leave the valid set
-        return (jnp.where(ok, cand, psi), jnp.where(ok, fc, fv), jnp.where(ok, gc, g), h_new,
-                jnp.where(ok, radius, 0.25 * radius))
+        return (
+            jnp.where(ok, cand, psi),
+            jnp.where(ok, fc, fv),
+            jnp.where(ok, gc, g),
+            h_new,
+            jnp.where(ok, radius, 0.25 * radius),
+        )
 
     f0, g0 = f_df(psi0)
     psi, fv, *_ = jax.lax.fori_loop(0, steps, body, (psi0, f0, g0, curvature0, radius0))
     return psi, fv
 
 
-_objective_pairs = jax.jit(jax.vmap(arm_angle_objective, in_axes=(None, 0, 0, None, None)),
-                          static_argnums=(3, 4))
+_objective_pairs = jax.jit(
+    jax.vmap(arm_angle_objective, in_axes=(None, 0, 0, None, None)), static_argnums=(3, 4)
+)
 
 
-def objective_on_pairs(robot: Robot, tips, arm_angles, mode: int = 0,
-                       chunk: int = 4096) -> np.ndarray:
+def objective_on_pairs(
+    robot: Robot, tips, arm_angles, mode: int = 0, chunk: int = 4096
+) -> np.ndarray:
     """w_mode at the pairs (tips[i] (3,) m, arm_angles[i] rad): (P, 3), (P,) -> (P,) m/N.
 
     NaN where the pair is unreachable or singular. Jitted in padded chunks of ``chunk`` pairs.
@@ -145,21 +153,31 @@ def objective_on_pairs(robot: Robot, tips, arm_angles, mode: int = 0,
         raise ValueError(f"arm_angles has {psi.shape[0]} entries for {tips.shape[0]} tips")
     _check_mode(robot, mode)
     fast = use_fast(robot)
-    return np.asarray(_in_chunks(lambda t, p: _objective_pairs(robot, t, p, mode, fast), robot,
-                                 chunk, tips, psi))
+    return np.asarray(
+        _in_chunks(lambda t, p: _objective_pairs(robot, t, p, mode, fast), robot, chunk, tips, psi)
+    )
 
 
 @partial(jax.jit, static_argnames=("steps", "mode", "fast"))
-def _refine_batch(robot: Robot, tips, psi0, curvature0, radius, steps: int, mode: int,
-                  fast: bool):
+def _refine_batch(robot: Robot, tips, psi0, curvature0, radius, steps: int, mode: int, fast: bool):
     """Refine starts psi0 (B, S) with curvatures (B, S) for tips (B, 3) -> (psi, f) (B, S)."""
-    per_start = jax.vmap(lambda tip, p0, c0: _refine_peak(robot, tip, p0, c0, radius, steps,
-                                                          mode, fast), in_axes=(None, 0, 0))
+    per_start = jax.vmap(
+        lambda tip, p0, c0: _refine_peak(robot, tip, p0, c0, radius, steps, mode, fast),
+        in_axes=(None, 0, 0),
+    )
     return jax.vmap(per_start)(tips, psi0, curvature0)
 
 
-def optimal_measure(robot: Robot, tips, *, num_angles: int = 180, newton_steps: int = 12,
-                    mode: int = 0, chunk: int = 16, method: str = "resolver") -> OptimalMeasure:
+def optimal_measure(
+    robot: Robot,
+    tips,
+    *,
+    num_angles: int = 180,
+    newton_steps: int = 12,
+    mode: int = 0,
+    chunk: int = 16,
+    method: str = "resolver",
+) -> OptimalMeasure:
     """Best arm angle and best measure w* per tip.
 
     ``method="resolver"`` (default): :func:`racjax.best_arm_angle` (bracket + Newton/Halley,
@@ -184,14 +202,17 @@ def optimal_measure(robot: Robot, tips, *, num_angles: int = 180, newton_steps: 
     tips = np.asarray(tips, dtype=np.float64).reshape(-1, 3)
     _check_mode(robot, mode)
     if method == "resolver" and mode == 0:
-        from .resolver import best_arm_angle
+        from .redundancy.resolver import best_arm_angle
 
         r = best_arm_angle(robot, tips)
         second = np.asarray(r.second_valid, bool)
-        return OptimalMeasure(np.asarray(r.arm_angle), np.asarray(r.measure),
-                              np.where(second, r.second_arm_angle, np.nan),
-                              np.where(second, r.second_measure, np.nan),
-                              np.asarray(r.valid, bool))
+        return OptimalMeasure(
+            np.asarray(r.arm_angle),
+            np.asarray(r.measure),
+            np.where(second, r.second_arm_angle, np.nan),
+            np.where(second, r.second_measure, np.nan),
+            np.asarray(r.valid, bool),
+        )
     if method not in ("resolver", "sweep"):
         raise ValueError(f"method must be 'resolver' or 'sweep', got {method!r}")
     T, K = tips.shape[0], int(num_angles)
@@ -212,23 +233,36 @@ def optimal_measure(robot: Robot, tips, *, num_angles: int = 180, newton_steps: 
     has2 = np.isfinite(other[rows, k2])
     k = np.stack([k1, k2], axis=1)
     with np.errstate(invalid="ignore"):
-        curv = (w[rows[:, None], (k + 1) % K] - 2.0 * w[rows[:, None], k]
-                + w[rows[:, None], k - 1]) / step**2
+        curv = (
+            w[rows[:, None], (k + 1) % K] - 2.0 * w[rows[:, None], k] + w[rows[:, None], k - 1]
+        ) / step**2
     curv = np.where(np.isfinite(curv), curv, 0.0)
     fast = use_fast(robot)
-    psi, f = _in_chunks(lambda t, p, c: _refine_batch(robot, t, p, c, step, newton_steps, mode,
-                                                      fast), robot, chunk, tips, grid[k], curv)
+    psi, f = _in_chunks(
+        lambda t, p, c: _refine_batch(robot, t, p, c, step, newton_steps, mode, fast),
+        robot,
+        chunk,
+        tips,
+        grid[k],
+        curv,
+    )
     psi, f = np.asarray(psi), np.asarray(f)
     f = np.where(np.isnan(f), -np.inf, f)
     f[:, 1] = np.where(has2, f[:, 1], -np.inf)
     order = np.argsort(-f, axis=1, kind="stable")  # refinement may reorder near-equal peaks
     psi, f = np.take_along_axis(psi, order, 1), np.take_along_axis(f, order, 1)
     valid = np.isfinite(f[:, 0])
-    has2 = np.isfinite(f[:, 1]) & (np.abs(np.angle(np.exp(1j * (psi[:, 1] - psi[:, 0]))))
-                                   > 0.5 * step)
+    has2 = np.isfinite(f[:, 1]) & (
+        np.abs(np.angle(np.exp(1j * (psi[:, 1] - psi[:, 0])))) > 0.5 * step
+    )
     nan = np.nan
-    return OptimalMeasure(np.where(valid, psi[:, 0], nan), np.where(valid, f[:, 0], nan),
-                          np.where(has2, psi[:, 1], nan), np.where(has2, f[:, 1], nan), valid)
+    return OptimalMeasure(
+        np.where(valid, psi[:, 0], nan),
+        np.where(valid, f[:, 0], nan),
+        np.where(has2, psi[:, 1], nan),
+        np.where(has2, f[:, 1], nan),
+        valid,
+    )
 
 
 def _in_chunks(fn, robot: Robot, chunk: int, *arrays):
@@ -239,7 +273,7 @@ def _in_chunks(fn, robot: Robot, chunk: int, *arrays):
     for start in range(0, T, chunk):
         blocks = []
         for a in arrays:
-            block = a[start:start + chunk]
+            block = a[start : start + chunk]
             pad = chunk - block.shape[0]
             if pad:
                 block = np.concatenate([block, np.repeat(block[-1:], pad, axis=0)])
@@ -251,8 +285,10 @@ def _in_chunks(fn, robot: Robot, chunk: int, *arrays):
 
 def _check_mode(robot: Robot, mode: int) -> None:
     if not 0 <= mode < robot.num_passive:
-        raise ValueError(f"mode must be in [0, {robot.num_passive}) for robot {robot.name!r} "
-                         f"with {robot.num_passive} passive joint(s), got {mode}")
+        raise ValueError(
+            f"mode must be in [0, {robot.num_passive}) for robot {robot.name!r} "
+            f"with {robot.num_passive} passive joint(s), got {mode}"
+        )
 
 
 class OptimalMeasureGrad(NamedTuple):
@@ -273,14 +309,23 @@ def _value_and_grad_one(robot: Robot, tip, psi, mode: int, fast: bool):
     return jax.value_and_grad(lambda r: arm_angle_objective(r, tip, psi, mode, fast))(robot)
 
 
-_value_and_grad = jax.jit(jax.vmap(_value_and_grad_one, in_axes=(None, 0, 0, None, None)),
-                          static_argnums=(3, 4))
+_value_and_grad = jax.jit(
+    jax.vmap(_value_and_grad_one, in_axes=(None, 0, 0, None, None)), static_argnums=(3, 4)
+)
 
 
-def optimal_measure_grad(robot: Robot, tips, arm_angles=None, *, reduce: str = "mean",
-                         mode: int = 0, num_angles: int = 180, chunk: int = 16,
-                         method: str = "resolver", route: str = "generic"
-                         ) -> OptimalMeasureGrad:
+def optimal_measure_grad(
+    robot: Robot,
+    tips,
+    arm_angles=None,
+    *,
+    reduce: str = "mean",
+    mode: int = 0,
+    num_angles: int = 180,
+    chunk: int = 16,
+    method: str = "resolver",
+    route: str = "generic",
+) -> OptimalMeasureGrad:
     """Gradient of the optimal measure w*(tip; robot) with respect to the robot pytree.
 
     Envelope theorem (module docstring): ``jax.grad`` of w(IK(tip, psi*, robot), robot) with the
@@ -317,19 +362,26 @@ def optimal_measure_grad(robot: Robot, tips, arm_angles=None, *, reduce: str = "
     _check_mode(robot, mode)
     tips = np.asarray(tips, dtype=np.float64).reshape(-1, 3)
     if arm_angles is None:
-        arm_angles = optimal_measure(robot, tips, num_angles=num_angles, mode=mode,
-                                     chunk=chunk, method=method).arm_angle
+        arm_angles = optimal_measure(
+            robot, tips, num_angles=num_angles, mode=mode, chunk=chunk, method=method
+        ).arm_angle
     arm_angles = np.asarray(arm_angles, dtype=np.float64).reshape(-1)
     if arm_angles.shape[0] != tips.shape[0]:
         raise ValueError(f"arm_angles has {arm_angles.shape[0]} entries for {tips.shape[0]} tips")
     fast = resolve_method(robot, route) == "fast"
-    w, g = _in_chunks(lambda t, p: _value_and_grad(robot, t, p, mode, fast), robot, chunk, tips,
-                      arm_angles)
+    w, g = _in_chunks(
+        lambda t, p: _value_and_grad(robot, t, p, mode, fast), robot, chunk, tips, arm_angles
+    )
     if reduce == "none":
         return OptimalMeasureGrad(w, jnp.asarray(arm_angles), g)
     bad = np.flatnonzero(~np.isfinite(np.asarray(w)))
     if bad.size:
-        raise ValueError(f"tips {bad[:10].tolist()} (of {tips.shape[0]}) are unreachable or "
-                         "singular: no optimal measure to differentiate")
-    return OptimalMeasureGrad(jnp.mean(w), jnp.asarray(arm_angles),
-                              jax.tree_util.tree_map(lambda x: jnp.mean(x, axis=0), g))
+        raise ValueError(
+            f"tips {bad[:10].tolist()} (of {tips.shape[0]}) are unreachable or "
+            "singular: no optimal measure to differentiate"
+        )
+    return OptimalMeasureGrad(
+        jnp.mean(w),
+        jnp.asarray(arm_angles),
+        jax.tree_util.tree_map(lambda x: jnp.mean(x, axis=0), g),
+    )

@@ -1,4 +1,4 @@
-"""Figures of workspace maps: heat maps of one plane of an HDF5 map (:mod:`racjax.mapping`).
+"""Figures of workspace maps: heat maps of one plane of an HDF5 map (:mod:`racjax.maps.runner`).
 
 The best RAC measure (m/N, <= 0; 0 is the robust arm configuration) uses a sequential colormap;
 the best arm angle uses the cyclic ``twilight`` colormap over [0, 2 pi), so psi = 0 and
@@ -17,7 +17,7 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
-from .mapping import MapSlice, open_map, read_slice
+from .maps.runner import MapSlice, open_map, read_slice
 
 UNREACHABLE_COLOUR = "0.78"
 AXIS_NAMES = {"x": "x (lateral)", "y": "y (forward)", "z": "z (up)"}
@@ -26,12 +26,20 @@ RAC_TOL = 1e-12
 #: the two panels per map kind: (variable, label, colormap, vmin, vmax); vmax 0 for the measure:
 #: the top of the scale is always the robust arm configuration itself
 PANELS = {
-    "arm-angle": (("best_measure", "best RAC measure $w_1$ (mode 0)", "viridis", None, 0.0),
-                  ("best_arm_angle", r"best arm angle $\psi$", "twilight", 0.0, 2 * np.pi)),
+    "arm-angle": (
+        ("best_measure", "best RAC measure $w_1$ (mode 0)", "viridis", None, 0.0),
+        ("best_arm_angle", r"best arm angle $\psi$", "twilight", 0.0, 2 * np.pi),
+    ),
     "projected-gradient": (
         ("best_measure", "best RAC measure $w_1$ (mode 0)", "viridis", None, 0.0),
-        ("best_natural_frequency", r"lowest natural frequency $\omega_1$ at the best",
-         "magma", None, None)),
+        (
+            "best_natural_frequency",
+            r"lowest natural frequency $\omega_1$ at the best",
+            "magma",
+            None,
+            None,
+        ),
+    ),
 }
 
 
@@ -44,7 +52,7 @@ def _edges(values: np.ndarray) -> np.ndarray:
 
 
 def plot_slice(data: MapSlice, title: str | None = None) -> Figure:
-    """Two heat maps of a :class:`~racjax.mapping.MapSlice` (:data:`PANELS`: best measure and
+    """Two heat maps of a :class:`~racjax.maps.runner.MapSlice` (:data:`PANELS`: best measure and
     best arm angle, or for a projected-gradient map the lowest natural frequency at the best)."""
     reach = data.fields["reachable"] == 1
     complete = bool(data.attrs.get("complete", 0))
@@ -67,8 +75,7 @@ def plot_slice(data: MapSlice, title: str | None = None) -> Figure:
             # every cell a RAC (e.g. redundancy > 1): a scale of rounding noise would mislead
             vmin = -RAC_TOL
             panel_title = f"{label}\nevery cell a RAC: |w| <= {RAC_TOL:g} m/N"
-        mesh = ax.pcolormesh(he, ve, values.T, cmap=cmap, vmin=vmin, vmax=vmax,
-                             shading="flat")
+        mesh = ax.pcolormesh(he, ve, values.T, cmap=cmap, vmin=vmin, vmax=vmax, shading="flat")
         bar = fig.colorbar(mesh, ax=ax, shrink=0.9)
         bar.set_label(f"{label} ({data.units[name]})")
         if name == "best_arm_angle":
@@ -78,30 +85,41 @@ def plot_slice(data: MapSlice, title: str | None = None) -> Figure:
         ax.set_ylabel(f"{AXIS_NAMES[data.v]} (m)")
         ax.set_aspect("equal")
         ax.set_title(panel_title)
-        ax.legend(handles=[Patch(facecolor=UNREACHABLE_COLOUR, edgecolor="0.4",
-                                 label=grey)], loc="upper right", fontsize=8,
-                  framealpha=0.9)
+        ax.legend(
+            handles=[Patch(facecolor=UNREACHABLE_COLOUR, edgecolor="0.4", label=grey)],
+            loc="upper right",
+            fontsize=8,
+            framealpha=0.9,
+        )
     taken = f"{data.axis} = {data.value:.4g} m"
     what = "cells converged" if kind == "projected-gradient" else "cells reachable"
     if not np.isclose(data.value, data.requested, rtol=0, atol=1e-12):
         taken += f" (nearest grid plane to {data.requested:.4g} m)"
     robot = data.attrs.get("robot_name", "robot")
-    fig.suptitle(title or f"RAC map of {robot}{'' if complete else ' (UNFINISHED)'}, slice "
-                 f"{taken}; {int(reach.sum())}/{reach.size} {what}")
+    fig.suptitle(
+        title
+        or f"RAC map of {robot}{'' if complete else ' (UNFINISHED)'}, slice "
+        f"{taken}; {int(reach.sum())}/{reach.size} {what}"
+    )
     return fig
 
 
-def plot_map(path: str | os.PathLike, axis: str = "z", value: float | None = None,
-             out: str | os.PathLike | None = None, dpi: int = 120) -> tuple[Figure, MapSlice]:
+def plot_map(
+    path: str | os.PathLike,
+    axis: str = "z",
+    value: float | None = None,
+    out: str | os.PathLike | None = None,
+    dpi: int = 120,
+) -> tuple[Figure, MapSlice]:
     """Read the plane ``axis = value`` (nearest grid plane) of a map and draw it.
 
     Args:
-        path: HDF5 map written by :func:`racjax.mapping.map_workspace`.
+        path: HDF5 map written by :func:`racjax.maps.runner.map_workspace`.
         axis, value: the plane, m (value None: the middle plane).
         out: PNG (or any Matplotlib format) to write; None: only return the figure.
 
     Returns:
-        (figure, the :class:`~racjax.mapping.MapSlice` drawn, whose ``value`` is the plane taken)
+        (figure, the :class:`~racjax.maps.runner.MapSlice` drawn, whose ``value`` is the plane taken)
     """
     with open_map(path) as f:
         kind = f.attrs.get("resolver", "arm-angle")

@@ -44,15 +44,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .dynamics import gravity_torque, kinetic_energy, mass_matrix, potential_energy
-from .kinematics import tip_jacobian, tip_position
-from .model import Robot
+from .model.robot import Robot
+from .rbd.dynamics import gravity_torque, kinetic_energy, mass_matrix, potential_energy
+from .rbd.kinematics import tip_jacobian, tip_position
 
 #: relative singular-value threshold deciding which directions are self-motions
 SELF_MOTION_RTOL = 1e-9
 
 
 # -- gains and torques ----------------------------------------------------------------------
+
 
 def gain_matrix(gain, name: str = "gain") -> jax.Array:
     """A (3, 3) task-space gain from a scalar, a (3,) diagonal or a (3, 3) matrix."""
@@ -63,14 +64,19 @@ def gain_matrix(gain, name: str = "gain") -> jax.Array:
         return jnp.diag(g)
     if g.shape == (3, 3):
         return g
-    raise ValueError(f"{name} must be a scalar, a (3,) diagonal or a (3, 3) matrix; got shape "
-                     f"{g.shape}")
+    raise ValueError(
+        f"{name} must be a scalar, a (3,) diagonal or a (3, 3) matrix; got shape {g.shape}"
+    )
 
 
 def _scatter(robot: Robot, passive: jax.Array, active: jax.Array) -> jax.Array:
     tau = jnp.zeros(robot.num_joints, jnp.result_type(passive, active))
-    return tau.at[jnp.asarray(robot.passive_index)].set(passive).at[
-        jnp.asarray(robot.active_index)].set(active)
+    return (
+        tau.at[jnp.asarray(robot.passive_index)]
+        .set(passive)
+        .at[jnp.asarray(robot.active_index)]
+        .set(active)
+    )
 
 
 def controller_view(robot: Robot, q: jax.Array) -> jax.Array:
@@ -84,8 +90,9 @@ def passive_torque(robot: Robot, q: jax.Array, qd: jax.Array) -> jax.Array:
     return robot.stiffness * (robot.equilibrium - q[p]) - robot.damping * qd[p]
 
 
-def controller_torque(robot: Robot, q: jax.Array, qd: jax.Array, r_d: jax.Array,
-                      Kp: jax.Array, Kv: jax.Array) -> jax.Array:
+def controller_torque(
+    robot: Robot, q: jax.Array, qd: jax.Array, r_d: jax.Array, Kp: jax.Array, Kv: jax.Array
+) -> jax.Array:
     """(n,) eq. 24 on the active joints, N m (module docstring: the reading of J_v and g_a).
 
     q, qd: (N,) rad, rad/s; r_d: (3,) m; Kp (3, 3) N/m; Kv (3, 3) N s/m.
@@ -99,8 +106,14 @@ def controller_torque(robot: Robot, q: jax.Array, qd: jax.Array, r_d: jax.Array,
     return -J_v.T @ (Kp @ y + Kv @ y_dot) + g_a
 
 
-def joint_torque(robot: Robot, q: jax.Array, qd: jax.Array, r_d: jax.Array,
-                 Kp: jax.Array | None, Kv: jax.Array | None) -> jax.Array:
+def joint_torque(
+    robot: Robot,
+    q: jax.Array,
+    qd: jax.Array,
+    r_d: jax.Array,
+    Kp: jax.Array | None,
+    Kv: jax.Array | None,
+) -> jax.Array:
     """(N,) tau of eq. 1: eq. 2 on passive joints, eq. 24 (or zero when Kp is None) on active."""
     tau_p = passive_torque(robot, q, qd)
     if Kp is None:
@@ -110,8 +123,14 @@ def joint_torque(robot: Robot, q: jax.Array, qd: jax.Array, r_d: jax.Array,
     return _scatter(robot, tau_p, tau_a)
 
 
-def closed_loop_rhs(robot: Robot, x: jax.Array, r_d: jax.Array, Kp: jax.Array | None,
-                    Kv: jax.Array | None, control: float | jax.Array = 1.0) -> jax.Array:
+def closed_loop_rhs(
+    robot: Robot,
+    x: jax.Array,
+    r_d: jax.Array,
+    Kp: jax.Array | None,
+    Kv: jax.Array | None,
+    control: float | jax.Array = 1.0,
+) -> jax.Array:
     """(2N,) x_dot = (qd, qdd) of the full nonlinear closed loop; x = (q, qd) (2N,).
 
     ``control`` scales the active torque (1: eq. 24; 0: free arm, active joints unactuated).
@@ -147,6 +166,7 @@ def total_energy(robot: Robot, q: jax.Array, qd: jax.Array) -> jax.Array:
 
 # -- linearised closed loop -----------------------------------------------------------------
 
+
 def closed_loop_matrices(robot: Robot, q: jax.Array, Kp, Kv):
     """M (N, N), D_c (N, N), K_c (N, N) of the loop linearised about the rest state (q, 0).
 
@@ -178,8 +198,9 @@ def closed_loop_state_matrix(robot: Robot, q: jax.Array, Kp, Kv) -> jax.Array:
     M, D_c, K_c = closed_loop_matrices(robot, q, Kp, Kv)
     N = robot.num_joints
     Minv = jnp.linalg.inv(M)
-    return jnp.block([[jnp.zeros((N, N), q.dtype), jnp.eye(N, dtype=q.dtype)],
-                      [-Minv @ K_c, -Minv @ D_c]])
+    return jnp.block(
+        [[jnp.zeros((N, N), q.dtype), jnp.eye(N, dtype=q.dtype)], [-Minv @ K_c, -Minv @ D_c]]
+    )
 
 
 class ClosedLoopEigen(NamedTuple):
@@ -214,13 +235,13 @@ def self_motion_basis(K_c: np.ndarray, D_c: np.ndarray, rtol: float = SELF_MOTIO
     return Vt[rank:].T, Vt[:rank].T
 
 
-def reduced_state_matrix(M: np.ndarray, D_c: np.ndarray, K_c: np.ndarray,
-                         W: np.ndarray) -> np.ndarray:
+def reduced_state_matrix(
+    M: np.ndarray, D_c: np.ndarray, K_c: np.ndarray, W: np.ndarray
+) -> np.ndarray:
     """(2r, 2r) the state matrix compressed onto ``(W, 0), (0, W)``, W (N, r) orthonormal."""
     Minv = np.linalg.inv(M)
     r = W.shape[1]
-    return np.block([[np.zeros((r, r)), np.eye(r)],
-                     [-W.T @ Minv @ K_c @ W, -W.T @ Minv @ D_c @ W]])
+    return np.block([[np.zeros((r, r)), np.eye(r)], [-W.T @ Minv @ K_c @ W, -W.T @ Minv @ D_c @ W]])
 
 
 def closed_loop_eigenvalues(robot: Robot, q, Kp, Kv) -> ClosedLoopEigen:
@@ -239,14 +260,16 @@ def closed_loop_eigenvalues(robot: Robot, q, Kp, Kv) -> ClosedLoopEigen:
     """
     q = jnp.asarray(q, robot.dtype)
     _check_rest(robot, q)
-    M, D_c, K_c = (np.asarray(x) for x in _loop_parts(robot, q, gain_matrix(Kp, "Kp"),
-                                                       gain_matrix(Kv, "Kv")))
+    M, D_c, K_c = (
+        np.asarray(x) for x in _loop_parts(robot, q, gain_matrix(Kp, "Kp"), gain_matrix(Kv, "Kv"))
+    )
     Nn, W = self_motion_basis(K_c, D_c)
     lam = np.linalg.eigvals(reduced_state_matrix(M, D_c, K_c, W))
     lam = lam[np.argsort(-lam.real)]
     N = robot.num_joints
-    A_full = np.block([[np.zeros((N, N)), np.eye(N)],
-                       [-np.linalg.solve(M, K_c), -np.linalg.solve(M, D_c)]])
+    A_full = np.block(
+        [[np.zeros((N, N)), np.eye(N)], [-np.linalg.solve(M, K_c), -np.linalg.solve(M, D_c)]]
+    )
     return ClosedLoopEigen(lam, float(lam.real.max()), Nn.shape[1], np.linalg.eigvals(A_full))
 
 
@@ -258,9 +281,11 @@ def _check_rest(robot: Robot, q: jax.Array) -> None:
     if np.any(~np.isfinite(np.asarray(q))):
         raise ValueError("q contains NaN or inf (unreachable tip?)")
     if off.max() > 1e-9:
-        raise ValueError("the linearisation point must have the passive joints at their "
-                         f"equilibrium {np.asarray(robot.equilibrium).tolist()}, got "
-                         f"{np.asarray(q)[p].tolist()}")
+        raise ValueError(
+            "the linearisation point must have the passive joints at their "
+            f"equilibrium {np.asarray(robot.equilibrium).tolist()}, got "
+            f"{np.asarray(q)[p].tolist()}"
+        )
 
 
 def max_real_part(robot: Robot, q, Kp, Kv) -> float:
@@ -276,14 +301,17 @@ class _GainFamily:
         _check_rest(robot, q)
         zero = jnp.zeros((3, 3))
         self.M, self.D0, self.K0 = (np.asarray(x) for x in _loop_parts(robot, q, zero, zero))
-        _, D1, K1 = (np.asarray(x) for x in _loop_parts(robot, q, gain_matrix(Kp, "Kp"),
-                                                          gain_matrix(Kv, "Kv")))
+        _, D1, K1 = (
+            np.asarray(x)
+            for x in _loop_parts(robot, q, gain_matrix(Kp, "Kp"), gain_matrix(Kv, "Kv"))
+        )
         self.dD, self.dK = D1 - self.D0, K1 - self.K0
         _, self.W = self_motion_basis(K1, D1)
 
     def max_real(self, alpha: float) -> float:
-        A = reduced_state_matrix(self.M, self.D0 + alpha * self.dD, self.K0 + alpha * self.dK,
-                                 self.W)
+        A = reduced_state_matrix(
+            self.M, self.D0 + alpha * self.dD, self.K0 + alpha * self.dK, self.W
+        )
         return float(np.linalg.eigvals(A).real.max())
 
 
@@ -293,8 +321,9 @@ def max_real_over_gains(robot: Robot, q, Kp, Kv, alphas) -> np.ndarray:
     return np.array([family.max_real(float(a)) for a in np.asarray(alphas).reshape(-1)])
 
 
-def stability_margin(robot: Robot, q, Kp, Kv, lo: float = 1e-3, cap: float = 1e3,
-                     scan: int = 49, iters: int = 30) -> float:
+def stability_margin(
+    robot: Robot, q, Kp, Kv, lo: float = 1e-3, cap: float = 1e3, scan: int = 49, iters: int = 30
+) -> float:
     """Largest alpha such that gains (alpha' Kp, alpha' Kv) keep the linearised loop stable for
     every alpha' in [lo, alpha] (dimensionless).
 
@@ -326,6 +355,7 @@ def stability_margin(robot: Robot, q, Kp, Kv, lo: float = 1e-3, cap: float = 1e3
 
 
 # -- nonlinear simulation -------------------------------------------------------------------
+
 
 class Simulation(NamedTuple):
     """A closed-loop trajectory.
@@ -359,12 +389,17 @@ def release_state(robot: Robot, q_d, tip_offset) -> jax.Array:
 
 _RESULT_NAMES = {int(item._value): name for name, item in diffrax.RESULTS._name_to_item.items()}
 
-_SOLVERS = {"tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5, "dopri8": diffrax.Dopri8,
-            "kvaerno5": diffrax.Kvaerno5}
+_SOLVERS = {
+    "tsit5": diffrax.Tsit5,
+    "dopri5": diffrax.Dopri5,
+    "dopri8": diffrax.Dopri8,
+    "kvaerno5": diffrax.Kvaerno5,
+}
 
 
-def _solve(robot, y0, r_d, Kp, Kv, control, ts, stop_error, rtol, atol, solver_name: str,
-           max_steps: int):
+def _solve(
+    robot, y0, r_d, Kp, Kv, control, ts, stop_error, rtol, atol, solver_name: str, max_steps: int
+):
     # ``control`` (0 or 1, traced) scales the active torque: one compilation serves both the
     # controlled loop and the free arm.
     N = robot.num_joints
@@ -376,20 +411,40 @@ def _solve(robot, y0, r_d, Kp, Kv, control, ts, stop_error, rtol, atol, solver_n
         return jnp.linalg.norm(tip_position(robot, y[:N]) - r_d) > stop_error
 
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(rhs), _SOLVERS[solver_name](), t0=ts[0], t1=ts[-1], dt0=1e-5, y0=y0,
-        saveat=diffrax.SaveAt(ts=ts), stepsize_controller=diffrax.PIDController(rtol=rtol,
-                                                                                 atol=atol),
-        max_steps=max_steps, throw=False, event=diffrax.Event(too_far))
+        diffrax.ODETerm(rhs),
+        _SOLVERS[solver_name](),
+        t0=ts[0],
+        t1=ts[-1],
+        dt0=1e-5,
+        y0=y0,
+        saveat=diffrax.SaveAt(ts=ts),
+        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
+        max_steps=max_steps,
+        throw=False,
+        event=diffrax.Event(too_far),
+    )
     return sol.ys, sol.stats, sol.result._value
 
 
 _solve_jit = jax.jit(_solve, static_argnames=("solver_name", "max_steps"))
 
 
-def simulate(robot: Robot, r_d, q0, qd0=None, duration: float = 0.5, samples: int = 501,
-             Kp=8.0e4, Kv=2.4e3, controlled: bool = True, solver: str = "tsit5",
-             rtol: float = 1e-8, atol: float = 1e-10, max_steps: int = 200_000,
-             stop_error: float = 0.1) -> Simulation:
+def simulate(
+    robot: Robot,
+    r_d,
+    q0,
+    qd0=None,
+    duration: float = 0.5,
+    samples: int = 501,
+    Kp=8.0e4,
+    Kv=2.4e3,
+    controlled: bool = True,
+    solver: str = "tsit5",
+    rtol: float = 1e-8,
+    atol: float = 1e-10,
+    max_steps: int = 200_000,
+    stop_error: float = 0.1,
+) -> Simulation:
     """Integrate the nonlinear closed loop (eqs. 1, 2, 24) with diffrax, adaptive steps.
 
     Args:
@@ -418,10 +473,20 @@ def simulate(robot: Robot, r_d, q0, qd0=None, duration: float = 0.5, samples: in
         raise ValueError(f"q0 and qd0 must have shape ({N},), got {q0.shape}, {qd0.shape}")
     r_d = jnp.asarray(r_d, robot.dtype)
     ts = jnp.linspace(0.0, float(duration), int(samples))
-    ys, stats, result = _solve_jit(robot, jnp.concatenate([q0, qd0]), r_d, gain_matrix(Kp, "Kp"),
-                                   gain_matrix(Kv, "Kv"), 1.0 if controlled else 0.0, ts,
-                                   float(stop_error), float(rtol), float(atol),
-                                   solver_name=solver, max_steps=int(max_steps))
+    ys, stats, result = _solve_jit(
+        robot,
+        jnp.concatenate([q0, qd0]),
+        r_d,
+        gain_matrix(Kp, "Kp"),
+        gain_matrix(Kv, "Kv"),
+        1.0 if controlled else 0.0,
+        ts,
+        float(stop_error),
+        float(rtol),
+        float(atol),
+        solver_name=solver,
+        max_steps=int(max_steps),
+    )
     ys = np.asarray(ys)
     # After an early stop (stop_error) diffrax fills the later samples with inf: drop them.
     finite = np.all(np.isfinite(ys), axis=1)
@@ -429,14 +494,24 @@ def simulate(robot: Robot, r_d, q0, qd0=None, duration: float = 0.5, samples: in
     ts, ys = np.asarray(ts)[:keep], ys[:keep]
     q, qd = ys[:, :N], ys[:, N:]
     tips = np.asarray(jax.vmap(lambda x: tip_position(robot, x))(jnp.asarray(q)))
-    info = {k: int(np.asarray(stats[k])) for k in ("num_steps", "num_accepted_steps",
-                                                    "num_rejected_steps")}
+    info = {
+        k: int(np.asarray(stats[k]))
+        for k in ("num_steps", "num_accepted_steps", "num_rejected_steps")
+    }
     code = int(np.asarray(result))
-    info.update(result=_RESULT_NAMES.get(code, str(code)), terminated=keep < len(finite),
-                controlled=bool(controlled),
-                solver=solver, rtol=float(rtol), atol=float(atol), stop_error=float(stop_error))
+    info.update(
+        result=_RESULT_NAMES.get(code, str(code)),
+        terminated=keep < len(finite),
+        controlled=bool(controlled),
+        solver=solver,
+        rtol=float(rtol),
+        atol=float(atol),
+        stop_error=float(stop_error),
+    )
     if info["result"] not in ("successful", "event_occurred"):
-        raise RuntimeError(f"diffrax stopped with {info['result']!r} after {info['num_steps']} "
-                           f"steps (max_steps={max_steps}); try solver='kvaerno5' or looser "
-                           "tolerances")
+        raise RuntimeError(
+            f"diffrax stopped with {info['result']!r} after {info['num_steps']} "
+            f"steps (max_steps={max_steps}); try solver='kvaerno5' or looser "
+            "tolerances"
+        )
     return Simulation(ts, q, qd, tips - np.asarray(r_d), info)

@@ -1,0 +1,1 @@
+"""Batched evaluation over tips x arm angles: the generic vmapped kernel and the fused fast kernel, chunked."""

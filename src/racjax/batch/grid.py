@@ -1,0 +1,182 @@
+"""Batched evaluation of the RAC measure over tips x arm angles: the one place that batches.
+
+``measure_on_grid(robot, tips, arm_angles)`` evaluates every (tip, arm angle) pair through the
+arm-angle IK and the modal analysis, in chunks of tips so that memory does not grow with the
+grid. Two interchangeable routes (``method=``):
+
+* ``"fast"``: the fused structure-of-arrays kernel of :mod:`racjax.batch.fast_kernel` for
+  shoulder-elbow arms (passive joints before the shoulder, any m >= 1), which shares the IK and
+  the factorisation of the active mass matrix across arm angles: tens of millions of
+  evaluations per second on two CPU cores in float64.
+* ``"generic"``: ``jax.vmap`` of :func:`racjax.arm_angle_ik` + :func:`racjax.modal_analysis`,
+  the reference (about 1e5 evaluations per second on the same machine).
+
+``"auto"`` (default) takes the fast route whenever :func:`racjax.batch.fast_kernel.fast_path_reason`
+allows it. Both agree to ~1e-13 relative (tests/test_grid.py) except for the singular flags:
+the generic route also flags the Euler gimbal lock of the shoulder joints (a coordinate
+artefact; the fast route returns the regular, continuous value there), and the two J_v
+conditioning tests differ in a thin band at the workspace boundary
+(see :mod:`racjax.batch.fast_kernel`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..ik.arm_angle import arm_angle_ik
+from ..model.robot import Robot
+from ..rac.measure import measure_from_modes
+from ..rac.modal import modal_analysis
+from .fast_kernel import fast_chunk_jit, fast_path_reason
+
+#: evaluations (tips x arm angles) per jitted call when ``chunk`` is not given: large enough to
+#: amortise the call overhead, small enough that a chunk's buffers stay at a few MB.
+DEFAULT_CHUNK_EVALUATIONS = 1 << 18
+
+METHODS = ("auto", "fast", "generic")
+
+
+class GridResult(NamedTuple):
+    """Measure over a (T tips, K arm angles) grid.
+
+    measure: (T, K, m) RAC measure per mode, m/N; NaN where unreachable or singular.
+    omega: (T, K, m) natural frequencies, rad/s, ascending; NaN where unreachable or singular.
+    valid: (T, K) bool, reachable and non-singular.
+    """
+
+    measure: np.ndarray
+    omega: np.ndarray
+    valid: np.ndarray
+
+
+def evaluate(robot: Robot, tip: jax.Array, psi: jax.Array):
+    """Single (tip (3,), psi ()) -> (measure (m,), omega (m,), valid ()) via IK + modes."""
+    q, reachable = arm_angle_ik(robot, tip, psi)
+    modes = modal_analysis(robot, jnp.where(reachable, q, robot.rest_configuration()))
+    w = measure_from_modes(modes)
+    valid = reachable & ~modes.singular
+    return jnp.where(valid, w, jnp.nan), jnp.where(valid, modes.omega, jnp.nan), valid
+
+
+@jax.jit
+def _generic_chunk(robot: Robot, tips: jax.Array, arm_angles: jax.Array):
+    per_angle = jax.vmap(evaluate, in_axes=(None, None, 0))
+    return jax.vmap(per_angle, in_axes=(None, 0, None))(robot, tips, arm_angles)
+
+
+_grid_chunk = _generic_chunk  # name used before the fast kernel existed
+
+
+def resolve_method(robot: Robot, method: str = "auto") -> str:
+    """ "fast" or "generic" for ``method`` in {"auto", "fast", "generic"} (ValueError otherwise,
+    or when "fast" is asked for a robot the fast kernel does not cover)."""
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if method == "generic":
+        return "generic"
+    if len(robot.arm_joints) != 4:
+        raise ValueError(
+            f"robot {robot.name!r} has no arm-angle IK (robot.arm_joints is not "
+            "set): measure_on_grid needs a spherical shoulder and an elbow"
+        )
+    reason = fast_path_reason(robot)
+    if reason is None:
+        return "fast"
+    if method == "fast":
+        raise ValueError(f"method='fast' does not apply to robot {robot.name!r}: {reason}")
+    return "generic"
+
+
+def _chunk_size(T: int, K: int, chunk: int | None) -> int:
+    if chunk is None:
+        chunk = max(1, DEFAULT_CHUNK_EVALUATIONS // max(K, 1))
+    elif int(chunk) < 1:
+        raise ValueError(f"chunk must be a positive number of tips, got {chunk}")
+    chunk = int(chunk)
+    if T < chunk:
+        # Round small batches up to a power of two so that grids of many sizes share a few
+        # compilations (the padding costs at most a factor two on an already small job).
+        chunk = min(chunk, 1 << max(0, (T - 1).bit_length()))
+    return max(1, chunk)
+
+
+def measure_chunks(
+    robot: Robot, tips, arm_angles, chunk: int | None = None, *, method: str = "auto"
+) -> Iterator[tuple[int, int, GridResult]]:
+    """Yield ``(start, stop, GridResult)`` for consecutive blocks ``tips[start:stop]``.
+
+    Same arguments as :func:`measure_on_grid`; memory is bounded by one chunk (plus one in
+    flight: the next chunk is dispatched before the current one is handed out), so a caller that
+    reduces or writes each block can map grids of any size.
+    """
+    dtype = robot.dtype
+    tips = np.asarray(tips, dtype=dtype)
+    if tips.ndim != 2 or tips.shape[-1] != 3:
+        if tips.size % 3 or tips.ndim == 0:
+            raise ValueError(f"tips must have shape (T, 3), got {tips.shape}")
+        tips = tips.reshape(-1, 3)
+    psi = np.asarray(arm_angles, dtype=np.float64).reshape(-1)
+    route = resolve_method(robot, method)
+    T, K = tips.shape[0], psi.shape[0]
+    if T == 0 or K == 0:
+        return
+    B = _chunk_size(T, K, chunk)
+    if route == "fast":
+        cos_psi, sin_psi = jnp.asarray(np.cos(psi), dtype), jnp.asarray(np.sin(psi), dtype)
+        call = lambda block: fast_chunk_jit(robot, block, cos_psi, sin_psi)
+    else:
+        psi_j = jnp.asarray(psi, dtype)
+        call = lambda block: _generic_chunk(robot, block, psi_j)
+
+    def dispatch(start: int):
+        block = tips[start : start + B]
+        pad = B - block.shape[0]
+        if pad:
+            block = np.concatenate([block, np.repeat(block[-1:], pad, axis=0)])
+        return start, min(start + B, T), call(jnp.asarray(block))
+
+    pending = dispatch(0)
+    while pending is not None:
+        start, stop, out = pending
+        pending = dispatch(stop) if stop < T else None  # overlap: next chunk computes meanwhile
+        n = stop - start
+        yield start, stop, GridResult(*(np.asarray(x)[:n] for x in out))
+
+
+def measure_on_grid(
+    robot: Robot, tips, arm_angles, chunk: int | None = None, *, method: str = "auto"
+) -> GridResult:
+    """RAC measure for every tip (T, 3) m times every arm angle (K,) rad.
+
+    Args:
+        robot: a model with an arm-angle IK (``robot.arm_joints``); its dtype (float64 unless
+            ``robot.astype``) is the precision of the computation.
+        tips: (T, 3) desired tip positions, world frame, m.
+        arm_angles: (K,) arm angles psi, rad (../shared/reference-model.md).
+        chunk: tips per jitted call (the last chunk is padded so one compilation serves all);
+            default: about :data:`DEFAULT_CHUNK_EVALUATIONS` evaluations per call.
+        method: ``"auto"`` (fast kernel when it applies, else generic), ``"fast"`` or
+            ``"generic"`` (module docstring).
+
+    Returns:
+        :class:`GridResult` with arrays of shape (T, K, m), (T, K, m) and (T, K); NaN (and
+        ``valid`` False) where the tip is unreachable or the configuration singular.
+    """
+    tips = np.asarray(tips, dtype=robot.dtype)
+    if tips.ndim != 2 or tips.shape[-1] != 3:
+        if tips.size % 3 or tips.ndim == 0:
+            raise ValueError(f"tips must have shape (T, 3), got {tips.shape}")
+        tips = tips.reshape(-1, 3)
+    K = int(np.asarray(arm_angles).size)
+    T, m = tips.shape[0], robot.num_passive
+    w = np.full((T, K, m), np.nan, robot.dtype)
+    om = np.full((T, K, m), np.nan, robot.dtype)
+    ok = np.zeros((T, K), bool)
+    for start, stop, res in measure_chunks(robot, tips, arm_angles, chunk, method=method):
+        w[start:stop], om[start:stop], ok[start:stop] = res
+    return GridResult(w, om, ok)

@@ -1,0 +1,123 @@
+"""``racjax info``: summary of a map file (robot, grid, progress, value ranges)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from ..maps.mapfile import job_objective
+from .main import CliError
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "info",
+        help="summarise a map file",
+        description="Print the robot, grid, progress and value ranges of a map written by "
+        "racjax map (also of an unfinished job: FILE.h5.partial).",
+    )
+    p.add_argument("map", metavar="FILE.h5", help="map written by racjax map")
+    p.set_defaults(func=run)
+
+
+def _axis(g: dict, name: str) -> str:
+    a = g[name]
+    if a["num"] == 1:
+        return f"{name} = {a['start']:g} m"
+    step = (a["stop"] - a["start"]) / (a["num"] - 1)
+    return f"{name} {a['start']:g}..{a['stop']:g} m ({a['num']} pts, step {step:.4g})"
+
+
+def format_summary(s: dict) -> str:
+    """The text ``racjax info`` prints for a :func:`racjax.maps.runner.map_summary` dict."""
+    a, g = s["attrs"], s["grid"]
+    passive = ", ".join(
+        f"{n} (kp {p['stiffness']:g} N m/rad, kv {p['damping']:g} N m s/rad, "
+        f"rest {p['equilibrium']:g} rad)"
+        for n, p in json.loads(a["passive_joints"]).items()
+    )
+    tips = g["x"]["num"] * g["y"]["num"] * g["z"]["num"]
+    K = g["num_angles"]
+    status = (
+        "complete"
+        if s["complete"]
+        else "UNFINISHED: run the same racjax map command again to resume"
+    )
+    pct = 100.0 * s["chunks_done"] / max(1, s["chunks_total"])
+    lines = [
+        f"map        {s['path']}  [{status}]",
+        f"created    {a.get('created', '?')} by racjax {a.get('racjax_version', '?')}"
+        + (f", completed {a['completed']}" if "completed" in a else ""),
+        f"command    {a.get('command', '?')}",
+        (
+            f"robot      {a.get('robot_name', '?')}: joints {', '.join(s['joints'])}; "
+            f"tip frame {a.get('tip_frame', '?')!r}"
+        ),
+        f"passive    {passive}",
+        f"grid       {_axis(g, 'x')}; {_axis(g, 'y')}; {_axis(g, 'z')}",
+        (
+            f"resolver   projected-gradient, {a.get('starts', '?')} seeded starts per tip "
+            f"(racjax.resolve_redundancy), {tips} tips"
+            if a.get("resolver") == "projected-gradient"
+            else f"angles     {K} arm angles 2 pi k / {K} rad  ->  {tips} tips x {K} = {tips * K} "
+            "evaluations"
+        ),
+        (
+            f"progress   {s['chunks_done']}/{s['chunks_total']} chunks ({pct:.1f} %), "
+            f"{s['tips_computed']} of {tips} tips computed"
+        ),
+    ]
+    if s["tips_computed"]:
+        frac = s["tips_reachable"] / s["tips_computed"]
+        lines.append(
+            f"reachable  {s['tips_reachable']} of {s['tips_computed']} computed tips "
+            f"({100 * frac:.1f} %)"
+        )
+    try:
+        job = json.loads(a.get("job", "{}"))
+    except ValueError:
+        job = {}
+    kind = job_objective(job)
+    if kind != "lexicographic":
+        lines.append(
+            f"objective  {kind} over the modes (racjax.rac.objectives): best and worst "
+            "measure are its values"
+        )
+    best = "best measure (mode 0)" if kind == "lexicographic" else f"best objective ({kind})"
+    worst = "worst measure" if kind == "lexicographic" else f"worst objective ({kind})"
+    labels = {
+        "best_measure": best,
+        "worst_measure": worst,
+        "best_arm_angle": "best arm angle",
+        "best_natural_frequency": "best-config frequency (mode 0)",
+        "tip_residual": "tip residual",
+        "projected_gradient_norm": "projected gradient",
+    }
+    for name, label in labels.items():
+        if name not in s["stats"]:  # not a field of this map's resolver
+            continue
+        st = s["stats"].get(name)
+        text = (
+            "no reachable tip"
+            if st is None
+            # + 0.0 prints -0.0 as 0
+            else f"{st[0] + 0.0:.6g} .. {st[1] + 0.0:.6g} {st[2]}"
+        )
+        lines.append(f"  {label:<32} {text}")
+    lines.append(f"variables  {', '.join(s['variables'])}")
+    lines.append(
+        f"precision  {a.get('precision', '?')}; file {s['size_bytes'] / 1e6:.3g} MB; "
+        f"fingerprint {a.get('job_fingerprint', '?')[:16]}"
+    )
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..maps.runner import map_summary
+
+    try:
+        summary = map_summary(args.map)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    print(format_summary(summary))
+    return 0

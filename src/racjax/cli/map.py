@@ -1,0 +1,335 @@
+"""``racjax map``: evaluate the RAC measure over a grid of tips x arm angles into HDF5.
+
+With only ``--out`` it maps the paper robot over the default workspace of
+:func:`racjax.maps.runner.default_grid` (a cube of half-width l2 + l3 = 0.55 m around the shoulder,
+23 points per axis, 36 arm angles: 438 012 evaluations). ``--resolver projected-gradient
+--starts S`` maps robots without an arm-angle IK (:func:`racjax.resolve_redundancy` per tip).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import re
+import shlex
+
+from ..maps.runner import (
+    DEFAULT_ANGLES,
+    DEFAULT_CHUNK_EVALUATIONS,
+    DEFAULT_POINTS,
+    DEFAULT_STARTS,
+    PROJECTED_CHUNK,
+    RESOLVERS,
+    SMALL_CHUNK_EVALUATIONS,
+    GridSpec,
+    default_grid,
+    map_workspace,
+    parse_axis,
+    require_arm_angle_ik,
+)
+from ..model.robot import Robot
+from ..rac.objectives import KINDS
+from .main import CliError
+
+# let "--x -0.35:0.75:23" through (argparse otherwise takes "-0.35:..." for an option)
+_NEGATIVE_VALUE = re.compile(r"^-(\d|\.\d)")
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "map",
+        help="map the RAC measure over a workspace grid into HDF5",
+        description="Evaluate the RAC measure for every tip of an (x, y, z) grid times K arm "
+        "angles and write the map to HDF5 (resumable: run the same command again after an "
+        "interruption). Ranges are START:STOP:NUM (inclusive linspace, m) or one VALUE. "
+        f"Defaults: paper robot; a cube of half-width l2 + l3 around the shoulder, "
+        f"{DEFAULT_POINTS} points per axis; {DEFAULT_ANGLES} arm angles.",
+    )
+    p.add_argument("--robot", default="paper", help="'paper' (default) or a URDF file")
+    p.add_argument(
+        "--passive",
+        action="append",
+        default=[],
+        metavar="NAME=KP,KV[,REST]",
+        help="passive joint: stiffness N m/rad, damping N m s/rad, rest angle rad "
+        "(repeatable; replaces the paper's waist parameters)",
+    )
+    p.add_argument("--tip", default=None, help="tip frame (URDF link; default 'tip')")
+    for axis in "xyz":
+        p.add_argument(
+            f"--{axis}",
+            metavar="START:STOP:NUM",
+            help=f"tip {axis} range, m (default: around the shoulder)",
+        )
+    p.add_argument(
+        "--angles",
+        default=str(DEFAULT_ANGLES),
+        metavar="K",
+        help=f"number of arm angles 2 pi k / K (default {DEFAULT_ANGLES})",
+    )
+    p.add_argument(
+        "--store-all", action="store_true", help="also store measure (x, y, z, arm_angle, mode)"
+    )
+    p.add_argument(
+        "--chunk",
+        default=None,
+        metavar="N",
+        help=f"tips per chunk (default about {DEFAULT_CHUNK_EVALUATIONS} / K, or "
+        f"{SMALL_CHUNK_EVALUATIONS} / K for robots off the fast kernel)",
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress bar or summary line")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace whatever map or unfinished job is at --out (the old map "
+        "stays until the new one is complete)",
+    )
+    p.add_argument("--out", required=True, metavar="FILE.h5", help="output map")
+    p.add_argument(
+        "--refine",
+        action="store_true",
+        help="refine best / worst by Newton steps on the arm angle "
+        "(racjax.best_arm_angle) and add the second robustness peak",
+    )
+    p.add_argument(
+        "--limits",
+        default=None,
+        choices=("urdf", "human"),
+        help="with --refine: joint limits (URDF <limit> tags or the human-like "
+        "preset of the paper robot); adds best_feasible_* fields",
+    )
+    p.add_argument(
+        "--resolver",
+        default="arm-angle",
+        choices=RESOLVERS,
+        help="arm-angle (default: sweep of K arm angles; needs an arm-angle IK) or "
+        "projected-gradient (racjax.resolve_redundancy from --starts seeded "
+        "starts per tip; any redundant chain; needs --x, --y and --z; "
+        f"default chunk {PROJECTED_CHUNK} tips)",
+    )
+    p.add_argument(
+        "--objective",
+        default="lexicographic",
+        choices=KINDS,
+        help="with --refine or --resolver projected-gradient, for m > 1 passive "
+        "joints: lexicographic (default: lowest natural frequency first), "
+        "weighted (sum of the modes' measures) or min (the least robust mode)",
+    )
+    p.add_argument(
+        "--starts",
+        default=str(DEFAULT_STARTS),
+        metavar="S",
+        help=f"with --resolver projected-gradient: starts per tip (default {DEFAULT_STARTS})",
+    )
+    if hasattr(p, "_negative_number_matcher"):
+        p._negative_number_matcher = _NEGATIVE_VALUE
+    p.set_defaults(func=run)
+
+
+def parse_passive(items: list[str]) -> dict[str, tuple[float, ...]]:
+    """``["waist=3e4,2"]`` -> ``{"waist": (3e4, 2.0)}``; CliError on bad syntax or numbers."""
+    out: dict[str, tuple[float, ...]] = {}
+    for item in items:
+        name, sep, values = item.partition("=")
+        try:
+            numbers = tuple(float(v) for v in values.split(","))
+        except ValueError:
+            numbers = ()
+        if (
+            not sep
+            or not name
+            or len(numbers) not in (2, 3)
+            or not all(math.isfinite(v) for v in numbers)
+        ):
+            raise CliError(f"--passive {item!r}: expected NAME=KP,KV[,REST] with finite numbers")
+        if name in out:
+            raise CliError(f"--passive: joint {name!r} given twice")
+        out[name] = numbers
+    return out
+
+
+def load_robot(spec: str, passive: list[str], tip: str | None) -> Robot:
+    """The robot of ``--robot/--passive/--tip`` (CliError on a bad file or parameters)."""
+    from ..model.urdf import load_urdf, paper_config, paper_robot, parse_urdf
+
+    params = parse_passive(passive)
+    try:
+        if spec == "paper":
+            if not params and tip is None:
+                return paper_robot()
+            from importlib import resources
+
+            cfg = paper_config()
+            text = resources.files("racjax").joinpath("data", cfg["urdf"]).read_text()
+            return parse_urdf(
+                text,
+                passive=params or cfg["passive"],
+                tip=tip or cfg["tip"],
+                gravity=cfg["gravity"],
+                source="paper_robot.urdf",
+            )
+        return load_urdf(spec, passive=params or None, tip=tip or "tip")
+    except ValueError as exc:
+        raise CliError(str(exc).splitlines()[0]) from None
+
+
+def grid_from_args(robot: Robot, args: argparse.Namespace) -> GridSpec:
+    try:
+        angles = int(args.angles)
+    except ValueError:
+        raise CliError(f"--angles {args.angles!r}: expected an integer K >= 1") from None
+    if angles < 1:
+        raise CliError(f"--angles {angles}: need at least 1 arm angle")
+    if getattr(args, "resolver", "arm-angle") == "projected-gradient":
+        missing = [f"--{a}" for a in "xyz" if getattr(args, a) is None]
+        if missing:  # the default box is built around the shoulder of an arm-angle arm
+            raise CliError(
+                f"--resolver projected-gradient needs explicit tip ranges "
+                f"(missing {', '.join(missing)})"
+            )
+        angles = 1  # no arm-angle coordinate
+        base = None
+    else:
+        base = default_grid(robot, num_angles=angles)
+    try:
+        axes = {
+            a: parse_axis(getattr(args, a), a) if getattr(args, a) is not None else getattr(base, a)
+            for a in "xyz"
+        }
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    return GridSpec(**axes, num_angles=angles)
+
+
+def canonical_command(args: argparse.Namespace, grid: GridSpec) -> str:
+    """The explicit command line that reproduces this job (defaults filled in)."""
+    words = ["racjax", "map", "--robot", args.robot]
+    for item in args.passive:
+        words += ["--passive", item]
+    if args.tip:
+        words += ["--tip", args.tip]
+    for a in "xyz":
+        words.append(f"--{a}={getattr(grid, a).text()}")
+    projected = getattr(args, "resolver", "arm-angle") == "projected-gradient"
+    if projected:
+        words += ["--resolver", "projected-gradient", "--starts", str(args.starts)]
+    else:
+        words += ["--angles", str(grid.num_angles)]
+    words += [
+        flag
+        for flag, on in (
+            ("--store-all", args.store_all),
+            ("--quiet", args.quiet),
+            ("--overwrite", args.overwrite),
+        )
+        if on
+    ]
+    if args.chunk is not None:
+        words += ["--chunk", str(args.chunk)]
+    if getattr(args, "refine", False):
+        words.append("--refine")
+    if getattr(args, "limits", None):
+        words += ["--limits", args.limits]
+    if getattr(args, "objective", "lexicographic") != "lexicographic":
+        words += ["--objective", args.objective]
+    return shlex.join(words + ["--out", args.out])
+
+
+#: environment variable: a directory for JAX's persistent compilation cache, or 0/off/no/false
+#: to disable it (default: $XDG_CACHE_HOME/racjax/jax, i.e. ~/.cache/racjax/jax)
+CACHE_ENV = "RACJAX_JAX_CACHE"
+
+
+def enable_compilation_cache() -> str | None:
+    """Turn on JAX's persistent compilation cache for this process; returns its directory.
+
+    The map kernel's XLA compilation takes several seconds and dominates short jobs; with the
+    cache a second run (any grid with the same K and chunk, which share one padded tile shape)
+    loads the compiled program instead. Skipped (None) when :data:`CACHE_ENV` disables it, when
+    JAX already has a cache directory (``JAX_COMPILATION_CACHE_DIR``; left as is), or when the
+    directory cannot be created.
+    """
+    import jax
+
+    setting = os.environ.get(CACHE_ENV, "").strip()
+    if setting.lower() in ("0", "off", "no", "false", "none"):
+        return None
+    if jax.config.jax_compilation_cache_dir:
+        return jax.config.jax_compilation_cache_dir
+    if not setting:
+        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+        setting = os.path.join(base, "racjax", "jax")
+    try:
+        os.makedirs(setting, exist_ok=True)
+    except OSError:
+        return None
+    jax.config.update("jax_compilation_cache_dir", setting)
+    # also the many small eager programs of model set-up (~25 ms to compile, ~9 ms to load)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    return setting
+
+
+def _positive_int(text: str, message: str) -> int:
+    """int(text) when it is an integer >= 1, else CliError(message)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise CliError(message)
+    return value
+
+
+def run(args: argparse.Namespace) -> int:
+    enable_compilation_cache()  # before anything compiles
+    chunk = (
+        None
+        if args.chunk is None
+        else _positive_int(
+            args.chunk, f"--chunk {args.chunk!r}: expected an integer >= 1 (tips per chunk)"
+        )
+    )
+    robot = load_robot(args.robot, args.passive, args.tip)
+    projected = args.resolver == "projected-gradient"
+    starts = _positive_int(
+        args.starts, f"--starts {args.starts!r}: expected an integer S >= 1 (starts per tip)"
+    )
+    if projected and (args.refine or args.limits or args.store_all):
+        raise CliError("--refine, --limits and --store-all apply to --resolver arm-angle only")
+    try:
+        if not projected:
+            require_arm_angle_ik(robot)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    grid = grid_from_args(robot, args)
+    try:
+        if args.limits and not args.refine:
+            raise CliError("--limits needs --refine")
+        if args.objective != "lexicographic" and not (args.refine or projected):
+            raise CliError(
+                f"--objective {args.objective} needs --refine or --resolver "
+                "projected-gradient (the plain sweep keeps the mode-0 best)"
+            )
+        report = map_workspace(
+            robot,
+            grid,
+            args.out,
+            store_all=args.store_all,
+            chunk=chunk,
+            overwrite=args.overwrite,
+            progress=not args.quiet,
+            command=canonical_command(args, grid),
+            refine=args.refine,
+            limits=args.limits,
+            resolver=args.resolver,
+            starts=starts,
+            objective=args.objective,
+        )
+    except ValueError as exc:  # MapFileError, unreachable grid
+        raise CliError(str(exc)) from None
+    except OSError as exc:  # cannot create or write the file (the partial file is kept)
+        raise CliError(f"--out {args.out}: {exc}") from None
+    if not args.quiet:
+        print(report.message)
+    return 0

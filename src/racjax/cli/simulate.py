@@ -1,0 +1,236 @@
+"""``racjax simulate``: release the tip near r_d and integrate the eq.-24 closed loop to HDF5.
+
+The configuration is the arm-angle IK solution of ``--tip`` at ``--arm-angle`` (``best`` /
+``worst``: the maximum / minimum of the RAC measure on the elbow circle, or a value in rad).
+The arm starts at rest with its tip displaced by ``--offset`` (active joints moved by
+``J_v^+ offset``, passive joints at equilibrium) and the full nonlinear dynamics are integrated
+with diffrax (:func:`racjax.simulation.simulate`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+
+import numpy as np
+
+from .main import CliError
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "simulate",
+        help="closed-loop simulation of the eq. 24 controller (HDF5)",
+        description="Integrate M(q) q'' + h + g = tau with the passive torque of eq. 2 and the "
+        "Jacobian-transpose PD controller of eq. 24 (gravity compensated) from a release near "
+        "the desired tip; write t, q, qd and the tip error to HDF5.",
+    )
+    p.add_argument("--robot", default="paper", help="'paper' (default) or a URDF file")
+    p.add_argument(
+        "--passive",
+        action="append",
+        default=[],
+        metavar="NAME=KP,KV[,REST]",
+        help="passive joint parameters (repeatable; as for 'racjax map')",
+    )
+    p.add_argument(
+        "--tip",
+        nargs=3,
+        type=float,
+        default=[0.2, 0.4, -0.2],
+        metavar=("X", "Y", "Z"),
+        help="desired tip r_d, m (default 0.2 0.4 -0.2)",
+    )
+    p.add_argument(
+        "--arm-angle",
+        default="best",
+        metavar="best|worst|PSI",
+        help="arm angle: best / worst by the RAC measure, or psi in rad",
+    )
+    p.add_argument("--duration", type=float, default=0.5, metavar="T", help="s (default 0.5)")
+    p.add_argument("--samples", type=int, default=1001, help="output samples (default 1001)")
+    p.add_argument(
+        "--offset",
+        nargs=3,
+        type=float,
+        default=None,
+        metavar=("DX", "DY", "DZ"),
+        help="initial tip offset, m (default 2 mm along (1, 1, -1))",
+    )
+    p.add_argument("--kp", type=float, default=None, help="task stiffness Kp, N/m (default 8e4)")
+    p.add_argument("--kv", type=float, default=None, help="task damping Kv, N s/m (default 2.4e3)")
+    p.add_argument("--solver", default="tsit5", choices=("tsit5", "dopri5", "dopri8", "kvaerno5"))
+    p.add_argument("--rtol", type=float, default=1e-8, help="relative tolerance (default 1e-8)")
+    p.add_argument("--atol", type=float, default=1e-10, help="absolute tolerance (default 1e-10)")
+    p.add_argument("--plot", action="store_true", help="also draw the error (PNG beside --out)")
+    p.add_argument("--out", required=True, metavar="FILE.h5", help="output trajectory")
+    p.set_defaults(func=run)
+
+
+def resolve_arm_angle(robot, tip: np.ndarray, spec: str, sweep_points: int = 720) -> float:
+    """psi (rad) for ``best``, ``worst`` or a number; CliError otherwise."""
+    from ..paper.reproduce import extremes, sweep
+
+    if spec in ("best", "worst"):
+        sw = sweep(robot, [tip], sweep_points)
+        if not np.any(sw["valid"]):
+            raise CliError(f"--tip {tip.tolist()}: no valid (reachable, non-singular) arm angle")
+        best, worst = extremes(robot, tip, sw, 0, newton=8)
+        return (best if spec == "best" else worst)["psi"]
+    try:
+        psi = float(spec)
+    except ValueError:
+        raise CliError(f"--arm-angle {spec!r}: expected best, worst or a number (rad)") from None
+    if not math.isfinite(psi):
+        raise CliError(f"--arm-angle {spec!r} is not finite")
+    return psi
+
+
+def write_h5(path: str, sim, robot, meta: dict) -> None:
+    """Trajectory datasets with a ``units`` attribute each, run metadata as root attributes."""
+    import h5py
+
+    with h5py.File(path, "w") as f:
+        for name, data, unit, doc in (
+            ("t", sim.t, "s", "time"),
+            ("q", sim.q, "rad", "joint angles, chain order (see attribute joint_names)"),
+            ("qd", sim.qd, "rad/s", "joint velocities"),
+            (
+                "tip_error",
+                sim.tip_error,
+                "m",
+                ("r(q) - r_d, world frame (x lateral, y forward, z up)"),
+            ),
+            ("tip_error_norm", np.linalg.norm(sim.tip_error, axis=1), "m", "|r(q) - r_d|"),
+        ):
+            d = f.create_dataset(name, data=np.asarray(data, np.float64))
+            d.attrs["units"] = unit
+            d.attrs["description"] = doc
+        f.attrs["joint_names"] = np.array(robot.joint_names, dtype=h5py.string_dtype())
+        f.attrs["passive_index"] = np.asarray(robot.passive_index, np.int64)
+        for k, v in meta.items():
+            f.attrs[k] = v
+        for k, v in sim.stats.items():
+            f.attrs[f"solver_{k}"] = v
+
+
+def plot(path_png: str, sim, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    err = np.linalg.norm(sim.tip_error, axis=1)
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(6.4, 5.6), sharex=True)
+    for j, lab in enumerate("xyz"):
+        ax1.plot(sim.t, 1e3 * sim.tip_error[:, j], lw=1, label=f"e_{lab}")
+    ax1.set_ylabel("tip error r − r_d (mm)")
+    ax1.grid(alpha=0.3)
+    ax1.legend(fontsize=8, ncol=3)
+    ax1.set_title(title, fontsize=9)
+    ax2.semilogy(sim.t, 1e3 * np.maximum(err, 1e-15), "k-", lw=1, label="|r − r_d|")
+    ax2.set_xlabel("time t (s)")
+    ax2.set_ylabel("|tip error| (mm)")
+    ax2.grid(alpha=0.3, which="both")
+    ax2.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path_png, dpi=150)
+    plt.close(fig)
+
+
+def run(args: argparse.Namespace) -> int:
+    import jax.numpy as jnp
+
+    from ..ik.arm_angle import arm_angle_ik
+    from ..model.urdf import paper_config
+    from ..paper.reproduce import paper_theta4
+    from ..simulation import closed_loop_eigenvalues, release_state, simulate
+    from .map import load_robot
+
+    if not (math.isfinite(args.duration) and args.duration > 0):
+        raise CliError(f"--duration must be > 0 s, got {args.duration}")
+    if args.samples < 2:
+        raise CliError(f"--samples must be >= 2, got {args.samples}")
+    for name in ("rtol", "atol"):
+        if not getattr(args, name) > 0:
+            raise CliError(f"--{name} must be > 0, got {getattr(args, name)}")
+    robot = load_robot(args.robot, args.passive, None)
+    if len(robot.arm_joints) != 4:
+        raise CliError(
+            f"--robot {args.robot}: no shoulder-elbow arm structure, so --arm-angle "
+            "cannot place the elbow"
+        )
+    cfg = paper_config()["controller"]
+    Kp = cfg["Kp"] if args.kp is None else args.kp
+    Kv = cfg["Kv"] if args.kv is None else args.kv
+    if not (Kp >= 0 and Kv >= 0 and math.isfinite(Kp) and math.isfinite(Kv)):
+        raise CliError(f"--kp/--kv must be finite and >= 0, got {Kp}, {Kv}")
+    tip = np.asarray(args.tip, np.float64)
+    if not np.all(np.isfinite(tip)):
+        raise CliError(f"--tip {args.tip}: not finite")
+    psi = resolve_arm_angle(robot, tip, args.arm_angle)
+    q_d, ok = arm_angle_ik(robot, jnp.asarray(tip), psi)
+    if not bool(ok):
+        raise CliError(f"--tip {tip.tolist()} is out of reach of {robot.name!r}")
+    offset = (
+        np.array([1.0, 1.0, -1.0]) * 0.002 / np.sqrt(3)
+        if args.offset is None
+        else np.asarray(args.offset, np.float64)
+    )
+    q0 = release_state(robot, q_d, offset)
+    try:
+        sim = simulate(
+            robot,
+            tip,
+            q0,
+            duration=args.duration,
+            samples=args.samples,
+            Kp=Kp,
+            Kv=Kv,
+            solver=args.solver,
+            rtol=args.rtol,
+            atol=args.atol,
+        )
+    except RuntimeError as exc:
+        raise CliError(str(exc)) from None
+    eig = closed_loop_eigenvalues(robot, q_d, Kp, Kv)
+    meta = {
+        "robot": robot.name,
+        "r_d": tip,
+        "arm_angle": psi,
+        "arm_angle_choice": args.arm_angle,
+        "theta4_paper": float(paper_theta4(robot, np.asarray(q_d))),
+        "q_d": np.asarray(q_d),
+        "q0": np.asarray(q0),
+        "offset": offset,
+        "Kp": Kp,
+        "Kv": Kv,
+        "linear_max_real": eig.max_real,
+        "linear_stable": bool(eig.max_real < 0),
+        "units_note": "SI: m, rad, s; Kp N/m, Kv N s/m; linear_max_real 1/s",
+        "controller": "eq. 24: tau_a = -J_v^T (Kp y + Kv J qd) + g_a, J_v and g_a at "
+        "q_p = equilibrium, y = r(q) - r_d",
+    }
+    out = os.fspath(args.out)
+    try:
+        write_h5(out, sim, robot, meta)
+    except OSError as exc:
+        raise CliError(f"cannot write {out!r}: {exc}") from None
+    err = np.linalg.norm(sim.tip_error, axis=1)
+    msg = (
+        f"wrote {out}: {sim.t.size} samples over {sim.t[-1]:.3g} s, {sim.stats['num_steps']} "
+        f"solver steps; tip error {err[0]:.3g} m -> {err[-1]:.3g} m; linearised max Re "
+        f"{eig.max_real:.3g} 1/s ({'stable' if eig.max_real < 0 else 'unstable'})"
+    )
+    if args.plot:
+        png = os.path.splitext(out)[0] + ".png"
+        plot(
+            png,
+            sim,
+            f"{robot.name}: r_d = {tip.tolist()} m, psi = {psi:.3f} rad "
+            f"({args.arm_angle}), Kp = {Kp:.3g} N/m, Kv = {Kv:.3g} N s/m",
+        )
+        msg += f"; plot {png}"
+    print(msg)
+    return 0

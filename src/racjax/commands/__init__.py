@@ -1,1 +1,0 @@
-"""Sub-commands of the ``racjax`` CLI, one module each (see :mod:`racjax.cli`)."""

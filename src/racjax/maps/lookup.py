@@ -1,0 +1,525 @@
+"""Lookup tables of the best arm angle for controllers: trilinear, circular, jit/vmap-able.
+
+A :class:`LookupTable` holds, on a rectilinear (x, y, z) grid of tips (m, world frame), the best
+arm angle psi* (rad) and the best RAC measure w* (m/N) per node, plus the robot. A query
+interpolates psi* at the tip and returns the joint angles through the arm-angle IK at that
+angle, so the tip is reached exactly whatever the interpolation error in psi.
+
+Interpolation rules (per query tip p, with the 8 corners of its grid cell and their trilinear
+weights; corners of weight exactly 0 do not take part, so a query at a node returns that
+node's stored values bit for bit):
+
+* Angles are circular: the corners' angles are unwrapped relative to the nearest corner's,
+  ``psi = psi_ref + sum_i w_i wrap(psi_i - psi_ref)``, never averaged across the 2 pi seam the
+  wrong way. The result is wrapped into [-pi, pi].
+* Peak switch: when some corner's best angle differs from the nearest corner's by more than
+  ``switch_threshold`` (circular distance, default pi/2), the corners hold their best on
+  different robustness peaks (the switch between r_d7 and r_d8 of the paper). Averaging the two
+  would land between the peaks, on a poor configuration. The point is flagged
+  :data:`FLAG_PEAK_SWITCH`. Without second-peak data the nearest corner's angle is used as it
+  is. Where the table holds the nodes' second robustness peaks (``second_arm_angle``,
+  ``second_measure``: from a ``racjax map --refine`` file or given to
+  :meth:`LookupTable.from_arrays`), each corner's value on either peak is known: peak A is the
+  nearest corner's best peak (a corner contributes whichever of its best and second angles is
+  within the threshold of the nearest corner's), peak B the other one. Angle and measure are
+  interpolated along each peak that every taking-part corner has, and the peak with the higher
+  interpolated measure is taken (w* is the upper envelope of the two); a peak some corner lacks
+  is not used, peak B only with known second measures, and with neither the nearest corner's
+  angle is used. The reported measure is always the interpolated best measure (w* is
+  continuous across a switch).
+* Outside the grid: NaN and :data:`FLAG_OUTSIDE`, or, with ``clamp=True``, the values at the
+  nearest point of the grid box (still flagged; the IK uses the true tip).
+* A taking-part corner that is unreachable, or a tip the IK cannot reach: NaN and
+  :data:`FLAG_UNREACHABLE`.
+
+Use: ``table(tips)`` (tips (T, 3) -> :class:`LookupResult`, jitted and vmapped), or the pure
+single-tip ``query(table, tip)`` inside your own jit/vmap (the table is a pytree of arrays).
+
+Standalone ``.npz`` layout (:meth:`LookupTable.to_npz`, readable with NumPy alone,
+``np.load(path)`` without pickle; every array float64 unless stated):
+
+==================  ==================  ======================================================
+key                 shape / dtype       meaning
+==================  ==================  ======================================================
+format              () str              ``"racjax-lookup"``
+version             () int64            layout version, 1
+x, y, z             (nx,), (ny,), (nz,) grid coordinates, m, world frame, strictly increasing
+best_arm_angle      (nx, ny, nz)        best arm angle psi*, rad, in [-pi, pi]; NaN unreachable
+best_measure        (nx, ny, nz)        best RAC measure w* (mode 0), m/N; NaN unreachable
+reachable           (nx, ny, nz) uint8  1 where the node holds a valid optimum, else 0
+second_arm_angle    (nx, ny, nz)        arm angle of the second robustness peak, rad; NaN
+                                        where none (optional key: absent = all NaN)
+second_measure      (nx, ny, nz)        measure at the second peak, m/N (optional, as above)
+switch_threshold    ()                  peak-switch threshold, rad
+robot_urdf          () str              URDF text of the robot
+tip_frame           () str              name of the tip link
+passive_joints      () str              JSON {joint: {stiffness, damping, equilibrium}}
+gravity             (3,)                world gravity, m/s^2
+arm_angle_conv      () str              the arm-angle convention (text)
+==================  ==================  ======================================================
+
+A node's value applies to the tip at (x[i], y[j], z[k]). The arm angle is that of
+``../shared/reference-model.md``: psi = 0 puts the elbow lowest (reference -z, or +y for a
+vertical shoulder->tip line), psi grows right-handed about the shoulder->tip line.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from functools import partial
+from typing import NamedTuple
+
+import h5py
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..ik.arm_angle import arm_angle_ik
+from ..model.robot import Robot
+from ..model.structure import find_arm_structure
+from ..model.urdf import parse_urdf
+
+#: query flag bits
+FLAG_OUTSIDE = 1
+FLAG_UNREACHABLE = 2
+FLAG_PEAK_SWITCH = 4
+NPZ_FORMAT = "racjax-lookup"
+NPZ_VERSION = 1
+DEFAULT_SWITCH_THRESHOLD = 0.5 * np.pi
+ARM_ANGLE_CONVENTION = (
+    "psi = 0: elbow lowest (reference direction -z, or +y when the "
+    "shoulder->tip line is vertical); psi grows right-handed about the "
+    "shoulder->tip line"
+)
+_TWO_PI = 2.0 * np.pi
+
+
+def _wrap(x: jax.Array) -> jax.Array:
+    """Wrap into [-pi, pi]; exact (bitwise) for inputs already in (-pi, pi)."""
+    return x - _TWO_PI * jnp.round(x / _TWO_PI)
+
+
+class LookupResult(NamedTuple):
+    """Result of a table query for T tips (shapes for a batch; drop T for one tip).
+
+    arm_angle: (T,) interpolated best arm angle, rad, in [-pi, pi]; NaN when not valid.
+    q: (T, N) joint angles from the arm-angle IK at ``arm_angle`` (canonical branch, passive
+        joints at equilibrium), rad; NaN when not valid.
+    measure: (T,) interpolated best RAC measure w*, m/N; NaN when not valid.
+    flags: (T,) int32 bit set of FLAG_OUTSIDE | FLAG_UNREACHABLE | FLAG_PEAK_SWITCH.
+    valid: (T,) bool, values are finite (inside or clamped, all taking-part cells reachable).
+    """
+
+    arm_angle: jax.Array
+    q: jax.Array
+    measure: jax.Array
+    flags: jax.Array
+    valid: jax.Array
+
+
+@dataclass(frozen=True)
+class LookupTable:
+    """Best arm angle and measure on an (x, y, z) grid, with the robot (a pytree).
+
+    Attributes (leaves):
+        x, y, z: (nx,), (ny,), (nz,) strictly increasing grid coordinates, m, world frame.
+        best_arm_angle: (nx, ny, nz) psi* per node, rad, in [-pi, pi]; NaN where unreachable.
+        best_measure: (nx, ny, nz) w* per node, m/N; NaN where unreachable.
+        reachable: (nx, ny, nz) bool, the node holds a valid optimum.
+        second_arm_angle: (nx, ny, nz) angle of the second robustness peak per node, rad, in
+            [-pi, pi]; NaN where there is none or it is unknown (then peak switches use the
+            nearest corner's angle).
+        second_measure: (nx, ny, nz) measure at the second peak, m/N; NaN where unknown.
+        robot: the :class:`~racjax.Robot` (with an arm-angle IK) for the joint angles.
+
+    Static:
+        switch_threshold: circular distance (rad) between a corner's angle and the nearest
+            corner's above which the cell counts as a peak switch.
+    """
+
+    x: jax.Array
+    y: jax.Array
+    z: jax.Array
+    best_arm_angle: jax.Array
+    best_measure: jax.Array
+    reachable: jax.Array
+    second_arm_angle: jax.Array
+    second_measure: jax.Array
+    robot: Robot
+    switch_threshold: float = DEFAULT_SWITCH_THRESHOLD
+
+    # -- construction -----------------------------------------------------------------------
+    @classmethod
+    def from_arrays(
+        cls,
+        robot: Robot,
+        x,
+        y,
+        z,
+        best_arm_angle,
+        best_measure,
+        reachable=None,
+        switch_threshold: float = DEFAULT_SWITCH_THRESHOLD,
+        second_arm_angle=None,
+        second_measure=None,
+    ) -> LookupTable:
+        """A table from NumPy-like arrays (shapes as in the class docstring).
+
+        ``reachable`` defaults to "angle and measure finite"; nodes with a non-finite angle or
+        measure count as unreachable whatever it says. Angles are wrapped into [-pi, pi].
+        ``second_arm_angle``, ``second_measure`` (optional, NaN where a node has no second
+        peak): let queries at peak switches interpolate along the robustness peaks and take
+        the better one (module docstring).
+
+        Raises:
+            ValueError: axes not 1-D strictly increasing finite, mismatched shapes, a robot
+                without an arm-angle IK, or a non-positive threshold.
+        """
+        axes = []
+        for name, c in (("x", x), ("y", y), ("z", z)):
+            c = np.asarray(c, dtype=np.float64)
+            if c.ndim != 1 or c.size < 1 or not np.all(np.isfinite(c)):
+                raise ValueError(
+                    f"lookup table axis {name}: expected a non-empty 1-D array of "
+                    f"finite coordinates (m), got shape {c.shape}"
+                )
+            if np.any(np.diff(c) <= 0):
+                raise ValueError(
+                    f"lookup table axis {name}: coordinates must be strictly increasing"
+                )
+            axes.append(c)
+        shape = tuple(c.size for c in axes)
+        psi = np.asarray(best_arm_angle, dtype=np.float64)
+        w = np.asarray(best_measure, dtype=np.float64)
+        psi2, w2 = (
+            np.full(shape, np.nan) if a is None else np.asarray(a, dtype=np.float64)
+            for a in (second_arm_angle, second_measure)
+        )
+        for name, a in (
+            ("best_arm_angle", psi),
+            ("best_measure", w),
+            ("second_arm_angle", psi2),
+            ("second_measure", w2),
+        ):
+            if a.shape != shape:
+                raise ValueError(
+                    f"lookup table {name}: shape {a.shape} does not match the grid "
+                    f"(x, y, z) = {shape}"
+                )
+        ok = np.isfinite(psi) & np.isfinite(w)
+        if reachable is not None:
+            reachable = np.asarray(reachable)
+            if reachable.shape != shape:
+                raise ValueError(
+                    f"lookup table reachable: shape {reachable.shape} does not "
+                    f"match the grid (x, y, z) = {shape}"
+                )
+            ok &= (reachable == 1) if reachable.dtype != bool else reachable
+        if len(robot.arm_joints) != 4:
+            why = find_arm_structure(robot)
+            raise ValueError(f"lookup table robot {robot.name!r} has no arm-angle IK: {why}")
+        if not (np.isfinite(switch_threshold) and 0 < switch_threshold <= np.pi):
+            raise ValueError(f"switch_threshold must be in (0, pi] rad, got {switch_threshold}")
+        psi = np.where(ok, np.asarray(_wrap(jnp.asarray(psi))), np.nan)
+        psi2 = np.where(ok & np.isfinite(psi2), np.asarray(_wrap(jnp.asarray(psi2))), np.nan)
+        w2 = np.where(np.isfinite(psi2), w2, np.nan)
+        w = np.where(ok, w, np.nan)
+        dt = robot.dtype
+        return cls(
+            *(jnp.asarray(c, dt) for c in axes),
+            jnp.asarray(psi, dt),
+            jnp.asarray(w, dt),
+            jnp.asarray(ok),
+            jnp.asarray(psi2, dt),
+            jnp.asarray(w2, dt),
+            robot,
+            float(switch_threshold),
+        )
+
+    @classmethod
+    def from_hdf5(
+        cls,
+        path: str | os.PathLike,
+        robot: Robot | None = None,
+        switch_threshold: float = DEFAULT_SWITCH_THRESHOLD,
+    ) -> LookupTable:
+        """A table from a complete ``racjax map`` HDF5 file (layout of :mod:`racjax.maps.runner`).
+
+        Reads ``x``, ``y``, ``z``, ``best_arm_angle``, ``best_measure``, ``reachable`` (and
+        ``second_arm_angle``, ``second_measure`` where the map was refined: ``racjax map
+        --refine``); the
+        robot is rebuilt from the root attributes ``robot_urdf``, ``tip_frame``,
+        ``passive_joints`` (JSON) and ``gravity`` (JSON) unless given. The map's best angles
+        are those it stores (the sampled maximum of K arm angles, or refined values where the
+        map was refined): the table cannot be more accurate than its map.
+
+        Raises:
+            ValueError: unreadable or incomplete file, missing variables, bad robot text.
+        """
+        path = os.fspath(path)
+        try:
+            f = h5py.File(path, "r")
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"{path}: cannot open as HDF5 ({exc})") from None
+        with f:
+            missing = [
+                n
+                for n in ("x", "y", "z", "best_arm_angle", "best_measure", "reachable")
+                if n not in f
+            ]
+            if missing:
+                raise ValueError(f"{path}: not a racjax map (missing {', '.join(missing)})")
+            if "complete" in f.attrs and int(f.attrs["complete"]) != 1:
+                raise ValueError(f"{path}: the map is incomplete (its job has not finished)")
+            data = {
+                n: f[n][...] for n in ("x", "y", "z", "best_arm_angle", "best_measure", "reachable")
+            }
+            second = [f[n][...] if n in f else None for n in ("second_arm_angle", "second_measure")]
+            attrs = {k: _text(v) for k, v in f.attrs.items()}
+        if robot is None:
+            robot = _robot_from_attrs(attrs, path)
+        return cls.from_arrays(
+            robot,
+            data["x"],
+            data["y"],
+            data["z"],
+            data["best_arm_angle"],
+            data["best_measure"],
+            data["reachable"] == 1,
+            switch_threshold,
+            *second,
+        )
+
+    @classmethod
+    def from_npz(cls, path: str | os.PathLike, robot: Robot | None = None) -> LookupTable:
+        """A table from a file written by :meth:`to_npz` (layout in the module docstring)."""
+        path = os.fspath(path)
+        try:
+            with np.load(path, allow_pickle=False) as npz:
+                data = {k: npz[k] for k in npz.files}
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"{path}: cannot read as .npz ({exc})") from None
+        if str(data.get("format", "")) != NPZ_FORMAT:
+            raise ValueError(
+                f"{path}: not a racjax lookup table (format {str(data.get('format', 'missing'))!r})"
+            )
+        if int(data["version"]) != NPZ_VERSION:
+            raise ValueError(
+                f"{path}: lookup layout version {int(data['version'])}, this "
+                f"racjax reads {NPZ_VERSION}"
+            )
+        if robot is None:
+            attrs = {k: str(data[k]) for k in ("robot_urdf", "tip_frame", "passive_joints")}
+            attrs["gravity"] = json.dumps(np.asarray(data["gravity"]).tolist())
+            robot = _robot_from_attrs(attrs, path)
+        return cls.from_arrays(
+            robot,
+            data["x"],
+            data["y"],
+            data["z"],
+            data["best_arm_angle"],
+            data["best_measure"],
+            data["reachable"] == 1,
+            float(data["switch_threshold"]),
+            data.get("second_arm_angle"),
+            data.get("second_measure"),
+        )
+
+    def to_npz(self, path: str | os.PathLike) -> None:
+        """Write the standalone ``.npz`` (layout in the module docstring; no pickled objects)."""
+        r = self.robot
+        if not r.urdf:
+            raise ValueError(
+                "to_npz: the table's robot has no URDF text (built by hand); "
+                "build it with racjax.parse_urdf / load_urdf"
+            )
+        np.savez(
+            os.fspath(path),
+            format=np.array(NPZ_FORMAT),
+            version=np.array(NPZ_VERSION),
+            x=np.asarray(self.x, np.float64),
+            y=np.asarray(self.y, np.float64),
+            z=np.asarray(self.z, np.float64),
+            best_arm_angle=np.asarray(self.best_arm_angle, np.float64),
+            best_measure=np.asarray(self.best_measure, np.float64),
+            reachable=np.asarray(self.reachable).astype(np.uint8),
+            second_arm_angle=np.asarray(self.second_arm_angle, np.float64),
+            second_measure=np.asarray(self.second_measure, np.float64),
+            switch_threshold=np.array(self.switch_threshold, np.float64),
+            robot_urdf=np.array(r.urdf),
+            tip_frame=np.array(r.tip_name),
+            passive_joints=np.array(json.dumps(r.passive_parameters())),
+            gravity=np.asarray(r.gravity, np.float64),
+            arm_angle_conv=np.array(ARM_ANGLE_CONVENTION),
+        )
+
+    # -- queries ----------------------------------------------------------------------------
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """(nx, ny, nz)."""
+        return tuple(self.best_measure.shape)  # type: ignore[return-value]
+
+    def __call__(self, tips, clamp: bool = False) -> LookupResult:
+        """Query tips (T, 3) m (or one tip (3,)) -> :class:`LookupResult` (see :func:`query`)."""
+        tips = jnp.asarray(tips, self.robot.dtype)
+        if tips.shape[-1:] != (3,) or tips.ndim > 2:
+            raise ValueError(f"tips must have shape (T, 3) or (3,) (m), got {tips.shape}")
+        if tips.ndim == 1:
+            return _query_jit(self, tips, clamp)
+        # pad the batch to a power of two (>= 64): one compilation serves many batch sizes
+        T = tips.shape[0]
+        size = max(64, 1 << max(T - 1, 0).bit_length())
+        if size != T:
+            tips = jnp.concatenate(
+                [
+                    tips,
+                    jnp.broadcast_to(
+                        tips[-1:] if T else jnp.zeros((1, 3), tips.dtype), (size - T, 3)
+                    ),
+                ]
+            )
+        return LookupResult(*(x[:T] for x in _query_batch(self, tips, clamp)))
+
+
+def _text(value) -> str:
+    return value.decode() if isinstance(value, bytes) else value
+
+
+def _robot_from_attrs(attrs: dict, source: str) -> Robot:
+    for key in ("robot_urdf", "passive_joints"):
+        if key not in attrs:
+            raise ValueError(
+                f"{source}: no {key!r} attribute to rebuild the robot from; pass robot="
+            )
+    try:
+        passive = json.loads(attrs["passive_joints"])
+        gravity = json.loads(attrs["gravity"]) if "gravity" in attrs else (0.0, 0.0, -9.81)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{source}: bad passive_joints / gravity JSON ({exc})") from None
+    return parse_urdf(
+        attrs["robot_urdf"],
+        passive=passive,
+        tip=attrs.get("tip_frame", "tip"),
+        gravity=gravity,
+        source=f"{source} (robot_urdf)",
+    )
+
+
+jax.tree_util.register_dataclass(
+    LookupTable,
+    data_fields=[
+        "x",
+        "y",
+        "z",
+        "best_arm_angle",
+        "best_measure",
+        "reachable",
+        "second_arm_angle",
+        "second_measure",
+        "robot",
+    ],
+    meta_fields=["switch_threshold"],
+)
+
+
+def _axis_cell(c: jax.Array, p: jax.Array):
+    """(lower index, upper index, fraction t in [0, 1], inside) of coordinate p on axis c."""
+    n = c.shape[0]
+    span = c[-1] - c[0]
+    tol = 1e-9 * jnp.maximum(span, 1e-3)  # m: absorbs rounding at the grid faces
+    inside = (p >= c[0] - tol) & (p <= c[-1] + tol)
+    if n == 1:
+        zero = jnp.zeros((), jnp.int32)
+        return zero, zero, jnp.zeros((), c.dtype), inside
+    i0 = jnp.clip(jnp.searchsorted(c, p, side="right") - 1, 0, n - 2)
+    t = jnp.clip((p - c[i0]) / (c[i0 + 1] - c[i0]), 0.0, 1.0)
+    return i0, i0 + 1, t, inside
+
+
+def _switch_angle(table: LookupTable, ix, iy, iz, weight, takes_part, nearest) -> jax.Array:
+    """The angle at a peak switch from the corners' two peaks (module docstring), rad."""
+    thr = table.switch_threshold
+    psi1, w1 = table.best_arm_angle[ix, iy, iz], table.best_measure[ix, iy, iz]
+    psi2, w2 = table.second_arm_angle[ix, iy, iz], table.second_measure[ix, iy, iz]
+    psi_ref = psi1[nearest]
+    d1, d2 = _wrap(psi1 - psi_ref), _wrap(psi2 - psi_ref)
+    # peak A (the nearest corner's best): each corner's best or second, whichever is near
+    from1 = jnp.abs(d1) <= thr
+    from2 = ~from1 & (jnp.abs(d2) <= thr)  # NaN compares False: no second peak
+    a_ok = jnp.all(~takes_part | from1 | from2)
+    psi_a = psi_ref + jnp.sum(jnp.where(takes_part, weight * jnp.where(from1, d1, d2), 0.0))
+    w_a = jnp.sum(jnp.where(takes_part, weight * jnp.where(from1, w1, w2), 0.0))
+    # peak B: each corner's other value
+    b_psi, b_w = jnp.where(from1, psi2, psi1), jnp.where(from1, w2, w1)
+    ref_b = b_psi[nearest]
+    d_b = _wrap(b_psi - ref_b)
+    b_ok = jnp.all(~takes_part | (jnp.abs(d_b) <= thr)) & jnp.isfinite(ref_b)
+    psi_b = ref_b + jnp.sum(jnp.where(takes_part, weight * d_b, 0.0))
+    w_b = jnp.sum(jnp.where(takes_part, weight * b_w, 0.0))
+    # B needs known measures (NaN second measures: B is never taken)
+    take_b = b_ok & jnp.isfinite(w_b) & (~a_ok | (w_b > w_a))
+    return _wrap(jnp.where(take_b, psi_b, jnp.where(a_ok, psi_a, psi_ref)))
+
+
+def query(table: LookupTable, tip: jax.Array, clamp: bool = False) -> LookupResult:
+    """Query one tip (3,) m: pure, jit- and vmap-compatible (rules in the module docstring).
+
+    ``clamp`` (static): outside the grid, use the nearest point of the grid box instead of NaN.
+    """
+    tip = jnp.asarray(tip, table.robot.dtype)
+    cells = [_axis_cell(c, tip[k]) for k, c in enumerate((table.x, table.y, table.z))]
+    inside = cells[0][3] & cells[1][3] & cells[2][3]
+    # the 8 corners: index and weight per axis, then gathered
+    corner_idx, corner_w = [], []
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                idx, wt = [], jnp.ones((), tip.dtype)
+                for (lo, hi, t, _), d in zip(cells, (dx, dy, dz)):
+                    idx.append(hi if d else lo)
+                    wt = wt * (t if d else 1.0 - t)
+                corner_idx.append(idx)
+                corner_w.append(wt)
+    ix, iy, iz = (jnp.stack([c[k] for c in corner_idx]) for k in range(3))
+    weight = jnp.stack(corner_w)  # (8,), sums to 1
+    psi_c = table.best_arm_angle[ix, iy, iz]
+    w_c = table.best_measure[ix, iy, iz]
+    ok_c = table.reachable[ix, iy, iz]
+    takes_part = weight > 0
+    nearest = jnp.argmax(weight)
+    psi_ref = psi_c[nearest]
+    delta = _wrap(psi_c - psi_ref)
+    thr = table.switch_threshold
+    switch = jnp.any(takes_part & (jnp.abs(delta) > thr))
+    unreachable = jnp.any(takes_part & ~ok_c)
+    psi = _wrap(psi_ref + jnp.sum(jnp.where(takes_part, weight * delta, 0.0)))
+    psi = jnp.where(switch, _switch_angle(table, ix, iy, iz, weight, takes_part, nearest), psi)
+    measure = jnp.sum(jnp.where(takes_part, weight * w_c, 0.0))
+    q, ik_ok = arm_angle_ik(table.robot, tip, jnp.where(unreachable, 0.0, psi))
+    unreachable = unreachable | ~ik_ok
+    valid = ~unreachable & (inside | clamp)
+    flags = (
+        jnp.where(inside, 0, FLAG_OUTSIDE)
+        | jnp.where(unreachable, FLAG_UNREACHABLE, 0)
+        | jnp.where(switch & ~unreachable, FLAG_PEAK_SWITCH, 0)
+    ).astype(jnp.int32)
+    nan = jnp.asarray(jnp.nan, tip.dtype)
+    return LookupResult(
+        jnp.where(valid, psi, nan),
+        jnp.where(valid, q, nan),
+        jnp.where(valid, measure, nan),
+        flags,
+        valid,
+    )
+
+
+@partial(jax.jit, static_argnames=("clamp",))
+def _query_jit(table: LookupTable, tip: jax.Array, clamp: bool = False) -> LookupResult:
+    return query(table, tip, clamp)
+
+
+@partial(jax.jit, static_argnames=("clamp",))
+def _query_batch(table: LookupTable, tips: jax.Array, clamp: bool = False) -> LookupResult:
+    return jax.vmap(lambda t: query(table, t, clamp))(tips)

@@ -1,0 +1,104 @@
+"""``racjax map --refine``: per-tile summaries from the arm-angle resolver.
+
+The runner's ``summarise`` hook: each tile's tips go through
+:func:`racjax.redundancy.resolver.best_arm_angle` (refined optimum, second peak and, with limits,
+the best feasible configuration) instead of the reduction over the K grid angles.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from ..model.limits import resolve_limits
+from ..model.robot import Robot
+from ..redundancy.resolver import TWO_PI, best_arm_angle
+from .mapfile import XYZ_VARIABLES
+
+#: extra (x, y, z) variables a refined map holds: name -> (units, long_name)
+REFINED_VARIABLES = {
+    "second_arm_angle": ("rad", "arm angle of the second robustness peak (refined)"),
+    "second_measure": ("m/N", "objective at the second robustness peak (refined)"),
+    "ambiguous": ("1", "1 where best and second peak are equal within the tie tolerance"),
+}
+#: extra variables of a refined map with joint limits
+FEASIBLE_VARIABLES = {
+    "best_within_limits": ("1", "1 where the best configuration is inside the joint limits"),
+    "best_feasible_arm_angle": ("rad", "arm angle of the best configuration inside the limits"),
+    "best_feasible_measure": ("m/N", "objective of the best configuration inside the limits"),
+}
+
+
+def _summary_type(name: str, extra: dict, doc: str):
+    """A NamedTuple of (T, ...) arrays: the map's per-tip fields (mapfile.XYZ_VARIABLES, the
+    fields of racjax.maps.runner.ChunkSummary) followed by ``extra``'s names."""
+    cls = NamedTuple(name, [(n, np.ndarray) for n in (*XYZ_VARIABLES, *extra)])
+    cls.__doc__ = doc
+    return cls
+
+
+RefinedSummary = _summary_type(
+    "RefinedSummary",
+    REFINED_VARIABLES,
+    "The mapper's per-tip fields (racjax.maps.runner.ChunkSummary) refined by best_arm_angle, "
+    "plus the second peak.",
+)
+RefinedFeasibleSummary = _summary_type(
+    "RefinedFeasibleSummary",
+    {**REFINED_VARIABLES, **FEASIBLE_VARIABLES},
+    "RefinedSummary plus the best configuration within the joint limits.",
+)
+
+
+def refine_description(robot: Robot, limits=None, objective: str = "lexicographic") -> dict:
+    """JSON-able identity of a --refine job (part of the map's job fingerprint)."""
+    lim = resolve_limits(robot, limits)
+    return {
+        "resolver": "arm-angle",
+        "objective": objective,
+        "limits": None
+        if lim is None
+        else [
+            [v if np.isfinite(v) else None for v in np.asarray(b).tolist()]
+            for b in (lim.lower, lim.upper)
+        ],
+    }
+
+
+def refined_variable_names(limits_given: bool) -> dict:
+    """{name: (units, long_name)} of the datasets a refined map adds."""
+    return {**REFINED_VARIABLES, **(FEASIBLE_VARIABLES if limits_given else {})}
+
+
+def make_refine_summary(limits=None, objective: str = "lexicographic"):
+    """A ``summarise(robot, tips, arm_angles, result)`` for racjax.maps.runner: best and worst from
+    :func:`best_arm_angle` (refined; arm angles reported in the map's [0, 2 pi) convention),
+    the second peak, and with ``limits`` the best feasible configuration."""
+
+    def summarise(robot: Robot, tips, arm_angles, result):
+        res = best_arm_angle(robot, np.asarray(tips), limits=limits, objective=objective)
+        to_map = lambda a: np.mod(a, TWO_PI)  # NaN stays NaN
+        ok = res.valid
+        fields = {
+            "best_arm_angle": to_map(res.arm_angle),
+            "best_measure": res.measure,
+            "worst_arm_angle": to_map(res.worst_arm_angle),
+            "worst_measure": res.worst_measure,
+            "best_joint_angles": res.q,
+            "best_natural_frequency": res.natural_frequency,
+            "reachable": ok.astype(np.uint8),
+            "second_arm_angle": to_map(res.second_arm_angle),
+            "second_measure": res.second_measure,
+            "ambiguous": res.ambiguous.astype(res.measure.dtype),
+        }
+        if limits is not None:
+            extra = {
+                "best_within_limits": np.where(ok, res.best_within_limits, np.nan),
+                "best_feasible_arm_angle": to_map(res.best_feasible_arm_angle),
+                "best_feasible_measure": res.best_feasible_measure,
+            }
+            return RefinedFeasibleSummary(**fields, **extra)
+        return RefinedSummary(**fields)
+
+    return summarise

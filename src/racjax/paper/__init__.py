@@ -1,0 +1,1 @@
+"""Reproduction of the paper's section V: analysis, report and figures."""

@@ -1,0 +1,260 @@
+"""Modal analysis of the linearised task-space plant P(s) (eqs. 4-17), one configuration.
+
+Two routes give the same natural frequencies omega_i, damping ratios zeta_i, vibration residues
+R_i and rigid residue R_0 of eq. 15:
+
+* ``method="reduced"`` (default): eliminate the active joints (they carry no stiffness) through
+  the Schur complement of M_aa (../shared/reference-model.md)::
+
+      P(s) = J_v M_aa^-1 J_v^T / s^2 - (J_p - G) (S s^2 + D_pp s + K_pp)^-1 G^T
+      G = J_v M_aa^-1 M_ap (3, m),   S = M_pp - M_pa M_aa^-1 M_ap (m, m)
+
+  Exact for m = 1 with any damping and for m > 1 with proportional damping (D_pp a combination
+  of S and K_pp); otherwise modal damping is approximated by phi_i^T D_pp phi_i. One Cholesky
+  factorisation of M_aa and, for m > 1, a symmetric m x m eigh; no general eigendecomposition:
+  differentiable with jax.grad and runs on GPU. Each residue is rank one,
+  ``R_i = -c_i b_i^T`` with ``c_i = (J_p - G) phi_i`` and ``b_i = G phi_i``.
+* ``method="state_space"``: the literal route of the paper: A, B, C of eqs. 8-10, eigenvalues
+  with right and left eigenvectors (``jnp.linalg.eig``, CPU only, not differentiable),
+  residues by eq. 17. The exact general reference, also for non-proportional damping.
+
+Singular configurations (M_aa ill-conditioned, e.g. the gimbal lock of an Euler-angle
+shoulder, or J_v rank-deficient, e.g. a straight elbow) are flagged: ``singular`` is True and
+every output is NaN. Thresholds by precision: :func:`singularity_thresholds`
+(:data:`MASS_RCOND_MIN`, :data:`JACOBIAN_RCOND_MIN` for float64, the ``_F32`` ones below).
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from ..model.robot import Robot
+from ..rbd.dynamics import mass_matrix
+from ..rbd.kinematics import tip_jacobian
+
+#: smallest accepted lambda_min / lambda_max of M_aa before a configuration counts as singular
+#: (float64). Paper robot: 0.3 d^2 at a distance d (rad) from the gimbal lock, so |d| < 6e-5 is
+#: flagged; over 20000 random reachable (tip, psi) the smallest value seen was 1.4e-6.
+MASS_RCOND_MIN = 1e-9
+#: smallest accepted sigma_min / sigma_max of J_v before a configuration counts as singular
+#: (float64). Paper robot: 0.2 d at a distance d from the straight elbow (|d| < 5e-6 flagged);
+#: smallest value seen over the same 20000 configurations: 1.6e-3.
+JACOBIAN_RCOND_MIN = 1e-6
+#: the same thresholds for float32 (and lower) precision: below them float32 results lose
+#: more than ~1e-4 relative accuracy or the Cholesky factorisation fails
+MASS_RCOND_MIN_F32 = 1e-5
+JACOBIAN_RCOND_MIN_F32 = 1e-4
+
+
+def singularity_thresholds(dtype) -> tuple[float, float]:
+    """(mass, Jacobian) reciprocal-condition thresholds for computations in ``dtype``."""
+    if jnp.finfo(dtype).eps < 1e-10:
+        return MASS_RCOND_MIN, JACOBIAN_RCOND_MIN
+    return MASS_RCOND_MIN_F32, JACOBIAN_RCOND_MIN_F32
+
+
+class Modes(NamedTuple):
+    """Modal decomposition of P(s) at one configuration (m vibration modes, 3-D task).
+
+    omega: (m,) natural frequencies, rad/s, ascending.
+    zeta: (m,) damping ratios.
+    residues: (m, 3, 3) vibration residue matrices R_i (eq. 17), m/N.
+    rigid_residue: (3, 3) R_0 = J_v M_aa^-1 J_v^T (eq. 16), m/(N s^2).
+    c, b: (m, 3) rank-one factors, R_i = -c_i b_i^T (reduced route; NaN for state_space).
+    singular: () bool, True where the configuration is singular (then all of the above NaN).
+    """
+
+    omega: jax.Array
+    zeta: jax.Array
+    residues: jax.Array
+    rigid_residue: jax.Array
+    c: jax.Array
+    b: jax.Array
+    singular: jax.Array
+
+
+class Partition(NamedTuple):
+    """M and J split into passive (p) and active (a) blocks at one configuration."""
+
+    M_pp: jax.Array  # (m, m)
+    M_pa: jax.Array  # (m, n)
+    M_aa: jax.Array  # (n, n)
+    J_p: jax.Array  # (3, m)
+    J_v: jax.Array  # (3, n)
+
+
+@jax.jit
+def partition(robot: Robot, q: jax.Array) -> Partition:
+    """Blocks of M(q) and J(q) for the passive and active joints."""
+    M = mass_matrix(robot, q)
+    J = tip_jacobian(robot, q)
+    p = jnp.asarray(robot.passive_index)
+    a = jnp.asarray(robot.active_index)
+    return Partition(M[p][:, p], M[p][:, a], M[a][:, a], J[:, p], J[:, a])
+
+
+def run_after(x: jax.Array, dependency: jax.Array) -> jax.Array:
+    """x, made data-dependent on ``dependency`` (NaN where its first element is NaN).
+
+    Orders independent LAPACK custom calls of one program (an ``optimization_barrier`` does
+    not survive to the CPU runtime's scheduling): on jaxlib 0.10.2's CPU backend two
+    independent batched LAPACK kernels of one vmapped program may start at once and each
+    wait for the other's share of the intra-op thread pool (a deadlock; see
+    :func:`singularity_flag`). Use it in your own jitted programs that vmap two independent
+    modal analyses or other LAPACK calls: ``b = run_after(b, a_result)`` before the second.
+    """
+    return jnp.where(jnp.isnan(jnp.real(dependency.ravel()[0])), jnp.nan, x)
+
+
+def singularity_flag(M_aa: jax.Array, J_v: jax.Array) -> jax.Array:
+    """() bool: True where M_aa (n, n) is ill-conditioned or J_v (3, n) rank-deficient.
+
+    Thresholds by precision (:func:`singularity_thresholds`). sigma(J_v) comes from an SVD, not
+    from eigvalsh(J_v J_v^T), whose round-off would hide ratios below sqrt(eps).
+    """
+    mass_min, jac_min = singularity_thresholds(M_aa.dtype)
+    M_aa, J_v = jax.lax.stop_gradient(M_aa), jax.lax.stop_gradient(J_v)
+    ev_m = jnp.linalg.eigvalsh(M_aa)
+    # Run the two LAPACK calls one after the other: when a vmapped program holds two
+    # independent batched LAPACK kernels, XLA's CPU runtime may start both at once and each
+    # waits for the other's share of the 2-thread intra-op pool (jaxlib 0.10.2 ParallelBatchMap
+    # deadlock, seen here). run_after makes the SVD depend on the eigenvalues.
+    J_v = run_after(J_v, ev_m)
+    sv_j = jnp.linalg.svd(J_v, compute_uv=False)
+    bad_m = ~(ev_m[0] > mass_min * ev_m[-1])  # NaN input counts as singular
+    bad_j = ~(sv_j[-1] > jac_min * sv_j[0])
+    return bad_m | bad_j
+
+
+def _nan_if(flag: jax.Array, x: jax.Array) -> jax.Array:
+    return jnp.where(flag, jnp.nan, x)
+
+
+def _mask(modes: Modes) -> Modes:
+    s = modes.singular
+    return Modes(*(_nan_if(s, x) for x in modes[:-1]), s)
+
+
+def reduced_modes(robot: Robot, q: jax.Array) -> Modes:
+    """Modes by the Schur-complement reduction (see module docstring)."""
+    blocks = partition(robot, q)
+    singular = singularity_flag(blocks.M_aa, blocks.J_v)
+    # Guard the factorisation so that singular inputs give NaN outputs, not NaN gradients
+    # leaking into neighbouring (vmapped) configurations.
+    n = blocks.M_aa.shape[0]
+    M_aa = jnp.where(singular, jnp.eye(n, dtype=q.dtype), blocks.M_aa)
+    # M_aa = L L^T; with Y = L^-1 [M_ap, J_v^T] every product below is a Gram matrix, so S and
+    # R0 come out exactly symmetric (R0 also PSD) and one triangular solve serves them all.
+    L = jnp.linalg.cholesky(M_aa)
+    m = robot.num_passive
+    Y = jax.lax.linalg.triangular_solve(
+        L, jnp.concatenate([blocks.M_pa.T, blocks.J_v.T], 1), left_side=True, lower=True
+    )
+    Y_p, Y_v = Y[:, :m], Y[:, m:]  # L^-1 M_ap (n, m), L^-1 J_v^T (n, 3)
+    G = Y_v.T @ Y_p  # J_v M_aa^-1 M_ap, (3, m)
+    S = blocks.M_pp - Y_p.T @ Y_p  # Schur complement, (m, m)
+    R0 = Y_v.T @ Y_v  # J_v M_aa^-1 J_v^T, (3, 3)
+    kp, kv = robot.stiffness, robot.damping
+    if m == 1:
+        s = S[0, 0]
+        omega = jnp.sqrt(kp / s)
+        zeta = kv / (2.0 * s * omega)
+        phi = (1.0 / jnp.sqrt(s)).reshape(1, 1)
+    else:
+        # K phi = omega^2 S phi, phi^T S phi = 1, via the symmetric matrix K^-1/2 S K^-1/2.
+        k_isqrt = 1.0 / jnp.sqrt(kp)
+        mu, V = jnp.linalg.eigh(k_isqrt[:, None] * S * k_isqrt[None, :])
+        mu, V = mu[::-1], V[:, ::-1]  # ascending omega = descending mu
+        omega = 1.0 / jnp.sqrt(mu)
+        phi = k_isqrt[:, None] * V / jnp.sqrt(mu)[None, :]
+        zeta = jnp.einsum("pi,p,pi->i", phi, kv, phi) / (2.0 * omega)
+    c = ((blocks.J_p - G) @ phi).T  # (m, 3)
+    b = (G @ phi).T  # (m, 3)
+    residues = -jnp.einsum("ik,il->ikl", c, b)
+    return _mask(Modes(omega, zeta, residues, R0, c, b, singular))
+
+
+@jax.jit
+def state_space_matrices(robot: Robot, q: jax.Array):
+    """A (2N, 2N), B (2N, 3), C (3, 2N) of eqs. 8-10 with state x = (qd, q - q_d)."""
+    M = mass_matrix(robot, q)
+    J = tip_jacobian(robot, q)
+    N = robot.num_joints
+    p = jnp.asarray(robot.passive_index)
+    a = jnp.asarray(robot.active_index)
+    D = jnp.zeros((N, N), q.dtype).at[p, p].set(robot.damping)
+    K = jnp.zeros((N, N), q.dtype).at[p, p].set(robot.stiffness)
+    Minv = jnp.linalg.inv(M)
+    A = jnp.block([[-Minv @ D, -Minv @ K], [jnp.eye(N, dtype=q.dtype), jnp.zeros((N, N), q.dtype)]])
+    E_a = jnp.zeros((N, len(robot.active_index)), q.dtype).at[a, jnp.arange(a.size)].set(1.0)
+    B = jnp.concatenate([Minv @ E_a @ J[:, a].T, jnp.zeros((N, 3), q.dtype)], axis=0)
+    C = jnp.concatenate([jnp.zeros((3, N), q.dtype), J], axis=1)
+    return A, B, C
+
+
+def state_space_modes(robot: Robot, q: jax.Array) -> Modes:
+    """Modes by the literal eigendecomposition of A (eqs. 12-17). CPU only."""
+    A, B, C = state_space_matrices(robot, q)
+    m = robot.num_passive
+    lam, U = jnp.linalg.eig(A)
+    lam_t, W = jnp.linalg.eig(run_after(A.T, lam))  # one LAPACK call at a time (run_after)
+    # The 2m vibration poles are the non-zero ones; keep the upper half-plane member of each pair.
+    order = jnp.argsort(-jnp.abs(lam))[: 2 * m]
+    upper = order[jnp.argsort(-jnp.imag(lam[order]))][:m]
+    lam_k = lam[upper]
+    u = U[:, upper]
+    # Left eigenvector w^T A = lam w^T: the right eigenvector of A^T with the same eigenvalue.
+    match = jnp.argmin(jnp.abs(lam_t[None, :] - lam_k[:, None]), axis=1)
+    w = W[:, match]
+    r = jnp.einsum("ik,lk->kil", C @ u, (w.T @ B).T) / jnp.einsum("ik,ik->k", w, u)[:, None, None]
+    residues = -2.0 * jnp.real(jnp.conj(lam_k)[:, None, None] * r)
+    omega = jnp.abs(lam_k)
+    zeta = -jnp.real(lam_k) / omega
+    sort = jnp.argsort(omega)
+    blocks = partition(robot, q)
+    singular = singularity_flag(run_after(blocks.M_aa, lam_t), blocks.J_v)
+    M_aa = jnp.where(singular, jnp.eye(blocks.M_aa.shape[0], dtype=q.dtype), blocks.M_aa)
+    R0 = blocks.J_v @ jnp.linalg.solve(M_aa, blocks.J_v.T)
+    nan = jnp.full((m, 3), jnp.nan, q.dtype)
+    return _mask(
+        Modes(omega[sort], zeta[sort], residues[sort], 0.5 * (R0 + R0.T), nan, nan, singular)
+    )
+
+
+@partial(jax.jit, static_argnames=("method",))
+def modal_analysis(robot: Robot, q: jax.Array, method: str = "reduced") -> Modes:
+    """Natural frequencies, damping ratios and residues of P(s, q) (eq. 15) at one configuration.
+
+    Args:
+        robot: the model.
+        q: (N,) joint angles, rad (chain order; passive joints normally at equilibrium).
+        method: ``"reduced"`` (default; differentiable, GPU) or ``"state_space"`` (literal).
+
+    Returns:
+        :class:`Modes` with modes ordered by natural frequency; NaN and ``singular=True`` at
+        singular configurations.
+    """
+    if method == "reduced":
+        return reduced_modes(robot, q)
+    if method == "state_space":
+        return state_space_modes(robot, q)
+    raise ValueError(f"method must be 'reduced' or 'state_space', got {method!r}")
+
+
+@jax.jit
+def transfer_matrix(robot: Robot, q: jax.Array, s: jax.Array) -> jax.Array:
+    """(3, 3) complex P(s) = C (sI - A)^-1 B of eq. 11 at one complex frequency s."""
+    A, B, C = state_space_matrices(robot, q)
+    eye = jnp.eye(A.shape[0], dtype=jnp.result_type(A.dtype, jnp.complex64))
+    return C @ jnp.linalg.solve(s * eye - A, B.astype(eye.dtype))
+
+
+@jax.jit
+def modal_transfer_matrix(modes: Modes, s: jax.Array) -> jax.Array:
+    """(3, 3) complex P(s) rebuilt from the modal sum of eq. 15."""
+    den = s**2 + 2.0 * modes.zeta * modes.omega * s + modes.omega**2
+    return modes.rigid_residue / s**2 + jnp.einsum("i,ikl->kl", 1.0 / den, modes.residues)

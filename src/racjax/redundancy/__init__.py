@@ -1,0 +1,1 @@
+"""Redundancy resolution (eq. 23): the arm-angle resolver and the projected-gradient resolver."""

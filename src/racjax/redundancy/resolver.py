@@ -1,0 +1,683 @@
+"""Arm-angle redundancy resolution (eq. 23): the arm angle psi that maximises the RAC measure.
+
+For each desired tip r_d the self-motion set of a shoulder-elbow arm is the circle of arm angles
+psi (../shared/reference-model.md). :func:`best_arm_angle` finds, per tip,
+
+* the best arm angle (the global maximum of the objective), its measure and configuration;
+* the second robustness peak (the other local maximum: the paper's "second best configuration"
+  to fall back on under joint limits) and whether the two are equal within ``tie_tol``
+  (``ambiguous``: then either is right);
+* the worst arm angle (global minimum);
+* with joint limits: whether the best is feasible and the best feasible configuration.
+
+Method, batched over tips (every step is a fused structure-of-arrays computation), in three
+jitted stages:
+
+1. Bracket: the objective on K equally spaced arm angles (``num_bracket``); the local maxima
+   of that periodic sequence (the ``num_peaks`` highest) and its local minima (the
+   ``num_troughs`` lowest) are the candidates. Refinement: safeguarded Halley iteration for
+   dF/dpsi = 0 inside the bracket [psi_k - h, psi_k + h] around each, started at the vertex of
+   the parabola through the three grid values. Derivatives up to third order come from
+   forward-mode automatic differentiation (nested ``jax.jvp``; for a scalar angle the same
+   numbers as ``jax.grad`` / ``jax.hessian``, tests check that). A step is taken only where
+   F'' < 0 (a maximum; the worst is a maximum of -F) and it lands inside the current bracket,
+   which shrinks with the sign of F'; otherwise the step is a bisection. A candidate has
+   converged after a step below ``xtol`` (rad). This stage runs ``fast_iter`` steps for the
+   first ``SLOTS`` (4) candidates of each tip, as one fixed loop over (tips, slots).
+2. Second pass: the candidates beyond the slots (tips with 3 or 4 peaks) and those not yet
+   converged continue, flattened to one candidate per row, with early exit, until ``max_iter``
+   steps. Stages 1-2 only change how the work is batched: every candidate gets the same
+   iteration (the results agree to rounding; a test checks).
+3. Selection of best / second among the refined peaks by the :mod:`racjax.rac.objectives` rule and
+   of the worst among the troughs. Limits (:mod:`racjax.model.limits`): a configuration is feasible
+   when either joint branch lies in the box. The best feasible configuration is the best of:
+   the refined peaks that are feasible, the boundaries of the feasible arcs found on the
+   bracket (located by bisection on the limit margin), and the best feasible bracket point.
+   Feasible arcs narrower than the bracket spacing can be missed.
+
+The measure comes from the fused kernel of :mod:`racjax.batch.fast_kernel` (``method="fast"``, the
+default when it applies) or from :func:`racjax.arm_angle_ik` + :func:`racjax.modal_analysis`
+(``"generic"``); ``q`` always from :func:`racjax.arm_angle_ik` (canonical branch).
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from ..batch import fast_kernel as fk
+from ..batch.grid import evaluate, resolve_method
+from ..ik.arm_angle import arm_angle_ik, other_branch
+from ..model.limits import JointLimits, limit_margin, resolve_limits
+from ..model.robot import Robot
+from ..rac.objectives import Objective, as_objective, select, ties
+
+TWO_PI = 2.0 * np.pi
+#: candidate extrema per tip refined in the main pass (most tips have at most 2 peaks and 2
+#: troughs; further candidates go to the second pass). Affects speed only, not results.
+SLOTS = 4
+#: candidates per call of the second pass (those not converged after ``fast_iter`` steps)
+REPAIR_BATCH = 1024
+#: bracket width (rad) at which a bisection-only refinement counts as converged (float64; at
+#: least 10 eps pi in lower precision, see _bracket_tol)
+BRACKET_TOL = 1e-12
+
+
+def _bracket_tol(dtype) -> float:
+    """BRACKET_TOL, or the angle resolution near pi where that is coarser (float32)."""
+    return max(BRACKET_TOL, 10.0 * float(jnp.finfo(dtype).eps) * np.pi)
+
+
+class ArmAngleResult(NamedTuple):
+    """Per-tip result of :func:`best_arm_angle` (NumPy arrays; T tips, m modes, N joints).
+
+    Angles in rad, wrapped to (-pi, pi]; measures in m/N; NaN where not valid.
+
+    arm_angle, measure: (T,) best arm angle and its objective value (for m = 1 the RAC measure).
+    mode_measure, natural_frequency: (T, m) per-mode measure and omega (rad/s) at the best.
+    q: (T, N) best configuration, canonical branch, passive joints at equilibrium.
+    valid: (T,) a valid (reachable, non-singular) arm angle exists.
+    converged: (T,) the Newton refinement of the best met ``xtol``.
+    iterations: (T,) refinement steps taken (the most over the refined peaks and the worst).
+    second_arm_angle, second_measure, second_mode_measure: the other local maximum (T,), (T,),
+        (T, m); NaN where the objective has a single peak.
+    second_valid: (T,) a second peak exists.
+    ambiguous: (T,) best and second are equal within ``tie_tol`` (either is right).
+    worst_arm_angle, worst_measure: (T,) global minimum.
+    best_within_limits: (T,) the best configuration is feasible (True without limits).
+    best_feasible_arm_angle, best_feasible_measure: (T,) best feasible; equal to the best
+        without limits; NaN where no feasible arm angle was found.
+    best_feasible_q: (T, N) its configuration (on a joint branch inside the limits).
+    best_feasible_valid: (T,) a feasible arm angle was found.
+    """
+
+    arm_angle: np.ndarray
+    measure: np.ndarray
+    mode_measure: np.ndarray
+    natural_frequency: np.ndarray
+    q: np.ndarray
+    valid: np.ndarray
+    converged: np.ndarray
+    iterations: np.ndarray
+    second_arm_angle: np.ndarray
+    second_measure: np.ndarray
+    second_mode_measure: np.ndarray
+    second_valid: np.ndarray
+    ambiguous: np.ndarray
+    worst_arm_angle: np.ndarray
+    worst_measure: np.ndarray
+    best_within_limits: np.ndarray
+    best_feasible_arm_angle: np.ndarray
+    best_feasible_measure: np.ndarray
+    best_feasible_q: np.ndarray
+    best_feasible_valid: np.ndarray
+
+
+def _wrap(x: jax.Array) -> jax.Array:
+    """Angle to (-pi, pi]."""
+    return jnp.pi - jnp.mod(jnp.pi - x, TWO_PI)
+
+
+# ------------------------------------------------------------------------------------------
+# the measure at per-tip arm angles
+
+
+def _measure_context(robot: Robot, tips: jax.Array, route: str):
+    """What the measure at arm angles of these tips needs: a pytree with a leading tip axis
+    (per-tip coefficients of the fused kernel, or the tips themselves for the generic route),
+    so that ``jax.tree.map(lambda a: a[rows], ctx)`` selects tips."""
+    return fk.tip_coefficients(robot, tips) if route == "fast" else tips
+
+
+def _measure(robot: Robot, route: str, ctx, psi: jax.Array):
+    """Measure at per-tip arm angles psi (B, Q), or (1, Q) shared by all B tips of ``ctx``.
+
+    Returns (w (B, Q, m) m/N, omega (B, Q, m) rad/s, good (B, Q)), NaN where not valid.
+    """
+    if route == "fast":
+        return fk.psi_stage(ctx, jnp.cos(psi), jnp.sin(psi))
+    psi = jnp.broadcast_to(psi, (ctx.shape[0], psi.shape[1]))
+    per = jax.vmap(jax.vmap(evaluate, in_axes=(None, None, 0)), in_axes=(None, 0, 0))
+    return per(robot, ctx, psi)
+
+
+def _measure_fn(robot: Robot, tips: jax.Array, route: str):
+    """psi (B, Q) -> (w (B, Q, m), omega (B, Q, m), good (B, Q)) for these tips (B, 3)."""
+    ctx = _measure_context(robot, tips, route)
+    return lambda psi: _measure(robot, route, ctx, psi)
+
+
+# ------------------------------------------------------------------------------------------
+# safeguarded Halley refinement
+
+
+def _derivatives(F, x: jax.Array, order: int = 2) -> tuple:
+    """F(x) and its first ``order`` derivatives for an elementwise F (each output depends on
+    its own x only), by nested forward-mode ``jax.jvp``."""
+    ones = jnp.ones_like(x)
+
+    def differentiate(f):
+        return lambda y: jax.jvp(f, (y,), (ones,))[1]
+
+    out = [F(x)]
+    fun = F
+    for _ in range(order):
+        fun = differentiate(fun)
+        out.append(fun(x))
+    return tuple(out)
+
+
+class _Search(NamedTuple):
+    """State of the safeguarded refinement of candidate extrema, arrays (B, C).
+
+    x: current angle (rad, not wrapped); lo, hi: bracket of the root of F'; done: converged
+    (or not active); iterations: steps taken.
+    """
+
+    x: jax.Array
+    lo: jax.Array
+    hi: jax.Array
+    done: jax.Array
+    iterations: jax.Array
+
+
+def _newton(F, s: _Search, xtol: float, num_iter: int, early_exit: bool = False) -> _Search:
+    """Safeguarded Halley / Newton steps for max F on [lo, hi] (module docstring).
+
+    ``num_iter`` iterations: a fixed fori_loop (no per-iteration reduction over the batch) or,
+    with ``early_exit``, a while_loop that stops once every entry is done. Entries that are
+    done stay put. An entry is done after a step shorter than ``xtol`` (with cubic
+    convergence its error is then far below xtol) or when its bracket is narrower than
+    ``BRACKET_TOL``.
+    """
+
+    def body(_, state):
+        x, lo, hi, done, n = state
+        _, g, h, t = _derivatives(F, x, 3)
+        rise = g > 0
+        lo = jnp.where(rise, x, lo)
+        hi = jnp.where(rise, hi, x)
+        concave = h < 0
+        h_safe = jnp.where(concave, h, -1.0)
+        newton = -g / h_safe
+        # Halley: the Newton step corrected for the curvature of F' (cubic convergence).
+        den = 1.0 + 0.5 * newton * t / h_safe
+        step = jnp.where(den > 0.5, newton / jnp.where(den > 0.5, den, 1.0), newton)
+        xn = x + step
+        # A short step from a concave point has converged even if rounding puts it just
+        # outside the bracket (at the root F' is rounding noise, and XLA may evaluate it in
+        # two fusions with different signs: then the bracket update and the step disagree).
+        small = concave & (jnp.abs(step) <= xtol)
+        use_step = small | (concave & (xn >= lo) & (xn <= hi))
+        finished = small | (hi - lo <= _bracket_tol(x.dtype))
+        xn = jnp.where(use_step, xn, 0.5 * (lo + hi))
+        return _Search(
+            jnp.where(done, x, xn),
+            jnp.where(done, state.lo, lo),
+            jnp.where(done, state.hi, hi),
+            done | finished,
+            n + (~done).astype(jnp.int32),
+        )
+
+    if early_exit:
+        start = s.iterations
+
+        def cond(state):
+            return (jnp.max(state.iterations - start) < num_iter) & ~jnp.all(state.done)
+
+        return jax.lax.while_loop(cond, lambda st: body(0, st), s)
+    return jax.lax.fori_loop(0, num_iter, body, s)
+
+
+def _parabola_vertex(fm, f0, fp, h):
+    """Offset (within (-h, h)) of the vertex of the parabola through (-h, fm), (0, f0), (h, fp)."""
+    den = fm - 2.0 * f0 + fp
+    off = 0.5 * h * (fm - fp) / jnp.where(den < 0, den, -1.0)
+    ok = (den < 0) & jnp.isfinite(off)
+    return jnp.where(ok, jnp.clip(off, -0.9 * h, 0.9 * h), 0.0)
+
+
+def _feasibility(robot: Robot, limits: JointLimits, tips: jax.Array, psi: jax.Array):
+    """Limit margin (B, Q) (best of the two joint branches) and the feasible branch's q."""
+    ik = jax.vmap(
+        jax.vmap(lambda tip, p: arm_angle_ik(robot, tip, p)[0], in_axes=(None, 0)), in_axes=(0, 0)
+    )
+    q = ik(tips, jnp.broadcast_to(psi, (tips.shape[0], psi.shape[1])))
+    q_other = jax.vmap(jax.vmap(lambda x: other_branch(robot, x)))(q)
+    m1, m2 = limit_margin(limits, q), limit_margin(limits, q_other)
+    margin = jnp.maximum(m1, m2)
+    q_feasible = jnp.where((m1 >= m2)[..., None], q, q_other)
+    return jnp.where(jnp.isnan(margin), -jnp.inf, margin), q_feasible
+
+
+def _take(x, idx):
+    """x (B, Q, ...) at per-row index idx (B,) -> (B, ...)."""
+    return jnp.take_along_axis(x, idx.reshape(idx.shape + (1,) * (x.ndim - 1)), axis=1)[:, 0]
+
+
+def _take_rows(x, idx):
+    """x (B, K) at indices idx (B, Q) -> (B, Q)."""
+    return jnp.take_along_axis(x, idx, axis=1)
+
+
+def _largest(values: jax.Array, n: int):
+    """The n largest entries of each row of values (B, K), descending: (values, indices),
+    both (B, n); -inf values where a row has fewer finite entries.
+
+    Repeated argmax: for the few entries needed here several times cheaper than
+    ``jax.lax.top_k`` on XLA:CPU (measured: 0.11 vs 1.9 us per row of 24 for n = 4).
+    """
+    col = jnp.arange(values.shape[1])[None, :]
+    vals, idx = [], []
+    for _ in range(n):
+        i = jnp.argmax(values, axis=1)
+        vals.append(_take(values, i))
+        idx.append(i)
+        values = jnp.where(col == i[:, None], -jnp.inf, values)
+    return jnp.stack(vals, 1), jnp.stack(idx, 1)
+
+
+# ------------------------------------------------------------------------------------------
+# the three stages of best_arm_angle (module docstring): bracket + refine, repair, select
+
+
+def _bracket_grid(K: int, dtype):
+    """Spacing h (rad) and the K bracket angles -pi + h k, (1, K): shared by all tips."""
+    h = TWO_PI / K
+    return h, (-jnp.pi + h * jnp.arange(K, dtype=dtype))[None, :]
+
+
+def _objective_of(objective: Objective, robot: Robot, route: str, ctx, sign):
+    """F(psi) = sign * objective(measure(psi)), arrays (B, C)."""
+    return lambda psi: sign * objective.primary(_measure(robot, route, ctx, psi)[0])
+
+
+@partial(
+    jax.jit,
+    static_argnames=(
+        "route",
+        "num_bracket",
+        "num_peaks",
+        "num_troughs",
+        "objective",
+        "xtol",
+        "num_iter",
+        "num_slots",
+    ),
+)
+def _bracket_and_refine(
+    robot: Robot,
+    tips: jax.Array,
+    *,
+    route: str,
+    num_bracket: int,
+    num_peaks: int,
+    num_troughs: int,
+    objective: Objective,
+    xtol: float,
+    num_iter: int,
+    num_slots: int,
+) -> dict:
+    """Stage 1: bracket on K arm angles, candidates (P peaks then NW troughs, C = P + NW per
+    tip), ``num_iter`` fixed refinement steps for up to ``num_slots`` of them per tip. Returns
+    a dict of device arrays (the search state (B, C) and what stage 3 needs)."""
+    dtype = robot.dtype
+    K, P, NW = num_bracket, min(num_peaks, num_bracket), min(num_troughs, num_bracket)
+    ctx = _measure_context(robot, tips, route)
+    h, grid = _bracket_grid(K, dtype)
+    w_grid, om_grid, good_grid = _measure(robot, route, ctx, grid)
+    f_grid = objective.primary(w_grid)
+    f_grid = jnp.where(jnp.isnan(f_grid), -jnp.inf, f_grid)
+    f_prev, f_next = jnp.roll(f_grid, 1, axis=1), jnp.roll(f_grid, -1, axis=1)
+    is_peak = (f_grid >= f_prev) & (f_grid > f_next) & (f_grid > -jnp.inf)
+    peak_val, peak_idx = _largest(jnp.where(is_peak, f_grid, -jnp.inf), P)
+    is_trough = (f_grid <= f_prev) & (f_grid < f_next) & (f_grid > -jnp.inf)
+    trough_val, trough_idx = _largest(jnp.where(is_trough, -f_grid, -jnp.inf), NW)
+    idx = jnp.concatenate([peak_idx, trough_idx], axis=1)  # (B, C)
+    active = jnp.concatenate([peak_val, trough_val], axis=1) > -jnp.inf
+    sign = jnp.concatenate([jnp.ones(P, dtype), -jnp.ones(NW, dtype)])[None, :]
+    f0 = sign * _take_rows(f_grid, idx)
+    fm = sign * _take_rows(f_grid, (idx - 1) % K)
+    fp = sign * _take_rows(f_grid, (idx + 1) % K)
+    centre = grid[0][idx]
+    x0 = centre + _parabola_vertex(fm, f0, fp, h)
+    search = _Search(x0, centre - h, centre + h, ~active, jnp.zeros(x0.shape, jnp.int32))
+    # The first S active candidates of each tip are refined in S slots (a fixed loop over
+    # (B, S)); the others (tips with more than S extrema: few) are left to stage 2.
+    S = min(num_slots, P + NW)
+    count = jnp.sum(active, axis=1)
+    rank = jnp.cumsum(active, axis=1) - 1
+    slot = jnp.stack([jnp.argmax(active & (rank == k), axis=1) for k in range(S)], 1)
+    used = jnp.arange(S)[None, :] < count[:, None]
+    sub = _Search(*(jnp.take_along_axis(a, slot, axis=1) for a in search))
+    sub = sub._replace(done=sub.done | ~used)
+    slot_sign = jnp.take_along_axis(jnp.broadcast_to(sign, active.shape), slot, axis=1)
+    sub = _newton(_objective_of(objective, robot, route, ctx, slot_sign), sub, xtol, num_iter)
+    rows = jnp.arange(tips.shape[0])[:, None]
+    dest = jnp.where(used, slot, P + NW)  # out of range: dropped
+    search = _Search(*(a.at[rows, dest].set(b, mode="drop") for a, b in zip(search, sub)))
+    take = lambda a: jnp.take_along_axis(a, idx[..., None], axis=1)
+    return {
+        "ctx": ctx,
+        "search": search,
+        "active": active,
+        "sign": sign,
+        "centre": centre,
+        "f0": f0,
+        "w_c": take(w_grid),
+        "om_c": take(om_grid),
+        "good_c": _take_rows(good_grid, idx),
+        "f_grid": f_grid,
+    }
+
+
+@partial(jax.jit, static_argnames=("route", "objective", "xtol"))
+def _continue_refinement(
+    robot: Robot,
+    ctx,
+    search: _Search,
+    sign,
+    rows,
+    cols,
+    num_iter,
+    *,
+    route: str,
+    objective: Objective,
+    xtol: float,
+) -> _Search:
+    """Stage 2: up to ``num_iter`` (traced) more steps (early exit) for the candidates
+    (rows, cols) (n,) of ``search`` (B, C), one candidate per row; returns the updated (B, C)
+    state. Repeated (row, col) pairs (padding) are allowed: they compute the same values."""
+    sub_ctx = jax.tree.map(lambda a: a[rows], ctx)
+    sub = _Search(*(a[rows, cols][:, None] for a in search))
+    F = _objective_of(objective, robot, route, sub_ctx, sign[0, cols][:, None])
+    sub = _newton(F, sub, xtol, num_iter, early_exit=True)
+    return _Search(*(a.at[rows, cols].set(b[:, 0]) for a, b in zip(search, sub)))
+
+
+def _repair(
+    robot: Robot, stage: dict, *, route: str, objective: Objective, xtol: float, num_iter: int
+) -> dict:
+    """Candidates not converged in stage 1 (those beyond the slots, and slow ones: bisection
+    fallbacks mostly) get up to ``num_iter`` more steps, flattened to one candidate per row, in
+    rounds of growing step budgets (4, 8, 16, ...), so that the long tail of slow candidates
+    does not hold up the many that need a few steps."""
+    search = stage["search"]
+    budget = 4
+    while num_iter > 0:
+        rows, cols = np.nonzero(np.asarray(stage["active"] & ~search.done))
+        if rows.size == 0:
+            break
+        steps = min(budget, num_iter)
+        for r0 in range(0, rows.size, REPAIR_BATCH):
+            # two shapes (padded by repeating entries), so two compilations serve every call:
+            # the later rounds hold few candidates
+            n = min(REPAIR_BATCH, rows.size - r0)
+            size = REPAIR_BATCH // 8 if n <= REPAIR_BATCH // 8 else REPAIR_BATCH
+            r = np.resize(rows[r0 : r0 + n], size)
+            c = np.resize(cols[r0 : r0 + n], size)
+            search = _continue_refinement(
+                robot,
+                stage["ctx"],
+                search,
+                stage["sign"],
+                r,
+                c,
+                np.int32(steps),
+                route=route,
+                objective=objective,
+                xtol=xtol,
+            )
+        num_iter -= steps
+        budget *= 2
+    return {**stage, "search": search}
+
+
+@partial(
+    jax.jit,
+    static_argnames=("route", "num_peaks", "objective", "tie_tol", "num_boundaries", "num_bracket"),
+)
+def _select(
+    robot: Robot,
+    tips: jax.Array,
+    stage: dict,
+    lower,
+    upper,
+    *,
+    route: str,
+    num_bracket: int,
+    num_peaks: int,
+    objective: Objective,
+    tie_tol: float,
+    num_boundaries: int,
+) -> dict:
+    """Stage 3: the refined candidates -> best, second, worst (and best feasible): the fields
+    of :class:`ArmAngleResult`."""
+    dtype = robot.dtype
+    B, K = tips.shape[0], num_bracket
+    P = min(num_peaks, K)
+    ctx, s, active, sign = stage["ctx"], stage["search"], stage["active"], stage["sign"]
+    centre, f0 = stage["centre"], stage["f0"]
+    x = s.x
+    w_ref, om_ref, good_ref = _measure(robot, route, ctx, x)
+    f_ref = sign * objective.primary(w_ref)
+    # Keep the bracket point if the refinement did not improve on it (never worse than the grid).
+    better = jnp.isfinite(f_ref) & (f_ref >= f0)
+    x = jnp.where(better, x, centre)
+    f_ref = jnp.where(better, f_ref, f0)
+    w_ref = jnp.where(better[..., None], w_ref, stage["w_c"])
+    om_ref = jnp.where(better[..., None], om_ref, stage["om_c"])
+    good_ref = jnp.where(better, good_ref, stage["good_c"])
+    conv = s.done & active
+    psi = _wrap(x)
+    peak_ok, trough_ok = active[:, :P], active[:, P:]
+    # Peaks: drop refined duplicates (two bracket maxima that converged to the same point).
+    pk_psi, pk_w, pk_ok = psi[:, :P], w_ref[:, :P], peak_ok & good_ref[:, :P]
+    for a in range(1, P):
+        for b in range(a):
+            same = jnp.abs(_wrap(pk_psi[:, a] - pk_psi[:, b])) < 1e-6
+            pk_ok = pk_ok.at[:, a].set(pk_ok[:, a] & ~(same & pk_ok[:, b]))
+    i_best = select(objective, pk_w, pk_ok)
+    tr_ok = trough_ok & good_ref[:, P:]
+    i_worst = jnp.argmax(jnp.where(tr_ok, f_ref[:, P:], -jnp.inf), axis=1)
+    worst_ok = _take(tr_ok, i_worst)
+    best_ok = _take(pk_ok, i_best)
+    rest_ok = pk_ok & (jnp.arange(P)[None, :] != i_best[:, None])
+    i_second = select(objective, pk_w, rest_ok)
+    second_ok = _take(rest_ok, i_second)
+    nan = jnp.asarray(jnp.nan, dtype)
+    w_best, w_second = _take(pk_w, i_best), _take(pk_w, i_second)
+    out = {
+        "arm_angle": jnp.where(best_ok, _take(pk_psi, i_best), nan),
+        "mode_measure": jnp.where(best_ok[:, None], w_best, nan),
+        "natural_frequency": jnp.where(best_ok[:, None], _take(om_ref[:, :P], i_best), nan),
+        "valid": best_ok,
+        "iterations": jnp.max(s.iterations, axis=1),
+        "converged": best_ok & _take(conv[:, :P] & better[:, :P], i_best),
+        "second_arm_angle": jnp.where(second_ok, _take(pk_psi, i_second), nan),
+        "second_mode_measure": jnp.where(second_ok[:, None], w_second, nan),
+        "second_valid": second_ok,
+        "ambiguous": second_ok & ties(objective, w_best, w_second, tie_tol),
+        "worst_arm_angle": jnp.where(worst_ok, _take(psi[:, P:], i_worst), nan),
+        "worst_measure": jnp.where(worst_ok, -_take(f_ref[:, P:], i_worst), nan),
+    }
+    out["measure"] = objective.primary(out["mode_measure"])
+    out["second_measure"] = objective.primary(out["second_mode_measure"])
+    ik = jax.vmap(lambda tip, p: arm_angle_ik(robot, tip, p)[0])
+    out["q"] = jnp.where(best_ok[:, None], ik(tips, jnp.where(best_ok, out["arm_angle"], 0.0)), nan)
+    if lower is None:
+        out["best_within_limits"] = jnp.ones(B, bool)
+        for name in ("arm_angle", "measure", "q", "valid"):
+            out["best_feasible_" + name] = out[name]
+        return out
+    limits = JointLimits(lower, upper)
+    h, grid = _bracket_grid(K, dtype)
+    f_grid = stage["f_grid"]
+    # Candidates: refined peaks, arc boundaries, the best feasible bracket point.
+    marg_pk, q_pk = _feasibility(robot, limits, tips, pk_psi)
+    marg_grid, _ = _feasibility(robot, limits, tips, grid)
+    feas_grid = marg_grid >= 0
+    change = feas_grid != jnp.roll(feas_grid, -1, axis=1)  # between k and k + 1
+    score = jnp.maximum(f_grid, jnp.roll(f_grid, -1, axis=1))
+    _, bidx = _largest(jnp.where(change, score, -jnp.inf), min(num_boundaries, K))
+    b_ok = _take_rows(change, bidx)
+    a_lo = grid[0][bidx]
+    inside_lo = _take_rows(feas_grid, bidx)  # the feasible end is lo (else hi = lo + h)
+
+    def bisect(_, ab):
+        a, b = ab
+        mid = 0.5 * (a + b)
+        mf = _feasibility(robot, limits, tips, mid)[0] >= 0
+        keep_a = mf == inside_lo  # mid on the same side as lo: move lo
+        return jnp.where(keep_a, mid, a), jnp.where(keep_a, b, mid)
+
+    lo_b, hi_b = jax.lax.fori_loop(0, 40, bisect, (a_lo, a_lo + h))
+    b_psi = _wrap(jnp.where(inside_lo, lo_b, hi_b))  # the feasible end
+    marg_b, q_b = _feasibility(robot, limits, tips, b_psi)
+    w_b, _, good_b = _measure(robot, route, ctx, b_psi)
+    g_idx = jnp.argmax(jnp.where(feas_grid, f_grid, -jnp.inf), axis=1)[:, None]
+    g_psi = grid[0][g_idx]
+    marg_g, q_g = _feasibility(robot, limits, tips, g_psi)
+    w_g, _, good_g = _measure(robot, route, ctx, g_psi)
+    cand_psi = jnp.concatenate([pk_psi, b_psi, _wrap(g_psi)], axis=1)
+    cand_w = jnp.concatenate([pk_w, w_b, w_g], axis=1)
+    cand_q = jnp.concatenate([q_pk, q_b, q_g], axis=1)
+    cand_ok = jnp.concatenate(
+        [pk_ok & (marg_pk >= 0), b_ok & good_b & (marg_b >= 0), good_g & (marg_g >= 0)], axis=1
+    )
+    i_f = select(objective, cand_w, cand_ok)
+    f_ok = _take(cand_ok, i_f)
+    out["best_within_limits"] = best_ok & _take(marg_pk >= 0, i_best)
+    out["best_feasible_arm_angle"] = jnp.where(f_ok, _take(cand_psi, i_f), nan)
+    out["best_feasible_measure"] = jnp.where(f_ok, objective.primary(_take(cand_w, i_f)), nan)
+    out["best_feasible_q"] = jnp.where(f_ok[:, None], _take(cand_q, i_f), nan)
+    out["best_feasible_valid"] = f_ok
+    return out
+
+
+def best_arm_angle(
+    robot: Robot,
+    tips,
+    *,
+    num_bracket: int = 24,
+    num_peaks: int = 4,
+    num_troughs: int = 4,
+    objective: Objective | str | None = None,
+    limits=None,
+    tie_tol: float = 1e-12,
+    xtol: float = 1e-7,
+    fast_iter: int = 3,
+    max_iter: int = 60,
+    num_boundaries: int = 4,
+    chunk: int = 8192,
+    method: str = "auto",
+    progress: bool = False,
+) -> ArmAngleResult:
+    """Best, second-best and worst arm angle per tip, refined by Newton steps (eq. 23).
+
+    Args:
+        robot: a model with an arm-angle IK (``robot.arm_joints``).
+        tips: (T, 3) desired tip positions, world frame, m.
+        num_bracket: K, arm angles of the coarse bracket (peaks closer than ~2 pi / K may
+            merge).
+        num_peaks: local maxima of the bracket that are refined (>= 2 for a second peak; the
+            measure has up to four peaks for tips above the shoulder).
+        num_troughs: local minima of the bracket refined for the worst arm angle.
+        objective: mode priority for m > 1 (:mod:`racjax.rac.objectives`; default lexicographic,
+            lowest frequency first).
+        limits: None, ``"urdf"``, ``"human"`` or (lower, upper) (N,) rad
+            (:func:`racjax.model.limits.resolve_limits`).
+        tie_tol: best and second peak within this (m/N) are flagged ``ambiguous``.
+        xtol: a refinement step shorter than this (rad) ends the iteration (the error after
+            it is far smaller: Halley steps converge cubically). At least sqrt(eps) of the
+            robot's precision is used (3.5e-4 rad in float32, where F' at the root is rounding
+            noise above 1e-7; float64 keeps the default).
+        fast_iter: refinement steps of the main pass (a fixed loop over the first ``SLOTS``
+            candidates of every tip).
+        max_iter: most steps in all; the other candidates and those not converged after
+            ``fast_iter`` continue (flattened to one per row, early exit) up to this.
+        num_boundaries: feasible-arc boundaries refined per tip (with limits).
+        chunk: tips per jitted call (the last chunk is padded).
+        method: ``"auto"``, ``"fast"`` or ``"generic"`` measure route (:mod:`racjax.batch.grid`).
+        progress: a tqdm bar on stderr (tips, rate, ETA) for long batches.
+
+    Returns:
+        :class:`ArmAngleResult` of NumPy arrays.
+    """
+    if len(robot.arm_joints) != 4:
+        arm_angle_ik(robot, jnp.zeros(3), 0.0)  # raises the ValueError that says why
+    if num_bracket < 3:
+        raise ValueError(f"num_bracket must be >= 3, got {num_bracket}")
+    if num_peaks < 1:
+        raise ValueError(f"num_peaks must be >= 1, got {num_peaks}")
+    if fast_iter < 0 or max_iter < 0:
+        raise ValueError(f"fast_iter and max_iter must be >= 0, got {fast_iter}, {max_iter}")
+    objective = as_objective(objective)
+    lim = resolve_limits(robot, limits)
+    route = resolve_method(robot, method)
+    tips = np.asarray(tips, dtype=robot.dtype)
+    if tips.ndim != 2 or tips.shape[-1] != 3:
+        raise ValueError(f"tips must have shape (T, 3), got {tips.shape}")
+    T = tips.shape[0]
+    chunk = max(1, min(chunk, 1 << max(0, (T - 1).bit_length())))
+    lower = None if lim is None else lim.lower
+    upper = None if lim is None else lim.upper
+    fast_iter = min(fast_iter, max_iter)
+    xtol = max(float(xtol), float(np.sqrt(np.finfo(robot.dtype).eps)))
+    common = {"route": route, "objective": objective, "xtol": xtol}
+    bracket = {"num_bracket": int(num_bracket), "num_peaks": int(num_peaks)}
+
+    def start(block: np.ndarray):
+        """Dispatch stage 1 of one chunk (asynchronous)."""
+        n = block.shape[0]
+        if n < chunk:
+            block = np.concatenate([block, np.repeat(block[-1:], chunk - n, 0)])
+        block = jnp.asarray(block)
+        stage = _bracket_and_refine(
+            robot,
+            block,
+            num_troughs=max(1, int(num_troughs)),
+            num_iter=fast_iter,
+            num_slots=SLOTS,
+            **common,
+            **bracket,
+        )
+        return n, block, stage
+
+    def finish(n: int, block: jax.Array, stage: dict) -> dict:
+        """Stages 2 and 3 of one chunk; NumPy fields of its n tips."""
+        stage = _repair(robot, stage, num_iter=max_iter - fast_iter, **common)
+        out = _select(
+            robot,
+            block,
+            stage,
+            lower,
+            upper,
+            route=route,
+            objective=objective,
+            tie_tol=float(tie_tol),
+            num_boundaries=int(num_boundaries),
+            **bracket,
+        )
+        return {k: np.asarray(v)[:n] for k, v in out.items()}
+
+    if T == 0:
+        empty = finish(*start(np.zeros((1, 3), robot.dtype)))
+        return ArmAngleResult(**{name: empty[name][:0] for name in ArmAngleResult._fields})
+    # One chunk ahead: stage 1 of chunk k + 1 runs while the host waits for chunk k.
+    parts = []
+    bar = tqdm(total=T, unit="tip", desc="best_arm_angle", disable=not progress)
+    ahead = start(tips[:chunk])
+    for s0 in range(chunk, T + chunk, chunk):
+        nxt = start(tips[s0 : s0 + chunk]) if s0 < T else None
+        parts.append(finish(*ahead))
+        bar.update(len(parts[-1]["valid"]))
+        ahead = nxt
+    bar.close()
+    fields = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    return ArmAngleResult(**{name: fields[name] for name in ArmAngleResult._fields})

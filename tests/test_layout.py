@@ -1,0 +1,98 @@
+"""The package's layers import downwards only (parsed from the source, lazy imports included)."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import racjax
+
+PACKAGE = Path(racjax.__file__).parent
+
+#: bottom to top; a module may import its own layer and the layers before it, never later ones
+LAYERS = (
+    "_version",
+    "model",
+    "rbd",
+    "ik",
+    "rac",
+    "batch",
+    "redundancy",
+    "maps",
+    "design",
+    "simulation",
+    "plotting",
+    "paper",
+    "cli",
+)
+
+
+def imports_of(source: str, package: list[str]) -> list[tuple[int, str]]:
+    """(line, absolute racjax module) of every import in a module of ``package``
+    (e.g. ``["racjax", "maps"]``), function-level imports included."""
+    found = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package[: len(package) - node.level + 1]
+                target = ".".join(base + ([node.module] if node.module else []))
+            else:
+                target = node.module or ""
+            if not target.startswith("racjax"):
+                continue
+            if node.module is None or target == "racjax":  # ``from . import x``: sub-modules
+                found += [(node.lineno, f"{target}.{a.name}") for a in node.names]
+            else:
+                found.append((node.lineno, target))
+        elif isinstance(node, ast.Import):
+            found += [(node.lineno, a.name) for a in node.names if a.name.startswith("racjax")]
+    return found
+
+
+def upward_imports(source: str, module: str) -> list[str]:
+    """Imports of ``module`` (dotted, e.g. ``racjax.maps.runner``) that point up the layers."""
+    rank = {name: k for k, name in enumerate(LAYERS)}
+    parts = module.split(".")
+    package = parts if parts[-1] == "__init__" else parts[:-1]
+    package = [p for p in package if p != "__init__"]
+    own = parts[1]
+    bad = []
+    for line, target in imports_of(source, package):
+        layer = target.split(".")[1] if "." in target else ""
+        if layer not in rank:  # racjax itself or a name it re-exports: that imports everything
+            bad.append(f"{module}:{line} imports {target} from the root package")
+        elif rank[layer] > rank[own]:
+            bad.append(f"{module}:{line} imports {target} (layer {layer!r} is above {own!r})")
+    return bad
+
+
+def _modules():
+    for path in sorted(PACKAGE.rglob("*.py")):
+        rel = path.relative_to(PACKAGE.parent).with_suffix("")
+        yield path, ".".join(rel.parts)
+
+
+def test_every_module_is_in_a_layer():
+    outside = {m.split(".")[1] for _, m in _modules()} - set(LAYERS) - {"__init__", "__main__"}
+    assert not outside, f"modules outside the declared layers: {sorted(outside)}"
+
+
+def test_imports_point_down():
+    bad = []
+    for path, module in _modules():
+        if module.split(".")[1] in ("__init__", "__main__"):
+            continue  # the root re-exports the public API; __main__ is the entry point
+        bad += upward_imports(path.read_text(), module)
+    assert not bad, "\n".join(bad)
+
+
+def test_the_check_sees_violations():
+    lazy_up = "def f():\n    from ..maps import runner\n"
+    assert upward_imports(lazy_up, "racjax.model.urdf") == [
+        "racjax.model.urdf:2 imports racjax.maps (layer 'maps' is above 'model')"
+    ]
+    assert upward_imports("from .. import __version__\n", "racjax.cli.main") == [
+        "racjax.cli.main:1 imports racjax.__version__ from the root package"
+    ]
+    assert upward_imports("from ..rbd.kinematics import tip_position\n", "racjax.rac.modal") == []
+    assert upward_imports("import racjax.cli\n", "racjax.batch.grid") != []
