@@ -1,23 +1,14 @@
 """racjax: the robust arm configuration (RAC) measure of manipulators on flexible bases.
 
-float64 by default: importing racjax enables ``jax_enable_x64`` so that every public entry
-point computes in double precision unless given float32 inputs (``robot.astype(jnp.float32)``).
+``import racjax`` applies :mod:`racjax._config` once: float64 by default (``RACJAX_X64=0`` opts
+out), XLA's CPU Eigen thread pool off for this process only (a deadlock workaround; the
+environment of subprocesses is left unchanged) and JAX's persistent compilation cache in
+``~/.cache/racjax/jax`` (``RACJAX_JAX_CACHE=0`` opts out). See docs/configuration.md.
 """
 
-import os
+from . import _config
 
-# XLA's multi-threaded Eigen intra-op pool can deadlock on CPU (a vmapped program then waits
-# forever at 0 % CPU; seen here with jaxlib 0.10.2 on 2 cores, and reported upstream). racjax
-# turns it off unless the user's XLA_FLAGS already decide; it must happen before JAX starts
-# its backend. See README "Troubleshooting".
-if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (
-        os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false"
-    ).strip()
-
-import jax
-
-jax.config.update("jax_enable_x64", True)
+_config.apply()
 
 from ._version import __version__
 from .batch.grid import GridResult, measure_on_grid

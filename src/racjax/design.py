@@ -43,17 +43,12 @@ import numpy as np
 
 from .batch.fast_kernel import fast_chunk, fast_path_reason
 from .batch.grid import resolve_method
-from .ik.arm_angle import arm_angle_ik
+from .ik.arm_angle import arm_angle_ik, wrap_arm_angle
 from .model.robot import Robot
 from .rac.measure import measure_from_modes
 from .rac.modal import modal_analysis
 
 TWO_PI = 2.0 * np.pi
-
-
-def wrap_angle(x: jax.Array) -> jax.Array:
-    """Angle(s) wrapped into [-pi, pi]; exact (unchanged bits) for inputs already in (-pi, pi)."""
-    return x - TWO_PI * jnp.round(x / TWO_PI)
 
 
 def arm_angle_objective(
@@ -86,9 +81,10 @@ def use_fast(robot: Robot) -> bool:
 class OptimalMeasure(NamedTuple):
     """Best (and second-best) local peak of w over the arm-angle circle, per tip.
 
-    arm_angle: (T,) psi* in (-pi, pi], rad.
+    arm_angle: (T,) psi* in [0, 2 pi), rad (NaN where not valid).
     measure: (T,) w* = w(psi*), m/N (NaN where the tip is unreachable).
-    second_arm_angle: (T,) arm angle of the best other local peak, rad (NaN when w has one peak).
+    second_arm_angle: (T,) arm angle of the best other local peak, rad, in [0, 2 pi); NaN means
+        "no second peak" (w has one local maximum on the circle) or an invalid tip.
     second_measure: (T,) its measure, m/N (NaN when there is no second peak).
     valid: (T,) bool, reachable tip with a finite optimum.
     """
@@ -117,7 +113,7 @@ def _refine_peak(robot: Robot, tip, psi0, curvature0, radius0, steps: int, mode:
         psi, fv, g, h, radius = state
         step = jnp.where(h < 0, -g / jnp.where(h < 0, h, -1.0), jnp.sign(g) * radius)
         step = jnp.clip(step, -radius, radius)
-        cand = wrap_angle(psi + step)
+        cand = wrap_arm_angle(psi + step)
         fc, gc = f_df(cand)
         moved = step != 0
         h_new = jnp.where(moved & jnp.isfinite(gc), (gc - g) / jnp.where(moved, step, 1.0), h)
@@ -207,7 +203,7 @@ def optimal_measure(
         r = best_arm_angle(robot, tips)
         second = np.asarray(r.second_valid, bool)
         return OptimalMeasure(
-            np.asarray(r.arm_angle),
+            np.asarray(r.arm_angle),  # already in [0, 2 pi)
             np.asarray(r.measure),
             np.where(second, r.second_arm_angle, np.nan),
             np.where(second, r.second_measure, np.nan),
@@ -257,9 +253,9 @@ def optimal_measure(
     )
     nan = np.nan
     return OptimalMeasure(
-        np.where(valid, psi[:, 0], nan),
+        np.where(valid, wrap_arm_angle(psi[:, 0]), nan),
         np.where(valid, f[:, 0], nan),
-        np.where(has2, psi[:, 1], nan),
+        np.where(has2, wrap_arm_angle(psi[:, 1]), nan),
         np.where(has2, f[:, 1], nan),
         valid,
     )

@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import re
 import shlex
 
+from .._config import enable_compilation_cache
 from ..maps.runner import (
     DEFAULT_ANGLES,
     DEFAULT_CHUNK_EVALUATIONS,
@@ -234,40 +234,6 @@ def canonical_command(args: argparse.Namespace, grid: GridSpec) -> str:
     if getattr(args, "objective", "lexicographic") != "lexicographic":
         words += ["--objective", args.objective]
     return shlex.join(words + ["--out", args.out])
-
-
-#: environment variable: a directory for JAX's persistent compilation cache, or 0/off/no/false
-#: to disable it (default: $XDG_CACHE_HOME/racjax/jax, i.e. ~/.cache/racjax/jax)
-CACHE_ENV = "RACJAX_JAX_CACHE"
-
-
-def enable_compilation_cache() -> str | None:
-    """Turn on JAX's persistent compilation cache for this process; returns its directory.
-
-    The map kernel's XLA compilation takes several seconds and dominates short jobs; with the
-    cache a second run (any grid with the same K and chunk, which share one padded tile shape)
-    loads the compiled program instead. Skipped (None) when :data:`CACHE_ENV` disables it, when
-    JAX already has a cache directory (``JAX_COMPILATION_CACHE_DIR``; left as is), or when the
-    directory cannot be created.
-    """
-    import jax
-
-    setting = os.environ.get(CACHE_ENV, "").strip()
-    if setting.lower() in ("0", "off", "no", "false", "none"):
-        return None
-    if jax.config.jax_compilation_cache_dir:
-        return jax.config.jax_compilation_cache_dir
-    if not setting:
-        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-        setting = os.path.join(base, "racjax", "jax")
-    try:
-        os.makedirs(setting, exist_ok=True)
-    except OSError:
-        return None
-    jax.config.update("jax_compilation_cache_dir", setting)
-    # also the many small eager programs of model set-up (~25 ms to compile, ~9 ms to load)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    return setting
 
 
 def _positive_int(text: str, message: str) -> int:

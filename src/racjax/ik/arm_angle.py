@@ -6,10 +6,14 @@ orthogonal axes through one point (zero offsets and no fixed rotation between th
 shoulder; one active elbow joint follows, and the tip comes after it. The paper's robot is of
 this kind.
 
-Arm angle psi (../shared/reference-model.md): for a tip r_d, shoulder centre s, d = r_d - s,
+Arm angle psi (the convention of this package): for a tip r_d, shoulder centre s, d = r_d - s,
 n = d / |d|, the elbow lies on the circle ``e(psi) = s + a n + h (cos psi u + sin psi v)`` with
 ``u = normalise(g - (g.n) n)``, ``v = n x u``, reference ``g = (0, 0, -1)`` (``(0, 1, 0)`` when
 |n x g| < 1e-6). psi = 0 puts the elbow lowest; psi grows right-handed about n.
+
+Every arm angle racjax reports (results of the resolver, design, lookup tables, maps, CLI
+output) lies in [0, 2 pi) (:func:`wrap_arm_angle`; :data:`ARM_ANGLE_CONVENTION` is the text
+written into map and lookup files). The IK takes any real psi (it is 2 pi-periodic).
 
 Canonical joint branch: the shoulder angles (t1, t2, t3) solve
 ``E^T R E = Rx(t1) Ry(t2) Rz(sigma t3)`` with ``E = [a1, a2, a1 x a2]`` and t2 in [-pi/2, pi/2];
@@ -29,6 +33,37 @@ from ..rbd.kinematics import axis_angle_matrix, forward_kinematics
 
 REFERENCE_DOWN = (0.0, 0.0, -1.0)
 REFERENCE_FALLBACK = (0.0, 1.0, 0.0)
+TWO_PI = 2.0 * np.pi
+#: the arm-angle convention in words (stored as an attribute of maps and lookup tables)
+ARM_ANGLE_CONVENTION = (
+    "psi = 0: elbow lowest (reference direction -z, or +y when the "
+    "shoulder->tip line is vertical); psi grows right-handed about the "
+    "shoulder->tip line; psi in [0, 2 pi) rad"
+)
+
+
+def wrap_arm_angle(psi):
+    """Arm angle(s) in rad wrapped into [0, 2 pi), the interval of every reported arm angle.
+
+    Works on NumPy and JAX arrays (and Python floats: returns NumPy), elementwise, any shape;
+    NaN stays NaN. Exact (the same bits) for inputs already in [0, 2 pi).
+    """
+    xp = jnp if isinstance(psi, jax.Array) else np
+    psi = xp.asarray(psi)
+    r = xp.mod(psi, TWO_PI)
+    # mod of a tiny negative angle rounds to exactly 2 pi: that is 0 on the circle
+    return xp.where(r >= TWO_PI, xp.zeros_like(r), r)
+
+
+def angle_difference(delta):
+    """Signed circular difference: an angle difference (rad) wrapped into [-pi, pi].
+
+    For comparing or interpolating arm angles across the 0 / 2 pi seam (``angle_difference(a -
+    b)``). NumPy or JAX arrays, elementwise; exact for inputs already in (-pi, pi).
+    """
+    xp = jnp if isinstance(delta, jax.Array) else np
+    delta = xp.asarray(delta)
+    return delta - TWO_PI * xp.round(delta / TWO_PI)
 
 
 def _require_arm(robot: Robot) -> tuple[int, int, int, int]:
@@ -148,7 +183,7 @@ def other_branch(robot: Robot, q: jax.Array) -> jax.Array:
 
 
 def arm_angle_of(robot: Robot, q: jax.Array) -> jax.Array:
-    """Arm angle psi (rad, in (-pi, pi]) of a configuration q (N,) with the passive joints at rest."""
+    """Arm angle psi (rad, in [0, 2 pi)) of a configuration q (N,), passive joints at rest."""
     _, _, _, el = _require_arm(robot)
     frames = forward_kinematics(robot, q)
     s, _ = shoulder_frame(robot)
@@ -157,4 +192,4 @@ def arm_angle_of(robot: Robot, q: jax.Array) -> jax.Array:
     n = _normalise(d)
     u, v = circle_basis(n)
     x = e - s - ((e - s) @ n) * n
-    return jnp.arctan2(x @ v, x @ u)
+    return wrap_arm_angle(jnp.arctan2(x @ v, x @ u))

@@ -11,7 +11,8 @@ node's stored values bit for bit):
 
 * Angles are circular: the corners' angles are unwrapped relative to the nearest corner's,
   ``psi = psi_ref + sum_i w_i wrap(psi_i - psi_ref)``, never averaged across the 2 pi seam the
-  wrong way. The result is wrapped into [-pi, pi].
+  wrong way. The result is wrapped into [0, 2 pi) (:func:`racjax.ik.arm_angle.wrap_arm_angle`),
+  the convention of every reported arm angle.
 * Peak switch: when some corner's best angle differs from the nearest corner's by more than
   ``switch_threshold`` (circular distance, default pi/2), the corners hold their best on
   different robustness peaks (the switch between r_d7 and r_d8 of the paper). Averaging the two
@@ -44,7 +45,7 @@ key                 shape / dtype       meaning
 format              () str              ``"racjax-lookup"``
 version             () int64            layout version, 1
 x, y, z             (nx,), (ny,), (nz,) grid coordinates, m, world frame, strictly increasing
-best_arm_angle      (nx, ny, nz)        best arm angle psi*, rad, in [-pi, pi]; NaN unreachable
+best_arm_angle      (nx, ny, nz)        best arm angle psi*, rad, in [0, 2 pi); NaN unreachable
 best_measure        (nx, ny, nz)        best RAC measure w* (mode 0), m/N; NaN unreachable
 reachable           (nx, ny, nz) uint8  1 where the node holds a valid optimum, else 0
 second_arm_angle    (nx, ny, nz)        arm angle of the second robustness peak, rad; NaN
@@ -59,7 +60,7 @@ arm_angle_conv      () str              the arm-angle convention (text)
 ==================  ==================  ======================================================
 
 A node's value applies to the tip at (x[i], y[j], z[k]). The arm angle is that of
-``../shared/reference-model.md``: psi = 0 puts the elbow lowest (reference -z, or +y for a
+:mod:`racjax.ik.arm_angle`: psi = 0 puts the elbow lowest (reference -z, or +y for a
 vertical shoulder->tip line), psi grows right-handed about the shoulder->tip line.
 """
 
@@ -76,7 +77,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..ik.arm_angle import arm_angle_ik
+from ..ik.arm_angle import (
+    ARM_ANGLE_CONVENTION,
+    angle_difference,
+    arm_angle_ik,
+    wrap_arm_angle,
+)
 from ..model.robot import Robot
 from ..model.structure import find_arm_structure
 from ..model.urdf import parse_urdf
@@ -88,23 +94,12 @@ FLAG_PEAK_SWITCH = 4
 NPZ_FORMAT = "racjax-lookup"
 NPZ_VERSION = 1
 DEFAULT_SWITCH_THRESHOLD = 0.5 * np.pi
-ARM_ANGLE_CONVENTION = (
-    "psi = 0: elbow lowest (reference direction -z, or +y when the "
-    "shoulder->tip line is vertical); psi grows right-handed about the "
-    "shoulder->tip line"
-)
-_TWO_PI = 2.0 * np.pi
-
-
-def _wrap(x: jax.Array) -> jax.Array:
-    """Wrap into [-pi, pi]; exact (bitwise) for inputs already in (-pi, pi)."""
-    return x - _TWO_PI * jnp.round(x / _TWO_PI)
 
 
 class LookupResult(NamedTuple):
     """Result of a table query for T tips (shapes for a batch; drop T for one tip).
 
-    arm_angle: (T,) interpolated best arm angle, rad, in [-pi, pi]; NaN when not valid.
+    arm_angle: (T,) interpolated best arm angle, rad, in [0, 2 pi); NaN when not valid.
     q: (T, N) joint angles from the arm-angle IK at ``arm_angle`` (canonical branch, passive
         joints at equilibrium), rad; NaN when not valid.
     measure: (T,) interpolated best RAC measure w*, m/N; NaN when not valid.
@@ -125,11 +120,11 @@ class LookupTable:
 
     Attributes (leaves):
         x, y, z: (nx,), (ny,), (nz,) strictly increasing grid coordinates, m, world frame.
-        best_arm_angle: (nx, ny, nz) psi* per node, rad, in [-pi, pi]; NaN where unreachable.
+        best_arm_angle: (nx, ny, nz) psi* per node, rad, in [0, 2 pi); NaN where unreachable.
         best_measure: (nx, ny, nz) w* per node, m/N; NaN where unreachable.
         reachable: (nx, ny, nz) bool, the node holds a valid optimum.
         second_arm_angle: (nx, ny, nz) angle of the second robustness peak per node, rad, in
-            [-pi, pi]; NaN where there is none or it is unknown (then peak switches use the
+            [0, 2 pi); NaN where there is none or it is unknown (then peak switches use the
             nearest corner's angle).
         second_measure: (nx, ny, nz) measure at the second peak, m/N; NaN where unknown.
         robot: the :class:`~racjax.Robot` (with an arm-angle IK) for the joint angles.
@@ -168,7 +163,7 @@ class LookupTable:
         """A table from NumPy-like arrays (shapes as in the class docstring).
 
         ``reachable`` defaults to "angle and measure finite"; nodes with a non-finite angle or
-        measure count as unreachable whatever it says. Angles are wrapped into [-pi, pi].
+        measure count as unreachable whatever it says. Angles are wrapped into [0, 2 pi).
         ``second_arm_angle``, ``second_measure`` (optional, NaN where a node has no second
         peak): let queries at peak switches interpolate along the robustness peaks and take
         the better one (module docstring).
@@ -222,8 +217,8 @@ class LookupTable:
             raise ValueError(f"lookup table robot {robot.name!r} has no arm-angle IK: {why}")
         if not (np.isfinite(switch_threshold) and 0 < switch_threshold <= np.pi):
             raise ValueError(f"switch_threshold must be in (0, pi] rad, got {switch_threshold}")
-        psi = np.where(ok, np.asarray(_wrap(jnp.asarray(psi))), np.nan)
-        psi2 = np.where(ok & np.isfinite(psi2), np.asarray(_wrap(jnp.asarray(psi2))), np.nan)
+        psi = np.where(ok, wrap_arm_angle(psi), np.nan)
+        psi2 = np.where(ok & np.isfinite(psi2), wrap_arm_angle(psi2), np.nan)
         w2 = np.where(np.isfinite(psi2), w2, np.nan)
         w = np.where(ok, w, np.nan)
         dt = robot.dtype
@@ -444,7 +439,7 @@ def _switch_angle(table: LookupTable, ix, iy, iz, weight, takes_part, nearest) -
     psi1, w1 = table.best_arm_angle[ix, iy, iz], table.best_measure[ix, iy, iz]
     psi2, w2 = table.second_arm_angle[ix, iy, iz], table.second_measure[ix, iy, iz]
     psi_ref = psi1[nearest]
-    d1, d2 = _wrap(psi1 - psi_ref), _wrap(psi2 - psi_ref)
+    d1, d2 = angle_difference(psi1 - psi_ref), angle_difference(psi2 - psi_ref)
     # peak A (the nearest corner's best): each corner's best or second, whichever is near
     from1 = jnp.abs(d1) <= thr
     from2 = ~from1 & (jnp.abs(d2) <= thr)  # NaN compares False: no second peak
@@ -454,13 +449,13 @@ def _switch_angle(table: LookupTable, ix, iy, iz, weight, takes_part, nearest) -
     # peak B: each corner's other value
     b_psi, b_w = jnp.where(from1, psi2, psi1), jnp.where(from1, w2, w1)
     ref_b = b_psi[nearest]
-    d_b = _wrap(b_psi - ref_b)
+    d_b = angle_difference(b_psi - ref_b)
     b_ok = jnp.all(~takes_part | (jnp.abs(d_b) <= thr)) & jnp.isfinite(ref_b)
     psi_b = ref_b + jnp.sum(jnp.where(takes_part, weight * d_b, 0.0))
     w_b = jnp.sum(jnp.where(takes_part, weight * b_w, 0.0))
     # B needs known measures (NaN second measures: B is never taken)
     take_b = b_ok & jnp.isfinite(w_b) & (~a_ok | (w_b > w_a))
-    return _wrap(jnp.where(take_b, psi_b, jnp.where(a_ok, psi_a, psi_ref)))
+    return wrap_arm_angle(jnp.where(take_b, psi_b, jnp.where(a_ok, psi_a, psi_ref)))
 
 
 def query(table: LookupTable, tip: jax.Array, clamp: bool = False) -> LookupResult:
@@ -490,11 +485,11 @@ def query(table: LookupTable, tip: jax.Array, clamp: bool = False) -> LookupResu
     takes_part = weight > 0
     nearest = jnp.argmax(weight)
     psi_ref = psi_c[nearest]
-    delta = _wrap(psi_c - psi_ref)
+    delta = angle_difference(psi_c - psi_ref)
     thr = table.switch_threshold
     switch = jnp.any(takes_part & (jnp.abs(delta) > thr))
     unreachable = jnp.any(takes_part & ~ok_c)
-    psi = _wrap(psi_ref + jnp.sum(jnp.where(takes_part, weight * delta, 0.0)))
+    psi = wrap_arm_angle(psi_ref + jnp.sum(jnp.where(takes_part, weight * delta, 0.0)))
     psi = jnp.where(switch, _switch_angle(table, ix, iy, iz, weight, takes_part, nearest), psi)
     measure = jnp.sum(jnp.where(takes_part, weight * w_c, 0.0))
     q, ik_ok = arm_angle_ik(table.robot, tip, jnp.where(unreachable, 0.0, psi))

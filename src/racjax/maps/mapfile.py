@@ -33,6 +33,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import h5py
 import numpy as np
 
+from ..ik.arm_angle import ARM_ANGLE_CONVENTION
 from ..model.robot import Robot
 
 if TYPE_CHECKING:
@@ -55,11 +56,6 @@ XYZ_VARIABLES = (
     "best_joint_angles",
     "best_natural_frequency",
     "reachable",
-)
-ARM_ANGLE_CONVENTION = (
-    "psi = 0: elbow lowest (reference direction -z, or +y when the "
-    "shoulder->tip line is vertical); psi grows right-handed about the "
-    "shoulder->tip line; psi_k = 2 pi k / K"
 )
 OBJECTIVE = "best/worst: highest/lowest RAC measure of mode 0 over the K arm angles"
 

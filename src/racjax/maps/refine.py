@@ -11,9 +11,10 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ..ik.arm_angle import wrap_arm_angle
 from ..model.limits import resolve_limits
 from ..model.robot import Robot
-from ..redundancy.resolver import TWO_PI, best_arm_angle
+from ..redundancy.resolver import best_arm_angle
 from .mapfile import XYZ_VARIABLES
 
 #: extra (x, y, z) variables a refined map holds: name -> (units, long_name)
@@ -78,7 +79,7 @@ def make_refine_summary(limits=None, objective: str = "lexicographic"):
 
     def summarise(robot: Robot, tips, arm_angles, result):
         res = best_arm_angle(robot, np.asarray(tips), limits=limits, objective=objective)
-        to_map = lambda a: np.mod(a, TWO_PI)  # NaN stays NaN
+        to_map = wrap_arm_angle  # already in [0, 2 pi): NaN stays NaN
         ok = res.valid
         fields = {
             "best_arm_angle": to_map(res.arm_angle),

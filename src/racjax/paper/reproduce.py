@@ -4,7 +4,7 @@
 waist, draws Figs. 3-9 (plus the closed-loop stability margin of :func:`margin_study`), and
 writes ``summary.json`` / ``summary.md`` with the paper's value beside racjax's.
 
-Conventions (../shared/reference-model.md): the arm angle psi parametrises the elbow circle of
+Conventions (:mod:`racjax.ik.arm_angle`): the arm angle psi parametrises the elbow circle of
 a tip; the paper plots theta4 on the other shoulder branch, so its axis is
 ``paper theta4 = canonical theta4 + pi (mod 2 pi)`` (:func:`paper_theta4`). For the example tips
 theta4 is a strictly increasing function of psi, so a psi sweep traces the paper's theta4 axis
@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..batch.grid import measure_on_grid
-from ..ik.arm_angle import arm_angle_ik, elbow_position, shoulder_frame
+from ..ik.arm_angle import arm_angle_ik, elbow_position, shoulder_frame, wrap_arm_angle
 from ..model.robot import Robot
 from ..model.urdf import paper_config, paper_robot
 from ..rac.measure import rac_measure
@@ -152,7 +152,7 @@ def parabolic_vertex(psi: np.ndarray, w: np.ndarray, i: int) -> float:
 def refine_extrema(
     robot: Robot, tips, psi0, maximise, steps: int = 8, max_step: float = 0.05
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Newton steps on dw/dpsi = 0 for P problems at once; returns (psi (P,), w (P,)).
+    """Newton steps on dw/dpsi = 0 for P problems at once; returns (psi (P,) in [0, 2 pi), w (P,)).
 
     tips (P, 3) m; psi0 (P,) rad; maximise (P,) bool (False: minimise). The slope is
     ``jax.grad`` of the measure through the arm-angle IK, the curvature a central difference of
@@ -189,7 +189,7 @@ def refine_extrema(
             step = np.where(accepted, step, 0.5 * step)
         if np.all(np.abs(np.where(accepted, step, 0.0)) < 1e-12):
             break
-    return np.arctan2(np.sin(psi), np.cos(psi)), w
+    return wrap_arm_angle(psi), w
 
 
 def local_maxima(values: np.ndarray) -> np.ndarray:
@@ -218,7 +218,7 @@ def _configuration_parts(robot: Robot, tip: jax.Array, psi: jax.Array):
 def configuration(robot: Robot, tip, psi: float) -> dict:
     """Joints (canonical and paper branch), elbow, measure and frequency at (tip, psi).
 
-    Keys: psi (rad), q (N,) canonical branch, q_paper (N,) the paper's branch, theta4 (paper,
+    Keys: psi (rad, in [0, 2 pi)), q (N,) canonical branch, q_paper (N,) the paper's branch, theta4 (paper,
     rad), measure (m/N), omega (rad/s), elbow (3,) m, sticks (N + 1, 3) joint origins + tip, m.
     """
     tip = jnp.asarray(tip, robot.dtype)
@@ -232,7 +232,7 @@ def configuration(robot: Robot, tip, psi: float) -> dict:
     q_paper[s2] = np.pi - q_np[s2]
     q_paper[s3] = np.mod(q_np[s3] + np.pi, 2 * np.pi)
     return {
-        "psi": float(psi),
+        "psi": float(wrap_arm_angle(float(psi))),
         "q": q_np,
         "q_paper": q_paper,
         "theta4": float(paper_theta4(robot, q_np)),

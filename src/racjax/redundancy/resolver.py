@@ -1,7 +1,7 @@
 """Arm-angle redundancy resolution (eq. 23): the arm angle psi that maximises the RAC measure.
 
 For each desired tip r_d the self-motion set of a shoulder-elbow arm is the circle of arm angles
-psi (../shared/reference-model.md). :func:`best_arm_angle` finds, per tip,
+psi (:mod:`racjax.ik.arm_angle`). :func:`best_arm_angle` finds, per tip,
 
 * the best arm angle (the global maximum of the objective), its measure and configuration;
 * the second robustness peak (the other local maximum: the paper's "second best configuration"
@@ -52,7 +52,7 @@ from tqdm.auto import tqdm
 
 from ..batch import fast_kernel as fk
 from ..batch.grid import evaluate, resolve_method
-from ..ik.arm_angle import arm_angle_ik, other_branch
+from ..ik.arm_angle import angle_difference, arm_angle_ik, other_branch, wrap_arm_angle
 from ..model.limits import JointLimits, limit_margin, resolve_limits
 from ..model.robot import Robot
 from ..rac.objectives import Objective, as_objective, select, ties
@@ -76,7 +76,10 @@ def _bracket_tol(dtype) -> float:
 class ArmAngleResult(NamedTuple):
     """Per-tip result of :func:`best_arm_angle` (NumPy arrays; T tips, m modes, N joints).
 
-    Angles in rad, wrapped to (-pi, pi]; measures in m/N; NaN where not valid.
+    Angles in rad, in [0, 2 pi) (:func:`racjax.ik.arm_angle.wrap_arm_angle`); measures in m/N.
+    NaN in a float field means "not there": the tip is not valid (unreachable or singular on
+    the whole circle), for the ``second_*`` fields that the objective has a single peak, for
+    ``best_feasible_*`` that no arm angle inside the joint limits was found.
 
     arm_angle, measure: (T,) best arm angle and its objective value (for m = 1 the RAC measure).
     mode_measure, natural_frequency: (T, m) per-mode measure and omega (rad/s) at the best.
@@ -85,7 +88,7 @@ class ArmAngleResult(NamedTuple):
     converged: (T,) the Newton refinement of the best met ``xtol``.
     iterations: (T,) refinement steps taken (the most over the refined peaks and the worst).
     second_arm_angle, second_measure, second_mode_measure: the other local maximum (T,), (T,),
-        (T, m); NaN where the objective has a single peak.
+        (T, m); NaN where the objective has a single peak ("no second peak").
     second_valid: (T,) a second peak exists.
     ambiguous: (T,) best and second are equal within ``tie_tol`` (either is right).
     worst_arm_angle, worst_measure: (T,) global minimum.
@@ -116,11 +119,6 @@ class ArmAngleResult(NamedTuple):
     best_feasible_measure: np.ndarray
     best_feasible_q: np.ndarray
     best_feasible_valid: np.ndarray
-
-
-def _wrap(x: jax.Array) -> jax.Array:
-    """Angle to (-pi, pi]."""
-    return jnp.pi - jnp.mod(jnp.pi - x, TWO_PI)
 
 
 # ------------------------------------------------------------------------------------------
@@ -474,13 +472,13 @@ def _select(
     om_ref = jnp.where(better[..., None], om_ref, stage["om_c"])
     good_ref = jnp.where(better, good_ref, stage["good_c"])
     conv = s.done & active
-    psi = _wrap(x)
+    psi = wrap_arm_angle(x)
     peak_ok, trough_ok = active[:, :P], active[:, P:]
     # Peaks: drop refined duplicates (two bracket maxima that converged to the same point).
     pk_psi, pk_w, pk_ok = psi[:, :P], w_ref[:, :P], peak_ok & good_ref[:, :P]
     for a in range(1, P):
         for b in range(a):
-            same = jnp.abs(_wrap(pk_psi[:, a] - pk_psi[:, b])) < 1e-6
+            same = jnp.abs(angle_difference(pk_psi[:, a] - pk_psi[:, b])) < 1e-6
             pk_ok = pk_ok.at[:, a].set(pk_ok[:, a] & ~(same & pk_ok[:, b]))
     i_best = select(objective, pk_w, pk_ok)
     tr_ok = trough_ok & good_ref[:, P:]
@@ -537,14 +535,14 @@ def _select(
         return jnp.where(keep_a, mid, a), jnp.where(keep_a, b, mid)
 
     lo_b, hi_b = jax.lax.fori_loop(0, 40, bisect, (a_lo, a_lo + h))
-    b_psi = _wrap(jnp.where(inside_lo, lo_b, hi_b))  # the feasible end
+    b_psi = wrap_arm_angle(jnp.where(inside_lo, lo_b, hi_b))  # the feasible end
     marg_b, q_b = _feasibility(robot, limits, tips, b_psi)
     w_b, _, good_b = _measure(robot, route, ctx, b_psi)
     g_idx = jnp.argmax(jnp.where(feas_grid, f_grid, -jnp.inf), axis=1)[:, None]
     g_psi = grid[0][g_idx]
     marg_g, q_g = _feasibility(robot, limits, tips, g_psi)
     w_g, _, good_g = _measure(robot, route, ctx, g_psi)
-    cand_psi = jnp.concatenate([pk_psi, b_psi, _wrap(g_psi)], axis=1)
+    cand_psi = jnp.concatenate([pk_psi, b_psi, wrap_arm_angle(g_psi)], axis=1)
     cand_w = jnp.concatenate([pk_w, w_b, w_g], axis=1)
     cand_q = jnp.concatenate([q_pk, q_b, q_g], axis=1)
     cand_ok = jnp.concatenate(
