@@ -145,9 +145,8 @@ def test_trilinear_matches_scipy_away_from_the_seam(paper):
     table, axes = synthetic(paper, psi, w)
     tips = rng.uniform([0.18, 0.38, -0.22], [0.22, 0.42, -0.18], (25, 3))
     res = table(tips)
-    np.testing.assert_allclose(
-        np.asarray(res.arm_angle), RegularGridInterpolator(axes, psi)(tips), rtol=0, atol=1e-13
-    )
+    expected = np.mod(RegularGridInterpolator(axes, psi)(tips), 2 * np.pi)  # [0, 2 pi)
+    np.testing.assert_allclose(np.asarray(res.arm_angle), expected, rtol=0, atol=1e-13)
     np.testing.assert_allclose(
         np.asarray(res.measure), RegularGridInterpolator(axes, w)(tips), rtol=1e-12
     )
@@ -169,6 +168,26 @@ def test_seam_interpolates_the_short_way(paper):
     np.testing.assert_allclose(wrap(np.asarray(back) - expected), 0, atol=1e-9)
 
 
+def test_zero_two_pi_seam_interpolates_the_short_way(paper):
+    """Corners at 2 pi - 0.1 and 0.1 (0.2 rad apart across the 0 / 2 pi seam of the reported
+    convention): the interpolated angle goes through 0, stays in [0, 2 pi), is never near pi,
+    and is bitwise the stored value at the nodes."""
+    psi = np.empty((2, 2, 2))
+    psi[0], psi[1] = 2 * np.pi - 0.1, 0.1
+    table, _ = synthetic(paper, psi)
+    t = np.array([0.0, 0.25, 0.5, 0.75, 1.0])
+    tips = np.stack([0.18 + 0.04 * t, np.full(5, 0.40), np.full(5, -0.20)], axis=1)
+    res = table(tips)
+    got = np.asarray(res.arm_angle)
+    assert not np.any(np.asarray(res.flags)) and np.all(np.asarray(res.valid))
+    assert np.all((got >= 0) & (got < 2 * np.pi))
+    expected = -0.1 + 0.2 * t  # unwrapped by hand: -0.1, -0.05, 0, 0.05, 0.1
+    np.testing.assert_allclose(wrap(got - expected), 0, atol=1e-13)
+    np.testing.assert_allclose(got[[0, 1, 3, 4]], np.mod(expected[[0, 1, 3, 4]], 2 * np.pi))
+    assert got[2] < 1e-13 or got[2] > 2 * np.pi - 1e-13  # 0 on the circle, not pi
+    assert got[0] == psi[0, 0, 0] and got[4] == psi[1, 0, 0]  # nodes: bit for bit
+
+
 def test_peak_switch_uses_the_nearest_cell_and_flags(paper):
     psi = np.empty((2, 2, 2))
     psi[0], psi[1] = 1.0, -2.0  # 3 rad apart: different peaks
@@ -180,14 +199,16 @@ def test_peak_switch_uses_the_nearest_cell_and_flags(paper):
     flags = np.asarray(res.flags)
     assert flags[0] == FLAG_PEAK_SWITCH and flags[1] == FLAG_PEAK_SWITCH
     assert flags[2] == 0  # at the face x = x0 the other peak's cells take no part
-    np.testing.assert_array_equal(np.asarray(res.arm_angle), [1.0, -2.0, 1.0])
+    np.testing.assert_array_equal(np.asarray(res.arm_angle), np.mod([1.0, -2.0, 1.0], 2 * np.pi))
     np.testing.assert_allclose(np.asarray(res.measure), [-1.6e-3, -2.4e-3, -1e-3], rtol=1e-12)
     assert np.all(np.asarray(res.valid))
     # a threshold above the 3 rad gap averages instead (circularly) and does not flag
     wide, _ = synthetic(paper, psi, w, threshold=np.pi)
     r2 = wide(tips[:1])
     assert int(r2.flags[0]) == 0
-    np.testing.assert_allclose(float(r2.arm_angle[0]), 1.0 + 0.3 * wrap(-3.0), atol=1e-13)
+    np.testing.assert_allclose(
+        float(r2.arm_angle[0]), np.mod(1.0 + 0.3 * wrap(-3.0), 2 * np.pi), atol=1e-13
+    )
 
 
 def test_peak_switch_follows_the_nearest_peak_with_second_peaks(paper):
@@ -202,12 +223,14 @@ def test_peak_switch_follows_the_nearest_peak_with_second_peaks(paper):
     res = table(tips)
     assert np.all(np.asarray(res.flags) == FLAG_PEAK_SWITCH)
     np.testing.assert_allclose(
-        np.asarray(res.arm_angle), [1.0 + 0.3 * (1.2 - 1.0), -2.0 + 0.3 * (-1.8 + 2.0)], atol=1e-13
+        np.asarray(res.arm_angle),
+        np.mod([1.0 + 0.3 * (1.2 - 1.0), -2.0 + 0.3 * (-1.8 + 2.0)], 2 * np.pi),
+        atol=1e-13,
     )
     # at the nodes the stored best comes back unchanged
     np.testing.assert_array_equal(
         np.asarray(table(np.array([[0.18, 0.38, -0.22], [0.22, 0.38, -0.22]])).arm_angle),
-        [1.0, -2.0],
+        np.mod([1.0, -2.0], 2 * np.pi),
     )
     # with the second peaks' measures the better interpolated peak is taken: at t = 0.3 peak
     # A (near x0) interpolates to 0.7 (-3e-3) + 0.3 (-6e-3), peak B to 0.7 (-3.5e-3) +
@@ -218,7 +241,9 @@ def test_peak_switch_follows_the_nearest_peak_with_second_peaks(paper):
     both, _ = synthetic(paper, psi, w, second=second, second_w=second_w)
     r = both(tips)
     np.testing.assert_allclose(
-        np.asarray(r.arm_angle), [-1.8 + 0.3 * (-2.0 + 1.8), -2.0 + 0.3 * (-1.8 + 2.0)], atol=1e-13
+        np.asarray(r.arm_angle),
+        np.mod([-1.8 + 0.3 * (-2.0 + 1.8), -2.0 + 0.3 * (-1.8 + 2.0)], 2 * np.pi),
+        atol=1e-13,
     )
     np.testing.assert_allclose(
         np.asarray(r.measure), [0.7 * -3e-3 + 0.3 * -1e-3, 0.3 * -3e-3 + 0.7 * -1e-3], rtol=1e-12
@@ -285,7 +310,7 @@ def test_hdf5_second_peaks_are_read_when_the_map_has_them(mapped, tmp_path):
     back = LookupTable.from_hdf5(copy)
     got = np.asarray(back.second_arm_angle)
     assert np.isnan(got[0, 0, 0]) and np.isnan(np.asarray(back.second_measure)[0, 0, 0])
-    np.testing.assert_allclose(got.ravel()[1:], wrap(second).ravel()[1:], atol=1e-12)
+    np.testing.assert_array_equal(got.ravel()[1:], second.ravel()[1:])  # [0, 2 pi): as stored
     assert np.all(np.asarray(back.second_measure).ravel()[1:] == -0.05)
 
 

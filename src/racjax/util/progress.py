@@ -1,0 +1,229 @@
+"""Progress on stderr that tells compilation from evaluation.
+
+JAX compiles a jitted program on its first call, which often takes longer than the work itself.
+:class:`Progress` shows ``compiling`` with the elapsed time until the first unit of work is
+reported, then a bar whose rate counts evaluation alone: the seconds JAX spends tracing,
+lowering and compiling (or loading from the persistent cache) while the bar is open are measured
+through :mod:`jax.monitoring` and left out of the rate. :class:`Spinner` is the same display for
+work without a count (elapsed time only).
+
+Use::
+
+    with Progress(total=T, desc="best_arm_angle", unit="tip") as bar:
+        for block in blocks:
+            run(block)
+            bar.update(len(block))
+
+    with Spinner("simulating"):
+        sim = simulate(...)
+
+On a terminal the line is redrawn in place (every ``interval`` s, from a daemon thread); on
+anything else (a log file, a pipe, pytest's capture) it writes one line when compilation ends
+(the first update) and one when the work ends, so logs stay short. ``enabled=False`` writes
+nothing. Both print to ``sys.stderr`` by default (``stream=``). Not for use inside ``jit``.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+
+_COMPILE_EVENTS = ("/jax/core/compile/", "/jax/compilation_cache/cache_retrieval")
+_compile_lock = threading.Lock()
+_compile_total = [0.0]
+_listening = [False]
+
+
+def _on_event(name: str, seconds: float, **_kw) -> None:
+    if name.startswith(_COMPILE_EVENTS):
+        with _compile_lock:
+            _compile_total[0] += float(seconds)
+
+
+def compile_seconds() -> float:
+    """Seconds JAX has spent tracing, lowering and compiling (or loading compiled programs from
+    the persistent cache) in this process since the first :class:`Progress` was opened."""
+    if not _listening[0]:
+        import jax.monitoring
+
+        jax.monitoring.register_event_duration_secs_listener(_on_event)
+        _listening[0] = True
+    with _compile_lock:
+        return _compile_total[0]
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 60:
+        return f"{seconds:.1f} s"
+    m, s = divmod(int(round(seconds)), 60)
+    return f"{m} min {s:02d} s" if m < 60 else f"{m // 60} h {m % 60:02d} min"
+
+
+def _rate(value: float, unit: str) -> str:
+    for scale, prefix in ((1e9, "G"), (1e6, "M"), (1e3, "k")):
+        if value >= scale:
+            return f"{value / scale:.3g} {prefix}{unit}/s"
+    return f"{value:.3g} {unit}/s"
+
+
+class Progress:
+    """A progress bar for ``total`` units (module docstring); a context manager.
+
+    Args:
+        total: units of work (e.g. tips); None: unknown (no percentage or ETA).
+        desc: what is being done, the start of the line.
+        unit: the unit's name, for counts and rates.
+        stream: where to write (default ``sys.stderr``).
+        enabled: False: write nothing (the object still counts).
+        interval: s between redraws on a terminal.
+        tty: force (True) or forbid (False) in-place redrawing; None: ``stream.isatty()``.
+
+    Attributes after :meth:`close`: ``elapsed`` (s, all), ``compile_time`` (s of JAX
+    compilation while open), ``rate`` (units per second of evaluation, compile time excluded;
+    NaN before the first update).
+    """
+
+    _SPIN = "|/-\\"
+
+    def __init__(
+        self,
+        total: int | None = None,
+        desc: str = "",
+        unit: str = "it",
+        *,
+        stream=None,
+        enabled: bool = True,
+        interval: float = 0.25,
+        tty: bool | None = None,
+    ):
+        self.total, self.desc, self.unit = total, desc, unit
+        self.stream = sys.stderr if stream is None else stream
+        self.enabled = enabled
+        self.interval = interval
+        if tty is None:
+            isatty = getattr(self.stream, "isatty", None)
+            tty = bool(isatty and isatty())
+        self.tty = tty
+        self.done = 0
+        self._compile0 = compile_seconds()
+        self._t0 = time.perf_counter()
+        self._first: float | None = None  # time of the first update
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = None
+        self._closed = False
+        self._width = 0
+        self.elapsed = 0.0
+        self.compile_time = 0.0
+        self.rate = float("nan")
+        if self.enabled and self.tty:
+            self._thread = threading.Thread(target=self._loop, daemon=True)
+            self._thread.start()
+        elif self.enabled and total is not None:
+            self._write(f"{desc + ': ' if desc else ''}compiling ({total} {unit} to do)")
+
+    # -- counting ---------------------------------------------------------------------------
+    def update(self, n: int = 1) -> None:
+        """``n`` more units are done (the first call ends the compiling phase)."""
+        with self._lock:
+            first = self._first is None
+            if first:
+                self._first = time.perf_counter()
+            self.done += int(n)
+        if first and self.enabled and not self.tty:
+            self._write(self._line(), final=True)
+
+    def _stats(self, now: float):
+        compile_time = compile_seconds() - self._compile0
+        elapsed = now - self._t0
+        busy = max(elapsed - compile_time, 1e-9)
+        rate = self.done / busy if self._first is not None else float("nan")
+        return elapsed, compile_time, rate
+
+    def _line(self, now: float | None = None, final: bool = False) -> str:
+        now = time.perf_counter() if now is None else now
+        elapsed, compile_time, rate = self._stats(now)
+        head = f"{self.desc}: " if self.desc else ""
+        if self._first is None and not final:
+            spin = self._SPIN[int(elapsed / self.interval) % 4] if self.tty else ""
+            return f"{head}compiling {spin} {_duration(elapsed)}".replace("  ", " ")
+        parts = []
+        if self.total:
+            frac = min(self.done / self.total, 1.0)
+            bar = "#" * int(20 * frac)
+            parts.append(f"[{bar:<20}] {100 * frac:3.0f} % {self.done}/{self.total} {self.unit}")
+        else:
+            parts.append(f"{self.done} {self.unit}")
+        if self._first is not None and rate == rate:
+            parts.append(_rate(rate, self.unit))
+        if compile_time > 0.05:
+            parts.append(f"compile {_duration(compile_time)} (not in the rate)")
+        parts.append(f"{_duration(elapsed)}")
+        if self.total and not final and rate == rate and rate > 0 and self.done < self.total:
+            parts.append(f"ETA {_duration((self.total - self.done) / rate)}")
+        return head + ", ".join(parts)
+
+    # -- drawing ----------------------------------------------------------------------------
+    def _write(self, line: str, final: bool = False) -> None:
+        try:
+            if self.tty:
+                pad = max(self._width - len(line), 0)
+                self.stream.write("\r" + line + " " * pad + ("\n" if final else ""))
+                self._width = 0 if final else len(line)
+            else:
+                self.stream.write(line + "\n")
+            self.stream.flush()
+        except (OSError, ValueError):  # a closed stream: progress is not worth an error
+            pass
+
+    def _loop(self) -> None:
+        while not self._stop.wait(self.interval):
+            with self._lock:
+                line = self._line()
+            self._write(line)
+
+    def close(self) -> None:
+        """Stop redrawing and write the final line (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+        now = time.perf_counter()
+        self.elapsed, self.compile_time, self.rate = self._stats(now)
+        if self.enabled:
+            self._write(self._line(now, final=True), final=True)
+
+    def __enter__(self) -> Progress:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class Spinner(Progress):
+    """Elapsed time (and JAX compile time) for work without a count; a context manager.
+
+    ``Spinner("simulating")`` shows ``simulating ... 12.3 s (compile 4.1 s)`` and ends with
+    ``simulating: done in 25.0 s (compile 4.1 s)``. Arguments as for :class:`Progress`
+    (no ``total``).
+    """
+
+    def __init__(self, desc: str = "", **kwargs):
+        super().__init__(None, desc, **kwargs)
+        if self.enabled and not self.tty:
+            self._write(f"{desc} ...")
+
+    def update(self, n: int = 1) -> None:  # nothing to count
+        pass
+
+    def _line(self, now: float | None = None, final: bool = False) -> str:
+        now = time.perf_counter() if now is None else now
+        elapsed, compile_time, _ = self._stats(now)
+        extra = f" (compile {_duration(compile_time)})" if compile_time > 0.05 else ""
+        if final:
+            return f"{self.desc}: done in {_duration(elapsed)}{extra}"
+        spin = self._SPIN[int(elapsed / self.interval) % 4]
+        return f"{self.desc} {spin} {_duration(elapsed)}{extra}"
