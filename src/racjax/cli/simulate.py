@@ -4,7 +4,8 @@ The configuration is the arm-angle IK solution of ``--tip`` at ``--arm-angle`` (
 ``worst``: the maximum / minimum of the RAC measure on the elbow circle, or a value in rad).
 The arm starts at rest with its tip displaced by ``--offset`` (active joints moved by
 ``J_v^+ offset``, passive joints at equilibrium) and the full nonlinear dynamics are integrated
-with diffrax (:func:`racjax.simulation.simulate`).
+with diffrax (:func:`racjax.simulation.simulate`). Arm angles are reported in [0, 2 pi) rad.
+A spinner on stderr shows the elapsed (and compile) time of each stage.
 """
 
 from __future__ import annotations
@@ -15,6 +16,8 @@ import os
 
 import numpy as np
 
+from ..ik.arm_angle import wrap_arm_angle
+from ..util.progress import Spinner
 from .main import CliError
 
 
@@ -24,9 +27,10 @@ def register(subparsers) -> None:
         help="closed-loop simulation of the eq. 24 controller (HDF5)",
         description="Integrate M(q) q'' + h + g = tau with the passive torque of eq. 2 and the "
         "Jacobian-transpose PD controller of eq. 24 (gravity compensated) from a release near "
-        "the desired tip; write t, q, qd and the tip error to HDF5.",
+        "the desired tip; write t, q, qd and the tip error to HDF5. Arm angles in [0, 2 pi) rad.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("--robot", default="paper", help="'paper' (default) or a URDF file")
+    p.add_argument("--robot", default="paper", help="'paper' or a URDF file")
     p.add_argument(
         "--passive",
         action="append",
@@ -40,36 +44,46 @@ def register(subparsers) -> None:
         type=float,
         default=[0.2, 0.4, -0.2],
         metavar=("X", "Y", "Z"),
-        help="desired tip r_d, m (default 0.2 0.4 -0.2)",
+        help="desired tip r_d, m (world frame: x lateral, y forward, z up)",
     )
     p.add_argument(
         "--arm-angle",
         default="best",
         metavar="best|worst|PSI",
-        help="arm angle: best / worst by the RAC measure, or psi in rad",
+        help="arm angle: best / worst by the RAC measure on the elbow circle, or psi in rad "
+        "(any real; reported in [0, 2 pi))",
     )
-    p.add_argument("--duration", type=float, default=0.5, metavar="T", help="s (default 0.5)")
-    p.add_argument("--samples", type=int, default=1001, help="output samples (default 1001)")
+    p.add_argument("--duration", type=float, default=0.5, metavar="T", help="simulated time, s")
+    p.add_argument("--samples", type=int, default=1001, help="output samples")
     p.add_argument(
         "--offset",
         nargs=3,
         type=float,
         default=None,
         metavar=("DX", "DY", "DZ"),
-        help="initial tip offset, m (default 2 mm along (1, 1, -1))",
+        help="initial tip offset, m (None: 2 mm along (1, 1, -1))",
     )
-    p.add_argument("--kp", type=float, default=None, help="task stiffness Kp, N/m (default 8e4)")
-    p.add_argument("--kv", type=float, default=None, help="task damping Kv, N s/m (default 2.4e3)")
-    p.add_argument("--solver", default="tsit5", choices=("tsit5", "dopri5", "dopri8", "kvaerno5"))
-    p.add_argument("--rtol", type=float, default=1e-8, help="relative tolerance (default 1e-8)")
-    p.add_argument("--atol", type=float, default=1e-10, help="absolute tolerance (default 1e-10)")
+    p.add_argument(
+        "--kp", type=float, default=None, help="task stiffness Kp, N/m (None: the paper's 8e4)"
+    )
+    p.add_argument(
+        "--kv", type=float, default=None, help="task damping Kv, N s/m (None: the paper's 2.4e3)"
+    )
+    p.add_argument(
+        "--solver",
+        default="tsit5",
+        choices=("tsit5", "dopri5", "dopri8", "kvaerno5"),
+        help="diffrax solver",
+    )
+    p.add_argument("--rtol", type=float, default=1e-8, help="relative tolerance")
+    p.add_argument("--atol", type=float, default=1e-10, help="absolute tolerance")
     p.add_argument("--plot", action="store_true", help="also draw the error (PNG beside --out)")
     p.add_argument("--out", required=True, metavar="FILE.h5", help="output trajectory")
     p.set_defaults(func=run)
 
 
 def resolve_arm_angle(robot, tip: np.ndarray, spec: str, sweep_points: int = 720) -> float:
-    """psi (rad) for ``best``, ``worst`` or a number; CliError otherwise."""
+    """psi (rad, in [0, 2 pi)) for ``best``, ``worst`` or a number; CliError otherwise."""
     from ..paper.reproduce import extremes, sweep
 
     if spec in ("best", "worst"):
@@ -84,7 +98,11 @@ def resolve_arm_angle(robot, tip: np.ndarray, spec: str, sweep_points: int = 720
         raise CliError(f"--arm-angle {spec!r}: expected best, worst or a number (rad)") from None
     if not math.isfinite(psi):
         raise CliError(f"--arm-angle {spec!r} is not finite")
-    return psi
+    return float(wrap_arm_angle(psi))
+
+
+def _vec(x) -> str:
+    return "[" + ", ".join(f"{float(v):g}" for v in np.asarray(x).reshape(-1)) + "]"
 
 
 def write_h5(path: str, sim, robot, meta: dict) -> None:
@@ -116,13 +134,11 @@ def write_h5(path: str, sim, robot, meta: dict) -> None:
 
 
 def plot(path_png: str, sim, title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # a bare Figure: no pyplot, no GUI backend
 
     err = np.linalg.norm(sim.tip_error, axis=1)
-    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(6.4, 5.6), sharex=True)
+    fig = Figure(figsize=(6.4, 5.6))
+    ax1, ax2 = fig.subplots(2, 1, sharex=True)
     for j, lab in enumerate("xyz"):
         ax1.plot(sim.t, 1e3 * sim.tip_error[:, j], lw=1, label=f"e_{lab}")
     ax1.set_ylabel("tip error r − r_d (mm)")
@@ -136,7 +152,6 @@ def plot(path_png: str, sim, title: str) -> None:
     ax2.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path_png, dpi=150)
-    plt.close(fig)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -169,7 +184,9 @@ def run(args: argparse.Namespace) -> int:
     tip = np.asarray(args.tip, np.float64)
     if not np.all(np.isfinite(tip)):
         raise CliError(f"--tip {args.tip}: not finite")
-    psi = resolve_arm_angle(robot, tip, args.arm_angle)
+    searching = args.arm_angle in ("best", "worst")
+    with Spinner(f"{args.arm_angle} arm angle on the elbow circle", enabled=searching):
+        psi = resolve_arm_angle(robot, tip, args.arm_angle)
     q_d, ok = arm_angle_ik(robot, jnp.asarray(tip), psi)
     if not bool(ok):
         raise CliError(f"--tip {tip.tolist()} is out of reach of {robot.name!r}")
@@ -180,18 +197,19 @@ def run(args: argparse.Namespace) -> int:
     )
     q0 = release_state(robot, q_d, offset)
     try:
-        sim = simulate(
-            robot,
-            tip,
-            q0,
-            duration=args.duration,
-            samples=args.samples,
-            Kp=Kp,
-            Kv=Kv,
-            solver=args.solver,
-            rtol=args.rtol,
-            atol=args.atol,
-        )
+        with Spinner(f"simulating {args.duration:g} s of the closed loop"):
+            sim = simulate(
+                robot,
+                tip,
+                q0,
+                duration=args.duration,
+                samples=args.samples,
+                Kp=Kp,
+                Kv=Kv,
+                solver=args.solver,
+                rtol=args.rtol,
+                atol=args.atol,
+            )
     except RuntimeError as exc:
         raise CliError(str(exc)) from None
     eig = closed_loop_eigenvalues(robot, q_d, Kp, Kv)
@@ -219,17 +237,20 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"cannot write {out!r}: {exc}") from None
     err = np.linalg.norm(sim.tip_error, axis=1)
     msg = (
-        f"wrote {out}: {sim.t.size} samples over {sim.t[-1]:.3g} s, {sim.stats['num_steps']} "
-        f"solver steps; tip error {err[0]:.3g} m -> {err[-1]:.3g} m; linearised max Re "
-        f"{eig.max_real:.3g} 1/s ({'stable' if eig.max_real < 0 else 'unstable'})"
+        f"wrote {out}: arm angle psi = {psi:.3f} rad ({args.arm_angle}; in [0, 2 pi)), paper "
+        f"theta4 = {meta['theta4_paper']:.3f} rad; {sim.t.size} samples over {sim.t[-1]:.3g} s, "
+        f"{sim.stats['num_steps']} solver steps; tip error {err[0]:.3g} m -> {err[-1]:.3g} m; "
+        f"linearised max Re {eig.max_real:.3g} 1/s "
+        f"({'stable' if eig.max_real < 0 else 'unstable'})"
     )
     if args.plot:
         png = os.path.splitext(out)[0] + ".png"
         plot(
             png,
             sim,
-            f"{robot.name}: r_d = {tip.tolist()} m, psi = {psi:.3f} rad "
-            f"({args.arm_angle}), Kp = {Kp:.3g} N/m, Kv = {Kv:.3g} N s/m",
+            f"{robot.name}: r_d = {_vec(tip)} m, psi = {psi:.3f} rad ({args.arm_angle})\n"
+            f"Kp = {Kp:.3g} N/m, Kv = {Kv:.3g} N s/m, linearised max Re λ = "
+            f"{eig.max_real:.3g} 1/s",
         )
         msg += f"; plot {png}"
     print(msg)

@@ -48,7 +48,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from tqdm.auto import tqdm
 
 from ..batch import fast_kernel as fk
 from ..batch.grid import evaluate, resolve_method
@@ -56,6 +55,7 @@ from ..ik.arm_angle import angle_difference, arm_angle_ik, other_branch, wrap_ar
 from ..model.limits import JointLimits, limit_margin, resolve_limits
 from ..model.robot import Robot
 from ..rac.objectives import Objective, as_objective, select, ties
+from ..util.progress import Progress
 
 TWO_PI = 2.0 * np.pi
 #: candidate extrema per tip refined in the main pass (most tips have at most 2 peaks and 2
@@ -602,7 +602,9 @@ def best_arm_angle(
         num_boundaries: feasible-arc boundaries refined per tip (with limits).
         chunk: tips per jitted call (the last chunk is padded).
         method: ``"auto"``, ``"fast"`` or ``"generic"`` measure route (:mod:`racjax.batch.grid`).
-        progress: a tqdm bar on stderr (tips, rate, ETA) for long batches.
+        progress: a :class:`racjax.util.progress.Progress` bar on stderr: "compiling" with the
+            elapsed time until the first chunk is done, then tips, rate (tips/s of evaluation,
+            compile time excluded) and ETA.
 
     Returns:
         :class:`ArmAngleResult` of NumPy arrays.
@@ -669,7 +671,7 @@ def best_arm_angle(
         return ArmAngleResult(**{name: empty[name][:0] for name in ArmAngleResult._fields})
     # One chunk ahead: stage 1 of chunk k + 1 runs while the host waits for chunk k.
     parts = []
-    bar = tqdm(total=T, unit="tip", desc="best_arm_angle", disable=not progress)
+    bar = Progress(T, "best_arm_angle", "tip", enabled=bool(progress))
     ahead = start(tips[:chunk])
     for s0 in range(chunk, T + chunk, chunk):
         nxt = start(tips[s0 : s0 + chunk]) if s0 < T else None

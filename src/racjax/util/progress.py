@@ -25,6 +25,7 @@ nothing. Both print to ``sys.stderr`` by default (``stream=``). Not for use insi
 
 from __future__ import annotations
 
+import math
 import sys
 import threading
 import time
@@ -56,7 +57,7 @@ def compile_seconds() -> float:
 def _duration(seconds: float) -> str:
     if seconds < 60:
         return f"{seconds:.1f} s"
-    m, s = divmod(int(round(seconds)), 60)
+    m, s = divmod(round(seconds), 60)
     return f"{m} min {s:02d} s" if m < 60 else f"{m // 60} h {m % 60:02d} min"
 
 
@@ -155,12 +156,12 @@ class Progress:
             parts.append(f"[{bar:<20}] {100 * frac:3.0f} % {self.done}/{self.total} {self.unit}")
         else:
             parts.append(f"{self.done} {self.unit}")
-        if self._first is not None and rate == rate:
+        if self._first is not None and math.isfinite(rate):
             parts.append(_rate(rate, self.unit))
         if compile_time > 0.05:
             parts.append(f"compile {_duration(compile_time)} (not in the rate)")
         parts.append(f"{_duration(elapsed)}")
-        if self.total and not final and rate == rate and rate > 0 and self.done < self.total:
+        if self.total and not final and math.isfinite(rate) and rate > 0 and self.done < self.total:
             parts.append(f"ETA {_duration((self.total - self.done) / rate)}")
         return head + ", ".join(parts)
 
@@ -183,6 +184,16 @@ class Progress:
                 line = self._line()
             self._write(line)
 
+    def note(self, message: str) -> None:
+        """Write ``message`` on a line of its own (above the redrawn line on a terminal)."""
+        if not self.enabled:
+            return
+        with self._lock:
+            if self.tty and self._width:
+                self.stream.write("\r" + " " * self._width + "\r")
+                self._width = 0
+            self._write(message, final=True) if self.tty else self._write(message)
+
     def close(self) -> None:
         """Stop redrawing and write the final line (idempotent)."""
         if self._closed:
@@ -196,7 +207,7 @@ class Progress:
         if self.enabled:
             self._write(self._line(now, final=True), final=True)
 
-    def __enter__(self) -> Progress:
+    def __enter__(self):
         return self
 
     def __exit__(self, *exc) -> None:
