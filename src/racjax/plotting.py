@@ -1,8 +1,14 @@
-"""Figures of workspace maps: heat maps of one plane of an HDF5 map (:mod:`racjax.maps.runner`).
+"""Figures of workspace maps: heat maps of one plane of an HDF5 map (:mod:`racjax.maps.runner`)
+and a 3-D view of a whole map (:func:`plot_map_3d`).
 
-The best RAC measure (m/N, <= 0; 0 is the robust arm configuration) uses a sequential colormap;
-the best arm angle uses the cyclic ``twilight`` colormap over [0, 2 pi), so psi = 0 and
-psi = 2 pi get the same colour. Maps of ``--resolver projected-gradient`` have no arm angle:
+The best RAC measure (m/N, <= 0; 0 is the robust arm configuration) uses a sequential colormap
+on a scale chosen for the data (:func:`measure_norm`): most of a workspace has w close to 0 with
+a long tail of poor cells, so a linear scale paints most of a plane in the top colour. ``auto``
+takes a symmetric-log scale (linear within a threshold of 0, logarithmic beyond: every decade
+of |w| gets its share of the colours) when the values span more than a decade, else a linear
+one; ``quantile`` clips the scale at the 2 % quantile (the poorest 2 % drawn in the bottom
+colour, marked by the colour bar's arrow). The best arm angle uses the cyclic ``twilight``
+colormap over [0, 2 pi), so psi = 0 and psi = 2 pi get the same colour. Maps of ``--resolver projected-gradient`` have no arm angle:
 their second panel is the lowest natural frequency at the best configuration. Unreachable (or
 not yet computed; for projected-gradient maps: not converged) cells are drawn grey and named in
 a legend.
@@ -13,11 +19,16 @@ from __future__ import annotations
 import os
 
 import matplotlib
+import matplotlib.cm
+import matplotlib.colors
 import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
 from .maps.runner import MapSlice, open_map, read_slice
+
+#: colour scales of the best measure (:func:`measure_norm`)
+SCALES = ("auto", "linear", "symlog", "quantile")
 
 UNREACHABLE_COLOUR = "0.78"
 AXIS_NAMES = {"x": "x (lateral)", "y": "y (forward)", "z": "z (up)"}
@@ -51,9 +62,58 @@ def _edges(values: np.ndarray) -> np.ndarray:
     return np.concatenate([[2 * values[0] - mid[0]], mid, [2 * values[-1] - mid[-1]]])
 
 
-def plot_slice(data: MapSlice, title: str | None = None) -> Figure:
+def measure_norm(values, scale: str = "auto", vmax: float = 0.0):
+    """A colour normalisation for best measures (m/N, <= 0; NaN ignored) and its description.
+
+    ``scale``: ``"linear"`` (min .. vmax), ``"symlog"`` (linear within ``linthresh`` of 0, the
+    5 % quantile of the nonzero |w|, log beyond), ``"quantile"`` (linear from the 2 % quantile
+    to vmax; lower values clipped) or ``"auto"`` (symlog when max |w| / median |w| > 10, else
+    linear). Returns (norm, extend, words): ``extend`` for the colour bar ("min" when values
+    are clipped, else "neither"), ``words`` the scale in a few words for the label.
+    """
+    if scale not in SCALES:
+        raise ValueError(f"scale must be one of {', '.join(SCALES)}, got {scale!r}")
+    w = np.asarray(values, float)
+    w = w[np.isfinite(w)]
+    if w.size == 0:
+        return matplotlib.colors.Normalize(-1.0, vmax), "neither", "linear"
+    lo = float(w.min())
+    mag = np.abs(w[w < vmax])
+    if lo >= vmax or mag.size == 0:  # nothing below the top: a tiny linear range
+        return matplotlib.colors.Normalize(vmax - RAC_TOL, vmax), "neither", "linear"
+    if scale == "auto":
+        scale = "symlog" if mag.max() > 10 * np.median(mag) else "linear"
+    if scale == "linear":
+        return matplotlib.colors.Normalize(lo, vmax), "neither", "linear"
+    if scale == "quantile":
+        q = float(np.quantile(w, 0.02))
+        q = q if q < vmax else lo
+        return (
+            matplotlib.colors.Normalize(q, vmax),
+            "min" if q > lo else "neither",
+            "linear from the 2 % quantile",
+        )
+    linthresh = float(np.quantile(mag, 0.05))
+    linthresh = max(linthresh, mag.max() * 1e-6, np.finfo(float).tiny)
+    return (
+        matplotlib.colors.SymLogNorm(linthresh, linscale=0.5, vmin=lo, vmax=vmax, base=10),
+        "neither",
+        f"symlog, linear within {linthresh:.2g}",
+    )
+
+
+def slice_outside(coords, value: float) -> bool:
+    """Whether ``value`` (m) lies outside the grid ``coords`` (n,) by more than half a spacing
+    (0.01 m for a single plane): no grid plane is near it."""
+    c = np.sort(np.asarray(coords, float))
+    half = 0.5 * float(np.min(np.diff(c))) if c.size > 1 else 0.01
+    return bool(value < c[0] - half - 1e-12 or value > c[-1] + half + 1e-12)
+
+
+def plot_slice(data: MapSlice, title: str | None = None, scale: str = "auto") -> Figure:
     """Two heat maps of a :class:`~racjax.maps.runner.MapSlice` (:data:`PANELS`: best measure and
-    best arm angle, or for a projected-gradient map the lowest natural frequency at the best)."""
+    best arm angle, or for a projected-gradient map the lowest natural frequency at the best);
+    ``scale``: the best measure's colour scale (:func:`measure_norm`)."""
     reach = data.fields["reachable"] == 1
     complete = bool(data.attrs.get("complete", 0))
     kind = "projected-gradient" if "best_arm_angle" not in data.fields else "arm-angle"
@@ -71,12 +131,19 @@ def plot_slice(data: MapSlice, title: str | None = None) -> Figure:
             field = field[..., 0]
         values = np.ma.masked_where(~reach | ~np.isfinite(field), field)
         panel_title = label
+        extend, norm = "neither", None
         if name == "best_measure" and values.count() and np.ma.min(values) >= -RAC_TOL:
             # every cell a RAC (e.g. redundancy > 1): a scale of rounding noise would mislead
             vmin = -RAC_TOL
             panel_title = f"{label}\nevery cell a RAC: |w| <= {RAC_TOL:g} m/N"
-        mesh = ax.pcolormesh(he, ve, values.T, cmap=cmap, vmin=vmin, vmax=vmax, shading="flat")
-        bar = fig.colorbar(mesh, ax=ax, shrink=0.9)
+        elif name == "best_measure":
+            norm, extend, words = measure_norm(values.compressed(), scale, vmax)
+            panel_title = f"{label}\ncolour scale: {words}"
+        if norm is None:
+            mesh = ax.pcolormesh(he, ve, values.T, cmap=cmap, vmin=vmin, vmax=vmax, shading="flat")
+        else:
+            mesh = ax.pcolormesh(he, ve, values.T, cmap=cmap, norm=norm, shading="flat")
+        bar = fig.colorbar(mesh, ax=ax, shrink=0.9, extend=extend)
         bar.set_label(f"{label} ({data.units[name]})")
         if name == "best_arm_angle":
             bar.set_ticks(np.linspace(0, 2 * np.pi, 5))
@@ -104,12 +171,18 @@ def plot_slice(data: MapSlice, title: str | None = None) -> Figure:
     return fig
 
 
+def _map_kind(f) -> str:
+    kind = f.attrs.get("resolver", "arm-angle")
+    return kind.decode() if isinstance(kind, bytes) else str(kind)
+
+
 def plot_map(
     path: str | os.PathLike,
     axis: str = "z",
     value: float | None = None,
     out: str | os.PathLike | None = None,
     dpi: int = 120,
+    scale: str = "auto",
 ) -> tuple[Figure, MapSlice]:
     """Read the plane ``axis = value`` (nearest grid plane) of a map and draw it.
 
@@ -117,16 +190,141 @@ def plot_map(
         path: HDF5 map written by :func:`racjax.maps.runner.map_workspace`.
         axis, value: the plane, m (value None: the middle plane).
         out: PNG (or any Matplotlib format) to write; None: only return the figure.
+        scale: colour scale of the best measure (:func:`measure_norm`).
 
     Returns:
         (figure, the :class:`~racjax.maps.runner.MapSlice` drawn, whose ``value`` is the plane taken)
+
+    Raises:
+        ValueError: ``value`` outside the grid (more than half a spacing beyond its last plane),
+            a bad ``scale``, or a file that is not a map.
     """
+    if scale not in SCALES:
+        raise ValueError(f"scale must be one of {', '.join(SCALES)}, got {scale!r}")
     with open_map(path) as f:
-        kind = f.attrs.get("resolver", "arm-angle")
-        kind = kind.decode() if isinstance(kind, bytes) else str(kind)
+        kind = _map_kind(f)
+        if value is not None and axis in ("x", "y", "z"):
+            coords = f[axis][...]
+            if slice_outside(coords, value):
+                raise ValueError(
+                    f"slice {axis} = {value:g} m is outside the map's grid ({axis} from "
+                    f"{float(np.min(coords)):g} to {float(np.max(coords)):g} m)"
+                )
     names = tuple(p[0] for p in PANELS.get(kind, PANELS["arm-angle"])) + ("reachable",)
     data = read_slice(path, axis, value, names)
-    fig = plot_slice(data)
+    fig = plot_slice(data, scale=scale)
     if out is not None:
         fig.savefig(os.fspath(out), dpi=dpi)
     return fig, data
+
+
+#: most planes stacked in the 3-D view (evenly chosen along the axis)
+MAX_LAYERS = 7
+
+
+def plot_map_3d(
+    path: str | os.PathLike,
+    axis: str = "z",
+    out: str | os.PathLike | None = None,
+    dpi: int = 120,
+    scale: str = "auto",
+    layers: int = MAX_LAYERS,
+) -> Figure:
+    """A 3-D view of a whole map: planes of the best measure stacked along ``axis``.
+
+    Up to ``layers`` grid planes (evenly spread, both ends included) are drawn as coloured,
+    semi-transparent sheets at their height, with a common colour scale (:func:`measure_norm`
+    over the whole map); unreachable cells are left out. Beside it: the fraction of reachable
+    cells and the mean best measure per plane, so that the best heights read off directly.
+
+    Args:
+        path: HDF5 map; axis: "x", "y" or "z", the stacking axis; out: image to write;
+        scale: colour scale; layers: most planes drawn (>= 1).
+
+    Returns:
+        the figure (a bare Matplotlib Figure).
+    """
+    if axis not in ("x", "y", "z"):
+        raise ValueError(f"axis must be x, y or z, got {axis!r}")
+    if scale not in SCALES:
+        raise ValueError(f"scale must be one of {', '.join(SCALES)}, got {scale!r}")
+    if layers < 1:
+        raise ValueError(f"layers must be >= 1, got {layers}")
+    with open_map(path) as f:
+        coords = {a: np.asarray(f[a][...], float) for a in "xyz"}
+        w = np.asarray(f["best_measure"][...], float)
+        if w.ndim == 4:
+            w = w[..., 0]
+        reach = np.asarray(f["reachable"][...]) == 1
+        attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
+    w = np.where(reach & np.isfinite(w), w, np.nan)
+    k_axis = "xyz".index(axis)
+    h, v = [a for a in "xyz" if a != axis]
+    n = coords[axis].size
+    picks = np.unique(np.round(np.linspace(0, n - 1, min(layers, n))).astype(int))
+    finite = w[np.isfinite(w)]
+    if finite.size and finite.min() >= -RAC_TOL:
+        norm, extend, words = matplotlib.colors.Normalize(-RAC_TOL, 0.0), "neither", "linear"
+    else:
+        norm, extend, words = measure_norm(finite, scale, 0.0)
+    cmap = matplotlib.colormaps["viridis"]
+    fig = Figure(figsize=(13, 6.2), layout="constrained")
+    grid = fig.add_gridspec(2, 2, width_ratios=(2.2, 1))
+    ax = fig.add_subplot(grid[:, 0], projection="3d")
+    he, ve = _edges(coords[h]), _edges(coords[v])
+    H, V = np.meshgrid(he, ve, indexing="ij")
+    for k in picks:
+        plane = np.take(w, k, axis=k_axis)  # (H, V)
+        colours = cmap(norm(np.nan_to_num(plane, nan=0.0)))
+        colours[..., 3] = np.where(np.isfinite(plane), 0.85, 0.0)
+        level = np.full(H.shape, coords[axis][k])
+        xyz = {h: H, v: V, axis: level}
+        ax.plot_surface(
+            xyz["x"],
+            xyz["y"],
+            xyz["z"],
+            facecolors=colours,
+            shade=False,
+            rstride=1,
+            cstride=1,
+            linewidth=0,
+            antialiased=False,
+        )
+    ax.set_xlabel(f"{AXIS_NAMES['x']} (m)")
+    ax.set_ylabel(f"{AXIS_NAMES['y']} (m)")
+    ax.set_zlabel(f"{AXIS_NAMES['z']} (m)")
+    for a, setter in zip("xyz", (ax.set_xlim, ax.set_ylim, ax.set_zlim)):
+        e = _edges(coords[a])
+        setter(e[0], e[-1])
+    ax.set_box_aspect(tuple(max(np.ptp(_edges(coords[a])), 1e-3) for a in "xyz"))
+    ax.view_init(elev=22, azim=-60)
+    mappable = matplotlib.cm.ScalarMappable(norm=norm, cmap=cmap)
+    bar = fig.colorbar(mappable, ax=ax, shrink=0.7, extend=extend, pad=0.08)
+    bar.set_label(f"best RAC measure $w_1$ (m/N; {words})")
+    ax.set_title(f"{len(picks)} of {n} {axis} planes (unreachable cells left out)", fontsize=10)
+    # per-plane statistics along the stacking axis
+    other = tuple(i for i in range(3) if i != k_axis)
+    frac = np.mean(np.isfinite(w), axis=other)
+    with np.errstate(invalid="ignore"):
+        mean = np.where(
+            frac > 0, np.nanmean(np.where(np.isfinite(w), w, np.nan), axis=other), np.nan
+        )
+    ax1 = fig.add_subplot(grid[0, 1])
+    ax1.plot(coords[axis], 100 * frac, "k.-")
+    ax1.set_ylabel("reachable cells (%)")
+    ax1.set_xlabel(f"{AXIS_NAMES[axis]} (m)")
+    ax1.grid(alpha=0.3)
+    ax2 = fig.add_subplot(grid[1, 1])
+    ax2.plot(coords[axis], mean, ".-", color="tab:green")
+    ax2.set_ylabel("mean best $w_1$ of the plane (m/N)")
+    ax2.set_xlabel(f"{AXIS_NAMES[axis]} (m)")
+    ax2.grid(alpha=0.3)
+    complete = bool(attrs.get("complete", 0))
+    robot = attrs.get("robot_name", "robot")
+    fig.suptitle(
+        f"RAC map of {robot}{'' if complete else ' (UNFINISHED)'}: best measure in 3-D, "
+        f"{int(np.isfinite(w).sum())}/{w.size} cells reachable"
+    )
+    if out is not None:
+        fig.savefig(os.fspath(out), dpi=dpi)
+    return fig

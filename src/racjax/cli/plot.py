@@ -1,4 +1,5 @@
-"""``racjax plot``: heat maps of one plane of a map (best measure and best arm angle)."""
+"""``racjax plot``: heat maps of one plane of a map (best measure and best arm angle), or with
+``--3d`` a 3-D view of the whole map (stacked planes of the best measure)."""
 
 from __future__ import annotations
 
@@ -7,20 +8,47 @@ import math
 
 from .main import CliError
 
+#: the best measure's colour scales (racjax.plotting.SCALES; listed here so that the parser
+#: does not import Matplotlib)
+SCALES = ("auto", "linear", "symlog", "quantile")
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "plot",
         help="draw best measure / best arm angle heat maps of a map slice",
         description="Draw the best RAC measure and the best arm angle on one plane of a map "
-        "(the grid plane nearest to the requested value; the figure says which).",
+        "(the grid plane nearest to the requested value; the figure says which), or with --3d "
+        "the best measure of the whole map as stacked planes in 3-D.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("map", metavar="FILE.h5", help="map written by racjax map")
     p.add_argument(
         "--slice",
         default=None,
         metavar="AXIS=VALUE",
-        help="plane, e.g. z=-0.2 (m; default: the middle z plane)",
+        help="plane, e.g. z=-0.2 (m; None: the middle z plane); a value outside the grid is "
+        "refused",
+    )
+    p.add_argument(
+        "--scale",
+        default="auto",
+        choices=SCALES,
+        help="colour scale of the best measure: auto (symlog when |w| spans more than a "
+        "decade, else linear), linear, symlog (linear near 0, log beyond) or quantile (linear "
+        "from the 2 %% quantile up)",
+    )
+    p.add_argument(
+        "--3d",
+        dest="three_d",
+        action="store_true",
+        help="a 3-D view of the whole map: planes of the best measure stacked along --stack",
+    )
+    p.add_argument(
+        "--stack",
+        default="z",
+        choices=("x", "y", "z"),
+        help="with --3d: the axis the planes are stacked along",
     )
     p.add_argument("--out", required=True, metavar="FILE.png", help="image to write")
     p.set_defaults(func=run)
@@ -45,11 +73,20 @@ def parse_slice(text: str | None) -> tuple[str, float | None]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..plotting import plot_map
+    from ..plotting import plot_map, plot_map_3d
 
+    if args.three_d:
+        if args.slice is not None:
+            raise CliError("--3d draws the whole map: use --stack AXIS instead of --slice")
+        try:
+            plot_map_3d(args.map, args.stack, out=args.out, scale=args.scale)
+        except (ValueError, OSError) as exc:
+            raise CliError(str(exc).splitlines()[0]) from None
+        print(f"wrote {args.out}: 3-D view, planes stacked along {args.stack}")
+        return 0
     axis, value = parse_slice(args.slice)
     try:
-        _, data = plot_map(args.map, axis, value, out=args.out)
+        _, data = plot_map(args.map, axis, value, out=args.out, scale=args.scale)
     except (ValueError, OSError) as exc:  # MapFileError, unwritable output
         raise CliError(str(exc).splitlines()[0]) from None
     note = (

@@ -1,12 +1,13 @@
-"""``racjax reproduce``: Figs. 3-9 of the paper, the closed-loop runs and a summary, in one go."""
+"""``racjax reproduce``: Figs. 3-9 of the paper, fig10 (stability margin), fig11 (a long run
+at the worst configuration) and a summary, in one go."""
 
 from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 
+from ..util.progress import Spinner
 from .main import CliError
 
 
@@ -16,28 +17,39 @@ def register(subparsers) -> None:
         help="reproduce the paper's numerical example (figures + summary)",
         description="Compute and draw Figs. 3-9 of the paper (RAC measure and natural frequency "
         "vs theta4, elbow circle, closed-loop positioning error at the best and worst "
-        "configurations, the segment r_d1..r_d10), the stability margin of the eq. 24 gains "
-        "against the measure, and write summary.json / summary.md (paper vs racjax).",
+        "configurations, the segment r_d1..r_d10), fig10 (the stability margin of the eq. 24 "
+        "gains against the measure) and fig11 (a 2 s run at the worst configuration; not with "
+        "--quick), and write summary.json / summary.md (paper vs racjax).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument(
         "--quick",
         action="store_true",
-        help="coarse sweeps and short simulations (a smoke test, seconds)",
+        help="coarse sweeps and short simulations, no fig11 (a smoke test)",
+    )
+    p.add_argument(
+        "--tip",
+        nargs=3,
+        type=float,
+        default=None,
+        metavar=("X", "Y", "Z"),
+        help="tip r_d of Figs. 3-7, 10, 11, m (None: the paper's 0.2 0.4 -0.2; the paper's "
+        "values only apply there; Figs. 8-9 always use the paper's segment)",
     )
     p.add_argument(
         "--format",
         action="append",
         choices=("png", "pdf", "svg"),
         default=None,
-        help="figure format (repeatable; default png and pdf)",
+        help="figure format (repeatable; None: png and pdf)",
     )
-    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..paper.reproduce import QUICK, Settings, reproduce
+    from ..paper.reproduce import QUICK, Settings, is_paper_tip, reproduce
 
     out = os.fspath(args.out)
     if os.path.exists(out) and not os.path.isdir(out):
@@ -47,18 +59,24 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise CliError(f"cannot create {out!r}: {exc.strerror or exc}") from None
     start = time.perf_counter()
-
-    def progress(msg: str) -> None:
-        sys.stderr.write(f"[{time.perf_counter() - start:6.1f} s] {msg}\n")
-
     settings = QUICK if args.quick else Settings()
     formats = tuple(args.format) if args.format else ("png", "pdf")
-    s = reproduce(
-        out, settings=settings, formats=formats, progress=None if args.quiet else progress
-    )
+    tip = None if args.tip is None else [float(v) for v in args.tip]
+    # a spinner with the elapsed time while a step runs (compilation first), one line per step
+    with Spinner("reproduce", enabled=not args.quiet) as spinner:
+
+        def progress(msg: str) -> None:
+            spinner.note(f"[{time.perf_counter() - start:6.1f} s] {msg}")
+
+        try:
+            s = reproduce(out, settings=settings, formats=formats, progress=progress, tip=tip)
+        except ValueError as exc:  # an unreachable or non-finite --tip
+            raise CliError(f"--tip {tip}: {str(exc).splitlines()[0]}") from None
+    paper = is_paper_tip(s["tip"])
     print(
-        f"best theta4 {s['best_theta4']:.3f} (paper 3.58), worst {s['worst_theta4']:.3f} "
-        f"(paper 6.22); best {'stable' if s['best_stable'] else 'UNSTABLE'}, worst "
+        f"best theta4 {s['best_theta4']:.3f}{' (paper 3.58)' if paper else ''}, worst "
+        f"{s['worst_theta4']:.3f}{' (paper 6.22)' if paper else ''} (rad, paper branch); best "
+        f"{'stable' if s['best_stable'] else 'UNSTABLE'}, worst "
         f"{'stable' if s['worst_stable'] else 'unstable'}; {len(s['files'])} files in {out} "
         f"({time.perf_counter() - start:.0f} s)"
     )

@@ -1,7 +1,8 @@
 """Reproduction of the numerical example of the paper (section V, Figs. 3-9) and a summary.
 
 :func:`reproduce` computes everything the paper reports for its 4-DOF arm on a 1-DOF flexible
-waist, draws Figs. 3-9 (plus the closed-loop stability margin of :func:`margin_study`), and
+waist, draws Figs. 3-9 (plus fig10, the closed-loop stability margin of :func:`margin_study`,
+and fig11, a long closed-loop run at the worst configuration), and
 writes ``summary.json`` / ``summary.md`` with the paper's value beside racjax's.
 
 Conventions (:mod:`racjax.ik.arm_angle`): the arm angle psi parametrises the elbow circle of
@@ -420,15 +421,30 @@ def _log(progress, msg: str) -> None:
         progress(msg)
 
 
-def analyse(robot: Robot | None = None, settings: Settings = Settings(), progress=None) -> dict:
-    """Every result of the reproduction as Python objects (no files). See :func:`reproduce`."""
+def is_paper_tip(tip) -> bool:
+    """Whether ``tip`` (3,) m is the paper's Fig. 3 tip :data:`FIG3_TIP` (its values apply)."""
+    return bool(np.allclose(np.asarray(tip, np.float64), FIG3_TIP, rtol=0, atol=1e-12))
+
+
+def analyse(
+    robot: Robot | None = None, settings: Settings = Settings(), progress=None, tip=None
+) -> dict:
+    """Every result of the reproduction as Python objects (no files). See :func:`reproduce`.
+
+    ``tip`` (3,) m: the tip of Figs. 3-7, 10 and 11 (default the paper's :data:`FIG3_TIP`);
+    the segment of Figs. 8-9 is always the paper's r_d1..r_d10.
+    """
     robot = paper_robot() if robot is None else robot
     cfg = paper_config()
     Kp, Kv = float(cfg["controller"]["Kp"]), float(cfg["controller"]["Kv"])
-    tip = np.asarray(FIG3_TIP)
+    tip = np.asarray(FIG3_TIP if tip is None else tip, np.float64).reshape(3)
+    if not np.all(np.isfinite(tip)):
+        raise ValueError(f"tip {tip.tolist()} is not finite")
     seg = segment_tips(int(cfg["paper_results"].get("segment_points", 10)))
     t0 = time.perf_counter()
     sw = sweep(robot, np.concatenate([tip[None], seg]), settings.sweep)
+    if not np.any(sw["valid"][0]):
+        raise ValueError(f"tip {tip.tolist()} m: no valid (reachable, non-singular) arm angle")
     _log(
         progress,
         f"sweep of {len(seg) + 1} tips x {settings.sweep} arm angles "
@@ -758,6 +774,11 @@ def summary_markdown(s: dict) -> str:
         (
             f"Tip r_d = {s['tip']} m, gains Kp = {s['gains']['Kp']:.3g} N/m, Kv = "
             f"{s['gains']['Kv']:.3g} N s/m (eq. 24). theta4 on the paper's joint branch."
+            + (
+                ""
+                if is_paper_tip(s["tip"])
+                else f" The paper's values are for its tip r_d = {list(FIG3_TIP)} m, not this one."
+            )
         ),
         "",
         "| quantity | paper | racjax | note |",
@@ -856,16 +877,18 @@ def reproduce(
     settings: Settings = Settings(),
     formats: tuple[str, ...] = ("png", "pdf"),
     progress=None,
+    tip=None,
 ) -> dict:
     """Run the whole reproduction and write figures and summaries into ``out_dir``.
 
-    Writes fig3_measure..fig9_segment_measure (+ fig10_stability_margin, fig11_worst_long) in
-    each of ``formats``, ``summary.json`` and ``summary.md``. Returns the JSON summary (dict).
+    Writes fig3_measure..fig9_segment_measure, fig10_stability_margin and (unless
+    ``settings.long_duration`` is 0) fig11_worst_long in each of ``formats``, ``summary.json``
+    and ``summary.md``. ``tip``: see :func:`analyse`. Returns the JSON summary (dict).
     """
     from . import figures as paper_figures
 
     os.makedirs(out_dir, exist_ok=True)
-    res = analyse(settings=settings, progress=progress)
+    res = analyse(settings=settings, progress=progress, tip=tip)
     s = summary(res)
     written = paper_figures.draw_all(res, out_dir, formats)
     s["files"] = sorted(written + ["summary.json", "summary.md"])
