@@ -317,6 +317,58 @@ def test_plot_refuses_a_missing_map(capsys, tmp_path):
     )
 
 
+@pytest.mark.parametrize("spec", ["z=5", "z=0.35", "x=-0.25"])
+def test_plot_refuses_a_slice_outside_the_grid(capsys, tmp_path, cli_map, spec):
+    """z runs -0.3..0.1 (spacing 0.4), x 0..0.4 (0.2): more than half a spacing beyond the last
+    plane is refused with one line naming the grid's range; no image is written."""
+    png = tmp_path / "p.png"
+    line = _fails(capsys, ["plot", str(cli_map), "--slice", spec, "--out", str(png)], "outside")
+    assert spec.split("=")[0] + " from" in line and not png.exists()
+
+
+def test_plot_scales_and_3d_view(capsys, tmp_path, cli_map):
+    for scale in ("symlog", "quantile", "linear"):
+        png = tmp_path / f"{scale}.png"
+        argv = ["plot", str(cli_map), "--scale", scale, "--out", str(png)]
+        assert main(argv) == 0 and png.stat().st_size > 20_000
+    png = tmp_path / "3d.png"
+    assert main(["plot", str(cli_map), "--3d", "--out", str(png)]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
+    assert "3-D view" in capsys.readouterr().out
+    _fails(
+        capsys,
+        ["plot", str(cli_map), "--3d", "--slice", "z=0.1", "--out", str(png)],
+        "--3d",
+        "--stack",
+    )
+    _fails(capsys, ["plot", str(cli_map), "--scale", "log", "--out", str(png)], "--scale")
+
+
+def test_measure_norm_chooses_a_scale_for_the_data():
+    import matplotlib.colors
+
+    from racjax.cli import plot as cli_plot
+    from racjax.plotting import SCALES, measure_norm
+
+    assert cli_plot.SCALES == SCALES
+    rng = np.random.default_rng(0)
+    skewed = -np.concatenate([1e-4 * rng.uniform(size=900), 0.1 * rng.uniform(size=100)])
+    norm, extend, words = measure_norm(skewed, "auto")
+    assert isinstance(norm, matplotlib.colors.SymLogNorm) and words.startswith("symlog")
+    assert norm.vmax == 0.0 and norm.vmin == skewed.min() and extend == "neither"
+    # symlog gives the many small |w| a visible share of the colours, linear does not
+    small = skewed[:900]
+    lin = matplotlib.colors.Normalize(skewed.min(), 0.0)
+    assert np.ptp(norm(small)) > 0.3 and np.ptp(lin(small)) < 0.01
+    flat = -rng.uniform(0.01, 0.02, size=200)
+    norm, _, words = measure_norm(flat, "auto")
+    assert type(norm) is matplotlib.colors.Normalize and words == "linear"
+    norm, extend, _ = measure_norm(skewed, "quantile")
+    assert norm.vmin == pytest.approx(np.quantile(skewed, 0.02)) and extend == "min"
+    with pytest.raises(ValueError, match="scale"):
+        measure_norm(skewed, "log")
+
+
 def test_a_job_being_written_by_another_process_is_left_alone(capsys, tmp_path):
     import subprocess
     import sys

@@ -5,8 +5,8 @@ The best RAC measure (m/N, <= 0; 0 is the robust arm configuration) uses a seque
 on a scale chosen for the data (:func:`measure_norm`): most of a workspace has w close to 0 with
 a long tail of poor cells, so a linear scale paints most of a plane in the top colour. ``auto``
 takes a symmetric-log scale (linear within a threshold of 0, logarithmic beyond: every decade
-of |w| gets its share of the colours) when the values span more than a decade, else a linear
-one; ``quantile`` clips the scale at the 2 % quantile (the poorest 2 % drawn in the bottom
+of |w| gets its share of the colours) when most values crowd the top of a linear scale, else a
+linear one; ``quantile`` clips the scale at the 2 % quantile (the poorest 2 % drawn in the bottom
 colour, marked by the colour bar's arrow). The best arm angle uses the cyclic ``twilight``
 colormap over [0, 2 pi), so psi = 0 and psi = 2 pi get the same colour. Maps of ``--resolver projected-gradient`` have no arm angle:
 their second panel is the lowest natural frequency at the best configuration. Unreachable (or
@@ -29,6 +29,9 @@ from .maps.runner import MapSlice, open_map, read_slice
 
 #: colour scales of the best measure (:func:`measure_norm`)
 SCALES = ("auto", "linear", "symlog", "quantile")
+#: ``auto`` takes symlog when max |w| exceeds this many times the median |w| (a uniform spread
+#: has 2: linear)
+AUTO_SYMLOG_RATIO = 4.0
 
 UNREACHABLE_COLOUR = "0.78"
 AXIS_NAMES = {"x": "x (lateral)", "y": "y (forward)", "z": "z (up)"}
@@ -67,8 +70,8 @@ def measure_norm(values, scale: str = "auto", vmax: float = 0.0):
 
     ``scale``: ``"linear"`` (min .. vmax), ``"symlog"`` (linear within ``linthresh`` of 0, the
     5 % quantile of the nonzero |w|, log beyond), ``"quantile"`` (linear from the 2 % quantile
-    to vmax; lower values clipped) or ``"auto"`` (symlog when max |w| / median |w| > 10, else
-    linear). Returns (norm, extend, words): ``extend`` for the colour bar ("min" when values
+    to vmax; lower values clipped) or ``"auto"`` (symlog when max |w| / median |w| >
+    :data:`AUTO_SYMLOG_RATIO`: most cells crowd the top of a linear scale; else linear). Returns (norm, extend, words): ``extend`` for the colour bar ("min" when values
     are clipped, else "neither"), ``words`` the scale in a few words for the label.
     """
     if scale not in SCALES:
@@ -82,7 +85,7 @@ def measure_norm(values, scale: str = "auto", vmax: float = 0.0):
     if lo >= vmax or mag.size == 0:  # nothing below the top: a tiny linear range
         return matplotlib.colors.Normalize(vmax - RAC_TOL, vmax), "neither", "linear"
     if scale == "auto":
-        scale = "symlog" if mag.max() > 10 * np.median(mag) else "linear"
+        scale = "symlog" if mag.max() > AUTO_SYMLOG_RATIO * np.median(mag) else "linear"
     if scale == "linear":
         return matplotlib.colors.Normalize(lo, vmax), "neither", "linear"
     if scale == "quantile":
@@ -121,7 +124,7 @@ def plot_slice(data: MapSlice, title: str | None = None, scale: str = "auto") ->
     grey = lost if complete else f"{lost} or not yet computed"
     he, ve = _edges(data.h_values), _edges(data.v_values)
     # a bare Figure (no pyplot): no GUI backend is touched and nothing global is left open
-    fig = Figure(figsize=(12.5, 5.4), layout="constrained")
+    fig = Figure(figsize=(12.5, 6.0), layout="constrained")
     axes = fig.subplots(1, 2)
     panels = PANELS[kind]
     for ax, (name, label, cmap_name, vmin, vmax) in zip(axes, panels):
@@ -219,7 +222,7 @@ def plot_map(
 
 
 #: most planes stacked in the 3-D view (evenly chosen along the axis)
-MAX_LAYERS = 7
+MAX_LAYERS = 5
 
 
 def plot_map_3d(
@@ -232,7 +235,8 @@ def plot_map_3d(
 ) -> Figure:
     """A 3-D view of a whole map: planes of the best measure stacked along ``axis``.
 
-    Up to ``layers`` grid planes (evenly spread, both ends included) are drawn as coloured,
+    Up to ``layers`` grid planes (evenly spread over the planes that hold reachable cells,
+    both ends included) are drawn as coloured,
     semi-transparent sheets at their height, with a common colour scale (:func:`measure_norm`
     over the whole map); unreachable cells are left out. Beside it: the fraction of reachable
     cells and the mean best measure per plane, so that the best heights read off directly.
@@ -261,7 +265,11 @@ def plot_map_3d(
     k_axis = "xyz".index(axis)
     h, v = [a for a in "xyz" if a != axis]
     n = coords[axis].size
-    picks = np.unique(np.round(np.linspace(0, n - 1, min(layers, n))).astype(int))
+    other = tuple(i for i in range(3) if i != k_axis)
+    filled = np.flatnonzero(np.any(np.isfinite(w), axis=other))  # planes with reachable cells
+    filled = filled if filled.size else np.arange(n)
+    pick = np.round(np.linspace(0, filled.size - 1, min(layers, filled.size))).astype(int)
+    picks = filled[np.unique(pick)]
     finite = w[np.isfinite(w)]
     if finite.size and finite.min() >= -RAC_TOL:
         norm, extend, words = matplotlib.colors.Normalize(-RAC_TOL, 0.0), "neither", "linear"
@@ -276,7 +284,7 @@ def plot_map_3d(
     for k in picks:
         plane = np.take(w, k, axis=k_axis)  # (H, V)
         colours = cmap(norm(np.nan_to_num(plane, nan=0.0)))
-        colours[..., 3] = np.where(np.isfinite(plane), 0.85, 0.0)
+        colours[..., 3] = np.where(np.isfinite(plane), 0.75, 0.0)
         level = np.full(H.shape, coords[axis][k])
         xyz = {h: H, v: V, axis: level}
         ax.plot_surface(
@@ -303,12 +311,10 @@ def plot_map_3d(
     bar.set_label(f"best RAC measure $w_1$ (m/N; {words})")
     ax.set_title(f"{len(picks)} of {n} {axis} planes (unreachable cells left out)", fontsize=10)
     # per-plane statistics along the stacking axis
-    other = tuple(i for i in range(3) if i != k_axis)
     frac = np.mean(np.isfinite(w), axis=other)
-    with np.errstate(invalid="ignore"):
-        mean = np.where(
-            frac > 0, np.nanmean(np.where(np.isfinite(w), w, np.nan), axis=other), np.nan
-        )
+    count = np.sum(np.isfinite(w), axis=other)
+    total = np.sum(np.where(np.isfinite(w), w, 0.0), axis=other)
+    mean = np.where(count > 0, total / np.maximum(count, 1), np.nan)
     ax1 = fig.add_subplot(grid[0, 1])
     ax1.plot(coords[axis], 100 * frac, "k.-")
     ax1.set_ylabel("reachable cells (%)")

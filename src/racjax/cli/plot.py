@@ -34,8 +34,8 @@ def register(subparsers) -> None:
         "--scale",
         default="auto",
         choices=SCALES,
-        help="colour scale of the best measure: auto (symlog when |w| spans more than a "
-        "decade, else linear), linear, symlog (linear near 0, log beyond) or quantile (linear "
+        help="colour scale of the best measure: auto (symlog when most cells crowd the top "
+        "of a linear scale, else linear), linear, symlog (linear near 0, log beyond) or quantile (linear "
         "from the 2 %% quantile up)",
     )
     p.add_argument(
