@@ -19,15 +19,27 @@ from .mapfile import XYZ_VARIABLES
 
 #: extra (x, y, z) variables a refined map holds: name -> (units, long_name)
 REFINED_VARIABLES = {
-    "second_arm_angle": ("rad", "arm angle of the second robustness peak (refined)"),
-    "second_measure": ("m/N", "objective at the second robustness peak (refined)"),
+    "second_arm_angle": (
+        "rad",
+        "arm angle of the second robustness peak (refined), in [0, 2 pi); NaN: no second peak",
+    ),
+    "second_measure": (
+        "m/N",
+        "objective at the second robustness peak (refined); NaN: no second peak",
+    ),
     "ambiguous": ("1", "1 where best and second peak are equal within the tie tolerance"),
 }
 #: extra variables of a refined map with joint limits
 FEASIBLE_VARIABLES = {
     "best_within_limits": ("1", "1 where the best configuration is inside the joint limits"),
-    "best_feasible_arm_angle": ("rad", "arm angle of the best configuration inside the limits"),
-    "best_feasible_measure": ("m/N", "objective of the best configuration inside the limits"),
+    "best_feasible_arm_angle": (
+        "rad",
+        "arm angle of the best configuration inside the limits, in [0, 2 pi); NaN: none found",
+    ),
+    "best_feasible_measure": (
+        "m/N",
+        "objective of the best configuration inside the limits; NaN: none found",
+    ),
 }
 
 

@@ -101,7 +101,7 @@ def fig3_measure(res: dict):
     _theta4_axis(ax)
     ax.set_ylabel("RAC measure w₁ (m/N)")
     ax.set_title(f"Fig. 3: RAC measure vs θ4, {_tip_text(res)}")
-    ax.legend(fontsize=8, loc="lower center", framealpha=0.9)
+    ax.legend(fontsize=8, loc="best", framealpha=0.9)
     return fig
 
 
@@ -204,7 +204,8 @@ def fig5_elbow_circle(res: dict):
     ax2.set_xlabel(f"along {_axis_words(right)} (m, from the shoulder)")
     ax2.set_ylabel(f"along {_axis_words(up)} (m, from the shoulder)")
     ax2.grid(alpha=0.3)
-    ax2.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=2)
+    handles, labels = ax2.get_legend_handles_labels()
+    fig.legend(handles, labels, fontsize=8, loc="outside lower right", ncol=3)
     where = "from behind the shoulder" if from_behind else "from beyond r_d, back to the shoulder"
     ax2.set_title(f"view along the shoulder → r_d line, {where}", fontsize=10)
     fig.suptitle(f"Fig. 5: optimal and worst arm configuration, {_tip_text(res)}")
