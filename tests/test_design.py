@@ -59,6 +59,17 @@ def test_optimum_against_dense_sweep(paper, optimum):
     assert np.all(np.abs(slope) < 1e-7)
 
 
+def test_optimum_arm_angles_in_zero_two_pi(paper, optimum):
+    """Both routes report psi* (and the second peak) in [0, 2 pi), on the same circle point."""
+    via_resolver = optimal_measure(paper, TIPS)
+    for r in (optimum, via_resolver):
+        for a in (r.arm_angle, r.second_arm_angle):
+            ok = np.isfinite(a)
+            assert np.all((a[ok] >= 0) & (a[ok] < 2 * np.pi))
+    d = np.angle(np.exp(1j * (optimum.arm_angle - via_resolver.arm_angle)))
+    assert np.all(np.abs(d) < 1e-5)
+
+
 def _perturbed(robot, leaf, index, delta):
     return robot.replace(**{leaf: getattr(robot, leaf).at[index].add(delta)})
 

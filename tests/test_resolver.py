@@ -109,6 +109,21 @@ def accuracy_case(paper, ref_fns):
     return tips, res, refs, type(all_res)(*(x[-2:] for x in all_res))
 
 
+def test_reported_arm_angles_are_in_zero_two_pi(accuracy_case, paper, segment):
+    """Every arm-angle field in [0, 2 pi) (the one convention), NaN only where documented:
+    second_* where there is no second peak, all fields of an invalid (unreachable) tip."""
+    _, res, _, unreachable = accuracy_case
+    limited = racjax.best_arm_angle(paper, segment, limits="human")
+    for r in (res, limited):
+        for name in ("arm_angle", "second_arm_angle", "worst_arm_angle", "best_feasible_arm_angle"):
+            a = getattr(r, name)
+            ok = np.isfinite(a)
+            assert np.all((a[ok] >= 0) & (a[ok] < 2 * np.pi)), name
+        np.testing.assert_array_equal(np.isfinite(r.second_arm_angle), r.second_valid)
+        np.testing.assert_array_equal(np.isfinite(r.arm_angle), r.valid)
+    assert np.all(np.isnan(unreachable.arm_angle)) and not unreachable.valid.any()
+
+
 def test_best_matches_dense_golden_reference(accuracy_case):
     tips, res, refs, _ = accuracy_case
     assert len(tips) >= 100
