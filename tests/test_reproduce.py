@@ -177,3 +177,39 @@ def test_simulate_best_keyword_uses_the_refined_optimum(paper):
     psi = resolve_arm_angle(paper, np.array(rp.FIG3_TIP), "best", sweep_points=90)
     q, _ = jax.jit(racjax.arm_angle_ik)(paper, jnp.asarray(rp.FIG3_TIP), psi)
     assert rp.paper_theta4(paper, np.asarray(q)) == pytest.approx(3.547, abs=2e-3)
+
+
+@pytest.mark.parametrize(
+    "n", [(0.0, 0.89, -0.45), (0.3, -0.2, 0.1), (-0.5, 0.1, 0.7), (0.0, 0.0, 1.0), (0.0, 0.0, -1.0)]
+)
+def test_fig5_view_basis_puts_world_x_right_and_names_the_side(n):
+    """The screen of the view along the shoulder -> r_d line: both axes normal to the line, up
+    towards world +z, world +x never to the left, and (right, up, towards the viewer)
+    right-handed with the viewer on the side the figure names."""
+    from racjax.paper.figures import view_basis
+
+    n = np.asarray(n) / np.linalg.norm(n)
+    right, up, along_n = view_basis(n)
+    assert abs(right @ n) < 1e-12 and abs(up @ n) < 1e-12 and abs(right @ up) < 1e-12
+    assert right[0] >= -1e-12
+    assert up[2] > 0 or abs(n[2]) > 1 - 1e-9
+    towards_viewer = np.cross(right, up)
+    np.testing.assert_allclose(towards_viewer, -n if along_n else n, atol=1e-12)
+    # facing forward (+y) with +z up, +x is on the right hand: looking along +n
+    right, up, along_n = view_basis(np.array([0.0, 1.0, 0.0]))
+    np.testing.assert_allclose(right, [1.0, 0.0, 0.0], atol=1e-15)
+    assert along_n
+
+
+def test_reproduce_help_and_an_unreachable_tip(quick, capsys, tmp_path):
+    with pytest.raises(SystemExit):
+        main(["reproduce", "--help"])
+    text = capsys.readouterr().out
+    assert "fig10" in text and "fig11" in text and "(default:" in text
+    assert (
+        main(["reproduce", "--quick", "--quiet", "--tip", "3", "0", "0", "--out", str(tmp_path)])
+        == 2
+    )
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--tip" in err[0] and "no valid" in err[0]
+    assert rp.is_paper_tip(rp.FIG3_TIP) and not rp.is_paper_tip((0.2, 0.4, -0.25))

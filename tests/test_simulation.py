@@ -259,6 +259,7 @@ def test_cli_simulate_writes_hdf5_and_plot(tmp_path, capsys):
     assert rc == 0
     assert "stable" in capsys.readouterr().out
     with h5py.File(out, "r") as f:
+        assert f.attrs["arm_angle"] == pytest.approx(PSI_BEST)  # already in [0, 2 pi)
         for name, unit, shape in (
             ("t", "s", (SAMPLES,)),
             ("q", "rad", (SAMPLES, 5)),
@@ -272,6 +273,24 @@ def test_cli_simulate_writes_hdf5_and_plot(tmp_path, capsys):
         err = f["tip_error_norm"][...]
         assert err[-1] < 0.2 * err[0]
     assert (tmp_path / "sim.png").stat().st_size > 10_000
+
+
+def test_cli_simulate_reports_arm_angles_in_zero_two_pi(tmp_path, capsys):
+    """A negative --arm-angle is the same circle point, reported (and stored) in [0, 2 pi);
+    --help shows the defaults."""
+    out = tmp_path / "w.h5"
+    argv = ["simulate", "--arm-angle", str(PSI_WORST), "--duration", "0.01"]
+    argv += ["--samples", str(SAMPLES), "--rtol", "1e-6", "--atol", "1e-8", "--out", str(out)]
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    psi = PSI_WORST + 2 * np.pi
+    assert f"psi = {psi:.3f} rad" in text and "-1.580" not in text
+    with h5py.File(out, "r") as f:
+        assert f.attrs["arm_angle"] == pytest.approx(psi, abs=1e-12)
+    with pytest.raises(SystemExit):
+        main(["simulate", "--help"])
+    helptext = capsys.readouterr().out
+    assert "(default: 0.5)" in helptext and "(default: 1e-08)" in helptext
 
 
 @pytest.mark.parametrize(

@@ -71,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             s = reproduce(out, settings=settings, formats=formats, progress=progress, tip=tip)
         except ValueError as exc:  # an unreachable or non-finite --tip
-            raise CliError(f"--tip {tip}: {str(exc).splitlines()[0]}") from None
+            raise CliError(f"--tip: {str(exc).splitlines()[0]}") from None
     paper = is_paper_tip(s["tip"])
     print(
         f"best theta4 {s['best_theta4']:.3f}{' (paper 3.58)' if paper else ''}, worst "

@@ -144,13 +144,14 @@ def _stick(ax, sticks: np.ndarray, color, label, arm_start: int = 1, torso: bool
     ax.plot(*sticks[arm_start:].T, "-o", color=color, lw=2.5, ms=4, label=label, **kw)
 
 
-def view_basis(n: np.ndarray, prefer=(1.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
-    """Screen axes (right, up) (3,) each for a view along the unit direction n (3,).
+def view_basis(n: np.ndarray, prefer=(1.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Screen axes (right, up) (3,) each for a view along the line of the unit vector n (3,),
+    and whether the viewer looks along +n.
 
-    up: world +z made normal to n (world +y if n is vertical); right = up x n, so that
-    (right, up, -n) is right-handed: the viewer looks along +n. If ``right`` points against
-    ``prefer`` (world +x by default) the view is taken from the other side (along -n) instead,
-    so that world +x points right on the screen whenever it can.
+    up: world +z made normal to n (world +y if n is vertical). A viewer looking along +n has
+    ``right = n x up`` (facing +y with +z up, +x is on the right). If that points against
+    ``prefer`` (world +x by default), the view is taken from the other side (looking along
+    -n, right = up x n) instead, so that world +x points right on the screen whenever it can.
     """
     n = np.asarray(n, float) / np.linalg.norm(n)
     up = np.array([0.0, 0.0, 1.0])
@@ -158,17 +159,17 @@ def view_basis(n: np.ndarray, prefer=(1.0, 0.0, 0.0)) -> tuple[np.ndarray, np.nd
         up = np.array([0.0, 1.0, 0.0])
     up = up - (up @ n) * n
     up /= np.linalg.norm(up)
-    right = np.cross(up, n)
-    if right @ np.asarray(prefer, float) < 0:
-        right = -right  # = up x (-n): looking along -n
-    return right, up
+    right = np.cross(n, up)
+    along_n = bool(right @ np.asarray(prefer, float) >= 0)
+    return (right if along_n else -right), up, along_n
 
 
 def fig5_elbow_circle(res: dict):
     sw, best, worst, robot = res["sweep"], res["best"], res["worst"], res["robot"]
     s1 = robot.arm_joints[0]
     elbow = sw["elbow"][0][sw["valid"][0]]
-    fig = Figure(figsize=(12, 6.6), layout="constrained")
+    fig = Figure(figsize=(12.5, 6.6), layout="constrained")
+    fig.get_layout_engine().set(wspace=0.12)  # room for the 3-D panel's z label
     ax = fig.add_subplot(1, 2, 1, projection="3d")
     ring = np.concatenate([elbow, elbow[:1]])
     ax.plot(*ring.T, "k:", lw=1, label="elbow circle (all θ4)")
@@ -184,9 +185,7 @@ def fig5_elbow_circle(res: dict):
     shoulder = best["sticks"][s1]
     d = res["tip"] - shoulder
     n = d / np.linalg.norm(d)
-    right, up = view_basis(n)
-    along = np.cross(right, up)  # the viewing direction (from the viewer into the screen)
-    from_behind = along @ n > 0
+    right, up, from_behind = view_basis(n)
     proj = lambda p: np.stack([(p - shoulder) @ right, (p - shoulder) @ up], axis=-1)
     ax2 = fig.add_subplot(1, 2, 2)
     ax2.plot(*proj(ring).T, "k:", lw=1, label="elbow circle")
@@ -273,7 +272,8 @@ def fig7_error_worst(res: dict):
 def fig8_segment(res: dict):
     seg, robot = res["segment"], res["robot"]
     s1 = robot.arm_joints[0]
-    fig = Figure(figsize=(12, 5.6), layout="constrained")
+    fig = Figure(figsize=(12.5, 5.6), layout="constrained")
+    fig.get_layout_engine().set(wspace=0.1)
     ax = fig.add_subplot(1, 2, 1, projection="3d")
     ax2 = fig.add_subplot(1, 2, 2)
     pts = []
