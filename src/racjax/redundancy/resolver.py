@@ -671,7 +671,7 @@ def best_arm_angle(
         return ArmAngleResult(**{name: empty[name][:0] for name in ArmAngleResult._fields})
     # One chunk ahead: stage 1 of chunk k + 1 runs while the host waits for chunk k.
     parts = []
-    bar = Progress(T, "best_arm_angle", "tip", enabled=bool(progress))
+    bar = Progress(T, "best_arm_angle", "tips", enabled=bool(progress))
     ahead = start(tips[:chunk])
     for s0 in range(chunk, T + chunk, chunk):
         nxt = start(tips[s0 : s0 + chunk]) if s0 < T else None
