@@ -50,6 +50,16 @@ def test_rate_leaves_out_compile_time(clock):
     assert out.getvalue().count("400/400") == 1
 
 
+def test_resumed_units_count_in_the_bar_not_in_the_rate(clock):
+    out = io.StringIO()
+    bar = pg.Progress(1000, "map", "eval", stream=out, tty=False, initial=600)
+    clock.now += 4.0
+    bar.update(400)
+    bar.close()
+    assert bar.done == 1000 and bar.rate == pytest.approx(100.0)  # 400 new evals in 4 s
+    assert "100 % 1000/1000 eval" in out.getvalue().splitlines()[-1]
+
+
 def test_events_other_than_compilation_do_not_count(clock):
     bar = pg.Progress(1, stream=io.StringIO(), tty=False)
     pg._on_event("/jax/some/other_duration", 3.0)

@@ -79,6 +79,8 @@ class Progress:
         enabled: False: write nothing (the object still counts).
         interval: s between redraws on a terminal.
         tty: force (True) or forbid (False) in-place redrawing; None: ``stream.isatty()``.
+        initial: units already done before this run (e.g. resumed from disk): counted in the
+            bar and the percentage, not in the rate.
 
     Attributes after :meth:`close`: ``elapsed`` (s, all), ``compile_time`` (s of JAX
     compilation while open), ``rate`` (units per second of evaluation, compile time excluded;
@@ -97,6 +99,7 @@ class Progress:
         enabled: bool = True,
         interval: float = 0.25,
         tty: bool | None = None,
+        initial: int = 0,
     ):
         self.total, self.desc, self.unit = total, desc, unit
         self.stream = sys.stderr if stream is None else stream
@@ -106,7 +109,7 @@ class Progress:
             isatty = getattr(self.stream, "isatty", None)
             tty = bool(isatty and isatty())
         self.tty = tty
-        self.done = 0
+        self.done = self.initial = int(initial)
         self._compile0 = compile_seconds()
         self._t0 = time.perf_counter()
         self._first: float | None = None  # time of the first update
@@ -139,7 +142,7 @@ class Progress:
         compile_time = compile_seconds() - self._compile0
         elapsed = now - self._t0
         busy = max(elapsed - compile_time, 1e-9)
-        rate = self.done / busy if self._first is not None else float("nan")
+        rate = (self.done - self.initial) / busy if self._first is not None else float("nan")
         return elapsed, compile_time, rate
 
     def _line(self, now: float | None = None, final: bool = False) -> str:
