@@ -173,3 +173,40 @@ def oracle():
         robot_abc=_robot_abc,
         robot_modes=_robot_modes,
     )
+
+
+#: The slow tier (``pytest -m slow``; CI runs it after the quick tier): oracle-heavy and
+#: compile-heavy tests, each of which costs seconds of XLA compilation on a 2-core machine. Listed
+#: here by node id (file::test, parametrisations included) so the tiers are one readable table.
+SLOW_TESTS = {
+    "test_design.py": ("test_per_tip_and_mean_agree", "test_envelope_gradient_with_two_passive_joints",
+                       "test_envelope_gradient_against_reoptimised_finite_differences",
+                       "test_optimum_against_dense_sweep"),
+    "test_projected.py": ("test_agrees_with_arm_angle_resolver", "test_arm7_redundancy_four",
+                          "test_human_limits_respected"),
+    "test_resolver.py": ("test_map_refine_with_an_objective",
+                         "test_two_passive_joints_against_a_dense_generic_sweep",
+                         "test_float32_converges_at_its_own_resolution",
+                         "test_best_matches_dense_golden_reference",
+                         "test_batching_of_the_refinement_does_not_change_results",
+                         "test_map_refine_writes_refined_fields",
+                         "test_generic_measure_route_agrees", "test_human_limits_best_feasible",
+                         "test_derivatives_match_jax_grad_hessian_and_fd"),
+    "test_map_projected.py": ("*",),
+    "test_reproduce.py": ("test_reproduce_writes_every_figure_and_summary",
+                          "test_newton_refinement_reaches_the_dense_grid_optimum"),
+    "test_lookup.py": ("test_jit_vmap_and_loop_agree", "test_hdf5_round_trip_at_nodes"),
+    "test_map_fused.py": ("test_fused_route_equals_reference_route",),
+    "test_grid.py": ("test_two_passive_joints_match_reference",),
+    "test_simulation.py": ("test_linearisation_matches_autodiff_of_the_vector_field",
+                           "test_nonlinear_release_agrees_with_linearisation_to_second_order"),
+    "test_measure.py": ("test_grad_wrt_q[arm7]",),
+    "test_mapping.py": ("test_kill9_mid_chunk_then_resume_via_cli",),
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        names = SLOW_TESTS.get(Path(str(item.fspath)).name, ())
+        if "*" in names or item.name in names or item.originalname in names:
+            item.add_marker(pytest.mark.slow)

@@ -6,7 +6,8 @@ from __future__ import annotations
 import h5py
 import numpy as np
 
-from racjax import grid, mapping
+from racjax.batch import grid
+from racjax.maps import runner as mapping
 from racjax.maps.runner import Axis, GridSpec, map_workspace
 
 GRID = GridSpec(Axis(0.0, 0.4, 3), Axis(0.1, 0.5, 3), Axis(-0.3, 0.1, 2), num_angles=6)

@@ -1,0 +1,49 @@
+site_name: racjax
+site_description: Robust arm configuration (RAC) maps of manipulators on flexible bodies, in JAX
+repo_name: racjax
+docs_dir: docs
+strict: true
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - content.code.copy
+markdown_extensions:
+  - admonition
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.superfences
+  - pymdownx.snippets:
+      base_path: ["."]
+      check_paths: true
+hooks:
+  - docs/hooks/cli_reference.py
+plugins:
+  - search
+  - mkdocstrings:
+      handlers:
+        python:
+          paths: [src]
+          options:
+            docstring_style: google
+            show_source: false
+            show_root_heading: true
+            heading_level: 3
+            members_order: source
+nav:
+  - Home: index.md
+  - Theory and conventions: theory.md
+  - Guide:
+      - Core API: api-guide.md
+      - Redundancy resolution: redundancy.md
+      - Mapping the workspace: mapping.md
+      - Lookup tables and design gradients: lookup-design.md
+      - Reproducing the paper: paper.md
+      - Precision: precision.md
+      - Troubleshooting: troubleshooting.md
+  - Benchmarks: benchmarks.md
+  - Reference:
+      - Command line: cli.md
+      - Python API: api.md
+  - Changelog: changelog.md
