@@ -2,6 +2,9 @@ site_name: racjax
 site_description: Robust arm configuration (RAC) maps of manipulators on flexible bodies, in JAX
 repo_name: racjax
 docs_dir: docs
+exclude_docs: |
+  hooks/
+
 strict: true
 theme:
   name: material
@@ -31,6 +34,9 @@ plugins:
             show_root_heading: true
             heading_level: 3
             members_order: source
+            docstring_options:
+              warn_unknown_params: false
+              warn_missing_types: false
 nav:
   - Home: index.md
   - Theory and conventions: theory.md

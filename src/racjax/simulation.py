@@ -288,11 +288,6 @@ def _check_rest(robot: Robot, q: jax.Array) -> None:
         )
 
 
-def max_real_part(robot: Robot, q, Kp, Kv) -> float:
-    """Largest real part (1/s) of the closed-loop eigenvalues, self-motion excluded."""
-    return closed_loop_eigenvalues(robot, q, Kp, Kv).max_real
-
-
 class _GainFamily:
     """The loop matrices of one configuration for gains (alpha Kp, alpha Kv), affine in alpha."""
 

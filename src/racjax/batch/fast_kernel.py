@@ -359,7 +359,7 @@ def tip_coefficients(robot: Robot, tips: jax.Array) -> dict:
         tips: (B, 3) desired tip positions, world frame, m.
 
     Returns:
-        {"c": [m][3 (y0, y1, y2)][3 components] arrays (B,), "b": the same, "S": {(i, j), i <= j:
+        ``{"c": [m][3 (y0, y1, y2)][3 components]`` arrays (B,), "b": the same, "S": {(i, j), i <= j:
         6-tuple of (B,) as above}, "ok": (B,) bool (reachable and regular), "stiffness": (B, m)
         N/m (the robot's, repeated)}: a pytree whose leaves all have the leading tip axis, so
         ``jax.tree.map(lambda a: a[rows], coef)`` selects tips.
