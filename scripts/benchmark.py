@@ -632,7 +632,7 @@ def main(argv=None) -> int:
     )
     print("|---|---:|---:|---:|---|")
     fast_rate = rows[0][3]
-    for name, evals, seconds, rate, diff, note in rows:
+    for name, evals, _seconds, rate, diff, note in rows:
         print(
             f"| {name} | {rate:.3g} | {rate / fast_rate:.2g} | {diff:.1e} | {evals} evaluations"
             f"{', ' + note if note else ''} |"

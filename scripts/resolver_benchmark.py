@@ -12,8 +12,8 @@ compiles) of:
   (spacing 2e-8 rad: pi / 1e-8 evaluations per tip), i.e. without any refinement.
 
 * with ``--stages``: microseconds per tip of each stage of one 8192-tip chunk (the private
-  stages of racjax.redundancy.resolver: bracket + candidates, the main-pass refinement steps, the second
-  pass, selection + IK).
+  stages of racjax.redundancy.resolver: bracket + candidates, the main-pass refinement steps,
+  the second pass, selection + IK).
 
 The accuracy of the refined result against a dense sweep refined by golden section is checked
 by tests/test_resolver.py, not here.

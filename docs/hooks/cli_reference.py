@@ -11,8 +11,8 @@ def _help_texts() -> list[tuple[str, str]]:
 
     parser = build_parser()
     pages = [("racjax", parser.format_help())]
-    for action in parser._actions:  # noqa: SLF001 - argparse exposes sub-parsers only here
-        if isinstance(action, argparse._SubParsersAction):  # noqa: SLF001
+    for action in parser._actions:  # argparse exposes sub-parsers only here
+        if isinstance(action, argparse._SubParsersAction):
             pages += [(f"racjax {name}", sub.format_help()) for name, sub in action.choices.items()]
     return pages
 

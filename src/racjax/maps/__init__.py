@@ -1,1 +1,3 @@
-"""Workspace maps: the grid spec, per-tile reductions, the job runner, the HDF5 file format and lookup tables."""
+"""Workspace maps: the grid spec, per-tile reductions, the job runner, the HDF5 file format and
+lookup tables.
+"""

@@ -1,1 +1,3 @@
-"""The robot model and its loaders: the immutable :class:`Robot` pytree, URDF parsing, joint limits and arm structure."""
+"""The robot model and its loaders: the immutable :class:`Robot` pytree, URDF parsing, joint limits
+and arm structure.
+"""

@@ -1,1 +1,3 @@
-"""The RAC theory of one configuration: modal analysis (eqs. 6-17), the measure (eq. 22) and objectives over modes."""
+"""The RAC theory of one configuration: modal analysis (eqs. 6-17), the measure (eq. 22) and
+objectives over modes.
+"""
