@@ -279,7 +279,7 @@ def test_cli_simulate_reports_arm_angles_in_zero_two_pi(tmp_path, capsys):
     """A negative --arm-angle is the same circle point, reported (and stored) in [0, 2 pi);
     --help shows the defaults."""
     out = tmp_path / "w.h5"
-    argv = ["simulate", "--arm-angle", str(PSI_WORST), "--duration", "0.01"]
+    argv = ["simulate", "--arm-angle", str(PSI_WORST), "--duration", "0.05"]
     argv += ["--samples", str(SAMPLES), "--rtol", "1e-6", "--atol", "1e-8", "--out", str(out)]
     assert main(argv) == 0
     text = capsys.readouterr().out
