@@ -422,9 +422,15 @@ def fig11_worst_long(res: dict):
     ax3.set_ylabel(f"passive {robot.joint_names[waist]} (mrad)")
     ax3.set_xlabel("time t (s)")
     ax3.grid(alpha=0.3)
+    case = res["cases"]["worst"]
+    story = (
+        "the self-motion takes over"
+        if not case["stable"]
+        else f"linearised loop stable here (max Re λ = {case['max_real']:.3g} 1/s)"
+    )
     fig.suptitle(
         f"Fig. 11 (beyond the paper): worst configuration, long run\n{_tip_text(res)}, "
-        f"θ4 = {worst['theta4']:.3f} rad (paper branch): the self-motion takes over",
+        f"θ4 = {worst['theta4']:.3f} rad (paper branch): {story}",
         fontsize=11,
     )
     return fig
