@@ -219,8 +219,9 @@ def _configuration_parts(robot: Robot, tip: jax.Array, psi: jax.Array):
 def configuration(robot: Robot, tip, psi: float) -> dict:
     """Joints (canonical and paper branch), elbow, measure and frequency at (tip, psi).
 
-    Keys: psi (rad, in [0, 2 pi)), q (N,) canonical branch, q_paper (N,) the paper's branch, theta4 (paper,
-    rad), measure (m/N), omega (rad/s), elbow (3,) m, sticks (N + 1, 3) joint origins + tip, m.
+    Keys: psi (rad, in [0, 2 pi)), q (N,) canonical branch, q_paper (N,) the paper's branch,
+    theta4 (paper, rad), measure (m/N), omega (rad/s), elbow (3,) m, sticks (N + 1, 3) joint
+    origins + tip, m.
     """
     tip = jnp.asarray(tip, robot.dtype)
     q, ok, w, omega, elbow, sticks = _configuration_parts(robot, tip, jnp.asarray(psi))
@@ -811,20 +812,24 @@ def summary_markdown(s: dict) -> str:
     ]
     if "worst_long_run" in s:
         lr = s["worst_long_run"]
-        lines += [
-            "",
-            "## The worst case beyond the linear regime",
-            "",
-            (
-                f"Released at the worst configuration and simulated for {lr['duration']:.3g} "
-                f"s, the tip error peaks at {lr['max_error'] * 1e3:.2g} mm and ends at "
-                f"{lr['final_error'] * 1e3:.2g} mm; the elbow travels "
-                f"{lr['arm_angle_travel']:.3g} rad along the elbow circle. The eq. 24 "
-                "controller does not act on the self-motion, so the growing base vibration "
-                "drives the arm along its self-motion out of the unstable region: the "
+        told = (
+            f"Released at the worst configuration and simulated for {lr['duration']:.3g} "
+            f"s, the tip error peaks at {lr['max_error'] * 1e3:.2g} mm and ends at "
+            f"{lr['final_error'] * 1e3:.2g} mm; the elbow travels "
+            f"{lr['arm_angle_travel']:.3g} rad along the elbow circle. "
+        )
+        if s["worst_stable"]:
+            told += (
+                "The linearised loop is stable at this worst configuration, so the error "
+                "decays and the arm stays near its configuration."
+            )
+        else:
+            told += (
+                "The eq. 24 controller does not act on the self-motion, so the growing base "
+                "vibration drives the arm along its self-motion out of the unstable region: the "
                 "nonlinear loop does not diverge without bound but keeps drifting."
-            ),
-        ]
+            )
+        lines += ["", "## The worst case beyond the linear regime", "", told]
     return "\n".join(lines) + "\n"
 
 
@@ -855,8 +860,13 @@ def margin_sentence(s: dict) -> str:
                 f"w > {mg['w_max_unstable']:.3g} m/N is stable."
             )
         else:
+            lead = (
+                "So w predicts stability well in rank but not by a sharp threshold"
+                if mg["spearman_w_margin"] >= 0.5
+                else "Here w predicts stability poorly"
+            )
             text += (
-                f"So w predicts stability well in rank but not by a sharp threshold: all "
+                f"{lead}: all "
                 f"configurations with w > {mg['w_max_unstable']:.3g} m/N are stable and all "
                 f"with w < {mg['w_min_stable']:.3g} m/N unstable, while in between both "
                 "occur (the two sides of the circle differ at equal w)."
