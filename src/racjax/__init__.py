@@ -6,10 +6,7 @@ environment of subprocesses is left unchanged) and JAX's persistent compilation 
 ``~/.cache/racjax/jax`` (``RACJAX_JAX_CACHE=0`` opts out). See docs/configuration.md.
 """
 
-from . import _config
-
-_config.apply()
-
+from . import _config  # noqa: F401  (applies the settings once, on import)
 from ._version import __version__
 from .batch.grid import GridResult, measure_on_grid
 from .design import OptimalMeasure, OptimalMeasureGrad, optimal_measure, optimal_measure_grad

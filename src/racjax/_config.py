@@ -19,7 +19,8 @@ before ``import racjax``). See docs/configuration.md.
   (or off / no / false / none) disables it, ``RACJAX_JAX_CACHE=DIR`` moves it; a cache directory
   JAX already has (``JAX_COMPILATION_CACHE_DIR``) is left as it is.
 
-:data:`APPLIED` records what was done (a dict, for ``racjax info``-style reports and tests).
+:data:`APPLIED` records what was done (a dict, for reports and tests). :func:`apply` runs when
+this module is first imported (``racjax/__init__.py`` imports it before anything else).
 """
 
 from __future__ import annotations
@@ -112,3 +113,6 @@ def apply() -> dict:
     APPLIED["compilation_cache"] = enable_compilation_cache()
     APPLIED["eigen_workaround"] = apply_eigen_workaround()
     return APPLIED
+
+
+apply()

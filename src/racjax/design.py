@@ -176,11 +176,11 @@ def optimal_measure(
 ) -> OptimalMeasure:
     """Best arm angle and best measure w* per tip.
 
-    ``method="resolver"`` (default): :func:`racjax.best_arm_angle` (bracket + Newton/Halley,
-    fast kernel; objective mode 0 only, so ``mode`` must be 0 there). ``method="sweep"``: the
-    independent route of this module, kept as a cross-check: the sweep samples w over ``num_angles`` arm angles; its best sample and its best other
-    local maximum are refined by Newton steps on psi (slopes by ``jax.jvp``); the higher of the
-    two refined peaks is the optimum, the other the second peak.
+    ``method="resolver"`` (default): :func:`racjax.best_arm_angle` (bracket + Newton/Halley, fast
+    kernel; objective mode 0 only, so ``mode`` must be 0 there). ``method="sweep"``: the independent
+    route of this module, kept as a cross-check: the sweep samples w over ``num_angles`` arm angles;
+    its best sample and its best other local maximum are refined by Newton steps on psi (slopes by
+    ``jax.jvp``); the higher of the two refined peaks is the optimum, the other the second peak.
 
     Args:
         robot: a model with an arm-angle IK.

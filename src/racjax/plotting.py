@@ -8,8 +8,9 @@ takes a symmetric-log scale (linear within a threshold of 0, logarithmic beyond:
 of |w| gets its share of the colours) when most values crowd the top of a linear scale, else a
 linear one; ``quantile`` clips the scale at the 2 % quantile (the poorest 2 % drawn in the bottom
 colour, marked by the colour bar's arrow). The best arm angle uses the cyclic ``twilight``
-colormap over [0, 2 pi), so psi = 0 and psi = 2 pi get the same colour. Maps of ``--resolver projected-gradient`` have no arm angle:
-their second panel is the lowest natural frequency at the best configuration. Unreachable (or
+colormap over [0, 2 pi), so psi = 0 and psi = 2 pi get the same colour. Maps of ``--resolver
+projected-gradient`` have no arm angle: their second panel is the lowest natural frequency at the
+best configuration. Unreachable (or
 not yet computed; for projected-gradient maps: not converged) cells are drawn grey and named in
 a legend.
 """
@@ -71,8 +72,9 @@ def measure_norm(values, scale: str = "auto", vmax: float = 0.0):
     ``scale``: ``"linear"`` (min .. vmax), ``"symlog"`` (linear within ``linthresh`` of 0, the
     5 % quantile of the nonzero |w|, log beyond), ``"quantile"`` (linear from the 2 % quantile
     to vmax; lower values clipped) or ``"auto"`` (symlog when max |w| / median |w| >
-    :data:`AUTO_SYMLOG_RATIO`: most cells crowd the top of a linear scale; else linear). Returns (norm, extend, words): ``extend`` for the colour bar ("min" when values
-    are clipped, else "neither"), ``words`` the scale in a few words for the label.
+    :data:`AUTO_SYMLOG_RATIO`: most cells crowd the top of a linear scale; else linear).
+    Returns (norm, extend, words): ``extend`` for the colour bar ("min" when values are
+    clipped, else "neither"), ``words`` the scale in a few words for the label.
     """
     if scale not in SCALES:
         raise ValueError(f"scale must be one of {', '.join(SCALES)}, got {scale!r}")
@@ -196,7 +198,8 @@ def plot_map(
         scale: colour scale of the best measure (:func:`measure_norm`).
 
     Returns:
-        (figure, the :class:`~racjax.maps.runner.MapSlice` drawn, whose ``value`` is the plane taken)
+        (figure, the :class:`~racjax.maps.runner.MapSlice` drawn, whose ``value`` is the plane
+        taken)
 
     Raises:
         ValueError: ``value`` outside the grid (more than half a spacing beyond its last plane),

@@ -35,8 +35,8 @@ def register(subparsers) -> None:
         default="auto",
         choices=SCALES,
         help="colour scale of the best measure: auto (symlog when most cells crowd the top "
-        "of a linear scale, else linear), linear, symlog (linear near 0, log beyond) or quantile (linear "
-        "from the 2 %% quantile up)",
+        "of a linear scale, else linear), linear, symlog (linear near 0, log beyond) or "
+        "quantile (linear from the 2 %% quantile up)",
     )
     p.add_argument(
         "--3d",

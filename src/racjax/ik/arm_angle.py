@@ -1,9 +1,9 @@
 """Arm-angle inverse kinematics for arms with a spherical shoulder and an elbow.
 
-Structure (detected by :func:`racjax.model.structure.detect_arm`, or declared): every joint before the shoulder is
-passive (held at its equilibrium for the linearisation); three active joints with mutually
-orthogonal axes through one point (zero offsets and no fixed rotation between them) form the
-shoulder; one active elbow joint follows, and the tip comes after it. The paper's robot is of
+Structure (detected by :func:`racjax.model.structure.detect_arm`, or declared): every joint before
+the shoulder is passive (held at its equilibrium for the linearisation); three active joints with
+mutually orthogonal axes through one point (zero offsets and no fixed rotation between them) form
+the shoulder; one active elbow joint follows, and the tip comes after it. The paper's robot is of
 this kind.
 
 Arm angle psi (the convention of this package): for a tip r_d, shoulder centre s, d = r_d - s,
