@@ -142,7 +142,9 @@ def plot_slice(data: MapSlice, title: str | None = None, scale: str = "auto") ->
             vmin = -RAC_TOL
             panel_title = f"{label}\nevery cell a RAC: |w| <= {RAC_TOL:g} m/N"
         elif name == "best_measure":
-            norm, extend, words = measure_norm(values.compressed(), scale, vmax)
+            norm, extend, words = measure_norm(
+                values.compressed(), scale, 0.0 if vmax is None else vmax
+            )
             panel_title = f"{label}\ncolour scale: {words}"
         if norm is None:
             mesh = ax.pcolormesh(he, ve, values.T, cmap=cmap, vmin=vmin, vmax=vmax, shading="flat")
@@ -151,7 +153,7 @@ def plot_slice(data: MapSlice, title: str | None = None, scale: str = "auto") ->
         bar = fig.colorbar(mesh, ax=ax, shrink=0.9, extend=extend)
         bar.set_label(f"{label} ({data.units[name]})")
         if name == "best_arm_angle":
-            bar.set_ticks(np.linspace(0, 2 * np.pi, 5))
+            bar.set_ticks(list(np.linspace(0, 2 * np.pi, 5)))
             bar.set_ticklabels(["0", r"$\pi/2$", r"$\pi$", r"$3\pi/2$", r"$2\pi$"])
         ax.set_xlabel(f"{AXIS_NAMES[data.h]} (m)")
         ax.set_ylabel(f"{AXIS_NAMES[data.v]} (m)")

@@ -187,7 +187,7 @@ def run(args: argparse.Namespace) -> int:
     searching = args.arm_angle in ("best", "worst")
     with Spinner(f"{args.arm_angle} arm angle on the elbow circle", enabled=searching):
         psi = resolve_arm_angle(robot, tip, args.arm_angle)
-    q_d, ok = arm_angle_ik(robot, jnp.asarray(tip), psi)
+    q_d, ok = arm_angle_ik(robot, jnp.asarray(tip), jnp.asarray(psi))
     if not bool(ok):
         raise CliError(f"--tip {tip.tolist()} is out of reach of {robot.name!r}")
     offset = (

@@ -16,6 +16,7 @@ import matplotlib
 import matplotlib.ticker
 import numpy as np
 from matplotlib.figure import Figure
+from matplotlib.layout_engine import ConstrainedLayoutEngine
 
 from .reproduce import is_paper_tip
 
@@ -54,15 +55,16 @@ def _theta4_axis(ax) -> None:
 
 def _sorted_row(theta4: np.ndarray, *ys):
     """Samples ordered by theta4 (NaN where a sample is invalid), with NaN breaks where theta4
-    jumps by more than pi between neighbours (a curve never joins across a gap)."""
+    jumps by more than pi / 4 between neighbours (a curve never joins across a gap of invalid
+    arm angles)."""
     order = np.argsort(theta4)
     th = theta4[order]
-    ys = [np.asarray(y, float)[order] for y in ys]
+    rows = [np.asarray(y, float)[order] for y in ys]
     jump = np.flatnonzero(np.diff(th) > np.pi / 4)
     if jump.size:
         th = np.insert(th, jump + 1, np.nan)
-        ys = [np.insert(y, jump + 1, np.nan) for y in ys]
-    return (th, *ys)
+        rows = [np.insert(y, jump + 1, np.nan) for y in rows]
+    return (th, *rows)
 
 
 def _extremum_markers(ax, best: dict, worst: dict, key: str, fmt) -> None:
@@ -168,8 +170,8 @@ def fig5_elbow_circle(res: dict):
     sw, best, worst, robot = res["sweep"], res["best"], res["worst"], res["robot"]
     s1 = robot.arm_joints[0]
     elbow = sw["elbow"][0][sw["valid"][0]]
-    fig = Figure(figsize=(12.5, 6.6), layout="constrained")
-    fig.get_layout_engine().set(wspace=0.12)  # room for the 3-D panel's z label
+    # wspace: room for the 3-D panel's z label
+    fig = Figure(figsize=(12.5, 6.6), layout=ConstrainedLayoutEngine(wspace=0.12))
     ax = fig.add_subplot(1, 2, 1, projection="3d")
     ring = np.concatenate([elbow, elbow[:1]])
     ax.plot(*ring.T, "k:", lw=1, label="elbow circle (all θ4)")
@@ -272,8 +274,7 @@ def fig7_error_worst(res: dict):
 def fig8_segment(res: dict):
     seg, robot = res["segment"], res["robot"]
     s1 = robot.arm_joints[0]
-    fig = Figure(figsize=(12.5, 5.6), layout="constrained")
-    fig.get_layout_engine().set(wspace=0.1)
+    fig = Figure(figsize=(12.5, 5.6), layout=ConstrainedLayoutEngine(wspace=0.1))
     ax = fig.add_subplot(1, 2, 1, projection="3d")
     ax2 = fig.add_subplot(1, 2, 2)
     pts = []
@@ -381,7 +382,7 @@ def fig10_stability_margin(res: dict):
             label=case,
         )
     bar = fig.colorbar(sc, ax=ax2, label="θ4 (rad, paper branch)")
-    bar.set_ticks(np.linspace(0, 2 * np.pi, 5))
+    bar.set_ticks(list(np.linspace(0, 2 * np.pi, 5)))
     bar.set_ticklabels(["0", "π/2", "π", "3π/2", "2π"])
     ax2.set_xlabel("RAC measure w₁ (m/N)")
     ax2.set_ylabel("stability margin α*")

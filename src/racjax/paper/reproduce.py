@@ -252,12 +252,12 @@ def extrema(robot: Robot, tips, sw: dict, rows, maximise, newton: int) -> list[d
     parabolic vertex of the three grid samples around the extremum instead of Newton steps.
     """
     tips = np.asarray(tips, np.float64).reshape(-1, 3)
-    psi0 = []
+    starts = []
     for row, mx in zip(rows, maximise):
         w = sw["measure"][row]
         i = int(np.nanargmax(w) if mx else np.nanargmin(w))
-        psi0.append(parabolic_vertex(sw["psi"], w, i) if newton == 0 else sw["psi"][i])
-    psi0 = np.array(psi0)
+        starts.append(parabolic_vertex(sw["psi"], w, i) if newton == 0 else sw["psi"][i])
+    psi0 = np.array(starts)
     if newton > 0:
         psi0, _ = refine_extrema(
             robot,
@@ -900,7 +900,7 @@ def reproduce(
     os.makedirs(out_dir, exist_ok=True)
     res = analyse(settings=settings, progress=progress, tip=tip)
     s = summary(res)
-    written = paper_figures.draw_all(res, out_dir, formats)
+    written = paper_figures.draw_all(res, os.fspath(out_dir), formats)
     s["files"] = sorted(written + ["summary.json", "summary.md"])
     with open(os.path.join(out_dir, "summary.json"), "w", encoding="utf-8") as fh:
         json.dump(s, fh, indent=2, default=_json_default)

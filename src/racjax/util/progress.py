@@ -48,7 +48,7 @@ def compile_seconds() -> float:
     if not _listening[0]:
         import jax.monitoring
 
-        jax.monitoring.register_event_duration_secs_listener(_on_event)
+        jax.monitoring.register_event_duration_secs_listener(_on_event)  # type: ignore[arg-type]
         _listening[0] = True
     with _compile_lock:
         return _compile_total[0]
