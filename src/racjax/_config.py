@@ -86,7 +86,7 @@ def enable_compilation_cache() -> str | None:
     setting = os.environ.get(CACHE_ENV, "").strip()
     if setting.lower() in _OFF:
         return None
-    existing = jax.config.read("jax_compilation_cache_dir")
+    existing = jax.config.jax_compilation_cache_dir  # type: ignore[attr-defined]
     if existing:
         return existing
     if not setting:
@@ -110,7 +110,7 @@ def apply() -> dict:
     x64 = not _off(X64_ENV)
     if x64:
         jax.config.update("jax_enable_x64", True)
-    APPLIED["x64"] = bool(jax.config.read("jax_enable_x64"))
+    APPLIED["x64"] = bool(jax.config.jax_enable_x64)  # type: ignore[attr-defined]
     APPLIED["compilation_cache"] = enable_compilation_cache()
     APPLIED["eigen_workaround"] = apply_eigen_workaround()
     return APPLIED
