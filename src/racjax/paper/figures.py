@@ -121,6 +121,13 @@ def fig4_frequency(res: dict):
     return fig
 
 
+def _wider_gap(fig: Figure, wspace: float) -> None:
+    """More room between the panels of a constrained-layout figure (a 3-D panel's z label)."""
+    engine = fig.get_layout_engine()
+    if isinstance(engine, ConstrainedLayoutEngine):
+        engine.set(wspace=wspace)
+
+
 def _equal_3d(ax, pts: np.ndarray) -> None:
     """Equal scales on the three axes around the points (P, 3), labelled axes."""
     lo, hi = pts.min(axis=0), pts.max(axis=0)
@@ -170,9 +177,10 @@ def fig5_elbow_circle(res: dict):
     sw, best, worst, robot = res["sweep"], res["best"], res["worst"], res["robot"]
     s1 = robot.arm_joints[0]
     elbow = sw["elbow"][0][sw["valid"][0]]
-    # wspace: room for the 3-D panel's z label
-    fig = Figure(figsize=(12.5, 6.6), layout=ConstrainedLayoutEngine(wspace=0.12))
-    ax = fig.add_subplot(1, 2, 1, projection="3d")
+    fig = Figure(figsize=(12.5, 6.8), layout="constrained")
+    _wider_gap(fig, 0.12)
+    grid = fig.add_gridspec(2, 2, height_ratios=(1.0, 0.09))
+    ax = fig.add_subplot(grid[:, 0], projection="3d")
     ring = np.concatenate([elbow, elbow[:1]])
     ax.plot(*ring.T, "k:", lw=1, label="elbow circle (all θ4)")
     _stick(ax, best["sticks"], BEST, f"optimal, θ4 = {best['theta4']:.2f} rad", s1)
@@ -189,7 +197,7 @@ def fig5_elbow_circle(res: dict):
     n = d / np.linalg.norm(d)
     right, up, from_behind = view_basis(n)
     proj = lambda p: np.stack([(p - shoulder) @ right, (p - shoulder) @ up], axis=-1)
-    ax2 = fig.add_subplot(1, 2, 2)
+    ax2 = fig.add_subplot(grid[0, 1])
     ax2.plot(*proj(ring).T, "k:", lw=1, label="elbow circle")
     waist = best["sticks"][0]
     torso = proj(best["sticks"][: s1 + 1])
@@ -206,7 +214,9 @@ def fig5_elbow_circle(res: dict):
     ax2.set_ylabel(f"along {_axis_words(up)} (m, from the shoulder)")
     ax2.grid(alpha=0.3)
     handles, labels = ax2.get_legend_handles_labels()
-    fig.legend(handles, labels, fontsize=8, loc="outside lower right", ncol=3)
+    key = fig.add_subplot(grid[1, 1])  # the legend's own row: nothing overlaps it
+    key.axis("off")
+    key.legend(handles, labels, fontsize=8, loc="center", ncol=3, frameon=False)
     where = "from behind the shoulder" if from_behind else "from beyond r_d, back to the shoulder"
     ax2.set_title(f"view along the shoulder → r_d line, {where}", fontsize=10)
     fig.suptitle(f"Fig. 5: optimal and worst arm configuration, {_tip_text(res)}")
@@ -274,7 +284,8 @@ def fig7_error_worst(res: dict):
 def fig8_segment(res: dict):
     seg, robot = res["segment"], res["robot"]
     s1 = robot.arm_joints[0]
-    fig = Figure(figsize=(12.5, 5.6), layout=ConstrainedLayoutEngine(wspace=0.1))
+    fig = Figure(figsize=(12.5, 5.6), layout="constrained")
+    _wider_gap(fig, 0.1)
     ax = fig.add_subplot(1, 2, 1, projection="3d")
     ax2 = fig.add_subplot(1, 2, 2)
     pts = []
