@@ -438,11 +438,11 @@ def fig11_worst_long(res: dict):
     story = (
         "the self-motion takes over"
         if not case["stable"]
-        else f"linearised loop stable here (max Re λ = {case['max_real']:.3g} 1/s)"
+        else f"the linearised loop is stable here (max Re λ = {case['max_real']:.3g} 1/s)"
     )
     fig.suptitle(
         f"Fig. 11 (beyond the paper): worst configuration, long run\n{_tip_text(res)}, "
-        f"θ4 = {worst['theta4']:.3f} rad (paper branch): {story}",
+        f"θ4 = {worst['theta4']:.3f} rad (paper branch)\n{story}",
         fontsize=11,
     )
     return fig
