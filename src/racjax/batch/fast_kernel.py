@@ -94,6 +94,9 @@ def fast_path_reason(robot: Robot) -> str | None:
     """None when :func:`fast_chunk` applies to ``robot``, else a sentence saying why not."""
     if len(robot.arm_joints) != 4:
         return "robot.arm_joints is not set (no spherical shoulder + elbow detected)"
+    sliding = [n for n, p in zip(robot.joint_names, robot.prismatic) if p]
+    if sliding:
+        return f"the fused kernel assumes revolute joints; {sliding} are prismatic"
     s1, s2, _s3, _el = robot.arm_joints
     if tuple(robot.passive_index) != tuple(range(s1)):
         return "the passive joints are not exactly the joints before the shoulder"

@@ -1,4 +1,4 @@
-"""The robot model: one immutable pytree for a serial chain of revolute joints.
+"""The robot model: one immutable pytree for a serial chain of revolute and prismatic joints.
 
 Numeric parameters are pytree leaves, so ``jax.grad`` can differentiate any result with respect
 to masses, centres of mass, inertias, link offsets, stiffness and damping. Names and topology
@@ -9,11 +9,14 @@ Conventions
 * ``q`` (N,) is in chain order, root to tip; ``robot.passive_index`` / ``robot.active_index``
   select the passive (visco-elastic, unactuated) and active (motorised) joints.
 * Joint ``i`` frame: ``parent_T_i = Trans(origin_xyz[i]) Rot(origin_rot[i]) Rot(axis[i], q[i])``
-  where *parent* is the frame of joint ``i - 1`` (or the world for ``i = 0``). Fixed URDF joints
-  are folded into these origins and their links' inertia into the moving link they hang on.
+  for a revolute joint, ``... Rot(origin_rot[i]) Trans(axis[i] q[i])`` for a prismatic one
+  (``joint_types``), where *parent* is the frame of joint ``i - 1`` (or the world for
+  ``i = 0``). Fixed and locked URDF joints are folded into these origins and their links'
+  inertia into the moving link they hang on (:mod:`racjax.model.reduce`).
 * Link ``i`` is the rigid body moved by joint ``i``; its centre of mass ``link_com[i]`` (m) and
   its inertia about that centre ``link_inertia[i]`` (kg m^2) are expressed in joint frame ``i``.
-* SI units throughout: m, kg, rad, N m / rad, N m s / rad.
+* SI units throughout: m, kg, rad, N m / rad, N m s / rad; a prismatic joint's q is in m and
+  its stiffness / damping in N/m and N s/m.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ import numpy as np
 
 @dataclass(frozen=True)
 class Robot:
-    """A serial chain of ``N`` revolute joints, ``m`` of them passive visco-elastic (eq. 2).
+    """A serial chain of ``N`` joints, ``m`` of them passive visco-elastic (eq. 2).
 
     Attributes (leaves; shapes with N joints, m passive joints):
         origin_xyz: (N, 3) translation of joint frame i in its parent frame, m.
@@ -39,11 +42,11 @@ class Robot:
         link_inertia: (N, 3, 3) its inertia about the centre of mass, joint-frame axes, kg m^2.
         tip_xyz: (3,) tip point in the frame of the last joint, m.
         tip_rot: (3, 3) tip frame orientation in the frame of the last joint.
-        stiffness: (m,) k_p of the passive joints, N m / rad.
-        damping: (m,) k_v of the passive joints, N m s / rad.
-        equilibrium: (m,) rest angles theta-bar of the passive joints, rad.
+        stiffness: (m,) k_p of the passive joints, N m / rad (N / m if prismatic).
+        damping: (m,) k_v of the passive joints, N m s / rad (N s / m if prismatic).
+        equilibrium: (m,) rest values theta-bar of the passive joints, rad (m if prismatic).
         gravity: (3,) gravitational acceleration in the world frame, m / s^2.
-        lower, upper: (N,) joint limits from URDF ``<limit>``, rad (+-inf when unlimited).
+        lower, upper: (N,) joint limits from URDF ``<limit>``, rad or m (+-inf when unlimited).
 
     Static metadata:
         joint_names: (N,) names in chain order.
@@ -54,6 +57,11 @@ class Robot:
         name: robot name.
         arm_joints: (shoulder 1, shoulder 2, shoulder 3, elbow) indices into q when the chain
             has a spherical shoulder and an elbow (arm-angle IK available), else ().
+        joint_types: (N,) URDF type of each joint ("revolute", "continuous", "prismatic");
+            () means all revolute (a chain built by hand).
+        base_name: the URDF link the chain starts from when it is not the root, else "".
+        locked_joints: ((joint, value), ...) every joint of the URDF locked off the chain, at
+            its value (rad or m), file order; () for a plain chain.
     """
 
     origin_xyz: jax.Array
@@ -77,6 +85,9 @@ class Robot:
     urdf: str = ""
     name: str = "robot"
     arm_joints: tuple[int, ...] = ()
+    joint_types: tuple[str, ...] = ()
+    base_name: str = ""
+    locked_joints: tuple[tuple[str, float], ...] = ()
 
     # -- static structure -------------------------------------------------------------------
     @property
@@ -94,6 +105,13 @@ class Robot:
         """Indices into q of the active joints, chain order."""
         passive = set(self.passive_index)
         return tuple(i for i in range(self.num_joints) if i not in passive)
+
+    @property
+    def prismatic(self) -> tuple[bool, ...]:
+        """(N,) True for the prismatic joints (static)."""
+        if not self.joint_types:
+            return (False,) * self.num_joints
+        return tuple(t == "prismatic" for t in self.joint_types)
 
     @property
     def passive_names(self) -> tuple[str, ...]:
@@ -176,6 +194,9 @@ _META_FIELDS = (
     "urdf",
     "name",
     "arm_joints",
+    "joint_types",
+    "base_name",
+    "locked_joints",
 )
 
 jax.tree_util.register_dataclass(

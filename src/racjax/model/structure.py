@@ -1,10 +1,10 @@
 """Arm structure of a chain: which joints form a spherical shoulder and an elbow.
 
-A shoulder-elbow arm (the paper's robot) is: every joint before the shoulder passive; three
-consecutive active joints with mutually orthogonal axes through one point (no offset and no fixed
-rotation between them); one active elbow joint last, with the tip after it. Only the model's
-numbers are read (no kinematics), so the loaders can detect the structure when they build a
-:class:`~racjax.model.robot.Robot`; :mod:`racjax.ik.arm_angle` solves the arm-angle IK on it.
+A shoulder-elbow arm (the paper's robot) is: every joint before the shoulder passive (revolute
+or prismatic); three consecutive active revolute joints with mutually orthogonal axes through
+one point (no offset and no fixed rotation between them); one active revolute elbow joint
+last, with the tip after it. Only the model's numbers are read (no kinematics), so the loaders
+can detect the structure when they build a :class:`~racjax.model.robot.Robot`; :mod:`racjax.ik.arm_angle` solves the arm-angle IK on it.
 """
 
 from __future__ import annotations
@@ -25,6 +25,12 @@ def find_arm_structure(robot: Robot) -> tuple[int, ...] | str:
     s1, s2, s3, el = active
     if active != list(range(s1, s1 + 4)) or el != N - 1:
         return "the four active joints must be consecutive and last in the chain"
+    sliding = [robot.joint_names[j] for j in active if robot.prismatic[j]]
+    if sliding:
+        return (
+            f"joint(s) {sliding} of the shoulder-elbow are prismatic: the arm-angle IK needs "
+            "revolute shoulder and elbow joints"
+        )
     for j in (s2, s3):
         if np.linalg.norm(leaves["origin_xyz"][j]) > 1e-12:
             return (

@@ -1,123 +1,30 @@
-"""URDF loader: serial chains of revolute/continuous and fixed joints -> :class:`Robot`.
+"""URDF -> :class:`Robot`: any URDF tree, reduced to the chain from a base link to a tip link.
 
-Everything the model cannot represent raises a ``ValueError`` naming the offending element,
-so a URDF is either loaded faithfully or refused: prismatic, floating, planar or unknown joint
-types, branching trees, a moving link without ``<inertial>``, negative mass, a non-physical
-inertia tensor, unknown tip or passive joint names.
-
-A link of mass 0 is accepted only with an all-zero inertia tensor: that is an explicit
-declaration of a massless frame (the gimbal frames of a spherical shoulder), not an omission.
+Three steps, one module each: :func:`racjax.model.tree.parse_tree` reads the XML (safely) into a
+plain tree description; :func:`racjax.model.reduce.reduce_tree` makes the chain of moving joints
+from ``base`` to ``tip`` and locks and lumps the rest; this module adds the passive joints and
+the arm structure and builds the :class:`Robot`. Everything the model cannot represent raises a
+``ValueError`` naming the offending element.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import xml.etree.ElementTree as ET
 from collections.abc import Mapping, Sequence
 from importlib import resources
 
 import jax.numpy as jnp
 import numpy as np
 
+from .reduce import Chain, reduce_tree
 from .robot import Robot
 from .structure import detect_arm, find_arm_structure
+from .tree import parse_tree, read_robot_file, rpy_matrix
 
-SUPPORTED_JOINTS = ("revolute", "continuous", "fixed")
+__all__ = ["load_urdf", "paper_config", "paper_robot", "parse_urdf", "reduce_urdf", "rpy_matrix"]
+
 PassiveSpec = Mapping[str, "Sequence[float] | Mapping[str, float]"]
-
-
-def rpy_matrix(rpy: Sequence[float]) -> np.ndarray:
-    """URDF roll-pitch-yaw (fixed axes x, y, z) -> (3, 3) rotation Rz(y) Ry(p) Rx(r)."""
-    r, p, y = rpy
-    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-    return np.array(
-        [
-            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-            [-sp, cp * sr, cp * cr],
-        ]
-    )
-
-
-def _floats(text: str | None, n: int, what: str, default: str) -> np.ndarray:
-    text = default if text is None else text
-    try:
-        values = [float(v) for v in text.split()]
-    except ValueError:
-        raise ValueError(f"{what}: cannot parse {text!r} as {n} numbers") from None
-    if len(values) != n or not np.all(np.isfinite(values)):
-        raise ValueError(f"{what}: expected {n} finite numbers, got {text!r}")
-    return np.array(values)
-
-
-def _origin(element: ET.Element | None, what: str) -> np.ndarray:
-    """(4, 4) homogeneous transform of an ``<origin>`` child (identity when absent)."""
-    T = np.eye(4)
-    if element is None:
-        return T
-    T[:3, 3] = _floats(element.get("xyz"), 3, f"{what} origin xyz", "0 0 0")
-    T[:3, :3] = rpy_matrix(_floats(element.get("rpy"), 3, f"{what} origin rpy", "0 0 0"))
-    return T
-
-
-def _inertial(link: ET.Element) -> tuple[float, np.ndarray, np.ndarray] | None:
-    """(mass, com (3,), inertia about com (3, 3)) of a link in the link frame, or None."""
-    inertial = link.find("inertial")
-    name = link.get("name")
-    if inertial is None:
-        return None
-    what = f"link {name!r} <inertial>"
-    mass_el = inertial.find("mass")
-    if mass_el is None or mass_el.get("value") is None:
-        raise ValueError(f"{what} has no <mass value=...>")
-    mass = float(_floats(mass_el.get("value"), 1, f"{what} mass", "0")[0])
-    inertia_el = inertial.find("inertia")
-    if inertia_el is None:
-        raise ValueError(f"{what} has no <inertia>")
-    keys = ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")
-    missing = [k for k in keys if inertia_el.get(k) is None]
-    if missing:
-        raise ValueError(f"{what} <inertia> lacks {', '.join(missing)}")
-    ixx, ixy, ixz, iyy, iyz, izz = (
-        float(_floats(inertia_el.get(k), 1, f"{what} {k}", "0")[0]) for k in keys
-    )
-    inertia_local = np.array([[ixx, ixy, ixz], [ixy, iyy, iyz], [ixz, iyz, izz]])
-    T = _origin(inertial.find("origin"), what)
-    if mass < 0.0:
-        raise ValueError(f"{what} has negative mass {mass}")
-    if mass == 0.0 and np.any(inertia_local != 0.0):
-        raise ValueError(f"{what} has mass 0 but a non-zero inertia: not physical")
-    principal = np.linalg.eigvalsh(inertia_local)
-    scale = max(1.0, float(np.max(np.abs(principal))))
-    tol = 1e-12 * scale
-    a, b, c = principal
-    if a < -tol or a + b < c - tol:
-        raise ValueError(
-            f"{what} inertia is not physical: principal moments {principal.tolist()} must be "
-            "non-negative and satisfy the triangle inequality"
-        )
-    R = T[:3, :3]
-    return mass, T[:3, 3].copy(), R @ inertia_local @ R.T
-
-
-def _combine(bodies: list[tuple[float, np.ndarray, np.ndarray]]):
-    """Composite (mass, com, inertia about com) of rigid bodies given in one frame."""
-    mass = sum(m for m, _, _ in bodies)
-    if mass == 0.0:
-        return 0.0, np.zeros(3), np.zeros((3, 3))
-    com = sum(m * c for m, c, _ in bodies) / mass
-    inertia = np.zeros((3, 3))
-    for m, c, inertia_c in bodies:
-        r = c - com
-        inertia += inertia_c + m * (np.dot(r, r) * np.eye(3) - np.outer(r, r))
-    return mass, com, inertia
-
-
-def _transform_body(T: np.ndarray, body):
-    m, c, inertia = body
-    R = T[:3, :3]
-    return m, R @ c + T[:3, 3], R @ inertia @ R.T
 
 
 def _parse_passive(passive: PassiveSpec | None):
@@ -169,6 +76,30 @@ def _parse_passive(passive: PassiveSpec | None):
     return out
 
 
+def reduce_urdf(
+    text: str,
+    tip: str = "tip",
+    locked=None,
+    base: str | None = None,
+    source: str = "URDF",
+) -> Chain:
+    """The reduced chain of URDF text (:class:`racjax.model.reduce.Chain`), no Robot built."""
+    return reduce_tree(parse_tree(text, source=source), tip=tip, base=base, locked=locked)
+
+
+def _check_passive(chain: Chain, tree_joints, passive_spec: dict) -> None:
+    for name in passive_spec:
+        if name in chain.joint_names:
+            continue
+        if name not in tree_joints:
+            raise ValueError(f"passive joint {name!r} is not a joint of the file")
+        why = "is locked" if name in chain.locked else "is not a moving joint"
+        raise ValueError(
+            f"passive joint {name!r} {why} on the chain from {chain.base!r} to the tip "
+            f"(chain joints: {', '.join(chain.joint_names)})"
+        )
+
+
 def parse_urdf(
     text: str,
     passive: PassiveSpec | None = None,
@@ -176,167 +107,43 @@ def parse_urdf(
     gravity: Sequence[float] = (0.0, 0.0, -9.81),
     source: str = "URDF",
     arm: str | Sequence[str] | None = "auto",
+    locked=None,
+    base: str | None = None,
 ) -> Robot:
     """Build a :class:`Robot` from URDF text. See :func:`load_urdf`."""
-    try:
-        root = ET.fromstring(text)
-    except ET.ParseError as exc:
-        raise ValueError(f"{source}: malformed XML: {exc}") from None
-    if root.tag != "robot":
-        raise ValueError(f"{source}: root element is <{root.tag}>, expected <robot>")
-    links = {}
-    for link in root.findall("link"):
-        name = link.get("name")
-        if not name:
-            raise ValueError(f"{source}: a <link> has no name")
-        if name in links:
-            raise ValueError(f"{source}: link {name!r} is defined twice")
-        links[name] = link
-    if not links:
-        raise ValueError(f"{source}: no <link> elements")
-    children: dict[str, list[ET.Element]] = {n: [] for n in links}
-    parent_of: dict[str, str] = {}
-    for joint in root.findall("joint"):
-        jname = joint.get("name")
-        jtype = joint.get("type")
-        what = f"joint {jname!r}"
-        if not jname:
-            raise ValueError(f"{source}: a <joint> has no name")
-        if jtype not in SUPPORTED_JOINTS:
-            raise ValueError(
-                f"{what} has type {jtype!r}: racjax supports only "
-                f"{', '.join(SUPPORTED_JOINTS)} joints"
-            )
-        if jname in parent_of.values():
-            raise ValueError(f"{what} is defined twice")
-        if joint.find("mimic") is not None:
-            raise ValueError(
-                f"{what} has a <mimic> coupling, which racjax cannot represent "
-                "(every joint is an independent coordinate)"
-            )
-        parent_el, child_el = joint.find("parent"), joint.find("child")
-        if parent_el is None or child_el is None:
-            raise ValueError(f"{what} lacks <parent> or <child>")
-        parent, child = parent_el.get("link"), child_el.get("link")
-        for role, ln in (("parent", parent), ("child", child)):
-            if ln not in links:
-                raise ValueError(f"{what} names unknown {role} link {ln!r}")
-        if child in parent_of:
-            raise ValueError(f"link {child!r} has two parent joints")
-        parent_of[child] = jname
-        children[parent].append(joint)
-    roots = [n for n in links if n not in parent_of]
-    if len(roots) != 1:
-        raise ValueError(f"{source}: expected one root link, found {roots}")
-    for name, kids in children.items():
-        if len(kids) > 1:
-            raise ValueError(
-                f"link {name!r} has {len(kids)} child joints "
-                f"({', '.join(j.get('name') for j in kids)}): racjax supports "
-                "serial chains only, not branching trees"
-            )
-    if tip not in links:
-        raise ValueError(f"tip frame {tip!r} is not a link of {source} (links: {', '.join(links)})")
+    tree = parse_tree(text, source=source)
     passive_spec = _parse_passive(passive)
-
-    # Walk the chain from the root. `pending` accumulates the fixed transform from the current
-    # moving frame (or the world) to the next joint's origin.
-    origin_xyz, origin_rot, axes = [], [], []
-    bodies: list[list] = []  # per moving joint: bodies in that joint's frame
-    joint_names, link_names = [], []
-    limits: list[tuple[float, float]] = []
-    pending = np.eye(4)
-    tip_T = None
-    link = roots[0]
-    if tip == link:
-        tip_T = np.eye(4)
-    while True:
-        kids = children[link]
-        if not kids:
-            break
-        joint = kids[0]
-        jname, jtype = joint.get("name"), joint.get("type")
-        child = joint.find("child").get("link")
-        T = pending @ _origin(joint.find("origin"), f"joint {jname!r}")
-        if jtype == "fixed":
-            pending = T
-            inertial = _inertial(links[child])
-            if inertial is not None and bodies:
-                bodies[-1].append(_transform_body(pending, inertial))
-            if child == tip:
-                tip_T = pending.copy()
-        else:
-            if tip_T is not None:
-                raise ValueError(
-                    f"joint {jname!r} moves links beyond the tip frame {tip!r}: "
-                    "the tip must come after the last moving joint"
-                )
-            axis = _floats(
-                None if joint.find("axis") is None else joint.find("axis").get("xyz"),
-                3,
-                f"joint {jname!r} axis",
-                "1 0 0",
-            )
-            norm = np.linalg.norm(axis)
-            if norm < 1e-12:
-                raise ValueError(f"joint {jname!r} has a zero axis")
-            inertial = _inertial(links[child])
-            if inertial is None:
-                raise ValueError(
-                    f"link {child!r}, moved by joint {jname!r}, has no <inertial>; "
-                    "declare a massless frame explicitly with mass 0 and a zero "
-                    "inertia"
-                )
-            lo, hi = -np.inf, np.inf
-            limit = joint.find("limit")
-            if jtype == "revolute" and limit is not None:
-                lo = float(_floats(limit.get("lower"), 1, f"joint {jname!r} limit lower", "0")[0])
-                hi = float(_floats(limit.get("upper"), 1, f"joint {jname!r} limit upper", "0")[0])
-                if not lo <= hi:
-                    raise ValueError(f"joint {jname!r} has limit lower {lo} > upper {hi}")
-            limits.append((lo, hi))
-            origin_xyz.append(T[:3, 3].copy())
-            origin_rot.append(T[:3, :3].copy())
-            axes.append(axis / norm)
-            bodies.append([inertial])
-            joint_names.append(jname)
-            link_names.append(child)
-            pending = np.eye(4)
-            if child == tip:
-                tip_T = np.eye(4)
-        link = child
-    if not joint_names:
-        raise ValueError(f"{source}: no revolute or continuous joint between root and tip")
-    unknown = [n for n in passive_spec if n not in joint_names]
-    if unknown:
-        raise ValueError(f"passive joint(s) {unknown} not among the moving joints {joint_names}")
-    composite = [_combine(b) for b in bodies]
+    chain = reduce_tree(tree, tip=tip, base=base, locked=locked)
+    _check_passive(chain, tree.joints, passive_spec)
+    joint_names = list(chain.joint_names)
     passive_index = tuple(sorted(joint_names.index(n) for n in passive_spec))
     order = [joint_names[i] for i in passive_index]
     kp, kv, rest = (np.array([passive_spec[n][k] for n in order]) for k in range(3))
-    name = root.get("name") or "robot"
     as_array = lambda x: jnp.asarray(np.asarray(x, dtype=np.float64))
     robot = Robot(
-        origin_xyz=as_array(origin_xyz),
-        origin_rot=as_array(origin_rot),
-        axis=as_array(axes),
-        link_mass=as_array([c[0] for c in composite]),
-        link_com=as_array([c[1] for c in composite]),
-        link_inertia=as_array([c[2] for c in composite]),
-        tip_xyz=as_array(tip_T[:3, 3]),
-        tip_rot=as_array(tip_T[:3, :3]),
+        origin_xyz=as_array(chain.origin_xyz),
+        origin_rot=as_array(chain.origin_rot),
+        axis=as_array(chain.axis),
+        link_mass=as_array(chain.link_mass),
+        link_com=as_array(chain.link_com),
+        link_inertia=as_array(chain.link_inertia),
+        tip_xyz=as_array(chain.tip_T[:3, 3]),
+        tip_rot=as_array(chain.tip_T[:3, :3]),
         stiffness=as_array(kp),
         damping=as_array(kv),
         equilibrium=as_array(rest),
         gravity=as_array(gravity),
-        lower=as_array([lo for lo, _ in limits]),
-        upper=as_array([hi for _, hi in limits]),
-        joint_names=tuple(joint_names),
-        link_names=tuple(link_names),
+        lower=as_array(chain.lower),
+        upper=as_array(chain.upper),
+        joint_names=chain.joint_names,
+        link_names=chain.link_names,
         passive_index=passive_index,
         tip_name=tip,
         urdf=text,
-        name=name,
+        name=tree.name,
+        joint_types=chain.joint_types,
+        base_name="" if chain.base == tree.root else chain.base,
+        locked_joints=tuple((n, float(v)) for n, v in chain.locked.items()),
     )
     return _with_arm(robot, arm)
 
@@ -375,31 +182,45 @@ def load_urdf(
     tip: str = "tip",
     gravity: Sequence[float] = (0.0, 0.0, -9.81),
     arm: str | Sequence[str] | None = "auto",
+    locked=None,
+    base: str | None = None,
 ) -> Robot:
-    """Load a serial-chain URDF as a :class:`Robot` (float64 leaves).
+    """Load a URDF tree as the :class:`Robot` of its chain from ``base`` to ``tip``.
+
+    The chain is the moving joints on the path from ``base`` to ``tip`` not named in
+    ``locked``; every other joint is locked and its rigid subtree lumped into the chain body
+    it hangs from (:mod:`racjax.model.reduce`; reading rules: :mod:`racjax.model.tree`).
 
     Args:
-        path: URDF file.
-        passive: ``{joint name: (stiffness N m/rad, damping N m s/rad[, equilibrium rad])}``
-            (or a mapping with those keys) for the m >= 1 passive visco-elastic joints; they may
-            sit anywhere in the chain.
-        tip: name of the link whose frame origin is the controlled tip point.
-        gravity: (3,) world gravity, m/s^2.
+        path: URDF file (a regular file of at most 64 MB).
+        passive: ``{joint name: (stiffness, damping[, equilibrium])}`` (or a mapping with those
+            keys) for the m >= 1 passive visco-elastic joints of the chain, anywhere in it:
+            N m/rad, N m s/rad, rad for revolute joints; N/m, N s/m, m for prismatic ones.
+        tip: the link whose frame origin is the controlled tip point.
+        gravity: (3,) gravity in the root link frame, m/s^2.
         arm: ``"auto"`` detects a spherical shoulder + elbow for the arm-angle IK
             (:mod:`racjax.ik.arm_angle`); four joint names declare it (validated); None skips it.
+        locked: ``{joint: value}`` (rad or m) or a list of joint names (locked at 0): joints
+            held fixed; a chain joint named here leaves the chain. Unnamed joints off the
+            chain are locked at 0 (``<mimic>`` joints at multiplier * master + offset).
+        base: the link the chain starts from (default: the root link). The joints between the
+            root and the base are locked; positions stay in the root link frame.
 
     Raises:
         ValueError: naming the element, for anything the model cannot represent faithfully.
     """
     path = os.fspath(path)
-    try:
-        with open(path, encoding="utf-8") as fh:
-            text = fh.read()
-    except OSError as exc:
-        raise ValueError(f"cannot read robot file {path!r}: {exc.strerror or exc}") from None
-    except UnicodeDecodeError:
-        raise ValueError(f"robot file {path!r} is not UTF-8 text") from None
-    return parse_urdf(text, passive=passive, tip=tip, gravity=gravity, source=path, arm=arm)
+    text = read_robot_file(path)
+    return parse_urdf(
+        text,
+        passive=passive,
+        tip=tip,
+        gravity=gravity,
+        source=path,
+        arm=arm,
+        locked=locked,
+        base=base,
+    )
 
 
 def paper_config() -> dict:
