@@ -28,6 +28,11 @@ import pytest
 
 jax.config.update("jax_enable_x64", True)
 
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "slow: oracle-heavy sweeps (run with -m slow)")
+
+
 DATA = Path(__file__).parent / "data"
 ARM7_URDF = DATA / "arm7_base2.urdf"
 #: passive parameters of tests/data/arm7_base2.urdf (stiffness N m/rad, damping N m s/rad)

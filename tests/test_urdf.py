@@ -1,4 +1,10 @@
-"""URDF loader: every refusal raises a ValueError that names the offending element."""
+"""URDF loader: every refusal raises a ValueError that names the offending element.
+
+The tree reading and reduction (locks, lumping, base, mimic, prismatic) against Pinocchio:
+tests/test_robots.py; file hardening: tests/test_robot_files.py.
+"""
+
+import warnings
 
 import jax.numpy as jnp
 import numpy as np
@@ -87,29 +93,54 @@ def test_root_not_robot():
     refused("<model/>", r"root element is <model>")
 
 
-@pytest.mark.parametrize("jtype", ["prismatic", "floating", "planar", "ball"])
-def test_unsupported_joint_type(jtype):
+def test_unknown_joint_type():
     refused(
-        urdf(**{'"shoulder"__type="revolute"': f'"shoulder" type="{jtype}"'}),
-        rf"joint 'shoulder' has type '{jtype}'",
+        urdf(**{'"shoulder"__type="revolute"': '"shoulder" type="ball"'}),
+        r"joint 'shoulder' has type 'ball'",
     )
 
 
-def test_branching_tree():
-    extra = """<joint name="branch" type="fixed"><parent link="l1"/><child link="side"/></joint>
-  <link name="side"/>
+@pytest.mark.parametrize("jtype", ["floating", "planar"])
+def test_floating_or_planar_on_chain(jtype):
+    refused(
+        urdf(**{'"shoulder"__type="revolute"': f'"shoulder" type="{jtype}"'}),
+        rf"joint 'shoulder' on the chain from 'world' to 'tip' is {jtype}",
+    )
+
+
+def test_prismatic_on_chain_loads():
+    robot = parse(urdf(**{'"shoulder"__type="revolute"': '"shoulder" type="prismatic"'}))
+    assert robot.joint_types == ("continuous", "prismatic")
+    assert robot.prismatic == (False, True)
+
+
+def test_branch_lumped_into_the_body_it_hangs_from():
+    side = INERTIAL.format(m=1.5, i=0.01)
+    extra = f"""<joint name="branch" type="revolute"><parent link="l1"/><child link="side"/>
+  <origin xyz="0.1 0 0"/><axis xyz="0 0 1"/></joint>
+  <link name="side">{side}</link>
 </robot>"""
-    refused(urdf(**{"</robot>": extra}), r"link 'l1' has 2 child joints .*branch")
+    robot = parse(urdf(**{"</robot>": extra}))
+    assert robot.joint_names == ("base", "shoulder")
+    assert robot.locked_joints == (("branch", 0.0),)
+    np.testing.assert_allclose(robot.link_mass, [6.5, 2.0])
+    np.testing.assert_allclose(robot.link_com[0], [1.5 * 0.1 / 6.5, 0, 0.1])
 
 
 def test_two_roots():
     refused(urdf(**{"</robot>": '<link name="orphan"/></robot>'}), r"one root link.*orphan")
 
 
+def test_cycle():
+    extra = """<joint name="loop" type="fixed"><parent link="tip"/><child link="world"/></joint>
+</robot>"""
+    refused(urdf(**{"</robot>": extra}), r"no root link \(the joints form a cycle\)")
+
+
 def test_two_parents():
     extra = """<link name="w2"/><joint name="again" type="fixed">
   <parent link="w2"/><child link="l2"/></joint></robot>"""
-    refused(urdf(**{"</robot>": extra}), r"link 'l2' has two parent joints")
+    refused(urdf(**{"</robot>": extra}), r"link 'l2' has two parent joints \('shoulder', 'again'\)")
 
 
 def test_duplicate_link():
@@ -125,10 +156,10 @@ def test_duplicate_joint():
     refused(urdf(**{"</robot>": extra}), r"joint 'shoulder' is defined twice")
 
 
-def test_mimic_joint():
+def test_mimic_joint_on_chain():
     refused(
         urdf(**{'<axis xyz="0 1 0"/>': '<axis xyz="0 1 0"/><mimic joint="base"/>'}),
-        r"joint 'shoulder' has a <mimic> coupling",
+        r"joint 'shoulder' on the chain mimics joint 'base'",
     )
 
 
@@ -143,11 +174,19 @@ def test_joint_without_child():
     refused(urdf(**{'<child link="l2"/>': ""}), r"joint 'shoulder' lacks <parent> or <child>")
 
 
-def test_moving_link_without_inertial():
-    refused(
-        urdf(**{INERTIAL.format(m=2.0, i=0.02): ""}),
-        r"link 'l2', moved by joint 'shoulder', has no <inertial>",
-    )
+def test_moving_link_without_inertial_is_massless():
+    robot = parse(urdf(**{INERTIAL.format(m=2.0, i=0.02): ""}))
+    np.testing.assert_allclose(robot.link_mass, [5.0, 0.0])
+    np.testing.assert_allclose(robot.link_inertia[1], np.zeros((3, 3)))
+
+
+def test_inertial_without_inertia_is_a_point_mass():
+    # Pinocchio's reading: the mass at the <inertial> origin, no rotational inertia
+    point = '<inertial><origin xyz="0 0 0.2"/><mass value="2.0"/></inertial>'
+    robot = parse(urdf(**{INERTIAL.format(m=2.0, i=0.02): point}))
+    np.testing.assert_allclose(robot.link_mass, [5.0, 2.0])
+    np.testing.assert_allclose(robot.link_com[1], [0, 0, 0.2])
+    np.testing.assert_allclose(robot.link_inertia[1], np.zeros((3, 3)))
 
 
 def test_negative_mass():
@@ -157,11 +196,10 @@ def test_negative_mass():
     )
 
 
-def test_zero_mass_with_inertia():
-    refused(
-        urdf(**{'<mass value="2.0"/>': '<mass value="0"/>'}),
-        r"link 'l2' <inertial> has mass 0 but a non-zero inertia",
-    )
+def test_zero_mass_with_inertia_read_as_written():
+    robot = parse(urdf(**{'<mass value="2.0"/>': '<mass value="0"/>'}))
+    np.testing.assert_allclose(robot.link_mass, [5.0, 0.0])
+    np.testing.assert_allclose(robot.link_inertia[1], 0.02 * np.eye(3))
 
 
 def test_zero_mass_zero_inertia_accepted():
@@ -169,20 +207,27 @@ def test_zero_mass_zero_inertia_accepted():
     np.testing.assert_allclose(parse(text).link_mass, [5.0, 0.0])
 
 
-def test_inertia_violates_triangle_inequality():
+def test_inertia_violates_triangle_inequality_warns():
     bad = '<inertia ixx="0.01" ixy="0" ixz="0" iyy="0.01" iyz="0" izz="0.05"/>'
-    refused(
-        urdf(**{'<inertia ixx="0.02" ixy="0" ixz="0" iyy="0.02" iyz="0" izz="0.02"/>': bad}),
-        r"link 'l2' <inertial> inertia is not physical.*triangle",
-    )
+    text = urdf(**{'<inertia ixx="0.02" ixy="0" ixz="0" iyy="0.02" iyz="0" izz="0.02"/>': bad})
+    with pytest.warns(
+        UserWarning, match=r"body moved by joint 'shoulder' \(links l2, tip\).*triangle"
+    ):
+        parse(text)
 
 
 def test_inertia_not_positive_semidefinite():
     bad = '<inertia ixx="0.02" ixy="0.05" ixz="0" iyy="0.02" iyz="0" izz="0.02"/>'
     refused(
         urdf(**{'<inertia ixx="0.02" ixy="0" ixz="0" iyy="0.02" iyz="0" izz="0.02"/>': bad}),
-        r"link 'l2' <inertial> inertia is not physical",
+        r"body moved by joint 'shoulder' \(links l2, tip\) has a non-physical inertia",
     )
+
+
+def test_physical_file_loads_without_warning():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        parse(urdf())
 
 
 def test_inertia_missing_component():
@@ -218,11 +263,17 @@ def test_limit_lower_above_upper():
 
 
 def test_unknown_tip():
-    refused(urdf(), r"tip frame 'hand' is not a link", tip="hand")
+    refused(urdf(), r"tip link 'hand' is not a link of the file", tip="hand")
 
 
-def test_joint_beyond_tip():
-    refused(urdf(), r"joint 'shoulder' moves links beyond the tip frame 'l1'", tip="l1")
+def test_joints_beyond_tip_are_locked_and_lumped():
+    robot = parse(urdf(), tip="l1")
+    assert robot.joint_names == ("base",) and robot.locked_joints == (("shoulder", 0.0),)
+    np.testing.assert_allclose(robot.link_mass, [7.0])
+
+
+def test_tip_not_below_base():
+    refused(urdf(), r"tip link 'l1' is not below the base link 'l2'", tip="l1", base="l2")
 
 
 def test_no_moving_joint():
@@ -232,7 +283,7 @@ def test_no_moving_joint():
             '"shoulder"__type="revolute"': '"shoulder" type="fixed"',
         }
     )
-    refused(text, r"no revolute or continuous joint", passive={"x": (1.0, 0.0)})
+    refused(text, r"no moving \(revolute, continuous, prismatic\) joint between 'world' and 'tip'")
 
 
 @pytest.mark.parametrize(
@@ -240,7 +291,7 @@ def test_no_moving_joint():
     [
         (None, r"passive: at least one passive"),
         ({}, r"passive: at least one passive"),
-        ({"elbow": (1e4, 1.0)}, r"passive joint\(s\) \['elbow'\] not among the moving joints"),
+        ({"elbow": (1e4, 1.0)}, r"passive joint 'elbow' is not a joint of the file"),
         ({"base": (1e4,)}, r"passive joint 'base': expected \(stiffness, damping"),
         ({"base": (0.0, 1.0)}, r"passive joint 'base': stiffness must be > 0"),
         ({"base": (-5.0, 1.0)}, r"passive joint 'base': stiffness must be > 0"),

@@ -79,8 +79,8 @@ def joint_transform(joint: Joint, value: float) -> np.ndarray:
 def combine(bodies: Sequence[tuple[float, np.ndarray, np.ndarray]]):
     """Composite (mass, com, inertia about com) of rigid bodies given in one frame."""
     mass = sum(m for m, _, _ in bodies)
-    if mass == 0.0:
-        return 0.0, np.zeros(3), np.zeros((3, 3))
+    if mass == 0.0:  # massless bodies: only their rotational inertia (as written) adds up
+        return 0.0, np.zeros(3), sum((i for _, _, i in bodies), np.zeros((3, 3)))
     com = sum(m * c for m, c, _ in bodies) / mass
     inertia = np.zeros((3, 3))
     for m, c, inertia_c in bodies:
@@ -138,7 +138,9 @@ def _lock_spec(tree: UrdfTree, locked) -> dict:
         try:
             value = float(value)
         except (TypeError, ValueError):
-            raise ValueError(f"locked joint {name!r}: value must be a number, got {value!r}") from None
+            raise ValueError(
+                f"locked joint {name!r}: value must be a number, got {value!r}"
+            ) from None
         if not np.isfinite(value):
             raise ValueError(f"locked joint {name!r}: value must be finite, got {value}")
         if joint.type in ("floating", "planar") and value != 0.0:
@@ -223,7 +225,9 @@ def reduce_tree(tree: UrdfTree, tip: str, base: str | None = None, locked=None) 
             )
         chain_joints.append(name)
     if not chain_joints:
-        raise ValueError(f"no moving (revolute, continuous, prismatic) joint between {base!r} and {tip!r}")
+        raise ValueError(
+            f"no moving (revolute, continuous, prismatic) joint between {base!r} and {tip!r}"
+        )
     index = {name: k for k, name in enumerate(chain_joints)}
     values = _joint_values(tree, set(chain_joints), lock)
 

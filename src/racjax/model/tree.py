@@ -200,7 +200,9 @@ def _joint(joint, links: dict) -> Joint:
     name, jtype = joint.get("name"), joint.get("type")
     what = f"joint {name!r}"
     if jtype not in JOINT_TYPES:
-        raise ValueError(f"{what} has type {jtype!r}: URDF joint types are {', '.join(JOINT_TYPES)}")
+        raise ValueError(
+            f"{what} has type {jtype!r}: URDF joint types are {', '.join(JOINT_TYPES)}"
+        )
     parent_el, child_el = joint.find("parent"), joint.find("child")
     if parent_el is None or child_el is None:
         raise ValueError(f"{what} lacks <parent> or <child>")
@@ -333,9 +335,7 @@ def read_robot_file(path: str | os.PathLike) -> str:
             chunks.append(chunk)
             total += len(chunk)
             if total > MAX_FILE_BYTES:
-                raise ValueError(
-                    f"robot file {path!r} is larger than {MAX_FILE_BYTES // 2**20} MB"
-                )
+                raise ValueError(f"robot file {path!r} is larger than {MAX_FILE_BYTES // 2**20} MB")
     except OSError as exc:
         raise ValueError(f"cannot read robot file {path!r}: {exc.strerror or exc}") from None
     finally:

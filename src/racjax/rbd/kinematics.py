@@ -120,7 +120,9 @@ def link_jacobians(frames: Frames) -> tuple[jax.Array, jax.Array]:
     moves = (jnp.arange(n)[None, :] <= jnp.arange(n)[:, None])[..., None]  # [i, j, 1]
     slide = frames.prismatic[None, :, None]  # [1, j, 1]
     lever = frames.W_com[:, None, :] - frames.W_p[None, :, :]  # [i, j, 3]
-    linear = jnp.where(slide, frames.W_axis[None, :, :], jnp.cross(frames.W_axis[None, :, :], lever))
+    linear = jnp.where(
+        slide, frames.W_axis[None, :, :], jnp.cross(frames.W_axis[None, :, :], lever)
+    )
     Jc = jnp.where(moves, linear, 0.0)
     Jw = jnp.where(moves & ~slide, frames.W_axis[None, :, :], 0.0)
     return jnp.swapaxes(Jc, 1, 2), jnp.swapaxes(Jw, 1, 2)
