@@ -11,10 +11,10 @@ sweep is ``-m slow``.
 import jax
 import numpy as np
 import pytest
+from oracles import PinChain, example_robot_data
 
 import racjax
 from racjax.batch.fast_kernel import fast_path_reason
-from oracles import PinChain, example_robot_data
 
 pin = pytest.importorskip("pinocchio")
 ROBOTS = example_robot_data()

@@ -126,7 +126,9 @@ def _lock_spec(tree: UrdfTree, locked) -> dict:
         spec = {}
         for name in locked:
             if not isinstance(name, str):
-                raise ValueError(f"locked: expected joint names or {{name: value}}, got {name!r}")
+                raise ValueError(  # noqa: TRY004 - a bad value, not a bad type
+                    f"locked: expected joint names or {{name: value}}, got {name!r}"
+                )
             spec[name] = 0.0
     out = {}
     for name, value in spec.items():
