@@ -13,7 +13,7 @@ import os
 import sys
 
 #: command modules, in the order ``racjax --help`` lists them
-COMMANDS = ("map", "info", "plot", "simulate", "reproduce")
+COMMANDS = ("map", "info", "plot", "simulate", "reproduce", "robot")
 
 
 class CliError(Exception):

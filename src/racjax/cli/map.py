@@ -56,6 +56,7 @@ def register(subparsers) -> None:
         "(repeatable; replaces the paper's waist parameters)",
     )
     p.add_argument("--tip", default=None, help="tip frame (URDF link; default 'tip')")
+    add_reduction_arguments(p)
     for axis in "xyz":
         p.add_argument(
             f"--{axis}",
@@ -127,6 +128,42 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
+def add_reduction_arguments(p) -> None:
+    """``--lock NAME[=VALUE]`` (repeatable) and ``--base LINK``: how a URDF tree is reduced."""
+    p.add_argument(
+        "--lock",
+        action="append",
+        default=[],
+        metavar="NAME[=VALUE]",
+        help="hold a joint fixed at VALUE (rad or m; default 0), also a joint of the chain "
+        "(repeatable). Joints off the base-tip chain are locked at 0 anyway",
+    )
+    p.add_argument(
+        "--base",
+        default=None,
+        metavar="LINK",
+        help="URDF link the chain starts from (default: the root link); the joints above it "
+        "are locked and place it",
+    )
+
+
+def parse_lock(items: list[str]) -> dict[str, float]:
+    """``["head=0.3", "wrist"]`` -> ``{"head": 0.3, "wrist": 0.0}``; CliError on bad syntax."""
+    out: dict[str, float] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            number = float(value) if sep else 0.0
+        except ValueError:
+            number = math.nan
+        if not name or not math.isfinite(number):
+            raise CliError(f"--lock {item!r}: expected NAME or NAME=VALUE with a finite number")
+        if name in out:
+            raise CliError(f"--lock: joint {name!r} given twice")
+        out[name] = number
+    return out
+
+
 def parse_passive(items: list[str]) -> dict[str, tuple[float, ...]]:
     """``["waist=3e4,2"]`` -> ``{"waist": (3e4, 2.0)}``; CliError on bad syntax or numbers."""
     out: dict[str, tuple[float, ...]] = {}
@@ -149,14 +186,22 @@ def parse_passive(items: list[str]) -> dict[str, tuple[float, ...]]:
     return out
 
 
-def load_robot(spec: str, passive: list[str], tip: str | None) -> Robot:
-    """The robot of ``--robot/--passive/--tip`` (CliError on a bad file or parameters)."""
+def load_robot(
+    spec: str,
+    passive: list[str],
+    tip: str | None,
+    lock: list[str] | None = None,
+    base: str | None = None,
+) -> Robot:
+    """The robot of ``--robot/--passive/--tip/--lock/--base`` (CliError on a bad file or
+    parameters)."""
     from ..model.urdf import load_urdf, paper_config, paper_robot, parse_urdf
 
     params = parse_passive(passive)
+    locked = parse_lock(lock or [])
     try:
         if spec == "paper":
-            if not params and tip is None:
+            if not params and tip is None and not locked and base is None:
                 return paper_robot()
             from importlib import resources
 
@@ -168,8 +213,12 @@ def load_robot(spec: str, passive: list[str], tip: str | None) -> Robot:
                 tip=tip or cfg["tip"],
                 gravity=cfg["gravity"],
                 source="paper_robot.urdf",
+                locked=locked or None,
+                base=base,
             )
-        return load_urdf(spec, passive=params or None, tip=tip or "tip")
+        return load_urdf(
+            spec, passive=params or None, tip=tip or "tip", locked=locked or None, base=base
+        )
     except ValueError as exc:
         raise CliError(str(exc).splitlines()[0]) from None
 
@@ -290,7 +339,7 @@ def run(args: argparse.Namespace) -> int:
             args.chunk, f"--chunk {args.chunk!r}: expected an integer >= 1 (tips per chunk)"
         )
     )
-    robot = load_robot(args.robot, args.passive, args.tip)
+    robot = load_robot(args.robot, args.passive, args.tip, args.lock, args.base)
     projected = args.resolver == "projected-gradient"
     starts = _positive_int(
         args.starts, f"--starts {args.starts!r}: expected an integer S >= 1 (starts per tip)"

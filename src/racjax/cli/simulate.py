@@ -34,6 +34,9 @@ def register(subparsers) -> None:
         metavar="NAME=KP,KV[,REST]",
         help="passive joint parameters (repeatable; as for 'racjax map')",
     )
+    from .map import add_reduction_arguments
+
+    add_reduction_arguments(p)
     p.add_argument(
         "--tip",
         nargs=3,
@@ -155,7 +158,7 @@ def run(args: argparse.Namespace) -> int:
     for name in ("rtol", "atol"):
         if not getattr(args, name) > 0:
             raise CliError(f"--{name} must be > 0, got {getattr(args, name)}")
-    robot = load_robot(args.robot, args.passive, None)
+    robot = load_robot(args.robot, args.passive, None, args.lock, args.base)
     if len(robot.arm_joints) != 4:
         raise CliError(
             f"--robot {args.robot}: no shoulder-elbow arm structure, so --arm-angle "

@@ -311,7 +311,8 @@ class LookupTable:
                 f"racjax reads {NPZ_VERSION}"
             )
         if robot is None:
-            attrs = {k: str(data[k]) for k in ("robot_urdf", "tip_frame", "passive_joints")}
+            keys = ("robot_urdf", "tip_frame", "passive_joints", "robot_reduction")
+            attrs = {k: str(data[k]) for k in keys if k in data}
             attrs["gravity"] = json.dumps(np.asarray(data["gravity"]).tolist())
             robot = _robot_from_attrs(attrs, path)
         return cls.from_arrays(
@@ -351,6 +352,7 @@ class LookupTable:
             robot_urdf=np.array(r.urdf),
             tip_frame=np.array(r.tip_name),
             passive_joints=np.array(json.dumps(r.passive_parameters())),
+            robot_reduction=np.array(json.dumps(r.reduction())),
             gravity=np.asarray(r.gravity, np.float64),
             arm_angle_conv=np.array(ARM_ANGLE_CONVENTION),
         )
@@ -396,7 +398,12 @@ def _robot_from_attrs(attrs: dict, source: str) -> Robot:
     try:
         passive = json.loads(attrs["passive_joints"])
         gravity = json.loads(attrs["gravity"]) if "gravity" in attrs else (0.0, 0.0, -9.81)
-    except (TypeError, ValueError) as exc:
+        # locks and base of a chain reduced from a URDF tree (model.robot.Robot.reduction)
+        job = json.loads(attrs["job"]) if "job" in attrs else {}
+        reduction = json.loads(attrs.get("robot_reduction") or "{}") or job.get(
+            "robot_reduction", {}
+        )
+    except (TypeError, ValueError, AttributeError) as exc:
         raise ValueError(f"{source}: bad passive_joints / gravity JSON ({exc})") from None
     return parse_urdf(
         attrs["robot_urdf"],
@@ -404,6 +411,8 @@ def _robot_from_attrs(attrs: dict, source: str) -> Robot:
         tip=attrs.get("tip_frame", "tip"),
         gravity=gravity,
         source=f"{source} (robot_urdf)",
+        locked=reduction.get("locked"),
+        base=reduction.get("base") or None,
     )
 
 

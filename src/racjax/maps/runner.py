@@ -474,6 +474,8 @@ def job_description(
         "store_all": bool(store_all),
         "precision": str(np.dtype(robot.dtype)),
     }
+    if robot.reduction():  # a chain reduced from a URDF tree (absent for plain chains)
+        description["robot_reduction"] = robot.reduction()
     if refine is not None:
         description["refine"] = refine
     if resolver is not None:

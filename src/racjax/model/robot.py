@@ -161,6 +161,14 @@ class Robot:
             for k, name in enumerate(self.passive_names)
         }
 
+    def reduction(self) -> dict:
+        """``{"base": link, "locked": {joint: value}}`` of a robot reduced from a URDF tree
+        (what, with the URDF text, tip and passive joints, rebuilds it through
+        ``parse_urdf(..., locked=, base=)``); ``{}`` for a plain chain."""
+        if not self.locked_joints and not self.base_name:
+            return {}
+        return {"base": self.base_name, "locked": dict(self.locked_joints)}
+
     def numpy(self) -> dict[str, np.ndarray]:
         """The numeric leaves as NumPy arrays (for oracles and file metadata)."""
         return {

@@ -1,0 +1,226 @@
+"""``racjax robot FILE.urdf --tip LINK``: what the loader makes of a URDF file.
+
+Prints the chain (joint, type, axis, limits, passive parameters), each chain body's mass and
+the links lumped into it, the total mass on the chain and on the fixed side, the locked
+joints with their values, whether a shoulder-elbow (arm-angle) structure was found and if not
+why, and which evaluation routes apply: the fused fast kernel, the generic arm-angle route,
+the projected-gradient resolver. ``--json`` prints the same as one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import warnings
+
+import numpy as np
+
+from .main import CliError
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "robot",
+        help="inspect how a URDF file is read: chain, lumped bodies, locks, routes",
+        description="Load a URDF tree as racjax does (the chain of moving joints from --base "
+        "to --tip, every other joint locked and its subtree lumped into the chain body it "
+        "hangs from) and print what was made of it.",
+    )
+    p.add_argument("file", metavar="FILE.urdf", help="URDF file ('paper': the paper robot)")
+    p.add_argument("--tip", default=None, help="tip link (default 'tip')")
+    p.add_argument(
+        "--passive",
+        action="append",
+        default=[],
+        metavar="NAME=KP,KV[,REST]",
+        help="passive joint: stiffness, damping, rest value (N m/rad, N m s/rad, rad; N/m, "
+        "N s/m, m for a prismatic joint); repeatable. Without one the chain is shown "
+        "with no passive joint and no routes",
+    )
+    from .map import add_reduction_arguments
+
+    add_reduction_arguments(p)
+    p.add_argument("--json", action="store_true", help="one JSON object instead of text")
+    p.set_defaults(func=run)
+
+
+def _bound(x) -> float | None:
+    """A limit for JSON: None when unlimited."""
+    return None if math.isinf(float(x)) else float(x)
+
+
+def _limits(lo: float, hi: float, unit: str) -> str:
+    if math.isinf(lo) and math.isinf(hi):
+        return "unlimited"
+    return f"[{lo:g}, {hi:g}] {unit}"
+
+
+def describe(args: argparse.Namespace) -> dict:
+    """The report as a JSON-able dict (CliError on bad input)."""
+    from importlib import resources
+
+    from ..model.structure import find_arm_structure
+    from ..model.tree import read_robot_file
+    from ..model.urdf import paper_config, reduce_urdf
+    from .map import load_robot, parse_lock, parse_passive
+
+    tip = args.tip or "tip"
+    if args.file == "paper":
+        cfg = paper_config()
+        text = resources.files("racjax").joinpath("data", cfg["urdf"]).read_text()
+        tip = args.tip or cfg["tip"]
+    else:
+        try:
+            text = read_robot_file(args.file)
+        except ValueError as exc:
+            raise CliError(str(exc)) from None
+    locked = parse_lock(args.lock)
+    passive = parse_passive(args.passive)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            chain = reduce_urdf(
+                text, tip=tip, locked=locked or None, base=args.base, source=args.file
+            )
+        except ValueError as exc:
+            raise CliError(str(exc).splitlines()[0]) from None
+    robot = None
+    if passive:
+        robot = load_robot(args.file, args.passive, tip, args.lock, args.base)
+    params = robot.passive_parameters() if robot is not None else {}
+    joints = []
+    for k, name in enumerate(chain.joint_names):
+        kind = chain.joint_types[k]
+        unit = "m" if kind == "prismatic" else "rad"
+        entry = {
+            "joint": name,
+            "type": kind,
+            "axis": [float(a) for a in chain.axis[k]],
+            "lower": _bound(chain.lower[k]),
+            "upper": _bound(chain.upper[k]),
+            "limits": _limits(float(chain.lower[k]), float(chain.upper[k]), unit),
+            "body_mass": float(chain.link_mass[k]),
+            "lumped": [{"link": ln, "mass": float(m)} for ln, m in chain.lumped[k]],
+        }
+        if name in params:
+            entry["passive"] = params[name]
+        joints.append(entry)
+    report = {
+        "file": args.file,
+        "base": chain.base,
+        "tip": tip,
+        "joints": joints,
+        "chain_mass": float(np.sum(chain.link_mass)),
+        "dropped_mass": float(chain.dropped_mass),
+        "locked": chain.locked,
+        "warnings": [str(w.message) for w in caught],
+    }
+    if robot is None:
+        report["arm_structure"] = None
+        report["routes"] = None
+        return report
+    from ..batch.fast_kernel import fast_path_reason
+
+    found = find_arm_structure(robot)
+    if isinstance(found, str):
+        report["arm_structure"] = {"found": False, "reason": found}
+    else:
+        report["arm_structure"] = {
+            "found": True,
+            "joints": [robot.joint_names[i] for i in found],
+        }
+    fast = fast_path_reason(robot)
+    n_active = len(robot.active_index)
+    routes = {
+        "fast": {"applies": fast is None, "reason": fast},
+        "generic": {
+            "applies": not isinstance(found, str),
+            "reason": None if not isinstance(found, str) else "no arm-angle IK: " + found,
+        },
+        "projected_gradient": {
+            "applies": n_active >= 4,
+            "reason": None
+            if n_active >= 4
+            else f"{n_active} active joints; a redundant 3-D task needs at least 4",
+        },
+    }
+    report["routes"] = routes
+    return report
+
+
+def _text(report: dict) -> str:
+    lines = []
+    n = len(report["joints"])
+    passive = [j["joint"] for j in report["joints"] if "passive" in j]
+    lines.append(
+        f"{report['file']}: chain from {report['base']!r} to {report['tip']!r}: {n} joints, "
+        f"{len(passive)} passive"
+    )
+    width = max(len(j["joint"]) for j in report["joints"])
+    for j in report["joints"]:
+        axis = " ".join(f"{a:+.3f}" for a in j["axis"])
+        line = f"  {j['joint']:<{width}}  {j['type']:<10}  axis ({axis})  {j['limits']}"
+        if "passive" in j:
+            p = j["passive"]
+            lin = j["type"] == "prismatic"
+            units = ("N/m", "N s/m", "m") if lin else ("N m/rad", "N m s/rad", "rad")
+            line += (
+                f"  passive: k_p {p['stiffness']:g} {units[0]}, k_v {p['damping']:g} "
+                f"{units[1]}, rest {p['equilibrium']:g} {units[2]}"
+            )
+        lines.append(line)
+    lines.append("bodies (mass moved by each joint, kg, with the links lumped into it):")
+    for j in report["joints"]:
+        lumped = [f"{x['link']} {x['mass']:.4g}" for x in j["lumped"] if x["mass"] > 0]
+        massless = [x["link"] for x in j["lumped"] if x["mass"] == 0]
+        extra = ("; lumped: " + ", ".join(lumped)) if lumped else ""
+        if massless:
+            extra += f"; massless: {', '.join(massless)}"
+        lines.append(f"  {j['joint']:<{width}}  {j['body_mass']:9.4f}{extra}")
+    lines.append(
+        f"total: {report['chain_mass']:.4f} kg moved by the chain; "
+        f"{report['dropped_mass']:.4f} kg on the fixed side (not modelled)"
+    )
+    locked = report["locked"]
+    if locked:
+        set_ = [f"{k}={v:g}" for k, v in locked.items() if v != 0.0]
+        zero = [k for k, v in locked.items() if v == 0.0]
+        lines.append(f"locked: {len(locked)} joints")
+        if set_:
+            lines.append(f"  at a value: {', '.join(set_)}")
+        if zero:
+            lines.append(f"  at 0: {', '.join(zero)}")
+    else:
+        lines.append("locked: none")
+    for w in report["warnings"]:
+        lines.append(f"warning: {w}")
+    arm = report["arm_structure"]
+    if arm is None:
+        lines.append("no --passive joint given: arm structure and routes need one")
+        return "\n".join(lines)
+    if arm["found"]:
+        lines.append(
+            f"arm-angle structure: shoulder {', '.join(arm['joints'][:3])}, "
+            f"elbow {arm['joints'][3]}"
+        )
+    else:
+        lines.append(f"arm-angle structure: none ({arm['reason']})")
+    names = {
+        "fast": "fast kernel",
+        "generic": "generic arm-angle",
+        "projected_gradient": "projected-gradient",
+    }
+    for key, route in report["routes"].items():
+        state = "yes" if route["applies"] else f"no ({route['reason']})"
+        lines.append(f"route {names[key]}: {state}")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    report = describe(args)
+    if args.json:
+        print(json.dumps(report, indent=1, allow_nan=False))
+    else:
+        print(_text(report))
+    return 0
