@@ -4,7 +4,8 @@ map and its lookup table, the simulation.
 
 The robot is the paper's arm whose waist stands on a passive vertical lift (prismatic, k_p in
 N/m) and whose torso carries a locked head on a branch (a URDF tree, so the map's robot must
-be rebuilt with its locks).
+be rebuilt with its locks). The resolvers, map and simulation run in the slow tier (the
+generic route compiles for minutes on a shared CPU).
 """
 
 import jax
@@ -110,6 +111,7 @@ def test_gravity_and_gradient_by_finite_differences(lift):
         np.testing.assert_allclose(grad[k], fd, rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_arm_angle_resolver_and_projected_gradient(lift):
     tips = np.array([[0.3, 0.35, -0.15], [0.1, 0.4, 0.0]])
     res = racjax.best_arm_angle(lift, tips, objective="weighted")
@@ -128,6 +130,7 @@ def test_arm_angle_resolver_and_projected_gradient(lift):
     assert float(pg.measure[0]) >= res.measure[0] - 1e-9
 
 
+@pytest.mark.slow
 def test_map_lookup_and_simulation(lift, tmp_path):
     grid = GridSpec(Axis(0.2, 0.3, 2), Axis(0.35, 0.35, 1), Axis(-0.15, -0.15, 1), num_angles=8)
     out = tmp_path / "lift.h5"
