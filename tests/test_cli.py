@@ -135,7 +135,7 @@ def test_map_refuses_bad_robot_files(capsys, tmp_path):
         "malformed XML",
     )
     _fails(capsys, ["map", "--robot", PAPER, "--out", out], "passive")  # URDF needs --passive
-    _fails(capsys, ["map", *GRID, "--tip", "hand", "--out", out], "tip frame 'hand'")
+    _fails(capsys, ["map", *GRID, "--tip", "hand", "--out", out], "tip link 'hand'")
 
 
 def test_map_refuses_a_robot_without_arm_angle_ik(capsys, tmp_path):

@@ -202,3 +202,13 @@ def test_lock_and_base_in_the_job_description(tmp_path):
     }
     # the paper robot's description (and so its maps' fingerprints) is unchanged
     assert "robot_reduction" not in job_description(racjax.paper_robot(), grid, False)
+
+
+@pytest.mark.parametrize("command", ["map", "simulate"])
+def test_map_and_simulate_take_lock_and_base(command):
+    from racjax.cli.main import build_parser
+
+    args = build_parser().parse_args(
+        [command, "--lock", "neck=0.3", "--lock", "wrist", "--base", "torso", "--out", "o.h5"]
+    )
+    assert args.lock == ["neck=0.3", "wrist"] and args.base == "torso"
