@@ -365,3 +365,43 @@ def test_declared_arm_on_chain_without_shoulder(arm7):
             arm=("j1", "j2", "j3", "j4"),
         )
     assert arm7.arm_joints == ()
+
+
+def test_passive_joint_off_the_chain():
+    extra = """<joint name="branch" type="revolute"><parent link="l1"/><child link="side"/>
+  <axis xyz="0 0 1"/></joint><link name="side"/></robot>"""
+    refused(
+        urdf(**{"</robot>": extra}),
+        r"passive joint 'branch' is not on the chain from 'world' to 'tip'",
+        passive={"branch": (1e4, 1.0)},
+    )
+    refused(
+        urdf(),
+        r"passive joint 'shoulder' is locked on the chain",
+        locked=["shoulder"],
+        passive={"shoulder": (1e4, 1.0)},
+    )
+
+
+def test_floating_and_mimic_joints_off_the_chain_are_locked():
+    # a floating branch (identity) and a mimic branch at multiplier * master + offset, with
+    # its master locked at 0.5 rad: the side mass sits at Rz(2 * 0.5 + 0.1) (0.2, 0, 0)
+    side = INERTIAL.format(m=1.0, i=0.0).replace('xyz="0 0 0.1"', 'xyz="0.2 0 0"')
+    extra = f"""<joint name="free" type="floating"><parent link="l1"/><child link="f"/>
+  <origin xyz="0 0.1 0"/></joint><link name="f">{INERTIAL.format(m=1.0, i=0.0)}</link>
+  <joint name="master" type="revolute"><parent link="l1"/><child link="m"/>
+  <axis xyz="0 0 1"/></joint><link name="m"/>
+  <joint name="slave" type="revolute"><parent link="l1"/><child link="s"/>
+  <axis xyz="0 0 1"/><mimic joint="master" multiplier="2" offset="0.1"/></joint>
+  <link name="s">{side}</link></robot>"""
+    robot = parse(urdf(**{"</robot>": extra}), locked={"master": 0.5})
+    assert robot.joint_names == ("base", "shoulder")
+    assert dict(robot.locked_joints) == {"free": 0.0, "master": 0.5, "slave": 1.1}
+    a = 1.1
+    com = (
+        5.0 * np.array([0, 0, 0.1])
+        + np.array([0, 0.1, 0.1])
+        + 0.2 * np.array([np.cos(a), np.sin(a), 0])
+    ) / 7.0
+    np.testing.assert_allclose(robot.link_mass, [7.0, 2.0])
+    np.testing.assert_allclose(robot.link_com[0], com, rtol=1e-14, atol=1e-15)

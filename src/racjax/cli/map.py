@@ -258,6 +258,10 @@ def canonical_command(args: argparse.Namespace, grid: GridSpec) -> str:
         words += ["--passive", item]
     if args.tip:
         words += ["--tip", args.tip]
+    for item in getattr(args, "lock", []):
+        words += ["--lock", item]
+    if getattr(args, "base", None):
+        words += ["--base", args.base]
     for a in "xyz":
         words.append(f"--{a}={getattr(grid, a).text()}")
     projected = getattr(args, "resolver", "arm-angle") == "projected-gradient"

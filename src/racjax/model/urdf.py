@@ -87,15 +87,21 @@ def reduce_urdf(
     return reduce_tree(parse_tree(text, source=source), tip=tip, base=base, locked=locked)
 
 
-def _check_passive(chain: Chain, tree_joints, passive_spec: dict) -> None:
+def _check_passive(chain: Chain, tree, tip: str, passive_spec: dict) -> None:
+    path = tree.path(chain.base, tip) or []
     for name in passive_spec:
         if name in chain.joint_names:
             continue
-        if name not in tree_joints:
+        if name not in tree.joints:
             raise ValueError(f"passive joint {name!r} is not a joint of the file")
-        why = "is locked" if name in chain.locked else "is not a moving joint"
+        if name not in path:
+            why = "is not on the chain"
+        elif tree.joints[name].type == "fixed":
+            why = "is a fixed joint of the chain"
+        else:
+            why = "is locked on the chain"
         raise ValueError(
-            f"passive joint {name!r} {why} on the chain from {chain.base!r} to the tip "
+            f"passive joint {name!r} {why} from {chain.base!r} to {tip!r} "
             f"(chain joints: {', '.join(chain.joint_names)})"
         )
 
@@ -114,7 +120,7 @@ def parse_urdf(
     tree = parse_tree(text, source=source)
     passive_spec = _parse_passive(passive)
     chain = reduce_tree(tree, tip=tip, base=base, locked=locked)
-    _check_passive(chain, tree.joints, passive_spec)
+    _check_passive(chain, tree, tip, passive_spec)
     joint_names = list(chain.joint_names)
     passive_index = tuple(sorted(joint_names.index(n) for n in passive_spec))
     order = [joint_names[i] for i in passive_index]
