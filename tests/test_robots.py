@@ -9,6 +9,7 @@ sweep is ``-m slow``.
 """
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from oracles import PinChain, example_robot_data
@@ -218,3 +219,30 @@ def test_paper_robot_with_implicit_massless_gimbal_links(paper):
         np.testing.assert_array_equal(mine[name], ref[name], err_msg=name)
     assert robot.arm_joints == paper.arm_joints and robot.joint_names == paper.joint_names
     assert fast_path_reason(robot) is None
+
+
+def test_massless_and_point_mass_links_as_pinocchio_reads_them():
+    """``<link name="x"/>`` is massless; ``<inertial>`` without ``<inertia>`` is a point mass at
+    the inertial origin (what Pinocchio's URDF reader makes of it)."""
+    text = """<robot name="r"><link name="world"/>
+  <joint name="a" type="revolute"><parent link="world"/><child link="gimbal"/>
+    <axis xyz="1 0 0"/><limit lower="-1" upper="1" effort="1" velocity="1"/></joint>
+  <link name="gimbal"/>
+  <joint name="b" type="revolute"><parent link="gimbal"/><child link="arm"/>
+    <axis xyz="0 1 0"/><limit lower="-1" upper="1" effort="1" velocity="1"/></joint>
+  <link name="arm"><inertial><origin xyz="0.1 0 -0.2"/><mass value="2.0"/></inertial></link>
+  <joint name="c" type="prismatic"><parent link="arm"/><child link="slider"/>
+    <origin xyz="0 0 -0.3"/><axis xyz="0 0 1"/>
+    <limit lower="-0.2" upper="0.2" effort="1" velocity="1"/></joint>
+  <link name="slider"><inertial><mass value="1.5"/>
+    <inertia ixx="0.01" ixy="0" ixz="0" iyy="0.02" iyz="0" izz="0.03"/></inertial></link>
+  <joint name="t" type="fixed"><parent link="slider"/><child link="tip"/>
+    <origin xyz="0 0.1 -0.1"/></joint><link name="tip"/>
+</robot>"""
+    robot = racjax.parse_urdf(text, passive={"a": (1e4, 1.0)})
+    ref = PinChain(text, list(robot.joint_names), "tip")
+    for q in ([0.3, -0.4, 0.05], [-0.7, 0.2, -0.1]):
+        r, M, J = ref.tip_M_J(np.array(q))
+        np.testing.assert_allclose(racjax.tip_position(robot, jnp.array(q)), r, atol=1e-15)
+        np.testing.assert_allclose(racjax.mass_matrix(robot, jnp.array(q)), M, atol=1e-15)
+        np.testing.assert_allclose(racjax.tip_jacobian(robot, jnp.array(q)), J, atol=1e-15)
