@@ -42,6 +42,7 @@ nav:
   - Theory and conventions: theory.md
   - Guide:
       - Core API: api-guide.md
+      - Your robot: robots.md
       - Redundancy resolution: redundancy.md
       - Mapping the workspace: mapping.md
       - Lookup tables and design gradients: lookup-design.md
