@@ -11,7 +11,12 @@ grid. Two interchangeable routes (``method=``):
 * ``"generic"``: ``jax.vmap`` of :func:`racjax.arm_angle_ik` + :func:`racjax.modal_analysis`,
   the reference (about 1e5 evaluations per second on the same machine).
 
-``"auto"`` (default) takes the fast route whenever :func:`racjax.batch.fast_kernel.fast_path_reason`
+* ``"general"``: :mod:`racjax.batch.general`, a numerical arm-angle IK (Newton steps, every IK
+  branch, the best one) for any chain with four active joints, e.g. arms whose shoulder axes
+  do not intersect; the measure is that of the best branch at each (tip, psi).
+
+``"auto"`` (default) takes the general route for robots without a spherical shoulder (no
+``robot.arm_joints``) and otherwise the fast route whenever :func:`racjax.batch.fast_kernel.fast_path_reason`
 allows it. Both agree to ~1e-13 relative (tests/test_grid.py) except for the singular flags:
 the generic route also flags the Euler gimbal lock of the shoulder joints (a coordinate
 artefact; the fast route returns the regular, continuous value there), and the two J_v
@@ -30,15 +35,17 @@ import numpy as np
 
 from ..ik.arm_angle import arm_angle_ik
 from ..model.robot import Robot
+from ..model.structure import find_general_arm
 from ..rac.measure import measure_from_modes
 from ..rac.modal import modal_analysis
 from .fast_kernel import fast_chunk_jit, fast_path_reason
+from .general import grid_chunk as general_chunk
 
 #: evaluations (tips x arm angles) per jitted call when ``chunk`` is not given: large enough to
 #: amortise the call overhead, small enough that a chunk's buffers stay at a few MB.
 DEFAULT_CHUNK_EVALUATIONS = 1 << 18
 
-METHODS = ("auto", "fast", "generic")
+METHODS = ("auto", "fast", "generic", "general")
 
 
 class GridResult(NamedTuple):
@@ -73,16 +80,21 @@ _grid_chunk = _generic_chunk  # name used before the fast kernel existed
 
 
 def resolve_method(robot: Robot, method: str = "auto") -> str:
-    """ "fast" or "generic" for ``method`` in {"auto", "fast", "generic"} (ValueError otherwise,
-    or when "fast" is asked for a robot the fast kernel does not cover)."""
+    """ "fast", "generic" or "general" for ``method`` in :data:`METHODS` (ValueError otherwise,
+    or when the route asked for does not apply to the robot)."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if method == "general" or (method == "auto" and len(robot.arm_joints) != 4):
+        general = find_general_arm(robot)
+        if isinstance(general, str):
+            raise ValueError(f"robot {robot.name!r} has no arm-angle IK: {general}")
+        return "general"
     if method == "generic":
         return "generic"
     if len(robot.arm_joints) != 4:
         raise ValueError(
-            f"robot {robot.name!r} has no arm-angle IK (robot.arm_joints is not "
-            "set): measure_on_grid needs a spherical shoulder and an elbow"
+            f"robot {robot.name!r} has no spherical shoulder and elbow (robot.arm_joints is "
+            f"not set): method={method!r} needs them; use 'auto' or 'general'"
         )
     reason = fast_path_reason(robot)
     if reason is None:
@@ -129,6 +141,9 @@ def measure_chunks(
     if route == "fast":
         cos_psi, sin_psi = jnp.asarray(np.cos(psi), dtype), jnp.asarray(np.sin(psi), dtype)
         call = lambda block: fast_chunk_jit(robot, block, cos_psi, sin_psi)
+    elif route == "general":
+        psi_j = jnp.asarray(psi, dtype)
+        call = lambda block: tuple(general_chunk(robot, block, psi_j))[:3]
     else:
         psi_j = jnp.asarray(psi, dtype)
         call = lambda block: _generic_chunk(robot, block, psi_j)

@@ -62,6 +62,8 @@ class Robot:
         base_name: the URDF link the chain starts from when it is not the root, else "".
         locked_joints: ((joint, value), ...) every joint of the URDF locked off the chain, at
             its value (rad or m), file order; () for a plain chain.
+        elbow_joint: the joint whose frame origin is the elbow point of the general arm-angle
+            IK (:mod:`racjax.ik.general`); "" means the last active joint.
     """
 
     origin_xyz: jax.Array
@@ -88,6 +90,7 @@ class Robot:
     joint_types: tuple[str, ...] = ()
     base_name: str = ""
     locked_joints: tuple[tuple[str, float], ...] = ()
+    elbow_joint: str = ""
 
     # -- static structure -------------------------------------------------------------------
     @property
@@ -205,6 +208,7 @@ _META_FIELDS = (
     "joint_types",
     "base_name",
     "locked_joints",
+    "elbow_joint",
 )
 
 jax.tree_util.register_dataclass(

@@ -55,3 +55,43 @@ def detect_arm(robot: Robot) -> Robot:
     """The robot with ``arm_joints`` filled in when it has a shoulder-elbow structure."""
     found = find_arm_structure(robot)
     return robot.replace(arm_joints=found if isinstance(found, tuple) else ())
+
+
+def general_arm_joints(robot: Robot) -> tuple[tuple[int, ...], int] | str:
+    """The static part of :func:`find_general_arm` (names and joint types only: usable
+    inside ``jax.jit`` where the numbers are traced)."""
+    active = robot.active_index
+    if len(active) != 4:
+        return f"the chain has {len(active)} active joints; the arm-angle IK needs 4"
+    if robot.elbow_joint:
+        if robot.elbow_joint not in robot.joint_names:
+            return f"elbow joint {robot.elbow_joint!r} is not a joint of the chain"
+        elbow = robot.joint_names.index(robot.elbow_joint)
+        if elbow not in active[1:]:
+            return (
+                f"elbow joint {robot.elbow_joint!r} must be one of the active joints after the "
+                f"first: {[robot.joint_names[i] for i in active[1:]]}"
+            )
+    else:
+        elbow = active[-1]
+    return tuple(active), elbow
+
+
+def find_general_arm(robot: Robot) -> tuple[tuple[int, ...], int] | str:
+    """(the four active joint indices, elbow joint index) of the general arm-angle IK
+    (:mod:`racjax.ik.general`), or a string saying why the chain has none.
+
+    Needs exactly four active joints (revolute or prismatic) and an elbow joint
+    (``robot.elbow_joint``, default the last active one) that is active, after the first
+    active joint, with a frame origin away from the shoulder point (the origin of the first
+    active joint's frame) in the zero configuration of the joints between them.
+    """
+    found = general_arm_joints(robot)
+    if isinstance(found, str):
+        return found
+    active, elbow = found
+    upper_arm = np.asarray(robot.origin_xyz)[active[0] + 1 : elbow + 1]
+    sliding = any(robot.prismatic[i] for i in range(active[0] + 1, elbow))
+    if not sliding and not np.any(np.abs(upper_arm) > 0):
+        return "the elbow point coincides with the shoulder point (zero upper arm)"
+    return found

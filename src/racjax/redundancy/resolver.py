@@ -50,10 +50,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..batch import fast_kernel as fk
+from ..batch import general as gen
 from ..batch.grid import evaluate, resolve_method
 from ..ik.arm_angle import angle_difference, arm_angle_ik, other_branch, wrap_arm_angle
 from ..model.limits import JointLimits, limit_margin, resolve_limits
 from ..model.robot import Robot
+from ..model.structure import find_general_arm
 from ..rac.objectives import Objective, as_objective, select, ties
 from ..util.progress import Progress
 
@@ -63,6 +65,9 @@ TWO_PI = 2.0 * np.pi
 SLOTS = 4
 #: candidates per call of the second pass (those not converged after ``fast_iter`` steps)
 REPAIR_BATCH = 1024
+#: the general route (:mod:`racjax.batch.general`) and its variant restricted to the branches
+#: inside ``robot.lower``/``robot.upper`` (used for the best feasible configuration)
+GENERAL_ROUTES = ("general", "general-in-limits")
 #: bracket width (rad) at which a bisection-only refinement counts as converged (float64; at
 #: least 10 eps pi in lower precision, see _bracket_tol)
 BRACKET_TOL = 1e-12
@@ -97,6 +102,9 @@ class ArmAngleResult(NamedTuple):
         without limits; NaN where no feasible arm angle was found.
     best_feasible_q: (T, N) its configuration (on a joint branch inside the limits).
     best_feasible_valid: (T,) a feasible arm angle was found.
+    branch: (T,) int, the IK branch of ``q`` (the general route's branch index, see
+        :mod:`racjax.batch.general`; 0 on the analytic routes' canonical branch; -1 where not
+        valid).
     """
 
     arm_angle: np.ndarray
@@ -119,6 +127,7 @@ class ArmAngleResult(NamedTuple):
     best_feasible_measure: np.ndarray
     best_feasible_q: np.ndarray
     best_feasible_valid: np.ndarray
+    branch: np.ndarray
 
 
 # ------------------------------------------------------------------------------------------
@@ -129,6 +138,8 @@ def _measure_context(robot: Robot, tips: jax.Array, route: str):
     """What the measure at arm angles of these tips needs: a pytree with a leading tip axis
     (per-tip coefficients of the fused kernel, or the tips themselves for the generic route),
     so that ``jax.tree.map(lambda a: a[rows], ctx)`` selects tips."""
+    if route in GENERAL_ROUTES:
+        return gen.tables(robot, tips)
     return fk.tip_coefficients(robot, tips) if route == "fast" else tips
 
 
@@ -139,6 +150,8 @@ def _measure(robot: Robot, route: str, ctx, psi: jax.Array):
     """
     if route == "fast":
         return fk.psi_stage(ctx, jnp.cos(psi), jnp.sin(psi))
+    if route in GENERAL_ROUTES:
+        return gen.measure_at(robot, ctx, psi, in_limits=route == "general-in-limits")
     psi = jnp.broadcast_to(psi, (ctx.shape[0], psi.shape[1]))
     per = jax.vmap(jax.vmap(evaluate, in_axes=(None, None, 0)), in_axes=(None, 0, 0))
     return per(robot, ctx, psi)
@@ -506,8 +519,14 @@ def _select(
     }
     out["measure"] = objective.primary(out["mode_measure"])
     out["second_measure"] = objective.primary(out["second_mode_measure"])
-    ik = jax.vmap(lambda tip, p: arm_angle_ik(robot, tip, p)[0])
-    out["q"] = jnp.where(best_ok[:, None], ik(tips, jnp.where(best_ok, out["arm_angle"], 0.0)), nan)
+    psi_best = jnp.where(best_ok, out["arm_angle"], 0.0)
+    if route in GENERAL_ROUTES:
+        q_best, branch = gen.q_at(robot, ctx, psi_best, in_limits=route == "general-in-limits")
+    else:
+        q_best = jax.vmap(lambda tip, p: arm_angle_ik(robot, tip, p)[0])(tips, psi_best)
+        branch = jnp.zeros(B, jnp.int32)
+    out["q"] = jnp.where(best_ok[:, None], q_best, nan)
+    out["branch"] = jnp.where(best_ok, branch, -1)
     if lower is None:
         out["best_within_limits"] = jnp.ones(B, bool)
         for name in ("arm_angle", "measure", "q", "valid"):
@@ -601,7 +620,11 @@ def best_arm_angle(
             ``fast_iter`` continue (flattened to one per row, early exit) up to this.
         num_boundaries: feasible-arc boundaries refined per tip (with limits).
         chunk: tips per jitted call (the last chunk is padded).
-        method: ``"auto"``, ``"fast"`` or ``"generic"`` measure route (:mod:`racjax.batch.grid`).
+        method: ``"auto"``, ``"fast"``, ``"generic"`` or ``"general"`` measure route
+            (:mod:`racjax.batch.grid`). On the general route the measure at each arm angle is
+            that of the best IK branch (default objective), ``branch`` says which, and with
+            limits the best feasible configuration comes from a second search over the
+            branches inside the limits only.
         progress: a :class:`racjax.util.progress.Progress` bar on stderr: "compiling" with the
             elapsed time until the first chunk is done, then tips, rate (tips/s of evaluation,
             compile time excluded) and ETA.
@@ -609,7 +632,7 @@ def best_arm_angle(
     Returns:
         :class:`ArmAngleResult` of NumPy arrays.
     """
-    if len(robot.arm_joints) != 4:
+    if len(robot.arm_joints) != 4 and isinstance(find_general_arm(robot), str):
         arm_angle_ik(robot, jnp.zeros(3), 0.0)  # raises the ValueError that says why
     if num_bracket < 3:
         raise ValueError(f"num_bracket must be >= 3, got {num_bracket}")
@@ -619,7 +642,9 @@ def best_arm_angle(
         raise ValueError(f"fast_iter and max_iter must be >= 0, got {fast_iter}, {max_iter}")
     objective = as_objective(objective)
     lim = resolve_limits(robot, limits)
-    route = resolve_method(robot, method)
+    route = method if method == "general-in-limits" else resolve_method(robot, method)
+    if route == "general" and lim is not None:
+        return _general_with_limits(robot, tips, lim, locals())
     tips = np.asarray(tips, dtype=robot.dtype)
     if tips.ndim != 2 or tips.shape[-1] != 3:
         raise ValueError(f"tips must have shape (T, 3), got {tips.shape}")
@@ -681,3 +706,27 @@ def best_arm_angle(
     bar.close()
     fields = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     return ArmAngleResult(**{name: fields[name] for name in ArmAngleResult._fields})
+
+
+def _general_with_limits(robot: Robot, tips, lim: JointLimits, args: dict) -> ArmAngleResult:
+    """best_arm_angle on the general route with joint limits: the unlimited search for the
+    best, second and worst, and a search restricted to the branches inside the limits for the
+    best feasible configuration."""
+    options = {
+        k: args[k]
+        for k in (
+            "num_bracket", "num_peaks", "num_troughs", "objective", "tie_tol", "xtol",
+            "fast_iter", "max_iter", "num_boundaries", "chunk", "progress",
+        )
+    }  # fmt: skip
+    free = best_arm_angle(robot, tips, limits=None, method="general", **options)
+    bounded_robot = robot.replace(lower=lim.lower, upper=lim.upper)
+    bounded = best_arm_angle(bounded_robot, tips, limits=None, method="general-in-limits", **options)
+    margin = np.asarray(limit_margin(lim, jnp.asarray(free.q)))
+    return free._replace(
+        best_within_limits=free.valid & (np.nan_to_num(margin, nan=-1.0) >= 0),
+        best_feasible_arm_angle=bounded.arm_angle,
+        best_feasible_measure=bounded.measure,
+        best_feasible_q=bounded.q,
+        best_feasible_valid=bounded.valid,
+    )

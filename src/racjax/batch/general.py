@@ -1,0 +1,221 @@
+"""The general arm-angle route: measure at (tip, psi) for four-joint arms without a spherical
+shoulder, best over the IK branches.
+
+Per tip, a *branch table* is built once (:func:`tip_table`): the IK branches at the first of
+``TABLE_SIZE`` equally spaced arm angles by multi-start (:func:`racjax.ik.general.find_branches`),
+then followed around the circle by continuation (a few Levenberg-Marquardt steps per table
+angle, each started from the previous angle's solution). A measure at any arm angle psi
+(:func:`evaluate`) starts every branch from the table entry nearest to psi, takes
+``REFINE_STEPS`` more steps, and evaluates the RAC measure (:func:`racjax.modal_analysis`) of
+every converged branch; the result is the best branch under the objective (default
+lexicographic, lowest-frequency mode first) and its index ``branch`` (the table slot; the
+branches of a tip keep their index along the circle).
+
+A branch that does not exist at the table's first arm angle (it appears only on an arc of the
+circle) is not found; an arm angle where no branch converges is NaN (``valid`` False), as an
+unreachable one. All functions are pure and single-tip; :func:`grid_chunk` is the one vmapped,
+jitted program.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..ik import general as ik
+from ..model.limits import JointLimits, limit_margin
+from ..model.robot import Robot
+from ..rac.measure import measure_from_modes
+from ..rac.modal import modal_analysis
+from ..rac.objectives import Objective, select
+
+#: arm angles of the per-tip branch table (spacing 2 pi / TABLE_SIZE)
+TABLE_SIZE = 24
+#: fresh multi-start searches around the circle (every TABLE_SIZE / SEGMENTS table angles)
+SEGMENTS = 24
+#: Levenberg-Marquardt steps from one table angle to the next (continuation)
+TABLE_STEPS = 8
+#: steps from the nearest table entry to the requested arm angle
+REFINE_STEPS = 6
+#: branches kept per tip
+MAX_BRANCHES = 4
+TWO_PI = 2.0 * np.pi
+
+
+class BranchTable(NamedTuple):
+    """Per-tip IK branches on the table angles ``psi_k = 2 pi k / TABLE_SIZE``.
+
+    tip: (3,) m. q: (B, K, 4) active joints per branch and table angle (rad or m; NaN where not
+    converged). ok: (B, K) converged.
+    """
+
+    tip: jax.Array
+    q: jax.Array
+    ok: jax.Array
+
+
+def table_angles(dtype=jnp.float64) -> jax.Array:
+    """(TABLE_SIZE,) the table's arm angles, rad."""
+    return jnp.arange(TABLE_SIZE, dtype=dtype) * (TWO_PI / TABLE_SIZE)
+
+
+def _merge(robot: Robot, q, ok, q_new, found):
+    """Put the solutions q_new (F, 4) (where ``found``) that are not yet among the slots
+    q (B, 4) (where ``ok``) into the free slots, in order; returns the updated (q, ok)."""
+    slots = jnp.arange(q.shape[0])
+    for j in range(q_new.shape[0]):
+        known = jnp.any(ok & ik.same_solution(robot, q, q_new[j][None]))
+        free = ~ok
+        put = found[j] & ~known & jnp.any(free)
+        into = put & (slots == jnp.argmax(free))
+        q = jnp.where(into[:, None], q_new[j][None], q)
+        ok = ok | into
+    return q, ok
+
+
+def tip_table(robot: Robot, tip: jax.Array, max_branches: int = MAX_BRANCHES) -> BranchTable:
+    """The branch table of one tip (3,) m (module docstring)."""
+    dtype = robot.dtype
+    tip = jnp.asarray(tip, dtype)
+    angles = table_angles(dtype).reshape(SEGMENTS, TABLE_SIZE // SEGMENTS)
+
+    def follow(carry, psi):
+        q_prev, alive = carry
+        q, ok = jax.vmap(lambda s: ik.solve(robot, tip, psi, s, TABLE_STEPS))(
+            jnp.where(alive[:, None], q_prev, 0.0)
+        )
+        ok = ok & alive
+        # a branch lost at one angle restarts from its last good solution at the next
+        return (jnp.where(ok[:, None], q, q_prev), alive), (jnp.where(ok[:, None], q, jnp.nan))
+
+    def segment(carry, seg):
+        (q, alive), first = follow(carry, seg[0])
+        ok = ~jnp.isnan(first[:, 0])
+        q_new, found = ik.find_branches(robot, tip, seg[0], max_branches)
+        first, ok = _merge(robot, jnp.where(ok[:, None], first, 0.0), ok, q_new, found)
+        alive = alive | ok
+        q = jnp.where(ok[:, None], first, q)
+        carry, rest = jax.lax.scan(follow, (q, alive), seg[1:])
+        return carry, jnp.concatenate([jnp.where(ok[:, None], first, jnp.nan)[None], rest])
+
+    B = max_branches
+    init = (jnp.zeros((B, 4), dtype), jnp.zeros(B, bool))
+    _, q = jax.lax.scan(segment, init, angles)  # (SEGMENTS, K / SEGMENTS, B, 4)
+    q = jnp.swapaxes(q.reshape(TABLE_SIZE, B, 4), 0, 1)  # (B, K, 4)
+    return BranchTable(tip, q, ~jnp.isnan(q[..., 0]))
+
+
+class BranchEvaluation(NamedTuple):
+    """Every branch at one (tip, psi): q (B, N), measure (B, m) m/N, omega (B, m) rad/s,
+    valid (B,) (converged and not singular; NaN fields where not)."""
+
+    q: jax.Array
+    measure: jax.Array
+    omega: jax.Array
+    valid: jax.Array
+
+
+def evaluate_branches(
+    robot: Robot, table: BranchTable, psi: jax.Array, in_limits: bool = False
+) -> BranchEvaluation:
+    """All branches of a tip at arm angle psi () rad, started from the nearest table entry.
+
+    ``in_limits``: a branch whose configuration is outside ``robot.lower``/``robot.upper``
+    counts as not valid (the best branch is then the best feasible one).
+    """
+    dtype = robot.dtype
+    psi = jnp.asarray(psi, dtype)
+    x = jnp.mod(psi, TWO_PI) / (TWO_PI / TABLE_SIZE)
+    near = jnp.round(x).astype(jnp.int32) % TABLE_SIZE
+    other = jnp.where(jnp.round(x) > x, jnp.floor(x), jnp.ceil(x)).astype(jnp.int32) % TABLE_SIZE
+    # each branch starts from the nearest table entry, or the other neighbour where that is empty
+    near_ok = table.ok[:, near]
+    start = jnp.where(near_ok[:, None], table.q[:, near], table.q[:, other])
+    start_ok = near_ok | table.ok[:, other]
+    start = jnp.where(start_ok[:, None], start, 0.0)
+    qa, ok = jax.vmap(lambda s: ik.solve(robot, table.tip, psi, s, REFINE_STEPS))(start)
+    ok = ok & start_ok
+    rest = robot.rest_configuration()
+    q = jax.vmap(lambda a: ik.with_active(robot, a))(jnp.where(ok[:, None], qa, 0.0))
+
+    def one(qi):
+        modes = modal_analysis(robot, qi)
+        return measure_from_modes(modes), modes.omega, modes.singular
+
+    w, om, singular = jax.vmap(one)(jnp.where(ok[:, None], q, rest))
+    valid = ok & ~singular
+    if in_limits:
+        valid = valid & (limit_margin(JointLimits(robot.lower, robot.upper), q) >= 0)
+    nan = jnp.asarray(jnp.nan, dtype)
+    return BranchEvaluation(
+        jnp.where(valid[:, None], q, nan),
+        jnp.where(valid[:, None], w, nan),
+        jnp.where(valid[:, None], om, nan),
+        valid,
+    )
+
+
+class Evaluation(NamedTuple):
+    """The best branch at one (tip, psi): measure (m,), omega (m,), valid (), branch () int
+    (-1 where not valid), q (N,)."""
+
+    measure: jax.Array
+    omega: jax.Array
+    valid: jax.Array
+    branch: jax.Array
+    q: jax.Array
+
+
+def best_branch(objective: Objective, ev: BranchEvaluation) -> Evaluation:
+    """The best of the branches of ``ev`` under ``objective`` (NaN and branch -1 if none)."""
+    i = select(objective, ev.measure, ev.valid)
+    ok = ev.valid[i]
+    return Evaluation(ev.measure[i], ev.omega[i], ok, jnp.where(ok, i, -1), ev.q[i])
+
+
+def evaluate(
+    robot: Robot,
+    table: BranchTable,
+    psi: jax.Array,
+    objective: Objective = Objective(),
+    in_limits: bool = False,
+) -> Evaluation:
+    """Best branch at arm angle psi () rad for a tip's table (:func:`evaluate_branches`)."""
+    return best_branch(objective, evaluate_branches(robot, table, psi, in_limits))
+
+
+@partial(jax.jit, static_argnames=("objective",))
+def grid_chunk(robot: Robot, tips: jax.Array, arm_angles: jax.Array, objective=Objective()):
+    """tips (T, 3) x arm_angles (K,) -> :class:`Evaluation` with leading axes (T, K)."""
+
+    def per_tip(tip):
+        table = tip_table(robot, tip)
+        return jax.vmap(lambda p: evaluate(robot, table, p, objective))(arm_angles)
+
+    return jax.vmap(per_tip)(tips)
+
+
+@jax.jit
+def tables(robot: Robot, tips: jax.Array) -> BranchTable:
+    """Branch tables of tips (B, 3), leading axis B."""
+    return jax.vmap(lambda t: tip_table(robot, t))(tips)
+
+
+def measure_at(robot: Robot, tables_: BranchTable, psi: jax.Array, in_limits: bool = False):
+    """Measure at per-tip arm angles psi (B, Q) (or (1, Q) shared) for tables with leading axis
+    B: (w (B, Q, m), omega (B, Q, m), valid (B, Q)), best branch under the default objective."""
+    psi = jnp.broadcast_to(psi, (tables_.tip.shape[0], psi.shape[1]))
+    one = lambda tb, p: tuple(evaluate(robot, tb, p, in_limits=in_limits))[:3]
+    return jax.vmap(jax.vmap(one, in_axes=(None, 0)))(tables_, psi)
+
+
+def q_at(
+    robot: Robot, tables_: BranchTable, psi: jax.Array, in_limits: bool = False
+) -> tuple[jax.Array, jax.Array]:
+    """(q (B, N), branch (B,)) of the best branch at per-tip arm angles psi (B,)."""
+    ev = jax.vmap(lambda tb, p: evaluate(robot, tb, p, in_limits=in_limits))(tables_, psi)
+    return ev.q, ev.branch
