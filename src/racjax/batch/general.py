@@ -44,6 +44,8 @@ REFINE_STEPS = 6
 #: branches kept per tip
 MAX_BRANCHES = 4
 TWO_PI = 2.0 * np.pi
+#: the ranking of branches unless told otherwise (lexicographic, lowest frequency first)
+DEFAULT_OBJECTIVE = Objective()
 
 
 class BranchTable(NamedTuple):
@@ -181,7 +183,7 @@ def evaluate(
     robot: Robot,
     table: BranchTable,
     psi: jax.Array,
-    objective: Objective = Objective(),
+    objective: Objective = DEFAULT_OBJECTIVE,
     in_limits: bool = False,
 ) -> Evaluation:
     """Best branch at arm angle psi () rad for a tip's table (:func:`evaluate_branches`)."""
@@ -189,7 +191,7 @@ def evaluate(
 
 
 @partial(jax.jit, static_argnames=("objective",))
-def grid_chunk(robot: Robot, tips: jax.Array, arm_angles: jax.Array, objective=Objective()):
+def grid_chunk(robot: Robot, tips: jax.Array, arm_angles: jax.Array, objective=DEFAULT_OBJECTIVE):
     """tips (T, 3) x arm_angles (K,) -> :class:`Evaluation` with leading axes (T, K)."""
 
     def per_tip(tip):
@@ -205,12 +207,61 @@ def tables(robot: Robot, tips: jax.Array) -> BranchTable:
     return jax.vmap(lambda t: tip_table(robot, t))(tips)
 
 
+#: step (rad) of the 7-point central differences that give the psi-derivatives of the measure
+FD_STEP = 1e-3
+_OFFSETS = np.arange(-3, 4)
+#: 7-point central stencils (offsets -3..3) of the first, second and third derivatives
+_STENCILS = (
+    np.array([-1.0, 9.0, -45.0, 0.0, 45.0, -9.0, 1.0]) / 60.0,
+    np.array([2.0, -27.0, 270.0, -490.0, 270.0, -27.0, 2.0]) / 180.0,
+    np.array([1.0, -8.0, 13.0, 0.0, -13.0, 8.0, -1.0]) / 8.0,
+)
+
+
 def measure_at(robot: Robot, tables_: BranchTable, psi: jax.Array, in_limits: bool = False):
     """Measure at per-tip arm angles psi (B, Q) (or (1, Q) shared) for tables with leading axis
-    B: (w (B, Q, m), omega (B, Q, m), valid (B, Q)), best branch under the default objective."""
+    B: (w (B, Q, m), omega (B, Q, m), valid (B, Q)), best branch under the default objective.
+
+    Derivatives with respect to psi (``jax.jvp``, nested up to three times: the resolver's
+    Halley steps) are 7-point central differences with step :data:`FD_STEP` of the best-branch
+    measure, all from one stencil evaluation, not derivatives through the Newton iterations
+    (whose forward-mode programs take many minutes to compile). Errors, relative to the
+    measure's scale: ~1e-13 (first derivative), ~1e-10 (second), ~1e-7 (third); the fourth
+    and higher are zero.
+    """
     psi = jnp.broadcast_to(psi, (tables_.tip.shape[0], psi.shape[1]))
-    one = lambda tb, p: tuple(evaluate(robot, tb, p, in_limits=in_limits))[:3]
-    return jax.vmap(jax.vmap(one, in_axes=(None, 0)))(tables_, psi)
+    dtype = robot.dtype
+
+    def plain(p):
+        one = lambda tb, x: evaluate(robot, tb, x, in_limits=in_limits)[:2]
+        return jax.vmap(jax.vmap(one, in_axes=(None, 0)))(tables_, p)
+
+    def derivative(order):
+        def values(p):
+            offsets = jnp.asarray(_OFFSETS * FD_STEP, dtype)
+            w, om = jax.vmap(lambda o: plain(p + o))(offsets)  # (7, B, Q, m)
+            c = jnp.asarray(_STENCILS[order - 1] / FD_STEP**order, dtype)
+            return jnp.tensordot(c, w, 1), jnp.tensordot(c, om, 1)
+
+        return values
+
+    d1, d2, d3 = (jax.custom_jvp(derivative(k)) for k in (1, 2, 3))
+    smooth = jax.custom_jvp(plain)
+
+    def chain(f, df):
+        def rule(primals, tangents):
+            (p,), (dp,) = primals, tangents
+            return f(p), tuple(x * dp[..., None] for x in df(p))
+
+        return rule
+
+    zero = lambda p: tuple(jnp.zeros_like(x) for x in d3(p))
+    smooth.defjvp(chain(smooth, d1))
+    d1.defjvp(chain(d1, d2))
+    d2.defjvp(chain(d2, d3))
+    d3.defjvp(chain(d3, zero))
+    w, om = smooth(psi)
+    return w, om, ~jnp.isnan(w[..., 0])
 
 
 def q_at(

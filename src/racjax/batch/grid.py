@@ -16,8 +16,8 @@ grid. Two interchangeable routes (``method=``):
   do not intersect; the measure is that of the best branch at each (tip, psi).
 
 ``"auto"`` (default) takes the general route for robots without a spherical shoulder (no
-``robot.arm_joints``) and otherwise the fast route whenever :func:`racjax.batch.fast_kernel.fast_path_reason`
-allows it. Both agree to ~1e-13 relative (tests/test_grid.py) except for the singular flags:
+``robot.arm_joints``) and otherwise the fast route whenever
+:func:`racjax.batch.fast_kernel.fast_path_reason` allows it. Both agree to ~1e-13 relative (tests/test_grid.py) except for the singular flags:
 the generic route also flags the Euler gimbal lock of the shoulder joints (a coordinate
 artefact; the fast route returns the regular, continuous value there), and the two J_v
 conditioning tests differ in a thin band at the workspace boundary
@@ -84,7 +84,11 @@ def resolve_method(robot: Robot, method: str = "auto") -> str:
     or when the route asked for does not apply to the robot)."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    if method == "general" or (method == "auto" and len(robot.arm_joints) != 4):
+    declared = robot.elbow_joint and (
+        len(robot.arm_joints) != 4
+        or robot.joint_names.index(robot.elbow_joint) != robot.arm_joints[3]
+    )  # an elbow point other than the analytic route's: its psi differs
+    if method == "general" or (method == "auto" and (len(robot.arm_joints) != 4 or declared)):
         general = find_general_arm(robot)
         if isinstance(general, str):
             raise ValueError(f"robot {robot.name!r} has no arm-angle IK: {general}")

@@ -57,6 +57,13 @@ def register(subparsers) -> None:
     )
     p.add_argument("--tip", default=None, help="tip frame (URDF link; default 'tip')")
     add_reduction_arguments(p)
+    p.add_argument(
+        "--elbow",
+        default=None,
+        metavar="JOINT",
+        help="the joint whose frame origin is the elbow point of the arm angle on arms "
+        "without a spherical shoulder (default: the last active joint)",
+    )
     for axis in "xyz":
         p.add_argument(
             f"--{axis}",
@@ -192,16 +199,17 @@ def load_robot(
     tip: str | None,
     lock: list[str] | None = None,
     base: str | None = None,
+    elbow: str | None = None,
 ) -> Robot:
-    """The robot of ``--robot/--passive/--tip/--lock/--base`` (CliError on a bad file or
-    parameters)."""
+    """The robot of ``--robot/--passive/--tip/--lock/--base/--elbow`` (CliError on a bad file
+    or parameters)."""
     from ..model.urdf import load_urdf, paper_config, paper_robot, parse_urdf
 
     params = parse_passive(passive)
     locked = parse_lock(lock or [])
     try:
         if spec == "paper":
-            if not params and tip is None and not locked and base is None:
+            if not params and tip is None and not locked and base is None and elbow is None:
                 return paper_robot()
             from importlib import resources
 
@@ -215,9 +223,15 @@ def load_robot(
                 source="paper_robot.urdf",
                 locked=locked or None,
                 base=base,
+                elbow=elbow,
             )
         return load_urdf(
-            spec, passive=params or None, tip=tip or "tip", locked=locked or None, base=base
+            spec,
+            passive=params or None,
+            tip=tip or "tip",
+            locked=locked or None,
+            base=base,
+            elbow=elbow,
         )
     except ValueError as exc:
         raise CliError(str(exc).splitlines()[0]) from None
@@ -262,6 +276,8 @@ def canonical_command(args: argparse.Namespace, grid: GridSpec) -> str:
         words += ["--lock", item]
     if getattr(args, "base", None):
         words += ["--base", args.base]
+    if getattr(args, "elbow", None):
+        words += ["--elbow", args.elbow]
     for a in "xyz":
         words.append(f"--{a}={getattr(grid, a).text()}")
     projected = getattr(args, "resolver", "arm-angle") == "projected-gradient"
@@ -309,7 +325,9 @@ def run(args: argparse.Namespace) -> int:
             args.chunk, f"--chunk {args.chunk!r}: expected an integer >= 1 (tips per chunk)"
         )
     )
-    robot = load_robot(args.robot, args.passive, args.tip, args.lock, args.base)
+    robot = load_robot(
+        args.robot, args.passive, args.tip, args.lock, args.base, getattr(args, "elbow", None)
+    )
     projected = args.resolver == "projected-gradient"
     starts = _positive_int(
         args.starts, f"--starts {args.starts!r}: expected an integer S >= 1 (starts per tip)"

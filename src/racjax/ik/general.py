@@ -86,7 +86,7 @@ def _arm_angle(robot: Robot, s: jax.Array, e: jax.Array, tip: jax.Array):
 
 def arm_angle_of(robot: Robot, q: jax.Array) -> jax.Array:
     """Arm angle psi (rad, [0, 2 pi)) of a configuration q (N,) (passive joints at rest)."""
-    active, elbow = _structure(robot)
+    _, elbow = _structure(robot)
     frames = forward_kinematics(robot, q)
     s = shoulder_point(robot)
     psi, _ = _arm_angle(robot, s, frames.W_p[elbow], frames.W_tip)
@@ -152,6 +152,38 @@ def solve(
     qa = jax.lax.fori_loop(0, num_steps, step, jnp.asarray(q0, dtype))
     qa = jnp.where(prismatic, qa, jnp.arctan2(jnp.sin(qa), jnp.cos(qa)))
     r = f(qa)
+    converged = jnp.all(jnp.isfinite(r)) & (jnp.max(jnp.abs(r)) <= TIP_TOL)
+    return qa, converged
+
+
+def solve_smooth(
+    robot: Robot, tip: jax.Array, psi: jax.Array, q0: jax.Array, num_steps: int = 12
+) -> tuple[jax.Array, jax.Array]:
+    """:func:`solve` whose derivative with respect to psi is the implicit one.
+
+    The derivative of the solution q_a(psi) of ``residual(q_a, psi) = 0`` is
+    ``-(J^T J)^-1 J^T dr/dpsi`` with J = dr/dq_a at the solution (implicit function theorem),
+    not the derivative of the iterations: exact at a converged solution, any order
+    (``jax.jvp`` nests), and cheap to compile. tip, q0 and the robot are not differentiated.
+    """
+    dtype = robot.dtype
+    tip = jnp.asarray(tip, dtype)
+
+    @jax.custom_jvp
+    def q_of(p):
+        return solve(robot, tip, p, q0, num_steps)[0]
+
+    @q_of.defjvp
+    def q_of_jvp(primals, tangents):
+        (p,), (dp,) = primals, tangents
+        qa = q_of(p)
+        J = jax.jacfwd(lambda x: residual(robot, x, tip, p))(qa)
+        r_p = jax.jvp(lambda y: residual(robot, qa, tip, y), (p,), (dp,))[1]
+        A = J.T @ J + jnp.finfo(dtype).eps * jnp.eye(4, dtype=dtype)
+        return qa, -_cholesky_solve(A, J.T @ r_p)
+
+    qa = q_of(jnp.asarray(psi, dtype))
+    r = residual(robot, jax.lax.stop_gradient(qa), tip, jax.lax.stop_gradient(psi))
     converged = jnp.all(jnp.isfinite(r)) & (jnp.max(jnp.abs(r)) <= TIP_TOL)
     return qa, converged
 

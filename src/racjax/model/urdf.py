@@ -115,6 +115,7 @@ def parse_urdf(
     arm: str | Sequence[str] | None = "auto",
     locked=None,
     base: str | None = None,
+    elbow: str | None = None,
 ) -> Robot:
     """Build a :class:`Robot` from URDF text. See :func:`load_urdf`."""
     tree = parse_tree(text, source=source)
@@ -151,6 +152,15 @@ def parse_urdf(
         base_name="" if chain.base == tree.root else chain.base,
         locked_joints=tuple((n, float(v)) for n, v in chain.locked.items()),
     )
+    if elbow is not None:
+        if elbow not in robot.joint_names:
+            raise ValueError(
+                f"elbow joint {elbow!r} is not a joint of the chain "
+                f"(chain joints: {', '.join(robot.joint_names)})"
+            )
+        if elbow not in robot.active_names:
+            raise ValueError(f"elbow joint {elbow!r} is passive: the elbow must be an active joint")
+        robot = robot.replace(elbow_joint=elbow)
     return _with_arm(robot, arm)
 
 
@@ -190,6 +200,7 @@ def load_urdf(
     arm: str | Sequence[str] | None = "auto",
     locked=None,
     base: str | None = None,
+    elbow: str | None = None,
 ) -> Robot:
     """Load a URDF tree as the :class:`Robot` of its chain from ``base`` to ``tip``.
 
@@ -211,6 +222,9 @@ def load_urdf(
             chain are locked at 0 (``<mimic>`` joints at multiplier * master + offset).
         base: the link the chain starts from (default: the root link). The joints between the
             root and the base are locked; positions stay in the root link frame.
+        elbow: the joint whose frame origin is the elbow point of the general arm-angle IK
+            (:mod:`racjax.ik.general`, arms without a spherical shoulder); default: the last
+            active joint.
 
     Raises:
         ValueError: naming the element, for anything the model cannot represent faithfully.
@@ -226,6 +240,7 @@ def load_urdf(
         arm=arm,
         locked=locked,
         base=base,
+        elbow=elbow,
     )
 
 

@@ -721,7 +721,9 @@ def _general_with_limits(robot: Robot, tips, lim: JointLimits, args: dict) -> Ar
     }  # fmt: skip
     free = best_arm_angle(robot, tips, limits=None, method="general", **options)
     bounded_robot = robot.replace(lower=lim.lower, upper=lim.upper)
-    bounded = best_arm_angle(bounded_robot, tips, limits=None, method="general-in-limits", **options)
+    bounded = best_arm_angle(
+        bounded_robot, tips, limits=None, method="general-in-limits", **options
+    )
     margin = np.asarray(limit_margin(lim, jnp.asarray(free.q)))
     return free._replace(
         best_within_limits=free.valid & (np.nan_to_num(margin, nan=-1.0) >= 0),

@@ -1,0 +1,211 @@
+"""The general arm-angle route on TALOS's left arm (2 passive torso joints, 4 arm joints, wrist
+locked; float64) against a Pinocchio-per-call peer doing the same IK + measure.
+
+racjax: ``measure_on_grid`` (tips x arm angles, every IK branch, best one) and
+``best_arm_angle`` (tips/s). Peer: per (tip, psi), the same Levenberg-Marquardt iteration on
+Pinocchio's forward kinematics and frame Jacobians (NumPy; Jacobian of the arm-angle residual
+by central differences), from the same number of starts, then M by ``pinocchio.crba`` and the
+measure by the reduced modal formula in NumPy. Medians of ``--repeats`` runs, compile time
+excluded (reported separately).
+
+    PYTHONPATH=src python scripts/general_benchmark.py --tips 64 --angles 36
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.metadata
+import platform
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+jax.config.update("jax_enable_x64", True)
+
+import racjax  # noqa: E402
+from racjax.batch import general as bg  # noqa: E402
+from racjax.ik import general as gik  # noqa: E402
+
+ROBOTS = Path(
+    importlib.metadata.distribution("example-robot-data").locate_file(
+        "cmeel.prefix/share/example-robot-data/robots"
+    )
+)
+TIP = "gripper_left_base_link"
+PASSIVE = {"torso_1_joint": (4.0e4, 8.0), "torso_2_joint": (6.0e4, 12.0)}
+LOCKED = {"arm_left_5_joint": 0.4, "arm_left_6_joint": -0.3, "arm_left_7_joint": 0.2}
+
+
+def talos():
+    return racjax.load_urdf(
+        ROBOTS / "talos_data/robots/talos_reduced.urdf", tip=TIP, passive=PASSIVE, locked=LOCKED
+    )
+
+
+def sample_tips(robot, n, seed=0):
+    rng = np.random.default_rng(seed)
+    qa = rng.uniform(-1.0, 1.0, (n, 4))
+    fk = jax.jit(jax.vmap(lambda x: racjax.tip_position(robot, gik.with_active(robot, x))))
+    return np.asarray(fk(jnp.asarray(qa)))
+
+
+class PinPeer:
+    """Pinocchio per call: the same LM IK and the reduced modal measure, one (tip, psi)."""
+
+    def __init__(self, robot):
+        import pinocchio as pin
+
+        self.pin = pin
+        self.robot = robot
+        self.model = pin.buildModelFromXML(robot.urdf)
+        locked = [
+            j for j in range(1, self.model.njoints) if self.model.names[j] not in robot.joint_names
+        ]
+        q_ref = pin.neutral(self.model)
+        for name, v in LOCKED.items():
+            jm = self.model.joints[self.model.getJointId(name)]
+            q_ref[jm.idx_q] = v
+        self.model = pin.buildReducedModel(self.model, locked, q_ref)
+        self.data = self.model.createData()
+        self.fid = self.model.getFrameId(TIP)
+        self.ids = [self.model.getJointId(n) for n in robot.joint_names]
+        self.active = list(robot.active_index)
+        self.passive = list(robot.passive_index)
+        self.rest = np.asarray(robot.rest_configuration())
+        self.elbow = self.ids[gik._structure(robot)[1]]
+        pin.forwardKinematics(self.model, self.data, self._pq(self.rest))
+        self.s = self.data.oMi[self.ids[self.active[0]]].translation.copy()
+
+    def _pq(self, q):
+        out = np.zeros(self.model.nq)
+        for k, j in enumerate(self.ids):
+            out[self.model.joints[j].idx_q] = q[k]
+        return out
+
+    def _residual(self, qa, tip, psi):
+        pin = self.pin
+        q = self.rest.copy()
+        q[self.active] = qa
+        pin.forwardKinematics(self.model, self.data, self._pq(q))
+        pin.updateFramePlacements(self.model, self.data)
+        r = self.data.oMf[self.fid].translation - tip
+        n = (tip - self.s) / np.linalg.norm(tip - self.s)
+        g = np.array([0.0, 0.0, -1.0])
+        u = g - (g @ n) * n
+        u /= np.linalg.norm(u)
+        v = np.cross(n, u)
+        x = self.data.oMi[self.elbow].translation - self.s
+        x = x - (x @ n) * n
+        a = np.arctan2(x @ v, x @ u) - psi
+        a = a - 2 * np.pi * np.round(a / (2 * np.pi))
+        return np.append(r, np.linalg.norm(x) * a), q
+
+    def solve(self, tip, psi, qa, steps):
+        for _ in range(steps):
+            r, _ = self._residual(qa, tip, psi)
+            J = np.empty((4, 4))
+            for k in range(4):
+                d = np.zeros(4)
+                d[k] = 1e-7
+                J[:, k] = (
+                    self._residual(qa + d, tip, psi)[0] - self._residual(qa - d, tip, psi)[0]
+                ) / 2e-7
+            dq = -np.linalg.solve(J.T @ J + (r @ r) * np.eye(4), J.T @ r)
+            dq *= min(1.0, 0.5 / max(np.abs(dq).max(), 1e-300))
+            qa = qa + dq
+        return qa, self._residual(qa, tip, psi)
+
+    def measure(self, q):
+        pin = self.pin
+        pq = self._pq(q)
+        M = pin.crba(self.model, self.data, pq)
+        M = np.triu(M) + np.triu(M, 1).T
+        perm = [self.model.joints[j].idx_v for j in self.ids]
+        M = M[np.ix_(perm, perm)]
+        J = pin.computeFrameJacobian(self.model, self.data, pq, self.fid, pin.LOCAL_WORLD_ALIGNED)
+        J = J[:3][:, perm]
+        a, p = self.active, self.passive
+        Maa, Map, Mpp = M[np.ix_(a, a)], M[np.ix_(a, p)], M[np.ix_(p, p)]
+        Jv, Jp = J[:, a], J[:, p]
+        X = np.linalg.solve(Maa, np.hstack([Map, Jv.T]))
+        G = Jv @ X[:, : len(p)]
+        S = Mpp - Map.T @ X[:, : len(p)]
+        kp = np.asarray(self.robot.stiffness)
+        ki = 1 / np.sqrt(kp)
+        mu, V = np.linalg.eigh(ki[:, None] * S * ki[None, :])
+        phi = ki[:, None] * V[:, ::-1] / np.sqrt(mu[::-1])[None, :]
+        c, b = ((Jp - G) @ phi).T, (G @ phi).T
+        return np.array(
+            [np.linalg.eigvalsh(-np.outer(ci, bi) - np.outer(bi, ci))[0] for ci, bi in zip(c, b)]
+        )
+
+    def evaluate(self, tip, psi, starts):
+        """Best measure over the branches from the starts (LM as in racjax's refine stage)."""
+        best = -np.inf
+        for q0 in starts:
+            _, (r, q) = self.solve(tip, psi, q0, bg.REFINE_STEPS)
+            if np.abs(r).max() <= gik.TIP_TOL:
+                best = max(best, self.measure(q)[0])
+        return best
+
+
+def median_time(fn, repeats):
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--tips", type=int, default=64)
+    ap.add_argument("--angles", type=int, default=36)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--peer-evals", type=int, default=40)
+    ap.add_argument("--resolver", action="store_true", help="also time best_arm_angle")
+    args = ap.parse_args()
+    robot = talos()
+    tips = sample_tips(robot, args.tips)
+    psi = np.linspace(0, 2 * np.pi, args.angles, endpoint=False)
+    print(f"machine: {platform.processor() or platform.machine()}, jax {jax.__version__}, float64")
+    t0 = time.perf_counter()
+    res = racjax.measure_on_grid(robot, tips, psi)
+    print(f"measure_on_grid compile + first run: {time.perf_counter() - t0:.1f} s")
+    t = median_time(lambda: racjax.measure_on_grid(robot, tips, psi), args.repeats)
+    n = tips.shape[0] * psi.size
+    print(
+        f"racjax general route: {n / t:.3g} (tip, psi) evaluations/s (median of {args.repeats}; "
+        f"{res.valid.mean():.0%} valid)"
+    )
+    peer = PinPeer(robot)
+    tables = bg.tables(robot, jnp.asarray(tips[:1]))
+    k = 0
+    t0 = time.perf_counter()
+    for i in range(args.peer_evals):
+        p = psi[i % psi.size]
+        starts = np.asarray(
+            tables.q[0, :, round(p / (2 * np.pi / bg.TABLE_SIZE)) % bg.TABLE_SIZE]
+        )
+        starts = starts[np.isfinite(starts[:, 0])]
+        peer.evaluate(tips[0], p, starts)
+        k += 1
+    tp = (time.perf_counter() - t0) / k
+    print(
+        f"Pinocchio-per-call peer (warm-started from racjax's branch table, IK + measure only): "
+        f"{1 / tp:.3g} (tip, psi) evaluations/s"
+    )
+    if args.resolver:
+        t0 = time.perf_counter()
+        racjax.best_arm_angle(robot, tips)
+        print(f"best_arm_angle compile + first run: {time.perf_counter() - t0:.1f} s")
+        t = median_time(lambda: racjax.best_arm_angle(robot, tips), args.repeats)
+        print(f"best_arm_angle: {tips.shape[0] / t:.3g} tips/s (median of {args.repeats})")
+
+
+if __name__ == "__main__":
+    main()
