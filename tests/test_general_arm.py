@@ -128,5 +128,5 @@ def test_branches_solve_the_equations_by_pinocchio():
         assert abs(np.angle(np.exp(1j * (psi_ref - psi)))) < 1e-8
         ws.append(float(racjax.rac_measure(robot, jnp.asarray(q))[0]))
     # different configurations (elbow flip), different measures: branches matter
-    assert np.ptp(sols[:, 1]) > 0.1
+    assert np.max(np.abs(np.angle(np.exp(1j * (sols[0] - sols[1]))))) > 0.5
     assert np.ptp(ws) > 1e-4 * np.max(np.abs(ws))
