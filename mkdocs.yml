@@ -43,6 +43,7 @@ nav:
   - Guide:
       - Core API: api-guide.md
       - Your robot: robots.md
+      - General arms: general-arms.md
       - Redundancy resolution: redundancy.md
       - Mapping the workspace: mapping.md
       - Lookup tables and design gradients: lookup-design.md
