@@ -49,8 +49,16 @@ def slsqp_best(robot, ref, oracle, tip, bounds=None, starts=24, seed=0):
         if bounds is not None:
             lo, hi = (np.where(np.isfinite(b), b, s) for b, s in zip(bounds, (-np.pi, np.pi)))
             x0 = rng.uniform(lo, hi)
+
+        def objective(x):
+            try:
+                w0 = oracle_w(robot, ref, oracle, full(x))[0]
+            except (ValueError, np.linalg.LinAlgError):  # singular: steer away
+                return 1e6
+            return -w0 * 1e3 if np.isfinite(w0) else 1e6
+
         res = minimize(
-            lambda x: -oracle_w(robot, ref, oracle, full(x))[0] * 1e3,
+            objective,
             x0,
             method="SLSQP",
             constraints={"type": "eq", "fun": lambda x: ref.tip_M_J(full(x))[0] - tip},
