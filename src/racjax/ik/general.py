@@ -156,38 +156,6 @@ def solve(
     return qa, converged
 
 
-def solve_smooth(
-    robot: Robot, tip: jax.Array, psi: jax.Array, q0: jax.Array, num_steps: int = 12
-) -> tuple[jax.Array, jax.Array]:
-    """:func:`solve` whose derivative with respect to psi is the implicit one.
-
-    The derivative of the solution q_a(psi) of ``residual(q_a, psi) = 0`` is
-    ``-(J^T J)^-1 J^T dr/dpsi`` with J = dr/dq_a at the solution (implicit function theorem),
-    not the derivative of the iterations: exact at a converged solution, any order
-    (``jax.jvp`` nests), and cheap to compile. tip, q0 and the robot are not differentiated.
-    """
-    dtype = robot.dtype
-    tip = jnp.asarray(tip, dtype)
-
-    @jax.custom_jvp
-    def q_of(p):
-        return solve(robot, tip, p, q0, num_steps)[0]
-
-    @q_of.defjvp
-    def q_of_jvp(primals, tangents):
-        (p,), (dp,) = primals, tangents
-        qa = q_of(p)
-        J = jax.jacfwd(lambda x: residual(robot, x, tip, p))(qa)
-        r_p = jax.jvp(lambda y: residual(robot, qa, tip, y), (p,), (dp,))[1]
-        A = J.T @ J + jnp.finfo(dtype).eps * jnp.eye(4, dtype=dtype)
-        return qa, -_cholesky_solve(A, J.T @ r_p)
-
-    qa = q_of(jnp.asarray(psi, dtype))
-    r = residual(robot, jax.lax.stop_gradient(qa), tip, jax.lax.stop_gradient(psi))
-    converged = jnp.all(jnp.isfinite(r)) & (jnp.max(jnp.abs(r)) <= TIP_TOL)
-    return qa, converged
-
-
 def seeds(robot: Robot) -> jax.Array:
     """(S, 4) start configurations of the active joints for :func:`find_branches`."""
     active, _ = _structure(robot)
