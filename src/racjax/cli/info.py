@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 
 from ..maps.mapfile import job_objective
 from .main import CliError
@@ -29,12 +28,12 @@ def _axis(g: dict, name: str) -> str:
 
 
 def format_summary(s: dict) -> str:
-    """The text ``racjax info`` prints for a :func:`racjax.maps.runner.map_summary` dict."""
+    """The text ``racjax info`` prints for a :func:`racjax.maps.mapfile.map_summary` dict."""
     a, g = s["attrs"], s["grid"]
     passive = ", ".join(
         f"{n} (kp {p['stiffness']:g} N m/rad, kv {p['damping']:g} N m s/rad, "
         f"rest {p['equilibrium']:g} rad)"
-        for n, p in json.loads(a["passive_joints"]).items()
+        for n, p in s["passive"].items()
     )
     tips = g["x"]["num"] * g["y"]["num"] * g["z"]["num"]
     K = g["num_angles"]
@@ -73,11 +72,7 @@ def format_summary(s: dict) -> str:
             f"reachable  {s['tips_reachable']} of {s['tips_computed']} computed tips "
             f"({100 * frac:.1f} %)"
         )
-    try:
-        job = json.loads(a.get("job", "{}"))
-    except ValueError:
-        job = {}
-    kind = job_objective(job)
+    kind = job_objective(s["job"])
     if kind != "lexicographic":
         lines.append(
             f"objective  {kind} over the modes (racjax.rac.objectives): best and worst "
@@ -113,11 +108,17 @@ def format_summary(s: dict) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..maps.runner import map_summary
+    from ..maps.mapfile import map_summary
 
     try:
         summary = map_summary(args.map)
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
-    print(format_summary(summary))
+        text = format_summary(summary)
+    except ValueError as exc:  # MapFileError: missing, foreign, damaged
+        raise CliError(str(exc).splitlines()[0]) from None
+    except (KeyError, TypeError, AttributeError, IndexError) as exc:  # malformed attributes
+        raise CliError(
+            f"{args.map}: a racjax map with malformed attributes "
+            f"({exc.__class__.__name__}: {exc})".splitlines()[0]
+        ) from None
+    print(text)
     return 0

@@ -1,7 +1,7 @@
 """``racjax map``: evaluate the RAC measure over a grid of tips x arm angles into HDF5.
 
 With only ``--out`` it maps the paper robot over the default workspace of
-:func:`racjax.maps.runner.default_grid` (a cube of half-width l2 + l3 = 0.55 m around the shoulder,
+:func:`racjax.maps.spec.default_grid` (a cube of half-width l2 + l3 = 0.55 m around the shoulder,
 23 points per axis, 36 arm angles: 438 012 evaluations). ``--resolver projected-gradient
 --starts S`` maps robots without an arm-angle IK (:func:`racjax.resolve_redundancy` per tip).
 """
@@ -14,17 +14,23 @@ import os
 import re
 import shlex
 
-from ..maps.runner import (
-    DEFAULT_ANGLES,
+from ..maps.job import (
     DEFAULT_CHUNK_EVALUATIONS,
-    DEFAULT_POINTS,
     DEFAULT_STARTS,
+    MAX_STARTS,
     PROJECTED_CHUNK,
     RESOLVERS,
     SMALL_CHUNK_EVALUATIONS,
+    validate_output,
+)
+from ..maps.runner import map_workspace
+from ..maps.spec import (
+    DEFAULT_ANGLES,
+    DEFAULT_POINTS,
+    MAX_ANGLES,
+    MAX_TIPS,
     GridSpec,
     default_grid,
-    map_workspace,
     parse_axis,
     require_arm_angle_ik,
 )
@@ -181,6 +187,8 @@ def grid_from_args(robot: Robot, args: argparse.Namespace) -> GridSpec:
         raise CliError(f"--angles {args.angles!r}: expected an integer K >= 1") from None
     if angles < 1:
         raise CliError(f"--angles {angles}: need at least 1 arm angle")
+    if angles > MAX_ANGLES:
+        raise CliError(f"--angles {angles}: at most {MAX_ANGLES} arm angles per tip")
     if getattr(args, "resolver", "arm-angle") == "projected-gradient":
         missing = [f"--{a}" for a in "xyz" if getattr(args, a) is None]
         if missing:  # the default box is built around the shoulder of an arm-angle arm
@@ -194,12 +202,28 @@ def grid_from_args(robot: Robot, args: argparse.Namespace) -> GridSpec:
         base = default_grid(robot, num_angles=angles)
     try:
         axes = {
-            a: parse_axis(getattr(args, a), a) if getattr(args, a) is not None else getattr(base, a)
+            a: parse_axis(getattr(args, a), f"--{a}")
+            if getattr(args, a) is not None
+            else getattr(base, a)
             for a in "xyz"
         }
     except ValueError as exc:
         raise CliError(str(exc)) from None
+    tips = axes["x"].num * axes["y"].num * axes["z"].num
+    if tips > MAX_TIPS:
+        raise CliError(
+            f"--x/--y/--z: {axes['x'].num} x {axes['y'].num} x {axes['z'].num} = {tips:.3g} "
+            f"tips; at most {MAX_TIPS:.0e} per map (split the workspace)"
+        )
     return GridSpec(**axes, num_angles=angles)
+
+
+def check_output(out: str) -> str:
+    """``--out`` checked before any work (empty, a directory, missing or read-only folder)."""
+    try:
+        return validate_output(out)
+    except ValueError as exc:
+        raise CliError(str(exc).replace("output path", "--out", 1)) from None
 
 
 def canonical_command(args: argparse.Namespace, grid: GridSpec) -> str:
@@ -282,6 +306,7 @@ def _positive_int(text: str, message: str) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_output(args.out)
     enable_compilation_cache()  # before anything compiles
     chunk = (
         None
@@ -295,6 +320,8 @@ def run(args: argparse.Namespace) -> int:
     starts = _positive_int(
         args.starts, f"--starts {args.starts!r}: expected an integer S >= 1 (starts per tip)"
     )
+    if starts > MAX_STARTS:
+        raise CliError(f"--starts {starts}: at most {MAX_STARTS} starts per tip")
     if projected and (args.refine or args.limits or args.store_all):
         raise CliError("--refine, --limits and --store-all apply to --resolver arm-angle only")
     try:
@@ -326,10 +353,10 @@ def run(args: argparse.Namespace) -> int:
             starts=starts,
             objective=args.objective,
         )
-    except ValueError as exc:  # MapFileError, unreachable grid
-        raise CliError(str(exc)) from None
-    except OSError as exc:  # cannot create or write the file (the partial file is kept)
-        raise CliError(f"--out {args.out}: {exc}") from None
+    except ValueError as exc:  # MapFileError (in use, other job, disk full), unreachable grid
+        raise CliError(str(exc).splitlines()[0]) from None
+    except OSError as exc:  # cannot create or write the files (finished tiles are kept)
+        raise CliError(f"--out {args.out}: {exc}".splitlines()[0]) from None
     if not args.quiet:
         print(report.message)
     return 0

@@ -1,7 +1,7 @@
-"""The HDF5 layout of a racjax workspace map: creating the file, checking it, reading it.
+"""The HDF5 layout of a racjax workspace map: building the file, reading it.
 
-:mod:`racjax.maps.runner` runs the job (chunks, resume, crash consistency; see its docstring);
-this module owns what is on disk:
+:mod:`racjax.maps.store` runs the crash-consistent journal and assembles the final file with
+:func:`write_layout`; this module owns what a map file holds (docs/maps.md):
 
 * coordinates ``x``, ``y``, ``z`` (m), ``arm_angle`` (rad), ``mode``, ``joint`` as netCDF-4
   dimension scales, so the file opens with xarray (engine h5netcdf) as a labelled dataset;
@@ -10,33 +10,29 @@ this module owns what is on disk:
   HDF5 chunks are the job's tiles (:func:`tile_shape`, :func:`tiles`), gzip + shuffle;
 * ``progress/done`` (one flag per tile) and the root attributes (racjax version, command line,
   robot URDF and passive parameters, precision, grid, job fingerprint, ``complete``);
-* readers (:func:`open_map`, :func:`map_summary`, :func:`read_slice`) that accept complete and
-  unfinished (``.partial``) maps with bounded memory.
+* readers (:func:`open_map`, :func:`map_summary`, :func:`read_slice`) that accept complete maps
+  and unfinished jobs (``FILE.h5.partial``: a journal directory, shown through an in-memory
+  view of its finished tiles; or an HDF5 partial file of racjax before the journal) with
+  bounded memory, and refuse anything else with a :class:`MapFileError` naming the file.
 
 Maps of ``--resolver projected-gradient`` have no ``arm_angle`` coordinate and the variables
 of :data:`PROJECTED_VARIABLES` instead (root attributes ``resolver``, ``starts``).
-
-Everything here is re-exported by :mod:`racjax.maps.runner` (``from racjax.maps.runner import ...``
-keeps working).
 """
 
 from __future__ import annotations
 
 import datetime
 import hashlib
-import itertools
 import json
 import os
 from collections.abc import Iterator
-from typing import TYPE_CHECKING, NamedTuple
+from typing import NamedTuple
 
 import h5py
 import numpy as np
 
 from ..model.robot import Robot
-
-if TYPE_CHECKING:
-    from .runner import GridSpec
+from .spec import GridSpec, tile_shape, tiles  # noqa: F401  (tile_shape: re-exported)
 
 #: gzip level of the map's datasets (with shuffle). Measured (scripts/map_benchmark.py, 40^3 tips
 #: x 100 angles, --store-all, 51 MB of float64 measure): level 1 -> 19.3 MB, 0.74 s CPU; level 4
@@ -64,8 +60,9 @@ ARM_ANGLE_CONVENTION = (
 OBJECTIVE = "best/worst: highest/lowest RAC measure of mode 0 over the K arm angles"
 
 
-#: what h5py raises on damaged, truncated or foreign files
-_READ_ERRORS = (OSError, KeyError, ValueError, TypeError, RuntimeError, IndexError)
+#: what h5py and json raise on damaged, truncated or foreign files (json.JSONDecodeError and
+#: UnicodeDecodeError are ValueErrors; AttributeError: an attribute of an unexpected type)
+_READ_ERRORS = (OSError, KeyError, ValueError, TypeError, RuntimeError, IndexError, AttributeError)
 
 
 class MapFileError(ValueError):
@@ -74,24 +71,6 @@ class MapFileError(ValueError):
 
 class MapInUseError(MapFileError):
     """The file is open for writing in another process (HDF5 file lock)."""
-
-
-def tile_shape(shape: tuple[int, int, int], tips_per_chunk: int) -> tuple[int, int, int]:
-    """Tile of at most ``tips_per_chunk`` tips: whole z columns first, then y, then x."""
-    n = max(1, int(tips_per_chunk))
-    nx, ny, nz = shape
-    cz = min(nz, n)
-    cy = min(ny, max(1, n // cz))
-    cx = min(nx, max(1, n // (cz * cy)))
-    return (cx, cy, cz)
-
-
-def tiles(shape: tuple[int, int, int], tile: tuple[int, int, int]) -> list[tuple[slice, ...]]:
-    """The (x, y, z) slices of every tile, C order (tile index = position in this list)."""
-    starts = itertools.product(*(range(0, n, c) for n, c in zip(shape, tile)))
-    return [
-        tuple(slice(i, min(i + c, n)) for i, c, n in zip(start, tile, shape)) for start in starts
-    ]
 
 
 def job_fingerprint(description: dict) -> str:
@@ -193,59 +172,53 @@ def job_objective(description: dict) -> str:
     return job.get("objective", "lexicographic")
 
 
-def _create_file(
-    path: str,
+def build_layout(
     robot: Robot,
     grid: GridSpec,
     store_all: bool,
-    tile: tuple[int, int, int],
     description: dict,
     command: str,
-) -> h5py.File:
+    extra_variables: dict | None = None,
+) -> dict:
+    """The JSON-able layout of a map: coordinates, variables and root attributes.
+
+    ``extra_variables``: {name: (units, long_name)} of further (x, y, z) variables of the
+    robot's dtype (--refine's fields). The journal stores this dict (job.json), so a map file
+    (or an in-memory view of an unfinished job) is built from it without the robot.
+    Returns {"coords": {name: [values]}, "variables": {name: {"dims", "dtype", "units",
+    "long_name"}}, "attrs": {name: value}}.
+    """
     projected = job_resolver(description) == "projected-gradient"
-    f = h5py.File(path, "w")
     coords = {
-        "x": grid.x.values(),
-        "y": grid.y.values(),
-        "z": grid.z.values(),
-        "arm_angle": grid.arm_angles(),
-        "mode": np.arange(robot.num_passive),
-        "joint": np.array(robot.joint_names, dtype=object),
+        "x": grid.x.values().tolist(),
+        "y": grid.y.values().tolist(),
+        "z": grid.z.values().tolist(),
+        "arm_angle": grid.arm_angles().tolist(),
+        "mode": list(range(robot.num_passive)),
+        "joint": list(robot.joint_names),
     }
     if projected:
         del coords["arm_angle"]
-    for dimid, (name, values) in enumerate(coords.items()):
-        dtype = h5py.string_dtype() if values.dtype == object else values.dtype
-        ds = f.create_dataset(name, data=values, dtype=dtype)
-        ds.make_scale(name)
-        ds.attrs["units"], ds.attrs["long_name"] = _COORDS[name]
-        ds.attrs["_Netcdf4Dimid"] = np.int32(dimid)
-    sizes = {k: len(v) for k, v in coords.items()}
+    dtype = str(np.dtype(robot.dtype))
+    variables = {}
     for name, (dims, units, long_name) in (
         PROJECTED_VARIABLES if projected else _VARIABLES
     ).items():
         if name == "measure" and not store_all:
             continue
-        shape = tuple(sizes[d] for d in dims)
-        dtype = np.uint8 if name in _FLAGS else robot.dtype
-        ds = f.create_dataset(
-            name,
-            shape=shape,
-            dtype=dtype,
-            chunks=tile + shape[3:],
-            compression="gzip",
-            compression_opts=GZIP_LEVEL,
-            shuffle=True,
-            fillvalue=255 if name in _FLAGS else np.nan,
-        )
-        for k, d in enumerate(dims):
-            ds.dims[k].attach_scale(f[d])
-        ds.attrs["units"], ds.attrs["long_name"] = units, long_name
-        if name in _FLAGS:
-            ds.attrs["flag_values"] = np.array([0, 1], np.uint8)
-            ds.attrs["flag_meanings"] = (
-                "unreachable reachable" if name == "reachable" else "not_converged converged"
-            )
+        variables[name] = {
+            "dims": list(dims),
+            "dtype": "uint8" if name in _FLAGS else dtype,
+            "units": units,
+            "long_name": long_name,
+        }
+    for name, (units, long_name) in (extra_variables or {}).items():
+        variables[name] = {
+            "dims": ["x", "y", "z"],
+            "dtype": dtype,
+            "units": units,
+            "long_name": long_name,
+        }
     from .._version import __version__
 
     attrs = {
@@ -258,7 +231,7 @@ def _create_file(
         "tip_frame": robot.tip_name,
         "passive_joints": json.dumps(robot.passive_parameters()),
         "gravity": json.dumps([float(g) for g in np.asarray(robot.gravity)]),
-        "precision": str(np.dtype(robot.dtype)),
+        "precision": dtype,
         "grid": json.dumps(grid.as_dict()),
         "arm_angle_convention": ARM_ANGLE_CONVENTION,
         "objective": OBJECTIVE,
@@ -266,26 +239,72 @@ def _create_file(
         "job": json.dumps(description, sort_keys=True),
         "job_fingerprint": job_fingerprint(description),
         "layout_version": LAYOUT_VERSION,
-        "complete": np.int8(0),
     }
     if projected:
         del attrs["arm_angle_convention"]
         attrs["objective"] = PROJECTED_OBJECTIVE
-        attrs["starts"] = np.int64(description["resolver"]["starts"])
+        attrs["starts"] = int(description["resolver"]["starts"])
     kind = job_objective(description)
     if kind != "lexicographic":  # best/worst measure are that objective's values
         attrs["objective"] = (
             f"{attrs['objective']}; objective {kind!r} over the modes "
             "(racjax.rac.objectives), not lowest-frequency-first"
         )
-    f.attrs.update(attrs)
+    return {"coords": coords, "variables": variables, "attrs": attrs}
+
+
+def variable_shape(layout: dict, name: str) -> tuple[int, ...]:
+    """Shape of a variable of ``layout`` (:func:`build_layout`)."""
+    return tuple(len(layout["coords"][d]) for d in layout["variables"][name]["dims"])
+
+
+#: root attributes stored with a fixed integer type (the rest: str or int64)
+_INT_ATTRS = {"complete": np.int8, "starts": np.int64}
+
+
+def write_layout(
+    f: h5py.File, layout: dict, tile: tuple[int, int, int], done: np.ndarray, complete: bool
+) -> None:
+    """Create the coordinates, the (empty, fill-valued) variables, ``progress/done`` (= ``done``)
+    and the root attributes of ``layout`` in the empty file ``f``."""
+    for dimid, (name, values) in enumerate(layout["coords"].items()):
+        if name == "joint":
+            ds = f.create_dataset(name, data=np.array(values, object), dtype=h5py.string_dtype())
+        else:
+            ds = f.create_dataset(
+                name, data=np.asarray(values, np.int64 if name == "mode" else float)
+            )
+        ds.make_scale(name)
+        ds.attrs["units"], ds.attrs["long_name"] = _COORDS[name]
+        ds.attrs["_Netcdf4Dimid"] = np.int32(dimid)
+    for name, v in layout["variables"].items():
+        shape = variable_shape(layout, name)
+        flag = v["dtype"] == "uint8"
+        ds = f.create_dataset(
+            name,
+            shape=shape,
+            dtype=np.dtype(v["dtype"]),
+            chunks=tuple(tile) + shape[3:],
+            compression="gzip",
+            compression_opts=GZIP_LEVEL,
+            shuffle=True,
+            fillvalue=255 if flag else np.nan,
+        )
+        for k, d in enumerate(v["dims"]):
+            ds.dims[k].attach_scale(f[d])
+        ds.attrs["units"], ds.attrs["long_name"] = v["units"], v["long_name"]
+        if flag:
+            ds.attrs["flag_values"] = np.array([0, 1], np.uint8)
+            ds.attrs["flag_meanings"] = (
+                "unreachable reachable" if name == "reachable" else "not_converged converged"
+            )
+    attrs = dict(layout["attrs"], complete=int(complete))
+    f.attrs.update({k: _INT_ATTRS[k](v) if k in _INT_ATTRS else v for k, v in attrs.items()})
     progress = f.create_group("progress")
-    done = progress.create_dataset("done", data=np.zeros(len(tiles(grid.shape, tile)), np.uint8))
-    done.attrs["tile_shape"] = np.array(tile, np.int64)
-    done.attrs["long_name"] = "1 where the chunk (tile of the x, y, z grid) is written"
-    done.attrs["units"] = "1"
-    f.flush()
-    return f
+    ds = progress.create_dataset("done", data=np.asarray(done, np.uint8))
+    ds.attrs["tile_shape"] = np.array(tile, np.int64)
+    ds.attrs["long_name"] = "1 where the chunk (tile of the x, y, z grid) is written"
+    ds.attrs["units"] = "1"
 
 
 def _now() -> str:
@@ -320,23 +339,6 @@ def _read_fingerprint(path: str) -> tuple[str, dict, bool]:
         ) from None
 
 
-def _verify_partial(f: h5py.File) -> np.ndarray:
-    """The done mask, after reading back every done tile of the (x, y, z) variables."""
-    done = f["progress/done"][...].astype(bool)
-    tile = tuple(int(c) for c in f["progress/done"].attrs["tile_shape"])
-    shape = f["reachable"].shape
-    for k, sl in enumerate(tiles(shape, tile)):
-        if not done[k]:
-            continue
-        reach = f["reachable"][sl]
-        if not np.isin(reach, (0, 1)).all():
-            raise MapFileError(f"chunk {k} is flagged done but its data is missing")
-        for name in (*XYZ_VARIABLES[:-1], *PROJECTED_VARIABLES):
-            if name in f and name not in _FLAGS:
-                f[name][sl]
-    return done
-
-
 # -- reading ------------------------------------------------------------------------------------
 def resolve_map_path(path: str | os.PathLike) -> str:
     """``path``, or ``path.partial`` when only the unfinished job exists; MapFileError if none."""
@@ -349,18 +351,62 @@ def resolve_map_path(path: str | os.PathLike) -> str:
 
 
 def open_map(path: str | os.PathLike) -> h5py.File:
-    """Open a map (complete or partial) read-only; MapFileError if it is not a racjax map."""
+    """Open a map read-only: a complete map, an HDF5 partial file, or an unfinished job's
+    journal (an in-memory HDF5 view of its finished tiles, :func:`racjax.maps.store.journal_view`).
+
+    Raises MapFileError (one line naming the file) when it is missing, not HDF5, truncated, not
+    a racjax map, or its essential attributes and coordinates are malformed.
+    """
     path = resolve_map_path(path)
+    if os.path.isdir(path):
+        from .store import journal_view  # the journal builds the view with write_layout
+
+        return journal_view(path)
     try:
         f = _open_h5(path, "r")
     except MapInUseError:
         raise
     except _READ_ERRORS as exc:
         raise MapFileError(f"{path} is not a readable HDF5 file ({exc})") from None
-    if "job_fingerprint" not in f.attrs or "best_measure" not in f:
+    try:
+        check_structure(f, path)
+    except BaseException:
         f.close()
-        raise MapFileError(f"{path} is not a racjax map (no job_fingerprint / best_measure)")
+        raise
     return f
+
+
+def check_structure(f: h5py.File, path: str) -> None:
+    """MapFileError unless ``f`` has a racjax map's attributes, coordinates and progress flags
+    with consistent shapes (reads only small datasets)."""
+    if "job_fingerprint" not in f.attrs or "best_measure" not in f:
+        raise MapFileError(f"{path} is not a racjax map (no job_fingerprint / best_measure)")
+    try:
+        grid = json.loads(_text(f.attrs["grid"]))
+        json.loads(_text(f.attrs["job"]))
+        json.loads(_text(f.attrs["passive_joints"]))
+        shape = tuple(int(grid[a]["num"]) for a in "xyz")
+        coords = tuple(f[a].shape[0] for a in "xyz")
+        done = f["progress/done"]
+        tile = tuple(int(c) for c in done.attrs["tile_shape"])
+        ok = (
+            coords == shape
+            and f["best_measure"].shape[:3] == shape
+            and f["reachable"].shape[:3] == shape
+            and len(tile) == 3
+            and min(tile) >= 1
+            and done.shape == (len(tiles(shape, tile)),)
+        )
+    except _READ_ERRORS as exc:
+        raise MapFileError(
+            f"{path} is a damaged racjax map ({exc.__class__.__name__}: {exc})"
+        ) from None
+    if not ok:
+        raise MapFileError(f"{path} is a damaged racjax map (grid, coordinates or tiles disagree)")
+
+
+def _text(value) -> str:
+    return value.decode() if isinstance(value, bytes) else str(value)
 
 
 def iter_blocks(ds: h5py.Dataset, max_elements: int = 2**22) -> Iterator[np.ndarray]:
@@ -372,46 +418,73 @@ def iter_blocks(ds: h5py.Dataset, max_elements: int = 2**22) -> Iterator[np.ndar
 
 
 def map_summary(path: str | os.PathLike) -> dict:
-    """Summary of a map file (streamed, bounded memory): metadata, progress, value ranges."""
+    """Summary of a map file (streamed, bounded memory): metadata, progress, value ranges.
+
+    Every value is read, so a damaged dataset is found here: MapFileError (one line) then.
+    """
     with open_map(path) as f:
-        done = f["progress/done"][...].astype(bool)
-        attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
-        stats: dict = {}
-        n_reach = n_seen = 0
-        for block in iter_blocks(f["reachable"]):
-            n_reach += int(np.count_nonzero(block == 1))
-            n_seen += int(np.count_nonzero(block != 255))
-        for name in (
-            "best_measure",
-            "worst_measure",
-            "best_arm_angle",
-            "best_natural_frequency",
-            "tip_residual",
-            "projected_gradient_norm",
-        ):
-            if name not in f:  # arm-angle fields of projected-gradient maps and vice versa
-                continue
-            lo, hi = np.inf, -np.inf
-            for block in iter_blocks(f[name]):
-                vals = block[..., 0] if block.ndim == 4 else block
-                vals = vals[np.isfinite(vals)]
-                if vals.size:
-                    lo, hi = min(lo, vals.min()), max(hi, vals.max())
-            stats[name] = (float(lo), float(hi), str(f[name].attrs["units"])) if hi >= lo else None
-        return {
-            "path": f.filename,
-            "attrs": attrs,
-            "complete": bool(attrs.get("complete", 0)),
-            "grid": json.loads(attrs["grid"]),
-            "joints": [j.decode() if isinstance(j, bytes) else j for j in f["joint"][...]],
-            "chunks_done": int(done.sum()),
-            "chunks_total": int(done.size),
-            "tips_computed": n_seen,
-            "tips_reachable": n_reach,
-            "variables": sorted(k for k in f if isinstance(f[k], h5py.Dataset)),
-            "stats": stats,
-            "size_bytes": os.path.getsize(f.filename),
-        }
+        name = os.fspath(resolve_map_path(path))
+        try:
+            return _summary(f, name)
+        except _READ_ERRORS as exc:
+            raise MapFileError(
+                f"{name} is a damaged racjax map ({exc.__class__.__name__}: {exc})"
+            ) from None
+
+
+def _summary(f: h5py.File, path: str) -> dict:
+    done = f["progress/done"][...].astype(bool)
+    attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
+    stats: dict = {}
+    n_reach = n_seen = 0
+    for block in iter_blocks(f["reachable"]):
+        n_reach += int(np.count_nonzero(block == 1))
+        n_seen += int(np.count_nonzero(block != 255))
+    for name in (
+        "best_measure",
+        "worst_measure",
+        "best_arm_angle",
+        "best_natural_frequency",
+        "tip_residual",
+        "projected_gradient_norm",
+    ):
+        if name not in f:  # arm-angle fields of projected-gradient maps and vice versa
+            continue
+        lo, hi = np.inf, -np.inf
+        for block in iter_blocks(f[name]):
+            vals = block[..., 0] if block.ndim == 4 else block
+            vals = vals[np.isfinite(vals)]
+            if vals.size:
+                lo, hi = min(lo, vals.min()), max(hi, vals.max())
+        stats[name] = (float(lo), float(hi), _text(f[name].attrs["units"])) if hi >= lo else None
+    if "measure" in f:  # read (and so check) the full measure too
+        for _ in iter_blocks(f["measure"]):
+            pass
+    return {
+        "path": path,
+        "attrs": attrs,
+        "complete": bool(attrs.get("complete", 0)),
+        "grid": json.loads(attrs["grid"]),
+        "job": json.loads(attrs["job"]),
+        "passive": json.loads(attrs["passive_joints"]),
+        "joints": [_text(j) for j in f["joint"][...]],
+        "chunks_done": int(done.sum()),
+        "chunks_total": int(done.size),
+        "tips_computed": n_seen,
+        "tips_reachable": n_reach,
+        "variables": sorted(k for k in f if isinstance(f[k], h5py.Dataset)),
+        "stats": stats,
+        "size_bytes": _disk_size(path),
+    }
+
+
+def _disk_size(path: str) -> int:
+    """Bytes of a map file, or of every file of a journal directory."""
+    if not os.path.isdir(path):
+        return os.path.getsize(path)
+    return sum(
+        os.path.getsize(os.path.join(root, n)) for root, _, names in os.walk(path) for n in names
+    )
 
 
 class MapSlice(NamedTuple):
@@ -443,27 +516,37 @@ def read_slice(
     if axis not in ("x", "y", "z"):
         raise ValueError(f"slice axis must be x, y or z, got {axis!r}")
     with open_map(path) as f:
-        coords = f[axis][...]
-        k = len(coords) // 2 if value is None else int(np.argmin(np.abs(coords - value)))
-        others = [a for a in "xyz" if a != axis]
-        index = tuple(k if a == axis else slice(None) for a in "xyz")
-        missing = [n for n in names if n not in f]
-        if missing:  # e.g. best_arm_angle of a projected-gradient map
+        try:
+            return _slice(f, axis, value, names)
+        except _READ_ERRORS as exc:
             raise MapFileError(
-                f"{f.filename} has no variable {', '.join(missing)} (a "
-                f"{f.attrs.get('resolver', 'arm-angle')} map)"
-            )
-        fields = {n: f[n][index] for n in names}
-        attrs = {k2: (v.decode() if isinstance(v, bytes) else v) for k2, v in f.attrs.items()}
-        return MapSlice(
-            axis,
-            float(coords[k]),
-            float(coords[k] if value is None else value),
-            others[0],
-            others[1],
-            f[others[0]][...],
-            f[others[1]][...],
-            fields,
-            {n: str(f[n].attrs["units"]) for n in names},
-            attrs,
+                f"{resolve_map_path(path)} is a damaged racjax map "
+                f"({exc.__class__.__name__}: {exc})"
+            ) from None
+
+
+def _slice(f: h5py.File, axis: str, value: float | None, names: tuple[str, ...]) -> MapSlice:
+    coords = f[axis][...]
+    k = len(coords) // 2 if value is None else int(np.argmin(np.abs(coords - value)))
+    others = [a for a in "xyz" if a != axis]
+    index = tuple(k if a == axis else slice(None) for a in "xyz")
+    missing = [n for n in names if n not in f]
+    if missing:  # e.g. best_arm_angle of a projected-gradient map
+        raise MapFileError(
+            f"{f.filename} has no variable {', '.join(missing)} (a "
+            f"{f.attrs.get('resolver', 'arm-angle')} map)"
         )
+    fields = {n: f[n][index] for n in names}
+    attrs = {k2: (v.decode() if isinstance(v, bytes) else v) for k2, v in f.attrs.items()}
+    return MapSlice(
+        axis,
+        float(coords[k]),
+        float(coords[k] if value is None else value),
+        others[0],
+        others[1],
+        f[others[0]][...],
+        f[others[1]][...],
+        fields,
+        {n: _text(f[n].attrs["units"]) for n in names},
+        attrs,
+    )

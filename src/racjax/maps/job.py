@@ -1,0 +1,358 @@
+"""Planning a map job: validation, identity (fingerprint), tile plan and size/time estimates.
+
+:func:`plan_map` turns (robot, grid, output, options) into a :class:`MapJob` without touching
+the disk: it refuses bad options, absurd grids and unusable output paths with a ValueError in
+library terms (the CLI words its own messages), fixes the chunk policy and tile shape, builds
+the job description whose hash is the fingerprint (:func:`job_description`) and the file
+layout, and estimates the journal and output sizes and the run time (:class:`Estimate`).
+:mod:`racjax.maps.runner` then runs it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import shutil
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from ..batch.grid import resolve_method
+from ..ik.arm_angle import arm_lengths, shoulder_frame
+from ..model.robot import Robot
+from ..rac.objectives import KINDS
+from .mapfile import LAYOUT_VERSION, PARTIAL_SUFFIX, build_layout, job_fingerprint
+from .spec import (
+    MAX_TIPS,
+    GridSpec,
+    count_geometrically_reachable,
+    require_arm_angle_ik,
+    tile_shape,
+    tiles,
+)
+from .store import LOCK_SUFFIX
+from .summaries import PROJECTED_SEED, REACH_TOL
+
+#: default evaluations (tips x arm angles) per chunk on the fused fast route, where only
+#: per-tip results reach the host (scripts/map_benchmark.py: 2**19 halves the per-chunk overhead
+#: of 2**17; the device buffers are a few (P, K) arrays of 4 MB)
+DEFAULT_CHUNK_EVALUATIONS = 2**19
+#: ... on the generic route (vmapped 5 x 5 LAPACK, ~1e5 evaluations/s), --refine and a custom
+#: kernel (full (P, K, m) arrays on the host); both keep the older, smaller chunks
+SMALL_CHUNK_EVALUATIONS = 2**17
+#: the mapper's redundancy resolvers: K-angle sweep (robots with an arm-angle IK) or
+#: :func:`racjax.resolve_redundancy` from S starts per tip (any redundant chain)
+RESOLVERS = ("arm-angle", "projected-gradient")
+#: projected-gradient maps: starts per tip and tips per chunk
+DEFAULT_STARTS = 8
+PROJECTED_CHUNK = 64
+MAX_STARTS = 10_000
+#: rough single-core rates for the run-time estimate (README "Performance"; a machine's own
+#: rate shows in the progress bar): evaluations/s of the fused fast route and the generic
+#: route, tips/s of --refine, (tip, start) pairs/s of projected gradient
+RATES = {"fast": 1e7, "generic": 1e5, "refine": 1e5, "projected-gradient": 2e2}
+#: bytes of a tile file beyond its arrays (header), an upper bound
+TILE_OVERHEAD = 2048
+
+
+def projected_description(
+    starts: int, seed: int = PROJECTED_SEED, objective: str = "lexicographic"
+) -> dict:
+    """JSON-able identity of a projected-gradient job (part of the map's job fingerprint)."""
+    return {
+        "name": "projected-gradient",
+        "starts": int(starts),
+        "seed": int(seed),
+        "start_distribution": "racjax.redundancy.projected.random_starts (uniform in [-pi, pi])",
+        "objective": objective,
+        "gtol": 1e-10,
+        "residual_tol": 1e-10,
+        "reach_tol": REACH_TOL,
+        "max_iter": 500,
+    }
+
+
+def job_description(
+    robot: Robot,
+    grid: GridSpec,
+    store_all: bool,
+    refine: dict | None = None,
+    resolver: dict | None = None,
+) -> dict:
+    """Everything that determines the map's data (JSON-able); its hash is the fingerprint.
+    ``refine``: :func:`racjax.maps.refine.refine_description` of a --refine job (else absent);
+    ``resolver``: :func:`projected_description` of a projected-gradient job (absent: the
+    arm-angle sweep, so older arm-angle maps keep their fingerprints)."""
+    description = {
+        "layout_version": LAYOUT_VERSION,
+        "robot_urdf_sha256": hashlib.sha256(robot.urdf.encode()).hexdigest(),
+        "tip_frame": robot.tip_name,
+        "gravity": [float(g) for g in np.asarray(robot.gravity)],
+        "passive_joints": robot.passive_parameters(),
+        "arm_joints": [robot.joint_names[i] for i in robot.arm_joints],
+        "grid": grid.as_dict(),
+        "store_all": bool(store_all),
+        "precision": str(np.dtype(robot.dtype)),
+    }
+    if refine is not None:
+        description["refine"] = refine
+    if resolver is not None:
+        description["resolver"] = resolver
+    return description
+
+
+def differences(a: dict, b: dict) -> str:
+    """The top-level keys in which two job descriptions differ, comma-separated."""
+    keys = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+    return ", ".join(keys) or "fingerprint"
+
+
+class Estimate(NamedTuple):
+    """Sizes (bytes) and run time (s) of a job, before it starts.
+
+    journal_bytes: the tile files (uncompressed); output_bytes: the final file, an upper bound
+    (gzip usually gives less); peak_bytes: both at once (the assembly, before the journal goes);
+    seconds: at the rough :data:`RATES`; rate_text: the rate used, in words.
+    """
+
+    journal_bytes: int
+    output_bytes: int
+    peak_bytes: int
+    seconds: float
+    rate_text: str
+
+
+@dataclass(frozen=True)
+class MapJob:
+    """A planned map job (:func:`plan_map`): everything :func:`racjax.maps.runner.run_job` needs.
+
+    out, partial, lock: the output map, its journal directory and its lock file; tile: tile shape;
+    chunk: tips per kernel call (before padding); per_tip: evaluations per tip (K, or S starts);
+    route: "fast", "generic", "refine" or "projected-gradient"; description, fingerprint: the
+    job identity; layout: the file layout (:func:`racjax.maps.mapfile.build_layout`).
+    """
+
+    robot: Robot
+    grid: GridSpec
+    out: str
+    store_all: bool
+    refine: dict | None
+    resolver: dict | None
+    limits: object
+    objective: str
+    chunk: int
+    tile: tuple[int, int, int]
+    per_tip: int
+    route: str
+    description: dict
+    fingerprint: str
+    layout: dict
+    estimate: Estimate
+
+    @property
+    def partial(self) -> str:
+        return self.out + PARTIAL_SUFFIX
+
+    @property
+    def lock(self) -> str:
+        return self.out + LOCK_SUFFIX
+
+    @property
+    def projected(self) -> bool:
+        return self.resolver is not None
+
+    @property
+    def slices(self) -> list[tuple[slice, ...]]:
+        return tiles(self.grid.shape, self.tile)
+
+    def with_tile(self, tile: tuple[int, int, int]) -> MapJob:
+        """The same job on another tile shape (a resumed journal keeps its own)."""
+        import dataclasses
+
+        return dataclasses.replace(self, tile=tuple(int(c) for c in tile))
+
+    def summary_text(self, free_bytes: int | None) -> str:
+        """One line: evaluations, sizes, free space, estimated time."""
+        e = self.estimate
+        free = "" if free_bytes is None else f", {_bytes(free_bytes)} free"
+        return (
+            f"racjax: {self.grid.num_tips} tips x {self.per_tip} = "
+            f"{self.grid.num_tips * self.per_tip:.4g} evaluations in {len(self.slices)} "
+            f"chunks; output <= {_bytes(e.output_bytes)}, journal {_bytes(e.journal_bytes)} "
+            f"while running (peak {_bytes(e.peak_bytes)}{free}); estimated run time "
+            f"{_duration(e.seconds)} at {e.rate_text}"
+        )
+
+
+def _bytes(n: float) -> str:
+    for unit, scale in (("TB", 1e12), ("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if n >= scale:
+            return f"{n / scale:.3g} {unit}"
+    return f"{int(n)} B"
+
+
+def _duration(s: float) -> str:
+    if s < 60:
+        return f"~{max(s, 0.1):.2g} s"
+    if s < 3600:
+        return f"~{s / 60:.2g} min"
+    if s < 86400 * 2:
+        return f"~{s / 3600:.2g} h"
+    return f"~{s / 86400:.3g} days"
+
+
+def validate_output(out: str | os.PathLike) -> str:
+    """The output path as a string; ValueError if it is empty, a directory, ends in a path
+    separator or in the journal's / lock's suffix, or its directory is missing or not
+    writable."""
+    try:
+        out = os.fspath(out)
+    except TypeError:
+        raise ValueError(f"output path {out!r}: expected a file name") from None
+    if not out or not out.strip():
+        raise ValueError("output path is empty")
+    if "\0" in out:
+        raise ValueError(f"output path {out!r}: contains a NUL byte")
+    if out.endswith(os.sep) or os.path.isdir(out):
+        raise ValueError(f"output path {out!r} is a directory; give a file name (e.g. map.h5)")
+    for suffix in (PARTIAL_SUFFIX, LOCK_SUFFIX):
+        if out.endswith(suffix):
+            raise ValueError(f"output path {out!r}: the suffix {suffix} is the job's own")
+    parent = os.path.dirname(os.path.abspath(out))
+    if not os.path.isdir(parent):
+        raise ValueError(f"output path {out!r}: directory {parent} does not exist")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ValueError(f"output path {out!r}: directory {parent} is not writable")
+    return out
+
+
+def plan_map(
+    robot: Robot,
+    grid: GridSpec,
+    out: str | os.PathLike,
+    *,
+    store_all: bool = False,
+    chunk: int | None = None,
+    command: str = "",
+    refine: bool = False,
+    limits=None,
+    resolver: str = "arm-angle",
+    starts: int = DEFAULT_STARTS,
+    objective: str = "lexicographic",
+    custom_kernel: bool = False,
+) -> MapJob:
+    """Validate and plan a map job (arguments as :func:`racjax.map_workspace`); reads nothing
+    from and writes nothing to the disk but the output directory's existence.
+
+    Raises ValueError: unknown resolver or objective, starts < 1 or > :data:`MAX_STARTS`,
+    chunk < 1, options that do not combine, no arm-angle IK, more than :data:`MAX_TIPS` tips,
+    a bad output path, or no tip of the grid within the arm's reach.
+    """
+    out = validate_output(out)
+    if resolver not in RESOLVERS:
+        raise ValueError(f"resolver {resolver!r}: expected one of {', '.join(RESOLVERS)}")
+    projected = resolver == "projected-gradient"
+    if grid.num_tips > MAX_TIPS:
+        raise ValueError(
+            f"the grid has {grid.num_tips:.3g} tips ({grid.x.num} x {grid.y.num} x "
+            f"{grid.z.num}); at most {MAX_TIPS:.0e} per map (split the workspace)"
+        )
+    if projected:
+        if store_all or refine or limits is not None:
+            raise ValueError(
+                "store_all, refine and limits apply to the arm-angle resolver only, not to "
+                "the projected-gradient resolver"
+            )
+        if not 1 <= int(starts) <= MAX_STARTS:
+            raise ValueError(f"starts = {starts}: need 1 to {MAX_STARTS} starts per tip")
+        grid = GridSpec(grid.x, grid.y, grid.z, num_angles=1)
+    else:
+        require_arm_angle_ik(robot)
+    if objective not in KINDS:
+        raise ValueError(f"objective must be one of {KINDS}, got {objective!r}")
+    if objective != "lexicographic" and not (refine or projected):
+        raise ValueError(
+            "an objective other than lexicographic needs refine=True or the "
+            "projected-gradient resolver (the plain sweep keeps the mode-0 best)"
+        )
+    if chunk is not None and int(chunk) < 1:
+        raise ValueError(f"chunk = {chunk}: need at least 1 tip per chunk")
+    resolver_job = projected_description(starts, objective=objective) if projected else None
+    refine_job = extra = None
+    if refine:
+        from . import refine as _refine  # lazy: imports the resolver, which compiles
+
+        refine_job = _refine.refine_description(robot, limits, objective)
+        extra = _refine.refined_variable_names(refine_job["limits"] is not None)
+    if not projected and count_geometrically_reachable(robot, grid) == 0:
+        s = np.asarray(shoulder_frame(robot)[0])
+        l2, l3 = (float(v) for v in arm_lengths(robot))
+        raise ValueError(
+            f"no tip of the grid is within reach: the arm reaches distances "
+            f"{abs(l2 - l3):.4g} to {l2 + l3:.4g} m from the shoulder "
+            f"({s[0]:.4g}, {s[1]:.4g}, {s[2]:.4g}) m"
+        )
+    per_tip = int(starts) if projected else grid.num_angles
+    kernel_route = "generic" if projected or custom_kernel else resolve_method(robot, "auto")
+    route = "projected-gradient" if projected else "refine" if refine else kernel_route
+    if chunk is None:
+        if projected:
+            chunk = PROJECTED_CHUNK
+        else:
+            fast = kernel_route == "fast"
+            budget = DEFAULT_CHUNK_EVALUATIONS if fast else SMALL_CHUNK_EVALUATIONS
+            chunk = max(1, budget // per_tip)
+    chunk = int(chunk)
+    tile = tile_shape(grid.shape, chunk)
+    description = job_description(robot, grid, store_all, refine_job, resolver_job)
+    layout = build_layout(robot, grid, store_all, description, command, extra)
+    return MapJob(
+        robot=robot,
+        grid=grid,
+        out=out,
+        store_all=bool(store_all),
+        refine=refine_job,
+        resolver=resolver_job,
+        limits=limits,
+        objective=objective,
+        chunk=chunk,
+        tile=tile,
+        per_tip=per_tip,
+        route=route,
+        description=description,
+        fingerprint=job_fingerprint(description),
+        layout=layout,
+        estimate=estimate(layout, grid, tile, per_tip, route),
+    )
+
+
+def estimate(
+    layout: dict, grid: GridSpec, tile: tuple[int, int, int], per_tip: int, route: str
+) -> Estimate:
+    """Sizes and run time of a job (see :class:`Estimate`)."""
+    sizes = {a: len(layout["coords"][a]) for a in layout["coords"]}
+    per_tip_bytes = 0
+    for v in layout["variables"].values():
+        cells = math.prod(sizes[d] for d in v["dims"][3:])
+        per_tip_bytes += cells * np.dtype(v["dtype"]).itemsize
+    n_tiles = len(tiles(grid.shape, tile))
+    journal = grid.num_tips * per_tip_bytes + n_tiles * TILE_OVERHEAD
+    # gzip + shuffle never grows a chunk by more than ~0.1 %; coordinates and attributes ~1 MB
+    output = int(journal * 1.002) + 2**20
+    rate = RATES[route]
+    if route == "refine":
+        seconds, text = grid.num_tips / rate, f"~{rate:.0e} tips/s (--refine)"
+    else:
+        seconds = grid.num_tips * per_tip / rate
+        text = f"~{rate:.0e} evaluations/s ({route} route, one CPU core)"
+    return Estimate(journal, output, journal + output, seconds, text)
+
+
+def free_bytes(path: str) -> int | None:
+    """Free bytes on the file system of ``path``'s directory (None if unknown)."""
+    try:
+        return shutil.disk_usage(os.path.dirname(os.path.abspath(path))).free
+    except OSError:
+        return None

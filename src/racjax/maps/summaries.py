@@ -1,0 +1,285 @@
+"""Per-tile summaries of a workspace map: the reductions and the evaluators that produce them.
+
+* arm-angle sweep: the kernel of :func:`racjax.measure_on_grid` over (T tips, K arm angles)
+  reduced to the best / worst arm angle per tip (:func:`summarise_chunk`, whose jnp core
+  :func:`reduce_arm_angles` is fused with the kernel and the IK of the best configuration into
+  one XLA program, :func:`_summarise_tile`, so only per-tip results reach the host);
+* projected gradient (robots without an arm-angle IK): :func:`racjax.resolve_redundancy` from
+  S seeded starts per tip (:func:`summarise_projected`, :class:`ProjectedSummary`).
+
+:func:`tile_evaluator` and :func:`projected_tile_evaluator` turn a tile's padded tips into a
+``fetch`` callable (the runner's writer thread calls it, so the device keeps computing the next
+tile meanwhile). Every tile is padded to one shape (:func:`pad_rows`) so one compilation serves
+all tiles.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..batch.fast_kernel import fast_chunk
+from ..batch.grid import GridResult, _generic_chunk, measure_on_grid, resolve_method
+from ..ik.arm_angle import arm_angle_ik
+from ..model.robot import Robot
+from ..rac.modal import modal_analysis
+
+#: projected-gradient maps: seed of the starts and the tip residual (m) below which a tip counts
+#: as reached
+PROJECTED_SEED = 0
+REACH_TOL = 1e-8
+
+#: what a tile evaluator's ``fetch()`` returns: (summary of P rows, measure (P, K, m) or None)
+Fetch = Callable[[], tuple[NamedTuple, "np.ndarray | None"]]
+
+
+def pad_rows(a: np.ndarray, rows: int) -> np.ndarray:
+    """``a`` (T, ...) padded to ``rows`` >= T rows by repeating its last row (so every kernel
+    call has one shape: one compilation for all tiles, edge tiles included)."""
+    extra = rows - a.shape[0]
+    if extra < 0:
+        raise ValueError(f"pad_rows: {a.shape[0]} rows do not fit in {rows}")
+    return a if extra == 0 else np.concatenate([a, np.repeat(a[-1:], extra, axis=0)])
+
+
+def padded_tips(tile_tips: int, chunk: int) -> int:
+    """Tips per kernel call P >= ``tile_tips``: the fixed ``chunk`` for tiles of more than half
+    a chunk (every large grid with the same K and chunk shares one compilation, also across
+    runs through the persistent cache), else the next power of two (small grids stay cheap)."""
+    if 2 * tile_tips > chunk:
+        return max(tile_tips, chunk)
+    return 1 << max(0, (tile_tips - 1).bit_length())
+
+
+# -- arm-angle sweep ----------------------------------------------------------------------------
+class ChunkSummary(NamedTuple):
+    """Per-tip fields of one chunk of T tips (the file's (x, y, z) variables, flattened).
+
+    best_arm_angle, worst_arm_angle: (T,) rad; best_measure, worst_measure: (T,) m/N (mode 0);
+    best_joint_angles: (T, N) rad, canonical branch; best_natural_frequency: (T, m) rad/s;
+    reachable: (T,) uint8, 1 where some arm angle is reachable and non-singular.
+    All NaN where ``reachable`` is 0.
+    """
+
+    best_arm_angle: np.ndarray
+    best_measure: np.ndarray
+    worst_arm_angle: np.ndarray
+    worst_measure: np.ndarray
+    best_joint_angles: np.ndarray
+    best_natural_frequency: np.ndarray
+    reachable: np.ndarray
+
+
+def reduce_arm_angles(
+    robot: Robot,
+    tips: jax.Array,
+    arm_angles: jax.Array,
+    measure: jax.Array,
+    omega: jax.Array,
+    valid: jax.Array,
+) -> ChunkSummary:
+    """Pure-jnp core of :func:`summarise_chunk` (jit-able, fused into the mapper's kernel).
+
+    Args: tips (T, 3) m; arm_angles (K,) rad; measure, omega (T, K, m); valid (T, K) bool.
+    Returns a :class:`ChunkSummary` of jax arrays (fields and shapes as documented there).
+    """
+    w0 = measure[..., 0]
+    ok = valid & ~jnp.isnan(w0)
+    best_score = jnp.where(ok, w0, -jnp.inf)
+    ib = jnp.argmax(best_score, axis=1)  # first maximum, as numpy
+    iw = jnp.argmin(jnp.where(ok, w0, jnp.inf), axis=1)
+
+    def at(x, i):  # x[t, i[t]] for (T, K) or (T, K, m) x
+        idx = i.reshape(i.shape + (1,) * (x.ndim - 1))
+        return jnp.take_along_axis(x, idx, axis=1)[:, 0]
+
+    reachable = at(best_score, ib) > -jnp.inf  # argmax lands on a valid angle when one exists
+    nan = jnp.asarray(jnp.nan, measure.dtype)
+    psi_best = jnp.where(reachable, arm_angles[ib], jnp.nan)
+    q, _ = jax.vmap(arm_angle_ik, in_axes=(None, 0, 0))(
+        robot, tips.astype(robot.dtype), jnp.where(reachable, psi_best, 0.0).astype(robot.dtype)
+    )
+    return ChunkSummary(
+        best_arm_angle=psi_best,
+        best_measure=jnp.where(reachable, at(w0, ib), nan),
+        worst_arm_angle=jnp.where(reachable, arm_angles[iw], jnp.nan),
+        worst_measure=jnp.where(reachable, at(w0, iw), nan),
+        best_joint_angles=jnp.where(reachable[:, None], q, jnp.nan),
+        best_natural_frequency=jnp.where(reachable[:, None], at(omega, ib), nan),
+        reachable=reachable.astype(jnp.uint8),
+    )
+
+
+_reduce_jit = jax.jit(reduce_arm_angles)
+
+
+def summarise_chunk(
+    robot: Robot, tips: np.ndarray, arm_angles: np.ndarray, result: GridResult
+) -> ChunkSummary:
+    """Reduce a chunk of (T tips, K arm angles) to the best / worst arm angle per tip.
+
+    Args:
+        robot: the mapped robot (for the IK of the best configuration).
+        tips: (T, 3) m; arm_angles: (K,) rad.
+        result: :class:`racjax.GridResult` of ``measure_on_grid(robot, tips, arm_angles)``.
+
+    Returns:
+        :class:`ChunkSummary` of numpy arrays.
+
+    "Best" is the highest mode-0 measure over the valid angles, "worst" the lowest (ties: the
+    first angle). The one place to extend with other objectives (:func:`reduce_arm_angles`,
+    which the mapper fuses with the kernel: see :func:`_summarise_tile`).
+    """
+    out = _reduce_jit(
+        robot,
+        jnp.asarray(tips, robot.dtype),
+        jnp.asarray(np.asarray(arm_angles, np.float64)),
+        jnp.asarray(result.measure),
+        jnp.asarray(result.omega),
+        jnp.asarray(result.valid, bool),
+    )
+    return ChunkSummary(*(np.asarray(x) for x in out))
+
+
+@partial(jax.jit, static_argnames=("route", "store_all"))
+def _summarise_tile(
+    robot: Robot,
+    tips: jax.Array,
+    arm_angles: jax.Array,
+    cos_psi: jax.Array,
+    sin_psi: jax.Array,
+    route: str,
+    store_all: bool,
+):
+    """Kernel + :func:`reduce_arm_angles` in one XLA program for one padded tile.
+
+    tips (P, 3) m; arm_angles, cos_psi, sin_psi (K,) (cos/sin computed on the host exactly as
+    :func:`racjax.batch.grid.measure_chunks` does, so the values equal ``measure_on_grid``'s).
+    Returns (ChunkSummary of (P, ...) arrays, measure (P, K, m) if ``store_all`` else None):
+    only per-tip results leave the device unless the full measure is stored.
+    """
+    if route == "fast":
+        w, om, ok = fast_chunk(robot, tips, cos_psi, sin_psi)
+    else:
+        w, om, ok = _generic_chunk(robot, tips, arm_angles.astype(robot.dtype))
+    return reduce_arm_angles(robot, tips, arm_angles, w, om, ok), (w if store_all else None)
+
+
+# -- projected gradient -----------------------------------------------------------------------
+class ProjectedSummary(NamedTuple):
+    """Per-tip fields of a projected-gradient map (:data:`racjax.maps.mapfile.PROJECTED_VARIABLES`).
+
+    best_measure: (T,) objective (lowest-frequency-first: mode-0 RAC measure), m/N;
+    best_joint_angles: (T, N) rad; best_natural_frequency: (T, m) rad/s; reachable: (T,) uint8,
+    1 where the chosen start converged with tip residual <= :data:`REACH_TOL` (the three best_*
+    fields are NaN where it is 0); converged: (T,) uint8; tip_residual: (T,) m;
+    projected_gradient_norm: (T,) m/N/rad (the last three kept for every tip, as diagnostics).
+    """
+
+    best_measure: np.ndarray
+    best_joint_angles: np.ndarray
+    best_natural_frequency: np.ndarray
+    reachable: np.ndarray
+    converged: np.ndarray
+    tip_residual: np.ndarray
+    projected_gradient_norm: np.ndarray
+
+
+_omega_batch = jax.jit(jax.vmap(lambda robot, q: modal_analysis(robot, q).omega, in_axes=(None, 0)))
+
+
+def summarise_projected(
+    robot: Robot, tips: np.ndarray, starts: np.ndarray, job: dict
+) -> ProjectedSummary:
+    """:func:`racjax.resolve_redundancy` of tips (T, 3) m from the shared starts (S, N) rad,
+    reduced to the map's per-tip fields (:class:`ProjectedSummary`, numpy arrays)."""
+    from ..redundancy.projected import resolve_redundancy
+
+    res = resolve_redundancy(
+        robot,
+        tips,
+        starts,
+        objective=job["objective"],
+        gtol=job["gtol"],
+        residual_tol=job["residual_tol"],
+        max_iter=job["max_iter"],
+    )
+    ok = res.converged & (res.residual <= job["reach_tol"]) & np.isfinite(res.measure)
+    omega = np.asarray(_omega_batch(robot, jnp.asarray(res.q, robot.dtype)))
+    return ProjectedSummary(
+        best_measure=np.where(ok, res.measure, np.nan),
+        best_joint_angles=np.where(ok[:, None], res.q, np.nan),
+        best_natural_frequency=np.where(ok[:, None], omega, np.nan),
+        reachable=ok.astype(np.uint8),
+        converged=res.converged.astype(np.uint8),
+        tip_residual=res.residual,
+        projected_gradient_norm=res.projected_gradient,
+    )
+
+
+def tile_evaluator(
+    robot: Robot,
+    angles: np.ndarray,
+    padded: int,
+    store_all: bool,
+    summarise: Callable[..., NamedTuple] | None = None,
+    kernel: Callable[..., GridResult] | None = None,
+) -> Callable[[np.ndarray], Fetch]:
+    """``evaluate(tips (P, 3)) -> fetch``; ``fetch()`` gives (summary, measure or None) as
+    numpy arrays of P rows.
+
+    Fused route (default): :func:`_summarise_tile`, dispatched asynchronously, so the call
+    returns at once and ``fetch`` (in the writer thread) waits for the device; only per-tip
+    results (plus the (P, K, m) measure with ``store_all``) are copied to the host.
+    Reference route, taken when a ``summarise`` other than :func:`summarise_chunk` is given
+    (same signature; e.g. --refine's post-processing of the chunk's GridResult) or a
+    ``kernel`` (a ``measure_on_grid``-compatible function; tests pass a stub): ``kernel`` then
+    ``summarise`` in the writer thread. Both routes give the same numbers with the default
+    reduction: the same kernel, cos/sin of the arm angles and reduction (tests/test_map_fused.py).
+    """
+    if kernel is not None or (summarise is not None and summarise is not summarise_chunk):
+        summarise = summarise or summarise_chunk
+        kernel = kernel or measure_on_grid
+
+        def reference(tips: np.ndarray) -> Fetch:
+            result = kernel(robot, tips, angles, chunk=padded)
+            return lambda: (
+                summarise(robot, tips, angles, result),
+                np.asarray(result.measure) if store_all else None,
+            )
+
+        return reference
+    route = resolve_method(robot, "auto")
+    dtype = robot.dtype
+    psi = np.asarray(angles, np.float64)
+    args = (jnp.asarray(psi), jnp.asarray(np.cos(psi), dtype), jnp.asarray(np.sin(psi), dtype))
+
+    def fused(tips: np.ndarray) -> Fetch:
+        summary, measure = _summarise_tile(
+            robot, jnp.asarray(tips, dtype), *args, route=route, store_all=store_all
+        )
+        return lambda: (
+            ChunkSummary(*(np.asarray(x) for x in summary)),
+            None if measure is None else np.asarray(measure),
+        )
+
+    return fused
+
+
+def projected_tile_evaluator(robot: Robot, job: dict) -> Callable[[np.ndarray], Fetch]:
+    """``evaluate(tips (P, 3)) -> fetch`` for projected-gradient maps: every tip starts from the
+    same S seeded starts, so a tip's result does not depend on the tiling (resume-safe)."""
+    from ..redundancy.projected import random_starts
+
+    starts = random_starts(robot, 1, job["starts"], seed=job["seed"])[0]
+
+    def evaluate(tips: np.ndarray) -> Fetch:
+        summary = summarise_projected(robot, tips, starts, job)
+        return lambda: (summary, None)
+
+    return evaluate
