@@ -173,3 +173,31 @@ def oracle():
         robot_abc=_robot_abc,
         robot_modes=_robot_modes,
     )
+
+
+# -- map jobs: injected hooks (racjax.maps.runner.Hooks) --------------------------------------
+def stop_hooks(n: int, mode: str = "interrupt"):
+    """Hooks that stop a map job before the (n + 1)-th tile it computes in this run: raise
+    KeyboardInterrupt (``mode="interrupt"``, as Ctrl-C) or ``os._exit(137)`` (``"exit"``, as
+    kill -9 between tiles)."""
+    from racjax.maps.runner import Hooks
+
+    def tile(count, k):
+        if count == n:
+            if mode == "exit":
+                os._exit(137)
+            raise KeyboardInterrupt
+
+    return Hooks(tile=tile)
+
+
+def cli_hooks(monkeypatch, hooks) -> None:
+    """Make ``racjax map`` (racjax.cli.map) run its job with ``hooks``."""
+    import functools
+
+    import racjax.cli.map
+    from racjax.maps.runner import map_workspace
+
+    monkeypatch.setattr(
+        racjax.cli.map, "map_workspace", functools.partial(map_workspace, hooks=hooks)
+    )

@@ -266,11 +266,12 @@ def test_info_into_a_closed_pipe_exits_quietly(cli_map, monkeypatch):
 
 
 def test_info_reports_an_unfinished_job(capsys, tmp_path, monkeypatch):
+    from conftest import cli_hooks, stop_hooks
+
     out = tmp_path / "u.h5"
-    monkeypatch.setenv("RACJAX_TEST_STOP", "2:interrupt")
+    cli_hooks(monkeypatch, stop_hooks(2))
     assert main(["map", *GRID, "--out", str(out)]) == 130
     capsys.readouterr()
-    monkeypatch.delenv("RACJAX_TEST_STOP")
     assert main(["info", str(out)]) == 0
     text = capsys.readouterr().out
     assert "UNFINISHED" in text and "2/6 chunks" in text and "6 of 18 tips computed" in text

@@ -108,7 +108,9 @@ def test_fields_agree_with_independent_recomputation(pg_map, arm7, oracle):
 
 def test_interrupted_then_resumed_equals_uninterrupted(pg_map, tmp_path, monkeypatch, capsys):
     out = tmp_path / "resumed.h5"
-    monkeypatch.setenv("RACJAX_TEST_STOP", "1:interrupt")
+    from conftest import cli_hooks, stop_hooks
+
+    cli_hooks(monkeypatch, stop_hooks(1))
     assert main(_args(out)) == 130
     assert main(["info", str(out)]) == 0
     text = capsys.readouterr().out

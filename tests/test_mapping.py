@@ -7,17 +7,20 @@ jitted kernel compiles once per session (tests/test_cli.py uses the same shape).
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
 import sys
 import tracemalloc
+from pathlib import Path
 
 import h5py
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import stop_hooks
 
 import racjax
 from racjax.maps import runner as mapping
@@ -217,19 +220,22 @@ def test_summarise_chunk_on_constructed_results(paper):
     assert np.all(np.isnan(s.best_joint_angles[3]))
 
 
-# -- resume -------------------------------------------------------------------------------------
-def test_interrupted_then_resumed_equals_uninterrupted(tmp_path, paper, tiny_data, monkeypatch):
+# -- resume ---------------------------------------------------------------------------------------
+def test_interrupted_then_resumed_equals_uninterrupted(tmp_path, paper, tiny_data):
     out = tmp_path / "m.h5"
-    monkeypatch.setenv("RACJAX_TEST_STOP", "2:interrupt")
     with pytest.raises(KeyboardInterrupt):
-        map_workspace(paper, GRID, out, store_all=True, chunk=CHUNK, progress=False)
+        map_workspace(
+            paper, GRID, out, store_all=True, chunk=CHUNK, progress=False, hooks=stop_hooks(2)
+        )
     assert not out.exists()  # never mistakable for a complete map
     partial = str(out) + ".partial"
-    with h5py.File(partial, "r") as f:
-        assert f.attrs["complete"] == 0 and f["progress/done"][...].sum() == 2
+    assert sorted(os.listdir(os.path.join(partial, "tiles"))) == [
+        "00000000.tile",
+        "00000001.tile",
+    ]
+    assert not os.path.exists(str(out) + ".lock")  # released
     summary = mapping.map_summary(out)  # readers find the unfinished job and say so
     assert not summary["complete"] and summary["chunks_done"] == 2
-    monkeypatch.delenv("RACJAX_TEST_STOP")
     report = map_workspace(paper, GRID, out, store_all=True, chunk=CHUNK, progress=False)
     assert (report.chunks_computed, report.chunks_reused) == (4, 2)
     assert not os.path.exists(partial)
@@ -238,13 +244,23 @@ def test_interrupted_then_resumed_equals_uninterrupted(tmp_path, paper, tiny_dat
     assert again.chunks_computed == 0 and "nothing to do" in again.message
 
 
-def test_kill9_mid_chunk_then_resume_via_cli(tmp_path, tiny_data):
-    """A process killed (os._exit) after writing chunk 2's data but before its done flag."""
+def _tile_file(partial: str, k: int) -> str:
+    return os.path.join(partial, "tiles", f"{k:08d}.tile")
+
+
+def test_kill9_between_tiles_then_resume_via_cli(tmp_path, tiny_data):
+    """A process killed (os._exit, as kill -9) after two tiles; the CLI resumes the job."""
     out = tmp_path / "k.h5"
-    env = dict(os.environ, RACJAX_TEST_STOP="1:mid", JAX_PLATFORMS="cpu")
+    code = (
+        "import sys; sys.path.insert(0, sys.argv[2]); import racjax; from conftest import "
+        "stop_hooks; from racjax.maps.runner import Axis, GridSpec, map_workspace; "
+        "g = GridSpec(Axis(0.0, 0.4, 3), Axis(0.1, 0.5, 3), Axis(-0.3, 0.1, 2), 6); "
+        "map_workspace(racjax.paper_robot(), g, sys.argv[1], store_all=True, chunk=4, "
+        "progress=False, hooks=stop_hooks(2, 'exit'))"
+    )
     proc = subprocess.run(
-        [sys.executable, "-m", "racjax", "map", *CLI_GRID, "--out", str(out)],
-        env=env,
+        [sys.executable, "-c", code, str(out), os.path.dirname(__file__)],
+        env=dict(os.environ, JAX_PLATFORMS="cpu"),
         capture_output=True,
         text=True,
         timeout=120,
@@ -252,50 +268,76 @@ def test_kill9_mid_chunk_then_resume_via_cli(tmp_path, tiny_data):
     )
     assert proc.returncode == 137, proc.stderr
     assert not out.exists()
-    with h5py.File(str(out) + ".partial", "r") as f:
-        assert f["progress/done"][...].tolist() == [1, 0, 0, 0, 0, 0]
+    partial = str(out) + ".partial"
+    # tile 1 may still have been in the writer thread (as with a real kill -9)
+    assert sorted(os.listdir(os.path.join(partial, "tiles")))[:1] == ["00000000.tile"]
     from racjax.cli.main import main
 
     assert main(["map", *CLI_GRID, "--out", str(out)]) == 0
     _assert_same(_read_all(out), tiny_data)
 
 
-def test_damaged_partial_is_discarded_with_a_message(tmp_path, paper, tiny_data, monkeypatch):
+def test_damaged_journal_is_repaired_with_a_message(tmp_path, paper, tiny_data):
+    """A corrupted tile, a tile missing a variable (valid checksums) and a deleted tile are
+    recomputed; a journal whose job.json is unreadable is discarded; each with a message."""
+    from racjax.maps.store import decode_tile, encode_tile
+
     out = tmp_path / "d.h5"
-    monkeypatch.setenv("RACJAX_TEST_STOP", "3:interrupt")
-    with pytest.raises(KeyboardInterrupt):
-        map_workspace(paper, GRID, out, store_all=True, chunk=CHUNK, progress=False)
-    monkeypatch.delenv("RACJAX_TEST_STOP")
     partial = str(out) + ".partial"
-    shutil.copy(partial, tmp_path / "good.partial")
-    with open(partial, "r+b") as fh:  # truncated, as by a crash while the file grew
-        fh.truncate(os.path.getsize(partial) // 2)
+    with pytest.raises(KeyboardInterrupt):
+        map_workspace(
+            paper, GRID, out, store_all=True, chunk=CHUNK, progress=False, hooks=stop_hooks(4)
+        )
+    shutil.copytree(partial, tmp_path / "good.partial")
+    tile1 = Path(_tile_file(partial, 1))
+    data = bytearray(tile1.read_bytes())
+    data[-5] ^= 0x01  # one flipped bit in the measure
+    tile1.write_bytes(bytes(data))
+    fp = json.loads(Path(partial, "job.json").read_text())["fingerprint"]
+    arrays, _ = decode_tile(Path(_tile_file(partial, 2)).read_bytes(), 2, fp)
+    del arrays["best_measure"]  # a deleted variable
+    Path(_tile_file(partial, 2)).write_bytes(encode_tile(2, fp, arrays))
+    os.remove(_tile_file(partial, 3))
     notes: list[str] = []
+    report = map_workspace(
+        paper, GRID, out, store_all=True, chunk=CHUNK, progress=False, log=notes.append
+    )
+    assert report.chunks_computed == 5 and len(notes) == 2, notes
+    assert "tile 1" in notes[0] and "checksum" in notes[0] and "recomputing" in notes[0]
+    assert "tile 2" in notes[1] and "variables" in notes[1]
+    _assert_same(_read_all(out), tiny_data)
+    # an unreadable job description: the journal is discarded, the job starts over
+    out.unlink()
+    shutil.copytree(tmp_path / "good.partial", partial)
+    with open(os.path.join(partial, "job.json"), "r+b") as fh:
+        fh.truncate(40)
+    notes.clear()
     report = map_workspace(
         paper, GRID, out, store_all=True, chunk=CHUNK, progress=False, log=notes.append
     )
     assert report.chunks_computed == 6 and len(notes) == 1
     assert "starting over" in notes[0] and partial in notes[0]
     _assert_same(_read_all(out), tiny_data)
-    # a done flag whose data never arrived (fill values) is caught as well
-    out.unlink()
-    shutil.copy(tmp_path / "good.partial", partial)
-    with h5py.File(partial, "r+") as f:
-        f["progress/done"][5] = 1
-    notes.clear()
+
+
+def test_an_hdf5_partial_of_an_older_racjax_is_replaced(tmp_path, paper, tiny_data):
+    out = tmp_path / "old.h5"
+    partial = str(out) + ".partial"
+    Path(partial).write_bytes(b"\x89HDF\r\n\x1a\n torn")
+    notes: list[str] = []
     report = map_workspace(
         paper, GRID, out, store_all=True, chunk=CHUNK, progress=False, log=notes.append
     )
-    assert report.chunks_computed == 6 and "damaged" in notes[0]
+    assert report.chunks_computed == 6 and "starting over" in notes[0]
     _assert_same(_read_all(out), tiny_data)
 
 
-def test_resume_keeps_the_files_chunking(tmp_path, paper, tiny_data, monkeypatch):
+def test_resume_keeps_the_files_chunking(tmp_path, paper, tiny_data):
     out = tmp_path / "c.h5"
-    monkeypatch.setenv("RACJAX_TEST_STOP", "1:interrupt")
     with pytest.raises(KeyboardInterrupt):
-        map_workspace(paper, GRID, out, store_all=True, chunk=CHUNK, progress=False)
-    monkeypatch.delenv("RACJAX_TEST_STOP")
+        map_workspace(
+            paper, GRID, out, store_all=True, chunk=CHUNK, progress=False, hooks=stop_hooks(1)
+        )
     notes: list[str] = []
     report = map_workspace(
         paper, GRID, out, store_all=True, chunk=2, progress=False, log=notes.append
@@ -305,7 +347,7 @@ def test_resume_keeps_the_files_chunking(tmp_path, paper, tiny_data, monkeypatch
 
 
 # -- memory -------------------------------------------------------------------------------------
-def test_memory_stays_bounded_by_one_chunk(tmp_path, paper, monkeypatch):
+def test_memory_stays_bounded_by_one_chunk(tmp_path, paper):
     """Stub kernel, 24^3 tips x 200 angles (2.8 M evaluations, 44 MB of measure and omega if held
     whole): traced peak memory stays a few MB and no call sees more than one chunk."""
     calls = []
@@ -315,10 +357,11 @@ def test_memory_stays_bounded_by_one_chunk(tmp_path, paper, monkeypatch):
         w = -np.abs(np.sin(tips[:, :1] + arm_angles[None, :]))[..., None]
         return racjax.GridResult(w, 300.0 + w, np.ones(w.shape[:2], bool))
 
-    monkeypatch.setattr(mapping, "measure_on_grid", stub)
     grid = GridSpec(Axis(0.0, 0.4, 24), Axis(0.0, 0.4, 24), Axis(-0.4, 0.0, 24), 200)
     tracemalloc.start()
-    report = map_workspace(paper, grid, tmp_path / "big.h5", progress=False)
+    report = map_workspace(
+        paper, grid, tmp_path / "big.h5", progress=False, hooks=mapping.Hooks(kernel=stub)
+    )
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
     per_chunk = mapping.DEFAULT_CHUNK_EVALUATIONS // 200
@@ -348,7 +391,7 @@ def test_memory_stays_bounded_by_one_chunk(tmp_path, paper, monkeypatch):
 )
 def test_parse_axis_refuses(text):
     with pytest.raises(ValueError, match="--x"):
-        mapping.parse_axis(text, "x")
+        mapping.parse_axis(text, "--x")
 
 
 def test_parse_axis_accepts():

@@ -23,6 +23,7 @@ from ..maps.job import (
     SMALL_CHUNK_EVALUATIONS,
     validate_output,
 )
+from ..maps.mapfile import MapConflictError
 from ..maps.runner import map_workspace
 from ..maps.spec import (
     DEFAULT_ANGLES,
@@ -30,9 +31,9 @@ from ..maps.spec import (
     MAX_ANGLES,
     MAX_TIPS,
     GridSpec,
+    arm_angle_ik_problem,
     default_grid,
     parse_axis,
-    require_arm_angle_ik,
 )
 from ..model.robot import Robot
 from ..rac.objectives import KINDS
@@ -324,11 +325,12 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"--starts {starts}: at most {MAX_STARTS} starts per tip")
     if projected and (args.refine or args.limits or args.store_all):
         raise CliError("--refine, --limits and --store-all apply to --resolver arm-angle only")
-    try:
-        if not projected:
-            require_arm_angle_ik(robot)
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
+    problem = None if projected else arm_angle_ik_problem(robot)
+    if problem is not None:
+        raise CliError(
+            f"{problem}; arm-angle maps need one. For a general redundant chain use "
+            "--resolver projected-gradient --starts S with explicit --x/--y/--z"
+        )
     grid = grid_from_args(robot, args)
     try:
         if args.limits and not args.refine:
@@ -353,7 +355,9 @@ def run(args: argparse.Namespace) -> int:
             starts=starts,
             objective=args.objective,
         )
-    except ValueError as exc:  # MapFileError (in use, other job, disk full), unreachable grid
+    except MapConflictError as exc:
+        raise CliError(f"{exc.subject}; use --overwrite to replace it, or choose another --out")
+    except ValueError as exc:  # MapFileError (in use, disk full), unreachable grid
         raise CliError(str(exc).splitlines()[0]) from None
     except OSError as exc:  # cannot create or write the files (finished tiles are kept)
         raise CliError(f"--out {args.out}: {exc}".splitlines()[0]) from None

@@ -69,6 +69,15 @@ class MapFileError(ValueError):
     """An output file conflict or an unreadable map file (message names the file)."""
 
 
+class MapConflictError(MapFileError):
+    """The output (or its journal) holds another job; ``subject`` says which, without advice
+    (the library advises ``overwrite=True``; the CLI words its own)."""
+
+    def __init__(self, subject: str):
+        super().__init__(f"{subject}; pass overwrite=True to replace it, or choose another output")
+        self.subject = subject
+
+
 class MapInUseError(MapFileError):
     """The file is open for writing in another process (HDF5 file lock)."""
 

@@ -56,6 +56,7 @@ from .mapfile import (  # noqa: F401  (re-exported: the file layout and readers 
     PARTIAL_SUFFIX,
     PROJECTED_VARIABLES,
     XYZ_VARIABLES,
+    MapConflictError,
     MapFileError,
     MapInUseError,
     MapSlice,
@@ -232,9 +233,9 @@ def run_job(
             return MapReport(
                 out, 0, 0, 0, 0, 0.0, f"{out} already holds this complete map; nothing to do"
             )
-        raise MapFileError(
+        raise MapConflictError(
             f"{out} exists and holds a different map (differs in: "
-            f"{differences(old, job.description)}); overwrite it or choose another output"
+            f"{differences(old, job.description)})"
         )
     free = free_bytes(out)
     kept = Journal.open(partial).disk_bytes() if _is_our_journal(partial, job) else 0
@@ -326,12 +327,13 @@ def _open_journal(
             fp, old, _ = _read_fingerprint(path)  # MapInUseError: an old racjax writes it
         except MapInUseError:
             raise
-        except MapFileError:
+        except MapFileError as exc:
+            log(f"racjax: {exc}; discarding it and starting over")
             fp = old = None
         if fp is not None and fp != job.fingerprint and not overwrite:
-            raise MapFileError(
+            raise MapConflictError(
                 f"{path} holds an unfinished different job (differs in: "
-                f"{differences(old, job.description)}); overwrite it, or choose another output"
+                f"{differences(old, job.description)})"
             )
         if fp == job.fingerprint:
             log(
@@ -357,10 +359,9 @@ def _open_journal(
                     )
                 return journal, done
             if not overwrite:
-                raise MapFileError(
+                raise MapConflictError(
                     f"{path} holds an unfinished different job (differs in: "
-                    f"{differences(journal.meta['description'], job.description)}); "
-                    "overwrite it, or choose another output"
+                    f"{differences(journal.meta['description'], job.description)})"
                 )
             remove_journal(path)
     elif os.path.lexists(path):

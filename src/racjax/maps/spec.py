@@ -144,18 +144,25 @@ def default_grid(
     return GridSpec(*axes, num_angles=num_angles)
 
 
-def require_arm_angle_ik(robot: Robot) -> None:
-    """ValueError (saying why, and what to use instead) unless the robot has an arm-angle IK."""
+def arm_angle_ik_problem(robot: Robot) -> str | None:
+    """Why the robot has no arm-angle IK (e.g. "robot 'x' has no arm-angle IK (the chain has 7
+    active joints; ...)"), or None when it has one."""
     if len(robot.arm_joints) == 4:
-        return
+        return None
     why = find_arm_structure(robot)
     why = why if isinstance(why, str) else "arm_joints not set (load with arm='auto')"
-    raise ValueError(
-        f"robot {robot.name!r} has no arm-angle IK ({why}); arm-angle maps need "
-        "one. For a general redundant chain use the projected-gradient resolver "
-        "(racjax.resolve_redundancy; map_workspace(resolver='projected-gradient') with an "
-        "explicit grid)"
-    )
+    return f"robot {robot.name!r} has no arm-angle IK ({why})"
+
+
+def require_arm_angle_ik(robot: Robot) -> None:
+    """ValueError (saying why, and what to use instead) unless the robot has an arm-angle IK."""
+    problem = arm_angle_ik_problem(robot)
+    if problem is not None:
+        raise ValueError(
+            f"{problem}; arm-angle maps need one. For a general redundant chain use the "
+            "projected-gradient resolver (racjax.resolve_redundancy; "
+            "map_workspace(resolver='projected-gradient') with an explicit grid)"
+        )
 
 
 def count_geometrically_reachable(robot: Robot, grid: GridSpec) -> int:
