@@ -34,6 +34,10 @@ ARM7_URDF = DATA / "arm7_base2.urdf"
 ARM7_PASSIVE = {"waist": (3.0e4, 2.0), "tilt": (5.0e4, 3.0)}
 
 
+def pytest_configure(config):
+    config.addinivalue_line("markers", "slow: long tests (full sweeps); deselect with -m 'not slow'")
+
+
 @pytest.fixture(scope="session")
 def paper():
     import racjax

@@ -28,6 +28,7 @@ from .spec import (
     MAX_TIPS,
     GridSpec,
     count_geometrically_reachable,
+    num_tiles,
     require_arm_angle_ik,
     tile_shape,
     tiles,
@@ -179,7 +180,8 @@ class MapJob:
         free = "" if free_bytes is None else f", {_bytes(free_bytes)} free"
         return (
             f"racjax: {self.grid.num_tips} tips x {self.per_tip} = "
-            f"{self.grid.num_tips * self.per_tip:.4g} evaluations in {len(self.slices)} "
+            f"{self.grid.num_tips * self.per_tip:.4g} evaluations in "
+            f"{num_tiles(self.grid.shape, self.tile)} "
             f"chunks; output <= {_bytes(e.output_bytes)}, journal {_bytes(e.journal_bytes)} "
             f"while running (peak {_bytes(e.peak_bytes)}{free}); estimated run time "
             f"{_duration(e.seconds)} at {e.rate_text}"
@@ -337,7 +339,7 @@ def estimate(
     for v in layout["variables"].values():
         cells = math.prod(sizes[d] for d in v["dims"][3:])
         per_tip_bytes += cells * np.dtype(v["dtype"]).itemsize
-    n_tiles = len(tiles(grid.shape, tile))
+    n_tiles = num_tiles(grid.shape, tile)
     journal = grid.num_tips * per_tip_bytes + n_tiles * TILE_OVERHEAD
     # gzip + shuffle never grows a chunk by more than ~0.1 %; coordinates and attributes ~1 MB
     output = int(journal * 1.002) + 2**20

@@ -83,6 +83,7 @@ from .spec import (  # noqa: F401  (re-exported)
     tiles,
 )
 from .store import (
+    IOEvent,
     IOHook,
     JobLock,
     Journal,
@@ -273,6 +274,8 @@ def run_job(
                 f"{out}: no space left on the device{kept}: free space and run the same job "
                 "again to resume"
             ) from None
+        if hooks.io is not None:
+            hooks.io(IOEvent("remove-journal", partial))
         remove_journal(partial)
     seconds = time.perf_counter() - t0
     evals = sum(tile_size(slices[k]) for k in todo) * job.per_tip

@@ -213,6 +213,11 @@ def tiles(shape: tuple[int, int, int], tile: tuple[int, int, int]) -> list[tuple
     ]
 
 
+def num_tiles(shape: tuple[int, int, int], tile: tuple[int, int, int]) -> int:
+    """len(tiles(shape, tile)), without listing them."""
+    return math.prod(-(-n // c) for n, c in zip(shape, tile))
+
+
 def tile_size(sl: tuple[slice, ...]) -> int:
     """Tips of one tile."""
     return int(np.prod([s.stop - s.start for s in sl]))

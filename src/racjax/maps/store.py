@@ -65,7 +65,7 @@ _TMP = ".tmp"
 class IOEvent(NamedTuple):
     """One step of the journal: ``op`` is "write" (``fd`` open, ``data`` about to be written),
     "fsync", "rename" (``path``: the target), "fsync-dir", "assemble" (one tile written into
-    the assembled file) or "publish" (the rename to the final name)."""
+    the assembled file), "publish" (the rename to the final name) or "remove-journal"."""
 
     op: str
     path: str
