@@ -25,6 +25,7 @@ import datetime
 import hashlib
 import json
 import os
+import stat
 from collections.abc import Iterator
 from typing import NamedTuple
 
@@ -321,7 +322,14 @@ def _now() -> str:
 
 
 def _open_h5(path: str, mode: str) -> h5py.File:
-    """h5py.File, with HDF5's lock conflict (another process writing it) as a MapFileError."""
+    """h5py.File, with HDF5's lock conflict (another process writing it) as a MapFileError;
+    anything but a regular file (a FIFO would block, /dev/zero never ends) is refused."""
+    try:
+        regular = stat.S_ISREG(os.stat(path).st_mode)
+    except OSError as exc:
+        raise MapFileError(f"{path}: {exc.strerror}") from None
+    if not regular:
+        raise MapFileError(f"{path} is not a regular file (not a racjax map)")
     try:
         return h5py.File(path, mode)
     except BlockingIOError:

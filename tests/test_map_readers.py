@@ -1,0 +1,153 @@
+"""Every map reader (``racjax info``, ``racjax plot``, map_summary, read_slice, open_map) on
+damaged and foreign files: one line naming the file, exit 2 in the CLI, never a traceback."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from racjax.cli.main import main
+from racjax.maps.mapfile import MapFileError, map_summary, open_map, read_slice
+from racjax.maps.runner import Axis, GridSpec, map_workspace
+
+GRID = GridSpec(Axis(0.0, 0.4, 3), Axis(0.1, 0.5, 3), Axis(-0.3, 0.1, 2), num_angles=6)
+
+
+@pytest.fixture(scope="module")
+def good(tmp_path_factory, paper):
+    out = tmp_path_factory.mktemp("readers") / "good.h5"
+    map_workspace(paper, GRID, out, store_all=True, chunk=4, progress=False)
+    return out
+
+
+def _flip_chunk(path: Path, name: str) -> None:
+    with h5py.File(path, "r") as f:
+        info = f[name].id.get_chunk_info(1)
+    with open(path, "r+b") as fh:
+        fh.seek(info.byte_offset + info.size // 2)
+        byte = fh.read(1)
+        fh.seek(-1, os.SEEK_CUR)
+        fh.write(bytes([byte[0] ^ 0xFF]))
+
+
+def _set_attr(path: Path, name: str, value) -> None:
+    with h5py.File(path, "r+") as f:
+        if value is None:
+            del f.attrs[name]
+        else:
+            f.attrs[name] = value
+
+
+def _damaged(kind: str, good: Path, tmp: Path) -> Path:
+    path = tmp / f"{kind}.h5"
+    if kind == "random":
+        path.write_bytes(np.random.default_rng(0).bytes(5000))
+    elif kind == "hdf5-header-only":
+        path.write_bytes(b"\x89HDF\r\n\x1a\n" + bytes(100))
+    elif kind == "foreign":
+        with h5py.File(path, "w") as f:
+            f["best_measure"] = np.zeros(3)
+            f.attrs["job_fingerprint"] = "x"
+    elif kind == "empty":
+        path.write_bytes(b"")
+    else:
+        shutil.copy(good, path)
+        if kind == "truncated":
+            with open(path, "r+b") as fh:
+                fh.truncate(path.stat().st_size // 2)
+        elif kind == "corrupted-chunk":
+            _flip_chunk(path, "best_measure")
+        elif kind == "corrupted-measure":
+            _flip_chunk(path, "measure")
+        elif kind == "bad-grid":
+            _set_attr(path, "grid", "{not json")
+        elif kind == "grid-mismatch":
+            _set_attr(path, "grid", json.dumps({a: {"num": 7} for a in "xyz"}))
+        elif kind == "bad-passive":
+            _set_attr(path, "passive_joints", json.dumps({"waist": 3}))
+        elif kind == "no-grid":
+            _set_attr(path, "grid", None)
+        elif kind == "no-variable":
+            with h5py.File(path, "r+") as f:
+                del f["reachable"]
+        elif kind == "bad-tile-shape":
+            with h5py.File(path, "r+") as f:
+                f["progress/done"].attrs["tile_shape"] = np.array([0, 1], np.int64)
+    return path
+
+
+KINDS = [
+    "random",
+    "hdf5-header-only",
+    "foreign",
+    "empty",
+    "truncated",
+    "corrupted-chunk",
+    "corrupted-measure",
+    "bad-grid",
+    "grid-mismatch",
+    "bad-passive",
+    "no-grid",
+    "no-variable",
+    "bad-tile-shape",
+]
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_info_is_one_line_on_damaged_and_foreign_files(good, tmp_path, capsys, kind):
+    path = _damaged(kind, good, tmp_path)
+    assert main(["info", str(path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("racjax: error: ") and path.name in err[0], err
+
+
+@pytest.mark.parametrize("kind", ["random", "truncated", "corrupted-chunk", "bad-grid"])
+def test_library_readers_raise_one_map_file_error(good, tmp_path, kind):
+    path = _damaged(kind, good, tmp_path)
+    for read in (map_summary, lambda p: read_slice(p, "z", None, ("best_measure",))):
+        with pytest.raises(MapFileError) as info:
+            read(path)
+        assert "\n" not in str(info.value) and path.name in str(info.value)
+    if kind != "corrupted-chunk":  # open_map reads only the small datasets
+        with pytest.raises(MapFileError):
+            open_map(path).close()
+    assert main(["plot", str(path), "--out", str(tmp_path / "p.png")]) == 2
+
+
+def test_non_regular_files_are_refused_without_blocking(tmp_path, capsys):
+    fifo = tmp_path / "pipe.h5"
+    os.mkfifo(fifo)
+    assert main(["info", str(fifo)]) == 2
+    assert "not a regular file" in capsys.readouterr().err
+    assert main(["info", "/dev/zero"]) == 2
+    assert "not a regular file" in capsys.readouterr().err
+
+
+def test_damaged_journals_are_read_or_refused(good, paper, tmp_path, capsys):
+    """An unfinished job (journal): a damaged tile is left out of the view, an unreadable
+    job.json is one line, and the job itself still resumes."""
+    from conftest import stop_hooks
+
+    out = tmp_path / "u.h5"
+    with pytest.raises(KeyboardInterrupt):
+        map_workspace(
+            paper, GRID, out, store_all=True, chunk=4, progress=False, hooks=stop_hooks(3)
+        )
+    partial = Path(str(out) + ".partial")
+    tile = partial / "tiles" / "00000001.tile"
+    tile.write_bytes(tile.read_bytes()[:-10])
+    assert main(["info", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "UNFINISHED" in text and "2/6 chunks" in text
+    s = read_slice(out, "z", -0.3, ("best_measure", "reachable"))
+    assert s.fields["best_measure"].shape == (3, 3)
+    (partial / "job.json").write_text("{")
+    assert main(["info", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "job journal" in err[0]
