@@ -17,7 +17,12 @@ Medians over the repeats; machine, versions and the load average (the machine ma
 are printed with the table.
 
     python scripts/map_benchmark.py [--points 100] [--angles 100] [--repeats 3] [--store-all]
-        [--gzip 1,4] [--skip-cli] [--skip-inprocess]
+        [--gzip 1,4] [--skip-cli] [--skip-inprocess] [--compare SRC_A SRC_B ...]
+
+``--compare`` times the in-process steady state of several source trees (e.g. the ``src``
+folders of two commits: ``git archive REV src | tar -x -C /tmp/rev``) in one run: each round
+runs every tree once, in a fresh subprocess (warm-up map, then one timed map), in turn, so a
+change of machine load hits them alike; medians over ``--repeats`` rounds.
 """
 
 from __future__ import annotations
@@ -167,7 +172,20 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--skip-cli", action="store_true")
     ap.add_argument("--skip-inprocess", action="store_true")
+    ap.add_argument("--compare", nargs="+", metavar="SRC", help="source trees to compare")
+    ap.add_argument("--one-inprocess", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.one_inprocess:  # a --compare child: one warm-up and one timed run, as JSON
+        import json
+
+        with tempfile.TemporaryDirectory(prefix="racjax-map-bench-") as tmp:
+            ((_, runs, size),) = inprocess_benchmark(
+                args.points, args.angles, 1, args.store_all, [1], tmp
+            )
+        print(json.dumps(runs[0] | {"size": size}))
+        return 0
+    if args.compare:
+        return compare(args)
 
     import h5py
     import jax
@@ -224,6 +242,43 @@ def main(argv: list[str] | None = None) -> int:
                     f"| gzip {level} | {wall:.2f} | {n / wall:.3g} | {cpu:.2f} | "
                     f"{n / cpu:.3g} | {size / 1e6:.1f} MB | {runs[-1]['load']} |"
                 )
+    print(f"\nload average at end {load()}")
+    return 0
+
+
+def compare(args) -> int:
+    """The --compare table: medians of the in-process runs of each source tree."""
+    import json
+
+    evals = args.points**3 * args.angles
+    print(
+        f"machine: {cpu_model()}, {os.cpu_count()} CPUs; load average at start {load()}\n"
+        f"job: paper robot, {args.points}^3 tips x {args.angles} arm angles = {evals:.3g} "
+        f"evaluations, {'--store-all' if args.store_all else 'summary fields'}; in process "
+        f"after a warm-up map; medians of {args.repeats} interleaved rounds\n"
+    )
+    child = [sys.executable, os.path.abspath(__file__), "--one-inprocess"]
+    child += ["--points", str(args.points), "--angles", str(args.angles)]
+    child += ["--store-all"] if args.store_all else []
+    results: dict[str, list] = {src: [] for src in args.compare}
+    for _ in range(args.repeats):
+        for src in args.compare:
+            env = dict(os.environ, PYTHONPATH=os.path.abspath(src), RACJAX_JAX_CACHE="off")
+            env.setdefault("JAX_PLATFORMS", "cpu")
+            out = subprocess.run(child, env=env, capture_output=True, text=True, check=False)
+            if out.returncode != 0:
+                raise SystemExit(f"{src}: {out.stderr.strip()[-2000:]}")
+            results[src].append(json.loads(out.stdout.strip().splitlines()[-1]))
+    print("| source tree | wall s (runs) | evaluations/s | CPU s | file |")
+    print("|---|---|---|---|---|")
+    for src, runs in results.items():
+        wall = float(np.median([r["wall"] for r in runs]))
+        cpu = float(np.median([r["cpu"] for r in runs]))
+        walls = ", ".join(f"{r['wall']:.2f}" for r in runs)
+        print(
+            f"| {src} | {wall:.2f} ({walls}) | {runs[0]['evals'] / wall:.3g} | {cpu:.2f} | "
+            f"{runs[0]['size'] / 1e6:.1f} MB |"
+        )
     print(f"\nload average at end {load()}")
     return 0
 

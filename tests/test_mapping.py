@@ -419,3 +419,33 @@ def test_geometric_reach_count(paper):
     g = GridSpec(Axis(0.2, 0.2, 1), Axis(0.0, 0.0, 1), Axis(-0.6, 0.6, 13), 1)
     # |z| from the shoulder (0.2, 0, 0): reachable strictly between 0.05 and 0.55 m
     assert mapping.count_geometrically_reachable(paper, g) == 10
+
+
+# -- progress -----------------------------------------------------------------------------------
+def test_progress_bar_says_compiling_then_reports_the_rate_without_it(tmp_path, paper, capsys):
+    """A kernel whose first call takes 2 s (as a compilation): the bar says "compiling" until the
+    first tile is in, and its final rate counts only the tiles after it."""
+    import re
+    import time
+
+    calls = []
+
+    def kernel(robot, tips, arm_angles, chunk=4096):
+        calls.append(1)
+        if len(calls) == 1:
+            time.sleep(2.0)
+        return racjax.measure_on_grid(robot, tips, arm_angles, chunk=chunk)
+
+    map_workspace(
+        paper,
+        GRID,
+        tmp_path / "p.h5",
+        chunk=CHUNK,
+        store_all=True,
+        hooks=mapping.Hooks(kernel=kernel),
+    )
+    err = capsys.readouterr().err
+    assert "racjax map (compiling)" in err and "estimated run time" in err
+    value, prefix = re.findall(r"([\d.]+)\s*([kM]?)eval/s", err)[-1]
+    rate = float(value) * {"": 1, "k": 1e3, "M": 1e6}[prefix]
+    assert rate > 108 / 2.0 * 2, err  # with the 2 s included it would be below 54 eval/s

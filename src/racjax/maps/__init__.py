@@ -1,1 +1,3 @@
-"""Workspace maps: the grid spec, per-tile reductions, the job runner, the HDF5 file format and lookup tables."""
+"""Workspace maps: grid spec (spec), per-tile summaries (summaries), job planning (job), the
+crash-consistent journal and final file (store), the HDF5 layout and readers (mapfile), the
+tile runner (runner), --refine glue (refine) and lookup tables (lookup). docs/maps.md."""
