@@ -152,8 +152,8 @@ def test_the_fault_points_cover_every_step(clean):
     _, ops = clean
     tiles = 6
     assert ops == (
-        ["write", "fsync", "rename", "fsync-dir"] * (1 + tiles)
-        + ["assemble"] * tiles
+        ["write", "fsync", "rename", "fsync-dir"]
+        + ["write", "fsync", "rename", "fsync-dir", "assemble"] * tiles
         + ["publish", "remove-journal"]
     )
 
@@ -162,7 +162,9 @@ def test_faults_at_a_few_steps_resume_bitwise(paper, clean, tmp_path):
     """Quick tier: one fault of each kind (job.json, tile write torn, tile rename torn, the
     assembly torn, the final rename, the journal's removal)."""
     _, ops = clean
-    picks = [(2, "kill"), (9, "torn"), (11, "torn"), (24, "kill"), (31, "torn")]
+    # 1-4: job.json; tile k: 5 + 5k write, 6 + 5k fsync, 7 + 5k rename, 8 + 5k fsync-dir,
+    # 9 + 5k added to the final file
+    picks = [(2, "kill"), (10, "torn"), (12, "torn"), (18, "kill"), (24, "torn")]
     picks += [(len(ops) - 1, "kill"), (len(ops), "kill")]
     _sweep(paper, clean, tmp_path, picks)
 

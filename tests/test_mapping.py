@@ -421,6 +421,19 @@ def test_geometric_reach_count(paper):
     assert mapping.count_geometrically_reachable(paper, g) == 10
 
 
+def test_geometric_reach_count_equals_a_loop_over_every_tip(paper):
+    """The searchsorted count (longest axis searched) against a plain loop over the tips."""
+    rng = np.random.default_rng(3)
+    s = np.array([0.2, 0.0, 0.0])
+    for nx, ny, nz in ((7, 11, 5), (13, 3, 9), (4, 4, 17)):
+        lo, hi = np.sort(rng.uniform(-0.8, 0.9, (3, 2)), axis=1).T
+        g = GridSpec(*(Axis(a, b, n) for a, b, n in zip(lo, hi, (nx, ny, nz))), 1)
+        tips = mapping.tile_tips(g, tuple(slice(0, n) for n in g.shape))
+        dist = np.linalg.norm(tips - s, axis=1)
+        expected = int(np.count_nonzero((dist > 0.05) & (dist < 0.55)))
+        assert mapping.count_geometrically_reachable(paper, g) == expected
+
+
 # -- progress -----------------------------------------------------------------------------------
 def test_progress_bar_says_compiling_then_reports_the_rate_without_it(tmp_path, paper, capsys):
     """A kernel whose first call takes 2 s (as a compilation): the bar says "compiling" until the

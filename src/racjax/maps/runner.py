@@ -11,8 +11,9 @@ estimates; nothing written) + :func:`run_job`:
    recomputed; another job: refused unless ``overwrite``; debris: discarded with a message) or
    created;
 4. the tile loop: the kernel of tile k + 1 runs (dispatched asynchronously) while a writer
-   thread fetches tile k and commits it to the journal;
-5. :func:`racjax.maps.store.assemble` (the HDF5 file from the journal, read back in full),
+   thread fetches tile k, commits it to the journal and adds it to the final file;
+5. :class:`racjax.maps.store.Assembler` (the HDF5 file, written tile by tile from the
+   committed tiles, then read back in full against their checksums),
    :func:`racjax.maps.store.publish` (atomic rename to ``OUT``), journal removed, lock released.
 
 A full disk stops the job with one :class:`MapDiskFullError` line, finished tiles kept. The
@@ -83,11 +84,11 @@ from .spec import (  # noqa: F401  (re-exported)
     tiles,
 )
 from .store import (
+    Assembler,
     IOEvent,
     IOHook,
     JobLock,
     Journal,
-    assemble,
     is_disk_full,
     publish,
     remove_journal,
@@ -257,8 +258,10 @@ def run_job(
             job = job.with_tile(tuple(journal.meta["tile"]))
             slices = job.slices
             todo = [k for k in range(len(slices)) if not done[k]]
-            _run_tiles(job, journal, todo, int(done.sum()), progress, hooks)
-            publish(assemble(journal), out, hooks.io)
+            with Assembler(journal) as assembler:
+                assembler.catch_up(done)
+                _run_tiles(job, journal, assembler, todo, progress, hooks)
+                publish(assembler.finish(), out, hooks.io)
         except OSError as exc:
             if not (is_disk_full(exc) or "No space left" in str(exc)):
                 raise
@@ -315,7 +318,7 @@ def _remove_stale_journal(job: MapJob) -> None:
                     stale = True
                 if stale:
                     remove_journal(job.partial)
-    except MapInUseError:
+    except (MapFileError, OSError):  # busy, or not ours to remove: leave it
         pass
 
 
@@ -394,9 +397,15 @@ def _evaluator(job: MapJob, hooks: Hooks) -> Callable[[np.ndarray], Fetch]:
 
 
 def _run_tiles(
-    job: MapJob, journal: Journal, todo: list[int], reused: int, progress: bool, hooks: Hooks
+    job: MapJob,
+    journal: Journal,
+    assembler: Assembler,
+    todo: list[int],
+    progress: bool,
+    hooks: Hooks,
 ) -> None:
-    """Compute the tiles ``todo`` and commit each to the journal, in order.
+    """Compute the tiles ``todo``, commit each to the journal and add it to the final file, in
+    order.
 
     The kernel of tile k + 1 runs (dispatched asynchronously) while a writer thread fetches and
     commits tile k (XLA and file I/O release the GIL); at most two tiles are in flight. One
@@ -427,15 +436,18 @@ def _run_tiles(
             wait_for_store()
             pending.append(
                 (
-                    writer.submit(_store_tile, journal, k, slices[k], fetch),
+                    writer.submit(_store_tile, journal, assembler, k, slices[k], fetch),
                     tile_size(slices[k]) * job.per_tip,
                 )
             )
         wait_for_store()
 
 
-def _store_tile(journal: Journal, k: int, sl: tuple[slice, ...], fetch: Fetch) -> None:
-    """Fetch tile k's results (P padded rows), keep its T rows and commit them."""
+def _store_tile(
+    journal: Journal, assembler: Assembler, k: int, sl: tuple[slice, ...], fetch: Fetch
+) -> None:
+    """Fetch tile k's results (P padded rows), keep its T rows, commit them to the journal,
+    then write them into the final file."""
     shape = tuple(s.stop - s.start for s in sl)
     n = math.prod(shape)
     summary, measure = fetch()
@@ -445,7 +457,7 @@ def _store_tile(journal: Journal, k: int, sl: tuple[slice, ...], fetch: Fetch) -
     }
     if measure is not None:
         arrays["measure"] = measure[:n].reshape(shape + measure.shape[1:])
-    journal.write_tile(k, arrays)
+    assembler.add(k, *journal.write_tile(k, arrays))
 
 
 class _Progress:

@@ -12,10 +12,11 @@ relies on an HDF5 file. While it runs, its results live in the journal ``OUT.par
   so a tile file either exists whole and checksummed or not at all (a torn write only ever
   hits a ``.tmp`` file, which a resume deletes).
 
-At the end :func:`assemble` writes ``OUT.partial/assembled.h5`` from the tile files (each one
-verified as it is read), with ``complete = 1``; closes it; reopens it and reads every variable of
-every tile back, comparing its SHA-256 with the journal's; fsyncs it; and only then
-:func:`publish` renames it to ``OUT`` (atomic on POSIX) and removes the journal. A file named
+Alongside, :class:`Assembler` writes ``OUT.partial/assembled.h5`` (``complete = 1``) tile by
+tile from the committed tiles (a resumed job starts a new one from the journal); at the end it
+closes it, reopens it and reads every variable of every tile back, comparing its SHA-256 with
+the journal's, fsyncs it; and only then :func:`publish` renames it to ``OUT`` (atomic on
+POSIX) and the journal is removed. A file named
 ``OUT`` therefore always reads back entirely and correctly; whatever the job left behind when
 killed is either the journal (resumable) or debris inside it (rebuilt).
 
@@ -171,14 +172,13 @@ def encode_tile(k: int, fingerprint: str, arrays: dict[str, np.ndarray]) -> byte
     through it every array, is checksummed)."""
     entries, blobs = [], []
     for name, a in arrays.items():
-        a = np.ascontiguousarray(a)
-        blob = a.tobytes()
+        blob = memoryview(np.ascontiguousarray(a)).cast("B")  # no copy
         entries.append(
             {
                 "name": name,
                 "dtype": a.dtype.str,
                 "shape": list(a.shape),
-                "nbytes": len(blob),
+                "nbytes": blob.nbytes,
                 "sha256": hashlib.sha256(blob).hexdigest(),
             }
         )
@@ -188,9 +188,12 @@ def encode_tile(k: int, fingerprint: str, arrays: dict[str, np.ndarray]) -> byte
     return b"".join([head, hashlib.sha256(head).digest(), *blobs])
 
 
-def decode_tile(data: bytes, k: int, fingerprint: str) -> tuple[dict[str, np.ndarray], dict]:
+def decode_tile(
+    data: bytes, k: int, fingerprint: str, check: bool = True
+) -> tuple[dict[str, np.ndarray], dict]:
     """(arrays, {name: sha256 hex}) of tile file bytes; TileError unless every checksum, the
-    tile index and the job fingerprint match."""
+    tile index and the job fingerprint match. ``check=False`` skips the arrays' checksums (not
+    the header's): for a caller that compares them itself later (:func:`verify`)."""
     if len(data) < 16 + 32 or data[:8] != TILE_MAGIC:
         raise TileError("not a tile file (bad magic or truncated)")
     (n,) = struct.unpack("<Q", data[8:16])
@@ -206,7 +209,7 @@ def decode_tile(data: bytes, k: int, fingerprint: str) -> tuple[dict[str, np.nda
     for e in header["arrays"]:
         blob = data[pos : pos + e["nbytes"]]
         pos += e["nbytes"]
-        if len(blob) != e["nbytes"] or hashlib.sha256(blob).hexdigest() != e["sha256"]:
+        if len(blob) != e["nbytes"] or (check and hashlib.sha256(blob).hexdigest() != e["sha256"]):
             raise TileError(f"variable {e['name']}: checksum mismatch")
         arrays[e["name"]] = np.frombuffer(blob, np.dtype(e["dtype"])).reshape(e["shape"])
         sums[e["name"]] = e["sha256"]
@@ -267,15 +270,16 @@ class Journal:
         head = tuple(s.stop - s.start for s in sl)
         return {n: head + variable_shape(layout, n)[3:] for n in layout["variables"]}
 
-    def read_tile(self, k: int) -> tuple[dict[str, np.ndarray], dict]:
-        """(arrays, checksums) of tile k; TileError if missing, damaged or not as expected."""
+    def read_tile(self, k: int, check: bool = True) -> tuple[dict[str, np.ndarray], dict]:
+        """(arrays, checksums) of tile k; TileError if missing, damaged or not as expected
+        (``check=False``: the arrays' checksums are left to the caller)."""
         try:
             with open(self.tile_path(k), "rb") as fh:
                 data = fh.read()
         except OSError as exc:
             raise TileError(f"unreadable ({exc.strerror})") from None
         try:
-            arrays, sums = decode_tile(data, k, self.fingerprint)
+            arrays, sums = decode_tile(data, k, self.fingerprint, check)
         except (ValueError, KeyError, TypeError) as exc:
             raise TileError(str(exc)) from None
         want = self.expected_shapes(k)
@@ -286,11 +290,18 @@ class Journal:
             raise TileError("dtypes differ from the job's layout")
         return arrays, sums
 
-    def write_tile(self, k: int, arrays: dict[str, np.ndarray]) -> None:
-        """Commit tile k (arrays cast to the layout's dtypes) atomically."""
+    def write_tile(
+        self, k: int, arrays: dict[str, np.ndarray]
+    ) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+        """Commit tile k (arrays cast to the layout's dtypes) atomically; returns the arrays
+        as committed and their SHA-256s."""
         layout = self.meta["layout"]["variables"]
         arrays = {n: np.ascontiguousarray(arrays[n], layout[n]["dtype"]) for n in layout}
-        atomic_write(self.tile_path(k), encode_tile(k, self.fingerprint, arrays), self.hook)
+        data = encode_tile(k, self.fingerprint, arrays)
+        atomic_write(self.tile_path(k), data, self.hook)
+        (n,) = struct.unpack("<Q", data[8:16])
+        sums = {e["name"]: e["sha256"] for e in json.loads(data[16 : 16 + n])["arrays"]}
+        return arrays, sums
 
     def scan(self, repair: bool = True) -> tuple[np.ndarray, list[str]]:
         """(done mask over the tiles, notes): every tile file is read and verified; with
@@ -340,47 +351,77 @@ def remove_journal(path: str) -> None:
 
 
 # -- the final file -----------------------------------------------------------------------------
-def assemble(journal: Journal) -> str:
-    """Write the complete map ``journal.path/assembled.h5`` from the tile files, read it back in
-    full against the tiles' checksums, fsync it; returns its path.
+class Assembler:
+    """Builds the final file ``journal.path/assembled.h5`` tile by tile while the job runs (so
+    its compression overlaps the kernel), then :meth:`finish` reads it back in full against the
+    journal's checksums. The file is never trusted before that: a resumed job starts a new one
+    from the journal (:meth:`catch_up`).
 
-    Raises MapFileError if a tile file is damaged (it is deleted: the next run recomputes it)
-    or the read-back differs (the assembled file is deleted; the journal is kept).
+    ``with Assembler(journal) as asm: asm.catch_up(done); ...; asm.add(k, arrays, sums);
+    path = asm.finish()``; leaving the ``with`` by an exception deletes the file.
     """
-    hook = journal.hook or (lambda event: None)
-    target = os.path.join(journal.path, ASSEMBLY)
-    if os.path.exists(target):
-        os.remove(target)
-    layout, tile = journal.meta["layout"], tuple(journal.meta["tile"])
-    sums = []
-    try:
-        with h5py.File(target, "w", locking=False) as f:
-            write_layout(f, layout, tile, np.ones(len(journal.slices), np.uint8), complete=True)
-            for k, sl in enumerate(journal.slices):
-                try:
-                    arrays, digest = journal.read_tile(k)
-                except TileError as exc:
-                    if os.path.exists(journal.tile_path(k)):
-                        os.unlink(journal.tile_path(k))
-                    raise MapFileError(
-                        f"tile {k} of {journal.path} is damaged ({exc}); it was removed: run "
-                        "the same job again to recompute it"
-                    ) from None
-                for name, a in arrays.items():
-                    f[name][sl] = a
-                sums.append(digest)
-                hook(IOEvent("assemble", target))
-        verify(target, journal, sums)
-        fd = os.open(target, os.O_RDONLY)
+
+    def __init__(self, journal: Journal):
+        self.journal = journal
+        self.path = os.path.join(journal.path, ASSEMBLY)
+        self.hook = journal.hook or (lambda event: None)
+        self.sums: list[dict | None] = [None] * len(journal.slices)
+        if os.path.exists(self.path):
+            os.remove(self.path)
+        layout, tile = journal.meta["layout"], tuple(journal.meta["tile"])
+        self.f: h5py.File | None = h5py.File(self.path, "w", locking=False)
+        write_layout(self.f, layout, tile, np.ones(len(journal.slices), np.uint8), complete=True)
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, kind, exc, tb) -> None:
+        if kind is not None:
+            if self.f is not None:
+                self.f.close()
+                self.f = None
+            if os.path.exists(self.path):
+                os.remove(self.path)
+
+    def add(self, k: int, arrays: dict[str, np.ndarray], sums: dict[str, str]) -> None:
+        """Write tile k's arrays (with their checksums from its tile file)."""
+        sl = self.journal.slices[k]
+        for name, a in arrays.items():
+            self.f[name][sl] = a
+        self.sums[k] = sums
+        self.hook(IOEvent("assemble", self.path))
+
+    def catch_up(self, done: np.ndarray) -> None:
+        """Add the tiles already in the journal (read back; their arrays' checksums are compared
+        by :meth:`finish`). MapFileError if one is damaged (it is deleted: the next run
+        recomputes it)."""
+        for k in np.flatnonzero(done):
+            k = int(k)
+            try:
+                arrays, sums = self.journal.read_tile(k, check=False)
+            except TileError as exc:
+                if os.path.exists(self.journal.tile_path(k)):
+                    os.unlink(self.journal.tile_path(k))
+                raise MapFileError(
+                    f"tile {k} of {self.journal.path} is damaged ({exc}); it was removed: run "
+                    "the same job again to recompute it"
+                ) from None
+            self.add(k, arrays, sums)
+
+    def finish(self) -> str:
+        """Close, read back everything (:func:`verify`), fsync; the path of the verified file."""
+        missing = [k for k, v in enumerate(self.sums) if v is None]
+        if missing:
+            raise MapFileError(f"{self.path}: tiles {missing[:5]} were never written")
+        self.f.close()
+        self.f = None
+        verify(self.path, self.journal, self.sums)
+        fd = os.open(self.path, os.O_RDONLY)
         try:
             os.fsync(fd)
         finally:
             os.close(fd)
-    except BaseException:
-        if os.path.exists(target):
-            os.remove(target)
-        raise
-    return target
+        return self.path
 
 
 def verify(path: str, journal: Journal, sums: list[dict]) -> None:
@@ -398,10 +439,11 @@ def verify(path: str, journal: Journal, sums: list[dict]) -> None:
             for k, sl in enumerate(journal.slices):
                 for name, digest in sums[k].items():
                     got = np.ascontiguousarray(f[name][sl])
-                    if hashlib.sha256(got.tobytes()).hexdigest() != digest:
+                    if hashlib.sha256(memoryview(got).cast("B")).hexdigest() != digest:
                         raise MapFileError(
                             f"{path}: variable {name} of tile {k} reads back differently "
-                            "from the journal; the journal is kept: run the same job again"
+                            "from its checksum in the journal; the journal is kept: run the "
+                            "same job again (it verifies every tile and recomputes damaged ones)"
                         )
     except _READ_ERRORS as exc:
         if isinstance(exc, MapFileError):
