@@ -155,7 +155,7 @@ def test_map_refuses_a_robot_without_arm_angle_ik(capsys, tmp_path):
             str(tmp_path / "m.h5"),
         ],
         "no arm-angle IK",
-        "projected-gradient resolver",
+        "--resolver projected-gradient",
     )
 
 
