@@ -35,7 +35,9 @@ ARM7_PASSIVE = {"waist": (3.0e4, 2.0), "tilt": (5.0e4, 3.0)}
 
 
 def pytest_configure(config):
-    config.addinivalue_line("markers", "slow: long tests (full sweeps); deselect with -m 'not slow'")
+    config.addinivalue_line(
+        "markers", "slow: long tests (full sweeps); deselect with -m 'not slow'"
+    )
 
 
 @pytest.fixture(scope="session")

@@ -345,7 +345,7 @@ def estimate(
     output = int(journal * 1.002) + 2**20
     rate = RATES[route]
     if route == "refine":
-        seconds, text = grid.num_tips / rate, f"~{rate:.0e} tips/s (--refine)"
+        seconds, text = grid.num_tips / rate, f"~{rate:.0e} tips/s (refined resolver)"
     else:
         seconds = grid.num_tips * per_tip / rate
         text = f"~{rate:.0e} evaluations/s ({route} route, one CPU core)"
