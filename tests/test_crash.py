@@ -293,6 +293,25 @@ def test_a_second_job_on_the_same_output_is_refused(paper, clean, tmp_path, caps
     assert not Path(str(out) + ".partial").exists() and not Path(str(out) + ".lock").exists()
 
 
+def test_a_held_lock_refuses_a_job_before_it_touches_anything(paper, tmp_path):
+    """Quick tier (the two-process test above is in the slow tier): the lock held through
+    another open file description, as by another process."""
+    from racjax.maps.store import JobLock
+
+    out = tmp_path / "m.h5"
+    (tmp_path / "m.h5.partial").mkdir()
+    (tmp_path / "m.h5.partial" / "job.json").write_text("{}")  # a journal to keep
+    before = _tree_digest(tmp_path)
+    with JobLock(str(out)):
+        for overwrite in (False, True):
+            with pytest.raises(MapInUseError, match="another racjax map job"):
+                _run(paper, out, overwrite=overwrite)
+        assert {k: v for k, v in _tree_digest(tmp_path).items() if k != "m.h5.lock"} == {
+            k: v for k, v in before.items() if k != "m.h5.lock"
+        }
+    assert not (tmp_path / "m.h5.lock").exists()
+
+
 # -- a full disk --------------------------------------------------------------------------------
 def test_a_full_disk_stops_cleanly_and_keeps_the_finished_tiles(paper, clean, tmp_path):
     expected, _ = clean
@@ -339,7 +358,7 @@ def test_jobs_that_cannot_fit_are_refused_before_any_file(paper, tmp_path):
     big = GridSpec(Axis(-0.35, 0.75, 1000), Axis(-0.55, 0.55, 1000), Axis(-0.55, 0.55, 1000), 10000)
     notes: list[str] = []
     t0 = time.perf_counter()
-    with pytest.raises(MapFileError, match="needs about .* GB on disk"):
+    with pytest.raises(MapFileError, match=r"needs about .* GB on disk"):
         map_workspace(paper, big, tmp_path / "big.h5", store_all=True, log=notes.append)
     assert time.perf_counter() - t0 < 20  # no pass over the 1e9 tips one by one
     assert "estimated run time" in notes[0] and "free" in notes[0] and "output <=" in notes[0]

@@ -94,6 +94,9 @@ def fast_path_reason(robot: Robot) -> str | None:
     """None when :func:`fast_chunk` applies to ``robot``, else a sentence saying why not."""
     if len(robot.arm_joints) != 4:
         return "robot.arm_joints is not set (no spherical shoulder + elbow detected)"
+    sliding = [n for n, p in zip(robot.joint_names, robot.prismatic) if p]
+    if sliding:
+        return f"the fused kernel assumes revolute joints; {sliding} are prismatic"
     s1, s2, _s3, _el = robot.arm_joints
     if tuple(robot.passive_index) != tuple(range(s1)):
         return "the passive joints are not exactly the joints before the shoulder"
@@ -359,7 +362,7 @@ def tip_coefficients(robot: Robot, tips: jax.Array) -> dict:
         tips: (B, 3) desired tip positions, world frame, m.
 
     Returns:
-        {"c": [m][3 (y0, y1, y2)][3 components] arrays (B,), "b": the same, "S": {(i, j), i <= j:
+        ``{"c": [m][3 (y0, y1, y2)][3 components]`` arrays (B,), "b": the same, "S": {(i, j), i <= j:
         6-tuple of (B,) as above}, "ok": (B,) bool (reachable and regular), "stiffness": (B, m)
         N/m (the robot's, repeated)}: a pytree whose leaves all have the leading tip axis, so
         ``jax.tree.map(lambda a: a[rows], coef)`` selects tips.

@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import re
 import shlex
 
+from .._config import enable_compilation_cache
 from ..maps.job import (
     DEFAULT_CHUNK_EVALUATIONS,
     DEFAULT_STARTS,
@@ -63,6 +63,7 @@ def register(subparsers) -> None:
         "(repeatable; replaces the paper's waist parameters)",
     )
     p.add_argument("--tip", default=None, help="tip frame (URDF link; default 'tip')")
+    add_reduction_arguments(p)
     for axis in "xyz":
         p.add_argument(
             f"--{axis}",
@@ -134,6 +135,42 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
+def add_reduction_arguments(p) -> None:
+    """``--lock NAME[=VALUE]`` (repeatable) and ``--base LINK``: how a URDF tree is reduced."""
+    p.add_argument(
+        "--lock",
+        action="append",
+        default=[],
+        metavar="NAME[=VALUE]",
+        help="hold a joint fixed at VALUE (rad or m; default 0), also a joint of the chain "
+        "(repeatable). Joints off the base-tip chain are locked at 0 anyway",
+    )
+    p.add_argument(
+        "--base",
+        default=None,
+        metavar="LINK",
+        help="URDF link the chain starts from (default: the root link); the joints above it "
+        "are locked and place it",
+    )
+
+
+def parse_lock(items: list[str]) -> dict[str, float]:
+    """``["head=0.3", "wrist"]`` -> ``{"head": 0.3, "wrist": 0.0}``; CliError on bad syntax."""
+    out: dict[str, float] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            number = float(value) if sep else 0.0
+        except ValueError:
+            number = math.nan
+        if not name or not math.isfinite(number):
+            raise CliError(f"--lock {item!r}: expected NAME or NAME=VALUE with a finite number")
+        if name in out:
+            raise CliError(f"--lock: joint {name!r} given twice")
+        out[name] = number
+    return out
+
+
 def parse_passive(items: list[str]) -> dict[str, tuple[float, ...]]:
     """``["waist=3e4,2"]`` -> ``{"waist": (3e4, 2.0)}``; CliError on bad syntax or numbers."""
     out: dict[str, tuple[float, ...]] = {}
@@ -156,14 +193,22 @@ def parse_passive(items: list[str]) -> dict[str, tuple[float, ...]]:
     return out
 
 
-def load_robot(spec: str, passive: list[str], tip: str | None) -> Robot:
-    """The robot of ``--robot/--passive/--tip`` (CliError on a bad file or parameters)."""
+def load_robot(
+    spec: str,
+    passive: list[str],
+    tip: str | None,
+    lock: list[str] | None = None,
+    base: str | None = None,
+) -> Robot:
+    """The robot of ``--robot/--passive/--tip/--lock/--base`` (CliError on a bad file or
+    parameters)."""
     from ..model.urdf import load_urdf, paper_config, paper_robot, parse_urdf
 
     params = parse_passive(passive)
+    locked = parse_lock(lock or [])
     try:
         if spec == "paper":
-            if not params and tip is None:
+            if not params and tip is None and not locked and base is None:
                 return paper_robot()
             from importlib import resources
 
@@ -175,8 +220,12 @@ def load_robot(spec: str, passive: list[str], tip: str | None) -> Robot:
                 tip=tip or cfg["tip"],
                 gravity=cfg["gravity"],
                 source="paper_robot.urdf",
+                locked=locked or None,
+                base=base,
             )
-        return load_urdf(spec, passive=params or None, tip=tip or "tip")
+        return load_urdf(
+            spec, passive=params or None, tip=tip or "tip", locked=locked or None, base=base
+        )
     except ValueError as exc:
         raise CliError(str(exc).splitlines()[0]) from None
 
@@ -234,6 +283,10 @@ def canonical_command(args: argparse.Namespace, grid: GridSpec) -> str:
         words += ["--passive", item]
     if args.tip:
         words += ["--tip", args.tip]
+    for item in getattr(args, "lock", []):
+        words += ["--lock", item]
+    if getattr(args, "base", None):
+        words += ["--base", args.base]
     for a in "xyz":
         words.append(f"--{a}={getattr(grid, a).text()}")
     projected = getattr(args, "resolver", "arm-angle") == "projected-gradient"
@@ -261,40 +314,6 @@ def canonical_command(args: argparse.Namespace, grid: GridSpec) -> str:
     return shlex.join(words + ["--out", args.out])
 
 
-#: environment variable: a directory for JAX's persistent compilation cache, or 0/off/no/false
-#: to disable it (default: $XDG_CACHE_HOME/racjax/jax, i.e. ~/.cache/racjax/jax)
-CACHE_ENV = "RACJAX_JAX_CACHE"
-
-
-def enable_compilation_cache() -> str | None:
-    """Turn on JAX's persistent compilation cache for this process; returns its directory.
-
-    The map kernel's XLA compilation takes several seconds and dominates short jobs; with the
-    cache a second run (any grid with the same K and chunk, which share one padded tile shape)
-    loads the compiled program instead. Skipped (None) when :data:`CACHE_ENV` disables it, when
-    JAX already has a cache directory (``JAX_COMPILATION_CACHE_DIR``; left as is), or when the
-    directory cannot be created.
-    """
-    import jax
-
-    setting = os.environ.get(CACHE_ENV, "").strip()
-    if setting.lower() in ("0", "off", "no", "false", "none"):
-        return None
-    if jax.config.jax_compilation_cache_dir:
-        return jax.config.jax_compilation_cache_dir
-    if not setting:
-        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-        setting = os.path.join(base, "racjax", "jax")
-    try:
-        os.makedirs(setting, exist_ok=True)
-    except OSError:
-        return None
-    jax.config.update("jax_compilation_cache_dir", setting)
-    # also the many small eager programs of model set-up (~25 ms to compile, ~9 ms to load)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    return setting
-
-
 def _positive_int(text: str, message: str) -> int:
     """int(text) when it is an integer >= 1, else CliError(message)."""
     try:
@@ -316,7 +335,7 @@ def run(args: argparse.Namespace) -> int:
             args.chunk, f"--chunk {args.chunk!r}: expected an integer >= 1 (tips per chunk)"
         )
     )
-    robot = load_robot(args.robot, args.passive, args.tip)
+    robot = load_robot(args.robot, args.passive, args.tip, args.lock, args.base)
     projected = args.resolver == "projected-gradient"
     starts = _positive_int(
         args.starts, f"--starts {args.starts!r}: expected an integer S >= 1 (starts per tip)"
@@ -356,7 +375,9 @@ def run(args: argparse.Namespace) -> int:
             objective=args.objective,
         )
     except MapConflictError as exc:
-        raise CliError(f"{exc.subject}; use --overwrite to replace it, or choose another --out")
+        raise CliError(
+            f"{exc.subject}; use --overwrite to replace it, or choose another --out"
+        ) from None
     except ValueError as exc:  # MapFileError (in use, disk full), unreachable grid
         raise CliError(str(exc).splitlines()[0]) from None
     except OSError as exc:  # cannot create or write the files (finished tiles are kept)

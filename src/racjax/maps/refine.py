@@ -11,22 +11,35 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ..ik.arm_angle import wrap_arm_angle
 from ..model.limits import resolve_limits
 from ..model.robot import Robot
-from ..redundancy.resolver import TWO_PI, best_arm_angle
+from ..redundancy.resolver import best_arm_angle
 from .mapfile import XYZ_VARIABLES
 
 #: extra (x, y, z) variables a refined map holds: name -> (units, long_name)
 REFINED_VARIABLES = {
-    "second_arm_angle": ("rad", "arm angle of the second robustness peak (refined)"),
-    "second_measure": ("m/N", "objective at the second robustness peak (refined)"),
+    "second_arm_angle": (
+        "rad",
+        "arm angle of the second robustness peak (refined), in [0, 2 pi); NaN: no second peak",
+    ),
+    "second_measure": (
+        "m/N",
+        "objective at the second robustness peak (refined); NaN: no second peak",
+    ),
     "ambiguous": ("1", "1 where best and second peak are equal within the tie tolerance"),
 }
 #: extra variables of a refined map with joint limits
 FEASIBLE_VARIABLES = {
     "best_within_limits": ("1", "1 where the best configuration is inside the joint limits"),
-    "best_feasible_arm_angle": ("rad", "arm angle of the best configuration inside the limits"),
-    "best_feasible_measure": ("m/N", "objective of the best configuration inside the limits"),
+    "best_feasible_arm_angle": (
+        "rad",
+        "arm angle of the best configuration inside the limits, in [0, 2 pi); NaN: none found",
+    ),
+    "best_feasible_measure": (
+        "m/N",
+        "objective of the best configuration inside the limits; NaN: none found",
+    ),
 }
 
 
@@ -78,7 +91,7 @@ def make_refine_summary(limits=None, objective: str = "lexicographic"):
 
     def summarise(robot: Robot, tips, arm_angles, result):
         res = best_arm_angle(robot, np.asarray(tips), limits=limits, objective=objective)
-        to_map = lambda a: np.mod(a, TWO_PI)  # NaN stays NaN
+        to_map = wrap_arm_angle  # already in [0, 2 pi): NaN stays NaN
         ok = res.valid
         fields = {
             "best_arm_angle": to_map(res.arm_angle),

@@ -32,6 +32,7 @@ the N-th step, a torn write, ENOSPC); it is None in normal use.
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import fcntl
 import hashlib
@@ -119,10 +120,8 @@ class JobLock:
 
     def __exit__(self, *exc) -> None:
         if self.fd is not None:
-            try:
+            with contextlib.suppress(FileNotFoundError):
                 os.unlink(self.path)
-            except FileNotFoundError:
-                pass
             os.close(self.fd)
             self.fd = None
 
@@ -155,10 +154,8 @@ def atomic_write(path: str, data: bytes, hook: IOHook | None = None) -> None:
         hook(IOEvent("rename", path))
         os.rename(tmp, path)
     except BaseException:
-        try:
+        with contextlib.suppress(OSError):
             os.unlink(tmp)
-        except OSError:
-            pass
         raise
     hook(IOEvent("fsync-dir", os.path.dirname(path)))
     _fsync_dir(os.path.dirname(path))

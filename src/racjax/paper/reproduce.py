@@ -1,10 +1,11 @@
 """Reproduction of the numerical example of the paper (section V, Figs. 3-9) and a summary.
 
 :func:`reproduce` computes everything the paper reports for its 4-DOF arm on a 1-DOF flexible
-waist, draws Figs. 3-9 (plus the closed-loop stability margin of :func:`margin_study`), and
+waist, draws Figs. 3-9 (plus fig10, the closed-loop stability margin of :func:`margin_study`,
+and fig11, a long closed-loop run at the worst configuration), and
 writes ``summary.json`` / ``summary.md`` with the paper's value beside racjax's.
 
-Conventions (../shared/reference-model.md): the arm angle psi parametrises the elbow circle of
+Conventions (:mod:`racjax.ik.arm_angle`): the arm angle psi parametrises the elbow circle of
 a tip; the paper plots theta4 on the other shoulder branch, so its axis is
 ``paper theta4 = canonical theta4 + pi (mod 2 pi)`` (:func:`paper_theta4`). For the example tips
 theta4 is a strictly increasing function of psi, so a psi sweep traces the paper's theta4 axis
@@ -26,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..batch.grid import measure_on_grid
-from ..ik.arm_angle import arm_angle_ik, elbow_position, shoulder_frame
+from ..ik.arm_angle import arm_angle_ik, elbow_position, shoulder_frame, wrap_arm_angle
 from ..model.robot import Robot
 from ..model.urdf import paper_config, paper_robot
 from ..rac.measure import rac_measure
@@ -152,7 +153,7 @@ def parabolic_vertex(psi: np.ndarray, w: np.ndarray, i: int) -> float:
 def refine_extrema(
     robot: Robot, tips, psi0, maximise, steps: int = 8, max_step: float = 0.05
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Newton steps on dw/dpsi = 0 for P problems at once; returns (psi (P,), w (P,)).
+    """Newton steps on dw/dpsi = 0 for P problems at once; returns (psi (P,) in [0, 2 pi), w (P,)).
 
     tips (P, 3) m; psi0 (P,) rad; maximise (P,) bool (False: minimise). The slope is
     ``jax.grad`` of the measure through the arm-angle IK, the curvature a central difference of
@@ -189,7 +190,7 @@ def refine_extrema(
             step = np.where(accepted, step, 0.5 * step)
         if np.all(np.abs(np.where(accepted, step, 0.0)) < 1e-12):
             break
-    return np.arctan2(np.sin(psi), np.cos(psi)), w
+    return wrap_arm_angle(psi), w
 
 
 def local_maxima(values: np.ndarray) -> np.ndarray:
@@ -218,8 +219,9 @@ def _configuration_parts(robot: Robot, tip: jax.Array, psi: jax.Array):
 def configuration(robot: Robot, tip, psi: float) -> dict:
     """Joints (canonical and paper branch), elbow, measure and frequency at (tip, psi).
 
-    Keys: psi (rad), q (N,) canonical branch, q_paper (N,) the paper's branch, theta4 (paper,
-    rad), measure (m/N), omega (rad/s), elbow (3,) m, sticks (N + 1, 3) joint origins + tip, m.
+    Keys: psi (rad, in [0, 2 pi)), q (N,) canonical branch, q_paper (N,) the paper's branch,
+    theta4 (paper, rad), measure (m/N), omega (rad/s), elbow (3,) m, sticks (N + 1, 3) joint
+    origins + tip, m.
     """
     tip = jnp.asarray(tip, robot.dtype)
     q, ok, w, omega, elbow, sticks = _configuration_parts(robot, tip, jnp.asarray(psi))
@@ -232,7 +234,7 @@ def configuration(robot: Robot, tip, psi: float) -> dict:
     q_paper[s2] = np.pi - q_np[s2]
     q_paper[s3] = np.mod(q_np[s3] + np.pi, 2 * np.pi)
     return {
-        "psi": float(psi),
+        "psi": float(wrap_arm_angle(float(psi))),
         "q": q_np,
         "q_paper": q_paper,
         "theta4": float(paper_theta4(robot, q_np)),
@@ -250,12 +252,12 @@ def extrema(robot: Robot, tips, sw: dict, rows, maximise, newton: int) -> list[d
     parabolic vertex of the three grid samples around the extremum instead of Newton steps.
     """
     tips = np.asarray(tips, np.float64).reshape(-1, 3)
-    psi0 = []
+    starts = []
     for row, mx in zip(rows, maximise):
         w = sw["measure"][row]
         i = int(np.nanargmax(w) if mx else np.nanargmin(w))
-        psi0.append(parabolic_vertex(sw["psi"], w, i) if newton == 0 else sw["psi"][i])
-    psi0 = np.array(psi0)
+        starts.append(parabolic_vertex(sw["psi"], w, i) if newton == 0 else sw["psi"][i])
+    psi0 = np.array(starts)
     if newton > 0:
         psi0, _ = refine_extrema(
             robot,
@@ -420,15 +422,30 @@ def _log(progress, msg: str) -> None:
         progress(msg)
 
 
-def analyse(robot: Robot | None = None, settings: Settings = Settings(), progress=None) -> dict:
-    """Every result of the reproduction as Python objects (no files). See :func:`reproduce`."""
+def is_paper_tip(tip) -> bool:
+    """Whether ``tip`` (3,) m is the paper's Fig. 3 tip :data:`FIG3_TIP` (its values apply)."""
+    return bool(np.allclose(np.asarray(tip, np.float64), FIG3_TIP, rtol=0, atol=1e-12))
+
+
+def analyse(
+    robot: Robot | None = None, settings: Settings = Settings(), progress=None, tip=None
+) -> dict:
+    """Every result of the reproduction as Python objects (no files). See :func:`reproduce`.
+
+    ``tip`` (3,) m: the tip of Figs. 3-7, 10 and 11 (default the paper's :data:`FIG3_TIP`);
+    the segment of Figs. 8-9 is always the paper's r_d1..r_d10.
+    """
     robot = paper_robot() if robot is None else robot
     cfg = paper_config()
     Kp, Kv = float(cfg["controller"]["Kp"]), float(cfg["controller"]["Kv"])
-    tip = np.asarray(FIG3_TIP)
+    tip = np.asarray(FIG3_TIP if tip is None else tip, np.float64).reshape(3)
+    if not np.all(np.isfinite(tip)):
+        raise ValueError(f"tip {tip.tolist()} is not finite")
     seg = segment_tips(int(cfg["paper_results"].get("segment_points", 10)))
     t0 = time.perf_counter()
     sw = sweep(robot, np.concatenate([tip[None], seg]), settings.sweep)
+    if not np.any(sw["valid"][0]):
+        raise ValueError(f"tip {tip.tolist()} m: no valid (reachable, non-singular) arm angle")
     _log(
         progress,
         f"sweep of {len(seg) + 1} tips x {settings.sweep} arm angles "
@@ -758,6 +775,11 @@ def summary_markdown(s: dict) -> str:
         (
             f"Tip r_d = {s['tip']} m, gains Kp = {s['gains']['Kp']:.3g} N/m, Kv = "
             f"{s['gains']['Kv']:.3g} N s/m (eq. 24). theta4 on the paper's joint branch."
+            + (
+                ""
+                if is_paper_tip(s["tip"])
+                else f" The paper's values are for its tip r_d = {list(FIG3_TIP)} m, not this one."
+            )
         ),
         "",
         "| quantity | paper | racjax | note |",
@@ -790,20 +812,24 @@ def summary_markdown(s: dict) -> str:
     ]
     if "worst_long_run" in s:
         lr = s["worst_long_run"]
-        lines += [
-            "",
-            "## The worst case beyond the linear regime",
-            "",
-            (
-                f"Released at the worst configuration and simulated for {lr['duration']:.3g} "
-                f"s, the tip error peaks at {lr['max_error'] * 1e3:.2g} mm and ends at "
-                f"{lr['final_error'] * 1e3:.2g} mm; the elbow travels "
-                f"{lr['arm_angle_travel']:.3g} rad along the elbow circle. The eq. 24 "
-                "controller does not act on the self-motion, so the growing base vibration "
-                "drives the arm along its self-motion out of the unstable region: the "
+        told = (
+            f"Released at the worst configuration and simulated for {lr['duration']:.3g} "
+            f"s, the tip error peaks at {lr['max_error'] * 1e3:.2g} mm and ends at "
+            f"{lr['final_error'] * 1e3:.2g} mm; the elbow travels "
+            f"{lr['arm_angle_travel']:.3g} rad along the elbow circle. "
+        )
+        if s["worst_stable"]:
+            told += (
+                "The linearised loop is stable at this worst configuration, so the error "
+                "decays and the arm stays near its configuration."
+            )
+        else:
+            told += (
+                "The eq. 24 controller does not act on the self-motion, so the growing base "
+                "vibration drives the arm along its self-motion out of the unstable region: the "
                 "nonlinear loop does not diverge without bound but keeps drifting."
-            ),
-        ]
+            )
+        lines += ["", "## The worst case beyond the linear regime", "", told]
     return "\n".join(lines) + "\n"
 
 
@@ -834,8 +860,13 @@ def margin_sentence(s: dict) -> str:
                 f"w > {mg['w_max_unstable']:.3g} m/N is stable."
             )
         else:
+            lead = (
+                "So w predicts stability well in rank but not by a sharp threshold"
+                if mg["spearman_w_margin"] >= 0.5
+                else "Here w predicts stability poorly"
+            )
             text += (
-                f"So w predicts stability well in rank but not by a sharp threshold: all "
+                f"{lead}: all "
                 f"configurations with w > {mg['w_max_unstable']:.3g} m/N are stable and all "
                 f"with w < {mg['w_min_stable']:.3g} m/N unstable, while in between both "
                 "occur (the two sides of the circle differ at equal w)."
@@ -856,18 +887,20 @@ def reproduce(
     settings: Settings = Settings(),
     formats: tuple[str, ...] = ("png", "pdf"),
     progress=None,
+    tip=None,
 ) -> dict:
     """Run the whole reproduction and write figures and summaries into ``out_dir``.
 
-    Writes fig3_measure..fig9_segment_measure (+ fig10_stability_margin, fig11_worst_long) in
-    each of ``formats``, ``summary.json`` and ``summary.md``. Returns the JSON summary (dict).
+    Writes fig3_measure..fig9_segment_measure, fig10_stability_margin and (unless
+    ``settings.long_duration`` is 0) fig11_worst_long in each of ``formats``, ``summary.json``
+    and ``summary.md``. ``tip``: see :func:`analyse`. Returns the JSON summary (dict).
     """
     from . import figures as paper_figures
 
     os.makedirs(out_dir, exist_ok=True)
-    res = analyse(settings=settings, progress=progress)
+    res = analyse(settings=settings, progress=progress, tip=tip)
     s = summary(res)
-    written = paper_figures.draw_all(res, out_dir, formats)
+    written = paper_figures.draw_all(res, os.fspath(out_dir), formats)
     s["files"] = sorted(written + ["summary.json", "summary.md"])
     with open(os.path.join(out_dir, "summary.json"), "w", encoding="utf-8") as fh:
         json.dump(s, fh, indent=2, default=_json_default)
