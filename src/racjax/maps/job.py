@@ -174,7 +174,7 @@ class MapJob:
         """The same job on another tile shape (a resumed journal keeps its own)."""
         import dataclasses
 
-        return dataclasses.replace(self, tile=tuple(int(c) for c in tile))
+        return dataclasses.replace(self, tile=(int(tile[0]), int(tile[1]), int(tile[2])))
 
     def summary_text(self, free_bytes: int | None) -> str:
         """One line: evaluations, sizes, free space, estimated time."""

@@ -34,7 +34,7 @@ import numpy as np
 
 from ..ik.arm_angle import ARM_ANGLE_CONVENTION
 from ..model.robot import Robot
-from .spec import GridSpec, tile_shape, tiles  # noqa: F401  (tile_shape: re-exported)
+from .spec import GridSpec, num_tiles, tile_shape, tiles  # noqa: F401  (re-exported)
 
 #: gzip level of the map's datasets (with shuffle). Measured (scripts/map_benchmark.py, 40^3 tips
 #: x 100 angles, --store-all, 51 MB of float64 measure): level 1 -> 19.3 MB, 0.74 s CPU; level 4
@@ -398,17 +398,18 @@ def check_structure(f: h5py.File, path: str) -> None:
         grid = json.loads(_text(f.attrs["grid"]))
         json.loads(_text(f.attrs["job"]))
         json.loads(_text(f.attrs["passive_joints"]))
-        shape = tuple(int(grid[a]["num"]) for a in "xyz")
+        shape = (int(grid["x"]["num"]), int(grid["y"]["num"]), int(grid["z"]["num"]))
         coords = tuple(f[a].shape[0] for a in "xyz")
         done = f["progress/done"]
         tile = tuple(int(c) for c in done.attrs["tile_shape"])
+        t = (tile + (1, 1, 1))[:3]
         ok = (
             coords == shape
             and f["best_measure"].shape[:3] == shape
             and f["reachable"].shape[:3] == shape
             and len(tile) == 3
             and min(tile) >= 1
-            and done.shape == (len(tiles(shape, tile)),)
+            and done.shape == (num_tiles(shape, (t[0], t[1], t[2])),)
         )
     except _READ_ERRORS as exc:
         raise MapFileError(

@@ -31,7 +31,7 @@ import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import NamedTuple, Self
+from typing import NamedTuple
 
 import numpy as np
 from tqdm.auto import tqdm
@@ -265,7 +265,7 @@ def run_job(
         except OSError as exc:
             if not (is_disk_full(exc) or "No space left" in str(exc)):
                 raise
-            kept = (
+            kept_note = (
                 ""
                 if journal is None
                 else (
@@ -274,7 +274,7 @@ def run_job(
                 )
             )
             raise MapDiskFullError(
-                f"{out}: no space left on the device{kept}: free space and run the same job "
+                f"{out}: no space left on the device{kept_note}: free space and run the same job "
                 "again to resume"
             ) from None
         if hooks.io is not None:
@@ -330,12 +330,13 @@ def _open_journal(
     path = job.partial
     if os.path.isfile(path):  # an HDF5 partial file of racjax before the journal
         try:
+            fp: str | None
             fp, old, _ = _read_fingerprint(path)  # MapInUseError: an old racjax writes it
         except MapInUseError:
             raise
         except MapFileError as exc:
             log(f"racjax: {exc}; discarding it and starting over")
-            fp = old = None
+            fp, old = None, {}
         if fp is not None and fp != job.fingerprint and not overwrite:
             raise MapConflictError(
                 f"{path} holds an unfinished different job (differs in: "
@@ -383,7 +384,7 @@ def _open_journal(
 
 
 def _evaluator(job: MapJob, hooks: Hooks) -> Callable[[np.ndarray], Fetch]:
-    if job.projected:
+    if job.resolver is not None:  # projected gradient
         return projected_tile_evaluator(job.robot, job.resolver)
     summarise = None
     if job.refine is not None:
@@ -479,7 +480,7 @@ class _Progress:
         )
         self.first = True
 
-    def __enter__(self) -> Self:
+    def __enter__(self) -> _Progress:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -140,8 +140,8 @@ def default_grid(
     """
     s = np.asarray(shoulder_frame(robot)[0])
     reach = float(sum(np.asarray(v) for v in arm_lengths(robot)))
-    axes = [Axis(round(float(c) - reach, 9), round(float(c) + reach, 9), points) for c in s]
-    return GridSpec(*axes, num_angles=num_angles)
+    x, y, z = (Axis(round(float(c) - reach, 9), round(float(c) + reach, 9), points) for c in s)
+    return GridSpec(x, y, z, num_angles=num_angles)
 
 
 def arm_angle_ik_problem(robot: Robot) -> str | None:

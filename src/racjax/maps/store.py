@@ -40,7 +40,7 @@ import json
 import os
 import struct
 from collections.abc import Callable
-from typing import NamedTuple, Self
+from typing import NamedTuple
 
 import h5py
 import numpy as np
@@ -95,7 +95,7 @@ class JobLock:
         self.path = out + LOCK_SUFFIX
         self.fd: int | None = None
 
-    def __enter__(self) -> Self:
+    def __enter__(self) -> JobLock:
         for _ in range(10):
             fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
             try:
@@ -169,7 +169,7 @@ def encode_tile(k: int, fingerprint: str, arrays: dict[str, np.ndarray]) -> byte
     through it every array, is checksummed)."""
     entries, blobs = [], []
     for name, a in arrays.items():
-        blob = memoryview(np.ascontiguousarray(a)).cast("B")  # no copy
+        blob = np.ascontiguousarray(a).data.cast("B")  # no copy
         entries.append(
             {
                 "name": name,
@@ -224,8 +224,9 @@ class Journal:
 
     def __init__(self, path: str, meta: dict, hook: IOHook | None = None):
         self.path, self.meta, self.hook = path, meta, hook
-        shape = tuple(len(meta["layout"]["coords"][a]) for a in "xyz")
-        self.slices = tiles(shape, tuple(meta["tile"]))
+        nx, ny, nz = (len(meta["layout"]["coords"][a]) for a in "xyz")
+        cx, cy, cz = (int(c) for c in meta["tile"])
+        self.slices = tiles((nx, ny, nz), (cx, cy, cz))
 
     @classmethod
     def create(cls, path: str, meta: dict, hook: IOHook | None = None) -> Journal:
@@ -369,7 +370,7 @@ class Assembler:
         self.f: h5py.File | None = h5py.File(self.path, "w", locking=False)
         write_layout(self.f, layout, tile, np.ones(len(journal.slices), np.uint8), complete=True)
 
-    def __enter__(self) -> Self:
+    def __enter__(self) -> Assembler:
         return self
 
     def __exit__(self, kind, exc, tb) -> None:
@@ -383,6 +384,7 @@ class Assembler:
     def add(self, k: int, arrays: dict[str, np.ndarray], sums: dict[str, str]) -> None:
         """Write tile k's arrays (with their checksums from its tile file)."""
         sl = self.journal.slices[k]
+        assert self.f is not None, "add() after finish()"
         for name, a in arrays.items():
             self.f[name][sl] = a
         self.sums[k] = sums
@@ -392,8 +394,7 @@ class Assembler:
         """Add the tiles already in the journal (read back; their arrays' checksums are compared
         by :meth:`finish`). MapFileError if one is damaged (it is deleted: the next run
         recomputes it)."""
-        for k in np.flatnonzero(done):
-            k = int(k)
+        for k in (int(i) for i in np.flatnonzero(done)):
             try:
                 arrays, sums = self.journal.read_tile(k, check=False)
             except TileError as exc:
@@ -410,9 +411,10 @@ class Assembler:
         missing = [k for k, v in enumerate(self.sums) if v is None]
         if missing:
             raise MapFileError(f"{self.path}: tiles {missing[:5]} were never written")
+        assert self.f is not None, "finish() twice"
         self.f.close()
         self.f = None
-        verify(self.path, self.journal, self.sums)
+        verify(self.path, self.journal, [s for s in self.sums if s is not None])
         fd = os.open(self.path, os.O_RDONLY)
         try:
             os.fsync(fd)
@@ -436,7 +438,7 @@ def verify(path: str, journal: Journal, sums: list[dict]) -> None:
             for k, sl in enumerate(journal.slices):
                 for name, digest in sums[k].items():
                     got = np.ascontiguousarray(f[name][sl])
-                    if hashlib.sha256(memoryview(got).cast("B")).hexdigest() != digest:
+                    if hashlib.sha256(got.data).hexdigest() != digest:
                         raise MapFileError(
                             f"{path}: variable {name} of tile {k} reads back differently "
                             "from its checksum in the journal; the journal is kept: run the "

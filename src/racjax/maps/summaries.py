@@ -34,6 +34,8 @@ from ..rac.modal import modal_analysis
 PROJECTED_SEED = 0
 REACH_TOL = 1e-8
 
+#: numpy arrays on the host, jax arrays inside the fused program
+Arrays = np.ndarray | jax.Array
 #: what a tile evaluator's ``fetch()`` returns: (summary of P rows, measure (P, K, m) or None)
 Fetch = Callable[[], tuple[NamedTuple, "np.ndarray | None"]]
 
@@ -66,13 +68,13 @@ class ChunkSummary(NamedTuple):
     All NaN where ``reachable`` is 0.
     """
 
-    best_arm_angle: np.ndarray
-    best_measure: np.ndarray
-    worst_arm_angle: np.ndarray
-    worst_measure: np.ndarray
-    best_joint_angles: np.ndarray
-    best_natural_frequency: np.ndarray
-    reachable: np.ndarray
+    best_arm_angle: Arrays
+    best_measure: Arrays
+    worst_arm_angle: Arrays
+    worst_measure: Arrays
+    best_joint_angles: Arrays
+    best_natural_frequency: Arrays
+    reachable: Arrays
 
 
 def reduce_arm_angles(
