@@ -126,9 +126,7 @@ def _lock_spec(tree: UrdfTree, locked) -> dict:
         spec = {}
         for name in locked:
             if not isinstance(name, str):
-                raise ValueError(  # noqa: TRY004 - a bad value, not a bad type
-                    f"locked: expected joint names or {{name: value}}, got {name!r}"
-                )
+                raise ValueError(f"locked: expected joint names or {{name: value}}, got {name!r}")
             spec[name] = 0.0
     out = {}
     for name, value in spec.items():
@@ -203,7 +201,8 @@ def reduce_tree(tree: UrdfTree, tip: str, base: str | None = None, locked=None) 
         if name not in tree.links:
             raise ValueError(
                 f"{role} link {name!r} is not a link of the file "
-                f"(links: {', '.join(list(tree.links)[:12])}{', ...' if len(tree.links) > 12 else ''})"
+                f"(links: {', '.join(list(tree.links)[:12])}"
+                f"{', ...' if len(tree.links) > 12 else ''})"
             )
     path = tree.path(base, tip)
     if path is None:

@@ -4,7 +4,8 @@ A shoulder-elbow arm (the paper's robot) is: every joint before the shoulder pas
 or prismatic); three consecutive active revolute joints with mutually orthogonal axes through
 one point (no offset and no fixed rotation between them); one active revolute elbow joint
 last, with the tip after it. Only the model's numbers are read (no kinematics), so the loaders
-can detect the structure when they build a :class:`~racjax.model.robot.Robot`; :mod:`racjax.ik.arm_angle` solves the arm-angle IK on it.
+can detect the structure when they build a :class:`~racjax.model.robot.Robot`;
+:mod:`racjax.ik.arm_angle` solves the arm-angle IK on it.
 """
 
 from __future__ import annotations

@@ -171,7 +171,7 @@ def _with_arm(robot: Robot, arm: str | Sequence[str] | None) -> Robot:
     found = find_arm_structure(robot)
     declared = tuple(robot.joint_names.index(n) for n in names)
     if isinstance(found, str):
-        raise ValueError(  # noqa: TRY004 - a bad value, not a bad type
+        raise ValueError(
             f"declared arm joints {names!r} do not form a spherical shoulder and an elbow: {found}"
         )
     if found != declared:
