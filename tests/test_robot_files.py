@@ -212,3 +212,14 @@ def test_map_and_simulate_take_lock_and_base(command):
         [command, "--lock", "neck=0.3", "--lock", "wrist", "--base", "torso", "--out", "o.h5"]
     )
     assert args.lock == ["neck=0.3", "wrist"] and args.base == "torso"
+
+
+def test_info_names_the_base_and_the_locks():
+    from racjax.cli.info import _reduction_lines
+
+    assert _reduction_lines({}) == []  # a plain chain: no line
+    (line,) = _reduction_lines({"base": "torso", "locked": {"neck": 0.3, "wrist": 0.0}})
+    assert (
+        line
+        == "reduced    from base link 'torso'; 2 joints locked; at a value: neck=0.3; at 0: wrist"
+    )

@@ -27,6 +27,22 @@ def _axis(g: dict, name: str) -> str:
     return f"{name} {a['start']:g}..{a['stop']:g} m ({a['num']} pts, step {step:.4g})"
 
 
+def _reduction_lines(reduction: dict) -> list[str]:
+    """The base link and locked joints of a robot reduced from a URDF tree (none for a chain)."""
+    if not reduction:
+        return []
+    locked = reduction.get("locked") or {}
+    at_value = [f"{n}={v:g}" for n, v in locked.items() if v != 0]
+    at_zero = [n for n, v in locked.items() if v == 0]
+    parts = [f"{len(locked)} joints locked"]
+    if at_value:
+        parts.append("at a value: " + ", ".join(at_value))
+    if at_zero:
+        shown = ", ".join(at_zero[:6]) + (", ..." if len(at_zero) > 6 else "")
+        parts.append(f"at 0: {shown}")
+    return [f"reduced    from base link {reduction.get('base')!r}; " + "; ".join(parts)]
+
+
 def format_summary(s: dict) -> str:
     """The text ``racjax info`` prints for a :func:`racjax.maps.mapfile.map_summary` dict."""
     a, g = s["attrs"], s["grid"]
@@ -53,6 +69,7 @@ def format_summary(s: dict) -> str:
             f"tip frame {a.get('tip_frame', '?')!r}"
         ),
         f"passive    {passive}",
+        *_reduction_lines(s["job"].get("robot_reduction") or {}),
         f"grid       {_axis(g, 'x')}; {_axis(g, 'y')}; {_axis(g, 'z')}",
         (
             f"resolver   projected-gradient, {a.get('starts', '?')} seeded starts per tip "
