@@ -2,7 +2,7 @@
 
 The generic route (:func:`racjax.arm_angle_ik` + :func:`racjax.modal_analysis`, vmapped) builds
 a 5 x 5 mass matrix and calls small LAPACK routines per configuration. This module computes
-the same reduced quantities of ../shared/reference-model.md,
+the same reduced quantities as :func:`racjax.rac.modal.reduced_modes`,
 
     G = J_v M_aa^-1 M_ap (3, m),  S = M_pp - M_pa M_aa^-1 M_ap (m, m),  J_p (3, m),
 
@@ -26,7 +26,7 @@ Why it is exact (each step is checked against the generic route in tests/test_gr
 
 Per (tip, psi) and m = 1 this leaves ~60 flops, two square roots and two divisions. For m > 1
 the m x m problem K phi = omega^2 S phi is solved per (tip, psi): in closed form for m = 2
-(:func:`_eigh2`), by batched ``jnp.linalg.eigh`` for m > 2 (slower, same formulas).
+(:func:`racjax.rac.smallmat.eigh2`), by batched ``jnp.linalg.eigh`` for m > 2 (slower, same formulas).
 
 Requirements (:func:`fast_path_reason` says why a robot does not qualify): ``arm_joints`` set,
 all passive joints before the shoulder (joints 0..m-1), and massless gimbal links between the
@@ -54,7 +54,9 @@ import numpy as np
 
 from ..ik.arm_angle import REFERENCE_DOWN, REFERENCE_FALLBACK
 from ..model.robot import Robot
+from ..rac import smallmat
 from ..rac.modal import singularity_thresholds
+from ..rac.smallmat import eigh2 as _eigh2
 from ..rbd.kinematics import angular_jacobian, forward_kinematics, point_jacobian
 
 # ------------------------------------------------------------------------------------------
@@ -261,28 +263,12 @@ def _per_tip(k: dict, tips: jax.Array):
         [-hm[1], hm[0], 0.0 * one],
         [m_f * t_f[0], m_f * t_f[1], m_f * t_f[2]],
     ]
-    # LDL^T of M (4 x 4), unrolled.
-    L = [[None] * 4 for _ in range(4)]
-    D = [None] * 4
-    for j in range(4):
-        D[j] = M[j][j] - sum(L[j][p] * L[j][p] * D[p] for p in range(j))
-        for i in range(j + 1, 4):
-            L[i][j] = (M[i][j] - sum(L[i][p] * L[j][p] * D[p] for p in range(j))) / D[j]
+    L, D = smallmat.ldl(M)  # LDL^T of M (4 x 4), unrolled
     diag_max = jnp.maximum(jnp.maximum(M[0][0], M[1][1]), jnp.maximum(M[2][2], M[3][3]))
     piv_min = jnp.minimum(jnp.minimum(D[0], D[1]), jnp.minimum(D[2], D[3]))
     mass_min, jac_min = singularity_thresholds(dtype)
     bad_mass = ~(piv_min > mass_min * diag_max)  # NaN counts as singular
-    # X = M^-1 C_V (4, 3) by forward / diagonal / backward substitution.
-    X = [[None] * 3 for _ in range(4)]
-    for c in range(3):
-        y = [None] * 4
-        for i in range(4):
-            y[i] = CV[i][c] - sum(L[i][p] * y[p] for p in range(i))
-        z = [y[i] / D[i] for i in range(4)]
-        for i in reversed(range(4)):
-            z[i] = z[i] - sum(L[p][i] * z[p] for p in range(i + 1, 4))
-        for i in range(4):
-            X[i][c] = z[i]
+    X = smallmat.ldl_solve(L, D, CV)  # M^-1 C_V (4, 3)
     # J_v = [-[r_u]_x, j5], j5 = a_u x (r_u - u0) = F (a_e x f0).
     j5 = _cross(_const_vec(k["a_u"]), Ff0)
     H = [[None] * 3 for _ in range(3)]  # H = J_v X (3, 3)
@@ -479,29 +465,6 @@ def fast_chunk(
     ``eig``: as :func:`psi_stage`.
     """
     return psi_stage(tip_coefficients(robot, tips), cos_psi[None, :], sin_psi[None, :], eig)
-
-
-def _eigh2(p, r, q):
-    """Eigen-decomposition of the symmetric [[p, r], [r, q]] without LAPACK or trigonometry.
-
-    Returns ([mu_hi, mu_lo], [u_hi, u_lo]) with unit eigenvectors u = (u_0, u_1); the
-    eigenvector of mu_hi is taken from the better conditioned of (mu_hi - q, r) and
-    (r, mu_hi - p); a (numerically) double eigenvalue gets the coordinate axes.
-    """
-    half = 0.5 * (p - q)
-    dlt = jnp.sqrt(half * half + r * r)
-    mean = 0.5 * (p + q)
-    mu_hi = mean + dlt
-    mu_lo = jnp.where(mu_hi != 0, (p * q - r * r) / jnp.where(mu_hi != 0, mu_hi, 1.0), mean - dlt)
-    first = half >= 0
-    x = jnp.where(first, half + dlt, r)
-    y = jnp.where(first, r, dlt - half)
-    norm = jnp.sqrt(x * x + y * y)
-    degenerate = norm <= 1e-300
-    inv = 1.0 / jnp.where(degenerate, 1.0, norm)
-    x = jnp.where(degenerate, 1.0, x * inv)
-    y = jnp.where(degenerate, 0.0, y * inv)
-    return [mu_hi, mu_lo], [(x, y), (-y, x)]
 
 
 fast_chunk_jit = jax.jit(fast_chunk, static_argnames=("eig",))

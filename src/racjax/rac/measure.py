@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from ..model.robot import Robot
+from . import smallmat
 from .modal import Modes, modal_analysis, run_after
 
 
@@ -48,16 +49,27 @@ def rank_one_measure(c: jax.Array, b: jax.Array) -> jax.Array:
 
 @jax.jit
 def measure_from_residue(residue: jax.Array) -> jax.Array:
-    """Eq. 22 literally, lambda_min(R + R^T), for residues (..., 3, 3) of any rank."""
-    return jnp.linalg.eigvalsh(residue + jnp.swapaxes(residue, -1, -2))[..., 0]
+    """Eq. 22 literally, lambda_min(R + R^T), for residues (..., 3, 3) of any rank.
+
+    The 3 x 3 symmetric eigenvalues come from cyclic Jacobi (:func:`racjax.rac.smallmat.eigvalsh`,
+    ~eps |R| accurate like LAPACK's, but element-wise jnp: no LAPACK call under vmap/grad)."""
+    return smallmat.eigvalsh(residue + jnp.swapaxes(residue, -1, -2))[..., 0]
 
 
 @jax.jit
 def measure_from_modes(modes: Modes) -> jax.Array:
-    """(m,) RAC measure from a :class:`~racjax.rac.modal.Modes` (rank-one form when available)."""
-    w_rank_one = rank_one_measure(modes.c, modes.b)
-    w_literal = measure_from_residue(jnp.where(jnp.isnan(modes.residues), 0.0, modes.residues))
+    """(m,) RAC measure from a :class:`~racjax.rac.modal.Modes` (rank-one form when available).
+
+    Modes with rank-one factors (the reduced route) use :func:`rank_one_measure`; the others
+    (``c`` NaN: the state-space route) the literal :func:`measure_from_residue`.
+    """
     has_factors = ~jnp.any(jnp.isnan(modes.c), axis=-1)
+    w_rank_one = rank_one_measure(modes.c, modes.b)
+    # The literal branch sees zeros where it is not used (or the residue is NaN): its Jacobi
+    # rotations then stay at the guarded t = 0 and their gradients finite, so the discarded
+    # branch cannot send NaN into jax.grad of the rank-one one.
+    unused = has_factors[..., None, None] | jnp.isnan(modes.residues)
+    w_literal = measure_from_residue(jnp.where(unused, 0.0, modes.residues))
     w = jnp.where(has_factors, w_rank_one, w_literal)
     return jnp.where(modes.singular, jnp.nan, w)
 

@@ -4,28 +4,32 @@ Two routes give the same natural frequencies omega_i, damping ratios zeta_i, vib
 R_i and rigid residue R_0 of eq. 15:
 
 * ``method="reduced"`` (default): eliminate the active joints (they carry no stiffness) through
-  the Schur complement of M_aa (../shared/reference-model.md)::
+  the Schur complement of M_aa (the active accelerations are eliminated from the linearised
+  equations of motion, leaving an m-dimensional passive system)::
 
       P(s) = J_v M_aa^-1 J_v^T / s^2 - (J_p - G) (S s^2 + D_pp s + K_pp)^-1 G^T
       G = J_v M_aa^-1 M_ap (3, m),   S = M_pp - M_pa M_aa^-1 M_ap (m, m)
 
   Exact for m = 1 with any damping and for m > 1 with proportional damping (D_pp a combination
-  of S and K_pp); otherwise modal damping is approximated by phi_i^T D_pp phi_i. One Cholesky
-  factorisation of M_aa and, for m > 1, a symmetric m x m eigh; no general eigendecomposition:
-  differentiable with jax.grad and runs on GPU. Each residue is rank one,
+  of S and K_pp); otherwise modal damping is approximated by phi_i^T D_pp phi_i. One LDL^T
+  factorisation of M_aa and, for m > 1, a symmetric m x m eigenproblem (closed form for
+  m = 2, Jacobi beyond), all unrolled into element-wise jnp (:mod:`racjax.rac.smallmat`): no
+  LAPACK or cuSOLVER custom calls, so ``vmap``/``grad`` of it cannot hit jaxlib's batched
+  LAPACK (whose CPU ParallelBatchMap was seen to deadlock). Each residue is rank one,
   ``R_i = -c_i b_i^T`` with ``c_i = (J_p - G) phi_i`` and ``b_i = G phi_i``.
 * ``method="state_space"``: the literal route of the paper: A, B, C of eqs. 8-10, eigenvalues
   with right and left eigenvectors (``jnp.linalg.eig``, CPU only, not differentiable),
   residues by eq. 17. The exact general reference, also for non-proportional damping.
 
-Singular configurations (M_aa ill-conditioned, e.g. the gimbal lock of an Euler-angle
-shoulder, or J_v rank-deficient, e.g. a straight elbow) are flagged: ``singular`` is True and
+Singular configurations (M_aa numerically singular, e.g. at the gimbal lock of an Euler-angle
+shoulder, or the arm at a kinematic singularity, e.g. a straight elbow) are flagged: ``singular`` is True and
 every output is NaN. Thresholds by precision: :func:`singularity_thresholds`
 (:data:`MASS_RCOND_MIN`, :data:`JACOBIAN_RCOND_MIN` for float64, the ``_F32`` ones below).
 """
 
 from __future__ import annotations
 
+import functools
 from functools import partial
 from typing import NamedTuple
 
@@ -35,23 +39,45 @@ import jax.numpy as jnp
 from ..model.robot import Robot
 from ..rbd.dynamics import mass_matrix
 from ..rbd.kinematics import tip_jacobian
+from . import smallmat
 
-#: smallest accepted lambda_min / lambda_max of M_aa before a configuration counts as singular
-#: (float64). Paper robot: 0.3 d^2 at a distance d (rad) from the gimbal lock, so |d| < 6e-5 is
-#: flagged; over 20000 random reachable (tip, psi) the smallest value seen was 1.4e-6.
+# Singular flags (:func:`singularity_flag`) and where their thresholds sit. Measured on the
+# paper robot (tests/test_modal.py, test_precision.py check the consequences):
+#
+# * Mass test, min LDL^T pivot / max diagonal of M_aa. M_aa is singular at the Euler gimbal
+#   lock of the shoulder (theta_y = +-pi/2: shoulder_x || shoulder_rot), a coordinate artefact:
+#   G, S, R_0 and the measure are regular there (the fast kernel, which uses other active
+#   coordinates, gives the continuous value) but this route divides by the pivots, and the
+#   relative error of w grows like ~2 eps / (pivot ratio) (measured against the fast kernel,
+#   40 configurations per distance; the ratio is ~0.4 d^2 at a distance d (rad) from the lock).
+#   The threshold is where that error would exceed ~5e-7 (float64: ratio 1e-9, |d| < 5e-5 rad
+#   flagged) or ~3e-3 (float32: ratio 1e-4, |d| < 1.6e-2 rad flagged; float32 at 1e-5, the
+#   former value, gave errors of 1e-2 and above). The random reachable sample of
+#   tests/test_precision.py stays above 4e-4 (checked there with margin), so ordinary
+#   workspace is not flagged in either precision.
+# * Jacobian test, sigma_min / sigma_max of the task-space mobility (sqrt of the eigenvalues of
+#   R_0 = J_v M_aa^-1 J_v^T): 0.61 d at a distance d from the straight elbow, independent of
+#   the shoulder angles. The measure itself stays regular through a straight elbow (c, b and S
+#   do not involve J_v's rank), so this is a physical rather than a numerical limit: the
+#   arm cannot move the tip along itself and the task-space controller the measure is for
+#   loses a direction. The thresholds keep the flagged band narrow (float64: |d| < 1.6e-6 rad;
+#   float32: |d| < 1.6e-4 rad, as the fast kernel's test) and far above the resolution of the
+#   one-sided Jacobi singular values (~1e-16 and ~1e-7 of sigma_max). The former test on
+#   sigma(J_v) itself flagged healthy configurations: next to a gimbal lock J_v's Euler-rate
+#   columns are nearly parallel and sigma_min(J_v) ~ d_lock x d_elbow (1e-3 rad from both gave
+#   ~1e-6 and NaN, where the fast route gives -0.123).
+
+#: smallest accepted (min LDL^T pivot of M_aa) / (max diagonal entry of M_aa), float64
 MASS_RCOND_MIN = 1e-9
-#: smallest accepted sigma_min / sigma_max of J_v before a configuration counts as singular
-#: (float64). Paper robot: 0.2 d at a distance d from the straight elbow (|d| < 5e-6 flagged);
-#: smallest value seen over the same 20000 configurations: 1.6e-3.
+#: smallest accepted sigma_min / sigma_max of the task-space mobility, float64
 JACOBIAN_RCOND_MIN = 1e-6
-#: the same thresholds for float32 (and lower) precision: below them float32 results lose
-#: more than ~1e-4 relative accuracy or the Cholesky factorisation fails
-MASS_RCOND_MIN_F32 = 1e-5
+#: the same thresholds for float32 (and lower) precision
+MASS_RCOND_MIN_F32 = 1e-4
 JACOBIAN_RCOND_MIN_F32 = 1e-4
 
 
 def singularity_thresholds(dtype) -> tuple[float, float]:
-    """(mass, Jacobian) reciprocal-condition thresholds for computations in ``dtype``."""
+    """(mass, Jacobian) thresholds of :func:`singularity_flag` for computations in ``dtype``."""
     if jnp.finfo(dtype).eps < 1e-10:
         return MASS_RCOND_MIN, JACOBIAN_RCOND_MIN
     return MASS_RCOND_MIN_F32, JACOBIAN_RCOND_MIN_F32
@@ -111,22 +137,37 @@ def run_after(x: jax.Array, dependency: jax.Array) -> jax.Array:
 
 
 def singularity_flag(M_aa: jax.Array, J_v: jax.Array) -> jax.Array:
-    """() bool: True where M_aa (n, n) is ill-conditioned or J_v (3, n) rank-deficient.
+    """() bool: True where M_aa (n, n) is numerically singular or the arm is at a kinematic
+    singularity (thresholds by precision: :func:`singularity_thresholds`).
 
-    Thresholds by precision (:func:`singularity_thresholds`). sigma(J_v) comes from an SVD, not
-    from eigvalsh(J_v J_v^T), whose round-off would hide ratios below sqrt(eps).
+    Two tests, without LAPACK (:mod:`racjax.rac.smallmat`: this runs under ``vmap`` and
+    ``grad``), on inputs under ``stop_gradient`` (a flag has no derivative):
+
+    * mass: min LDL^T pivot of M_aa <= ``mass_min`` x max diagonal entry of M_aa (NaN counts
+      as singular); for a symmetric positive definite matrix the smallest pivot is between
+      lambda_min and the smallest diagonal entry, and it is what the factorisation divides by;
+    * Jacobian: sigma_min / sigma_max <= ``jac_min`` for the singular values of
+      ``D^-1/2 L^-1 J_v^T`` (n, 3), i.e. sqrt(lambda(R_0)) of the rigid residue
+      R_0 = J_v M_aa^-1 J_v^T. R_0 is the task-space mobility of the arm and does not depend
+      on how the active joints are parametrised, so the test sees the physical rank deficiency
+      of J_v (straight or folded elbow) but not the Euler-angle artefact that makes J_v itself
+      ill-conditioned next to a gimbal lock (sigma(J_v) ~ d_lock x d_elbow there). Singular
+      values by one-sided Jacobi (accurate to ~eps sigma_max, as an SVD).
     """
     mass_min, jac_min = singularity_thresholds(M_aa.dtype)
     M_aa, J_v = jax.lax.stop_gradient(M_aa), jax.lax.stop_gradient(J_v)
-    ev_m = jnp.linalg.eigvalsh(M_aa)
-    # Run the two LAPACK calls one after the other: when a vmapped program holds two
-    # independent batched LAPACK kernels, XLA's CPU runtime may start both at once and each
-    # waits for the other's share of the 2-thread intra-op pool (jaxlib 0.10.2 ParallelBatchMap
-    # deadlock, seen here). run_after makes the SVD depend on the eigenvalues.
-    J_v = run_after(J_v, ev_m)
-    sv_j = jnp.linalg.svd(J_v, compute_uv=False)
-    bad_m = ~(ev_m[0] > mass_min * ev_m[-1])  # NaN input counts as singular
-    bad_j = ~(sv_j[-1] > jac_min * sv_j[0])
+    n = M_aa.shape[0]
+    L, D = smallmat.ldl(smallmat.rows(M_aa))
+    diag_max = functools.reduce(jnp.maximum, [M_aa[i, i] for i in range(n)])
+    piv_min = functools.reduce(jnp.minimum, D)
+    bad_m = ~(piv_min > mass_min * diag_max)  # NaN input counts as singular
+    # Where M_aa is not positive definite the Jacobian test is meaningless (bad_m decides);
+    # unit pivots keep it finite there.
+    D = [jnp.where(bad_m, 1.0, d) for d in D]
+    Z = smallmat.unit_lower_solve(L, smallmat.rows(J_v.T))  # L^-1 J_v^T (n, 3)
+    cols = [[Z[i][k] / jnp.sqrt(D[i]) for i in range(n)] for k in range(3)]
+    sv = smallmat.jacobi_singular_values(cols)
+    bad_j = ~(sv[0] > jac_min * sv[-1])
     return bad_m | bad_j
 
 
@@ -140,21 +181,22 @@ def _mask(modes: Modes) -> Modes:
 
 
 def reduced_modes(robot: Robot, q: jax.Array) -> Modes:
-    """Modes by the Schur-complement reduction (see module docstring)."""
+    """Modes by the Schur-complement reduction (see module docstring); no LAPACK calls."""
     blocks = partition(robot, q)
     singular = singularity_flag(blocks.M_aa, blocks.J_v)
     # Guard the factorisation so that singular inputs give NaN outputs, not NaN gradients
     # leaking into neighbouring (vmapped) configurations.
     n = blocks.M_aa.shape[0]
     M_aa = jnp.where(singular, jnp.eye(n, dtype=q.dtype), blocks.M_aa)
-    # M_aa = L L^T; with Y = L^-1 [M_ap, J_v^T] every product below is a Gram matrix, so S and
-    # R0 come out exactly symmetric (R0 also PSD) and one triangular solve serves them all.
-    L = jnp.linalg.cholesky(M_aa)
+    # M_aa = L D L^T (unrolled, smallmat.ldl); with Y = D^-1/2 L^-1 [M_ap, J_v^T] every product
+    # below is a Gram matrix, so S and R0 come out exactly symmetric (R0 also PSD) and one
+    # forward substitution serves them all. D > 0 here (the flag guarantees it).
     m = robot.num_passive
-    Y = jax.lax.linalg.triangular_solve(
-        L, jnp.concatenate([blocks.M_pa.T, blocks.J_v.T], 1), left_side=True, lower=True
-    )
-    Y_p, Y_v = Y[:, :m], Y[:, m:]  # L^-1 M_ap (n, m), L^-1 J_v^T (n, 3)
+    L, D = smallmat.ldl(smallmat.rows(M_aa))
+    rhs = jnp.concatenate([blocks.M_pa.T, blocks.J_v.T], 1)  # (n, m + 3)
+    Z = smallmat.unit_lower_solve(L, smallmat.rows(rhs))
+    Y = smallmat.from_rows([[z / jnp.sqrt(D[i]) for z in Z[i]] for i in range(n)])
+    Y_p, Y_v = Y[:, :m], Y[:, m:]  # L^-T-weighted M_ap (n, m) and J_v^T (n, 3)
     G = Y_v.T @ Y_p  # J_v M_aa^-1 M_ap, (3, m)
     S = blocks.M_pp - Y_p.T @ Y_p  # Schur complement, (m, m)
     R0 = Y_v.T @ Y_v  # J_v M_aa^-1 J_v^T, (3, 3)
@@ -165,10 +207,17 @@ def reduced_modes(robot: Robot, q: jax.Array) -> Modes:
         zeta = kv / (2.0 * s * omega)
         phi = (1.0 / jnp.sqrt(s)).reshape(1, 1)
     else:
-        # K phi = omega^2 S phi, phi^T S phi = 1, via the symmetric matrix K^-1/2 S K^-1/2.
+        # K phi = omega^2 S phi, phi^T S phi = 1, via the symmetric matrix K^-1/2 S K^-1/2:
+        # closed form for m = 2, cyclic Jacobi beyond (smallmat); eigenvalues mu = 1/omega^2
+        # in descending order (ascending omega).
         k_isqrt = 1.0 / jnp.sqrt(kp)
-        mu, V = jnp.linalg.eigh(k_isqrt[:, None] * S * k_isqrt[None, :])
-        mu, V = mu[::-1], V[:, ::-1]  # ascending omega = descending mu
+        Ssym = k_isqrt[:, None] * S * k_isqrt[None, :]
+        if m == 2:
+            mu, U = smallmat.eigh2(Ssym[0, 0], Ssym[0, 1], Ssym[1, 1])
+            mu, V = jnp.stack(mu), jnp.array([[U[0][0], U[1][0]], [U[0][1], U[1][1]]])
+        else:
+            lam, V = smallmat.jacobi_eigh(smallmat.rows(Ssym))
+            mu, V = jnp.stack(lam[::-1]), smallmat.from_rows([row[::-1] for row in V])
         omega = 1.0 / jnp.sqrt(mu)
         phi = k_isqrt[:, None] * V / jnp.sqrt(mu)[None, :]
         zeta = jnp.einsum("pi,p,pi->i", phi, kv, phi) / (2.0 * omega)

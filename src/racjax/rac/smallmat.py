@@ -1,0 +1,236 @@
+"""Small dense linear algebra unrolled into scalar jnp arithmetic: no LAPACK custom calls.
+
+Why: ``jnp.linalg`` lowers to LAPACK (CPU) or cuSOLVER (GPU) custom calls. Under ``jax.vmap``
+jaxlib's CPU backend runs a batch of them through its ParallelBatchMap, which was seen to
+deadlock (0 % CPU forever) in ``jax.vmap(jax.grad(racjax.rac_measure))``; and for 2 x 2 to
+8 x 8 matrices a batched custom call is slower than fused element-wise code anyway. Every
+routine here is a fixed sequence of +, *, /, sqrt and ``jnp.where`` on the matrix entries,
+unrolled by Python loops over the (static) size, so XLA fuses it and ``jax.grad`` /
+``jax.vmap`` differentiate and batch it like any other arithmetic.
+
+Matrices are nested Python lists ("rows"): ``A[i][j]`` is an array (any shape, the same for all
+entries: a scalar per configuration under ``vmap``, or a (B,) batch in the structure-of-arrays
+fast kernel) or a Python float. :func:`rows` and :func:`from_rows` convert from and to
+``(..., n, k)`` arrays. Sizes are meant to be small (n <= ~10): the traced program grows
+like n^3.
+
+NaN safety: where a formula divides by a quantity that can vanish (a rotation of a Jacobi
+sweep on an already diagonal pair, a double eigenvalue) the denominator is replaced by 1 inside
+a ``jnp.where`` whose other branch is taken there, and square roots of zero are avoided
+(:func:`safe_sqrt`), so that reverse-mode gradients stay finite (the derivative of sqrt at 0
+is infinite and 0 * inf = NaN would leak through the discarded branch).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+#: cyclic Jacobi sweeps of :func:`jacobi_eigh` and :func:`jacobi_singular_values`. Jacobi
+#: converges quadratically once the off-diagonal part is small; for the 3 x 3 and m x m
+#: problems here 5 sweeps reach full float64 accuracy on random matrices (checked in
+#: tests/test_lapack_free.py against numpy.linalg with margin: 8).
+JACOBI_SWEEPS = 8
+
+
+def rows(A: jax.Array) -> list[list[jax.Array]]:
+    """(..., n, k) array -> n x k nested list of (...) arrays."""
+    return [[A[..., i, j] for j in range(A.shape[-1])] for i in range(A.shape[-2])]
+
+
+def from_rows(R) -> jax.Array:
+    """n x k nested list of equally shaped arrays -> (..., n, k) array."""
+    return jnp.stack([jnp.stack([jnp.asarray(x) for x in row], -1) for row in R], -2)
+
+
+def safe_sqrt(x: jax.Array) -> jax.Array:
+    """sqrt(x) for x >= 0 with a finite gradient at x = 0 (the gradient there is 0)."""
+    positive = x > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
+
+
+# -- LDL^T of a symmetric positive definite matrix -------------------------------------------
+def ldl(M) -> tuple[list, list]:
+    """LDL^T factorisation of a symmetric n x n ``M`` (rows; only the lower triangle is read).
+
+    Returns (L, D): L unit lower triangular as rows (``L[i][j]`` for j < i; the unit diagonal
+    and the upper triangle are not stored, ``None``), D the n pivots. No pivoting and no square
+    root: for a symmetric positive definite M every pivot is positive and
+    ``min(D) >= lambda_min(M)``; a non-positive or NaN pivot means M is not (numerically)
+    positive definite. ``L D^1/2`` is the Cholesky factor.
+    """
+    n = len(M)
+    L = [[None] * n for _ in range(n)]
+    D = [None] * n
+    for j in range(n):
+        D[j] = M[j][j] - sum(L[j][p] * L[j][p] * D[p] for p in range(j))
+        for i in range(j + 1, n):
+            L[i][j] = (M[i][j] - sum(L[i][p] * L[j][p] * D[p] for p in range(j))) / D[j]
+    return L, D
+
+
+def unit_lower_solve(L, B) -> list:
+    """Y = L^-1 B by forward substitution: L unit lower triangular rows (as from :func:`ldl`),
+    B an n x k nested list; returns n x k rows."""
+    n, k = len(L), len(B[0])
+    Y = [[None] * k for _ in range(n)]
+    for c in range(k):
+        for i in range(n):
+            Y[i][c] = B[i][c] - sum(L[i][p] * Y[p][c] for p in range(i))
+    return Y
+
+
+def ldl_solve(L, D, B) -> list:
+    """X = M^-1 B for M = L D L^T (:func:`ldl`): forward, diagonal and backward substitution.
+    B, X: n x k nested lists."""
+    n, k = len(L), len(B[0])
+    X = [[None] * k for _ in range(n)]
+    for c in range(k):
+        y = [None] * n
+        for i in range(n):
+            y[i] = B[i][c] - sum(L[i][p] * y[p] for p in range(i))
+        z = [y[i] / D[i] for i in range(n)]
+        for i in reversed(range(n)):
+            z[i] = z[i] - sum(L[p][i] * z[p] for p in range(i + 1, n))
+        for i in range(n):
+            X[i][c] = z[i]
+    return X
+
+
+# -- symmetric eigenproblems -------------------------------------------------------------------
+def eigh2(p, r, q):
+    """Eigen-decomposition of the symmetric [[p, r], [r, q]] without LAPACK or trigonometry.
+
+    Returns ([mu_hi, mu_lo], [u_hi, u_lo]) with unit eigenvectors u = (u_0, u_1); the
+    eigenvector of mu_hi is taken from the better conditioned of (mu_hi - q, r) and
+    (r, mu_hi - p); a (numerically) double eigenvalue gets the coordinate axes.
+    """
+    half = 0.5 * (p - q)
+    dlt = safe_sqrt(half * half + r * r)  # safe: a double eigenvalue keeps finite gradients
+    mean = 0.5 * (p + q)
+    mu_hi = mean + dlt
+    mu_lo = jnp.where(mu_hi != 0, (p * q - r * r) / jnp.where(mu_hi != 0, mu_hi, 1.0), mean - dlt)
+    first = half >= 0
+    x = jnp.where(first, half + dlt, r)
+    y = jnp.where(first, r, dlt - half)
+    norm = safe_sqrt(x * x + y * y)
+    degenerate = norm <= 1e-300
+    inv = 1.0 / jnp.where(degenerate, 1.0, norm)
+    x = jnp.where(degenerate, 1.0, x * inv)
+    y = jnp.where(degenerate, 0.0, y * inv)
+    return [mu_hi, mu_lo], [(x, y), (-y, x)]
+
+
+def _rotation(app, aqq, apq):
+    """(c, s) of the Jacobi rotation that annihilates apq of [[app, apq], [apq, aqq]].
+
+    t = tan(theta) = sign(d) 2 apq / (|d| + sqrt(d^2 + 4 apq^2)), d = aqq - app (Golub & Van
+    Loan, Algorithm 8.5.1, written without dividing by apq): |t| <= 1, and t = 0 (no rotation)
+    for an already diagonal pair, also when d = 0 (the denominator is then guarded).
+    """
+    d = aqq - app
+    sgn = jnp.where(d >= 0, 1.0, -1.0)
+    den = jnp.abs(d) + safe_sqrt(d * d + 4.0 * apq * apq)
+    t = sgn * 2.0 * apq / jnp.where(den > 0, den, 1.0)
+    c = 1.0 / jnp.sqrt(1.0 + t * t)
+    return c, t * c, t
+
+
+def jacobi_eigh(A, sweeps: int = JACOBI_SWEEPS, vectors: bool = True):
+    """Eigenvalues (ascending) and eigenvectors of a symmetric n x n ``A`` (rows) by cyclic
+    Jacobi rotations (a fixed number of sweeps: differentiable, no data-dependent loop).
+
+    Returns (lam, V): lam a list of n eigenvalues in ascending order, V rows with V[i][k] the
+    i-th component of the unit eigenvector of lam[k] (None when ``vectors`` is False). Accuracy:
+    ~eps * max |lam| in each eigenvalue (as LAPACK's syevd). Gradients are those of the
+    converged rotations; like any eigen-solver's they are ill-conditioned at (near) double
+    eigenvalues.
+    """
+    n = len(A)
+    # Work on A / max|A_ij| (so that squares of tiny or huge entries neither underflow nor
+    # overflow in the rotations) and scale the eigenvalues back; only the lower triangle is read.
+    scale = _max_abs([A[i][j] for i in range(n) for j in range(i + 1)])
+    A = [[(A[i][j] if j <= i else A[j][i]) / scale for j in range(n)] for i in range(n)]
+    one, zero = jnp.ones_like(jnp.asarray(A[0][0])), jnp.zeros_like(jnp.asarray(A[0][0]))
+    V = [[one if i == j else zero for j in range(n)] for i in range(n)] if vectors else None
+    for _ in range(sweeps):
+        for p in range(n - 1):
+            for q in range(p + 1, n):
+                c, s, t = _rotation(A[p][p], A[q][q], A[p][q])
+                apq = A[p][q]
+                for r in range(n):
+                    if r not in (p, q):
+                        arp, arq = A[r][p], A[r][q]
+                        A[r][p] = A[p][r] = c * arp - s * arq
+                        A[r][q] = A[q][r] = s * arp + c * arq
+                A[p][p] = A[p][p] - t * apq
+                A[q][q] = A[q][q] + t * apq
+                A[p][q] = A[q][p] = zero
+                if vectors:
+                    for r in range(n):
+                        vrp, vrq = V[r][p], V[r][q]
+                        V[r][p] = c * vrp - s * vrq
+                        V[r][q] = s * vrp + c * vrq
+    lam = [A[k][k] * scale for k in range(n)]
+    return sort_eigenpairs(lam, V)
+
+
+def _max_abs(entries) -> jax.Array:
+    """max |x| over a list of arrays (elementwise), 1 where that is 0 (or NaN: stays NaN)."""
+    m = functools.reduce(jnp.maximum, [jnp.abs(jnp.asarray(x)) for x in entries])
+    return jnp.where(m == 0, 1.0, m)
+
+
+def sort_eigenpairs(lam, V=None):
+    """Sort eigenvalues ascending (and the columns of V with them) by a compare-exchange
+    network of ``jnp.where`` (odd-even transposition, n passes): batched, differentiable."""
+    n = len(lam)
+    lam = list(lam)
+    V = [list(row) for row in V] if V is not None else None
+    for sweep in range(n):
+        for k in range(sweep % 2, n - 1, 2):
+            swap = lam[k] > lam[k + 1]
+            lam[k], lam[k + 1] = (
+                jnp.where(swap, lam[k + 1], lam[k]),
+                jnp.where(swap, lam[k], lam[k + 1]),
+            )
+            if V is not None:
+                for r in range(n):
+                    a, b = V[r][k], V[r][k + 1]
+                    V[r][k], V[r][k + 1] = jnp.where(swap, b, a), jnp.where(swap, a, b)
+    return lam, V
+
+
+def eigvalsh(A: jax.Array, sweeps: int = JACOBI_SWEEPS) -> jax.Array:
+    """Eigenvalues (..., n) ascending of symmetric arrays (..., n, n): a LAPACK-free
+    ``jnp.linalg.eigvalsh`` for small n (Jacobi, :func:`jacobi_eigh`)."""
+    lam, _ = jacobi_eigh(rows(A), sweeps, vectors=False)
+    return jnp.stack(lam, -1)
+
+
+def jacobi_singular_values(cols, sweeps: int = JACOBI_SWEEPS) -> list:
+    """Singular values (ascending) of the matrix whose k columns are ``cols`` (each a list of
+    n entries) by one-sided (Hestenes) Jacobi: rotate pairs of columns until orthogonal; the
+    singular values are then the column norms. Each singular value is accurate to
+    ~eps * sigma_max, as from an SVD (LAPACK gesdd); the square roots of the eigenvalues of
+    the Gram matrix would only be accurate to ~sqrt(eps) * sigma_max, which hides the ratio
+    sigma_min / sigma_max below ~1e-8 (float64), ~3e-4 (float32) that the rank tests of
+    :func:`racjax.rac.modal.singularity_flag` must resolve.
+    """
+    scale = _max_abs([x for col in cols for x in col])  # as in jacobi_eigh
+    cols = [[x / scale for x in col] for col in cols]
+    k = len(cols)
+    dot = lambda x, y: sum(a * b for a, b in zip(x, y))
+    for _ in range(sweeps):
+        for p in range(k - 1):
+            for q in range(p + 1, k):
+                c, s, _t = _rotation(
+                    dot(cols[p], cols[p]), dot(cols[q], cols[q]), dot(cols[p], cols[q])
+                )
+                yp, yq = cols[p], cols[q]
+                cols[p] = [c * a - s * b for a, b in zip(yp, yq)]
+                cols[q] = [s * a + c * b for a, b in zip(yp, yq)]
+    sv, _ = sort_eigenpairs([safe_sqrt(dot(col, col)) * scale for col in cols])
+    return sv
