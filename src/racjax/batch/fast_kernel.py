@@ -26,7 +26,8 @@ Why it is exact (each step is checked against the generic route in tests/test_gr
 
 Per (tip, psi) and m = 1 this leaves ~60 flops, two square roots and two divisions. For m > 1
 the m x m problem K phi = omega^2 S phi is solved per (tip, psi): in closed form for m = 2
-(:func:`racjax.rac.smallmat.eigh2`), by batched ``jnp.linalg.eigh`` for m > 2 (slower, same formulas).
+(:func:`racjax.rac.smallmat.eigh2`), by batched ``jnp.linalg.eigh`` for m > 2 (slower, same
+formulas).
 
 Requirements (:func:`fast_path_reason` says why a robot does not qualify): ``arm_joints`` set,
 all passive joints before the shoulder (joints 0..m-1), and massless gimbal links between the

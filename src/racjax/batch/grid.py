@@ -9,7 +9,8 @@ grid. Two interchangeable routes (``method=``):
   the factorisation of the active mass matrix across arm angles: tens of millions of
   evaluations per second on two CPU cores in float64.
 * ``"generic"``: ``jax.vmap`` of :func:`racjax.arm_angle_ik` + :func:`racjax.modal_analysis`,
-  the reference (about 1e5 evaluations per second on the same machine).
+  the reference for any robot with an arm-angle IK; no LAPACK calls (its small factorisations
+  are unrolled, :mod:`racjax.rac.smallmat`).
 
 ``"auto"`` (default) takes the fast route whenever :func:`racjax.batch.fast_kernel.fast_path_reason`
 allows it. Both agree to ~1e-13 relative (tests/test_grid.py) except for the singular flags:
@@ -30,7 +31,7 @@ import numpy as np
 
 from ..ik.arm_angle import arm_angle_ik
 from ..model.robot import Robot
-from ..rac.measure import measure_from_modes
+from ..rac.measure import measure_from_factors
 from ..rac.modal import modal_analysis
 from .fast_kernel import fast_chunk_jit, fast_path_reason
 
@@ -58,7 +59,7 @@ def evaluate(robot: Robot, tip: jax.Array, psi: jax.Array):
     """Single (tip (3,), psi ()) -> (measure (m,), omega (m,), valid ()) via IK + modes."""
     q, reachable = arm_angle_ik(robot, tip, psi)
     modes = modal_analysis(robot, jnp.where(reachable, q, robot.rest_configuration()))
-    w = measure_from_modes(modes)
+    w = measure_from_factors(modes)
     valid = reachable & ~modes.singular
     return jnp.where(valid, w, jnp.nan), jnp.where(valid, modes.omega, jnp.nan), valid
 
@@ -157,7 +158,7 @@ def measure_on_grid(
         robot: a model with an arm-angle IK (``robot.arm_joints``); its dtype (float64 unless
             ``robot.astype``) is the precision of the computation.
         tips: (T, 3) desired tip positions, world frame, m.
-        arm_angles: (K,) arm angles psi, rad (../shared/reference-model.md).
+        arm_angles: (K,) arm angles psi, rad (:func:`racjax.arm_angle_ik`).
         chunk: tips per jitted call (the last chunk is padded so one compilation serves all);
             default: about :data:`DEFAULT_CHUNK_EVALUATIONS` evaluations per call.
         method: ``"auto"`` (fast kernel when it applies, else generic), ``"fast"`` or

@@ -51,8 +51,9 @@ def rank_one_measure(c: jax.Array, b: jax.Array) -> jax.Array:
 def measure_from_residue(residue: jax.Array) -> jax.Array:
     """Eq. 22 literally, lambda_min(R + R^T), for residues (..., 3, 3) of any rank.
 
-    The 3 x 3 symmetric eigenvalues come from cyclic Jacobi (:func:`racjax.rac.smallmat.eigvalsh`,
-    ~eps |R| accurate like LAPACK's, but element-wise jnp: no LAPACK call under vmap/grad)."""
+    The 3 x 3 symmetric eigenvalues come from cyclic Jacobi
+    (:func:`~racjax.rac.smallmat.eigvalsh`; ~eps |R| accurate like LAPACK's, but plain jnp: no
+    LAPACK call under vmap/grad)."""
     return smallmat.eigvalsh(residue + jnp.swapaxes(residue, -1, -2))[..., 0]
 
 
@@ -74,6 +75,14 @@ def measure_from_modes(modes: Modes) -> jax.Array:
     return jnp.where(modes.singular, jnp.nan, w)
 
 
+def measure_from_factors(modes: Modes) -> jax.Array:
+    """(m,) RAC measure of reduced-route :class:`~racjax.rac.modal.Modes` from their rank-one
+    factors alone (:func:`rank_one_measure`; NaN where singular). Equal to
+    :func:`measure_from_modes` for such modes, without its literal branch (which would
+    otherwise be compiled and, under ``jax.grad``, differentiated for nothing)."""
+    return jnp.where(modes.singular, jnp.nan, rank_one_measure(modes.c, modes.b))
+
+
 @partial(jax.jit, static_argnames=("method",))
 def rac_measure(robot: Robot, q: jax.Array, method: str = "reduced") -> jax.Array:
     """RAC measure w_i(q) of eq. 22 for each vibration mode, shape (m,), m/N.
@@ -82,7 +91,8 @@ def rac_measure(robot: Robot, q: jax.Array, method: str = "reduced") -> jax.Arra
     :func:`racjax.modal_analysis`). Differentiable with ``jax.grad`` away from real
     singularities (``method="reduced"``, the default).
     """
-    return measure_from_modes(modal_analysis(robot, q, method=method))
+    modes = modal_analysis(robot, q, method=method)
+    return measure_from_factors(modes) if method == "reduced" else measure_from_modes(modes)
 
 
 class PositiveRealness(NamedTuple):

@@ -22,8 +22,9 @@ R_i and rigid residue R_0 of eq. 15:
   residues by eq. 17. The exact general reference, also for non-proportional damping.
 
 Singular configurations (M_aa numerically singular, e.g. at the gimbal lock of an Euler-angle
-shoulder, or the arm at a kinematic singularity, e.g. a straight elbow) are flagged: ``singular`` is True and
-every output is NaN. Thresholds by precision: :func:`singularity_thresholds`
+shoulder, or the arm at a kinematic singularity, e.g. a straight elbow) are flagged:
+``singular`` is True and every output is NaN. Thresholds by precision:
+:func:`singularity_thresholds`
 (:data:`MASS_RCOND_MIN`, :data:`JACOBIAN_RCOND_MIN` for float64, the ``_F32`` ones below).
 """
 
@@ -167,7 +168,7 @@ def singularity_flag(M_aa: jax.Array, J_v: jax.Array) -> jax.Array:
     Z = smallmat.unit_lower_solve(L, smallmat.rows(J_v.T))  # L^-1 J_v^T (n, 3)
     cols = [[Z[i][k] / jnp.sqrt(D[i]) for i in range(n)] for k in range(3)]
     sv = smallmat.jacobi_singular_values(cols)
-    bad_j = ~(sv[0] > jac_min * sv[-1])
+    bad_j = ~(sv[0] > jac_min * sv[-1])  # NaN counts as singular
     return bad_m | bad_j
 
 
@@ -216,8 +217,8 @@ def reduced_modes(robot: Robot, q: jax.Array) -> Modes:
             mu, U = smallmat.eigh2(Ssym[0, 0], Ssym[0, 1], Ssym[1, 1])
             mu, V = jnp.stack(mu), jnp.array([[U[0][0], U[1][0]], [U[0][1], U[1][1]]])
         else:
-            lam, V = smallmat.jacobi_eigh(smallmat.rows(Ssym))
-            mu, V = jnp.stack(lam[::-1]), smallmat.from_rows([row[::-1] for row in V])
+            lam, V = smallmat.jacobi_eigh(Ssym)
+            mu, V = lam[::-1], V[:, ::-1]
         omega = 1.0 / jnp.sqrt(mu)
         phi = k_isqrt[:, None] * V / jnp.sqrt(mu)[None, :]
         zeta = jnp.einsum("pi,p,pi->i", phi, kv, phi) / (2.0 * omega)

@@ -27,6 +27,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 #: cyclic Jacobi sweeps of :func:`jacobi_eigh` and :func:`jacobi_singular_values`. Jacobi
 #: converges quadratically once the off-diagonal part is small; for the 3 x 3 and m x m
@@ -138,82 +139,71 @@ def _rotation(app, aqq, apq):
     return c, t * c, t
 
 
-def jacobi_eigh(A, sweeps: int = JACOBI_SWEEPS, vectors: bool = True):
-    """Eigenvalues (ascending) and eigenvectors of a symmetric n x n ``A`` (rows) by cyclic
-    Jacobi rotations (a fixed number of sweeps: differentiable, no data-dependent loop).
+def jacobi_eigh(A: jax.Array, sweeps: int = JACOBI_SWEEPS, vectors: bool = True):
+    """Eigenvalues (ascending) and eigenvectors of symmetric (..., n, n) arrays by cyclic
+    Jacobi rotations: a fixed number of sweeps (``lax.scan``; differentiable, batchable, no
+    data-dependent loop), each applying the n (n - 1) / 2 rotations of :func:`_rotation` as
+    small matrix products ``A <- J^T A J``, ``V <- V J``.
 
-    Returns (lam, V): lam a list of n eigenvalues in ascending order, V rows with V[i][k] the
-    i-th component of the unit eigenvector of lam[k] (None when ``vectors`` is False). Accuracy:
-    ~eps * max |lam| in each eigenvalue (as LAPACK's syevd). Gradients are those of the
-    converged rotations; like any eigen-solver's they are ill-conditioned at (near) double
-    eigenvalues.
+    Returns (lam (..., n) ascending, V (..., n, n) with unit eigenvectors as columns, or None
+    when ``vectors`` is False). Accuracy ~eps * max |lam| in each eigenvalue, as LAPACK's
+    syevd. Gradients are those of the converged rotations; like any eigen-solver's they are
+    ill-conditioned at (near) double eigenvalues. (Matrix products rather than the same
+    rotations written entry by entry: XLA compiles the entry-wise form of the eigenvectors,
+    differentiated, in minutes instead of seconds.)
     """
-    n = len(A)
-    # Work on A / max|A_ij| (so that squares of tiny or huge entries neither underflow nor
-    # overflow in the rotations) and scale the eigenvalues back; only the lower triangle is read.
-    scale = _max_abs([A[i][j] for i in range(n) for j in range(i + 1)])
-    A = [[(A[i][j] if j <= i else A[j][i]) / scale for j in range(n)] for i in range(n)]
-    one, zero = jnp.ones_like(jnp.asarray(A[0][0])), jnp.zeros_like(jnp.asarray(A[0][0]))
-    V = [[one if i == j else zero for j in range(n)] for i in range(n)] if vectors else None
-    for _ in range(sweeps):
-        for p in range(n - 1):
-            for q in range(p + 1, n):
-                c, s, t = _rotation(A[p][p], A[q][q], A[p][q])
-                apq = A[p][q]
-                for r in range(n):
-                    if r not in (p, q):
-                        arp, arq = A[r][p], A[r][q]
-                        A[r][p] = A[p][r] = c * arp - s * arq
-                        A[r][q] = A[q][r] = s * arp + c * arq
-                A[p][p] = A[p][p] - t * apq
-                A[q][q] = A[q][q] + t * apq
-                A[p][q] = A[q][p] = zero
-                if vectors:
-                    for r in range(n):
-                        vrp, vrq = V[r][p], V[r][q]
-                        V[r][p] = c * vrp - s * vrq
-                        V[r][q] = s * vrp + c * vrq
-    lam = [A[k][k] * scale for k in range(n)]
-    return sort_eigenpairs(lam, V)
+    n = A.shape[-1]
+    A = 0.5 * (A + jnp.swapaxes(A, -1, -2))
+    # Work on A / max|A_ij| (squares of tiny or huge entries neither underflow nor overflow in
+    # the rotations) and scale the eigenvalues back.
+    scale = jnp.max(jnp.abs(A), axis=(-1, -2))
+    scale = jnp.where(scale == 0, 1.0, scale)
+    A = A / scale[..., None, None]
+    eye = jnp.eye(n, dtype=A.dtype)
+    V = jnp.broadcast_to(eye, A.shape)
+    pairs = [(p, q) for p in range(n - 1) for q in range(p + 1, n)]
+    diag, skew = {}, {}
+    for p, q in pairs:
+        diag[p, q] = jnp.asarray(np.diag([float(i in (p, q)) for i in range(n)]), A.dtype)
+        k = np.zeros((n, n))
+        k[p, q], k[q, p] = 1.0, -1.0
+        skew[p, q] = jnp.asarray(k, A.dtype)
 
+    def sweep(carry, _):
+        A, V = carry
+        for p, q in pairs:
+            c, s, _t = _rotation(A[..., p, p], A[..., q, q], A[..., p, q])
+            J = eye + (c - 1.0)[..., None, None] * diag[p, q] + s[..., None, None] * skew[p, q]
+            A = jnp.swapaxes(J, -1, -2) @ A @ J
+            if vectors:
+                V = V @ J
+        return (A, V), None
 
-def _max_abs(entries) -> jax.Array:
-    """max |x| over a list of arrays (elementwise), 1 where that is 0 (or NaN: stays NaN)."""
-    m = functools.reduce(jnp.maximum, [jnp.abs(jnp.asarray(x)) for x in entries])
-    return jnp.where(m == 0, 1.0, m)
-
-
-def sort_eigenpairs(lam, V=None):
-    """Sort eigenvalues ascending (and the columns of V with them) by a compare-exchange
-    network of ``jnp.where`` (odd-even transposition, n passes): batched, differentiable."""
-    n = len(lam)
-    lam = list(lam)
-    V = [list(row) for row in V] if V is not None else None
-    for sweep in range(n):
-        for k in range(sweep % 2, n - 1, 2):
-            swap = lam[k] > lam[k + 1]
-            lam[k], lam[k + 1] = (
-                jnp.where(swap, lam[k + 1], lam[k]),
-                jnp.where(swap, lam[k], lam[k + 1]),
-            )
-            if V is not None:
-                for r in range(n):
-                    a, b = V[r][k], V[r][k + 1]
-                    V[r][k], V[r][k + 1] = jnp.where(swap, b, a), jnp.where(swap, a, b)
-    return lam, V
+    (A, V), _ = jax.lax.scan(sweep, (A, V), None, length=sweeps)
+    lam = jnp.diagonal(A, axis1=-2, axis2=-1)
+    order = jnp.argsort(lam, axis=-1)
+    lam = jnp.take_along_axis(lam, order, axis=-1) * scale[..., None]
+    if not vectors:
+        return lam, None
+    return lam, jnp.take_along_axis(V, order[..., None, :], axis=-1)
 
 
 def eigvalsh(A: jax.Array, sweeps: int = JACOBI_SWEEPS) -> jax.Array:
     """Eigenvalues (..., n) ascending of symmetric arrays (..., n, n): a LAPACK-free
-    ``jnp.linalg.eigvalsh`` for small n (Jacobi, :func:`jacobi_eigh`)."""
-    lam, _ = jacobi_eigh(rows(A), sweeps, vectors=False)
-    return jnp.stack(lam, -1)
+    ``jnp.linalg.eigvalsh`` for small n (:func:`jacobi_eigh`)."""
+    return jacobi_eigh(A, sweeps, vectors=False)[0]
 
 
-def jacobi_singular_values(cols, sweeps: int = JACOBI_SWEEPS) -> list:
-    """Singular values (ascending) of the matrix whose k columns are ``cols`` (each a list of
-    n entries) by one-sided (Hestenes) Jacobi: rotate pairs of columns until orthogonal; the
-    singular values are then the column norms. Each singular value is accurate to
+def _max_abs(entries) -> jax.Array:
+    """max |x| over a list of arrays (elementwise), 1 where that is 0 (NaN stays NaN)."""
+    m = functools.reduce(jnp.maximum, [jnp.abs(jnp.asarray(x)) for x in entries])
+    return jnp.where(m == 0, 1.0, m)
+
+
+def jacobi_singular_values(cols, sweeps: int = JACOBI_SWEEPS) -> jax.Array:
+    """Singular values (..., k), ascending, of the matrix whose k columns are ``cols`` (each a
+    list of n entries) by one-sided (Hestenes) Jacobi: rotate pairs of columns until
+    orthogonal; the singular values are then the column norms. Each singular value is accurate to
     ~eps * sigma_max, as from an SVD (LAPACK gesdd); the square roots of the eigenvalues of
     the Gram matrix would only be accurate to ~sqrt(eps) * sigma_max, which hides the ratio
     sigma_min / sigma_max below ~1e-8 (float64), ~3e-4 (float32) that the rank tests of
@@ -232,5 +222,4 @@ def jacobi_singular_values(cols, sweeps: int = JACOBI_SWEEPS) -> list:
                 yp, yq = cols[p], cols[q]
                 cols[p] = [c * a - s * b for a, b in zip(yp, yq)]
                 cols[q] = [s * a + c * b for a, b in zip(yp, yq)]
-    sv, _ = sort_eigenpairs([safe_sqrt(dot(col, col)) * scale for col in cols])
-    return sv
+    return jnp.sort(jnp.stack([safe_sqrt(dot(col, col)) * scale for col in cols], -1), axis=-1)
