@@ -218,3 +218,94 @@ def test_near_singular_values_are_accurate(paper):
     for seq in (gimbal, elbow):
         steps = np.abs(np.diff(seq))
         assert steps[1] < steps[0]  # converging, no blow-up near the threshold
+
+
+# -- near-singular but healthy configurations (issue 12 item 7) -----------------------------------
+def _lock_elbow(t3, t5):
+    q = np.array([0.0, 0.3, 0.2, 0.4, 1.0])
+    if t3 is not None:
+        q[2] = t3
+    if t5 is not None:
+        q[4] = t5
+    return q
+
+
+D = 1e-3
+#: 1e-3 rad from the gimbal lock (theta_y = +-pi/2), from the straight (pi) or folded (0) elbow,
+#: and from both at once
+NEAR = np.array(
+    [
+        _lock_elbow(np.pi / 2 - D, None),
+        _lock_elbow(-np.pi / 2 + D, None),
+        _lock_elbow(None, np.pi - D),
+        _lock_elbow(None, D),
+    ]
+    + [_lock_elbow(s3 * (np.pi / 2 - D), t5) for s3 in (1, -1) for t5 in (np.pi - D, D, -D)]
+)
+#: exactly at, or closer than the thresholds to, a singularity
+AT = np.array(
+    [
+        _lock_elbow(np.pi / 2, None),
+        _lock_elbow(-np.pi / 2 + 1e-5, None),  # pivot ratio ~4e-11 < 1e-9
+        _lock_elbow(None, np.pi),
+        _lock_elbow(None, np.pi - 1e-7),  # mobility ratio ~6e-8 < 1e-6
+        _lock_elbow(None, 0.0),
+        _lock_elbow(np.pi / 2, np.pi),
+    ]
+)
+
+
+def _fast_route(robot, qs):
+    """(w (B, m), valid (B,)) of the fused kernel at the (tip, psi) of each configuration."""
+    from racjax.batch.fast_kernel import psi_stage, tip_coefficients
+
+    tips = jax.vmap(lambda q: racjax.tip_position(robot, q))(jnp.asarray(qs))
+    psi = jax.vmap(lambda q: racjax.arm_angle_of(robot, q))(jnp.asarray(qs))
+    coef = tip_coefficients(robot, tips)
+    w, _, ok = psi_stage(coef, jnp.cos(psi)[:, None], jnp.sin(psi)[:, None])
+    return np.asarray(w[:, 0]), np.asarray(ok[:, 0])
+
+
+def test_near_singular_healthy_not_flagged(paper, oracle):
+    """1e-3 rad from the gimbal lock, the straight elbow, or both: not flagged by either route,
+    and the reduced route equals the state-space route, the fast kernel (which has no gimbal
+    lock) and the SciPy/Pinocchio oracle. The former Jacobian test on sigma(J_v) flagged the
+    'both at once' rows (sigma_min(J_v) ~ d_lock x d_elbow, an Euler-rate artefact)."""
+    qs = np.concatenate([NEAR, NEAR[: N_CONFIGS - len(NEAR)]])  # one compiled batch size
+    red, ss = reduced(paper, qs), state_space(paper, qs)
+    assert not np.any(red.singular) and not np.any(ss.singular)
+    w = np.asarray(measure(red))
+    w_fast, ok_fast = _fast_route(paper, qs)
+    assert ok_fast.all()
+    # conditioning ~2 eps / (pivot ratio ~4e-7) near the lock: ~1e-9 relative, asserted 1e-7
+    np.testing.assert_allclose(w, w_fast, rtol=1e-7)
+    np.testing.assert_allclose(w, np.asarray(measure(ss)), rtol=1e-7)
+    for k in range(len(NEAR)):
+        omega, _, R, _ = oracle.robot_modes(paper, qs[k])
+        np.testing.assert_allclose(red.omega[k], omega, rtol=1e-8)
+        np.testing.assert_allclose(red.residues[k], R, rtol=1e-6, atol=1e-8 * np.abs(R).max())
+    assert np.all(w < 0)
+
+
+def test_truly_singular_flagged(paper):
+    """At a singularity (or inside the thresholds) the configuration is flagged by the reduced
+    and the state-space routes; the fast kernel flags the elbow ones too (it has no lock)."""
+    qs = np.concatenate([AT, AT[: N_CONFIGS - len(AT)]])
+    for modes in (reduced(paper, qs), state_space(paper, qs)):
+        assert np.asarray(modes.singular).all()
+        assert np.isnan(np.asarray(modes.omega)).all()
+    _, ok_fast = _fast_route(paper, AT)
+    elbow = np.array([False, False, True, True, True, True])
+    assert not ok_fast[elbow].any() and ok_fast[~elbow].all()
+
+
+def test_float32_flags_the_wider_lock_band(paper):
+    """float32 flags |d| < ~1e-2 rad around the lock (where its error would exceed ~3e-3) but
+    not the elbow at 1e-3 rad, nor the lock at 5e-2 rad."""
+    r32 = paper.astype(jnp.float32)
+    qs = np.array(
+        [_lock_elbow(np.pi / 2 - 1e-3, None), _lock_elbow(None, np.pi - 1e-3)]
+        + [_lock_elbow(np.pi / 2 - 5e-2, None)] * (N_CONFIGS - 2)
+    )
+    flag = np.asarray(reduced(r32, jnp.asarray(qs, jnp.float32)).singular)
+    assert flag[0] and not flag[1:].any()

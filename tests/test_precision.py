@@ -1,10 +1,12 @@
 """float32 against float64 over 1000 random reachable (tip, arm angle) of the paper robot.
 
-Measured on this sample (README "Precision"), float32 IK + modes + measure vs float64:
-relative error of w median 5e-7, 99th percentile 1.4e-5, max 5.7e-4; of omega max 1.4e-4;
-absolute error of w where |w| < 1e-3 m/N max 1.5e-8 m/N. The tail sits near the shoulder
-gimbal lock, where the error grows like eps32 / rcond(M_aa) (rcond 4.8e-4 for the worst one).
-The bounds asserted here are a few times above those measurements.
+Measured on this sample (LAPACK-free route, racjax.rac.smallmat), float32 IK + modes + measure
+vs float64: relative error of w median 5.6e-7, 99th percentile 1.2e-5, max 7.3e-4; of omega max
+1.9e-4; absolute error of w where |w| < 1e-3 m/N max 1.6e-8 m/N. The tail sits near the
+shoulder gimbal lock, where the error grows like ~2 eps32 / (min LDL^T pivot / max diagonal of
+M_aa) (that ratio is 3.7e-4 for the worst one, above the float32 threshold 1e-4; the task-space
+mobility ratio of the Jacobian test is at least 0.076). The bounds asserted here are a few
+times above those measurements.
 """
 
 import jax
@@ -13,7 +15,7 @@ import numpy as np
 import pytest
 
 import racjax
-from racjax.rac.modal import partition, run_after, singularity_thresholds
+from racjax.rac.modal import partition, singularity_thresholds
 
 N = 1000
 
@@ -22,19 +24,20 @@ def _evaluate(robot, tip, psi):
     q, ok = racjax.arm_angle_ik(robot, tip, psi)
     modes = racjax.modal_analysis(robot, q)
     blocks = partition(robot, q)
-    # chain the LAPACK calls by data dependency: independent batched LAPACK kernels in one
-    # program can deadlock jaxlib's CPU runtime (README "Troubleshooting")
-    ev = jnp.linalg.eigvalsh(run_after(blocks.M_aa, modes.omega))
-    sv = jnp.linalg.svd(run_after(blocks.J_v, ev), compute_uv=False)
-    return (
-        q,
-        ok,
-        racjax.measure_from_modes(modes),
-        modes.omega,
-        modes.singular,
-        ev[0] / ev[-1],
-        sv[-1] / sv[0],
-    )
+    return q, ok, racjax.measure_from_modes(modes), modes.omega, modes.singular, blocks
+
+
+def _ratios(blocks):
+    """The two singularity tests' ratios, in NumPy float64 (independent of racjax.rac.smallmat):
+    (min LDL^T pivot / max diagonal of M_aa, sigma_min / sigma_max of L^-1 J_v^T)."""
+    M = np.asarray(blocks.M_aa, np.float64)
+    J = np.asarray(blocks.J_v, np.float64)
+    L = np.linalg.cholesky(M)  # pivots of L D L^T: squares of the Cholesky diagonal
+    piv = np.diagonal(L, axis1=1, axis2=2) ** 2
+    mass = piv.min(1) / np.diagonal(M, axis1=1, axis2=2).max(1)
+    Y = np.linalg.solve(L, np.swapaxes(J, 1, 2))
+    sv = np.linalg.svd(Y, compute_uv=False)
+    return mass, sv[:, -1] / sv[:, 0]
 
 
 evaluate = jax.jit(jax.vmap(_evaluate, in_axes=(None, 0, 0)))
@@ -48,11 +51,10 @@ def sample(paper):
     tips = np.array([0.2, 0.0, 0.0]) + d
     psi = rng.uniform(-np.pi, np.pi, N)
     r32 = paper.astype(jnp.float32)
-    out64 = [np.asarray(x) for x in evaluate(paper, jnp.asarray(tips), jnp.asarray(psi))]
-    out32 = [
-        np.asarray(x)
-        for x in evaluate(r32, jnp.asarray(tips, jnp.float32), jnp.asarray(psi, jnp.float32))
-    ]
+    res64 = evaluate(paper, jnp.asarray(tips), jnp.asarray(psi))
+    res32 = evaluate(r32, jnp.asarray(tips, jnp.float32), jnp.asarray(psi, jnp.float32))
+    out64 = [np.asarray(x) for x in res64[:5]] + list(_ratios(res64[5]))
+    out32 = [np.asarray(x) for x in res32[:5]] + list(_ratios(res32[5]))
     return out64, out32
 
 

@@ -54,7 +54,7 @@ from . import smallmat
 #   The threshold is where that error would exceed ~5e-7 (float64: ratio 1e-9, |d| < 5e-5 rad
 #   flagged) or ~3e-3 (float32: ratio 1e-4, |d| < 1.6e-2 rad flagged; float32 at 1e-5, the
 #   former value, gave errors of 1e-2 and above). The random reachable sample of
-#   tests/test_precision.py stays above 4e-4 (checked there with margin), so ordinary
+#   tests/test_precision.py stays above 3.7e-4 (checked there), so ordinary
 #   workspace is not flagged in either precision.
 # * Jacobian test, sigma_min / sigma_max of the task-space mobility (sqrt of the eigenvalues of
 #   R_0 = J_v M_aa^-1 J_v^T): 0.61 d at a distance d from the straight elbow, independent of
