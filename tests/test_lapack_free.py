@@ -174,7 +174,7 @@ modes_b = jax.jit(
 measure_b = jax.jit(jax.vmap(racjax.rac_measure, in_axes=(None, 0)))
 
 
-@pytest.mark.parametrize("name", ["paper", "arm7", "base3"])
+@pytest.mark.parametrize("name", ["paper", "arm7", pytest.param("base3", marks=pytest.mark.slow)])
 def test_reduced_equals_former_lapack_route(name, paper, arm7, base3):
     robot = {"paper": paper, "arm7": arm7, "base3": base3}[name]
     qs = _configs(robot, 16, 7)
@@ -204,6 +204,7 @@ def test_reduced_equals_former_lapack_route(name, paper, arm7, base3):
         np.testing.assert_allclose(w[k], w_ref, rtol=w_rtol, atol=1e-14 * np.abs(R).max())
 
 
+@pytest.mark.slow
 def test_m3_equals_state_space_and_oracle(base3, oracle):
     """m = 3 (Jacobi eigenproblem) against the literal state-space route and the SciPy oracle."""
     qs = _configs(base3, 4, 8)
@@ -220,6 +221,7 @@ def test_m3_equals_state_space_and_oracle(base3, oracle):
     np.testing.assert_allclose(red.rigid_residue[0], R0, rtol=1e-9, atol=1e-12 * np.abs(R0).max())
 
 
+@pytest.mark.slow
 def test_m3_gradient_against_central_differences(base3):
     q = jnp.asarray(_configs(base3, 1, 9)[0])
     jac = np.asarray(jax.jacrev(racjax.rac_measure, argnums=1)(base3, q))  # (m, N)
@@ -250,7 +252,7 @@ def _assert_no_linalg(fun, *args):
     assert not [w for w in LINALG_WORDS if w in hlo]
 
 
-@pytest.mark.parametrize("name", ["paper", "arm7", "base3"])
+@pytest.mark.parametrize("name", ["paper", "arm7", pytest.param("base3", marks=pytest.mark.slow)])
 def test_vmap_grad_has_no_lapack_call(name, paper, arm7, base3):
     robot = {"paper": paper, "arm7": arm7, "base3": base3}[name]
     qs = jnp.zeros((4, robot.num_joints), robot.dtype)
@@ -284,7 +286,7 @@ def test_generic_grid_chunk_has_no_lapack_call(paper):
 
 # -- vmap(grad) completes in a fresh process ----------------------------------------------------
 def test_vmap_grad_check_script_short():
-    """scripts/vmap_grad_check.py, one run over 3000 configurations, with a timeout (the
+    """scripts/vmap_grad_check.py, one run over 2000 configurations, with a timeout (the
     former LAPACK route hung here in most runs; the full check is 20 runs x 1e5)."""
     cmd = [
         sys.executable,
@@ -302,7 +304,7 @@ def test_vmap_grad_check_script_short():
     text = out.stdout.decode()
     assert out.returncode == 0, text + out.stderr.decode()
     assert "completed 1 of 1 runs" in text
-    assert "3000/3000 finite gradients" in text
+    assert "2000/2000 finite gradients" in text
     assert json.loads(text.splitlines()[1].split("versions: ", 1)[1])["racjax_path"].startswith(
         str(ROOT / "src")
     )

@@ -38,8 +38,9 @@ Singular flags (the fast and generic routes differ only here; see :func:`fast_ch
     * unreachable tip: same strict test as :func:`racjax.arm_angle_ik`;
     * J_v rank deficiency (straight or folded elbow): sigma_min/sigma_max of J_v in the
       coordinates above <= the Jacobian threshold of :func:`racjax.rac.modal.singularity_thresholds`
-      (by precision); the generic route measures J_v in Euler-rate coordinates, so the two
-      flags differ in a thin band at the workspace boundary;
+      (by precision); the generic route tests the mass-weighted J_v (the task-space
+      mobility, see :func:`racjax.rac.modal.singularity_flag`), so the two flags differ in a
+      thin band at the workspace boundary;
     * M_aa degenerate (only for pathological inertias): smallest LDL^T pivot <=
       the mass threshold of the same function x largest diagonal entry;
     * NOT the Euler gimbal lock of the shoulder joints, which the generic route flags (there its
