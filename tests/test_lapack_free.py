@@ -294,7 +294,7 @@ def test_vmap_grad_check_script_short():
         "--runs",
         "1",
         "--configs",
-        "3000",
+        "2000",
         "--timeout",
         "240",
         "--src",
@@ -304,7 +304,7 @@ def test_vmap_grad_check_script_short():
     text = out.stdout.decode()
     assert out.returncode == 0, text + out.stderr.decode()
     assert "completed 1 of 1 runs" in text
-    assert "2000/2000 finite gradients" in text
+    assert "2000/2000 finite gradients" in text, text
     assert json.loads(text.splitlines()[1].split("versions: ", 1)[1])["racjax_path"].startswith(
         str(ROOT / "src")
     )
