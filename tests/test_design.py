@@ -110,7 +110,9 @@ def test_per_tip_and_mean_agree(paper, optimum):
     mean = optimal_measure_grad(paper, TIPS, optimum.arm_angle)
     per = optimal_measure_grad(paper, TIPS, optimum.arm_angle, reduce="none")
     assert per.measure.shape == (3,) and per.grad.link_mass.shape == (3, paper.num_joints)
-    np.testing.assert_allclose(np.asarray(per.measure), optimum.measure, rtol=1e-14)
+    # generic route (per) vs the resolver's fused kernel (optimum): two factorisations, equal to
+    # rounding; w = -2.6e-4 m/N at the first tip is small against |c||b| (measured 1.7e-14)
+    np.testing.assert_allclose(np.asarray(per.measure), optimum.measure, rtol=1e-13)
     for a, b in zip(jax.tree_util.tree_leaves(mean.grad), jax.tree_util.tree_leaves(per.grad)):
         np.testing.assert_allclose(
             np.asarray(a), np.asarray(b).mean(axis=0), rtol=1e-12, atol=1e-300
