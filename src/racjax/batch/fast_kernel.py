@@ -50,6 +50,8 @@ Singular flags (the fast and generic routes differ only here; see :func:`fast_ch
 
 from __future__ import annotations
 
+from typing import Any, NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -90,10 +92,6 @@ def _const_vec(x):
     return tuple(x[i] for i in range(3))
 
 
-def _const_mat(M):
-    return tuple(tuple(M[i, j] for j in range(3)) for i in range(3))
-
-
 def fast_path_reason(robot: Robot) -> str | None:
     """None when :func:`fast_chunk` applies to ``robot``, else a sentence saying why not."""
     if len(robot.arm_joints) != 4:
@@ -115,7 +113,71 @@ def fast_path_reason(robot: Robot) -> str | None:
 # robot constants (tip independent; traced, so gradients w.r.t. robot leaves still flow)
 
 
-def _robot_constants(robot: Robot) -> dict:
+class ArmConstants(NamedTuple):
+    """Tip-independent constants of a shoulder-elbow arm for the fused kernel (traced leaves, so
+    gradients with respect to the robot's leaves flow through them)."""
+
+    s: jax.Array  #: (3,) shoulder centre s at the passive rest, world, m
+    M_pp_base: jax.Array  #: (m, m) passive-block inertia of the base links alone, kg m^2
+    Omega: jax.Array  #: (m, 3) passive joint axes, world
+    V: jax.Array  #: (m, 3) velocity of s per unit passive rate, m/rad
+    u0: jax.Array  #: (3,) elbow origin in the upper-arm frame (upper arm vector), m
+    l2: jax.Array  #: () upper-arm length, m
+    l3: jax.Array  #: () forearm length, m
+    along: jax.Array  #: () elbow-IK constant (a_e.u_e)(a_e.f0), m^2
+    A_over_rho: jax.Array  #: () elbow-IK constant A / rho
+    B_over_rho: jax.Array  #: () elbow-IK constant B / rho
+    rho: jax.Array  #: () elbow-IK constant sqrt(A^2 + B^2), m^2
+    F: tuple[
+        jax.Array, jax.Array, jax.Array
+    ]  #: 3 x (3, 3): forearm rotation F(q5) = F0 + cos q5 F1 + sin q5 F2
+    f0: jax.Array  #: (3,) tip in the forearm frame, m
+    a_u: jax.Array  #: (3,) elbow axis in upper-arm axes
+    m_u: jax.Array  #: () upper-arm mass, kg
+    m_f: jax.Array  #: () forearm mass, kg
+    c_u: jax.Array  #: (3,) upper-arm centre of mass, upper-arm frame, m
+    I_uu: jax.Array  #: (3, 3) upper-arm inertia about s, kg m^2
+    c_f: jax.Array  #: (3,) forearm centre of mass, forearm frame, m
+    I_f: jax.Array  #: (3, 3) forearm inertia about its centre of mass, kg m^2
+    Ifa: jax.Array  #: (3,) I_f a_e, kg m^2
+    t_f0: jax.Array  #: (3,) forearm CoM velocity per unit elbow rate, forearm axes, m/rad
+    m55: jax.Array  #: () elbow diagonal of the active inertia, kg m^2
+    stiffness: jax.Array  #: (m,) passive stiffness, N m/rad
+
+
+class TipFrame(NamedTuple):
+    """Per-tip quantities of the fused kernel; every entry (B,) or nested tuples of (B,).
+
+    n, u, v: the circle basis of the arm angle (world); n_u, u_u, v_u: the same in upper-arm axes;
+    r_u: the tip relative to s in upper-arm axes (m); H: J_v M_aa^-1 C_V (3 x 3); A: the arm's
+    articulated inertia at s (3 x 3, kg); ok: reachable and regular; reachable: within reach.
+    """
+
+    n: Any
+    u: Any
+    v: Any
+    n_u: Any
+    u_u: Any
+    v_u: Any
+    r_u: Any
+    H: Any
+    A: Any
+    ok: Any
+    reachable: Any
+
+
+class TipCoefficients(NamedTuple):
+    """Per-tip coefficients of the per-(tip, psi) inputs (see :func:`tip_coefficients`); a pytree
+    whose leaves all have the leading tip axis (B,)."""
+
+    c: Any  #: [m][3 (y0, y1, y2)][3 components] of (B,)
+    b: Any  #: the same for b_j
+    S: Any  #: {(i, j), i <= j: 6-tuple of (B,)}: coefficients of the reduced passive mass
+    ok: Any  #: (B,) bool, reachable and regular
+    stiffness: Any  #: (B, m) the robot's stiffness, repeated
+
+
+def _robot_constants(robot: Robot) -> ArmConstants:
     s1, _s2, s3, el = robot.arm_joints
     m = robot.num_passive
     dtype = robot.dtype
@@ -149,43 +211,43 @@ def _robot_constants(robot: Robot) -> dict:
     I_uu = I_u + m_u * (c_u @ c_u * jnp.eye(3, dtype=dtype) - jnp.outer(c_u, c_u))
     c_f, I_f = robot.link_com[el], robot.link_inertia[el]
     t_f0 = jnp.cross(a_e, c_f)  # forearm CoM velocity per unit elbow rate, forearm axes
-    return {
-        "s": s,
-        "M_pp_base": M_pp_base,
-        "Omega": Omega,
-        "V": V,
-        "u0": u0,
-        "l2": l2,
-        "l3": l3,
-        "along": along,
-        "A_over_rho": A / rho,
-        "B_over_rho": B / rho,
-        "rho": rho,
-        "F": (F0, F1, F2),
-        "f0": f0,
-        "a_u": R_e @ a_e,
-        "m_u": m_u,
-        "m_f": m_f,
-        "c_u": c_u,
-        "I_uu": I_uu,
-        "c_f": c_f,
-        "I_f": I_f,
-        "Ifa": I_f @ a_e,
-        "t_f0": t_f0,
-        "m55": m_f * (t_f0 @ t_f0) + a_e @ I_f @ a_e,
-        "stiffness": robot.stiffness,
-    }
+    return ArmConstants(
+        s=s,
+        M_pp_base=M_pp_base,
+        Omega=Omega,
+        V=V,
+        u0=u0,
+        l2=l2,
+        l3=l3,
+        along=along,
+        A_over_rho=A / rho,
+        B_over_rho=B / rho,
+        rho=rho,
+        F=(F0, F1, F2),
+        f0=f0,
+        a_u=R_e @ a_e,
+        m_u=m_u,
+        m_f=m_f,
+        c_u=c_u,
+        I_uu=I_uu,
+        c_f=c_f,
+        I_f=I_f,
+        Ifa=I_f @ a_e,
+        t_f0=t_f0,
+        m55=m_f * (t_f0 @ t_f0) + a_e @ I_f @ a_e,
+        stiffness=robot.stiffness,
+    )
 
 
 # ------------------------------------------------------------------------------------------
 # per-tip stage: IK at psi = 0 and the arm's reduced quantities in upper-arm axes
 
 
-def _per_tip(k: dict, tips: jax.Array):
+def _per_tip(k: ArmConstants, tips: jax.Array) -> TipFrame:
     """Per-tip quantities, every entry of shape (B,). See the module docstring."""
     dtype = tips.dtype
     one = jnp.ones(tips.shape[:1], dtype)
-    s, l2, l3 = k["s"], k["l2"], k["l3"]
+    s, l2, l3 = k.s, k.l2, k.l3
     d = tuple(tips[:, i] - s[i] for i in range(3))
     dist2 = _dot(d, d)
     dist = jnp.sqrt(jnp.where(dist2 > 0, dist2, 1.0))
@@ -211,15 +273,15 @@ def _per_tip(k: dict, tips: jax.Array):
     a = (l2**2 - l3**2 + dist**2) / (2.0 * dist)
     h = jnp.sqrt(jnp.maximum(l2**2 - a**2, 0.0))
     # Elbow angle without transcendental functions: q5 = atan2(B, A) - acos(x).
-    x = jnp.clip((0.5 * (dist**2 - l2**2 - l3**2) - k["along"]) / k["rho"], -1.0, 1.0)
+    x = jnp.clip((0.5 * (dist**2 - l2**2 - l3**2) - k.along) / k.rho, -1.0, 1.0)
     sx = jnp.sqrt(jnp.maximum(1.0 - x * x, 0.0))
-    ca, sa = k["A_over_rho"], k["B_over_rho"]
+    ca, sa = k.A_over_rho, k.B_over_rho
     c5 = ca * x + sa * sx
     s5 = sa * x - ca * sx
-    F0, F1, F2 = k["F"]
+    F0, F1, F2 = k.F
     F = tuple(tuple(F0[i, j] + c5 * F1[i, j] + s5 * F2[i, j] for j in range(3)) for i in range(3))
-    u0 = _const_vec(k["u0"])
-    Ff0 = _matvec(F, _const_vec(k["f0"]))
+    u0 = _const_vec(k.u0)
+    Ff0 = _matvec(F, _const_vec(k.f0))
     r_u = _add(u0, Ff0)  # tip relative to s, upper-arm axes
     # Upper-arm axes of the world circle basis: n_u = r_u/|r|, u_u = (h t1 - a t2)/l2 with the
     # body triad t1 = u0/l2, t2 = normalise(r_u - (r_u.t1) t1) (cf. arm_angle_ik's _triad).
@@ -232,10 +294,10 @@ def _per_tip(k: dict, tips: jax.Array):
     v_u = _cross(n_u, u_u)
     r_u = _scale(dist, n_u)  # same point; keeps |r_u| consistent with the stand-in distance
     # Arm inertia about s in upper-arm axes; active coordinates (omega_rel (3), q5_dot).
-    m_u, m_f = k["m_u"], k["m_f"]
-    c_u = _const_vec(k["c_u"])
-    rho_f = _add(u0, _matvec(F, _const_vec(k["c_f"])))  # forearm CoM
-    I_f = k["I_f"]
+    m_u, m_f = k.m_u, k.m_f
+    c_u = _const_vec(k.c_u)
+    rho_f = _add(u0, _matvec(F, _const_vec(k.c_f)))  # forearm CoM
+    I_f = k.I_f
     FI = tuple(
         tuple(sum(F[i][p] * I_f[p, q] for p in range(3)) for q in range(3)) for i in range(3)
     )
@@ -245,21 +307,21 @@ def _per_tip(k: dict, tips: jax.Array):
     rf2 = _dot(rho_f, rho_f)
     I_oo = [
         [
-            k["I_uu"][i, j] + I_fu[i][j] + m_f * ((rf2 if i == j else 0.0) - rho_f[i] * rho_f[j])
+            k.I_uu[i, j] + I_fu[i][j] + m_f * ((rf2 if i == j else 0.0) - rho_f[i] * rho_f[j])
             for j in range(3)
         ]
         for i in range(3)
     ]
-    t_f = _matvec(F, _const_vec(k["t_f0"]))  # forearm CoM velocity per unit elbow rate
+    t_f = _matvec(F, _const_vec(k.t_f0))  # forearm CoM velocity per unit elbow rate
     rxt = _cross(rho_f, t_f)
-    Ifa = _matvec(F, _const_vec(k["Ifa"]))
+    Ifa = _matvec(F, _const_vec(k.Ifa))
     c5o = [m_f * rxt[i] + Ifa[i] for i in range(3)]
     hm = _add(_scale(m_u, c_u), _scale(m_f, rho_f))  # first mass moment about s
     M = [
         [I_oo[0][0], I_oo[0][1], I_oo[0][2], c5o[0]],
         [I_oo[1][0], I_oo[1][1], I_oo[1][2], c5o[1]],
         [I_oo[2][0], I_oo[2][1], I_oo[2][2], c5o[2]],
-        [c5o[0], c5o[1], c5o[2], k["m55"] * one],
+        [c5o[0], c5o[1], c5o[2], k.m55 * one],
     ]
     # C_V (4, 3): coupling of the active coordinates with a translation of s.
     CV = [
@@ -275,7 +337,7 @@ def _per_tip(k: dict, tips: jax.Array):
     bad_mass = ~(piv_min > mass_min * diag_max)  # NaN counts as singular
     X = smallmat.ldl_solve(L, D, CV)  # M^-1 C_V (4, 3)
     # J_v = [-[r_u]_x, j5], j5 = a_u x (r_u - u0) = F (a_e x f0).
-    j5 = _cross(_const_vec(k["a_u"]), Ff0)
+    j5 = _cross(_const_vec(k.a_u), Ff0)
     H = [[None] * 3 for _ in range(3)]  # H = J_v X (3, 3)
     for c in range(3):
         col = _add(_cross((X[0][c], X[1][c], X[2][c]), r_u), _scale(X[3][c], j5))
@@ -296,28 +358,18 @@ def _per_tip(k: dict, tips: jax.Array):
     lam_max = 0.5 * (tr + root)
     bad_jac = ~(lam_min > (jac_min**2) * lam_max)  # no cancellation: det uses alpha
     ok = reachable & ~bad_mass & ~bad_jac
-    return {
-        "n": n,
-        "u": uu,
-        "v": vv,
-        "n_u": n_u,
-        "u_u": u_u,
-        "v_u": v_u,
-        "r_u": r_u,
-        "H": H,
-        "A": Aa,
-        "ok": ok,
-        "reachable": reachable,
-    }
+    return TipFrame(
+        n=n, u=uu, v=vv, n_u=n_u, u_u=u_u, v_u=v_u, r_u=r_u, H=H, A=Aa, ok=ok, reachable=reachable
+    )
 
 
-def _rotating(t: dict, x) -> tuple:
+def _rotating(t: TipFrame, x) -> tuple:
     """(y0, y1, y2): the world vector x (3,) seen in upper-arm axes at arm angle psi is
     y0 + cos(psi) y1 + sin(psi) y2 (the arm turns by +psi about n, so x turns by -psi)."""
-    xn = _dot(x, t["n"])
-    xu = _dot(x, t["u"])
-    xv = _dot(x, t["v"])
-    n_u, u_u, v_u = t["n_u"], t["u_u"], t["v_u"]
+    xn = _dot(x, t.n)
+    xu = _dot(x, t.u)
+    xv = _dot(x, t.v)
+    n_u, u_u, v_u = t.n_u, t.u_u, t.v_u
     y0 = _scale(xn, n_u)
     y1 = _add(_scale(xu, u_u), _scale(xv, v_u))
     y2 = _add(_scale(xv, u_u), _scale(-xu, v_u))
@@ -337,7 +389,7 @@ def _rank_one(c, b):
     return jnp.where(near, -_dot(cx, cx) / jnp.where(near, norms - cb, 1.0), -cb - norms)
 
 
-def tip_coefficients(robot: Robot, tips: jax.Array) -> dict:
+def tip_coefficients(robot: Robot, tips: jax.Array) -> TipCoefficients:
     """Per-tip coefficients of the per-(tip, psi) inputs (module docstring, step 3).
 
     Every per-(tip, psi) input is a trigonometric polynomial of psi with per-tip coefficients:
@@ -350,21 +402,19 @@ def tip_coefficients(robot: Robot, tips: jax.Array) -> dict:
         tips: (B, 3) desired tip positions, world frame, m.
 
     Returns:
-        ``{"c": [m][3 (y0, y1, y2)][3 components]`` arrays (B,), "b": the same, "S": {(i, j), i <= j:
-        6-tuple of (B,) as above}, "ok": (B,) bool (reachable and regular), "stiffness": (B, m)
-        N/m (the robot's, repeated)}: a pytree whose leaves all have the leading tip axis, so
-        ``jax.tree.map(lambda a: a[rows], coef)`` selects tips.
+        :class:`TipCoefficients` (c, b, S, ok, stiffness): a pytree whose leaves all have the
+        leading tip axis, so ``jax.tree.map(lambda a: a[rows], coef)`` selects tips.
     """
     k = _robot_constants(robot)
     t = _per_tip(k, tips)
     m = robot.num_passive
-    Ht, At, r_u = t["H"], t["A"], t["r_u"]
+    Ht, At, r_u = t.H, t.A, t.r_u
     IminusH = [[(1.0 if i == j else 0.0) - Ht[i][j] for j in range(3)] for i in range(3)]
     # Per passive joint j: coefficients (per tip) of c_j, b_j and A V_j in (1, cos, sin).
     cs, bs, Vs, AVs = [], [], [], []
     for j in range(m):
-        Vy = _rotating(t, _const_vec(k["V"][j]))
-        Oy = _rotating(t, _const_vec(k["Omega"][j]))
+        Vy = _rotating(t, _const_vec(k.V[j]))
+        Oy = _rotating(t, _const_vec(k.Omega[j]))
         cs.append([_lin(IminusH, y) for y in Vy])
         bs.append([_add(_cross(oy, r_u), _lin(Ht, vy)) for oy, vy in zip(Oy, Vy)])
         Vs.append(Vy)
@@ -375,18 +425,18 @@ def tip_coefficients(robot: Robot, tips: jax.Array) -> dict:
         for j in range(i, m):
             e = [[_dot(Vs[i][p], AVs[j][q]) for q in range(3)] for p in range(3)]
             S[i, j] = (
-                k["M_pp_base"][i, j] + e[0][0],
+                k.M_pp_base[i, j] + e[0][0],
                 e[0][1] + e[1][0],
                 e[0][2] + e[2][0],
                 e[1][1],
                 e[2][2],
                 e[1][2] + e[2][1],
             )
-    stiffness = jnp.broadcast_to(k["stiffness"], (tips.shape[0], m))
-    return {"c": cs, "b": bs, "S": S, "ok": t["ok"], "stiffness": stiffness}
+    stiffness = jnp.broadcast_to(k.stiffness, (tips.shape[0], m))
+    return TipCoefficients(c=cs, b=bs, S=S, ok=t.ok, stiffness=stiffness)
 
 
-def psi_stage(coef: dict, cos_psi: jax.Array, sin_psi: jax.Array, eig: str = "auto"):
+def psi_stage(coef: TipCoefficients, cos_psi: jax.Array, sin_psi: jax.Array, eig: str = "auto"):
     """RAC measure from per-tip coefficients at arm angles given by their cos and sin.
 
     Args:
@@ -401,10 +451,10 @@ def psi_stage(coef: dict, cos_psi: jax.Array, sin_psi: jax.Array, eig: str = "au
     Returns:
         (measure (B, Q, m) m/N, omega (B, Q, m) rad/s, valid (B, Q) bool), NaN where not valid.
     """
-    m = len(coef["c"])
+    m = len(coef.c)
     cp, sp = cos_psi, sin_psi
     dtype = jnp.result_type(cp)
-    stiffness = coef["stiffness"][:, None, :]  # (B, 1, m)
+    stiffness = coef.stiffness[:, None, :]  # (B, 1, m)
 
     def expand(y):  # (y0, y1, y2) per tip -> vector of (B, Q)
         y0, y1, y2 = y
@@ -414,11 +464,11 @@ def psi_stage(coef: dict, cos_psi: jax.Array, sin_psi: jax.Array, eig: str = "au
     S = [[None] * m for _ in range(m)]
     for i in range(m):
         for j in range(i, m):
-            e0, e1, e2, e11, e22, e12 = (x[:, None] for x in coef["S"][i, j])
+            e0, e1, e2, e11, e22, e12 = (x[:, None] for x in coef.S[i, j])
             S[i][j] = S[j][i] = e0 + cp * e1 + sp * e2 + c2 * e11 + s2 * e22 + csp * e12
-    c_vec = [expand(coef["c"][j]) for j in range(m)]
-    b_vec = [expand(coef["b"][j]) for j in range(m)]
-    okk = coef["ok"][:, None]
+    c_vec = [expand(coef.c[j]) for j in range(m)]
+    b_vec = [expand(coef.b[j]) for j in range(m)]
+    okk = coef.ok[:, None]
     nan = jnp.asarray(jnp.nan, dtype)
     if m == 1:
         Sv = S[0][0]
