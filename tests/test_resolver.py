@@ -13,7 +13,7 @@ from scipy.optimize import minimize_scalar
 
 import racjax
 from racjax.model.limits import human_like_limits, within_limits
-from racjax.redundancy import resolver
+from racjax.redundancy import resolver, search
 
 N_RANDOM = 115
 PAPER_TIP = [0.2, 0.4, -0.2]
@@ -228,7 +228,7 @@ def test_derivatives_match_jax_grad_hessian_and_fd(paper, ref_fns):
     m = resolver._measure_fn(paper, jnp.asarray(tips), "fast")
     F = lambda p: m(p)[0][..., 0]
     f, g, h, t = (
-        np.asarray(x) for x in jax.jit(lambda p: resolver._derivatives(F, p, 3))(jnp.asarray(psi))
+        np.asarray(x) for x in jax.jit(lambda p: search.derivatives(F, p, 3))(jnp.asarray(psi))
     )
     # F is elementwise, so the gradient of its sum is the vector of per-entry derivatives
     # and its Hessian is diagonal.

@@ -13,17 +13,15 @@ psi (:mod:`racjax.ik.arm_angle`). :func:`best_arm_angle` finds, per tip,
 Method, batched over tips (every step is a fused structure-of-arrays computation), in three
 jitted stages:
 
-1. Bracket: the objective on K equally spaced arm angles (``num_bracket``); the local maxima
-   of that periodic sequence (the ``num_peaks`` highest) and its local minima (the
-   ``num_troughs`` lowest) are the candidates. Refinement: safeguarded Halley iteration for
-   dF/dpsi = 0 inside the bracket [psi_k - h, psi_k + h] around each, started at the vertex of
-   the parabola through the three grid values. Derivatives up to third order come from
-   forward-mode automatic differentiation (nested ``jax.jvp``; for a scalar angle the same
-   numbers as ``jax.grad`` / ``jax.hessian``, tests check that). A step is taken only where
-   F'' < 0 (a maximum; the worst is a maximum of -F) and it lands inside the current bracket,
-   which shrinks with the sign of F'; otherwise the step is a bisection. A candidate has
-   converged after a step below ``xtol`` (rad). This stage runs ``fast_iter`` steps for the
-   first ``SLOTS`` (4) candidates of each tip, as one fixed loop over (tips, slots).
+1. Bracket and refine with the arm-angle search of :mod:`racjax.redundancy.search`: the
+   objective on K equally spaced arm angles (``num_bracket``); the local maxima of that
+   periodic sequence (the ``num_peaks`` highest) and its local minima (the ``num_troughs``
+   lowest) are the candidates. Refinement: safeguarded Halley iteration for dF/dpsi = 0
+   inside the bracket [psi_k - h, psi_k + h] around each, started at the vertex of the
+   parabola through the three grid values, derivatives by nested ``jax.jvp`` (the worst is a
+   maximum of -F). A candidate has converged after a step below ``xtol`` (rad). This stage
+   runs ``fast_iter`` steps for the first ``SLOTS`` (4) candidates of each tip, as one fixed
+   loop over (tips, slots).
 2. Second pass: the candidates beyond the slots (tips with 3 or 4 peaks) and those not yet
    converged continue, flattened to one candidate per row, with early exit, until ``max_iter``
    steps. Stages 1-2 only change how the work is batched: every candidate gets the same
@@ -56,6 +54,7 @@ from ..model.limits import JointLimits, limit_margin, resolve_limits
 from ..model.robot import Robot
 from ..rac.objectives import Objective, as_objective, select, ties
 from ..util.progress import Progress
+from .search import SearchState, largest, local_maxima, neighbours, refine, start
 
 TWO_PI = 2.0 * np.pi
 #: candidate extrema per tip refined in the main pass (most tips have at most 2 peaks and 2
@@ -63,14 +62,6 @@ TWO_PI = 2.0 * np.pi
 SLOTS = 4
 #: candidates per call of the second pass (those not converged after ``fast_iter`` steps)
 REPAIR_BATCH = 1024
-#: bracket width (rad) at which a bisection-only refinement counts as converged (float64; at
-#: least 10 eps pi in lower precision, see _bracket_tol)
-BRACKET_TOL = 1e-12
-
-
-def _bracket_tol(dtype) -> float:
-    """BRACKET_TOL, or the angle resolution near pi where that is coarser (float32)."""
-    return max(BRACKET_TOL, 10.0 * float(jnp.finfo(dtype).eps) * np.pi)
 
 
 class ArmAngleResult(NamedTuple):
@@ -150,96 +141,6 @@ def _measure_fn(robot: Robot, tips: jax.Array, route: str):
     return lambda psi: _measure(robot, route, ctx, psi)
 
 
-# ------------------------------------------------------------------------------------------
-# safeguarded Halley refinement
-
-
-def _derivatives(F, x: jax.Array, order: int = 2) -> tuple:
-    """F(x) and its first ``order`` derivatives for an elementwise F (each output depends on
-    its own x only), by nested forward-mode ``jax.jvp``."""
-    ones = jnp.ones_like(x)
-
-    def differentiate(f):
-        return lambda y: jax.jvp(f, (y,), (ones,))[1]
-
-    out = [F(x)]
-    fun = F
-    for _ in range(order):
-        fun = differentiate(fun)
-        out.append(fun(x))
-    return tuple(out)
-
-
-class _Search(NamedTuple):
-    """State of the safeguarded refinement of candidate extrema, arrays (B, C).
-
-    x: current angle (rad, not wrapped); lo, hi: bracket of the root of F'; done: converged
-    (or not active); iterations: steps taken.
-    """
-
-    x: jax.Array
-    lo: jax.Array
-    hi: jax.Array
-    done: jax.Array
-    iterations: jax.Array
-
-
-def _newton(F, s: _Search, xtol: float, num_iter: int, early_exit: bool = False) -> _Search:
-    """Safeguarded Halley / Newton steps for max F on [lo, hi] (module docstring).
-
-    ``num_iter`` iterations: a fixed fori_loop (no per-iteration reduction over the batch) or,
-    with ``early_exit``, a while_loop that stops once every entry is done. Entries that are
-    done stay put. An entry is done after a step shorter than ``xtol`` (with cubic
-    convergence its error is then far below xtol) or when its bracket is narrower than
-    ``BRACKET_TOL``.
-    """
-
-    def body(_, state):
-        x, lo, hi, done, n = state
-        _, g, h, t = _derivatives(F, x, 3)
-        rise = g > 0
-        lo = jnp.where(rise, x, lo)
-        hi = jnp.where(rise, hi, x)
-        concave = h < 0
-        h_safe = jnp.where(concave, h, -1.0)
-        newton = -g / h_safe
-        # Halley: the Newton step corrected for the curvature of F' (cubic convergence).
-        den = 1.0 + 0.5 * newton * t / h_safe
-        step = jnp.where(den > 0.5, newton / jnp.where(den > 0.5, den, 1.0), newton)
-        xn = x + step
-        # A short step from a concave point has converged even if rounding puts it just
-        # outside the bracket (at the root F' is rounding noise, and XLA may evaluate it in
-        # two fusions with different signs: then the bracket update and the step disagree).
-        small = concave & (jnp.abs(step) <= xtol)
-        use_step = small | (concave & (xn >= lo) & (xn <= hi))
-        finished = small | (hi - lo <= _bracket_tol(x.dtype))
-        xn = jnp.where(use_step, xn, 0.5 * (lo + hi))
-        return _Search(
-            jnp.where(done, x, xn),
-            jnp.where(done, state.lo, lo),
-            jnp.where(done, state.hi, hi),
-            done | finished,
-            n + (~done).astype(jnp.int32),
-        )
-
-    if early_exit:
-        start = s.iterations
-
-        def cond(state):
-            return (jnp.max(state.iterations - start) < num_iter) & ~jnp.all(state.done)
-
-        return jax.lax.while_loop(cond, lambda st: body(0, st), s)
-    return jax.lax.fori_loop(0, num_iter, body, s)
-
-
-def _parabola_vertex(fm, f0, fp, h):
-    """Offset (within (-h, h)) of the vertex of the parabola through (-h, fm), (0, f0), (h, fp)."""
-    den = fm - 2.0 * f0 + fp
-    off = 0.5 * h * (fm - fp) / jnp.where(den < 0, den, -1.0)
-    ok = (den < 0) & jnp.isfinite(off)
-    return jnp.where(ok, jnp.clip(off, -0.9 * h, 0.9 * h), 0.0)
-
-
 def _feasibility(robot: Robot, limits: JointLimits, tips: jax.Array, psi: jax.Array):
     """Limit margin (B, Q) (best of the two joint branches) and the feasible branch's q."""
     ik = jax.vmap(
@@ -261,23 +162,6 @@ def _take(x, idx):
 def _take_rows(x, idx):
     """x (B, K) at indices idx (B, Q) -> (B, Q)."""
     return jnp.take_along_axis(x, idx, axis=1)
-
-
-def _largest(values: jax.Array, n: int):
-    """The n largest entries of each row of values (B, K), descending: (values, indices),
-    both (B, n); -inf values where a row has fewer finite entries.
-
-    Repeated argmax: for the few entries needed here several times cheaper than
-    ``jax.lax.top_k`` on XLA:CPU (measured: 0.11 vs 1.9 us per row of 24 for n = 4).
-    """
-    col = jnp.arange(values.shape[1])[None, :]
-    vals, idx = [], []
-    for _ in range(n):
-        i = jnp.argmax(values, axis=1)
-        vals.append(_take(values, i))
-        idx.append(i)
-        values = jnp.where(col == i[:, None], -jnp.inf, values)
-    return jnp.stack(vals, 1), jnp.stack(idx, 1)
 
 
 # ------------------------------------------------------------------------------------------
@@ -331,20 +215,17 @@ def _bracket_and_refine(
     w_grid, om_grid, good_grid = _measure(robot, route, ctx, grid)
     f_grid = objective.primary(w_grid)
     f_grid = jnp.where(jnp.isnan(f_grid), -jnp.inf, f_grid)
-    f_prev, f_next = jnp.roll(f_grid, 1, axis=1), jnp.roll(f_grid, -1, axis=1)
-    is_peak = (f_grid >= f_prev) & (f_grid > f_next) & (f_grid > -jnp.inf)
-    peak_val, peak_idx = _largest(jnp.where(is_peak, f_grid, -jnp.inf), P)
-    is_trough = (f_grid <= f_prev) & (f_grid < f_next) & (f_grid > -jnp.inf)
-    trough_val, trough_idx = _largest(jnp.where(is_trough, -f_grid, -jnp.inf), NW)
+    is_peak = local_maxima(f_grid)
+    peak_val, peak_idx = largest(jnp.where(is_peak, f_grid, -jnp.inf), P)
+    # minima of the valid samples (-f = +inf at invalid ones: their neighbours are no minima)
+    is_trough = local_maxima(-f_grid) & (f_grid > -jnp.inf)
+    trough_val, trough_idx = largest(jnp.where(is_trough, -f_grid, -jnp.inf), NW)
     idx = jnp.concatenate([peak_idx, trough_idx], axis=1)  # (B, C)
     active = jnp.concatenate([peak_val, trough_val], axis=1) > -jnp.inf
     sign = jnp.concatenate([jnp.ones(P, dtype), -jnp.ones(NW, dtype)])[None, :]
-    f0 = sign * _take_rows(f_grid, idx)
-    fm = sign * _take_rows(f_grid, (idx - 1) % K)
-    fp = sign * _take_rows(f_grid, (idx + 1) % K)
+    fm, f0, fp = (sign * f for f in neighbours(f_grid, idx))
     centre = grid[0][idx]
-    x0 = centre + _parabola_vertex(fm, f0, fp, h)
-    search = _Search(x0, centre - h, centre + h, ~active, jnp.zeros(x0.shape, jnp.int32))
+    search = start(fm, f0, fp, centre, h, done=~active)
     # The first S active candidates of each tip are refined in S slots (a fixed loop over
     # (B, S)); the others (tips with more than S extrema: few) are left to stage 2.
     S = min(num_slots, P + NW)
@@ -352,13 +233,13 @@ def _bracket_and_refine(
     rank = jnp.cumsum(active, axis=1) - 1
     slot = jnp.stack([jnp.argmax(active & (rank == k), axis=1) for k in range(S)], 1)
     used = jnp.arange(S)[None, :] < count[:, None]
-    sub = _Search(*(jnp.take_along_axis(a, slot, axis=1) for a in search))
+    sub = SearchState(*(jnp.take_along_axis(a, slot, axis=1) for a in search))
     sub = sub._replace(done=sub.done | ~used)
     slot_sign = jnp.take_along_axis(jnp.broadcast_to(sign, active.shape), slot, axis=1)
-    sub = _newton(_objective_of(objective, robot, route, ctx, slot_sign), sub, xtol, num_iter)
+    sub = refine(_objective_of(objective, robot, route, ctx, slot_sign), sub, xtol, num_iter)
     rows = jnp.arange(tips.shape[0])[:, None]
     dest = jnp.where(used, slot, P + NW)  # out of range: dropped
-    search = _Search(*(a.at[rows, dest].set(b, mode="drop") for a, b in zip(search, sub)))
+    search = SearchState(*(a.at[rows, dest].set(b, mode="drop") for a, b in zip(search, sub)))
     take = lambda a: jnp.take_along_axis(a, idx[..., None], axis=1)
     return {
         "ctx": ctx,
@@ -378,7 +259,7 @@ def _bracket_and_refine(
 def _continue_refinement(
     robot: Robot,
     ctx,
-    search: _Search,
+    search: SearchState,
     sign,
     rows,
     cols,
@@ -387,15 +268,15 @@ def _continue_refinement(
     route: str,
     objective: Objective,
     xtol: float,
-) -> _Search:
+) -> SearchState:
     """Stage 2: up to ``num_iter`` (traced) more steps (early exit) for the candidates
     (rows, cols) (n,) of ``search`` (B, C), one candidate per row; returns the updated (B, C)
     state. Repeated (row, col) pairs (padding) are allowed: they compute the same values."""
     sub_ctx = jax.tree.map(lambda a: a[rows], ctx)
-    sub = _Search(*(a[rows, cols][:, None] for a in search))
+    sub = SearchState(*(a[rows, cols][:, None] for a in search))
     F = _objective_of(objective, robot, route, sub_ctx, sign[0, cols][:, None])
-    sub = _newton(F, sub, xtol, num_iter, early_exit=True)
-    return _Search(*(a.at[rows, cols].set(b[:, 0]) for a, b in zip(search, sub)))
+    sub = refine(F, sub, xtol, num_iter, early_exit=True)
+    return SearchState(*(a.at[rows, cols].set(b[:, 0]) for a, b in zip(search, sub)))
 
 
 def _repair(
@@ -522,7 +403,7 @@ def _select(
     feas_grid = marg_grid >= 0
     change = feas_grid != jnp.roll(feas_grid, -1, axis=1)  # between k and k + 1
     score = jnp.maximum(f_grid, jnp.roll(f_grid, -1, axis=1))
-    _, bidx = _largest(jnp.where(change, score, -jnp.inf), min(num_boundaries, K))
+    _, bidx = largest(jnp.where(change, score, -jnp.inf), min(num_boundaries, K))
     b_ok = _take_rows(change, bidx)
     a_lo = grid[0][bidx]
     inside_lo = _take_rows(feas_grid, bidx)  # the feasible end is lo (else hi = lo + h)
