@@ -20,6 +20,7 @@ import scipy.stats
 import racjax
 from racjax.cli.main import main
 from racjax.paper import reproduce as rp
+from racjax.redundancy.search import local_maxima
 
 FIGURES = (
     "fig3_measure",
@@ -124,14 +125,7 @@ def test_newton_refinement_reaches_the_dense_grid_optimum(paper):
     sw = rp.sweep(paper, [tip], 90)
     i = int(np.nanargmax(sw["measure"][0]))
     j = int(np.nanargmin(sw["measure"][0]))
-    psi, w = rp.refine_extrema(
-        paper,
-        [tip, tip],
-        [sw["psi"][i], sw["psi"][j]],
-        [True, False],
-        steps=8,
-        max_step=2 * np.pi / 90,
-    )
+    psi, w = rp.refine_extrema(paper, [tip, tip], sw["measure"][[0, 0]], sw["psi"], [True, False])
     # dense local grids around each refined angle (independent of the Newton steps)
     for k, sign in ((0, 1.0), (1, -1.0)):
         local = psi[k] + np.linspace(-0.02, 0.02, 401)
@@ -165,7 +159,10 @@ def test_spearman_matches_scipy_with_ties():
 
 def test_local_maxima_and_growth_rate():
     v = np.array([0.0, 1.0, 0.0, -1.0, 2.0, 2.0, 1.0, 3.0])
-    assert list(rp.local_maxima(v)) == [1, 5, 7]  # plateau: last index; periodic wrap
+    # plateau: last index; periodic wrap; NaN never a maximum
+    assert list(np.flatnonzero(local_maxima(jnp.asarray(v)))) == [1, 5, 7]
+    v[5] = np.nan
+    assert list(np.flatnonzero(local_maxima(jnp.asarray(v)))) == [1, 4, 7]
     t = np.linspace(0, 1, 2001)
     err = 1e-6 * np.exp(8.0 * t) * (1.5 + np.sin(300 * t)) + 1e-3 * np.exp(-40 * t)
     assert rp.growth_rate(t, err, 2 * np.pi / 300) == pytest.approx(8.0, rel=0.05)

@@ -43,12 +43,15 @@ import numpy as np
 
 from .batch.fast_kernel import fast_chunk, fast_path_reason
 from .batch.grid import resolve_method
-from .ik.arm_angle import arm_angle_ik, wrap_arm_angle
+from .ik.arm_angle import angle_difference, arm_angle_ik, wrap_arm_angle
 from .model.robot import Robot
 from .rac.measure import measure_from_modes
 from .rac.modal import modal_analysis
+from .redundancy.search import largest, local_maxima, neighbours, refine_samples
 
 TWO_PI = 2.0 * np.pi
+#: step tolerance of the sweep route's refinement, rad (that of :func:`racjax.best_arm_angle`)
+XTOL = 1e-7
 
 
 def arm_angle_objective(
@@ -96,41 +99,6 @@ class OptimalMeasure(NamedTuple):
     valid: np.ndarray
 
 
-def _refine_peak(robot: Robot, tip, psi0, curvature0, radius0, steps: int, mode: int, fast: bool):
-    """Safeguarded Newton ascent on the periodic psi from psi0 (trust radius radius0, rad).
-
-    The slope f' comes from forward-mode ``jax.jvp`` (exact); the curvature f'' starts from the
-    sweep's parabola (curvature0) and is then updated by secants of the exact slopes, which
-    keeps the compiled graph first order (order-1.6 convergence instead of 2, same fixed
-    point f' = 0). A step that lowers f is refused and the trust radius shrinks.
-    """
-    one = jnp.ones((), jnp.result_type(psi0))
-
-    def f_df(psi):
-        return jax.jvp(lambda p: arm_angle_objective(robot, tip, p, mode, fast), (psi,), (one,))
-
-    def body(_, state):
-        psi, fv, g, h, radius = state
-        step = jnp.where(h < 0, -g / jnp.where(h < 0, h, -1.0), jnp.sign(g) * radius)
-        step = jnp.clip(step, -radius, radius)
-        cand = wrap_arm_angle(psi + step)
-        fc, gc = f_df(cand)
-        moved = step != 0
-        h_new = jnp.where(moved & jnp.isfinite(gc), (gc - g) / jnp.where(moved, step, 1.0), h)
-        ok = fc >= fv  # False for NaN: never leave the valid set
-        return (
-            jnp.where(ok, cand, psi),
-            jnp.where(ok, fc, fv),
-            jnp.where(ok, gc, g),
-            h_new,
-            jnp.where(ok, radius, 0.25 * radius),
-        )
-
-    f0, g0 = f_df(psi0)
-    psi, fv, *_ = jax.lax.fori_loop(0, steps, body, (psi0, f0, g0, curvature0, radius0))
-    return psi, fv
-
-
 _objective_pairs = jax.jit(
     jax.vmap(arm_angle_objective, in_axes=(None, 0, 0, None, None)), static_argnums=(3, 4)
 )
@@ -155,13 +123,20 @@ def objective_on_pairs(
 
 
 @partial(jax.jit, static_argnames=("steps", "mode", "fast"))
-def _refine_batch(robot: Robot, tips, psi0, curvature0, radius, steps: int, mode: int, fast: bool):
-    """Refine starts psi0 (B, S) with curvatures (B, S) for tips (B, 3) -> (psi, f) (B, S)."""
+def _refine_batch(
+    robot: Robot, tips, fm, f0, fp, centre, h, steps: int, mode: int, fast: bool
+) -> tuple[jax.Array, jax.Array]:
+    """The arm-angle search (:func:`racjax.redundancy.search.refine_samples`) of sampled peaks:
+    tips (B, 3) m; grid samples fm, f0, fp (B, S) m/N around centre (B, S) rad with spacing h
+    rad -> (psi (B, S) rad, not wrapped; w (B, S) m/N)."""
     per_start = jax.vmap(
-        lambda tip, p0, c0: _refine_peak(robot, tip, p0, c0, radius, steps, mode, fast),
-        in_axes=(None, 0, 0),
+        lambda tip, psi: arm_angle_objective(robot, tip, psi, mode, fast), in_axes=(None, 0)
     )
-    return jax.vmap(per_start)(tips, psi0, curvature0)
+    xtol = max(XTOL, float(np.sqrt(np.finfo(robot.dtype).eps)))
+    r = refine_samples(
+        lambda psi: jax.vmap(per_start)(tips, psi), fm, f0, fp, centre, h, xtol=xtol, num_iter=steps
+    )
+    return r.x, r.f
 
 
 def optimal_measure(
@@ -169,25 +144,28 @@ def optimal_measure(
     tips,
     *,
     num_angles: int = 180,
-    newton_steps: int = 12,
+    newton_steps: int = 60,
     mode: int = 0,
     chunk: int = 16,
     method: str = "resolver",
 ) -> OptimalMeasure:
     """Best arm angle and best measure w* per tip.
 
-    ``method="resolver"`` (default): :func:`racjax.best_arm_angle` (bracket + Newton/Halley, fast
-    kernel; objective mode 0 only, so ``mode`` must be 0 there). ``method="sweep"``: the independent
-    route of this module, kept as a cross-check: the sweep samples w over ``num_angles`` arm angles;
-    its best sample and its best other local maximum are refined by Newton steps on psi (slopes by
-    ``jax.jvp``); the higher of the two refined peaks is the optimum, the other the second peak.
+    ``method="resolver"`` (default): :func:`racjax.best_arm_angle` (objective mode 0 only, so
+    ``mode`` must be 0 there; another mode takes the sweep route). ``method="sweep"``: the
+    measure of mode ``mode`` sampled on ``num_angles`` arm angles (through
+    :func:`objective_on_pairs`), its two highest local maxima refined by the same arm-angle
+    search as the resolver's (:mod:`racjax.redundancy.search`). For mode 0 it is a slower route
+    to the same numbers (a finer bracket, batched per tip instead of the resolver's fused
+    stages; results agree to the search's tolerance, tests check that); it is the route for
+    ``mode`` > 0. Independent checks of the optimum are in the tests (dense sweeps, SciPy).
 
     Args:
         robot: a model with an arm-angle IK.
         tips: (T, 3) tip positions, m, world frame.
         num_angles: sweep resolution over [-pi, pi) (peaks narrower than 2 pi / num_angles may
             be missed).
-        newton_steps: Newton (secant-curvature) iterations per peak.
+        newton_steps: most refinement (safeguarded Halley) steps per peak; most peaks need 3.
         mode: the mode whose measure is maximised (0 = lowest natural frequency).
         chunk: tips per jitted refinement call (padded to it: one compilation for all sizes).
         method: ``"resolver"`` or ``"sweep"`` (above).
@@ -197,6 +175,8 @@ def optimal_measure(
     """
     tips = np.asarray(tips, dtype=np.float64).reshape(-1, 3)
     _check_mode(robot, mode)
+    if method not in ("resolver", "sweep"):
+        raise ValueError(f"method must be 'resolver' or 'sweep', got {method!r}")
     if method == "resolver" and mode == 0:
         from .redundancy.resolver import best_arm_angle
 
@@ -209,8 +189,6 @@ def optimal_measure(
             np.where(second, r.second_measure, np.nan),
             np.asarray(r.valid, bool),
         )
-    if method not in ("resolver", "sweep"):
-        raise ValueError(f"method must be 'resolver' or 'sweep', got {method!r}")
     T, K = tips.shape[0], int(num_angles)
     if K < 3:
         raise ValueError(f"num_angles must be >= 3, got {num_angles}")
@@ -218,39 +196,27 @@ def optimal_measure(
     step = TWO_PI / K
     w = objective_on_pairs(robot, np.repeat(tips, K, axis=0), np.tile(grid, T), mode)
     w = w.reshape(T, K)
-    w = np.where(np.isnan(w), -np.inf, w)
-    # local maxima of the periodic sampled curve: the best sample and the best other peak
-    before, after = np.roll(w, 1, axis=1), np.roll(w, -1, axis=1)
-    peak = (w >= before) & (w > after) & np.isfinite(w)
-    rows = np.arange(T)
-    k1 = np.argmax(w, axis=1)
-    other = np.where(peak & (np.arange(K) != k1[:, None]), w, -np.inf)
-    k2 = np.argmax(other, axis=1)
-    has2 = np.isfinite(other[rows, k2])
-    k = np.stack([k1, k2], axis=1)
-    with np.errstate(invalid="ignore"):
-        curv = (
-            w[rows[:, None], (k + 1) % K] - 2.0 * w[rows[:, None], k] + w[rows[:, None], k - 1]
-        ) / step**2
-    curv = np.where(np.isfinite(curv), curv, 0.0)
+    w = jnp.asarray(np.where(np.isnan(w), -np.inf, w))
+    # the two highest local maxima of the periodic sampled curve (-inf where absent)
+    _, k = largest(jnp.where(local_maxima(w), w, -jnp.inf), 2)
+    fm, f0, fp = (np.asarray(x) for x in neighbours(w, k))
     fast = use_fast(robot)
     psi, f = _in_chunks(
-        lambda t, p, c: _refine_batch(robot, t, p, c, step, newton_steps, mode, fast),
+        lambda t, *a: _refine_batch(robot, t, *a, step, int(newton_steps), mode, fast),
         robot,
         chunk,
         tips,
-        grid[k],
-        curv,
+        fm,
+        f0,
+        fp,
+        grid[np.asarray(k)],
     )
     psi, f = np.asarray(psi), np.asarray(f)
     f = np.where(np.isnan(f), -np.inf, f)
-    f[:, 1] = np.where(has2, f[:, 1], -np.inf)
     order = np.argsort(-f, axis=1, kind="stable")  # refinement may reorder near-equal peaks
     psi, f = np.take_along_axis(psi, order, 1), np.take_along_axis(f, order, 1)
     valid = np.isfinite(f[:, 0])
-    has2 = np.isfinite(f[:, 1]) & (
-        np.abs(np.angle(np.exp(1j * (psi[:, 1] - psi[:, 0])))) > 0.5 * step
-    )
+    has2 = np.isfinite(f[:, 1]) & (np.abs(angle_difference(psi[:, 1] - psi[:, 0])) > 0.5 * step)
     nan = np.nan
     return OptimalMeasure(
         np.where(valid, wrap_arm_angle(psi[:, 0]), nan),

@@ -10,7 +10,8 @@ a tip; the paper plots theta4 on the other shoulder branch, so its axis is
 ``paper theta4 = canonical theta4 + pi (mod 2 pi)`` (:func:`paper_theta4`). For the example tips
 theta4 is a strictly increasing function of psi, so a psi sweep traces the paper's theta4 axis
 once. The best (worst) configuration is the maximum (minimum) of w on a dense psi sweep
-(:func:`racjax.measure_on_grid`) refined by Newton steps in psi with ``jax.grad``.
+(:func:`racjax.measure_on_grid`) refined by the arm-angle search of
+:mod:`racjax.redundancy.search` (safeguarded Halley steps, as in :func:`racjax.best_arm_angle`).
 """
 
 from __future__ import annotations
@@ -27,11 +28,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..batch.grid import measure_on_grid
+from ..design import arm_angle_objective, objective_on_pairs, use_fast
 from ..ik.arm_angle import arm_angle_ik, elbow_position, shoulder_frame, wrap_arm_angle
 from ..model.robot import Robot
 from ..model.urdf import paper_config, paper_robot
 from ..rac.measure import rac_measure
 from ..rbd.kinematics import joint_positions
+from ..redundancy.search import local_maxima, neighbours, parabola_vertex, refine_samples
 from ..simulation import (
     closed_loop_eigenvalues,
     max_real_over_gains,
@@ -126,78 +129,50 @@ def sweep(robot: Robot, tips, n: int) -> dict:
     }
 
 
-def _measure_at(robot: Robot, tip: jax.Array, psi: jax.Array) -> jax.Array:
-    q, _ = arm_angle_ik(robot, tip, psi)
-    return rac_measure(robot, q)[0]
-
-
-#: (P, 3) tips, (P,) psi -> (w (P,), dw/dpsi (P,)) by jax.grad, one compilation for all
-_value_and_slope = jax.jit(
-    jax.vmap(jax.value_and_grad(_measure_at, argnums=2), in_axes=(None, 0, 0))
-)
-
-#: central-difference step of the curvature d2w/dpsi2 from two gradients, rad
-CURVATURE_STEP = 1e-5
-
-
-def parabolic_vertex(psi: np.ndarray, w: np.ndarray, i: int) -> float:
-    """Arm angle of the vertex of the parabola through samples i-1, i, i+1 (periodic)."""
-    n = w.size
-    a, b, c = w[(i - 1) % n], w[i], w[(i + 1) % n]
-    h = psi[1] - psi[0]
-    den = a - 2 * b + c
-    shift = 0.5 * (a - c) / den if den != 0 and np.isfinite(den) else 0.0
-    return float(psi[i] + h * np.clip(shift, -0.5, 0.5))
+@partial(jax.jit, static_argnames=("steps", "fast"))
+def _refine(robot: Robot, tips, fm, f0, fp, centre, sign, h, steps: int, fast: bool):
+    """The arm-angle search of P sampled extrema: tips (P, 3) m; sign * w samples fm, f0, fp
+    (P, 1) around centre (P, 1) rad, spacing h rad; sign (P, 1) +1 (max) / -1 (min).
+    Returns (psi (P, 1) rad, not wrapped; w (P, 1) m/N)."""
+    w = jax.vmap(lambda tip, psi: arm_angle_objective(robot, tip, psi, 0, fast))
+    xtol = max(1e-7, float(np.sqrt(np.finfo(robot.dtype).eps)))
+    r = refine_samples(
+        lambda x: sign * w(tips, x[:, 0])[:, None], fm, f0, fp, centre, h, xtol=xtol, num_iter=steps
+    )
+    return r.x, sign * r.f
 
 
 def refine_extrema(
-    robot: Robot, tips, psi0, maximise, steps: int = 8, max_step: float = 0.05
+    robot: Robot, tips, samples, psi, maximise, steps: int = 8
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Newton steps on dw/dpsi = 0 for P problems at once; returns (psi (P,) in [0, 2 pi), w (P,)).
+    """The sampled maximum (minimum) of w of P problems, refined by the arm-angle search.
 
-    tips (P, 3) m; psi0 (P,) rad; maximise (P,) bool (False: minimise). The slope is
-    ``jax.grad`` of the measure through the arm-angle IK, the curvature a central difference of
-    two slopes. A Newton step is used where the curvature has the sign of the wanted extremum,
-    else a small slope step; steps are clipped to ``max_step`` and halved (up to 10 times)
-    while they make w worse, so no result is worse than its start.
+    tips (P, 3) m; samples (P, n) w (mode 1, m/N, NaN where invalid) on the equally spaced
+    arm angles psi (n,) rad of a :func:`sweep`; maximise (P,) bool (False: minimise). ``steps``:
+    most safeguarded Halley steps of :func:`racjax.redundancy.search.refine_samples` (0: the
+    vertex of the parabola through the three samples around the sampled extremum). Never worse
+    than the best sample. Returns (psi (P,) in [0, 2 pi) rad, w (P,) m/N).
     """
-    tips = jnp.asarray(np.asarray(tips, np.float64).reshape(-1, 3))
-    psi = np.asarray(psi0, np.float64).copy()
-    sign = np.where(np.asarray(maximise), 1.0, -1.0)
-    w, d1 = (np.asarray(x) for x in _value_and_slope(robot, tips, jnp.asarray(psi)))
-    for _ in range(steps):
-        h = CURVATURE_STEP
-        _, dp = _value_and_slope(robot, tips, jnp.asarray(psi + h))
-        _, dm = _value_and_slope(robot, tips, jnp.asarray(psi - h))
-        d2 = (np.asarray(dp) - np.asarray(dm)) / (2 * h)
-        newton = sign * d2 < 0
-        step = np.where(
-            newton, -d1 / np.where(d2 == 0, 1.0, d2), sign * np.sign(d1) * max_step / 10
-        )
-        step = np.clip(step, -max_step, max_step)
-        accepted = np.zeros(psi.shape, bool)
-        for _ in range(10):
-            w_new, d1_new = (
-                np.asarray(x) for x in _value_and_slope(robot, tips, jnp.asarray(psi + step))
-            )
-            better = ~accepted & (sign * (w_new - w) >= -1e-18)
-            psi = np.where(better, psi + step, psi)
-            w = np.where(better, w_new, w)
-            d1 = np.where(better, d1_new, d1)
-            accepted |= better
-            if accepted.all():
-                break
-            step = np.where(accepted, step, 0.5 * step)
-        if np.all(np.abs(np.where(accepted, step, 0.0)) < 1e-12):
-            break
-    return wrap_arm_angle(psi), w
-
-
-def local_maxima(values: np.ndarray) -> np.ndarray:
-    """Indices of the local maxima of a periodic sequence (a plateau counts once, last index)."""
-    v = np.where(np.isfinite(values), values, -np.inf)
-    left, right = np.roll(v, 1), np.roll(v, -1)
-    return np.flatnonzero((v >= left) & (v > right) & np.isfinite(values))
+    tips = np.asarray(tips, np.float64).reshape(-1, 3)
+    psi = np.asarray(psi, np.float64)
+    sign = np.where(np.asarray(maximise, bool), 1.0, -1.0)[:, None]
+    f = sign * np.asarray(samples, np.float64)
+    f = np.where(np.isfinite(f), f, -np.inf)
+    i = np.argmax(f, axis=1)[:, None]
+    fm, f0, fp = (np.asarray(x) for x in neighbours(jnp.asarray(f), jnp.asarray(i)))
+    h = float(psi[1] - psi[0])
+    if steps == 0:
+        x = psi[i] + np.asarray(parabola_vertex(fm, f0, fp, h))
+        w = objective_on_pairs(robot, tips, x[:, 0])
+        return wrap_arm_angle(x[:, 0]), w
+    x, w = _refine(
+        robot,
+        *(jnp.asarray(a) for a in (tips, fm, f0, fp, psi[i], sign)),
+        h,
+        int(steps),
+        use_fast(robot),
+    )
+    return wrap_arm_angle(np.asarray(x)[:, 0]), np.asarray(w)[:, 0]
 
 
 @jax.jit
@@ -248,26 +223,13 @@ def configuration(robot: Robot, tip, psi: float) -> dict:
 def extrema(robot: Robot, tips, sw: dict, rows, maximise, newton: int) -> list[dict]:
     """:func:`configuration` at the max (min) of w of each requested sweep row, refined.
 
-    tips (P, 3), rows (P,) indices into the sweep, maximise (P,) bool. ``newton = 0`` uses the
-    parabolic vertex of the three grid samples around the extremum instead of Newton steps.
+    tips (P, 3), rows (P,) indices into the sweep, maximise (P,) bool; ``newton``: most
+    refinement steps (:func:`refine_extrema`; 0: the parabola vertex of the samples).
     """
     tips = np.asarray(tips, np.float64).reshape(-1, 3)
-    starts = []
-    for row, mx in zip(rows, maximise):
-        w = sw["measure"][row]
-        i = int(np.nanargmax(w) if mx else np.nanargmin(w))
-        starts.append(parabolic_vertex(sw["psi"], w, i) if newton == 0 else sw["psi"][i])
-    psi0 = np.array(starts)
-    if newton > 0:
-        psi0, _ = refine_extrema(
-            robot,
-            tips,
-            psi0,
-            np.asarray(maximise),
-            steps=newton,
-            max_step=2 * np.pi / sw["psi"].size,
-        )
-    return [configuration(robot, t, p) for t, p in zip(tips, psi0)]
+    samples = sw["measure"][np.asarray(rows)]
+    psi, _ = refine_extrema(robot, tips, samples, sw["psi"], maximise, steps=newton)
+    return [configuration(robot, t, p) for t, p in zip(tips, psi)]
 
 
 def extremes(robot: Robot, tip, sw: dict, row: int, newton: int) -> tuple[dict, dict]:
@@ -519,7 +481,7 @@ def analyse(
                         "measure": float(w[i]),
                         "elbow_out": bool(sw["elbow"][k + 1, i, 0] > shoulder_x),
                     }
-                    for i in local_maxima(w)
+                    for i in np.flatnonzero(np.asarray(local_maxima(jnp.asarray(w))))
                 ],
             }
         )

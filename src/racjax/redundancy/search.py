@@ -224,9 +224,11 @@ def refine_samples(
     F: elementwise objective of angles shaped like ``centre`` (to minimise, pass -F and the
     negated samples). fm, f0, fp: F at centre - h, centre, centre + h (rad); f0 must be >= its
     neighbours for the bracket to hold a maximum. ``num_iter``: most steps (0: the parabola
-    vertex, checked against the grid point).
+    vertex, checked against the grid point). Entries whose f0 is not finite (no sample peak
+    there) are not searched: they return the grid point and f0.
     """
-    s = refine(F, start(fm, f0, fp, centre, h), xtol, num_iter, early_exit=True)
+    s = start(fm, f0, fp, centre, h, done=~jnp.isfinite(f0))
+    s = refine(F, s, xtol, num_iter, early_exit=True)
     f = F(s.x)
     better = jnp.isfinite(f) & (f >= f0)
     return Refined(
