@@ -225,7 +225,7 @@ def test_derivatives_match_jax_grad_hessian_and_fd(paper, ref_fns):
     _, single, slope = ref_fns
     tips = random_tips(paper, 3, seed=11)
     psi = np.array([[-2.0, 0.3, 1.1]] * 3)
-    m = resolver._measure_fn(paper, jnp.asarray(tips), "fast")
+    m = resolver.measure_function(paper, jnp.asarray(tips), "fast")
     F = lambda p: m(p)[0][..., 0]
     f, g, h, t = (
         np.asarray(x) for x in jax.jit(lambda p: search.derivatives(F, p, 3))(jnp.asarray(psi))
@@ -310,10 +310,10 @@ def test_human_limits_best_feasible(paper, segment, ref_fns):
 
 def test_generic_measure_route_agrees(paper, segment):
     psi = jnp.asarray(np.array([[-2.5, 0.1, 2.0]] * 4))
-    fast = resolver._measure_fn(paper, jnp.asarray(segment[:4]), "fast")(psi)
-    gen = jax.jit(lambda p: resolver._measure_fn(paper, jnp.asarray(segment[:4]), "generic")(p))(
-        psi
-    )
+    fast = resolver.measure_function(paper, jnp.asarray(segment[:4]), "fast")(psi)
+    gen = jax.jit(
+        lambda p: resolver.measure_function(paper, jnp.asarray(segment[:4]), "generic")(p)
+    )(psi)
     np.testing.assert_allclose(np.asarray(gen[0]), np.asarray(fast[0]), rtol=1e-10)
     np.testing.assert_allclose(np.asarray(gen[1]), np.asarray(fast[1]), rtol=1e-10)
 

@@ -34,7 +34,6 @@ measure of one mode, ``mode`` (0 = lowest natural frequency, the paper's priorit
 
 from __future__ import annotations
 
-from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -47,11 +46,10 @@ from .ik.arm_angle import angle_difference, arm_angle_ik, wrap_arm_angle
 from .model.robot import Robot
 from .rac.measure import measure_from_modes
 from .rac.modal import modal_analysis
-from .redundancy.search import largest, local_maxima, neighbours, refine_samples
+from .redundancy.resolver import best_arm_angle, refine_arm_angles
+from .redundancy.search import largest, local_maxima, neighbours
 
 TWO_PI = 2.0 * np.pi
-#: step tolerance of the sweep route's refinement, rad (that of :func:`racjax.best_arm_angle`)
-XTOL = 1e-7
 
 
 def arm_angle_objective(
@@ -122,23 +120,6 @@ def objective_on_pairs(
     )
 
 
-@partial(jax.jit, static_argnames=("steps", "mode", "fast"))
-def _refine_batch(
-    robot: Robot, tips, fm, f0, fp, centre, h, steps: int, mode: int, fast: bool
-) -> tuple[jax.Array, jax.Array]:
-    """The arm-angle search (:func:`racjax.redundancy.search.refine_samples`) of sampled peaks:
-    tips (B, 3) m; grid samples fm, f0, fp (B, S) m/N around centre (B, S) rad with spacing h
-    rad -> (psi (B, S) rad, not wrapped; w (B, S) m/N)."""
-    per_start = jax.vmap(
-        lambda tip, psi: arm_angle_objective(robot, tip, psi, mode, fast), in_axes=(None, 0)
-    )
-    xtol = max(XTOL, float(np.sqrt(np.finfo(robot.dtype).eps)))
-    r = refine_samples(
-        lambda psi: jax.vmap(per_start)(tips, psi), fm, f0, fp, centre, h, xtol=xtol, num_iter=steps
-    )
-    return r.x, r.f
-
-
 def optimal_measure(
     robot: Robot,
     tips,
@@ -178,8 +159,6 @@ def optimal_measure(
     if method not in ("resolver", "sweep"):
         raise ValueError(f"method must be 'resolver' or 'sweep', got {method!r}")
     if method == "resolver" and mode == 0:
-        from .redundancy.resolver import best_arm_angle
-
         r = best_arm_angle(robot, tips)
         second = np.asarray(r.second_valid, bool)
         return OptimalMeasure(
@@ -194,15 +173,16 @@ def optimal_measure(
         raise ValueError(f"num_angles must be >= 3, got {num_angles}")
     grid = np.linspace(-np.pi, np.pi, K, endpoint=False)
     step = TWO_PI / K
-    w = objective_on_pairs(robot, np.repeat(tips, K, axis=0), np.tile(grid, T), mode)
-    w = w.reshape(T, K)
-    w = jnp.asarray(np.where(np.isnan(w), -np.inf, w))
+    sampled = objective_on_pairs(robot, np.repeat(tips, K, axis=0), np.tile(grid, T), mode)
+    w = jnp.asarray(np.where(np.isnan(sampled), -np.inf, sampled).reshape(T, K))
     # the two highest local maxima of the periodic sampled curve (-inf where absent)
     _, k = largest(jnp.where(local_maxima(w), w, -jnp.inf), 2)
     fm, f0, fp = (np.asarray(x) for x in neighbours(w, k))
-    fast = use_fast(robot)
+    route = "fast" if use_fast(robot) else "generic"
     psi, f = _in_chunks(
-        lambda t, *a: _refine_batch(robot, t, *a, step, int(newton_steps), mode, fast),
+        lambda t, *a: refine_arm_angles(
+            robot, t, *a, 1.0, step, route=route, mode=mode, num_iter=int(newton_steps)
+        ),
         robot,
         chunk,
         tips,

@@ -114,9 +114,12 @@ def joint_torque(
     Kp: jax.Array | None,
     Kv: jax.Array | None,
 ) -> jax.Array:
-    """(N,) tau of eq. 1: eq. 2 on passive joints, eq. 24 (or zero when Kp is None) on active."""
+    """(N,) tau of eq. 1: eq. 2 on passive joints, eq. 24 on active ones (zero when Kp and Kv
+    are None: no controller; giving only one of them is a ValueError)."""
     tau_p = passive_torque(robot, q, qd)
-    if Kp is None:
+    if Kp is None or Kv is None:
+        if Kp is not None or Kv is not None:
+            raise ValueError("Kp and Kv must both be given or both be None (no controller)")
         tau_a = jnp.zeros(len(robot.active_index), q.dtype)
     else:
         tau_a = controller_torque(robot, q, qd, r_d, Kp, Kv)
@@ -486,10 +489,10 @@ def simulate(
     # After an early stop (stop_error) diffrax fills the later samples with inf: drop them.
     finite = np.all(np.isfinite(ys), axis=1)
     keep = int(np.argmin(finite)) if not finite.all() else ys.shape[0]
-    ts, ys = np.asarray(ts)[:keep], ys[:keep]
+    t_out, ys = np.asarray(ts)[:keep], ys[:keep]
     q, qd = ys[:, :N], ys[:, N:]
     tips = np.asarray(jax.vmap(lambda x: tip_position(robot, x))(jnp.asarray(q)))
-    info = {
+    info: dict[str, object] = {
         k: int(np.asarray(stats[k]))
         for k in ("num_steps", "num_accepted_steps", "num_rejected_steps")
     }
@@ -509,4 +512,4 @@ def simulate(
             f"steps (max_steps={max_steps}); try solver='kvaerno5' or looser "
             "tolerances"
         )
-    return Simulation(ts, q, qd, tips - np.asarray(r_d), info)
+    return Simulation(t_out, q, qd, tips - np.asarray(r_d), info)

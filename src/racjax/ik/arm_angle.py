@@ -74,7 +74,8 @@ def _require_arm(robot: Robot) -> tuple[int, int, int, int]:
             f"robot {robot.name!r} has no arm-angle IK: {why}. Use "
             "racjax.resolve_redundancy for general redundant chains."
         )
-    return robot.arm_joints  # type: ignore[return-value]
+    s1, s2, s3, elbow = robot.arm_joints
+    return s1, s2, s3, elbow
 
 
 def _normalise(x: jax.Array) -> jax.Array:

@@ -28,13 +28,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..batch.grid import measure_on_grid
-from ..design import arm_angle_objective, objective_on_pairs, use_fast
+from ..design import objective_on_pairs, use_fast
 from ..ik.arm_angle import arm_angle_ik, elbow_position, shoulder_frame, wrap_arm_angle
 from ..model.robot import Robot
 from ..model.urdf import paper_config, paper_robot
 from ..rac.measure import rac_measure
 from ..rbd.kinematics import joint_positions
-from ..redundancy.search import local_maxima, neighbours, parabola_vertex, refine_samples
+from ..redundancy.resolver import refine_arm_angles
+from ..redundancy.search import local_maxima, neighbours, parabola_vertex
 from ..simulation import (
     closed_loop_eigenvalues,
     max_real_over_gains,
@@ -129,19 +130,6 @@ def sweep(robot: Robot, tips, n: int) -> dict:
     }
 
 
-@partial(jax.jit, static_argnames=("steps", "fast"))
-def _refine(robot: Robot, tips, fm, f0, fp, centre, sign, h, steps: int, fast: bool):
-    """The arm-angle search of P sampled extrema: tips (P, 3) m; sign * w samples fm, f0, fp
-    (P, 1) around centre (P, 1) rad, spacing h rad; sign (P, 1) +1 (max) / -1 (min).
-    Returns (psi (P, 1) rad, not wrapped; w (P, 1) m/N)."""
-    w = jax.vmap(lambda tip, psi: arm_angle_objective(robot, tip, psi, 0, fast))
-    xtol = max(1e-7, float(np.sqrt(np.finfo(robot.dtype).eps)))
-    r = refine_samples(
-        lambda x: sign * w(tips, x[:, 0])[:, None], fm, f0, fp, centre, h, xtol=xtol, num_iter=steps
-    )
-    return r.x, sign * r.f
-
-
 def refine_extrema(
     robot: Robot, tips, samples, psi, maximise, steps: int = 8
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -165,12 +153,12 @@ def refine_extrema(
         x = psi[i] + np.asarray(parabola_vertex(fm, f0, fp, h))
         w = objective_on_pairs(robot, tips, x[:, 0])
         return wrap_arm_angle(x[:, 0]), w
-    x, w = _refine(
+    x, w = refine_arm_angles(
         robot,
         *(jnp.asarray(a) for a in (tips, fm, f0, fp, psi[i], sign)),
         h,
-        int(steps),
-        use_fast(robot),
+        route="fast" if use_fast(robot) else "generic",
+        num_iter=int(steps),
     )
     return wrap_arm_angle(np.asarray(x)[:, 0]), np.asarray(w)[:, 0]
 

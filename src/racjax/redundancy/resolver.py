@@ -54,7 +54,7 @@ from ..model.limits import JointLimits, limit_margin, resolve_limits
 from ..model.robot import Robot
 from ..rac.objectives import Objective, as_objective, select, ties
 from ..util.progress import Progress
-from .search import SearchState, largest, local_maxima, neighbours, refine, start
+from .search import SearchState, largest, local_maxima, neighbours, refine, refine_samples, start
 
 TWO_PI = 2.0 * np.pi
 #: candidate extrema per tip refined in the main pass (most tips have at most 2 peaks and 2
@@ -62,6 +62,8 @@ TWO_PI = 2.0 * np.pi
 SLOTS = 4
 #: candidates per call of the second pass (those not converged after ``fast_iter`` steps)
 REPAIR_BATCH = 1024
+#: default step tolerance of the refinement, rad (see ``xtol`` of :func:`best_arm_angle`)
+XTOL = 1e-7
 
 
 class ArmAngleResult(NamedTuple):
@@ -135,8 +137,16 @@ def _measure(robot: Robot, route: str, ctx, psi: jax.Array):
     return per(robot, ctx, psi)
 
 
-def _measure_fn(robot: Robot, tips: jax.Array, route: str):
-    """psi (B, Q) -> (w (B, Q, m), omega (B, Q, m), good (B, Q)) for these tips (B, 3)."""
+def measure_function(robot: Robot, tips: jax.Array, route: str):
+    """The measure at per-tip arm angles, the function every arm-angle search evaluates.
+
+    tips: (B, 3) m, world frame; route: ``"fast"`` (fused kernel, per-tip coefficients computed
+    here once) or ``"generic"`` (:func:`racjax.batch.grid.evaluate`), as resolved by
+    :func:`racjax.batch.grid.resolve_method`. Returns psi (B, Q) rad (or (1, Q) shared by all
+    tips) -> (w (B, Q, m) m/N, omega (B, Q, m) rad/s, good (B, Q) bool), NaN where not valid;
+    each entry depends on its own psi only (elementwise in psi: nested ``jax.jvp`` gives the
+    per-entry derivatives).
+    """
     ctx = _measure_context(robot, tips, route)
     return lambda psi: _measure(robot, route, ctx, psi)
 
@@ -162,6 +172,41 @@ def _take(x, idx):
 def _take_rows(x, idx):
     """x (B, K) at indices idx (B, Q) -> (B, Q)."""
     return jnp.take_along_axis(x, idx, axis=1)
+
+
+@partial(jax.jit, static_argnames=("route", "mode", "num_iter"))
+def refine_arm_angles(
+    robot: Robot,
+    tips: jax.Array,
+    fm: jax.Array,
+    f0: jax.Array,
+    fp: jax.Array,
+    centre: jax.Array,
+    sign: jax.Array,
+    h: float,
+    *,
+    route: str,
+    mode: int = 0,
+    num_iter: int = 60,
+) -> tuple[jax.Array, jax.Array]:
+    """Sampled extrema of the measure of mode ``mode`` refined by the arm-angle search.
+
+    For callers that sample w themselves (:func:`racjax.optimal_measure`'s sweep route, the
+    paper reproduction): :func:`racjax.redundancy.search.refine_samples` on F = sign * w_mode,
+    the measure of :func:`measure_function`. tips (B, 3) m; centre (B, S) rad, S sampled
+    extrema per tip with spacing h (rad) to their neighbours; fm, f0, fp (B, S): sign * w at
+    centre - h, centre, centre + h (f0 the largest of the three; not finite: not searched);
+    sign (B, S) or broadcastable: +1 for a maximum of w, -1 for a minimum. ``num_iter``: most
+    safeguarded Halley steps (step tolerance that of :func:`best_arm_angle`).
+
+    Returns (psi (B, S) rad, not wrapped; w (B, S) m/N there), never worse than the sample.
+    """
+    w = measure_function(robot, tips, route)
+    xtol = max(XTOL, float(np.sqrt(np.finfo(robot.dtype).eps)))
+    r = refine_samples(
+        lambda psi: sign * w(psi)[0][..., mode], fm, f0, fp, centre, h, xtol=xtol, num_iter=num_iter
+    )
+    return r.x, sign * r.f
 
 
 # ------------------------------------------------------------------------------------------
@@ -449,7 +494,7 @@ def best_arm_angle(
     objective: Objective | str | None = None,
     limits=None,
     tie_tol: float = 1e-12,
-    xtol: float = 1e-7,
+    xtol: float = XTOL,
     fast_iter: int = 3,
     max_iter: int = 60,
     num_boundaries: int = 4,
@@ -491,7 +536,7 @@ def best_arm_angle(
         :class:`ArmAngleResult` of NumPy arrays.
     """
     if len(robot.arm_joints) != 4:
-        arm_angle_ik(robot, jnp.zeros(3), 0.0)  # raises the ValueError that says why
+        arm_angle_ik(robot, jnp.zeros(3), jnp.asarray(0.0))  # raises the ValueError that says why
     if num_bracket < 3:
         raise ValueError(f"num_bracket must be >= 3, got {num_bracket}")
     if num_peaks < 1:
@@ -510,29 +555,32 @@ def best_arm_angle(
     upper = None if lim is None else lim.upper
     fast_iter = min(fast_iter, max_iter)
     xtol = max(float(xtol), float(np.sqrt(np.finfo(robot.dtype).eps)))
-    common = {"route": route, "objective": objective, "xtol": xtol}
     bracket = {"num_bracket": int(num_bracket), "num_peaks": int(num_peaks)}
 
-    def start(block: np.ndarray):
+    def dispatch(block: np.ndarray):
         """Dispatch stage 1 of one chunk (asynchronous)."""
         n = block.shape[0]
         if n < chunk:
             block = np.concatenate([block, np.repeat(block[-1:], chunk - n, 0)])
-        block = jnp.asarray(block)
+        padded = jnp.asarray(block)
         stage = _bracket_and_refine(
             robot,
-            block,
+            padded,
             num_troughs=max(1, int(num_troughs)),
             num_iter=fast_iter,
             num_slots=SLOTS,
-            **common,
+            route=route,
+            objective=objective,
+            xtol=xtol,
             **bracket,
         )
-        return n, block, stage
+        return n, padded, stage
 
     def finish(n: int, block: jax.Array, stage: dict) -> dict:
         """Stages 2 and 3 of one chunk; NumPy fields of its n tips."""
-        stage = _repair(robot, stage, num_iter=max_iter - fast_iter, **common)
+        stage = _repair(
+            robot, stage, num_iter=max_iter - fast_iter, route=route, objective=objective, xtol=xtol
+        )
         out = _select(
             robot,
             block,
@@ -548,14 +596,14 @@ def best_arm_angle(
         return {k: np.asarray(v)[:n] for k, v in out.items()}
 
     if T == 0:
-        empty = finish(*start(np.zeros((1, 3), robot.dtype)))
+        empty = finish(*dispatch(np.zeros((1, 3), robot.dtype)))
         return ArmAngleResult(**{name: empty[name][:0] for name in ArmAngleResult._fields})
     # One chunk ahead: stage 1 of chunk k + 1 runs while the host waits for chunk k.
     parts = []
     bar = Progress(T, "best_arm_angle", "tips", enabled=bool(progress))
-    ahead = start(tips[:chunk])
+    ahead = dispatch(tips[:chunk])
     for s0 in range(chunk, T + chunk, chunk):
-        nxt = start(tips[s0 : s0 + chunk]) if s0 < T else None
+        nxt = dispatch(tips[s0 : s0 + chunk]) if s0 < T else None
         parts.append(finish(*ahead))
         bar.update(len(parts[-1]["valid"]))
         ahead = nxt

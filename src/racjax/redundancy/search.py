@@ -35,6 +35,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 #: bracket width (rad) at which a bisection-only refinement counts as converged (float64; at
 #: least 10 eps pi in lower precision, see :func:`bracket_tol`)
@@ -133,21 +134,23 @@ def refine(
     return jax.lax.fori_loop(0, num_iter, body, s)
 
 
-def parabola_vertex(fm: jax.Array, f0: jax.Array, fp: jax.Array, h) -> jax.Array:
+def parabola_vertex(fm: ArrayLike, f0: ArrayLike, fp: ArrayLike, h: ArrayLike) -> jax.Array:
     """Offset (rad, within (-h, h)) of the vertex of the parabola through (-h, fm), (0, f0),
     (h, fp); 0 where that parabola is not concave (or not finite). Arrays of one shape."""
+    fm, f0, fp = jnp.asarray(fm), jnp.asarray(f0), jnp.asarray(fp)
     den = fm - 2.0 * f0 + fp
     off = 0.5 * h * (fm - fp) / jnp.where(den < 0, den, -1.0)
     ok = (den < 0) & jnp.isfinite(off)
     return jnp.where(ok, jnp.clip(off, -0.9 * h, 0.9 * h), 0.0)
 
 
-def local_maxima(f: jax.Array) -> jax.Array:
+def local_maxima(f: ArrayLike) -> jax.Array:
     """Local maxima of periodic sequences f (..., K) along the last axis: bool (..., K).
 
     Sample k is a maximum when f[k] >= f[k - 1] and f[k] > f[k + 1] (indices mod K: a plateau
     counts once, at its last sample); NaN and -inf samples are never maxima.
     """
+    f = jnp.asarray(f)
     f = jnp.where(jnp.isnan(f), -jnp.inf, f)
     prev, nxt = jnp.roll(f, 1, axis=-1), jnp.roll(f, -1, axis=-1)
     return (f >= prev) & (f > nxt) & (f > -jnp.inf)
@@ -170,9 +173,10 @@ def largest(values: jax.Array, n: int) -> tuple[jax.Array, jax.Array]:
     return jnp.stack(vals, 1), jnp.stack(idx, 1)
 
 
-def neighbours(f: jax.Array, idx: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+def neighbours(f: ArrayLike, idx: ArrayLike) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Samples (f[k - 1], f[k], f[k + 1]) of periodic rows f (B, K) at indices idx (B, C)
     (mod K): three (B, C) arrays."""
+    f, idx = jnp.asarray(f), jnp.asarray(idx)
     K = f.shape[1]
 
     def take(i):
@@ -182,7 +186,12 @@ def neighbours(f: jax.Array, idx: jax.Array) -> tuple[jax.Array, jax.Array, jax.
 
 
 def start(
-    fm: jax.Array, f0: jax.Array, fp: jax.Array, centre: jax.Array, h, done=None
+    fm: jax.Array,
+    f0: jax.Array,
+    fp: jax.Array,
+    centre: jax.Array,
+    h: ArrayLike,
+    done: jax.Array | None = None,
 ) -> SearchState:
     """Search state at the parabola vertex of the samples (fm, f0, fp) at (centre - h, centre,
     centre + h), bracket [centre - h, centre + h]; arrays of one shape, rad. ``done``: entries
@@ -213,7 +222,7 @@ def refine_samples(
     f0: jax.Array,
     fp: jax.Array,
     centre: jax.Array,
-    h,
+    h: ArrayLike,
     *,
     xtol: float,
     num_iter: int,
