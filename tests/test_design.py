@@ -60,14 +60,24 @@ def test_optimum_against_dense_sweep(paper, optimum):
 
 
 def test_optimum_arm_angles_in_zero_two_pi(paper, optimum):
-    """Both routes report psi* (and the second peak) in [0, 2 pi), on the same circle point."""
+    """Both routes report psi* (and the second peak) in [0, 2 pi), on the same circle point
+    with the same measure."""
     via_resolver = optimal_measure(paper, TIPS)
     for r in (optimum, via_resolver):
         for a in (r.arm_angle, r.second_arm_angle):
             ok = np.isfinite(a)
             assert np.all((a[ok] >= 0) & (a[ok] < 2 * np.pi))
+    # the same search on the same measure (a finer bracket): the same optimum, to rounding
     d = np.angle(np.exp(1j * (optimum.arm_angle - via_resolver.arm_angle)))
-    assert np.all(np.abs(d) < 1e-5)
+    assert np.all(np.abs(d) < 1e-9)
+    np.testing.assert_allclose(optimum.measure, via_resolver.measure, rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(
+        np.isfinite(optimum.second_measure), np.isfinite(via_resolver.second_measure)
+    )
+    ok = np.isfinite(optimum.second_measure)
+    np.testing.assert_allclose(
+        optimum.second_measure[ok], via_resolver.second_measure[ok], rtol=0, atol=1e-15
+    )
 
 
 def _perturbed(robot, leaf, index, delta):

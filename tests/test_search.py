@@ -1,0 +1,133 @@
+"""The arm-angle search (racjax.redundancy.search) on analytic periodic objectives, against
+SciPy's bounded Brent search and closed forms (no robot: cheap to compile)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.optimize import brentq
+
+from racjax.redundancy import search
+
+# two-peak periodic objectives, one row per problem: F_b(x) = cos(x - a_b) + c_b cos(2 x - d_b)
+A = np.array([0.3, -2.0, 1.1])
+C = np.array([0.6, 0.9, 0.8])
+D = np.array([1.0, 0.2, -2.5])
+K = 24
+
+
+def F(x):
+    """Elementwise objective of x (3, S): row b is F_b."""
+    a, c, d = (jnp.asarray(v)[:, None] for v in (A, C, D))
+    return jnp.cos(x - a) + c * jnp.cos(2.0 * x - d)
+
+
+def F_np(b, x):
+    return np.cos(x - A[b]) + C[b] * np.cos(2.0 * x - D[b])
+
+
+def slope_np(b, x):
+    return -np.sin(x - A[b]) - 2.0 * C[b] * np.sin(2.0 * x - D[b])
+
+
+def brent(b, centre, h):
+    """The root of the closed-form F_b' in the bracket [centre - h, centre + h] (Brent)."""
+    return brentq(lambda x: slope_np(b, x), centre - h, centre + h, xtol=1e-15, rtol=1e-15)
+
+
+def _bracket(sign):
+    h = 2 * np.pi / K
+    grid = -np.pi + h * np.arange(K)
+    f = sign * np.asarray(F(jnp.asarray(np.broadcast_to(grid, (3, K)))))
+    vals, idx = search.largest(jnp.where(search.local_maxima(f), f, -jnp.inf), 2)
+    fm, f0, fp = search.neighbours(f, idx)
+    return h, grid, idx, vals, fm, f0, fp
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_refined_extrema_match_brent(sign):
+    """Both local maxima (sign +1) or minima (-1) of each row, to 1e-12 rad of SciPy's Brent
+    root of the closed-form slope, in a few Halley steps."""
+    h, grid, idx, vals, fm, f0, fp = _bracket(sign)
+    assert np.all(np.isfinite(np.asarray(vals)))  # every row has two peaks on this grid
+    centre = jnp.asarray(grid)[idx]
+    G = lambda x: sign * F(x)
+    r = jax.jit(
+        lambda fm, f0, fp, c: search.refine_samples(G, fm, f0, fp, c, h, xtol=1e-7, num_iter=60)
+    )(fm, f0, fp, centre)
+    assert np.all(np.asarray(r.converged)) and np.asarray(r.iterations).max() <= 6
+    for b in range(3):
+        for s in range(2):
+            ref = brent(b, float(centre[b, s]), h)
+            assert abs(float(r.x[b, s]) - ref) < 1e-12, (b, s, float(r.x[b, s]), ref)
+            assert float(r.f[b, s]) >= sign * F_np(b, ref) - 1e-15
+
+
+def test_vmap_over_problems_equals_the_batch():
+    """One problem at a time under jax.vmap gives the batched result (pure elementwise jnp)."""
+    h, grid, idx, _, fm, f0, fp = _bracket(1.0)
+    centre = jnp.asarray(grid)[idx]
+    batched = search.refine_samples(F, fm, f0, fp, centre, h, xtol=1e-7, num_iter=60)
+
+    def one(b, fm, f0, fp, c):
+        Fb = lambda x: jnp.cos(x - A[b]) + C[b] * jnp.cos(2.0 * x - D[b])
+        return search.refine_samples(Fb, fm, f0, fp, c, h, xtol=1e-7, num_iter=60)
+
+    per = [jax.vmap(lambda *a, b=b: one(b, *a))(fm[b], f0[b], fp[b], centre[b]) for b in range(3)]
+    np.testing.assert_allclose(np.stack([p.x for p in per]), batched.x, rtol=0, atol=1e-12)
+
+
+def test_derivatives_are_the_closed_form():
+    x = jnp.asarray(np.linspace(-3.0, 3.0, 7))
+    f, g, h, t = search.derivatives(jnp.sin, x, 3)
+    np.testing.assert_array_equal(np.asarray(f), np.sin(x))
+    np.testing.assert_allclose(np.asarray(g), np.cos(x), atol=1e-15)
+    np.testing.assert_allclose(np.asarray(h), -np.sin(x), atol=1e-15)
+    np.testing.assert_allclose(np.asarray(t), -np.cos(x), atol=1e-15)
+
+
+def test_parabola_vertex_and_bracket_helpers():
+    # exact for a parabola; 0 where it is not concave or the samples are not finite
+    h, x0 = 0.1, 0.037
+    p = lambda x: -3.0 * (x - x0) ** 2 + 1.0
+    off = search.parabola_vertex(p(-h), p(0.0), p(h), h)
+    assert abs(float(off) - x0) < 1e-15
+    assert float(search.parabola_vertex(0.0, -1.0, 0.0, h)) == 0.0
+    assert float(search.parabola_vertex(-np.inf, 0.0, -1.0, h)) == 0.0
+    # largest: descending values and their indices, -inf padding
+    v = jnp.asarray([[0.5, 2.0, -1.0, 3.0], [1.0, -jnp.inf, -jnp.inf, -jnp.inf]])
+    vals, idx = search.largest(v, 2)
+    np.testing.assert_array_equal(np.asarray(idx[0]), [3, 1])
+    np.testing.assert_array_equal(np.asarray(vals), [[3.0, 2.0], [1.0, -np.inf]])
+    # neighbours wrap around the period
+    fm, f0, fp = search.neighbours(jnp.arange(4.0)[None], jnp.asarray([[0, 3]]))
+    np.testing.assert_array_equal(np.asarray(f0), [[0.0, 3.0]])
+    np.testing.assert_array_equal(np.asarray(fm), [[3.0, 2.0]])
+    np.testing.assert_array_equal(np.asarray(fp), [[1.0, 0.0]])
+
+
+def test_invalid_region_falls_back_to_bisection_inside_the_bracket():
+    """F is NaN right of 0.05 (an unreachable arc): the steps that land there are refused, the
+    search stays in its bracket and ends at the best valid point it can certify."""
+    G = lambda x: jnp.where(x < 0.05, -((x - 0.2) ** 2), jnp.nan)
+    h = 0.1
+    samples = [G(jnp.asarray(v)) for v in (-h, 0.0, h)]
+    r = search.refine_samples(
+        G, *(s[None] for s in samples), jnp.zeros(1), h, xtol=1e-7, num_iter=60
+    )
+    assert -h <= float(r.x[0]) < 0.05 and np.isfinite(float(r.f[0]))
+    assert float(r.f[0]) >= float(samples[1])  # never worse than the grid point
+    # a sample that is not a finite peak is not searched
+    r = search.refine_samples(
+        G,
+        jnp.zeros(1),
+        jnp.full(1, -jnp.inf),
+        jnp.zeros(1),
+        jnp.ones(1),
+        h,
+        xtol=1e-7,
+        num_iter=60,
+    )
+    assert float(r.x[0]) == 1.0 and int(r.iterations[0]) == 0
