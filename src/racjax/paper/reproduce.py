@@ -55,7 +55,8 @@ PAPER_PEAK_RANGES = ((0.0, 0.5 * np.pi), (np.pi, 1.5 * np.pi))
 class Settings:
     """Resolution of a reproduction run.
 
-    sweep: arm angles on the elbow circle per tip (Figs. 3, 4, 9). newton: refinement steps.
+    sweep: arm angles on the elbow circle per tip (Figs. 3, 4, 9). newton: most refinement
+    steps of the best / worst angle (:func:`refine_extrema`; 0: the parabola vertex).
     sim_duration: s, Figs. 6-7; sim_samples: output samples; release_offset: initial tip
     offset, m (world frame; joints moved by J_v^+ offset, zero velocity, base at rest).
     long_duration: s, the long run of the worst case (0 skips it).
