@@ -9,7 +9,7 @@ Problem: for each of a batch of independent problems, a local maximum of a smoot
 F(psi) on the circle psi in [0, 2 pi) (rad). A minimum of F is a maximum of -F: callers fold
 a sign (+1 maximise, -1 minimise) into F and into the grid samples.
 
-1. Bracket: F sampled on K equally spaced angles ``first + h k`` (h = 2 pi / K). Each local
+1. Bracket: F sampled on K equally spaced angles psi_k = psi_0 + h k (h = 2 pi / K). Each local
    maximum k of that periodic sequence (:func:`local_maxima`; the ``n`` highest:
    :func:`largest`) starts a search at the vertex of the parabola through its three samples
    (:func:`parabola_vertex`), inside the bracket [psi_k - h, psi_k + h] (:func:`start`).
@@ -21,6 +21,7 @@ a sign (+1 maximise, -1 minimise) into F and into the grid samples.
    its bracket is narrower than :func:`bracket_tol`.
 3. :func:`refine_samples` chains 1-2 for given grid samples and keeps the grid point when the
    refinement did not improve on it, so a result is never worse than the best sample.
+   :func:`racjax.redundancy.resolver.refine_arm_angles` applies it to the RAC measure.
 
 Everything is pure ``jax.numpy`` on arrays with the problems along the leading axes: it runs
 under ``jax.jit`` and ``jax.vmap``. Angles are not wrapped here (x may leave [0, 2 pi) by up to
