@@ -35,7 +35,7 @@ SCALES = ("auto", "linear", "symlog", "quantile")
 AUTO_SYMLOG_RATIO = 4.0
 
 UNREACHABLE_COLOUR = "0.78"
-AXIS_NAMES = {"x": "x (lateral)", "y": "y (forward)", "z": "z (up)"}
+AXIS_NAMES = {"x": "x (world)", "y": "y (world)", "z": "z (world, up)"}
 #: a best measure this close to 0 (m/N) is drawn as a RAC: |w| at rounding level
 RAC_TOL = 1e-12
 #: the two panels per map kind: (variable, label, colormap, vmin, vmax); vmax 0 for the measure:

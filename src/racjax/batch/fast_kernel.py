@@ -338,7 +338,7 @@ def _per_tip(k: ArmConstants, tips: jax.Array) -> TipFrame:
     X = smallmat.ldl_solve(L, D, CV)  # M^-1 C_V (4, 3)
     # J_v = [-[r_u]_x, j5], j5 = a_u x (r_u - u0) = F (a_e x f0).
     j5 = _cross(_const_vec(k.a_u), Ff0)
-    H = [[None] * 3 for _ in range(3)]  # H = J_v X (3, 3)
+    H: list[list[Any]] = [[None] * 3 for _ in range(3)]  # H = J_v X (3, 3)
     for c in range(3):
         col = _add(_cross((X[0][c], X[1][c], X[2][c]), r_u), _scale(X[3][c], j5))
         for i in range(3):
@@ -461,7 +461,7 @@ def psi_stage(coef: TipCoefficients, cos_psi: jax.Array, sin_psi: jax.Array, eig
         return tuple(y0[i][:, None] + cp * y1[i][:, None] + sp * y2[i][:, None] for i in range(3))
 
     c2, s2, csp = cp * cp, sp * sp, cp * sp
-    S = [[None] * m for _ in range(m)]
+    S: list[list[Any]] = [[None] * m for _ in range(m)]
     for i in range(m):
         for j in range(i, m):
             e0, e1, e2, e11, e22, e12 = (x[:, None] for x in coef.S[i, j])

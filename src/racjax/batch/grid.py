@@ -99,7 +99,7 @@ def _chunk_size(T: int, K: int, chunk: int | None) -> int:
     elif int(chunk) < 1:
         raise ValueError(f"chunk must be a positive number of tips, got {chunk}")
     chunk = int(chunk)
-    if T < chunk:
+    if chunk > T:
         # Round small batches up to a power of two so that grids of many sizes share a few
         # compilations (the padding costs at most a factor two on an already small job).
         chunk = min(chunk, 1 << max(0, (T - 1).bit_length()))

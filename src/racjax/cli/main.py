@@ -8,6 +8,7 @@ printed as one line ``racjax: error: ...`` with exit code 2.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import os
 import sys
@@ -64,10 +65,9 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 130
     except BrokenPipeError:  # e.g. ``racjax info map.h5 | head``: the reader left early
-        try:  # no second error when Python flushes stdout at exit
+        # no second error when Python flushes stdout at exit
+        with contextlib.suppress(OSError, ValueError):
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        except (OSError, ValueError):
-            pass
         return 141  # as a shell reports SIGPIPE (128 + 13)
 
 

@@ -213,7 +213,7 @@ def load_robot(
             from importlib import resources
 
             cfg = paper_config()
-            text = resources.files("racjax").joinpath("data", cfg["urdf"]).read_text()
+            text = (resources.files("racjax") / "data" / cfg["urdf"]).read_text()
             return parse_urdf(
                 text,
                 passive=params or cfg["passive"],

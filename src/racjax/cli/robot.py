@@ -68,7 +68,7 @@ def describe(args: argparse.Namespace) -> dict:
     tip = args.tip or "tip"
     if args.file == "paper":
         cfg = paper_config()
-        text = resources.files("racjax").joinpath("data", cfg["urdf"]).read_text()
+        text = (resources.files("racjax") / "data" / cfg["urdf"]).read_text()
         tip = args.tip or cfg["tip"]
     else:
         try:

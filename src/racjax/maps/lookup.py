@@ -222,8 +222,11 @@ class LookupTable:
         w2 = np.where(np.isfinite(psi2), w2, np.nan)
         w = np.where(ok, w, np.nan)
         dt = robot.dtype
+        gx, gy, gz = (jnp.asarray(c, dt) for c in axes)
         return cls(
-            *(jnp.asarray(c, dt) for c in axes),
+            gx,
+            gy,
+            gz,
             jnp.asarray(psi, dt),
             jnp.asarray(w, dt),
             jnp.asarray(ok),

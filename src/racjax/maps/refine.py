@@ -46,7 +46,8 @@ FEASIBLE_VARIABLES = {
 def _summary_type(name: str, extra: dict, doc: str):
     """A NamedTuple of (T, ...) arrays: the map's per-tip fields (mapfile.XYZ_VARIABLES, the
     fields of racjax.maps.runner.ChunkSummary) followed by ``extra``'s names."""
-    cls = NamedTuple(name, [(n, np.ndarray) for n in (*XYZ_VARIABLES, *extra)])
+    # the fields come from XYZ_VARIABLES at import: a functional NamedTuple mypy cannot check
+    cls = NamedTuple(name, [(n, np.ndarray) for n in (*XYZ_VARIABLES, *extra)])  # type: ignore[misc]
     cls.__doc__ = doc
     return cls
 

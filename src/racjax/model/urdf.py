@@ -50,15 +50,15 @@ def _parse_passive(passive: PassiveSpec | None):
             rest = value.get("equilibrium", 0.0)
         else:
             try:
-                value = tuple(value)
+                numbers: tuple = tuple(value)
             except TypeError:
-                value = (value,)
-            if len(value) not in (2, 3):
+                numbers = (value,)
+            if len(numbers) not in (2, 3):
                 raise ValueError(
                     f"passive joint {name!r}: expected (stiffness, damping"
-                    f"[, equilibrium]), got {value!r}"
+                    f"[, equilibrium]), got {numbers!r}"
                 )
-            kp, kv, rest = (*value, 0.0)[:3]
+            kp, kv, rest = (*numbers, 0.0)[:3]
         try:
             kp, kv, rest = float(kp), float(kv), float(rest)
         except (TypeError, ValueError):
@@ -237,7 +237,7 @@ def paper_config() -> dict:
 def paper_robot() -> Robot:
     """The 4-DOF arm on a 1-DOF flexible waist of the paper (Table I, k_p1 = 3e4, k_v1 = 2)."""
     cfg = paper_config()
-    text = resources.files("racjax").joinpath("data", cfg["urdf"]).read_text()
+    text = (resources.files("racjax") / "data" / cfg["urdf"]).read_text()
     return parse_urdf(
         text,
         passive=cfg["passive"],

@@ -178,7 +178,7 @@ def _nan_if(flag: jax.Array, x: jax.Array) -> jax.Array:
 
 def _mask(modes: Modes) -> Modes:
     s = modes.singular
-    return Modes(*(_nan_if(s, x) for x in modes[:-1]), s)
+    return Modes._make([*(_nan_if(s, x) for x in modes[:-1]), s])
 
 
 def reduced_modes(robot: Robot, q: jax.Array) -> Modes:

@@ -69,7 +69,7 @@ class Objective:
             )
             if weights.shape != (m,):
                 raise ValueError(
-                    f"objective weights must have length m = {m}, got {len(self.weights)}"
+                    f"objective weights must have length m = {m}, got shape {weights.shape}"
                 )
             return w @ weights
         return jnp.min(w, axis=-1)

@@ -24,6 +24,7 @@ is infinite and 0 * inf = NaN would leak through the discarded branch).
 from __future__ import annotations
 
 import functools
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -63,8 +64,8 @@ def ldl(M) -> tuple[list, list]:
     positive definite. ``L D^1/2`` is the Cholesky factor.
     """
     n = len(M)
-    L = [[None] * n for _ in range(n)]
-    D = [None] * n
+    L: list[list[Any]] = [[None] * n for _ in range(n)]
+    D: list[Any] = [None] * n
     for j in range(n):
         D[j] = M[j][j] - sum(L[j][p] * L[j][p] * D[p] for p in range(j))
         for i in range(j + 1, n):
@@ -76,7 +77,7 @@ def unit_lower_solve(L, B) -> list:
     """Y = L^-1 B by forward substitution: L unit lower triangular rows (as from :func:`ldl`),
     B an n x k nested list; returns n x k rows."""
     n, k = len(L), len(B[0])
-    Y = [[None] * k for _ in range(n)]
+    Y: list[list[Any]] = [[None] * k for _ in range(n)]
     for c in range(k):
         for i in range(n):
             Y[i][c] = B[i][c] - sum(L[i][p] * Y[p][c] for p in range(i))
@@ -87,9 +88,9 @@ def ldl_solve(L, D, B) -> list:
     """X = M^-1 B for M = L D L^T (:func:`ldl`): forward, diagonal and backward substitution.
     B, X: n x k nested lists."""
     n, k = len(L), len(B[0])
-    X = [[None] * k for _ in range(n)]
+    X: list[list[Any]] = [[None] * k for _ in range(n)]
     for c in range(k):
-        y = [None] * n
+        y: list[Any] = [None] * n
         for i in range(n):
             y[i] = B[i][c] - sum(L[i][p] * y[p] for p in range(i))
         z = [y[i] / D[i] for i in range(n)]

@@ -1,2 +1,2 @@
-"""Rigid-body algorithms on one configuration: forward kinematics, Jacobians, M(q), g(q), h(q, qd).
-"""
+"""Rigid-body algorithms on one configuration: forward kinematics, Jacobians, M(q), g(q) and
+h(q, qd)."""
