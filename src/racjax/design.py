@@ -40,6 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .batch.chunks import pad_rows
 from .batch.fast_kernel import fast_chunk, fast_path_reason
 from .batch.grid import resolve_method
 from .ik.arm_angle import angle_difference, arm_angle_ik, wrap_arm_angle
@@ -215,11 +216,7 @@ def _in_chunks(fn, robot: Robot, chunk: int, *arrays):
     for start in range(0, T, chunk):
         blocks = []
         for a in arrays:
-            block = a[start : start + chunk]
-            pad = chunk - block.shape[0]
-            if pad:
-                block = np.concatenate([block, np.repeat(block[-1:], pad, axis=0)])
-            blocks.append(jnp.asarray(block, robot.dtype))
+            blocks.append(jnp.asarray(pad_rows(a[start : start + chunk], chunk), robot.dtype))
         n = min(chunk, T - start)
         outs.append(jax.tree_util.tree_map(lambda x, n=n: x[:n], fn(*blocks)))
     return jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *outs)

@@ -33,6 +33,7 @@ from ..ik.arm_angle import arm_angle_ik
 from ..model.robot import Robot
 from ..rac.measure import measure_from_factors
 from ..rac.modal import modal_analysis
+from .chunks import pad_rows
 from .fast_kernel import fast_chunk_jit, fast_path_reason
 
 #: evaluations (tips x arm angles) per jitted call when ``chunk`` is not given: large enough to
@@ -68,9 +69,6 @@ def evaluate(robot: Robot, tip: jax.Array, psi: jax.Array):
 def _generic_chunk(robot: Robot, tips: jax.Array, arm_angles: jax.Array):
     per_angle = jax.vmap(evaluate, in_axes=(None, None, 0))
     return jax.vmap(per_angle, in_axes=(None, 0, None))(robot, tips, arm_angles)
-
-
-_grid_chunk = _generic_chunk  # name used before the fast kernel existed
 
 
 def resolve_method(robot: Robot, method: str = "auto") -> str:
@@ -135,10 +133,7 @@ def measure_chunks(
         call = lambda block: _generic_chunk(robot, block, psi_j)
 
     def dispatch(start: int):
-        block = tips[start : start + B]
-        pad = B - block.shape[0]
-        if pad:
-            block = np.concatenate([block, np.repeat(block[-1:], pad, axis=0)])
+        block = pad_rows(tips[start : start + B], B)
         return start, min(start + B, T), call(jnp.asarray(block))
 
     pending = dispatch(0)

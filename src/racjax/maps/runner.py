@@ -36,6 +36,7 @@ from typing import NamedTuple
 import numpy as np
 from tqdm.auto import tqdm
 
+from ..batch.chunks import pad_rows
 from ..batch.grid import GridResult
 from ..model.robot import Robot
 from .job import (  # noqa: F401  (re-exported: earlier homes of these names)
@@ -97,7 +98,6 @@ from .summaries import (  # noqa: F401  (re-exported)
     ChunkSummary,
     Fetch,
     ProjectedSummary,
-    pad_rows,
     padded_tips,
     projected_tile_evaluator,
     reduce_arm_angles,

@@ -40,15 +40,6 @@ Arrays = np.ndarray | jax.Array
 Fetch = Callable[[], tuple[NamedTuple, "np.ndarray | None"]]
 
 
-def pad_rows(a: np.ndarray, rows: int) -> np.ndarray:
-    """``a`` (T, ...) padded to ``rows`` >= T rows by repeating its last row (so every kernel
-    call has one shape: one compilation for all tiles, edge tiles included)."""
-    extra = rows - a.shape[0]
-    if extra < 0:
-        raise ValueError(f"pad_rows: {a.shape[0]} rows do not fit in {rows}")
-    return a if extra == 0 else np.concatenate([a, np.repeat(a[-1:], extra, axis=0)])
-
-
 def padded_tips(tile_tips: int, chunk: int) -> int:
     """Tips per kernel call P >= ``tile_tips``: the fixed ``chunk`` for tiles of more than half
     a chunk (every large grid with the same K and chunk shares one compilation, also across

@@ -124,10 +124,3 @@ def within_limits(limits: JointLimits | None, q: jax.Array, tol: float = 0.0) ->
     if limits is None:
         return ~jnp.any(jnp.isnan(q), axis=-1)
     return limit_margin(limits, q) >= -tol
-
-
-def clip_to_limits(limits: JointLimits | None, q: jax.Array) -> jax.Array:
-    """q (..., N) clipped into the box (identity for None)."""
-    if limits is None:
-        return q
-    return jnp.clip(q, limits.lower, limits.upper)

@@ -48,6 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..batch import fast_kernel as fk
+from ..batch.chunks import pad_rows
 from ..batch.grid import evaluate, resolve_method
 from ..ik.arm_angle import angle_difference, arm_angle_ik, other_branch, wrap_arm_angle
 from ..model.limits import JointLimits, limit_margin, resolve_limits
@@ -560,9 +561,7 @@ def best_arm_angle(
     def dispatch(block: np.ndarray):
         """Dispatch stage 1 of one chunk (asynchronous)."""
         n = block.shape[0]
-        if n < chunk:
-            block = np.concatenate([block, np.repeat(block[-1:], chunk - n, 0)])
-        padded = jnp.asarray(block)
+        padded = jnp.asarray(pad_rows(block, chunk))
         stage = _bracket_and_refine(
             robot,
             padded,
