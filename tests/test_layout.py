@@ -12,6 +12,7 @@ PACKAGE = Path(racjax.__file__).parent
 #: bottom to top; a module may import its own layer and the layers before it, never later ones
 LAYERS = (
     "_version",
+    "_typing",
     "_config",
     "util",
     "model",

@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._typing import Flag, JointVector, Point, Scalar
 from ..model.robot import Robot
 from ..model.structure import find_arm_structure
 from ..rbd.kinematics import axis_angle_matrix, forward_kinematics
@@ -129,7 +130,7 @@ def _triad(x: jax.Array, y: jax.Array) -> jax.Array:
     return jnp.stack([t1, t2, jnp.cross(t1, t2)], axis=1)
 
 
-def arm_angle_ik(robot: Robot, tip: jax.Array, psi: jax.Array) -> tuple[jax.Array, jax.Array]:
+def arm_angle_ik(robot: Robot, tip: Point, psi: Scalar) -> tuple[JointVector, Flag]:
     """Joint vector (N,) rad and validity () bool for a tip (3,) m at arm angle psi (rad).
 
     Passive joints sit at their equilibrium; the joints are on the canonical branch (module
@@ -169,7 +170,7 @@ def arm_angle_ik(robot: Robot, tip: jax.Array, psi: jax.Array) -> tuple[jax.Arra
     return jnp.where(reachable, q, jnp.nan), reachable
 
 
-def other_branch(robot: Robot, q: jax.Array) -> jax.Array:
+def other_branch(robot: Robot, q: JointVector) -> JointVector:
     """The same physical configuration on the other shoulder branch (t1+pi, pi-t2, t3+pi)."""
     s1, s2, s3, _ = _require_arm(robot)
     wrap = lambda x: jnp.arctan2(jnp.sin(x), jnp.cos(x))
@@ -183,7 +184,7 @@ def other_branch(robot: Robot, q: jax.Array) -> jax.Array:
     )
 
 
-def arm_angle_of(robot: Robot, q: jax.Array) -> jax.Array:
+def arm_angle_of(robot: Robot, q: JointVector) -> Scalar:
     """Arm angle psi (rad, in [0, 2 pi)) of a configuration q (N,), passive joints at rest."""
     _, _, _, el = _require_arm(robot)
     frames = forward_kinematics(robot, q)

@@ -12,6 +12,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .._typing import JointVector, PerMode
 from ..model.robot import Robot
 from . import smallmat
 from .modal import Modes, modal_analysis, run_after
@@ -84,7 +85,7 @@ def measure_from_factors(modes: Modes) -> jax.Array:
 
 
 @partial(jax.jit, static_argnames=("method",))
-def rac_measure(robot: Robot, q: jax.Array, method: str = "reduced") -> jax.Array:
+def rac_measure(robot: Robot, q: JointVector, method: str = "reduced") -> PerMode:
     """RAC measure w_i(q) of eq. 22 for each vibration mode, shape (m,), m/N.
 
     Modes are ordered by natural frequency. NaN at singular configurations (see

@@ -37,6 +37,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .._typing import JointVector
 from ..model.robot import Robot
 from ..rbd.dynamics import mass_matrix
 from ..rbd.kinematics import tip_jacobian
@@ -276,7 +277,7 @@ def state_space_modes(robot: Robot, q: jax.Array) -> Modes:
 
 
 @partial(jax.jit, static_argnames=("method",))
-def modal_analysis(robot: Robot, q: jax.Array, method: str = "reduced") -> Modes:
+def modal_analysis(robot: Robot, q: JointVector, method: str = "reduced") -> Modes:
     """Natural frequencies, damping ratios and residues of P(s, q) (eq. 15) at one configuration.
 
     Args:

@@ -8,12 +8,13 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from .._typing import JointMatrix, JointVector, Scalar
 from ..model.robot import Robot
 from .kinematics import forward_kinematics, link_jacobians
 
 
 @jax.jit
-def mass_matrix(robot: Robot, q: jax.Array) -> jax.Array:
+def mass_matrix(robot: Robot, q: JointVector) -> JointMatrix:
     """(N, N) joint-space inertia matrix M(q), kg m^2.
 
     ``M = sum_i m_i Jc_i^T Jc_i + Jw_i^T (W_R_i I_i W_R_i^T) Jw_i`` over the links.
@@ -28,21 +29,21 @@ def mass_matrix(robot: Robot, q: jax.Array) -> jax.Array:
 
 
 @jax.jit
-def potential_energy(robot: Robot, q: jax.Array) -> jax.Array:
+def potential_energy(robot: Robot, q: JointVector) -> Scalar:
     """Gravitational potential energy (scalar, J) relative to the world origin."""
     frames = forward_kinematics(robot, q)
     return -jnp.sum(robot.link_mass * (frames.W_com @ robot.gravity))
 
 
 @jax.jit
-def gravity_torque(robot: Robot, q: jax.Array) -> jax.Array:
+def gravity_torque(robot: Robot, q: JointVector) -> JointVector:
     """(N,) g(q) = dV/dq, the joint torque that holds the arm against gravity, N m."""
     Jc, _ = link_jacobians(forward_kinematics(robot, q))
     return -jnp.einsum("i,iaj,a->j", robot.link_mass, Jc, robot.gravity)
 
 
 @jax.jit
-def coriolis_centrifugal(robot: Robot, q: jax.Array, qd: jax.Array) -> jax.Array:
+def coriolis_centrifugal(robot: Robot, q: JointVector, qd: JointVector) -> JointVector:
     """(N,) h(q, qd) = Mdot(q, qd) qd - 1/2 d(qd^T M(q) qd)/dq, N m (Christoffel form)."""
     _, Mdot = jax.jvp(lambda x: mass_matrix(robot, x), (q,), (qd,))
     dKdq = jax.grad(lambda x: qd @ mass_matrix(robot, x) @ qd)(q)
@@ -50,6 +51,6 @@ def coriolis_centrifugal(robot: Robot, q: jax.Array, qd: jax.Array) -> jax.Array
 
 
 @jax.jit
-def kinetic_energy(robot: Robot, q: jax.Array, qd: jax.Array) -> jax.Array:
+def kinetic_energy(robot: Robot, q: JointVector, qd: JointVector) -> Scalar:
     """1/2 qd^T M(q) qd (scalar, J)."""
     return 0.5 * qd @ mass_matrix(robot, q) @ qd

@@ -13,6 +13,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .._typing import JointVector, Point, StickFigure, TipJacobian
 from ..model.robot import Robot
 
 
@@ -56,7 +57,7 @@ class Frames(NamedTuple):
 
 
 @jax.jit
-def forward_kinematics(robot: Robot, q: jax.Array) -> Frames:
+def forward_kinematics(robot: Robot, q: JointVector) -> Frames:
     """World frames of every joint, link centre of mass and the tip. q: (N,) rad or m."""
     prismatic = robot.prismatic
     slide = jnp.asarray(prismatic)
@@ -85,7 +86,7 @@ def forward_kinematics(robot: Robot, q: jax.Array) -> Frames:
 
 
 @jax.jit
-def tip_position(robot: Robot, q: jax.Array) -> jax.Array:
+def tip_position(robot: Robot, q: JointVector) -> Point:
     """(3,) tip position r(q) in the world, m."""
     return forward_kinematics(robot, q).W_tip
 
@@ -129,14 +130,14 @@ def link_jacobians(frames: Frames) -> tuple[jax.Array, jax.Array]:
 
 
 @jax.jit
-def tip_jacobian(robot: Robot, q: jax.Array) -> jax.Array:
+def tip_jacobian(robot: Robot, q: JointVector) -> TipJacobian:
     """(3, N) tip Jacobian J = dr/dq^T in the world frame, m/rad (1 for prismatic; eq. 10's J)."""
     frames = forward_kinematics(robot, q)
     return point_jacobian(frames, frames.W_tip, robot.num_joints - 1)
 
 
 @jax.jit
-def joint_positions(robot: Robot, q: jax.Array) -> jax.Array:
+def joint_positions(robot: Robot, q: JointVector) -> StickFigure:
     """(N + 1, 3) joint origins followed by the tip: a stick figure of the arm, m."""
     frames = forward_kinematics(robot, q)
     return jnp.concatenate([frames.W_p, frames.W_tip[None]], axis=0)
