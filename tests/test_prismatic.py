@@ -105,10 +105,13 @@ def test_gravity_and_gradient_by_finite_differences(lift):
     f = lambda x: racjax.rac_measure(lift, x)[0]
     grad = jax.grad(f)(q)
     h = 1e-6
+    # the lift (k = 0) moves the whole arm vertically: w does not change, so its derivative is 0
+    # up to rounding and is compared with an absolute tolerance on the gradient's scale
+    scale = float(jnp.abs(grad).max())
     for k in (0, 3):
         e = jnp.zeros_like(q).at[k].set(h)
         fd = (f(q + e) - f(q - e)) / (2 * h)
-        np.testing.assert_allclose(grad[k], fd, rtol=1e-5)
+        np.testing.assert_allclose(grad[k], fd, rtol=1e-5, atol=1e-9 * scale)
 
 
 @pytest.mark.slow
