@@ -130,6 +130,21 @@ def register(subparsers) -> None:
         metavar="S",
         help=f"with --resolver projected-gradient: starts per tip (default {DEFAULT_STARTS})",
     )
+    where = p.add_mutually_exclusive_group()
+    where.add_argument(
+        "--workers",
+        default=None,
+        metavar="N",
+        help="compute the chunks on N local worker processes (a Dask LocalCluster, one "
+        "thread each; needs racjax[distributed]); the map is the same as without",
+    )
+    where.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="tcp://HOST:PORT",
+        help="compute the chunks on the workers of this running Dask scheduler (racjax "
+        "installed on them); this process writes the file",
+    )
     if hasattr(p, "_negative_number_matcher"):
         p._negative_number_matcher = _NEGATIVE_VALUE
     p.set_defaults(func=run)
@@ -325,6 +340,25 @@ def _positive_int(text: str, message: str) -> int:
     return value
 
 
+def distribution_from_args(args: argparse.Namespace) -> tuple[int | None, str | None]:
+    """``--workers N`` / ``--scheduler ADDRESS`` checked (CliError: a bad count or address, or
+    dask.distributed missing) before any work."""
+    workers = getattr(args, "workers", None)
+    scheduler = getattr(args, "scheduler", None)
+    if workers is not None:
+        workers = _positive_int(workers, f"--workers {workers!r}: expected an integer N >= 1")
+    if scheduler is not None and not re.match(r"^[a-z][a-z0-9+.-]*://\S+$", scheduler):
+        raise CliError(f"--scheduler {scheduler!r}: expected an address like tcp://HOST:PORT")
+    if workers is not None or scheduler is not None:
+        from ..maps.distributed import DistributedUnavailable, require_distributed
+
+        try:
+            require_distributed()
+        except DistributedUnavailable as exc:
+            raise CliError(str(exc)) from None
+    return workers, scheduler
+
+
 def run(args: argparse.Namespace) -> int:
     check_output(args.out)
     enable_compilation_cache()  # before anything compiles
@@ -335,6 +369,7 @@ def run(args: argparse.Namespace) -> int:
             args.chunk, f"--chunk {args.chunk!r}: expected an integer >= 1 (tips per chunk)"
         )
     )
+    workers, scheduler = distribution_from_args(args)
     robot = load_robot(args.robot, args.passive, args.tip, args.lock, args.base)
     projected = args.resolver == "projected-gradient"
     starts = _positive_int(
@@ -373,6 +408,8 @@ def run(args: argparse.Namespace) -> int:
             resolver=args.resolver,
             starts=starts,
             objective=args.objective,
+            workers=workers,
+            scheduler=scheduler,
         )
     except MapConflictError as exc:
         raise CliError(

@@ -24,14 +24,16 @@ Tests and tools inject behaviour through :class:`Hooks` (an argument, never the 
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import math
 import os
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 from tqdm.auto import tqdm
@@ -158,6 +160,9 @@ def map_workspace(
     starts: int = DEFAULT_STARTS,
     objective: str = "lexicographic",
     hooks: Hooks | None = None,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    client: Any = None,
 ) -> MapReport:
     """Evaluate the RAC measure over ``grid`` and write (or resume) the HDF5 map ``out``.
 
@@ -188,6 +193,12 @@ def map_workspace(
             that objective); part of the job fingerprint. The plain sweep keeps the mode-0
             best (ValueError otherwise).
         hooks: test and tool injection points (:class:`Hooks`).
+        workers: compute the tiles on a new local Dask cluster of this many single-threaded
+            worker processes (:mod:`racjax.maps.distributed`; needs ``racjax[distributed]``),
+            closed when the job ends. This process stays the only writer of the files, and the
+            map is bitwise identical to a one-process map.
+        scheduler: ... on the existing Dask cluster of this scheduler (``tcp://HOST:PORT``).
+        client: ... on this ``distributed.Client`` (left open). At most one of the three.
 
     Raises:
         MapFileError: ``out`` or its journal holds a different job (and not ``overwrite``),
@@ -195,9 +206,12 @@ def map_workspace(
             disk space (:class:`MapDiskFullError` when the disk fills up while it runs), or
             another job holds ``out`` (:class:`MapInUseError`).
         ValueError: bad options, no arm-angle IK, absurd grid, bad output path, or no tip of
-            the grid within the arm's reach (:func:`racjax.maps.job.plan_map`).
+            the grid within the arm's reach (:func:`racjax.maps.job.plan_map`); more than one
+            of workers / scheduler / client, or workers < 1.
+        racjax.maps.distributed.DistributedUnavailable: workers / scheduler without dask.
     """
     hooks = hooks or Hooks()
+    _check_distribution(workers, scheduler, client)
     job = plan_map(
         robot,
         grid,
@@ -212,7 +226,16 @@ def map_workspace(
         objective=objective,
         custom_kernel=hooks.kernel is not None,
     )
-    return run_job(job, overwrite=overwrite, progress=progress, log=log, hooks=hooks)
+    return run_job(
+        job,
+        overwrite=overwrite,
+        progress=progress,
+        log=log,
+        hooks=hooks,
+        workers=workers,
+        scheduler=scheduler,
+        client=client,
+    )
 
 
 def run_job(
@@ -222,10 +245,14 @@ def run_job(
     progress: bool = True,
     log: Callable[[str], None] | None = None,
     hooks: Hooks | None = None,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    client: Any = None,
 ) -> MapReport:
     """Run (or resume) a planned job; see the module docstring for the steps and
-    :func:`map_workspace` for the errors."""
+    :func:`map_workspace` for the errors and the Dask options."""
     hooks = hooks or Hooks()
+    _check_distribution(workers, scheduler, client)
     log = log or (lambda msg: print(msg, file=sys.stderr))
     out, partial = job.out, job.partial
     if os.path.exists(out) and not overwrite:
@@ -260,7 +287,9 @@ def run_job(
             todo = [k for k in range(len(slices)) if not done[k]]
             with Assembler(journal) as assembler:
                 assembler.catch_up(done)
-                _run_tiles(job, journal, assembler, todo, progress, hooks)
+                if todo:
+                    with _tile_source(job, hooks, workers, scheduler, client) as source:
+                        _run_tiles(job, journal, assembler, todo, progress, source)
                 publish(assembler.finish(), out, hooks.io)
         except OSError as exc:
             if not (is_disk_full(exc) or "No space left" in str(exc)):
@@ -291,8 +320,53 @@ def run_job(
         evals,
         seconds,
         f"wrote {out}: {len(todo)} chunks computed ({evals} evaluations in "
-        f"{seconds:.1f} s, JIT compilation included), {reused} resumed from disk",
+        f"{seconds:.1f} s, JIT compilation included{_where(workers, scheduler, client)}), "
+        f"{reused} resumed from disk",
     )
+
+
+def _check_distribution(workers: int | None, scheduler: str | None, client: Any) -> None:
+    """Before anything is touched: at most one of workers / scheduler / client, workers >= 1,
+    and dask installed when one is given."""
+    options = {"workers": workers, "scheduler": scheduler, "client": client}
+    given = [name for name, value in options.items() if value is not None]
+    if len(given) > 1:
+        raise ValueError(f"{' and '.join(given)}: give at most one of them")
+    if workers is not None and (
+        isinstance(workers, bool) or not isinstance(workers, int) or workers < 1
+    ):
+        raise ValueError(f"workers = {workers!r}: need an integer >= 1")
+    if workers is not None or scheduler is not None:
+        from .distributed import require_distributed
+
+        require_distributed()
+
+
+def _where(workers: int | None, scheduler: str | None, client: Any) -> str:
+    if workers is not None:
+        return f", on {workers} local Dask worker{'s' if workers > 1 else ''}"
+    if scheduler is not None:
+        return f", on the Dask cluster at {scheduler}"
+    return ", on a Dask cluster" if client is not None else ""
+
+
+@contextlib.contextmanager
+def _tile_source(
+    job: MapJob, hooks: Hooks, workers: int | None, scheduler: str | None, client: Any
+) -> Iterator[TileSource]:
+    """This process (:class:`InProcessTiles`) or Dask workers (:mod:`racjax.maps.distributed`,
+    imported only then; a local cluster is closed on the way out, Ctrl-C included)."""
+    with contextlib.ExitStack() as stack:
+        source: TileSource
+        if workers is None and scheduler is None and client is None:
+            source = InProcessTiles(job, hooks)
+        else:
+            from . import distributed
+
+            dask_client = stack.enter_context(distributed.cluster(workers, scheduler, client))
+            source = distributed.DaskTiles(dask_client, job, hooks.kernel, hooks.tile)
+        stack.callback(source.close)
+        yield source
 
 
 def _is_our_journal(path: str, job: MapJob) -> bool:
@@ -397,25 +471,78 @@ def _evaluator(job: MapJob, hooks: Hooks) -> Callable[[np.ndarray], Fetch]:
     )
 
 
+def tile_input(job: MapJob, sl: tuple[slice, ...]) -> np.ndarray:
+    """The kernel input of one tile: its tips (T, 3) padded to the job's P rows."""
+    return pad_rows(tile_tips(job.grid, sl), padded_tips(math.prod(job.tile), job.chunk))
+
+
+def tile_arrays(sl: tuple[slice, ...], fetch: Fetch) -> dict[str, np.ndarray]:
+    """Tile ``sl``'s arrays in the file's shapes (tile shape + trailing dims) from an
+    evaluator's ``fetch`` (P padded rows; the first T kept)."""
+    shape = tuple(s.stop - s.start for s in sl)
+    n = math.prod(shape)
+    summary, measure = fetch()
+    arrays = {
+        name: np.asarray(values)[:n].reshape(shape + np.shape(values)[1:])
+        for name, values in summary._asdict().items()
+    }
+    if measure is not None:
+        arrays["measure"] = measure[:n].reshape(shape + measure.shape[1:])
+    return arrays
+
+
+#: a tile's results, as :func:`tile_arrays` gives them (called in the writer thread)
+TileFetch = Callable[[], dict[str, np.ndarray]]
+
+
+class TileSource(Protocol):
+    """Where tiles are computed: ``run(todo)`` yields ``(k, fetch)`` for every tile of ``todo``
+    (in any order); ``close()`` releases what it holds. :class:`InProcessTiles` or
+    :class:`racjax.maps.distributed.DaskTiles`."""
+
+    def run(self, todo: list[int]) -> Iterator[tuple[int, TileFetch]]: ...
+
+    def close(self) -> None: ...
+
+
+class InProcessTiles:
+    """Tiles computed in this process, in order: the kernel of tile k + 1 is dispatched
+    (asynchronously) before the writer thread fetches tile k, so they overlap."""
+
+    def __init__(self, job: MapJob, hooks: Hooks):
+        self.job, self.hooks = job, hooks
+        self.evaluate = _evaluator(job, hooks)
+
+    def run(self, todo: list[int]) -> Iterator[tuple[int, TileFetch]]:
+        slices = self.job.slices
+        for count, k in enumerate(todo):
+            if self.hooks.tile is not None:
+                self.hooks.tile(count, k)
+            fetch = self.evaluate(tile_input(self.job, slices[k]))
+            yield k, functools.partial(tile_arrays, slices[k], fetch)
+
+    def close(self) -> None:
+        pass
+
+
 def _run_tiles(
     job: MapJob,
     journal: Journal,
     assembler: Assembler,
     todo: list[int],
     progress: bool,
-    hooks: Hooks,
+    source: TileSource,
 ) -> None:
-    """Compute the tiles ``todo``, commit each to the journal and add it to the final file, in
-    order.
+    """Compute the tiles ``todo`` (``source``), commit each to the journal and add it to the
+    final file, in the order they arrive.
 
-    The kernel of tile k + 1 runs (dispatched asynchronously) while a writer thread fetches and
-    commits tile k (XLA and file I/O release the GIL); at most two tiles are in flight. One
-    writer keeps the commits in order; leaving the ``with`` waits for it, so an interrupt never
-    abandons a tile half committed (a kill can, and the journal's atomic rename covers it).
+    A writer thread fetches and commits tile k while the source computes the next ones (XLA,
+    Dask's communication and file I/O release the GIL); one tile waits for the writer at most.
+    One writer keeps the commits serial; leaving the ``with`` waits for it, so an interrupt
+    never abandons a tile half committed (a kill can, and the journal's atomic rename covers
+    it).
     """
     slices = job.slices
-    padded = padded_tips(math.prod(job.tile), job.chunk)
-    evaluate = _evaluator(job, hooks)
     pending_tiles = set(todo)
     done_evals = sum(tile_size(sl) for k, sl in enumerate(slices) if k not in pending_tiles)
     with (
@@ -430,35 +557,21 @@ def _run_tiles(
                 future.result()  # re-raises a failed commit
                 bar.update(n)
 
-        for count, k in enumerate(todo):
-            if hooks.tile is not None:
-                hooks.tile(count, k)
-            fetch = evaluate(pad_rows(tile_tips(job.grid, slices[k]), padded))
+        for k, fetch in source.run(todo):
             wait_for_store()
             pending.append(
                 (
-                    writer.submit(_store_tile, journal, assembler, k, slices[k], fetch),
+                    writer.submit(_store_tile, journal, assembler, k, fetch),
                     tile_size(slices[k]) * job.per_tip,
                 )
             )
         wait_for_store()
 
 
-def _store_tile(
-    journal: Journal, assembler: Assembler, k: int, sl: tuple[slice, ...], fetch: Fetch
-) -> None:
-    """Fetch tile k's results (P padded rows), keep its T rows, commit them to the journal,
-    then write them into the final file."""
-    shape = tuple(s.stop - s.start for s in sl)
-    n = math.prod(shape)
-    summary, measure = fetch()
-    arrays = {
-        name: np.asarray(values)[:n].reshape(shape + np.shape(values)[1:])
-        for name, values in summary._asdict().items()
-    }
-    if measure is not None:
-        arrays["measure"] = measure[:n].reshape(shape + measure.shape[1:])
-    assembler.add(k, *journal.write_tile(k, arrays))
+def _store_tile(journal: Journal, assembler: Assembler, k: int, fetch: TileFetch) -> None:
+    """Fetch tile k's arrays, commit them to the journal, then write them into the final
+    file."""
+    assembler.add(k, *journal.write_tile(k, fetch()))
 
 
 class _Progress:

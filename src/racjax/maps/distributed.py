@@ -1,0 +1,196 @@
+"""Map tiles on Dask workers: ``racjax map --workers N`` / ``--scheduler ADDRESS``.
+
+Imported only when a job asks for workers (``map_workspace(..., workers=N)``,
+``scheduler=ADDRESS`` or ``client=CLIENT``); ``dask.distributed`` is the optional extra
+``racjax[distributed]``.
+
+What runs where:
+
+* **client** (the process running :func:`racjax.map_workspace`): plans the job, holds the lock,
+  writes the journal and the HDF5 file (the single writer, as in a one-process job), submits
+  the tiles and shows the progress bar;
+* **workers**: a tile is one task, :func:`_tile_task`: it evaluates the tile's padded tips and
+  returns its arrays (the tile's rows only, numpy, in the file's shapes). The job (robot,
+  grid, options: a few kB) is scattered to every worker once; each worker builds its tile
+  evaluator (one XLA compilation, or a load from the persistent compilation cache of
+  :mod:`racjax._config`) on its first tile of a job and keeps it for the next ones.
+
+A tile's result depends only on its tips and the job (padded to one shape), so the map is
+bitwise identical to a one-process map of the same job, whatever worker computed which tile.
+A worker that dies (killed, out of memory) loses only the tiles it held: the scheduler reruns
+them on the other workers (and on the one its nanny restarts), up to Dask's
+``distributed.scheduler.allowed-failures`` times per tile. A local cluster
+(:func:`cluster`) is closed when the job ends, by an error or Ctrl-C included; the journal keeps
+every committed tile, so the same command resumes.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import numpy as np
+
+from .job import MapJob
+
+#: the worker environment of a local cluster: one thread per worker for XLA and BLAS (the
+#: workers are the parallelism); set before the worker imports JAX
+WORKER_ENV = {
+    "OMP_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false",
+}
+#: tasks in flight per worker thread (one running, one queued: no idle gap between tiles)
+IN_FLIGHT_PER_THREAD = 2
+#: seconds to wait for a scheduler given by address
+CONNECT_TIMEOUT = 30
+MISSING = (
+    "dask.distributed is not installed: pip install 'racjax[distributed]' "
+    "(needed for --workers / --scheduler)"
+)
+
+
+class DistributedUnavailable(ImportError):
+    """``dask.distributed`` is missing (the message says how to install it)."""
+
+
+def require_distributed():
+    """The ``distributed`` module, or :class:`DistributedUnavailable` with a one-line message."""
+    try:
+        import distributed
+    except ImportError:
+        raise DistributedUnavailable(MISSING) from None
+    return distributed
+
+
+@contextlib.contextmanager
+def cluster(
+    workers: int | None = None, scheduler: str | None = None, client: Any = None
+) -> Iterator[Any]:
+    """A ``distributed.Client`` for a job: ``client`` as given (left open), one connected to
+    ``scheduler`` (``tcp://HOST:PORT``; closed at the end, the cluster left running), or a new
+    local cluster of ``workers`` single-threaded worker processes (closed at the end, workers
+    stopped).
+
+    Raises ValueError for a bad combination or count or an unreachable scheduler,
+    DistributedUnavailable without dask.
+    """
+    given = sum(x is not None for x in (workers, scheduler, client))
+    if given != 1:
+        raise ValueError("give exactly one of workers, scheduler and client")
+    if client is not None:
+        yield client
+        return
+    distributed = require_distributed()
+    if scheduler is not None:
+        if not isinstance(scheduler, str) or not scheduler.strip():
+            raise ValueError(f"scheduler {scheduler!r}: expected an address like tcp://HOST:PORT")
+        try:
+            c = distributed.Client(scheduler, timeout=CONNECT_TIMEOUT)
+        except (OSError, TimeoutError) as exc:
+            raise ValueError(
+                f"scheduler {scheduler}: cannot connect ({str(exc).splitlines()[0]})"
+            ) from None
+        with c:
+            yield c
+        return
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers = {workers!r}: need an integer >= 1")
+    with (
+        distributed.LocalCluster(
+            n_workers=workers,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
+            env=dict(WORKER_ENV),
+            silence_logs=logging.ERROR,
+        ) as local,
+        distributed.Client(local) as c,
+    ):
+        yield c
+
+
+class DaskTiles:
+    """The tiles of a job computed as Dask tasks (the runner's tile source, like
+    :class:`racjax.maps.runner.InProcessTiles`).
+
+    :meth:`run` yields ``(k, fetch)`` as tiles finish, in any order; ``fetch()`` returns tile
+    k's arrays. At most :data:`IN_FLIGHT_PER_THREAD` tasks per worker thread are in flight, so
+    results never pile up on the workers. ``tile_hook(count, k)`` is called (on the client)
+    before tile k is submitted. Leaving :meth:`run` early (an error, Ctrl-C) cancels the
+    tasks still in flight.
+    """
+
+    def __init__(
+        self,
+        client: Any,
+        job: MapJob,
+        kernel: Callable | None = None,
+        tile_hook: Callable[[int, int], None] | None = None,
+    ):
+        self.client = client
+        self.tile_hook = tile_hook
+        # the job and the test kernel, sent once to every worker (not with every task)
+        [self.payload] = client.scatter([(job, kernel)], broadcast=True, hash=False)
+        self.key = f"racjax-tile-{job.fingerprint[:12]}"
+
+    def run(self, todo: list[int]) -> Iterator[tuple[int, Callable[[], dict[str, np.ndarray]]]]:
+        distributed = require_distributed()
+        threads = max(1, sum(self.client.nthreads().values()))
+        window = max(2, IN_FLIGHT_PER_THREAD * threads)
+        queue = list(reversed(todo))
+        futures: dict = {}
+        done = distributed.as_completed()
+        count = 0
+
+        def submit() -> None:
+            nonlocal count
+            k = queue.pop()
+            if self.tile_hook is not None:
+                self.tile_hook(count, k)
+            count += 1
+            future = self.client.submit(
+                _tile_task, self.payload, k, key=f"{self.key}-{k}", pure=False
+            )
+            futures[future.key] = (future, k)
+            done.add(future)
+
+        try:
+            while queue and len(futures) < window:
+                submit()
+            for future in done:
+                _, k = futures.pop(future.key)
+                arrays = future.result()  # re-raises a tile's error; KilledWorker after retries
+                future.release()
+                if queue:
+                    submit()
+                yield k, (lambda a=arrays: a)
+        finally:
+            if futures:
+                self.client.cancel([f for f, _ in futures.values()], force=True)
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self.client.cancel([self.payload], force=True)
+
+
+#: per worker process: the evaluator of the last job seen (fingerprint, tile) -> evaluate
+_EVALUATORS: dict = {}
+
+
+def _tile_task(payload: tuple[MapJob, Callable | None], k: int) -> dict[str, np.ndarray]:
+    """On a worker: tile k of the job, its arrays (see :func:`racjax.maps.runner.tile_arrays`)."""
+    from .runner import Hooks, _evaluator, tile_arrays, tile_input
+
+    job, kernel = payload
+    ident = (job.fingerprint, job.tile, job.chunk, kernel is not None, os.getpid())
+    cached = _EVALUATORS.get(ident)
+    if cached is None:
+        _EVALUATORS.clear()
+        cached = _EVALUATORS[ident] = (_evaluator(job, Hooks(kernel=kernel)), job.slices)
+    evaluate, slices = cached
+    return tile_arrays(slices[k], evaluate(tile_input(job, slices[k])))
