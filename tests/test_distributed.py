@@ -16,9 +16,9 @@ import pytest
 
 pytest.importorskip("distributed")
 
-from racjax.cli.main import main  # noqa: E402
-from racjax.maps import distributed as dist  # noqa: E402
-from racjax.maps.runner import Axis, GridSpec, Hooks, map_workspace  # noqa: E402
+from racjax.cli.main import main
+from racjax.maps import distributed as dist
+from racjax.maps.runner import Axis, GridSpec, Hooks, map_workspace
 
 #: 6 tiles of 4 tips (the last one short), 6 arm angles, --store-all
 GRID = GridSpec(Axis(0.0, 0.4, 3), Axis(0.1, 0.5, 3), Axis(-0.3, 0.1, 2), num_angles=6)
@@ -91,8 +91,8 @@ def test_a_map_on_two_workers_is_bitwise_the_one_process_map(paper, client, refe
 
 def test_an_interrupted_dask_job_resumes_bitwise_in_one_process(paper, client, reference, tmp_path):
     """Ctrl-C (KeyboardInterrupt on the client) at the 6th submission (4 go out at once, one
-    more after each result, so 2 results are in): the tasks in flight are cancelled, the committed tiles stay in the journal, and a one-process run finishes the
-    same map."""
+    more after each result, so 2 results are in): the tasks in flight are cancelled, the
+    committed tiles stay in the journal, and a one-process run finishes the same map."""
     out = tmp_path / "m.h5"
 
     def stop(count, k):
