@@ -18,6 +18,16 @@ are printed with the table.
 
     python scripts/map_benchmark.py [--points 100] [--angles 100] [--repeats 3] [--store-all]
         [--gzip 1,4] [--skip-cli] [--skip-inprocess] [--compare SRC_A SRC_B ...]
+        [--workers 2]
+
+``--workers N`` times one process against N local Dask workers (``map_workspace(...,
+client=...)`` on a LocalCluster of N single-threaded worker processes, started once; its start
+time is printed apart) for two jobs: the fused kernel (paper robot, points^3 x angles
+evaluations: 1e8 with the defaults) and a projected-gradient map (the arm7 example of
+docs/mapping.md, tests/data/arm7_base2.urdf, on a 2 x 2 x 2 grid, 8 starts, 2 tips per chunk:
+4 tiles). Each job is first run once both ways (compilation: in this process and on every
+worker), then the timed runs alternate one process / N workers, so a change of load hits both;
+medians, speed-up = median one-process wall / median N-worker wall, with the load average.
 
 ``--compare`` times the in-process steady state of several source trees (e.g. the ``src``
 folders of two commits: ``git archive REV src | tar -x -C /tmp/rev``) in one run: each round
@@ -173,8 +183,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--skip-cli", action="store_true")
     ap.add_argument("--skip-inprocess", action="store_true")
     ap.add_argument("--compare", nargs="+", metavar="SRC", help="source trees to compare")
+    ap.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        metavar="N",
+        help="only the speed-up of N local Dask workers over one process (fused kernel and "
+        "projected gradient)",
+    )
     ap.add_argument("--one-inprocess", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.workers is not None:
+        return workers_benchmark(args)
     if args.one_inprocess:  # a --compare child: one warm-up and one timed run, as JSON
         import json
 
@@ -279,6 +299,87 @@ def compare(args) -> int:
             f"| {src} | {wall:.2f} ({walls}) | {runs[0]['evals'] / wall:.3g} | {cpu:.2f} | "
             f"{runs[0]['size'] / 1e6:.1f} MB |"
         )
+    print(f"\nload average at end {load()}")
+    return 0
+
+
+#: the projected-gradient job of --workers: the arm7 example of docs/mapping.md on 8 tips
+ARM7 = {
+    "urdf": os.path.join(os.path.dirname(__file__), "..", "tests", "data", "arm7_base2.urdf"),
+    "passive": {"waist": (3.0e4, 2.0), "tilt": (5.0e4, 3.0)},
+    "axes": ("0.2:0.4:2", "-0.2:0.0:2", "1.0:1.4:2"),
+    "starts": 8,
+    "chunk": 2,
+}
+
+
+def workers_benchmark(args) -> int:
+    """The --workers table: one process vs N Dask workers, interleaved, medians."""
+    import jax
+
+    import racjax
+    from racjax.maps import distributed
+    from racjax.maps.runner import GridSpec, map_workspace, parse_axis
+    from racjax.model.urdf import load_urdf, paper_robot
+
+    n = args.workers
+    paper = paper_robot()
+    arm7 = load_urdf(ARM7["urdf"], passive=ARM7["passive"], tip="tip")
+
+    def box(points: int) -> GridSpec:
+        axes = (parse_axis(f"{lo}:{hi}:{points}", a) for a, (lo, hi) in BOX.items())
+        return GridSpec(*axes, num_angles=args.angles)
+
+    arm7_grid = GridSpec(*(parse_axis(t, a) for t, a in zip(ARM7["axes"], "xyz")), num_angles=1)
+    projected = {"resolver": "projected-gradient", "starts": ARM7["starts"], "chunk": ARM7["chunk"]}
+    jobs = {  # name: (robot, timed grid, warm-up grid, options)
+        "fused kernel (paper robot)": (
+            paper,
+            box(args.points),
+            box(max(2, min(args.points, 30))),
+            {},
+        ),
+        "projected gradient (arm7)": (arm7, arm7_grid, arm7_grid, projected),
+    }
+    print(
+        f"machine: {cpu_model()}, {os.cpu_count()} CPUs; load average at start {load()}\n"
+        f"versions: Python {platform.python_version()}, jax {jax.__version__}, dask "
+        f"{distributed.require_distributed().__version__}, racjax {racjax.__version__}\n"
+        f"medians of {args.repeats} interleaved rounds after one warm-up run each way\n"
+    )
+    with tempfile.TemporaryDirectory(prefix="racjax-map-bench-") as tmp:
+
+        def run(robot, grid, options, client=None) -> tuple[float, int]:
+            out = os.path.join(tmp, "dask.h5" if client is not None else "one.h5")
+            t0 = time.perf_counter()
+            report = map_workspace(
+                robot, grid, out, overwrite=True, progress=False, client=client, **options
+            )
+            return time.perf_counter() - t0, report.evaluations
+
+        t0 = time.perf_counter()
+        with distributed.cluster(workers=n) as client:
+            start = time.perf_counter() - t0
+            print(f"LocalCluster of {n} workers started in {start:.1f} s (not in the walls)\n")
+            walls: dict = {name: ([], []) for name in jobs}
+            evals = {}
+            for robot, _, warm, options in jobs.values():
+                run(robot, warm, options)
+                run(robot, warm, options, client)
+            for _ in range(args.repeats):
+                for name, (robot, grid, _, options) in jobs.items():
+                    one, evals[name] = run(robot, grid, options)
+                    many, _ = run(robot, grid, options, client)
+                    walls[name][0].append(one)
+                    walls[name][1].append(many)
+                    print(f"  {name}: {one:.2f} s / {many:.2f} s (load {load()})", flush=True)
+    print(
+        f"\n| job | evaluations | 1 process: wall s | {n} workers: wall s | speed-up |\n"
+        "|---|---|---|---|---|"
+    )
+    for name, (one, many) in walls.items():
+        a, b = float(np.median(one)), float(np.median(many))
+        print(f"| {name} | {evals[name]:.3g} | {a:.2f} | {b:.2f} | {a / b:.2f}x |")
     print(f"\nload average at end {load()}")
     return 0
 
