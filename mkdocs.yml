@@ -46,6 +46,7 @@ nav:
       - Redundancy resolution: redundancy.md
       - Mapping the workspace: mapping.md
       - Map files, resume and crash safety: maps.md
+      - Maps on several processes and machines: distributed.md
       - Lookup tables and design gradients: lookup-design.md
       - Reproducing the paper: paper.md
       - Figure gallery: figures.md

@@ -10,8 +10,11 @@ estimates; nothing written) + :func:`run_job`:
 3. the journal ``OUT.partial/`` opened (same job: every finished tile verified, damaged ones
    recomputed; another job: refused unless ``overwrite``; debris: discarded with a message) or
    created;
-4. the tile loop: the kernel of tile k + 1 runs (dispatched asynchronously) while a writer
-   thread fetches tile k, commits it to the journal and adds it to the final file;
+4. the tile loop: a tile source computes the tiles (:class:`InProcessTiles`: in this process,
+   the kernel of tile k + 1 dispatched asynchronously while the writer fetches tile k; or
+   :class:`racjax.maps.distributed.DaskTiles`: as tasks on Dask workers, ``workers=`` /
+   ``scheduler=`` / ``client=``) and a writer thread in this process commits each to the
+   journal and adds it to the final file (this process is the only writer);
 5. :class:`racjax.maps.store.Assembler` (the HDF5 file, written tile by tile from the
    committed tiles, then read back in full against their checksums),
    :func:`racjax.maps.store.publish` (atomic rename to ``OUT``), journal removed, lock released.
