@@ -168,7 +168,7 @@ class DaskTiles:
                 future.release()
                 if queue:
                     submit()
-                yield k, (lambda a=arrays: a)
+                yield k, _returns(arrays)
         finally:
             if futures:
                 self.client.cancel([f for f, _ in futures.values()], force=True)
@@ -176,6 +176,10 @@ class DaskTiles:
     def close(self) -> None:
         with contextlib.suppress(Exception):
             self.client.cancel([self.payload], force=True)
+
+
+def _returns(arrays: dict[str, np.ndarray]) -> Callable[[], dict[str, np.ndarray]]:
+    return lambda: arrays
 
 
 #: per worker process: the evaluator of the last job seen (fingerprint, tile) -> evaluate
