@@ -144,7 +144,7 @@ class DaskTiles:
         window = max(2, IN_FLIGHT_PER_THREAD * threads)
         queue = list(reversed(todo))
         futures: dict = {}
-        done = distributed.as_completed()
+        done = distributed.as_completed(with_results=True)  # gathered in the background
         count = 0
 
         def submit() -> None:
@@ -162,9 +162,8 @@ class DaskTiles:
         try:
             while queue and len(futures) < window:
                 submit()
-            for future in done:
+            for future, arrays in done:  # a tile's error re-raised; KilledWorker after retries
                 _, k = futures.pop(future.key)
-                arrays = future.result()  # re-raises a tile's error; KilledWorker after retries
                 future.release()
                 if queue:
                     submit()
