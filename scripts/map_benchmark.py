@@ -24,8 +24,8 @@ are printed with the table.
 client=...)`` on a LocalCluster of N single-threaded worker processes, started once; its start
 time is printed apart) for two jobs: the fused kernel (paper robot, points^3 x angles
 evaluations: 1e8 with the defaults) and a projected-gradient map (the arm7 example of
-docs/mapping.md, tests/data/arm7_base2.urdf, on a 2 x 2 x 2 grid, 8 starts, 2 tips per chunk:
-4 tiles). Each job is first run once both ways (compilation: in this process and on every
+docs/mapping.md, tests/data/arm7_base2.urdf, on a 2 x 2 x 4 grid, 8 starts, 2 tips per chunk:
+8 tiles). Each job is first run once both ways (compilation: in this process and on every
 worker), then the timed runs alternate one process / N workers, so a change of load hits both;
 medians, speed-up = median one-process wall / median N-worker wall, with the load average.
 
@@ -303,11 +303,11 @@ def compare(args) -> int:
     return 0
 
 
-#: the projected-gradient job of --workers: the arm7 example of docs/mapping.md on 8 tips
+#: the projected-gradient job of --workers: the arm7 example of docs/mapping.md on 16 tips
 ARM7 = {
     "urdf": os.path.join(os.path.dirname(__file__), "..", "tests", "data", "arm7_base2.urdf"),
     "passive": {"waist": (3.0e4, 2.0), "tilt": (5.0e4, 3.0)},
-    "axes": ("0.2:0.4:2", "-0.2:0.0:2", "1.0:1.4:2"),
+    "axes": ("0.2:0.4:2", "-0.2:0.0:2", "1.0:1.4:4"),
     "starts": 8,
     "chunk": 2,
 }
