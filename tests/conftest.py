@@ -261,6 +261,7 @@ SLOW_TESTS = {
     ),
     "test_mapping.py": ("test_kill9_between_tiles_then_resume_via_cli",),
     "test_crash.py": ("test_a_second_job_on_the_same_output_is_refused",),
+    "test_distributed_faults.py": ("*",),  # kills of Dask workers and clients
 }
 
 
