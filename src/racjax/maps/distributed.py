@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from .job import MapJob
+from .tiles import evaluator, tile_arrays, tile_input
 
 #: the worker environment of a local cluster: one thread per worker for XLA and BLAS (the
 #: workers are the parallelism); set before the worker imports JAX
@@ -116,7 +117,7 @@ def cluster(
 
 class DaskTiles:
     """The tiles of a job computed as Dask tasks (the runner's tile source, like
-    :class:`racjax.maps.runner.InProcessTiles`).
+    :class:`racjax.maps.tiles.InProcessTiles`).
 
     :meth:`run` yields ``(k, fetch)`` as tiles finish, in any order; ``fetch()`` returns tile
     k's arrays. At most :data:`IN_FLIGHT_PER_THREAD` tasks per worker thread are in flight, so
@@ -186,14 +187,13 @@ _EVALUATORS: dict = {}
 
 
 def _tile_task(payload: tuple[MapJob, Callable | None], k: int) -> dict[str, np.ndarray]:
-    """On a worker: tile k of the job, its arrays (see :func:`racjax.maps.runner.tile_arrays`)."""
-    from .runner import Hooks, _evaluator, tile_arrays, tile_input
+    """On a worker: tile k of the job, its arrays (see :func:`racjax.maps.tiles.tile_arrays`)."""
 
     job, kernel = payload
     ident = (job.fingerprint, job.tile, job.chunk, kernel is not None, os.getpid())
     cached = _EVALUATORS.get(ident)
     if cached is None:
         _EVALUATORS.clear()
-        cached = _EVALUATORS[ident] = (_evaluator(job, Hooks(kernel=kernel)), job.slices)
+        cached = _EVALUATORS[ident] = (evaluator(job, kernel), job.slices)
     evaluate, slices = cached
     return tile_arrays(slices[k], evaluate(tile_input(job, slices[k])))

@@ -10,7 +10,8 @@ estimates; nothing written) + :func:`run_job`:
 3. the journal ``OUT.partial/`` opened (same job: every finished tile verified, damaged ones
    recomputed; another job: refused unless ``overwrite``; debris: discarded with a message) or
    created;
-4. the tile loop: a tile source computes the tiles (:class:`InProcessTiles`: in this process,
+4. the tile loop: a tile source (:mod:`racjax.maps.tiles`) computes the tiles
+   (:class:`InProcessTiles`: in this process,
    the kernel of tile k + 1 dispatched asynchronously while the writer fetches tile k; or
    :class:`racjax.maps.distributed.DaskTiles`: as tasks on Dask workers, ``workers=`` /
    ``scheduler=`` / ``client=``) and a writer thread in this process commits each to the
@@ -28,15 +29,13 @@ Tests and tools inject behaviour through :class:`Hooks` (an argument, never the 
 from __future__ import annotations
 
 import contextlib
-import functools
-import math
 import os
 import sys
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any, NamedTuple, Protocol
+from typing import Any, NamedTuple
 
 import numpy as np
 from tqdm.auto import tqdm
@@ -110,6 +109,7 @@ from .summaries import (  # noqa: F401  (re-exported)
     summarise_projected,
     tile_evaluator,
 )
+from .tiles import InProcessTiles, TileFetch, TileSource
 
 
 class MapDiskFullError(MapFileError):
@@ -362,7 +362,7 @@ def _tile_source(
     with contextlib.ExitStack() as stack:
         source: TileSource
         if workers is None and scheduler is None and client is None:
-            source = InProcessTiles(job, hooks)
+            source = InProcessTiles(job, hooks.kernel, hooks.tile)
         else:
             from . import distributed
 
@@ -458,74 +458,6 @@ def _open_journal(
     }
     journal = Journal.create(path, meta, hook)
     return journal, np.zeros(len(job.slices), bool)
-
-
-def _evaluator(job: MapJob, hooks: Hooks) -> Callable[[np.ndarray], Fetch]:
-    if job.resolver is not None:  # projected gradient
-        return projected_tile_evaluator(job.robot, job.resolver)
-    summarise = None
-    if job.refine is not None:
-        from . import refine as _refine  # lazy: imports the resolver, which compiles
-
-        summarise = _refine.make_refine_summary(job.limits, job.objective)
-    padded = padded_tips(math.prod(job.tile), job.chunk)
-    return tile_evaluator(
-        job.robot, job.grid.arm_angles(), padded, job.store_all, summarise, hooks.kernel
-    )
-
-
-def tile_input(job: MapJob, sl: tuple[slice, ...]) -> np.ndarray:
-    """The kernel input of one tile: its tips (T, 3) padded to the job's P rows."""
-    return pad_rows(tile_tips(job.grid, sl), padded_tips(math.prod(job.tile), job.chunk))
-
-
-def tile_arrays(sl: tuple[slice, ...], fetch: Fetch) -> dict[str, np.ndarray]:
-    """Tile ``sl``'s arrays in the file's shapes (tile shape + trailing dims) from an
-    evaluator's ``fetch`` (P padded rows; the first T kept)."""
-    shape = tuple(s.stop - s.start for s in sl)
-    n = math.prod(shape)
-    summary, measure = fetch()
-    arrays = {
-        name: np.asarray(values)[:n].reshape(shape + np.shape(values)[1:])
-        for name, values in summary._asdict().items()
-    }
-    if measure is not None:
-        arrays["measure"] = measure[:n].reshape(shape + measure.shape[1:])
-    return arrays
-
-
-#: a tile's results, as :func:`tile_arrays` gives them (called in the writer thread)
-TileFetch = Callable[[], dict[str, np.ndarray]]
-
-
-class TileSource(Protocol):
-    """Where tiles are computed: ``run(todo)`` yields ``(k, fetch)`` for every tile of ``todo``
-    (in any order); ``close()`` releases what it holds. :class:`InProcessTiles` or
-    :class:`racjax.maps.distributed.DaskTiles`."""
-
-    def run(self, todo: list[int]) -> Iterator[tuple[int, TileFetch]]: ...
-
-    def close(self) -> None: ...
-
-
-class InProcessTiles:
-    """Tiles computed in this process, in order: the kernel of tile k + 1 is dispatched
-    (asynchronously) before the writer thread fetches tile k, so they overlap."""
-
-    def __init__(self, job: MapJob, hooks: Hooks):
-        self.job, self.hooks = job, hooks
-        self.evaluate = _evaluator(job, hooks)
-
-    def run(self, todo: list[int]) -> Iterator[tuple[int, TileFetch]]:
-        slices = self.job.slices
-        for count, k in enumerate(todo):
-            if self.hooks.tile is not None:
-                self.hooks.tile(count, k)
-            fetch = self.evaluate(tile_input(self.job, slices[k]))
-            yield k, functools.partial(tile_arrays, slices[k], fetch)
-
-    def close(self) -> None:
-        pass
 
 
 def _run_tiles(
