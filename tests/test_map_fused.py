@@ -7,6 +7,7 @@ import h5py
 import numpy as np
 
 from racjax.batch import grid
+from racjax.batch.chunks import pad_rows
 from racjax.maps import runner as mapping
 from racjax.maps.runner import Axis, GridSpec, Hooks, map_workspace
 
@@ -41,14 +42,14 @@ def test_padded_tips():
     assert mapping.padded_tips(18, 21845) == 32  # small grids: next power of two
     assert mapping.padded_tips(1, 5) == 1
     a = np.arange(6.0).reshape(3, 2)
-    np.testing.assert_array_equal(mapping.pad_rows(a, 5), [[0, 1], [2, 3], [4, 5], [4, 5], [4, 5]])
-    assert mapping.pad_rows(a, 3) is a
+    np.testing.assert_array_equal(pad_rows(a, 5), [[0, 1], [2, 3], [4, 5], [4, 5], [4, 5]])
+    assert pad_rows(a, 3) is a
 
 
 def test_custom_summarise_gets_the_chunks_grid_result(paper):
     """A post-processing ``summarise`` (signature of summarise_chunk) sees the GridResult."""
     angles = GRID.arm_angles()
-    tips = mapping.pad_rows(mapping.tile_tips(GRID, mapping.tiles(GRID.shape, (1, 2, 2))[0]), 4)
+    tips = pad_rows(mapping.tile_tips(GRID, mapping.tiles(GRID.shape, (1, 2, 2))[0]), 4)
     seen = []
 
     def summarise(robot, tips, arm_angles, result):

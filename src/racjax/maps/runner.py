@@ -40,7 +40,6 @@ from typing import Any, NamedTuple
 import numpy as np
 from tqdm.auto import tqdm
 
-from ..batch.chunks import pad_rows
 from ..batch.grid import GridResult
 from ..model.robot import Robot
 from .job import (  # noqa: F401  (re-exported: earlier homes of these names)

@@ -16,9 +16,10 @@ from typing import Protocol
 
 import numpy as np
 
+from ..batch.chunks import pad_rows
 from .job import MapJob
 from .spec import tile_tips
-from .summaries import Fetch, pad_rows, padded_tips, projected_tile_evaluator, tile_evaluator
+from .summaries import Fetch, padded_tips, projected_tile_evaluator, tile_evaluator
 
 
 def evaluator(job: MapJob, kernel: Callable | None = None) -> Callable[[np.ndarray], Fetch]:
