@@ -188,9 +188,7 @@ def main():
     t0 = time.perf_counter()
     for i in range(args.peer_evals):
         p = psi[i % psi.size]
-        starts = np.asarray(
-            tables.q[0, :, round(p / (2 * np.pi / bg.TABLE_SIZE)) % bg.TABLE_SIZE]
-        )
+        starts = np.asarray(tables.q[0, :, round(p / (2 * np.pi / bg.TABLE_SIZE)) % bg.TABLE_SIZE])
         starts = starts[np.isfinite(starts[:, 0])]
         peer.evaluate(tips[0], p, starts)
         k += 1

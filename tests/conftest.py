@@ -180,6 +180,34 @@ def oracle():
     )
 
 
+# -- map jobs: injected hooks (racjax.maps.runner.Hooks) --------------------------------------
+def stop_hooks(n: int, mode: str = "interrupt"):
+    """Hooks that stop a map job before the (n + 1)-th tile it computes in this run: raise
+    KeyboardInterrupt (``mode="interrupt"``, as Ctrl-C) or ``os._exit(137)`` (``"exit"``, as
+    kill -9 between tiles)."""
+    from racjax.maps.runner import Hooks
+
+    def tile(count, k):
+        if count == n:
+            if mode == "exit":
+                os._exit(137)
+            raise KeyboardInterrupt
+
+    return Hooks(tile=tile)
+
+
+def cli_hooks(monkeypatch, hooks) -> None:
+    """Make ``racjax map`` (racjax.cli.map) run its job with ``hooks``."""
+    import functools
+
+    import racjax.cli.map
+    from racjax.maps.runner import map_workspace
+
+    monkeypatch.setattr(
+        racjax.cli.map, "map_workspace", functools.partial(map_workspace, hooks=hooks)
+    )
+
+
 #: The slow tier (``pytest -m slow``; CI runs it after the quick tier): oracle-heavy and
 #: compile-heavy tests, each of which costs seconds of XLA compilation on a 2-core machine. Listed
 #: here by node id (file::test, parametrisations included) so the tiers are one readable table.
@@ -231,7 +259,9 @@ SLOW_TESTS = {
         "test_grad_wrt_robot_leaves[arm7-link_inertia]",
         "test_grad_wrt_robot_leaves[arm7-stiffness]",
     ),
-    "test_mapping.py": ("test_kill9_mid_chunk_then_resume_via_cli",),
+    "test_mapping.py": ("test_kill9_between_tiles_then_resume_via_cli",),
+    "test_crash.py": ("test_a_second_job_on_the_same_output_is_refused",),
+    "test_distributed_faults.py": ("*",),  # kills of Dask workers and clients
 }
 
 

@@ -155,7 +155,7 @@ def test_map_refuses_a_robot_without_arm_angle_ik(capsys, tmp_path):
             str(tmp_path / "m.h5"),
         ],
         "no arm-angle IK",
-        "projected-gradient resolver",
+        "--resolver projected-gradient",
     )
 
 
@@ -266,11 +266,12 @@ def test_info_into_a_closed_pipe_exits_quietly(cli_map, monkeypatch):
 
 
 def test_info_reports_an_unfinished_job(capsys, tmp_path, monkeypatch):
+    from conftest import cli_hooks, stop_hooks
+
     out = tmp_path / "u.h5"
-    monkeypatch.setenv("RACJAX_TEST_STOP", "2:interrupt")
+    cli_hooks(monkeypatch, stop_hooks(2))
     assert main(["map", *GRID, "--out", str(out)]) == 130
     capsys.readouterr()
-    monkeypatch.delenv("RACJAX_TEST_STOP")
     assert main(["info", str(out)]) == 0
     text = capsys.readouterr().out
     assert "UNFINISHED" in text and "2/6 chunks" in text and "6 of 18 tips computed" in text
@@ -297,7 +298,7 @@ def test_plot_writes_a_png_of_the_nearest_slice(capsys, tmp_path, cli_map):
 
     fig, data = plot_map(cli_map, "y", 0.3)
     assert data.value == 0.3 and data.fields["best_measure"].shape == (3, 2)
-    assert [ax.get_xlabel() for ax in fig.axes[:2]] == ["x (lateral) (m)"] * 2
+    assert [ax.get_xlabel() for ax in fig.axes[:2]] == ["x (world) (m)"] * 2
     labels = [ax.get_ylabel() for ax in fig.axes[2:]]
     assert any("(m/N)" in s for s in labels) and any("(rad)" in s for s in labels)
 

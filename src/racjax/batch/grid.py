@@ -9,7 +9,8 @@ grid. Two interchangeable routes (``method=``):
   the factorisation of the active mass matrix across arm angles: tens of millions of
   evaluations per second on two CPU cores in float64.
 * ``"generic"``: ``jax.vmap`` of :func:`racjax.arm_angle_ik` + :func:`racjax.modal_analysis`,
-  the reference (about 1e5 evaluations per second on the same machine).
+  the reference for any robot with an arm-angle IK; no LAPACK calls (its small factorisations
+  are unrolled, :mod:`racjax.rac.smallmat`).
 
 * ``"general"``: :mod:`racjax.batch.general`, a numerical arm-angle IK (Newton steps, every IK
   branch, the best one) for any chain with four active joints, e.g. arms whose shoulder axes
@@ -36,8 +37,9 @@ import numpy as np
 from ..ik.arm_angle import arm_angle_ik
 from ..model.robot import Robot
 from ..model.structure import find_general_arm
-from ..rac.measure import measure_from_modes
+from ..rac.measure import measure_from_factors
 from ..rac.modal import modal_analysis
+from .chunks import pad_rows
 from .fast_kernel import fast_chunk_jit, fast_path_reason
 from .general import grid_chunk as general_chunk
 
@@ -65,7 +67,7 @@ def evaluate(robot: Robot, tip: jax.Array, psi: jax.Array):
     """Single (tip (3,), psi ()) -> (measure (m,), omega (m,), valid ()) via IK + modes."""
     q, reachable = arm_angle_ik(robot, tip, psi)
     modes = modal_analysis(robot, jnp.where(reachable, q, robot.rest_configuration()))
-    w = measure_from_modes(modes)
+    w = measure_from_factors(modes)
     valid = reachable & ~modes.singular
     return jnp.where(valid, w, jnp.nan), jnp.where(valid, modes.omega, jnp.nan), valid
 
@@ -74,9 +76,6 @@ def evaluate(robot: Robot, tip: jax.Array, psi: jax.Array):
 def _generic_chunk(robot: Robot, tips: jax.Array, arm_angles: jax.Array):
     per_angle = jax.vmap(evaluate, in_axes=(None, None, 0))
     return jax.vmap(per_angle, in_axes=(None, 0, None))(robot, tips, arm_angles)
-
-
-_grid_chunk = _generic_chunk  # name used before the fast kernel existed
 
 
 def resolve_method(robot: Robot, method: str = "auto") -> str:
@@ -114,7 +113,7 @@ def _chunk_size(T: int, K: int, chunk: int | None) -> int:
     elif int(chunk) < 1:
         raise ValueError(f"chunk must be a positive number of tips, got {chunk}")
     chunk = int(chunk)
-    if T < chunk:
+    if chunk > T:
         # Round small batches up to a power of two so that grids of many sizes share a few
         # compilations (the padding costs at most a factor two on an already small job).
         chunk = min(chunk, 1 << max(0, (T - 1).bit_length()))
@@ -153,10 +152,7 @@ def measure_chunks(
         call = lambda block: _generic_chunk(robot, block, psi_j)
 
     def dispatch(start: int):
-        block = tips[start : start + B]
-        pad = B - block.shape[0]
-        if pad:
-            block = np.concatenate([block, np.repeat(block[-1:], pad, axis=0)])
+        block = pad_rows(tips[start : start + B], B)
         return start, min(start + B, T), call(jnp.asarray(block))
 
     pending = dispatch(0)
@@ -176,7 +172,7 @@ def measure_on_grid(
         robot: a model with an arm-angle IK (``robot.arm_joints``); its dtype (float64 unless
             ``robot.astype``) is the precision of the computation.
         tips: (T, 3) desired tip positions, world frame, m.
-        arm_angles: (K,) arm angles psi, rad (../shared/reference-model.md).
+        arm_angles: (K,) arm angles psi, rad (:func:`racjax.arm_angle_ik`).
         chunk: tips per jitted call (the last chunk is padded so one compilation serves all);
             default: about :data:`DEFAULT_CHUNK_EVALUATIONS` evaluations per call.
         method: ``"auto"`` (fast kernel when it applies, else generic), ``"fast"`` or

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 
 from ..maps.mapfile import job_objective
 from .main import CliError
@@ -28,13 +27,29 @@ def _axis(g: dict, name: str) -> str:
     return f"{name} {a['start']:g}..{a['stop']:g} m ({a['num']} pts, step {step:.4g})"
 
 
+def _reduction_lines(reduction: dict) -> list[str]:
+    """The base link and locked joints of a robot reduced from a URDF tree (none for a chain)."""
+    if not reduction:
+        return []
+    locked = reduction.get("locked") or {}
+    at_value = [f"{n}={v:g}" for n, v in locked.items() if v != 0]
+    at_zero = [n for n, v in locked.items() if v == 0]
+    parts = [f"{len(locked)} joints locked"]
+    if at_value:
+        parts.append("at a value: " + ", ".join(at_value))
+    if at_zero:
+        shown = ", ".join(at_zero[:6]) + (", ..." if len(at_zero) > 6 else "")
+        parts.append(f"at 0: {shown}")
+    return [f"reduced    from base link {reduction.get('base')!r}; " + "; ".join(parts)]
+
+
 def format_summary(s: dict) -> str:
-    """The text ``racjax info`` prints for a :func:`racjax.maps.runner.map_summary` dict."""
+    """The text ``racjax info`` prints for a :func:`racjax.maps.mapfile.map_summary` dict."""
     a, g = s["attrs"], s["grid"]
     passive = ", ".join(
         f"{n} (kp {p['stiffness']:g} N m/rad, kv {p['damping']:g} N m s/rad, "
         f"rest {p['equilibrium']:g} rad)"
-        for n, p in json.loads(a["passive_joints"]).items()
+        for n, p in s["passive"].items()
     )
     tips = g["x"]["num"] * g["y"]["num"] * g["z"]["num"]
     K = g["num_angles"]
@@ -54,6 +69,7 @@ def format_summary(s: dict) -> str:
             f"tip frame {a.get('tip_frame', '?')!r}"
         ),
         f"passive    {passive}",
+        *_reduction_lines(s["job"].get("robot_reduction") or {}),
         f"grid       {_axis(g, 'x')}; {_axis(g, 'y')}; {_axis(g, 'z')}",
         (
             f"resolver   projected-gradient, {a.get('starts', '?')} seeded starts per tip "
@@ -73,11 +89,7 @@ def format_summary(s: dict) -> str:
             f"reachable  {s['tips_reachable']} of {s['tips_computed']} computed tips "
             f"({100 * frac:.1f} %)"
         )
-    try:
-        job = json.loads(a.get("job", "{}"))
-    except ValueError:
-        job = {}
-    kind = job_objective(job)
+    kind = job_objective(s["job"])
     if kind != "lexicographic":
         lines.append(
             f"objective  {kind} over the modes (racjax.rac.objectives): best and worst "
@@ -113,11 +125,17 @@ def format_summary(s: dict) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..maps.runner import map_summary
+    from ..maps.mapfile import map_summary
 
     try:
         summary = map_summary(args.map)
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
-    print(format_summary(summary))
+        text = format_summary(summary)
+    except ValueError as exc:  # MapFileError: missing, foreign, damaged
+        raise CliError(str(exc).splitlines()[0]) from None
+    except (KeyError, TypeError, AttributeError, IndexError) as exc:  # malformed attributes
+        raise CliError(
+            f"{args.map}: a racjax map with malformed attributes "
+            f"({exc.__class__.__name__}: {exc})".splitlines()[0]
+        ) from None
+    print(text)
     return 0

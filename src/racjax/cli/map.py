@@ -1,7 +1,7 @@
 """``racjax map``: evaluate the RAC measure over a grid of tips x arm angles into HDF5.
 
 With only ``--out`` it maps the paper robot over the default workspace of
-:func:`racjax.maps.runner.default_grid` (a cube of half-width l2 + l3 = 0.55 m around the shoulder,
+:func:`racjax.maps.spec.default_grid` (a cube of half-width l2 + l3 = 0.55 m around the shoulder,
 23 points per axis, 36 arm angles: 438 012 evaluations). ``--resolver projected-gradient
 --starts S`` maps robots without an arm-angle IK (:func:`racjax.resolve_redundancy` per tip).
 """
@@ -14,19 +14,26 @@ import re
 import shlex
 
 from .._config import enable_compilation_cache
-from ..maps.runner import (
-    DEFAULT_ANGLES,
+from ..maps.job import (
     DEFAULT_CHUNK_EVALUATIONS,
-    DEFAULT_POINTS,
     DEFAULT_STARTS,
+    MAX_STARTS,
     PROJECTED_CHUNK,
     RESOLVERS,
     SMALL_CHUNK_EVALUATIONS,
+    validate_output,
+)
+from ..maps.mapfile import MapConflictError
+from ..maps.runner import map_workspace
+from ..maps.spec import (
+    DEFAULT_ANGLES,
+    DEFAULT_POINTS,
+    MAX_ANGLES,
+    MAX_TIPS,
     GridSpec,
+    arm_angle_ik_problem,
     default_grid,
-    map_workspace,
     parse_axis,
-    require_arm_angle_ik,
 )
 from ..model.robot import Robot
 from ..rac.objectives import KINDS
@@ -130,6 +137,21 @@ def register(subparsers) -> None:
         metavar="S",
         help=f"with --resolver projected-gradient: starts per tip (default {DEFAULT_STARTS})",
     )
+    where = p.add_mutually_exclusive_group()
+    where.add_argument(
+        "--workers",
+        default=None,
+        metavar="N",
+        help="compute the chunks on N local worker processes (a Dask LocalCluster, one "
+        "thread each; needs racjax[distributed]); the map is the same as without",
+    )
+    where.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="tcp://HOST:PORT",
+        help="compute the chunks on the workers of this running Dask scheduler (racjax "
+        "installed on them); this process writes the file",
+    )
     if hasattr(p, "_negative_number_matcher"):
         p._negative_number_matcher = _NEGATIVE_VALUE
     p.set_defaults(func=run)
@@ -214,7 +236,7 @@ def load_robot(
             from importlib import resources
 
             cfg = paper_config()
-            text = resources.files("racjax").joinpath("data", cfg["urdf"]).read_text()
+            text = (resources.files("racjax") / "data" / cfg["urdf"]).read_text()
             return parse_urdf(
                 text,
                 passive=params or cfg["passive"],
@@ -244,6 +266,8 @@ def grid_from_args(robot: Robot, args: argparse.Namespace) -> GridSpec:
         raise CliError(f"--angles {args.angles!r}: expected an integer K >= 1") from None
     if angles < 1:
         raise CliError(f"--angles {angles}: need at least 1 arm angle")
+    if angles > MAX_ANGLES:
+        raise CliError(f"--angles {angles}: at most {MAX_ANGLES} arm angles per tip")
     if getattr(args, "resolver", "arm-angle") == "projected-gradient":
         missing = [f"--{a}" for a in "xyz" if getattr(args, a) is None]
         if missing:  # the default box is built around the shoulder of an arm-angle arm
@@ -257,12 +281,28 @@ def grid_from_args(robot: Robot, args: argparse.Namespace) -> GridSpec:
         base = default_grid(robot, num_angles=angles)
     try:
         axes = {
-            a: parse_axis(getattr(args, a), a) if getattr(args, a) is not None else getattr(base, a)
+            a: parse_axis(getattr(args, a), f"--{a}")
+            if getattr(args, a) is not None
+            else getattr(base, a)
             for a in "xyz"
         }
     except ValueError as exc:
         raise CliError(str(exc)) from None
+    tips = axes["x"].num * axes["y"].num * axes["z"].num
+    if tips > MAX_TIPS:
+        raise CliError(
+            f"--x/--y/--z: {axes['x'].num} x {axes['y'].num} x {axes['z'].num} = {tips:.3g} "
+            f"tips; at most {MAX_TIPS:.0e} per map (split the workspace)"
+        )
     return GridSpec(**axes, num_angles=angles)
+
+
+def check_output(out: str) -> str:
+    """``--out`` checked before any work (empty, a directory, missing or read-only folder)."""
+    try:
+        return validate_output(out)
+    except ValueError as exc:
+        raise CliError(str(exc).replace("output path", "--out", 1)) from None
 
 
 def canonical_command(args: argparse.Namespace, grid: GridSpec) -> str:
@@ -316,7 +356,27 @@ def _positive_int(text: str, message: str) -> int:
     return value
 
 
+def distribution_from_args(args: argparse.Namespace) -> tuple[int | None, str | None]:
+    """``--workers N`` / ``--scheduler ADDRESS`` checked (CliError: a bad count or address, or
+    dask.distributed missing) before any work."""
+    workers = getattr(args, "workers", None)
+    scheduler = getattr(args, "scheduler", None)
+    if workers is not None:
+        workers = _positive_int(workers, f"--workers {workers!r}: expected an integer N >= 1")
+    if scheduler is not None and not re.match(r"^[a-z][a-z0-9+.-]*://\S+$", scheduler):
+        raise CliError(f"--scheduler {scheduler!r}: expected an address like tcp://HOST:PORT")
+    if workers is not None or scheduler is not None:
+        from ..maps.distributed import DistributedUnavailable, require_distributed
+
+        try:
+            require_distributed()
+        except DistributedUnavailable as exc:
+            raise CliError(str(exc)) from None
+    return workers, scheduler
+
+
 def run(args: argparse.Namespace) -> int:
+    check_output(args.out)
     enable_compilation_cache()  # before anything compiles
     chunk = (
         None
@@ -325,6 +385,7 @@ def run(args: argparse.Namespace) -> int:
             args.chunk, f"--chunk {args.chunk!r}: expected an integer >= 1 (tips per chunk)"
         )
     )
+    workers, scheduler = distribution_from_args(args)
     robot = load_robot(
         args.robot, args.passive, args.tip, args.lock, args.base, getattr(args, "elbow", None)
     )
@@ -332,13 +393,16 @@ def run(args: argparse.Namespace) -> int:
     starts = _positive_int(
         args.starts, f"--starts {args.starts!r}: expected an integer S >= 1 (starts per tip)"
     )
+    if starts > MAX_STARTS:
+        raise CliError(f"--starts {starts}: at most {MAX_STARTS} starts per tip")
     if projected and (args.refine or args.limits or args.store_all):
         raise CliError("--refine, --limits and --store-all apply to --resolver arm-angle only")
-    try:
-        if not projected:
-            require_arm_angle_ik(robot)
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
+    problem = None if projected else arm_angle_ik_problem(robot)
+    if problem is not None:
+        raise CliError(
+            f"{problem}; arm-angle maps need one. For a general redundant chain use "
+            "--resolver projected-gradient --starts S with explicit --x/--y/--z"
+        )
     grid = grid_from_args(robot, args)
     try:
         if args.limits and not args.refine:
@@ -362,11 +426,17 @@ def run(args: argparse.Namespace) -> int:
             resolver=args.resolver,
             starts=starts,
             objective=args.objective,
+            workers=workers,
+            scheduler=scheduler,
         )
-    except ValueError as exc:  # MapFileError, unreachable grid
-        raise CliError(str(exc)) from None
-    except OSError as exc:  # cannot create or write the file (the partial file is kept)
-        raise CliError(f"--out {args.out}: {exc}") from None
+    except MapConflictError as exc:
+        raise CliError(
+            f"{exc.subject}; use --overwrite to replace it, or choose another --out"
+        ) from None
+    except ValueError as exc:  # MapFileError (in use, disk full), unreachable grid
+        raise CliError(str(exc).splitlines()[0]) from None
+    except OSError as exc:  # cannot create or write the files (finished tiles are kept)
+        raise CliError(f"--out {args.out}: {exc}".splitlines()[0]) from None
     if not args.quiet:
         print(report.message)
     return 0
