@@ -1,6 +1,6 @@
 """float32 against float64 over 1000 random reachable (tip, arm angle) of the paper robot.
 
-Measured on this sample (LAPACK-free route, racjax.rac.smallmat), float32 IK + modes + measure
+Measured on this sample (LAPACK-free route, racjax.util.smallmat), float32 IK + modes + measure
 vs float64: relative error of w median 5.6e-7, 99th percentile 1.2e-5, max 7.3e-4; of omega max
 1.9e-4; absolute error of w where |w| < 1e-3 m/N max 1.6e-8 m/N. The tail sits near the
 shoulder gimbal lock, where the error grows like ~2 eps32 / (min LDL^T pivot / max diagonal of
@@ -28,7 +28,7 @@ def _evaluate(robot, tip, psi):
 
 
 def _ratios(blocks):
-    """The two singularity tests' ratios, in NumPy float64 (independent of racjax.rac.smallmat):
+    """The two singularity tests' ratios, in NumPy float64 (independent of racjax.util.smallmat):
     (min LDL^T pivot / max diagonal of M_aa, sigma_min / sigma_max of L^-1 J_v^T)."""
     M = np.asarray(blocks.M_aa, np.float64)
     J = np.asarray(blocks.J_v, np.float64)

@@ -26,7 +26,7 @@ Why it is exact (each step is checked against the generic route in tests/test_gr
 
 Per (tip, psi) and m = 1 this leaves ~60 flops, two square roots and two divisions. For m > 1
 the m x m problem K phi = omega^2 S phi is solved per (tip, psi): in closed form for m = 2
-(:func:`racjax.rac.smallmat.eigh2`), by batched ``jnp.linalg.eigh`` for m > 2 (slower, same
+(:func:`racjax.util.smallmat.eigh2`), by batched ``jnp.linalg.eigh`` for m > 2 (slower, same
 formulas).
 
 Requirements (:func:`fast_path_reason` says why a robot does not qualify): ``arm_joints`` set,
@@ -58,10 +58,10 @@ import numpy as np
 
 from ..ik.arm_angle import REFERENCE_DOWN, REFERENCE_FALLBACK
 from ..model.robot import Robot
-from ..rac import smallmat
 from ..rac.modal import singularity_thresholds
-from ..rac.smallmat import eigh2 as _eigh2
 from ..rbd.kinematics import angular_jacobian, forward_kinematics, point_jacobian
+from ..util import smallmat
+from ..util.smallmat import eigh2 as _eigh2
 
 # ------------------------------------------------------------------------------------------
 # small structure-of-arrays helpers: a "vector" is a tuple of 3 arrays of the batch shape

@@ -10,7 +10,7 @@ grid. Two interchangeable routes (``method=``):
   evaluations per second on two CPU cores in float64.
 * ``"generic"``: ``jax.vmap`` of :func:`racjax.arm_angle_ik` + :func:`racjax.modal_analysis`,
   the reference for any robot with an arm-angle IK; no LAPACK calls (its small factorisations
-  are unrolled, :mod:`racjax.rac.smallmat`).
+  are unrolled, :mod:`racjax.util.smallmat`).
 
 * ``"general"``: :mod:`racjax.batch.general`, a numerical arm-angle IK (Newton steps, every IK
   branch, the best one) for any chain with four active joints, e.g. arms whose shoulder axes
@@ -18,7 +18,8 @@ grid. Two interchangeable routes (``method=``):
 
 ``"auto"`` (default) takes the general route for robots without a spherical shoulder (no
 ``robot.arm_joints``) and otherwise the fast route whenever
-:func:`racjax.batch.fast_kernel.fast_path_reason` allows it. Both agree to ~1e-13 relative (tests/test_grid.py) except for the singular flags:
+:func:`racjax.batch.fast_kernel.fast_path_reason` allows it. Both agree to ~1e-13 relative
+(tests/test_grid.py) except for the singular flags:
 the generic route also flags the Euler gimbal lock of the shoulder joints (a coordinate
 artefact; the fast route returns the regular, continuous value there), and the two J_v
 conditioning tests differ in a thin band at the workspace boundary

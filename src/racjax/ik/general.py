@@ -36,6 +36,7 @@ import numpy as np
 from ..model.robot import Robot
 from ..model.structure import general_arm_joints
 from ..rbd.kinematics import forward_kinematics
+from ..util import smallmat
 from .arm_angle import angle_difference, circle_basis, wrap_arm_angle
 
 #: largest joint step per iteration, rad (m for a prismatic joint)
@@ -103,25 +104,13 @@ def residual(robot: Robot, q_active: jax.Array, tip: jax.Array, psi: jax.Array) 
     return jnp.concatenate([frames.W_tip - tip, (radius * angle_difference(angle - psi))[None]])
 
 
-def _cholesky_solve(A: jax.Array, b: jax.Array) -> jax.Array:
-    """x with A x = b for a small symmetric positive-definite A (n, n), unrolled (no LAPACK)."""
+def _spd_solve(A: jax.Array, b: jax.Array) -> jax.Array:
+    """x with A x = b for a small symmetric positive-definite A (n, n): the unrolled LDL^T of
+    :mod:`racjax.util.smallmat` (no LAPACK)."""
     n = A.shape[0]
-    L = [[None] * n for _ in range(n)]
-    for i in range(n):
-        for j in range(i + 1):
-            acc = A[i, j] - sum((L[i][k] * L[j][k] for k in range(j)), jnp.zeros((), A.dtype))
-            if i == j:
-                L[i][i] = jnp.sqrt(jnp.maximum(acc, jnp.finfo(A.dtype).tiny))
-            else:
-                L[i][j] = acc / L[j][j]
-    y = []
-    for i in range(n):
-        y.append((b[i] - sum((L[i][k] * y[k] for k in range(i)), jnp.zeros((), A.dtype))) / L[i][i])
-    x = [None] * n
-    for i in reversed(range(n)):
-        acc = y[i] - sum((L[k][i] * x[k] for k in range(i + 1, n)), jnp.zeros((), A.dtype))
-        x[i] = acc / L[i][i]
-    return jnp.stack(x)
+    L, D = smallmat.ldl(smallmat.rows(A))
+    x = smallmat.ldl_solve(L, D, [[b[i]] for i in range(n)])
+    return jnp.stack([x[i][0] for i in range(n)])
 
 
 def solve(
@@ -144,7 +133,7 @@ def solve(
         r, J = f(qa), jax.jacfwd(f)(qa)
         mu = r @ r
         A = J.T @ J + mu * jnp.eye(4, dtype=dtype)
-        dq = -_cholesky_solve(A, J.T @ r)
+        dq = -_spd_solve(A, J.T @ r)
         size = jnp.max(jnp.abs(dq))
         dq = dq * jnp.minimum(1.0, MAX_STEP / jnp.where(size > 0, size, 1.0))
         return qa + dq

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 
 from .._typing import JointVector, PerMode
 from ..model.robot import Robot
-from . import smallmat
+from ..util import smallmat
 from .modal import Modes, modal_analysis, run_after
 
 
@@ -53,7 +53,7 @@ def measure_from_residue(residue: jax.Array) -> jax.Array:
     """Eq. 22 literally, lambda_min(R + R^T), for residues (..., 3, 3) of any rank.
 
     The 3 x 3 symmetric eigenvalues come from cyclic Jacobi
-    (:func:`~racjax.rac.smallmat.eigvalsh`; ~eps |R| accurate like LAPACK's, but plain jnp: no
+    (:func:`~racjax.util.smallmat.eigvalsh`; ~eps |R| accurate like LAPACK's, but plain jnp: no
     LAPACK call under vmap/grad)."""
     return smallmat.eigvalsh(residue + jnp.swapaxes(residue, -1, -2))[..., 0]
 

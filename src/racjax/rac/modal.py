@@ -13,7 +13,7 @@ R_i and rigid residue R_0 of eq. 15:
   Exact for m = 1 with any damping and for m > 1 with proportional damping (D_pp a combination
   of S and K_pp); otherwise modal damping is approximated by phi_i^T D_pp phi_i. One LDL^T
   factorisation of M_aa and, for m > 1, a symmetric m x m eigenproblem (closed form for
-  m = 2, Jacobi beyond), all unrolled into element-wise jnp (:mod:`racjax.rac.smallmat`): no
+  m = 2, Jacobi beyond), all unrolled into element-wise jnp (:mod:`racjax.util.smallmat`): no
   LAPACK or cuSOLVER custom calls, so ``vmap``/``grad`` of it cannot hit jaxlib's batched
   LAPACK (whose CPU ParallelBatchMap was seen to deadlock). Each residue is rank one,
   ``R_i = -c_i b_i^T`` with ``c_i = (J_p - G) phi_i`` and ``b_i = G phi_i``.
@@ -41,7 +41,7 @@ from .._typing import JointVector
 from ..model.robot import Robot
 from ..rbd.dynamics import mass_matrix
 from ..rbd.kinematics import tip_jacobian
-from . import smallmat
+from ..util import smallmat
 
 # Singular flags (:func:`singularity_flag`) and where their thresholds sit. Measured on the
 # paper robot (tests/test_modal.py, test_precision.py check the consequences):
@@ -142,7 +142,7 @@ def singularity_flag(M_aa: jax.Array, J_v: jax.Array) -> jax.Array:
     """() bool: True where M_aa (n, n) is numerically singular or the arm is at a kinematic
     singularity (thresholds by precision: :func:`singularity_thresholds`).
 
-    Two tests, without LAPACK (:mod:`racjax.rac.smallmat`: this runs under ``vmap`` and
+    Two tests, without LAPACK (:mod:`racjax.util.smallmat`: this runs under ``vmap`` and
     ``grad``), on inputs under ``stop_gradient`` (a flag has no derivative):
 
     * mass: min LDL^T pivot of M_aa <= ``mass_min`` x max diagonal entry of M_aa (NaN counts
