@@ -39,9 +39,12 @@ from ..rac.measure import rac_measure
 from ..rac.modal import run_after
 from ..rac.objectives import Objective, as_objective, select
 from ..rbd.kinematics import tip_jacobian, tip_position
+from .projected_batch import DEFAULT_LANES, solve_batch
 
 #: Gauss-Newton steps that bring each start onto its tip before the ascent
 START_RETURN_ITERS = 60
+#: the ``step`` choices of :func:`resolve_redundancy`
+STEPS = ("newton", "gradient", "gradient-loop")
 
 
 class RedundancyResult(NamedTuple):
@@ -55,7 +58,8 @@ class RedundancyResult(NamedTuple):
     projected_gradient: (T,) |d| at q (stationarity measure, m/N/rad).
     start_measure: (T,) objective at the chosen start after its return onto the target.
     start: (T,) index of the chosen start.
-    all_q, all_measure, all_converged: (T, S, N), (T, S), (T, S) every start's result.
+    all_q, all_measure, all_converged, all_iterations: (T, S, N), (T, S), (T, S), (T, S)
+    every start's result.
     """
 
     q: np.ndarray
@@ -70,6 +74,7 @@ class RedundancyResult(NamedTuple):
     all_q: np.ndarray
     all_measure: np.ndarray
     all_converged: np.ndarray
+    all_iterations: np.ndarray
 
 
 def _pinv_rows(J: jax.Array, free: jax.Array) -> jax.Array:
@@ -240,6 +245,7 @@ def _batch(
         q,
         fq,
         conv,
+        it,
     )
 
 
@@ -256,6 +262,8 @@ def resolve_redundancy(
     return_iters: int = 6,
     max_backtracks: int = 30,
     armijo: float = 1e-4,
+    step: str = "newton",
+    lanes: int | None = None,
 ) -> RedundancyResult:
     """Most robust configuration on the self-motion set of each tip, by projected gradient.
 
@@ -271,6 +279,12 @@ def resolve_redundancy(
         gtol: stationarity tolerance on the projected-gradient norm, m/N/rad.
         residual_tol: accepted tip error, m.
         max_iter, return_iters, max_backtracks, armijo: iteration controls (module docstring).
+        step: "newton" (default) or "gradient": the batched engine of
+            :mod:`racjax.redundancy.projected_batch` with projected Newton or Barzilai-Borwein
+            gradient steps; "gradient-loop": the per-start loop of this module (vmapped
+            ``while_loop`` with an inner line search; the route before the batched engine).
+        lanes: problems in flight in the batched engine (default
+            :data:`~racjax.redundancy.projected_batch.DEFAULT_LANES`, at most T x S).
 
     Returns:
         :class:`RedundancyResult` (the best start per tip, and every start's result).
@@ -300,6 +314,29 @@ def resolve_redundancy(
     lim = resolve_limits(robot, limits)
     if lim is None:
         lim = JointLimits(jnp.full(N, -jnp.inf, dtype), jnp.full(N, jnp.inf, dtype))
+    if step not in STEPS:
+        raise ValueError(f"step must be one of {STEPS}, got {step!r}")
+    if lanes is not None and not (isinstance(lanes, int) and lanes >= 1):
+        raise ValueError(f"lanes must be a positive integer, got {lanes!r}")
+    if step != "gradient-loop":
+        out = solve_batch(
+            robot,
+            jnp.asarray(tips),
+            jnp.asarray(q0),
+            lim.lower,
+            lim.upper,
+            jnp.asarray(gtol, dtype),
+            jnp.asarray(residual_tol, dtype),
+            jnp.asarray(armijo, dtype),
+            objective=objective,
+            newton=step == "newton",
+            lanes=min(int(lanes or DEFAULT_LANES), T * q0.shape[1]),
+            max_iter=int(max_iter),
+            return_iters=int(return_iters),
+            max_backtracks=int(max_backtracks),
+            start_return_iters=START_RETURN_ITERS,
+        )
+        return RedundancyResult(*(np.asarray(x) for x in out))
     out = _batch(
         robot,
         jnp.asarray(tips),
