@@ -102,8 +102,11 @@ def test_fields_agree_with_independent_recomputation(pg_map, arm7, oracle):
     np.testing.assert_allclose(objective, w[:, 0], rtol=0, atol=0)
     assert np.all(ds.projected_gradient_norm.values[reach] <= 1e-10)
     assert np.all(ds.tip_residual.values[reach] <= 1e-8)
+    # rtol 3e-8: arm7's damping is not proportional, so the reduced route's natural
+    # frequencies differ from the literal state space's by ~1e-8 at any configuration
+    # (median 1.1e-8, max 1.5e-8 over 40 random arm7 configurations)
     for qk, omega in zip(q, ds.best_natural_frequency.values[reach]):
-        np.testing.assert_allclose(omega, oracle.robot_modes(arm7, qk)[0], rtol=1e-8)
+        np.testing.assert_allclose(omega, oracle.robot_modes(arm7, qk)[0], rtol=3e-8)
 
 
 def test_interrupted_then_resumed_equals_uninterrupted(pg_map, tmp_path, monkeypatch, capsys):

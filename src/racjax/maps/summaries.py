@@ -199,7 +199,11 @@ def summarise_projected(
     robot: Robot, tips: np.ndarray, starts: np.ndarray, job: dict
 ) -> ProjectedSummary:
     """:func:`racjax.resolve_redundancy` of tips (T, 3) m from the shared starts (S, N) rad,
-    reduced to the map's per-tip fields (:class:`ProjectedSummary`, numpy arrays)."""
+    reduced to the map's per-tip fields (:class:`ProjectedSummary`, numpy arrays).
+
+    All T x S (tip, start) problems run in one compiled program (the batched engine of
+    :mod:`racjax.redundancy.projected_batch`, projected Newton steps); the runner pads every
+    tile to one T with :func:`pad_rows`, so a job compiles it once (persistent cache after)."""
     from ..redundancy.projected import resolve_redundancy
 
     res = resolve_redundancy(

@@ -240,18 +240,18 @@ def solve_problems(
     # placeholder of the right shapes: the first iteration accepts the starts unconditionally
     shapes = jax.eval_shape(evaluate, starts[:L], tips[:L])
     pt0 = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)
-    lane = dict(
-        idx=idx0,  # problem of each lane (-1: none left)
-        pt=pt0,  # the current (accepted) point
-        trial=starts[:L],  # the point evaluated next
-        fresh=jnp.ones(L, bool),  # trial is a start: accepted unconditionally
-        p=jnp.zeros((L, n), dtype),  # the step that led to trial
-        radius=jnp.full(L, FIRST_RADIUS, dtype),
-        alpha=jnp.ones(L, dtype),  # gradient steps: Barzilai-Borwein length
-        rejects=jnp.zeros(L, jnp.int32),
-        it=jnp.zeros(L, jnp.int32),
-        f0=jnp.full(L, -jnp.inf, dtype),
-    )
+    lane = {
+        "idx": idx0,  # problem of each lane (-1: none left)
+        "pt": pt0,  # the current (accepted) point
+        "trial": starts[:L],  # the point evaluated next
+        "fresh": jnp.ones(L, bool),  # trial is a start: accepted unconditionally
+        "p": jnp.zeros((L, n), dtype),  # the step that led to trial
+        "radius": jnp.full(L, FIRST_RADIUS, dtype),
+        "alpha": jnp.ones(L, dtype),  # gradient steps: Barzilai-Borwein length
+        "rejects": jnp.zeros(L, jnp.int32),
+        "it": jnp.zeros(L, jnp.int32),
+        "f0": jnp.full(L, -jnp.inf, dtype),
+    }
 
     def cond(state):
         return jnp.any(state[0]["idx"] >= 0)
@@ -271,13 +271,17 @@ def solve_problems(
         radius = jnp.where(
             s["fresh"],
             FIRST_RADIUS,
-            jnp.where(better, jnp.minimum(MAX_RADIUS, jnp.maximum(s["radius"], 2 * step)), step / 2),
+            jnp.where(
+                better, jnp.minimum(MAX_RADIUS, jnp.maximum(s["radius"], 2 * step)), step / 2
+            ),
         )
         rejects = jnp.where(acc, 0, s["rejects"] + 1)
         # Barzilai-Borwein length for gradient steps (ascent: y = -(d_new - d_old))
         sx, y = new.x - old.x, old.d - new.d
         sy = jnp.einsum("li,li->l", sx, y)
-        bb = jnp.where(sy > 0, jnp.einsum("li,li->l", sx, sx) / jnp.where(sy > 0, sy, 1.0), 2 * s["alpha"])
+        bb = jnp.where(
+            sy > 0, jnp.einsum("li,li->l", sx, sx) / jnp.where(sy > 0, sy, 1.0), 2 * s["alpha"]
+        )
         alpha = jnp.where(s["fresh"], 1.0, jnp.where(better, jnp.clip(bb, 1e-4, 1e4), s["alpha"]))
         pgn = jnp.linalg.norm(pt.d, axis=1)
         converged = (pgn <= gtol) & (pt.res <= residual_tol) & jnp.isfinite(pt.f)
@@ -288,9 +292,7 @@ def solve_problems(
         # write finished problems (index K: dropped)
         widx = jnp.where(done, s["idx"], K)
         inside = jnp.all((pt.x >= kern.lo) & (pt.x <= kern.hi), axis=1)
-        vals = LaneResult(
-            pt.x, pt.f, pt.w, converged & inside, it, pt.res, pgn, f0
-        )
+        vals = LaneResult(pt.x, pt.f, pt.w, converged & inside, it, pt.res, pgn, f0)
         out = jax.tree_util.tree_map(lambda o, v: o.at[widx].set(v, mode="drop"), out, vals)
         # load the next problems into finished lanes
         rank = jnp.cumsum(done, dtype=jnp.int32) - 1
@@ -307,18 +309,18 @@ def solve_problems(
             jnp.clip(pt.x + p, kern.lo, kern.hi), tip_next, pt.free
         )
         trial = jnp.where(load[:, None], starts[jnp.maximum(idx, 0)], moved)
-        s = dict(
-            idx=idx,
-            pt=pt,
-            trial=trial,
-            fresh=load,
-            p=jnp.where(load[:, None], 0.0, p),
-            radius=radius,
-            alpha=alpha,
-            rejects=jnp.where(load, 0, rejects),
-            it=it,
-            f0=f0,
-        )
+        s = {
+            "idx": idx,
+            "pt": pt,
+            "trial": trial,
+            "fresh": load,
+            "p": jnp.where(load[:, None], 0.0, p),
+            "radius": radius,
+            "alpha": alpha,
+            "rejects": jnp.where(load, 0, rejects),
+            "it": it,
+            "f0": f0,
+        }
         return s, nxt, out
 
     state = (lane, jnp.asarray(L, jnp.int32), out)
