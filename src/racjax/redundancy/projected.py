@@ -21,7 +21,10 @@ One iteration, all in ``jax.lax`` loops (jit- and vmap-able):
 
 Every accepted step increases f, so the result is never worse than its start (after the start
 has been returned onto the tip constraint). :func:`resolve_redundancy` runs several starts per
-tip (vmap) and returns the best converged one under the objective's ranking.
+tip and returns the best converged one under the objective's ranking. By default it solves all
+(tip, start) pairs with the batched engine of :mod:`racjax.redundancy.projected_batch` (a work
+queue of lanes, projected Newton steps, a trust radius instead of the line search); the loop
+described above is ``step="gradient-loop"`` (the earlier route, kept for comparison).
 """
 
 from __future__ import annotations
