@@ -1,4 +1,4 @@
-"""The generic (reduced) route without LAPACK: rac/smallmat.py against numpy.linalg, the
+"""The generic (reduced) route without LAPACK: util/smallmat.py against numpy.linalg, the
 reduced route against the former LAPACK algorithm (Cholesky, triangular solve, eigh, redone
 here in NumPy/SciPy) and the state-space route, gradients against central differences, no
 LAPACK/cuSOLVER custom call in the lowered ``vmap(grad(rac_measure))``, and a short run of
@@ -19,8 +19,8 @@ import scipy.linalg as sla
 
 import racjax
 from racjax.batch.grid import _generic_chunk
-from racjax.rac import smallmat
 from racjax.rac.modal import partition
+from racjax.util import smallmat
 
 ROOT = Path(__file__).resolve().parents[1]
 #: primitives that lower to LAPACK (CPU) / cuSOLVER (GPU) custom calls

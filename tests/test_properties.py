@@ -14,7 +14,7 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 import racjax
-from racjax.rac import smallmat
+from racjax.util import smallmat
 
 SETTINGS = settings(
     max_examples=30,
