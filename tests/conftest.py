@@ -213,6 +213,7 @@ def cli_hooks(monkeypatch, hooks) -> None:
 #: here by node id (file::test, parametrisations included) so the tiers are one readable table.
 SLOW_TESTS = {
     "test_design.py": (
+        "test_bad_input",
         "test_per_tip_and_mean_agree",
         "test_envelope_gradient_with_two_passive_joints",
         "test_envelope_gradient_against_reoptimised_finite_differences",
@@ -226,6 +227,7 @@ SLOW_TESTS = {
         "test_arm7_optimum_is_a_rac_by_the_literal_oracle",
     ),
     "test_resolver.py": (
+        "test_configuration_and_gradient_at_best",
         "test_map_refine_with_an_objective",
         "test_two_passive_joints_against_a_dense_generic_sweep",
         "test_float32_converges_at_its_own_resolution",
@@ -249,10 +251,13 @@ SLOW_TESTS = {
     "test_map_fused.py": ("test_fused_route_equals_reference_route",),
     "test_grid.py": ("test_two_passive_joints_match_reference",),
     "test_simulation.py": (
+        "test_energy_of_the_free_undamped_arm_is_conserved",
         "test_linearisation_matches_autodiff_of_the_vector_field",
         "test_nonlinear_release_agrees_with_linearisation_to_second_order",
     ),
     "test_measure.py": (
+        "test_grad_wrt_robot_leaves[arm7-link_com]",
+        "test_rac_measure_nonpositive_on_robots",
         "test_grad_wrt_q[arm7]",
         "test_grad_wrt_robot_leaves[arm7-link_mass]",
         "test_grad_wrt_robot_leaves[arm7-origin_xyz]",
@@ -262,6 +267,21 @@ SLOW_TESTS = {
     "test_mapping.py": ("test_kill9_between_tiles_then_resume_via_cli",),
     "test_crash.py": ("test_a_second_job_on_the_same_output_is_refused",),
     "test_distributed_faults.py": ("*",),  # kills of Dask workers and clients
+    "test_lapack_free.py": (
+        "test_reduced_equals_former_lapack_route[arm7]",
+        "test_vmap_grad_check_script_short",
+        "test_vmap_grad_has_no_lapack_call[arm7]",
+    ),
+    "test_prismatic.py": (
+        "test_gravity_and_gradient_by_finite_differences",
+        "test_against_pinocchio_and_literal_modes",
+    ),
+    "test_modal.py": (
+        "test_not_singular[arm7_undamped]",
+        "test_near_singular_healthy_not_flagged",
+    ),
+    "test_distributed.py": ("test_ctrl_c_with_workers_closes_the_local_cluster",),
+    "test_general_arm.py": ("test_branches_solve_the_equations_by_pinocchio",),
 }
 
 
