@@ -98,7 +98,9 @@ def test_fields_agree_with_independent_recomputation(pg_map, arm7, oracle):
     np.testing.assert_allclose(q[:, list(arm7.passive_index)], 0.0, atol=0)  # at equilibrium
     w = np.asarray(jax.vmap(lambda x: racjax.rac_measure(arm7, x))(jnp.asarray(q)))
     objective = np.asarray(Objective().primary(jnp.asarray(w)))  # lowest frequency first
-    np.testing.assert_allclose(ds.best_measure.values[reach], objective, rtol=1e-9, atol=1e-30)
+    # arm7 reaches the RAC (w = 0 to rounding, |w| ~ 1e-26 m/N here): there w's last bits depend on
+    # how XLA fused the batch, so the absolute tolerance is the rounding of w's terms (~1e-2 m/N)
+    np.testing.assert_allclose(ds.best_measure.values[reach], objective, rtol=1e-9, atol=1e-18)
     np.testing.assert_allclose(objective, w[:, 0], rtol=0, atol=0)
     assert np.all(ds.projected_gradient_norm.values[reach] <= 1e-10)
     assert np.all(ds.tip_residual.values[reach] <= 1e-8)
