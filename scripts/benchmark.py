@@ -8,7 +8,7 @@ the natural frequency, in float64, for the paper's robot (any shoulder-elbow URD
 * racjax fast: ``measure_on_grid(method="fast")``, the fused kernel of racjax.batch.fast_kernel;
 * racjax generic: ``measure_on_grid(method="generic")``, jit(vmap(arm_angle_ik + modal_analysis));
 * Pinocchio: per configuration, scalar IK + ``pin.crba`` + ``pin.computeJointJacobians`` /
-  ``pin.getFrameJacobian`` + the closed form of ../shared/reference-model.md;
+  ``pin.getFrameJacobian`` + the closed form of the reduced route (docs/theory.md);
 * SciPy state space: per configuration, scalar IK + Pinocchio M, J + the literal eqs. 8-17
   (``scipy.linalg.eig`` with left eigenvectors, residues by eq. 17, eigvalsh of R + R^T);
 * NumPy batch: vectorised IK, forward kinematics, M (B, N, N) and J (B, 3, N), batched

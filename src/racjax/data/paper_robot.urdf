@@ -1,6 +1,6 @@
 <?xml version="1.0"?>
 <!-- The 4-DOF human-like arm on a 1-DOF flexible waist of the RAC paper (Table I).
-     Geometry: ../shared/reference-model.md (world z up, x lateral, y forward).
+     Geometry: docs/theory.md, "The paper's robot" (world z up, x lateral, y forward).
      shoulder_x_link and shoulder_y_link are the massless gimbal frames of the spherical
      shoulder: they carry an explicit zero inertial (racjax accepts mass 0 only together with
      an all-zero inertia tensor). -->

@@ -9,7 +9,7 @@ Angles are compared as given, without wrapping: the arm-angle IK returns angles 
 
 The human-like preset :func:`human_like_limits` is for the paper's robot (joint names
 ``shoulder_x``, ``shoulder_y``, ``shoulder_rot``, ``elbow``; conventions of
-../shared/reference-model.md, canonical branch). It encodes the paper's remark that a human
+docs/theory.md, canonical branch). It encodes the paper's remark that a human
 does not take the "elbow in" optimum of r_d8..r_d10 (section V): the shoulder may adduct (move
 the elbow medially, +shoulder_y) by at most 0.35 rad.
 """
