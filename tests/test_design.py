@@ -59,12 +59,6 @@ def test_optimum_against_dense_sweep(paper, optimum):
     assert np.all(np.abs(slope) < 1e-7)
 
 
-@pytest.mark.xfail(
-    reason="known defect, open: since the merge of the one arm-angle search with the LAPACK-free "
-    "generic route, the sweep route reports a second peak at a bracket sample (psi = 2 pi 89/180) "
-    "for two of these tips where w has no local maximum and the resolver reports none",
-    strict=False,
-)
 def test_optimum_arm_angles_in_zero_two_pi(paper, optimum):
     """Both routes report psi* (and the second peak) in [0, 2 pi), on the same circle point
     with the same measure."""

@@ -131,3 +131,22 @@ def test_invalid_region_falls_back_to_bisection_inside_the_bracket():
         num_iter=60,
     )
     assert float(r.x[0]) == 1.0 and int(r.iterations[0]) == 0
+
+
+def test_a_missing_second_peak_stays_missing():
+    """A row with one peak (cos x): ``largest`` still returns an index for the second candidate
+    (a sample that is no peak, value -inf). Passed on with f0 = -inf it is not searched and
+    comes back as -inf at its grid point, whatever F is nearby (the sweep route of
+    racjax.optimal_measure once reported such a sample as a second peak)."""
+    h = 2 * np.pi / K
+    grid = -np.pi + h * np.arange(K)
+    f = np.cos(grid)[None, :]
+    vals, idx = search.largest(jnp.where(search.local_maxima(f), f, -jnp.inf), 2)
+    assert np.isfinite(vals[0, 0]) and np.isneginf(vals[0, 1])
+    fm, f0, fp = search.neighbours(f, idx)
+    f0 = jnp.where(jnp.isfinite(vals), f0, -jnp.inf)
+    centre = jnp.asarray(grid)[idx]
+    r = search.refine_samples(jnp.cos, fm, f0, fp, centre, h, xtol=1e-7, num_iter=60)
+    assert abs(float(r.x[0, 0])) < 1e-12 and float(r.f[0, 0]) == 1.0
+    assert np.isneginf(float(r.f[0, 1])) and float(r.x[0, 1]) == float(centre[0, 1])
+    assert not bool(r.converged[0, 1])

@@ -177,8 +177,11 @@ def optimal_measure(
     sampled = objective_on_pairs(robot, np.repeat(tips, K, axis=0), np.tile(grid, T), mode)
     w = jnp.asarray(np.where(np.isnan(sampled), -np.inf, sampled).reshape(T, K))
     # the two highest local maxima of the periodic sampled curve (-inf where absent)
-    _, k = largest(jnp.where(local_maxima(w), w, -jnp.inf), 2)
+    peak, k = largest(jnp.where(local_maxima(w), w, -jnp.inf), 2)
     fm, f0, fp = (np.asarray(x) for x in neighbours(w, k))
+    # a tip with fewer than two sampled peaks: ``largest`` still returns an index (of a sample
+    # that is no peak); f0 = -inf leaves that candidate unsearched and reported absent
+    f0 = np.where(np.isfinite(np.asarray(peak)), f0, -np.inf)
     route = "fast" if use_fast(robot) else "generic"
     psi, f = _in_chunks(
         lambda t, *a: refine_arm_angles(

@@ -240,7 +240,7 @@ def refine_samples(
     s = start(fm, f0, fp, centre, h, done=~jnp.isfinite(f0))
     s = refine(F, s, xtol, num_iter, early_exit=True)
     f = F(s.x)
-    better = jnp.isfinite(f) & (f >= f0)
+    better = jnp.isfinite(f) & (f >= f0) & jnp.isfinite(f0)  # not searched: grid point, f0
     return Refined(
         jnp.where(better, s.x, centre), jnp.where(better, f, f0), better & s.done, s.iterations
     )
