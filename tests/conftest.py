@@ -33,6 +33,41 @@ def pytest_configure(config):
     config.addinivalue_line("markers", "slow: oracle-heavy sweeps (run with -m slow)")
 
 
+def _memory_map_count() -> int:
+    """Memory mappings of this process (Linux; 0 elsewhere)."""
+    try:
+        with open("/proc/self/maps", "rb") as f:
+            return sum(1 for _ in f)
+    except OSError:
+        return 0
+
+
+def _memory_map_limit() -> int:
+    try:
+        with open("/proc/sys/vm/max_map_count") as f:
+            return int(f.read())
+    except (OSError, ValueError):
+        return 65530
+
+
+@pytest.fixture(autouse=True)
+def _release_compiled_programs():
+    """Drop JAX's compiled programs when this process nears the kernel's memory-map limit.
+
+    Every program XLA:CPU compiles keeps a few memory mappings of its machine code (about 3 for
+    a small one) until JAX's caches drop it. One pytest process of the slow tier compiles
+    thousands of programs and passed vm.max_map_count (65530), where LLVM's next mapping fails
+    and XLA segfaults inside a compile. Past half the limit the caches are cleared (the next
+    tests recompile what they need); below it nothing changes.
+    """
+    yield
+    if _memory_map_count() > _memory_map_limit() // 2:
+        import gc
+
+        jax.clear_caches()
+        gc.collect()
+
+
 DATA = Path(__file__).parent / "data"
 ARM7_URDF = DATA / "arm7_base2.urdf"
 #: passive parameters of tests/data/arm7_base2.urdf (stiffness N m/rad, damping N m s/rad)

@@ -14,8 +14,9 @@ import numpy as np
 import pytest
 
 import racjax
-from racjax.batch.fast_kernel import _eigh2, fast_path_reason
+from racjax.batch.fast_kernel import fast_path_reason
 from racjax.batch.grid import measure_chunks, resolve_method
+from racjax.util.smallmat import eigh2
 
 T_PAD, K_PAD, P_PAD = 64, 8, 512
 RTOL = 1e-10
@@ -161,7 +162,7 @@ def test_eigh2_closed_form():
         [[1.0, 1e-9], [1e-9, 1.0]],
         [[3.0, -1.0], [-1.0, 3.0]],
     ]
-    mu, U = _eigh2(jnp.asarray(A[:, 0, 0]), jnp.asarray(A[:, 0, 1]), jnp.asarray(A[:, 1, 1]))
+    mu, U = eigh2(jnp.asarray(A[:, 0, 0]), jnp.asarray(A[:, 0, 1]), jnp.asarray(A[:, 1, 1]))
     mu_ref, U_ref = np.linalg.eigh(A)
     np.testing.assert_allclose(np.stack(mu, -1), mu_ref[:, ::-1], rtol=1e-13, atol=1e-15)
     for mode, ref_col in ((0, 1), (1, 0)):

@@ -61,7 +61,7 @@ from ..model.robot import Robot
 from ..rac.modal import singularity_thresholds
 from ..rbd.kinematics import angular_jacobian, forward_kinematics, point_jacobian
 from ..util import smallmat
-from ..util.smallmat import eigh2 as _eigh2
+from ..util.smallmat import eigh2
 
 # ------------------------------------------------------------------------------------------
 # small structure-of-arrays helpers: a "vector" is a tuple of 3 arrays of the batch shape
@@ -482,7 +482,7 @@ def psi_stage(coef: TipCoefficients, cos_psi: jax.Array, sin_psi: jax.Array, eig
     kis = 1.0 / jnp.sqrt(stiffness)
     if m == 2 and eig == "auto":
         k0, k1 = kis[..., 0], kis[..., 1]
-        mu, U = _eigh2(S[0][0] * k0**2, S[0][1] * k0 * k1, S[1][1] * k1**2)
+        mu, U = eigh2(S[0][0] * k0**2, S[0][1] * k0 * k1, S[1][1] * k1**2)
         good = okk & jnp.isfinite(mu[1]) & (mu[1] > 0)
         mu = [jnp.where(good, x, 1.0) for x in mu]
         phi = [

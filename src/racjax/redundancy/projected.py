@@ -321,27 +321,7 @@ def resolve_redundancy(
         raise ValueError(f"step must be one of {STEPS}, got {step!r}")
     if lanes is not None and not (isinstance(lanes, int) and lanes >= 1):
         raise ValueError(f"lanes must be a positive integer, got {lanes!r}")
-    if step != "gradient-loop":
-        out = solve_batch(
-            robot,
-            jnp.asarray(tips),
-            jnp.asarray(q0),
-            lim.lower,
-            lim.upper,
-            jnp.asarray(gtol, dtype),
-            jnp.asarray(residual_tol, dtype),
-            jnp.asarray(armijo, dtype),
-            objective=objective,
-            newton=step == "newton",
-            lanes=min(int(lanes or DEFAULT_LANES), T * q0.shape[1]),
-            max_iter=int(max_iter),
-            return_iters=int(return_iters),
-            max_backtracks=int(max_backtracks),
-            start_return_iters=START_RETURN_ITERS,
-        )
-        return RedundancyResult(*(np.asarray(x) for x in out))
-    out = _batch(
-        robot,
+    arrays = (
         jnp.asarray(tips),
         jnp.asarray(q0),
         lim.lower,
@@ -349,11 +329,24 @@ def resolve_redundancy(
         jnp.asarray(gtol, dtype),
         jnp.asarray(residual_tol, dtype),
         jnp.asarray(armijo, dtype),
-        objective=objective,
-        max_iter=int(max_iter),
-        return_iters=int(return_iters),
-        max_backtracks=int(max_backtracks),
     )
+    budget = {
+        "max_iter": int(max_iter),
+        "return_iters": int(return_iters),
+        "max_backtracks": int(max_backtracks),
+    }
+    if step != "gradient-loop":
+        out = solve_batch(
+            robot,
+            *arrays,
+            objective=objective,
+            newton=step == "newton",
+            lanes=min(int(lanes or DEFAULT_LANES), T * q0.shape[1]),
+            start_return_iters=START_RETURN_ITERS,
+            **budget,
+        )
+    else:
+        out = _batch(robot, *arrays, objective=objective, **budget)
     return RedundancyResult(*(np.asarray(x) for x in out))
 
 
