@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 import racjax
@@ -69,12 +69,25 @@ vec3 = st.lists(
 
 @settings(max_examples=150, deadline=None, database=None)
 @given(vec3, vec3)
+@example(np.array([0.0, 1.0, 4.57832070338195e-156]), np.array([4.57832070338195e-156, 0.0, 2.0]))
 def test_rank_one_nonpositive_and_equals_eigenvalue(c, b):
     w = float(rank_one(jnp.asarray(c), jnp.asarray(b)))
     assert w <= 0.0
     R = -np.outer(c, b)
-    ref = np.linalg.eigvalsh(R + R.T)[0]
+    ref = _eigvalsh_min(R + R.T)
     assert abs(w - ref) <= 1e-12 * max(np.abs(R).max(), 1e-300) + 1e-300
+
+
+def _eigvalsh_min(S):
+    """lambda_min of a symmetric S by LAPACK, on S scaled to unit size with entries below 1e-290
+    of it set to 0 (their effect on lambda_min is below 1e-289 |S|). LAPACK loses ~1e-11
+    relative accuracy on subnormal entries (c = (0, 1, 4.6e-156), b = (4.6e-156, 0, 2): -2 is
+    exact, eigvalsh gave -2.000000000008459)."""
+    scale = np.abs(S).max()
+    if scale == 0:
+        return 0.0
+    S = S / scale
+    return float(np.linalg.eigvalsh(np.where(np.abs(S) < 1e-290, 0.0, S))[0]) * scale
 
 
 @settings(max_examples=100, deadline=None, database=None)
