@@ -29,8 +29,21 @@ import pytest
 jax.config.update("jax_enable_x64", True)
 
 
+#: XLA option of the quick tier: no LLVM optimisation passes on the compiled programs
+QUICK_TIER_XLA_FLAG = "--xla_backend_optimization_level=0"
+
+
 def pytest_configure(config):
     config.addinivalue_line("markers", "slow: oracle-heavy sweeps (run with -m slow)")
+    # The quick tier (the default mark expression, 'not slow') spends most of its time
+    # compiling; without LLVM's optimisation passes it needs about a quarter less CPU (measured:
+    # 304 s instead of 391 s of user time on this project's 2-core machine). Results then
+    # differ from optimised programs in the last bits (e.g. FMA contraction), which the tests'
+    # tolerances allow; the slow tier (-m slow) compiles as users do. Set before any test
+    # module starts JAX's backend; subprocesses (CLI runs, Dask workers) inherit it.
+    flags = os.environ.get("XLA_FLAGS", "")
+    if (config.option.markexpr or "").strip() == "not slow" and "optimization_level" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} {QUICK_TIER_XLA_FLAG}".strip()
 
 
 def _memory_map_count() -> int:
