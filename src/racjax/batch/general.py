@@ -190,6 +190,21 @@ def evaluate(
     return best_branch(objective, evaluate_branches(robot, table, psi, in_limits))
 
 
+def search_parameters() -> dict:
+    """JSON-able parameters of the branch search and refinement (a map's job identity)."""
+    return {
+        "table_size": TABLE_SIZE,
+        "segments": SEGMENTS,
+        "table_steps": TABLE_STEPS,
+        "refine_steps": REFINE_STEPS,
+        "max_branches": MAX_BRANCHES,
+        "seeds": len(ik.SEEDS),
+        "seed_steps": 40,
+        "tip_tol": ik.TIP_TOL,
+        "same_branch_tol": ik.SAME_BRANCH_TOL,
+    }
+
+
 @partial(jax.jit, static_argnames=("objective",))
 def grid_chunk(robot: Robot, tips: jax.Array, arm_angles: jax.Array, objective=DEFAULT_OBJECTIVE):
     """tips (T, 3) x arm_angles (K,) -> :class:`Evaluation` with leading axes (T, K)."""
@@ -199,6 +214,12 @@ def grid_chunk(robot: Robot, tips: jax.Array, arm_angles: jax.Array, objective=D
         return jax.vmap(lambda p: evaluate(robot, table, p, objective))(arm_angles)
 
     return jax.vmap(per_tip)(tips)
+
+
+def evaluate_grid(robot: Robot, tips: jax.Array, arm_angles: jax.Array) -> Evaluation:
+    """Traceable :func:`grid_chunk` (default objective): tips (T, 3) x arm_angles (K,) ->
+    :class:`Evaluation` with leading axes (T, K)."""
+    return grid_chunk(robot, tips, arm_angles)
 
 
 @jax.jit

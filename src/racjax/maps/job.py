@@ -20,7 +20,6 @@ from typing import NamedTuple
 import numpy as np
 
 from ..batch.grid import resolve_method
-from ..ik.arm_angle import arm_lengths, shoulder_frame
 from ..model.robot import Robot
 from ..rac.objectives import KINDS
 from .mapfile import LAYOUT_VERSION, PARTIAL_SUFFIX, build_layout, job_fingerprint
@@ -28,7 +27,9 @@ from .spec import (
     MAX_TIPS,
     GridSpec,
     count_geometrically_reachable,
+    is_general_arm,
     num_tiles,
+    reach_shell,
     require_arm_angle_ik,
     tile_shape,
     tiles,
@@ -43,6 +44,9 @@ DEFAULT_CHUNK_EVALUATIONS = 2**19
 #: ... on the generic route (vmapped 5 x 5 LAPACK, ~1e5 evaluations/s), --refine and a custom
 #: kernel (full (P, K, m) arrays on the host); both keep the older, smaller chunks
 SMALL_CHUNK_EVALUATIONS = 2**17
+#: ... on the general route (numerical IK per branch, :mod:`racjax.batch.general`): small
+#: chunks, so the progress bar moves and an interrupted job loses little
+GENERAL_CHUNK_EVALUATIONS = 2**12
 #: the mapper's redundancy resolvers: K-angle sweep (robots with an arm-angle IK) or
 #: :func:`racjax.resolve_redundancy` from S starts per tip (any redundant chain)
 RESOLVERS = ("arm-angle", "projected-gradient")
@@ -53,7 +57,14 @@ MAX_STARTS = 10_000
 #: rough single-core rates for the run-time estimate (README "Performance"; a machine's own
 #: rate shows in the progress bar): evaluations/s of the fused fast route and the generic
 #: route, tips/s of --refine, (tip, start) pairs/s of projected gradient
-RATES = {"fast": 1e7, "generic": 1e5, "refine": 1e5, "projected-gradient": 2e2}
+RATES = {
+    "fast": 1e7,
+    "generic": 1e5,
+    "general": 1e3,
+    "refine": 1e5,
+    "general-refine": 1e1,
+    "projected-gradient": 2e2,
+}
 #: bytes of a tile file beyond its arrays (header), an upper bound
 TILE_OVERHEAD = 2048
 
@@ -97,6 +108,8 @@ def job_description(
         "store_all": bool(store_all),
         "precision": str(np.dtype(robot.dtype)),
     }
+    if resolver is None and is_general_arm(robot):  # absent for analytic arms' older maps
+        description["general_arm"] = general_description(robot)
     if robot.reduction():  # a chain reduced from a URDF tree (absent for plain chains)
         description["robot_reduction"] = robot.reduction()
     if refine is not None:
@@ -104,6 +117,22 @@ def job_description(
     if resolver is not None:
         description["resolver"] = resolver
     return description
+
+
+def general_description(robot: Robot) -> dict:
+    """JSON-able identity of the general arm-angle route of a map (:mod:`racjax.batch.general`):
+    the active and elbow joints and the search's parameters (they decide which branches are
+    found, hence the stored best)."""
+    from ..batch import general as bg
+    from ..ik import general as gik
+
+    active, elbow = gik._structure(robot)
+    return {
+        "route": "general",
+        "active_joints": [robot.joint_names[i] for i in active],
+        "elbow_joint": robot.joint_names[elbow],
+        "search": bg.search_parameters(),
+    }
 
 
 def differences(a: dict, b: dict) -> str:
@@ -290,24 +319,35 @@ def plan_map(
 
         refine_job = _refine.refine_description(robot, limits, objective)
         extra = _refine.refined_variable_names(refine_job["limits"] is not None)
+    if not projected and is_general_arm(robot):
+        from .summaries import GENERAL_VARIABLES
+
+        extra = {**(extra or {}), **GENERAL_VARIABLES}
     if not projected and count_geometrically_reachable(robot, grid) == 0:
-        s = np.asarray(shoulder_frame(robot)[0])
-        l2, l3 = (float(v) for v in arm_lengths(robot))
+        s, r_in, r_out = reach_shell(robot)
         raise ValueError(
             f"no tip of the grid is within reach: the arm reaches distances "
-            f"{abs(l2 - l3):.4g} to {l2 + l3:.4g} m from the shoulder "
+            f"{r_in:.4g} to {r_out:.4g} m from the shoulder "
             f"({s[0]:.4g}, {s[1]:.4g}, {s[2]:.4g}) m"
         )
     per_tip = int(starts) if projected else grid.num_angles
     kernel_route = "generic" if projected or custom_kernel else resolve_method(robot, "auto")
-    route = "projected-gradient" if projected else "refine" if refine else kernel_route
+    general = not projected and is_general_arm(robot)
+    if general and custom_kernel:
+        kernel_route = "general"
+    route = (
+        "projected-gradient"
+        if projected
+        else ("general-refine" if general else "refine")
+        if refine
+        else kernel_route
+    )
     if chunk is None:
         if projected:
             chunk = PROJECTED_CHUNK
         else:
-            fast = kernel_route == "fast"
-            budget = DEFAULT_CHUNK_EVALUATIONS if fast else SMALL_CHUNK_EVALUATIONS
-            chunk = max(1, budget // per_tip)
+            budget = {"fast": DEFAULT_CHUNK_EVALUATIONS, "general": GENERAL_CHUNK_EVALUATIONS}
+            chunk = max(1, budget.get(kernel_route, SMALL_CHUNK_EVALUATIONS) // per_tip)
     chunk = int(chunk)
     tile = tile_shape(grid.shape, chunk)
     description = job_description(robot, grid, store_all, refine_job, resolver_job)
@@ -346,7 +386,7 @@ def estimate(
     # gzip + shuffle never grows a chunk by more than ~0.1 %; coordinates and attributes ~1 MB
     output = int(journal * 1.002) + 2**20
     rate = RATES[route]
-    if route == "refine":
+    if route in ("refine", "general-refine"):
         seconds, text = grid.num_tips / rate, f"~{rate:.0e} tips/s (refined resolver)"
     else:
         seconds = grid.num_tips * per_tip / rate

@@ -80,6 +80,19 @@ def refine_description(robot: Robot, limits=None, objective: str = "lexicographi
     }
 
 
+_TYPES: dict = {}
+
+
+def _refined_type(extra: tuple[str, ...]):
+    """The summary NamedTuple of a refined map with extra field names ``extra`` (cached)."""
+    if extra not in _TYPES:
+        names = dict.fromkeys(extra, ("", ""))
+        _TYPES[extra] = _summary_type(
+            "RefinedSummary", names, "RefinedSummary with the fields " + ", ".join(extra)
+        )
+    return _TYPES[extra]
+
+
 def refined_variable_names(limits_given: bool) -> dict:
     """{name: (units, long_name)} of the datasets a refined map adds."""
     return {**REFINED_VARIABLES, **(FEASIBLE_VARIABLES if limits_given else {})}
@@ -107,12 +120,18 @@ def make_refine_summary(limits=None, objective: str = "lexicographic"):
             "ambiguous": res.ambiguous.astype(res.measure.dtype),
         }
         if limits is not None:
-            extra = {
+            fields |= {
                 "best_within_limits": np.where(ok, res.best_within_limits, np.nan),
                 "best_feasible_arm_angle": to_map(res.best_feasible_arm_angle),
                 "best_feasible_measure": res.best_feasible_measure,
             }
-            return RefinedFeasibleSummary(**fields, **extra)
-        return RefinedSummary(**fields)
+        from .spec import is_general_arm
+
+        if not is_general_arm(robot):
+            cls = RefinedFeasibleSummary if limits is not None else RefinedSummary
+            return cls(**fields)
+        # general arm: the branch of the best configuration (the map's GENERAL_VARIABLES)
+        fields["best_branch"] = np.where(ok, res.branch, np.nan).astype(res.measure.dtype)
+        return _refined_type(tuple(fields)[len(XYZ_VARIABLES) :])(**fields)
 
     return summarise

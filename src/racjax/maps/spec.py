@@ -14,9 +14,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..ik import general as general_ik
 from ..ik.arm_angle import arm_lengths, shoulder_frame
 from ..model.robot import Robot
-from ..model.structure import find_arm_structure
+from ..model.structure import find_arm_structure, find_general_arm
 
 #: default grid: points per axis over the shoulder-centred box of half-width l2 + l3
 DEFAULT_POINTS = 23
@@ -130,27 +131,82 @@ class GridSpec:
         } | {"num_angles": self.num_angles}
 
 
+def is_general_arm(robot: Robot) -> bool:
+    """True where the robot maps through the general route (:mod:`racjax.batch.general`): no
+    spherical shoulder (``robot.arm_joints`` not set) but four active joints and an elbow."""
+    from ..batch.grid import resolve_method
+
+    try:
+        return resolve_method(robot, "auto") == "general"
+    except ValueError:
+        return False
+
+
+def general_reach(robot: Robot) -> float:
+    """Reach of a general four-joint arm, m: an upper bound of |tip - s| (s: the shoulder point,
+    :func:`racjax.ik.general.shoulder_point`) over every configuration of the active joints.
+
+    The sum of the link lengths from the first active joint to the tip (the joint origins and
+    the tip offset), plus the largest finite travel of each prismatic joint after it; a
+    prismatic joint without finite limits gets 1 m (its reach is unbounded)."""
+    active, _ = general_arm_joints_or_raise(robot)
+    first = active[0]
+    origins = np.asarray(robot.origin_xyz)[first + 1 :]
+    reach = float(np.sum(np.linalg.norm(origins, axis=-1)))
+    reach += float(np.linalg.norm(np.asarray(robot.tip_xyz)))
+    lower, upper = np.asarray(robot.lower), np.asarray(robot.upper)
+    for i in range(first, robot.num_joints):
+        if robot.prismatic[i]:
+            travel = max(abs(lower[i]), abs(upper[i]))
+            reach += travel if np.isfinite(travel) else 1.0
+    return reach
+
+
+def general_arm_joints_or_raise(robot: Robot) -> tuple[tuple[int, ...], int]:
+    found = find_general_arm(robot)
+    if isinstance(found, str):
+        raise ValueError(f"robot {robot.name!r} has no arm-angle IK: {found}")
+    return found
+
+
+def reach_shell(robot: Robot) -> tuple[np.ndarray, float, float]:
+    """(shoulder point (3,) m, inner radius m, outer radius m) of the tips the arm can reach:
+    the analytic arm's |l2 - l3| .. l2 + l3 about its shoulder, or 0 .. :func:`general_reach`
+    about the general arm's shoulder point."""
+    if is_general_arm(robot):
+        s = np.asarray(general_ik.shoulder_point(robot), np.float64)
+        return s, 0.0, general_reach(robot)
+    s = np.asarray(shoulder_frame(robot)[0], np.float64)
+    l2, l3 = (float(v) for v in arm_lengths(robot))
+    return s, abs(l2 - l3), l2 + l3
+
+
 def default_grid(
     robot: Robot, points: int = DEFAULT_POINTS, num_angles: int = DEFAULT_ANGLES
 ) -> GridSpec:
-    """Cube centred on the shoulder with half-width l2 + l3 (the reach), ``points`` per axis.
+    """Cube centred on the shoulder with half-width the reach, ``points`` per axis.
 
-    For the paper robot (shoulder (0.2, 0, 0) m, reach 0.55 m): x -0.35..0.75, y and z
-    -0.55..0.55, 23 points (0.05 m spacing, containing the paper's r_d = (0.2, 0.4, -0.2)).
+    Analytic arms: shoulder frame origin, reach l2 + l3; for the paper robot (shoulder
+    (0.2, 0, 0) m, reach 0.55 m): x -0.35..0.75, y and z -0.55..0.55, 23 points (0.05 m
+    spacing, containing the paper's r_d = (0.2, 0.4, -0.2)). General four-joint arms
+    (:func:`is_general_arm`): the first active joint's origin and :func:`general_reach`.
     """
-    s = np.asarray(shoulder_frame(robot)[0])
-    reach = float(sum(np.asarray(v) for v in arm_lengths(robot)))
+    s, _, reach = reach_shell(robot)
     x, y, z = (Axis(round(float(c) - reach, 9), round(float(c) + reach, 9), points) for c in s)
     return GridSpec(x, y, z, num_angles=num_angles)
 
 
 def arm_angle_ik_problem(robot: Robot) -> str | None:
     """Why the robot has no arm-angle IK (e.g. "robot 'x' has no arm-angle IK (the chain has 7
-    active joints; ...)"), or None when it has one."""
-    if len(robot.arm_joints) == 4:
+    active joints; ...)"), or None when it has one: a spherical shoulder and elbow
+    (``robot.arm_joints``) or a general four-joint arm (:func:`is_general_arm`)."""
+    if len(robot.arm_joints) == 4 or is_general_arm(robot):
         return None
     why = find_arm_structure(robot)
     why = why if isinstance(why, str) else "arm_joints not set (load with arm='auto')"
+    general = find_general_arm(robot)
+    if isinstance(general, str):
+        why = f"{why}; no general four-joint arm either: {general}"
     return f"robot {robot.name!r} has no arm-angle IK ({why})"
 
 
@@ -166,15 +222,15 @@ def require_arm_angle_ik(robot: Robot) -> None:
 
 
 def count_geometrically_reachable(robot: Robot, grid: GridSpec) -> int:
-    """Tips with |l2 - l3| < |r - s| < l2 + l3 (s: the shoulder), without visiting every tip.
+    """Tips with r_in < |r - s| < r_out (:func:`reach_shell`: |l2 - l3| and l2 + l3 about the
+    shoulder of an analytic arm), without visiting every tip.
 
     The longest axis is searched (sorted squared offsets from the shoulder, ``searchsorted``)
     for every point of the other two, so the work is O(n_a n_b log n_c) with n_c the largest
     axis: about 1e6 searches for a 1000^3 grid, 1e8 for a 10000^3 grid (seconds).
     """
-    s = np.asarray(shoulder_frame(robot)[0], np.float64)
-    l2, l3 = (float(v) for v in arm_lengths(robot))
-    lo2, hi2 = (l2 - l3) ** 2, (l2 + l3) ** 2
+    s, r_in, r_out = reach_shell(robot)
+    lo2, hi2 = r_in**2, r_out**2
     axes = [grid.x.values(), grid.y.values(), grid.z.values()]
     c = int(np.argmax([len(v) for v in axes]))
     a, b = (k for k in range(3) if k != c)

@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..batch import general as bg
 from ..batch.fast_kernel import fast_chunk
 from ..batch.grid import GridResult, _generic_chunk, measure_on_grid, resolve_method
 from ..ik.arm_angle import arm_angle_ik
@@ -111,6 +112,85 @@ def reduce_arm_angles(
 _reduce_jit = jax.jit(reduce_arm_angles)
 
 
+@jax.jit
+def _reduce_general_jit(robot, tips, arm_angles, measure, omega, valid):
+    """:func:`reduce_general` from a GridResult's arrays (the reference route: a custom kernel
+    or --refine): the best configuration and branch from the general route's branch tables at
+    the best arm angle (the tables are deterministic, so this is the sweep's own q)."""
+    T = tips.shape[0]
+    w0 = measure[..., 0]
+    ok = valid & ~jnp.isnan(w0)
+    ib = jnp.argmax(jnp.where(ok, w0, -jnp.inf), axis=1)
+    reachable = jnp.take_along_axis(ok, ib[:, None], axis=1)[:, 0]
+    psi = jnp.where(reachable, arm_angles[ib], 0.0).astype(robot.dtype)
+    q, branch = bg.q_at(robot, bg.tables(robot, tips), psi)
+    ev = bg.Evaluation(
+        measure,
+        omega,
+        valid,
+        jnp.broadcast_to(branch[:, None], (T, arm_angles.shape[0])),
+        jnp.broadcast_to(q[:, None, :], (T, arm_angles.shape[0], q.shape[-1])),
+    )
+    return reduce_general(tips, arm_angles, ev)
+
+
+#: the extra (x, y, z) variable of a general-arm map (:mod:`racjax.batch.general`)
+GENERAL_VARIABLES = {
+    "best_branch": (
+        "1",
+        "IK branch index of best_joint_angles (general route: the slot of the tip's branch "
+        "table, racjax.batch.general); NaN where not reachable",
+    )
+}
+
+
+class GeneralChunkSummary(NamedTuple):
+    """:class:`ChunkSummary` of a general four-joint arm plus ``best_branch`` (T,) (float, the
+    branch index of ``best_joint_angles``; NaN where not reachable). best_joint_angles is the
+    general IK's solution of the best branch at the best arm angle (not a closed form)."""
+
+    best_arm_angle: Arrays
+    best_measure: Arrays
+    worst_arm_angle: Arrays
+    worst_measure: Arrays
+    best_joint_angles: Arrays
+    best_natural_frequency: Arrays
+    reachable: Arrays
+    best_branch: Arrays
+
+
+def reduce_general(
+    tips: jax.Array, arm_angles: jax.Array, ev: bg.Evaluation
+) -> GeneralChunkSummary:
+    """:func:`reduce_arm_angles` for the general route: ``ev`` is
+    :func:`racjax.batch.general.grid_chunk`'s (T, K) evaluation (the best branch per (tip,
+    psi), with its q and branch index), so the best configuration is ``ev.q`` at the best angle,
+    no second IK. Same best/worst rule: highest/lowest mode-0 measure, first on ties."""
+    w0 = ev.measure[..., 0]
+    ok = ev.valid & ~jnp.isnan(w0)
+    best_score = jnp.where(ok, w0, -jnp.inf)
+    ib = jnp.argmax(best_score, axis=1)
+    iw = jnp.argmin(jnp.where(ok, w0, jnp.inf), axis=1)
+
+    def at(x, i):
+        idx = i.reshape(i.shape + (1,) * (x.ndim - 1))
+        return jnp.take_along_axis(x, idx, axis=1)[:, 0]
+
+    reachable = at(best_score, ib) > -jnp.inf
+    dtype = ev.measure.dtype
+    nan = jnp.asarray(jnp.nan, dtype)
+    return GeneralChunkSummary(
+        best_arm_angle=jnp.where(reachable, arm_angles[ib], jnp.nan),
+        best_measure=jnp.where(reachable, at(w0, ib), nan),
+        worst_arm_angle=jnp.where(reachable, arm_angles[iw], jnp.nan),
+        worst_measure=jnp.where(reachable, at(w0, iw), nan),
+        best_joint_angles=jnp.where(reachable[:, None], at(ev.q, ib), nan),
+        best_natural_frequency=jnp.where(reachable[:, None], at(ev.omega, ib), nan),
+        reachable=reachable.astype(jnp.uint8),
+        best_branch=jnp.where(reachable, at(ev.branch, ib).astype(dtype), nan),
+    )
+
+
 def summarise_chunk(
     robot: Robot, tips: np.ndarray, arm_angles: np.ndarray, result: GridResult
 ) -> ChunkSummary:
@@ -128,7 +208,10 @@ def summarise_chunk(
     first angle). The one place to extend with other objectives (:func:`reduce_arm_angles`,
     which the mapper fuses with the kernel: see :func:`_summarise_tile`).
     """
-    out = _reduce_jit(
+    from .spec import is_general_arm
+
+    reduce = _reduce_general_jit if is_general_arm(robot) else _reduce_jit
+    out = reduce(
         robot,
         jnp.asarray(tips, robot.dtype),
         jnp.asarray(np.asarray(arm_angles, np.float64)),
@@ -136,7 +219,7 @@ def summarise_chunk(
         jnp.asarray(result.omega),
         jnp.asarray(result.valid, bool),
     )
-    return ChunkSummary(*(np.asarray(x) for x in out))
+    return type(out)(*(np.asarray(x) for x in out))
 
 
 @partial(jax.jit, static_argnames=("route", "store_all"))
@@ -156,6 +239,9 @@ def _summarise_tile(
     Returns (ChunkSummary of (P, ...) arrays, measure (P, K, m) if ``store_all`` else None):
     only per-tip results leave the device unless the full measure is stored.
     """
+    if route == "general":
+        ev = bg.evaluate_grid(robot, tips, arm_angles.astype(robot.dtype))
+        return reduce_general(tips, arm_angles, ev), (ev.measure if store_all else None)
     if route == "fast":
         w, om, ok = fast_chunk(robot, tips, cos_psi, sin_psi)
     else:
@@ -261,7 +347,7 @@ def tile_evaluator(
             robot, jnp.asarray(tips, dtype), *args, route=route, store_all=store_all
         )
         return lambda: (
-            ChunkSummary(*(np.asarray(x) for x in summary)),
+            type(summary)(*(np.asarray(x) for x in summary)),
             None if measure is None else np.asarray(measure),
         )
 

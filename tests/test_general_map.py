@@ -1,0 +1,165 @@
+"""``racjax map`` / ``map_workspace`` on a general four-joint arm (TALOS's left arm: no spherical
+shoulder, two passive torso joints, the wrist locked): the general route of
+:mod:`racjax.batch.general` chosen automatically.
+
+Quick tier: the plan (default grid from the reach, the job identity, the extra ``best_branch``
+variable) with nothing compiled; the reach checked against Pinocchio's forward kinematics.
+Slow tier: a 3 x 3 x 2 x 8 map through the CLI, the stored best measure at the stored q
+recomputed by the Pinocchio + literal state-space oracle, the stored q reaching the tip and
+having the stored arm angle (Pinocchio placements), and the stored best no worse than a sweep of
+every branch separately.
+"""
+
+import json
+
+import numpy as np
+import pytest
+from test_general_arm import (
+    ROBOTS,
+    TALOS_FILE,
+    TALOS_LOCKED,
+    TALOS_PASSIVE,
+    TALOS_TIP,
+    literal_arm_angle,
+    needs_data,
+    talos,
+    talos_pin,
+    tip_of,
+)
+
+from racjax.maps import spec
+from racjax.maps.job import plan_map
+
+pytestmark = needs_data
+xr = pytest.importorskip("xarray")
+
+#: a reachable tip of TALOS's left arm (its active joints)
+Q_CENTRE = np.array([0.3, 0.5, -0.4, -0.9])
+
+
+def test_default_grid_covers_the_reach_by_pinocchio(tmp_path):
+    robot = talos()
+    ref = talos_pin(robot)
+    pin = ref.pin
+    rest = np.asarray(robot.rest_configuration())
+    pin.forwardKinematics(ref.model, ref.data, ref.q(rest))
+    first = robot.joint_names[robot.active_index[0]]
+    s = ref.data.oMi[ref.model.getJointId(first)].translation.copy()
+    rng = np.random.default_rng(0)
+    far = 0.0
+    for _ in range(300):
+        q = rest.copy()
+        q[list(robot.active_index)] = rng.uniform(-np.pi, np.pi, 4)
+        tip, _, _ = ref.tip_M_J(q)
+        far = max(far, float(np.linalg.norm(tip - s)))
+    reach = spec.general_reach(robot)
+    assert far <= reach <= 1.5 * far  # an upper bound, not a wild one
+    g = spec.default_grid(robot, points=5, num_angles=8)
+    for axis, c in zip((g.x, g.y, g.z), s):
+        assert axis.start == pytest.approx(c - reach, abs=1e-9)
+        assert axis.stop == pytest.approx(c + reach, abs=1e-9)
+    assert spec.arm_angle_ik_problem(robot) is None
+    assert 0 < spec.count_geometrically_reachable(robot, g) < g.num_tips
+    job = plan_map(robot, g, tmp_path / "talos.h5")
+    assert job.route == "general"
+    general = job.description["general_arm"]
+    assert general["active_joints"] == [f"arm_left_{k}_joint" for k in (1, 2, 3, 4)]
+    assert general["elbow_joint"] == "arm_left_4_joint"
+    assert job.layout["variables"]["best_branch"]["dims"] == ["x", "y", "z"]
+    # another elbow point is another arm angle: another job
+    other = plan_map(talos(elbow="arm_left_3_joint"), g, tmp_path / "talos.h5")
+    assert other.fingerprint != job.fingerprint
+
+
+def test_no_general_arm_is_refused_with_the_reasons(tmp_path, arm7):
+    problem = spec.arm_angle_ik_problem(arm7)
+    assert "7 active joints" in problem and "no general four-joint arm" in problem
+    with pytest.raises(ValueError, match="projected-gradient"):
+        plan_map(arm7, spec.default_grid(talos(), points=2, num_angles=4), tmp_path / "a.h5")
+
+
+def _cli_args(out, *extra):
+    passive = [f"--passive={n}={k},{d}" for n, (k, d) in TALOS_PASSIVE.items()]
+    lock = [f"--lock={n}={v}" for n, v in TALOS_LOCKED.items()]
+    return [
+        "map",
+        "--robot",
+        str(ROBOTS / TALOS_FILE),
+        "--tip",
+        TALOS_TIP,
+        *passive,
+        *lock,
+        *extra,
+        "--quiet",
+        "--out",
+        str(out),
+    ]
+
+
+@pytest.fixture(scope="module")
+def talos_map(tmp_path_factory):
+    from racjax.cli.main import main
+
+    robot = talos()
+    c = tip_of(robot, Q_CENTRE)
+    axes = [
+        f"--{a}={c[i] - 0.04:.6f}:{c[i] + 0.04:.6f}:{n}"
+        for i, (a, n) in enumerate(zip("xyz", (3, 3, 2)))
+    ]
+    out = tmp_path_factory.mktemp("gmap") / "talos.h5"
+    assert main(_cli_args(out, *axes, "--angles", "8", "--chunk", "6")) == 0
+    with xr.open_dataset(out, engine="h5netcdf") as ds:
+        return robot, ds.load()
+
+
+@pytest.mark.slow
+def test_map_best_confirmed_by_the_oracle(talos_map, oracle):
+    from test_general_arm_oracle import oracle_w
+
+    robot, ds = talos_map
+    ref = talos_pin(robot)
+    job = json.loads(ds.attrs["job"])
+    assert job["general_arm"]["route"] == "general"
+    ok = ds.reachable.values.astype(bool)
+    assert ok.sum() >= 12  # most of the small box around a reachable tip
+    tips = np.stack(np.meshgrid(ds.x, ds.y, ds.z, indexing="ij"), axis=-1)
+    branch = ds.best_branch.values
+    assert np.all(np.isnan(branch[~ok])) and np.all(np.isin(branch[ok], [0, 1, 2, 3]))
+    for idx in zip(*np.nonzero(ok)):
+        q = ds.best_joint_angles.values[idx]
+        tip = tips[idx]
+        w_ref = oracle_w(robot, ref, oracle, q)
+        np.testing.assert_allclose(ds.best_measure.values[idx], w_ref[0], rtol=1e-8, atol=1e-12)
+        _, M, J = ref.tip_M_J(np.asarray(q))  # frequencies: the literal state space's poles
+        kp, kv = np.asarray(robot.stiffness), np.asarray(robot.damping)
+        om_ref = oracle.literal_modes(M, J, list(robot.passive_index), kp, kv)[0]
+        np.testing.assert_allclose(ds.best_natural_frequency.values[idx], om_ref, rtol=1e-8)
+        psi_ref, tip_ref = literal_arm_angle(ref, robot, q, "arm_left_4_joint")
+        np.testing.assert_allclose(tip_ref, tip, atol=1e-9)
+        assert abs(np.angle(np.exp(1j * (psi_ref - ds.best_arm_angle.values[idx])))) < 1e-8
+        rest = np.asarray(robot.rest_configuration())
+        passive = list(robot.passive_index)
+        np.testing.assert_array_equal(q[passive], rest[passive])
+        assert ds.worst_measure.values[idx] <= ds.best_measure.values[idx]
+
+
+@pytest.mark.slow
+def test_map_best_is_the_best_over_every_branch_and_angle(talos_map):
+    """At the map's 8 arm angles, every branch measured separately (evaluate_branches, checked
+    against the oracle in test_general_arm_oracle): the stored best is their maximum."""
+    import jax
+    import jax.numpy as jnp
+
+    from racjax.batch import general as bg
+
+    robot, ds = talos_map
+    tips = np.stack(np.meshgrid(ds.x, ds.y, ds.z, indexing="ij"), axis=-1).reshape(-1, 3)
+    tables = bg.tables(robot, jnp.asarray(tips))
+    psi = jnp.asarray(ds.arm_angle.values)
+    ev = jax.vmap(lambda tb: jax.vmap(lambda p: bg.evaluate_branches(robot, tb, p))(psi))(tables)
+    w = np.asarray(ev.measure[..., 0]).reshape(len(tips), -1)
+    best = np.where(np.isnan(w), -np.inf, w).max(axis=1)
+    stored = ds.best_measure.values.reshape(-1)
+    ok = np.isfinite(best)
+    np.testing.assert_array_equal(ok, ds.reachable.values.reshape(-1).astype(bool))
+    np.testing.assert_allclose(stored[ok], best[ok], rtol=1e-12)
