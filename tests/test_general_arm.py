@@ -130,3 +130,19 @@ def test_branches_solve_the_equations_by_pinocchio():
     # different configurations (elbow flip), different measures: branches matter
     assert np.max(np.abs(np.angle(np.exp(1j * (sols[0] - sols[1]))))) > 0.5
     assert np.ptp(ws) > 1e-4 * np.max(np.abs(ws))
+
+
+@needs_data
+def test_closed_form_jacobian_equals_forward_mode():
+    """The IK's closed-form Jacobian (one FK pass) against jax.jacfwd of the residual."""
+    robot = talos()
+    rng = np.random.default_rng(11)
+    qa = jnp.asarray(rng.uniform(-1.2, 1.2, (6, 4)))
+    tip = jnp.asarray(tip_of(robot, np.array([0.3, 0.5, -0.4, -0.9])))
+    psi = jnp.asarray(rng.uniform(0, 2 * np.pi, 6))
+    both = jax.jit(jax.vmap(lambda x, p: gik.residual_and_jacobian(robot, x, tip, p)))
+    ad = jax.jit(jax.vmap(lambda x, p: jax.jacfwd(lambda y: gik.residual(robot, y, tip, p))(x)))
+    r, J = both(qa, psi)
+    r_ref = jax.vmap(lambda x, p: gik.residual(robot, x, tip, p))(qa, psi)
+    np.testing.assert_allclose(np.asarray(r), np.asarray(r_ref), atol=1e-14)
+    np.testing.assert_allclose(np.asarray(J), np.asarray(ad(qa, psi)), rtol=1e-10, atol=1e-12)

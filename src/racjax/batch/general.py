@@ -35,8 +35,11 @@ from ..rac.objectives import Objective, select
 
 #: arm angles of the per-tip branch table (spacing 2 pi / TABLE_SIZE)
 TABLE_SIZE = 24
-#: fresh multi-start searches around the circle (every TABLE_SIZE / SEGMENTS table angles)
+#: fresh multi-start searches around the circle (every TABLE_SIZE / SEGMENTS table angles);
+#: the entries between them by continuation, forward and backward (:func:`tip_table`)
 SEGMENTS = 24
+#: Levenberg-Marquardt steps of a fresh multi-start from each seed
+SEED_STEPS = 40
 #: Levenberg-Marquardt steps from one table angle to the next (continuation)
 TABLE_STEPS = 8
 #: steps from the nearest table entry to the requested arm angle
@@ -79,8 +82,44 @@ def _merge(robot: Robot, q, ok, q_new, found):
     return q, ok
 
 
+def _fill_lap(robot: Robot, tip: jax.Array, q: jax.Array, order: np.ndarray, start: jax.Array):
+    """One continuation lap over the table angles ``order`` (indices into the table), filling
+    the empty entries of q (K, B, 4) (NaN) of every branch from its previous angle's solution
+    (``start`` (B, 4), NaN where none); a filled entry equal to another branch's entry at that
+    angle is dropped (the continuation jumped onto it). Returns the updated q."""
+    dtype = robot.dtype
+    psi_all = table_angles(dtype)
+
+    def step(q_prev, k):
+        have = ~jnp.isnan(q[k][:, 0])  # (B,) already in the table
+        alive = ~jnp.isnan(q_prev[:, 0])
+        sol, ok = jax.vmap(lambda s: ik.solve(robot, tip, psi_all[k], s, TABLE_STEPS))(
+            jnp.where(alive[:, None], q_prev, 0.0)
+        )
+        ok = ok & alive & ~have
+        others = jnp.where(have[:, None], q[k], jnp.nan)  # (B, 4) the entries found before
+        dup = jnp.any(ik.same_solution(robot, sol[:, None, :], others[None, :, :]), axis=1)
+        # two continued branches landing on one solution: keep the lower slot
+        same = ik.same_solution(robot, sol[:, None, :], sol[None, :, :])
+        earlier = jnp.arange(sol.shape[0])[None, :] < jnp.arange(sol.shape[0])[:, None]
+        dup = dup | jnp.any(same & earlier & ok[None, :], axis=1)
+        ok = ok & ~dup
+        entry = jnp.where(have[:, None], q[k], jnp.where(ok[:, None], sol, jnp.nan))
+        return entry, entry
+
+    _, filled = jax.lax.scan(step, start, jnp.asarray(order))
+    return q.at[jnp.asarray(order)].set(filled)
+
+
 def tip_table(robot: Robot, tip: jax.Array, max_branches: int = MAX_BRANCHES) -> BranchTable:
-    """The branch table of one tip (3,) m (module docstring)."""
+    """The branch table of one tip (3,) m (module docstring).
+
+    Lap 1 goes forward around the table angles, a fresh multi-start
+    (:func:`racjax.ik.general.find_branches`) at every ``TABLE_SIZE / SEGMENTS``-th angle merged
+    into the branch slots, continuation in between. Lap 2 (forward, from the last angle's
+    solutions) and lap 3 (backward) fill the entries before a branch's first multi-start and
+    across the circle's seam by continuation alone.
+    """
     dtype = robot.dtype
     tip = jnp.asarray(tip, dtype)
     angles = table_angles(dtype).reshape(SEGMENTS, TABLE_SIZE // SEGMENTS)
@@ -97,7 +136,7 @@ def tip_table(robot: Robot, tip: jax.Array, max_branches: int = MAX_BRANCHES) ->
     def segment(carry, seg):
         (q, alive), first = follow(carry, seg[0])
         ok = ~jnp.isnan(first[:, 0])
-        q_new, found = ik.find_branches(robot, tip, seg[0], max_branches)
+        q_new, found = ik.find_branches(robot, tip, seg[0], max_branches, SEED_STEPS)
         first, ok = _merge(robot, jnp.where(ok[:, None], first, 0.0), ok, q_new, found)
         alive = alive | ok
         q = jnp.where(ok[:, None], first, q)
@@ -107,7 +146,12 @@ def tip_table(robot: Robot, tip: jax.Array, max_branches: int = MAX_BRANCHES) ->
     B = max_branches
     init = (jnp.zeros((B, 4), dtype), jnp.zeros(B, bool))
     _, q = jax.lax.scan(segment, init, angles)  # (SEGMENTS, K / SEGMENTS, B, 4)
-    q = jnp.swapaxes(q.reshape(TABLE_SIZE, B, 4), 0, 1)  # (B, K, 4)
+    q = q.reshape(TABLE_SIZE, B, 4)
+    if SEGMENTS < TABLE_SIZE:
+        forward = np.arange(TABLE_SIZE)
+        q = _fill_lap(robot, tip, q, forward, q[-1])
+        q = _fill_lap(robot, tip, q, forward[::-1], q[0])
+    q = jnp.swapaxes(q, 0, 1)  # (B, K, 4)
     return BranchTable(tip, q, ~jnp.isnan(q[..., 0]))
 
 
@@ -199,7 +243,7 @@ def search_parameters() -> dict:
         "refine_steps": REFINE_STEPS,
         "max_branches": MAX_BRANCHES,
         "seeds": len(ik.SEEDS),
-        "seed_steps": 40,
+        "seed_steps": SEED_STEPS,
         "tip_tol": ik.TIP_TOL,
         "same_branch_tol": ik.SAME_BRANCH_TOL,
     }

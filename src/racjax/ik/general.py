@@ -14,7 +14,8 @@ the component of ``e - s`` normal to n, ``atan2((e - s).v, (e - s).u)``, wrapped
 
 Equations: the four unknowns q_a (active joints) solve ``tip(q) = r_d`` (3) and
 ``psi(q) = psi_d`` (1). :func:`solve` takes a fixed number of Levenberg-Marquardt steps
-``(J^T J + mu I) dq = -J^T r`` with ``mu = |r|^2`` (quadratic convergence near a regular
+``(J^T J + mu I) dq = -J^T r`` with ``mu = |r|^2`` (J in closed form from one forward
+kinematics pass, :func:`residual_and_jacobian`) (quadratic convergence near a regular
 solution, robust far from it), the step clipped to ``MAX_STEP``; the 4 x 4 system is solved by
 an unrolled Cholesky factorisation (no LAPACK call). Pure and single-configuration: batch with
 ``jax.vmap`` at the call site (:mod:`racjax.batch.general`).
@@ -35,7 +36,7 @@ import numpy as np
 
 from ..model.robot import Robot
 from ..model.structure import general_arm_joints
-from ..rbd.kinematics import forward_kinematics
+from ..rbd.kinematics import forward_kinematics, point_jacobian
 from ..util import smallmat
 from .arm_angle import angle_difference, circle_basis, wrap_arm_angle
 
@@ -104,6 +105,34 @@ def residual(robot: Robot, q_active: jax.Array, tip: jax.Array, psi: jax.Array) 
     return jnp.concatenate([frames.W_tip - tip, (radius * angle_difference(angle - psi))[None]])
 
 
+def residual_and_jacobian(
+    robot: Robot, q_active: jax.Array, tip: jax.Array, psi: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """(:func:`residual` (4,), its Jacobian (4, 4) with respect to q_active) from one forward
+    kinematics pass: the tip rows are the geometric point Jacobian of the tip; the arm-angle row
+    is ``d(radius * dpsi) = dpsi * d radius + radius * d angle`` with, for the elbow point's
+    in-plane coordinates a = (e - s).u, b = (e - s).v, ``d radius = (a u + b v) / radius . de``
+    and ``d angle = (a v - b u) / radius^2 . de``, de the elbow point's geometric Jacobian
+    (the basis u, v depends on the desired tip only, not on q)."""
+    active, elbow = _structure(robot)
+    idx = jnp.asarray(active)
+    frames = forward_kinematics(robot, with_active(robot, q_active))
+    s = shoulder_point(robot)
+    n = _normalise(tip - s)
+    u, v = circle_basis(n)
+    x = frames.W_p[elbow] - s
+    a, b = x @ u, x @ v
+    r2 = a * a + b * b
+    r2 = jnp.where(r2 > 0, r2, 1.0)
+    radius = jnp.sqrt(r2)
+    dpsi = angle_difference(jnp.arctan2(b, a) - psi)
+    J_tip = point_jacobian(frames, frames.W_tip, robot.num_joints - 1)[:, idx]  # (3, 4)
+    J_e = point_jacobian(frames, frames.W_p[elbow], elbow)[:, idx]  # (3, 4)
+    g = dpsi * (a * u + b * v) / radius + (a * v - b * u) / radius
+    r = jnp.concatenate([frames.W_tip - tip, (radius * dpsi)[None]])
+    return r, jnp.concatenate([J_tip, (g @ J_e)[None]])
+
+
 def _spd_solve(A: jax.Array, b: jax.Array) -> jax.Array:
     """x with A x = b for a small symmetric positive-definite A (n, n): the unrolled LDL^T of
     :mod:`racjax.util.smallmat` (no LAPACK)."""
@@ -127,10 +156,10 @@ def solve(
     dtype = robot.dtype
     tip = jnp.asarray(tip, dtype)
     psi = jnp.asarray(psi, dtype)
-    f = lambda qa: residual(robot, qa, tip, psi)
+    f = lambda qa: residual_and_jacobian(robot, qa, tip, psi)
 
     def step(_, qa):
-        r, J = f(qa), jax.jacfwd(f)(qa)
+        r, J = f(qa)
         mu = r @ r
         A = J.T @ J + mu * jnp.eye(4, dtype=dtype)
         dq = -_spd_solve(A, J.T @ r)
@@ -140,7 +169,7 @@ def solve(
 
     qa = jax.lax.fori_loop(0, num_steps, step, jnp.asarray(q0, dtype))
     qa = jnp.where(prismatic, qa, jnp.arctan2(jnp.sin(qa), jnp.cos(qa)))
-    r = f(qa)
+    r = residual(robot, qa, tip, psi)
     converged = jnp.all(jnp.isfinite(r)) & (jnp.max(jnp.abs(r)) <= TIP_TOL)
     return qa, converged
 
