@@ -9,12 +9,18 @@ measure by the reduced modal formula in NumPy. Medians of ``--repeats`` runs, co
 excluded (reported separately).
 
     PYTHONPATH=src python scripts/general_benchmark.py --tips 64 --angles 36
+
+``--legacy`` first times the earlier configuration in the same run (forward-mode Jacobian of
+the IK residual, 40 LM steps per multi-start seed; ``jax.clear_caches()`` in between), so the
+two rates come from one machine state. The per-stage lines (branch tables alone, the per-psi
+evaluation from given tables alone) say where the time goes.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib.metadata
+import os
 import platform
 import time
 from pathlib import Path
@@ -161,6 +167,46 @@ def median_time(fn, repeats):
     return float(np.median(times))
 
 
+def stages(robot, tips, psi, repeats):
+    """(table tips/s, per-psi evaluations/s from given tables) of the general route."""
+    tj, pj = jnp.asarray(tips), jnp.asarray(psi)
+    ev = jax.jit(
+        lambda tb: jax.vmap(lambda t: jax.vmap(lambda p: bg.evaluate(robot, t, p))(pj))(tb)
+    )
+    tb = jax.block_until_ready(bg.tables(robot, tj))
+    jax.block_until_ready(ev(tb))
+    t_tab = median_time(lambda: jax.block_until_ready(bg.tables(robot, tj)), repeats)
+    t_ev = median_time(lambda: jax.block_until_ready(ev(tb)), repeats)
+    return tips.shape[0] / t_tab, tips.shape[0] * psi.size / t_ev
+
+
+def run_racjax(robot, tips, psi, args, label):
+    t0 = time.perf_counter()
+    res = racjax.measure_on_grid(robot, tips, psi)
+    print(f"[{label}] measure_on_grid compile + first run: {time.perf_counter() - t0:.1f} s")
+    t = median_time(lambda: racjax.measure_on_grid(robot, tips, psi), args.repeats)
+    n = tips.shape[0] * psi.size
+    print(
+        f"[{label}] racjax general route: {n / t:.3g} (tip, psi) evaluations/s (median of "
+        f"{args.repeats}; {res.valid.mean():.0%} valid)"
+    )
+    tab, ev = stages(robot, tips, psi, args.repeats)
+    print(
+        f"[{label}]   stages: branch tables {tab:.3g} tips/s "
+        f"({bg.SEGMENTS} multi-starts x {len(gik.SEEDS)} seeds x {bg.SEED_STEPS} steps + "
+        f"continuation per tip); per-psi evaluation from the tables {ev:.3g} evaluations/s"
+    )
+    if args.resolver:
+        t0 = time.perf_counter()
+        racjax.best_arm_angle(robot, tips)
+        print(f"[{label}] best_arm_angle compile + first run: {time.perf_counter() - t0:.1f} s")
+        t = median_time(lambda: racjax.best_arm_angle(robot, tips), args.repeats)
+        print(
+            f"[{label}] best_arm_angle: {tips.shape[0] / t:.3g} tips/s (median of {args.repeats})"
+        )
+    return res
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tips", type=int, default=64)
@@ -168,20 +214,35 @@ def main():
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--peer-evals", type=int, default=40)
     ap.add_argument("--resolver", action="store_true", help="also time best_arm_angle")
+    ap.add_argument(
+        "--legacy", action="store_true", help="first time the earlier configuration (see above)"
+    )
     args = ap.parse_args()
     robot = talos()
     tips = sample_tips(robot, args.tips)
     psi = np.linspace(0, 2 * np.pi, args.angles, endpoint=False)
-    print(f"machine: {platform.processor() or platform.machine()}, jax {jax.__version__}, float64")
-    t0 = time.perf_counter()
-    res = racjax.measure_on_grid(robot, tips, psi)
-    print(f"measure_on_grid compile + first run: {time.perf_counter() - t0:.1f} s")
-    t = median_time(lambda: racjax.measure_on_grid(robot, tips, psi), args.repeats)
-    n = tips.shape[0] * psi.size
     print(
-        f"racjax general route: {n / t:.3g} (tip, psi) evaluations/s (median of {args.repeats}; "
-        f"{res.valid.mean():.0%} valid)"
+        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs "
+        f"(load average {os.getloadavg()[0]:.1f}), python {platform.python_version()}, "
+        f"jax {jax.__version__}, numpy {np.__version__}, racjax {racjax.__version__}, float64; "
+        f"{args.tips} tips x {args.angles} arm angles"
     )
+    if args.legacy:
+        now = gik.JACOBIAN, bg.SEED_STEPS
+        gik.JACOBIAN, bg.SEED_STEPS = "forward-mode", 40
+        jax.clear_caches()
+        old = run_racjax(robot, tips, psi, args, "legacy: jacfwd, 40 seed steps")
+        gik.JACOBIAN, bg.SEED_STEPS = now
+        jax.clear_caches()
+    res = run_racjax(robot, tips, psi, args, "current")
+    if args.legacy:
+        both = old.valid & res.valid
+        d = res.measure[..., 0][both] - old.measure[..., 0][both]
+        print(
+            f"current - legacy best-branch measure: valid differs at "
+            f"{(old.valid != res.valid).sum()} pairs; min {d.min():.3g}, max {d.max():.3g} "
+            f"m/N over {both.sum()} pairs"
+        )
     peer = PinPeer(robot)
     tables = bg.tables(robot, jnp.asarray(tips[:1]))
     k = 0
@@ -197,12 +258,6 @@ def main():
         f"Pinocchio-per-call peer (warm-started from racjax's branch table, IK + measure only): "
         f"{1 / tp:.3g} (tip, psi) evaluations/s"
     )
-    if args.resolver:
-        t0 = time.perf_counter()
-        racjax.best_arm_angle(robot, tips)
-        print(f"best_arm_angle compile + first run: {time.perf_counter() - t0:.1f} s")
-        t = median_time(lambda: racjax.best_arm_angle(robot, tips), args.repeats)
-        print(f"best_arm_angle: {tips.shape[0] / t:.3g} tips/s (median of {args.repeats})")
 
 
 if __name__ == "__main__":

@@ -163,3 +163,34 @@ def test_map_best_is_the_best_over_every_branch_and_angle(talos_map):
     ok = np.isfinite(best)
     np.testing.assert_array_equal(ok, ds.reachable.values.reshape(-1).astype(bool))
     np.testing.assert_allclose(stored[ok], best[ok], rtol=1e-12)
+
+
+@pytest.mark.slow
+def test_refined_map_of_a_general_arm(tmp_path, oracle, talos_map):
+    """--refine --limits urdf on two tips: best_arm_angle's refined best (branch stored), no
+    worse than the sweep's best at the same tips, confirmed by the oracle at the stored q."""
+    from test_general_arm_oracle import oracle_w
+
+    from racjax.cli.main import main
+
+    robot, sweep = talos_map
+    ref = talos_pin(robot)
+    x, y = float(sweep.x[1]), float(sweep.y[1])
+    z = sweep.z.values
+    out = tmp_path / "refined.h5"
+    axes = [f"--x={x!r}", f"--y={y!r}", f"--z={z[0]!r}:{z[1]!r}:2"]
+    assert main(_cli_args(out, *axes, "--angles", "8", "--refine", "--limits", "urdf")) == 0
+    with xr.open_dataset(out, engine="h5netcdf") as ds:
+        ds = ds.load()
+    assert "best_branch" in ds and "best_feasible_measure" in ds
+    best = sweep.best_measure.sel(x=x, y=y).values
+    ok = ds.reachable.values[0, 0].astype(bool)
+    np.testing.assert_array_equal(ok, np.isfinite(best))
+    for k in np.nonzero(ok)[0]:
+        q = ds.best_joint_angles.values[0, 0, k]
+        w = ds.best_measure.values[0, 0, k]
+        assert w >= best[k] - 1e-12  # refined: at least the sweep's best
+        np.testing.assert_allclose(w, oracle_w(robot, ref, oracle, q)[0], rtol=1e-8, atol=1e-12)
+        _, tip_ref = literal_arm_angle(ref, robot, q, "arm_left_4_joint")
+        np.testing.assert_allclose(tip_ref, [x, y, z[k]], atol=1e-9)
+        assert ds.best_branch.values[0, 0, k] in (0, 1, 2, 3)

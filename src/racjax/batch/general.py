@@ -39,7 +39,7 @@ TABLE_SIZE = 24
 #: the entries between them by continuation, forward and backward (:func:`tip_table`)
 SEGMENTS = 24
 #: Levenberg-Marquardt steps of a fresh multi-start from each seed
-SEED_STEPS = 40
+SEED_STEPS = 30
 #: Levenberg-Marquardt steps from one table angle to the next (continuation)
 TABLE_STEPS = 8
 #: steps from the nearest table entry to the requested arm angle
