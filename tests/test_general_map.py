@@ -27,6 +27,7 @@ from test_general_arm import (
     tip_of,
 )
 
+from racjax.batch import general as bg
 from racjax.maps import spec
 from racjax.maps.job import plan_map
 
@@ -124,7 +125,7 @@ def test_map_best_confirmed_by_the_oracle(talos_map, oracle):
     assert ok.sum() >= 12  # most of the small box around a reachable tip
     tips = np.stack(np.meshgrid(ds.x, ds.y, ds.z, indexing="ij"), axis=-1)
     branch = ds.best_branch.values
-    assert np.all(np.isnan(branch[~ok])) and np.all(np.isin(branch[ok], [0, 1, 2, 3]))
+    assert np.all(np.isnan(branch[~ok])) and np.all(np.isin(branch[ok], range(bg.MAX_BRANCHES)))
     for idx in zip(*np.nonzero(ok)):
         q = ds.best_joint_angles.values[idx]
         tip = tips[idx]
@@ -149,8 +150,6 @@ def test_map_best_is_the_best_over_every_branch_and_angle(talos_map):
     against the oracle in test_general_arm_oracle): the stored best is their maximum."""
     import jax
     import jax.numpy as jnp
-
-    from racjax.batch import general as bg
 
     robot, ds = talos_map
     tips = np.stack(np.meshgrid(ds.x, ds.y, ds.z, indexing="ij"), axis=-1).reshape(-1, 3)
@@ -193,4 +192,4 @@ def test_refined_map_of_a_general_arm(tmp_path, oracle, talos_map):
         np.testing.assert_allclose(w, oracle_w(robot, ref, oracle, q)[0], rtol=1e-8, atol=1e-12)
         _, tip_ref = literal_arm_angle(ref, robot, q, "arm_left_4_joint")
         np.testing.assert_allclose(tip_ref, [x, y, z[k]], atol=1e-9)
-        assert ds.best_branch.values[0, 0, k] in (0, 1, 2, 3)
+        assert ds.best_branch.values[0, 0, k] in range(bg.MAX_BRANCHES)

@@ -45,7 +45,7 @@ TABLE_STEPS = 8
 #: steps from the nearest table entry to the requested arm angle
 REFINE_STEPS = 6
 #: branches kept per tip
-MAX_BRANCHES = 4
+MAX_BRANCHES = 6
 TWO_PI = 2.0 * np.pi
 #: the ranking of branches unless told otherwise (lexicographic, lowest frequency first)
 DEFAULT_OBJECTIVE = Objective()

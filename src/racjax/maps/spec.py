@@ -14,7 +14,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..ik import general as general_ik
 from ..ik.arm_angle import arm_lengths, shoulder_frame
 from ..model.robot import Robot
 from ..model.structure import find_arm_structure, find_general_arm
@@ -169,12 +168,36 @@ def general_arm_joints_or_raise(robot: Robot) -> tuple[tuple[int, ...], int]:
     return found
 
 
+def general_shoulder_point(robot: Robot) -> np.ndarray:
+    """(3,) the general arm's shoulder point s, m, in NumPy (no compilation): the first active
+    joint's frame origin with the joints before it at rest (the passive ones at equilibrium,
+    the others at 0), as :func:`racjax.ik.general.shoulder_point`."""
+    active, _ = general_arm_joints_or_raise(robot)
+    q = np.zeros(robot.num_joints)
+    q[list(robot.passive_index)] = np.asarray(robot.equilibrium)
+    xyz, rot = np.asarray(robot.origin_xyz, np.float64), np.asarray(robot.origin_rot, np.float64)
+    axes = np.asarray(robot.axis, np.float64)
+    R, p = np.eye(3), np.zeros(3)
+    for i in range(active[0] + 1):
+        p = p + R @ xyz[i]
+        R = R @ rot[i]
+        if i == active[0]:
+            break
+        if robot.prismatic[i]:
+            p = p + R @ (axes[i] * q[i])
+        else:  # Rodrigues: rotation by q_i about the unit axis
+            k = axes[i] / np.linalg.norm(axes[i])
+            K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+            R = R @ (np.eye(3) + np.sin(q[i]) * K + (1 - np.cos(q[i])) * (K @ K))
+    return p
+
+
 def reach_shell(robot: Robot) -> tuple[np.ndarray, float, float]:
     """(shoulder point (3,) m, inner radius m, outer radius m) of the tips the arm can reach:
     the analytic arm's |l2 - l3| .. l2 + l3 about its shoulder, or 0 .. :func:`general_reach`
     about the general arm's shoulder point."""
     if is_general_arm(robot):
-        s = np.asarray(general_ik.shoulder_point(robot), np.float64)
+        s = general_shoulder_point(robot)
         return s, 0.0, general_reach(robot)
     s = np.asarray(shoulder_frame(robot)[0], np.float64)
     l2, l3 = (float(v) for v in arm_lengths(robot))
