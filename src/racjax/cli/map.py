@@ -2,7 +2,10 @@
 
 With only ``--out`` it maps the paper robot over the default workspace of
 :func:`racjax.maps.spec.default_grid` (a cube of half-width l2 + l3 = 0.55 m around the shoulder,
-23 points per axis, 36 arm angles: 438 012 evaluations). ``--resolver projected-gradient
+23 points per axis, 36 arm angles: 438 012 evaluations). General four-joint arms without a
+spherical shoulder (e.g. TALOS with ``--lock`` on its wrist) map through the general route
+(:mod:`racjax.batch.general`; default box around the first active joint's origin, half-width
+the reach). ``--resolver projected-gradient
 --starts S`` maps robots without an arm-angle IK (:func:`racjax.resolve_redundancy` per tip).
 """
 
