@@ -175,7 +175,7 @@ def test_refined_map_of_a_general_arm(tmp_path, oracle, talos_map):
     robot, sweep = talos_map
     ref = talos_pin(robot)
     x, y = float(sweep.x[1]), float(sweep.y[1])
-    z = sweep.z.values
+    z = [float(v) for v in sweep.z.values]
     out = tmp_path / "refined.h5"
     axes = [f"--x={x!r}", f"--y={y!r}", f"--z={z[0]!r}:{z[1]!r}:2"]
     assert main(_cli_args(out, *axes, "--angles", "8", "--refine", "--limits", "urdf")) == 0
