@@ -193,3 +193,13 @@ def test_refined_map_of_a_general_arm(tmp_path, oracle, talos_map):
         _, tip_ref = literal_arm_angle(ref, robot, q, "arm_left_4_joint")
         np.testing.assert_allclose(tip_ref, [x, y, z[k]], atol=1e-9)
         assert ds.best_branch.values[0, 0, k] in range(bg.MAX_BRANCHES)
+
+
+def test_lookup_table_refuses_a_general_arm_clearly():
+    from racjax.maps.lookup import LookupTable
+
+    robot = talos()
+    axes = [np.array([0.0, 0.1])] * 3
+    psi = np.zeros((2, 2, 2))
+    with pytest.raises(ValueError, match=r"general four-joint arm .* not support"):
+        LookupTable.from_arrays(robot, *axes, psi, psi)

@@ -213,6 +213,14 @@ class LookupTable:
                 )
             ok &= (reachable == 1) if reachable.dtype != bool else reachable
         if len(robot.arm_joints) != 4:
+            from .spec import is_general_arm
+
+            if is_general_arm(robot):
+                raise ValueError(
+                    f"lookup table robot {robot.name!r} is a general four-joint arm (no "
+                    "spherical shoulder): lookup tables need the closed-form arm-angle IK and do "
+                    "not support the general route yet (read its map's best_joint_angles instead)"
+                )
             why = find_arm_structure(robot)
             raise ValueError(f"lookup table robot {robot.name!r} has no arm-angle IK: {why}")
         if not (np.isfinite(switch_threshold) and 0 < switch_threshold <= np.pi):
