@@ -294,7 +294,7 @@ def test_damaged_journal_is_repaired_with_a_message(tmp_path, paper, tiny_data):
     data[-5] ^= 0x01  # one flipped bit in the measure
     tile1.write_bytes(bytes(data))
     fp = json.loads(Path(partial, "job.json").read_text())["fingerprint"]
-    arrays, _ = decode_tile(Path(_tile_file(partial, 2)).read_bytes(), 2, fp)
+    arrays = decode_tile(Path(_tile_file(partial, 2)).read_bytes(), 2, fp).arrays()
     del arrays["best_measure"]  # a deleted variable
     Path(_tile_file(partial, 2)).write_bytes(encode_tile(2, fp, arrays))
     os.remove(_tile_file(partial, 3))

@@ -10,10 +10,13 @@ What runs where:
   writes the journal and the HDF5 file (the single writer, as in a one-process job), submits
   the tiles and shows the progress bar;
 * **workers**: a tile is one task, :func:`_tile_task`: it evaluates the tile's padded tips and
-  returns its arrays (the tile's rows only, numpy, in the file's shapes). The job (robot,
-  grid, options: a few kB) is scattered to every worker once; each worker builds its tile
-  evaluator (one XLA compilation, or a load from the persistent compilation cache of
-  :mod:`racjax._config`) on its first tile of a job and keeps it for the next ones.
+  returns its tile file (:func:`racjax.maps.tiles.tile_bytes`: the tile's arrays as the final
+  file's compressed HDF5 chunks, with checksums, each chunk decoded again and checked), so the
+  client only checks the checksums, writes and fsyncs the bytes and copies the chunks into the
+  HDF5 file. The job (robot, grid, options: a few kB) is scattered to every worker once; each
+  worker builds its tile evaluator (one XLA compilation, or a load from the persistent
+  compilation cache of :mod:`racjax._config`) on its first tile of a job and keeps it for the
+  next ones.
 
 A tile's result depends only on its tips and the job (padded to one shape), so the map is
 bitwise identical to a one-process map of the same job, whatever worker computed which tile.
@@ -32,10 +35,9 @@ import os
 from collections.abc import Callable, Iterator
 from typing import Any
 
-import numpy as np
-
+from . import mapfile
 from .job import MapJob
-from .tiles import evaluator, tile_arrays, tile_input
+from .tiles import TileFetch, evaluator, tile_bytes, tile_input
 
 #: the worker environment of a local cluster: one thread per worker for XLA and BLAS (the
 #: workers are the parallelism); set before the worker imports JAX
@@ -120,7 +122,7 @@ class DaskTiles:
     :class:`racjax.maps.tiles.InProcessTiles`).
 
     :meth:`run` yields ``(k, fetch)`` as tiles finish, in any order; ``fetch()`` returns tile
-    k's arrays. At most :data:`IN_FLIGHT_PER_THREAD` tasks per worker thread are in flight, so
+    k's file (bytes). At most :data:`IN_FLIGHT_PER_THREAD` tasks per worker thread are in flight, so
     results never pile up on the workers. ``tile_hook(count, k)`` is called (on the client)
     before tile k is submitted. Leaving :meth:`run` early (an error, Ctrl-C) cancels the
     tasks still in flight.
@@ -135,11 +137,13 @@ class DaskTiles:
     ):
         self.client = client
         self.tile_hook = tile_hook
-        # the job and the test kernel, sent once to every worker (not with every task)
-        [self.payload] = client.scatter([(job, kernel)], broadcast=True, hash=False)
+        # the job, the test kernel and this process's deflate level, sent once to every worker
+        # (not with every task)
+        payload = (job, kernel, mapfile.GZIP_LEVEL)
+        [self.payload] = client.scatter([payload], broadcast=True, hash=False)
         self.key = f"racjax-tile-{job.fingerprint[:12]}"
 
-    def run(self, todo: list[int]) -> Iterator[tuple[int, Callable[[], dict[str, np.ndarray]]]]:
+    def run(self, todo: list[int]) -> Iterator[tuple[int, TileFetch]]:
         distributed = require_distributed()
         threads = max(1, sum(self.client.nthreads().values()))
         window = max(2, IN_FLIGHT_PER_THREAD * threads)
@@ -163,12 +167,12 @@ class DaskTiles:
         try:
             while queue and len(futures) < window:
                 submit()
-            for future, arrays in done:  # a tile's error re-raised; KilledWorker after retries
+            for future, data in done:  # a tile's error re-raised; KilledWorker after retries
                 _, k = futures.pop(future.key)
                 future.release()
                 if queue:
                     submit()
-                yield k, _returns(arrays)
+                yield k, _returns(data)
         finally:
             if futures:
                 self.client.cancel([f for f, _ in futures.values()], force=True)
@@ -178,22 +182,22 @@ class DaskTiles:
             self.client.cancel([self.payload], force=True)
 
 
-def _returns(arrays: dict[str, np.ndarray]) -> Callable[[], dict[str, np.ndarray]]:
-    return lambda: arrays
+def _returns(data: bytes) -> TileFetch:
+    return lambda: data
 
 
 #: per worker process: the evaluator of the last job seen (fingerprint, tile) -> evaluate
 _EVALUATORS: dict = {}
 
 
-def _tile_task(payload: tuple[MapJob, Callable | None], k: int) -> dict[str, np.ndarray]:
-    """On a worker: tile k of the job, its arrays (see :func:`racjax.maps.tiles.tile_arrays`)."""
+def _tile_task(payload: tuple[MapJob, Callable | None, int], k: int) -> bytes:
+    """On a worker: tile k of the job, its tile file (:func:`racjax.maps.tiles.tile_bytes`)."""
 
-    job, kernel = payload
+    job, kernel, level = payload
     ident = (job.fingerprint, job.tile, job.chunk, kernel is not None, os.getpid())
     cached = _EVALUATORS.get(ident)
     if cached is None:
         _EVALUATORS.clear()
         cached = _EVALUATORS[ident] = (evaluator(job, kernel), job.slices)
     evaluate, slices = cached
-    return tile_arrays(slices[k], evaluate(tile_input(job, slices[k])))
+    return tile_bytes(job, k, slices[k], evaluate(tile_input(job, slices[k])), level)

@@ -14,10 +14,12 @@ estimates; nothing written) + :func:`run_job`:
    (:class:`InProcessTiles`: in this process,
    the kernel of tile k + 1 dispatched asynchronously while the writer fetches tile k; or
    :class:`racjax.maps.distributed.DaskTiles`: as tasks on Dask workers, ``workers=`` /
-   ``scheduler=`` / ``client=``) and a writer thread in this process commits each to the
-   journal and adds it to the final file (this process is the only writer);
+   ``scheduler=`` / ``client=``), each tile encoded where it was computed (its tile file: the
+   arrays as compressed HDF5 chunks with checksums), and a writer thread in this process
+   commits each to the journal and copies its chunks into the final file (this process is the
+   only writer);
 5. :class:`racjax.maps.store.Assembler` (the HDF5 file, written tile by tile from the
-   committed tiles, then read back in full against their checksums),
+   committed tiles by direct chunk writes, then every chunk read back against its checksum),
    :func:`racjax.maps.store.publish` (atomic rename to ``OUT``), journal removed, lock released.
 
 A full disk stops the job with one :class:`MapDiskFullError` line, finished tiles kept. The
@@ -503,9 +505,9 @@ def _run_tiles(
 
 
 def _store_tile(journal: Journal, assembler: Assembler, k: int, fetch: TileFetch) -> None:
-    """Fetch tile k's arrays, commit them to the journal, then write them into the final
-    file."""
-    assembler.add(k, *journal.write_tile(k, fetch()))
+    """Fetch tile k's file (encoded and compressed where it was computed), commit it to the
+    journal, then copy its chunks into the final file."""
+    assembler.add(journal.commit(k, fetch()))
 
 
 class _Progress:

@@ -7,18 +7,25 @@ relies on an HDF5 file. While it runs, its results live in the journal ``OUT.par
 
 * ``job.json``: the job's fingerprint, description, file layout (:func:`build_layout`) and
   tile shape, written once (temporary file, fsync, rename, fsync of the directory);
-* ``tiles/NNNNNNNN.tile``: one file per finished tile holding every variable of the tile, with
-  a SHA-256 of each variable and of the header (:func:`encode_tile`), written the same way,
-  so a tile file either exists whole and checksummed or not at all (a torn write only ever
-  hits a ``.tmp`` file, which a resume deletes).
+* ``tiles/NNNNNNNN.tile``: one file per finished tile holding every variable of the tile as
+  the HDF5 chunk it becomes in the final file (byte shuffle + deflate, the filters of the map's
+  datasets), with a SHA-256 of each stored chunk, of each variable's decoded data and of the
+  header (:func:`encode_tile`), written the same way, so a tile file either exists whole and
+  checksummed or not at all (a torn write only ever hits a ``.tmp`` file, which a resume
+  deletes). The encoder decodes every chunk it made and compares the decoded data's SHA-256
+  with the data's before the tile leaves it; it runs where the tile was computed (a Dask
+  worker, or the writer thread of a one-process job).
 
 Alongside, :class:`Assembler` writes ``OUT.partial/assembled.h5`` (``complete = 1``) tile by
-tile from the committed tiles (a resumed job starts a new one from the journal); at the end it
-closes it, reopens it and reads every variable of every tile back, comparing its SHA-256 with
-the journal's, fsyncs it; and only then :func:`publish` renames it to ``OUT`` (atomic on
-POSIX) and the journal is removed. A file named
-``OUT`` therefore always reads back entirely and correctly; whatever the job left behind when
-killed is either the journal (resumable) or debris inside it (rebuilt).
+tile from the committed tiles, copying each stored chunk into its dataset as it is (HDF5's
+direct chunk write: no second compression; a resumed job starts a new file from the journal);
+at the end it closes it, reopens it, checks its structure and attributes and reads every chunk
+of every variable back raw, comparing its SHA-256 with the journal's (so the file holds,
+where its chunk index points, exactly the bytes that were checked to decode to the tile's
+data), fsyncs it; and only then :func:`publish` renames it to ``OUT`` (atomic on POSIX) and
+the journal is removed. A file named ``OUT`` therefore always reads back entirely and
+correctly; whatever the job left behind when killed is either the journal (resumable) or
+debris inside it (rebuilt).
 
 A job holds ``OUT.lock`` (``fcntl.flock``, released by the kernel when the process dies) from
 before it touches anything until it is done, so a second job on the same output is refused
@@ -39,12 +46,14 @@ import hashlib
 import json
 import os
 import struct
+import zlib
 from collections.abc import Callable
 from typing import NamedTuple
 
 import h5py
 import numpy as np
 
+from . import mapfile
 from .mapfile import (
     _READ_ERRORS,
     MapFileError,
@@ -60,7 +69,12 @@ LOCK_SUFFIX = ".lock"
 JOB_FILE = "job.json"
 TILES_DIR = "tiles"
 ASSEMBLY = "assembled.h5"
-TILE_MAGIC = b"RACJAXT1"
+#: tile files: arrays stored as compressed HDF5 chunks (TILE_MAGIC) or, written by racjax before
+#: 0.2, raw (TILE_MAGIC_RAW; still read, and converted when resumed)
+TILE_MAGIC = b"RACJAXT2"
+TILE_MAGIC_RAW = b"RACJAXT1"
+#: the filter pipeline of a stored chunk, as the map's datasets declare it (mapfile.write_layout)
+FILTERS = "shuffle+deflate"
 _TMP = ".tmp"
 
 
@@ -162,36 +176,128 @@ def atomic_write(path: str, data: bytes, hook: IOHook | None = None) -> None:
 
 
 # -- tile files ---------------------------------------------------------------------------------
-def encode_tile(k: int, fingerprint: str, arrays: dict[str, np.ndarray]) -> bytes:
+def fill_value(dtype) -> float | int:
+    """The fill value of a map variable of this dtype (:func:`racjax.maps.mapfile.write_layout`:
+    255 for the uint8 flags, NaN otherwise); it pads the edge tiles' chunks."""
+    return 255 if np.dtype(dtype) == np.uint8 else np.nan
+
+
+def shuffle(a: np.ndarray) -> bytes:
+    """HDF5's byte shuffle of ``a`` (C order): byte j of every element, j = 0 .. itemsize - 1."""
+    a = np.ascontiguousarray(a)
+    if a.dtype.itemsize == 1:
+        return a.tobytes()
+    return a.reshape(-1).view(np.uint8).reshape(-1, a.dtype.itemsize).T.tobytes()
+
+
+def unshuffle(buf: bytes, dtype, shape: tuple[int, ...]) -> np.ndarray:
+    """The inverse of :func:`shuffle`: an array of ``dtype`` and ``shape`` (a new array)."""
+    dtype = np.dtype(dtype)
+    b = np.frombuffer(buf, np.uint8)
+    if dtype.itemsize > 1:
+        b = b.reshape(dtype.itemsize, -1).T
+    return np.ascontiguousarray(b).view(dtype).reshape(shape)
+
+
+def encode_chunk(a: np.ndarray, chunk: tuple[int, ...], level: int) -> bytes:
+    """The stored HDF5 chunk of ``a`` (shape at most ``chunk``): padded to ``chunk`` with the fill
+    value (what HDF5 puts in an edge chunk), byte shuffle, then deflate (zlib, ``level``)."""
+    if a.shape != tuple(chunk):
+        full = np.full(chunk, fill_value(a.dtype), a.dtype)
+        full[tuple(slice(0, n) for n in a.shape)] = a
+        a = full
+    return zlib.compress(shuffle(a), level)
+
+
+def decode_chunk(blob: bytes, dtype, chunk: tuple[int, ...], shape: tuple[int, ...]) -> np.ndarray:
+    """The array (``shape``, C order) of a stored chunk (:func:`encode_chunk`)."""
+    full = unshuffle(zlib.decompress(blob), dtype, tuple(chunk))
+    if tuple(shape) == tuple(chunk):
+        return full
+    return np.ascontiguousarray(full[tuple(slice(0, n) for n in shape)])
+
+
+def _sha(data) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+class Tile(NamedTuple):
+    """A decoded tile file: ``entries`` (per variable: name, dtype, shape, chunk, nbytes, sha256
+    of the stored chunk, data_sha256 of the decoded array), ``chunks`` {name: stored chunk
+    bytes} and ``data`` (the file's bytes, as written)."""
+
+    k: int
+    entries: list[dict]
+    chunks: dict[str, bytes]
+    data: bytes
+
+    @property
+    def sums(self) -> dict[str, str]:
+        """{name: SHA-256 of the stored chunk}."""
+        return {e["name"]: e["sha256"] for e in self.entries}
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """{name: the decoded array}; TileError if one does not decode to its checksum."""
+        out = {}
+        for e in self.entries:
+            try:
+                a = decode_chunk(self.chunks[e["name"]], e["dtype"], e["chunk"], e["shape"])
+            except (zlib.error, ValueError) as exc:
+                raise TileError(f"variable {e['name']}: does not decode ({exc})") from None
+            if _sha(a.data) != e["data_sha256"]:
+                raise TileError(f"variable {e['name']}: decoded data checksum mismatch")
+            out[e["name"]] = a
+        return out
+
+
+def encode_tile(
+    k: int,
+    fingerprint: str,
+    arrays: dict[str, np.ndarray],
+    tile: tuple[int, int, int] | None = None,
+    level: int | None = None,
+) -> bytes:
     """The bytes of tile file k: ``TILE_MAGIC``, header length (uint64 LE), a JSON header (tile,
-    job fingerprint, and name, dtype, shape, byte count and SHA-256 of every array), the arrays'
-    bytes (C order), and the SHA-256 of everything before the arrays (so the header, and
-    through it every array, is checksummed)."""
+    job fingerprint, filters, and per array: name, dtype, shape, chunk shape, byte count and
+    SHA-256 of the stored chunk, SHA-256 of the array's bytes in C order), the SHA-256 of
+    everything before it (so the header, and through it every chunk, is checksummed), then the
+    stored chunks (:func:`encode_chunk`).
+
+    ``tile``: the job's tile shape (a chunk is ``tile`` + the array's trailing dimensions; default
+    the arrays' own leading shape); ``level``: the deflate level (default
+    :data:`racjax.maps.mapfile.GZIP_LEVEL`). Every chunk is decoded again and checked against the
+    data's SHA-256 (RuntimeError if it does not match: never expected)."""
+    level = mapfile.GZIP_LEVEL if level is None else int(level)
     entries, blobs = [], []
     for name, a in arrays.items():
-        blob = np.ascontiguousarray(a).data.cast("B")  # no copy
+        a = np.ascontiguousarray(a)
+        lead = tuple(tile) if tile is not None else a.shape[:3]
+        chunk = lead + a.shape[3:]
+        blob = encode_chunk(a, chunk, level)
+        digest = _sha(a.data)
+        if _sha(decode_chunk(blob, a.dtype, chunk, a.shape).data) != digest:
+            raise RuntimeError(f"tile {k}, variable {name}: the stored chunk does not decode back")
         entries.append(
             {
                 "name": name,
                 "dtype": a.dtype.str,
                 "shape": list(a.shape),
-                "nbytes": blob.nbytes,
-                "sha256": hashlib.sha256(blob).hexdigest(),
+                "chunk": list(chunk),
+                "nbytes": len(blob),
+                "sha256": _sha(blob),
+                "data_sha256": digest,
             }
         )
         blobs.append(blob)
-    header = json.dumps({"tile": k, "fingerprint": fingerprint, "arrays": entries}).encode()
+    header = json.dumps(
+        {"tile": k, "fingerprint": fingerprint, "filters": FILTERS, "arrays": entries}
+    ).encode()
     head = TILE_MAGIC + struct.pack("<Q", len(header)) + header
     return b"".join([head, hashlib.sha256(head).digest(), *blobs])
 
 
-def decode_tile(
-    data: bytes, k: int, fingerprint: str, check: bool = True
-) -> tuple[dict[str, np.ndarray], dict]:
-    """(arrays, {name: sha256 hex}) of tile file bytes; TileError unless every checksum, the
-    tile index and the job fingerprint match. ``check=False`` skips the arrays' checksums (not
-    the header's): for a caller that compares them itself later (:func:`verify`)."""
-    if len(data) < 16 + 32 or data[:8] != TILE_MAGIC:
+def _split(data: bytes, k: int, fingerprint: str, magic: bytes) -> tuple[dict, int]:
+    if len(data) < 16 + 32 or data[:8] != magic:
         raise TileError("not a tile file (bad magic or truncated)")
     (n,) = struct.unpack("<Q", data[8:16])
     if 16 + n + 32 > len(data):
@@ -202,17 +308,61 @@ def decode_tile(
     header = json.loads(head[16:])
     if header.get("tile") != k or header.get("fingerprint") != fingerprint:
         raise TileError("tile file of another tile or job")
-    arrays, sums, pos = {}, {}, 16 + n + 32
+    return header, 16 + n + 32
+
+
+def decode_tile(data: bytes, k: int, fingerprint: str, check: bool = True) -> Tile:
+    """The :class:`Tile` of tile file bytes (:func:`encode_tile`); TileError unless every
+    checksum, the tile index and the job fingerprint match. ``check=False`` skips the stored
+    chunks' checksums (not the header's): for a caller that compares them itself later
+    (:func:`verify`). A tile file of racjax before 0.2 (raw arrays): :func:`decode_raw_tile`."""
+    if data[:8] == TILE_MAGIC_RAW:
+        raise TileError("a raw tile file (racjax < 0.2): read it with decode_raw_tile")
+    header, pos = _split(data, k, fingerprint, TILE_MAGIC)
+    if header.get("filters") != FILTERS:
+        raise TileError(f"unknown filters {header.get('filters')!r}")
+    chunks = {}
     for e in header["arrays"]:
         blob = data[pos : pos + e["nbytes"]]
         pos += e["nbytes"]
-        if len(blob) != e["nbytes"] or (check and hashlib.sha256(blob).hexdigest() != e["sha256"]):
+        if len(blob) != e["nbytes"] or (check and _sha(blob) != e["sha256"]):
             raise TileError(f"variable {e['name']}: checksum mismatch")
-        arrays[e["name"]] = np.frombuffer(blob, np.dtype(e["dtype"])).reshape(e["shape"])
-        sums[e["name"]] = e["sha256"]
+        chunks[e["name"]] = blob
     if pos != len(data):
         raise TileError("trailing bytes")
-    return arrays, sums
+    return Tile(k, header["arrays"], chunks, data)
+
+
+def decode_raw_tile(data: bytes, k: int, fingerprint: str) -> dict[str, np.ndarray]:
+    """The arrays of a raw tile file (``TILE_MAGIC_RAW``, racjax before 0.2), every checksum
+    checked; TileError otherwise."""
+    header, pos = _split(data, k, fingerprint, TILE_MAGIC_RAW)
+    arrays = {}
+    for e in header["arrays"]:
+        blob = data[pos : pos + e["nbytes"]]
+        pos += e["nbytes"]
+        if len(blob) != e["nbytes"] or _sha(blob) != e["sha256"]:
+            raise TileError(f"variable {e['name']}: checksum mismatch")
+        arrays[e["name"]] = np.frombuffer(blob, np.dtype(e["dtype"])).reshape(e["shape"])
+    if pos != len(data):
+        raise TileError("trailing bytes")
+    return arrays
+
+
+def tile_file(
+    k: int,
+    fingerprint: str,
+    layout: dict,
+    tile: tuple[int, int, int],
+    arrays: dict[str, np.ndarray],
+    level: int | None = None,
+) -> bytes:
+    """Tile file k of a job (``layout``: :func:`racjax.maps.mapfile.build_layout`; ``tile``: its
+    tile shape) from the tile's arrays, cast to the layout's dtypes (:func:`encode_tile`): what a
+    worker returns and the writer commits."""
+    variables = layout["variables"]
+    cast = {n: np.ascontiguousarray(arrays[n], variables[n]["dtype"]) for n in variables}
+    return encode_tile(k, fingerprint, cast, tile, level)
 
 
 # -- the journal --------------------------------------------------------------------------------
@@ -226,7 +376,8 @@ class Journal:
         self.path, self.meta, self.hook = path, meta, hook
         nx, ny, nz = (len(meta["layout"]["coords"][a]) for a in "xyz")
         cx, cy, cz = (int(c) for c in meta["tile"])
-        self.slices = tiles((nx, ny, nz), (cx, cy, cz))
+        self.tile = (cx, cy, cz)
+        self.slices = tiles((nx, ny, nz), self.tile)
 
     @classmethod
     def create(cls, path: str, meta: dict, hook: IOHook | None = None) -> Journal:
@@ -268,38 +419,51 @@ class Journal:
         head = tuple(s.stop - s.start for s in sl)
         return {n: head + variable_shape(layout, n)[3:] for n in layout["variables"]}
 
-    def read_tile(self, k: int, check: bool = True) -> tuple[dict[str, np.ndarray], dict]:
-        """(arrays, checksums) of tile k; TileError if missing, damaged or not as expected
-        (``check=False``: the arrays' checksums are left to the caller)."""
+    def read_tile(self, k: int, check: bool = True) -> Tile:
+        """Tile k (:class:`Tile`); TileError if missing, damaged or not as expected
+        (``check=False``: the stored chunks' checksums are left to the caller). A raw tile file
+        of racjax before 0.2 is checked in full and re-encoded (in memory)."""
         try:
             with open(self.tile_path(k), "rb") as fh:
                 data = fh.read()
         except OSError as exc:
             raise TileError(f"unreadable ({exc.strerror})") from None
+        return self._checked(k, data, check)
+
+    def _checked(self, k: int, data: bytes, check: bool) -> Tile:
         try:
-            arrays, sums = decode_tile(data, k, self.fingerprint, check)
+            if data[:8] == TILE_MAGIC_RAW:
+                arrays = decode_raw_tile(data, k, self.fingerprint)
+                self._check_arrays(k, {n: (a.shape, a.dtype) for n, a in arrays.items()})
+                data = encode_tile(k, self.fingerprint, arrays, self.tile)
+            tile = decode_tile(data, k, self.fingerprint, check)
         except (ValueError, KeyError, TypeError) as exc:
             raise TileError(str(exc)) from None
-        want = self.expected_shapes(k)
-        if {n: a.shape for n, a in arrays.items()} != want:
+        self._check_arrays(
+            k, {e["name"]: (tuple(e["shape"]), np.dtype(e["dtype"])) for e in tile.entries}
+        )
+        if any(tuple(e["chunk"]) != self.tile + tuple(e["shape"][3:]) for e in tile.entries):
+            raise TileError("chunk shapes differ from the job's tile shape")
+        return tile
+
+    def _check_arrays(self, k: int, got: dict[str, tuple[tuple[int, ...], np.dtype]]) -> None:
+        if {n: shape for n, (shape, _) in got.items()} != self.expected_shapes(k):
             raise TileError("variables or shapes differ from the job's layout")
         layout = self.meta["layout"]["variables"]
-        if any(a.dtype != np.dtype(layout[n]["dtype"]) for n, a in arrays.items()):
+        if any(dtype != np.dtype(layout[n]["dtype"]) for n, (_, dtype) in got.items()):
             raise TileError("dtypes differ from the job's layout")
-        return arrays, sums
 
-    def write_tile(
-        self, k: int, arrays: dict[str, np.ndarray]
-    ) -> tuple[dict[str, np.ndarray], dict[str, str]]:
-        """Commit tile k (arrays cast to the layout's dtypes) atomically; returns the arrays
-        as committed and their SHA-256s."""
-        layout = self.meta["layout"]["variables"]
-        arrays = {n: np.ascontiguousarray(arrays[n], layout[n]["dtype"]) for n in layout}
-        data = encode_tile(k, self.fingerprint, arrays)
-        atomic_write(self.tile_path(k), data, self.hook)
-        (n,) = struct.unpack("<Q", data[8:16])
-        sums = {e["name"]: e["sha256"] for e in json.loads(data[16 : 16 + n])["arrays"]}
-        return arrays, sums
+    def commit(self, k: int, data: bytes) -> Tile:
+        """Commit tile k from its tile file bytes (:func:`tile_file`, e.g. made by a worker):
+        every checksum and shape checked, then written atomically; returns its :class:`Tile`."""
+        tile = self._checked(k, data, True)
+        atomic_write(self.tile_path(k), tile.data, self.hook)
+        return tile
+
+    def write_tile(self, k: int, arrays: dict[str, np.ndarray]) -> Tile:
+        """Commit tile k from its arrays (cast to the layout's dtypes, :func:`tile_file`)."""
+        layout = self.meta["layout"]
+        return self.commit(k, tile_file(k, self.fingerprint, layout, self.tile, arrays))
 
     def scan(self, repair: bool = True) -> tuple[np.ndarray, list[str]]:
         """(done mask over the tiles, notes): every tile file is read and verified; with
@@ -350,12 +514,12 @@ def remove_journal(path: str) -> None:
 
 # -- the final file -----------------------------------------------------------------------------
 class Assembler:
-    """Builds the final file ``journal.path/assembled.h5`` tile by tile while the job runs (so
-    its compression overlaps the kernel), then :meth:`finish` reads it back in full against the
-    journal's checksums. The file is never trusted before that: a resumed job starts a new one
-    from the journal (:meth:`catch_up`).
+    """Builds the final file ``journal.path/assembled.h5`` tile by tile while the job runs (the
+    tiles' stored chunks copied in, already compressed), then :meth:`finish` reads every chunk
+    back against the journal's checksums. The file is never trusted before that: a resumed job
+    starts a new one from the journal (:meth:`catch_up`).
 
-    ``with Assembler(journal) as asm: asm.catch_up(done); ...; asm.add(k, arrays, sums);
+    ``with Assembler(journal) as asm: asm.catch_up(done); ...; asm.add(tile);
     path = asm.finish()``; leaving the ``with`` by an exception deletes the file.
     """
 
@@ -381,22 +545,24 @@ class Assembler:
             if os.path.exists(self.path):
                 os.remove(self.path)
 
-    def add(self, k: int, arrays: dict[str, np.ndarray], sums: dict[str, str]) -> None:
-        """Write tile k's arrays (with their checksums from its tile file)."""
-        sl = self.journal.slices[k]
+    def add(self, tile: Tile) -> None:
+        """Write tile k's stored chunks into the file as they are (HDF5 direct chunk write: the
+        bytes of its tile file, no recompression) and keep their checksums."""
         assert self.f is not None, "add() after finish()"
-        for name, a in arrays.items():
-            self.f[name][sl] = a
-        self.sums[k] = sums
+        origin = tuple(s.start for s in self.journal.slices[tile.k])
+        for e in tile.entries:
+            offset = origin + (0,) * (len(e["shape"]) - 3)
+            self.f[e["name"]].id.write_direct_chunk(offset, tile.chunks[e["name"]], 0)
+        self.sums[tile.k] = tile.sums
         self.hook(IOEvent("assemble", self.path))
 
     def catch_up(self, done: np.ndarray) -> None:
-        """Add the tiles already in the journal (read back; their arrays' checksums are compared
+        """Add the tiles already in the journal (read back; their chunks' checksums are compared
         by :meth:`finish`). MapFileError if one is damaged (it is deleted: the next run
         recomputes it)."""
         for k in (int(i) for i in np.flatnonzero(done)):
             try:
-                arrays, sums = self.journal.read_tile(k, check=False)
+                tile = self.journal.read_tile(k, check=False)
             except TileError as exc:
                 if os.path.exists(self.journal.tile_path(k)):
                     os.unlink(self.journal.tile_path(k))
@@ -404,7 +570,7 @@ class Assembler:
                     f"tile {k} of {self.journal.path} is damaged ({exc}); it was removed: run "
                     "the same job again to recompute it"
                 ) from None
-            self.add(k, arrays, sums)
+            self.add(tile)
 
     def finish(self) -> str:
         """Close, read back everything (:func:`verify`), fsync; the path of the verified file."""
@@ -424,8 +590,11 @@ class Assembler:
 
 
 def verify(path: str, journal: Journal, sums: list[dict]) -> None:
-    """Read every variable of every tile of the HDF5 file ``path`` back and compare its SHA-256
-    with the journal's; MapFileError (naming tile and variable) on any difference."""
+    """Check the HDF5 file ``path``: structure, attributes and datasets as the layout says, and
+    every stored chunk of every variable of every tile, read back raw (where the file's chunk
+    index points, with no filter skipped), equal to its SHA-256 in the journal (whose chunks were
+    checked to decode to the tile's data when they were made, :func:`encode_tile`);
+    MapFileError (naming tile and variable) on any difference."""
     layout = journal.meta["layout"]
     try:
         with h5py.File(path, "r", locking=False) as f:
@@ -435,10 +604,17 @@ def verify(path: str, journal: Journal, sums: list[dict]) -> None:
             extra = {k for k in f if isinstance(f[k], h5py.Dataset)} - set(layout["variables"])
             if extra != set(layout["coords"]):
                 raise MapFileError(f"{path}: unexpected datasets {sorted(extra)}")
+            datasets = {name: f[name] for name in layout["variables"]}
+            for name, ds in datasets.items():
+                want = variable_shape(layout, name)
+                if ds.shape != want or ds.chunks != journal.tile + want[3:]:
+                    raise MapFileError(f"{path}: variable {name} has another shape or chunking")
             for k, sl in enumerate(journal.slices):
+                origin = tuple(s.start for s in sl)
                 for name, digest in sums[k].items():
-                    got = np.ascontiguousarray(f[name][sl])
-                    if hashlib.sha256(got.data).hexdigest() != digest:
+                    ds = datasets[name]
+                    mask, chunk = ds.id.read_direct_chunk(origin + (0,) * (ds.ndim - 3))
+                    if mask != 0 or _sha(chunk) != digest:
                         raise MapFileError(
                             f"{path}: variable {name} of tile {k} reads back differently "
                             "from its checksum in the journal; the journal is kept: run the "
@@ -476,12 +652,15 @@ def journal_view(path: str) -> h5py.File:
         write_layout(f, journal.meta["layout"], tuple(journal.meta["tile"]), done, complete=False)
         for k in np.flatnonzero(done):
             try:
-                arrays, _ = journal.read_tile(int(k))
+                tile = journal.read_tile(int(k))
+                tile.arrays()  # decodes to its checksums
             except TileError:  # removed or damaged since the scan
                 f["progress/done"][k] = 0
                 continue
-            for name, a in arrays.items():
-                f[name][journal.slices[k]] = a
+            origin = tuple(s.start for s in journal.slices[k])
+            for e in tile.entries:
+                offset = origin + (0,) * (len(e["shape"]) - 3)
+                f[e["name"]].id.write_direct_chunk(offset, tile.chunks[e["name"]], 0)
     except BaseException:
         f.close()
         raise

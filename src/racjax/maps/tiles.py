@@ -4,7 +4,9 @@
 commits them; :class:`InProcessTiles` computes them in this process,
 :class:`racjax.maps.distributed.DaskTiles` on Dask workers. Both evaluate a tile the same way:
 :func:`tile_input` (its tips, padded to one shape), :func:`evaluator`, :func:`tile_arrays` (the
-file's arrays of the tile), so the results are the same bitwise wherever a tile runs.
+file's arrays of the tile), :func:`tile_bytes` (its tile file: the arrays as compressed HDF5
+chunks with their checksums, :func:`racjax.maps.store.tile_file`), so the results are the same
+bitwise wherever a tile runs, and the compression is done where the tile was computed.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import numpy as np
 from ..batch.chunks import pad_rows
 from .job import MapJob
 from .spec import tile_tips
+from .store import tile_file
 from .summaries import Fetch, padded_tips, projected_tile_evaluator, tile_evaluator
 
 
@@ -58,8 +61,18 @@ def tile_arrays(sl: tuple[slice, ...], fetch: Fetch) -> dict[str, np.ndarray]:
     return arrays
 
 
-#: a tile's results, as :func:`tile_arrays` gives them (called in the writer thread)
-TileFetch = Callable[[], dict[str, np.ndarray]]
+def tile_bytes(
+    job: MapJob, k: int, sl: tuple[slice, ...], fetch: Fetch, level: int | None = None
+) -> bytes:
+    """Tile k's file (:func:`racjax.maps.store.tile_file`: its arrays as the final file's
+    compressed chunks, with checksums) from an evaluator's ``fetch``; ``level``: the deflate
+    level (default :data:`racjax.maps.mapfile.GZIP_LEVEL`)."""
+    arrays = tile_arrays(sl, fetch)
+    return tile_file(k, job.fingerprint, job.layout, job.tile, arrays, level)
+
+
+#: a tile's file, as :func:`tile_bytes` gives it (called in the writer thread)
+TileFetch = Callable[[], bytes]
 
 
 class TileSource(Protocol):
@@ -74,8 +87,8 @@ class TileSource(Protocol):
 
 class InProcessTiles:
     """Tiles computed in this process, in order (``tile_hook(count, k)`` before tile k): the
-    kernel of tile k + 1 is dispatched (asynchronously) before the writer thread fetches tile
-    k, so they overlap."""
+    kernel of tile k + 1 is dispatched (asynchronously) before the writer thread fetches and
+    encodes tile k (zlib and hashlib release the GIL), so they overlap."""
 
     def __init__(
         self,
@@ -92,7 +105,7 @@ class InProcessTiles:
             if self.tile_hook is not None:
                 self.tile_hook(count, k)
             fetch = self.evaluate(tile_input(self.job, slices[k]))
-            yield k, functools.partial(tile_arrays, slices[k], fetch)
+            yield k, functools.partial(tile_bytes, self.job, k, slices[k], fetch)
 
     def close(self) -> None:
         pass
