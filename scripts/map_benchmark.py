@@ -27,7 +27,9 @@ evaluations: 1e8 with the defaults) and a projected-gradient map (the arm7 examp
 docs/mapping.md, tests/data/arm7_base2.urdf, on a 2 x 2 x 4 grid, 8 starts, 2 tips per chunk:
 8 tiles). Each job is first run once both ways (compilation: in this process and on every
 worker), then the timed runs alternate one process / N workers, so a change of load hits both;
-medians, speed-up = median one-process wall / median N-worker wall, with the load average.
+medians, speed-up = median one-process wall / median N-worker wall, with the load average and
+the CPU time of each side (this process; the client and the workers), which says how busy the
+client is and how much CPU the distributed route spends per map.
 
 ``--compare`` times the in-process steady state of several source trees (e.g. the ``src``
 folders of two commits: ``git archive REV src | tar -x -C /tmp/rev``) in one run: each round
@@ -349,39 +351,62 @@ def workers_benchmark(args) -> int:
     )
     with tempfile.TemporaryDirectory(prefix="racjax-map-bench-") as tmp:
 
-        def run(robot, grid, options, client=None) -> tuple[float, int]:
+        def run(robot, grid, options, client=None) -> tuple[float, int, float, float]:
+            """(wall s, evaluations, CPU s of this process, CPU s of the workers)."""
             out = os.path.join(tmp, "dask.h5" if client is not None else "one.h5")
-            t0 = time.perf_counter()
+            w0 = _worker_cpu(client)
+            t0, c0 = time.perf_counter(), time.process_time()
             report = map_workspace(
                 robot, grid, out, overwrite=True, progress=False, client=client, **options
             )
-            return time.perf_counter() - t0, report.evaluations
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+            return wall, report.evaluations, cpu, _worker_cpu(client) - w0
 
         t0 = time.perf_counter()
         with distributed.cluster(workers=n) as client:
             start = time.perf_counter() - t0
             print(f"LocalCluster of {n} workers started in {start:.1f} s (not in the walls)\n")
-            walls: dict = {name: ([], []) for name in jobs}
+            walls: dict = {name: ([], [], [], []) for name in jobs}
             evals = {}
             for robot, _, warm, options in jobs.values():
                 run(robot, warm, options)
                 run(robot, warm, options, client)
             for _ in range(args.repeats):
                 for name, (robot, grid, _, options) in jobs.items():
-                    one, evals[name] = run(robot, grid, options)
-                    many, _ = run(robot, grid, options, client)
-                    walls[name][0].append(one)
-                    walls[name][1].append(many)
-                    print(f"  {name}: {one:.2f} s / {many:.2f} s (load {load()})", flush=True)
+                    one, evals[name], one_cpu, _ = run(robot, grid, options)
+                    many, _, client_cpu, workers_cpu = run(robot, grid, options, client)
+                    for series, value in zip(
+                        walls[name], (one, many, one_cpu, (client_cpu, workers_cpu))
+                    ):
+                        series.append(value)
+                    print(
+                        f"  {name}: {one:.2f} s (CPU {one_cpu:.2f} s) / {many:.2f} s (CPU: "
+                        f"client {client_cpu:.2f} s, workers {workers_cpu:.2f} s; client busy "
+                        f"{client_cpu / many:.0%} of the wall) (load {load()})",
+                        flush=True,
+                    )
     print(
-        f"\n| job | evaluations | 1 process: wall s | {n} workers: wall s | speed-up |\n"
-        "|---|---|---|---|---|"
+        f"\n| job | evaluations | 1 process: wall s | CPU s | {n} workers: wall s | "
+        "CPU s (client + workers) | speed-up |\n|---|---|---|---|---|---|---|"
     )
-    for name, (one, many) in walls.items():
+    for name, (one, many, one_cpu, many_cpu) in walls.items():
         a, b = float(np.median(one)), float(np.median(many))
-        print(f"| {name} | {evals[name]:.3g} | {a:.2f} | {b:.2f} | {a / b:.2f}x |")
+        ca = float(np.median(one_cpu))
+        cc = float(np.median([c for c, _ in many_cpu]))
+        cw = float(np.median([w for _, w in many_cpu]))
+        print(
+            f"| {name} | {evals[name]:.3g} | {a:.2f} | {ca:.2f} | {b:.2f} | "
+            f"{cc:.2f} + {cw:.2f} | {a / b:.2f}x |"
+        )
     print(f"\nload average at end {load()}")
     return 0
+
+
+def _worker_cpu(client) -> float:
+    """CPU seconds (user + system, all threads) the Dask workers have used so far; 0 without."""
+    if client is None:
+        return 0.0
+    return float(sum(client.run(time.process_time).values()))
 
 
 if __name__ == "__main__":

@@ -320,6 +320,90 @@ def test_damaged_journal_is_repaired_with_a_message(tmp_path, paper, tiny_data):
     _assert_same(_read_all(out), tiny_data)
 
 
+def _raw_tile_file(k: int, fingerprint: str, arrays: dict) -> bytes:
+    """A tile file as racjax before 0.2 wrote it (raw arrays; its format, written out here)."""
+    import hashlib
+    import struct
+
+    entries, blobs = [], []
+    for name, a in arrays.items():
+        blob = np.ascontiguousarray(a).tobytes()
+        entries.append(
+            {
+                "name": name,
+                "dtype": a.dtype.str,
+                "shape": list(a.shape),
+                "nbytes": len(blob),
+                "sha256": hashlib.sha256(blob).hexdigest(),
+            }
+        )
+        blobs.append(blob)
+    header = json.dumps({"tile": k, "fingerprint": fingerprint, "arrays": entries}).encode()
+    head = b"RACJAXT1" + struct.pack("<Q", len(header)) + header
+    return b"".join([head, hashlib.sha256(head).digest(), *blobs])
+
+
+def test_a_journal_of_raw_tiles_of_an_older_racjax_resumes(tmp_path, paper, tiny_data):
+    """Tile files of racjax < 0.2 (raw arrays) are verified, re-encoded and reused; one whose
+    data does not match its checksum is recomputed."""
+    from racjax.maps.store import decode_tile
+
+    out = tmp_path / "r.h5"
+    partial = str(out) + ".partial"
+    with pytest.raises(KeyboardInterrupt):
+        map_workspace(
+            paper, GRID, out, store_all=True, chunk=CHUNK, progress=False, hooks=stop_hooks(3)
+        )
+    fp = json.loads(Path(partial, "job.json").read_text())["fingerprint"]
+    for k in range(3):
+        arrays = decode_tile(Path(_tile_file(partial, k)).read_bytes(), k, fp).arrays()
+        raw = bytearray(_raw_tile_file(k, fp, arrays))
+        if k == 2:
+            raw[-1] ^= 0x01  # the last byte of the last array
+        Path(_tile_file(partial, k)).write_bytes(bytes(raw))
+    notes: list[str] = []
+    report = map_workspace(
+        paper, GRID, out, store_all=True, chunk=CHUNK, progress=False, log=notes.append
+    )
+    assert (report.chunks_reused, report.chunks_computed) == (2, 4)
+    assert len(notes) == 1 and "tile 2" in notes[0] and "checksum" in notes[0], notes
+    _assert_same(_read_all(out), tiny_data)
+
+
+def test_a_chunk_that_differs_in_the_final_file_is_caught(tmp_path, paper):
+    """The final check reads every chunk back raw against the journal: a chunk replaced by
+    another valid one (right shape, decodes fine) is refused and nothing is published."""
+    from racjax.maps.mapfile import MapFileError
+    from racjax.maps.store import Assembler, Journal, encode_chunk
+
+    out = tmp_path / "v.h5"
+
+    def stop_at_publish(event):
+        if event.op == "publish":
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        map_workspace(
+            paper,
+            GRID,
+            out,
+            store_all=True,
+            chunk=CHUNK,
+            progress=False,
+            hooks=mapping.Hooks(io=stop_at_publish),
+        )
+    journal = Journal.open(str(out) + ".partial")
+    done, _ = journal.scan()
+    assert done.all()
+    with Assembler(journal) as asm:
+        asm.catch_up(done)
+        ds = asm.f["best_measure"]
+        ds.id.write_direct_chunk((0, 0, 0), encode_chunk(np.zeros(ds.chunks), ds.chunks, 1), 0)
+        with pytest.raises(MapFileError, match="best_measure of tile 0 reads back differently"):
+            asm.finish()
+    assert not out.exists()
+
+
 def test_an_hdf5_partial_of_an_older_racjax_is_replaced(tmp_path, paper, tiny_data):
     out = tmp_path / "old.h5"
     partial = str(out) + ".partial"
