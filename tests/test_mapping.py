@@ -321,7 +321,8 @@ def test_damaged_journal_is_repaired_with_a_message(tmp_path, paper, tiny_data):
 
 
 def _raw_tile_file(k: int, fingerprint: str, arrays: dict) -> bytes:
-    """A tile file as racjax before 0.2 wrote it (raw arrays; its format, written out here)."""
+    """A tile file as earlier journal versions wrote it (raw arrays; the format written out
+    here, independently of racjax.maps.store)."""
     import hashlib
     import struct
 
@@ -343,9 +344,9 @@ def _raw_tile_file(k: int, fingerprint: str, arrays: dict) -> bytes:
     return b"".join([head, hashlib.sha256(head).digest(), *blobs])
 
 
-def test_a_journal_of_raw_tiles_of_an_older_racjax_resumes(tmp_path, paper, tiny_data):
-    """Tile files of racjax < 0.2 (raw arrays) are verified, re-encoded and reused; one whose
-    data does not match its checksum is recomputed."""
+def test_raw_tiles_of_an_earlier_journal_version_resume(tmp_path, paper, tiny_data):
+    """Tile files of an earlier journal version (raw arrays) are verified, re-encoded and
+    reused; one whose data does not match its checksum is recomputed."""
     from racjax.maps.store import decode_tile
 
     out = tmp_path / "r.h5"

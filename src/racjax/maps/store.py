@@ -69,8 +69,8 @@ LOCK_SUFFIX = ".lock"
 JOB_FILE = "job.json"
 TILES_DIR = "tiles"
 ASSEMBLY = "assembled.h5"
-#: tile files: arrays stored as compressed HDF5 chunks (TILE_MAGIC) or, written by racjax before
-#: 0.2, raw (TILE_MAGIC_RAW; still read, and converted when resumed)
+#: tile files: arrays stored as compressed HDF5 chunks (TILE_MAGIC) or, as earlier versions of the
+#: journal wrote them, raw (TILE_MAGIC_RAW; still read, and converted when resumed)
 TILE_MAGIC = b"RACJAXT2"
 TILE_MAGIC_RAW = b"RACJAXT1"
 #: the filter pipeline of a stored chunk, as the map's datasets declare it (mapfile.write_layout)
@@ -315,9 +315,11 @@ def decode_tile(data: bytes, k: int, fingerprint: str, check: bool = True) -> Ti
     """The :class:`Tile` of tile file bytes (:func:`encode_tile`); TileError unless every
     checksum, the tile index and the job fingerprint match. ``check=False`` skips the stored
     chunks' checksums (not the header's): for a caller that compares them itself later
-    (:func:`verify`). A tile file of racjax before 0.2 (raw arrays): :func:`decode_raw_tile`."""
+    (:func:`verify`). A raw tile file of an earlier journal version: :func:`decode_raw_tile`."""
     if data[:8] == TILE_MAGIC_RAW:
-        raise TileError("a raw tile file (racjax < 0.2): read it with decode_raw_tile")
+        raise TileError(
+            "a raw tile file (an earlier journal version): read it with decode_raw_tile"
+        )
     header, pos = _split(data, k, fingerprint, TILE_MAGIC)
     if header.get("filters") != FILTERS:
         raise TileError(f"unknown filters {header.get('filters')!r}")
@@ -334,7 +336,7 @@ def decode_tile(data: bytes, k: int, fingerprint: str, check: bool = True) -> Ti
 
 
 def decode_raw_tile(data: bytes, k: int, fingerprint: str) -> dict[str, np.ndarray]:
-    """The arrays of a raw tile file (``TILE_MAGIC_RAW``, racjax before 0.2), every checksum
+    """The arrays of a raw tile file (``TILE_MAGIC_RAW``, earlier journal versions), every checksum
     checked; TileError otherwise."""
     header, pos = _split(data, k, fingerprint, TILE_MAGIC_RAW)
     arrays = {}
@@ -422,7 +424,7 @@ class Journal:
     def read_tile(self, k: int, check: bool = True) -> Tile:
         """Tile k (:class:`Tile`); TileError if missing, damaged or not as expected
         (``check=False``: the stored chunks' checksums are left to the caller). A raw tile file
-        of racjax before 0.2 is checked in full and re-encoded (in memory)."""
+        of an earlier journal version is checked in full and re-encoded (in memory)."""
         try:
             with open(self.tile_path(k), "rb") as fh:
                 data = fh.read()
