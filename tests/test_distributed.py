@@ -8,6 +8,7 @@ are in tests/test_distributed_faults.py (slow tier).
 from __future__ import annotations
 
 import multiprocessing
+import os
 import sys
 
 import h5py
@@ -87,6 +88,43 @@ def test_a_map_on_two_workers_is_bitwise_the_one_process_map(paper, client, refe
     assert not (tmp_path / "dask.h5.lock").exists()
     # both workers computed tiles (the job was spread, not run on one)
     assert sorted(client.run(lambda: len(dist._EVALUATORS)).values()) == [1, 1]
+
+
+def test_tiles_grouped_into_tasks_give_the_same_map(
+    paper, client, reference, tmp_path, monkeypatch
+):
+    """Several tiles per task (as for large jobs of fast tiles): 6 tiles in tasks of 3."""
+    monkeypatch.setattr(dist, "MIN_TASKS_PER_THREAD", 1)
+    assert dist.tiles_per_task(6, 2) == 3
+    out = tmp_path / "grouped.h5"
+    from distributed import get_task_stream
+
+    with get_task_stream(client) as stream:
+        map_workspace(paper, GRID, out, store_all=True, chunk=CHUNK, progress=False, client=client)
+    assert len([t for t in stream.data if t["key"].startswith("racjax-tile-")]) == 2
+    assert_same_map(reference, out)
+
+
+def test_local_workers_keep_glibc_malloc_defaults(client):
+    """Dask's nanny would set MALLOC_TRIM_THRESHOLD_=65536 in the workers (twice the CPU per
+    fused tile, docs/distributed.md); the local cluster of racjax leaves malloc as it is here."""
+    here = os.environ.get("MALLOC_TRIM_THRESHOLD_")
+    seen = client.run(lambda: __import__("os").environ.get("MALLOC_TRIM_THRESHOLD_"))
+    assert set(seen.values()) == {here}
+
+
+def test_tiles_per_task():
+    assert [dist.tiles_per_task(n, 2) for n in (1, 6, 15, 16, 47, 48, 200, 10**6)] == [
+        1,
+        1,
+        1,
+        1,
+        2,
+        3,
+        4,
+        4,
+    ]
+    assert dist.tiles_per_task(200, 100) == 1  # many workers: one tile per task
 
 
 def test_an_interrupted_dask_job_resumes_bitwise_in_one_process(paper, client, reference, tmp_path):

@@ -9,8 +9,9 @@ What runs where:
 * **client** (the process running :func:`racjax.map_workspace`): plans the job, holds the lock,
   writes the journal and the HDF5 file (the single writer, as in a one-process job), submits
   the tiles and shows the progress bar;
-* **workers**: a tile is one task, :func:`_tile_task`: it evaluates the tile's padded tips and
-  returns its tile file (:func:`racjax.maps.tiles.tile_bytes`: the tile's arrays as the final
+* **workers**: a task, :func:`_tiles_task`, is one tile or a few consecutive tiles of the job
+  (:func:`tiles_per_task`); for each it evaluates the tile's padded tips and returns its tile
+  file (:func:`racjax.maps.tiles.tile_bytes`: the tile's arrays as the final
   file's compressed HDF5 chunks, with checksums, each chunk decoded again and checked), so the
   client only checks the checksums, writes and fsyncs the bytes and copies the chunks into the
   HDF5 file. The job (robot, grid, options: a few kB) is scattered to every worker once; each
@@ -49,6 +50,16 @@ WORKER_ENV = {
 }
 #: tasks in flight per worker thread (one running, one queued: no idle gap between tiles)
 IN_FLIGHT_PER_THREAD = 2
+#: tiles per task at most: a task of several tiles pays Dask's per-task work (scheduling, the
+#: result's transfer and release: several ms of CPU on the worker and on the client) once, which
+#: matters for the fused kernel's ~10 ms tiles ...
+MAX_TILES_PER_TASK = 4
+#: ... but a job keeps at least this many tasks per worker thread (balance; a lost worker
+#: costs few tiles): jobs of few tiles, or of slow tiles on many workers, run a tile per task
+MIN_TASKS_PER_THREAD = 8
+#: the malloc setting Dask's nanny gives the worker processes by default (unset for our local
+#: clusters, see :func:`cluster`)
+NANNY_MALLOC = "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_"
 #: seconds to wait for a scheduler given by address
 CONNECT_TIMEOUT = 30
 MISSING = (
@@ -103,7 +114,15 @@ def cluster(
         return
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers = {workers!r}: need an integer >= 1")
+    import dask
+
     with (
+        # glibc's dynamic malloc thresholds in the worker processes: Dask's nanny sets
+        # MALLOC_TRIM_THRESHOLD_=65536 before it spawns a worker (to return memory to the OS
+        # early), which also fixes the mmap threshold at 128 kB, so every large XLA buffer of a
+        # tile is mapped, faulted in and unmapped again: measured twice the CPU per tile of the
+        # fused kernel (tests: scripts/map_benchmark.py --workers; docs/distributed.md)
+        dask.config.set({NANNY_MALLOC: None}),
         distributed.LocalCluster(
             n_workers=workers,
             threads_per_worker=1,
@@ -122,10 +141,11 @@ class DaskTiles:
     :class:`racjax.maps.tiles.InProcessTiles`).
 
     :meth:`run` yields ``(k, fetch)`` as tiles finish, in any order; ``fetch()`` returns tile
-    k's file (bytes). At most :data:`IN_FLIGHT_PER_THREAD` tasks per worker thread are in flight, so
-    results never pile up on the workers. ``tile_hook(count, k)`` is called (on the client)
-    before tile k is submitted. Leaving :meth:`run` early (an error, Ctrl-C) cancels the
-    tasks still in flight.
+    k's file (bytes). A task computes up to :data:`MAX_TILES_PER_TASK` tiles (consecutive in
+    ``todo``; :func:`tiles_per_task`). At most :data:`IN_FLIGHT_PER_THREAD` tasks per worker
+    thread are in flight, so results never pile up on the workers. ``tile_hook(count, k)`` is
+    called (on the client) before tile k is submitted (with its task). Leaving :meth:`run`
+    early (an error, Ctrl-C) cancels the tasks still in flight.
     """
 
     def __init__(
@@ -147,32 +167,34 @@ class DaskTiles:
         distributed = require_distributed()
         threads = max(1, sum(self.client.nthreads().values()))
         window = max(2, IN_FLIGHT_PER_THREAD * threads)
-        queue = list(reversed(todo))
+        per_task = tiles_per_task(len(todo), threads)
+        queue = [todo[i : i + per_task] for i in range(0, len(todo), per_task)][::-1]
         futures: dict = {}
         done = distributed.as_completed(with_results=True)  # gathered in the background
         count = 0
 
         def submit() -> None:
             nonlocal count
-            k = queue.pop()
-            if self.tile_hook is not None:
-                self.tile_hook(count, k)
-            count += 1
-            future = self.client.submit(
-                _tile_task, self.payload, k, key=f"{self.key}-{k}", pure=False
-            )
-            futures[future.key] = (future, k)
+            group = queue.pop()
+            for k in group:
+                if self.tile_hook is not None:
+                    self.tile_hook(count, k)
+                count += 1
+            key = f"{self.key}-{'-'.join(map(str, group))}"  # the key names its tiles
+            future = self.client.submit(_tiles_task, self.payload, group, key=key, pure=False)
+            futures[future.key] = (future, group)
             done.add(future)
 
         try:
             while queue and len(futures) < window:
                 submit()
-            for future, data in done:  # a tile's error re-raised; KilledWorker after retries
-                _, k = futures.pop(future.key)
+            for future, results in done:  # a tile's error re-raised; KilledWorker after retries
+                _, group = futures.pop(future.key)
                 future.release()
                 if queue:
                     submit()
-                yield k, _returns(data)
+                for k, data in zip(group, results, strict=True):
+                    yield k, _returns(data)
         finally:
             if futures:
                 self.client.cancel([f for f, _ in futures.values()], force=True)
@@ -180,6 +202,12 @@ class DaskTiles:
     def close(self) -> None:
         with contextlib.suppress(Exception):
             self.client.cancel([self.payload], force=True)
+
+
+def tiles_per_task(tiles: int, threads: int) -> int:
+    """Tiles per task for a job of ``tiles`` tiles on ``threads`` worker threads: as many as
+    keep :data:`MIN_TASKS_PER_THREAD` tasks per thread, from 1 to :data:`MAX_TILES_PER_TASK`."""
+    return max(1, min(MAX_TILES_PER_TASK, tiles // (MIN_TASKS_PER_THREAD * max(1, threads))))
 
 
 def _returns(data: bytes) -> TileFetch:
@@ -190,8 +218,10 @@ def _returns(data: bytes) -> TileFetch:
 _EVALUATORS: dict = {}
 
 
-def _tile_task(payload: tuple[MapJob, Callable | None, int], k: int) -> bytes:
-    """On a worker: tile k of the job, its tile file (:func:`racjax.maps.tiles.tile_bytes`)."""
+def _tiles_task(payload: tuple[MapJob, Callable | None, int], group: list[int]) -> list[bytes]:
+    """On a worker: the tiles ``group`` of the job, their tile files
+    (:func:`racjax.maps.tiles.tile_bytes`), in order; the kernel of the next tile is dispatched
+    before the current one is encoded."""
 
     job, kernel, level = payload
     ident = (job.fingerprint, job.tile, job.chunk, kernel is not None, os.getpid())
@@ -200,4 +230,7 @@ def _tile_task(payload: tuple[MapJob, Callable | None, int], k: int) -> bytes:
         _EVALUATORS.clear()
         cached = _EVALUATORS[ident] = (evaluator(job, kernel), job.slices)
     evaluate, slices = cached
-    return tile_bytes(job, k, slices[k], evaluate(tile_input(job, slices[k])), level)
+    fetches = []
+    for k in group:  # all dispatched (XLA runs them asynchronously), then encoded in turn
+        fetches.append(evaluate(tile_input(job, slices[k])))
+    return [tile_bytes(job, k, slices[k], f, level) for k, f in zip(group, fetches, strict=True)]
