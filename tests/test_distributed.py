@@ -113,6 +113,21 @@ def test_local_workers_keep_glibc_malloc_defaults(client):
     assert set(seen.values()) == {here}
 
 
+def test_local_workers_compile_with_the_clients_xla_options(client, monkeypatch):
+    """The workers' XLA_FLAGS are the client's plus the Eigen option (the quick tier's
+    optimisation level reaches them, so their tiles have the client's bits)."""
+    seen = client.run(lambda: __import__("os").environ.get("XLA_FLAGS"))
+    assert set(seen.values()) == {dist.worker_env()["XLA_FLAGS"]}
+    monkeypatch.setenv("XLA_FLAGS", "--xla_backend_optimization_level=1")
+    flags = dist.worker_env()["XLA_FLAGS"].split()
+    assert flags == ["--xla_backend_optimization_level=1", dist.WORKER_XLA_FLAG]
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=true")
+    assert dist.worker_env()["XLA_FLAGS"] == "--xla_cpu_multi_thread_eigen=true"
+    monkeypatch.delenv("XLA_FLAGS")
+    assert dist.worker_env()["XLA_FLAGS"] == dist.WORKER_XLA_FLAG
+    assert dist.worker_env()["OMP_NUM_THREADS"] == "1"
+
+
 def test_tiles_per_task():
     assert [dist.tiles_per_task(n, 2) for n in (1, 6, 15, 16, 47, 48, 200, 10**6)] == [
         1,

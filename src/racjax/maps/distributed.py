@@ -40,14 +40,28 @@ from . import mapfile
 from .job import MapJob
 from .tiles import TileFetch, evaluator, tile_bytes, tile_input
 
-#: the worker environment of a local cluster: one thread per worker for XLA and BLAS (the
-#: workers are the parallelism); set before the worker imports JAX
+#: the worker environment of a local cluster: one thread per worker for BLAS (the workers are
+#: the parallelism); set before the worker imports JAX. XLA_FLAGS: see :func:`worker_env`.
 WORKER_ENV = {
     "OMP_NUM_THREADS": "1",
     "OPENBLAS_NUM_THREADS": "1",
     "MKL_NUM_THREADS": "1",
-    "XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false",
 }
+#: XLA's Eigen thread pool off in the workers (one thread each), as racjax sets it in-process
+WORKER_XLA_FLAG = "--xla_cpu_multi_thread_eigen=false"
+
+
+def worker_env() -> dict[str, str]:
+    """The environment of a local cluster's workers: :data:`WORKER_ENV` and ``XLA_FLAGS`` =
+    this process's ``XLA_FLAGS`` (if any) plus :data:`WORKER_XLA_FLAG` unless they set that
+    option. The workers compile with the client's XLA options, so a tile's bits do not depend
+    on which process computed it."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_multi_thread_eigen" not in flags:
+        flags = f"{flags} {WORKER_XLA_FLAG}".strip()
+    return {**WORKER_ENV, "XLA_FLAGS": flags}
+
+
 #: tasks in flight per worker thread (one running, one queued: no idle gap between tiles)
 IN_FLIGHT_PER_THREAD = 2
 #: tiles per task at most: a task of several tiles pays Dask's per-task work (scheduling, the
@@ -128,7 +142,7 @@ def cluster(
             threads_per_worker=1,
             processes=True,
             dashboard_address=None,
-            env=dict(WORKER_ENV),
+            env=worker_env(),
             silence_logs=logging.ERROR,
         ) as local,
         distributed.Client(local) as c,
