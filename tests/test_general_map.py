@@ -98,7 +98,8 @@ def _cli_args(out, *extra):
 
 
 @pytest.fixture(scope="module")
-def talos_map(tmp_path_factory):
+def talos_map_file(tmp_path_factory):
+    """(robot, path) of a 3 x 3 x 2 tips x 8 angles map of TALOS's arm by the CLI."""
     from racjax.cli.main import main
 
     robot = talos()
@@ -109,6 +110,12 @@ def talos_map(tmp_path_factory):
     ]
     out = tmp_path_factory.mktemp("gmap") / "talos.h5"
     assert main(_cli_args(out, *axes, "--angles", "8", "--chunk", "6")) == 0
+    return robot, out
+
+
+@pytest.fixture(scope="module")
+def talos_map(talos_map_file):
+    robot, out = talos_map_file
     with xr.open_dataset(out, engine="h5netcdf") as ds:
         return robot, ds.load()
 
@@ -195,11 +202,136 @@ def test_refined_map_of_a_general_arm(tmp_path, oracle, talos_map):
         assert ds.best_branch.values[0, 0, k] in range(bg.MAX_BRANCHES)
 
 
-def test_lookup_table_refuses_a_general_arm_clearly():
+def test_lookup_table_of_a_general_arm_needs_the_maps_joint_angles():
     from racjax.maps.lookup import LookupTable
 
     robot = talos()
     axes = [np.array([0.0, 0.1])] * 3
     psi = np.zeros((2, 2, 2))
-    with pytest.raises(ValueError, match=r"general four-joint arm .* not support"):
+    with pytest.raises(ValueError, match=r"general four-joint arm .* needs the map's best_joint"):
         LookupTable.from_arrays(robot, *axes, psi, psi)
+    with pytest.raises(ValueError, match=r"best_joint_angles: shape \(2, 2, 2, 3\)"):
+        LookupTable.from_arrays(robot, *axes, psi, psi, best_joint_angles=np.zeros((2, 2, 2, 3)))
+    q = np.zeros((2, 2, 2, robot.num_joints))
+    q[0, 0, 0, 0] = np.nan  # a node without joint angles is unreachable
+    table = LookupTable.from_arrays(robot, *axes, psi, psi, best_joint_angles=q)
+    assert table.general and int(np.asarray(table.reachable).sum()) == 7
+    np.testing.assert_array_equal(np.isnan(np.asarray(table.best_branch)), ~table.reachable)
+
+
+def _trilinear_psi(ds, tip):
+    """Circular trilinear interpolation of the map's best arm angle at tip (3,) by NumPy loops
+    (the rule of racjax.maps.lookup): None at a peak switch (a corner > pi/2 from the nearest)."""
+    axes = [ds.x.values, ds.y.values, ds.z.values]
+    lo, t = [], []
+    for c, p in zip(axes, tip):
+        i = min(max(int(np.searchsorted(c, p, side="right")) - 1, 0), len(c) - 2)
+        lo.append(i)
+        t.append((p - c[i]) / (c[i + 1] - c[i]))
+    corners, weights = [], []
+    for d in np.ndindex(2, 2, 2):
+        corners.append(tuple(lo[k] + d[k] for k in range(3)))
+        weights.append(np.prod([t[k] if d[k] else 1 - t[k] for k in range(3)]))
+    psi = np.array([ds.best_arm_angle.values[c] for c in corners])
+    ref = psi[int(np.argmax(weights))]
+    delta = np.angle(np.exp(1j * (psi - ref)))
+    if np.any(np.abs(delta) > np.pi / 2):
+        return None
+    return float(np.mod(ref + np.dot(weights, delta), 2 * np.pi))
+
+
+@pytest.mark.slow
+def test_lookup_table_of_a_general_arm(talos_map_file, talos_map, tmp_path):
+    """LookupTable on a general arm's map (read back from the HDF5 file, robot rebuilt from its
+    attributes): at the nodes, the map's best q; off the grid, q reaching the query tip at the
+    interpolated arm angle (Pinocchio placements and a NumPy interpolation); NPZ round trip;
+    jit/vmap of the pure query."""
+    import jax
+
+    from racjax.maps.lookup import FLAG_UNREACHABLE, LookupTable, query
+
+    robot, path = talos_map_file
+    _, ds = talos_map
+    ref = talos_pin(robot)
+    table = LookupTable.from_hdf5(path)
+    assert table.general
+    branch = ds.best_branch.values
+    np.testing.assert_array_equal(np.asarray(table.best_branch), branch)
+    ok = ds.reachable.values.astype(bool)
+    tips = np.stack(np.meshgrid(ds.x, ds.y, ds.z, indexing="ij"), axis=-1)
+    res = table(tips.reshape(-1, 3))
+    q_map = ds.best_joint_angles.values.reshape(-1, robot.num_joints)
+    flat = ok.reshape(-1)
+    np.testing.assert_array_equal(np.asarray(res.valid), flat)
+    np.testing.assert_allclose(np.asarray(res.q)[flat], q_map[flat], atol=1e-8)
+    np.testing.assert_array_equal(
+        np.asarray(res.arm_angle)[flat], ds.best_arm_angle.values.reshape(-1)[flat]
+    )
+    assert np.all(np.asarray(res.flags)[~flat] & FLAG_UNREACHABLE)
+    assert np.all(np.isnan(np.asarray(res.q)[~flat]))
+    for q, tip in zip(np.asarray(res.q)[flat], tips.reshape(-1, 3)[flat]):
+        _, tip_ref = literal_arm_angle(ref, robot, q, "arm_left_4_joint")
+        np.testing.assert_allclose(tip_ref, tip, atol=1e-9)
+
+    # off the grid: tips in cells whose corners are all reachable and on one peak
+    rng = np.random.default_rng(3)
+    lo = np.array([ds.x.values[0], ds.y.values[0], ds.z.values[0]])
+    hi = np.array([ds.x.values[-1], ds.y.values[-1], ds.z.values[-1]])
+    queries, expected = [], []
+    for p in rng.uniform(lo, hi, (200, 3)):
+        idx = [
+            int(np.clip(np.searchsorted(c, v) - 1, 0, len(c) - 2))
+            for c, v in zip((ds.x.values, ds.y.values, ds.z.values), p)
+        ]
+        if not ok[idx[0] : idx[0] + 2, idx[1] : idx[1] + 2, idx[2] : idx[2] + 2].all():
+            continue
+        psi = _trilinear_psi(ds, p)
+        if psi is not None:
+            queries.append(p)
+            expected.append(psi)
+        if len(queries) == 12:
+            break
+    assert len(queries) >= 6
+    queries = np.array(queries)
+    res = table(queries)
+    assert np.all(np.asarray(res.valid))  # the warm-started IK converged everywhere
+    d = np.angle(np.exp(1j * (np.asarray(res.arm_angle) - np.array(expected))))
+    np.testing.assert_allclose(d, 0.0, atol=1e-12)
+    rest = np.asarray(robot.rest_configuration())
+    passive = list(robot.passive_index)
+    for q, tip, psi in zip(np.asarray(res.q), queries, np.asarray(res.arm_angle)):
+        psi_ref, tip_ref = literal_arm_angle(ref, robot, q, "arm_left_4_joint")
+        np.testing.assert_allclose(tip_ref, tip, atol=1e-9)
+        assert abs(np.angle(np.exp(1j * (psi_ref - psi)))) < 1e-8
+        np.testing.assert_array_equal(q[passive], rest[passive])
+
+    # the pure query under the caller's jit and vmap gives the same
+    mine = jax.jit(jax.vmap(lambda t: query(table, t)))(queries)
+    np.testing.assert_allclose(np.asarray(mine.q), np.asarray(res.q), atol=1e-12)
+
+    # NPZ round trip (robot rebuilt from the file) and from_arrays of the map's variables
+    table.to_npz(tmp_path / "talos.npz")
+    with np.load(tmp_path / "talos.npz") as npz:
+        assert npz["best_joint_angles"].shape == ok.shape + (robot.num_joints,)
+        assert str(npz["elbow_joint"]) == "arm_left_4_joint"
+    again = LookupTable.from_npz(tmp_path / "talos.npz")
+    direct = LookupTable.from_arrays(
+        robot,
+        ds.x,
+        ds.y,
+        ds.z,
+        ds.best_arm_angle,
+        ds.best_measure,
+        ok,
+        best_joint_angles=ds.best_joint_angles,
+        best_branch=ds.best_branch,
+    )
+    for other in (again, direct):
+        assert other.general
+        np.testing.assert_array_equal(np.asarray(other.best_branch), branch)
+        np.testing.assert_array_equal(
+            np.asarray(other.best_joint_angles), np.asarray(table.best_joint_angles)
+        )
+        r2 = other(queries)
+        np.testing.assert_array_equal(np.asarray(r2.q), np.asarray(res.q))
+        np.testing.assert_array_equal(np.asarray(r2.flags), np.asarray(res.flags))

@@ -33,6 +33,16 @@ node's stored values bit for bit):
 * A taking-part corner that is unreachable, or a tip the IK cannot reach: NaN and
   :data:`FLAG_UNREACHABLE`.
 
+General four-joint arms (no spherical shoulder: :func:`racjax.maps.spec.is_general_arm`, the
+maps of :mod:`racjax.batch.general`): the table also holds the map's ``best_joint_angles`` and
+``best_branch`` per node. The arm angle is interpolated by the same rules; q comes from the
+numerical IK :func:`racjax.ik.general.solve` at (tip, psi), :data:`GENERAL_STEPS`
+Levenberg-Marquardt steps warm-started from the stored best joint angles of the nearest corner
+(so on that corner's best branch; at a node, from its own solution). A solve whose residual is
+above :data:`racjax.ik.general.TIP_TOL` (m) is NaN and :data:`FLAG_UNREACHABLE`. Where the
+taking-part corners' best branches differ, the point is flagged :data:`FLAG_BRANCH_SWITCH` (the
+nearest corner's branch is used). Nodes without stored joint angles count as unreachable.
+
 Use: ``table(tips)`` (tips (T, 3) -> :class:`LookupResult`, jitted and vmapped), or the pure
 single-tip ``query(table, tip)`` inside your own jit/vmap (the table is a pytree of arrays).
 
@@ -57,6 +67,11 @@ tip_frame           () str              name of the tip link
 passive_joints      () str              JSON {joint: {stiffness, damping, equilibrium}}
 gravity             (3,)                world gravity, m/s^2
 arm_angle_conv      () str              the arm-angle convention (text)
+best_joint_angles   (nx, ny, nz, N)     general arms only (optional key): the map's joint
+                                        angles at the best, rad; NaN unreachable
+best_branch         (nx, ny, nz)        general arms only (optional key): IK branch index of
+                                        best_joint_angles (float; NaN unreachable)
+elbow_joint         () str              general arms only (optional key): the elbow joint
 ==================  ==================  ======================================================
 
 A node's value applies to the tip at (x[i], y[j], z[k]). The arm angle is that of
@@ -77,6 +92,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..ik import general as gik
 from ..ik.arm_angle import (
     ARM_ANGLE_CONVENTION,
     angle_difference,
@@ -91,6 +107,10 @@ from ..model.urdf import parse_urdf
 FLAG_OUTSIDE = 1
 FLAG_UNREACHABLE = 2
 FLAG_PEAK_SWITCH = 4
+#: general arms: the taking-part corners' best IK branches differ (the nearest one's is used)
+FLAG_BRANCH_SWITCH = 8
+#: general arms: Levenberg-Marquardt steps of a query's IK from the nearest corner's solution
+GENERAL_STEPS = 20
 NPZ_FORMAT = "racjax-lookup"
 NPZ_VERSION = 1
 DEFAULT_SWITCH_THRESHOLD = 0.5 * np.pi
@@ -101,9 +121,11 @@ class LookupResult(NamedTuple):
 
     arm_angle: (T,) interpolated best arm angle, rad, in [0, 2 pi); NaN when not valid.
     q: (T, N) joint angles from the arm-angle IK at ``arm_angle`` (canonical branch, passive
-        joints at equilibrium), rad; NaN when not valid.
+        joints at equilibrium; general arms: the numerical IK on the nearest corner's best
+        branch), rad; NaN when not valid (general arms: also where the IK did not converge).
     measure: (T,) interpolated best RAC measure w*, m/N; NaN when not valid.
-    flags: (T,) int32 bit set of FLAG_OUTSIDE | FLAG_UNREACHABLE | FLAG_PEAK_SWITCH.
+    flags: (T,) int32 bit set of FLAG_OUTSIDE | FLAG_UNREACHABLE | FLAG_PEAK_SWITCH |
+        FLAG_BRANCH_SWITCH.
     valid: (T,) bool, values are finite (inside or clamped, all taking-part cells reachable).
     """
 
@@ -128,10 +150,15 @@ class LookupTable:
             nearest corner's angle).
         second_measure: (nx, ny, nz) measure at the second peak, m/N; NaN where unknown.
         robot: the :class:`~racjax.Robot` (with an arm-angle IK) for the joint angles.
+        best_joint_angles: (nx, ny, nz, N) general arms: the map's q at the best per node, rad
+            (warm starts of the numerical IK); NaN where unreachable or not a general arm.
+        best_branch: (nx, ny, nz) general arms: IK branch index of best_joint_angles (float);
+            NaN where unreachable or not a general arm.
 
     Static:
         switch_threshold: circular distance (rad) between a corner's angle and the nearest
             corner's above which the cell counts as a peak switch.
+        general: the robot is a general four-joint arm (q by :mod:`racjax.ik.general`).
     """
 
     x: jax.Array
@@ -143,7 +170,10 @@ class LookupTable:
     second_arm_angle: jax.Array
     second_measure: jax.Array
     robot: Robot
+    best_joint_angles: jax.Array
+    best_branch: jax.Array
     switch_threshold: float = DEFAULT_SWITCH_THRESHOLD
+    general: bool = False
 
     # -- construction -----------------------------------------------------------------------
     @classmethod
@@ -159,6 +189,8 @@ class LookupTable:
         switch_threshold: float = DEFAULT_SWITCH_THRESHOLD,
         second_arm_angle=None,
         second_measure=None,
+        best_joint_angles=None,
+        best_branch=None,
     ) -> LookupTable:
         """A table from NumPy-like arrays (shapes as in the class docstring).
 
@@ -167,10 +199,15 @@ class LookupTable:
         ``second_arm_angle``, ``second_measure`` (optional, NaN where a node has no second
         peak): let queries at peak switches interpolate along the robustness peaks and take
         the better one (module docstring).
+        ``best_joint_angles`` (nx, ny, nz, N) rad, ``best_branch`` (nx, ny, nz): required for a
+        general four-joint arm (the map's variables of the same names; ``best_branch`` may be
+        None, then every node counts as one branch); a node whose joint angles are not finite
+        counts as unreachable. Ignored for spherical-shoulder arms.
 
         Raises:
             ValueError: axes not 1-D strictly increasing finite, mismatched shapes, a robot
-                without an arm-angle IK, or a non-positive threshold.
+                without an arm-angle IK, a general arm without ``best_joint_angles``, or a
+                non-positive threshold.
         """
         axes = []
         for name, c in (("x", x), ("y", y), ("z", z)):
@@ -212,17 +249,41 @@ class LookupTable:
                     f"match the grid (x, y, z) = {shape}"
                 )
             ok &= (reachable == 1) if reachable.dtype != bool else reachable
+        N = robot.num_joints
+        q_best = np.full(shape + (N,), np.nan)
+        branch = np.full(shape, np.nan)
+        general = False
         if len(robot.arm_joints) != 4:
             from .spec import is_general_arm
 
-            if is_general_arm(robot):
+            if not is_general_arm(robot):
+                why = find_arm_structure(robot)
+                raise ValueError(f"lookup table robot {robot.name!r} has no arm-angle IK: {why}")
+            general = True
+            if best_joint_angles is None:
                 raise ValueError(
                     f"lookup table robot {robot.name!r} is a general four-joint arm (no "
-                    "spherical shoulder): lookup tables need the closed-form arm-angle IK and do "
-                    "not support the general route yet (read its map's best_joint_angles instead)"
+                    "spherical shoulder): the table needs the map's best_joint_angles "
+                    "(nx, ny, nz, N) to start the numerical IK from"
                 )
-            why = find_arm_structure(robot)
-            raise ValueError(f"lookup table robot {robot.name!r} has no arm-angle IK: {why}")
+            q_best = np.asarray(best_joint_angles, dtype=np.float64)
+            if q_best.shape != shape + (N,):
+                raise ValueError(
+                    f"lookup table best_joint_angles: shape {q_best.shape} does not match the "
+                    f"grid and joints (x, y, z, N) = {shape + (N,)}"
+                )
+            if best_branch is not None:
+                branch = np.asarray(best_branch, dtype=np.float64)
+                if branch.shape != shape:
+                    raise ValueError(
+                        f"lookup table best_branch: shape {branch.shape} does not match the "
+                        f"grid (x, y, z) = {shape}"
+                    )
+            else:
+                branch = np.zeros(shape)
+            ok &= np.all(np.isfinite(q_best), axis=-1)
+            q_best = np.where(ok[..., None], q_best, np.nan)
+            branch = np.where(ok & np.isfinite(branch), branch, np.nan)
         if not (np.isfinite(switch_threshold) and 0 < switch_threshold <= np.pi):
             raise ValueError(f"switch_threshold must be in (0, pi] rad, got {switch_threshold}")
         psi = np.where(ok, wrap_arm_angle(psi), np.nan)
@@ -241,7 +302,10 @@ class LookupTable:
             jnp.asarray(psi2, dt),
             jnp.asarray(w2, dt),
             robot,
+            jnp.asarray(q_best, dt),
+            jnp.asarray(branch, dt),
             float(switch_threshold),
+            general,
         )
 
     @classmethod
@@ -255,8 +319,8 @@ class LookupTable:
 
         Reads ``x``, ``y``, ``z``, ``best_arm_angle``, ``best_measure``, ``reachable`` (and
         ``second_arm_angle``, ``second_measure`` where the map was refined: ``racjax map
-        --refine``); the
-        robot is rebuilt from the root attributes ``robot_urdf``, ``tip_frame``,
+        --refine``), for a general four-joint arm ``best_joint_angles`` and ``best_branch``;
+        the robot is rebuilt from the root attributes ``robot_urdf``, ``tip_frame``,
         ``passive_joints`` (JSON) and ``gravity`` (JSON) unless given. The map's best angles
         are those it stores (the sampled maximum of K arm angles, or refined values where the
         map was refined): the table cannot be more accurate than its map.
@@ -283,6 +347,7 @@ class LookupTable:
                 n: f[n][...] for n in ("x", "y", "z", "best_arm_angle", "best_measure", "reachable")
             }
             second = [f[n][...] if n in f else None for n in ("second_arm_angle", "second_measure")]
+            general = [f[n][...] if n in f else None for n in ("best_joint_angles", "best_branch")]
             attrs = {k: _text(v) for k, v in f.attrs.items()}
         if robot is None:
             robot = _robot_from_attrs(attrs, path)
@@ -296,6 +361,7 @@ class LookupTable:
             data["reachable"] == 1,
             switch_threshold,
             *second,
+            *general,
         )
 
     @classmethod
@@ -317,7 +383,7 @@ class LookupTable:
                 f"racjax reads {NPZ_VERSION}"
             )
         if robot is None:
-            keys = ("robot_urdf", "tip_frame", "passive_joints", "robot_reduction")
+            keys = ("robot_urdf", "tip_frame", "passive_joints", "robot_reduction", "elbow_joint")
             attrs = {k: str(data[k]) for k in keys if k in data}
             attrs["gravity"] = json.dumps(np.asarray(data["gravity"]).tolist())
             robot = _robot_from_attrs(attrs, path)
@@ -332,6 +398,8 @@ class LookupTable:
             float(data["switch_threshold"]),
             data.get("second_arm_angle"),
             data.get("second_measure"),
+            data.get("best_joint_angles"),
+            data.get("best_branch"),
         )
 
     def to_npz(self, path: str | os.PathLike) -> None:
@@ -342,6 +410,13 @@ class LookupTable:
                 "to_npz: the table's robot has no URDF text (built by hand); "
                 "build it with racjax.parse_urdf / load_urdf"
             )
+        extra = {}
+        if self.general:
+            extra = {
+                "best_joint_angles": np.asarray(self.best_joint_angles, np.float64),
+                "best_branch": np.asarray(self.best_branch, np.float64),
+                "elbow_joint": np.array(r.elbow_joint),
+            }
         np.savez(
             os.fspath(path),
             format=np.array(NPZ_FORMAT),
@@ -361,6 +436,7 @@ class LookupTable:
             robot_reduction=np.array(json.dumps(r.reduction())),
             gravity=np.asarray(r.gravity, np.float64),
             arm_angle_conv=np.array(ARM_ANGLE_CONVENTION),
+            **extra,
         )
 
     # -- queries ----------------------------------------------------------------------------
@@ -419,6 +495,7 @@ def _robot_from_attrs(attrs: dict, source: str) -> Robot:
         source=f"{source} (robot_urdf)",
         locked=reduction.get("locked"),
         base=reduction.get("base") or None,
+        elbow=attrs.get("elbow_joint") or job.get("general_arm", {}).get("elbow_joint") or None,
     )
 
 
@@ -434,8 +511,10 @@ jax.tree_util.register_dataclass(
         "second_arm_angle",
         "second_measure",
         "robot",
+        "best_joint_angles",
+        "best_branch",
     ],
-    meta_fields=["switch_threshold"],
+    meta_fields=["switch_threshold", "general"],
 )
 
 
@@ -512,13 +591,20 @@ def query(table: LookupTable, tip: jax.Array, clamp: bool = False) -> LookupResu
     psi = wrap_arm_angle(psi_ref + jnp.sum(jnp.where(takes_part, weight * delta, 0.0)))
     psi = jnp.where(switch, _switch_angle(table, ix, iy, iz, weight, takes_part, nearest), psi)
     measure = jnp.sum(jnp.where(takes_part, weight * w_c, 0.0))
-    q, ik_ok = arm_angle_ik(table.robot, tip, jnp.where(unreachable, 0.0, psi))
+    branch_switch = jnp.zeros((), bool)
+    if table.general:
+        q, ik_ok = _general_ik(table, tip, psi, ix[nearest], iy[nearest], iz[nearest], unreachable)
+        b_c = table.best_branch[ix, iy, iz]
+        branch_switch = jnp.any(takes_part & (b_c != b_c[nearest]))
+    else:
+        q, ik_ok = arm_angle_ik(table.robot, tip, jnp.where(unreachable, 0.0, psi))
     unreachable = unreachable | ~ik_ok
     valid = ~unreachable & (inside | clamp)
     flags = (
         jnp.where(inside, 0, FLAG_OUTSIDE)
         | jnp.where(unreachable, FLAG_UNREACHABLE, 0)
         | jnp.where(switch & ~unreachable, FLAG_PEAK_SWITCH, 0)
+        | jnp.where(branch_switch & ~unreachable, FLAG_BRANCH_SWITCH, 0)
     ).astype(jnp.int32)
     nan = jnp.asarray(jnp.nan, tip.dtype)
     return LookupResult(
@@ -528,6 +614,17 @@ def query(table: LookupTable, tip: jax.Array, clamp: bool = False) -> LookupResu
         flags,
         valid,
     )
+
+
+def _general_ik(table: LookupTable, tip, psi, i, j, k, unreachable):
+    """(q (N,), converged ()) of a general arm at (tip (3,) m, psi () rad): the numerical IK
+    from the stored best joint angles of node (i, j, k) (module docstring)."""
+    robot = table.robot
+    active, _ = gik._structure(robot)
+    start = table.best_joint_angles[i, j, k][jnp.asarray(active)]
+    start = jnp.where(unreachable, 0.0, start)
+    qa, ok = gik.solve(robot, tip, jnp.where(unreachable, 0.0, psi), start, GENERAL_STEPS)
+    return gik.with_active(robot, qa), ok & jnp.all(jnp.isfinite(qa))
 
 
 @partial(jax.jit, static_argnames=("clamp",))
