@@ -248,7 +248,7 @@ def test_lookup_table_of_a_general_arm(talos_map_file, talos_map, tmp_path):
     jit/vmap of the pure query."""
     import jax
 
-    from racjax.maps.lookup import FLAG_UNREACHABLE, LookupTable, query
+    from racjax.maps.lookup import FLAG_BRANCH_SWITCH, FLAG_UNREACHABLE, LookupTable, query
 
     robot, path = talos_map_file
     _, ds = talos_map
@@ -268,6 +268,7 @@ def test_lookup_table_of_a_general_arm(talos_map_file, talos_map, tmp_path):
         np.asarray(res.arm_angle)[flat], ds.best_arm_angle.values.reshape(-1)[flat]
     )
     assert np.all(np.asarray(res.flags)[~flat] & FLAG_UNREACHABLE)
+    assert not np.any(np.asarray(res.flags)[flat] & FLAG_BRANCH_SWITCH)  # its own solution
     assert np.all(np.isnan(np.asarray(res.q)[~flat]))
     for q, tip in zip(np.asarray(res.q)[flat], tips.reshape(-1, 3)[flat]):
         _, tip_ref = literal_arm_angle(ref, robot, q, "arm_left_4_joint")
@@ -294,7 +295,10 @@ def test_lookup_table_of_a_general_arm(talos_map_file, talos_map, tmp_path):
     assert len(queries) >= 6
     queries = np.array(queries)
     res = table(queries)
-    assert np.all(np.asarray(res.valid))  # the warm-started IK converged everywhere
+    # the warm-started IK converged everywhere (where the nearest corner's branch does not
+    # reach the query, from another start: flagged)
+    assert np.all(np.asarray(res.valid))
+    assert np.all((np.asarray(res.flags) & ~FLAG_BRANCH_SWITCH) == 0)
     d = np.angle(np.exp(1j * (np.asarray(res.arm_angle) - np.array(expected))))
     np.testing.assert_allclose(d, 0.0, atol=1e-12)
     rest = np.asarray(robot.rest_configuration())

@@ -38,10 +38,14 @@ maps of :mod:`racjax.batch.general`): the table also holds the map's ``best_join
 ``best_branch`` per node. The arm angle is interpolated by the same rules; q comes from the
 numerical IK :func:`racjax.ik.general.solve` at (tip, psi), :data:`GENERAL_STEPS`
 Levenberg-Marquardt steps warm-started from the stored best joint angles of the nearest corner
-(so on that corner's best branch; at a node, from its own solution). A solve whose residual is
-above :data:`racjax.ik.general.TIP_TOL` (m) is NaN and :data:`FLAG_UNREACHABLE`. Where the
-taking-part corners' best branches differ, the point is flagged :data:`FLAG_BRANCH_SWITCH` (the
-nearest corner's branch is used). Nodes without stored joint angles count as unreachable.
+(so on that corner's best branch; at a node, from its own solution). Where that start does not
+converge (residual above :data:`racjax.ik.general.TIP_TOL`, m: the corner's branch does not
+reach (tip, psi)), the solution from the next heaviest corner's start is taken, else the
+converged solution from the fixed seeds of :func:`racjax.ik.general.seeds` nearest to the
+nearest corner's joint angles; such a result is flagged :data:`FLAG_BRANCH_SWITCH` (it is not
+the continuation of the nearest corner's best branch, and its measure is not known to be the
+interpolated one). All starts are solved in one vmapped program. Nothing converged: NaN and
+:data:`FLAG_UNREACHABLE`. Nodes without stored joint angles count as unreachable.
 
 Use: ``table(tips)`` (tips (T, 3) -> :class:`LookupResult`, jitted and vmapped), or the pure
 single-tip ``query(table, tip)`` inside your own jit/vmap (the table is a pytree of arrays).
@@ -107,7 +111,8 @@ from ..model.urdf import parse_urdf
 FLAG_OUTSIDE = 1
 FLAG_UNREACHABLE = 2
 FLAG_PEAK_SWITCH = 4
-#: general arms: the taking-part corners' best IK branches differ (the nearest one's is used)
+#: general arms: q is not the continuation of the nearest corner's solution (another corner's
+#: start, or a fresh seed, converged instead)
 FLAG_BRANCH_SWITCH = 8
 #: general arms: Levenberg-Marquardt steps of a query's IK from the nearest corner's solution
 GENERAL_STEPS = 20
@@ -593,9 +598,7 @@ def query(table: LookupTable, tip: jax.Array, clamp: bool = False) -> LookupResu
     measure = jnp.sum(jnp.where(takes_part, weight * w_c, 0.0))
     branch_switch = jnp.zeros((), bool)
     if table.general:
-        q, ik_ok = _general_ik(table, tip, psi, ix[nearest], iy[nearest], iz[nearest], unreachable)
-        b_c = table.best_branch[ix, iy, iz]
-        branch_switch = jnp.any(takes_part & (b_c != b_c[nearest]))
+        q, ik_ok, branch_switch = _general_ik(table, tip, psi, ix, iy, iz, weight, unreachable)
     else:
         q, ik_ok = arm_angle_ik(table.robot, tip, jnp.where(unreachable, 0.0, psi))
     unreachable = unreachable | ~ik_ok
@@ -616,15 +619,37 @@ def query(table: LookupTable, tip: jax.Array, clamp: bool = False) -> LookupResu
     )
 
 
-def _general_ik(table: LookupTable, tip, psi, i, j, k, unreachable):
-    """(q (N,), converged ()) of a general arm at (tip (3,) m, psi () rad): the numerical IK
-    from the stored best joint angles of node (i, j, k) (module docstring)."""
+def _general_ik(table: LookupTable, tip, psi, ix, iy, iz, weight, unreachable):
+    """(q (N,), converged (), switched ()) of a general arm at (tip (3,) m, psi () rad): the
+    numerical IK from the stored best joint angles of the 8 corners (ix, iy, iz (8,), trilinear
+    weights (8,)) and from the fresh seeds of :func:`racjax.ik.general.seeds`, all solved
+    (vmapped); the converged solution of the heaviest corner's start is taken, else (none
+    converged) the converged seed solution nearest to the heaviest corner's joint angles.
+    ``switched``: the result is not the continuation of the heaviest corner's solution."""
     robot = table.robot
     active, _ = gik._structure(robot)
-    start = table.best_joint_angles[i, j, k][jnp.asarray(active)]
-    start = jnp.where(unreachable, 0.0, start)
-    qa, ok = gik.solve(robot, tip, jnp.where(unreachable, 0.0, psi), start, GENERAL_STEPS)
-    return gik.with_active(robot, qa), ok & jnp.all(jnp.isfinite(qa))
+    idx = jnp.asarray(active)
+    corners = table.best_joint_angles[ix, iy, iz][:, idx]  # (8, 4), NaN where unreachable
+    have = jnp.all(jnp.isfinite(corners), axis=-1)
+    fresh = gik.seeds(robot)
+    starts = jnp.concatenate([jnp.where(have[:, None], corners, 0.0), fresh])
+    target = jnp.where(unreachable, 0.0, psi)
+    qa, ok = jax.vmap(lambda s: gik.solve(robot, tip, target, s, GENERAL_STEPS))(starts)
+    ok = ok & jnp.all(jnp.isfinite(qa), axis=-1)
+    n = corners.shape[0]
+    ok_c = ok[:n] & have
+    nearest = jnp.argmax(weight)
+    # corners by weight (heaviest first; ties by index), then seeds by distance to the nearest
+    rank_c = jnp.where(ok_c, -weight, jnp.inf)
+    prismatic = jnp.asarray([robot.prismatic[i] for i in active])
+    diff = qa[n:] - jnp.where(have[nearest], corners[nearest], 0.0)
+    dist = jnp.max(jnp.abs(jnp.where(prismatic, diff, angle_difference(diff))), axis=-1)
+    rank_s = jnp.where(ok[n:], 2.0 + dist, jnp.inf)  # weights are <= 1: corners come first
+    rank = jnp.concatenate([rank_c, rank_s])
+    pick = jnp.argmin(rank)
+    converged = jnp.isfinite(rank[pick])
+    switched = pick != nearest
+    return gik.with_active(robot, jnp.where(converged, qa[pick], 0.0)), converged, switched
 
 
 @partial(jax.jit, static_argnames=("clamp",))
