@@ -89,7 +89,7 @@ import json
 import os
 from dataclasses import dataclass
 from functools import partial
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import h5py
 import jax
@@ -415,7 +415,7 @@ class LookupTable:
                 "to_npz: the table's robot has no URDF text (built by hand); "
                 "build it with racjax.parse_urdf / load_urdf"
             )
-        extra = {}
+        extra: dict[str, Any] = {}  # the optional keys of a general arm
         if self.general:
             extra = {
                 "best_joint_angles": np.asarray(self.best_joint_angles, np.float64),
