@@ -6,8 +6,9 @@ Quick tier: the plan (default grid from the reach, the job identity, the extra `
 variable) with nothing compiled; the reach checked against Pinocchio's forward kinematics.
 Slow tier: a 3 x 3 x 2 x 8 map through the CLI, the stored best measure at the stored q
 recomputed by the Pinocchio + literal state-space oracle, the stored q reaching the tip and
-having the stored arm angle (Pinocchio placements), and the stored best no worse than a sweep of
-every branch separately.
+having the stored arm angle (Pinocchio placements), the stored best no worse than a sweep of
+every branch separately, and a LookupTable of the map (q at the nodes, off-grid q reaching the
+query tip at the interpolated arm angle, NPZ/HDF5 round trips).
 """
 
 import json
