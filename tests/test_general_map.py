@@ -313,6 +313,8 @@ def test_lookup_table_of_a_general_arm(talos_map_file, talos_map, tmp_path):
     # the pure query under the caller's jit and vmap gives the same
     mine = jax.jit(jax.vmap(lambda t: query(table, t)))(queries)
     np.testing.assert_allclose(np.asarray(mine.q), np.asarray(res.q), atol=1e-12)
+    np.testing.assert_array_equal(np.asarray(mine.flags), np.asarray(res.flags))
+    assert np.any(np.asarray(res.flags) & FLAG_BRANCH_SWITCH)  # the fallback is exercised
 
     # NPZ round trip (robot rebuilt from the file) and from_arrays of the map's variables
     table.to_npz(tmp_path / "talos.npz")

@@ -457,6 +457,19 @@ class LookupTable:
             raise ValueError(f"tips must have shape (T, 3) or (3,) (m), got {tips.shape}")
         if tips.ndim == 1:
             return _query_jit(self, tips, clamp)
+        if not self.general:
+            return self._batch(tips, clamp, True)
+        # general arms: every tip from its nearest corner alone (one IK solve), then the few
+        # that did not converge with every start (the same result as query() for all)
+        res = self._batch(tips, clamp, False)
+        again = np.flatnonzero(~np.asarray(res.valid))
+        if again.size == 0:
+            return res
+        full = self._batch(tips[jnp.asarray(again)], clamp, True)
+        at = jnp.asarray(again)
+        return LookupResult(*(a.at[at].set(b) for a, b in zip(res, full)))
+
+    def _batch(self, tips: jax.Array, clamp: bool, fallback: bool) -> LookupResult:
         # pad the batch to a power of two (>= 64): one compilation serves many batch sizes
         T = tips.shape[0]
         size = max(64, 1 << max(T - 1, 0).bit_length())
@@ -469,7 +482,7 @@ class LookupTable:
                     ),
                 ]
             )
-        return LookupResult(*(x[:T] for x in _query_batch(self, tips, clamp)))
+        return LookupResult(*(x[:T] for x in _query_batch(self, tips, clamp, fallback)))
 
 
 def _text(value) -> str:
@@ -562,10 +575,15 @@ def _switch_angle(table: LookupTable, ix, iy, iz, weight, takes_part, nearest) -
     return wrap_arm_angle(jnp.where(take_b, psi_b, jnp.where(a_ok, psi_a, psi_ref)))
 
 
-def query(table: LookupTable, tip: jax.Array, clamp: bool = False) -> LookupResult:
+def query(
+    table: LookupTable, tip: jax.Array, clamp: bool = False, fallback: bool = True
+) -> LookupResult:
     """Query one tip (3,) m: pure, jit- and vmap-compatible (rules in the module docstring).
 
     ``clamp`` (static): outside the grid, use the nearest point of the grid box instead of NaN.
+    ``fallback`` (static, general arms only): False solves the IK from the nearest corner's
+    joint angles alone (1 solve instead of 25; NaN and FLAG_UNREACHABLE where that start does
+    not converge, else the same result).
     """
     tip = jnp.asarray(tip, table.robot.dtype)
     cells = [_axis_cell(c, tip[k]) for k, c in enumerate((table.x, table.y, table.z))]
@@ -598,7 +616,9 @@ def query(table: LookupTable, tip: jax.Array, clamp: bool = False) -> LookupResu
     measure = jnp.sum(jnp.where(takes_part, weight * w_c, 0.0))
     branch_switch = jnp.zeros((), bool)
     if table.general:
-        q, ik_ok, branch_switch = _general_ik(table, tip, psi, ix, iy, iz, weight, unreachable)
+        q, ik_ok, branch_switch = _general_ik(
+            table, tip, psi, ix, iy, iz, weight, unreachable, fallback
+        )
     else:
         q, ik_ok = arm_angle_ik(table.robot, tip, jnp.where(unreachable, 0.0, psi))
     unreachable = unreachable | ~ik_ok
@@ -619,26 +639,33 @@ def query(table: LookupTable, tip: jax.Array, clamp: bool = False) -> LookupResu
     )
 
 
-def _general_ik(table: LookupTable, tip, psi, ix, iy, iz, weight, unreachable):
+def _general_ik(table: LookupTable, tip, psi, ix, iy, iz, weight, unreachable, fallback=True):
     """(q (N,), converged (), switched ()) of a general arm at (tip (3,) m, psi () rad): the
     numerical IK from the stored best joint angles of the 8 corners (ix, iy, iz (8,), trilinear
     weights (8,)) and from the fresh seeds of :func:`racjax.ik.general.seeds`, all solved
     (vmapped); the converged solution of the heaviest corner's start is taken, else (none
     converged) the converged seed solution nearest to the heaviest corner's joint angles.
-    ``switched``: the result is not the continuation of the heaviest corner's solution."""
+    ``switched``: the result is not the continuation of the heaviest corner's solution.
+    ``fallback`` False: the heaviest corner's start alone."""
     robot = table.robot
     active, _ = gik._structure(robot)
     idx = jnp.asarray(active)
     corners = table.best_joint_angles[ix, iy, iz][:, idx]  # (8, 4), NaN where unreachable
     have = jnp.all(jnp.isfinite(corners), axis=-1)
+    target = jnp.where(unreachable, 0.0, psi)
+    nearest = jnp.argmax(weight)
+    if not fallback:
+        qa, ok = gik.solve(
+            robot, tip, target, jnp.where(have[nearest], corners[nearest], 0.0), GENERAL_STEPS
+        )
+        ok = ok & have[nearest] & jnp.all(jnp.isfinite(qa))
+        return gik.with_active(robot, jnp.where(ok, qa, 0.0)), ok, jnp.zeros((), bool)
     fresh = gik.seeds(robot)
     starts = jnp.concatenate([jnp.where(have[:, None], corners, 0.0), fresh])
-    target = jnp.where(unreachable, 0.0, psi)
     qa, ok = jax.vmap(lambda s: gik.solve(robot, tip, target, s, GENERAL_STEPS))(starts)
     ok = ok & jnp.all(jnp.isfinite(qa), axis=-1)
     n = corners.shape[0]
     ok_c = ok[:n] & have
-    nearest = jnp.argmax(weight)
     # corners by weight (heaviest first; ties by index), then seeds by distance to the nearest
     rank_c = jnp.where(ok_c, -weight, jnp.inf)
     prismatic = jnp.asarray([robot.prismatic[i] for i in active])
@@ -657,6 +684,8 @@ def _query_jit(table: LookupTable, tip: jax.Array, clamp: bool = False) -> Looku
     return query(table, tip, clamp)
 
 
-@partial(jax.jit, static_argnames=("clamp",))
-def _query_batch(table: LookupTable, tips: jax.Array, clamp: bool = False) -> LookupResult:
-    return jax.vmap(lambda t: query(table, t, clamp))(tips)
+@partial(jax.jit, static_argnames=("clamp", "fallback"))
+def _query_batch(
+    table: LookupTable, tips: jax.Array, clamp: bool = False, fallback: bool = True
+) -> LookupResult:
+    return jax.vmap(lambda t: query(table, t, clamp, fallback))(tips)
