@@ -18,7 +18,7 @@ import pytest
 import scipy.linalg as sla
 
 import racjax
-from racjax.batch.grid import _generic_chunk
+from racjax.batch.grid import generic_chunk
 from racjax.rac.modal import partition
 from racjax.util import smallmat
 
@@ -275,10 +275,10 @@ def test_primitive_scan_sees_lapack():
 
 
 def test_generic_grid_chunk_has_no_lapack_call(paper):
-    _assert_no_linalg(lambda t, p: _generic_chunk(paper, t, p), jnp.zeros((2, 3)), jnp.zeros(3))
+    _assert_no_linalg(lambda t, p: generic_chunk(paper, t, p), jnp.zeros((2, 3)), jnp.zeros(3))
     r32 = paper.astype(jnp.float32)
     _assert_no_linalg(
-        lambda t, p: _generic_chunk(r32, t, p),
+        lambda t, p: generic_chunk(r32, t, p),
         jnp.zeros((2, 3), jnp.float32),
         jnp.zeros(3, jnp.float32),
     )

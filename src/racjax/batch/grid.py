@@ -74,7 +74,9 @@ def evaluate(robot: Robot, tip: jax.Array, psi: jax.Array):
 
 
 @jax.jit
-def _generic_chunk(robot: Robot, tips: jax.Array, arm_angles: jax.Array):
+def generic_chunk(robot: Robot, tips: jax.Array, arm_angles: jax.Array):
+    """The generic route on one chunk: (w (T, K, m) m/N, omega (T, K, m) rad/s, valid (T, K))
+    for tips (T, 3) m times arm angles (K,) rad, by :func:`evaluate` (NaN where invalid)."""
     per_angle = jax.vmap(evaluate, in_axes=(None, None, 0))
     return jax.vmap(per_angle, in_axes=(None, 0, None))(robot, tips, arm_angles)
 
@@ -150,7 +152,7 @@ def measure_chunks(
         call = lambda block: tuple(general_chunk(robot, block, psi_j))[:3]
     else:
         psi_j = jnp.asarray(psi, dtype)
-        call = lambda block: _generic_chunk(robot, block, psi_j)
+        call = lambda block: generic_chunk(robot, block, psi_j)
 
     def dispatch(start: int):
         block = pad_rows(tips[start : start + B], B)

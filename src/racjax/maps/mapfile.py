@@ -335,7 +335,7 @@ def _open_h5(path: str, mode: str) -> h5py.File:
         ) from None
 
 
-def _read_fingerprint(path: str) -> tuple[str, dict, bool]:
+def read_fingerprint(path: str) -> tuple[str, dict, bool]:
     """(fingerprint, job description, complete) of a map file; MapFileError if unreadable."""
     try:
         with _open_h5(path, "r") as f:

@@ -67,11 +67,11 @@ from .mapfile import (  # noqa: F401  (re-exported: the file layout and readers 
     MapFileError,
     MapInUseError,
     MapSlice,
-    _read_fingerprint,
     iter_blocks,
     job_fingerprint,
     map_summary,
     open_map,
+    read_fingerprint,
     read_slice,
     resolve_map_path,
 )
@@ -260,7 +260,7 @@ def run_job(
     log = log or (lambda msg: print(msg, file=sys.stderr))
     out, partial = job.out, job.partial
     if os.path.exists(out) and not overwrite:
-        fp, old, complete = _read_fingerprint(out)
+        fp, old, complete = read_fingerprint(out)
         if fp == job.fingerprint and complete:
             _remove_stale_journal(job)
             return MapReport(
@@ -409,7 +409,7 @@ def _open_journal(
     if os.path.isfile(path):  # an HDF5 partial file of racjax before the journal
         try:
             fp: str | None
-            fp, old, _ = _read_fingerprint(path)  # MapInUseError: an old racjax writes it
+            fp, old, _ = read_fingerprint(path)  # MapInUseError: an old racjax writes it
         except MapInUseError:
             raise
         except MapFileError as exc:

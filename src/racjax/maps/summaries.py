@@ -25,7 +25,7 @@ import numpy as np
 
 from ..batch import general as bg
 from ..batch.fast_kernel import fast_chunk
-from ..batch.grid import GridResult, _generic_chunk, measure_on_grid, resolve_method
+from ..batch.grid import GridResult, generic_chunk, measure_on_grid, resolve_method
 from ..ik.arm_angle import arm_angle_ik
 from ..model.robot import Robot
 from ..rac.modal import modal_analysis
@@ -245,7 +245,7 @@ def _summarise_tile(
     if route == "fast":
         w, om, ok = fast_chunk(robot, tips, cos_psi, sin_psi)
     else:
-        w, om, ok = _generic_chunk(robot, tips, arm_angles.astype(robot.dtype))
+        w, om, ok = generic_chunk(robot, tips, arm_angles.astype(robot.dtype))
     return reduce_arm_angles(robot, tips, arm_angles, w, om, ok), (w if store_all else None)
 
 
