@@ -51,6 +51,14 @@ def _tip(robot, d, f):
     return s + (lo + f * (hi - lo)) * d / np.linalg.norm(d)
 
 
+def _off_vertical(d) -> bool:
+    """d at least 1e-3 rad away from the vertical: there the arm angle's reference direction
+    (world -z, documented fallback +y within 1e-6 rad) makes psi ill-conditioned, ~eps / angle
+    (d = (0, 1e-6, 1) loses 1.7e-9 rad in psi and 2.3e-11 m in the tip on the round trip)."""
+    d = np.asarray(d, float)
+    return np.linalg.norm(np.cross(d, [0.0, 0.0, 1.0])) > 1e-3 * np.linalg.norm(d)
+
+
 def _wrap(x):
     return (x + np.pi) % (2 * np.pi) - np.pi
 
@@ -59,7 +67,7 @@ def _wrap(x):
 @given(d=direction, f=fraction, psi=angle)
 def test_ik_round_trip(paper, d, f, psi):
     """arm_angle_ik then tip_position and arm_angle_of give back the tip and the arm angle."""
-    assume(np.linalg.norm(d) > 1e-3)
+    assume(np.linalg.norm(d) > 1e-3 and _off_vertical(d))
     tip = _tip(paper, d, f)
     q, ok, tip_back, psi_back = (np.asarray(x) for x in _round_trip(paper, tip, psi))
     assert ok and np.isfinite(q).all()
@@ -75,7 +83,7 @@ def test_ik_round_trip(paper, d, f, psi):
 @given(d=direction, f=fraction, psi=angle)
 def test_ik_round_trip_m2(base2, d, f, psi):
     """The same on the paper arm on a 2-joint flexible base (non-zero passive equilibrium)."""
-    assume(np.linalg.norm(d) > 1e-3)
+    assume(np.linalg.norm(d) > 1e-3 and _off_vertical(d))
     tip = _tip(base2, d, f)
     _, ok, tip_back, psi_back = (np.asarray(x) for x in _round_trip(base2, tip, psi))
     assert ok
