@@ -69,6 +69,25 @@ class ChunkSummary(NamedTuple):
     reachable: Arrays
 
 
+def _at(x: jax.Array, i: jax.Array) -> jax.Array:
+    """x[t, i[t]] for x (T, K) or (T, K, ...) and indices i (T,)."""
+    idx = i.reshape(i.shape + (1,) * (x.ndim - 1))
+    return jnp.take_along_axis(x, idx, axis=1)[:, 0]
+
+
+def _best_and_worst(measure: jax.Array, valid: jax.Array):
+    """The map's best / worst rule on (T, K) samples: the highest / lowest mode-0 measure over
+    the valid angles, first on ties. measure (T, K, m), valid (T, K) -> (ib (T,), iw (T,),
+    reachable (T,) bool: some angle valid)."""
+    w0 = measure[..., 0]
+    ok = valid & ~jnp.isnan(w0)
+    best_score = jnp.where(ok, w0, -jnp.inf)
+    ib = jnp.argmax(best_score, axis=1)  # first maximum, as numpy
+    iw = jnp.argmin(jnp.where(ok, w0, jnp.inf), axis=1)
+    reachable = _at(best_score, ib) > -jnp.inf  # argmax lands on a valid angle when one exists
+    return ib, iw, reachable
+
+
 def reduce_arm_angles(
     robot: Robot,
     tips: jax.Array,
@@ -82,17 +101,8 @@ def reduce_arm_angles(
     Args: tips (T, 3) m; arm_angles (K,) rad; measure, omega (T, K, m); valid (T, K) bool.
     Returns a :class:`ChunkSummary` of jax arrays (fields and shapes as documented there).
     """
+    ib, iw, reachable = _best_and_worst(measure, valid)
     w0 = measure[..., 0]
-    ok = valid & ~jnp.isnan(w0)
-    best_score = jnp.where(ok, w0, -jnp.inf)
-    ib = jnp.argmax(best_score, axis=1)  # first maximum, as numpy
-    iw = jnp.argmin(jnp.where(ok, w0, jnp.inf), axis=1)
-
-    def at(x, i):  # x[t, i[t]] for (T, K) or (T, K, m) x
-        idx = i.reshape(i.shape + (1,) * (x.ndim - 1))
-        return jnp.take_along_axis(x, idx, axis=1)[:, 0]
-
-    reachable = at(best_score, ib) > -jnp.inf  # argmax lands on a valid angle when one exists
     nan = jnp.asarray(jnp.nan, measure.dtype)
     psi_best = jnp.where(reachable, arm_angles[ib], jnp.nan)
     q, _ = jax.vmap(arm_angle_ik, in_axes=(None, 0, 0))(
@@ -100,11 +110,11 @@ def reduce_arm_angles(
     )
     return ChunkSummary(
         best_arm_angle=psi_best,
-        best_measure=jnp.where(reachable, at(w0, ib), nan),
+        best_measure=jnp.where(reachable, _at(w0, ib), nan),
         worst_arm_angle=jnp.where(reachable, arm_angles[iw], jnp.nan),
-        worst_measure=jnp.where(reachable, at(w0, iw), nan),
+        worst_measure=jnp.where(reachable, _at(w0, iw), nan),
         best_joint_angles=jnp.where(reachable[:, None], q, jnp.nan),
-        best_natural_frequency=jnp.where(reachable[:, None], at(omega, ib), nan),
+        best_natural_frequency=jnp.where(reachable[:, None], _at(omega, ib), nan),
         reachable=reachable.astype(jnp.uint8),
     )
 
@@ -118,10 +128,7 @@ def _reduce_general_jit(robot, tips, arm_angles, measure, omega, valid):
     or --refine): the best configuration and branch from the general route's branch tables at
     the best arm angle (the tables are deterministic, so this is the sweep's own q)."""
     T = tips.shape[0]
-    w0 = measure[..., 0]
-    ok = valid & ~jnp.isnan(w0)
-    ib = jnp.argmax(jnp.where(ok, w0, -jnp.inf), axis=1)
-    reachable = jnp.take_along_axis(ok, ib[:, None], axis=1)[:, 0]
+    ib, _, reachable = _best_and_worst(measure, valid)
     psi = jnp.where(reachable, arm_angles[ib], 0.0).astype(robot.dtype)
     q, branch = bg.q_at(robot, bg.tables(robot, tips), psi)
     ev = bg.Evaluation(
@@ -166,28 +173,19 @@ def reduce_general(
     :func:`racjax.batch.general.grid_chunk`'s (T, K) evaluation (the best branch per (tip,
     psi), with its q and branch index), so the best configuration is ``ev.q`` at the best angle,
     no second IK. Same best/worst rule: highest/lowest mode-0 measure, first on ties."""
+    ib, iw, reachable = _best_and_worst(ev.measure, ev.valid)
     w0 = ev.measure[..., 0]
-    ok = ev.valid & ~jnp.isnan(w0)
-    best_score = jnp.where(ok, w0, -jnp.inf)
-    ib = jnp.argmax(best_score, axis=1)
-    iw = jnp.argmin(jnp.where(ok, w0, jnp.inf), axis=1)
-
-    def at(x, i):
-        idx = i.reshape(i.shape + (1,) * (x.ndim - 1))
-        return jnp.take_along_axis(x, idx, axis=1)[:, 0]
-
-    reachable = at(best_score, ib) > -jnp.inf
     dtype = ev.measure.dtype
     nan = jnp.asarray(jnp.nan, dtype)
     return GeneralChunkSummary(
         best_arm_angle=jnp.where(reachable, arm_angles[ib], jnp.nan),
-        best_measure=jnp.where(reachable, at(w0, ib), nan),
+        best_measure=jnp.where(reachable, _at(w0, ib), nan),
         worst_arm_angle=jnp.where(reachable, arm_angles[iw], jnp.nan),
-        worst_measure=jnp.where(reachable, at(w0, iw), nan),
-        best_joint_angles=jnp.where(reachable[:, None], at(ev.q, ib), nan),
-        best_natural_frequency=jnp.where(reachable[:, None], at(ev.omega, ib), nan),
+        worst_measure=jnp.where(reachable, _at(w0, iw), nan),
+        best_joint_angles=jnp.where(reachable[:, None], _at(ev.q, ib), nan),
+        best_natural_frequency=jnp.where(reachable[:, None], _at(ev.omega, ib), nan),
         reachable=reachable.astype(jnp.uint8),
-        best_branch=jnp.where(reachable, at(ev.branch, ib).astype(dtype), nan),
+        best_branch=jnp.where(reachable, _at(ev.branch, ib).astype(dtype), nan),
     )
 
 
