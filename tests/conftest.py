@@ -33,6 +33,22 @@ jax.config.update("jax_enable_x64", True)
 QUICK_TIER_XLA_FLAG = "--xla_backend_optimization_level=0"
 
 
+#: most pytest-xdist workers of ``-n auto`` (pyproject addopts): each worker holds its own
+#: compiled programs and fixtures (~1-2 GB), and past a few workers compilation of the shared
+#: fixtures repeated per worker outweighs the gain
+MAX_TEST_WORKERS = 4
+
+
+def pytest_xdist_auto_num_workers(config):
+    """``-n auto``: one worker per CPU this process may use, at most MAX_TEST_WORKERS; none
+    (everything in this process) on one CPU."""
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cpus = os.cpu_count() or 1
+    return 0 if cpus < 2 else min(cpus, MAX_TEST_WORKERS)
+
+
 def pytest_configure(config):
     config.addinivalue_line("markers", "slow: oracle-heavy sweeps (run with -m slow)")
     # The quick tier (the default mark expression, 'not slow') spends most of its time

@@ -109,10 +109,21 @@ def accuracy_case(paper, ref_fns):
     return tips, res, refs, type(all_res)(*(x[-2:] for x in all_res))
 
 
-def test_reported_arm_angles_are_in_zero_two_pi(accuracy_case, paper, segment):
+@pytest.fixture(scope="module")
+def paper_case(paper):
+    """The quick tier's batch: the paper's tip, its segment and two unreachable tips (no
+    reference sweep; the golden-reference comparison of 128 tips is ``-m slow``)."""
+    tips = np.concatenate([[PAPER_TIP], SEGMENT, UNREACHABLE])
+    res = racjax.best_arm_angle(paper, tips)
+    n = len(tips) - len(UNREACHABLE)
+    split = lambda sl: type(res)(*(x[sl] for x in res))
+    return tips[:n], split(slice(0, n)), split(slice(n, None))
+
+
+def test_reported_arm_angles_are_in_zero_two_pi(paper_case, paper, segment):
     """Every arm-angle field in [0, 2 pi) (the one convention), NaN only where documented:
     second_* where there is no second peak, all fields of an invalid (unreachable) tip."""
-    _, res, _, unreachable = accuracy_case
+    _, res, unreachable = paper_case
     limited = racjax.best_arm_angle(paper, segment, limits="human")
     for r in (res, limited):
         for name in ("arm_angle", "second_arm_angle", "worst_arm_angle", "best_feasible_arm_angle"):
@@ -124,6 +135,7 @@ def test_reported_arm_angles_are_in_zero_two_pi(accuracy_case, paper, segment):
     assert np.all(np.isnan(unreachable.arm_angle)) and not unreachable.valid.any()
 
 
+@pytest.mark.slow
 def test_best_matches_dense_golden_reference(accuracy_case):
     tips, res, refs, _ = accuracy_case
     assert len(tips) >= 100
@@ -143,6 +155,7 @@ def test_best_matches_dense_golden_reference(accuracy_case):
     assert n_checked >= 100
 
 
+@pytest.mark.slow
 def test_batching_of_the_refinement_does_not_change_results(paper, accuracy_case, monkeypatch):
     """One refinement slot and one main-pass step send most candidates through the flattened
     second pass: the same iteration, so the same results (to rounding)."""
@@ -173,6 +186,7 @@ def prominence(vals, p1, p2):
     return min(vals[i1], vals[i2]) - max(arc1, arc2)
 
 
+@pytest.mark.slow
 def test_second_peak_and_worst_match_reference(accuracy_case, ref_fns):
     tips, res, refs, _ = accuracy_case
     psi = -np.pi + 2 * np.pi / DENSE * np.arange(DENSE)
@@ -200,6 +214,7 @@ def test_second_peak_and_worst_match_reference(accuracy_case, ref_fns):
     assert n_second >= 30  # most tips have the paper's two robustness peaks
 
 
+@pytest.mark.slow
 def test_configuration_and_gradient_at_best(paper, accuracy_case, ref_fns):
     tips, res, _, _ = accuracy_case
     fk = jax.jit(jax.vmap(lambda q: racjax.tip_position(paper, q)))
@@ -249,8 +264,8 @@ def test_derivatives_match_jax_grad_hessian_and_fd(paper, ref_fns):
             assert np.isclose((gp - 2 * g[i, j] + gm) / e**2, t[i, j], rtol=1e-3, atol=1e-6)
 
 
-def test_paper_tip_fig3(accuracy_case):
-    tips, res, _, _ = accuracy_case
+def test_paper_tip_fig3(paper_case):
+    tips, res, _ = paper_case
     i = int(np.flatnonzero(np.all(tips == PAPER_TIP, axis=1))[0])
     theta4 = np.mod(res.q[i, 3] + np.pi, 2 * np.pi)  # paper branch: canonical + pi
     assert abs(theta4 - 3.547) < 2e-3
@@ -259,8 +274,8 @@ def test_paper_tip_fig3(accuracy_case):
     assert abs(res.worst_measure[i] + 0.1477) < 1e-4
 
 
-def test_unreachable_tips_and_errors(paper, arm7, accuracy_case):
-    res = accuracy_case[3]
+def test_unreachable_tips_and_errors(paper, arm7, paper_case):
+    res = paper_case[2]
     assert not res.valid.any() and np.isnan(res.arm_angle).all() and np.isnan(res.q).all()
     assert not res.best_feasible_valid.any()
     with pytest.raises(ValueError, match="arm-angle IK"):
@@ -433,6 +448,7 @@ def test_two_passive_joints_against_a_dense_generic_sweep(base2, kind):
         )
 
 
+@pytest.mark.slow
 def test_float32_converges_at_its_own_resolution(paper, accuracy_case):
     """float32: the step tolerance follows the precision (sqrt(eps)), so the refinement ends
     in a few steps instead of running to max_iter on rounding noise; results close to float64."""
