@@ -138,6 +138,7 @@ def test_robot_command_paper(capsys):
     assert "chain from 'world' to 'tip': 5 joints, 1 passive" in out
     assert "arm-angle structure: shoulder shoulder_x, shoulder_y, shoulder_rot, elbow elbow" in out
     assert "route fast kernel: yes" in out and "locked: none" in out
+    assert "route general arm-angle (numerical IK): yes" in out
 
 
 def test_robot_command_json_tree(tmp_path, capsys):
@@ -155,6 +156,8 @@ def test_robot_command_json_tree(tmp_path, capsys):
     assert report["joints"][0]["body_mass"] == 7.0 and report["chain_mass"] == 8.0
     assert report["joints"][0]["lower"] is None  # continuous: unlimited
     assert report["routes"]["fast"]["applies"] is False
+    general = report["routes"]["general"]
+    assert general["applies"] is False and "1 active joints" in general["reason"]
 
 
 @pytest.mark.parametrize(

@@ -4,7 +4,8 @@ Prints the chain (joint, type, axis, limits, passive parameters), each chain bod
 the links lumped into it, the total mass on the chain and on the fixed side, the locked
 joints with their values, whether a shoulder-elbow (arm-angle) structure was found and if not
 why, and which evaluation routes apply: the fused fast kernel, the generic arm-angle route,
-the projected-gradient resolver. ``--json`` prints the same as one JSON object.
+the general (numerical IK) arm-angle route, the projected-gradient resolver. ``--json`` prints
+the same as one JSON object.
 """
 
 from __future__ import annotations
@@ -60,7 +61,7 @@ def describe(args: argparse.Namespace) -> dict:
     """The report as a JSON-able dict (CliError on bad input)."""
     from importlib import resources
 
-    from ..model.structure import find_arm_structure
+    from ..model.structure import find_arm_structure, find_general_arm
     from ..model.tree import read_robot_file
     from ..model.urdf import paper_config, reduce_urdf
     from .map import load_robot, parse_lock, parse_passive
@@ -131,12 +132,17 @@ def describe(args: argparse.Namespace) -> dict:
             "joints": [robot.joint_names[i] for i in found],
         }
     fast = fast_path_reason(robot)
+    general = find_general_arm(robot)
     n_active = len(robot.active_index)
     routes = {
         "fast": {"applies": fast is None, "reason": fast},
         "generic": {
             "applies": not isinstance(found, str),
             "reason": None if not isinstance(found, str) else "no arm-angle IK: " + found,
+        },
+        "general": {
+            "applies": not isinstance(general, str),
+            "reason": general if isinstance(general, str) else None,
         },
         "projected_gradient": {
             "applies": n_active >= 4,
@@ -209,6 +215,7 @@ def _text(report: dict) -> str:
     names = {
         "fast": "fast kernel",
         "generic": "generic arm-angle",
+        "general": "general arm-angle (numerical IK)",
         "projected_gradient": "projected-gradient",
     }
     for key, route in report["routes"].items():

@@ -44,6 +44,7 @@ from tqdm.auto import tqdm
 
 from ..batch.grid import GridResult
 from ..model.robot import Robot
+from ..util.progress import compile_seconds
 from .job import (  # noqa: F401  (re-exported: earlier homes of these names)
     DEFAULT_CHUNK_EVALUATIONS,
     DEFAULT_STARTS,
@@ -512,8 +513,12 @@ def _store_tile(journal: Journal, assembler: Assembler, k: int, fetch: TileFetch
 
 class _Progress:
     """The tqdm bar of a job: "racjax map (compiling)" until the first tile is committed (its
-    time is mostly XLA compilation), then the rate of evaluation alone: the bar's clock and
-    count restart after the first tile, so rate and ETA exclude compilation."""
+    time is mostly XLA compilation), then the rate of evaluation alone. Where this process
+    compiled (a one-process job), the seconds JAX spent compiling are measured
+    (:func:`racjax.util.progress.compile_seconds`) and the bar's clock is moved forward by
+    them, so the first tile's evaluation counts in the rate and a one-tile job ends with a rate
+    too. Where the compilation happened elsewhere (Dask workers), the clock and count restart
+    after the first tile, so rate and ETA exclude it."""
 
     def __init__(self, total: int, initial: int, enabled: bool):
         self.bar = tqdm(
@@ -528,6 +533,7 @@ class _Progress:
             smoothing=0,
         )
         self.first = True
+        self.compile0 = compile_seconds()
 
     def __enter__(self) -> _Progress:
         return self
@@ -540,8 +546,15 @@ class _Progress:
             self.bar.update(n)
             return
         self.first = False
+        compiled = compile_seconds() - self.compile0
+        now = self.bar._time()
+        if compiled > 0:  # compiled here: the first tile's own time stays in the rate
+            self.bar.start_t = min(self.bar.start_t + compiled, now - 1e-9)
+            self.bar.set_description("racjax map")
+            self.bar.update(n)
+            return
         self.bar.n += n
         self.bar.initial = self.bar.n  # rate = (n - initial) / (time since start_t)
-        self.bar.start_t = self.bar.last_print_t = self.bar._time()
+        self.bar.start_t = self.bar.last_print_t = now
         self.bar.last_print_n = self.bar.n
         self.bar.set_description("racjax map")
