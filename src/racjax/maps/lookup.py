@@ -141,6 +141,12 @@ class LookupResult(NamedTuple):
     valid: jax.Array
 
 
+#: the arrays a lookup table is built from (map file variables, NPZ keys)
+_REQUIRED = ("x", "y", "z", "best_arm_angle", "best_measure", "reachable")
+#: stored when the map has them: the second peak, the general route's q and branch
+_OPTIONAL = ("second_arm_angle", "second_measure", "best_joint_angles", "best_branch")
+
+
 @dataclass(frozen=True)
 class LookupTable:
     """Best arm angle and measure on an (x, y, z) grid, with the robot (a pytree).
@@ -339,35 +345,16 @@ class LookupTable:
         except (OSError, ValueError) as exc:
             raise ValueError(f"{path}: cannot open as HDF5 ({exc})") from None
         with f:
-            missing = [
-                n
-                for n in ("x", "y", "z", "best_arm_angle", "best_measure", "reachable")
-                if n not in f
-            ]
+            missing = [n for n in _REQUIRED if n not in f]
             if missing:
                 raise ValueError(f"{path}: not a racjax map (missing {', '.join(missing)})")
             if "complete" in f.attrs and int(f.attrs["complete"]) != 1:
                 raise ValueError(f"{path}: the map is incomplete (its job has not finished)")
-            data = {
-                n: f[n][...] for n in ("x", "y", "z", "best_arm_angle", "best_measure", "reachable")
-            }
-            second = [f[n][...] if n in f else None for n in ("second_arm_angle", "second_measure")]
-            general = [f[n][...] if n in f else None for n in ("best_joint_angles", "best_branch")]
+            data = {n: f[n][...] for n in _REQUIRED + _OPTIONAL if n in f}
             attrs = {k: _text(v) for k, v in f.attrs.items()}
         if robot is None:
             robot = _robot_from_attrs(attrs, path)
-        return cls.from_arrays(
-            robot,
-            data["x"],
-            data["y"],
-            data["z"],
-            data["best_arm_angle"],
-            data["best_measure"],
-            data["reachable"] == 1,
-            switch_threshold,
-            *second,
-            *general,
-        )
+        return cls._from_stored(robot, data, switch_threshold)
 
     @classmethod
     def from_npz(cls, path: str | os.PathLike, robot: Robot | None = None) -> LookupTable:
@@ -392,6 +379,14 @@ class LookupTable:
             attrs = {k: str(data[k]) for k in keys if k in data}
             attrs["gravity"] = json.dumps(np.asarray(data["gravity"]).tolist())
             robot = _robot_from_attrs(attrs, path)
+        return cls._from_stored(robot, data, float(data["switch_threshold"]))
+
+    @classmethod
+    def _from_stored(
+        cls, robot: Robot, data: dict[str, np.ndarray], switch_threshold: float
+    ) -> LookupTable:
+        """:meth:`from_arrays` on the arrays read from a map file or an NPZ table (the
+        :data:`_REQUIRED` names, and whichever of :data:`_OPTIONAL` the file has)."""
         return cls.from_arrays(
             robot,
             data["x"],
@@ -400,11 +395,8 @@ class LookupTable:
             data["best_arm_angle"],
             data["best_measure"],
             data["reachable"] == 1,
-            float(data["switch_threshold"]),
-            data.get("second_arm_angle"),
-            data.get("second_measure"),
-            data.get("best_joint_angles"),
-            data.get("best_branch"),
+            switch_threshold,
+            *(data.get(n) for n in _OPTIONAL),
         )
 
     def to_npz(self, path: str | os.PathLike) -> None:
