@@ -373,7 +373,16 @@ def fig10_stability_margin(res: dict):
     axw.set_ylabel("RAC measure w₁ (m/N)", color="tab:green")
     h1, l1 = ax1.get_legend_handles_labels()
     h2, l2 = axw.get_legend_handles_labels()
-    ax1.legend(h1 + h2, l1 + l2, fontsize=8, loc="lower center", framealpha=0.9)
+    # below the panel: inside it, any corner hides the measure's curve at some tip
+    ax1.legend(
+        h1 + h2,
+        l1 + l2,
+        fontsize=8,
+        loc="upper center",
+        bbox_to_anchor=(0.5, -0.13),
+        ncol=2,
+        frameon=False,
+    )
     ax1.set_title("stability in the (θ4, α) plane")
     sc = ax2.scatter(
         mg["measure"], mg["margin"], c=mg["theta4"], cmap="twilight", s=14, vmin=0, vmax=2 * np.pi
