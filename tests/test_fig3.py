@@ -1,9 +1,10 @@
 """Regression: the extremes of the paper's Fig. 3 / Fig. 4 for r_d = [0.2, 0.4, -0.2].
 
-Expected values are those of ../shared/reference-model.md (an independent computation of the
-paper's example): best / worst paper-theta4 3.55 / 6.26 rad (paper: 3.58 / 6.22), w_best
--2.6e-4, w_worst -0.148 m/N, base-mode omega ~297 / ~313 rad/s. The paper's theta4 is on the
-other shoulder branch: paper theta4 = canonical theta4 + pi (mod 2 pi).
+Expected values come from an independent closed-form computation of the paper's example (the
+reference model of the paper robot written out in docs/theory.md, evaluated outside racjax):
+best / worst paper-theta4 3.55 / 6.26 rad (paper: 3.58 / 6.22), w_best -2.6e-4, w_worst
+-0.148 m/N, base-mode omega ~297 / ~313 rad/s. The paper's theta4 is on the other shoulder
+branch: paper theta4 = canonical theta4 + pi (mod 2 pi).
 """
 
 import jax

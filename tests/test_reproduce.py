@@ -1,6 +1,7 @@
 """`racjax reproduce` end to end (reduced setting) and the paper's qualitative claims.
 
-Expected values come from ../shared/reference-model.md (an independent computation): best
+Expected values come from an independent closed-form computation of the paper robot's
+reference model (docs/theory.md), evaluated outside racjax: best
 theta4 3.547 / worst 6.273 on the paper's branch, w_best -2.6e-4, w_worst -0.148, omega ~297 /
 ~313 rad/s, best stable / worst unstable under eq. 24, the elbow-out -> elbow-in switch of the
 best configuration between r_d7 and r_d8 where theta5 crosses pi/2.
