@@ -87,6 +87,23 @@ CASES = {
         {"panda_finger_joint1": 0.02},
         None,
     ),
+    # dual-arm torso: a passive first shoulder joint, one wrist joint and a prismatic finger
+    # locked at a value (the other arm, the head and the grippers lumped into the torso)
+    "baxter": (
+        "baxter_description/urdf/baxter.urdf",
+        "left_gripper",
+        {"left_s0": (3.0e4, 6.0)},
+        {"left_w1": 0.3, "l_gripper_l_finger_joint": 0.01},
+        None,
+    ),
+    # six-joint arm with continuous joints (no limits), the first one passive
+    "kinova": (
+        "kinova_description/robots/kinova.urdf",
+        "j2s6s200_end_effector",
+        {"j2s6s200_joint_1": (2.0e4, 4.0)},
+        None,
+        None,
+    ),
     "ur5": (
         "ur_description/urdf/ur5_robot.urdf",
         "ee_link",
