@@ -146,3 +146,49 @@ def test_closed_form_jacobian_equals_forward_mode():
     r_ref = jax.vmap(lambda x, p: gik.residual(robot, x, tip, p))(qa, psi)
     np.testing.assert_allclose(np.asarray(r), np.asarray(r_ref), atol=1e-14)
     np.testing.assert_allclose(np.asarray(J), np.asarray(ad(qa, psi)), rtol=1e-10, atol=1e-12)
+
+
+@needs_data
+@pytest.mark.slow  # 30 s of compilation (three gradients through the IK)
+def test_design_gradient_through_the_implicit_ik_against_re_solved_differences():
+    """design.general_arm_objective differentiates the numerical IK's solution by the
+    implicit function theorem: its gradient equals central differences in which the IK is
+    solved again (Newton from the unperturbed solution) for each perturbed robot; holding the
+    configuration fixed instead misses the leaves that move the solution (the test can fail)."""
+    from racjax.design import general_arm_objective
+
+    robot = talos()
+    qa = np.array([0.3, 0.5, -0.4, -0.9])
+    tip = jnp.asarray(tip_of(robot, qa))
+    psi = gik.arm_angle_of(robot, gik.with_active(robot, jnp.asarray(qa)))
+    grad = jax.jit(jax.grad(lambda r: general_arm_objective(r, tip, psi, jnp.asarray(qa))))(robot)
+    held = jax.jit(
+        jax.grad(lambda r: racjax.rac_measure(r, gik.with_active(r, jnp.asarray(qa)))[0])
+    )(robot)
+
+    @jax.jit
+    def re_solved(r):
+        q, ok = gik.solve(r, tip, psi, jnp.asarray(qa), num_steps=12)
+        return racjax.rac_measure(r, gik.with_active(r, q))[0], ok
+
+    moved = {"origin_xyz", "equilibrium"}
+    for leaf, index, h in [
+        ("link_mass", (5,), 1e-4),
+        ("link_com", (5, 0), 1e-5),
+        ("stiffness", (0,), 10.0),
+        ("origin_xyz", (5, 2), 1e-5),
+        ("equilibrium", (1,), 1e-5),
+    ]:
+        vals = []
+        for d in (h, -h):
+            r = robot.replace(**{leaf: getattr(robot, leaf).at[index].add(d)})
+            w, ok = re_solved(r)
+            assert bool(ok), (leaf, d)
+            vals.append(float(w))
+        fd = (vals[0] - vals[1]) / (2 * h)
+        g = float(np.asarray(getattr(grad, leaf))[index])
+        assert abs(fd) > 1e-9, (leaf, fd)
+        np.testing.assert_allclose(g, fd, rtol=1e-5, err_msg=f"{leaf}{index}")
+        g_held = float(np.asarray(getattr(held, leaf))[index])
+        if leaf in moved:
+            assert abs(g_held - fd) > 1e-3 * abs(fd), (leaf, g_held, fd)

@@ -146,3 +146,42 @@ def test_arm_angle_of_the_general_q_is_the_requested_one(setup):
             if ev.valid[t, k]:
                 got = float(gik.arm_angle_of(robot, ev.q[t, k]))
                 assert abs(np.angle(np.exp(1j * (got - psi[k])))) < 1e-8
+
+
+def test_design_gradient_against_re_optimised_differences():
+    """optimal_measure_grad on a general arm (envelope theorem + the implicit IK) against
+    central differences of best_arm_angle's w* re-optimised (arm angle and branch) for each
+    perturbed robot; the same with the optima passed in (the best branch at those angles)."""
+    robot = talos()
+    tips = np.array([tip_of(robot, q) for q in Q_TIPS[:2]])
+    out = racjax.optimal_measure_grad(robot, tips, reduce="none")
+    best = racjax.best_arm_angle(robot, tips)
+    np.testing.assert_allclose(np.asarray(out.measure), best.measure, rtol=1e-12)
+    given = racjax.optimal_measure_grad(robot, tips, best.arm_angle, reduce="none")
+    np.testing.assert_allclose(np.asarray(given.measure), best.measure, rtol=1e-12)
+    for leaf, index, h in [
+        ("link_mass", (5,), 1e-4),
+        ("origin_xyz", (5, 2), 1e-5),
+        ("equilibrium", (1,), 1e-5),
+        ("stiffness", (0,), 1.0),
+    ]:
+        res = [
+            racjax.best_arm_angle(
+                robot.replace(**{leaf: getattr(robot, leaf).at[index].add(d)}), tips
+            )
+            for d in (h, -h)
+        ]
+        # w* is the envelope of two nearly tied peaks at the first tip (gap 6e-7 m/N, on
+        # different branches): a larger step switches peaks and the difference straddles the kink
+        for r in res:
+            np.testing.assert_array_equal(r.branch, best.branch, err_msg=leaf)
+            assert np.all(np.abs(np.angle(np.exp(1j * (r.arm_angle - best.arm_angle)))) < 1e-2)
+        fd = (res[0].measure - res[1].measure) / (2 * h)
+        for g in (out.grad, given.grad):
+            analytic = np.asarray(getattr(g, leaf))[(slice(None), *index)]
+            assert np.all(np.abs(fd) > 1e-9), (leaf, fd)
+            np.testing.assert_allclose(analytic, fd, rtol=1e-4, err_msg=f"{leaf}{index}")
+    with pytest.raises(ValueError, match="mode 0"):
+        racjax.optimal_measure_grad(robot, tips, mode=1)
+    with pytest.raises(ValueError, match="fused kernel"):
+        racjax.optimal_measure_grad(robot, tips, route="fast")

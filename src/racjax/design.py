@@ -28,6 +28,16 @@ of w at a configuration whose tip moves, not d w*/d p at a fixed tip: do not use
 entries. The fused kernel (``route="fast"``) also assumes massless gimbal links and returns 0
 for their mass and inertia; the default generic route differentiates them exactly.
 
+General arms (four active joints without a spherical shoulder, :mod:`racjax.ik.general`):
+the configuration at (r_d, psi*) is the numerical IK's solution on the best branch, q*(p),
+defined implicitly by F(q, p) = 0 (tip position and arm angle). Its derivative is that of the
+implicit function theorem, dq*/dp = -(dF/dq)^-1 dF/dp, obtained without differentiating the
+solver: w is evaluated after one Newton step from the converged q* with dF/dq held constant
+(:func:`general_arm_objective`), whose value is w(q*) (F = 0 to the solver's tolerance) and
+whose derivative is exactly that. The branch is a discrete choice, locally constant where
+the best branch is not tied with another, so the envelope argument holds across branches
+too.
+
 Measure units: m/N. For robots with several passive joints (m > 1) the objective is the
 measure of one mode, ``mode`` (0 = lowest natural frequency, the paper's priority).
 """
@@ -40,15 +50,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .batch import general as general_batch
 from .batch.chunks import pad_rows
 from .batch.fast_kernel import fast_chunk, fast_path_reason
 from .batch.grid import resolve_method
+from .ik import general as general_ik
 from .ik.arm_angle import angle_difference, arm_angle_ik, wrap_arm_angle
 from .model.robot import Robot
 from .rac.measure import measure_from_modes
 from .rac.modal import modal_analysis
 from .redundancy.resolver import best_arm_angle, refine_arm_angles
 from .redundancy.search import largest, local_maxima, neighbours
+from .util import smallmat
 
 TWO_PI = 2.0 * np.pi
 
@@ -73,6 +86,27 @@ def arm_angle_objective(
     modes = modal_analysis(robot, jnp.where(reachable, q, robot.rest_configuration()))
     w = measure_from_modes(modes)[mode]
     return jnp.where(reachable & ~modes.singular, w, jnp.nan)
+
+
+def general_arm_objective(
+    robot: Robot, tip: jax.Array, psi: jax.Array, q_active: jax.Array, mode: int = 0
+) -> jax.Array:
+    """w_mode at the general arm-angle IK's solution (tip (3,) m, psi () rad) on the branch
+    through ``q_active`` (4,), a converged solution of that IK for this robot's values (e.g.
+    the best branch's, from :func:`racjax.best_arm_angle`): scalar, m/N; NaN where singular.
+
+    Differentiable in ``robot`` as the solution q*(robot) is (implicit function theorem,
+    module docstring): one Newton step from ``q_active`` with the IK Jacobian held constant,
+    solved by an unrolled factorisation of the normal equations (no LAPACK call). Its value is
+    w(q*) to the IK's tolerance; ``q_active`` itself is not differentiated.
+    """
+    q_active = jax.lax.stop_gradient(jnp.asarray(q_active, robot.dtype))
+    r, J = general_ik.residual_and_jacobian(robot, q_active, tip, psi)
+    J = jax.lax.stop_gradient(J)
+    q_a = q_active - smallmat.spd_solve(J.T @ J, J.T @ r)
+    modes = modal_analysis(robot, general_ik.with_active(robot, q_a))
+    w = measure_from_modes(modes)[mode]
+    return jnp.where(~modes.singular, w, jnp.nan)
 
 
 def use_fast(robot: Robot) -> bool:
@@ -256,6 +290,35 @@ _value_and_grad = jax.jit(
 )
 
 
+def _general_value_and_grad_one(robot: Robot, tip, psi, q_active, mode: int):
+    return jax.value_and_grad(lambda r: general_arm_objective(r, tip, psi, q_active, mode))(robot)
+
+
+_general_value_and_grad = jax.jit(
+    jax.vmap(_general_value_and_grad_one, in_axes=(None, 0, 0, 0, None)), static_argnums=(4,)
+)
+
+
+def _general_optimum(robot: Robot, tips: np.ndarray, arm_angles, mode: int):
+    """(psi* (T,), q_active (T, 4)) of a general arm: resolved by :func:`best_arm_angle` (its
+    general route), or the best branch's configuration at the given arm angles."""
+    if mode != 0:
+        raise ValueError(
+            f"robot {robot.name!r} takes the general arm-angle route, which resolves the "
+            "lowest mode's measure (mode 0) only"
+        )
+    active = list(robot.active_index)
+    if arm_angles is None:
+        r = best_arm_angle(robot, tips)
+        return np.asarray(r.arm_angle), np.asarray(r.q)[:, active]
+    psi = np.asarray(arm_angles, dtype=np.float64).reshape(-1)
+    if psi.shape[0] != tips.shape[0]:
+        raise ValueError(f"arm_angles has {psi.shape[0]} entries for {tips.shape[0]} tips")
+    tables = general_batch.tables(robot, jnp.asarray(tips, robot.dtype))
+    q, _ = general_batch.q_at(robot, tables, jnp.asarray(psi, robot.dtype))
+    return psi, np.asarray(q)[:, active]
+
+
 def optimal_measure_grad(
     robot: Robot,
     tips,
@@ -271,10 +334,15 @@ def optimal_measure_grad(
     """Gradient of the optimal measure w*(tip; robot) with respect to the robot pytree.
 
     Envelope theorem (module docstring): ``jax.grad`` of w(IK(tip, psi*, robot), robot) with the
-    optimum psi* held fixed.
+    optimum psi* held fixed. For a general arm (no spherical shoulder: the general arm-angle
+    route) the IK is the numerical one on the best branch, differentiated by the implicit
+    function theorem (:func:`general_arm_objective`); psi* and the branch come from
+    :func:`racjax.best_arm_angle`, or, when ``arm_angles`` is given, the best branch at those
+    angles (``mode`` 0 only there; ``num_angles``, ``method`` and ``route`` do not apply).
 
     Args:
-        robot: a model with an arm-angle IK; its numeric leaves are the design parameters.
+        robot: a model with an arm-angle IK (analytic or general); its numeric leaves are the
+            design parameters.
         tips: (T, 3) tip positions, m, world frame.
         arm_angles: (T,) optima psi*, rad, if already resolved (they must be interior maxima of
             w over psi for the result to be d w*/d p); by default resolved here by
@@ -303,6 +371,22 @@ def optimal_measure_grad(
         raise ValueError(f"reduce must be 'mean' or 'none', got {reduce!r}")
     _check_mode(robot, mode)
     tips = np.asarray(tips, dtype=np.float64).reshape(-1, 3)
+    if resolve_method(robot, "auto") == "general":
+        if route == "fast":
+            raise ValueError(
+                f"route='fast' needs the fused kernel, which robot {robot.name!r} (a general "
+                "arm without a spherical shoulder) has not; use the default route"
+            )
+        arm_angles, q_active = _general_optimum(robot, tips, arm_angles, mode)
+        w, g = _in_chunks(
+            lambda t, p, qa: _general_value_and_grad(robot, t, p, qa, mode),
+            robot,
+            chunk,
+            tips,
+            arm_angles,
+            q_active,
+        )
+        return _reduced(w, arm_angles, g, reduce, tips.shape[0])
     if arm_angles is None:
         arm_angles = optimal_measure(
             robot, tips, num_angles=num_angles, mode=mode, chunk=chunk, method=method
@@ -314,12 +398,18 @@ def optimal_measure_grad(
     w, g = _in_chunks(
         lambda t, p: _value_and_grad(robot, t, p, mode, fast), robot, chunk, tips, arm_angles
     )
+    return _reduced(w, arm_angles, g, reduce, tips.shape[0])
+
+
+def _reduced(w, arm_angles, g, reduce: str, num_tips: int) -> OptimalMeasureGrad:
+    """The per-tip values and gradients, or their mean over tips (``reduce="mean"``; a
+    ValueError names the unreachable or singular tips)."""
     if reduce == "none":
         return OptimalMeasureGrad(w, jnp.asarray(arm_angles), g)
     bad = np.flatnonzero(~np.isfinite(np.asarray(w)))
     if bad.size:
         raise ValueError(
-            f"tips {bad[:10].tolist()} (of {tips.shape[0]}) are unreachable or "
+            f"tips {bad[:10].tolist()} (of {num_tips}) are unreachable or "
             "singular: no optimal measure to differentiate"
         )
     return OptimalMeasureGrad(

@@ -137,15 +137,6 @@ def residual_and_jacobian(
     return r, jnp.concatenate([J_tip, (g @ J_e)[None]])
 
 
-def _spd_solve(A: jax.Array, b: jax.Array) -> jax.Array:
-    """x with A x = b for a small symmetric positive-definite A (n, n): the unrolled LDL^T of
-    :mod:`racjax.util.smallmat` (no LAPACK)."""
-    n = A.shape[0]
-    L, D = smallmat.ldl(smallmat.rows(A))
-    x = smallmat.ldl_solve(L, D, [[b[i]] for i in range(n)])
-    return jnp.stack([x[i][0] for i in range(n)])
-
-
 def solve(
     robot: Robot, tip: jax.Array, psi: jax.Array, q0: jax.Array, num_steps: int = 12
 ) -> tuple[jax.Array, jax.Array]:
@@ -170,7 +161,7 @@ def solve(
         r, J = f(qa)
         mu = r @ r
         A = J.T @ J + mu * jnp.eye(4, dtype=dtype)
-        dq = -_spd_solve(A, J.T @ r)
+        dq = -smallmat.spd_solve(A, J.T @ r)
         size = jnp.max(jnp.abs(dq))
         dq = dq * jnp.minimum(1.0, MAX_STEP / jnp.where(size > 0, size, 1.0))
         return qa + dq

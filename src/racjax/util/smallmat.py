@@ -101,6 +101,15 @@ def ldl_solve(L, D, B) -> list:
     return X
 
 
+def spd_solve(A: jax.Array, b: jax.Array) -> jax.Array:
+    """x (n,) with A x = b for a small symmetric positive-definite A (n, n) and b (n,): the
+    unrolled :func:`ldl` and :func:`ldl_solve` (no LAPACK call)."""
+    n = A.shape[0]
+    L, D = ldl(rows(A))
+    x = ldl_solve(L, D, [[b[i]] for i in range(n)])
+    return jnp.stack([x[i][0] for i in range(n)])
+
+
 # -- symmetric eigenproblems -------------------------------------------------------------------
 def eigh2(p, r, q):
     """Eigen-decomposition of the symmetric [[p, r], [r, q]] without LAPACK or trigonometry.
