@@ -345,7 +345,11 @@ SLOW_TESTS = {
         "test_near_singular_healthy_not_flagged",
     ),
     "test_distributed.py": ("test_ctrl_c_with_workers_closes_the_local_cluster",),
-    "test_general_arm.py": ("test_branches_solve_the_equations_by_pinocchio",),
+    "test_general_arm.py": (
+        "test_branches_solve_the_equations_by_pinocchio",
+        # 30 s of compilation: three gradients through the IK
+        "test_design_gradient_through_the_implicit_ik_against_re_solved_differences",
+    ),
 }
 
 

@@ -149,7 +149,6 @@ def test_closed_form_jacobian_equals_forward_mode():
 
 
 @needs_data
-@pytest.mark.slow  # 30 s of compilation (three gradients through the IK)
 def test_design_gradient_through_the_implicit_ik_against_re_solved_differences():
     """design.general_arm_objective differentiates the numerical IK's solution by the
     implicit function theorem: its gradient equals central differences in which the IK is

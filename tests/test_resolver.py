@@ -111,8 +111,9 @@ def accuracy_case(paper, ref_fns):
 
 @pytest.fixture(scope="module")
 def paper_case(paper):
-    """The quick tier's batch: the paper's tip, its segment and two unreachable tips (no
-    reference sweep; the golden-reference comparison of 128 tips is ``-m slow``)."""
+    """The quick tier's batch: the paper's tip, its segment and two unreachable tips, without
+    the reference sweep of :func:`accuracy_case` (whose tests are all in the slow tier,
+    tests/conftest.py)."""
     tips = np.concatenate([[PAPER_TIP], SEGMENT, UNREACHABLE])
     res = racjax.best_arm_angle(paper, tips)
     n = len(tips) - len(UNREACHABLE)
@@ -135,7 +136,6 @@ def test_reported_arm_angles_are_in_zero_two_pi(paper_case, paper, segment):
     assert np.all(np.isnan(unreachable.arm_angle)) and not unreachable.valid.any()
 
 
-@pytest.mark.slow
 def test_best_matches_dense_golden_reference(accuracy_case):
     tips, res, refs, _ = accuracy_case
     assert len(tips) >= 100
@@ -155,7 +155,6 @@ def test_best_matches_dense_golden_reference(accuracy_case):
     assert n_checked >= 100
 
 
-@pytest.mark.slow
 def test_batching_of_the_refinement_does_not_change_results(paper, accuracy_case, monkeypatch):
     """One refinement slot and one main-pass step send most candidates through the flattened
     second pass: the same iteration, so the same results (to rounding)."""
@@ -186,7 +185,6 @@ def prominence(vals, p1, p2):
     return min(vals[i1], vals[i2]) - max(arc1, arc2)
 
 
-@pytest.mark.slow
 def test_second_peak_and_worst_match_reference(accuracy_case, ref_fns):
     tips, res, refs, _ = accuracy_case
     psi = -np.pi + 2 * np.pi / DENSE * np.arange(DENSE)
@@ -214,7 +212,6 @@ def test_second_peak_and_worst_match_reference(accuracy_case, ref_fns):
     assert n_second >= 30  # most tips have the paper's two robustness peaks
 
 
-@pytest.mark.slow
 def test_configuration_and_gradient_at_best(paper, accuracy_case, ref_fns):
     tips, res, _, _ = accuracy_case
     fk = jax.jit(jax.vmap(lambda q: racjax.tip_position(paper, q)))
@@ -448,7 +445,6 @@ def test_two_passive_joints_against_a_dense_generic_sweep(base2, kind):
         )
 
 
-@pytest.mark.slow
 def test_float32_converges_at_its_own_resolution(paper, accuracy_case):
     """float32: the step tolerance follows the precision (sqrt(eps)), so the refinement ends
     in a few steps instead of running to max_iter on rounding noise; results close to float64."""
