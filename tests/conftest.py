@@ -332,6 +332,7 @@ SLOW_TESTS = {
     "test_crash.py": ("test_a_second_job_on_the_same_output_is_refused",),
     "test_distributed_faults.py": ("*",),  # kills of Dask workers and clients
     "test_lapack_free.py": (
+        "test_reduced_equals_former_lapack_route[paper]",
         "test_reduced_equals_former_lapack_route[arm7]",
         "test_vmap_grad_check_script_short",
         "test_vmap_grad_has_no_lapack_call[arm7]",
@@ -344,7 +345,12 @@ SLOW_TESTS = {
         "test_not_singular[arm7_undamped]",
         "test_near_singular_healthy_not_flagged",
     ),
-    "test_distributed.py": ("test_ctrl_c_with_workers_closes_the_local_cluster",),
+    "test_distributed.py": (
+        "test_ctrl_c_with_workers_closes_the_local_cluster",
+        "test_a_map_on_two_workers_is_bitwise_the_one_process_map",  # a LocalCluster
+    ),
+    # Pinocchio on a mobile manipulator (the sweep over every robot is slow too)
+    "test_robots.py": ("test_quick_agreement_with_pinocchio",),
     "test_general_arm.py": (
         "test_branches_solve_the_equations_by_pinocchio",
         # 30 s of compilation: three gradients through the IK

@@ -4,8 +4,9 @@ Each case loads a humanoid or mobile-manipulator tree with racjax (chain from a 
 the rest locked and lumped), builds the same reduction with Pinocchio (tests/oracles.py) and
 compares the tip position, M, J, the RAC measures w_i and the natural frequencies omega_i of
 the literal SciPy state space (conftest ``oracle``) at rtol 1e-9, for the default modal route
-and ``method="state_space"``. The quick tier runs TIAGo (prismatic passive torso) at a few
-configurations; the full sweep is ``-m slow``.
+and ``method="state_space"``: TIAGo (prismatic passive torso) at a few configurations and the
+full sweep, both in the slow tier; the quick tier loads TIAGo and TALOS and checks the lift
+and the locks.
 """
 
 import jax
