@@ -244,6 +244,11 @@ def oracle():
     )
 
 
+def perturbed(robot, leaf: str, index: tuple, delta: float):
+    """The robot with ``leaf[index] += delta`` (finite differences of design parameters)."""
+    return robot.replace(**{leaf: getattr(robot, leaf).at[index].add(delta)})
+
+
 # -- map jobs: injected hooks (racjax.maps.runner.Hooks) --------------------------------------
 def stop_hooks(n: int, mode: str = "interrupt"):
     """Hooks that stop a map job before the (n + 1)-th tile it computes in this run: raise

@@ -6,6 +6,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 import pytest
+from conftest import perturbed
 
 import racjax
 from racjax.design import objective_on_pairs, optimal_measure, optimal_measure_grad
@@ -80,19 +81,15 @@ def test_optimum_arm_angles_in_zero_two_pi(paper, optimum):
     )
 
 
-def _perturbed(robot, leaf, index, delta):
-    return robot.replace(**{leaf: getattr(robot, leaf).at[index].add(delta)})
-
-
 def test_envelope_gradient_against_reoptimised_finite_differences(paper, optimum):
     out = optimal_measure_grad(paper, TIPS, optimum.arm_angle)
     np.testing.assert_allclose(float(out.measure), optimum.measure.mean(), rtol=1e-14)
     for leaf, index, h in LEAVES:
         plus = optimal_measure(
-            _perturbed(paper, leaf, index, h), TIPS, method="sweep"
+            perturbed(paper, leaf, index, h), TIPS, method="sweep"
         ).measure.mean()
         minus = optimal_measure(
-            _perturbed(paper, leaf, index, -h), TIPS, method="sweep"
+            perturbed(paper, leaf, index, -h), TIPS, method="sweep"
         ).measure.mean()
         fd = (plus - minus) / (2 * h)
         analytic = float(np.asarray(getattr(out.grad, leaf))[index])
@@ -119,8 +116,8 @@ def test_envelope_gradient_with_two_passive_joints(base2):
         ("stiffness", (1,), 10.0),
         ("equilibrium", (1,), 1e-5),
     ]:
-        plus = optimal_measure(_perturbed(base2, leaf, index, h), tips, method="sweep").measure
-        minus = optimal_measure(_perturbed(base2, leaf, index, -h), tips, method="sweep").measure
+        plus = optimal_measure(perturbed(base2, leaf, index, h), tips, method="sweep").measure
+        minus = optimal_measure(perturbed(base2, leaf, index, -h), tips, method="sweep").measure
         fd = float((plus - minus).mean() / (2 * h))
         analytic = float(np.asarray(getattr(out.grad, leaf))[index])
         assert abs(analytic) > 1e-12, (leaf, analytic)

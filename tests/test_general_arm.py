@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import perturbed
 from oracles import PinChain, example_robot_data
 
 import racjax
@@ -180,8 +181,7 @@ def test_design_gradient_through_the_implicit_ik_against_re_solved_differences()
     ]:
         vals = []
         for d in (h, -h):
-            r = robot.replace(**{leaf: getattr(robot, leaf).at[index].add(d)})
-            w, ok = re_solved(r)
+            w, ok = re_solved(perturbed(robot, leaf, index, d))
             assert bool(ok), (leaf, d)
             vals.append(float(w))
         fd = (vals[0] - vals[1]) / (2 * h)

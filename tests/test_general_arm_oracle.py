@@ -9,6 +9,7 @@ forward kinematics, objective the lowest-frequency mode's measure w_0 by eqs. 8-
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import perturbed
 from scipy.optimize import minimize
 from test_general_arm import literal_arm_angle, needs_data, talos, talos_pin, tip_of
 
@@ -165,12 +166,7 @@ def test_design_gradient_against_re_optimised_differences():
         ("equilibrium", (1,), 1e-5),
         ("stiffness", (0,), 1.0),
     ]:
-        res = [
-            racjax.best_arm_angle(
-                robot.replace(**{leaf: getattr(robot, leaf).at[index].add(d)}), tips
-            )
-            for d in (h, -h)
-        ]
+        res = [racjax.best_arm_angle(perturbed(robot, leaf, index, d), tips) for d in (h, -h)]
         # w* is the envelope of two nearly tied peaks at the first tip (gap 6e-7 m/N, on
         # different branches): a larger step switches peaks and the difference straddles the kink
         for r in res:

@@ -299,9 +299,9 @@ _general_value_and_grad = jax.jit(
 )
 
 
-def _general_optimum(robot: Robot, tips: np.ndarray, arm_angles, mode: int):
+def _general_optimum(robot: Robot, tips: np.ndarray, arm_angles: np.ndarray | None, mode: int):
     """(psi* (T,), q_active (T, 4)) of a general arm: resolved by :func:`best_arm_angle` (its
-    general route), or the best branch's configuration at the given arm angles."""
+    general route), or the best branch's configuration at the given (checked) arm angles."""
     if mode != 0:
         raise ValueError(
             f"robot {robot.name!r} takes the general arm-angle route, which resolves the "
@@ -311,12 +311,9 @@ def _general_optimum(robot: Robot, tips: np.ndarray, arm_angles, mode: int):
     if arm_angles is None:
         r = best_arm_angle(robot, tips)
         return np.asarray(r.arm_angle), np.asarray(r.q)[:, active]
-    psi = np.asarray(arm_angles, dtype=np.float64).reshape(-1)
-    if psi.shape[0] != tips.shape[0]:
-        raise ValueError(f"arm_angles has {psi.shape[0]} entries for {tips.shape[0]} tips")
     tables = general_batch.tables(robot, jnp.asarray(tips, robot.dtype))
-    q, _ = general_batch.q_at(robot, tables, jnp.asarray(psi, robot.dtype))
-    return psi, np.asarray(q)[:, active]
+    q, _ = general_batch.q_at(robot, tables, jnp.asarray(arm_angles, robot.dtype))
+    return arm_angles, np.asarray(q)[:, active]
 
 
 def optimal_measure_grad(
@@ -371,6 +368,12 @@ def optimal_measure_grad(
         raise ValueError(f"reduce must be 'mean' or 'none', got {reduce!r}")
     _check_mode(robot, mode)
     tips = np.asarray(tips, dtype=np.float64).reshape(-1, 3)
+    if arm_angles is not None:
+        arm_angles = np.asarray(arm_angles, dtype=np.float64).reshape(-1)
+        if arm_angles.shape[0] != tips.shape[0]:
+            raise ValueError(
+                f"arm_angles has {arm_angles.shape[0]} entries for {tips.shape[0]} tips"
+            )
     if resolve_method(robot, "auto") == "general":
         if route == "fast":
             raise ValueError(
@@ -388,12 +391,12 @@ def optimal_measure_grad(
         )
         return _reduced(w, arm_angles, g, reduce, tips.shape[0])
     if arm_angles is None:
-        arm_angles = optimal_measure(
-            robot, tips, num_angles=num_angles, mode=mode, chunk=chunk, method=method
-        ).arm_angle
-    arm_angles = np.asarray(arm_angles, dtype=np.float64).reshape(-1)
-    if arm_angles.shape[0] != tips.shape[0]:
-        raise ValueError(f"arm_angles has {arm_angles.shape[0]} entries for {tips.shape[0]} tips")
+        arm_angles = np.asarray(
+            optimal_measure(
+                robot, tips, num_angles=num_angles, mode=mode, chunk=chunk, method=method
+            ).arm_angle,
+            dtype=np.float64,
+        )
     fast = resolve_method(robot, route) == "fast"
     w, g = _in_chunks(
         lambda t, p: _value_and_grad(robot, t, p, mode, fast), robot, chunk, tips, arm_angles
