@@ -360,6 +360,8 @@ SLOW_TESTS = {
         "test_branches_solve_the_equations_by_pinocchio",
         # 30 s of compilation: three gradients through the IK
         "test_design_gradient_through_the_implicit_ik_against_re_solved_differences",
+        # nested forward mode through the general measure: minutes of compilation
+        "test_resolver_stencil_derivatives_equal_nested_jvp_of_the_measure",
     ),
 }
 

@@ -150,6 +150,37 @@ def test_closed_form_jacobian_equals_forward_mode():
 
 
 @needs_data
+def test_resolver_stencil_derivatives_equal_nested_jvp_of_the_measure():
+    """best_arm_angle's general route takes the first three psi-derivatives of the best-branch
+    measure from one evaluation of the 7 stencil points (search.StencilObjective); nested
+    jax.jvp of batch.general.measure_at (the measure's custom derivative rules, the same
+    stencils) must give the same numbers."""
+    from racjax.batch import general as bg
+    from racjax.rac.objectives import Objective
+    from racjax.redundancy import resolver, search
+
+    robot = talos()
+    tips = jnp.asarray(
+        [tip_of(robot, [0.3, 0.5, -0.4, -0.9]), tip_of(robot, [-0.2, 0.8, 0.3, -1.3])]
+    )
+    psi = jnp.asarray([[0.4, 2.0, 4.5], [1.1, 3.3, 5.9]])
+    sign = jnp.asarray([[1.0, -1.0, 1.0]])
+
+    def both(tips, psi):
+        tables = bg.tables(robot, tips)
+        F = resolver._objective_of(Objective(), robot, "general", tables, sign)
+        assert isinstance(F, search.StencilObjective)
+        nested = lambda p: sign * bg.measure_at(robot, tables, p)[0][..., 0]
+        return search.derivatives(F, psi, 3), search.derivatives(nested, psi, 3)
+
+    provided, reference = jax.jit(both)(tips, psi)
+    assert np.all(np.isfinite(np.asarray(reference[3])))
+    for a, b in zip(provided, reference):
+        scale = np.max(np.abs(np.asarray(b)))
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-12 * scale)
+
+
+@needs_data
 def test_design_gradient_through_the_implicit_ik_against_re_solved_differences():
     """design.general_arm_objective differentiates the numerical IK's solution by the
     implicit function theorem: its gradient equals central differences in which the IK is

@@ -150,3 +150,46 @@ def test_a_missing_second_peak_stays_missing():
     assert abs(float(r.x[0, 0])) < 1e-12 and float(r.f[0, 0]) == 1.0
     assert np.isneginf(float(r.f[0, 1])) and float(r.x[0, 1]) == float(centre[0, 1])
     assert not bool(r.converged[0, 1])
+
+
+def test_a_stencil_objective_supplies_its_derivatives_from_one_evaluation():
+    """search.derivatives takes F', F'', F''' from a StencilObjective's rule (not from jax.jvp),
+    evaluating its stencil points once; the refinement on it reaches Brent's maxima."""
+    calls = []
+    step = 1e-3
+    offsets = step * np.arange(-3, 4)
+    weights = (
+        np.array([-1.0, 9.0, -45.0, 0.0, 45.0, -9.0, 1.0]) / 60.0,
+        np.array([2.0, -27.0, 270.0, -490.0, 270.0, -27.0, 2.0]) / 180.0,
+        np.array([1.0, -8.0, 13.0, 0.0, -13.0, 8.0, -1.0]) / 8.0,
+    )
+
+    def points(x):
+        calls.append(x.shape)
+        return jnp.stack([F(x + o) for o in offsets])
+
+    def rule(v, order):
+        return (
+            v[3]
+            if order == 0
+            else jnp.tensordot(jnp.asarray(weights[order - 1]), v, 1) / (step**order)
+        )
+
+    G = search.StencilObjective(F, points, rule)
+    x = jnp.asarray(np.broadcast_to(np.linspace(-3.0, 3.0, 5), (3, 5)))
+    f, g, h, t = search.derivatives(G, x, 3)
+    assert len(calls) == 1  # one evaluation of the 7 points for every order
+    xs = np.asarray(x)
+    a, c, d = A[:, None], C[:, None], D[:, None]
+    np.testing.assert_array_equal(np.asarray(f), np.asarray(F(x)))
+    np.testing.assert_allclose(np.asarray(g), slope_np(np.arange(3)[:, None], xs), atol=1e-11)
+    curvature = -np.cos(xs - a) - 4.0 * c * np.cos(2.0 * xs - d)
+    np.testing.assert_allclose(np.asarray(h), curvature, atol=1e-8)
+    third = np.sin(xs - a) + 8.0 * c * np.sin(2.0 * xs - d)
+    np.testing.assert_allclose(np.asarray(t), third, atol=1e-4)
+    h_, grid, idx, _, fm, f0, fp = _bracket(1.0)
+    r = search.refine_samples(G, fm, f0, fp, jnp.asarray(grid)[idx], h_, xtol=1e-9, num_iter=40)
+    for b in range(3):
+        for j in range(2):
+            centre = grid[int(idx[b, j])]
+            np.testing.assert_allclose(float(r.x[b, j]), brent(b, centre, h_), atol=1e-9)

@@ -283,6 +283,29 @@ _STENCILS = (
 )
 
 
+def _plain_measure(robot: Robot, tables_: BranchTable, psi: jax.Array, in_limits: bool = False):
+    """(w (B, Q, m), omega (B, Q, m)) of the best branch at per-tip arm angles psi (B, Q)."""
+    one = lambda tb, x: evaluate(robot, tb, x, in_limits=in_limits)[:2]
+    return jax.vmap(jax.vmap(one, in_axes=(None, 0)))(tables_, psi)
+
+
+def stencil_measure(robot: Robot, tables_: BranchTable, psi: jax.Array, in_limits: bool = False):
+    """(w, omega), each (7, B, Q, m): the best-branch measure at ``psi + j FD_STEP``, j = -3..3,
+    for per-tip arm angles psi (B, Q) (index 3 is psi itself): the points of the stencils of
+    :func:`stencil_derivative`."""
+    offsets = jnp.asarray(_OFFSETS * FD_STEP, robot.dtype)
+    return jax.vmap(lambda o: _plain_measure(robot, tables_, psi + o, in_limits))(offsets)
+
+
+def stencil_derivative(values: jax.Array, order: int) -> jax.Array:
+    """The ``order``-th psi-derivative (1, 2 or 3; 0: the value) from the 7 stencil values
+    (7, ...) of :func:`stencil_measure` (or of any function of them taken pointwise)."""
+    if order == 0:
+        return values[3]
+    c = jnp.asarray(_STENCILS[order - 1] / FD_STEP**order, values.dtype)
+    return jnp.tensordot(c, values, 1)
+
+
 def measure_at(robot: Robot, tables_: BranchTable, psi: jax.Array, in_limits: bool = False):
     """Measure at per-tip arm angles psi (B, Q) (or (1, Q) shared) for tables with leading axis
     B: (w (B, Q, m), omega (B, Q, m), valid (B, Q)), best branch under the default objective.
@@ -295,18 +318,12 @@ def measure_at(robot: Robot, tables_: BranchTable, psi: jax.Array, in_limits: bo
     and higher are zero.
     """
     psi = jnp.broadcast_to(psi, (tables_.tip.shape[0], psi.shape[1]))
-    dtype = robot.dtype
-
-    def plain(p):
-        one = lambda tb, x: evaluate(robot, tb, x, in_limits=in_limits)[:2]
-        return jax.vmap(jax.vmap(one, in_axes=(None, 0)))(tables_, p)
+    plain = partial(_plain_measure, robot, tables_, in_limits=in_limits)
 
     def derivative(order):
         def values(p):
-            offsets = jnp.asarray(_OFFSETS * FD_STEP, dtype)
-            w, om = jax.vmap(lambda o: plain(p + o))(offsets)  # (7, B, Q, m)
-            c = jnp.asarray(_STENCILS[order - 1] / FD_STEP**order, dtype)
-            return jnp.tensordot(c, w, 1), jnp.tensordot(c, om, 1)
+            w, om = stencil_measure(robot, tables_, p, in_limits)
+            return stencil_derivative(w, order), stencil_derivative(om, order)
 
         return values
 

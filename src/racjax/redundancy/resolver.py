@@ -57,7 +57,16 @@ from ..model.robot import Robot
 from ..model.structure import find_general_arm
 from ..rac.objectives import Objective, as_objective, select, ties
 from ..util.progress import Progress
-from .search import SearchState, largest, local_maxima, neighbours, refine, refine_samples, start
+from .search import (
+    SearchState,
+    StencilObjective,
+    largest,
+    local_maxima,
+    neighbours,
+    refine,
+    refine_samples,
+    start,
+)
 
 TWO_PI = 2.0 * np.pi
 #: candidate extrema per tip refined in the main pass (most tips have at most 2 peaks and 2
@@ -234,8 +243,21 @@ def _bracket_grid(K: int, dtype):
 
 
 def _objective_of(objective: Objective, robot: Robot, route: str, ctx, sign):
-    """F(psi) = sign * objective(measure(psi)), arrays (B, C)."""
-    return lambda psi: sign * objective.primary(_measure(robot, route, ctx, psi)[0])
+    """F(psi) = sign * objective(measure(psi)), arrays (B, C).
+
+    On the general route F carries its stencil derivatives (:class:`StencilObjective`): each
+    refinement step evaluates the 7 points of :func:`racjax.batch.general.stencil_measure`
+    once for F', F'' and F''' together, where nested ``jax.jvp`` of
+    :func:`racjax.batch.general.measure_at` (the same stencils) would evaluate them per level.
+    """
+    value = lambda psi: sign * objective.primary(_measure(robot, route, ctx, psi)[0])
+    if route in GENERAL_ROUTES:
+        in_limits = route == "general-in-limits"
+        points = lambda psi: (
+            sign * objective.primary(gen.stencil_measure(robot, ctx, psi, in_limits)[0])
+        )
+        return StencilObjective(value, points, gen.stencil_derivative)
+    return value
 
 
 @partial(

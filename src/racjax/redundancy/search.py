@@ -72,7 +72,14 @@ def derivatives(F: Objective1D, x: jax.Array, order: int = 2) -> tuple[jax.Array
 
     x: angles, any shape, rad. For a scalar variable these are the numbers of ``jax.grad`` /
     ``jax.hessian`` (tests check that); each level costs one more forward-mode pass.
+
+    An F with a ``derivatives(x, order)`` method (:class:`StencilObjective`) provides them
+    itself: nested ``jax.jvp`` of a function whose derivatives are finite-difference stencils
+    would evaluate the stencil points once per level.
     """
+    provide = getattr(F, "derivatives", None)
+    if provide is not None:
+        return provide(x, order)
     ones = jnp.ones_like(x)
 
     def differentiate(f):
@@ -84,6 +91,24 @@ def derivatives(F: Objective1D, x: jax.Array, order: int = 2) -> tuple[jax.Array
         fun = differentiate(fun)
         out.append(fun(x))
     return tuple(out)
+
+
+class StencilObjective(NamedTuple):
+    """An elementwise objective F whose derivatives are finite-difference stencils of values
+    computed at once: ``value(x)`` is F(x) (what calling it gives), ``values(x)`` F at the
+    stencil points (P, *x.shape), ``rule(v, order)`` the ``order``-th derivative (0: the value)
+    from them; :func:`derivatives` evaluates the points once for every order."""
+
+    value: Objective1D
+    values: Callable[[jax.Array], jax.Array]
+    rule: Callable[[jax.Array, int], jax.Array]
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        return self.value(x)
+
+    def derivatives(self, x: jax.Array, order: int) -> tuple[jax.Array, ...]:
+        v = self.values(x)
+        return tuple(self.rule(v, k) for k in range(order + 1))
 
 
 def refine(
