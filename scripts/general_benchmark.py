@@ -180,6 +180,28 @@ def stages(robot, tips, psi, repeats):
     return tips.shape[0] / t_tab, tips.shape[0] * psi.size / t_ev
 
 
+def unit_costs(robot, lanes, repeats):
+    """(LM steps/s, measures/s) over ``lanes`` independent lanes: one Levenberg-Marquardt step of
+    the general IK (12 steps timed) and one modal analysis + measure, the two units every
+    (tip, psi, branch) of the route pays; the route's rate is bounded by them."""
+    from racjax.rac.measure import measure_from_modes
+    from racjax.rac.modal import modal_analysis
+
+    rng = np.random.default_rng(1)
+    tips = jnp.asarray(sample_tips(robot, lanes, seed=3))
+    psi = jnp.asarray(rng.uniform(0, 2 * np.pi, lanes))
+    qa = jnp.asarray(rng.uniform(-1, 1, (lanes, 4)))
+    lm = jax.jit(jax.vmap(lambda t, p, q: gik.solve(robot, t, p, q, 12)[0]))
+    meas = jax.jit(
+        jax.vmap(lambda a: measure_from_modes(modal_analysis(robot, gik.with_active(robot, a))))
+    )
+    jax.block_until_ready(lm(tips, psi, qa))
+    jax.block_until_ready(meas(qa))
+    t_lm = median_time(lambda: jax.block_until_ready(lm(tips, psi, qa)), repeats)
+    t_me = median_time(lambda: jax.block_until_ready(meas(qa)), repeats)
+    return 12 * lanes / t_lm, lanes / t_me
+
+
 def run_racjax(robot, tips, psi, args, label):
     t0 = time.perf_counter()
     res = racjax.measure_on_grid(robot, tips, psi)
@@ -234,6 +256,11 @@ def main():
         old = run_racjax(robot, tips, psi, args, "legacy: jacfwd, 40 seed steps")
         gik.JACOBIAN, bg.SEED_STEPS = now
         jax.clear_caches()
+    lm, me = unit_costs(robot, 100_000, args.repeats)
+    print(
+        f"unit costs over 1e5 lanes: one LM step {lm:.3g} lanes/s, one modal analysis + measure "
+        f"{me:.3g} configurations/s"
+    )
     res = run_racjax(robot, tips, psi, args, "current")
     if args.legacy:
         both = old.valid & res.valid

@@ -184,23 +184,27 @@ def evaluate_branches(
     start_ok = near_ok | table.ok[:, other]
     start = jnp.where(start_ok[:, None], start, 0.0)
     qa, ok = jax.vmap(lambda s: ik.solve(robot, table.tip, psi, s, REFINE_STEPS))(start)
-    ok = ok & start_ok
-    rest = robot.rest_configuration()
-    q = jax.vmap(lambda a: ik.with_active(robot, a))(jnp.where(ok[:, None], qa, 0.0))
+    return jax.vmap(lambda a, good: measure_solution(robot, a, good, in_limits))(qa, ok & start_ok)
 
-    def one(qi):
-        modes = modal_analysis(robot, qi)
-        return measure_from_modes(modes), modes.omega, modes.singular
 
-    w, om, singular = jax.vmap(one)(jnp.where(ok[:, None], q, rest))
-    valid = ok & ~singular
+def measure_solution(
+    robot: Robot, q_active: jax.Array, converged: jax.Array, in_limits: bool = False
+) -> BranchEvaluation:
+    """The RAC measure of one IK solution: active joints q_active (4,) rad or m, converged ()
+    -> :class:`BranchEvaluation` fields without the branch axis (q (N,), measure (m,), omega
+    (m,), valid ()); not valid (NaN fields) where not converged, singular, or with
+    ``in_limits`` outside ``robot.lower``/``robot.upper``."""
+    dtype = robot.dtype
+    q = ik.with_active(robot, jnp.where(converged, q_active, 0.0))
+    modes = modal_analysis(robot, jnp.where(converged, q, robot.rest_configuration()))
+    valid = converged & ~modes.singular
     if in_limits:
         valid = valid & (limit_margin(JointLimits(robot.lower, robot.upper), q) >= 0)
     nan = jnp.asarray(jnp.nan, dtype)
     return BranchEvaluation(
-        jnp.where(valid[:, None], q, nan),
-        jnp.where(valid[:, None], w, nan),
-        jnp.where(valid[:, None], om, nan),
+        jnp.where(valid, q, nan),
+        jnp.where(valid, measure_from_modes(modes), nan),
+        jnp.where(valid, modes.omega, nan),
         valid,
     )
 
@@ -274,6 +278,9 @@ def tables(robot: Robot, tips: jax.Array) -> BranchTable:
 
 #: step (rad) of the 7-point central differences that give the psi-derivatives of the measure
 FD_STEP = 1e-3
+#: Levenberg-Marquardt steps from the solution at psi to a stencil point psi + j FD_STEP
+#: (Newton-like that close: 1e-3 rad -> 1e-7 -> 1e-14 m)
+STENCIL_STEPS = 3
 _OFFSETS = np.arange(-3, 4)
 #: 7-point central stencils (offsets -3..3) of the first, second and third derivatives
 _STENCILS = (
@@ -289,12 +296,40 @@ def _plain_measure(robot: Robot, tables_: BranchTable, psi: jax.Array, in_limits
     return jax.vmap(jax.vmap(one, in_axes=(None, 0)))(tables_, psi)
 
 
+def _stencil_one(robot: Robot, table: BranchTable, psi: jax.Array, in_limits: bool):
+    """(w (7, m), omega (7, m)) of one tip: every branch at psi, then the best one at the six
+    offsets, each from its solution at psi (:data:`STENCIL_STEPS` steps)."""
+    ev = evaluate_branches(robot, table, psi, in_limits)
+    best = best_branch(DEFAULT_OBJECTIVE, ev)
+    active = jnp.asarray(ik._structure(robot)[0])
+    start = jnp.where(best.valid, best.q[active], 0.0)
+    offsets = jnp.asarray(_OFFSETS[_OFFSETS != 0] * FD_STEP, robot.dtype)
+
+    def at(o):
+        qa, ok = ik.solve(robot, table.tip, psi + o, start, STENCIL_STEPS)
+        return measure_solution(robot, qa, ok & best.valid, in_limits)
+
+    side = jax.vmap(at)(offsets)
+    w = jnp.concatenate([side.measure[:3], best.measure[None], side.measure[3:]])
+    om = jnp.concatenate([side.omega[:3], best.omega[None], side.omega[3:]])
+    return w, om
+
+
 def stencil_measure(robot: Robot, tables_: BranchTable, psi: jax.Array, in_limits: bool = False):
-    """(w, omega), each (7, B, Q, m): the best-branch measure at ``psi + j FD_STEP``, j = -3..3,
-    for per-tip arm angles psi (B, Q) (index 3 is psi itself): the points of the stencils of
-    :func:`stencil_derivative`."""
-    offsets = jnp.asarray(_OFFSETS * FD_STEP, robot.dtype)
-    return jax.vmap(lambda o: _plain_measure(robot, tables_, psi + o, in_limits))(offsets)
+    """(w, omega), each (7, B, Q, m): the measure at ``psi + j FD_STEP``, j = -3..3, for per-tip
+    arm angles psi (B, Q) (index 3 is psi itself, the best branch there): the points of the
+    stencils of :func:`stencil_derivative`.
+
+    The six offset points are on the branch that is best at psi, solved from its solution at
+    psi (:data:`STENCIL_STEPS` Newton-like steps for 1e-3 rad), not the best of every branch:
+    where no other branch overtakes within 3 ``FD_STEP`` this is the same measure at a sixth of
+    the cost; where one does (a kink of the best-branch measure, whose derivatives do not exist
+    there) the derivatives are the current branch's, one-sided, which is what the safeguarded
+    search's bracket update needs.
+    """
+    one = lambda tb, x: _stencil_one(robot, tb, x, in_limits)
+    w, om = jax.vmap(jax.vmap(one, in_axes=(None, 0)))(tables_, psi)  # (B, Q, 7, m)
+    return jnp.moveaxis(w, 2, 0), jnp.moveaxis(om, 2, 0)
 
 
 def stencil_derivative(values: jax.Array, order: int) -> jax.Array:
@@ -310,12 +345,13 @@ def measure_at(robot: Robot, tables_: BranchTable, psi: jax.Array, in_limits: bo
     """Measure at per-tip arm angles psi (B, Q) (or (1, Q) shared) for tables with leading axis
     B: (w (B, Q, m), omega (B, Q, m), valid (B, Q)), best branch under the default objective.
 
-    Derivatives with respect to psi (``jax.jvp``, nested up to three times: the resolver's
-    Halley steps) are 7-point central differences with step :data:`FD_STEP` of the best-branch
-    measure, all from one stencil evaluation, not derivatives through the Newton iterations
-    (whose forward-mode programs take many minutes to compile). Errors, relative to the
-    measure's scale: ~1e-13 (first derivative), ~1e-10 (second), ~1e-7 (third); the fourth
-    and higher are zero.
+    Derivatives with respect to psi (``jax.jvp``, nested up to three times) are 7-point central
+    differences with step :data:`FD_STEP` on the branch that is best at psi
+    (:func:`stencil_measure`), not derivatives through the Newton iterations (whose
+    forward-mode programs take many minutes to compile). Errors, relative to the measure's
+    scale: ~1e-13 (first derivative), ~1e-10 (second), ~1e-7 (third); the fourth and higher
+    are zero. The resolver takes all three from one :func:`stencil_measure` instead
+    (:class:`racjax.redundancy.search.StencilObjective`).
     """
     psi = jnp.broadcast_to(psi, (tables_.tip.shape[0], psi.shape[1]))
     plain = partial(_plain_measure, robot, tables_, in_limits=in_limits)
