@@ -294,6 +294,7 @@ SLOW_TESTS = {
         "test_arm7_redundancy_four",
         "test_human_limits_respected",
         "test_arm7_optimum_is_a_rac_by_the_literal_oracle",
+        "test_arm7_starts_that_reach_a_kink_rac_are_converged",
     ),
     "test_resolver.py": (
         "test_configuration_and_gradient_at_best",

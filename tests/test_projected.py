@@ -9,6 +9,7 @@ import pytest
 import racjax
 from racjax.model.limits import human_like_limits, within_limits
 from racjax.redundancy.projected import arm_angle_starts, random_starts, resolve_redundancy
+from racjax.redundancy.projected_batch import RAC_RTOL
 
 GTOL = 1e-10
 
@@ -22,7 +23,9 @@ def _check_common(robot, res, tips, limits=None):
     assert res.converged.all()
     assert np.all(_tip_error(robot, res, tips) <= 1e-10)
     assert np.all(res.residual <= 1e-10)
-    assert np.all(res.projected_gradient <= GTOL)
+    # stationary, or at the objective's global maximum 0 (a RAC, often a kink of w)
+    at_rac = res.measure >= -RAC_RTOL * np.abs(res.start_measure)
+    assert np.all((res.projected_gradient <= GTOL) | at_rac)
     assert np.all(res.measure >= res.start_measure)
     p = list(robot.passive_index)
     np.testing.assert_array_equal(
@@ -115,3 +118,37 @@ def test_errors(paper):
         resolve_redundancy(paper, [0.2, 0.4, -0.2], np.zeros(3))
     with pytest.raises(ValueError, match="tip"):
         resolve_redundancy(paper, np.zeros((2, 2)), np.zeros(5))
+
+
+def test_arm7_starts_that_reach_a_kink_rac_are_converged(arm7, oracle):
+    """Some arm7 starts ascend to a RAC where a residue factor vanishes (w_1 ~ -|c|: a kink,
+    the projected gradient stays ~1e-2). The engine calls them converged once w_1 is 0 to
+    RAC_RTOL of the start's value; the literal state space (Pinocchio, SciPy) confirms each such
+    configuration is a RAC (R_1 + R_1^T positive semi-definite to 1e-6 of R_1's size at the
+    start), and the projected gradient,
+    recomputed here by jax.grad and the tip Jacobian's null space, shows they are not
+    stationary."""
+    q = random_starts(arm7, 12, 1, seed=11)[:, 0]
+    tips = np.asarray(jax.vmap(lambda x: racjax.tip_position(arm7, x))(jnp.asarray(q)))
+    starts = random_starts(arm7, 1, 8, seed=0)[0]
+    res = resolve_redundancy(arm7, tips, starts)
+    active = jnp.asarray(arm7.active_index)
+
+    def projected_gradient(x):
+        g = jax.grad(lambda y: racjax.rac_measure(arm7, y)[0])(x)[active]
+        J = racjax.tip_jacobian(arm7, x)[:, active]
+        return g - J.T @ jnp.linalg.solve(J @ J.T, J @ g)
+
+    qs = jnp.asarray(res.all_q.reshape(-1, arm7.num_joints))
+    pg = np.linalg.norm(np.asarray(jax.vmap(projected_gradient)(qs)), axis=1)
+    conv = res.all_converged.reshape(-1)
+    at_kink = conv & (pg > 1e3 * GTOL)
+    assert at_kink.sum() >= 2, (conv.sum(), np.sort(pg))
+    assert conv.mean() > 0.95
+    start_of = np.broadcast_to(starts[None], res.all_q.shape).reshape(qs.shape)
+    for x, x0 in zip(np.asarray(qs)[at_kink], start_of[at_kink]):
+        # the scale of R_1 on this problem: its start (R_1 itself nearly vanishes at the kink,
+        # where the oracle's damped R_1 is a rounding-level residue of either sign)
+        _, _, R0, _ = oracle.robot_modes(arm7, x0)
+        _, _, R, _ = oracle.robot_modes(arm7, x)
+        assert np.linalg.eigvalsh(R[0] + R[0].T)[0] >= -1e-6 * np.abs(R0[0]).max()

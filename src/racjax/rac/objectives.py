@@ -57,6 +57,14 @@ class Objective:
         if self.weights is not None:
             object.__setattr__(self, "weights", tuple(float(x) for x in self.weights))
 
+    def bounded_by_zero(self) -> bool:
+        """True when :meth:`primary` is <= 0 for every measure (each w_i <= 0), so that 0 (all
+        the modes it weighs at their RAC) is its global maximum: lexicographic, minimum, and
+        weighted with weights >= 0."""
+        if self.kind == "weighted" and self.weights is not None:
+            return all(x >= 0 for x in self.weights)
+        return True
+
     def primary(self, w: jax.Array) -> jax.Array:
         """The scalar that continuous optimisers ascend: w (..., m) -> (...)."""
         w = jnp.asarray(w)

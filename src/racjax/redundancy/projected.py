@@ -55,7 +55,9 @@ class RedundancyResult(NamedTuple):
 
     q: (T, N) best configuration, rad (passive joints at equilibrium).
     measure: (T,) objective value there; mode_measure: (T, m) per-mode RAC measure, m/N.
-    converged: (T,) projected gradient below ``gtol`` with the tip on target.
+    converged: (T,) projected gradient below ``gtol``, or (batched engine) the objective at
+        its global maximum 0, a RAC, to ``RAC_RTOL`` of its start's value
+        (:data:`racjax.redundancy.projected_batch.RAC_RTOL`), with the tip on target.
     iterations: (T,) ascent iterations of the chosen start.
     residual: (T,) |r(q) - r_d|, m.
     projected_gradient: (T,) |d| at q (stationarity measure, m/N/rad).

@@ -37,6 +37,11 @@ inner loop would run as long as the slowest lane's):
    test f(trial) >= f(x) + c g . p with f(trial) > f(x); then delta grows (up to
    :data:`MAX_RADIUS`), else delta is halved. ``max_backtracks`` consecutive rejections, or
    ``max_iter`` trials, end a problem (unconverged unless |d| <= gtol).
+4. A problem whose objective reaches 0 to ``RAC_RTOL`` of its start's |f| is converged
+   at once: every w_i <= 0, so that is the global maximum (the RAC). It is often a kink of
+   w (a residue factor vanishes, w ~ -|c|) where |d| stays ~1e-2 and no ``gtol`` is met;
+   on arm7 about 7 % of random starts end there, and they ran ~130 iterations each before
+   their trust radius collapsed (reported unconverged) until this test.
 
 Every accepted step increases f, so each result is no worse than its start (returned onto
 the tip first by ``START_RETURN_ITERS`` Gauss-Newton steps).
@@ -60,6 +65,9 @@ FIRST_RADIUS = 0.5
 MAX_RADIUS = 1.0
 #: a start whose tip error after its return exceeds this (m) is given up at once (out of reach)
 GIVE_UP_RESIDUAL = 1e-3
+#: an objective within this fraction of its start's |f| of 0 has reached the RAC, its global
+#: maximum (:meth:`_Kernel.at_upper_bound`): the problem is converged
+RAC_RTOL = 1e-12
 #: default number of lanes (problems in flight); fewer when a call has fewer problems
 DEFAULT_LANES = 64
 
@@ -111,6 +119,16 @@ class _Kernel:
 
     def full(self, x):
         return self.q_rest.at[self.a_idx].set(x)
+
+    def at_upper_bound(self, f, f0):
+        """(L,) True where the objective f has reached its global maximum 0 (the RAC) to
+        :data:`RAC_RTOL` of the start's |f0|: every w_i <= 0, so 0 is the largest value of the
+        lexicographic and minimum objectives and of a weighted one with weights >= 0 (never
+        for other weights). The RAC is often a kink of w (a residue factor vanishes, w ~ -|c|),
+        where the projected gradient stays finite and no ``gtol`` is met."""
+        if not self.objective.bounded_by_zero():
+            return jnp.zeros(f.shape, bool)
+        return f >= -RAC_RTOL * jnp.abs(f0)
 
     def primary(self, x):
         w = rac_measure(self.robot, self.full(x))
@@ -284,10 +302,11 @@ def solve_problems(
         )
         alpha = jnp.where(s["fresh"], 1.0, jnp.where(better, jnp.clip(bb, 1e-4, 1e4), s["alpha"]))
         pgn = jnp.linalg.norm(pt.d, axis=1)
-        converged = (pgn <= gtol) & (pt.res <= residual_tol) & jnp.isfinite(pt.f)
+        optimal = (pgn <= gtol) | kern.at_upper_bound(pt.f, f0)
+        converged = optimal & (pt.res <= residual_tol) & jnp.isfinite(pt.f)
         hopeless = s["fresh"] & ~(new.res <= GIVE_UP_RESIDUAL)
         finished = converged | hopeless | (rejects >= max_backtracks) | (it >= max_iter)
-        finished = finished | (s["fresh"] & (pgn <= gtol))  # stationary start (or NaN)
+        finished = finished | (s["fresh"] & optimal)  # stationary or optimal start (or NaN)
         done = finished & (s["idx"] >= 0)
         # write finished problems (index K: dropped)
         widx = jnp.where(done, s["idx"], K)
