@@ -102,7 +102,14 @@ def test_fields_agree_with_independent_recomputation(pg_map, arm7, oracle):
     # how XLA fused the batch, so the absolute tolerance is the rounding of w's terms (~1e-2 m/N)
     np.testing.assert_allclose(ds.best_measure.values[reach], objective, rtol=1e-9, atol=1e-18)
     np.testing.assert_allclose(objective, w[:, 0], rtol=0, atol=0)
-    assert np.all(ds.projected_gradient_norm.values[reach] <= 1e-10)
+    # converged: stationary, or the objective at its bound 0 (a RAC) to RAC_RTOL of the start's
+    # |w| (~1e-2 m/N on arm7), where the engine stops: |d| is then ~1e-9 at a smooth RAC (here)
+    # and ~1e-2 at a kink of w
+    stationary = ds.projected_gradient_norm.values[reach] <= 1e-10
+    assert np.all(stationary | (ds.best_measure.values[reach] >= -1e-13))
+    for qk in q:
+        _, _, R, _ = oracle.robot_modes(arm7, qk)
+        assert np.linalg.eigvalsh(R[0] + R[0].T)[0] >= -1e-9  # m/N: a RAC to the oracle too
     assert np.all(ds.tip_residual.values[reach] <= 1e-8)
     # rtol 3e-8: arm7's damping is not proportional, so the reduced route's natural
     # frequencies differ from the literal state space's by ~1e-8 at any configuration

@@ -150,7 +150,8 @@ PROJECTED_VARIABLES = {
     "converged": (
         ("x", "y", "z"),
         "1",
-        "1 where the chosen start converged (projected gradient below tolerance)",
+        "1 where the chosen start converged (projected gradient below tolerance, or the "
+        "objective at its bound 0: a RAC)",
     ),
     "tip_residual": (("x", "y", "z"), "m", "|r(q) - r_d| of the chosen start"),
     "projected_gradient_norm": (
