@@ -40,8 +40,8 @@ inner loop would run as long as the slowest lane's):
 4. A problem whose objective reaches 0 to ``RAC_RTOL`` of its start's |f| is converged
    at once: every w_i <= 0, so that is the global maximum (the RAC). It is often a kink of
    w (a residue factor vanishes, w ~ -|c|) where |d| stays ~1e-2 and no ``gtol`` is met;
-   on arm7 about 7 % of random starts end there, and they ran ~130 iterations each before
-   their trust radius collapsed (reported unconverged) until this test.
+   on arm7 about 7 % of random starts end there. Without this test they ran ~130
+   iterations each, until their trust radius collapsed, and were reported unconverged.
 
 Every accepted step increases f, so each result is no worse than its start (returned onto
 the tip first by ``START_RETURN_ITERS`` Gauss-Newton steps).
