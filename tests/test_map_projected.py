@@ -107,15 +107,14 @@ def test_fields_agree_with_independent_recomputation(pg_map, arm7, oracle):
     # and ~1e-2 at a kink of w
     stationary = ds.projected_gradient_norm.values[reach] <= 1e-10
     assert np.all(stationary | (ds.best_measure.values[reach] >= -1e-13))
-    for qk in q:
-        _, _, R, _ = oracle.robot_modes(arm7, qk)
-        assert np.linalg.eigvalsh(R[0] + R[0].T)[0] >= -1e-9  # m/N: a RAC to the oracle too
     assert np.all(ds.tip_residual.values[reach] <= 1e-8)
     # rtol 3e-8: arm7's damping is not proportional, so the reduced route's natural
     # frequencies differ from the literal state space's by ~1e-8 at any configuration
     # (median 1.1e-8, max 1.5e-8 over 40 random arm7 configurations)
     for qk, omega in zip(q, ds.best_natural_frequency.values[reach]):
-        np.testing.assert_allclose(omega, oracle.robot_modes(arm7, qk)[0], rtol=3e-8)
+        omega_ref, _, R, _ = oracle.robot_modes(arm7, qk)
+        np.testing.assert_allclose(omega, omega_ref, rtol=3e-8)
+        assert np.linalg.eigvalsh(R[0] + R[0].T)[0] >= -1e-9  # m/N: a RAC to the oracle too
 
 
 def test_interrupted_then_resumed_equals_uninterrupted(pg_map, tmp_path, monkeypatch, capsys):
