@@ -184,7 +184,7 @@ def unit_costs(robot, lanes, repeats):
     """(LM steps/s, measures/s) over ``lanes`` independent lanes: one Levenberg-Marquardt step of
     the general IK (12 steps timed) and one modal analysis + measure, the two units every
     (tip, psi, branch) of the route pays; the route's rate is bounded by them."""
-    from racjax.rac.measure import measure_from_modes
+    from racjax.rac.measure import measure_from_factors
     from racjax.rac.modal import modal_analysis
 
     rng = np.random.default_rng(1)
@@ -193,7 +193,7 @@ def unit_costs(robot, lanes, repeats):
     qa = jnp.asarray(rng.uniform(-1, 1, (lanes, 4)))
     lm = jax.jit(jax.vmap(lambda t, p, q: gik.solve(robot, t, p, q, 12)[0]))
     meas = jax.jit(
-        jax.vmap(lambda a: measure_from_modes(modal_analysis(robot, gik.with_active(robot, a))))
+        jax.vmap(lambda a: measure_from_factors(modal_analysis(robot, gik.with_active(robot, a))))
     )
     jax.block_until_ready(lm(tips, psi, qa))
     jax.block_until_ready(meas(qa))

@@ -57,7 +57,7 @@ from .batch.grid import resolve_method
 from .ik import general as general_ik
 from .ik.arm_angle import angle_difference, arm_angle_ik, wrap_arm_angle
 from .model.robot import Robot
-from .rac.measure import measure_from_modes
+from .rac.measure import measure_from_factors
 from .rac.modal import modal_analysis
 from .redundancy.resolver import best_arm_angle, refine_arm_angles
 from .redundancy.search import largest, local_maxima, neighbours
@@ -84,7 +84,7 @@ def arm_angle_objective(
         return jnp.where(ok[0, 0], w[0, 0, mode], jnp.nan)
     q, reachable = arm_angle_ik(robot, tip, psi)
     modes = modal_analysis(robot, jnp.where(reachable, q, robot.rest_configuration()))
-    w = measure_from_modes(modes)[mode]
+    w = measure_from_factors(modes)[mode]
     return jnp.where(reachable & ~modes.singular, w, jnp.nan)
 
 
@@ -105,7 +105,7 @@ def general_arm_objective(
     J = jax.lax.stop_gradient(J)
     q_a = q_active - smallmat.spd_solve(J.T @ J, J.T @ r)
     modes = modal_analysis(robot, general_ik.with_active(robot, q_a))
-    w = measure_from_modes(modes)[mode]
+    w = measure_from_factors(modes)[mode]
     return jnp.where(~modes.singular, w, jnp.nan)
 
 

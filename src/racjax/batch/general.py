@@ -29,7 +29,7 @@ import numpy as np
 from ..ik import general as ik
 from ..model.limits import JointLimits, limit_margin
 from ..model.robot import Robot
-from ..rac.measure import measure_from_modes
+from ..rac.measure import measure_from_factors
 from ..rac.modal import modal_analysis
 from ..rac.objectives import Objective, select
 
@@ -203,7 +203,7 @@ def measure_solution(
     nan = jnp.asarray(jnp.nan, dtype)
     return BranchEvaluation(
         jnp.where(valid, q, nan),
-        jnp.where(valid, measure_from_modes(modes), nan),
+        jnp.where(valid, measure_from_factors(modes), nan),
         jnp.where(valid, modes.omega, nan),
         valid,
     )
