@@ -133,6 +133,41 @@ def test_invalid_region_falls_back_to_bisection_inside_the_bracket():
     assert float(r.x[0]) == 1.0 and int(r.iterations[0]) == 0
 
 
+@pytest.mark.parametrize("side", [-1.0, 1.0])
+@pytest.mark.parametrize("stencil", [False, True])
+def test_a_maximum_at_the_end_of_an_arc_is_refined_to_that_end(side, stencil):
+    """F is defined on one side of 0.2 * side only and still rises towards that end (its
+    smooth maximum, at 0, lies beyond it): the search ends within EDGE_TOL of the end, on the
+    defined side, with F there. Both sides (the arc to the right of the end and to its left),
+    with jvp derivatives (finite up to the end) and with a 7-point stencil (NaN within 3 steps
+    of the end, where the search has only values to compare). All four failed on the earlier
+    search, which took a NaN derivative for "not rising" and kept no best point."""
+    end = 0.2 * side
+    G = lambda x: jnp.where(side * (x - end) >= 0, -(x**2), jnp.nan)
+    F = G
+    if stencil:
+        step = 1e-3
+        offsets = jnp.arange(-3.0, 4.0) * step
+        c1 = jnp.asarray([-1.0, 9.0, -45.0, 0.0, 45.0, -9.0, 1.0]) / 60.0
+        c2 = jnp.asarray([2.0, -27.0, 270.0, -490.0, 270.0, -27.0, 2.0]) / 180.0
+        c3 = jnp.asarray([1.0, -8.0, 13.0, 0.0, -13.0, 8.0, -1.0]) / 8.0
+        rules = [None, c1 / step, c2 / step**2, c3 / step**3]
+        F = search.StencilObjective(
+            G,
+            lambda x: jax.vmap(lambda o: G(x + o))(offsets),
+            lambda v, k: v[3] if k == 0 else jnp.tensordot(rules[k], v, 1),
+        )
+    h, centre = 0.1, 0.25 * side
+    samples = [G(jnp.asarray(centre + d)) for d in (-h, 0.0, h)]
+    r = search.refine_samples(
+        F, *(v[None] for v in samples), jnp.full(1, centre), h, xtol=1e-10, num_iter=60
+    )
+    x = float(r.x[0])
+    assert 0.0 <= side * (x - end) <= 2 * search.EDGE_TOL
+    assert float(r.f[0]) == pytest.approx(-(end**2), abs=1e-9)
+    assert bool(r.converged[0])
+
+
 def test_a_missing_second_peak_stays_missing():
     """A row with one peak (cos x): ``largest`` still returns an index for the second candidate
     (a sample that is no peak, value -inf). Passed on with f0 = -inf it is not searched and

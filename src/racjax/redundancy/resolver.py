@@ -65,6 +65,7 @@ from .search import (
     neighbours,
     refine,
     refine_samples,
+    result,
     start,
 )
 
@@ -423,7 +424,8 @@ def _select(
     P = min(num_peaks, K)
     ctx, s, active, sign = stage["ctx"], stage["search"], stage["active"], stage["sign"]
     centre, f0 = stage["centre"], stage["f0"]
-    x = s.x
+    # the last iterate, or the best point the search saw where that is better (search.result)
+    x, _ = result(s, sign * objective.primary(_measure(robot, route, ctx, s.x)[0]))
     w_ref, om_ref, good_ref = _measure(robot, route, ctx, x)
     f_ref = sign * objective.primary(w_ref)
     # Keep the bracket point if the refinement did not improve on it (never worse than the grid).

@@ -18,7 +18,11 @@ a sign (+1 maximise, -1 minimise) into F and into the grid samples.
    F'' < 0 (concave: a maximum) and it lands inside the current bracket, which shrinks with the
    sign of F'; otherwise the step is a bisection of the bracket. An entry is done after a step
    shorter than ``xtol`` (rad; with cubic convergence its error is then far smaller) or when
-   its bracket is narrower than :func:`bracket_tol`.
+   its bracket is narrower than :func:`bracket_tol`. Where F has no derivative at the iterate
+   (outside the arc where F is defined, or a stencil reaching past its end) the bracket
+   shrinks by comparing F there with the best point seen so far (F = -inf beyond the arc), so
+   a maximum at the end of an arc is refined to within :data:`EDGE_TOL` of that end; the
+   result is the last iterate or, where that is worse, the best point (:func:`result`).
 3. :func:`refine_samples` chains 1-2 for given grid samples and keeps the grid point when the
    refinement did not improve on it, so a result is never worse than the best sample.
    :func:`racjax.redundancy.resolver.refine_arm_angles` applies it to the RAC measure.
@@ -48,6 +52,13 @@ BRACKET_TOL = 1e-12
 Objective1D = Callable[[jax.Array], jax.Array]
 
 
+#: bracket width (rad) at which a comparison-only refinement (no derivative at the iterate: a
+#: maximum at the end of the arc where F is defined) stops: closer to the arc's end the IK
+#: behind F converges marginally (a turning point of the self-motion set), so that a point
+#: 1e-12 from it may evaluate as valid in one batch and NaN in another
+EDGE_TOL = 1e-9
+
+
 def bracket_tol(dtype) -> float:
     """:data:`BRACKET_TOL`, or the angle resolution near pi where that is coarser (float32)."""
     return max(BRACKET_TOL, 10.0 * float(jnp.finfo(dtype).eps) * np.pi)
@@ -57,7 +68,10 @@ class SearchState(NamedTuple):
     """State of the safeguarded refinement of a batch of candidate maxima, arrays of one shape.
 
     x: current angle, rad (not wrapped); lo, hi: bracket of the root of F' (rad); done: the
-    entry has converged (or is not active); iterations: int32 steps taken.
+    entry has converged (or is not active); iterations: int32 steps taken; best_x, best_f:
+    the point with the highest finite F seen so far (the bracket centre and its sample at the
+    start) and that value: the result where the last iterate is not better (e.g. outside the
+    arc where F is defined).
     """
 
     x: jax.Array
@@ -65,6 +79,8 @@ class SearchState(NamedTuple):
     hi: jax.Array
     done: jax.Array
     iterations: jax.Array
+    best_x: jax.Array
+    best_f: jax.Array
 
 
 def derivatives(F: Objective1D, x: jax.Array, order: int = 2) -> tuple[jax.Array, ...]:
@@ -123,11 +139,25 @@ def refine(
     """
 
     def body(_, state):
-        x, lo, hi, done, n = state
-        _, g, h, t = derivatives(F, x, 3)
-        rise = g > 0
-        lo = jnp.where(rise, x, lo)
-        hi = jnp.where(rise, hi, x)
+        x, lo, hi, done, n, bx, bf = state
+        f, g, h, t = derivatives(F, x, 3)
+        f = jnp.where(jnp.isnan(f), -jnp.inf, f)
+        # Without a derivative (x outside the arc where F is defined, or its stencil reaching
+        # past the arc's end) the bracket shrinks by comparing F(x) with the best point: for a
+        # unimodal F in the bracket (F = -inf beyond the arc's end), the maximum is on the
+        # better point's side of the worse one. This refines a maximum at the end of an arc
+        # (F still rising where it stops being defined) to that end.
+        slope = jnp.isfinite(g)
+        # x at the best point itself (a start at the bracket centre): nothing to compare with
+        # yet; probe halfway to hi first, the bracket unchanged
+        probe = ~slope & (x == bx)
+        better = f >= bf
+        right = x > bx
+        rise = jnp.where(slope, g > 0, better == right)
+        lo = jnp.where(rise & ~probe, jnp.where(slope | ~better, x, bx), lo)
+        hi = jnp.where(rise | probe, hi, jnp.where(slope | ~better, x, bx))
+        improved = ~done & (f > bf)
+        bx, bf = jnp.where(improved, x, bx), jnp.where(improved, f, bf)
         concave = h < 0
         h_safe = jnp.where(concave, h, -1.0)
         newton = -g / h_safe
@@ -140,14 +170,17 @@ def refine(
         # two fusions with different signs: then the bracket update and the step disagree).
         small = concave & (jnp.abs(step) <= xtol)
         use_step = small | (concave & (xn >= lo) & (xn <= hi))
-        finished = small | (hi - lo <= bracket_tol(x.dtype))
-        xn = jnp.where(use_step, xn, 0.5 * (lo + hi))
+        tol = bracket_tol(x.dtype)
+        finished = small | (hi - lo <= jnp.where(slope, tol, max(tol, EDGE_TOL)))
+        xn = jnp.where(use_step, xn, jnp.where(probe, 0.5 * (x + hi), 0.5 * (lo + hi)))
         return SearchState(
             jnp.where(done, x, xn),
             jnp.where(done, state.lo, lo),
             jnp.where(done, state.hi, hi),
             done | finished,
             n + (~done).astype(jnp.int32),
+            bx,
+            bf,
         )
 
     if early_exit:
@@ -224,7 +257,10 @@ def start(
     that are not searched (default none)."""
     x0 = centre + parabola_vertex(fm, f0, fp, h)
     done = jnp.zeros(x0.shape, bool) if done is None else done
-    return SearchState(x0, centre - h, centre + h, done, jnp.zeros(x0.shape, jnp.int32))
+    best = jnp.where(jnp.isnan(f0), -jnp.inf, f0)
+    n = jnp.zeros(x0.shape, jnp.int32)
+    at = jnp.broadcast_to(centre, x0.shape)
+    return SearchState(x0, centre - h, centre + h, done, n, at, best)
 
 
 class Refined(NamedTuple):
@@ -264,8 +300,16 @@ def refine_samples(
     """
     s = start(fm, f0, fp, centre, h, done=~jnp.isfinite(f0))
     s = refine(F, s, xtol, num_iter, early_exit=True)
-    f = F(s.x)
+    x, f = result(s, F(s.x))
     better = jnp.isfinite(f) & (f >= f0) & jnp.isfinite(f0)  # not searched: grid point, f0
     return Refined(
-        jnp.where(better, s.x, centre), jnp.where(better, f, f0), better & s.done, s.iterations
+        jnp.where(better, x, centre), jnp.where(better, f, f0), better & s.done, s.iterations
     )
+
+
+def result(s: SearchState, f_last: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(x, F(x)) of a refined state: its last iterate s.x (F there: ``f_last``) unless the best
+    point seen is better (the last iterate outside F's arc, or a bisection's last midpoint
+    past a maximum at the arc's end); NaN F counts as worst."""
+    last = ~jnp.isnan(f_last) & (f_last >= s.best_f)
+    return jnp.where(last, s.x, s.best_x), jnp.where(last, f_last, s.best_f)
