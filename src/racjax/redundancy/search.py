@@ -22,7 +22,8 @@ a sign (+1 maximise, -1 minimise) into F and into the grid samples.
    (outside the arc where F is defined, or a stencil reaching past its end) the bracket
    shrinks by comparing F there with the best point seen so far (F = -inf beyond the arc), so
    a maximum at the end of an arc is refined to within :data:`EDGE_TOL` of that end; the
-   result is the last iterate or, where that is worse, the best point (:func:`result`).
+   result is the last iterate or, where F is not defined there, the best point
+   (:func:`result`).
 3. :func:`refine_samples` chains 1-2 for given grid samples and keeps the grid point when the
    refinement did not improve on it, so a result is never worse than the best sample.
    :func:`racjax.redundancy.resolver.refine_arm_angles` applies it to the RAC measure.
@@ -70,8 +71,8 @@ class SearchState(NamedTuple):
     x: current angle, rad (not wrapped); lo, hi: bracket of the root of F' (rad); done: the
     entry has converged (or is not active); iterations: int32 steps taken; best_x, best_f:
     the point with the highest finite F seen so far (the bracket centre and its sample at the
-    start) and that value: the result where the last iterate is not better (e.g. outside the
-    arc where F is defined).
+    start) and that value: the result where F is not defined at the last iterate (outside
+    the arc where F is defined).
     """
 
     x: jax.Array
@@ -308,8 +309,9 @@ def refine_samples(
 
 
 def result(s: SearchState, f_last: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """(x, F(x)) of a refined state: its last iterate s.x (F there: ``f_last``) unless the best
-    point seen is better (the last iterate outside F's arc, or a bisection's last midpoint
-    past a maximum at the arc's end); NaN F counts as worst."""
-    last = ~jnp.isnan(f_last) & (f_last >= s.best_f)
+    """(x, F(x)) of a refined state: its last iterate s.x (F there: ``f_last``), or the best
+    point seen where F is not finite there (a last midpoint past a maximum at the end of F's
+    arc). A finite last iterate is kept even where an earlier iterate's F is higher by
+    rounding: that one may be a step (up to ``xtol``) short of the maximum."""
+    last = jnp.isfinite(f_last)
     return jnp.where(last, s.x, s.best_x), jnp.where(last, f_last, s.best_f)
