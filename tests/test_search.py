@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
+from racjax.batch import general
 from racjax.redundancy import search
 
 # two-peak periodic objectives, one row per problem: F_b(x) = cos(x - a_b) + c_b cos(2 x - d_b)
@@ -145,17 +146,10 @@ def test_a_maximum_at_the_end_of_an_arc_is_refined_to_that_end(side, stencil):
     end = 0.2 * side
     G = lambda x: jnp.where(side * (x - end) >= 0, -(x**2), jnp.nan)
     F = G
-    if stencil:
-        step = 1e-3
-        offsets = jnp.arange(-3.0, 4.0) * step
-        c1 = jnp.asarray([-1.0, 9.0, -45.0, 0.0, 45.0, -9.0, 1.0]) / 60.0
-        c2 = jnp.asarray([2.0, -27.0, 270.0, -490.0, 270.0, -27.0, 2.0]) / 180.0
-        c3 = jnp.asarray([1.0, -8.0, 13.0, 0.0, -13.0, 8.0, -1.0]) / 8.0
-        rules = [None, c1 / step, c2 / step**2, c3 / step**3]
+    if stencil:  # the general route's 7-point stencils (racjax.batch.general)
+        offsets = jnp.arange(-3.0, 4.0) * general.FD_STEP
         F = search.StencilObjective(
-            G,
-            lambda x: jax.vmap(lambda o: G(x + o))(offsets),
-            lambda v, k: v[3] if k == 0 else jnp.tensordot(rules[k], v, 1),
+            G, lambda x: jax.vmap(lambda o: G(x + o))(offsets), general.stencil_derivative
         )
     h, centre = 0.1, 0.25 * side
     samples = [G(jnp.asarray(centre + d)) for d in (-h, 0.0, h)]

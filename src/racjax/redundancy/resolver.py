@@ -424,7 +424,7 @@ def _select(
     P = min(num_peaks, K)
     ctx, s, active, sign = stage["ctx"], stage["search"], stage["active"], stage["sign"]
     centre, f0 = stage["centre"], stage["f0"]
-    # the last iterate, or the best point the search saw where that is better (search.result)
+    # the last iterate, or the best point the search saw where F is not defined there
     x, _ = result(s, sign * objective.primary(_measure(robot, route, ctx, s.x)[0]))
     w_ref, om_ref, good_ref = _measure(robot, route, ctx, x)
     f_ref = sign * objective.primary(w_ref)
