@@ -28,9 +28,11 @@ def test_creates_and_replaces_only_what_it_may(tmp_path):
         assert tmp.endswith(".pdf") and os.path.dirname(tmp) == str(tmp_path)
         _write(tmp)
     assert out.read_bytes() == b"new"
-    with pytest.raises(OutputRefusedError, match="not written by racjax") as info:
-        with atomic_output(out):
-            raise AssertionError("the body must not run")
+    with (
+        pytest.raises(OutputRefusedError, match="not written by racjax") as info,
+        atomic_output(out),
+    ):
+        raise AssertionError("the body must not run")
     assert info.value.fixable
     with atomic_output(out, ours=lambda p: open(p, "rb").read() == b"new") as tmp:
         _write(tmp, b"ours again")
