@@ -175,8 +175,11 @@ def test_joint_without_child():
 
 
 def test_moving_link_without_inertial_is_massless():
-    robot = parse(urdf(**{INERTIAL.format(m=2.0, i=0.02): ""}))
-    np.testing.assert_allclose(robot.link_mass, [5.0, 0.0])
+    # the tip link (lumped into the shoulder's body) keeps the mass matrix regular
+    tip = '<link name="tip"><inertial><mass value="0.5"/></inertial></link>'
+    robot = parse(urdf(**{INERTIAL.format(m=2.0, i=0.02): "", '<link name="tip"/>': tip}))
+    np.testing.assert_allclose(robot.link_mass, [5.0, 0.5])
+    np.testing.assert_allclose(robot.link_com[1], [0, 0, 0.4])
     np.testing.assert_allclose(robot.link_inertia[1], np.zeros((3, 3)))
 
 
@@ -202,25 +205,28 @@ def test_zero_mass_with_inertia_read_as_written():
     np.testing.assert_allclose(robot.link_inertia[1], 0.02 * np.eye(3))
 
 
-def test_zero_mass_zero_inertia_accepted():
+def test_zero_mass_zero_inertia_link_accepted_when_another_carries_the_body():
+    tip = f'<link name="tip">{INERTIAL.format(m=1.0, i=0.01)}</link>'
     text = urdf(**{INERTIAL.format(m=2.0, i=0.02): INERTIAL.format(m=0, i=0)})
-    np.testing.assert_allclose(parse(text).link_mass, [5.0, 0.0])
+    np.testing.assert_allclose(parse(text.replace('<link name="tip"/>', tip)).link_mass, [5, 1])
 
 
 def test_inertia_violates_triangle_inequality_warns():
     bad = '<inertia ixx="0.01" ixy="0" ixz="0" iyy="0.01" iyz="0" izz="0.05"/>'
     text = urdf(**{'<inertia ixx="0.02" ixy="0" ixz="0" iyy="0.02" iyz="0" izz="0.02"/>': bad})
-    with pytest.warns(
-        UserWarning, match=r"body moved by joint 'shoulder' \(links l2, tip\).*triangle"
-    ):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         parse(text)
+    # one warning, naming the link (the body made of it alone says nothing more)
+    assert [str(w.message).split(" has ")[0] for w in caught] == ["link 'l2'"]
+    assert "violate the triangle inequality" in str(caught[0].message)
 
 
 def test_inertia_not_positive_semidefinite():
     bad = '<inertia ixx="0.02" ixy="0.05" ixz="0" iyy="0.02" iyz="0" izz="0.02"/>'
     refused(
         urdf(**{'<inertia ixx="0.02" ixy="0" ixz="0" iyy="0.02" iyz="0" izz="0.02"/>': bad}),
-        r"body moved by joint 'shoulder' \(links l2, tip\) has a non-physical inertia",
+        r"link 'l2' has a non-physical inertia: principal moments \[-0.03",
     )
 
 
@@ -241,11 +247,11 @@ def test_inertial_without_mass():
 def test_unparsable_number():
     refused(
         urdf(**{'<origin xyz="0 0 0.3"': '<origin xyz="0 zero 0.3"'}),
-        r"joint 'shoulder' origin xyz: cannot parse",
+        r"joint 'shoulder' <origin xyz>: 'zero' in '0 zero 0.3' is not a number",
     )
     refused(
         urdf(**{'<origin xyz="0 0 0.3"': '<origin xyz="0 0.3"'}),
-        r"joint 'shoulder' origin xyz: expected 3 finite numbers",
+        r"joint 'shoulder' <origin xyz>: expected 3 numbers, got 2 in '0 0.3'",
     )
 
 

@@ -40,6 +40,7 @@ from ..model.robot import Robot
 from ..model.structure import find_general_arm
 from ..rac.measure import measure_from_factors
 from ..rac.modal import modal_analysis
+from .arguments import arm_angle_array, count, tip_array
 from .chunks import pad_rows
 from .fast_kernel import fast_chunk_jit, fast_path_reason
 from .general import grid_chunk as general_chunk
@@ -113,9 +114,7 @@ def resolve_method(robot: Robot, method: str = "auto") -> str:
 def _chunk_size(T: int, K: int, chunk: int | None) -> int:
     if chunk is None:
         chunk = max(1, DEFAULT_CHUNK_EVALUATIONS // max(K, 1))
-    elif int(chunk) < 1:
-        raise ValueError(f"chunk must be a positive number of tips, got {chunk}")
-    chunk = int(chunk)
+    chunk = count(chunk, "chunk", 1)
     if chunk > T:
         # Round small batches up to a power of two so that grids of many sizes share a few
         # compilations (the padding costs at most a factor two on an already small job).
@@ -133,19 +132,17 @@ def measure_chunks(
     reduces or writes each block can map grids of any size.
     """
     dtype = robot.dtype
-    tips = np.asarray(tips, dtype=dtype)
-    if tips.ndim != 2 or tips.shape[-1] != 3:
-        if tips.size % 3 or tips.ndim == 0:
-            raise ValueError(f"tips must have shape (T, 3), got {tips.shape}")
-        tips = tips.reshape(-1, 3)
-    psi = np.asarray(arm_angles, dtype=np.float64).reshape(-1)
+    tips = tip_array(tips, dtype)
+    psi = arm_angle_array(arm_angles)
     route = resolve_method(robot, method)
     T, K = tips.shape[0], psi.shape[0]
+    B = _chunk_size(T, K, chunk)
     if T == 0 or K == 0:
         return
-    B = _chunk_size(T, K, chunk)
     if route == "fast":
-        cos_psi, sin_psi = jnp.asarray(np.cos(psi), dtype), jnp.asarray(np.sin(psi), dtype)
+        with np.errstate(invalid="ignore"):  # a non-finite psi: NaN, so valid is False there
+            cos_psi, sin_psi = np.cos(psi), np.sin(psi)
+        cos_psi, sin_psi = jnp.asarray(cos_psi, dtype), jnp.asarray(sin_psi, dtype)
         call = lambda block: fast_chunk_jit(robot, block, cos_psi, sin_psi)
     elif route == "general":
         psi_j = jnp.asarray(psi, dtype)
@@ -174,23 +171,27 @@ def measure_on_grid(
     Args:
         robot: a model with an arm-angle IK (``robot.arm_joints``); its dtype (float64 unless
             ``robot.astype``) is the precision of the computation.
-        tips: (T, 3) desired tip positions, world frame, m.
-        arm_angles: (K,) arm angles psi, rad (:func:`racjax.arm_angle_ik`).
-        chunk: tips per jitted call (the last chunk is padded so one compilation serves all);
-            default: about :data:`DEFAULT_CHUNK_EVALUATIONS` evaluations per call.
+        tips: (T, 3) desired tip positions, world frame, m; (3,) for one tip (T = 1). Other
+            shapes are refused (:mod:`racjax.batch.arguments`), never reshaped.
+        arm_angles: (K,) arm angles psi, rad (:func:`racjax.arm_angle_ik`); a scalar: K = 1.
+            A non-finite tip or arm angle gives NaN and ``valid`` False there.
+        chunk: tips per jitted call, an integer >= 1 (the last chunk is padded so one
+            compilation serves all); default: about :data:`DEFAULT_CHUNK_EVALUATIONS`
+            evaluations per call.
         method: ``"auto"`` (fast kernel when it applies, else generic), ``"fast"`` or
             ``"generic"`` (module docstring).
 
     Returns:
         :class:`GridResult` with arrays of shape (T, K, m), (T, K, m) and (T, K); NaN (and
         ``valid`` False) where the tip is unreachable or the configuration singular.
+
+    Raises:
+        ValueError: naming the argument, for a tips or arm_angles shape other than the above,
+            a chunk that is not an integer >= 1, or a method that does not apply.
     """
-    tips = np.asarray(tips, dtype=robot.dtype)
-    if tips.ndim != 2 or tips.shape[-1] != 3:
-        if tips.size % 3 or tips.ndim == 0:
-            raise ValueError(f"tips must have shape (T, 3), got {tips.shape}")
-        tips = tips.reshape(-1, 3)
-    K = int(np.asarray(arm_angles).size)
+    tips = tip_array(tips, robot.dtype)
+    arm_angles = arm_angle_array(arm_angles)
+    K = arm_angles.shape[0]
     T, m = tips.shape[0], robot.num_passive
     w = np.full((T, K, m), np.nan, robot.dtype)
     om = np.full((T, K, m), np.nan, robot.dtype)

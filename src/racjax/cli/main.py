@@ -2,7 +2,9 @@
 
 Each command module defines ``register(subparsers)`` that adds its parser and sets
 ``func=run``; ``run(args) -> int`` returns the exit code. Bad input raises :class:`CliError`,
-printed as one line ``racjax: error: ...`` with exit code 2.
+printed as one line ``racjax: error: ...`` with exit code 2. Warnings (e.g. a URDF inertia
+that violates the triangle inequality) print as one line ``racjax: warning: ...``, without
+Python's source line.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import contextlib
 import importlib
 import os
 import sys
+import warnings
 
 #: command modules, in the order ``racjax --help`` lists them
 COMMANDS = ("map", "info", "plot", "simulate", "reproduce", "robot")
@@ -19,6 +22,19 @@ COMMANDS = ("map", "info", "plot", "simulate", "reproduce", "robot")
 
 class CliError(Exception):
     """A user error: printed as one line, exit code 2, nothing lost."""
+
+
+def link_name(text: str) -> str:
+    """argparse type of a URDF link name option (``--tip``): refuses an empty name."""
+    if not text:
+        raise argparse.ArgumentTypeError("an empty link name (name a link of the robot file)")
+    return text
+
+
+def one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """``warnings.showwarning`` of the command line: ``racjax: warning: MESSAGE``, one line."""
+    text = " ".join(str(message).splitlines())
+    (sys.stderr if file is None else file).write(f"racjax: warning: {text}\n")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -49,6 +65,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    with warnings.catch_warnings():  # restores Python's warning display on return
+        warnings.showwarning = one_line_warning
+        return _main(argv)
+
+
+def _main(argv: list[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

@@ -40,7 +40,7 @@ from ..maps.spec import (
 )
 from ..model.robot import Robot
 from ..rac.objectives import KINDS
-from .main import CliError
+from .main import CliError, link_name
 
 # let "--x -0.35:0.75:23" through (argparse otherwise takes "-0.35:..." for an option)
 _NEGATIVE_VALUE = re.compile(r"^-(\d|\.\d)")
@@ -65,7 +65,7 @@ def register(subparsers) -> None:
         help="passive joint: stiffness N m/rad, damping N m s/rad, rest angle rad "
         "(repeatable; replaces the paper's waist parameters)",
     )
-    p.add_argument("--tip", default=None, help="tip frame (URDF link; default 'tip')")
+    p.add_argument("--tip", type=link_name, help="tip frame (URDF link; default 'tip')")
     add_reduction_arguments(p)
     p.add_argument(
         "--elbow",

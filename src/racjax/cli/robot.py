@@ -17,7 +17,7 @@ import warnings
 
 import numpy as np
 
-from .main import CliError
+from .main import CliError, link_name
 
 
 def register(subparsers) -> None:
@@ -29,7 +29,7 @@ def register(subparsers) -> None:
         "hangs from) and print what was made of it.",
     )
     p.add_argument("file", metavar="FILE.urdf", help="URDF file ('paper': the paper robot)")
-    p.add_argument("--tip", default=None, help="tip link (default 'tip')")
+    p.add_argument("--tip", default=None, type=link_name, help="tip link (default 'tip')")
     p.add_argument(
         "--passive",
         action="append",
@@ -86,9 +86,9 @@ def describe(args: argparse.Namespace) -> dict:
             )
         except ValueError as exc:
             raise CliError(str(exc).splitlines()[0]) from None
-    robot = None
-    if passive:
-        robot = load_robot(args.file, args.passive, tip, args.lock, args.base)
+        robot = None  # loading reads the file again: its warnings are the same, reported once
+        if passive:
+            robot = load_robot(args.file, args.passive, tip, args.lock, args.base)
     params = robot.passive_parameters() if robot is not None else {}
     joints = []
     for k, name in enumerate(chain.joint_names):
@@ -115,7 +115,7 @@ def describe(args: argparse.Namespace) -> dict:
         "chain_mass": float(np.sum(chain.link_mass)),
         "dropped_mass": float(chain.dropped_mass),
         "locked": chain.locked,
-        "warnings": [str(w.message) for w in caught],
+        "warnings": list(dict.fromkeys(str(w.message) for w in caught)),
     }
     if robot is None:
         report["arm_structure"] = None

@@ -135,7 +135,8 @@ def arm_angle_ik(robot: Robot, tip: Point, psi: Scalar) -> tuple[JointVector, Fl
 
     Passive joints sit at their equilibrium; the joints are on the canonical branch (module
     docstring). ``valid`` is False (and q NaN) where the tip is unreachable
-    (|l2 - l3| < |r_d - s| < l2 + l3 must hold strictly). Pure: vmap over tips and angles.
+    (|l2 - l3| < |r_d - s| < l2 + l3 must hold strictly) or the tip or psi is not finite
+    (NaN, +-inf). Pure: vmap over tips and angles.
     """
     s1, s2, s3, el = _require_arm(robot)
     dtype = robot.dtype
@@ -167,7 +168,9 @@ def arm_angle_ik(robot: Robot, tip: Point, psi: Scalar) -> tuple[JointVector, Fl
     t1 = jnp.arctan2(-Q[1, 2], Q[2, 2])
     t3 = sigma * jnp.arctan2(-Q[0, 1], Q[0, 0])
     q = robot.rest_configuration().at[jnp.array([s1, s2, s3, el])].set(jnp.stack([t1, t2, t3, q5]))
-    return jnp.where(reachable, q, jnp.nan), reachable
+    # a NaN or infinite psi (or tip) has no configuration: the elbow circle point is NaN
+    valid = reachable & jnp.isfinite(psi) & jnp.all(jnp.isfinite(tip))
+    return jnp.where(valid, q, jnp.nan), valid
 
 
 def other_branch(robot: Robot, q: JointVector) -> JointVector:

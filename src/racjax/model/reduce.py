@@ -10,6 +10,14 @@ chain joint (the base, the root and everything hanging from them) drop out, sinc
 move. The joints between the root and the base are locked too and place the base: positions
 stay in the root link's frame.
 
+Inertia checks, on every link that enters a chain body (before lumping, which could hide a
+bad link inside a physical composite) and on every composite body: an inertia that is not
+positive semi-definite (a principal moment below zero) is refused, naming the link or body;
+principal moments that violate the triangle inequality are accepted with a warning (not
+physical, but used as written, as Pinocchio does). A chain whose mass matrix is singular at
+every configuration (e.g. all bodies massless: every measure would be NaN) is refused
+(:func:`_check_mass_matrix`).
+
 :func:`reduce_tree` returns a :class:`Chain`: the numbers of a
 :class:`~racjax.model.robot.Robot` plus what was done (locked values, lumped links) for
 ``racjax robot`` to report.
@@ -94,25 +102,90 @@ def _in_frame(T: np.ndarray, body: Inertial):
     return body.mass, R @ body.com + T[:3, 3], R @ body.inertia @ R.T
 
 
-def _check_body(joint: str, links: list, inertia: np.ndarray) -> None:
-    """Refuse a chain body whose inertia is not positive semi-definite; warn when it violates
-    the triangle inequality (physically impossible, numerically harmless)."""
-    principal = np.linalg.eigvalsh(inertia)
-    tol = 1e-12 * max(1.0, float(np.max(np.abs(principal))))
-    a, b, c = principal
-    names = ", ".join(ln if isinstance(ln, str) else ln[0] for ln in links)
+def inertia_problem(inertia: np.ndarray) -> str | None:
+    """What is unphysical about a (3, 3) symmetric inertia (kg m^2): "negative" (a principal
+    moment below zero), "triangle" (principal moments a <= b <= c with a + b < c), or None;
+    both tests allow a rounding of 1e-12 of the largest moment."""
+    a, b, c = np.linalg.eigvalsh(inertia)
+    tol = 1e-12 * max(1.0, abs(a), abs(c))
     if a < -tol:
+        return "negative"
+    return "triangle" if a + b < c - tol else None
+
+
+def check_inertia(inertia: np.ndarray, what: str) -> str | None:
+    """Refuse (ValueError) an inertia that is not positive semi-definite; warn (UserWarning)
+    when it violates the triangle inequality. ``what`` names the body. Returns
+    :func:`inertia_problem`'s verdict ("triangle" or None)."""
+    problem = inertia_problem(inertia)
+    moments = np.linalg.eigvalsh(inertia).tolist()
+    if problem == "negative":
         raise ValueError(
-            f"the body moved by joint {joint!r} (links {names}) has a non-physical inertia: "
-            f"principal moments {principal.tolist()} kg m^2 must be non-negative"
+            f"{what} has a non-physical inertia: principal moments {moments} kg m^2 "
+            "must be non-negative"
         )
-    if a + b < c - tol:
+    if problem == "triangle":
         warnings.warn(
-            f"the body moved by joint {joint!r} (links {names}) has principal moments of "
-            f"inertia {principal.tolist()} kg m^2 that violate the triangle inequality "
-            "(not physical; used as written, as Pinocchio does)",
-            stacklevel=4,
+            f"{what} has principal moments of inertia {moments} kg m^2 that violate the "
+            "triangle inequality (not physical; used as written, as Pinocchio does)",
+            stacklevel=3,
         )
+    return problem
+
+
+def _check_body(tree: UrdfTree, joint: str, links: list, inertia: np.ndarray) -> None:
+    """Refuse a chain body whose inertia is not positive semi-definite; warn when it violates
+    the triangle inequality (physically impossible, numerically harmless), unless a link of it
+    already did (each link was checked when read, :func:`racjax.model.tree.check_inertia`)."""
+    names = [ln if isinstance(ln, str) else ln[0] for ln in links]
+    if inertia_problem(inertia) == "triangle" and any(
+        tree.links[ln] is not None and inertia_problem(tree.links[ln].inertia) == "triangle"
+        for ln in names
+    ):
+        return
+    check_inertia(inertia, f"the body moved by joint {joint!r} (links {', '.join(names)})")
+
+
+def _check_mass_matrix(names: list, joints: list, origins: list, composite: list) -> None:
+    """Refuse a chain whose mass matrix M(q) is singular at every configuration (every RAC
+    measure would be NaN: the modal analysis needs M_aa and the passive Schur complement
+    positive definite). Exact necessary conditions on the diagonal M_kk(q) > 0, in the root
+    frame at q = 0 (joint k moves the bodies k..N-1):
+
+    * the bodies moved by joint k have some mass or inertia (else M_kk = 0 everywhere);
+    * a prismatic joint moves some mass (M_kk is that mass);
+    * the last joint, revolute, has inertia about its own axis (M_kk is that, constant).
+    """
+    W_T = np.eye(4)
+    world = []  # (mass, com (3,), inertia (3, 3)) of each body in the root frame
+    frames = []
+    for T, (mass, com, inertia) in zip(origins, composite, strict=True):
+        W_T = W_T @ T
+        frames.append(W_T.copy())
+        R = W_T[:3, :3]
+        world.append((mass, R @ com + W_T[:3, 3], R @ inertia @ R.T))
+    N = len(names)
+    for k in range(N):
+        mass, com, inertia = combine(world[k:])
+        moved = [j.child for j in joints[k:]]
+        links = ", ".join(moved[:6]) + (", ..." if len(moved) > 6 else "")
+        why = None
+        if mass == 0.0 and not np.any(inertia):
+            why = f"moves no mass and no inertia (links {links})"
+        elif joints[k].type == "prismatic" and mass == 0.0:
+            why = f"is prismatic and moves no mass (links {links})"
+        elif k == N - 1 and joints[k].type != "prismatic":
+            a = frames[k][:3, :3] @ joints[k].axis
+            r = com - frames[k][:3, 3]
+            about_axis = a @ inertia @ a + mass * float(np.sum(np.cross(r, a) ** 2))
+            if about_axis <= 1e-12 * (np.trace(inertia) + mass * float(r @ r)):
+                why = f"moves no inertia about its axis (links {links})"
+        if why is not None:
+            raise ValueError(
+                f"chain joint {names[k]!r} {why}: the mass matrix is singular at every "
+                "configuration, so no RAC measure is defined; give the chain bodies "
+                "mass and inertia"
+            )
 
 
 def _lock_spec(tree: UrdfTree, locked) -> dict:
@@ -192,12 +265,15 @@ def _joint_values(tree: UrdfTree, chain: set, locked: dict) -> dict:
 def reduce_tree(tree: UrdfTree, tip: str, base: str | None = None, locked=None) -> Chain:
     """The chain from ``base`` (default: the root link) to ``tip``; see the module docstring.
 
-    Raises ValueError naming the element: unknown tip or base, a tip not below the base, a
-    floating / planar / mimic joint on the chain, a locked joint not in the file, a chain
-    without moving joints.
+    Raises ValueError naming the element: unknown (or empty) tip or base, a tip not below the
+    base, a floating / planar / mimic joint on the chain, a locked joint not in the file, a
+    chain without moving joints, a non-physical inertia, a chain whose mass matrix is singular
+    everywhere (module docstring).
     """
     base = tree.root if base is None else base
     for role, name in (("tip", tip), ("base", base)):
+        if name == "":
+            raise ValueError(f"{role} link: the name is empty (name a link of the file)")
         if name not in tree.links:
             raise ValueError(
                 f"{role} link {name!r} is not a link of the file "
@@ -263,13 +339,17 @@ def reduce_tree(tree: UrdfTree, tip: str, base: str | None = None, locked=None) 
             dropped += mass
             continue
         if inertial is not None:
+            check_inertia(inertial.inertia, f"link {link!r}")  # before lumping hides it
             members[k].append(_in_frame(frame[link], inertial))
         if link != tree.joints[chain_joints[k]].child:
             lumped[k].append((link, mass))
     composite = [combine(b) for b in members]
     for k, (_, _, inertia) in enumerate(composite):
-        _check_body(chain_joints[k], [tree.joints[chain_joints[k]].child, *lumped[k]], inertia)
+        _check_body(
+            tree, chain_joints[k], [tree.joints[chain_joints[k]].child, *lumped[k]], inertia
+        )
     joints = [tree.joints[n] for n in chain_joints]
+    _check_mass_matrix(chain_joints, joints, origins, composite)
     return Chain(
         joint_names=tuple(chain_joints),
         joint_types=tuple(j.type for j in joints),

@@ -17,6 +17,14 @@ Reading rules (those of Pinocchio's URDF reader):
   A missing ``<axis>`` is (1, 0, 0). Axes are normalised (scaled by their largest component
   first, so ``0 1e308 1e308`` normalises and only an exactly zero axis is refused).
 
+Numbers: every number attribute (mass, inertia, origin ``xyz`` / ``rpy``, axis, limits,
+``<mimic>`` multiplier and offset) is read by :func:`parse_numbers` as the XML Schema
+``xs:double`` lexical form (:data:`XML_NUMBER`): optional sign, ASCII digits with an optional
+``.``, optional exponent, separated by XML whitespace (space, tab, CR, LF). Python's
+``float()`` leniencies are refused (``1_0``, non-ASCII digits such as ``"٣"``, ``inf``,
+``nan``, ``infinity``, ``0x10``); ``xs:double``'s ``INF``, ``-INF`` and ``NaN`` are numbers
+of the grammar but refused as not finite (no URDF number may be infinite).
+
 Safety for untrusted files: the XML goes through ``defusedxml`` (no entity expansion, no
 external entities or DTD retrieval), robot files must be regular files of at most
 :data:`MAX_FILE_BYTES` (checked before reading: /dev/zero, FIFOs and directories are refused
@@ -28,6 +36,7 @@ that names the element.
 from __future__ import annotations
 
 import os
+import re
 import stat
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -44,6 +53,13 @@ MAX_MASS = 1.0e6
 MAX_INERTIA = 1.0e6
 #: largest accepted |coordinate| of an origin, m
 MAX_LENGTH = 1.0e4
+
+#: the XML Schema ``xs:double`` lexical form of a finite number (ASCII only: not ``\\d``)
+XML_NUMBER = re.compile(r"[+-]?([0-9]+(\.[0-9]*)?|\.[0-9]+)([eE][+-]?[0-9]+)?")
+#: the ``xs:double`` spellings of the special values (numbers of the grammar, not finite)
+XML_SPECIAL = ("INF", "+INF", "-INF", "NaN")
+#: XML whitespace (``str.split()`` would also split on Unicode spaces such as U+00A0)
+XML_SPACE = re.compile(r"[ \t\r\n]+")
 
 JOINT_TYPES = ("revolute", "continuous", "prismatic", "fixed", "floating", "planar")
 MOVING_TYPES = ("revolute", "continuous", "prismatic")
@@ -136,15 +152,32 @@ def unit_axis(axis: np.ndarray, what: str) -> np.ndarray:
     return a / np.linalg.norm(a)
 
 
-def _floats(text: str | None, n: int, what: str, default: str) -> np.ndarray:
-    text = default if text is None else text
-    try:
-        values = [float(v) for v in text.split()]
-    except ValueError:
-        raise ValueError(f"{what}: cannot parse {text!r} as {n} numbers") from None
-    if len(values) != n or not np.all(np.isfinite(values)):
+def parse_numbers(text: str, n: int, what: str) -> np.ndarray:
+    """(n,) finite float64 numbers of a URDF attribute value, XML whitespace separated.
+
+    Each number must match :data:`XML_NUMBER` (module docstring); ``what`` names the element and
+    attribute in the one-line ``ValueError`` otherwise (or when the count is not ``n``, or a
+    number is not finite: ``INF``, ``NaN``, or beyond the float64 range like ``1e400``).
+    """
+    tokens = [t for t in XML_SPACE.split(text) if t]
+    for token in tokens:
+        if token in XML_SPECIAL:
+            raise ValueError(f"{what}: expected {n} finite numbers, got {text!r}")
+        if not XML_NUMBER.fullmatch(token):
+            raise ValueError(
+                f"{what}: {token!r} in {text!r} is not a number (URDF numbers are XML decimals: "
+                "sign, ASCII digits, '.', exponent)"
+            )
+    if len(tokens) != n:
+        raise ValueError(f"{what}: expected {n} numbers, got {len(tokens)} in {text!r}")
+    values = np.array([float(t) for t in tokens], dtype=np.float64)
+    if not np.all(np.isfinite(values)):
         raise ValueError(f"{what}: expected {n} finite numbers, got {text!r}")
-    return np.array(values)
+    return values
+
+
+def _floats(text: str | None, n: int, what: str, default: str) -> np.ndarray:
+    return parse_numbers(default if text is None else text, n, what)
 
 
 def _scalar(text: str | None, what: str, default: str) -> float:
@@ -156,11 +189,11 @@ def _origin(element, what: str) -> np.ndarray:
     T = np.eye(4)
     if element is None:
         return T
-    xyz = _floats(element.get("xyz"), 3, f"{what} origin xyz", "0 0 0")
+    xyz = _floats(element.get("xyz"), 3, f"{what} <origin xyz>", "0 0 0")
     if np.max(np.abs(xyz)) > MAX_LENGTH:
-        raise ValueError(f"{what} origin xyz {xyz.tolist()}: absurd length (> {MAX_LENGTH:g} m)")
+        raise ValueError(f"{what} <origin xyz> {xyz.tolist()}: absurd length (> {MAX_LENGTH:g} m)")
     T[:3, 3] = xyz
-    T[:3, :3] = rpy_matrix(_floats(element.get("rpy"), 3, f"{what} origin rpy", "0 0 0"))
+    T[:3, :3] = rpy_matrix(_floats(element.get("rpy"), 3, f"{what} <origin rpy>", "0 0 0"))
     return T
 
 
@@ -172,7 +205,7 @@ def _inertial(link) -> Inertial | None:
     mass_el = inertial.find("mass")
     if mass_el is None or mass_el.get("value") is None:
         raise ValueError(f"{what} has no <mass value=...>")
-    mass = _scalar(mass_el.get("value"), f"{what} mass", "0")
+    mass = _scalar(mass_el.get("value"), f"{what} <mass value>", "0")
     if mass < 0.0:
         raise ValueError(f"{what} has negative mass {mass}")
     if mass > MAX_MASS:
@@ -185,7 +218,9 @@ def _inertial(link) -> Inertial | None:
     missing = [k for k in keys if inertia_el.get(k) is None]
     if missing:
         raise ValueError(f"{what} <inertia> lacks {', '.join(missing)}")
-    ixx, ixy, ixz, iyy, iyz, izz = (_scalar(inertia_el.get(k), f"{what} {k}", "0") for k in keys)
+    ixx, ixy, ixz, iyy, iyz, izz = (
+        _scalar(inertia_el.get(k), f"{what} <inertia {k}>", "0") for k in keys
+    )
     local = np.array([[ixx, ixy, ixz], [ixy, iyy, iyz], [ixz, iyz, izz]])
     if np.max(np.abs(local)) > MAX_INERTIA:
         raise ValueError(
@@ -213,13 +248,15 @@ def _joint(joint, links: dict) -> Joint:
     axis_el = joint.find("axis")
     axis = np.array([1.0, 0.0, 0.0])
     if jtype in MOVING_TYPES:
-        raw = _floats(None if axis_el is None else axis_el.get("xyz"), 3, f"{what} axis", "1 0 0")
+        raw = _floats(
+            None if axis_el is None else axis_el.get("xyz"), 3, f"{what} <axis xyz>", "1 0 0"
+        )
         axis = unit_axis(raw, what)
     lo, hi = -np.inf, np.inf
     limit = joint.find("limit")
     if jtype in ("revolute", "prismatic") and limit is not None:
-        lo = _scalar(limit.get("lower"), f"{what} limit lower", "0")
-        hi = _scalar(limit.get("upper"), f"{what} limit upper", "0")
+        lo = _scalar(limit.get("lower"), f"{what} <limit lower>", "0")
+        hi = _scalar(limit.get("upper"), f"{what} <limit upper>", "0")
         if not lo <= hi:
             raise ValueError(f"{what} has limit lower {lo} > upper {hi}")
     mimic = None
@@ -230,8 +267,8 @@ def _joint(joint, links: dict) -> Joint:
             raise ValueError(f"{what} has a <mimic> without joint=...")
         mimic = Mimic(
             master,
-            _scalar(mimic_el.get("multiplier"), f"{what} mimic multiplier", "1"),
-            _scalar(mimic_el.get("offset"), f"{what} mimic offset", "0"),
+            _scalar(mimic_el.get("multiplier"), f"{what} <mimic multiplier>", "1"),
+            _scalar(mimic_el.get("offset"), f"{what} <mimic offset>", "0"),
         )
     origin = _origin(joint.find("origin"), what)
     return Joint(name, jtype, parent, child, origin, axis, lo, hi, mimic)

@@ -49,6 +49,7 @@ import numpy as np
 
 from ..batch import fast_kernel as fk
 from ..batch import general as gen
+from ..batch.arguments import count, tip_array, tolerance
 from ..batch.chunks import pad_rows
 from ..batch.grid import evaluate, resolve_method
 from ..ik.arm_angle import angle_difference, arm_angle_ik, other_branch, wrap_arm_angle
@@ -550,9 +551,12 @@ def best_arm_angle(
 
     Args:
         robot: a model with an arm-angle IK (``robot.arm_joints``).
-        tips: (T, 3) desired tip positions, world frame, m.
+        tips: (T, 3) desired tip positions, world frame, m; (3,) for one tip (T = 1).
         num_bracket: K, arm angles of the coarse bracket (peaks closer than ~2 pi / K may
-            merge).
+            merge). The counts (``num_bracket`` >= 3, ``num_peaks``, ``num_troughs``,
+            ``chunk`` >= 1, ``fast_iter``, ``max_iter``, ``num_boundaries`` >= 0) must be
+            integers, ``xtol`` finite and > 0, ``tie_tol`` finite and >= 0: anything else is
+            a ValueError naming the argument (:mod:`racjax.batch.arguments`).
         num_peaks: local maxima of the bracket that are refined (>= 2 for a second peak; the
             measure has up to four peaks for tips above the shoulder).
         num_troughs: local minima of the bracket refined for the worst arm angle.
@@ -585,20 +589,18 @@ def best_arm_angle(
     """
     if len(robot.arm_joints) != 4 and isinstance(find_general_arm(robot), str):
         arm_angle_ik(robot, jnp.zeros(3), jnp.asarray(0.0))  # raises the ValueError that says why
-    if num_bracket < 3:
-        raise ValueError(f"num_bracket must be >= 3, got {num_bracket}")
-    if num_peaks < 1:
-        raise ValueError(f"num_peaks must be >= 1, got {num_peaks}")
-    if fast_iter < 0 or max_iter < 0:
-        raise ValueError(f"fast_iter and max_iter must be >= 0, got {fast_iter}, {max_iter}")
+    tip_array(tips, robot.dtype)  # the shape, before any work (ValueError naming it)
+    num_bracket, num_peaks = count(num_bracket, "num_bracket", 3), count(num_peaks, "num_peaks", 1)
+    num_troughs, chunk = count(num_troughs, "num_troughs", 1), count(chunk, "chunk", 1)
+    fast_iter, max_iter = count(fast_iter, "fast_iter", 0), count(max_iter, "max_iter", 0)
+    num_boundaries = count(num_boundaries, "num_boundaries", 0)
+    xtol, tie_tol = tolerance(xtol, "xtol"), tolerance(tie_tol, "tie_tol", zero_ok=True)
     objective = as_objective(objective)
     lim = resolve_limits(robot, limits)
     route = method if method == "general-in-limits" else resolve_method(robot, method)
     if route == "general" and lim is not None:
         return _general_with_limits(robot, tips, lim, locals())
-    tips = np.asarray(tips, dtype=robot.dtype)
-    if tips.ndim != 2 or tips.shape[-1] != 3:
-        raise ValueError(f"tips must have shape (T, 3), got {tips.shape}")
+    tips = tip_array(tips, robot.dtype)
     T = tips.shape[0]
     chunk = max(1, min(chunk, 1 << max(0, (T - 1).bit_length())))
     lower = None if lim is None else lim.lower
