@@ -411,3 +411,118 @@ def test_floating_and_mimic_joints_off_the_chain_are_locked():
     ) / 7.0
     np.testing.assert_allclose(robot.link_mass, [7.0, 2.0])
     np.testing.assert_allclose(robot.link_com[0], com, rtol=1e-14, atol=1e-15)
+
+
+# -- numbers, masses and inertias (issue 21) ---------------------------------------------------
+L2_INERTIAL = INERTIAL.format(m=2.0, i=0.02)
+
+
+@pytest.mark.parametrize(
+    "old, new, match",
+    [  # Python's float() reads the first three as 10, 3 and 1
+        ('<mass value="2.0"/>', '<mass value="1_0"/>', r"<inertial> <mass value>: '1_0' in '1_0'"),
+        ('<mass value="2.0"/>', '<mass value="٣"/>', r"<inertial> <mass value>: '٣'"),
+        ('lower="-1" upper="1"', 'lower="-1" upper="１"', r"joint 'shoulder' <limit upper>: '１'"),
+        ('ixx="0.02" ixy="0"', 'ixx="0.02" ixy="0x0"', r"l2' <inertial> <inertia ixy>: '0x0'"),
+        ('0.3" rpy="0 0 0"', '0.3" rpy="0 0 inf"', r"joint 'shoulder' <origin rpy>: 'inf'"),
+        ('<axis xyz="0 1 0"/>', '<axis xyz="0 1e 0"/>', r"joint 'shoulder' <axis xyz>: '1e'"),
+        (
+            '<axis xyz="0 1 0"/>',
+            '<axis xyz="0 1 0"/><mimic joint="base" multiplier="2,0"/>',
+            r"joint 'shoulder' <mimic multiplier>: '2,0'",
+        ),
+        (
+            L2_INERTIAL,
+            L2_INERTIAL.replace('xyz="0 0 0.1"', 'xyz="0 0 .1.1"'),
+            r"link 'l2' <inertial> <origin xyz>: '.1.1' in '0 0 .1.1'",
+        ),
+    ],
+)
+def test_malformed_numbers_name_the_element_and_attribute(old, new, match):
+    with pytest.raises(ValueError, match=match + r".* is not a number \(URDF numbers are XML"):
+        parse(urdf(**{old: new}))
+
+
+def pin_mass_matrices(text, count=4, seed=0):
+    """Pinocchio's joint-space mass matrices of the URDF text at random configurations."""
+    pin = pytest.importorskip("pinocchio")
+    model = pin.buildModelFromXML(text)
+    data = model.createData()
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(count):
+        q = pin.integrate(model, pin.neutral(model), rng.uniform(-1.0, 1.0, model.nv))
+        M = pin.crba(model, data, q)
+        out.append(np.triu(M) + np.triu(M, 1).T)
+    return out
+
+
+MASSLESS = INERTIAL.format(m=0, i=0)
+NO_INERTIA = '<inertia ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"/>'  # as urdfdom wants
+POINT_ON_AXIS = f'<inertial><origin xyz="0 0.3 0"/><mass value="2"/>{NO_INERTIA}</inertial>'
+POINT_OFF_AXIS = POINT_ON_AXIS.replace('xyz="0 0.3 0"', 'xyz="0 0.3 0.1"')
+
+
+@pytest.mark.parametrize(
+    "replace, match",
+    [
+        (  # every body massless: the issue's file, every measure NaN
+            {INERTIAL.format(m=5.0, i=0.1): MASSLESS, L2_INERTIAL: MASSLESS},
+            r"chain joint 'base' moves no mass and no inertia \(links l1, l2\)",
+        ),
+        ({L2_INERTIAL: ""}, r"chain joint 'shoulder' moves no mass and no inertia \(links l2\)"),
+        (
+            {
+                '"shoulder"__type="revolute"': '"shoulder" type="prismatic"',
+                '<mass value="2.0"/>': '<mass value="0"/>',
+            },
+            r"chain joint 'shoulder' is prismatic and moves no mass",
+        ),
+        ({L2_INERTIAL: POINT_ON_AXIS}, r"chain joint 'shoulder' moves no inertia about its axis"),
+        ({L2_INERTIAL: POINT_OFF_AXIS}, None),
+        ({'<mass value="2.0"/>': '<mass value="0"/>'}, None),  # inertia alone suffices
+    ],
+)
+def test_chain_with_a_singular_mass_matrix_refused(replace, match):
+    text = urdf(**replace)
+    # oracle: Pinocchio's mass matrix of the same file is singular at every configuration
+    # exactly for the refused files (only 'base' and 'shoulder' move: M is 2 x 2)
+    smallest = min(
+        np.linalg.eigvalsh(M)[0] / max(1.0, np.abs(M).max()) for M in pin_mass_matrices(text)
+    )
+    if match is None:
+        assert smallest > 1e-6
+        parse(text)
+    else:
+        assert smallest < 1e-14
+        refused(text, match + r".*: the mass matrix is singular at every configuration")
+
+
+HAND = """<joint name="wrist" type="fixed"><parent link="l2"/><child link="hand"/>
+  <origin xyz="0 0 0.3"/></joint>
+  <link name="hand"><inertial><origin xyz="0 0 0.05"/><mass value="1"/>
+    <inertia ixx="0.02" ixy="0" ixz="0" iyy="0.02" iyz="0" izz="IZZ"/></inertial></link></robot>"""
+
+
+def test_negative_inertia_of_a_lumped_link_refused():
+    # lumped into the shoulder's body, whose composite inertia is positive definite (it was
+    # accepted, at most with a triangle-inequality warning): the link itself is not physical
+    text = urdf(**{"</robot>": HAND.replace("IZZ", "-0.001")})
+    refused(text, r"^link 'hand' has a non-physical inertia: principal moments \[-0.001")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        parse(urdf(**{"</robot>": HAND.replace("IZZ", "0.001")}))
+
+
+def test_links_on_the_fixed_side_are_not_checked():
+    # the root never moves, so its inertial is not part of the model (it is dropped, not lumped):
+    # a bad one there does not stop the chain from loading (real files have such links, e.g.
+    # TIAGo's base antennas)
+    bad = INERTIAL.format(m=1.0, i=0.02).replace('ixy="0"', 'ixy="0.05"')
+    robot = parse(urdf(**{'<link name="world"/>': f'<link name="world">{bad}</link>'}))
+    np.testing.assert_allclose(robot.link_mass, [5.0, 2.0])
+
+
+def test_empty_tip_refused():
+    refused(urdf(), r"^tip link: the name is empty", tip="")
+    refused(urdf(), r"^base link: the name is empty", base="")
