@@ -236,3 +236,39 @@ def test_method_selection(paper):
         racjax.measure_on_grid(paper, np.zeros((2, 2)), [0.0])
     empty = racjax.measure_on_grid(paper, np.zeros((0, 3)), [0.0, 1.0])
     assert empty.measure.shape == (0, 2, 1) and empty.valid.shape == (0, 2)
+
+
+def test_non_finite_tips_and_arm_angles_are_invalid(paper):
+    """NaN / +-inf tips or arm angles: NaN and valid False on both routes (the generic route's
+    arm_angle_ik returned valid=True with NaN q for them), the other entries unchanged; no
+    NumPy warning from the fast route's cos / sin."""
+    import warnings
+
+    tips = sample_tips(paper, 10, seed=7)
+    tips[[2, 5, 8]] = [[np.nan, 0.0, 0.0], [0.1, np.inf, 0.0], [0.1, 0.0, -np.inf]]
+    angles = ANGLES.copy()
+    angles[[1, 4, 6]] = [np.nan, np.inf, -np.inf]
+    finite = grid(paper, np.nan_to_num(tips, posinf=0.0, neginf=0.0), np.nan_to_num(angles))
+    bad = np.zeros((len(tips), len(angles)), bool)
+    bad[[2, 5, 8]], bad[:, [1, 4, 6]] = True, True
+    assert finite[2][~bad].any()
+    for method in ("fast", "generic"):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            w, om, ok = grid(paper, tips, angles, method=method)
+        assert not ok[bad].any() and np.isnan(w[bad]).all() and np.isnan(om[bad]).all()
+        ref = (
+            finite
+            if method == "fast"
+            else grid(paper, np.nan_to_num(tips), np.nan_to_num(angles), method="generic")
+        )
+        np.testing.assert_array_equal(ok[~bad], ref[2][~bad])
+        np.testing.assert_array_equal(w[~bad], ref[0][~bad])
+
+
+def test_one_tip_of_shape_3(paper):
+    tips = sample_tips(paper, 4, seed=8)
+    one = racjax.measure_on_grid(paper, tips[1], ANGLES, chunk=T_PAD)
+    rows = grid(paper, tips, ANGLES)
+    assert one.measure.shape == (1, K_PAD, 1)
+    np.testing.assert_array_equal(one.measure[0], rows[0][1])

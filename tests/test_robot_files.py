@@ -228,3 +228,50 @@ def test_info_names_the_base_and_the_locks():
         line
         == "reduced    from base link 'torso'; 2 joints locked; at a value: neck=0.3; at 0: wrist"
     )
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["robot", "paper", "--tip", ""],
+        ["map", "--tip", "", "--out", "never.h5"],
+    ],
+)
+def test_empty_tip_option_refused(capsys, argv):
+    # '' was read as the default 'tip' before
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert (
+        err == "racjax: error: argument --tip: an empty link name (name a link of the robot file)\n"
+    )
+
+
+def test_robot_command_reports_a_warning_once_without_source_lines(tmp_path, capsys):
+    path = tmp_path / "mini.urdf"
+    path.write_text(mini(ixx="0.5"))  # principal moments 0.1, 0.1, 0.5: a + b < c
+    assert main(["robot", str(path), "--passive", "base=1e4,1"]) == 0
+    out, err = capsys.readouterr()
+    assert out.count("warning: link 'l1' has principal moments") == 1
+    assert err == ""
+
+
+def test_cli_warnings_print_as_one_line(monkeypatch, capsys):
+    import warnings
+
+    import racjax.cli.robot
+    from racjax.cli.main import CliError
+
+    def warn_and_fail(args):
+        warnings.warn("first line\nsecond line", UserWarning, stacklevel=1)
+        raise CliError("stop")
+
+    before = warnings.showwarning
+    monkeypatch.setattr(racjax.cli.robot, "describe", warn_and_fail)
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        assert main(["robot", "paper"]) == 2
+    err = capsys.readouterr().err
+    assert err == "racjax: warning: first line second line\nracjax: error: stop\n"
+    assert warnings.showwarning is before  # restored: only the command line prints this way
