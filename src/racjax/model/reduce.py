@@ -118,7 +118,7 @@ def check_inertia(inertia: np.ndarray, what: str) -> str | None:
     when it violates the triangle inequality. ``what`` names the body. Returns
     :func:`inertia_problem`'s verdict ("triangle" or None)."""
     problem = inertia_problem(inertia)
-    moments = np.linalg.eigvalsh(inertia).tolist()
+    moments = np.linalg.eigvalsh(inertia).tolist() if problem else []
     if problem == "negative":
         raise ValueError(
             f"{what} has a non-physical inertia: principal moments {moments} kg m^2 "
@@ -136,7 +136,7 @@ def check_inertia(inertia: np.ndarray, what: str) -> str | None:
 def _check_body(tree: UrdfTree, joint: str, links: list, inertia: np.ndarray) -> None:
     """Refuse a chain body whose inertia is not positive semi-definite; warn when it violates
     the triangle inequality (physically impossible, numerically harmless), unless a link of it
-    already did (each link was checked when read, :func:`racjax.model.tree.check_inertia`)."""
+    already did (each link is checked before lumping, :func:`check_inertia`)."""
     names = [ln if isinstance(ln, str) else ln[0] for ln in links]
     if inertia_problem(inertia) == "triangle" and any(
         tree.links[ln] is not None and inertia_problem(tree.links[ln].inertia) == "triangle"

@@ -21,9 +21,10 @@ Numbers: every number attribute (mass, inertia, origin ``xyz`` / ``rpy``, axis, 
 ``<mimic>`` multiplier and offset) is read by :func:`parse_numbers` as the XML Schema
 ``xs:double`` lexical form (:data:`XML_NUMBER`): optional sign, ASCII digits with an optional
 ``.``, optional exponent, separated by XML whitespace (space, tab, CR, LF). Python's
-``float()`` leniencies are refused (``1_0``, non-ASCII digits such as ``"٣"``, ``inf``,
-``nan``, ``infinity``, ``0x10``); ``xs:double``'s ``INF``, ``-INF`` and ``NaN`` are numbers
-of the grammar but refused as not finite (no URDF number may be infinite).
+``float()`` leniencies are refused (``1_0``, non-ASCII digits such as ``"٣"``, Unicode
+spaces, ``inf``, ``nan``, ``infinity``); ``xs:double``'s ``INF``, ``-INF`` and ``NaN`` are
+numbers of the grammar but refused as not finite (no URDF number may be infinite). The error
+names the element and attribute (``joint 'elbow' <limit upper>``) and quotes the value.
 
 Safety for untrusted files: the XML goes through ``defusedxml`` (no entity expansion, no
 external entities or DTD retrieval), robot files must be regular files of at most
@@ -54,7 +55,7 @@ MAX_INERTIA = 1.0e6
 #: largest accepted |coordinate| of an origin, m
 MAX_LENGTH = 1.0e4
 
-#: the XML Schema ``xs:double`` lexical form of a finite number (ASCII only: not ``\\d``)
+#: the XML Schema ``xs:double`` lexical form of a finite number (ASCII digits: [0-9], not \d)
 XML_NUMBER = re.compile(r"[+-]?([0-9]+(\.[0-9]*)?|\.[0-9]+)([eE][+-]?[0-9]+)?")
 #: the ``xs:double`` spellings of the special values (numbers of the grammar, not finite)
 XML_SPECIAL = ("INF", "+INF", "-INF", "NaN")
