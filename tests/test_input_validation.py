@@ -249,3 +249,16 @@ def test_general_ik_not_converged_for_non_finite_psi_or_tip(paper):
     qa, converged = solve(tips, psis)
     np.testing.assert_array_equal(converged, [True] + [False] * 5)
     np.testing.assert_allclose(qa[0], start, atol=1e-9)
+
+
+@pytest.mark.slow
+def test_general_route_grid_invalid_for_non_finite_inputs(paper):
+    # the general route's kernel compiles for tens of seconds: slow tier
+    tips = np.array([TIP, [np.nan, 0.4, -0.2], [0.2, 0.4, np.inf]])
+    res = racjax.measure_on_grid(paper, tips, [0.3, *BAD], method="general")
+    expected = np.zeros((3, 4), bool)
+    expected[0, 0] = True
+    np.testing.assert_array_equal(res.valid, expected)
+    assert np.isnan(res.measure[~expected]).all()
+    ref = racjax.measure_on_grid(paper, TIP, [0.3], method="generic")
+    np.testing.assert_allclose(res.measure[0, 0], ref.measure[0, 0], rtol=1e-9)
