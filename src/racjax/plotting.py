@@ -13,6 +13,12 @@ projected-gradient`` have no arm angle: their second panel is the lowest natural
 best configuration. Unreachable (or
 not yet computed; for projected-gradient maps: not converged) cells are drawn grey and named in
 a legend.
+
+Every figure racjax writes (:func:`save_figure`: these maps, ``racjax simulate --plot``, the
+figures of ``racjax reproduce``) carries :data:`FIGURE_MARK` in its metadata (PNG ``Software``,
+PDF, SVG and PostScript ``Creator``) and is written to a temporary name and renamed when
+complete (:func:`racjax.util.files.atomic_output`): rerunning a command replaces its own earlier
+figure, never a file racjax did not write (unless ``overwrite``) and never a symbolic link.
 """
 
 from __future__ import annotations
@@ -23,10 +29,13 @@ import matplotlib
 import matplotlib.cm
 import matplotlib.colors
 import numpy as np
+from matplotlib.backend_bases import FigureCanvasBase
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
+from ._version import __version__
 from .maps.runner import MapSlice, open_map, read_slice
+from .util.files import atomic_output, check_replaceable
 
 #: colour scales of the best measure (:func:`measure_norm`)
 SCALES = ("auto", "linear", "symlog", "quantile")
@@ -56,6 +65,102 @@ PANELS = {
         ),
     ),
 }
+
+
+#: the start of the metadata entry that marks a figure as written by racjax
+FIGURE_MARK = "racjax figure"
+#: formats whose metadata carries the mark, and where: (metadata key, the bytes before the
+#: value in the file, whether the entry is near the file's start (else near its end))
+MARKED_FORMATS = {
+    "png": ("Software", b"tEXtSoftware\x00", True),
+    "pdf": ("Creator", b"/Creator (", False),
+    "svg": ("Creator", b"<dc:title>", True),
+    "eps": ("Creator", b"%%Creator: ", True),
+    "ps": ("Creator", b"%%Creator: ", True),
+}
+#: bytes read from each end of a file to find the mark (the entry sits within the first few
+#: hundred bytes of PNG, SVG and PostScript files and before the cross-reference table at the
+#: end of a PDF)
+MARK_WINDOW = 1 << 18
+_MAGIC = {"png": b"\x89PNG\r\n\x1a\n", "pdf": b"%PDF-", "eps": b"%!PS", "ps": b"%!PS"}
+
+
+def figure_format(path: str | os.PathLike) -> str:
+    """The Matplotlib format of a figure file name (its extension, lower case; ``png`` when it
+    has none); ValueError for a format Matplotlib cannot write."""
+    ext = os.path.splitext(os.fspath(path))[1][1:].lower() or "png"
+    supported = FigureCanvasBase.get_supported_filetypes()
+    if ext not in supported:
+        raise ValueError(
+            f"{os.fspath(path)}: cannot draw a figure in format {ext!r} "
+            f"(known: {', '.join(sorted(supported))})"
+        )
+    return ext
+
+
+def figure_metadata(fmt: str) -> dict[str, str]:
+    """Matplotlib ``savefig`` metadata that marks a figure of format ``fmt`` as racjax's
+    (empty for formats without such an entry, e.g. JPEG: :data:`MARKED_FORMATS`)."""
+    if fmt not in MARKED_FORMATS:
+        return {}
+    return {MARKED_FORMATS[fmt][0]: f"{FIGURE_MARK} (racjax {__version__})"}
+
+
+def is_racjax_figure(path: str | os.PathLike) -> bool:
+    """Whether the regular file ``path`` is a figure that racjax wrote (its format's metadata
+    entry starts with :data:`FIGURE_MARK`; at most 2 :data:`MARK_WINDOW` bytes are read). The
+    format is the extension's (:func:`figure_format`); False for unmarked formats, unreadable
+    files and anything else."""
+    path = os.fspath(path)
+    try:
+        fmt = figure_format(path)
+    except ValueError:
+        return False
+    if fmt not in MARKED_FORMATS:
+        return False
+    _, before, at_start = MARKED_FORMATS[fmt]
+    needle = before + FIGURE_MARK.encode()
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(MARK_WINDOW)
+            size = os.fstat(fh.fileno()).st_size
+            if at_start or size <= MARK_WINDOW:
+                text = head
+            else:
+                fh.seek(size - MARK_WINDOW)
+                text = fh.read(MARK_WINDOW)
+    except OSError:
+        return False
+    if not head.startswith(_MAGIC.get(fmt, b"")):
+        return False
+    if fmt == "svg" and b"<svg" not in head:
+        return False
+    return needle in text
+
+
+def check_figure_output(path: str | os.PathLike, overwrite: bool = False) -> str:
+    """Check before any drawing that a figure may be written at ``path`` (its format, and
+    :func:`racjax.util.files.check_replaceable` with :func:`is_racjax_figure`); returns the
+    format. ValueError for an unknown format, OutputRefusedError for a path racjax keeps."""
+    fmt = figure_format(path)
+    check_replaceable(os.fspath(path), overwrite, is_racjax_figure)
+    return fmt
+
+
+def save_figure(fig: Figure, path: str | os.PathLike, overwrite: bool = False, **kwargs) -> str:
+    """Save ``fig`` at ``path`` all or nothing, marked as racjax's (module docstring).
+
+    The format is the extension's (:func:`figure_format`); ``kwargs`` go to ``savefig`` (e.g.
+    ``dpi``). An existing figure of racjax's is replaced; any other existing file only with
+    ``overwrite`` (a link, folder or FIFO never): :class:`racjax.util.files.OutputRefusedError`
+    otherwise, before anything is drawn. An exception (Ctrl-C included) leaves ``path`` as it
+    was. Returns ``path`` as a string.
+    """
+    path = os.fspath(path)
+    fmt = figure_format(path)
+    with atomic_output(path, overwrite, is_racjax_figure) as tmp:
+        fig.savefig(tmp, format=fmt, metadata=figure_metadata(fmt), **kwargs)
+    return path
 
 
 def _edges(values: np.ndarray) -> np.ndarray:
@@ -190,14 +295,17 @@ def plot_map(
     out: str | os.PathLike | None = None,
     dpi: int = 120,
     scale: str = "auto",
+    overwrite: bool = False,
 ) -> tuple[Figure, MapSlice]:
     """Read the plane ``axis = value`` (nearest grid plane) of a map and draw it.
 
     Args:
         path: HDF5 map written by :func:`racjax.maps.runner.map_workspace`.
         axis, value: the plane, m (value None: the middle plane).
-        out: PNG (or any Matplotlib format) to write; None: only return the figure.
+        out: PNG (or any Matplotlib format) to write (:func:`save_figure`); None: only
+            return the figure.
         scale: colour scale of the best measure (:func:`measure_norm`).
+        overwrite: replace an existing ``out`` that racjax did not write (never a link).
 
     Returns:
         (figure, the :class:`~racjax.maps.runner.MapSlice` drawn, whose ``value`` is the plane
@@ -205,10 +313,14 @@ def plot_map(
 
     Raises:
         ValueError: ``value`` outside the grid (more than half a spacing beyond its last plane),
-            a bad ``scale``, or a file that is not a map.
+            a bad ``scale``, a file that is not a map, or an unknown format of ``out``.
+        racjax.util.files.OutputRefusedError: ``out`` exists and may not be replaced (checked
+            before the map is read, and again when the figure is complete).
     """
     if scale not in SCALES:
         raise ValueError(f"scale must be one of {', '.join(SCALES)}, got {scale!r}")
+    if out is not None:
+        check_figure_output(out, overwrite)
     with open_map(path) as f:
         kind = _map_kind(f)
         if value is not None and axis in ("x", "y", "z"):
@@ -222,7 +334,7 @@ def plot_map(
     data = read_slice(path, axis, value, names)
     fig = plot_slice(data, scale=scale)
     if out is not None:
-        fig.savefig(os.fspath(out), dpi=dpi)
+        save_figure(fig, out, overwrite, dpi=dpi)
     return fig, data
 
 
@@ -237,6 +349,7 @@ def plot_map_3d(
     dpi: int = 120,
     scale: str = "auto",
     layers: int = MAX_LAYERS,
+    overwrite: bool = False,
 ) -> Figure:
     """A 3-D view of a whole map: planes of the best measure stacked along ``axis``.
 
@@ -247,8 +360,9 @@ def plot_map_3d(
     cells and the mean best measure per plane, so that the best heights read off directly.
 
     Args:
-        path: HDF5 map; axis: "x", "y" or "z", the stacking axis; out: image to write;
-        scale: colour scale; layers: most planes drawn (>= 1).
+        path: HDF5 map; axis: "x", "y" or "z", the stacking axis; out: image to write
+        (:func:`save_figure`; checked before the map is read); scale: colour scale; layers:
+        most planes drawn (>= 1); overwrite: as for :func:`plot_map`.
 
     Returns:
         the figure (a bare Matplotlib Figure).
@@ -259,6 +373,8 @@ def plot_map_3d(
         raise ValueError(f"scale must be one of {', '.join(SCALES)}, got {scale!r}")
     if layers < 1:
         raise ValueError(f"layers must be >= 1, got {layers}")
+    if out is not None:
+        check_figure_output(out, overwrite)
     with open_map(path) as f:
         coords = {a: np.asarray(f[a][...], float) for a in "xyz"}
         w = np.asarray(f["best_measure"][...], float)
@@ -337,5 +453,5 @@ def plot_map_3d(
         f"{int(np.isfinite(w).sum())}/{w.size} cells reachable"
     )
     if out is not None:
-        fig.savefig(os.fspath(out), dpi=dpi)
+        save_figure(fig, out, overwrite, dpi=dpi)
     return fig

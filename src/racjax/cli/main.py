@@ -2,23 +2,119 @@
 
 Each command module defines ``register(subparsers)`` that adds its parser and sets
 ``func=run``; ``run(args) -> int`` returns the exit code. Bad input raises :class:`CliError`,
-printed as one line ``racjax: error: ...`` with exit code 2.
+printed as one line ``racjax: error: ...`` with exit code 2; so is an output that racjax will
+not replace (:class:`racjax.util.files.OutputRefusedError`, see :func:`refusal`).
+
+Ctrl-C (SIGINT) while a command runs exits with :data:`INTERRUPTED` (130) and one line,
+:data:`INTERRUPT_MESSAGES` (``map`` resumes; the other commands write every file whole or not
+at all). :class:`InterruptGuard` makes that hold at any moment: an interrupt that lands in a
+finaliser (where Python would print ``Exception ignored ... KeyboardInterrupt`` and carry on)
+is raised again where the command runs, and once the outcome is decided SIGINT is ignored, so
+that interpreter shutdown (atexit handlers, threads, finalisers) can neither print a traceback,
+turn the exit code into 0, nor be killed by the signal.
 """
 
 from __future__ import annotations
 
+import _thread
 import argparse
 import contextlib
 import importlib
 import os
+import signal
 import sys
+import threading
+
+from ..util.files import OutputRefusedError, check_replaceable
 
 #: command modules, in the order ``racjax --help`` lists them
 COMMANDS = ("map", "info", "plot", "simulate", "reproduce", "robot")
 
 
+#: exit code of an interrupted command (as a shell reports SIGINT: 128 + 2)
+INTERRUPTED = 130
+#: the line an interrupted command prints, per command (default: :data:`INTERRUPT_MESSAGE`)
+INTERRUPT_MESSAGES = {
+    "map": "interrupted; completed work is saved, run the same command again to resume",
+}
+INTERRUPT_MESSAGE = "interrupted; no partial file was left under an output name"
+
+
 class CliError(Exception):
     """A user error: printed as one line, exit code 2, nothing lost."""
+
+
+def refusal(exc: OutputRefusedError, option: str = "--out") -> CliError:
+    """The one-line CLI error for an output racjax will not replace (the advice names
+    ``--overwrite`` where it would help, as ``racjax map`` does)."""
+    advice = "use --overwrite to replace it, or " if exc.fixable else ""
+    return CliError(f"{exc.subject}; {advice}choose another {option}")
+
+
+def check_output_file(path: str, option: str, overwrite: bool = False, ours=None) -> str:
+    """Check an output file before any work (CliError naming ``option``): not empty, its
+    folder exists and is writable, and :func:`racjax.util.files.check_replaceable` allows it
+    (``ours(path)``: a file of racjax's that may be replaced). Returns ``path``."""
+    if not path or not path.strip():
+        raise CliError(f"{option} is empty")
+    if path.endswith(os.sep):
+        raise CliError(f"{option} {path!r} is a directory; give a file name")
+    parent = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(parent):
+        raise CliError(f"{option} {path!r}: directory {parent} does not exist")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise CliError(f"{option} {path!r}: directory {parent} is not writable")
+    try:
+        check_replaceable(path, overwrite, ours)
+    except OutputRefusedError as exc:
+        raise refusal(exc, option) from None
+    return path
+
+
+class InterruptGuard:
+    """SIGINT while a command runs (module docstring), in the main thread only (elsewhere it
+    does nothing: signal handlers belong to the main thread).
+
+    Installed on creation: SIGINT raises KeyboardInterrupt (and sets ``seen``) until
+    :meth:`close`; a KeyboardInterrupt that reaches ``sys.unraisablehook`` (it was raised
+    inside a ``__del__`` or a weakref callback, and Python would swallow it) is delivered again
+    to the main thread instead of printed. ``close(exiting)`` first makes the handler a no-op
+    (``closing``; a plain attribute store, which no signal can interrupt half-way), then
+    restores the previous handler and hook, or with ``exiting`` leaves SIGINT ignored for the
+    rest of the process (SIG_IGN survives interpreter shutdown, unlike Python handlers).
+    """
+
+    def __init__(self):
+        self.seen = False
+        self.closing = False
+        self.active = threading.current_thread() is threading.main_thread()
+        if self.active:
+            self._previous = signal.signal(signal.SIGINT, self._on_sigint)
+            self._previous_hook = sys.unraisablehook
+            sys.unraisablehook = self._unraisable
+
+    def _on_sigint(self, signum, frame) -> None:
+        if self.closing:  # the outcome is decided: too late to interrupt it
+            return
+        self.seen = True
+        raise KeyboardInterrupt
+
+    def _unraisable(self, info) -> None:
+        if info.exc_type is not None and issubclass(info.exc_type, KeyboardInterrupt):
+            if not self.closing:
+                _thread.interrupt_main()  # raised again at the next line the command runs
+            return
+        self._previous_hook(info)
+
+    def close(self, exiting: bool = False) -> None:
+        """Stop interrupting (set ``closing = True`` before calling, see the class docstring);
+        restore the previous handler, or with ``exiting`` ignore SIGINT from now on."""
+        self.closing = True
+        if not self.active:
+            return
+        signal.signal(signal.SIGINT, signal.SIG_IGN if exiting else self._previous)
+        if not exiting:
+            sys.unraisablehook = self._previous_hook
 
 
 class _Parser(argparse.ArgumentParser):
@@ -48,22 +144,47 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+def main(argv: list[str] | None = None, exiting: bool | None = None) -> int:
+    """Run one command; returns its exit code (0, 2: bad input, 130: interrupted, 141: closed
+    pipe). ``exiting``: the process ends after this call, so SIGINT stays ignored from the
+    moment the exit code is decided (:class:`InterruptGuard`); default: ``argv is None`` (the
+    console entry point); in-process callers (tests) get their handler back."""
+    if exiting is None:
+        exiting = argv is None
+    guard = InterruptGuard()
+    code, command = INTERRUPTED, None
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        command = getattr(args, "command", None)
+        code = _run(parser, args, guard)
+    except KeyboardInterrupt:
+        pass
+    except BaseException:
+        if not guard.seen:  # a real error (or argparse's SystemExit): as it is
+            raise
+        # else an interrupt that surfaced as another exception inside a library: interrupted
+    finally:
+        guard.closing = True  # before the call: a signal may be handled when close() starts
+        guard.close(exiting)
+    if guard.seen:  # also one swallowed on the way (the command then finished anyway)
+        code = INTERRUPTED
+        sys.stderr.write(f"racjax: {INTERRUPT_MESSAGES.get(command or '', INTERRUPT_MESSAGE)}\n")
+    return code
+
+
+def _run(parser: argparse.ArgumentParser, args: argparse.Namespace, guard: InterruptGuard) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
     try:
         return int(args.func(args) or 0)
-    except CliError as exc:
-        sys.stderr.write(f"racjax: error: {exc}\n")
+    except (CliError, OutputRefusedError) as exc:
+        if guard.seen:  # an interrupt reported as an error on its way out: main says so
+            raise KeyboardInterrupt from None
+        message = str(refusal(exc) if isinstance(exc, OutputRefusedError) else exc)
+        sys.stderr.write(f"racjax: error: {message}\n")
         return 2
-    except KeyboardInterrupt:
-        sys.stderr.write(
-            "racjax: interrupted; completed work is saved, run the same command again to resume\n"
-        )
-        return 130
     except BrokenPipeError:  # e.g. ``racjax info map.h5 | head``: the reader left early
         # no second error when Python flushes stdout at exit
         with contextlib.suppress(OSError, ValueError):

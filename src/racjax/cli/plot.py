@@ -1,12 +1,16 @@
 """``racjax plot``: heat maps of one plane of a map (best measure and best arm angle), or with
-``--3d`` a 3-D view of the whole map (stacked planes of the best measure)."""
+``--3d`` a 3-D view of the whole map (stacked planes of the best measure).
+
+The figure is written to a temporary name and renamed when complete
+(:func:`racjax.plotting.save_figure`): an earlier figure of racjax's at ``--out`` is replaced,
+any other file only with ``--overwrite``, a link, folder or FIFO never."""
 
 from __future__ import annotations
 
 import argparse
 import math
 
-from .main import CliError
+from .main import CliError, check_output_file, refusal
 
 #: the best measure's colour scales (racjax.plotting.SCALES; listed here so that the parser
 #: does not import Matplotlib)
@@ -50,7 +54,18 @@ def register(subparsers) -> None:
         choices=("x", "y", "z"),
         help="with --3d: the axis the planes are stacked along",
     )
-    p.add_argument("--out", required=True, metavar="FILE.png", help="image to write")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an existing --out that racjax did not write (never a link; the old "
+        "file stays until the new figure is complete)",
+    )
+    p.add_argument(
+        "--out",
+        required=True,
+        metavar="FILE.png",
+        help="image to write (format from the extension: png, pdf, svg, ...)",
+    )
     p.set_defaults(func=run)
 
 
@@ -73,20 +88,34 @@ def parse_slice(text: str | None) -> tuple[str, float | None]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..plotting import plot_map, plot_map_3d
+    from ..plotting import figure_format, is_racjax_figure, plot_map, plot_map_3d
+    from ..util.files import OutputRefusedError
 
+    try:
+        figure_format(args.out)
+    except ValueError as exc:
+        raise CliError(f"--out {exc}") from None
+    check_output_file(args.out, "--out", args.overwrite, is_racjax_figure)
     if args.three_d:
         if args.slice is not None:
             raise CliError("--3d draws the whole map: use --stack AXIS instead of --slice")
         try:
-            plot_map_3d(args.map, args.stack, out=args.out, scale=args.scale)
+            plot_map_3d(
+                args.map, args.stack, out=args.out, scale=args.scale, overwrite=args.overwrite
+            )
+        except OutputRefusedError as exc:  # a file appeared at --out meanwhile
+            raise refusal(exc) from None
         except (ValueError, OSError) as exc:
             raise CliError(str(exc).splitlines()[0]) from None
         print(f"wrote {args.out}: 3-D view, planes stacked along {args.stack}")
         return 0
     axis, value = parse_slice(args.slice)
     try:
-        _, data = plot_map(args.map, axis, value, out=args.out, scale=args.scale)
+        _, data = plot_map(
+            args.map, axis, value, out=args.out, scale=args.scale, overwrite=args.overwrite
+        )
+    except OutputRefusedError as exc:
+        raise refusal(exc) from None
     except (ValueError, OSError) as exc:  # MapFileError, unwritable output
         raise CliError(str(exc).splitlines()[0]) from None
     note = (

@@ -1,5 +1,9 @@
 """``racjax reproduce``: Figs. 3-9 of the paper, fig10 (stability margin), fig11 (a long run
-at the worst configuration) and a summary, in one go."""
+at the worst configuration) and a summary, in one go.
+
+Every output name is checked before the computation starts; each file is written to a temporary
+name and renamed when complete: racjax's own earlier outputs are replaced, any other file of
+those names only with ``--overwrite``, a link, folder or FIFO never."""
 
 from __future__ import annotations
 
@@ -8,7 +12,7 @@ import os
 import time
 
 from ..util.progress import Spinner
-from .main import CliError
+from .main import CliError, refusal
 
 
 def register(subparsers) -> None:
@@ -45,11 +49,18 @@ def register(subparsers) -> None:
         help="figure format (repeatable; None: png and pdf)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace existing files of the output names in --out that racjax did not "
+        "write (never a link; each old file stays until its new one is complete)",
+    )
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from ..paper.reproduce import QUICK, Settings, is_paper_tip, reproduce
+    from ..util.files import OutputRefusedError
 
     out = os.fspath(args.out)
     if os.path.exists(out) and not os.path.isdir(out):
@@ -69,7 +80,16 @@ def run(args: argparse.Namespace) -> int:
             spinner.note(f"[{time.perf_counter() - start:6.1f} s] {msg}")
 
         try:
-            s = reproduce(out, settings=settings, formats=formats, progress=progress, tip=tip)
+            s = reproduce(
+                out,
+                settings=settings,
+                formats=formats,
+                progress=progress,
+                tip=tip,
+                overwrite=args.overwrite,
+            )
+        except OutputRefusedError as exc:
+            raise refusal(exc) from None
         except ValueError as exc:  # an unreachable or non-finite --tip
             raise CliError(f"--tip: {str(exc).splitlines()[0]}") from None
     paper = is_paper_tip(s["tip"])

@@ -6,6 +6,11 @@ The arm starts at rest with its tip displaced by ``--offset`` (active joints mov
 ``J_v^+ offset``, passive joints at equilibrium) and the full nonlinear dynamics are integrated
 with diffrax (:func:`racjax.simulation.simulate`). Arm angles are reported in [0, 2 pi) rad.
 A spinner on stderr shows the elapsed (and compile) time of each stage.
+
+``--out`` (and the ``--plot`` PNG beside it) is checked before any work and written to a
+temporary name that is renamed when complete: an earlier simulation result of racjax's (root
+attribute ``racjax_kind = "simulation"``) or figure is replaced, any other file (a map
+included) only with ``--overwrite``, a link, folder or FIFO never.
 """
 
 from __future__ import annotations
@@ -17,8 +22,12 @@ import os
 import numpy as np
 
 from ..ik.arm_angle import wrap_arm_angle
+from ..util.files import OutputRefusedError, atomic_output
 from ..util.progress import Spinner
-from .main import CliError
+from .main import CliError, check_output_file, refusal
+
+#: root attribute ``racjax_kind`` of a simulation result (how a rerun recognises its own file)
+SIMULATION_KIND = "simulation"
 
 
 def register(subparsers) -> None:
@@ -81,6 +90,12 @@ def register(subparsers) -> None:
     p.add_argument("--rtol", type=float, default=1e-8, help="relative tolerance")
     p.add_argument("--atol", type=float, default=1e-10, help="absolute tolerance")
     p.add_argument("--plot", action="store_true", help="also draw the error (PNG beside --out)")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an existing --out (or its PNG) that racjax's simulate did not write, "
+        "e.g. a map (never a link; the old file stays until the new one is complete)",
+    )
     p.add_argument("--out", required=True, metavar="FILE.h5", help="output trajectory")
     p.set_defaults(func=run)
 
@@ -108,11 +123,29 @@ def _vec(x) -> str:
     return "[" + ", ".join(f"{float(v):g}" for v in np.asarray(x).reshape(-1)) + "]"
 
 
-def write_h5(path: str, sim, robot, meta: dict) -> None:
-    """Trajectory datasets with a ``units`` attribute each, run metadata as root attributes."""
+def is_simulation_file(path: str) -> bool:
+    """Whether ``path`` is an HDF5 file written by :func:`write_h5` (root attribute
+    ``racjax_kind`` equal to :data:`SIMULATION_KIND`; False for anything unreadable)."""
     import h5py
 
-    with h5py.File(path, "w") as f:
+    try:
+        with h5py.File(path, "r") as f:
+            kind = f.attrs.get("racjax_kind")
+    except Exception:  # not HDF5, damaged, locked: not recognisably ours
+        return False
+    if isinstance(kind, bytes):
+        kind = kind.decode(errors="replace")
+    return kind == SIMULATION_KIND
+
+
+def write_h5(path: str, sim, robot, meta: dict, overwrite: bool = False) -> None:
+    """Trajectory datasets with a ``units`` attribute each, run metadata as root attributes,
+    written all or nothing (:func:`racjax.util.files.atomic_output`; an earlier simulation
+    result is replaced, another file only with ``overwrite``)."""
+    import h5py
+
+    with atomic_output(path, overwrite, is_simulation_file) as tmp, h5py.File(tmp, "w") as f:
+        f.attrs["racjax_kind"] = SIMULATION_KIND
         for name, data, unit, doc in (
             ("t", sim.t, "s", "time"),
             ("q", sim.q, "rad", "joint angles, chain order (see attribute joint_names)"),
@@ -136,8 +169,10 @@ def write_h5(path: str, sim, robot, meta: dict) -> None:
             f.attrs[f"solver_{k}"] = v
 
 
-def plot(path_png: str, sim, title: str) -> None:
+def plot(path_png: str, sim, title: str, overwrite: bool = False) -> None:
     from matplotlib.figure import Figure  # a bare Figure: no pyplot, no GUI backend
+
+    from ..plotting import save_figure
 
     err = np.linalg.norm(sim.tip_error, axis=1)
     fig = Figure(figsize=(6.4, 5.6))
@@ -154,7 +189,7 @@ def plot(path_png: str, sim, title: str) -> None:
     ax2.grid(alpha=0.3, which="both")
     ax2.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path_png, dpi=150)
+    save_figure(fig, path_png, overwrite, dpi=150)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -173,6 +208,15 @@ def run(args: argparse.Namespace) -> int:
     for name in ("rtol", "atol"):
         if not getattr(args, name) > 0:
             raise CliError(f"--{name} must be > 0, got {getattr(args, name)}")
+    from ..plotting import is_racjax_figure
+
+    out = os.fspath(args.out)
+    png = os.path.splitext(out)[0] + ".png"
+    check_output_file(out, "--out", args.overwrite, is_simulation_file)
+    if args.plot:
+        if os.path.abspath(png) == os.path.abspath(out):
+            raise CliError(f"--out {out!r}: --plot writes {png!r}; give --out an .h5 name")
+        check_output_file(png, "--plot", args.overwrite, is_racjax_figure)
     robot = load_robot(args.robot, args.passive, None, args.lock, args.base)
     if len(robot.arm_joints) != 4:
         raise CliError(
@@ -233,9 +277,10 @@ def run(args: argparse.Namespace) -> int:
         "controller": "eq. 24: tau_a = -J_v^T (Kp y + Kv J qd) + g_a, J_v and g_a at "
         "q_p = equilibrium, y = r(q) - r_d",
     }
-    out = os.fspath(args.out)
     try:
-        write_h5(out, sim, robot, meta)
+        write_h5(out, sim, robot, meta, args.overwrite)
+    except OutputRefusedError as exc:  # a file appeared at --out while we ran
+        raise refusal(exc, "--out") from None
     except OSError as exc:
         raise CliError(f"cannot write {out!r}: {exc}") from None
     err = np.linalg.norm(sim.tip_error, axis=1)
@@ -247,14 +292,19 @@ def run(args: argparse.Namespace) -> int:
         f"({'stable' if eig.max_real < 0 else 'unstable'})"
     )
     if args.plot:
-        png = os.path.splitext(out)[0] + ".png"
-        plot(
-            png,
-            sim,
-            f"{robot.name}: r_d = {_vec(tip)} m, psi = {psi:.3f} rad ({args.arm_angle})\n"
-            f"Kp = {Kp:.3g} N/m, Kv = {Kv:.3g} N s/m, linearised max Re λ = "
-            f"{eig.max_real:.3g} 1/s",
-        )
+        try:
+            plot(
+                png,
+                sim,
+                f"{robot.name}: r_d = {_vec(tip)} m, psi = {psi:.3f} rad ({args.arm_angle})\n"
+                f"Kp = {Kp:.3g} N/m, Kv = {Kv:.3g} N s/m, linearised max Re λ = "
+                f"{eig.max_real:.3g} 1/s",
+                args.overwrite,
+            )
+        except OutputRefusedError as exc:
+            raise refusal(exc, "--plot") from None
+        except OSError as exc:
+            raise CliError(f"wrote {out}, but cannot write {png!r}: {exc}") from None
         msg += f"; plot {png}"
     print(msg)
     return 0

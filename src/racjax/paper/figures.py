@@ -18,6 +18,7 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.layout_engine import ConstrainedLayoutEngine
 
+from ..plotting import save_figure
 from .reproduce import is_paper_tip
 
 BEST, WORST = "tab:blue", "tab:red"
@@ -470,8 +471,21 @@ FIGURES = (
 )
 
 
-def draw_all(res: dict, out_dir: str, formats=("png", "pdf")) -> list[str]:
-    """Save every figure as ``out_dir/<name>.<format>``; returns the file names written."""
+def figure_names(formats=("png", "pdf"), long_run: bool = True) -> list[str]:
+    """The file names :func:`draw_all` writes (``<name>.<format>``; fig11 only with
+    ``long_run``), in the order it writes them."""
+    return [
+        f"{name}.{fmt}"
+        for name, _ in FIGURES
+        if long_run or name != "fig11_worst_long"
+        for fmt in formats
+    ]
+
+
+def draw_all(res: dict, out_dir: str, formats=("png", "pdf"), overwrite: bool = False) -> list[str]:
+    """Save every figure as ``out_dir/<name>.<format>`` (:func:`racjax.plotting.save_figure`:
+    each complete or not at all, replacing racjax's own earlier figures, anything else only
+    with ``overwrite``); returns the file names written."""
     written = []
     for name, draw in FIGURES:
         if name == "fig11_worst_long" and res.get("long_run") is None:
@@ -479,6 +493,6 @@ def draw_all(res: dict, out_dir: str, formats=("png", "pdf")) -> list[str]:
         fig = draw(res)
         for fmt in formats:
             fname = f"{name}.{fmt}"
-            fig.savefig(os.path.join(out_dir, fname), dpi=150)
+            save_figure(fig, os.path.join(out_dir, fname), overwrite, dpi=150)
             written.append(fname)
     return written

@@ -43,6 +43,7 @@ from ..simulation import (
     simulate,
     stability_margin,
 )
+from ..util.files import atomic_output, check_replaceable
 
 FIG3_TIP = (0.2, 0.4, -0.2)
 SEGMENT_START = (0.2, 0.1, -0.1)
@@ -833,30 +834,77 @@ def _json_default(x):
     raise TypeError(f"not JSON serialisable: {type(x)}")
 
 
+#: the first line of summary.json / summary.md: how racjax recognises its own summaries (a
+#: rerun replaces them; any other file of those names only with ``overwrite``)
+SUMMARY_KIND = "reproduce summary"
+SUMMARY_JSON_HEAD = f'{{\n  "racjax_kind": "{SUMMARY_KIND}",\n'
+SUMMARY_MD_HEAD = f"<!-- racjax_kind: {SUMMARY_KIND} -->\n"
+
+
+def _starts_with(path: str, head: str) -> bool:
+    """Whether the file ``path`` begins with ``head`` (reads len(head) bytes)."""
+    want = head.encode()
+    try:
+        with open(path, "rb") as fh:
+            return fh.read(len(want)) == want
+    except OSError:
+        return False
+
+
+def is_racjax_summary(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is a summary.json or summary.md written by :func:`reproduce` (its first
+    line is :data:`SUMMARY_JSON_HEAD` / :data:`SUMMARY_MD_HEAD`)."""
+    path = os.fspath(path)
+    head = SUMMARY_JSON_HEAD if path.endswith(".json") else SUMMARY_MD_HEAD
+    return _starts_with(path, head)
+
+
 def reproduce(
     out_dir: str | os.PathLike,
     settings: Settings = Settings(),
     formats: tuple[str, ...] = ("png", "pdf"),
     progress=None,
     tip=None,
+    overwrite: bool = False,
 ) -> dict:
     """Run the whole reproduction and write figures and summaries into ``out_dir``.
 
     Writes fig3_measure..fig9_segment_measure, fig10_stability_margin and (unless
     ``settings.long_duration`` is 0) fig11_worst_long in each of ``formats``, ``summary.json``
     and ``summary.md``. ``tip``: see :func:`analyse`. Returns the JSON summary (dict).
+
+    Each file is written to a temporary name and renamed when complete
+    (:func:`racjax.util.files.atomic_output`); racjax's own earlier outputs are replaced, any
+    other existing file of those names only with ``overwrite`` (a link, folder or FIFO never):
+    :class:`racjax.util.files.OutputRefusedError`, raised before any computation for every name
+    and again at each rename.
     """
+    from ..plotting import check_figure_output
     from . import figures as paper_figures
 
+    out_dir = os.fspath(out_dir)
     os.makedirs(out_dir, exist_ok=True)
+    names = paper_figures.figure_names(formats, settings.long_duration > 0)
+    for name in names:
+        check_figure_output(os.path.join(out_dir, name), overwrite)
+    for name in ("summary.json", "summary.md"):
+        check_replaceable(os.path.join(out_dir, name), overwrite, is_racjax_summary)
     res = analyse(settings=settings, progress=progress, tip=tip)
     s = summary(res)
-    written = paper_figures.draw_all(res, os.fspath(out_dir), formats)
+    written = paper_figures.draw_all(res, out_dir, formats, overwrite)
     s["files"] = sorted(written + ["summary.json", "summary.md"])
-    with open(os.path.join(out_dir, "summary.json"), "w", encoding="utf-8") as fh:
-        json.dump(s, fh, indent=2, default=_json_default)
-        fh.write("\n")
-    with open(os.path.join(out_dir, "summary.md"), "w", encoding="utf-8") as fh:
-        fh.write(summary_markdown(s))
+    for name, text in (
+        (
+            "summary.json",
+            json.dumps({"racjax_kind": SUMMARY_KIND, **s}, indent=2, default=_json_default) + "\n",
+        ),
+        ("summary.md", SUMMARY_MD_HEAD + summary_markdown(s)),
+    ):
+        path = os.path.join(out_dir, name)
+        with (
+            atomic_output(path, overwrite, is_racjax_summary) as tmp,
+            open(tmp, "w", encoding="utf-8") as fh,
+        ):
+            fh.write(text)
     _log(progress, f"wrote {len(s['files'])} files to {out_dir}")
     return s

@@ -75,6 +75,21 @@ def check_replaceable(
     raise OutputRefusedError(f"{path} exists and was not written by racjax", True)
 
 
+def current_umask() -> int:
+    """The process's file-mode creation mask (read from /proc on Linux; elsewhere set and
+    restored at once)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def fsync_dir(path: str) -> None:
     """fsync a folder (makes a rename or a new entry in it durable)."""
     fd = os.open(path or ".", os.O_RDONLY | os.O_DIRECTORY)
@@ -105,7 +120,10 @@ def atomic_output(
     fd, tmp = tempfile.mkstemp(
         prefix=f".{name}.", suffix=TMP_MARK + os.path.splitext(name)[1], dir=folder
     )
-    os.close(fd)
+    try:  # mkstemp makes the file private (0600); an output gets the usual 0666 & ~umask
+        os.fchmod(fd, 0o666 & ~current_umask())
+    finally:
+        os.close(fd)
     try:
         yield tmp
         fd = os.open(tmp, os.O_RDONLY | os.O_NOFOLLOW)
