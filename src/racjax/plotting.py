@@ -159,7 +159,8 @@ def save_figure(fig: Figure, path: str | os.PathLike, overwrite: bool = False, *
     path = os.fspath(path)
     fmt = figure_format(path)
     with atomic_output(path, overwrite, is_racjax_figure) as tmp:
-        fig.savefig(tmp, format=fmt, metadata=figure_metadata(fmt), **kwargs)
+        metadata = figure_metadata(fmt)  # (JPEG & co. refuse even an empty dict)
+        fig.savefig(tmp, format=fmt, **({"metadata": metadata} if metadata else {}), **kwargs)
     return path
 
 

@@ -165,14 +165,14 @@ def main(argv: list[str] | None = None, exiting: bool | None = None) -> int:
     if exiting is None:
         exiting = argv is None
     guard = InterruptGuard()
-    code, command = INTERRUPTED, None
+    code, command, interrupted = INTERRUPTED, None, False
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
         command = getattr(args, "command", None)
         code = _run(parser, args, guard)
     except KeyboardInterrupt:
-        pass
+        interrupted = True
     except BaseException:
         if not guard.seen:  # a real error (or argparse's SystemExit): as it is
             raise
@@ -180,7 +180,7 @@ def main(argv: list[str] | None = None, exiting: bool | None = None) -> int:
     finally:
         guard.closing = True  # before the call: a signal may be handled when close() starts
         guard.close(exiting)
-    if guard.seen:  # also one swallowed on the way (the command then finished anyway)
+    if interrupted or guard.seen:  # guard.seen: also one swallowed on the way
         code = INTERRUPTED
         sys.stderr.write(f"racjax: {INTERRUPT_MESSAGES.get(command or '', INTERRUPT_MESSAGE)}\n")
         if exiting:
@@ -192,7 +192,12 @@ def _leave_now(code: int) -> None:
     """End an interrupted process at once, without interpreter shutdown: XLA's runtime,
     interrupted in the middle of a call, can crash there (measured: a segmentation fault after
     the interrupt line in 5 of 14 SIGINTs during compilation or simulation). Every output is
-    already closed (whole or not written); stdout and stderr are flushed first."""
+    already closed (whole or not written); stdout and stderr are flushed first. Where child
+    processes remain (e.g. Dask workers), the normal shutdown runs instead: it stops them."""
+    import multiprocessing
+
+    if multiprocessing.active_children():
+        return
     for stream in (sys.stdout, sys.stderr):
         with contextlib.suppress(OSError, ValueError, AttributeError):
             stream.flush()
