@@ -83,11 +83,12 @@ class InterruptGuard:
     Installed on creation: SIGINT raises KeyboardInterrupt (and sets ``seen``) until
     :meth:`close`; a KeyboardInterrupt that reaches ``sys.unraisablehook`` (it was raised
     inside a ``__del__``, a weakref or garbage-collector callback such as JAX's
-    ``_xla_gc_callback``, and Python would print it and carry on) is delivered again to the main
-    thread :data:`REDELIVERY_DELAY` s later instead of printed. ``close(exiting)`` first makes the handler a no-op
-    (``closing``; a plain attribute store, which no signal can interrupt half-way), then
-    restores the previous handler and hook, or with ``exiting`` leaves SIGINT ignored for the
-    rest of the process (SIG_IGN survives interpreter shutdown, unlike Python handlers).
+    ``_xla_gc_callback``, and Python would print it and carry on) is delivered again to the
+    main thread :data:`REDELIVERY_DELAY` s later instead of printed. The caller sets
+    ``closing`` (the handler becomes a no-op; a plain attribute store, which no signal
+    interrupts half-way) and calls ``close(exiting)``: the previous handler and hook come back,
+    or with ``exiting`` SIGINT stays ignored for the rest of the process (SIG_IGN survives
+    interpreter shutdown, unlike Python handlers).
     """
 
     def __init__(self):
