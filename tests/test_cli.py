@@ -1,5 +1,6 @@
 """The ``racjax map / info / plot`` commands: every bad-input path exits 2 with one line and
-loses nothing; info and plot produce their output. Maps use the tiny grid shape of
+loses nothing (an existing output that is not racjax's included); info and plot produce their
+output. Maps use the tiny grid shape of
 tests/test_mapping.py (one compilation per session)."""
 
 from __future__ import annotations
@@ -343,6 +344,60 @@ def test_plot_scales_and_3d_view(capsys, tmp_path, cli_map):
         "--stack",
     )
     _fails(capsys, ["plot", str(cli_map), "--scale", "log", "--out", str(png)], "--scale")
+
+
+def test_plot_replaces_its_own_figure_and_nothing_else(capsys, tmp_path, cli_map):
+    """Rerunning replaces racjax's own figure; a foreign file only with --overwrite; a link
+    (its target unchanged) or a folder never; the refusal comes before the map is read; a
+    format Matplotlib cannot write is refused before anything is drawn."""
+    from racjax.plotting import is_racjax_figure
+
+    png = tmp_path / "p.png"
+    assert main(["plot", str(cli_map), "--out", str(png)]) == 0
+    inode = png.stat().st_ino
+    assert main(["plot", str(cli_map), "--3d", "--out", str(png)]) == 0  # its own: replaced
+    assert is_racjax_figure(png) and png.stat().st_ino != inode
+    capsys.readouterr()
+    foreign = tmp_path / "figure.png"
+    foreign.write_bytes(b"a user's picture")
+    for extra in ([], ["--3d"]):
+        _fails(
+            capsys,
+            ["plot", str(cli_map), *extra, "--out", str(foreign)],
+            "figure.png exists and was not written by racjax",
+            "--overwrite",
+        )
+    assert foreign.read_bytes() == b"a user's picture"
+    # checked before the map is read: a missing map is not even looked at
+    _fails(capsys, ["plot", str(tmp_path / "none.h5"), "--out", str(foreign)], "not written")
+    assert main(["plot", str(cli_map), "--overwrite", "--out", str(foreign)]) == 0
+    assert is_racjax_figure(foreign)
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious")
+    link = tmp_path / "link.png"
+    link.symlink_to(victim)
+    (tmp_path / "dir.png").mkdir()
+    for out in (link, tmp_path / "dir.png"):
+        for extra in ([], ["--overwrite"]):
+            _fails(capsys, ["plot", str(cli_map), *extra, "--out", str(out)], "never replaces")
+    assert victim.read_text() == "precious" and link.is_symlink()
+    _fails(capsys, ["plot", str(cli_map), "--out", str(tmp_path / "p.xyz")], "format 'xyz'")
+    assert not [p.name for p in tmp_path.iterdir() if "racjax-tmp" in p.name]
+
+
+def test_simulate_refuses_to_replace_a_complete_map(capsys, tmp_path, cli_map):
+    """A map is not a simulation result: simulate --out MAP is refused before any work (the
+    map kept bitwise) unless --overwrite."""
+    out = tmp_path / "m.h5"
+    out.write_bytes(cli_map.read_bytes())
+    digest = _digest(out)
+    _fails(
+        capsys,
+        ["simulate", "--arm-angle", "0.5", "--duration", "0.01", "--out", str(out)],
+        "m.h5 exists and was not written by racjax",
+        "--overwrite",
+    )
+    assert _digest(out) == digest
 
 
 def test_measure_norm_chooses_a_scale_for_the_data():

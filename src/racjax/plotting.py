@@ -159,8 +159,10 @@ def save_figure(fig: Figure, path: str | os.PathLike, overwrite: bool = False, *
     path = os.fspath(path)
     fmt = figure_format(path)
     with atomic_output(path, overwrite, is_racjax_figure) as tmp:
-        metadata = figure_metadata(fmt)  # (JPEG & co. refuse even an empty dict)
-        fig.savefig(tmp, format=fmt, **({"metadata": metadata} if metadata else {}), **kwargs)
+        metadata = figure_metadata(fmt)
+        if metadata:  # (JPEG & co. refuse even an empty dict)
+            kwargs["metadata"] = metadata
+        fig.savefig(tmp, format=fmt, **kwargs)
     return path
 
 
