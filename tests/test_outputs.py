@@ -126,9 +126,9 @@ def test_an_interrupt_inside_savefig_leaves_no_partial_figure(tmp_path, monkeypa
     earlier figure) and no temporary file stays."""
     out = tmp_path / "fig10_stability_margin.pdf"
 
-    def half_then_interrupt(self, fname, **kwargs):
-        with open(fname, "wb") as fh:
-            fh.write(b"%PDF-1.4\n" + b"0" * 483)  # 492 bytes, no %%EOF
+    def half_then_interrupt(self, fh, **kwargs):  # save_figure passes an open file
+        fh.write(b"%PDF-1.4\n" + b"0" * 483)  # 492 bytes, no %%EOF
+        fh.flush()
         raise KeyboardInterrupt
 
     original = Figure.savefig
@@ -353,16 +353,19 @@ def test_the_guard_is_inert_outside_the_main_thread():
 
 
 # -- Ctrl-C against the real command line --------------------------------------------------
-def _interrupt_simulate(tmp_path: Path, delay: float, tag: str) -> tuple[int, str, Path]:
-    """Start ``racjax simulate --arm-angle best`` (its spinner line shows that the command
-    runs), send SIGINT ``delay`` s after that line; (exit code, stderr, output path)."""
+def _interrupt_simulate(
+    tmp_path: Path, delay: float, tag: str, arm_angle: str = "0.5"
+) -> tuple[int, str, Path]:
+    """Start ``racjax simulate`` (its first spinner line shows that the command runs: after
+    the imports, which the command cannot guard), send SIGINT ``delay`` s after that line;
+    (exit code, stderr, output path)."""
     out = tmp_path / f"{tag}.h5"
-    argv = [sys.executable, "-m", "racjax", *SIM[:1], "--arm-angle", "best", *SIM[3:]]
+    argv = [sys.executable, "-m", "racjax", *SIM[:1], "--arm-angle", arm_angle, *SIM[3:]]
     argv += ["--plot", "--out", str(out)]
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
     assert proc.stderr is not None
-    first = proc.stderr.readline()  # "best arm angle on the elbow circle ..."
+    first = proc.stderr.readline()  # "best arm angle on the elbow circle ..." or "simulating"
     assert first, "the command ended before it started"
     time.sleep(delay)
     proc.send_signal(signal.SIGINT)
@@ -387,8 +390,9 @@ def _check_interrupted(rc: int, err: str, out: Path) -> None:
 
 
 def test_sigint_to_the_simulate_command(tmp_path):
-    """One SIGINT half a second into the work: exit 130 and the one line."""
-    rc, err, out = _interrupt_simulate(tmp_path, 0.5, "a")
+    """One SIGINT half a second into the search for the best arm angle: exit 130 and the one
+    line."""
+    rc, err, out = _interrupt_simulate(tmp_path, 0.5, "a", "best")
     assert rc == 130, err
     _check_interrupted(rc, err, out)
 
@@ -397,12 +401,12 @@ def test_sigint_to_the_simulate_command(tmp_path):
 @pytest.mark.parametrize("seed", range(4))
 def test_sigint_at_random_moments_of_the_simulate_command(tmp_path, seed):
     """4 x 10 SIGINTs at random moments of the command's work (from the spinner's first line
-    to about its end, the writing included): every one exits 130 with the one line, or, when it
-    came after the command had finished, 0 with complete outputs."""
+    to about its end, the writing included; about 8 s a run): every one exits 130 with the one
+    line, or, when it came after the command had finished, 0 with complete outputs."""
     rng = random.Random(seed)
     codes = []
     for k in range(10):
-        rc, err, out = _interrupt_simulate(tmp_path, rng.uniform(0.0, 9.0), f"r{k}")
+        rc, err, out = _interrupt_simulate(tmp_path, rng.uniform(0.0, 6.0), f"r{k}")
         _check_interrupted(rc, err, out)
         codes.append(rc)
     assert codes.count(130) >= 7, codes

@@ -74,6 +74,30 @@ def test_reproduce_writes_every_figure_and_summary(quick):
     assert s["paper"]["best_theta4"] == 3.58 and s["paper"]["worst_theta4"] == 6.22
 
 
+def test_a_rerun_replaces_its_own_outputs_and_nothing_else(quick, tmp_path):
+    """Every file of the run carries racjax's mark (so the same command replaces it without
+    --overwrite: check_replaceable is reproduce's own check before it computes); a foreign
+    file of one of those names is refused before any computation."""
+    from racjax.plotting import check_figure_output, is_racjax_figure
+    from racjax.util.files import OutputRefusedError, check_replaceable
+
+    out, s, _ = quick
+    assert s["files"] and sorted(p.name for p in out.iterdir()) == s["files"]
+    for name in s["files"]:
+        path = out / name
+        if name.startswith("summary."):
+            assert rp.is_racjax_summary(path), name
+            check_replaceable(str(path), False, rp.is_racjax_summary)
+        else:
+            assert is_racjax_figure(path), name
+            check_figure_output(path)
+    assert json.loads((out / "summary.json").read_text())["racjax_kind"] == "reproduce summary"
+    (tmp_path / "fig10_stability_margin.pdf").write_bytes(b"%PDF-1.4 a user's paper")
+    with pytest.raises(OutputRefusedError, match=r"fig10_stability_margin\.pdf"):
+        rp.reproduce(tmp_path, settings=rp.QUICK)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fig10_stability_margin.pdf"]
+
+
 def test_fig3_extremes_and_frequencies(quick):
     s = quick[1]
     assert s["best_theta4"] == pytest.approx(3.547, abs=0.01)

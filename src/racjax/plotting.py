@@ -162,7 +162,8 @@ def save_figure(fig: Figure, path: str | os.PathLike, overwrite: bool = False, *
         metadata = figure_metadata(fmt)
         if metadata:  # (JPEG & co. refuse even an empty dict)
             kwargs["metadata"] = metadata
-        fig.savefig(tmp, format=fmt, **kwargs)
+        with open(tmp, "wb") as fh:  # a file object: no temporary name inside (PostScript)
+            fig.savefig(fh, format=fmt, **kwargs)
     return path
 
 
