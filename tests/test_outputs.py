@@ -410,3 +410,30 @@ def test_sigint_at_random_moments_of_the_simulate_command(tmp_path, seed):
         _check_interrupted(rc, err, out)
         codes.append(rc)
     assert codes.count(130) >= 7, codes
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("delay", [0.5, 5.0, 15.0])
+def test_sigint_to_the_reproduce_command(tmp_path, delay):
+    """``racjax reproduce --quick`` interrupted at a few moments of its analysis: 130, the one
+    line, and every file under an output name complete (or absent)."""
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
+    argv = [sys.executable, "-m", "racjax", "reproduce", "--quick", "--out", str(tmp_path)]
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
+    assert proc.stderr is not None
+    first = proc.stderr.readline()  # the spinner's "reproduce ...": the command runs
+    assert first
+    time.sleep(delay)
+    proc.send_signal(signal.SIGINT)
+    _, err_bytes = proc.communicate(timeout=300)
+    err = (first + err_bytes).decode()
+    assert "Traceback" not in err and "Exception ignored" not in err, err
+    assert proc.returncode in (0, 130), err
+    if proc.returncode == 130:
+        assert err.strip().splitlines()[-1] == f"racjax: {INTERRUPT_MESSAGE}", err
+    for path in tmp_path.iterdir():
+        assert TMP_MARK not in path.name
+        if path.name.startswith("summary."):
+            assert rp.is_racjax_summary(path)
+        else:
+            assert is_racjax_figure(path), path.name
