@@ -272,7 +272,11 @@ def test_cli_simulate_writes_hdf5_and_plot(tmp_path, capsys):
         assert f.attrs["linear_stable"]
         err = f["tip_error_norm"][...]
         assert err[-1] < 0.2 * err[0]
+        assert f.attrs["racjax_kind"] == "simulation"  # a rerun recognises its own file
     assert (tmp_path / "sim.png").stat().st_size > 10_000
+    from racjax.plotting import is_racjax_figure
+
+    assert is_racjax_figure(tmp_path / "sim.png")
 
 
 def test_cli_simulate_reports_arm_angles_in_zero_two_pi(tmp_path, capsys):
