@@ -20,6 +20,7 @@ from .ik.arm_angle import (
 from .maps.lookup import LookupResult, LookupTable
 from .maps.runner import GridSpec, map_summary, map_workspace, read_slice, summarise_chunk
 from .model.limits import JointLimits, human_like_limits, urdf_limits, within_limits
+from .model.mjcf import load_mjcf
 from .model.robot import Robot
 from .model.structure import detect_arm
 from .model.urdf import load_urdf, paper_config, paper_robot, parse_urdf
@@ -83,6 +84,7 @@ __all__ = [
     "human_like_limits",
     "joint_positions",
     "kinetic_energy",
+    "load_mjcf",
     "load_urdf",
     "map_summary",
     "map_workspace",

@@ -228,7 +228,8 @@ def load_robot(
 ) -> Robot:
     """The robot of ``--robot/--passive/--tip/--lock/--base/--elbow`` (CliError on a bad file
     or parameters)."""
-    from ..model.urdf import load_urdf, paper_config, paper_robot, parse_urdf
+    from ..model.load import load_robot_file
+    from ..model.urdf import paper_config, paper_robot, parse_urdf
 
     params = parse_passive(passive)
     locked = parse_lock(lock or [])
@@ -250,7 +251,7 @@ def load_robot(
                 base=base,
                 elbow=elbow,
             )
-        return load_urdf(
+        return load_robot_file(
             spec,
             passive=params or None,
             tip=tip or "tip",

@@ -28,7 +28,9 @@ def register(subparsers) -> None:
         "to --tip, every other joint locked and its subtree lumped into the chain body it "
         "hangs from) and print what was made of it.",
     )
-    p.add_argument("file", metavar="FILE.urdf", help="URDF file ('paper': the paper robot)")
+    p.add_argument(
+        "file", metavar="FILE", help="URDF or MJCF file, by content ('paper': the paper robot)"
+    )
     p.add_argument("--tip", default=None, type=link_name, help="tip link (default 'tip')")
     p.add_argument(
         "--passive",
@@ -61,33 +63,31 @@ def describe(args: argparse.Namespace) -> dict:
     """The report as a JSON-able dict (CliError on bad input)."""
     from importlib import resources
 
+    from ..model.load import reduce_robot_file
     from ..model.structure import find_arm_structure, find_general_arm
-    from ..model.tree import read_robot_file
     from ..model.urdf import paper_config, reduce_urdf
     from .map import load_robot, parse_lock, parse_passive
 
     tip = args.tip or "tip"
-    if args.file == "paper":
-        cfg = paper_config()
-        text = (resources.files("racjax") / "data" / cfg["urdf"]).read_text()
-        tip = args.tip or cfg["tip"]
-    else:
-        try:
-            text = read_robot_file(args.file)
-        except ValueError as exc:
-            raise CliError(str(exc)) from None
     locked = parse_lock(args.lock)
     passive = parse_passive(args.passive)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            chain = reduce_urdf(
-                text, tip=tip, locked=locked or None, base=args.base, source=args.file
-            )
+            if args.file == "paper":
+                cfg = paper_config()
+                text = (resources.files("racjax") / "data" / cfg["urdf"]).read_text()
+                tip = args.tip or cfg["tip"]
+                chain = reduce_urdf(
+                    text, tip=tip, locked=locked or None, base=args.base, source=args.file
+                )
+                declared: dict = {}
+            else:  # URDF or MJCF (by content); an MJCF file declares stiff joints passive
+                chain, declared = reduce_robot_file(args.file, tip, locked or None, args.base)
         except ValueError as exc:
             raise CliError(str(exc).splitlines()[0]) from None
         robot = None  # loading reads the file again: its warnings are the same, reported once
-        if passive:
+        if passive or declared:
             robot = load_robot(args.file, args.passive, tip, args.lock, args.base)
     params = robot.passive_parameters() if robot is not None else {}
     joints = []

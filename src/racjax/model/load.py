@@ -20,7 +20,7 @@ FORMATS = {"robot": "urdf", "mujoco": "mjcf"}
 
 
 def robot_file_format(text: str, source: str = "robot file") -> str:
-    """"urdf" or "mjcf": the format of robot file text by its root element (ValueError for
+    """ "urdf" or "mjcf": the format of robot file text by its root element (ValueError for
     malformed XML, refused constructs or another root)."""
     try:
         root = SafeET.fromstring(text)
