@@ -262,7 +262,7 @@ def _edit(old: str, new: str) -> str:
             ),
             {},
             "couples chain joint 'sh_x'",
-        ),  # fmt: skip
+        ),
         (HAND.replace("</mujoco>", "<bad/></mujoco>"), {}, "MuJoCo could not compile"),
     ],
 )
