@@ -224,6 +224,40 @@ def test_urdf_translation_rebuilds_the_robot(hand):
     assert rebuilt.locked_joints == robot.locked_joints
 
 
+#: the paper's robot (racjax.paper_robot) written in MJCF: a spherical shoulder as three
+#: joints in one body, the flexible waist as a stiff joint, the tip a site (docs/robots.md)
+PAPER_ARM = """<mujoco model="rac_paper_arm">
+  <compiler angle="radian"/>
+  <worldbody>
+    <body name="torso">
+      <joint name="waist" axis="0 0 1" stiffness="3e4" damping="2"/>
+      <inertial pos="0.02 0 0" mass="20" diaginertia="0.009 0.07116 0.07116"/>
+      <body name="upper_arm" pos="0.2 0 0">
+        <joint name="shoulder_x" axis="1 0 0"/>
+        <joint name="shoulder_y" axis="0 1 0"/>
+        <joint name="shoulder_rot" axis="0 0 -1"/>
+        <inertial pos="0 0 -0.15" mass="7" diaginertia="0.0541 0.0541 0.00315"/>
+        <body name="forearm" pos="0 0 -0.3">
+          <joint name="elbow" axis="0 1 0"/>
+          <inertial pos="0 0 0.125" mass="5" diaginertia="0.0272 0.0272 0.00225"/>
+          <site name="tip" pos="0 0 0.25"/>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def test_paper_robot_in_mjcf_is_the_paper_robot(paper):
+    robot = racjax.load_mjcf(PAPER_ARM, tip="tip")
+    mine, ref = robot.numpy(), paper.numpy()
+    for name in ref:
+        np.testing.assert_array_equal(mine[name], ref[name], err_msg=name)
+    assert robot.joint_names == paper.joint_names and robot.arm_joints == paper.arm_joints
+    assert robot.passive_parameters() == paper.passive_parameters()
+
+
 def test_rotation_rpy_round_trip_near_gimbal_lock():
     rng = np.random.default_rng(0)
     worst = 0.0
@@ -408,11 +442,12 @@ def _psd_inertias(text: str) -> str:
     return re.sub(r"<inertia\b[^>]*>", fix, text)
 
 
-def urdf_to_mjcf(text: str, tmp_path) -> tuple[str, str]:
+def urdf_to_mjcf(text: str, tmp_path, fusestatic: bool = False) -> tuple[str, str]:
     """(the URDF as MuJoCo reads it, the MJCF MuJoCo's compiler writes of it)."""
     text = re.sub(r"<(visual|collision)\b.*?</\1>", "", text, flags=re.S)
     text = _psd_inertias(text)
-    compiler = '<mujoco><compiler fusestatic="false" discardvisual="true"/></mujoco>'
+    fuse = "true" if fusestatic else "false"
+    compiler = f'<mujoco><compiler fusestatic="{fuse}" discardvisual="true"/></mujoco>'
     model = mujoco.MjModel.from_xml_string(text.replace("</robot>", compiler + "</robot>"))
     if not _xml_precision(17):
         pytest.skip("this MuJoCo saves XML at 6 digits only: no exact conversion")
@@ -424,13 +459,18 @@ def urdf_to_mjcf(text: str, tmp_path) -> tuple[str, str]:
     return text, path.read_text()
 
 
-def compare_with_urdf(case: str, n: int, tmp_path, measure: bool = True) -> dict:
+def compare_with_urdf(
+    case: str, n: int, tmp_path, measure: bool = True, fused_tip: str | None = None
+) -> dict:
     """Largest relative differences of the MJCF robot against the URDF robot (leaves, r, M, J,
     g and, with ``measure``, the RAC measures w) and against MuJoCo (r, M, J, g) at n random
-    configurations."""
+    configurations. ``fused_tip``: convert with ``fusestatic="true"`` (MuJoCo merges every
+    jointless body into its parent, so its inertias are MuJoCo's composites, not racjax's
+    lumping) and use that moving body as the tip."""
     file, tip, passive, locked, base = CASES[case]
     original = (ROBOTS / file).read_text()
-    urdf, mjcf = urdf_to_mjcf(original, tmp_path)
+    urdf, mjcf = urdf_to_mjcf(original, tmp_path, fusestatic=fused_tip is not None)
+    tip = fused_tip or tip
     options = {"tip": tip, "passive": passive, "locked": locked, "base": base}
     from_urdf = racjax.parse_urdf(urdf, **options)
     # the inertia fix touches links that are not modelled: the same robot as the original file
@@ -455,6 +495,8 @@ def compare_with_urdf(case: str, n: int, tmp_path, measure: bool = True) -> dict
     for key, (x, y) in zip(("r", "M", "J", "g", "w"), pairs):
         errs[f"urdf {key}"] = max(rel(x[k], y[k]) for k in range(n))
     model = mujoco.MjModel.from_xml_path(str(path))
+    if fused_tip is not None:  # MuJoCo did merge bodies
+        assert model.nbody < len(re.findall(r"<link\b", urdf))
     for key, e in against_mujoco(model, from_mjcf, qs).items():
         errs[f"mujoco {key}"] = e
     assert path.read_text() == mjcf
@@ -472,4 +514,15 @@ def test_g1_from_mjcf_is_the_urdf_robot(tmp_path):
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_robots_from_mjcf_are_the_urdf_robots(case, tmp_path):
     errs = compare_with_urdf(case, 20, tmp_path)
+    assert all(e < RTOL for e in errs.values()), errs
+
+
+@needs_data
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("case", "tip"), [("g1", "left_wrist_yaw_link"), ("talos", "arm_left_7_link")]
+)
+def test_mujoco_fused_bodies_are_racjax_lumped_bodies(case, tip, tmp_path):
+    """MuJoCo's fusestatic merges (its composite inertias) = racjax's lumping of fixed links."""
+    errs = compare_with_urdf(case, 10, tmp_path, measure=False, fused_tip=tip)
     assert all(e < RTOL for e in errs.values()), errs
