@@ -9,11 +9,14 @@ Two independent checks of the loader (src/racjax/model/mjcf.py):
   default), ball and free joints at ``qpos0``.
 * **The URDF route**: example-robot-data robots converted to MJCF by MuJoCo's own compiler
   (the URDF without ``<visual>`` / ``<collision>``, ``fusestatic="false"`` so every link stays
-  a body, ``mj_saveLastXML`` at 17 digits) load to the same Robot as from their URDF: every
-  leaf, M, J and the RAC measure at random configurations to 1e-12.
+  a body, ``mj_saveLastXML`` at 17 digits, or the compiled model where this MuJoCo cannot)
+  load to the same Robot as from their URDF: every leaf, M, J and the RAC measure at random
+  configurations to 1e-12; converted with ``fusestatic="true"``, MuJoCo's merged bodies equal
+  racjax's lumping.
 
-Quick tier: the hand-written model and G1; slow tier: TALOS (from the root and from a locked
-torso as the base) and TIAGo (prismatic passive torso).
+Quick tier: the hand-written models and G1 (no measures); slow tier: G1, TALOS (from the root
+and from a locked torso as the base) and TIAGo (prismatic passive torso) with measures, and
+the fused conversions of G1 and TALOS.
 """
 
 from __future__ import annotations
@@ -107,7 +110,10 @@ def mujoco_oracle(model, robot, q):
     mujoco.mj_forward(model, data)
     dofs = [model.jnt_dofadr[model.joint(n).id] for n in robot.joint_names]
     M = np.zeros((model.nv, model.nv))
-    mujoco.mj_fullM(model, data, M)
+    try:
+        mujoco.mj_fullM(model, data, M)  # MuJoCo 4
+    except TypeError:
+        mujoco.mj_fullM(model, M, data.qM)  # MuJoCo 3
     jacp = np.zeros((3, model.nv))
     site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, robot.tip_name)
     if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, robot.tip_name) < 0 and site >= 0:
@@ -442,21 +448,22 @@ def _psd_inertias(text: str) -> str:
     return re.sub(r"<inertia\b[^>]*>", fix, text)
 
 
-def urdf_to_mjcf(text: str, tmp_path, fusestatic: bool = False) -> tuple[str, str]:
-    """(the URDF as MuJoCo reads it, the MJCF MuJoCo's compiler writes of it)."""
+def urdf_to_mjcf(text: str, tmp_path, fusestatic: bool = False):
+    """(the URDF as MuJoCo reads it, the MJCF file MuJoCo's compiler writes of it), or the
+    compiled ``MjModel`` instead of the file where this MuJoCo cannot save at 17 digits."""
     text = re.sub(r"<(visual|collision)\b.*?</\1>", "", text, flags=re.S)
     text = _psd_inertias(text)
     fuse = "true" if fusestatic else "false"
     compiler = f'<mujoco><compiler fusestatic="{fuse}" discardvisual="true"/></mujoco>'
     model = mujoco.MjModel.from_xml_string(text.replace("</robot>", compiler + "</robot>"))
-    if not _xml_precision(17):
-        pytest.skip("this MuJoCo saves XML at 6 digits only: no exact conversion")
     path = tmp_path / "robot.xml"
+    if not _xml_precision(17):  # 6 digits would lose the URDF's numbers: the compiled model
+        return text, model
     try:
         mujoco.mj_saveLastXML(str(path), model)
     finally:
         _xml_precision(6)
-    return text, path.read_text()
+    return text, path
 
 
 def compare_with_urdf(
@@ -476,8 +483,7 @@ def compare_with_urdf(
     # the inertia fix touches links that are not modelled: the same robot as the original file
     plain = racjax.parse_urdf(original, **options).numpy()
     assert all(np.array_equal(v, from_urdf.numpy()[k]) for k, v in plain.items())
-    path = tmp_path / "robot.xml"
-    from_mjcf = racjax.load_mjcf(path, **options)
+    from_mjcf = racjax.load_mjcf(mjcf, **options)
     assert from_mjcf.joint_names == from_urdf.joint_names
     assert from_mjcf.joint_types == from_urdf.joint_types
     assert from_mjcf.passive_index == from_urdf.passive_index
@@ -494,12 +500,11 @@ def compare_with_urdf(
         pairs = [*pairs, (measures(from_mjcf, qs), measures(from_urdf, qs))]
     for key, (x, y) in zip(("r", "M", "J", "g", "w"), pairs):
         errs[f"urdf {key}"] = max(rel(x[k], y[k]) for k in range(n))
-    model = mujoco.MjModel.from_xml_path(str(path))
+    model = mjcf if isinstance(mjcf, mujoco.MjModel) else mujoco.MjModel.from_xml_path(str(mjcf))
     if fused_tip is not None:  # MuJoCo did merge bodies
         assert model.nbody < len(re.findall(r"<link\b", urdf))
     for key, e in against_mujoco(model, from_mjcf, qs).items():
         errs[f"mujoco {key}"] = e
-    assert path.read_text() == mjcf
     return errs
 
 

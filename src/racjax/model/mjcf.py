@@ -326,7 +326,8 @@ def mjcf_tree(model, tip: str | None = None, source: str = "MJCF") -> MjcfModel:
             for i in (a, c):
                 if i < 0:
                     continue
-                if int(model.eq_objtype[e]) == _OBJ_SITE:
+                objtype = getattr(model, "eq_objtype", None)  # MuJoCo >= 3.2.3: sites too
+                if objtype is not None and int(objtype[e]) == _OBJ_SITE:
                     i = int(model.site_bodyid[i])
                 held.append(link_of[i])
             equality.append(("weld" if etype == _WELD else "connect", (), tuple(held)))
