@@ -303,6 +303,12 @@ def _edit(old: str, new: str) -> str:
             {},
             "couples chain joint 'sh_x'",
         ),
+        (
+            HAND.replace("</worldbody>", "</worldbody><equality><weld body1='fore'/></equality>"),
+            {},
+            "<equality weld> constraint holds body 'fore', which the chain moves",
+        ),
+        (HAND, {"locked": ["float"]}, "locked joint 'float' is a free joint: the floating base"),
         (HAND.replace("</mujoco>", "<bad/></mujoco>"), {}, "MuJoCo could not compile"),
     ],
 )

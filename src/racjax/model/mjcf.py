@@ -477,6 +477,12 @@ def _prepare(path_or_xml, tip: str, locked, base: str | None, source: str | None
         f"by MuJoCo {mujoco.__version__}",
     )
     _check_ball_joints(mj, tip, base, locked)
+    free_locked = sorted(_locked_names(locked) & set(mj.free))
+    if free_locked:
+        raise ValueError(
+            f"locked joint {free_locked[0]!r} is a free joint: the floating base, always held "
+            "where the file puts its body"
+        )
     chain = reduce_tree(mj.tree, tip=tip, base=base, locked=_with_locks(locked))
     _check_chain(mj, chain)
     return mj, text, chain
