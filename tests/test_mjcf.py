@@ -294,7 +294,9 @@ def _edit(old: str, new: str) -> str:
             {},
             "no joint of the chain from 'world' to 'tool' has a stiffness",
         ),
-        (HAND, {"tip": "nowhere"}, "tip link 'nowhere' is not a link of the file"),
+        (HAND, {"tip": "nowhere"}, "tip 'nowhere' is not a body or a site of MJCF (bodies: "),
+        (HAND, {"tip": ""}, "tip link: the name is empty"),
+        (HAND, {"base": "nowhere"}, "base link 'nowhere' is not a link of the file"),
         (
             HAND.replace(
                 "</worldbody>",

@@ -136,7 +136,7 @@ class MjcfModel:
         stiffness (N m/rad, N m s/rad, rad; N/m, N s/m, m).
     armature: {joint: armature} of the hinge and slide joints with nonzero armature.
     kind: {joint: "hinge" | "slide" | "ball" | "free"} of every MuJoCo joint.
-    free: the free joints (locked where the file puts their body).
+    free: the free joints (fixed joints in the tree: their body where the file puts it).
     gravity: (3,) the file's gravity, m/s^2.
     equality: ((what, joints, bodies), ...) of the active equality constraints that matter:
         the joints a ``joint`` constraint couples, the bodies a weld / connect holds.
@@ -180,6 +180,11 @@ def compile_mjcf(path_or_xml: Any, source: str | None = None):
 def _names(model, obj: int, count: int, prefix: str) -> list[str]:
     mujoco = _mujoco()
     return [mujoco.mj_id2name(model, obj, i) or f"#{prefix}{i}" for i in range(count)]
+
+
+def _fixed(name: str, parent: str, child: str, origin: np.ndarray) -> Joint:
+    return Joint(name, "fixed", parent, child, origin, np.array([1.0, 0.0, 0.0]), -np.inf,
+                 np.inf, None)  # fmt: skip
 
 
 def _body_inertial(model, b: int, offset: np.ndarray) -> Inertial | None:
@@ -235,19 +240,7 @@ def mjcf_tree(model, tip: str | None = None, source: str = "MJCF") -> MjcfModel:
         first, count = int(model.body_jntadr[b]), int(model.body_jntnum[b])
         if count == 0:
             add_link(body_names[b], None)
-            add_joint(
-                Joint(
-                    f"{body_names[b]}#fixed",
-                    "fixed",
-                    prev,
-                    body_names[b],
-                    T,
-                    np.array([1.0, 0.0, 0.0]),
-                    -np.inf,
-                    np.inf,
-                    None,
-                )
-            )
+            add_joint(_fixed(f"{body_names[b]}#fixed", prev, body_names[b], T))
             prev, T = body_names[b], np.eye(4)
         for k, j in enumerate(range(first, first + count)):
             name, jtype = joint_names[j], int(model.jnt_type[j])
@@ -301,19 +294,7 @@ def mjcf_tree(model, tip: str | None = None, source: str = "MJCF") -> MjcfModel:
             b = int(model.site_bodyid[s])
             T = offset[b] @ _transform(model.site_pos[s], quat_matrix(model.site_quat[s]))
             add_link(tip, None)
-            add_joint(
-                Joint(
-                    f"{tip}#site",
-                    "fixed",
-                    link_of[b],
-                    tip,
-                    T,
-                    np.array([1.0, 0.0, 0.0]),
-                    -np.inf,
-                    np.inf,
-                    None,
-                )
-            )
+            add_joint(_fixed(f"{tip}#site", link_of[b], tip, T))
     equality: list[tuple[str, tuple[str, ...], tuple[str, ...]]] = []
     for e in range(model.neq):
         if not model.eq_active0[e]:
@@ -476,6 +457,15 @@ def _prepare(path_or_xml, tip: str, locked, base: str | None, source: str | None
         comment=f"URDF translation by racjax of the MJCF model {mj.tree.name!r} as compiled "
         f"by MuJoCo {mujoco.__version__}",
     )
+    if tip and tip not in mj.tree.links:
+        bodies = _names(model, _OBJ_BODY, model.nbody, "body")[1:]
+        sites = [n for n in _names(model, _OBJ_SITE, model.nsite, "site") if n[0] != "#"]
+        listed = ", ".join(bodies[:12]) + (", ..." if len(bodies) > 12 else "")
+        raise ValueError(
+            f"tip {tip!r} is not a body or a site of {source} (bodies: {listed}; "
+            f"{len(sites)} named sites{': ' + ', '.join(sites[:6]) if sites else ''}"
+            f"{', ...' if len(sites) > 6 else ''})"
+        )
     _check_ball_joints(mj, tip, base, locked)
     free_locked = sorted(_locked_names(locked) & set(mj.free))
     if free_locked:
