@@ -23,8 +23,9 @@ Mapping (q is MuJoCo's ``qpos`` of each hinge and slide joint, same units, same 
   become a chain of massless links ``<body>#<joint>``, the last one the body.
 * **ball** joints become floating joints: off the chain they are locked at identity (the body
   as written); on the chain they are refused unless named in ``locked`` (at 0, identity).
-* **free** joints (only at the top level) are the model's floating base: locked where the file
-  puts the body (``qpos0``), always; the chain is modelled on a fixed base.
+* **free** joints (only at the top level) are the model's floating base: fixed joints where
+  the file puts the body (``qpos0``), always (naming one in ``locked`` is refused); the chain
+  is modelled on a fixed base.
 * **Passive joints**: by default the chain's hinge and slide joints with nonzero
   ``stiffness``, with ``damping`` as k_v and ``springref`` as the rest value (MuJoCo's spring
   -stiffness (qpos - springref): N m/rad, N m s/rad, rad; N/m, N s/m, m for slides).
