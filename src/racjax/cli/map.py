@@ -17,6 +17,7 @@ import re
 import shlex
 
 from .._config import enable_compilation_cache
+from ..maps.distributed import ClusterStartError
 from ..maps.job import (
     DEFAULT_CHUNK_EVALUATIONS,
     DEFAULT_STARTS,
@@ -40,6 +41,7 @@ from ..maps.spec import (
 )
 from ..model.robot import Robot
 from ..rac.objectives import KINDS
+from ..util.files import OutputRefusedError
 from .main import CliError
 
 # let "--x -0.35:0.75:23" through (argparse otherwise takes "-0.35:..." for an option)
@@ -436,7 +438,12 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(
             f"{exc.subject}; use --overwrite to replace it, or choose another --out"
         ) from None
-    except ValueError as exc:  # MapFileError (in use, disk full), unreachable grid
+    except OutputRefusedError as exc:  # a link, FIFO or foreign file at --out
+        advice = "use --overwrite to replace it, or " if exc.fixable else ""
+        raise CliError(f"{exc.subject}; {advice}choose another --out") from None
+    except ClusterStartError as exc:  # --workers: the local Dask cluster did not start
+        raise CliError(str(exc).splitlines()[0]) from None
+    except ValueError as exc:  # MapFileError (in use, disk full, foreign files), bad grid
         raise CliError(str(exc).splitlines()[0]) from None
     except OSError as exc:  # cannot create or write the files (finished tiles are kept)
         raise CliError(f"--out {args.out}: {exc}".splitlines()[0]) from None

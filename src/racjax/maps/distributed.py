@@ -76,6 +76,9 @@ MIN_TASKS_PER_THREAD = 8
 NANNY_MALLOC = "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_"
 #: seconds to wait for a scheduler given by address
 CONNECT_TIMEOUT = 30
+#: tries to start a local cluster: a worker that dies while the cluster starts (killed, out of
+#: memory) fails the whole start (Dask: "Nanny failed to start"), so it is retried once
+START_ATTEMPTS = 2
 MISSING = (
     "dask.distributed is not installed: pip install 'racjax[distributed]' "
     "(needed for --workers / --scheduler)"
@@ -84,6 +87,11 @@ MISSING = (
 
 class DistributedUnavailable(ImportError):
     """``dask.distributed`` is missing (the message says how to install it)."""
+
+
+class ClusterStartError(RuntimeError):
+    """A local Dask cluster did not start, :data:`START_ATTEMPTS` times (a worker process died
+    while starting, for instance); one line saying so. Nothing of the job was written yet."""
 
 
 def require_distributed():
@@ -137,17 +145,35 @@ def cluster(
         # tile is mapped, faulted in and unmapped again: measured twice the CPU per tile of the
         # fused kernel (tests: scripts/map_benchmark.py --workers; docs/distributed.md)
         dask.config.set({NANNY_MALLOC: None}),
-        distributed.LocalCluster(
-            n_workers=workers,
-            threads_per_worker=1,
-            processes=True,
-            dashboard_address=None,
-            env=worker_env(),
-            silence_logs=logging.ERROR,
-        ) as local,
+        _local_cluster(distributed, workers) as local,
         distributed.Client(local) as c,
     ):
         yield c
+
+
+def _local_cluster(distributed: Any, workers: int) -> Any:
+    """A started ``LocalCluster`` of ``workers`` single-threaded worker processes (a context
+    manager: closed on exit). A start that fails (a worker killed while it starts: "Nanny
+    failed to start", a timeout) is retried, :data:`START_ATTEMPTS` tries in all, then
+    :class:`ClusterStartError` names the last failure in one line."""
+    failure = ""
+    for _ in range(START_ATTEMPTS):
+        try:
+            return distributed.LocalCluster(
+                n_workers=workers,
+                threads_per_worker=1,
+                processes=True,
+                dashboard_address=None,
+                env=worker_env(),
+                silence_logs=logging.CRITICAL,  # failures are reported by the job itself
+            )
+        except (RuntimeError, OSError, TimeoutError) as exc:  # LocalCluster closed itself
+            failure = f"{exc.__class__.__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+    raise ClusterStartError(
+        f"the local Dask cluster of {workers} worker{'s' if workers > 1 else ''} did not "
+        f"start ({START_ATTEMPTS} tries; {failure}); check the memory and process limits, "
+        "or run with fewer --workers or none"
+    )
 
 
 class DaskTiles:

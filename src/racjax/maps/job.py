@@ -205,21 +205,30 @@ class MapJob:
 
         return dataclasses.replace(self, tile=(int(tile[0]), int(tile[1]), int(tile[2])))
 
+    def bytes_to_finish(self, held: float = 0.0) -> int:
+        """Disk space (bytes, an upper bound) the job still needs when its journal already
+        holds the fraction ``held`` of its tiles: the rest of the journal and the final file
+        (assembled while the journal exists). ``held = 0``: the estimate's peak."""
+        e = self.estimate
+        return int(e.journal_bytes * (1.0 - min(max(held, 0.0), 1.0))) + e.output_bytes
+
     def summary_text(self, free_bytes: int | None) -> str:
         """One line: evaluations, sizes, free space, estimated time."""
         e = self.estimate
-        free = "" if free_bytes is None else f", {_bytes(free_bytes)} free"
+        free = "" if free_bytes is None else f", {format_bytes(free_bytes)} free"
         return (
             f"racjax: {self.grid.num_tips} tips x {self.per_tip} = "
             f"{self.grid.num_tips * self.per_tip:.4g} evaluations in "
             f"{num_tiles(self.grid.shape, self.tile)} "
-            f"chunks; output <= {_bytes(e.output_bytes)}, journal {_bytes(e.journal_bytes)} "
-            f"while running (peak {_bytes(e.peak_bytes)}{free}); estimated run time "
+            f"chunks; output <= {format_bytes(e.output_bytes)}, "
+            f"journal {format_bytes(e.journal_bytes)} "
+            f"while running (peak {format_bytes(e.peak_bytes)}{free}); estimated run time "
             f"{_duration(e.seconds)} at {e.rate_text}"
         )
 
 
-def _bytes(n: float) -> str:
+def format_bytes(n: float) -> str:
+    """``n`` bytes in words: "1.5 MB", "812 B"."""
     for unit, scale in (("TB", 1e12), ("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
         if n >= scale:
             return f"{n / scale:.3g} {unit}"

@@ -44,6 +44,7 @@ from tqdm.auto import tqdm
 
 from ..batch.grid import GridResult
 from ..model.robot import Robot
+from ..util.files import check_replaceable
 from ..util.progress import compile_seconds
 from .job import (  # noqa: F401  (re-exported: earlier homes of these names)
     DEFAULT_CHUNK_EVALUATIONS,
@@ -53,6 +54,7 @@ from .job import (  # noqa: F401  (re-exported: earlier homes of these names)
     SMALL_CHUNK_EVALUATIONS,
     MapJob,
     differences,
+    format_bytes,
     free_bytes,
     job_description,
     plan_map,
@@ -91,14 +93,19 @@ from .spec import (  # noqa: F401  (re-exported)
     tiles,
 )
 from .store import (
+    ASSEMBLY,
+    TILE_NAME,
+    TILES_DIR,
     Assembler,
     IOEvent,
     IOHook,
     JobLock,
     Journal,
+    inspect_partial,
     is_disk_full,
     publish,
     remove_journal,
+    remove_partial,
 )
 from .summaries import (  # noqa: F401  (re-exported)
     ChunkSummary,
@@ -260,6 +267,7 @@ def run_job(
     _check_distribution(workers, scheduler, client)
     log = log or (lambda msg: print(msg, file=sys.stderr))
     out, partial = job.out, job.partial
+    check_replaceable(out, overwrite=True)  # a link, FIFO or device at out: never, overwrite or not
     if os.path.exists(out) and not overwrite:
         fp, old, complete = read_fingerprint(out)
         if fp == job.fingerprint and complete:
@@ -272,10 +280,9 @@ def run_job(
             f"{differences(old, job.description)})"
         )
     free = free_bytes(out)
-    kept = Journal.open(partial).disk_bytes() if _is_our_journal(partial, job) else 0
     if progress:
         log(job.summary_text(free))
-    need = job.estimate.peak_bytes - kept
+    need = _space_to_finish(job)
     if free is not None and need > free:
         raise MapFileError(
             f"{out}: the job needs about {need / 1e9:.3g} GB on disk (journal and final "
@@ -283,9 +290,9 @@ def run_job(
             "directory, or map a smaller grid"
         )
     t0 = time.perf_counter()
-    with JobLock(out):
-        journal = None
-        try:
+    journal = None
+    try:
+        with JobLock(out):
             journal, done = _open_journal(job, overwrite, log, hooks.io)
             job = job.with_tile(tuple(journal.meta["tile"]))
             slices = job.slices
@@ -295,25 +302,20 @@ def run_job(
                 if todo:
                     with _tile_source(job, hooks, workers, scheduler, client) as source:
                         _run_tiles(job, journal, assembler, todo, progress, source)
-                publish(assembler.finish(), out, hooks.io)
-        except OSError as exc:
-            if not (is_disk_full(exc) or "No space left" in str(exc)):
-                raise
-            kept_note = (
-                ""
-                if journal is None
-                else (
-                    f"; {int(journal.scan(repair=False)[0].sum())} of {len(journal.slices)} "
-                    f"chunks are kept in {partial}"
+                publish(
+                    assembler.finish(),
+                    out,
+                    hooks.io,
+                    overwrite=overwrite,
+                    ours=lambda path: _is_map_of(path, job),
                 )
-            )
-            raise MapDiskFullError(
-                f"{out}: no space left on the device{kept_note}: free space and run the same job "
-                "again to resume"
-            ) from None
-        if hooks.io is not None:
-            hooks.io(IOEvent("remove-journal", partial))
-        remove_journal(partial)
+            if hooks.io is not None:
+                hooks.io(IOEvent("remove-journal", partial))
+            remove_journal(partial)
+    except Exception as exc:
+        if not is_disk_full(exc):
+            raise
+        raise MapDiskFullError(_disk_full_message(job, journal)) from None
     seconds = time.perf_counter() - t0
     evals = sum(tile_size(slices[k]) for k in todo) * job.per_tip
     reused = len(slices) - len(todo)
@@ -327,6 +329,69 @@ def run_job(
         f"wrote {out}: {len(todo)} chunks computed ({evals} evaluations in "
         f"{seconds:.1f} s, JIT compilation included{_where(workers, scheduler, client)}), "
         f"{reused} resumed from disk",
+    )
+
+
+def _is_map_of(path: str, job: MapJob) -> bool:
+    """True if ``path`` is a racjax map of this job (one that publishing may replace)."""
+    try:
+        return read_fingerprint(path)[0] == job.fingerprint
+    except MapFileError:
+        return False
+
+
+def _journal_held(job: MapJob) -> tuple[float, int]:
+    """(fraction of the tiles this job's journal holds, bytes of its assembled file): what a
+    resume does not write again and the space it gets back (the assembly restarts). Tile files
+    are counted by name, not verified; (0, 0) unless ``OUT.partial`` is this job's journal."""
+    try:
+        state = inspect_partial(job.partial)
+        if state.journal is None or state.journal.fingerprint != job.fingerprint:
+            return 0.0, 0
+        journal = state.journal
+        names = os.listdir(journal.path)
+        tiles_held = sum(
+            1
+            for name in os.listdir(os.path.join(journal.path, TILES_DIR))
+            if (m := TILE_NAME.fullmatch(name))
+            and m.group(2) is None
+            and int(m.group(1)) < len(journal.slices)
+        )
+        assembly = (
+            os.lstat(os.path.join(journal.path, ASSEMBLY)).st_size if ASSEMBLY in names else 0
+        )
+        return tiles_held / len(journal.slices), assembly
+    except (MapFileError, OSError):
+        return 0.0, 0
+
+
+def _space_to_finish(job: MapJob) -> int:
+    """Bytes the job still needs on disk, an upper bound (:meth:`MapJob.bytes_to_finish`),
+    crediting what its journal already holds."""
+    held, reclaimed = _journal_held(job)
+    return job.bytes_to_finish(held) - reclaimed
+
+
+def _disk_full_message(job: MapJob, journal: Journal | None) -> str:
+    """The one line of :class:`MapDiskFullError`: how much more space the job needs, what is
+    kept."""
+    out, partial = job.out, job.partial
+    kept = ""
+    if journal is not None:
+        with contextlib.suppress(OSError, MapFileError):
+            kept = (
+                f"; {int(journal.scan(repair=False)[0].sum())} of {len(journal.slices)} "
+                f"chunks are kept in {partial}"
+            )
+    more = ""
+    free = free_bytes(out)
+    if free is not None:
+        short = _space_to_finish(job) - free
+        if short > 0:
+            more = f" (about {format_bytes(short)} more are needed to finish)"
+    return (
+        f"{out}: no space left on the device{more}{kept}: free space and run the same job "
+        "again to resume"
     )
 
 
@@ -374,29 +439,19 @@ def _tile_source(
         yield source
 
 
-def _is_our_journal(path: str, job: MapJob) -> bool:
-    if not os.path.isdir(path):
-        return False
-    try:
-        return Journal.open(path).fingerprint == job.fingerprint
-    except MapFileError:
-        return False
-
-
 def _remove_stale_journal(job: MapJob) -> None:
     """After "nothing to do": the journal of this job left by a kill after the final rename
-    (or debris without a job description) is removed, if no job holds the lock."""
+    (or racjax's debris of a journal) is removed, if no job holds the lock; anything else at
+    ``OUT.partial`` is left as it is."""
     if not os.path.lexists(job.partial):
         return
     try:
         with JobLock(job.out):
-            if os.path.isdir(job.partial):
-                try:
-                    stale = Journal.open(job.partial).fingerprint == job.fingerprint
-                except MapFileError:
-                    stale = True
-                if stale:
-                    remove_journal(job.partial)
+            state = inspect_partial(job.partial)
+            if state.kind == "debris" or (
+                state.journal is not None and state.journal.fingerprint == job.fingerprint
+            ):
+                remove_partial(job.partial)
     except (MapFileError, OSError):  # busy, or not ours to remove: leave it
         pass
 
@@ -405,53 +460,43 @@ def _open_journal(
     job: MapJob, overwrite: bool, log: Callable[[str], None], hook: IOHook | None
 ) -> tuple[Journal, np.ndarray]:
     """(journal, done mask): this job's journal resumed, or a new one created exclusively.
-    Called with the lock held, so nothing here races another racjax job."""
+    Called with the lock held, so nothing here races another racjax job.
+
+    What else is at ``OUT.partial`` (:func:`racjax.maps.store.inspect_partial`): racjax's
+    debris of a journal (its creation interrupted) is removed; a journal of another job or
+    journal version, or a regular file, is removed only with ``overwrite``
+    (MapConflictError otherwise); anything else (a link, a folder that is not a racjax journal,
+    a journal holding other files) is refused, ``overwrite`` or not (MapFileError), and nothing
+    is deleted."""
     path = job.partial
-    if os.path.isfile(path):  # an HDF5 partial file of racjax before the journal
-        try:
-            fp: str | None
-            fp, old, _ = read_fingerprint(path)  # MapInUseError: an old racjax writes it
-        except MapInUseError:
-            raise
-        except MapFileError as exc:
-            log(f"racjax: {exc}; discarding it and starting over")
-            fp, old = None, {}
-        if fp is not None and fp != job.fingerprint and not overwrite:
+    state = inspect_partial(path, hook)
+    if state.kind == "journal" and state.journal is not None:
+        journal = state.journal
+        if journal.fingerprint == job.fingerprint:
+            done, notes = journal.scan()
+            for note in notes:
+                log(f"racjax: {note}; recomputing it")
+            if tuple(journal.meta["tile"]) != job.tile:
+                log(
+                    f"racjax: resuming with the file's chunk shape "
+                    f"{tuple(journal.meta['tile'])} (not {job.tile} from the chunk size)"
+                )
+            return journal, done
+        if not overwrite:
             raise MapConflictError(
                 f"{path} holds an unfinished different job (differs in: "
-                f"{differences(old, job.description)})"
+                f"{differences(journal.meta['description'], job.description)})"
             )
-        if fp == job.fingerprint:
-            log(
-                f"racjax: {path} is an unfinished map of an earlier racjax version (an HDF5 "
-                "partial file, which this version does not resume); starting over"
-            )
-        remove_journal(path)
-    elif os.path.isdir(path):
-        try:
-            journal = Journal.open(path, hook)
-        except MapFileError as exc:
-            log(f"racjax: {exc}; discarding it and starting over")
-            remove_journal(path)
-        else:
-            if journal.fingerprint == job.fingerprint:
-                done, notes = journal.scan()
-                for note in notes:
-                    log(f"racjax: {note}; recomputing it")
-                if tuple(journal.meta["tile"]) != job.tile:
-                    log(
-                        f"racjax: resuming with the file's chunk shape "
-                        f"{tuple(journal.meta['tile'])} (not {job.tile} from the chunk size)"
-                    )
-                return journal, done
-            if not overwrite:
-                raise MapConflictError(
-                    f"{path} holds an unfinished different job (differs in: "
-                    f"{differences(journal.meta['description'], job.description)})"
-                )
-            remove_journal(path)
-    elif os.path.lexists(path):
-        raise MapFileError(f"{path} exists and is not a racjax job journal; remove it first")
+    elif state.kind == "other-version" and not overwrite:
+        version = (state.meta or {}).get("journal_version")
+        raise MapConflictError(
+            f"{path} holds an unfinished job of another racjax version (journal version "
+            f"{version!r}), which this version does not resume"
+        )
+    elif state.kind == "file" and not overwrite:
+        raise MapConflictError(f"{path} exists and is a regular file, not a racjax job journal")
+    if state.kind != "absent":
+        remove_partial(path)
     meta = {
         "fingerprint": job.fingerprint,
         "description": job.description,

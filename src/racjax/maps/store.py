@@ -45,6 +45,9 @@ import fcntl
 import hashlib
 import json
 import os
+import re
+import secrets
+import stat
 import struct
 import zlib
 from collections.abc import Callable
@@ -53,12 +56,21 @@ from typing import NamedTuple
 import h5py
 import numpy as np
 
+from ..util.files import (
+    OutputRefusedError,
+    check_replaceable,
+    create_exclusive,
+    fsync_dir,
+    kind_of,
+    open_no_follow,
+)
 from . import mapfile
 from .mapfile import (
     _READ_ERRORS,
     MapFileError,
     MapInUseError,
     check_structure,
+    job_fingerprint,
     variable_shape,
     write_layout,
 )
@@ -76,6 +88,15 @@ TILE_MAGIC_RAW = b"RACJAXT1"
 #: the filter pipeline of a stored chunk, as the map's datasets declare it (mapfile.write_layout)
 FILTERS = "shuffle+deflate"
 _TMP = ".tmp"
+#: the ``format`` of a journal's job.json (with a fingerprint equal to its description's: what
+#: marks a journal as racjax's)
+JOURNAL_FORMAT = "racjax map job journal"
+#: names of a journal's tile files (group 1: the tile) and their temporary files (group 2)
+TILE_NAME = re.compile(r"(\d{8,})\.tile(\.tmp)?")
+#: what else a journal folder holds
+_JOURNAL_FILES = frozenset({JOB_FILE, JOB_FILE + _TMP, ASSEMBLY})
+#: job.json is read up to this size (a job description is a few kB to a few MB of URDF)
+MAX_JOB_FILE = 64 * 2**20
 
 
 class IOEvent(NamedTuple):
@@ -97,12 +118,26 @@ class TileError(ValueError):
 
 
 # -- the lock -----------------------------------------------------------------------------------
+#: the first line of a lock file (what :class:`JobLock` recognises as racjax's own)
+LOCK_MAGIC = b"racjax map job lock\n"
+
+
+def is_lock_content(data: bytes) -> bool:
+    """True for what a racjax lock file holds: :data:`LOCK_MAGIC` and a PID line, or (earlier
+    versions) a PID line alone."""
+    return data.startswith(LOCK_MAGIC) or re.fullmatch(rb"\d+\n?", data) is not None
+
+
 class JobLock:
     """``OUT.lock``, held with ``flock`` for the whole job (``with JobLock(out): ...``).
 
-    Opening the lock file creates it if needed but never truncates anything; a held lock
-    raises :class:`MapInUseError` at once. The file is removed on release (after checking, on
-    acquire, that the locked file is still the one at that path).
+    A new lock file is made under a temporary name with its content (:data:`LOCK_MAGIC`, the
+    PID) and the lock already held, then hard-linked to ``OUT.lock`` (which fails if any entry,
+    a link included, has that name), so the lock appears whole and held. An existing entry is
+    opened only if it is a regular file (never through a link) and written only if it holds a
+    racjax lock: a held lock raises :class:`MapInUseError` at once; a link, a folder, a FIFO or
+    a file with other content raises :class:`MapFileError` naming it, and nothing is written.
+    The file is removed on release, if it is still the one this job locked.
     """
 
     def __init__(self, out: str):
@@ -111,56 +146,143 @@ class JobLock:
 
     def __enter__(self) -> JobLock:
         for _ in range(10):
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                os.close(fd)
-                raise MapInUseError(
-                    f"{self.path[: -len(LOCK_SUFFIX)]} is being written by another racjax map "
-                    f"job (it holds {self.path}); wait for it or stop it"
-                ) from None
-            try:
-                same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
-            except FileNotFoundError:
-                same = False
-            if same:
+            fd = self._create()
+            if fd is None:
+                fd = self._take_existing()
+            if fd is None:
+                continue  # removed by its previous holder meanwhile: lock a new one
+            st, now = os.fstat(fd), _lstat(self.path)
+            if now is not None and (now.st_dev, now.st_ino) == (st.st_dev, st.st_ino):
                 self.fd = fd
-                os.ftruncate(fd, 0)
-                os.write(fd, f"{os.getpid()}\n".encode())
                 return self
-            os.close(fd)  # removed by its previous holder meanwhile: lock the new one
+            os.close(fd)  # removed or replaced since it was opened: try again
         raise MapInUseError(f"{self.path}: could not take the lock")
+
+    def _content(self) -> bytes:
+        return LOCK_MAGIC + f"pid {os.getpid()}\n".encode()
+
+    def _create(self) -> int | None:
+        """A new lock file, locked, at ``self.path``; None if the name exists."""
+        folder, name = os.path.split(os.path.abspath(self.path))
+        tmp = os.path.join(folder, f".{name}.{secrets.token_hex(6)}{_TMP}")
+        fd = create_exclusive(tmp, os.O_RDWR)
+        linked = in_place = False
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # a new file: nobody else holds it
+            _write_all(fd, self._content())
+            try:
+                os.link(tmp, self.path)
+                linked = True
+            except FileExistsError:
+                pass
+            except OSError as exc:  # no hard links on this file system: create it in place
+                if exc.errno not in (errno.EPERM, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EXDEV):
+                    raise
+                in_place = True
+        finally:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            if not linked:
+                os.close(fd)
+        if linked:
+            return fd
+        return self._create_in_place() if in_place else None
+
+    def _create_in_place(self) -> int | None:
+        try:
+            fd = create_exclusive(self.path, os.O_RDWR)
+        except FileExistsError:
+            return None
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        _write_all(fd, self._content())
+        return fd
+
+    def _take_existing(self) -> int | None:
+        """The existing lock file, locked (a stale one: its holder is gone); None if it
+        vanished; MapInUseError if held, MapFileError if it is not a racjax lock."""
+        refusal = "racjax never writes into or replaces it: remove it, or choose another output"
+        try:
+            fd = open_no_follow(self.path, os.O_RDWR)
+        except FileNotFoundError:
+            return None
+        except OutputRefusedError:
+            st = _lstat(self.path)
+            if st is None:
+                return None
+            raise MapFileError(
+                f"{self.path} is {kind_of(st.st_mode)}, not a racjax lock file; {refusal}"
+            ) from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise MapInUseError(
+                f"{self.path[: -len(LOCK_SUFFIX)]} is being written by another racjax map "
+                f"job (it holds {self.path}); wait for it or stop it"
+            ) from None
+        data = os.pread(fd, 4096, 0)
+        if not is_lock_content(data):
+            os.close(fd)
+            raise MapFileError(
+                f"{self.path} exists and is not a racjax lock file (it holds other data); {refusal}"
+            )
+        os.ftruncate(fd, 0)  # racjax's own lock, left by a job that was killed
+        os.pwrite(fd, self._content(), 0)
+        return fd
 
     def __exit__(self, *exc) -> None:
         if self.fd is not None:
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(self.path)
+            st, now = os.fstat(self.fd), _lstat(self.path)
+            if now is not None and (now.st_dev, now.st_ino) == (st.st_dev, st.st_ino):
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(self.path)
             os.close(self.fd)
             self.fd = None
 
 
-# -- atomic files -------------------------------------------------------------------------------
-def _fsync_dir(path: str) -> None:
-    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+def _lstat(path: str) -> os.stat_result | None:
     try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+        return os.lstat(path)
+    except FileNotFoundError:
+        return None
+
+
+def _write_all(fd: int, data: bytes) -> None:
+    view = memoryview(data)
+    while view:
+        view = view[os.write(fd, view) :]
+
+
+# -- atomic files -------------------------------------------------------------------------------
+def create_own(path: str, flags: int = os.O_WRONLY) -> int:
+    """Create ``path`` exclusively (:func:`racjax.util.files.create_exclusive`, never through a
+    link) for one of the job's own files inside its journal; a regular file of that name (its
+    temporary file left by a kill) is removed first, anything else refused
+    (:class:`racjax.util.files.OutputRefusedError`)."""
+    try:
+        return create_exclusive(path, flags)
+    except FileExistsError:
+        st = _lstat(path)
+        if st is not None and not stat.S_ISREG(st.st_mode):
+            raise OutputRefusedError(
+                f"{path} is {kind_of(st.st_mode)}, which racjax never writes through", False
+            ) from None
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(path)
+        return create_exclusive(path, flags)
 
 
 def atomic_write(path: str, data: bytes, hook: IOHook | None = None) -> None:
-    """Write ``data`` to ``path`` all or nothing: ``path.tmp``, fsync, rename, fsync the folder.
-    A failure (ENOSPC included) removes the temporary file and re-raises."""
+    """Write ``data`` to ``path`` all or nothing: ``path.tmp`` (created exclusively,
+    :func:`create_own`), fsync, rename, fsync the folder. A failure (ENOSPC included) removes
+    the temporary file and re-raises."""
     tmp = path + _TMP
     hook = hook or (lambda event: None)
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o644)
+    fd = create_own(tmp)
     try:
         try:
             hook(IOEvent("write", tmp, fd, data))
-            view = memoryview(data)
-            while view:
-                view = view[os.write(fd, view) :]
+            _write_all(fd, data)
             hook(IOEvent("fsync", tmp, fd))
             os.fsync(fd)
         finally:
@@ -172,7 +294,7 @@ def atomic_write(path: str, data: bytes, hook: IOHook | None = None) -> None:
             os.unlink(tmp)
         raise
     hook(IOEvent("fsync-dir", os.path.dirname(path)))
-    _fsync_dir(os.path.dirname(path))
+    fsync_dir(os.path.dirname(path))
 
 
 # -- tile files ---------------------------------------------------------------------------------
@@ -383,30 +505,38 @@ class Journal:
 
     @classmethod
     def create(cls, path: str, meta: dict, hook: IOHook | None = None) -> Journal:
-        """A new journal (``path`` must not exist: exclusive creation)."""
+        """A new journal (``path`` must not exist: exclusive creation). If writing job.json
+        fails (a full disk), the folders just made are removed again."""
         os.mkdir(path)
-        os.mkdir(os.path.join(path, TILES_DIR))
-        _fsync_dir(os.path.dirname(os.path.abspath(path)))
-        meta = dict(meta, journal_version=JOURNAL_VERSION)
-        atomic_write(os.path.join(path, JOB_FILE), json.dumps(meta).encode(), hook)
+        try:
+            os.mkdir(os.path.join(path, TILES_DIR))
+            fsync_dir(os.path.dirname(os.path.abspath(path)))
+            meta = dict(meta, format=JOURNAL_FORMAT, journal_version=JOURNAL_VERSION)
+            atomic_write(os.path.join(path, JOB_FILE), json.dumps(meta).encode(), hook)
+        except BaseException:
+            if not os.path.lexists(os.path.join(path, JOB_FILE)):
+                with contextlib.suppress(OSError):
+                    os.rmdir(os.path.join(path, TILES_DIR))
+                    os.rmdir(path)
+            raise
         return cls(path, meta, hook)
 
     @classmethod
     def open(cls, path: str, hook: IOHook | None = None) -> Journal:
-        """The journal at ``path``; MapFileError if it has no readable job.json."""
+        """The journal at ``path``; MapFileError if it has no job.json that racjax wrote
+        (:func:`read_job_file`) or one of another journal version."""
+        meta = read_job_file(path)
+        if meta.get("journal_version") != JOURNAL_VERSION:
+            raise MapFileError(
+                f"{path} is a racjax job journal of another version "
+                f"({meta.get('journal_version')!r}, this racjax reads {JOURNAL_VERSION})"
+            )
         try:
-            with open(os.path.join(path, JOB_FILE), "rb") as fh:
-                meta = json.loads(fh.read())
-            if meta.get("journal_version") != JOURNAL_VERSION:
-                raise ValueError(f"journal version {meta.get('journal_version')!r}")
-            for key in ("fingerprint", "description", "layout", "tile"):
-                meta[key]
-            journal = cls(path, meta, hook)
+            return cls(path, meta, hook)
         except _READ_ERRORS as exc:
             raise MapFileError(
                 f"{path} is not a readable racjax job journal ({exc.__class__.__name__}: {exc})"
             ) from None
-        return journal
 
     @property
     def fingerprint(self) -> str:
@@ -426,10 +556,10 @@ class Journal:
         (``check=False``: the stored chunks' checksums are left to the caller). A raw tile file
         of an earlier journal version is checked in full and re-encoded (in memory)."""
         try:
-            with open(self.tile_path(k), "rb") as fh:
+            with os.fdopen(open_no_follow(self.tile_path(k)), "rb") as fh:
                 data = fh.read()
         except OSError as exc:
-            raise TileError(f"unreadable ({exc.strerror})") from None
+            raise TileError(f"unreadable ({exc.strerror or exc})") from None
         return self._checked(k, data, check)
 
     def _checked(self, k: int, data: bytes, check: bool) -> Tile:
@@ -469,22 +599,28 @@ class Journal:
 
     def scan(self, repair: bool = True) -> tuple[np.ndarray, list[str]]:
         """(done mask over the tiles, notes): every tile file is read and verified; with
-        ``repair`` damaged tiles and temporary files are deleted (their tiles are recomputed)."""
+        ``repair`` damaged tiles, tiles beyond the job's and temporary files (names the journal
+        gives its own files only, :data:`TILE_NAME`) are deleted (their tiles are recomputed)."""
         done = np.zeros(len(self.slices), bool)
         notes = []
         folder = os.path.join(self.path, TILES_DIR)
         for entry in sorted(os.listdir(folder)):
             path = os.path.join(folder, entry)
-            stem = entry[: -len(".tile")]
-            if entry.endswith(".tile") and stem.isdigit() and int(stem) < len(done):
+            match = TILE_NAME.fullmatch(entry)
+            if match is None:
+                continue  # not the journal's: never touched (inspect_partial refuses it)
+            k = int(match.group(1))
+            if match.group(2) is None and k < len(done):
                 try:
-                    self.read_tile(int(stem))
-                    done[int(stem)] = True
+                    self.read_tile(k)
+                    done[k] = True
                     continue
                 except TileError as exc:
-                    notes.append(f"tile {int(stem)} of {self.path} is damaged ({exc})")
+                    notes.append(f"tile {k} of {self.path} is damaged ({exc})")
             if repair:
-                os.unlink(path)
+                st = _lstat(path)
+                if st is not None and stat.S_ISREG(st.st_mode):
+                    os.unlink(path)
         return done, notes
 
     def disk_bytes(self) -> int:
@@ -495,23 +631,141 @@ class Journal:
             return 0
 
 
-def remove_journal(path: str) -> None:
-    """Delete a journal directory: tiles first, job.json last (a half-removed journal is still
-    recognised as debris)."""
-    if not os.path.isdir(path):
-        os.remove(path)  # an HDF5 partial file of racjax before the journal
+def read_job_file(path: str) -> dict:
+    """The job.json of the journal ``path`` if racjax wrote it: a JSON object with a journal
+    version, tile shape, layout, description and the fingerprint of that description (the job's
+    identity; a journal of this version also carries :data:`JOURNAL_FORMAT`). Read without
+    following a link. MapFileError (naming it and what is wrong) otherwise."""
+    name = os.path.join(path, JOB_FILE)
+    try:
+        with os.fdopen(open_no_follow(name), "rb") as fh:
+            data = fh.read(MAX_JOB_FILE + 1)
+        if len(data) > MAX_JOB_FILE:
+            raise ValueError(f"larger than {MAX_JOB_FILE} bytes")
+        meta = json.loads(data)
+        if not isinstance(meta, dict):
+            raise ValueError("not a JSON object")
+        missing = [
+            k
+            for k in ("journal_version", "fingerprint", "description", "layout", "tile")
+            if k not in meta
+        ]
+        if missing:
+            raise ValueError(f"no {', '.join(missing)}")
+        if meta.get("format", JOURNAL_FORMAT) != JOURNAL_FORMAT:
+            raise ValueError(f"format {meta.get('format')!r}")
+        if (
+            not isinstance(meta["description"], dict)
+            or job_fingerprint(meta["description"]) != meta["fingerprint"]
+        ):
+            raise ValueError("its fingerprint is not its job description's")
+    except FileNotFoundError:
+        raise MapFileError(f"{path} is not a racjax job journal (it has no {JOB_FILE})") from None
+    except (*_READ_ERRORS, RecursionError) as exc:
+        raise MapFileError(
+            f"{path} is not a readable racjax job journal ({name}: "
+            f"{exc.__class__.__name__}: {str(exc).splitlines()[0] if str(exc) else ''})"
+        ) from None
+    return meta
+
+
+def foreign_entries(path: str) -> list[str]:
+    """What the folder ``path`` holds that a racjax journal does not ([] for a journal): any
+    entry but job.json (and its temporary file), assembled.h5 and tiles/ holding tile files
+    (and their temporary files), and any of those that is not a regular file or folder (a
+    link, a FIFO). Nothing is followed or opened."""
+    foreign = []
+    with os.scandir(path) as entries:
+        for entry in entries:
+            if entry.name == TILES_DIR and entry.is_dir(follow_symlinks=False):
+                with os.scandir(entry.path) as tiles_:
+                    foreign += [
+                        f"{TILES_DIR}/{t.name}"
+                        for t in tiles_
+                        if not (TILE_NAME.fullmatch(t.name) and t.is_file(follow_symlinks=False))
+                    ]
+            elif not (entry.name in _JOURNAL_FILES and entry.is_file(follow_symlinks=False)):
+                foreign.append(entry.name + ("/" if entry.is_dir(follow_symlinks=False) else ""))
+    return sorted(foreign)
+
+
+class PartialState(NamedTuple):
+    """What :func:`inspect_partial` found at a job's ``OUT.partial``: ``kind`` is "absent",
+    "debris" (a journal whose creation was interrupted: nothing but an empty tiles/ and
+    job.json's temporary file), "file" (a regular file: not racjax's), "other-version" (a
+    journal of another journal version; ``meta`` its job.json) or "journal" (``journal``)."""
+
+    kind: str
+    journal: Journal | None = None
+    meta: dict | None = None
+
+
+def inspect_partial(path: str, hook: IOHook | None = None) -> PartialState:
+    """Classify ``path`` (a job's ``OUT.partial``) without changing anything.
+
+    Raises MapFileError (one line naming it) for what racjax never deletes, with or without
+    overwrite: a link (to anything), a FIFO, socket or device, a folder that holds anything a
+    journal does not hold (:func:`foreign_entries`), or one whose job.json racjax did not write
+    (:func:`read_job_file`)."""
+    st = _lstat(path)
+    if st is None:
+        return PartialState("absent")
+    never = "racjax never deletes it: move it away, or choose another output"
+    if stat.S_ISREG(st.st_mode):
+        return PartialState("file")
+    if not stat.S_ISDIR(st.st_mode):
+        raise MapFileError(f"{path} is {kind_of(st.st_mode)}, not a racjax job journal; {never}")
+    foreign = foreign_entries(path)
+    if foreign:
+        more = f" and {len(foreign) - 3} more" if len(foreign) > 3 else ""
+        raise MapFileError(
+            f"{path} is a folder that is not a racjax job journal (it holds "
+            f"{', '.join(foreign[:3])}{more}); {never}"
+        )
+    names = set(os.listdir(path))
+    if JOB_FILE not in names:
+        tiles_dir = os.path.join(path, TILES_DIR)
+        if names <= {TILES_DIR, JOB_FILE + _TMP} and (
+            TILES_DIR not in names or not os.listdir(tiles_dir)
+        ):
+            return PartialState("debris")
+        raise MapFileError(f"{path} is not a racjax job journal (it has no {JOB_FILE}); {never}")
+    try:
+        meta = read_job_file(path)
+    except MapFileError as exc:
+        raise MapFileError(f"{exc}; {never}") from None
+    if meta.get("journal_version") != JOURNAL_VERSION:
+        return PartialState("other-version", meta=meta)
+    return PartialState("journal", Journal.open(path, hook), meta)
+
+
+def remove_partial(path: str) -> None:
+    """Delete a job's ``OUT.partial`` that racjax may delete: a journal (tiles first, job.json
+    last, so a half-removed journal is still recognised) or its debris, or a regular file
+    (only when the caller was told to, ``overwrite``); :func:`inspect_partial`'s MapFileError,
+    and nothing deleted, for anything else. No link is followed."""
+    state = inspect_partial(path)
+    if state.kind == "absent":
+        return
+    if state.kind == "file":
+        os.unlink(path)
         return
     folder = os.path.join(path, TILES_DIR)
-    if os.path.isdir(folder):
+    if os.path.lexists(folder):
         for entry in os.listdir(folder):
             os.unlink(os.path.join(folder, entry))
         os.rmdir(folder)
     for entry in sorted(os.listdir(path), key=lambda n: n == JOB_FILE):
-        full = os.path.join(path, entry)
-        if os.path.isdir(full):
-            raise MapFileError(f"{path} holds an unexpected folder {entry}; not removing it")
-        os.unlink(full)
+        os.unlink(os.path.join(path, entry))
     os.rmdir(path)
+
+
+def remove_journal(path: str) -> None:
+    """Delete the journal (or its debris) at ``path``: :func:`remove_partial`, but never a
+    regular file (MapFileError)."""
+    if inspect_partial(path).kind == "file":
+        raise MapFileError(f"{path} is a regular file, not a racjax job journal; not removing it")
+    remove_partial(path)
 
 
 # -- the final file -----------------------------------------------------------------------------
@@ -530,22 +784,39 @@ class Assembler:
         self.path = os.path.join(journal.path, ASSEMBLY)
         self.hook = journal.hook or (lambda event: None)
         self.sums: list[dict | None] = [None] * len(journal.slices)
-        if os.path.exists(self.path):
-            os.remove(self.path)
+        st = _lstat(self.path)
+        if st is not None:  # a file of an earlier run of this job (the journal was inspected)
+            if not stat.S_ISREG(st.st_mode):
+                raise MapFileError(f"{self.path} is {kind_of(st.st_mode)}; not replacing it")
+            os.unlink(self.path)
         layout, tile = journal.meta["layout"], tuple(journal.meta["tile"])
-        self.f: h5py.File | None = h5py.File(self.path, "w", locking=False)
-        write_layout(self.f, layout, tile, np.ones(len(journal.slices), np.uint8), complete=True)
+        # "w-": created exclusively (O_EXCL: never an existing file, never through a link)
+        self.f: h5py.File | None = h5py.File(self.path, "w-", locking=False)
+        try:
+            write_layout(
+                self.f, layout, tile, np.ones(len(journal.slices), np.uint8), complete=True
+            )
+        except BaseException:
+            self._discard()
+            raise
 
     def __enter__(self) -> Assembler:
         return self
 
     def __exit__(self, kind, exc, tb) -> None:
         if kind is not None:
-            if self.f is not None:
+            self._discard()
+
+    def _discard(self) -> None:
+        """Close the file (an error closing it, e.g. HDF5 failing to flush to a full disk, is
+        dropped: the error that got here is the one to report) and delete it."""
+        if self.f is not None:
+            with contextlib.suppress(Exception):
                 self.f.close()
-                self.f = None
-            if os.path.exists(self.path):
-                os.remove(self.path)
+            self.f = None
+        st = _lstat(self.path)
+        if st is not None and stat.S_ISREG(st.st_mode):
+            os.unlink(self.path)
 
     def add(self, tile: Tile) -> None:
         """Write tile k's stored chunks into the file as they are (HDF5 direct chunk write: the
@@ -580,10 +851,11 @@ class Assembler:
         if missing:
             raise MapFileError(f"{self.path}: tiles {missing[:5]} were never written")
         assert self.f is not None, "finish() twice"
+        self.f.flush()  # a full disk fails here, and the with statement's exit drops the file
         self.f.close()
         self.f = None
         verify(self.path, self.journal, [s for s in self.sums if s is not None])
-        fd = os.open(self.path, os.O_RDONLY)
+        fd = open_no_follow(self.path)
         try:
             os.fsync(fd)
         finally:
@@ -628,17 +900,41 @@ def verify(path: str, journal: Journal, sums: list[dict]) -> None:
         raise MapFileError(f"{path} does not read back ({exc})") from None
 
 
-def publish(assembled: str, out: str, hook: IOHook | None = None) -> None:
-    """Rename the verified file to ``out`` (atomic, replacing an old map) and fsync the folder."""
+def publish(
+    assembled: str,
+    out: str,
+    hook: IOHook | None = None,
+    overwrite: bool = False,
+    ours: Callable[[str], bool] | None = None,
+) -> None:
+    """Rename the verified file to ``out`` (atomic) and fsync the folder. ``out`` is checked
+    first, with lstat (:func:`racjax.util.files.check_replaceable`): nothing there, a regular
+    file for which ``ours`` is true (a map of this job), or with ``overwrite`` any regular file;
+    a link, a folder or a FIFO never (OutputRefusedError, and nothing changed)."""
     if hook:
         hook(IOEvent("publish", out))
+    check_replaceable(out, overwrite, ours)
     os.replace(assembled, out)
-    _fsync_dir(os.path.dirname(os.path.abspath(out)))
+    fsync_dir(os.path.dirname(os.path.abspath(out)))
 
 
-def is_disk_full(exc: BaseException) -> bool:
-    """True for OSError(ENOSPC) and OSError(EDQUOT)."""
-    return isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)
+#: what HDF5 writes into its error messages for a full disk or quota (h5py raises them as
+#: OSError or RuntimeError without an errno)
+_DISK_FULL_TEXT = ("No space left on device", "errno = 28", "Disk quota exceeded", "errno = 122")
+
+
+def is_disk_full(exc: BaseException | None) -> bool:
+    """True for OSError(ENOSPC) and OSError(EDQUOT), for an HDF5 error caused by either (its
+    message names the errno), and for an error raised while handling one of those (an HDF5
+    close failing after a failed write, for instance)."""
+    seen = 0
+    while exc is not None and seen < 20:
+        if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            return True
+        if isinstance(exc, Exception) and any(t in str(exc) for t in _DISK_FULL_TEXT):
+            return True
+        exc, seen = exc.__cause__ or exc.__context__, seen + 1
+    return False
 
 
 # -- readers' view of an unfinished job ---------------------------------------------------------
