@@ -91,7 +91,8 @@ class DistributedUnavailable(ImportError):
 
 class ClusterStartError(RuntimeError):
     """A local Dask cluster did not start, :data:`START_ATTEMPTS` times (a worker process died
-    while starting, for instance); one line saying so. Nothing of the job was written yet."""
+    while starting, for instance); one line saying so. The job's journal is kept: the same
+    command resumes."""
 
 
 def require_distributed():

@@ -511,7 +511,8 @@ class Journal:
         try:
             os.mkdir(os.path.join(path, TILES_DIR))
             fsync_dir(os.path.dirname(os.path.abspath(path)))
-            meta = dict(meta, format=JOURNAL_FORMAT, journal_version=JOURNAL_VERSION)
+            # the marker first: even a torn job.json shows it (_is_torn_job_file)
+            meta = {"format": JOURNAL_FORMAT, **meta, "journal_version": JOURNAL_VERSION}
             atomic_write(os.path.join(path, JOB_FILE), json.dumps(meta).encode(), hook)
         except BaseException:
             if not os.path.lexists(os.path.join(path, JOB_FILE)):
@@ -723,12 +724,14 @@ def inspect_partial(path: str, hook: IOHook | None = None) -> PartialState:
             f"{', '.join(foreign[:3])}{more}); {never}"
         )
     names = set(os.listdir(path))
+    tiles_dir = os.path.join(path, TILES_DIR)
+    if (
+        names <= {TILES_DIR, JOB_FILE, JOB_FILE + _TMP}
+        and (TILES_DIR not in names or not os.listdir(tiles_dir))
+        and (JOB_FILE not in names or _is_torn_job_file(os.path.join(path, JOB_FILE)))
+    ):
+        return PartialState("debris")
     if JOB_FILE not in names:
-        tiles_dir = os.path.join(path, TILES_DIR)
-        if names <= {TILES_DIR, JOB_FILE + _TMP} and (
-            TILES_DIR not in names or not os.listdir(tiles_dir)
-        ):
-            return PartialState("debris")
         raise MapFileError(f"{path} is not a racjax job journal (it has no {JOB_FILE}); {never}")
     try:
         meta = read_job_file(path)
@@ -737,6 +740,27 @@ def inspect_partial(path: str, hook: IOHook | None = None) -> PartialState:
     if meta.get("journal_version") != JOURNAL_VERSION:
         return PartialState("other-version", meta=meta)
     return PartialState("journal", Journal.open(path, hook), meta)
+
+
+#: how racjax's job.json begins (this version's; earlier versions')
+_JOB_FILE_STARTS = (b'{"format": "' + JOURNAL_FORMAT.encode() + b'"', b'{"fingerprint": "')
+
+
+def _is_torn_job_file(path: str) -> bool:
+    """True if ``path`` is a job.json that racjax began and did not finish (a kill or a disk
+    that lost writes while the journal was created): empty, or the start of racjax's JSON
+    without being a readable job description."""
+    try:
+        with os.fdopen(open_no_follow(path), "rb") as fh:
+            head = fh.read(64)
+        if head and not any(head.startswith(s[: len(head)]) for s in _JOB_FILE_STARTS):
+            return False
+        read_job_file(os.path.dirname(path))
+    except MapFileError:
+        return True
+    except OSError:
+        return False
+    return False
 
 
 def remove_partial(path: str) -> None:
