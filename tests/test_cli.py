@@ -187,14 +187,17 @@ def test_existing_files_are_refused_and_kept(capsys, tmp_path, cli_map):
     other.write_text("my notes")
     _fails(capsys, ["map", *GRID, "--out", str(other)], "not a readable racjax map")
     assert other.read_text() == "my notes"
-    # an unfinished different job
+    # an HDF5 file at the journal's name (an earlier racjax's partial file: no longer read)
     partial = tmp_path / "p.h5.partial"
     with h5py.File(cli_map, "r") as src, h5py.File(partial, "w") as dst:
         dst.attrs.update(dict(src.attrs))
         dst.attrs["job"] = src.attrs["job"].replace('"num_angles": 6', '"num_angles": 7')
         dst.attrs["job_fingerprint"] = "0" * 64
     _fails(
-        capsys, ["map", *GRID, "--out", str(tmp_path / "p.h5")], "unfinished different job", "grid"
+        capsys,
+        ["map", *GRID, "--out", str(tmp_path / "p.h5")],
+        "regular file, not a racjax job journal",
+        "--overwrite",
     )
     assert partial.exists()
 

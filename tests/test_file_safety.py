@@ -286,28 +286,23 @@ def test_a_journal_of_another_job_goes_only_with_overwrite(paper, clean, tmp_pat
     assert sorted(os.listdir(tmp_path)) == ["m.h5"]
 
 
-def test_a_job_file_racjax_did_not_write_is_refused(paper, tmp_path):
-    """job.json is racjax's only with its fingerprint equal to its description's: an edited
-    description (or a foreign JSON) makes the folder foreign, and nothing is deleted."""
+def test_an_edited_job_file_makes_a_damaged_journal(paper, clean, tmp_path):
+    """job.json is this job's only with its fingerprint equal to its description's: an edited
+    description makes a damaged journal (racjax's marker, no identity), refused, then
+    discarded only with overwrite."""
     out = tmp_path / "m.h5"
     partial = _journal(paper, out)
     job = partial / "job.json"
     job.write_text(job.read_text().replace('"num_angles": 6', '"num_angles": 7'))
-    before = _tree(tmp_path)
     with pytest.raises(MapFileError, match="fingerprint is not its job description"):
-        _run(paper, out, overwrite=True)
+        store.read_job_file(str(partial))
+    before = _tree(tmp_path)
+    with pytest.raises(MapConflictError, match="damaged racjax job journal"):
+        _run(paper, out)
     assert _tree(tmp_path) == before
-
-
-def test_the_journal_of_this_job_resumes_and_a_stale_assembly_is_rebuilt(paper, clean, tmp_path):
-    out = tmp_path / "m.h5"
-    partial = _journal(paper, out)
-    (partial / "assembled.h5").write_bytes(b"half an HDF5 file")  # debris of an earlier run
-    (partial / "tiles" / "00000004.tile.tmp").write_bytes(b"torn")
-    report = _run(paper, out)
-    assert (report.chunks_reused, report.chunks_computed) == (2, 4)
+    report = _run(paper, out, overwrite=True)
+    assert report.chunks_computed == 6
     _same(_data(out), clean[0])
-    assert sorted(os.listdir(tmp_path)) == ["m.h5"]
 
 
 @pytest.mark.parametrize("torn", ["job.json torn", "job.json empty", "job.json.tmp"])

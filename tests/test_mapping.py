@@ -24,6 +24,7 @@ from conftest import stop_hooks
 
 import racjax
 from racjax.maps import runner as mapping
+from racjax.maps.mapfile import MapFileError
 from racjax.maps.runner import Axis, GridSpec, map_workspace
 
 GRID = GridSpec(Axis(0.0, 0.4, 3), Axis(0.1, 0.5, 3), Axis(-0.3, 0.1, 2), num_angles=6)
@@ -306,17 +307,18 @@ def test_damaged_journal_is_repaired_with_a_message(tmp_path, paper, tiny_data):
     assert "tile 1" in notes[0] and "checksum" in notes[0] and "recomputing" in notes[0]
     assert "tile 2" in notes[1] and "variables" in notes[1]
     _assert_same(_read_all(out), tiny_data)
-    # an unreadable job description: the journal is discarded, the job starts over
+    # an unreadable job description: a damaged journal, discarded only with overwrite
     out.unlink()
     shutil.copytree(tmp_path / "good.partial", partial)
     with open(os.path.join(partial, "job.json"), "r+b") as fh:
         fh.truncate(40)
-    notes.clear()
+    with pytest.raises(MapFileError, match="damaged racjax job journal"):
+        map_workspace(paper, GRID, out, store_all=True, chunk=CHUNK, progress=False)
+    assert os.path.getsize(os.path.join(partial, "job.json")) == 40
     report = map_workspace(
-        paper, GRID, out, store_all=True, chunk=CHUNK, progress=False, log=notes.append
+        paper, GRID, out, store_all=True, chunk=CHUNK, progress=False, overwrite=True
     )
-    assert report.chunks_computed == 6 and len(notes) == 1
-    assert "starting over" in notes[0] and partial in notes[0]
+    assert report.chunks_computed == 6
     _assert_same(_read_all(out), tiny_data)
 
 
@@ -405,15 +407,19 @@ def test_a_chunk_that_differs_in_the_final_file_is_caught(tmp_path, paper):
     assert not out.exists()
 
 
-def test_an_hdf5_partial_of_an_older_racjax_is_replaced(tmp_path, paper, tiny_data):
+def test_an_hdf5_partial_of_an_older_racjax_is_replaced_only_with_overwrite(
+    tmp_path, paper, tiny_data
+):
     out = tmp_path / "old.h5"
     partial = str(out) + ".partial"
     Path(partial).write_bytes(b"\x89HDF\r\n\x1a\n torn")
-    notes: list[str] = []
+    with pytest.raises(MapFileError, match="regular file, not a racjax job journal"):
+        map_workspace(paper, GRID, out, store_all=True, chunk=CHUNK, progress=False)
+    assert Path(partial).read_bytes() == b"\x89HDF\r\n\x1a\n torn"
     report = map_workspace(
-        paper, GRID, out, store_all=True, chunk=CHUNK, progress=False, log=notes.append
+        paper, GRID, out, store_all=True, chunk=CHUNK, progress=False, overwrite=True
     )
-    assert report.chunks_computed == 6 and "starting over" in notes[0]
+    assert report.chunks_computed == 6
     _assert_same(_read_all(out), tiny_data)
 
 

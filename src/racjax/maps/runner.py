@@ -464,7 +464,8 @@ def _open_journal(
 
     What else is at ``OUT.partial`` (:func:`racjax.maps.store.inspect_partial`): racjax's
     debris of a journal (its creation interrupted) is removed; a journal of another job or
-    journal version, or a regular file, is removed only with ``overwrite``
+    journal version, a damaged journal (job.json racjax began but cannot read), or a regular
+    file (unless an HDF5 writer holds it: MapInUseError) is removed only with ``overwrite``
     (MapConflictError otherwise); anything else (a link, a folder that is not a racjax journal,
     a journal holding other files) is refused, ``overwrite`` or not (MapFileError), and nothing
     is deleted."""
@@ -493,8 +494,17 @@ def _open_journal(
             f"{path} holds an unfinished job of another racjax version (journal version "
             f"{version!r}), which this version does not resume"
         )
-    elif state.kind == "file" and not overwrite:
-        raise MapConflictError(f"{path} exists and is a regular file, not a racjax job journal")
+    elif state.kind == "damaged" and not overwrite:
+        raise MapConflictError(f"{path} is a damaged racjax job journal ({state.reason})")
+    elif state.kind == "file":
+        try:
+            read_fingerprint(path)  # MapInUseError: an HDF5 writer holds it (an old racjax)
+        except MapInUseError:
+            raise
+        except MapFileError:
+            pass
+        if not overwrite:
+            raise MapConflictError(f"{path} exists and is a regular file, not a racjax job journal")
     if state.kind != "absent":
         remove_partial(path)
     meta = {

@@ -640,9 +640,9 @@ def read_job_file(path: str) -> dict:
     name = os.path.join(path, JOB_FILE)
     try:
         with os.fdopen(open_no_follow(name), "rb") as fh:
-            data = fh.read(MAX_JOB_FILE + 1)
-        if len(data) > MAX_JOB_FILE:
-            raise ValueError(f"larger than {MAX_JOB_FILE} bytes")
+            if os.fstat(fh.fileno()).st_size > MAX_JOB_FILE:
+                raise ValueError(f"larger than {MAX_JOB_FILE} bytes")
+            data = fh.read()
         meta = json.loads(data)
         if not isinstance(meta, dict):
             raise ValueError("not a JSON object")
@@ -692,13 +692,16 @@ def foreign_entries(path: str) -> list[str]:
 
 class PartialState(NamedTuple):
     """What :func:`inspect_partial` found at a job's ``OUT.partial``: ``kind`` is "absent",
-    "debris" (a journal whose creation was interrupted: nothing but an empty tiles/ and
-    job.json's temporary file), "file" (a regular file: not racjax's), "other-version" (a
-    journal of another journal version; ``meta`` its job.json) or "journal" (``journal``)."""
+    "debris" (a journal whose creation was interrupted: nothing but an empty tiles/ and part of
+    job.json or its temporary file), "damaged" (a journal whose job.json racjax began but which
+    does not read, with tiles; ``reason`` says why), "file" (a regular file: not racjax's),
+    "other-version" (a journal of another journal version; ``meta`` its job.json) or "journal"
+    (``journal``)."""
 
     kind: str
     journal: Journal | None = None
     meta: dict | None = None
+    reason: str = ""
 
 
 def inspect_partial(path: str, hook: IOHook | None = None) -> PartialState:
@@ -736,6 +739,8 @@ def inspect_partial(path: str, hook: IOHook | None = None) -> PartialState:
     try:
         meta = read_job_file(path)
     except MapFileError as exc:
+        if _is_torn_job_file(os.path.join(path, JOB_FILE)):
+            return PartialState("damaged", reason=f"its {JOB_FILE} does not read")
         raise MapFileError(f"{exc}; {never}") from None
     if meta.get("journal_version") != JOURNAL_VERSION:
         return PartialState("other-version", meta=meta)
