@@ -15,7 +15,7 @@ import pytest
 pytest.importorskip("distributed")
 
 import cloudpickle
-from test_distributed import CHUNK, GRID, assert_same_map
+from test_distributed import CHUNK, GRID, assert_same_map, read_map
 
 from racjax.batch.grid import measure_on_grid
 from racjax.maps import distributed as dist
@@ -135,3 +135,56 @@ def _alive(pid: int) -> bool:
             return not any(line.startswith("State:") and "Z" in line for line in fh)
     except FileNotFoundError:
         return False
+
+
+# -- cluster start-up ---------------------------------------------------------------------------
+_DIE_ON_START = """
+import os
+
+def dask_setup(worker):  # a worker preload: runs in each worker process as it starts
+    if {always!r} or not os.path.exists({marker!r}):
+        open({marker!r}, "a").close()
+        os._exit(1)  # as a worker killed while the cluster starts
+"""
+
+
+def _map_with_dying_workers(tmp_path, always: bool) -> subprocess.CompletedProcess:
+    preload = tmp_path / "die_on_start.py"
+    preload.write_text(_DIE_ON_START.format(always=always, marker=str(tmp_path / "died")))
+    argv = ["map", "--x", "0:0.4:3", "--y", "0.1:0.5:3", "--z", "-0.3:0.1:2", "--angles", "6"]
+    argv += ["--chunk", str(CHUNK), "--store-all", "--quiet", "--workers", "2"]
+    return subprocess.run(
+        [sys.executable, "-m", "racjax", *argv, "--out", str(tmp_path / "m.h5")],
+        env=dict(os.environ, DASK_DISTRIBUTED__WORKER__PRELOAD=f'["{preload}"]'),
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+
+
+def test_a_worker_killed_while_the_cluster_starts_is_retried(tmp_path, reference):
+    """The issue: a worker dying while ``racjax map --workers 2`` starts its cluster gave
+    ``RuntimeError: Nanny failed to start.`` with Dask's traceback, exit 1. The start is
+    retried once: the map completes, bitwise equal to a one-process map."""
+    proc = _map_with_dying_workers(tmp_path, always=False)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert (tmp_path / "died").exists()  # a worker did die
+    assert "Traceback" not in proc.stderr
+    ours, one_process = read_map(tmp_path / "m.h5"), read_map(reference / "fused.h5")
+    datasets = [key for key in one_process if not key.endswith("@")]  # (the command differs)
+    assert len(datasets) > 10 and sorted(ours) == sorted(one_process)
+    for key in datasets:
+        assert ours[key][:2] == one_process[key][:2], key
+        if ours[key][0] != "|O":
+            assert ours[key][2] == one_process[key][2], key  # bitwise
+
+
+def test_a_cluster_that_never_starts_is_one_line(tmp_path):
+    """Every start fails: one line (what failed, how many tries), exit 2, no traceback."""
+    proc = _map_with_dying_workers(tmp_path, always=True)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr[-3000:]
+    assert lines[0].startswith("racjax: error: the local Dask cluster of 2 workers did not start")
+    assert "2 tries" in lines[0] and "Nanny failed to start" in lines[0]
+    assert not (tmp_path / "m.h5").exists()

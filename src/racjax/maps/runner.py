@@ -3,13 +3,16 @@
 :func:`map_workspace` = :func:`racjax.maps.job.plan_map` (validation, identity, tile plan,
 estimates; nothing written) + :func:`run_job`:
 
-1. refusals that need the disk but write nothing: an output holding another map (or this
-   complete one: nothing to do), an output that cannot fit in the free space;
-2. ``OUT.lock`` taken (:class:`racjax.maps.store.JobLock`) before anything is created, truncated
-   or deleted, so a second job on the same output is refused and the first one is untouched;
+1. refusals that need the disk but write nothing: a link or FIFO at the output (never
+   replaced), an output holding another map (or this complete one: nothing to do), a job that
+   cannot fit in the free space (crediting what its journal already holds);
+2. ``OUT.lock`` taken (:class:`racjax.maps.store.JobLock`: never through a link, never a file
+   that is not a racjax lock) before anything is created, truncated or deleted, so a second
+   job on the same output is refused and the first one is untouched;
 3. the journal ``OUT.partial/`` opened (same job: every finished tile verified, damaged ones
-   recomputed; another job: refused unless ``overwrite``; debris: discarded with a message) or
-   created;
+   recomputed; another job, a damaged journal or a regular file: refused unless
+   ``overwrite``; racjax's debris: removed; a link or anything else that is not racjax's:
+   refused, overwrite or not, :func:`_open_journal`) or created;
 4. the tile loop: a tile source (:mod:`racjax.maps.tiles`) computes the tiles
    (:class:`InProcessTiles`: in this process,
    the kernel of tile k + 1 dispatched asynchronously while the writer fetches tile k; or
@@ -22,8 +25,9 @@ estimates; nothing written) + :func:`run_job`:
    committed tiles by direct chunk writes, then every chunk read back against its checksum),
    :func:`racjax.maps.store.publish` (atomic rename to ``OUT``), journal removed, lock released.
 
-A full disk stops the job with one :class:`MapDiskFullError` line, finished tiles kept. The
-design, its guarantees and the file format are in docs/maps.md.
+A full disk (at any write, HDF5's included) stops the job with one :class:`MapDiskFullError`
+line saying about how much more space it needs; only the journal's finished tiles are kept.
+The design, its guarantees and the file format are in docs/maps.md.
 
 Tests and tools inject behaviour through :class:`Hooks` (an argument, never the environment).
 """
@@ -216,11 +220,17 @@ def map_workspace(
         MapFileError: ``out`` or its journal holds a different job (and not ``overwrite``),
             ``out`` exists and is not a readable racjax map, the job cannot fit in the free
             disk space (:class:`MapDiskFullError` when the disk fills up while it runs), or
-            another job holds ``out`` (:class:`MapInUseError`).
+            another job holds ``out`` (:class:`MapInUseError`), or ``out.lock`` /
+            ``out.partial`` is something racjax did not make (a link, a foreign file or folder;
+            never written or deleted).
+        racjax.util.files.OutputRefusedError: ``out`` is a link, a FIFO or a device (never
+            replaced), or became one, or a foreign file, while the job ran.
         ValueError: bad options, no arm-angle IK, absurd grid, bad output path, or no tip of
             the grid within the arm's reach (:func:`racjax.maps.job.plan_map`); more than one
             of workers / scheduler / client, or workers < 1.
         racjax.maps.distributed.DistributedUnavailable: workers / scheduler without dask.
+        racjax.maps.distributed.ClusterStartError: the local cluster of ``workers`` did not
+            start, twice.
     """
     hooks = hooks or Hooks()
     _check_distribution(workers, scheduler, client)

@@ -29,7 +29,15 @@ debris inside it (rebuilt).
 
 A job holds ``OUT.lock`` (``fcntl.flock``, released by the kernel when the process dies) from
 before it touches anything until it is done, so a second job on the same output is refused
-before it can truncate or delete anything. docs/maps.md has the whole design and its
+before it can truncate or delete anything.
+
+Nothing racjax did not create is written or deleted: the lock is never opened through a link
+nor written unless it holds a racjax lock (:class:`JobLock`); ``OUT.partial`` is removed only
+if it is a racjax journal (:func:`read_job_file`: racjax's ``format`` and a fingerprint equal
+to its description's; :func:`foreign_entries`: nothing else inside) or its debris, a regular
+file only with overwrite, a link or a foreign folder never (:func:`inspect_partial`); the
+journal's temporary files and ``assembled.h5`` are created exclusively; :func:`publish`
+checks ``OUT`` with lstat just before the rename. docs/maps.md has the whole design and its
 guarantees.
 
 Every write, fsync, rename and directory fsync of the journal, each tile of the assembly and
