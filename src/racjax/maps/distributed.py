@@ -33,6 +33,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import warnings
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -160,14 +161,18 @@ def _local_cluster(distributed: Any, workers: int) -> Any:
     failure = ""
     for _ in range(START_ATTEMPTS):
         try:
-            return distributed.LocalCluster(
-                n_workers=workers,
-                threads_per_worker=1,
-                processes=True,
-                dashboard_address=None,
-                env=worker_env(),
-                silence_logs=logging.CRITICAL,  # failures are reported by the job itself
-            )
+            with warnings.catch_warnings():
+                # the scheduler's HTTP server (no dashboard; nobody here reads it) moves off a
+                # busy port 8787 to a free one: not worth a warning on the user's terminal
+                warnings.filterwarnings("ignore", r"Port \d+ is already in use", UserWarning)
+                return distributed.LocalCluster(
+                    n_workers=workers,
+                    threads_per_worker=1,
+                    processes=True,
+                    dashboard_address=None,
+                    env=worker_env(),
+                    silence_logs=logging.CRITICAL,  # failures are reported by the job itself
+                )
         except (RuntimeError, OSError, TimeoutError) as exc:  # LocalCluster closed itself
             failure = f"{exc.__class__.__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
     raise ClusterStartError(
