@@ -277,7 +277,7 @@ def test_a_journal_of_another_job_goes_only_with_overwrite(paper, clean, tmp_pat
     partial = _journal(paper, out)
     meta = store.read_job_file(str(partial))
     assert meta["format"] == store.JOURNAL_FORMAT
-    other = GridSpec(GRID.x, GRID.y, GRID.z, num_angles=5)
+    other = GridSpec(GRID.x, GRID.y, Axis(-0.3, 0.2, 2), num_angles=6)  # same shapes: no compile
     before = _tree(tmp_path)
     with pytest.raises(MapConflictError, match="unfinished different job"):
         map_workspace(paper, other, out, store_all=True, chunk=CHUNK, progress=False)

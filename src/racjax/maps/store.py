@@ -632,13 +632,6 @@ class Journal:
                     os.unlink(path)
         return done, notes
 
-    def disk_bytes(self) -> int:
-        folder = os.path.join(self.path, TILES_DIR)
-        try:
-            return sum(e.stat().st_size for e in os.scandir(folder))
-        except OSError:
-            return 0
-
 
 def read_job_file(path: str) -> dict:
     """The job.json of the journal ``path`` if racjax wrote it: a JSON object with a journal
