@@ -171,6 +171,23 @@ def test_the_lock_appears_whole_and_held(tmp_path):
     assert os.listdir(tmp_path) == []
 
 
+def test_the_lock_without_hard_links_is_created_in_place(tmp_path, monkeypatch):
+    """A file system without hard links (EPERM): the lock file is created exclusively under
+    its own name instead, same content, no temporary file left; taken by nobody else."""
+
+    def no_links(src, dst, **kw):
+        raise OSError(errno.EPERM, "Operation not permitted")
+
+    monkeypatch.setattr(os, "link", no_links)
+    out = str(tmp_path / "m.h5")
+    with JobLock(out) as lock:
+        assert Path(lock.path).read_bytes() == store.LOCK_MAGIC + f"pid {os.getpid()}\n".encode()
+        assert sorted(os.listdir(tmp_path)) == ["m.h5.lock"]
+        with pytest.raises(store.MapInUseError), JobLock(out):
+            pass
+    assert os.listdir(tmp_path) == []
+
+
 # -- the journal --------------------------------------------------------------------------------
 def _hostile_partial(kind: str, tmp_path: Path, paper) -> Path:
     """Put something that is not racjax's at m.h5.partial (outside targets in ``victim``)."""

@@ -201,8 +201,14 @@ class JobLock:
             fd = create_exclusive(self.path, os.O_RDWR)
         except FileExistsError:
             return None
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        _write_all(fd, self._content())
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            _write_all(fd, self._content())
+        except BaseException:  # (a full disk): the file just made goes again
+            with contextlib.suppress(OSError):
+                os.unlink(self.path)
+            os.close(fd)
+            raise
         return fd
 
     def _take_existing(self) -> int | None:
