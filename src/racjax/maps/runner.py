@@ -3,13 +3,16 @@
 :func:`map_workspace` = :func:`racjax.maps.job.plan_map` (validation, identity, tile plan,
 estimates; nothing written) + :func:`run_job`:
 
-1. refusals that need the disk but write nothing: an output holding another map (or this
-   complete one: nothing to do), an output that cannot fit in the free space;
-2. ``OUT.lock`` taken (:class:`racjax.maps.store.JobLock`) before anything is created, truncated
-   or deleted, so a second job on the same output is refused and the first one is untouched;
+1. refusals that need the disk but write nothing: a link or FIFO at the output (never
+   replaced), an output holding another map (or this complete one: nothing to do), a job that
+   cannot fit in the free space (crediting what its journal already holds);
+2. ``OUT.lock`` taken (:class:`racjax.maps.store.JobLock`: never through a link, never a file
+   that is not a racjax lock) before anything is created, truncated or deleted, so a second
+   job on the same output is refused and the first one is untouched;
 3. the journal ``OUT.partial/`` opened (same job: every finished tile verified, damaged ones
-   recomputed; another job: refused unless ``overwrite``; debris: discarded with a message) or
-   created;
+   recomputed; another job, a damaged journal or a regular file: refused unless
+   ``overwrite``; racjax's debris: removed; a link or anything else that is not racjax's:
+   refused, overwrite or not, :func:`_open_journal`) or created;
 4. the tile loop: a tile source (:mod:`racjax.maps.tiles`) computes the tiles
    (:class:`InProcessTiles`: in this process,
    the kernel of tile k + 1 dispatched asynchronously while the writer fetches tile k; or
@@ -22,8 +25,9 @@ estimates; nothing written) + :func:`run_job`:
    committed tiles by direct chunk writes, then every chunk read back against its checksum),
    :func:`racjax.maps.store.publish` (atomic rename to ``OUT``), journal removed, lock released.
 
-A full disk stops the job with one :class:`MapDiskFullError` line, finished tiles kept. The
-design, its guarantees and the file format are in docs/maps.md.
+A full disk (at any write, HDF5's included) stops the job with one :class:`MapDiskFullError`
+line saying about how much more space it needs; only the journal's finished tiles are kept.
+The design, its guarantees and the file format are in docs/maps.md.
 
 Tests and tools inject behaviour through :class:`Hooks` (an argument, never the environment).
 """
@@ -44,6 +48,7 @@ from tqdm.auto import tqdm
 
 from ..batch.grid import GridResult
 from ..model.robot import Robot
+from ..util.files import check_replaceable
 from ..util.progress import compile_seconds
 from .job import (  # noqa: F401  (re-exported: earlier homes of these names)
     DEFAULT_CHUNK_EVALUATIONS,
@@ -53,6 +58,7 @@ from .job import (  # noqa: F401  (re-exported: earlier homes of these names)
     SMALL_CHUNK_EVALUATIONS,
     MapJob,
     differences,
+    format_bytes,
     free_bytes,
     job_description,
     plan_map,
@@ -91,14 +97,19 @@ from .spec import (  # noqa: F401  (re-exported)
     tiles,
 )
 from .store import (
+    ASSEMBLY,
+    TILE_NAME,
+    TILES_DIR,
     Assembler,
     IOEvent,
     IOHook,
     JobLock,
     Journal,
+    inspect_partial,
     is_disk_full,
     publish,
     remove_journal,
+    remove_partial,
 )
 from .summaries import (  # noqa: F401  (re-exported)
     ChunkSummary,
@@ -209,11 +220,17 @@ def map_workspace(
         MapFileError: ``out`` or its journal holds a different job (and not ``overwrite``),
             ``out`` exists and is not a readable racjax map, the job cannot fit in the free
             disk space (:class:`MapDiskFullError` when the disk fills up while it runs), or
-            another job holds ``out`` (:class:`MapInUseError`).
+            another job holds ``out`` (:class:`MapInUseError`), or ``out.lock`` /
+            ``out.partial`` is something racjax did not make (a link, a foreign file or folder;
+            never written or deleted).
+        racjax.util.files.OutputRefusedError: ``out`` is a link, a FIFO or a device (never
+            replaced), or became one, or a foreign file, while the job ran.
         ValueError: bad options, no arm-angle IK, absurd grid, bad output path, or no tip of
             the grid within the arm's reach (:func:`racjax.maps.job.plan_map`); more than one
             of workers / scheduler / client, or workers < 1.
         racjax.maps.distributed.DistributedUnavailable: workers / scheduler without dask.
+        racjax.maps.distributed.ClusterStartError: the local cluster of ``workers`` did not
+            start, twice.
     """
     hooks = hooks or Hooks()
     _check_distribution(workers, scheduler, client)
@@ -260,6 +277,7 @@ def run_job(
     _check_distribution(workers, scheduler, client)
     log = log or (lambda msg: print(msg, file=sys.stderr))
     out, partial = job.out, job.partial
+    check_replaceable(out, overwrite=True)  # a link, FIFO or device at out: never, overwrite or not
     if os.path.exists(out) and not overwrite:
         fp, old, complete = read_fingerprint(out)
         if fp == job.fingerprint and complete:
@@ -272,10 +290,9 @@ def run_job(
             f"{differences(old, job.description)})"
         )
     free = free_bytes(out)
-    kept = Journal.open(partial).disk_bytes() if _is_our_journal(partial, job) else 0
     if progress:
         log(job.summary_text(free))
-    need = job.estimate.peak_bytes - kept
+    need = _space_to_finish(job)
     if free is not None and need > free:
         raise MapFileError(
             f"{out}: the job needs about {need / 1e9:.3g} GB on disk (journal and final "
@@ -283,9 +300,9 @@ def run_job(
             "directory, or map a smaller grid"
         )
     t0 = time.perf_counter()
-    with JobLock(out):
-        journal = None
-        try:
+    journal = None
+    try:
+        with JobLock(out):
             journal, done = _open_journal(job, overwrite, log, hooks.io)
             job = job.with_tile(tuple(journal.meta["tile"]))
             slices = job.slices
@@ -295,25 +312,20 @@ def run_job(
                 if todo:
                     with _tile_source(job, hooks, workers, scheduler, client) as source:
                         _run_tiles(job, journal, assembler, todo, progress, source)
-                publish(assembler.finish(), out, hooks.io)
-        except OSError as exc:
-            if not (is_disk_full(exc) or "No space left" in str(exc)):
-                raise
-            kept_note = (
-                ""
-                if journal is None
-                else (
-                    f"; {int(journal.scan(repair=False)[0].sum())} of {len(journal.slices)} "
-                    f"chunks are kept in {partial}"
+                publish(
+                    assembler.finish(),
+                    out,
+                    hooks.io,
+                    overwrite=overwrite,
+                    ours=lambda path: _is_map_of(path, job),
                 )
-            )
-            raise MapDiskFullError(
-                f"{out}: no space left on the device{kept_note}: free space and run the same job "
-                "again to resume"
-            ) from None
-        if hooks.io is not None:
-            hooks.io(IOEvent("remove-journal", partial))
-        remove_journal(partial)
+            if hooks.io is not None:
+                hooks.io(IOEvent("remove-journal", partial))
+            remove_journal(partial)
+    except Exception as exc:
+        if not is_disk_full(exc):
+            raise
+        raise MapDiskFullError(_disk_full_message(job, journal)) from None
     seconds = time.perf_counter() - t0
     evals = sum(tile_size(slices[k]) for k in todo) * job.per_tip
     reused = len(slices) - len(todo)
@@ -327,6 +339,69 @@ def run_job(
         f"wrote {out}: {len(todo)} chunks computed ({evals} evaluations in "
         f"{seconds:.1f} s, JIT compilation included{_where(workers, scheduler, client)}), "
         f"{reused} resumed from disk",
+    )
+
+
+def _is_map_of(path: str, job: MapJob) -> bool:
+    """True if ``path`` is a racjax map of this job (one that publishing may replace)."""
+    try:
+        return read_fingerprint(path)[0] == job.fingerprint
+    except MapFileError:
+        return False
+
+
+def _journal_held(job: MapJob) -> tuple[float, int]:
+    """(fraction of the tiles this job's journal holds, bytes of its assembled file): what a
+    resume does not write again and the space it gets back (the assembly restarts). Tile files
+    are counted by name, not verified; (0, 0) unless ``OUT.partial`` is this job's journal."""
+    try:
+        state = inspect_partial(job.partial)
+        if state.journal is None or state.journal.fingerprint != job.fingerprint:
+            return 0.0, 0
+        journal = state.journal
+        names = os.listdir(journal.path)
+        tiles_held = sum(
+            1
+            for name in os.listdir(os.path.join(journal.path, TILES_DIR))
+            if (m := TILE_NAME.fullmatch(name))
+            and m.group(2) is None
+            and int(m.group(1)) < len(journal.slices)
+        )
+        assembly = (
+            os.lstat(os.path.join(journal.path, ASSEMBLY)).st_size if ASSEMBLY in names else 0
+        )
+        return tiles_held / len(journal.slices), assembly
+    except (MapFileError, OSError):
+        return 0.0, 0
+
+
+def _space_to_finish(job: MapJob) -> int:
+    """Bytes the job still needs on disk, an upper bound (:meth:`MapJob.bytes_to_finish`),
+    crediting what its journal already holds."""
+    held, reclaimed = _journal_held(job)
+    return job.bytes_to_finish(held) - reclaimed
+
+
+def _disk_full_message(job: MapJob, journal: Journal | None) -> str:
+    """The one line of :class:`MapDiskFullError`: how much more space the job needs, what is
+    kept."""
+    out, partial = job.out, job.partial
+    kept = ""
+    if journal is not None:
+        with contextlib.suppress(OSError, MapFileError):
+            kept = (
+                f"; {int(journal.scan(repair=False)[0].sum())} of {len(journal.slices)} "
+                f"chunks are kept in {partial}"
+            )
+    more = ""
+    free = free_bytes(out)
+    if free is not None:
+        short = _space_to_finish(job) - free
+        if short > 0:
+            more = f" (about {format_bytes(short)} more are needed to finish)"
+    return (
+        f"{out}: no space left on the device{more}{kept}: free space and run the same job "
+        "again to resume"
     )
 
 
@@ -374,29 +449,19 @@ def _tile_source(
         yield source
 
 
-def _is_our_journal(path: str, job: MapJob) -> bool:
-    if not os.path.isdir(path):
-        return False
-    try:
-        return Journal.open(path).fingerprint == job.fingerprint
-    except MapFileError:
-        return False
-
-
 def _remove_stale_journal(job: MapJob) -> None:
     """After "nothing to do": the journal of this job left by a kill after the final rename
-    (or debris without a job description) is removed, if no job holds the lock."""
+    (or racjax's debris of a journal) is removed, if no job holds the lock; anything else at
+    ``OUT.partial`` is left as it is."""
     if not os.path.lexists(job.partial):
         return
     try:
         with JobLock(job.out):
-            if os.path.isdir(job.partial):
-                try:
-                    stale = Journal.open(job.partial).fingerprint == job.fingerprint
-                except MapFileError:
-                    stale = True
-                if stale:
-                    remove_journal(job.partial)
+            state = inspect_partial(job.partial)
+            if state.kind == "debris" or (
+                state.journal is not None and state.journal.fingerprint == job.fingerprint
+            ):
+                remove_partial(job.partial)
     except (MapFileError, OSError):  # busy, or not ours to remove: leave it
         pass
 
@@ -405,53 +470,53 @@ def _open_journal(
     job: MapJob, overwrite: bool, log: Callable[[str], None], hook: IOHook | None
 ) -> tuple[Journal, np.ndarray]:
     """(journal, done mask): this job's journal resumed, or a new one created exclusively.
-    Called with the lock held, so nothing here races another racjax job."""
+    Called with the lock held, so nothing here races another racjax job.
+
+    What else is at ``OUT.partial`` (:func:`racjax.maps.store.inspect_partial`): racjax's
+    debris of a journal (its creation interrupted) is removed; a journal of another job or
+    journal version, a damaged journal (job.json racjax began but cannot read), or a regular
+    file (unless an HDF5 writer holds it: MapInUseError) is removed only with ``overwrite``
+    (MapConflictError otherwise); anything else (a link, a folder that is not a racjax journal,
+    a journal holding other files) is refused, ``overwrite`` or not (MapFileError), and nothing
+    is deleted."""
     path = job.partial
-    if os.path.isfile(path):  # an HDF5 partial file of racjax before the journal
-        try:
-            fp: str | None
-            fp, old, _ = read_fingerprint(path)  # MapInUseError: an old racjax writes it
-        except MapInUseError:
-            raise
-        except MapFileError as exc:
-            log(f"racjax: {exc}; discarding it and starting over")
-            fp, old = None, {}
-        if fp is not None and fp != job.fingerprint and not overwrite:
+    state = inspect_partial(path, hook)
+    if state.kind == "journal" and state.journal is not None:
+        journal = state.journal
+        if journal.fingerprint == job.fingerprint:
+            done, notes = journal.scan()
+            for note in notes:
+                log(f"racjax: {note}; recomputing it")
+            if tuple(journal.meta["tile"]) != job.tile:
+                log(
+                    f"racjax: resuming with the file's chunk shape "
+                    f"{tuple(journal.meta['tile'])} (not {job.tile} from the chunk size)"
+                )
+            return journal, done
+        if not overwrite:
             raise MapConflictError(
                 f"{path} holds an unfinished different job (differs in: "
-                f"{differences(old, job.description)})"
+                f"{differences(journal.meta['description'], job.description)})"
             )
-        if fp == job.fingerprint:
-            log(
-                f"racjax: {path} is an unfinished map of an earlier racjax version (an HDF5 "
-                "partial file, which this version does not resume); starting over"
-            )
-        remove_journal(path)
-    elif os.path.isdir(path):
+    elif state.kind == "other-version" and not overwrite:
+        version = (state.meta or {}).get("journal_version")
+        raise MapConflictError(
+            f"{path} holds an unfinished job of another racjax version (journal version "
+            f"{version!r}), which this version does not resume"
+        )
+    elif state.kind == "damaged" and not overwrite:
+        raise MapConflictError(f"{path} is a damaged racjax job journal ({state.reason})")
+    elif state.kind == "file":
         try:
-            journal = Journal.open(path, hook)
-        except MapFileError as exc:
-            log(f"racjax: {exc}; discarding it and starting over")
-            remove_journal(path)
-        else:
-            if journal.fingerprint == job.fingerprint:
-                done, notes = journal.scan()
-                for note in notes:
-                    log(f"racjax: {note}; recomputing it")
-                if tuple(journal.meta["tile"]) != job.tile:
-                    log(
-                        f"racjax: resuming with the file's chunk shape "
-                        f"{tuple(journal.meta['tile'])} (not {job.tile} from the chunk size)"
-                    )
-                return journal, done
-            if not overwrite:
-                raise MapConflictError(
-                    f"{path} holds an unfinished different job (differs in: "
-                    f"{differences(journal.meta['description'], job.description)})"
-                )
-            remove_journal(path)
-    elif os.path.lexists(path):
-        raise MapFileError(f"{path} exists and is not a racjax job journal; remove it first")
+            read_fingerprint(path)  # MapInUseError: an HDF5 writer holds it (an old racjax)
+        except MapInUseError:
+            raise
+        except MapFileError:
+            pass
+        if not overwrite:
+            raise MapConflictError(f"{path} exists and is a regular file, not a racjax job journal")
+    if state.kind != "absent":
+        remove_partial(path)
     meta = {
         "fingerprint": job.fingerprint,
         "description": job.description,
