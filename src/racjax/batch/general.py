@@ -32,6 +32,7 @@ from ..model.robot import Robot
 from ..rac.measure import measure_from_factors
 from ..rac.modal import modal_analysis
 from ..rac.objectives import Objective, select
+from . import soa
 
 #: arm angles of the per-tip branch table (spacing 2 pi / TABLE_SIZE)
 TABLE_SIZE = 24
@@ -165,14 +166,9 @@ class BranchEvaluation(NamedTuple):
     valid: jax.Array
 
 
-def evaluate_branches(
-    robot: Robot, table: BranchTable, psi: jax.Array, in_limits: bool = False
-) -> BranchEvaluation:
-    """All branches of a tip at arm angle psi () rad, started from the nearest table entry.
-
-    ``in_limits``: a branch whose configuration is outside ``robot.lower``/``robot.upper``
-    counts as not valid (the best branch is then the best feasible one).
-    """
+def solve_branches(robot: Robot, table: BranchTable, psi: jax.Array):
+    """Every branch of a tip at arm angle psi () rad, solved from the nearest table entry:
+    (q_active (B, 4) rad or m, converged (B,))."""
     dtype = robot.dtype
     psi = jnp.asarray(psi, dtype)
     x = jnp.mod(psi, TWO_PI) / (TWO_PI / TABLE_SIZE)
@@ -184,7 +180,19 @@ def evaluate_branches(
     start_ok = near_ok | table.ok[:, other]
     start = jnp.where(start_ok[:, None], start, 0.0)
     qa, ok = jax.vmap(lambda s: ik.solve(robot, table.tip, psi, s, REFINE_STEPS))(start)
-    return jax.vmap(lambda a, good: measure_solution(robot, a, good, in_limits))(qa, ok & start_ok)
+    return qa, ok & start_ok
+
+
+def evaluate_branches(
+    robot: Robot, table: BranchTable, psi: jax.Array, in_limits: bool = False
+) -> BranchEvaluation:
+    """All branches of a tip at arm angle psi () rad, started from the nearest table entry.
+
+    ``in_limits``: a branch whose configuration is outside ``robot.lower``/``robot.upper``
+    counts as not valid (the best branch is then the best feasible one).
+    """
+    qa, ok = solve_branches(robot, table, psi)
+    return jax.vmap(lambda a, good: measure_solution(robot, a, good, in_limits))(qa, ok)
 
 
 def measure_solution(
@@ -193,7 +201,8 @@ def measure_solution(
     """The RAC measure of one IK solution: active joints q_active (4,) rad or m, converged ()
     -> :class:`BranchEvaluation` fields without the branch axis (q (N,), measure (m,), omega
     (m,), valid ()); not valid (NaN fields) where not converged, singular, or with
-    ``in_limits`` outside ``robot.lower``/``robot.upper``."""
+    ``in_limits`` outside ``robot.lower``/``robot.upper``. The single-configuration reference
+    of :func:`measure_solutions`."""
     dtype = robot.dtype
     q = ik.with_active(robot, jnp.where(converged, q_active, 0.0))
     modes = modal_analysis(robot, jnp.where(converged, q, robot.rest_configuration()))
@@ -207,6 +216,34 @@ def measure_solution(
         jnp.where(valid, modes.omega, nan),
         valid,
     )
+
+
+def measure_solutions(
+    robot: Robot, q_active: jax.Array, converged: jax.Array, in_limits: bool = False
+) -> BranchEvaluation:
+    """:func:`measure_solution` of a whole batch at once, q_active (..., 4), converged (...)
+    -> :class:`BranchEvaluation` with leading axes (...), by the structure-of-arrays kernel
+    (:func:`racjax.batch.soa.measure_batch`: equal to the reference to ~1e-14 of max|w|, the
+    same valid mask, the reference's derivatives). Call it on the flat batch of every
+    solution of a program, not under ``vmap`` (which would turn the kernel's chunked
+    ``lax.map`` and its skipped singular test into per-lane work)."""
+    lead = converged.shape
+    qa = q_active.reshape(-1, 4)
+    ok = converged.reshape(-1)
+    res = soa.measure_batch(robot, jnp.where(ok[:, None], qa, 0.0), ok)
+    q = jax.vmap(lambda a: ik.with_active(robot, a))(jnp.where(ok[:, None], qa, 0.0))
+    valid = res.valid
+    if in_limits:
+        limits = JointLimits(robot.lower, robot.upper)
+        valid = valid & (jax.vmap(lambda x: limit_margin(limits, x))(q) >= 0)
+    nan = jnp.asarray(jnp.nan, robot.dtype)
+    ev = BranchEvaluation(
+        jnp.where(valid[:, None], q, nan),
+        jnp.where(valid[:, None], res.w, nan),
+        jnp.where(valid[:, None], res.omega, nan),
+        valid,
+    )
+    return jax.tree_util.tree_map(lambda x: x.reshape(lead + x.shape[1:]), ev)
 
 
 class Evaluation(NamedTuple):
@@ -259,9 +296,11 @@ def grid_chunk(robot: Robot, tips: jax.Array, arm_angles: jax.Array, objective=D
 
     def per_tip(tip):
         table = tip_table(robot, tip)
-        return jax.vmap(lambda p: evaluate(robot, table, p, objective))(arm_angles)
+        return jax.vmap(lambda p: solve_branches(robot, table, p))(arm_angles)
 
-    return jax.vmap(per_tip)(tips)
+    qa, ok = jax.vmap(per_tip)(tips)  # (T, K, B, 4), (T, K, B)
+    ev = measure_solutions(robot, qa, ok)  # one flat batch through the SoA kernel
+    return jax.vmap(jax.vmap(partial(best_branch, objective)))(ev)
 
 
 def evaluate_grid(robot: Robot, tips: jax.Array, arm_angles: jax.Array) -> Evaluation:

@@ -306,6 +306,7 @@ def _mass_matrix(k: _Constants, structure, frames, ones):
         else:
             force = _vscale(mu, _cross(a_j, _vsub(g, p_j)))
             moment_g = _matvec(inertia, a_j)
+        force, moment_g = _stored((force, moment_g), ones)
         for kk in range(j + 1):
             _, p_k, a_k = frames[kk]
             if prismatic[kk]:
@@ -388,6 +389,7 @@ def _chunk(k: _Constants, structure, qa, keep, exact_everywhere: bool = False):
     col = lambda A, c: [A[i][c] for i in range(n)]  # noqa: E731
     G = [[_dot(col(Y_v, r), col(Y_p, j)) for j in range(m)] for r in range(3)]  # (3, m)
     S = [[_sub(M_pp[i][j], _dot(col(Y_p, i), col(Y_p, j))) for j in range(m)] for i in range(m)]
+    G, S = _stored((G, S), ones)
     R0 = [[_dot(col(Y_v, i), col(Y_v, j)) for j in range(3)] for i in range(3)]
     # cheap proof of regularity (module docstring, 4.)
     tr = R0[0][0] + R0[1][1] + R0[2][2]
@@ -437,7 +439,7 @@ def _chunk(k: _Constants, structure, qa, keep, exact_everywhere: bool = False):
     for i in range(m):
         b = tuple(_sum([_mul(G[r][p], phi[p][i]) for p in range(m)]) for r in range(3))
         Jpphi = tuple(_sum([_mul(J_p[p][r], phi[p][i]) for p in range(m)]) for r in range(3))
-        c = _vsub(Jpphi, b)
+        c, b = _stored((_vsub(Jpphi, b), b), ones)
         w.append(_rank_one(c, b))
     nan = jnp.asarray(jnp.nan, dtype)
     bad = singular | ~keep
@@ -487,6 +489,7 @@ def measure_lanes(
     keep: jax.Array | None = None,
     chunk: int = CHUNK,
     exact_everywhere: bool = False,
+    constants: _Constants | None = None,
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """The kernel, batch axis last and not differentiable (:func:`measure_batch` is).
 
@@ -499,13 +502,15 @@ def measure_lanes(
         chunk: lanes per ``lax.map`` step.
         exact_everywhere: run the exact Jacobian test in every chunk (tests: the proof's
             flags must equal it).
+        constants: the robot's constants as taken by :func:`_constants` (default: from
+            ``robot`` now).
 
     Returns:
         (w (m, B) m/N, omega (m, B) rad/s, singular (B,) bool); w and omega NaN where singular
         or not kept.
     """
     structure = _structure(robot)
-    k = _constants(robot)
+    k = _constants(robot) if constants is None else constants
     dtype = robot.dtype
     q = jnp.asarray(q_active, dtype)
     B = q.shape[1]
@@ -541,14 +546,21 @@ def reference_batch(robot: Robot, q_active: jax.Array, keep: jax.Array) -> Measu
     return jax.vmap(one)(q_active, keep)
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
 def _measure(chunk: int, robot: Robot, q_active: jax.Array, keep: jax.Array) -> Measures:
-    w, omega, singular = measure_lanes(robot, q_active.T, keep, chunk)
+    # a concrete robot's constants are taken here, outside the custom_jvp (which traces its
+    # differentiable arguments, the robot included): that is what lets them fold
+    folded = _constants(robot) if is_concrete(robot) else None
+    return _measure_rule(chunk, folded, robot, q_active, keep)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _measure_rule(chunk, folded, robot, q_active, keep) -> Measures:
+    w, omega, singular = measure_lanes(robot, q_active.T, keep, chunk, constants=folded)
     return Measures(w.T, omega.T, keep & ~singular)
 
 
-@_measure.defjvp
-def _measure_jvp(chunk, primals, tangents):
+@_measure_rule.defjvp
+def _measure_jvp(chunk, folded, primals, tangents):
     robot, q_active, keep = primals
     d_robot, d_q, _ = tangents
     ref = lambda r, q: reference_batch(r, q, keep)  # noqa: E731
