@@ -9,6 +9,7 @@ The test bound is |dw_i| <= (1e-13 + 8 eps / ratio) |b_i| (|b_i| + |c_i|) per co
 """
 
 import re
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -198,7 +199,7 @@ def test_stored_intermediates_are_not_recomputed():
     qa = configurations(robot, 256, seed=3)
     keep = jnp.ones(256, bool)
     lowered = jax.jit(lambda q, k: soa.measure_batch(robot, q, k, chunk=128)).lower(qa, keep)
-    count = lambda text, op: len(re.findall(rf" {op}\(", text))  # noqa: E731
+    count = lambda text, op: len(re.findall(rf" {op}\(", text))
     traced, optimised = lowered.as_text(dialect="hlo"), lowered.compile().as_text()
     assert count(optimised, "multiply") <= 1.6 * count(traced, "multiply")
     assert count(optimised, "cosine") <= count(traced, "cosine") + 1
@@ -222,7 +223,7 @@ def test_measure_solutions_equals_the_per_solution_reference():
     for in_limits in (False, True):
         got = bg.measure_solutions(robot, qa, ok, in_limits)
         ref = jax.jit(
-            jax.vmap(jax.vmap(lambda a, g: bg.measure_solution(robot, a, g, in_limits))),
+            jax.vmap(jax.vmap(partial(bg.measure_solution, robot, in_limits=in_limits))),
         )(qa, ok)
         np.testing.assert_array_equal(np.asarray(got.valid), np.asarray(ref.valid))
         np.testing.assert_array_equal(np.asarray(got.q), np.asarray(ref.q))

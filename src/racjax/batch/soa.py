@@ -204,8 +204,10 @@ def _constants(robot: Robot) -> _Constants:
 
         return go(x)
 
-    tup = lambda x: tuple(tup(v) for v in x) if isinstance(x, list) else x  # noqa: E731
-    get = lambda name: tup(nest(getattr(robot, name)))  # noqa: E731
+    def tup(x):
+        return tuple(tup(v) for v in x) if isinstance(x, list) else x
+
+    get = lambda name: tup(nest(getattr(robot, name)))
     return _Constants(
         get("origin_xyz"),
         get("origin_rot"),
@@ -234,7 +236,11 @@ def proof_threshold(dtype) -> float:
 
 def _rotation(axis, c, s):
     """Rot(axis, q) = c I + s [a]_x + (1 - c) a a^T, entries folded (axis constant or 0-d)."""
-    skew = ((0.0, _neg(axis[2]), axis[1]), (axis[2], 0.0, _neg(axis[0])), (_neg(axis[1]), axis[0], 0.0))
+    skew = (
+        (0.0, _neg(axis[2]), axis[1]),
+        (axis[2], 0.0, _neg(axis[0])),
+        (_neg(axis[1]), axis[0], 0.0),
+    )
     one_c = _sub(1.0, c)
     return tuple(
         tuple(
@@ -325,7 +331,11 @@ def _combine(x, y, folded: bool):
     mu = _add(m1, m2)
     if folded:
         if mu == 0.0:
-            return (0.0, g2, tuple(tuple(_add(a, b) for a, b in zip(r1, r2)) for r1, r2 in zip(I1, I2)))
+            return (
+                0.0,
+                g2,
+                tuple(tuple(_add(a, b) for a, b in zip(r1, r2)) for r1, r2 in zip(I1, I2)),
+            )
         f1, f2, red = m1 / mu, m2 / mu, m1 * m2 / mu
     else:
         safe = jnp.where(mu > 0, mu, 1.0)
@@ -359,7 +369,7 @@ def _tip_jacobian(structure, frames, tip):
 def _chunk(k: _Constants, structure, qa, keep, exact_everywhere: bool = False):
     """(w (m, C), omega (m, C), singular (C,)) of one chunk: qa 4 x (C,) active joints, keep
     (C,) bool the lanes whose result is wanted (the others may skip the exact test)."""
-    N, active, passive, _ = structure
+    _, active, passive, _ = structure
     m = len(passive)
     dtype = qa[0].dtype
     ones = jnp.where(jnp.isnan(qa[0]), jnp.nan, jnp.ones_like(qa[0]))  # runtime ones (2.)
@@ -386,7 +396,7 @@ def _chunk(k: _Constants, structure, qa, keep, exact_everywhere: bool = False):
     Y = _stored([[_mul(z, isd[i]) for z in Z[i]] for i in range(n)], ones)
     Y_p = [row[:m] for row in Y]
     Y_v = [row[m:] for row in Y]
-    col = lambda A, c: [A[i][c] for i in range(n)]  # noqa: E731
+    col = lambda A, c: [A[i][c] for i in range(n)]
     G = [[_dot(col(Y_v, r), col(Y_p, j)) for j in range(m)] for r in range(3)]  # (3, m)
     S = [[_sub(M_pp[i][j], _dot(col(Y_p, i), col(Y_p, j))) for j in range(m)] for i in range(m)]
     G, S = _stored((G, S), ones)
@@ -433,19 +443,17 @@ def _chunk(k: _Constants, structure, qa, keep, exact_everywhere: bool = False):
             mu = [lam[..., m - 1 - i] for i in range(m)]
             V = [[Vm[..., p, m - 1 - i] for i in range(m)] for p in range(m)]
         omega = [1.0 / jnp.sqrt(x) for x in mu]
-        isq = [1.0 / jnp.sqrt(x) for x in mu]
-        phi = [[_mul(k_isqrt[p], V[p][i] * isq[i]) for i in range(m)] for p in range(m)]
-    w = []
+        phi = [[_mul(k_isqrt[p], V[p][i] * omega[i]) for i in range(m)] for p in range(m)]
+    w_modes = []
     for i in range(m):
         b = tuple(_sum([_mul(G[r][p], phi[p][i]) for p in range(m)]) for r in range(3))
         Jpphi = tuple(_sum([_mul(J_p[p][r], phi[p][i]) for p in range(m)]) for r in range(3))
         c, b = _stored((_vsub(Jpphi, b), b), ones)
-        w.append(_rank_one(c, b))
+        w_modes.append(_rank_one(c, b))
     nan = jnp.asarray(jnp.nan, dtype)
     bad = singular | ~keep
-    w = jnp.stack([jnp.where(bad, nan, x) for x in w])
-    omega = jnp.stack([jnp.where(bad, nan, x) for x in omega])
-    return w, omega, singular
+    w = jnp.stack([jnp.where(bad, nan, x) for x in w_modes])
+    return w, jnp.stack([jnp.where(bad, nan, x) for x in omega]), singular
 
 
 def _rank_one(c, b):
@@ -522,10 +530,10 @@ def measure_lanes(
         q = jnp.pad(q, ((0, 0), (0, pad)), mode="edge")
         keep = jnp.pad(keep, (0, pad))
     xs = (jnp.moveaxis(q.reshape(4, n_chunks, C), 1, 0), keep.reshape(n_chunks, C))
-    one = lambda x: _chunk(k, structure, [x[0][i] for i in range(4)], x[1], exact_everywhere)  # noqa: E731
+    one = lambda x: _chunk(k, structure, [x[0][i] for i in range(4)], x[1], exact_everywhere)
     w, omega, singular = jax.lax.map(one, xs)  # (n, m, C), (n, m, C), (n, C)
     m = w.shape[1]
-    flat = lambda a: jnp.moveaxis(a, 1, 0).reshape(m, n_chunks * C)[:, :B]  # noqa: E731
+    flat = lambda a: jnp.moveaxis(a, 1, 0).reshape(m, n_chunks * C)[:, :B]
     return flat(w), flat(omega), singular.reshape(-1)[:B]
 
 
@@ -563,7 +571,7 @@ def _measure_rule(chunk, folded, robot, q_active, keep) -> Measures:
 def _measure_jvp(chunk, folded, primals, tangents):
     robot, q_active, keep = primals
     d_robot, d_q, _ = tangents
-    ref = lambda r, q: reference_batch(r, q, keep)  # noqa: E731
+    ref = lambda r, q: reference_batch(r, q, keep)
     return jax.jvp(ref, (robot, q_active), (d_robot, d_q))
 
 
@@ -595,8 +603,10 @@ def measure_batch(
     keep = jnp.ones(q.shape[0], bool) if keep is None else jnp.asarray(keep, bool)
     if keep.shape != q.shape[:1]:
         raise ValueError(f"keep must have shape ({q.shape[0]},), got {keep.shape}")
-    if is_concrete(robot) and not isinstance(q, jax.core.Tracer) and not isinstance(
-        keep, jax.core.Tracer
+    if (
+        is_concrete(robot)
+        and not isinstance(q, jax.core.Tracer)
+        and not isinstance(keep, jax.core.Tracer)
     ):
         return _compiled(_robot_key(robot), robot, chunk)(q, keep)
     return _measure(chunk, robot, q, keep)

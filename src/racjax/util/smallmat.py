@@ -232,4 +232,6 @@ def jacobi_singular_values(cols, sweeps: int = JACOBI_SWEEPS) -> jax.Array:
                 yp, yq = cols[p], cols[q]
                 cols[p] = [c * a - s * b for a, b in zip(yp, yq)]
                 cols[q] = [s * a + c * b for a, b in zip(yp, yq)]
-    return jnp.sort(jnp.stack([safe_sqrt(jnp.asarray(dot(col, col))) * scale for col in cols], -1), axis=-1)
+    return jnp.sort(
+        jnp.stack([safe_sqrt(jnp.asarray(dot(col, col))) * scale for col in cols], -1), axis=-1
+    )
