@@ -38,6 +38,7 @@ jax.config.update("jax_enable_x64", True)
 
 import racjax  # noqa: E402
 from racjax.batch import soa  # noqa: E402
+from racjax.ik import general as gik  # noqa: E402
 
 ROBOTS = importlib.metadata.distribution("example-robot-data").locate_file(
     "cmeel.prefix/share/example-robot-data/robots"
@@ -133,12 +134,55 @@ class PinocchioPeer:
         return -cb - np.linalg.norm(c, axis=1) * np.linalg.norm(b, axis=1)
 
 
+def route(robot, args):
+    """The general route's grid program on tips x 36 arm angles, side by side: the SoA measure
+    stage (:func:`racjax.batch.general.grid_chunk`) against the same IK with the reference
+    measure per branch (:func:`racjax.batch.general.evaluate` vmapped, the former program)."""
+    from racjax.batch import general as bg
+
+    fk = jax.vmap(lambda a: racjax.tip_position(robot, gik.with_active(robot, a)))
+    tips = fk(jnp.asarray(np.random.default_rng(1).uniform(-1, 1, (args.tips, 4))))
+    psi = jnp.linspace(0.0, 2 * np.pi, 36, endpoint=False)
+
+    def former(r, t, p):
+        def per_tip(tip):
+            table = bg.tip_table(r, tip)
+            return jax.vmap(lambda x: bg.evaluate(r, table, x))(p)
+
+        return jax.vmap(per_tip)(t)
+
+    n = args.tips * psi.size
+    print(f"\ngeneral route grid program, {args.tips} tips x 36 arm angles (TALOS):")
+    print("| measure stage | (tip, psi)/s (wall) | per core (CPU time) | compile s |")
+    print("|---|---:|---:|---:|")
+    out = {}
+    for label, fn in (
+        ("reference per branch (former)", former),
+        ("SoA batch (now)", bg.grid_chunk),
+    ):
+        program, comp = compiled(fn, robot, tips, psi)
+        wall, cpu = timed(lambda p=program: jax.block_until_ready(p(robot, tips, psi)), 3)
+        out[label] = program(robot, tips, psi)
+        print(f"| {label} | {n / wall:.3g} | {n / cpu:.3g} | {comp:.1f} |")
+    a, b = out.values()
+    same = np.array_equal(np.asarray(a.valid), np.asarray(b.valid))
+    d = np.nanmax(np.abs(np.asarray(a.measure) - np.asarray(b.measure)))
+    print(f"valid masks identical {same}, max |dw| {d:.2g} m/N")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--lanes", type=int, default=98_304, help="configurations per call")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--pin-calls", type=int, default=20_000, help="Pinocchio loop length")
     ap.add_argument("--quick", action="store_true", help="32768 lanes, 3 repeats, 5000 calls")
+    ap.add_argument(
+        "--route",
+        action="store_true",
+        help="also time the general route's grid program (measure_on_grid's) with the SoA "
+        "measure stage against the same program measuring each branch by the reference",
+    )
+    ap.add_argument("--tips", type=int, default=16, help="tips of --route (x 36 arm angles)")
     args = ap.parse_args()
     if args.quick:
         args.lanes, args.repeats, args.pin_calls = 32_768, 3, 5_000
@@ -214,6 +258,8 @@ def main():
         f"pinocchio measure vs reference (200 configurations): max |dw| / max|w| "
         f"{np.max(np.abs(w_pin - w_ref[:200])[ok]) / scale:.2g}"
     )
+    if args.route:
+        route(robot, args)
     load1 = os.getloadavg()
     print(f"load average at the end: {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}")
 

@@ -4,8 +4,9 @@ reference (modal_analysis + measure_from_factors, vmapped) on real robots.
 Tolerance: w_i = -(c_i.b_i) - |c_i||b_i| with c_i = J_p phi_i - b_i computed by cancellation
 (|c| is often ~1/100 of |b|), so both routes' rounding is ~eps |b_i|^2, and near an Euler
 gimbal lock (paper robot) both grow like eps / (pivot ratio of M_aa) (racjax.rac.modal).
-The test bound is |dw_i| <= (1e-13 + 8 eps / ratio) |b_i| (|b_i| + |c_i|) per configuration and
-1e-13 of the batch's max|w|; the NaN masks must be identical.
+The test bound is |dw_i| <= (1e-13 + 8 eps / ratio) |b_i| (|b_i| + |c_i|) per configuration and,
+where the pivot ratio exceeds 1e-2, 1e-13 of the batch's max|w|; the NaN masks must be
+identical.
 """
 
 import re
@@ -149,8 +150,10 @@ def check_equal(robot, qa, keep, chunk=soa.CHUNK):
     err = np.abs(w - w_ref)[ok]
     bound = (1e-13 + 8 * EPS / ratio[ok, None]) * scale[ok]
     assert np.all(err <= bound), float(np.max(err / bound))
-    assert np.max(err) <= 1e-13 * np.max(np.abs(w_ref[ok]))
-    np.testing.assert_allclose(np.asarray(got.omega)[ok], np.asarray(ref.omega)[ok], rtol=1e-12)
+    conditioned = ratio[ok] > 1e-2  # the lanes whose M_aa does not amplify the rounding
+    assert np.max(err[conditioned]) <= 1e-13 * np.max(np.abs(w_ref[ok]))
+    om, om_ref = np.asarray(got.omega)[ok], np.asarray(ref.omega)[ok]
+    assert np.all(np.abs(om - om_ref) <= (1e-12 + 8 * EPS / ratio[ok, None]) * om_ref)
     # the cheap regularity proof gives the exact test's flags
     exact = jax.jit(lambda q, k: soa.measure_lanes(robot, q.T, k, chunk, exact_everywhere=True))(
         qa, keep
