@@ -219,19 +219,18 @@ def test_bad_shapes_are_refused(paper):
 @needs_data
 def test_measure_solutions_equals_the_per_solution_reference():
     """The general route's batched measure stage (SoA kernel) against vmap(measure_solution),
-    with unconverged lanes and the URDF limits."""
+    with unconverged lanes and the URDF limits (without them: the grid test, slow tier)."""
     robot = load("talos")
     qa = configurations(robot, 300, seed=4).reshape(3, 100, 4)
     ok = jnp.asarray(np.random.default_rng(5).uniform(size=(3, 100)) > 0.3)
-    for in_limits in (False, True):
-        got = bg.measure_solutions(robot, qa, ok, in_limits)
-        ref = jax.jit(
-            jax.vmap(jax.vmap(partial(bg.measure_solution, robot, in_limits=in_limits))),
-        )(qa, ok)
-        np.testing.assert_array_equal(np.asarray(got.valid), np.asarray(ref.valid))
-        np.testing.assert_array_equal(np.asarray(got.q), np.asarray(ref.q))
-        np.testing.assert_allclose(got.measure, ref.measure, rtol=1e-11, atol=1e-16)
-        np.testing.assert_allclose(got.omega, ref.omega, rtol=1e-12)
+    got = bg.measure_solutions(robot, qa, ok, in_limits=True)
+    one = partial(bg.measure_solution, robot, in_limits=True)
+    ref = jax.jit(jax.vmap(jax.vmap(one)))(qa, ok)
+    np.testing.assert_array_equal(np.asarray(got.valid), np.asarray(ref.valid))
+    np.testing.assert_array_equal(np.asarray(got.q), np.asarray(ref.q))
+    np.testing.assert_allclose(got.measure, ref.measure, rtol=1e-11, atol=1e-16)
+    np.testing.assert_allclose(got.omega, ref.omega, rtol=1e-12)
+    # converged lanes outside the limits or singular are not valid, as in the reference
     assert 0 < int(np.sum(np.asarray(got.valid))) < int(np.sum(np.asarray(ok)))
 
 
