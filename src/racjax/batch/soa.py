@@ -21,8 +21,9 @@ How it is built (why it is ~10x faster than ``jit(vmap(...))`` of the reference 
    time ("folded"); with traced leaves (the robot an argument of a jitted caller) the same
    code runs on 0-d arrays (every product kept, same results).
 2. Stored intermediates: XLA:CPU copies cheap element-wise producers into every consumer
-   fusion, so a deep scalar graph is recomputed many times over (measured on TALOS: the traced
-   program's multiplies grew ~10x after optimisation without this). Each joint's rotation and
+   fusion, so a deep scalar graph is recomputed many times over (measured on TALOS without
+   the stores: 1540 multiplies traced, 6559 after optimisation; with them 2114). Each joint's
+   rotation and
    position, each link's world inertia, the composite bodies, M, J and the factorisation are
    divided by a runtime vector of ones (:func:`_stored`; XLA never duplicates a divide), which
    makes XLA store them once (tests/test_soa.py counts the optimised program's multiplies).
@@ -32,8 +33,10 @@ How it is built (why it is ~10x faster than ``jit(vmap(...))`` of the reference 
    only in chunks with a lane that a cheap proof does not clear (``lax.cond``): with
    lambda_1 <= lambda_2 <= lambda_3 the eigenvalues of R_0 = J_v M_aa^-1 J_v^T (the squared
    singular values), det(R_0) / tr(R_0)^3 <= lambda_1 / lambda_3, so ``4 det / tr^3 >``
-   :func:`proof_threshold` (100 x the threshold on lambda_1 / lambda_3, and far above the
-   rounding of det) proves the lane regular.
+   :func:`proof_threshold` (float64: 1e-10, i.e. lambda_1 / lambda_3 > 25 x the test's
+   threshold 1e-12, far above the rounding of det) proves the lane regular. Modes: closed
+   form for m <= 2, :func:`racjax.util.smallmat.jacobi_eigh` on the stacked m x m problem
+   beyond (as the reference).
 
 The mass matrix comes from composite bodies (the CRBA in the world frame): for joints k <= j,
 ``M_kj = S_k . f_j`` with f_j the momentum of the bodies beyond joint j moving with joint j at
@@ -224,8 +227,9 @@ def _constants(robot: Robot) -> _Constants:
 
 def proof_threshold(dtype) -> float:
     """Lower bound on ``4 det(R_0) / tr(R_0)^3`` that proves a lane regular (Jacobian test):
-    100 x the threshold on lambda_min / lambda_max of R_0 (``jac_min^2``), and 1000 eps, far
-    above the rounding of det(R_0) / tr(R_0)^3 (a few eps)."""
+    the larger of 100 x the test's threshold on lambda_min / lambda_max of R_0 (``jac_min^2``;
+    with the factor 4, a 25x margin) and 1000 eps, far above the rounding of
+    det(R_0) / tr(R_0)^3 (a few eps). float64: 1e-10; float32: 1.2e-4."""
     _, jac_min = singularity_thresholds(dtype)
     return max(100.0 * jac_min**2, 1000.0 * float(jnp.finfo(dtype).eps))
 
