@@ -329,20 +329,29 @@ _STENCILS = (
 )
 
 
-def _best_of_branches(robot: Robot, tables_: BranchTable, psi: jax.Array, in_limits: bool):
-    """The best branch (default objective) at per-tip arm angles psi (B, Q): every branch
-    solved (vmapped IK), then all their solutions measured in one SoA batch
-    (:func:`measure_solutions`). :class:`Evaluation` with leading axes (B, Q)."""
-    solve = lambda tb, x: solve_branches(robot, tb, x)
-    qa, ok = jax.vmap(jax.vmap(solve, in_axes=(None, 0)))(tables_, psi)  # (B, Q, slots, 4)
-    ev = measure_solutions(robot, qa, ok, in_limits)
-    return jax.vmap(jax.vmap(partial(best_branch, DEFAULT_OBJECTIVE)))(ev)
-
-
 def _plain_measure(robot: Robot, tables_: BranchTable, psi: jax.Array, in_limits: bool = False):
     """(w (B, Q, m), omega (B, Q, m)) of the best branch at per-tip arm angles psi (B, Q)."""
-    best = _best_of_branches(robot, tables_, psi, in_limits)
-    return best.measure, best.omega
+    one = lambda tb, x: evaluate(robot, tb, x, in_limits=in_limits)[:2]
+    return jax.vmap(jax.vmap(one, in_axes=(None, 0)))(tables_, psi)
+
+
+def _stencil_one(robot: Robot, table: BranchTable, psi: jax.Array, in_limits: bool):
+    """(w (7, m), omega (7, m)) of one tip: every branch at psi, then the best one at the six
+    offsets, each from its solution at psi (:data:`STENCIL_STEPS` steps)."""
+    ev = evaluate_branches(robot, table, psi, in_limits)
+    best = best_branch(DEFAULT_OBJECTIVE, ev)
+    active = jnp.asarray(ik._structure(robot)[0])
+    start = jnp.where(best.valid, best.q[active], 0.0)
+    offsets = jnp.asarray(_OFFSETS[_OFFSETS != 0] * FD_STEP, robot.dtype)
+
+    def at(o):
+        qa, ok = ik.solve(robot, table.tip, psi + o, start, STENCIL_STEPS)
+        return measure_solution(robot, qa, ok & best.valid, in_limits)
+
+    side = jax.vmap(at)(offsets)
+    w = jnp.concatenate([side.measure[:3], best.measure[None], side.measure[3:]])
+    om = jnp.concatenate([side.omega[:3], best.omega[None], side.omega[3:]])
+    return w, om
 
 
 def stencil_measure(robot: Robot, tables_: BranchTable, psi: jax.Array, in_limits: bool = False):
@@ -355,23 +364,10 @@ def stencil_measure(robot: Robot, tables_: BranchTable, psi: jax.Array, in_limit
     where no other branch overtakes within 3 ``FD_STEP`` this is the same measure at a sixth of
     the cost; where one does (a kink of the best-branch measure, whose derivatives do not exist
     there) the derivatives are the current branch's, one-sided, which is what the safeguarded
-    search's bracket update needs. The measures of each stage are one SoA batch
-    (:func:`measure_solutions`).
+    search's bracket update needs.
     """
-    best = _best_of_branches(robot, tables_, psi, in_limits)  # (B, Q)
-    active = jnp.asarray(ik._structure(robot)[0])
-    start = jnp.where(best.valid[..., None], best.q[..., active], 0.0)  # (B, Q, 4)
-    offsets = jnp.asarray(_OFFSETS[_OFFSETS != 0] * FD_STEP, robot.dtype)
-
-    def at(tip, p, s):  # the six offsets of one (tip, psi): (6, 4), (6,)
-        return jax.vmap(lambda o: ik.solve(robot, tip, p + o, s, STENCIL_STEPS))(offsets)
-
-    qa, ok = jax.vmap(jax.vmap(at, in_axes=(None, 0, 0)))(tables_.tip, psi, start)
-    side = measure_solutions(robot, qa, ok & best.valid[..., None], in_limits)  # (B, Q, 6)
-    w = jnp.concatenate(
-        [side.measure[:, :, :3], best.measure[:, :, None], side.measure[:, :, 3:]], 2
-    )
-    om = jnp.concatenate([side.omega[:, :, :3], best.omega[:, :, None], side.omega[:, :, 3:]], 2)
+    one = lambda tb, x: _stencil_one(robot, tb, x, in_limits)
+    w, om = jax.vmap(jax.vmap(one, in_axes=(None, 0)))(tables_, psi)  # (B, Q, 7, m)
     return jnp.moveaxis(w, 2, 0), jnp.moveaxis(om, 2, 0)
 
 
