@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import datetime
 import hashlib
+import itertools
 import json
 import os
 import stat
@@ -43,7 +44,12 @@ from .spec import GridSpec, num_tiles, tile_shape, tiles  # noqa: F401  (re-expo
 GZIP_LEVEL = 1
 
 LAYOUT_VERSION = 1
+#: layout versions this racjax reads
+KNOWN_LAYOUT_VERSIONS = (1,)
 PARTIAL_SUFFIX = ".partial"
+#: root attribute: SHA-256 of the file's layout as written (:func:`layout_digest`), so that a
+#: reader detects a changed attribute or coordinate; maps written before it was added lack it
+LAYOUT_SHA256 = "layout_sha256"
 
 XYZ_VARIABLES = (
     "best_arm_angle",
@@ -54,12 +60,32 @@ XYZ_VARIABLES = (
     "best_natural_frequency",
     "reachable",
 )
+#: further (x, y, z) variables of a map: --refine (second peak, ambiguous), --limits
+#: (best_within_limits, best_feasible_*), general four-joint arms (best_branch)
+EXTRA_VARIABLES = (
+    "second_arm_angle",
+    "second_measure",
+    "ambiguous",
+    "best_within_limits",
+    "best_feasible_arm_angle",
+    "best_feasible_measure",
+    "best_branch",
+)
 OBJECTIVE = "best/worst: highest/lowest RAC measure of mode 0 over the K arm angles"
 
 
 #: what h5py and json raise on damaged, truncated or foreign files (json.JSONDecodeError and
 #: UnicodeDecodeError are ValueErrors; AttributeError: an attribute of an unexpected type)
-_READ_ERRORS = (OSError, KeyError, ValueError, TypeError, RuntimeError, IndexError, AttributeError)
+_READ_ERRORS = (
+    OSError,
+    KeyError,
+    ValueError,
+    TypeError,
+    RuntimeError,
+    IndexError,
+    AttributeError,
+    ArithmeticError,
+)
 
 
 class MapFileError(ValueError):
@@ -312,6 +338,7 @@ def write_layout(
     ds.attrs["tile_shape"] = np.array(tile, np.int64)
     ds.attrs["long_name"] = "1 where the chunk (tile of the x, y, z grid) is written"
     ds.attrs["units"] = "1"
+    f.attrs[LAYOUT_SHA256] = layout_digest(f)
 
 
 def _now() -> str:
@@ -375,7 +402,13 @@ def open_map(path: str | os.PathLike) -> h5py.File:
     if os.path.isdir(path):
         from .store import journal_view  # the journal builds the view with write_layout
 
-        return journal_view(path)
+        view = journal_view(path)
+        try:
+            check_structure(view, path)
+        except BaseException:
+            view.close()
+            raise
+        return view
     try:
         f = _open_h5(path, "r")
     except MapInUseError:
@@ -391,33 +424,300 @@ def open_map(path: str | os.PathLike) -> h5py.File:
 
 
 def check_structure(f: h5py.File, path: str) -> None:
-    """MapFileError unless ``f`` has a racjax map's attributes, coordinates and progress flags
-    with consistent shapes (reads only small datasets)."""
+    """MapFileError (one line naming ``path`` and what is wrong) unless ``f`` holds a racjax map
+    as the layout says; reads the attributes, coordinates, ``progress/done`` and the chunk
+    index, not the variables' data (:func:`check_data` checks what a reader reads).
+
+    Checked: the root attributes (names known, types, ``layout_version`` known, ``complete``
+    in {0, 1} and 1 only with every tile done), ``job_fingerprint`` recomputed from ``job``
+    and every attribute that ``job`` also records equal to it (URDF SHA-256, tip frame,
+    gravity finite, passive joints, grid, precision), the robot rebuilt from ``robot_urdf``
+    (its tip frame a link of it, its joints and modes the coordinates ``joint`` and
+    ``mode``), the coordinates finite, strictly ascending and equal to the grid's, every
+    variable of the layout present with its dtype, shape and chunks (tiles) and nothing else,
+    and :data:`LAYOUT_SHA256` (where the file has it: maps written since it was added)
+    recomputed and compared, which covers every stored coordinate value and attribute.
+    """
     if "job_fingerprint" not in f.attrs or "best_measure" not in f:
         raise MapFileError(f"{path} is not a racjax map (no job_fingerprint / best_measure)")
     try:
-        grid = json.loads(_text(f.attrs["grid"]))
-        json.loads(_text(f.attrs["job"]))
-        json.loads(_text(f.attrs["passive_joints"]))
-        shape = (int(grid["x"]["num"]), int(grid["y"]["num"]), int(grid["z"]["num"]))
-        coords = tuple(f[a].shape[0] for a in "xyz")
-        done = f["progress/done"]
-        tile = tuple(int(c) for c in done.attrs["tile_shape"])
-        t = (tile + (1, 1, 1))[:3]
-        ok = (
-            coords == shape
-            and f["best_measure"].shape[:3] == shape
-            and f["reachable"].shape[:3] == shape
-            and len(tile) == 3
-            and min(tile) >= 1
-            and done.shape == (num_tiles(shape, (t[0], t[1], t[2])),)
-        )
+        problem = _structure_problem(f)
+    except RecursionError:
+        problem = "a JSON attribute is nested too deeply"
     except _READ_ERRORS as exc:
-        raise MapFileError(
-            f"{path} is a damaged racjax map ({exc.__class__.__name__}: {exc})"
-        ) from None
-    if not ok:
-        raise MapFileError(f"{path} is a damaged racjax map (grid, coordinates or tiles disagree)")
+        problem = f"{exc.__class__.__name__}: {exc}"
+    if problem:
+        raise MapFileError(f"{path} is a damaged racjax map ({problem})".splitlines()[0])
+
+
+#: root attributes of a map (build_layout, write_layout) that must be present, as text
+_REQUIRED_TEXT = (
+    "robot_urdf",
+    "tip_frame",
+    "passive_joints",
+    "gravity",
+    "precision",
+    "grid",
+    "job",
+    "job_fingerprint",
+)
+_OPTIONAL_TEXT = (
+    "title",
+    "racjax_version",
+    "command",
+    "created",
+    "completed",
+    "robot_name",
+    "arm_angle_convention",
+    "objective",
+    "resolver",
+)
+_KNOWN_ATTRS = set(_REQUIRED_TEXT + _OPTIONAL_TEXT) | {
+    "layout_version",
+    "complete",
+    "starts",
+    LAYOUT_SHA256,
+}
+
+
+def _structure_problem(f: h5py.File) -> str | None:
+    """What is wrong with the structure of ``f`` (:func:`check_structure`), or None."""
+    attrs = f.attrs
+    unknown = sorted(set(attrs) - _KNOWN_ATTRS)
+    if unknown:
+        return f"unknown root attribute {unknown[0]!r}"
+    text = {}
+    for name in _REQUIRED_TEXT + _OPTIONAL_TEXT:
+        if name not in attrs:
+            if name in _REQUIRED_TEXT:
+                return f"no {name!r} attribute"
+            continue
+        value = attrs[name]
+        if isinstance(value, bytes):
+            value = value.decode()
+        if not isinstance(value, str):
+            return f"attribute {name!r} is {type(value).__name__}, not text"
+        text[name] = value
+    version = attrs.get("layout_version")
+    if not _is_int(version) or int(version) not in KNOWN_LAYOUT_VERSIONS:
+        return f"layout_version {version!r}, this racjax reads {list(KNOWN_LAYOUT_VERSIONS)}"
+    complete = attrs.get("complete", 0)
+    if not _is_int(complete) or int(complete) not in (0, 1):
+        return f"attribute 'complete' is {complete!r}, not 0 or 1"
+    job = json.loads(text["job"])
+    if not isinstance(job, dict):
+        return "attribute 'job' is not a JSON object"
+    if job_fingerprint(job) != text["job_fingerprint"]:
+        return "job_fingerprint differs from the SHA-256 of the stored job description"
+    gravity = json.loads(text["gravity"])
+    if not (
+        isinstance(gravity, list)
+        and len(gravity) == 3
+        and all(isinstance(g, (int, float)) and np.isfinite(g) for g in gravity)
+    ):
+        return f"gravity {text['gravity'][:40]!r} is not three finite numbers (m/s^2)"
+    recorded = {  # attribute: (its value, the job's record of it)
+        "robot_urdf": (hashlib.sha256(text["robot_urdf"].encode()).hexdigest(), "robot_urdf_sha256"),
+        "tip_frame": (text["tip_frame"], "tip_frame"),
+        "gravity": (gravity, "gravity"),
+        "passive_joints": (json.loads(text["passive_joints"]), "passive_joints"),
+        "grid": (json.loads(text["grid"]), "grid"),
+        "precision": (text["precision"], "precision"),
+        "layout_version": (int(version), "layout_version"),
+    }
+    for name, (value, key) in recorded.items():
+        if key in job and job[key] != value:
+            return f"attribute {name!r} differs from the job description's"
+    if "resolver" in text and text["resolver"] != job_resolver(job):
+        return "attribute 'resolver' differs from the job description's"
+    projected = job_resolver(job) == "projected-gradient"
+    if projected and not (_is_int(attrs.get("starts")) and int(attrs["starts"]) >= 1):
+        return "attribute 'starts' is not a positive integer"
+    if text["precision"] not in ("float64", "float32"):
+        return f"precision {text['precision']!r} is not float64 or float32"
+    robot = _robot_of(text, job)
+    if isinstance(robot, str):
+        return robot
+    grid = _grid_of(recorded["grid"][0])
+    coords = {a: getattr(grid, a).values() for a in "xyz"}
+    if not projected:
+        coords["arm_angle"] = grid.arm_angles()
+    for name, want in coords.items():
+        if name not in f or not isinstance(f[name], h5py.Dataset):
+            return f"no coordinate {name!r}"
+        ds = f[name]
+        if ds.dtype != np.float64 or ds.shape != want.shape:
+            return f"coordinate {name!r} has dtype {ds.dtype}, shape {ds.shape}"
+        got = ds[...]
+        if not np.all(np.isfinite(got)) or np.any(np.diff(got) <= 0):
+            return f"coordinate {name!r} is not finite and strictly ascending"
+        if not np.allclose(got, want, rtol=0.0, atol=1e-9):
+            return f"coordinate {name!r} differs from the grid attribute"
+    if f["mode"].dtype != np.int64 or not np.array_equal(
+        f["mode"][...], np.arange(robot.num_passive)
+    ):
+        return "coordinate 'mode' is not 0 .. m-1 of the robot's passive joints"
+    joints = f["joint"]
+    if joints.dtype.kind != "O" or [_text(j) for j in joints[...]] != list(robot.joint_names):
+        return "coordinate 'joint' differs from the robot's joints"
+    done = f["progress/done"]
+    tile = tuple(int(c) for c in done.attrs["tile_shape"])
+    shape = grid.shape
+    if len(tile) != 3 or min(tile) < 1:
+        return f"progress/done tile_shape {tile} is not three positive sizes"
+    if done.dtype != np.uint8 or done.shape != (num_tiles(shape, (tile[0], tile[1], tile[2])),):
+        return "progress/done does not have one uint8 flag per tile"
+    flags = done[...]
+    if not np.all((flags == 0) | (flags == 1)):
+        return "progress/done holds values other than 0 and 1"
+    if int(complete) == 1 and not np.all(flags == 1):
+        return "complete = 1 but progress/done says tiles are missing"
+    problem = _variables_problem(f, job, shape, tile, text["precision"], robot, grid)
+    if problem:
+        return problem
+    if LAYOUT_SHA256 in attrs and _text(attrs[LAYOUT_SHA256]) != layout_digest(f):
+        return f"{LAYOUT_SHA256} differs from the layout as stored (an attribute or coordinate)"
+    return None
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
+def _robot_of(text: dict, job: dict) -> Robot | str:
+    """The robot rebuilt from the attributes, or what is wrong with them."""
+    import warnings
+
+    from ..model.urdf import parse_urdf
+
+    reduction = job.get("robot_reduction") or {}
+    elbow = (job.get("general_arm") or {}).get("elbow_joint")
+    try:
+        with warnings.catch_warnings():  # the map was checked when it was written
+            warnings.simplefilter("ignore")
+            return parse_urdf(
+                text["robot_urdf"],
+                passive=json.loads(text["passive_joints"]),
+                tip=text["tip_frame"],
+                gravity=json.loads(text["gravity"]),
+                source="robot_urdf",
+                locked=reduction.get("locked"),
+                base=reduction.get("base") or None,
+                elbow=elbow or None,
+            )
+    except (ValueError, KeyError, TypeError, AttributeError, UnicodeError) as exc:
+        return f"robot_urdf / tip_frame / passive_joints do not build a robot: {exc}"
+
+
+def _grid_of(d: dict) -> GridSpec:
+    from .spec import Axis
+
+    axes = []
+    for a in "xyz":
+        ax = d[a]
+        if not (_is_int(ax["num"]) and all(isinstance(ax[k], (int, float)) for k in ("start", "stop"))):
+            raise ValueError(f"grid axis {a} is malformed")
+        axes.append(Axis(float(ax["start"]), float(ax["stop"]), int(ax["num"])))
+    if not _is_int(d["num_angles"]):
+        raise ValueError("grid num_angles is not an integer")
+    return GridSpec(axes[0], axes[1], axes[2], int(d["num_angles"]))
+
+
+def expected_variables(job: dict, num_joints: int, num_modes: int, num_angles: int) -> dict:
+    """{name: trailing shape after (x, y, z)} of the variables a map of ``job`` must hold."""
+    if job_resolver(job) == "projected-gradient":
+        names = list(PROJECTED_VARIABLES)
+    else:
+        names = [n for n in _VARIABLES if n != "measure" or job.get("store_all")]
+    trailing = {"joint": (num_joints,), "mode": (num_modes,)}
+    out = {}
+    for n in names:
+        dims = (PROJECTED_VARIABLES.get(n) or _VARIABLES[n])[0][3:]
+        out[n] = sum((trailing.get(d, (num_angles,)) for d in dims), ())
+    return out
+
+
+def _variables_problem(
+    f: h5py.File,
+    job: dict,
+    shape: tuple[int, int, int],
+    tile: tuple[int, ...],
+    precision: str,
+    robot: Robot,
+    grid: GridSpec,
+) -> str | None:
+    want = expected_variables(job, robot.num_joints, robot.num_passive, grid.num_angles)
+    for name in f:
+        if name in _COORDS or name == "progress" or name in want:
+            continue
+        if name not in EXTRA_VARIABLES:
+            return f"unexpected member {name!r}"
+        want[name] = ()
+    if set(f["progress"]) != {"done"}:
+        return "unexpected members in progress/"
+    for name, trailing in want.items():
+        if name not in f or not isinstance(f[name], h5py.Dataset):
+            return f"no variable {name!r}"
+        ds = f[name]
+        dtype = np.dtype(np.uint8 if name in _FLAGS else precision)
+        if ds.dtype != dtype:
+            return f"variable {name!r} has dtype {ds.dtype}, the layout says {dtype}"
+        if ds.shape != shape + trailing or ds.chunks != tuple(tile) + trailing:
+            return f"variable {name!r} has shape {ds.shape}, chunks {ds.chunks}"
+    return None
+
+
+def layout_digest(f: h5py.File) -> str:
+    """SHA-256 of the layout of a map file as stored (:data:`LAYOUT_SHA256`): the canonical JSON
+    of every root attribute but the digest itself, every coordinate's values, every variable's
+    dtype, shape, chunks, filters and attributes (not their data, not ``progress/done``'s
+    flags, which a job updates; DIMENSION_LIST references left out)."""
+    doc: dict = {
+        "attrs": {k: _plain(v) for k, v in f.attrs.items() if k != LAYOUT_SHA256},
+        "members": sorted(f),
+    }
+    for name in sorted(f):
+        obj = f[name]
+        if not isinstance(obj, h5py.Dataset):
+            continue
+        entry = {
+            "dtype": str(obj.dtype),
+            "shape": list(obj.shape),
+            "chunks": list(obj.chunks or ()),
+            "filters": [obj.compression, _plain(obj.compression_opts), obj.shuffle, obj.fletcher32],
+            "attrs": {
+                k: _plain(v) for k, v in obj.attrs.items() if k not in _REFERENCE_ATTRS
+            },
+        }
+        if name in _COORDS:
+            entry["values"] = _plain(obj[...])
+        doc[name] = entry
+    if "progress/done" in f:
+        done = f["progress/done"]
+        doc["progress"] = {
+            "members": sorted(f["progress"]),
+            "dtype": str(done.dtype),
+            "shape": list(done.shape),
+            "attrs": {k: _plain(v) for k, v in done.attrs.items()},
+        }
+    return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
+
+
+#: attributes of HDF5 dimension scales that hold object references (not JSON-able)
+_REFERENCE_ATTRS = ("DIMENSION_LIST", "REFERENCE_LIST")
+
+
+def _plain(value):
+    """JSON-able form of an attribute or a small dataset's values."""
+    if isinstance(value, bytes):
+        return value.decode()
+    if isinstance(value, np.ndarray):
+        return [_plain(v) for v in value.tolist()] if value.dtype.kind == "O" else value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
 
 
 def _text(value) -> str:
@@ -435,46 +735,59 @@ def iter_blocks(ds: h5py.Dataset, max_elements: int = 2**22) -> Iterator[np.ndar
 def map_summary(path: str | os.PathLike) -> dict:
     """Summary of a map file (streamed, bounded memory): metadata, progress, value ranges.
 
-    Every value is read, so a damaged dataset is found here: MapFileError (one line) then.
+    The file is verified first and in full (:func:`check_structure`, then every chunk of every
+    variable through :func:`read_checked`): MapFileError (one line naming the file and what is
+    wrong) on any damage, so a printed summary is one of an intact map.
     """
     with open_map(path) as f:
         name = os.fspath(resolve_map_path(path))
         try:
             return _summary(f, name)
         except _READ_ERRORS as exc:
+            if isinstance(exc, MapFileError):
+                raise
             raise MapFileError(
                 f"{name} is a damaged racjax map ({exc.__class__.__name__}: {exc})"
             ) from None
 
 
+def verify_map(path: str | os.PathLike) -> None:
+    """Read a whole map and check it (:func:`map_summary`); MapFileError if it is damaged."""
+    map_summary(path)
+
+
+#: the variables whose ranges a summary shows
+_SUMMARY_STATS = (
+    "best_measure",
+    "worst_measure",
+    "best_arm_angle",
+    "best_natural_frequency",
+    "tip_residual",
+    "projected_gradient_norm",
+)
+
+
 def _summary(f: h5py.File, path: str) -> dict:
     done = f["progress/done"][...].astype(bool)
     attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
-    stats: dict = {}
+    variables = sorted(k for k in f if isinstance(f[k], h5py.Dataset) and k not in _COORDS)
+    ranges = {n: [np.inf, -np.inf] for n in _SUMMARY_STATS if n in f}
     n_reach = n_seen = 0
-    for block in iter_blocks(f["reachable"]):
-        n_reach += int(np.count_nonzero(block == 1))
-        n_seen += int(np.count_nonzero(block != 255))
-    for name in (
-        "best_measure",
-        "worst_measure",
-        "best_arm_angle",
-        "best_natural_frequency",
-        "tip_residual",
-        "projected_gradient_norm",
-    ):
-        if name not in f:  # arm-angle fields of projected-gradient maps and vice versa
-            continue
-        lo, hi = np.inf, -np.inf
-        for block in iter_blocks(f[name]):
-            vals = block[..., 0] if block.ndim == 4 else block
+    for region in x_blocks(f):
+        block = read_checked(f, path, variables, region)
+        reach = block["reachable"]
+        n_reach += int(np.count_nonzero(reach == 1))
+        n_seen += int(np.count_nonzero(reach != 255))
+        for name, lo_hi in ranges.items():
+            vals = block[name]
+            vals = vals[..., 0] if vals.ndim == 4 else vals
             vals = vals[np.isfinite(vals)]
             if vals.size:
-                lo, hi = min(lo, vals.min()), max(hi, vals.max())
-        stats[name] = (float(lo), float(hi), _text(f[name].attrs["units"])) if hi >= lo else None
-    if "measure" in f:  # read (and so check) the full measure too
-        for _ in iter_blocks(f["measure"]):
-            pass
+                lo_hi[0], lo_hi[1] = min(lo_hi[0], vals.min()), max(lo_hi[1], vals.max())
+    stats = {
+        name: (float(lo), float(hi), _text(f[name].attrs["units"])) if hi >= lo else None
+        for name, (lo, hi) in ranges.items()
+    }
     return {
         "path": path,
         "attrs": attrs,
@@ -491,6 +804,133 @@ def _summary(f: h5py.File, path: str) -> dict:
         "stats": stats,
         "size_bytes": _disk_size(path),
     }
+
+
+def x_blocks(f: h5py.File, max_elements: int = 2**22) -> Iterator[tuple[slice, slice, slice]]:
+    """(x, y, z) regions of whole x planes, whole tiles along x, each holding at most about
+    ``max_elements`` values of the map's largest variable (bounded memory)."""
+    shape = f["best_measure"].shape[:3]
+    tile_x = int(f["progress/done"].attrs["tile_shape"][0])
+    per_plane = max(
+        int(np.prod(f[n].shape[1:]))
+        for n in f
+        if isinstance(f[n], h5py.Dataset) and n not in _COORDS
+    )
+    step = tile_x * max(1, max_elements // max(1, per_plane * tile_x))
+    for i in range(0, shape[0], step):
+        yield (slice(i, min(i + step, shape[0])), slice(None), slice(None))
+
+
+#: variables holding RAC measures (m/N) or objectives of them, and arm angles (rad)
+_MEASURES = ("measure", "best_measure", "worst_measure", "second_measure", "best_feasible_measure")
+_ARM_ANGLES = ("best_arm_angle", "worst_arm_angle", "second_arm_angle", "best_feasible_arm_angle")
+#: largest RAC measure accepted (m/N): w = lambda_min(R + R^T) <= 0 (racjax.rac.measure), up
+#: to rounding
+MEASURE_MAX = 1e-9
+
+
+def read_checked(
+    f: h5py.File,
+    path: str,
+    names: list[str] | tuple[str, ...],
+    region: tuple[slice, slice, slice] = (slice(None),) * 3,
+) -> dict[str, np.ndarray]:
+    """{name: values in ``region`` (x, y, z slices)} of variables of a map opened by
+    :func:`open_map`, checked: each chunk read is in the file where its tile is done and stored
+    with every filter of its dataset (HDF5's deflate verifies each chunk's zlib Adler-32 as it
+    decodes: a failure is damage), and the values are what the layout allows (flags 0 or 1,
+    255 only in tiles not done; no infinite measure or angle; RAC measures <= 0; arm angles in
+    [0, 2 pi]; in arm-angle maps best_measure finite exactly where reachable is 1).
+    MapFileError naming the file, the variable and what is wrong otherwise."""
+    shape = f["best_measure"].shape[:3]
+    region = tuple(slice(*s.indices(n)) for s, n in zip(region, shape))
+    done_mask = _done_mask(f, shape, region)
+    objective = job_objective(json.loads(_text(f.attrs["job"])))
+    out = {}
+    for name in names:
+        if name not in f:  # e.g. best_arm_angle of a projected-gradient map
+            raise MapFileError(
+                f"{path} has no variable {name} (a "
+                f"{_text(f.attrs.get('resolver', 'arm-angle'))} map)"
+            )
+        ds = f[name]
+        problem = _chunk_problem(f, ds, shape, region)
+        if problem is None:
+            try:
+                values = ds[region]
+            except _READ_ERRORS as exc:
+                problem = f"does not decode ({exc.__class__.__name__}: {exc})"
+            else:
+                problem = _values_problem(name, values, done_mask, objective)
+        if problem:
+            raise MapFileError(f"{path} is a damaged racjax map (variable {name}: {problem})")
+        out[name] = values
+    if "reachable" in out and "best_measure" in out and "arm_angle" in f:
+        reach, best = out["reachable"], out["best_measure"]
+        if np.any(np.isfinite(best) != (reach == 1)):
+            raise MapFileError(
+                f"{path} is a damaged racjax map (best_measure is not finite exactly where "
+                "reachable is 1)"
+            )
+    return out
+
+
+def _tile_ranges(shape, tile, region) -> list[range]:
+    return [
+        range(s.start // t, (s.stop - 1) // t + 1) if s.stop > s.start else range(0)
+        for s, t in zip(region, tile)
+    ]
+
+
+def _done_mask(f: h5py.File, shape, region) -> np.ndarray:
+    """(x, y, z) bool array of ``region``: True where the tile is done."""
+    done = f["progress/done"][...]
+    tile = tuple(int(c) for c in f["progress/done"].attrs["tile_shape"])
+    counts = [-(-n // t) for n, t in zip(shape, tile)]
+    mask = np.zeros(tuple(s.stop - s.start for s in region), bool)
+    for ix, iy, iz in itertools.product(*_tile_ranges(shape, tile, region)):
+        if done[(ix * counts[1] + iy) * counts[2] + iz]:
+            mask[
+                tuple(
+                    slice(max(i * t, s.start) - s.start, min((i + 1) * t, s.stop) - s.start)
+                    for i, t, s in zip((ix, iy, iz), tile, region)
+                )
+            ] = True
+    return mask
+
+
+def _chunk_problem(f: h5py.File, ds: h5py.Dataset, shape, region) -> str | None:
+    """What is wrong with the chunk index of ``ds`` over ``region``, or None."""
+    done = f["progress/done"][...]
+    tile = tuple(int(c) for c in f["progress/done"].attrs["tile_shape"])
+    counts = [-(-n // t) for n, t in zip(shape, tile)]
+    for ix, iy, iz in itertools.product(*_tile_ranges(shape, tile, region)):
+        k = (ix * counts[1] + iy) * counts[2] + iz
+        offset = (ix * tile[0], iy * tile[1], iz * tile[2]) + (0,) * (ds.ndim - 3)
+        info = ds.id.get_chunk_info_by_coord(offset)
+        if info.byte_offset is None:
+            if done[k]:
+                return f"tile {k} is done but has no chunk in the file"
+        elif info.filter_mask != 0:
+            return f"the chunk of tile {k} is stored with filters skipped"
+    return None
+
+
+def _values_problem(name: str, values: np.ndarray, done: np.ndarray, objective: str) -> str | None:
+    """What about ``values`` (of variable ``name``; ``done``: (x, y, z) mask of tiles done)
+    the layout does not allow, or None."""
+    mask = done.reshape(done.shape + (1,) * (values.ndim - 3))
+    if values.dtype == np.uint8:
+        ok = np.where(mask, (values == 0) | (values == 1), values == 255)
+        return None if np.all(ok) else "flags other than 0 and 1 (255 where not computed)"
+    if np.any(np.isinf(values)):
+        return "infinite values"
+    finite = values[np.isfinite(values)]
+    if name in _MEASURES and objective in ("lexicographic", "min") and np.any(finite > MEASURE_MAX):
+        return "positive RAC measures (w <= 0)"
+    if name in _ARM_ANGLES and np.any((finite < -1e-9) | (finite > 2 * np.pi + 1e-9)):
+        return "arm angles outside [0, 2 pi]"
+    return None
 
 
 def _disk_size(path: str) -> int:
@@ -532,26 +972,26 @@ def read_slice(
         raise ValueError(f"slice axis must be x, y or z, got {axis!r}")
     with open_map(path) as f:
         try:
-            return _slice(f, axis, value, names)
+            return _slice(f, os.fspath(resolve_map_path(path)), axis, value, names)
         except _READ_ERRORS as exc:
+            if isinstance(exc, MapFileError):
+                raise
             raise MapFileError(
                 f"{resolve_map_path(path)} is a damaged racjax map "
                 f"({exc.__class__.__name__}: {exc})"
             ) from None
 
 
-def _slice(f: h5py.File, axis: str, value: float | None, names: tuple[str, ...]) -> MapSlice:
+def _slice(
+    f: h5py.File, path: str, axis: str, value: float | None, names: tuple[str, ...]
+) -> MapSlice:
     coords = f[axis][...]
     k = len(coords) // 2 if value is None else int(np.argmin(np.abs(coords - value)))
     others = [a for a in "xyz" if a != axis]
-    index = tuple(k if a == axis else slice(None) for a in "xyz")
-    missing = [n for n in names if n not in f]
-    if missing:  # e.g. best_arm_angle of a projected-gradient map
-        raise MapFileError(
-            f"{f.filename} has no variable {', '.join(missing)} (a "
-            f"{f.attrs.get('resolver', 'arm-angle')} map)"
-        )
-    fields = {n: f[n][index] for n in names}
+    index = tuple(0 if a == axis else slice(None) for a in "xyz")
+    sx, sy, sz = (slice(k, k + 1) if a == axis else slice(None) for a in "xyz")
+    read = read_checked(f, path, names, (sx, sy, sz))
+    fields = {n: v[index] for n, v in read.items()}
     attrs = {k2: (v.decode() if isinstance(v, bytes) else v) for k2, v in f.attrs.items()}
     return MapSlice(
         axis,
