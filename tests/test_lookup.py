@@ -18,6 +18,7 @@ from racjax.maps.lookup import (
     LookupTable,
     query,
 )
+from racjax.maps.mapfile import MapFileError
 from racjax.maps.runner import GridSpec, map_workspace, parse_axis
 
 # the tip grid of the mapped file: 3 x 3 x 3 nodes, 4 cm apart, around r_d = [0.2, 0.4, -0.2]
@@ -294,24 +295,20 @@ def test_jit_vmap_and_loop_agree(refined_table):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
-def test_hdf5_second_peaks_are_read_when_the_map_has_them(mapped, tmp_path):
+def test_hdf5_second_peaks_are_read_when_the_map_has_them(mapped, tmp_path, paper):
     """A ``racjax map --refine`` file has ``second_arm_angle`` in [0, 2 pi) and
-    ``second_measure``: read (angles wrapped); a map without them gives NaN."""
-    path, table = mapped
+    ``second_measure``: read as stored; a map without them gives NaN."""
+    _, table = mapped
     assert np.all(np.isnan(np.asarray(table.second_arm_angle)))
-    copy = tmp_path / "refined.h5"
-    copy.write_bytes(path.read_bytes())
-    with h5py.File(copy, "a") as f:
-        shape = f["best_measure"].shape
-        second = np.random.default_rng(5).uniform(0, 2 * np.pi, shape)
-        second[0, 0, 0] = np.nan
-        f["second_arm_angle"] = second
-        f["second_measure"] = np.where(np.isnan(second), np.nan, -0.05)
-    back = LookupTable.from_hdf5(copy)
-    got = np.asarray(back.second_arm_angle)
-    assert np.isnan(got[0, 0, 0]) and np.isnan(np.asarray(back.second_measure)[0, 0, 0])
-    np.testing.assert_array_equal(got.ravel()[1:], second.ravel()[1:])  # [0, 2 pi): as stored
-    assert np.all(np.asarray(back.second_measure).ravel()[1:] == -0.05)
+    path = tmp_path / "refined.h5"
+    grid = GridSpec(*(parse_axis(a, n) for a, n in zip(MAP_AXES, "xyz")), 12)
+    map_workspace(paper, grid, path, progress=False, log=lambda msg: None, refine=True)
+    back = LookupTable.from_hdf5(path)
+    with h5py.File(path, "r") as f:
+        stored = {n: f[n][...] for n in ("second_arm_angle", "second_measure")}
+    assert np.isfinite(stored["second_arm_angle"]).any()  # the test can see a second peak
+    np.testing.assert_array_equal(np.asarray(back.second_arm_angle), stored["second_arm_angle"])
+    np.testing.assert_array_equal(np.asarray(back.second_measure), stored["second_measure"])
 
 
 def test_npz_round_trip(refined_table, tmp_path):
@@ -354,8 +351,8 @@ def test_bad_input(paper, tmp_path):
     bogus = tmp_path / "bogus.h5"
     with h5py.File(bogus, "w") as f:
         f["x"] = np.zeros(2)
-    with pytest.raises(ValueError, match="missing"):
+    with pytest.raises(MapFileError, match="not a racjax map"):
         LookupTable.from_hdf5(bogus)
     (tmp_path / "text.npz").write_text("not an archive")
-    with pytest.raises(ValueError, match="cannot read"):
+    with pytest.raises(MapFileError, match="cannot read"):
         LookupTable.from_npz(tmp_path / "text.npz")

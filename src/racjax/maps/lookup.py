@@ -87,6 +87,7 @@ from __future__ import annotations
 
 import json
 import os
+import zipfile
 from dataclasses import dataclass
 from functools import partial
 from typing import Any, NamedTuple
@@ -106,6 +107,8 @@ from ..ik.arm_angle import (
 from ..model.robot import Robot
 from ..model.structure import find_arm_structure
 from ..model.urdf import parse_urdf
+from ..util.files import require_regular_file
+from .mapfile import MapFileError, open_map, read_checked, values_problem
 
 #: query flag bits
 FLAG_OUTSIDE = 1
@@ -337,49 +340,68 @@ class LookupTable:
         map was refined): the table cannot be more accurate than its map.
 
         Raises:
-            ValueError: unreadable or incomplete file, missing variables, bad robot text.
+            MapFileError (a ValueError, the message names the file and what is wrong): not a
+                regular file (a FIFO or device is refused before it is opened), not a racjax
+                map, incomplete, or damaged: the file is checked as every map reader checks
+                it (:func:`racjax.maps.mapfile.check_structure`: attributes, fingerprint,
+                robot, coordinates, variables; every chunk read decodes and holds values the
+                layout allows, :func:`racjax.maps.mapfile.read_checked`).
         """
         path = os.fspath(path)
         try:
-            f = h5py.File(path, "r")
-        except (OSError, ValueError) as exc:
-            raise ValueError(f"{path}: cannot open as HDF5 ({exc})") from None
-        with f:
-            missing = [n for n in _REQUIRED if n not in f]
-            if missing:
-                raise ValueError(f"{path}: not a racjax map (missing {', '.join(missing)})")
-            if "complete" in f.attrs and int(f.attrs["complete"]) != 1:
-                raise ValueError(f"{path}: the map is incomplete (its job has not finished)")
-            data = {n: f[n][...] for n in _REQUIRED + _OPTIONAL if n in f}
-            attrs = {k: _text(v) for k, v in f.attrs.items()}
-        if robot is None:
-            robot = _robot_from_attrs(attrs, path)
-        return cls._from_stored(robot, data, switch_threshold)
+            with open_map(path) as f:
+                if int(f.attrs.get("complete", 0)) != 1:
+                    raise MapFileError(f"{path}: the map is incomplete (its job has not finished)")
+                names = [n for n in _REQUIRED + _OPTIONAL if n in f and n not in ("x", "y", "z")]
+                data = read_checked(f, path, names)
+                data.update({a: f[a][...] for a in "xyz"})
+                attrs = {k: _text(v) for k, v in f.attrs.items()}
+            if robot is None:
+                robot = _robot_from_attrs(attrs, path)
+            return cls._from_stored(robot, data, switch_threshold)
+        except _LOAD_ERRORS as exc:
+            raise _load_error(path, exc) from None
 
     @classmethod
     def from_npz(cls, path: str | os.PathLike, robot: Robot | None = None) -> LookupTable:
-        """A table from a file written by :meth:`to_npz` (layout in the module docstring)."""
+        """A table from a file written by :meth:`to_npz` (layout in the module docstring).
+
+        Raises:
+            MapFileError (a ValueError naming the file and what is wrong): not a regular file
+                (a FIFO or device is refused before it is opened), not a racjax table, a key
+                missing or of the wrong type, values the layout does not allow, a robot that
+                does not build.
+        """
         path = os.fspath(path)
         try:
+            require_regular_file(path)
             with np.load(path, allow_pickle=False) as npz:
                 data = {k: npz[k] for k in npz.files}
-        except (OSError, ValueError) as exc:
-            raise ValueError(f"{path}: cannot read as .npz ({exc})") from None
-        if str(data.get("format", "")) != NPZ_FORMAT:
-            raise ValueError(
-                f"{path}: not a racjax lookup table (format {str(data.get('format', 'missing'))!r})"
-            )
-        if int(data["version"]) != NPZ_VERSION:
-            raise ValueError(
-                f"{path}: lookup layout version {int(data['version'])}, this "
-                f"racjax reads {NPZ_VERSION}"
-            )
-        if robot is None:
-            keys = ("robot_urdf", "tip_frame", "passive_joints", "robot_reduction", "elbow_joint")
-            attrs = {k: str(data[k]) for k in keys if k in data}
-            attrs["gravity"] = json.dumps(np.asarray(data["gravity"]).tolist())
-            robot = _robot_from_attrs(attrs, path)
-        return cls._from_stored(robot, data, float(data["switch_threshold"]))
+            if str(data.get("format", "")) != NPZ_FORMAT:
+                raise MapFileError(
+                    f"{path}: not a racjax lookup table "
+                    f"(format {str(data.get('format', 'missing'))[:40]!r})"
+                )
+            if not _is_integer_scalar(data.get("version")) or int(data["version"]) != NPZ_VERSION:
+                raise MapFileError(
+                    f"{path}: lookup layout version {str(data.get('version'))[:20]}, this "
+                    f"racjax reads {NPZ_VERSION}"
+                )
+            _check_npz(path, data)
+            if robot is None:
+                keys = (
+                    "robot_urdf",
+                    "tip_frame",
+                    "passive_joints",
+                    "robot_reduction",
+                    "elbow_joint",
+                )
+                attrs = {k: str(data[k]) for k in keys if k in data}
+                attrs["gravity"] = json.dumps(np.asarray(data["gravity"]).tolist())
+                robot = _robot_from_attrs(attrs, path)
+            return cls._from_stored(robot, data, float(data["switch_threshold"]))
+        except _LOAD_ERRORS as exc:
+            raise _load_error(path, exc) from None
 
     @classmethod
     def _from_stored(
@@ -479,6 +501,83 @@ class LookupTable:
 
 def _text(value) -> str:
     return value.decode() if isinstance(value, bytes) else value
+
+
+#: what reading a damaged or foreign table raises (RecursionError: a RuntimeError;
+#: UnicodeError: a ValueError; zipfile.BadZipFile, EOFError: a truncated or foreign .npz)
+_LOAD_ERRORS = (
+    OSError,
+    ValueError,
+    KeyError,
+    TypeError,
+    RuntimeError,
+    IndexError,
+    AttributeError,
+    ArithmeticError,
+    EOFError,
+    zipfile.BadZipFile,
+)
+
+
+def _load_error(path: str, exc: BaseException) -> MapFileError:
+    """The one documented error of the table readers, naming the file (one line)."""
+    if isinstance(exc, MapFileError):
+        return exc
+    if isinstance(exc, RecursionError):
+        what = "a JSON entry is nested too deeply"
+    else:
+        what = f"{exc.__class__.__name__}: {exc}"
+    return MapFileError(f"{path}: cannot read as a racjax lookup table ({what})".splitlines()[0])
+
+
+def _is_integer_scalar(a) -> bool:
+    return isinstance(a, np.ndarray) and a.shape == () and a.dtype.kind in "iu"
+
+
+#: (dtype kinds, trailing shape after the grid or None for the coordinates) of the .npz keys
+_NPZ_ARRAYS = {
+    "x": "f",
+    "y": "f",
+    "z": "f",
+    "best_arm_angle": "f",
+    "best_measure": "f",
+    "reachable": "u",
+    "second_arm_angle": "f",
+    "second_measure": "f",
+    "best_joint_angles": "f",
+    "best_branch": "f",
+    "switch_threshold": "f",
+    "gravity": "f",
+}
+_NPZ_TEXT = ("robot_urdf", "tip_frame", "passive_joints", "robot_reduction", "elbow_joint")
+
+
+def _check_npz(path: str, data: dict[str, np.ndarray]) -> None:
+    """MapFileError unless the arrays of a .npz table have the kinds and values of its layout
+    (the shapes are checked by :meth:`LookupTable.from_arrays`)."""
+    for key in _REQUIRED + ("switch_threshold", "gravity"):
+        if key not in data:
+            raise MapFileError(f"{path}: the lookup table has no {key!r}")
+    for key, kind in _NPZ_ARRAYS.items():
+        if key in data and data[key].dtype.kind != kind:
+            raise MapFileError(f"{path}: {key!r} has dtype {data[key].dtype}, not the layout's")
+    for key in _NPZ_TEXT:
+        if key in data and (data[key].dtype.kind != "U" or data[key].shape != ()):
+            raise MapFileError(f"{path}: {key!r} is not a text entry")
+    for a in "xyz":
+        if data[a].ndim != 1 or not np.all(np.isfinite(data[a])):
+            raise MapFileError(f"{path}: coordinate {a!r} is not a finite 1-D array")
+    shape = tuple(len(data[a]) for a in "xyz")
+    done = np.ones(shape, bool)
+    for key in ("best_arm_angle", "best_measure", "reachable", "second_arm_angle", "second_measure"):
+        if key in data:
+            if data[key].shape != shape:
+                raise MapFileError(f"{path}: {key!r} has shape {data[key].shape}, not {shape}")
+            problem = values_problem(key, data[key], done, "weighted")
+            if problem:
+                raise MapFileError(f"{path}: {key!r} holds {problem}")
+    if data["gravity"].shape != (3,) or not np.all(np.isfinite(data["gravity"])):
+        raise MapFileError(f"{path}: gravity is not three finite numbers (m/s^2)")
 
 
 def _robot_from_attrs(attrs: dict, source: str) -> Robot:

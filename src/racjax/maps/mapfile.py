@@ -26,7 +26,6 @@ import hashlib
 import itertools
 import json
 import os
-import stat
 from collections.abc import Iterator
 from typing import NamedTuple
 
@@ -35,6 +34,7 @@ import numpy as np
 
 from ..ik.arm_angle import ARM_ANGLE_CONVENTION
 from ..model.robot import Robot
+from ..util.files import require_regular_file
 from .spec import GridSpec, num_tiles, tile_shape, tiles  # noqa: F401  (re-exported)
 
 #: gzip level of the map's datasets (with shuffle). Measured (scripts/map_benchmark.py, 40^3 tips
@@ -349,11 +349,11 @@ def _open_h5(path: str, mode: str) -> h5py.File:
     """h5py.File, with HDF5's lock conflict (another process writing it) as a MapFileError;
     anything but a regular file (a FIFO would block, /dev/zero never ends) is refused."""
     try:
-        regular = stat.S_ISREG(os.stat(path).st_mode)
+        require_regular_file(path)
     except OSError as exc:
         raise MapFileError(f"{path}: {exc.strerror}") from None
-    if not regular:
-        raise MapFileError(f"{path} is not a regular file (not a racjax map)")
+    except ValueError as exc:  # a FIFO, a device, a folder
+        raise MapFileError(f"{exc} (not a regular file, so not a racjax map)") from None
     try:
         return h5py.File(path, mode)
     except BlockingIOError:
@@ -375,9 +375,21 @@ def read_fingerprint(path: str) -> tuple[str, dict, bool]:
     except MapInUseError:
         raise
     except _READ_ERRORS as exc:  # not HDF5, truncated, or not a racjax map
-        raise MapFileError(
-            f"{path} is not a readable racjax map ({exc.__class__.__name__}: {exc})"
+        raise MapConflictError(  # replaced only with overwrite
+            f"{path} is not a readable racjax map ({exc.__class__.__name__}: {exc})".splitlines()[0]
         ) from None
+
+
+def verify_complete_map(path: str) -> None:
+    """Before a job says "nothing to do" for the complete map ``path`` of its own job: read it
+    all (:func:`verify_map`); a damaged one raises :class:`MapConflictError` (the caller offers
+    ``overwrite``, which recomputes it), so a rerun never keeps a damaged map as done."""
+    try:
+        verify_map(path)
+    except MapInUseError:
+        raise
+    except MapFileError as exc:
+        raise MapConflictError(f"{exc}; it holds this job's map, but damaged") from None
 
 
 # -- reading ------------------------------------------------------------------------------------
@@ -411,7 +423,7 @@ def open_map(path: str | os.PathLike) -> h5py.File:
         return view
     try:
         f = _open_h5(path, "r")
-    except MapInUseError:
+    except MapFileError:
         raise
     except _READ_ERRORS as exc:
         raise MapFileError(f"{path} is not a readable HDF5 file ({exc})") from None
@@ -861,7 +873,7 @@ def read_checked(
             except _READ_ERRORS as exc:
                 problem = f"does not decode ({exc.__class__.__name__}: {exc})"
             else:
-                problem = _values_problem(name, values, done_mask, objective)
+                problem = values_problem(name, values, done_mask, objective)
         if problem:
             raise MapFileError(f"{path} is a damaged racjax map (variable {name}: {problem})")
         out[name] = values
@@ -916,7 +928,7 @@ def _chunk_problem(f: h5py.File, ds: h5py.Dataset, shape, region) -> str | None:
     return None
 
 
-def _values_problem(name: str, values: np.ndarray, done: np.ndarray, objective: str) -> str | None:
+def values_problem(name: str, values: np.ndarray, done: np.ndarray, objective: str) -> str | None:
     """What about ``values`` (of variable ``name``; ``done``: (x, y, z) mask of tiles done)
     the layout does not allow, or None."""
     mask = done.reshape(done.shape + (1,) * (values.ndim - 3))

@@ -73,6 +73,7 @@ from .mapfile import (  # noqa: F401  (re-exported: the file layout and readers 
     map_summary,
     open_map,
     read_fingerprint,
+    verify_complete_map,
     read_slice,
     resolve_map_path,
 )
@@ -263,6 +264,7 @@ def run_job(
     if os.path.exists(out) and not overwrite:
         fp, old, complete = read_fingerprint(out)
         if fp == job.fingerprint and complete:
+            verify_complete_map(out)  # MapConflictError (overwrite recomputes it) if damaged
             _remove_stale_journal(job)
             return MapReport(
                 out, 0, 0, 0, 0, 0.0, f"{out} already holds this complete map; nothing to do"
