@@ -513,7 +513,9 @@ def _structure_problem(f: h5py.File) -> str | None:
     version = attrs.get("layout_version")
     if not _is_int(version) or int(version) not in KNOWN_LAYOUT_VERSIONS:
         return f"layout_version {version!r}, this racjax reads {list(KNOWN_LAYOUT_VERSIONS)}"
-    complete = attrs.get("complete", 0)
+    if "complete" not in attrs:
+        return "no 'complete' attribute"
+    complete = attrs["complete"]
     if not _is_int(complete) or int(complete) not in (0, 1):
         return f"attribute 'complete' is {complete!r}, not 0 or 1"
     job = json.loads(text["job"])
