@@ -97,7 +97,7 @@ def _plain(value):
 
 
 def verdict(path: Path, reference: dict, lookup: bool) -> str:
-    """"detected" (MapFileError), "intact" (the same data as the reference) or "SILENT"."""
+    """ "detected" (MapFileError), "intact" (the same data as the reference) or "SILENT"."""
     try:
         got = read_everything(path, lookup)
     except MapFileError as exc:
@@ -467,7 +467,7 @@ def test_npz_truncated_or_not_a_zip_raise_map_file_error(table_npz, tmp_path):
             LookupTable.from_npz(tmp_path / name)
     with zipfile.ZipFile(tmp_path / "foreign.npz", "w") as z:
         z.writestr("other.npy", b"\x93NUMPY")
-    with pytest.raises(MapFileError, match="foreign.npz"):
+    with pytest.raises(MapFileError, match=r"foreign\.npz"):
         LookupTable.from_npz(tmp_path / "foreign.npz")
 
 

@@ -92,7 +92,6 @@ from dataclasses import dataclass
 from functools import partial
 from typing import Any, NamedTuple
 
-import h5py
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -569,7 +568,13 @@ def _check_npz(path: str, data: dict[str, np.ndarray]) -> None:
             raise MapFileError(f"{path}: coordinate {a!r} is not a finite 1-D array")
     shape = tuple(len(data[a]) for a in "xyz")
     done = np.ones(shape, bool)
-    for key in ("best_arm_angle", "best_measure", "reachable", "second_arm_angle", "second_measure"):
+    for key in (
+        "best_arm_angle",
+        "best_measure",
+        "reachable",
+        "second_arm_angle",
+        "second_measure",
+    ):
         if key in data:
             if data[key].shape != shape:
                 raise MapFileError(f"{path}: {key!r} has shape {data[key].shape}, not {shape}")

@@ -531,7 +531,10 @@ def _structure_problem(f: h5py.File) -> str | None:
     ):
         return f"gravity {text['gravity'][:40]!r} is not three finite numbers (m/s^2)"
     recorded = {  # attribute: (its value, the job's record of it)
-        "robot_urdf": (hashlib.sha256(text["robot_urdf"].encode()).hexdigest(), "robot_urdf_sha256"),
+        "robot_urdf": (
+            hashlib.sha256(text["robot_urdf"].encode()).hexdigest(),
+            "robot_urdf_sha256",
+        ),
         "tip_frame": (text["tip_frame"], "tip_frame"),
         "gravity": (gravity, "gravity"),
         "passive_joints": (json.loads(text["passive_joints"]), "passive_joints"),
@@ -629,7 +632,9 @@ def _grid_of(d: dict) -> GridSpec:
     axes = []
     for a in "xyz":
         ax = d[a]
-        if not (_is_int(ax["num"]) and all(isinstance(ax[k], (int, float)) for k in ("start", "stop"))):
+        if not (
+            _is_int(ax["num"]) and all(isinstance(ax[k], (int, float)) for k in ("start", "stop"))
+        ):
             raise ValueError(f"grid axis {a} is malformed")
         axes.append(Axis(float(ax["start"]), float(ax["stop"]), int(ax["num"])))
     if not _is_int(d["num_angles"]):
@@ -699,9 +704,7 @@ def layout_digest(f: h5py.File) -> str:
             "shape": list(obj.shape),
             "chunks": list(obj.chunks or ()),
             "filters": [obj.compression, _plain(obj.compression_opts), obj.shuffle, obj.fletcher32],
-            "attrs": {
-                k: _plain(v) for k, v in obj.attrs.items() if k not in _REFERENCE_ATTRS
-            },
+            "attrs": {k: _plain(v) for k, v in obj.attrs.items() if k not in _REFERENCE_ATTRS},
         }
         if name in _COORDS:
             entry["values"] = _plain(obj[...])
@@ -857,8 +860,8 @@ def read_checked(
     [0, 2 pi]; in arm-angle maps best_measure finite exactly where reachable is 1).
     MapFileError naming the file, the variable and what is wrong otherwise."""
     shape = f["best_measure"].shape[:3]
-    region = tuple(slice(*s.indices(n)) for s, n in zip(region, shape))
-    done_mask = _done_mask(f, shape, region)
+    bounds = tuple(slice(*s.indices(n)) for s, n in zip(region, shape))
+    done_mask = _done_mask(f, shape, bounds)
     objective = job_objective(json.loads(_text(f.attrs["job"])))
     out = {}
     for name in names:
@@ -868,10 +871,10 @@ def read_checked(
                 f"{_text(f.attrs.get('resolver', 'arm-angle'))} map)"
             )
         ds = f[name]
-        problem = _chunk_problem(f, ds, shape, region)
+        problem = _chunk_problem(f, ds, shape, bounds)
         if problem is None:
             try:
-                values = ds[region]
+                values = ds[bounds]
             except _READ_ERRORS as exc:
                 problem = f"does not decode ({exc.__class__.__name__}: {exc})"
             else:

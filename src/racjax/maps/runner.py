@@ -73,9 +73,9 @@ from .mapfile import (  # noqa: F401  (re-exported: the file layout and readers 
     map_summary,
     open_map,
     read_fingerprint,
-    verify_complete_map,
     read_slice,
     resolve_map_path,
+    verify_complete_map,
 )
 from .spec import (  # noqa: F401  (re-exported)
     DEFAULT_ANGLES,
