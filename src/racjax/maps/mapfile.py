@@ -450,7 +450,13 @@ def check_structure(f: h5py.File, path: str) -> None:
     and :data:`LAYOUT_SHA256` (where the file has it: maps written since it was added)
     recomputed and compared, which covers every stored coordinate value and attribute.
     """
-    if "job_fingerprint" not in f.attrs or "best_measure" not in f:
+    try:
+        foreign = "job_fingerprint" not in f.attrs or "best_measure" not in f
+    except _READ_ERRORS as exc:  # an object header that does not decode
+        raise MapFileError(
+            f"{path} is a damaged HDF5 file ({exc.__class__.__name__}: {exc})".splitlines()[0]
+        ) from None
+    if foreign:
         raise MapFileError(f"{path} is not a racjax map (no job_fingerprint / best_measure)")
     try:
         problem = _structure_problem(f)
@@ -924,12 +930,17 @@ def _chunk_problem(f: h5py.File, ds: h5py.Dataset, shape, region) -> str | None:
     for ix, iy, iz in itertools.product(*_tile_ranges(shape, tile, region)):
         k = (ix * counts[1] + iy) * counts[2] + iz
         offset = (ix * tile[0], iy * tile[1], iz * tile[2]) + (0,) * (ds.ndim - 3)
-        info = ds.id.get_chunk_info_by_coord(offset)
-        if info.byte_offset is None:
+        try:  # found as the read finds it (get_chunk_info may find a chunk a read does not)
+            mask, _ = ds.id.read_direct_chunk(offset)
+        except RuntimeError:  # HDF5: "chunk storage is not allocated"
             if done[k]:
-                return f"tile {k} is done but has no chunk in the file"
-        elif info.filter_mask != 0:
+                return f"tile {k} is done but the file has no chunk for it"
+            continue
+        if mask != 0:
             return f"the chunk of tile {k} is stored with filters skipped"
+    if all(s.stop - s.start == n for s, n in zip(region, shape)):  # the whole variable
+        if ds.id.get_num_chunks() != int(np.count_nonzero(done)):
+            return "the file has another number of chunks than of tiles done"
     return None
 
 
