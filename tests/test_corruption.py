@@ -369,6 +369,22 @@ def test_plot_refuses_a_map_with_strings_in_best_arm_angle(intact, tmp_path, cap
     assert not (tmp_path / "p.png").exists()
 
 
+@pytest.mark.parametrize("view", [[], ["--3d"]], ids=["slice", "3d"])
+def test_plot_refuses_damaged_chunks_and_values(intact, tmp_path, capsys, view):
+    good, _ = intact
+    flipped = tmp_path / "flipped.h5"
+    shutil.copy(good, flipped)
+    with h5py.File(good, "r") as f:
+        info = f["best_measure"].id.get_chunk_info(2)  # tile 2 holds the middle z plane too
+    flip_bit(flipped, (info.byte_offset + info.size // 2) * 8 + 1)
+    infinite = edited_copy(good, tmp_path, "inf", EDITS["best_measure +inf"], True)
+    for path in (flipped, infinite):
+        assert main(["plot", str(path), *view, "--out", str(tmp_path / "p.png")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and path.name in err[0] and "best_measure" in err[0], err
+    assert not (tmp_path / "p.png").exists()
+
+
 # -- non-regular files and malformed tables -----------------------------------------------------
 _READ_FIFO = """
 import sys

@@ -26,6 +26,7 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
+from .maps.mapfile import read_checked
 from .maps.runner import MapSlice, open_map, read_slice
 
 #: colour scales of the best measure (:func:`measure_norm`)
@@ -261,10 +262,11 @@ def plot_map_3d(
         raise ValueError(f"layers must be >= 1, got {layers}")
     with open_map(path) as f:
         coords = {a: np.asarray(f[a][...], float) for a in "xyz"}
-        w = np.asarray(f["best_measure"][...], float)
+        read = read_checked(f, os.fspath(path), ("best_measure", "reachable"))  # MapFileError
+        w = np.asarray(read["best_measure"], float)
         if w.ndim == 4:
             w = w[..., 0]
-        reach = np.asarray(f["reachable"][...]) == 1
+        reach = np.asarray(read["reachable"]) == 1
         attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
     w = np.where(reach & np.isfinite(w), w, np.nan)
     k_axis = "xyz".index(axis)
