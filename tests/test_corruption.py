@@ -415,10 +415,16 @@ def test_readers_refuse_a_fifo_without_hanging(tmp_path):
     assert done.returncode == 0 and "refused" in done.stdout, done.stderr[-2000:]
 
 
-def test_readers_refuse_a_device(tmp_path):
+def test_readers_refuse_a_device_a_folder_a_missing_or_empty_file(tmp_path):
     for read in (LookupTable.from_hdf5, LookupTable.from_npz, map_summary):
         with pytest.raises(MapFileError, match="character device"):
             read("/dev/zero")
+    (tmp_path / "folder.h5").mkdir()
+    (tmp_path / "empty.h5").write_bytes(b"")
+    for name in ("folder.h5", "missing.h5", "empty.h5"):
+        for read in (LookupTable.from_hdf5, LookupTable.from_npz, map_summary, read_slice):
+            with pytest.raises(MapFileError, match=name):
+                read(tmp_path / name)
 
 
 @pytest.fixture(scope="module")

@@ -364,7 +364,9 @@ def _open_h5(path: str, mode: str) -> h5py.File:
 
 
 def read_fingerprint(path: str) -> tuple[str, dict, bool]:
-    """(fingerprint, job description, complete) of a map file; MapFileError if unreadable."""
+    """(fingerprint, job description, complete) of a map file; MapFileError if it is missing,
+    in use or not a regular file, MapConflictError (a MapFileError that ``overwrite`` may
+    replace) if it is a file but not a readable racjax map."""
     try:
         with _open_h5(path, "r") as f:
             return (
@@ -372,7 +374,7 @@ def read_fingerprint(path: str) -> tuple[str, dict, bool]:
                 json.loads(f.attrs["job"]),
                 bool(f.attrs.get("complete", 0)),
             )
-    except MapInUseError:
+    except MapFileError:  # in use, missing, or not a regular file (no overwrite replaces it)
         raise
     except _READ_ERRORS as exc:  # not HDF5, truncated, or not a racjax map
         raise MapConflictError(  # replaced only with overwrite
@@ -829,7 +831,7 @@ def _summary(f: h5py.File, path: str) -> dict:
     }
 
 
-def x_blocks(f: h5py.File, max_elements: int = 2**22) -> Iterator[tuple[slice, slice, slice]]:
+def x_blocks(f: h5py.File, max_elements: int = 2**21) -> Iterator[tuple[slice, slice, slice]]:
     """(x, y, z) regions of whole x planes, whole tiles along x, each holding at most about
     ``max_elements`` values of the map's largest variable (bounded memory)."""
     shape = f["best_measure"].shape[:3]
