@@ -24,9 +24,9 @@ from racjax.maps.runner import Axis, GridSpec, Hooks, map_workspace
 #: 6 tiles of 4 tips (the last one short), 6 arm angles, --store-all
 GRID = GridSpec(Axis(0.0, 0.4, 3), Axis(0.1, 0.5, 3), Axis(-0.3, 0.1, 2), num_angles=6)
 CHUNK = 4
-#: attributes that say when, not what, and the dimension-scale links (HDF5 object references,
-#: which name addresses inside each file)
-WHEN = ("created", "completed", "DIMENSION_LIST", "REFERENCE_LIST")
+#: attributes that say when, not what (layout_sha256 covers "created"), and the dimension-scale
+#: links (HDF5 object references, which name addresses inside each file)
+WHEN = ("created", "completed", "layout_sha256", "DIMENSION_LIST", "REFERENCE_LIST")
 
 
 def read_map(path) -> dict:

@@ -151,3 +151,15 @@ def test_damaged_journals_are_read_or_refused(good, paper, tmp_path, capsys):
     assert main(["info", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "job journal" in err[0]
+
+
+def test_extra_variables_are_those_the_writers_add():
+    """mapfile.EXTRA_VARIABLES (what a reader accepts beyond the base layout) lists exactly the
+    fields of --refine, --limits and general arms."""
+    from racjax.maps.mapfile import EXTRA_VARIABLES
+    from racjax.maps.refine import FEASIBLE_VARIABLES, REFINED_VARIABLES
+    from racjax.maps.summaries import GENERAL_VARIABLES
+
+    assert set(EXTRA_VARIABLES) == (
+        set(REFINED_VARIABLES) | set(FEASIBLE_VARIABLES) | set(GENERAL_VARIABLES)
+    )

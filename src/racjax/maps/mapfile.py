@@ -13,7 +13,12 @@
 * readers (:func:`open_map`, :func:`map_summary`, :func:`read_slice`) that accept complete maps
   and unfinished jobs (``FILE.h5.partial``: a journal directory, shown through an in-memory
   view of its finished tiles; or an HDF5 partial file of racjax before the journal) with
-  bounded memory, and refuse anything else with a :class:`MapFileError` naming the file.
+  bounded memory, and refuse anything else with a :class:`MapFileError` naming the file;
+* the checks every reader makes (docs/troubleshooting.md): :func:`check_structure` (attributes,
+  fingerprint, robot, coordinates, variables' dtypes, shapes and chunks, the
+  :data:`LAYOUT_SHA256` digest that :func:`write_layout` stores) when a map is opened, and
+  :func:`read_checked` on every chunk read (present, all filters, decodes, values as the
+  layout allows); :func:`verify_map` reads a whole map that way.
 
 Maps of ``--resolver projected-gradient`` have no ``arm_angle`` coordinate and the variables
 of :data:`PROJECTED_VARIABLES` instead (root attributes ``resolver``, ``starts``).
@@ -75,7 +80,8 @@ OBJECTIVE = "best/worst: highest/lowest RAC measure of mode 0 over the K arm ang
 
 
 #: what h5py and json raise on damaged, truncated or foreign files (json.JSONDecodeError and
-#: UnicodeDecodeError are ValueErrors; AttributeError: an attribute of an unexpected type)
+#: UnicodeError are ValueErrors; AttributeError: an attribute of an unexpected type;
+#: RecursionError, from deeply nested JSON, is a RuntimeError; OverflowError: int(inf))
 _READ_ERRORS = (
     OSError,
     KeyError,
@@ -940,9 +946,11 @@ def _chunk_problem(f: h5py.File, ds: h5py.Dataset, shape, region) -> str | None:
             continue
         if mask != 0:
             return f"the chunk of tile {k} is stored with filters skipped"
-    if all(s.stop - s.start == n for s, n in zip(region, shape)):  # the whole variable
-        if ds.id.get_num_chunks() != int(np.count_nonzero(done)):
-            return "the file has another number of chunks than of tiles done"
+    whole = all(s.stop - s.start == n for s, n in zip(region, shape))
+    complete = int(f.attrs["complete"]) == 1  # a partial may hold a chunk not yet flagged done
+    stored, flagged = ds.id.get_num_chunks(), int(np.count_nonzero(done))
+    if whole and (stored != flagged if complete else stored < flagged):
+        return "the file has another number of chunks than of tiles done"
     return None
 
 
