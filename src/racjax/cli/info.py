@@ -1,4 +1,5 @@
-"""``racjax info``: summary of a map file (robot, grid, progress, value ranges)."""
+"""``racjax info``: summary of a map file (robot, grid, progress, value ranges), printed only
+after the whole file has been verified (:func:`racjax.maps.mapfile.map_summary`)."""
 
 from __future__ import annotations
 
@@ -13,7 +14,8 @@ def register(subparsers) -> None:
         "info",
         help="summarise a map file",
         description="Print the robot, grid, progress and value ranges of a map written by "
-        "racjax map (also of an unfinished job: FILE.h5.partial).",
+        "racjax map (also of an unfinished job: FILE.h5.partial), after reading and checking "
+        "all of it: a damaged or foreign file gets one line saying what is wrong (exit 2).",
     )
     p.add_argument("map", metavar="FILE.h5", help="map written by racjax map")
     p.set_defaults(func=run)
