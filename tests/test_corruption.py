@@ -347,12 +347,17 @@ def test_resume_onto_a_damaged_complete_map_refuses_and_overwrite_repairs(intact
     assert "nothing to do" in again.message
 
 
-def test_resume_via_cli_says_damaged_and_offers_overwrite(intact, tmp_path, capsys):
+@pytest.mark.parametrize("damage", ["reachable=7", "job_fingerprint changed", "chunk"])
+def test_resume_via_cli_says_damaged_and_offers_overwrite(intact, tmp_path, capsys, damage):
     good, _ = intact
     path = tmp_path / "m.h5"
     shutil.copy(good, path)
-    with h5py.File(path, "r+") as f:
-        f["reachable"][...] = 7
+    if damage == "chunk":
+        offset, size = chunk_extents(good)[8]
+        flip_bit(path, (offset + size // 2) * 8 + 5)
+    else:
+        with h5py.File(path, "r+") as f:
+            EDITS[damage](f)
     argv = ["map", "--x", "0:0.4:3", "--y", "0.1:0.5:3", "--z", "-0.3:0.1:2", "--angles", "6"]
     argv += ["--store-all", "--chunk", "4", "--quiet", "--out", str(path)]
     assert main(argv) == 2

@@ -375,17 +375,20 @@ def read_fingerprint(path: str) -> tuple[str, dict, bool]:
     replace) if it is a file but not a readable racjax map."""
     try:
         with _open_h5(path, "r") as f:
-            return (
-                str(f.attrs["job_fingerprint"]),
-                json.loads(f.attrs["job"]),
-                bool(f.attrs.get("complete", 0)),
-            )
+            fingerprint, job = str(f.attrs["job_fingerprint"]), json.loads(f.attrs["job"])
+            complete = bool(f.attrs.get("complete", 0))
     except MapFileError:  # in use, missing, or not a regular file (no overwrite replaces it)
         raise
     except _READ_ERRORS as exc:  # not HDF5, truncated, or not a racjax map
         raise MapConflictError(  # replaced only with overwrite
             f"{path} is not a readable racjax map ({exc.__class__.__name__}: {exc})".splitlines()[0]
         ) from None
+    if not isinstance(job, dict) or job_fingerprint(job) != fingerprint:
+        raise MapConflictError(
+            f"{path} is a damaged racjax map (job_fingerprint differs from the SHA-256 of the "
+            "stored job description)"
+        )
+    return fingerprint, job, complete
 
 
 def verify_complete_map(path: str) -> None:
