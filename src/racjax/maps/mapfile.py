@@ -858,9 +858,13 @@ def x_blocks(f: h5py.File, max_elements: int = 2**21) -> Iterator[tuple[slice, s
 #: variables holding RAC measures (m/N) or objectives of them, and arm angles (rad)
 _MEASURES = ("measure", "best_measure", "worst_measure", "second_measure", "best_feasible_measure")
 _ARM_ANGLES = ("best_arm_angle", "worst_arm_angle", "second_arm_angle", "best_feasible_arm_angle")
-#: largest RAC measure accepted (m/N): w = lambda_min(R + R^T) <= 0 (racjax.rac.measure), up
-#: to rounding
-MEASURE_MAX = 1e-9
+
+
+def measure_max(dtype) -> float:
+    """Largest RAC measure a reader accepts (m/N): w = lambda_min(R + R^T) <= 0
+    (racjax.rac.measure) up to rounding, allowed as sqrt(eps) of ``dtype`` (1.5e-8 for
+    float64, 3.5e-4 for float32, far above any rounding of the generic eigenvalue route)."""
+    return float(np.sqrt(np.finfo(dtype).eps))
 
 
 def read_checked(
@@ -967,7 +971,8 @@ def values_problem(name: str, values: np.ndarray, done: np.ndarray, objective: s
     if np.any(np.isinf(values)):
         return "infinite values"
     finite = values[np.isfinite(values)]
-    if name in _MEASURES and objective in ("lexicographic", "min") and np.any(finite > MEASURE_MAX):
+    signed = name in _MEASURES and objective in ("lexicographic", "min")
+    if signed and np.any(finite > measure_max(values.dtype)):
         return "positive RAC measures (w <= 0)"
     if name in _ARM_ANGLES and np.any((finite < -1e-9) | (finite > 2 * np.pi + 1e-9)):
         return "arm angles outside [0, 2 pi]"
