@@ -526,7 +526,8 @@ def _load_error(path: str, exc: BaseException) -> MapFileError:
         what = "a JSON entry is nested too deeply"
     else:
         what = f"{exc.__class__.__name__}: {exc}"
-    return MapFileError(f"{path}: cannot read as a racjax lookup table ({what})".splitlines()[0])
+    text = f"{path}: cannot read a racjax lookup table from it ({what})"
+    return MapFileError(text.splitlines()[0])
 
 
 def _is_integer_scalar(a) -> bool:
