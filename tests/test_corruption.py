@@ -362,7 +362,9 @@ def test_resume_via_cli_says_damaged_and_offers_overwrite(intact, tmp_path, caps
     argv += ["--store-all", "--chunk", "4", "--quiet", "--out", str(path)]
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "damaged" in err[0] and "--overwrite" in err[0], err
+    assert len(err) == 1 and "--overwrite" in err[0], err
+    # a changed fingerprint reads as another job's map ("different map"), the rest as damage
+    assert ("different map" if damage == "job_fingerprint changed" else "damaged") in err[0]
 
 
 def test_plot_refuses_a_map_with_strings_in_best_arm_angle(intact, tmp_path, capsys):

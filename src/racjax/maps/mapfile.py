@@ -370,25 +370,22 @@ def _open_h5(path: str, mode: str) -> h5py.File:
 
 
 def read_fingerprint(path: str) -> tuple[str, dict, bool]:
-    """(fingerprint, job description, complete) of a map file; MapFileError if it is missing,
-    in use or not a regular file, MapConflictError (a MapFileError that ``overwrite`` may
-    replace) if it is a file but not a readable racjax map."""
+    """(fingerprint, job description, complete) of a map file; MapFileError if unreadable
+    (a fingerprint that is not its job's SHA-256 is returned as stored: as another job's, it
+    is never taken for the caller's; :func:`verify_complete_map` reads a map in full)."""
     try:
         with _open_h5(path, "r") as f:
-            fingerprint, job = str(f.attrs["job_fingerprint"]), json.loads(f.attrs["job"])
-            complete = bool(f.attrs.get("complete", 0))
-    except MapFileError:  # in use, missing, or not a regular file (no overwrite replaces it)
+            return (
+                str(f.attrs["job_fingerprint"]),
+                json.loads(f.attrs["job"]),
+                bool(f.attrs.get("complete", 0)),
+            )
+    except MapFileError:  # in use, missing, or not a regular file
         raise
     except _READ_ERRORS as exc:  # not HDF5, truncated, or not a racjax map
-        raise MapConflictError(  # replaced only with overwrite
+        raise MapFileError(
             f"{path} is not a readable racjax map ({exc.__class__.__name__}: {exc})".splitlines()[0]
         ) from None
-    if not isinstance(job, dict) or job_fingerprint(job) != fingerprint:
-        raise MapConflictError(
-            f"{path} is a damaged racjax map (job_fingerprint differs from the SHA-256 of the "
-            "stored job description)"
-        )
-    return fingerprint, job, complete
 
 
 def verify_complete_map(path: str) -> None:
