@@ -40,7 +40,8 @@ from ..maps.spec import (
 )
 from ..model.robot import Robot
 from ..rac.objectives import KINDS
-from .main import CliError, link_name
+from .main import CliError
+from .robot_options import add_robot_arguments
 
 # let "--x -0.35:0.75:23" through (argparse otherwise takes "-0.35:..." for an option)
 _NEGATIVE_VALUE = re.compile(r"^-(\d|\.\d)")
@@ -56,24 +57,7 @@ def register(subparsers) -> None:
         f"Defaults: paper robot; a cube of half-width l2 + l3 around the shoulder, "
         f"{DEFAULT_POINTS} points per axis; {DEFAULT_ANGLES} arm angles.",
     )
-    p.add_argument("--robot", default="paper", help="'paper' (default) or a URDF file")
-    p.add_argument(
-        "--passive",
-        action="append",
-        default=[],
-        metavar="NAME=KP,KV[,REST]",
-        help="passive joint: stiffness N m/rad, damping N m s/rad, rest angle rad "
-        "(repeatable; replaces the paper's waist parameters)",
-    )
-    p.add_argument("--tip", type=link_name, help="tip frame (URDF link; default 'tip')")
-    add_reduction_arguments(p)
-    p.add_argument(
-        "--elbow",
-        default=None,
-        metavar="JOINT",
-        help="the joint whose frame origin is the elbow point of the arm angle on arms "
-        "without a spherical shoulder (default: the last active joint)",
-    )
+    add_robot_arguments(p)
     for axis in "xyz":
         p.add_argument(
             f"--{axis}",
@@ -158,25 +142,6 @@ def register(subparsers) -> None:
     if hasattr(p, "_negative_number_matcher"):
         p._negative_number_matcher = _NEGATIVE_VALUE
     p.set_defaults(func=run)
-
-
-def add_reduction_arguments(p) -> None:
-    """``--lock NAME[=VALUE]`` (repeatable) and ``--base LINK``: how a URDF tree is reduced."""
-    p.add_argument(
-        "--lock",
-        action="append",
-        default=[],
-        metavar="NAME[=VALUE]",
-        help="hold a joint fixed at VALUE (rad or m; default 0), also a joint of the chain "
-        "(repeatable). Joints off the base-tip chain are locked at 0 anyway",
-    )
-    p.add_argument(
-        "--base",
-        default=None,
-        metavar="LINK",
-        help="URDF link the chain starts from (default: the root link); the joints above it "
-        "are locked and place it",
-    )
 
 
 def parse_lock(items: list[str]) -> dict[str, float]:

@@ -39,7 +39,7 @@ def register(subparsers) -> None:
         "N s/m, m for a prismatic joint); repeatable. Without one the chain is shown "
         "with no passive joint and no routes",
     )
-    from .map import add_reduction_arguments
+    from .robot_options import add_reduction_arguments
 
     add_reduction_arguments(p)
     p.add_argument("--json", action="store_true", help="one JSON object instead of text")
