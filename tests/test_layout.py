@@ -24,6 +24,7 @@ LAYERS = (
     "maps",
     "design",
     "simulation",
+    "tracking",
     "plotting",
     "paper",
     "cli",

@@ -237,7 +237,7 @@ def test_cli_simulate_writes_hdf5_and_plot(tmp_path, capsys):
             "simulate",
             "--robot",
             "paper",
-            "--tip",
+            "--target",
             "0.2",
             "0.4",
             "-0.2",
@@ -301,7 +301,7 @@ def test_cli_simulate_reports_arm_angles_in_zero_two_pi(tmp_path, capsys):
     "argv, message",
     [
         (["--arm-angle", "sideways"], "--arm-angle"),
-        (["--tip", "0.2", "2.0", "-0.2"], "reach"),
+        (["--target", "0.2", "2.0", "-0.2"], "reach"),
         (["--duration", "-1"], "--duration"),
     ],
 )

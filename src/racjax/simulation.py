@@ -91,15 +91,25 @@ def passive_torque(robot: Robot, q: jax.Array, qd: jax.Array) -> jax.Array:
 
 
 def controller_torque(
-    robot: Robot, q: jax.Array, qd: jax.Array, r_d: jax.Array, Kp: jax.Array, Kv: jax.Array
+    robot: Robot,
+    q: jax.Array,
+    qd: jax.Array,
+    r_d: jax.Array,
+    Kp: jax.Array,
+    Kv: jax.Array,
+    r_d_dot: jax.Array | None = None,
 ) -> jax.Array:
     """(n,) eq. 24 on the active joints, N m (module docstring: the reading of J_v and g_a).
 
-    q, qd: (N,) rad, rad/s; r_d: (3,) m; Kp (3, 3) N/m; Kv (3, 3) N s/m.
+    q, qd: (N,) rad, rad/s; r_d: (3,) m; Kp (3, 3) N/m; Kv (3, 3) N s/m. ``r_d_dot`` (3,) m/s,
+    the desired tip velocity of a moving target (:mod:`racjax.tracking`): then
+    ``y_dot = J qd - r_d_dot``; None (a fixed r_d) is eq. 24 as printed.
     """
     a = jnp.asarray(robot.active_index)
     y = tip_position(robot, q) - r_d
     y_dot = tip_jacobian(robot, q) @ qd
+    if r_d_dot is not None:
+        y_dot = y_dot - r_d_dot
     q_seen = controller_view(robot, q)
     J_v = tip_jacobian(robot, q_seen)[:, a]
     g_a = gravity_torque(robot, q_seen)[a]
@@ -113,16 +123,18 @@ def joint_torque(
     r_d: jax.Array,
     Kp: jax.Array | None,
     Kv: jax.Array | None,
+    r_d_dot: jax.Array | None = None,
 ) -> jax.Array:
     """(N,) tau of eq. 1: eq. 2 on passive joints, eq. 24 on active ones (zero when Kp and Kv
-    are None: no controller; giving only one of them is a ValueError)."""
+    are None: no controller; giving only one of them is a ValueError). ``r_d_dot`` (3,) m/s:
+    the target's velocity (:func:`controller_torque`)."""
     tau_p = passive_torque(robot, q, qd)
     if Kp is None or Kv is None:
         if Kp is not None or Kv is not None:
             raise ValueError("Kp and Kv must both be given or both be None (no controller)")
         tau_a = jnp.zeros(len(robot.active_index), q.dtype)
     else:
-        tau_a = controller_torque(robot, q, qd, r_d, Kp, Kv)
+        tau_a = controller_torque(robot, q, qd, r_d, Kp, Kv, r_d_dot)
     return _scatter(robot, tau_p, tau_a)
 
 
@@ -170,11 +182,47 @@ def total_energy(robot: Robot, q: jax.Array, qd: jax.Array) -> jax.Array:
 # -- linearised closed loop -----------------------------------------------------------------
 
 
-def closed_loop_matrices(robot: Robot, q: jax.Array, Kp, Kv):
+def null_space_projector(robot: Robot, q: jax.Array) -> jax.Array:
+    """(n, n) ``I - J_v^+ J_v``: active joint motions (and torques) that leave the tip seen by
+    the controller (``J_v`` at :func:`controller_view`) unchanged; symmetric."""
+    a = jnp.asarray(robot.active_index)
+    J_v = tip_jacobian(robot, controller_view(robot, q))[:, a]
+    return jnp.eye(a.size, dtype=q.dtype) - jnp.linalg.pinv(J_v) @ J_v
+
+
+def null_space_torque(
+    robot: Robot,
+    q: jax.Array,
+    qd: jax.Array,
+    q_ref: jax.Array,
+    qd_ref: jax.Array,
+    Kn: jax.Array,
+    Dn: jax.Array,
+) -> jax.Array:
+    """(n,) the redundancy term of :mod:`racjax.tracking`, N m:
+    ``P (Kn (q_ref - q)_a + Dn (qd_ref - qd)_a)`` with P :func:`null_space_projector`.
+
+    A PD on the active joints' error to a reference configuration (the lookup table's best),
+    projected into the null space of J_v: by ``J_v^+T P = 0`` it exerts no static tip force, so
+    eq. 24 keeps the tip and this term only moves the arm along its self-motion (the arm
+    angle). q, qd, q_ref, qd_ref: (N,) rad, rad/s (only the active entries are used);
+    Kn (n, n) N m/rad, Dn (n, n) N m s/rad.
+    """
+    a = jnp.asarray(robot.active_index)
+    P = null_space_projector(robot, q)
+    return P @ (Kn @ (q_ref[a] - q[a]) + Dn @ (qd_ref[a] - qd[a]))
+
+
+def closed_loop_matrices(robot: Robot, q: jax.Array, Kp, Kv, Kn=None, Dn=None):
     """M (N, N), D_c (N, N), K_c (N, N) of the loop linearised about the rest state (q, 0).
 
     ``q`` (N,) must have the passive joints at equilibrium; the desired tip is ``r(q)``.
     D_c and K_c follow the module docstring; the gravity terms are obtained by ``jax.jacfwd``.
+    ``Kn``, ``Dn`` (n, n) (N m/rad, N m s/rad; None: none): the null-space term of
+    :func:`null_space_torque` with its reference at q. Its linearisation is exact and simple:
+    the PD error vanishes at rest, so the derivative of the projector P drops out and the term
+    adds ``E_a P Kn E_a^T`` to K_c and ``E_a P Dn E_a^T`` to D_c (the self-motion is then
+    opposed: no self-motion subspace remains for Kn > 0).
     """
     Kp, Kv = gain_matrix(Kp, "Kp"), gain_matrix(Kv, "Kv")
     N = robot.num_joints
@@ -193,6 +241,13 @@ def closed_loop_matrices(robot: Robot, q: jax.Array, Kp, Kv):
 
     K_c = K + E_a @ J_v.T @ Kp @ J + jax.jacfwd(gravity_residual)(q)
     D_c = D + E_a @ J_v.T @ Kv @ J
+    if Kn is not None or Dn is not None:
+        P = null_space_projector(robot, q)
+        zero = jnp.zeros((a.size, a.size), q.dtype)
+        Kn = zero if Kn is None else jnp.asarray(Kn, q.dtype)
+        Dn = zero if Dn is None else jnp.asarray(Dn, q.dtype)
+        K_c = K_c + E_a @ P @ Kn @ E_a.T
+        D_c = D_c + E_a @ P @ Dn @ E_a.T
     return M, D_c, K_c
 
 
@@ -226,8 +281,22 @@ class ClosedLoopEigen(NamedTuple):
 
 
 @jax.jit
-def _loop_parts(robot: Robot, q: jax.Array, Kp: jax.Array, Kv: jax.Array):
-    return closed_loop_matrices(robot, q, Kp, Kv)
+def _loop_parts(robot: Robot, q: jax.Array, Kp: jax.Array, Kv: jax.Array, Kn=None, Dn=None):
+    return closed_loop_matrices(robot, q, Kp, Kv, Kn, Dn)
+
+
+def joint_gain_matrix(gain, n: int, name: str = "gain") -> jax.Array:
+    """An (n, n) joint-space gain from a scalar, an (n,) diagonal or an (n, n) matrix."""
+    g = jnp.asarray(gain, dtype=jnp.float64)
+    if g.ndim == 0:
+        return g * jnp.eye(n)
+    if g.shape == (n,):
+        return jnp.diag(g)
+    if g.shape == (n, n):
+        return g
+    raise ValueError(
+        f"{name} must be a scalar, a ({n},) diagonal or a ({n}, {n}) matrix; got shape {g.shape}"
+    )
 
 
 def self_motion_basis(K_c: np.ndarray, D_c: np.ndarray, rtol: float = SELF_MOTION_RTOL):
@@ -247,7 +316,7 @@ def reduced_state_matrix(
     return np.block([[np.zeros((r, r)), np.eye(r)], [-W.T @ Minv @ K_c @ W, -W.T @ Minv @ D_c @ W]])
 
 
-def closed_loop_eigenvalues(robot: Robot, q, Kp, Kv) -> ClosedLoopEigen:
+def closed_loop_eigenvalues(robot: Robot, q, Kp, Kv, Kn=None, Dn=None) -> ClosedLoopEigen:
     """Eigenvalues of the eq.-24 loop linearised about the rest state (q, 0), self-motion removed.
 
     Args:
@@ -255,6 +324,8 @@ def closed_loop_eigenvalues(robot: Robot, q, Kp, Kv) -> ClosedLoopEigen:
         q: (N,) configuration with the passive joints at equilibrium, rad; r_d = r(q).
         Kp: task stiffness, N/m: scalar, (3,) diagonal or (3, 3).
         Kv: task damping, N s/m: same forms.
+        Kn, Dn: the null-space term of :func:`null_space_torque` (N m/rad, N m s/rad: scalar,
+            (n,) or (n, n); None: none), with its reference configuration at q.
 
     Returns:
         :class:`ClosedLoopEigen`. The self-motion subspace (module docstring) is found as the
@@ -263,8 +334,13 @@ def closed_loop_eigenvalues(robot: Robot, q, Kp, Kv) -> ClosedLoopEigen:
     """
     q = jnp.asarray(q, robot.dtype)
     _check_rest(robot, q)
+    n = len(robot.active_index)
+    null = [
+        None if g is None else joint_gain_matrix(g, n, name) for g, name in ((Kn, "Kn"), (Dn, "Dn"))
+    ]
     M, D_c, K_c = (
-        np.asarray(x) for x in _loop_parts(robot, q, gain_matrix(Kp, "Kp"), gain_matrix(Kv, "Kv"))
+        np.asarray(x)
+        for x in _loop_parts(robot, q, gain_matrix(Kp, "Kp"), gain_matrix(Kv, "Kv"), *null)
     )
     Nn, W = self_motion_basis(K_c, D_c)
     lam = np.linalg.eigvals(reduced_state_matrix(M, D_c, K_c, W))
@@ -485,31 +561,140 @@ def simulate(
         solver_name=solver,
         max_steps=int(max_steps),
     )
-    ys = np.asarray(ys)
-    # After an early stop (stop_error) diffrax fills the later samples with inf: drop them.
-    finite = np.all(np.isfinite(ys), axis=1)
-    keep = int(np.argmin(finite)) if not finite.all() else ys.shape[0]
-    t_out, ys = np.asarray(ts)[:keep], ys[:keep]
-    q, qd = ys[:, :N], ys[:, N:]
-    tips = np.asarray(jax.vmap(lambda x: tip_position(robot, x))(jnp.asarray(q)))
-    info: dict[str, object] = {
-        k: int(np.asarray(stats[k]))
-        for k in ("num_steps", "num_accepted_steps", "num_rejected_steps")
-    }
-    code = int(np.asarray(result))
+    t_out, q, qd, info = solver_output(robot, ts, ys, stats, result, max_steps)
     info.update(
-        result=_RESULT_NAMES.get(code, str(code)),
-        terminated=keep < len(finite),
         controlled=bool(controlled),
         solver=solver,
         rtol=float(rtol),
         atol=float(atol),
         stop_error=float(stop_error),
     )
+    tips = np.asarray(jax.vmap(lambda x: tip_position(robot, x))(jnp.asarray(q)))
+    return Simulation(t_out, q, qd, tips - np.asarray(r_d), info)
+
+
+def solver_output(robot: Robot, ts, ys, stats, result, max_steps: int):
+    """(t (T,), q (T, N), qd (T, N), stats dict) of a diffrax solve saved at ``ts``, the
+    samples after an early stop dropped (``stats["terminated"]``); RuntimeError when diffrax
+    failed (e.g. out of steps)."""
+    N = robot.num_joints
+    ys = np.asarray(ys)
+    # After an early stop (stop_error) diffrax fills the later samples with inf: drop them.
+    finite = np.all(np.isfinite(ys), axis=1)
+    keep = int(np.argmin(finite)) if not finite.all() else ys.shape[0]
+    t_out, ys = np.asarray(ts)[:keep], ys[:keep]
+    q, qd = ys[:, :N], ys[:, N:]
+    info: dict[str, object] = {
+        k: int(np.asarray(stats[k]))
+        for k in ("num_steps", "num_accepted_steps", "num_rejected_steps")
+    }
+    code = int(np.asarray(result))
+    info.update(result=_RESULT_NAMES.get(code, str(code)), terminated=keep < len(finite))
     if info["result"] not in ("successful", "event_occurred"):
         raise RuntimeError(
             f"diffrax stopped with {info['result']!r} after {info['num_steps']} "
             f"steps (max_steps={max_steps}); try solver='kvaerno5' or looser "
             "tolerances"
         )
-    return Simulation(t_out, q, qd, tips - np.asarray(r_d), info)
+    return t_out, q, qd, info
+
+
+# -- operating points -----------------------------------------------------------------------
+
+
+class OperatingPoint(NamedTuple):
+    """Where the arm rests at a desired tip: r_d (3,) m, q (N,) rad (passive joints at
+    equilibrium, r(q) = r_d), arm_angle () rad in [0, 2 pi), branch (the IK branch: the
+    general route's branch index, 0 on the analytic route's canonical branch), route
+    (``"analytic"``: spherical shoulder, :func:`racjax.arm_angle_ik`; ``"general"``: the
+    numerical IK of :mod:`racjax.batch.general`), measure () the RAC measure at q (mode 0,
+    lowest frequency), m/N, and choice ("best", "worst" or "given")."""
+
+    r_d: np.ndarray
+    q: np.ndarray
+    arm_angle: float
+    branch: int
+    route: str
+    measure: float
+    choice: str
+
+
+def arm_angle_route(robot: Robot) -> str:
+    """``"analytic"`` (spherical shoulder: ``robot.arm_joints``), ``"general"`` (a general
+    four-joint arm) or ValueError saying why the robot has no arm-angle IK."""
+    from .maps.spec import arm_angle_ik_problem, is_general_arm
+
+    if len(robot.arm_joints) == 4:
+        return "analytic"
+    if is_general_arm(robot):
+        return "general"
+    raise ValueError(arm_angle_ik_problem(robot) or f"robot {robot.name!r}: no arm-angle IK")
+
+
+def configurations_at(robot: Robot, tips, arm_angles) -> tuple[np.ndarray, np.ndarray]:
+    """(q (T, N) rad, branch (T,) int) at tips (T, 3) m and arm angles (T,) rad: the analytic
+    arm-angle IK (branch 0), or on a general arm the best IK branch at that arm angle (the
+    general route's branch tables, :func:`racjax.batch.general.q_at`). NaN and branch -1 where
+    the tip is not reached at that angle."""
+    from .batch import general as gen
+    from .ik.arm_angle import arm_angle_ik
+
+    tips = jnp.asarray(tips, robot.dtype).reshape(-1, 3)
+    psi = jnp.asarray(arm_angles, robot.dtype).reshape(-1)
+    if arm_angle_route(robot) == "general":
+        q, branch = gen.q_at(robot, gen.tables(robot, tips), psi)
+        return np.asarray(q), np.asarray(branch, np.int64)
+    q, ok = jax.jit(jax.vmap(lambda t, p: arm_angle_ik(robot, t, p)))(tips, psi)
+    ok = np.asarray(ok)
+    q = np.where(ok[:, None], np.asarray(q), np.nan)
+    return q, np.where(ok, 0, -1).astype(np.int64)
+
+
+def operating_point(robot: Robot, r_d, arm_angle="best") -> OperatingPoint:
+    """The rest configuration at the desired tip r_d (3,) m for ``arm_angle``.
+
+    ``"best"`` / ``"worst"``: the maximum / minimum of the RAC measure over the arm angle
+    (:func:`racjax.best_arm_angle`, refined by Newton steps; q of the best from its result;
+    the worst's q from :func:`configurations_at`, on a general arm the best branch at that
+    angle); a number: that arm angle, rad (any real; reported in [0, 2 pi)). Works for every
+    robot with an arm-angle IK, general four-joint arms included (:func:`arm_angle_route`).
+
+    Raises:
+        ValueError: no arm-angle IK, bad ``arm_angle``, or r_d not reached.
+    """
+    from .ik.arm_angle import wrap_arm_angle
+    from .rac.measure import rac_measure
+    from .redundancy.resolver import best_arm_angle
+
+    route = arm_angle_route(robot)
+    tip = np.asarray(r_d, np.float64).reshape(-1)
+    if tip.shape != (3,) or not np.all(np.isfinite(tip)):
+        raise ValueError(f"r_d must be 3 finite numbers (m), got {np.asarray(r_d).tolist()}")
+    if isinstance(arm_angle, str) and arm_angle in ("best", "worst"):
+        res = best_arm_angle(robot, tip[None])
+        if not bool(res.valid[0]):
+            raise ValueError(f"r_d {tip.tolist()}: no valid (reachable, non-singular) arm angle")
+        if arm_angle == "best":
+            psi, q, branch = float(res.arm_angle[0]), np.asarray(res.q[0]), int(res.branch[0])
+        else:
+            psi = float(res.worst_arm_angle[0])
+            qs, branches = configurations_at(robot, tip[None], [psi])
+            q, branch = qs[0], int(branches[0])
+        choice = arm_angle
+    else:
+        try:
+            psi = float(arm_angle)
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"arm_angle {arm_angle!r}: expected 'best', 'worst' or a number (rad)"
+            ) from None
+        if not np.isfinite(psi):
+            raise ValueError(f"arm_angle {arm_angle!r} is not finite")
+        qs, branches = configurations_at(robot, tip[None], [psi])
+        q, branch, choice = qs[0], int(branches[0]), "given"
+    if branch < 0 or not np.all(np.isfinite(q)):
+        raise ValueError(
+            f"r_d {tip.tolist()} is out of reach of {robot.name!r} at arm angle {psi:.6g} rad"
+        )
+    measure = float(np.asarray(jax.jit(rac_measure)(robot, jnp.asarray(q)))[0])
+    return OperatingPoint(tip, q, float(wrap_arm_angle(psi)), branch, route, measure, choice)
