@@ -294,7 +294,8 @@ def test_cli_simulate_reports_arm_angles_in_zero_two_pi(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["simulate", "--help"])
     helptext = capsys.readouterr().out
-    assert "(default: 0.5)" in helptext and "(default: 1e-08)" in helptext
+    assert "(default: 1e-08)" in helptext and "--target X Y Z" in helptext
+    assert "--tip TIP" in helptext and "--lock NAME[=VALUE]" in helptext  # as for map
 
 
 @pytest.mark.parametrize(
