@@ -310,3 +310,133 @@ def test_cli_simulate_errors(tmp_path, capsys, argv, message):
     rc = main(["simulate", "--out", str(tmp_path / "x.h5"), "--arm-angle", "0.5", *argv])
     assert rc == 2
     assert message in capsys.readouterr().err
+
+
+# -- any robot: operating points through the route that applies ---------------------------
+
+TALOS_FILE = "talos_data/robots/talos_reduced.urdf"
+TALOS_ARGS = {
+    "tip": "gripper_left_base_link",
+    "passive": {"torso_1_joint": (4.0e4, 8.0), "torso_2_joint": (6.0e4, 12.0)},
+    "locked": {"arm_left_5_joint": 0.4, "arm_left_6_joint": -0.3, "arm_left_7_joint": 0.2},
+}
+#: TALOS's desired tip: the tip at active joints (0.3, 0.5, -0.4, -0.9) (tests/test_general_arm)
+TALOS_QA = np.array([0.3, 0.5, -0.4, -0.9])
+HUMAN_FILE = "human_description/robots/human.urdf"
+HUMAN_ARGS = {
+    "tip": "left_hand",
+    "passive": {"middle_lumbar_Z": (2.0e4, 10.0), "middle_lumbar_X": (2.0e4, 10.0)},
+    "locked": dict.fromkeys(
+        (
+            "middle_thoracic_Z",
+            "middle_thoracic_X",
+            "middle_thoracic_Y",
+            "left_clavicle_joint_X",
+            "left_elbow_Y",
+            "left_wrist_Z",
+            "left_wrist_X",
+        ),
+        0.0,
+    ),
+}
+HUMAN_QA = np.array([0.3, 0.5, -0.4, -1.2])
+GAINS = (0.01, 0.1, 1.0, 10.0)  # multiples of the paper's (Kp, Kv)
+KN, DN = 50.0, 5.0  # racjax.tracking's default null-space gains
+
+
+def _robots():
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from oracles import example_robot_data
+
+    return example_robot_data()
+
+
+def talos():
+    return racjax.load_urdf(_robots() / TALOS_FILE, **TALOS_ARGS)
+
+
+def _target(robot, qa):
+    from racjax.rbd.kinematics import tip_position
+
+    q = robot.rest_configuration().at[jnp.asarray(robot.active_index)].set(jnp.asarray(qa))
+    return np.asarray(tip_position(robot, q))
+
+
+@pytest.mark.slow
+def test_operating_point_on_the_paper_robot_is_the_fig3_pair_and_its_claim(paper):
+    best = sim.operating_point(paper, TIP, "best")
+    worst = sim.operating_point(paper, TIP, "worst")
+    given = sim.operating_point(paper, TIP, PSI_WORST)
+    assert best.route == "analytic" and best.branch == 0
+    assert best.arm_angle == pytest.approx(PSI_BEST, abs=2e-3)
+    assert worst.arm_angle == pytest.approx(PSI_WORST + 2 * np.pi, abs=2e-3)
+    assert given.choice == "given" and given.arm_angle == pytest.approx(PSI_WORST + 2 * np.pi)
+    for op in (best, worst):  # a rest state on the desired tip
+        np.testing.assert_allclose(_target(paper, op.q[1:]), TIP, atol=1e-10)
+    assert best.measure > worst.measure
+    # the paper's claim at its gains: stable at the best, unstable at the worst
+    assert sim.closed_loop_eigenvalues(paper, best.q, KP, KV).max_real < 0
+    assert sim.closed_loop_eigenvalues(paper, worst.q, KP, KV).max_real > 0
+    with pytest.raises(ValueError, match="arm_angle"):
+        sim.operating_point(paper, TIP, "sideways")
+    with pytest.raises(ValueError, match="reach"):
+        sim.operating_point(paper, [0.2, 2.0, -0.2], 0.5)
+
+
+def _real_robot_claim(robot, qa, route):
+    """best/worst operating points and the linearised loop over GAINS: (best, worst, table)
+    with table[c][g] = (max Re without, max Re with the null-space term, the +-pair)."""
+    tip = _target(robot, qa)
+    ops = {c: sim.operating_point(robot, tip, c) for c in ("best", "worst")}
+    for op in ops.values():
+        assert op.route == route and op.branch >= 0
+        np.testing.assert_allclose(
+            _target(robot, op.q[np.asarray(robot.active_index)]), tip, atol=1e-8
+        )
+    assert ops["best"].measure > ops["worst"].measure
+    table = {}
+    for c, op in ops.items():
+        rows = []
+        for g in GAINS:
+            plain = sim.closed_loop_eigenvalues(robot, op.q, g * KP, g * KV)
+            null = sim.closed_loop_eigenvalues(robot, op.q, g * KP, g * KV, KN, DN)
+            rows.append((plain, null))
+        table[c] = rows
+    return ops, table
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["talos", "human"])
+def test_real_robots_best_and_worst_under_the_linearised_loop(name):
+    """TALOS (general route) and the example-robot-data human (spherical shoulder: analytic
+    route), torso passive. Measured, not the paper's picture: the worst arm angle is NOT
+    destabilised by high gain on these robots; their RAC measures are an order of magnitude
+    smaller than the paper arm's (-0.0076 and -0.0096 m/N at the worst against -0.148), and
+    every vibration mode stays in the left half-plane from 0.01 to 10 times the paper's gains.
+    What is unstable is slower and of another kind: gravity acts on the arm's self-motion
+    (J^T control does not oppose it and the arm's weight loads the pitching torso), a real
+    pair +-lambda (TALOS +-0.082 1/s at the best, +-0.068 at the worst) independent of the gain;
+    the null-space term of racjax.tracking removes it."""
+    if _robots() is None:
+        pytest.skip("example-robot-data is not installed")
+    if name == "talos":
+        robot, qa, route = talos(), TALOS_QA, "general"
+    else:
+        robot, qa, route = (
+            racjax.load_urdf(_robots() / HUMAN_FILE, **HUMAN_ARGS),
+            HUMAN_QA,
+            "analytic",
+        )
+    _ops, table = _real_robot_claim(robot, qa, route)
+    for c in ("best", "worst"):
+        low = [plain.eigenvalues.real for plain, _ in table[c][:3]]
+        saddle = low[0][0]
+        assert saddle > 0  # the gravity-driven self-motion pair
+        for lam in low:  # independent of the task gain
+            assert lam[0] == pytest.approx(saddle, rel=1e-6)
+            assert lam[1] == pytest.approx(-saddle, rel=1e-6)
+        for _, null in table[c]:  # with the null-space term: stable at every gain
+            assert null.max_real < 0 and null.self_motion_dim == 0

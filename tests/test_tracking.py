@@ -146,7 +146,7 @@ def test_null_space_linearisation_matches_autodiff_of_the_tracking_field(paper):
 def test_constant_path_without_null_space_is_simulate_exactly(paper):
     q_d = _q(paper, PSI_BEST)
     q0 = sim.release_state(paper, q_d, [0.002, 0.001, -0.001])
-    kw = dict(duration=0.05, samples=101, rtol=1e-6, atol=1e-8)
+    kw = {"duration": 0.05, "samples": 101, "rtol": 1e-6, "atol": 1e-8}
     ref = sim.simulate(paper, TIP, q0, Kp=KP, Kv=KV, **kw)
     run = tr.track(paper, tr.constant_path(TIP, 0.05), q0, Kp=KP, Kv=KV, **kw)
     np.testing.assert_array_equal(run.t, ref.t)
