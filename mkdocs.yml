@@ -49,6 +49,7 @@ nav:
       - Map files, resume and crash safety: maps.md
       - Maps on several processes and machines: distributed.md
       - Lookup tables and design gradients: lookup-design.md
+      - Tracking with a scheduled arm angle: tracking.md
       - Reproducing the paper: paper.md
       - Figure gallery: figures.md
       - Precision: precision.md

@@ -196,31 +196,62 @@ def test_paper_scheduled_run_stays_stable_where_the_worst_diverges(paper):
 
 
 @pytest.mark.slow
-def test_talos_scheduled_run_stays_stable_where_the_worst_diverges():
-    from test_simulation import TALOS_TRACK_GAIN, talos
+def test_human_scheduled_run_tracks_and_stays_stable():
+    """The example-robot-data human (lumbar passive, analytic route): the table-scheduled run
+    tracks a 5 cm line and stays stable. Measured: on this robot the worst arm angle does not
+    diverge either (its vibration modes stay stable at every gain, test_simulation's
+    test_real_robots_best_and_worst_under_the_linearised_loop), so the comparison shows the
+    measure and the base energy, not a divergence."""
+    from test_simulation import HUMAN_ARGS, HUMAN_FILE, HUMAN_QA, _robots, _target
 
-    robot = talos()
-    path = tr.line_path(*TALOS_LINE, 1.0)
+    if _robots() is None:
+        pytest.skip("example-robot-data is not installed")
+    robot = racjax.load_urdf(_robots() / HUMAN_FILE, **HUMAN_ARGS)
+    start = _target(robot, HUMAN_QA)
+    path = tr.line_path(start, start + [0.03, 0.03, 0.03], 1.0)
     r = np.asarray(path.r)
-    axes = [np.linspace(lo - 0.03, hi + 0.03, 3) for lo, hi in zip(r.min(0), r.max(0))]
+    axes = [np.linspace(lo - 0.02, hi + 0.02, 3) for lo, hi in zip(r.min(0), r.max(0))]
     X, Y, Z = np.meshgrid(*axes, indexing="ij")
     res = racjax.best_arm_angle(robot, np.stack([X, Y, Z], -1).reshape(-1, 3))
     s = X.shape
     table = racjax.LookupTable.from_arrays(
-        robot,
-        *axes,
-        res.arm_angle.reshape(s),
-        res.measure.reshape(s),
-        res.valid.reshape(s),
-        best_joint_angles=res.q.reshape(s + (-1,)),
-        best_branch=res.branch.reshape(s).astype(float),
+        robot, *axes, res.arm_angle.reshape(s), res.measure.reshape(s), res.valid.reshape(s)
     )
-    Kp, Kv = TALOS_TRACK_GAIN * KP, TALOS_TRACK_GAIN * KV
-    runs = tr.compare_schedules(robot, path, table, samples=151, Kp=Kp, Kv=Kv)
+    runs = tr.compare_schedules(robot, path, table, samples=151)
     sched, worst = runs["scheduled"][1], runs["worst"][1]
     assert sched.linear_max_real < 0 and sched.stable
-    assert worst.linear_max_real > 0 and not worst.stable
+    assert sched.max_error < 2e-3
+    assert sched.mean_measure > worst.mean_measure
 
 
-#: TALOS: a 5 cm line near the tip of test_simulation's TALOS checks
-TALOS_LINE = ([0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+@pytest.mark.slow
+def test_cli_simulate_path_with_a_lut(tmp_path, capsys):
+    from racjax.cli.main import main
+    from racjax.plotting import is_racjax_figure
+
+    lut = tmp_path / "map.h5"
+    grid = ["--x", "0.05:0.25:3", "--y", "0.35:0.5:3", "--z", "-0.25:-0.05:3"]
+    assert main(["map", "--out", str(lut), "--quiet", *grid]) == 0
+    out = tmp_path / "track.h5"
+    argv = ["simulate", "--path", PATH_SPEC, "--lut", str(lut), "--samples", "151"]
+    assert main([*argv, "--out", str(out), "--plot"]) == 0
+    text = capsys.readouterr().out
+    assert "scheduled:" in text and "worst:" in text and "DIVERGED" in text
+    import h5py
+
+    with h5py.File(out, "r") as f:
+        assert f.attrs["racjax_kind"] == "simulation" and f.attrs["mode"] == "tracking"
+        for name in ("scheduled", "fixed", "worst"):
+            g = f[name]
+            assert g["base_energy"].attrs["units"] == "J"
+            assert g["r_d"].shape[1] == 3 and g["schedule_q"].shape == (41, 5)
+        assert f["scheduled"].attrs["stable"] and not f["worst"].attrs["stable"]
+    assert is_racjax_figure(tmp_path / "track.png")
+    # the errors: --path without --lut, --lut without --path, a bad path
+    for bad, message in (
+        (["--path", PATH_SPEC], "--lut"),
+        (["--lut", str(lut)], "--path"),
+        (["--path", "spiral:1", "--lut", str(lut)], "expected line"),
+    ):
+        assert main(["simulate", "--out", str(tmp_path / "x.h5"), *bad]) == 2
+        assert message in capsys.readouterr().err
