@@ -644,10 +644,9 @@ def configurations_at(robot: Robot, tips, arm_angles) -> tuple[np.ndarray, np.nd
     if arm_angle_route(robot) == "general":
         q, branch = gen.q_at(robot, gen.tables(robot, tips), psi)
         return np.asarray(q), np.asarray(branch, np.int64)
-    q, ok = jax.jit(jax.vmap(lambda t, p: arm_angle_ik(robot, t, p)))(tips, psi)
-    ok = np.asarray(ok)
-    q = np.where(ok[:, None], np.asarray(q), np.nan)
-    return q, np.where(ok, 0, -1).astype(np.int64)
+    q_ik, ok_ik = jax.jit(jax.vmap(lambda t, p: arm_angle_ik(robot, t, p)))(tips, psi)
+    ok = np.asarray(ok_ik)
+    return np.where(ok[:, None], np.asarray(q_ik), np.nan), np.where(ok, 0, -1).astype(np.int64)
 
 
 def operating_point(robot: Robot, r_d, arm_angle="best") -> OperatingPoint:

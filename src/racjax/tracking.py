@@ -149,7 +149,7 @@ def csv_path(path: str | os.PathLike) -> TipPath:
 
     path = os.fspath(path)
     require_regular_file(path)
-    rows = []
+    rows: list[list[float]] = []
     with open(path, encoding="utf-8") as fh:
         for k, line in enumerate(fh):
             if not line.strip() or line.lstrip().startswith("#"):
@@ -409,6 +409,8 @@ def tracking_rhs(
     r_d, r_d_dot = path_at(path, t)
     tau = joint_torque(robot, q, qd, r_d, Kp, Kv, r_d_dot)
     if schedule is not None:
+        if Kn is None or Dn is None:
+            raise ValueError("a schedule needs both null-space gains Kn and Dn")
         q_ref, qd_ref = schedule_at(schedule[0], schedule[1], t)
         tau = tau.at[jnp.asarray(robot.active_index)].add(
             null_space_torque(robot, q, qd, q_ref, qd_ref, Kn, Dn)
