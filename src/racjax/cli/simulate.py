@@ -134,6 +134,18 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
+def resolve_arm_angle(robot, tip: np.ndarray, spec: str, sweep_points: int | None = None) -> float:
+    """psi (rad, in [0, 2 pi)) for ``best``, ``worst`` or a number, by
+    :func:`racjax.simulation.operating_point` (refined extremes; ``sweep_points`` is accepted
+    for compatibility and unused); CliError otherwise."""
+    from ..simulation import operating_point
+
+    try:
+        return operating_point(robot, tip, spec).arm_angle
+    except ValueError as exc:
+        raise CliError(f"--target {np.asarray(tip).tolist()}: {exc}".splitlines()[0]) from None
+
+
 def _vec(x) -> str:
     return "[" + ", ".join(f"{float(v):g}" for v in np.asarray(x).reshape(-1)) + "]"
 
