@@ -230,7 +230,7 @@ def test_cli_simulate_path_with_a_lut(tmp_path, capsys):
     from racjax.plotting import is_racjax_figure
 
     lut = tmp_path / "map.h5"
-    grid = ["--x", "0.05:0.25:3", "--y", "0.35:0.5:3", "--z", "-0.25:-0.05:3"]
+    grid = ["--x", "0.05:0.25:5", "--y", "0.35:0.5:4", "--z", "-0.25:-0.05:5"]
     assert main(["map", "--out", str(lut), "--quiet", *grid]) == 0
     out = tmp_path / "track.h5"
     argv = ["simulate", "--path", PATH_SPEC, "--lut", str(lut), "--samples", "151"]
