@@ -1,11 +1,18 @@
 """``racjax simulate``: release the tip near r_d and integrate the eq.-24 closed loop to HDF5.
 
-The configuration is the arm-angle IK solution of ``--tip`` at ``--arm-angle`` (``best`` /
-``worst``: the maximum / minimum of the RAC measure on the elbow circle, or a value in rad).
-The arm starts at rest with its tip displaced by ``--offset`` (active joints moved by
-``J_v^+ offset``, passive joints at equilibrium) and the full nonlinear dynamics are integrated
-with diffrax (:func:`racjax.simulation.simulate`). Arm angles are reported in [0, 2 pi) rad.
-A spinner on stderr shows the elapsed (and compile) time of each stage.
+Any robot with an arm-angle IK: the robot options are those of ``racjax map``
+(:mod:`racjax.cli.robot_options`: ``--robot``, ``--tip LINK``, ``--passive``, ``--lock``,
+``--base``, ``--elbow``). The configuration is the rest state at ``--target`` (the desired tip;
+formerly ``--tip X Y Z``) for ``--arm-angle`` (``best`` / ``worst``: the maximum / minimum of the
+RAC measure over the elbow circle by :func:`racjax.best_arm_angle`, or a value in rad; general
+four-joint arms: the best IK branch), :func:`racjax.simulation.operating_point`. The arm starts
+at rest with its tip displaced by ``--offset`` (active joints moved by ``J_v^+ offset``, passive
+joints at equilibrium) and the full nonlinear dynamics are integrated with diffrax
+(:func:`racjax.simulation.simulate`). Arm angles are reported in [0, 2 pi) rad. A spinner on
+stderr shows the elapsed (and compile) time of each stage.
+
+``--path SPEC --lut MAP.h5``: track a moving target three times (the arm angle scheduled from
+the table, fixed, worst; :func:`racjax.tracking.compare_schedules`), one HDF5 group per run.
 
 ``--out`` (and the ``--plot`` PNG beside it) is checked before any work and written to a
 temporary name that is renamed when complete: an earlier simulation result of racjax's (root
