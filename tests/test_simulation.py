@@ -345,10 +345,6 @@ KN, DN = 50.0, 5.0  # racjax.tracking's default null-space gains
 
 
 def _robots():
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).parent))
     from oracles import example_robot_data
 
     return example_robot_data()
