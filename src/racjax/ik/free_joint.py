@@ -1,0 +1,275 @@
+"""Closed-form position IK of a four-joint arm with one joint free: every branch by construction.
+
+The self-motion of a four-joint arm at a tip r_d is a curve in joint space. Taking the first
+active joint's angle q_free as the curve's parameter (IKFast's "free joint"), the other three
+joints solve a three-joint position IK, here in closed form with all its solutions, so every
+configuration of the self-motion set is one of them at its q_free.
+
+Decomposition (:func:`find_decomposition`): the four active joints (free, a, b, c) are revolute
+and the axes of a and b intersect in a point c0 (TALOS, TIAGo, PR2, Romeo, the paper arm). In
+product-of-exponentials form, with every active joint at zero and the passive joints at their
+equilibrium (the *home* pose, world frame; a joint's axis is its frame's origin and axis there),
+
+    tip(q) = X_free(q_free) X_a(q_a) X_b(q_b) X_c(q_c) tip_home,
+
+``X_j(theta)`` the rotation by theta about joint j's axis. With q_free fixed the target
+``p = X_free(-q_free) r_d`` must be reached by ``X_a X_b X_c``. Rotations about axes through c0
+keep distances to c0, so ``|X_c(q_c) tip_home - c0| = |p - c0|``: an equation in q_c alone,
+``A cos q_c + B sin q_c = C`` (Paden-Kahan subproblem 3; A, B from the home geometry, C from
+|p - c0|), with the two solutions ``q_c = atan2(B, A) +- acos(C / rho)``, rho = sqrt(A^2 + B^2),
+wherever the *elbow discriminant* ``rho - |C|`` is >= 0 (any offset of the elbow). Then the
+two rotations about the intersecting axes a, b that take ``x = X_c(q_c) tip_home`` to p
+(subproblem 2): ``z - c0 = alpha w_a + beta w_b +- gamma w_a x w_b``, two solutions wherever the
+*shoulder discriminant* ``gamma^2 |w_a x w_b|^2`` is >= 0, and q_b, q_a from the rotations
+taking x - c0 to z - c0 about w_b and z - c0 to p - c0 about w_a (subproblem 1).
+
+Branch labels (stable, physical): ``label = 2 * e + s`` with ``e = 0`` for the elbow solution
+``atan2(B, A) + acos(.)`` and 1 for ``- acos(.)``, ``s = 0`` for ``+gamma`` and 1 for
+``-gamma``: :data:`BRANCH_NAMES`. A label is a branch of the three-joint IK at fixed q_free;
+along q_free its configurations are continuous on the arcs where both discriminants are
+positive, and at a fold (a discriminant's zero) two labels meet (elbow fold: labels 2 s and
+2 s + 1 ... with e flipped; shoulder fold: s flipped).
+
+Everything here is pure, single-configuration and jit-able (batch with ``jax.vmap`` at the call
+site, :mod:`racjax.batch.free_joint`); :func:`find_decomposition` reads the model's numbers
+eagerly (NumPy, outside ``jax.jit``).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..model.robot import Robot
+from ..model.structure import find_general_arm
+from ..rbd.kinematics import axis_angle_matrix, forward_kinematics
+from . import general as gik
+
+#: two axes intersect when their distance is at most this, m (URDF numbers are given to ~1e-9)
+INTERSECT_TOL = 1e-9
+#: axes are parallel (no intersection point) when |w_a x w_b| is below this
+PARALLEL_TOL = 1e-6
+#: a point is on an axis when its distance from it is below this, m (degenerate subproblem 3)
+ON_AXIS_TOL = 1e-6
+#: the four labels (:func:`solve`'s branch axis), ``label = 2 * elbow + shoulder``
+BRANCH_NAMES = ("elbow+ shoulder+", "elbow+ shoulder-", "elbow- shoulder+", "elbow- shoulder-")
+NUM_BRANCHES = 4
+
+
+class Decomposition(NamedTuple):
+    """Static description of the closed-form IK: joint indices into the chain.
+
+    free: the free joint (the first active one); pair: the two joints with intersecting axes;
+    last: the fourth active joint (subproblem 3); elbow: the elbow point's joint (the arm
+    angle's e, ``robot.elbow_joint``); active: the four active joints in chain order.
+    """
+
+    free: int
+    pair: tuple[int, int]
+    last: int
+    elbow: int
+    active: tuple[int, int, int, int]
+
+
+class Geometry(NamedTuple):
+    """The home-pose geometry of a :class:`Decomposition` (world frame, m; traced arrays).
+
+    points (4, 3), axes (4, 3): a point on and the unit direction of each active joint's axis
+    (free, a, b, c order); centre (3,): c0, the intersection of axes a and b; tip (3,): the tip
+    at home; elbow (3,): the elbow point at home; shoulder (3,): the shoulder point s.
+    """
+
+    points: jax.Array
+    axes: jax.Array
+    centre: jax.Array
+    tip: jax.Array
+    elbow: jax.Array
+    shoulder: jax.Array
+
+
+def _line_distance(p1, w1, p2, w2) -> tuple[float, np.ndarray]:
+    """(distance between two lines, the midpoint of their common perpendicular) (NumPy)."""
+    n = np.cross(w1, w2)
+    nn = n @ n
+    d = p2 - p1
+    if nn < PARALLEL_TOL**2:
+        return float(np.linalg.norm(np.cross(d, w1))), p1
+    t1 = np.cross(d, w2) @ n / nn
+    t2 = np.cross(d, w1) @ n / nn
+    x1, x2 = p1 + t1 * w1, p2 + t2 * w2
+    return float(np.linalg.norm(x1 - x2)), 0.5 * (x1 + x2)
+
+
+def _home(robot: Robot, active) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    frames = forward_kinematics(robot, robot.rest_configuration())
+    idx = list(active)
+    return np.asarray(frames.W_p)[idx], np.asarray(frames.W_axis)[idx], np.asarray(frames.W_tip)
+
+
+def find_decomposition(robot: Robot) -> Decomposition | str:
+    """The :class:`Decomposition` of the robot's arm, or a string saying why there is none.
+
+    Read from the model's numbers at the home pose (active joints at zero, passive ones at
+    equilibrium), eagerly: four revolute active joints (:func:`racjax.model.structure.
+    find_general_arm`), the axes of the second and third intersecting (distance <=
+    :data:`INTERSECT_TOL`, not parallel), and neither the tip nor that intersection point on
+    the fourth axis.
+    """
+    found = find_general_arm(robot)
+    if isinstance(found, str):
+        return found
+    active, elbow = found
+    names = [robot.joint_names[i] for i in active]
+    sliding = [n for n, i in zip(names, active, strict=True) if robot.prismatic[i]]
+    if sliding:
+        return f"prismatic active joint(s) {sliding}: the closed-form IK needs four revolute joints"
+    P, W, tip = _home(robot, active)
+    dist, centre = _line_distance(P[1], W[1], P[2], W[2])
+    if np.linalg.norm(np.cross(W[1], W[2])) < PARALLEL_TOL:
+        return f"the axes of {names[1]!r} and {names[2]!r} are parallel (no intersection point)"
+    if dist > INTERSECT_TOL:
+        return (
+            f"the axes of {names[1]!r} and {names[2]!r} do not intersect (distance {dist:.3g} m);"
+            " the general three-joint IK (no intersecting pair) is not implemented"
+        )
+    for what, x in (("the tip", tip), ("the intersection point", centre)):
+        off = x - P[3] - ((x - P[3]) @ W[3]) * W[3]
+        if np.linalg.norm(off) < ON_AXIS_TOL:
+            return f"{what} lies on the axis of {names[3]!r}: its angle is not determined"
+    return Decomposition(active[0], (active[1], active[2]), active[3], elbow, tuple(active))
+
+
+def describe(robot: Robot) -> str:
+    """One line for ``racjax robot``: which IK route the arm gets and why."""
+    found = find_decomposition(robot)
+    if isinstance(found, str):
+        return f"multi-start numerical IK (no closed-form free-joint decomposition: {found})"
+    n = robot.joint_names
+    return (
+        f"closed-form free-joint IK: {n[found.free]!r} free, the axes of {n[found.pair[0]]!r} and "
+        f"{n[found.pair[1]]!r} intersect, {n[found.last]!r} from the distance to their "
+        "intersection (4 branches: elbow +-, shoulder +-)"
+    )
+
+
+def geometry(robot: Robot, dec: Decomposition) -> Geometry:
+    """The home-pose :class:`Geometry` (traceable: depends on the robot's numbers)."""
+    frames = forward_kinematics(robot, robot.rest_configuration())
+    idx = jnp.asarray(dec.active)
+    points, axes = frames.W_p[idx], frames.W_axis[idx]
+    p1, w1, p2, w2 = points[1], axes[1], points[2], axes[2]
+    n = jnp.cross(w1, w2)
+    nn = n @ n
+    d = p2 - p1
+    x1 = p1 + (jnp.cross(d, w2) @ n / nn) * w1
+    x2 = p2 + (jnp.cross(d, w1) @ n / nn) * w2
+    return Geometry(
+        points,
+        axes,
+        0.5 * (x1 + x2),
+        frames.W_tip,
+        frames.W_p[dec.elbow],
+        frames.W_p[dec.free],
+    )
+
+
+def _rotate(point: jax.Array, axis: jax.Array, angle: jax.Array, x: jax.Array) -> jax.Array:
+    """x (3,) rotated by angle (rad) about the line through point along the unit axis."""
+    return point + axis_angle_matrix(axis, angle) @ (x - point)
+
+
+def _rotation_angle(axis: jax.Array, x: jax.Array, y: jax.Array) -> jax.Array:
+    """The angle (rad) of the rotation about the unit axis (through the origin) taking the
+    component of x normal to the axis onto that of y (Paden-Kahan subproblem 1)."""
+    xp = x - (axis @ x) * axis
+    yp = y - (axis @ y) * axis
+    return jnp.arctan2(axis @ jnp.cross(xp, yp), xp @ yp)
+
+
+class Solutions(NamedTuple):
+    """The closed-form IK at one (tip, q_free), per branch label (leading axis 4, label order).
+
+    q: (4, 4) active joints (free, a, b, c), rad, wrapped into (-pi, pi] (NaN never: where a
+    branch does not exist its discriminant is clipped and q is the nearest fold's).
+    exists: (4,) both discriminants >= 0. margin: (4,) min of the two discriminants, m^2
+    (continuous in q_free; its sign is ``exists``): the function whose zeros are the folds.
+    """
+
+    q: jax.Array
+    exists: jax.Array
+    margin: jax.Array
+
+
+def solve(geo: Geometry, tip: jax.Array, q_free: jax.Array) -> Solutions:
+    """Every solution of the position IK ``tip(q) = tip`` (3,) m with the free joint at q_free
+    () rad: :class:`Solutions` (module docstring)."""
+    points, axes, c0 = geo.points, geo.axes, geo.centre
+    p = _rotate(points[0], axes[0], -q_free, tip)
+    # subproblem 3: |X_c(q_c) tip_home - c0| = |p - c0|
+    wc, pc = axes[3], points[3]
+    t, c = geo.tip - pc, c0 - pc
+    ht, hc = t @ wc, c @ wc
+    tp, cp = t - ht * wc, c - hc * wc
+    A, B = cp @ tp, cp @ jnp.cross(wc, tp)
+    delta2 = jnp.sum((p - c0) ** 2)
+    C = 0.5 * ((ht - hc) ** 2 + tp @ tp + cp @ cp - delta2)
+    rho = jnp.sqrt(A * A + B * B)
+    elbow_margin = rho - jnp.abs(C)
+    base = jnp.arctan2(B, A)
+    spread = jnp.arccos(jnp.clip(C / rho, -1.0, 1.0))
+    v = p - c0
+    wa, wb = axes[1], axes[2]
+    ab = wa @ wb
+    cross = jnp.cross(wa, wb)
+    cross2 = cross @ cross
+    qs, margins = [], []
+    for q_c in (base + spread, base - spread):
+        x = _rotate(pc, wc, q_c, geo.tip)
+        u = x - c0
+        # subproblem 2: X_b(q_b) u = z = X_a(-q_a) v
+        alpha = (ab * (wb @ u) - wa @ v) / (ab * ab - 1.0)
+        beta = (ab * (wa @ v) - wb @ u) / (ab * ab - 1.0)
+        r2 = 0.5 * (u @ u + v @ v)  # equal at a solution; the mean is symmetric in the two
+        g2 = (r2 - alpha * alpha - beta * beta - 2.0 * alpha * beta * ab) / cross2
+        gamma = jnp.sqrt(jnp.maximum(g2, 0.0))
+        for sign in (1.0, -1.0):
+            z = alpha * wa + beta * wb + sign * gamma * cross
+            q_b = _rotation_angle(wb, u, z)
+            q_a = _rotation_angle(wa, z, v)
+            qs.append(jnp.stack([q_free, q_a, q_b, q_c]))
+            margins.append(jnp.minimum(elbow_margin, g2 * cross2))
+    q = jnp.stack(qs)
+    q = jnp.arctan2(jnp.sin(q), jnp.cos(q))
+    margin = jnp.stack(margins)
+    return Solutions(q, margin >= 0, margin)
+
+
+def elbow_point(geo: Geometry, dec: Decomposition, q_active: jax.Array) -> jax.Array:
+    """(3,) the elbow point e of active joints q_active (4,) rad: the home elbow point moved
+    by the active joints before the elbow joint (a joint does not move its own origin)."""
+    x = geo.elbow
+    for k in reversed(range(4)):
+        if dec.active[k] < dec.elbow:
+            x = _rotate(geo.points[k], geo.axes[k], q_active[k], x)
+    return x
+
+
+def tip_point(geo: Geometry, q_active: jax.Array) -> jax.Array:
+    """(3,) the tip of active joints q_active (4,) rad by the product of exponentials."""
+    x = geo.tip
+    for k in reversed(range(4)):
+        x = _rotate(geo.points[k], geo.axes[k], q_active[k], x)
+    return x
+
+
+def arm_angle(
+    robot: Robot, geo: Geometry, dec: Decomposition, tip: jax.Array, q_active: jax.Array
+) -> jax.Array:
+    """psi () rad, unwrapped, of a solution q_active (4,) for the desired tip (3,): the
+    general IK's definition (:mod:`racjax.ik.general`, the elbow point about the line from the
+    shoulder point to the desired tip)."""
+    psi, _ = gik._arm_angle(robot, geo.shoulder, elbow_point(geo, dec, q_active), tip)
+    return psi
