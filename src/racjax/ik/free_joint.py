@@ -219,7 +219,11 @@ def solve(geo: Geometry, tip: jax.Array, q_free: jax.Array) -> Solutions:
     rho = jnp.sqrt(A * A + B * B)
     elbow_margin = rho - jnp.abs(C)
     base = jnp.arctan2(B, A)
-    spread = jnp.arccos(jnp.clip(C / rho, -1.0, 1.0))
+    cos_spread = C / rho
+    inside = jnp.abs(cos_spread) < 1.0
+    spread = jnp.where(
+        inside, jnp.arccos(jnp.where(inside, cos_spread, 0.0)), jnp.where(cos_spread > 0, 0.0, jnp.pi)
+    )
     v = p - c0
     wa, wb = axes[1], axes[2]
     ab = wa @ wb
@@ -234,7 +238,8 @@ def solve(geo: Geometry, tip: jax.Array, q_free: jax.Array) -> Solutions:
         beta = (ab * (wa @ v) - wb @ u) / (ab * ab - 1.0)
         r2 = 0.5 * (u @ u + v @ v)  # equal at a solution; the mean is symmetric in the two
         g2 = (r2 - alpha * alpha - beta * beta - 2.0 * alpha * beta * ab) / cross2
-        gamma = jnp.sqrt(jnp.maximum(g2, 0.0))
+        # (a zero derivative, not NaN, where the branch does not exist: the margin's jvp)
+        gamma = jnp.where(g2 > 0, jnp.sqrt(jnp.where(g2 > 0, g2, 1.0)), 0.0)
         for sign in (1.0, -1.0):
             z = alpha * wa + beta * wb + sign * gamma * cross
             q_b = _rotation_angle(wb, u, z)

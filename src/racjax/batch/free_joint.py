@@ -1,0 +1,556 @@
+"""The free-joint route: every IK branch of a four-joint arm by construction, searched on its own
+curve.
+
+For arms with a closed-form free-joint decomposition (:mod:`racjax.ik.free_joint`: the first
+active joint free, the axes of the second and third intersecting), the self-motion set of a tip
+is the union of the four branch labels' curves ``q_l(x)`` over the free joint's angle x. Per tip
+(:func:`tip_curves`):
+
+1. the free joint is sampled at ``NUM_SAMPLES`` angles over its range (a full turn, or with
+   limits its URDF interval) and the closed-form IK gives every label's configuration there;
+   a label *exists* at a sample where both discriminants are >= 0 (and, with limits, the other
+   joints are inside theirs, revolute ones modulo 2 pi);
+2. the ends of the arcs (folds, where a discriminant changes sign and two labels meet, and the
+   points where a joint leaves its limits) inside a sample interval are located by bisection
+   on the continuous margin (:data:`END_BISECTIONS` steps; up to :data:`MAX_ENDS` per tip);
+3. each label's curve is then the ordered sequence of its samples and arc ends, 2
+   ``NUM_SAMPLES`` points (sample j, then the end inside interval j where there is one).
+
+:func:`best_on_curves` measures every point, takes the local maxima (and minima) of each
+label's sequence, interior peaks and arc ends alike, and refines the ``num_peaks`` highest
+(``num_troughs`` lowest) on their own label by a safeguarded parabolic search in the free joint
+(:func:`_refine`, ``REFINE_STEPS`` steps, the best point kept): best, second peak and worst per
+tip, with the label as ``branch``. :func:`solve_at_arm_angles` finds, on every label's curve,
+the free-joint angles where psi(x) equals given arm angles (brackets from the sequence,
+regula falsi through the closed-form IK) for maps.
+
+The measure of a configuration is computed in one place, :func:`measure_configurations`
+(``modal_analysis`` + ``measure_from_factors`` through
+:func:`racjax.batch.general.measure_solution`), so a faster kernel can replace it. All kernels are
+pure single-tip functions batched with ``jax.vmap`` in the jitted entry points.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..ik import free_joint as fj
+from ..ik.arm_angle import angle_difference, wrap_arm_angle
+from ..ik.general import with_active
+from ..model.robot import Robot
+from ..rac.objectives import Objective, select
+from .general import measure_solution
+
+TWO_PI = 2.0 * np.pi
+#: free-joint samples per tip (spacing 2 pi / NUM_SAMPLES on a full turn)
+NUM_SAMPLES = 48
+#: bisection steps that locate an arc end inside a sample interval (interval / 2^40)
+END_BISECTIONS = 40
+#: arc ends located per tip (over the four labels); more are dropped (``Curves.overflow``)
+MAX_ENDS = 24
+#: safeguarded parabolic steps per refined extremum
+REFINE_STEPS = 20
+#: regula-falsi (Illinois) steps per arm-angle root of :func:`solve_at_arm_angles`
+ROOT_STEPS = 30
+#: roots kept per (tip, arm angle) over the four labels
+MAX_ROOTS = 8
+_GOLDEN = 0.3819660112501051
+
+
+class Curves(NamedTuple):
+    """The four labels' curves of one tip, 2 S points each (S = NUM_SAMPLES), in free-joint order.
+
+    x: (4, 2S) free-joint angle of each point, rad (samples at even positions, the arc end
+    inside the following interval at odd ones; unwrapped, increasing except at invalid points).
+    q: (4, 2S, 4) active joints (free, a, b, c), rad. psi: (4, 2S) arm angle, rad, in
+    [0, 2 pi). ok: (4, 2S) the point exists (and is inside the limits). point: (4, 2S) the
+    position holds a point (every sample; an odd position only where an arc end or an island
+    was found). fold: (4, 2S) the point is an arc end at a fold (two labels meet there; not
+    an end of the self-motion curve). island: (4, 2S) the point is the only one of a short
+    arc inside a sample interval. overflow: () more than MAX_ENDS arc ends and islands (some
+    were dropped).
+    """
+
+    x: jax.Array
+    q: jax.Array
+    psi: jax.Array
+    ok: jax.Array
+    point: jax.Array
+    fold: jax.Array
+    island: jax.Array
+    overflow: jax.Array
+
+
+def neighbours(curves: Curves) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """(left, right) position indices (4, 2S) of each point's neighbours on its label's
+    sequence (odd positions without an arc end are skipped) and their free-joint angles
+    (4, 2S), unwrapped across the full turn's seam."""
+    S2 = curves.x.shape[1]
+    k = jnp.arange(S2)
+    prev1, next1 = (k - 1) % S2, (k + 1) % S2
+    left = jnp.where(curves.point[:, prev1], prev1, (k - 2) % S2)
+    right = jnp.where(curves.point[:, next1], next1, (k + 2) % S2)
+    rows = jnp.arange(4)[:, None]
+    xl = curves.x[rows, left] - jnp.where(left > k, TWO_PI, 0.0)
+    xr = curves.x[rows, right] + jnp.where(right < k, TWO_PI, 0.0)
+    return left, right, xl, xr
+
+
+class Setup(NamedTuple):
+    """What the per-tip kernels need from the robot (a pytree; ``dec`` static via closure)."""
+
+    geo: fj.Geometry
+    lower: jax.Array  # (4,) active joints' limits, rad (-inf/inf: none)
+    upper: jax.Array
+    x0: jax.Array  # () first free-joint sample, rad
+    span: jax.Array  # () free-joint range covered by the samples, rad
+
+
+def setup(robot: Robot, dec: fj.Decomposition, limited: bool) -> Setup:
+    """The free-joint range (its limits when ``limited`` and finite, else a full turn) and the
+    other joints' limits (only when ``limited``)."""
+    idx = jnp.asarray(dec.active)
+    inf = jnp.full(4, jnp.inf, robot.dtype)
+    lower = robot.lower[idx] if limited else -inf
+    upper = robot.upper[idx] if limited else inf
+    lo, hi = lower[0], upper[0]
+    finite = jnp.isfinite(lo) & jnp.isfinite(hi) & (hi - lo < TWO_PI)
+    x0 = jnp.where(finite, lo, -jnp.pi)
+    span = jnp.where(finite, hi - lo, TWO_PI)
+    return Setup(fj.geometry(robot, dec), lower, upper, x0, span)
+
+
+def _limit_fit(st: Setup, q: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(margin (...) rad, q moved into the box by 2 pi where that helps) for active joints q
+    (..., 4); the free joint's own range is the sampling's, not checked here."""
+    cands = q[..., None] + TWO_PI * jnp.asarray([0.0, -1.0, 1.0])  # (..., 4, 3)
+    m = jnp.minimum(cands - st.lower[:, None], st.upper[:, None] - cands)
+    best = jnp.argmax(m, axis=-1)
+    q_in = jnp.take_along_axis(cands, best[..., None], -1)[..., 0]
+    margin = jnp.take_along_axis(m, best[..., None], -1)[..., 0]
+    return jnp.min(margin[..., 1:], axis=-1), q_in
+
+
+def _labels_at(st: Setup, tip: jax.Array, x: jax.Array):
+    """Every label at free-joint angle x (): (q (4, 4), margin (4,) >= 0 where the label
+    exists inside the limits, fold (4,) the discriminants' part of the margin is the smaller;
+    the margin mixes the discriminants' m^2 and the limits' rad: only its sign and continuity
+    matter)."""
+    sol = fj.solve(st.geo, tip, x)
+    lim, q = _limit_fit(st, sol.q)
+    q = q.at[:, 0].set(x)
+    return q, jnp.minimum(sol.margin, lim), sol.margin <= lim
+
+
+def tip_curves(robot: Robot, dec: fj.Decomposition, st: Setup, tip: jax.Array) -> Curves:
+    """The :class:`Curves` of one tip (3,) m (module docstring, steps 1-3).
+
+    An odd position holds the arc end inside its sample interval (one sample of the label
+    valid, the other not) or, where neither is valid but the margin has a local maximum
+    inside (its derivative falls from > 0 to < 0) that is >= 0, that maximum: a short arc
+    (an *island*) between two samples.
+    """
+    S = NUM_SAMPLES
+    dtype = robot.dtype
+    periodic = st.span >= TWO_PI
+    h = jnp.where(periodic, st.span / S, st.span / (S - 1))
+    xs = st.x0 + h * jnp.arange(S, dtype=dtype)
+    margin_of = lambda x: _labels_at(st, tip, x)[1]
+    q_s, g_s, _ = jax.vmap(lambda x: _labels_at(st, tip, x))(xs)  # (S, 4, 4), (S, 4)
+    dg_s = jax.vmap(lambda x: jax.jvp(margin_of, (x,), (jnp.ones_like(x),))[1])(xs).T
+    q_s, g_s, ok_s = jnp.swapaxes(q_s, 0, 1), g_s.T, (g_s >= 0).T  # (4, S, 4), (4, S)
+    # interval j: from sample j to j + 1 (the last one to sample 0 + 2 pi on a full turn,
+    # none on a limited range)
+    ok_next = jnp.roll(ok_s, -1, axis=1)
+    has_interval = periodic | (jnp.arange(S) < S - 1)
+    end = (ok_s != ok_next) & has_interval[None, :]  # (4, S)
+    hump = ~ok_s & ~ok_next & (dg_s > 0) & (jnp.roll(dg_s, -1, axis=1) < 0) & has_interval
+    wanted = end | hump
+    # ends first, then the humps by the height where the tangents at their samples meet
+    g_n, dg_n = jnp.roll(g_s, -1, axis=1), jnp.roll(dg_s, -1, axis=1)
+    t_meet = (g_n - g_s - dg_n * h) / jnp.where(hump, dg_s - dg_n, 1.0)
+    height = jnp.where(hump, g_s + dg_s * jnp.clip(t_meet, 0.0, h), -jnp.inf)
+    rank = jnp.where(end, jnp.inf, height).reshape(-1)
+    order = jnp.argsort(-rank)[:MAX_ENDS]
+    flat = wanted.reshape(-1)
+    use = flat[order]
+    label, j = order // S, order % S
+    is_end = end.reshape(-1)[order]
+    a = xs[j]
+    inside_lo = ok_s[label, j]  # an end: the valid side of the interval is its start
+
+    def bisect(_, ab):
+        lo, hi = ab
+        mid = 0.5 * (lo + hi)
+        gm, dgm = jax.vmap(lambda m, lb: jax.jvp(margin_of, (m,), (jnp.ones_like(m),)))(mid, label)
+        lb = jnp.arange(MAX_ENDS), label
+        # an end: keep the sign change; a hump: keep the derivative's sign change
+        move_lo = jnp.where(is_end, (gm[lb] >= 0) == inside_lo, dgm[lb] > 0)
+        return jnp.where(move_lo, mid, lo), jnp.where(move_lo, hi, mid)
+
+    lo, hi = jax.lax.fori_loop(0, END_BISECTIONS, bisect, (a, a + h))
+    x_odd_found = jnp.where(is_end & ~inside_lo, hi, lo)  # an end: the last valid point
+    q_o, g_o, fold_o = jax.vmap(lambda m: _labels_at(st, tip, m))(x_odd_found)
+    pick = jnp.arange(MAX_ENDS), label
+    q_o, ok_o, fold_o = q_o[pick], use & (g_o[pick] >= 0), fold_o[pick] & is_end
+    # scatter into the odd positions
+    x_odd = jnp.broadcast_to(xs + 0.5 * h, (4, S))
+    x_odd = x_odd.at[label, j].set(jnp.where(use, x_odd_found, x_odd[label, j]))
+    q_odd = jnp.zeros((4, S, 4), dtype).at[label, j].set(jnp.where(use[:, None], q_o, 0.0))
+    ok_odd = jnp.zeros((4, S), bool).at[label, j].set(ok_o)
+    pt_odd = jnp.zeros((4, S), bool).at[label, j].set(ok_o)
+    fold = jnp.zeros((4, S), bool).at[label, j].set(ok_o & fold_o)
+    island = jnp.zeros((4, S), bool).at[label, j].set(ok_o & ~is_end)
+    inter = lambda even, odd: jnp.stack([even, odd], axis=2).reshape((4, 2 * S) + even.shape[2:])
+    no = jnp.zeros((4, S), bool)
+    q = inter(q_s, q_odd)
+    psi = jax.vmap(jax.vmap(lambda qa: fj.arm_angle(robot, st.geo, dec, tip, qa)))(q)
+    return Curves(
+        inter(jnp.broadcast_to(xs, (4, S)), x_odd),
+        q,
+        wrap_arm_angle(psi),
+        inter(ok_s, ok_odd),
+        inter(jnp.ones((4, S), bool), pt_odd),
+        inter(no, fold),
+        inter(no, island),
+        jnp.sum(wanted) > MAX_ENDS,
+    )
+
+
+# ------------------------------------------------------------------------------------------
+# the measure: the one place that evaluates it
+
+
+class Measured(NamedTuple):
+    """The RAC measure of configurations: measure (..., m) m/N, omega (..., m) rad/s, valid
+    (...), q (..., N) (NaN where not valid)."""
+
+    measure: jax.Array
+    omega: jax.Array
+    valid: jax.Array
+    q: jax.Array
+
+
+def measure_configurations(robot: Robot, q_active: jax.Array, ok: jax.Array) -> Measured:
+    """The measure of active-joint configurations q_active (..., 4) where ok (...): the
+    single-configuration :func:`racjax.batch.general.measure_solution`, vmapped over every
+    leading axis (not valid where singular or not ok)."""
+    shape = ok.shape
+    qa = q_active.reshape(-1, 4)
+    ev = jax.vmap(lambda a, g: measure_solution(robot, a, g))(qa, ok.reshape(-1))
+    return Measured(
+        ev.measure.reshape(shape + ev.measure.shape[1:]),
+        ev.omega.reshape(shape + ev.omega.shape[1:]),
+        ev.valid.reshape(shape),
+        ev.q.reshape(shape + ev.q.shape[1:]),
+    )
+
+
+# ------------------------------------------------------------------------------------------
+# best arm angle: extrema on each label's own curve
+
+
+def _refine(fun, a, b, c, fa, fb, fc, steps: int):
+    """Safeguarded parabolic maximisation of fun on [a, c] from a bracket a <= b <= c with
+    fb >= fa, fc (a == b or b == c at an arc end; -inf where not defined), after Brent: each
+    step the vertex of the parabola through the three points, or a golden-section step into
+    the larger side where the vertex is not strictly inside, too close to b, or not shorter
+    than half the step before the last. Returns (b, fb), the best point seen, and the final
+    bracket width c - a."""
+    tiny = 1e-10 * (c - a) + 1e-13
+
+    def step(_, s):
+        a, b, c, fa, fb, fc, d1, d2 = s
+        p = (b - a) * (fb - fc)
+        r = (b - c) * (fb - fa)
+        den = 2.0 * (p - r)
+        num = (b - a) * p - (b - c) * r
+        u = b - num / jnp.where(den != 0, den, 1.0)
+        ok = jnp.isfinite(fa) & jnp.isfinite(fc) & (den != 0) & (a < b) & (b < c)
+        ok = ok & (u > a + tiny) & (u < c - tiny) & (jnp.abs(u - b) < 0.5 * d2)
+        right = (c - b) >= (b - a)
+        gold = jnp.where(right, b + _GOLDEN * (c - b), b - _GOLDEN * (b - a))
+        u = jnp.where(ok, u, gold)
+        u = jnp.where(jnp.abs(u - b) < tiny, b + jnp.where(right, tiny, -tiny), u)
+        fu = fun(u)
+        fu = jnp.where(jnp.isnan(fu), -jnp.inf, fu)
+        up = fu > fb
+        left = u < b
+        na = jnp.where(up, jnp.where(left, a, b), jnp.where(left, u, a))
+        nfa = jnp.where(up, jnp.where(left, fa, fb), jnp.where(left, fu, fa))
+        nc = jnp.where(up, jnp.where(left, b, c), jnp.where(left, c, u))
+        nfc = jnp.where(up, jnp.where(left, fb, fc), jnp.where(left, fc, fu))
+        nb, nfb = jnp.where(up, u, b), jnp.where(up, fu, fb)
+        return na, nb, nc, nfa, nfb, nfc, jnp.abs(u - b), d1
+
+    big = jnp.full_like(a, jnp.inf)
+    out = jax.lax.fori_loop(0, steps, step, (a, b, c, fa, fb, fc, big, big))
+    a, b, c, fa, fb, fc = out[:6]
+    return b, fb, c - a
+
+
+class Candidates(NamedTuple):
+    """Per tip: the refined extrema of the measure on the labels' curves, C = P peaks then W
+    troughs. x (C,) free-joint angle, rad; label (C,); value (C,) sign * the objective's primary
+    measure (-inf: no candidate); width (C,) the final bracket, rad; fold_end (C,) the point is
+    a fold's arc end (not an extremum of the self-motion curve)."""
+
+    x: jax.Array
+    label: jax.Array
+    value: jax.Array
+    width: jax.Array
+    fold_end: jax.Array
+
+
+def curve_extrema(robot, dec, st, tip, primary, num_peaks: int, num_troughs: int):
+    """(:class:`Candidates`, overflow ()) of one tip (3,) m: the local maxima (minima) of the
+    primary measure along each label's point sequence, the ``num_peaks`` highest
+    (``num_troughs`` lowest), refined on their own label (:func:`_refine`)."""
+    curves = tip_curves(robot, dec, st, tip)
+    S2 = curves.x.shape[1]
+    ms = measure_configurations(robot, curves.q, curves.ok)
+    f0 = primary(ms.measure)  # (4, 2S)
+    left, right, xl, xr = neighbours(curves)
+    rows = jnp.arange(4)[:, None]
+    okl, okr = ms.valid[rows, left], ms.valid[rows, right]
+    parts = []
+    for sign, count in ((1.0, num_peaks), (-1.0, num_troughs)):
+        f = jnp.where(ms.valid, sign * f0, -jnp.inf)
+        fl, fr = f[rows, left], f[rows, right]
+        is_max = ms.valid & (f >= fl) & (f > fr)  # a plateau counts once, at its last point
+        score = jnp.where(is_max, f, -jnp.inf).reshape(-1)
+        top = jnp.argsort(-score)[:count]
+        lb, k = top // S2, top % S2
+        b = curves.x[lb, k]
+        # an island's bracket is its sample interval (the points there are not valid)
+        wide_l = okl[lb, k] | curves.island[lb, k]
+        wide_r = okr[lb, k] | curves.island[lb, k]
+        parts.append(
+            (
+                jnp.where(wide_l, xl[lb, k], b),
+                b,
+                jnp.where(wide_r, xr[lb, k], b),
+                jnp.where(okl[lb, k], fl[lb, k], -jnp.inf),
+                jnp.where(score[top] > -jnp.inf, f[lb, k], -jnp.inf),
+                jnp.where(okr[lb, k], fr[lb, k], -jnp.inf),
+                lb,
+                jnp.full(count, sign),
+                curves.fold[lb, k],
+            )
+        )
+    a, b, c, fa, fb, fc, label, sign, fold = (jnp.concatenate(z) for z in zip(*parts, strict=True))
+
+    def value(x, lb, sg):
+        q, g, _ = _labels_at(st, tip, x)
+        m = measure_configurations(robot, q[lb], g[lb] >= 0)
+        return jnp.where(m.valid, sg * primary(m.measure), -jnp.inf)
+
+    def one(a, b, c, fa, fb, fc, lb, sg):
+        return _refine(lambda x: value(x, lb, sg), a, b, c, fa, fb, fc, REFINE_STEPS)
+
+    x, fx, width = jax.vmap(one)(a, b, c, fa, fb, fc, label, sign)
+    fx = jnp.where(fb > -jnp.inf, fx, -jnp.inf)
+    return Candidates(x, label, fx, width, fold & (x == b)), curves.overflow
+
+
+class Configuration(NamedTuple):
+    """A configuration on a label's curve: psi () rad in [0, 2 pi), q (N,), measure (m,),
+    omega (m,), valid ()."""
+
+    psi: jax.Array
+    q: jax.Array
+    measure: jax.Array
+    omega: jax.Array
+    valid: jax.Array
+
+
+def configuration_at(robot, dec, st, tip, x, label) -> Configuration:
+    """The label's configuration at free-joint angle x () rad, its arm angle and measure."""
+    q, g, _ = _labels_at(st, tip, x)
+    qa = q[label]
+    m = measure_configurations(robot, qa, g[label] >= 0)
+    psi = wrap_arm_angle(fj.arm_angle(robot, st.geo, dec, tip, qa))
+    nan = jnp.asarray(jnp.nan, robot.dtype)
+    full = jnp.where(m.valid, with_active(robot, qa), nan)
+    return Configuration(jnp.where(m.valid, psi, nan), full, m.measure, m.omega, m.valid)
+
+
+#: refined extrema whose final bracket is narrower than this (rad) count as converged
+CONVERGED_WIDTH = 1e-5
+
+
+@partial(jax.jit, static_argnames=("dec", "limited", "objective", "num_peaks", "num_troughs"))
+def best_chunk(
+    robot: Robot,
+    tips: jax.Array,
+    *,
+    dec: fj.Decomposition,
+    limited: bool,
+    objective: Objective,
+    num_peaks: int = 4,
+    num_troughs: int = 4,
+) -> dict:
+    """tips (B, 3) m -> per tip the best, the second peak and the worst configuration on the
+    labels' curves: a dict of device arrays with leading axis B: ``best``, ``second``,
+    ``worst`` (:class:`Configuration`), ``best_label``, ``second_label``, ``worst_label``,
+    ``best_ok``, ``second_ok``, ``worst_ok``, ``converged``, ``overflow``.
+
+    The best and the second are ranked by ``objective`` among the refined peaks (the second:
+    another configuration, not a fold's arc end); the worst is the lowest primary measure
+    among the refined troughs."""
+    st = setup(robot, dec, limited)
+    P = num_peaks
+
+    def one(tip):
+        cand, overflow = curve_extrema(robot, dec, st, tip, objective.primary, P, num_troughs)
+        conf = jax.vmap(lambda x, lb: configuration_at(robot, dec, st, tip, x, lb))(
+            cand.x, cand.label
+        )
+        ok = conf.valid & (cand.value > -jnp.inf)
+        pk_ok = ok[:P]
+        i_best = select(objective, conf.measure[:P], pk_ok)
+        same = (cand.label[:P] == cand.label[i_best]) & (
+            jnp.abs(cand.x[:P] - cand.x[i_best]) < 1e-6
+        )
+        rest = pk_ok & ~same & ~cand.fold_end[:P]
+        i_second = select(objective, conf.measure[:P], rest)
+        tr_value = jnp.where(ok[P:], cand.value[P:], -jnp.inf)
+        i_worst = P + jnp.argmax(tr_value)
+        take = lambda i: jax.tree.map(lambda z: z[i], conf)
+        return {
+            "best": take(i_best),
+            "second": take(i_second),
+            "worst": take(i_worst),
+            "best_label": cand.label[i_best],
+            "second_label": cand.label[i_second],
+            "worst_label": cand.label[i_worst],
+            "best_ok": pk_ok[i_best],
+            "second_ok": rest[i_second],
+            "worst_ok": ok[i_worst],
+            "converged": cand.width[i_best] < CONVERGED_WIDTH,
+            "overflow": overflow,
+        }
+
+    return jax.vmap(one)(tips)
+
+
+# ------------------------------------------------------------------------------------------
+# maps: the configurations at given arm angles
+
+
+def _roots_one(robot, dec, st, tip, curves: Curves, psi_k: jax.Array):
+    """Up to MAX_ROOTS (label, x) where a label's psi(x) = psi_k (), by regula falsi in the
+    brackets of consecutive existing points of the label's sequence."""
+    d = angle_difference(curves.psi - psi_k)  # (4, 2S)
+    _, right, _, xn = neighbours(curves)
+    rows = jnp.arange(4)[:, None]
+    dn, okn = d[rows, right], curves.ok[rows, right]
+    # a sign change that is not the jump of the wrapped difference at +-pi
+    change = curves.ok & okn & (jnp.sign(d) != jnp.sign(dn)) & (jnp.abs(d - dn) < jnp.pi)
+    change = change | (curves.ok & (d == 0))
+    S2 = d.shape[1]
+    flat = change.reshape(-1)
+    top = jnp.argsort(~flat, stable=True)[:MAX_ROOTS]
+    used = flat[top]
+    label, k = top // S2, top % S2
+    a, b = curves.x[label, k], xn[label, k]
+    fa, fb = d[label, k], dn[label, k]
+
+    def g(x, lb):
+        q, _, _ = _labels_at(st, tip, x)
+        return angle_difference(fj.arm_angle(robot, st.geo, dec, tip, q[lb]) - psi_k)
+
+    def illinois(a, b, fa, fb, lb):
+        def step(_, s):
+            a, b, fa, fb, side = s
+            den = fb - fa
+            x = jnp.where(den != 0, (a * fb - b * fa) / jnp.where(den != 0, den, 1.0), a)
+            x = jnp.clip(x, jnp.minimum(a, b), jnp.maximum(a, b))
+            fx = g(x, lb)
+            same_a = jnp.sign(fx) == jnp.sign(fa)
+            # Illinois: halve the retained end's value when it is retained twice
+            na, nfa = (
+                jnp.where(same_a, x, a),
+                jnp.where(same_a, fx, jnp.where(side == 1, fa / 2, fa)),
+            )
+            nb, nfb = (
+                jnp.where(same_a, b, x),
+                jnp.where(same_a, jnp.where(side == -1, fb / 2, fb), fx),
+            )
+            return na, nb, nfa, nfb, jnp.where(same_a, -1, 1)
+
+        a, b, fa, fb, _ = jax.lax.fori_loop(0, ROOT_STEPS, step, (a, b, fa, fb, 0))
+        return jnp.where(jnp.abs(fa) <= jnp.abs(fb), a, b)
+
+    x = jax.vmap(illinois)(a, b, fa, fb, label)
+    q, g_all, _ = jax.vmap(lambda xx: _labels_at(st, tip, xx))(x)
+    qa = q[jnp.arange(MAX_ROOTS), label]
+    ok = used & (g_all[jnp.arange(MAX_ROOTS), label] >= 0)
+    psi = jax.vmap(lambda z: fj.arm_angle(robot, st.geo, dec, tip, z))(qa)
+    ok = ok & (jnp.abs(angle_difference(psi - psi_k)) < 1e-9)
+    return qa, label, ok
+
+
+@partial(jax.jit, static_argnames=("dec", "limited"))
+def roots_chunk(robot: Robot, tips: jax.Array, arm_angles: jax.Array, *, dec, limited: bool):
+    """tips (T, 3) x arm_angles (K,) -> (q_active (T, K, R, 4), label (T, K, R), ok (T, K, R)):
+    every label's configurations at each arm angle (R = MAX_ROOTS slots)."""
+    st = setup(robot, dec, limited)
+
+    def per_tip(tip):
+        curves = tip_curves(robot, dec, st, tip)
+        return jax.vmap(lambda p: _roots_one(robot, dec, st, tip, curves, p))(arm_angles)
+
+    return jax.vmap(per_tip)(tips)
+
+
+@jax.jit
+def measure_flat(robot: Robot, q_active: jax.Array, ok: jax.Array) -> Measured:
+    """:func:`measure_configurations` of a flat batch (L, 4), jitted: the maps' measure call."""
+    return measure_configurations(robot, q_active, ok)
+
+
+def grid_measure(robot: Robot, dec, tips, arm_angles, limited: bool = False, objective=None):
+    """The best configuration per (tip, arm angle) over every label: tips (T, 3) m, arm_angles
+    (K,) rad -> (measure (T, K, m), omega (T, K, m), valid (T, K), branch (T, K) label, -1 where
+    none, q (T, K, N)), NumPy. The roots come from :func:`roots_chunk`; only the configurations
+    found are measured (compacted on the host, in batches of a power of two)."""
+    tips = jnp.asarray(tips, robot.dtype)
+    psi = jnp.asarray(arm_angles, robot.dtype)
+    qa, label, ok = (np.asarray(a) for a in roots_chunk(robot, tips, psi, dec=dec, limited=limited))
+    T, K, R = ok.shape
+    m, N = robot.num_passive, robot.num_joints
+    flat = np.flatnonzero(ok)
+    L = max(1, 1 << max(0, (flat.size - 1).bit_length()))
+    q_in = np.zeros((L, 4), robot.dtype)
+    q_in[: flat.size] = qa.reshape(-1, 4)[flat]
+    good = np.zeros(L, bool)
+    good[: flat.size] = True
+    res = measure_flat(robot, jnp.asarray(q_in), jnp.asarray(good))
+    w_all = np.full((T * K * R, m), np.nan)
+    om_all = np.full((T * K * R, m), np.nan)
+    q_all = np.full((T * K * R, N), np.nan)
+    w_all[flat] = np.asarray(res.measure)[: flat.size]
+    om_all[flat] = np.asarray(res.omega)[: flat.size]
+    q_all[flat] = np.asarray(res.q)[: flat.size]
+    w_all = w_all.reshape(T, K, R, m)
+    primary = np.where(np.isnan(w_all[..., 0]), -np.inf, w_all[..., 0])
+    if objective is not None:
+        primary = np.asarray(objective.primary(jnp.asarray(w_all)))
+        primary = np.where(np.isnan(primary), -np.inf, primary)
+    best = np.argmax(primary, axis=2)
+    take = lambda a: np.take_along_axis(a, best[:, :, None, None], 2)[:, :, 0]
+    valid = np.take_along_axis(primary, best[:, :, None], 2)[:, :, 0] > -np.inf
+    branch = np.where(valid, np.take_along_axis(label, best[:, :, None], 2)[:, :, 0], -1)
+    return (
+        take(w_all),
+        take(om_all.reshape(T, K, R, m)),
+        valid,
+        branch,
+        take(q_all.reshape(T, K, R, N)),
+    )
