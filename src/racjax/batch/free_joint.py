@@ -43,7 +43,8 @@ from ..ik import free_joint as fj
 from ..ik.arm_angle import angle_difference, wrap_arm_angle
 from ..ik.general import with_active
 from ..model.robot import Robot
-from ..rac.objectives import Objective, select
+from ..rac.objectives import Objective, select, ties
+from .chunks import pad_rows
 from .general import measure_solution
 
 TWO_PI = 2.0 * np.pi
@@ -59,6 +60,11 @@ REFINE_STEPS = 20
 ROOT_STEPS = 30
 #: roots kept per (tip, arm angle) over the four labels
 MAX_ROOTS = 8
+#: local maxima (minima) of the sampled curves refined per tip, the highest (lowest) first: a
+#: sharp peak near a fold can sit between samples well below it (TIAGo), so more than the
+#: few true extrema
+NUM_PEAKS = 8
+NUM_TROUGHS = 4
 _GOLDEN = 0.3819660112501051
 
 
@@ -392,8 +398,8 @@ def best_chunk(
     dec: fj.Decomposition,
     limited: bool,
     objective: Objective,
-    num_peaks: int = 4,
-    num_troughs: int = 4,
+    num_peaks: int = NUM_PEAKS,
+    num_troughs: int = NUM_TROUGHS,
 ) -> dict:
     """tips (B, 3) m -> per tip the best, the second peak and the worst configuration on the
     labels' curves: a dict of device arrays with leading axis B: ``best``, ``second``,
@@ -554,3 +560,81 @@ def grid_measure(robot: Robot, dec, tips, arm_angles, limited: bool = False, obj
         branch,
         take(q_all.reshape(T, K, R, N)),
     )
+
+
+def within_limits_mod_2pi(robot: Robot, dec: fj.Decomposition, lower, upper, q) -> np.ndarray:
+    """(T,) bool: the active joints of configurations q (T, N) inside [lower, upper] (N,),
+    a revolute joint's angle modulo 2 pi (NumPy; NaN rows are False)."""
+    idx = list(dec.active)
+    qa = np.asarray(q)[:, idx]
+    lo, hi = np.asarray(lower)[idx], np.asarray(upper)[idx]
+    cands = qa[..., None] + TWO_PI * np.array([0.0, -1.0, 1.0])
+    inside = (cands >= lo[:, None]) & (cands <= hi[:, None])
+    return np.all(np.any(inside, axis=-1), axis=-1)
+
+
+def best_arm_angles(
+    robot: Robot,
+    dec: fj.Decomposition,
+    tips: np.ndarray,
+    *,
+    limited: bool,
+    objective: Objective,
+    tie_tol: float,
+    chunk: int,
+    num_peaks: int = NUM_PEAKS,
+    num_troughs: int = NUM_TROUGHS,
+    on_chunk=None,
+) -> dict:
+    """Per-tip best, second and worst of tips (T, 3) m on the free-joint route: a dict of NumPy
+    arrays named as the fields of :class:`racjax.redundancy.resolver.ArmAngleResult` (without
+    the ``best_feasible_*`` and ``best_within_limits`` fields). ``limited``: the free joint's
+    range and the other joints' arcs cut by ``robot.lower``/``robot.upper``. Chunks of
+    ``chunk`` tips (the last padded), one in flight while the previous is copied back;
+    ``on_chunk(n)`` after each."""
+    T = tips.shape[0]
+    chunk = max(1, min(chunk, 1 << max(0, (T - 1).bit_length())))
+    options = {
+        "dec": dec, "limited": limited, "objective": objective, "num_peaks": num_peaks,
+        "num_troughs": num_troughs,
+    }  # fmt: skip
+    call = lambda block: best_chunk(robot, jnp.asarray(pad_rows(block, chunk)), **options)
+    parts = []
+    starts = list(range(0, max(T, 1), chunk))
+    ahead = call(tips[:chunk] if T else np.zeros((1, 3), robot.dtype))
+    for k, s0 in enumerate(starts):
+        nxt = call(tips[starts[k + 1] : starts[k + 1] + chunk]) if k + 1 < len(starts) else None
+        n = min(chunk, T - s0) if T else 0
+        parts.append(jax.tree.map(lambda a, n=n: np.asarray(a)[:n], ahead))
+        if on_chunk is not None:
+            on_chunk(n)
+        ahead = nxt
+    out = jax.tree.map(lambda *a: np.concatenate(a), *parts)
+    nan = np.nan
+    best_ok, second_ok, worst_ok = out["best_ok"], out["second_ok"], out["worst_ok"]
+    b, s, w = out["best"], out["second"], out["worst"]
+    primary = lambda m: np.asarray(objective.primary(jnp.asarray(m)))
+    col = lambda ok: ok[:, None]
+    fields = {
+        "arm_angle": np.where(best_ok, b.psi, nan),
+        "mode_measure": np.where(col(best_ok), b.measure, nan),
+        "natural_frequency": np.where(col(best_ok), b.omega, nan),
+        "q": np.where(col(best_ok), b.q, nan),
+        "valid": best_ok,
+        "converged": best_ok & out["converged"],
+        "iterations": np.full(T, REFINE_STEPS, np.int32),
+        "second_arm_angle": np.where(second_ok, s.psi, nan),
+        "second_mode_measure": np.where(col(second_ok), s.measure, nan),
+        "second_valid": second_ok,
+        "worst_arm_angle": np.where(worst_ok, w.psi, nan),
+        "worst_measure": np.where(worst_ok, primary(w.measure), nan),
+        "branch": np.where(best_ok, out["best_label"], -1).astype(np.int32),
+        "overflow": out["overflow"],
+    }
+    fields["measure"] = primary(fields["mode_measure"])
+    fields["second_measure"] = primary(fields["second_mode_measure"])
+    fields["ambiguous"] = second_ok & np.asarray(
+        ties(objective, jnp.asarray(fields["mode_measure"]),
+             jnp.asarray(fields["second_mode_measure"]), tie_tol)
+    )  # fmt: skip
+    return fields

@@ -221,9 +221,8 @@ def solve(geo: Geometry, tip: jax.Array, q_free: jax.Array) -> Solutions:
     base = jnp.arctan2(B, A)
     cos_spread = C / rho
     inside = jnp.abs(cos_spread) < 1.0
-    spread = jnp.where(
-        inside, jnp.arccos(jnp.where(inside, cos_spread, 0.0)), jnp.where(cos_spread > 0, 0.0, jnp.pi)
-    )
+    at_fold = jnp.where(cos_spread > 0, 0.0, jnp.pi)
+    spread = jnp.where(inside, jnp.arccos(jnp.where(inside, cos_spread, 0.0)), at_fold)
     v = p - c0
     wa, wb = axes[1], axes[2]
     ab = wa @ wb

@@ -48,9 +48,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..batch import fast_kernel as fk
+from ..batch import free_joint as fjr
 from ..batch import general as gen
 from ..batch.chunks import pad_rows
 from ..batch.grid import evaluate, resolve_method
+from ..ik import free_joint as fj
 from ..ik.arm_angle import angle_difference, arm_angle_ik, other_branch, wrap_arm_angle
 from ..model.limits import JointLimits, limit_margin, resolve_limits
 from ..model.robot import Robot
@@ -593,7 +595,13 @@ def best_arm_angle(
         raise ValueError(f"fast_iter and max_iter must be >= 0, got {fast_iter}, {max_iter}")
     objective = as_objective(objective)
     lim = resolve_limits(robot, limits)
-    route = method if method == "general-in-limits" else resolve_method(robot, method)
+    internal = ("general-in-limits", "general-multistart")
+    route = method if method in internal else resolve_method(robot, method)
+    if route == "general":
+        dec = fj.find_decomposition(robot)
+        if not isinstance(dec, str):
+            return _free_joint_route(robot, dec, tips, lim, objective, locals())
+    route = "general" if route == "general-multistart" else route
     if route == "general" and lim is not None:
         return _general_with_limits(robot, tips, lim, locals())
     tips = np.asarray(tips, dtype=robot.dtype)
@@ -660,6 +668,44 @@ def best_arm_angle(
     return ArmAngleResult(**{name: fields[name] for name in ArmAngleResult._fields})
 
 
+def _free_joint_route(
+    robot: Robot, dec: fj.Decomposition, tips, lim: JointLimits | None, objective, args: dict
+) -> ArmAngleResult:
+    """best_arm_angle on the free-joint route (:mod:`racjax.batch.free_joint`): the extrema of
+    each branch label's own curve over a full turn of the free joint; with limits a second
+    search over the free joint's limited range, the other joints' arcs cut at their limits,
+    gives the best feasible configuration."""
+    tips = np.asarray(tips, dtype=robot.dtype)
+    if tips.ndim != 2 or tips.shape[-1] != 3:
+        raise ValueError(f"tips must have shape (T, 3), got {tips.shape}")
+    T = tips.shape[0]
+    runs = 1 if lim is None else 2
+    bar = Progress(T * runs, "best_arm_angle", "tips", enabled=bool(args["progress"]))
+    options = {
+        "objective": objective,
+        "tie_tol": float(args["tie_tol"]),
+        "chunk": int(args["chunk"]),
+        "num_peaks": max(fjr.NUM_PEAKS, int(args["num_peaks"])),
+        "num_troughs": max(fjr.NUM_TROUGHS, int(args["num_troughs"])),
+        "on_chunk": bar.update,
+    }
+    free = fjr.best_arm_angles(robot, dec, tips, limited=False, **options)
+    if lim is None:
+        bar.close()
+        free["best_within_limits"] = np.ones(T, bool)
+        for name in ("arm_angle", "measure", "q", "valid"):
+            free["best_feasible_" + name] = free[name]
+        return ArmAngleResult(**{name: free[name] for name in ArmAngleResult._fields})
+    bounded_robot = robot.replace(lower=lim.lower, upper=lim.upper)
+    bounded = fjr.best_arm_angles(bounded_robot, dec, tips, limited=True, **options)
+    bar.close()
+    inside = fjr.within_limits_mod_2pi(robot, dec, lim.lower, lim.upper, free["q"])
+    free["best_within_limits"] = free["valid"] & inside
+    for name in ("arm_angle", "measure", "q", "valid"):
+        free["best_feasible_" + name] = bounded[name]
+    return ArmAngleResult(**{name: free[name] for name in ArmAngleResult._fields})
+
+
 def _general_with_limits(robot: Robot, tips, lim: JointLimits, args: dict) -> ArmAngleResult:
     """best_arm_angle on the general route with joint limits: the unlimited search for the
     best, second and worst, and a search restricted to the branches inside the limits for the
@@ -671,7 +717,7 @@ def _general_with_limits(robot: Robot, tips, lim: JointLimits, args: dict) -> Ar
             "fast_iter", "max_iter", "num_boundaries", "chunk", "progress",
         )
     }  # fmt: skip
-    free = best_arm_angle(robot, tips, limits=None, method="general", **options)
+    free = best_arm_angle(robot, tips, limits=None, method="general-multistart", **options)
     bounded_robot = robot.replace(lower=lim.lower, upper=lim.upper)
     bounded = best_arm_angle(
         bounded_robot, tips, limits=None, method="general-in-limits", **options
