@@ -22,7 +22,7 @@ label's sequence, interior peaks and arc ends alike, and refines the ``num_peaks
 (:func:`_refine`, ``REFINE_STEPS`` steps, the best point kept): best, second peak and worst per
 tip, with the label as ``branch``. :func:`solve_at_arm_angles` finds, on every label's curve,
 the free-joint angles where psi(x) equals given arm angles (brackets from the sequence,
-regula falsi through the closed-form IK) for maps.
+bracketed Newton through the closed-form IK) for maps.
 
 The measure of a configuration is computed in one place, :func:`measure_configurations`
 (``modal_analysis`` + ``measure_from_factors`` through
@@ -56,10 +56,10 @@ END_BISECTIONS = 40
 MAX_ENDS = 24
 #: safeguarded parabolic steps per refined extremum
 REFINE_STEPS = 20
-#: regula-falsi (Illinois) steps per arm-angle root of :func:`solve_at_arm_angles`
-ROOT_STEPS = 30
-#: roots kept per (tip, arm angle) over the four labels
-MAX_ROOTS = 8
+#: bracketed Newton steps per arm-angle root of :func:`solve_at_arm_angles`
+ROOT_STEPS = 16
+#: a root's arm angle is accepted within this, rad
+ROOT_TOL = 1e-9
 #: local maxima (minima) of the sampled curves refined per tip, the highest (lowest) first: a
 #: sharp peak near a fold can sit between samples well below it (TIAGo), so more than the
 #: few true extrema
@@ -153,6 +153,13 @@ def _labels_at(st: Setup, tip: jax.Array, x: jax.Array):
     return q, jnp.minimum(sol.margin, lim), sol.margin <= lim
 
 
+def _label_at(st: Setup, tip: jax.Array, x: jax.Array, label: jax.Array):
+    """One label () int at free-joint angle x (): (q (4,), margin ()) of :func:`_labels_at`."""
+    q, disc = fj.solve_label(st.geo, tip, x, label)
+    lim, q = _limit_fit(st, q)
+    return q.at[0].set(x), jnp.minimum(disc, lim)
+
+
 def tip_curves(robot: Robot, dec: fj.Decomposition, st: Setup, tip: jax.Array) -> Curves:
     """The :class:`Curves` of one tip (3,) m (module docstring, steps 1-3).
 
@@ -193,10 +200,12 @@ def tip_curves(robot: Robot, dec: fj.Decomposition, st: Setup, tip: jax.Array) -
     def bisect(_, ab):
         lo, hi = ab
         mid = 0.5 * (lo + hi)
-        gm, dgm = jax.vmap(lambda m, lb: jax.jvp(margin_of, (m,), (jnp.ones_like(m),)))(mid, label)
-        lb = jnp.arange(MAX_ENDS), label
+        one = lambda m, lb: jax.jvp(
+            lambda y: _label_at(st, tip, y, lb)[1], (m,), (jnp.ones_like(m),)
+        )
+        gm, dgm = jax.vmap(one)(mid, label)
         # an end: keep the sign change; a hump: keep the derivative's sign change
-        move_lo = jnp.where(is_end, (gm[lb] >= 0) == inside_lo, dgm[lb] > 0)
+        move_lo = jnp.where(is_end, (gm >= 0) == inside_lo, dgm > 0)
         return jnp.where(move_lo, mid, lo), jnp.where(move_lo, hi, mid)
 
     lo, hi = jax.lax.fori_loop(0, END_BISECTIONS, bisect, (a, a + h))
@@ -352,8 +361,8 @@ def curve_extrema(robot, dec, st, tip, primary, num_peaks: int, num_troughs: int
     a, b, c, fa, fb, fc, label, sign, fold = (jnp.concatenate(z) for z in zip(*parts, strict=True))
 
     def value(x, lb, sg):
-        q, g, _ = _labels_at(st, tip, x)
-        m = measure_configurations(robot, q[lb], g[lb] >= 0)
+        q, g = _label_at(st, tip, x, lb)
+        m = measure_configurations(robot, q, g >= 0)
         return jnp.where(m.valid, sg * primary(m.measure), -jnp.inf)
 
     def one(a, b, c, fa, fb, fc, lb, sg):
@@ -377,9 +386,8 @@ class Configuration(NamedTuple):
 
 def configuration_at(robot, dec, st, tip, x, label) -> Configuration:
     """The label's configuration at free-joint angle x () rad, its arm angle and measure."""
-    q, g, _ = _labels_at(st, tip, x)
-    qa = q[label]
-    m = measure_configurations(robot, qa, g[label] >= 0)
+    qa, g = _label_at(st, tip, x, label)
+    m = measure_configurations(robot, qa, g >= 0)
     psi = wrap_arm_angle(fj.arm_angle(robot, st.geo, dec, tip, qa))
     nan = jnp.asarray(jnp.nan, robot.dtype)
     full = jnp.where(m.valid, with_active(robot, qa), nan)
@@ -449,70 +457,60 @@ def best_chunk(
 # maps: the configurations at given arm angles
 
 
-def _roots_one(robot, dec, st, tip, curves: Curves, psi_k: jax.Array):
-    """Up to MAX_ROOTS (label, x) where a label's psi(x) = psi_k (), by regula falsi in the
-    brackets of consecutive existing points of the label's sequence."""
-    d = angle_difference(curves.psi - psi_k)  # (4, 2S)
-    _, right, _, xn = neighbours(curves)
-    rows = jnp.arange(4)[:, None]
-    dn, okn = d[rows, right], curves.ok[rows, right]
-    # a sign change that is not the jump of the wrapped difference at +-pi
-    change = curves.ok & okn & (jnp.sign(d) != jnp.sign(dn)) & (jnp.abs(d - dn) < jnp.pi)
-    change = change | (curves.ok & (d == 0))
-    S2 = d.shape[1]
-    flat = change.reshape(-1)
-    top = jnp.argsort(~flat, stable=True)[:MAX_ROOTS]
-    used = flat[top]
-    label, k = top // S2, top % S2
-    a, b = curves.x[label, k], xn[label, k]
-    fa, fb = d[label, k], dn[label, k]
+@partial(jax.jit, static_argnames=("dec", "limited"))
+def curves_chunk(robot: Robot, tips: jax.Array, *, dec, limited: bool):
+    """tips (T, 3) -> (x, psi, ok), each (T, 4, 2S), and the right neighbours' (x, psi, ok):
+    the labels' point sequences (:func:`tip_curves`) as the maps' root search needs them."""
+    st = setup(robot, dec, limited)
 
-    def g(x, lb):
-        q, _, _ = _labels_at(st, tip, x)
-        return angle_difference(fj.arm_angle(robot, st.geo, dec, tip, q[lb]) - psi_k)
+    def one(tip):
+        c = tip_curves(robot, dec, st, tip)
+        _, right, _, xr = neighbours(c)
+        rows = jnp.arange(4)[:, None]
+        return c.x, c.psi, c.ok, xr, c.psi[rows, right], c.ok[rows, right]
 
-    def illinois(a, b, fa, fb, lb):
-        def step(_, s):
-            a, b, fa, fb, side = s
-            den = fb - fa
-            x = jnp.where(den != 0, (a * fb - b * fa) / jnp.where(den != 0, den, 1.0), a)
-            x = jnp.clip(x, jnp.minimum(a, b), jnp.maximum(a, b))
-            fx = g(x, lb)
-            same_a = jnp.sign(fx) == jnp.sign(fa)
-            # Illinois: halve the retained end's value when it is retained twice
-            na, nfa = (
-                jnp.where(same_a, x, a),
-                jnp.where(same_a, fx, jnp.where(side == 1, fa / 2, fa)),
-            )
-            nb, nfb = (
-                jnp.where(same_a, b, x),
-                jnp.where(same_a, jnp.where(side == -1, fb / 2, fb), fx),
-            )
-            return na, nb, nfa, nfb, jnp.where(same_a, -1, 1)
+    return jax.vmap(one)(tips)
 
-        a, b, fa, fb, _ = jax.lax.fori_loop(0, ROOT_STEPS, step, (a, b, fa, fb, 0))
-        return jnp.where(jnp.abs(fa) <= jnp.abs(fb), a, b)
 
-    x = jax.vmap(illinois)(a, b, fa, fb, label)
-    q, g_all, _ = jax.vmap(lambda xx: _labels_at(st, tip, xx))(x)
-    qa = q[jnp.arange(MAX_ROOTS), label]
-    ok = used & (g_all[jnp.arange(MAX_ROOTS), label] >= 0)
-    psi = jax.vmap(lambda z: fj.arm_angle(robot, st.geo, dec, tip, z))(qa)
-    ok = ok & (jnp.abs(angle_difference(psi - psi_k)) < 1e-9)
-    return qa, label, ok
+def _root(robot, dec, st, tip, psi_k, label, a, b, fa, fb):
+    """The free-joint angle in [a, b] (rad) where the label's arm angle equals psi_k () rad,
+    from the signed differences fa, fb (opposite signs) at the ends: bracketed Newton steps
+    (the derivative by ``jax.jvp`` through the closed-form IK), a false-position step where
+    Newton leaves the bracket (the end kept has its value halved). Returns (q (4,), ok ())."""
+
+    def g(x):
+        q, _ = _label_at(st, tip, x, label)
+        return angle_difference(fj.arm_angle(robot, st.geo, dec, tip, q) - psi_k)
+
+    def step(_, s):
+        a, b, ga, gb, x, best, g_best = s
+        gx, dg = jax.jvp(g, (x,), (jnp.ones_like(x),))
+        closer = jnp.abs(gx) < g_best
+        best, g_best = jnp.where(closer, x, best), jnp.where(closer, jnp.abs(gx), g_best)
+        same = jnp.sign(gx) == jnp.sign(ga)
+        a, ga, b, gb = (
+            jnp.where(same, x, a), jnp.where(same, gx, 0.5 * ga),
+            jnp.where(same, b, x), jnp.where(same, 0.5 * gb, gx),
+        )  # fmt: skip
+        xn = x - gx / jnp.where(dg != 0, dg, 1.0)
+        inside = (dg != 0) & ((xn - jnp.minimum(a, b)) * (jnp.maximum(a, b) - xn) > 0)
+        den = jnp.where(gb != ga, gb - ga, 1.0)
+        falsi = jnp.where(gb != ga, (a * gb - b * ga) / den, 0.5 * (a + b))
+        return a, b, ga, gb, jnp.where(inside & jnp.isfinite(xn), xn, falsi), best, g_best
+
+    start = (a, b, fa, fb, 0.5 * (a + b), a, jnp.abs(fa))
+    x = jax.lax.fori_loop(0, ROOT_STEPS, step, start)[5]
+    q, margin = _label_at(st, tip, x, label)
+    psi = fj.arm_angle(robot, st.geo, dec, tip, q)
+    return q, (margin >= 0) & (jnp.abs(angle_difference(psi - psi_k)) < ROOT_TOL)
 
 
 @partial(jax.jit, static_argnames=("dec", "limited"))
-def roots_chunk(robot: Robot, tips: jax.Array, arm_angles: jax.Array, *, dec, limited: bool):
-    """tips (T, 3) x arm_angles (K,) -> (q_active (T, K, R, 4), label (T, K, R), ok (T, K, R)):
-    every label's configurations at each arm angle (R = MAX_ROOTS slots)."""
+def roots_flat(robot: Robot, tips, psi, label, a, b, fa, fb, *, dec, limited: bool):
+    """:func:`_root` of a flat batch (L,) of brackets (tips (L, 3)): (q (L, 4), ok (L,))."""
     st = setup(robot, dec, limited)
-
-    def per_tip(tip):
-        curves = tip_curves(robot, dec, st, tip)
-        return jax.vmap(lambda p: _roots_one(robot, dec, st, tip, curves, p))(arm_angles)
-
-    return jax.vmap(per_tip)(tips)
+    one = lambda *z: _root(robot, dec, st, *z)
+    return jax.vmap(one)(tips, psi, label, a, b, fa, fb)
 
 
 @jax.jit
@@ -521,44 +519,83 @@ def measure_flat(robot: Robot, q_active: jax.Array, ok: jax.Array) -> Measured:
     return measure_configurations(robot, q_active, ok)
 
 
+def _bucket(n: int) -> int:
+    """Padded size of a flat batch of n: a power of two (few compilations), at least 256."""
+    return max(256, 1 << max(0, (n - 1).bit_length()))
+
+
+def _padded(a: np.ndarray, n: int) -> jax.Array:
+    out = np.zeros((n,) + a.shape[1:], a.dtype)
+    out[: a.shape[0]] = a
+    if a.shape[0]:
+        out[a.shape[0] :] = a[0]
+    return jnp.asarray(out)
+
+
 def grid_measure(robot: Robot, dec, tips, arm_angles, limited: bool = False, objective=None):
-    """The best configuration per (tip, arm angle) over every label: tips (T, 3) m, arm_angles
-    (K,) rad -> (measure (T, K, m), omega (T, K, m), valid (T, K), branch (T, K) label, -1 where
-    none, q (T, K, N)), NumPy. The roots come from :func:`roots_chunk`; only the configurations
-    found are measured (compacted on the host, in batches of a power of two)."""
-    tips = jnp.asarray(tips, robot.dtype)
-    psi = jnp.asarray(arm_angles, robot.dtype)
-    qa, label, ok = (np.asarray(a) for a in roots_chunk(robot, tips, psi, dec=dec, limited=limited))
-    T, K, R = ok.shape
+    """The best configuration per (tip, arm angle) over every label's curve: tips (T, 3) m,
+    arm_angles (K,) rad -> (measure (T, K, m), omega (T, K, m), valid (T, K), branch (T, K)
+    label, -1 where none, q (T, K, N)), NumPy.
+
+    The labels' point sequences come from :func:`curves_chunk`; the brackets (consecutive
+    existing points of a label between which the wrapped arm-angle difference changes sign,
+    not by its jump at +-pi) are collected on the host, solved flat (:func:`roots_flat`), and
+    only the configurations found are measured (:func:`measure_flat`); the best per (tip,
+    arm angle) by the objective's primary measure (default: mode 0)."""
+    tips = np.asarray(tips, robot.dtype)
+    psi_k = np.asarray(arm_angles, robot.dtype).reshape(-1)
+    T, K = tips.shape[0], psi_k.shape[0]
     m, N = robot.num_passive, robot.num_joints
-    flat = np.flatnonzero(ok)
-    L = max(1, 1 << max(0, (flat.size - 1).bit_length()))
-    q_in = np.zeros((L, 4), robot.dtype)
-    q_in[: flat.size] = qa.reshape(-1, 4)[flat]
-    good = np.zeros(L, bool)
-    good[: flat.size] = True
-    res = measure_flat(robot, jnp.asarray(q_in), jnp.asarray(good))
-    w_all = np.full((T * K * R, m), np.nan)
-    om_all = np.full((T * K * R, m), np.nan)
-    q_all = np.full((T * K * R, N), np.nan)
-    w_all[flat] = np.asarray(res.measure)[: flat.size]
-    om_all[flat] = np.asarray(res.omega)[: flat.size]
-    q_all[flat] = np.asarray(res.q)[: flat.size]
-    w_all = w_all.reshape(T, K, R, m)
-    primary = np.where(np.isnan(w_all[..., 0]), -np.inf, w_all[..., 0])
-    if objective is not None:
-        primary = np.asarray(objective.primary(jnp.asarray(w_all)))
-        primary = np.where(np.isnan(primary), -np.inf, primary)
-    best = np.argmax(primary, axis=2)
-    take = lambda a: np.take_along_axis(a, best[:, :, None, None], 2)[:, :, 0]
-    valid = np.take_along_axis(primary, best[:, :, None], 2)[:, :, 0] > -np.inf
-    branch = np.where(valid, np.take_along_axis(label, best[:, :, None], 2)[:, :, 0], -1)
+    x, psi, ok, xr, psir, okr = (
+        np.asarray(z) for z in curves_chunk(robot, jnp.asarray(tips), dec=dec, limited=limited)
+    )
+    pair = ok & okr  # (T, 4, 2S)
+    t_i, l_i, p_i = np.nonzero(pair)
+    d0 = np.angle(np.exp(1j * (psi[t_i, l_i, p_i][:, None] - psi_k[None, :])))  # (P, K)
+    d1 = np.angle(np.exp(1j * (psir[t_i, l_i, p_i][:, None] - psi_k[None, :])))
+    change = ((np.sign(d0) != np.sign(d1)) & (np.abs(d0 - d1) < np.pi)) | (d0 == 0)
+    r_i, k_i = np.nonzero(change)
+    tt, ll, pp = t_i[r_i], l_i[r_i], p_i[r_i]
+    L = tt.size
+    n = _bucket(L)
+    q, good = roots_flat(
+        robot,
+        _padded(tips[tt], n),
+        _padded(psi_k[k_i], n),
+        _padded(ll.astype(np.int32), n),
+        _padded(x[tt, ll, pp], n),
+        _padded(xr[tt, ll, pp], n),
+        _padded(d0[r_i, k_i], n),
+        _padded(d1[r_i, k_i], n),
+        dec=dec,
+        limited=limited,
+    )
+    res = measure_flat(robot, q, good.at[L:].set(False))
+    w = np.asarray(res.measure)[:L]
+    primary = w[:, 0] if objective is None else np.asarray(objective.primary(jnp.asarray(w)))
+    primary = np.where(np.isnan(primary), -np.inf, primary)
+    # the best per (tip, angle): sort by value, keep the last per cell
+    cell = tt * K + k_i
+    order = np.lexsort((primary, cell))
+    last = np.ones(L, bool)
+    last[:-1] = cell[order][1:] != cell[order][:-1]
+    pick = order[last]
+    pick = pick[primary[pick] > -np.inf]
+    out_w = np.full((T * K, m), np.nan)
+    out_om = np.full((T * K, m), np.nan)
+    out_q = np.full((T * K, N), np.nan)
+    branch = np.full(T * K, -1, np.int32)
+    out_w[cell[pick]] = w[pick]
+    out_om[cell[pick]] = np.asarray(res.omega)[:L][pick]
+    out_q[cell[pick]] = np.asarray(res.q)[:L][pick]
+    branch[cell[pick]] = ll[pick]
+    valid = branch >= 0
     return (
-        take(w_all),
-        take(om_all.reshape(T, K, R, m)),
-        valid,
-        branch,
-        take(q_all.reshape(T, K, R, N)),
+        out_w.reshape(T, K, m),
+        out_om.reshape(T, K, m),
+        valid.reshape(T, K),
+        branch.reshape(T, K),
+        out_q.reshape(T, K, N),
     )
 
 

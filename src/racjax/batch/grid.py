@@ -14,7 +14,10 @@ grid. Two interchangeable routes (``method=``):
 
 * ``"general"``: :mod:`racjax.batch.general`, a numerical arm-angle IK (Newton steps, every IK
   branch, the best one) for any chain with four active joints, e.g. arms whose shoulder axes
-  do not intersect; the measure is that of the best branch at each (tip, psi).
+  do not intersect; the measure is that of the best branch at each (tip, psi). Where the arm
+  has a closed-form free-joint decomposition (:mod:`racjax.ik.free_joint`) the branches come
+  from :mod:`racjax.batch.free_joint` (every configuration at the arm angle on every branch's
+  curve), otherwise from the multi-start tables of :mod:`racjax.batch.general`.
 
 ``"auto"`` (default) takes the general route for robots without a spherical shoulder (no
 ``robot.arm_joints``) and otherwise the fast route whenever
@@ -36,12 +39,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..ik.arm_angle import arm_angle_ik
+from ..ik.free_joint import find_decomposition
 from ..model.robot import Robot
 from ..model.structure import find_general_arm
 from ..rac.measure import measure_from_factors
 from ..rac.modal import modal_analysis
 from .chunks import pad_rows
 from .fast_kernel import fast_chunk_jit, fast_path_reason
+from .free_joint import grid_measure as free_joint_grid
 from .general import grid_chunk as general_chunk
 
 #: evaluations (tips x arm angles) per jitted call when ``chunk`` is not given: large enough to
@@ -147,6 +152,8 @@ def measure_chunks(
     if route == "fast":
         cos_psi, sin_psi = jnp.asarray(np.cos(psi), dtype), jnp.asarray(np.sin(psi), dtype)
         call = lambda block: fast_chunk_jit(robot, block, cos_psi, sin_psi)
+    elif route == "general" and not isinstance(dec := find_decomposition(robot), str):
+        call = lambda block: free_joint_grid(robot, dec, block, psi)[:3]
     elif route == "general":
         psi_j = jnp.asarray(psi, dtype)
         call = lambda block: tuple(general_chunk(robot, block, psi_j))[:3]

@@ -203,9 +203,14 @@ class Solutions(NamedTuple):
     margin: jax.Array
 
 
-def solve(geo: Geometry, tip: jax.Array, q_free: jax.Array) -> Solutions:
-    """Every solution of the position IK ``tip(q) = tip`` (3,) m with the free joint at q_free
-    () rad: :class:`Solutions` (module docstring)."""
+def solve_label(
+    geo: Geometry, tip: jax.Array, q_free: jax.Array, label: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """The solution of one branch label () int (traceable) at the free joint's q_free () rad:
+    (q (4,) rad wrapped into (-pi, pi], margin () m^2, >= 0 where the label exists), the
+    label's row of :func:`solve`."""
+    elbow_sign = 1.0 - 2.0 * (label // 2)
+    shoulder_sign = 1.0 - 2.0 * (label % 2)
     points, axes, c0 = geo.points, geo.axes, geo.centre
     p = _rotate(points[0], axes[0], -q_free, tip)
     # subproblem 3: |X_c(q_c) tip_home - c0| = |p - c0|
@@ -218,36 +223,33 @@ def solve(geo: Geometry, tip: jax.Array, q_free: jax.Array) -> Solutions:
     C = 0.5 * ((ht - hc) ** 2 + tp @ tp + cp @ cp - delta2)
     rho = jnp.sqrt(A * A + B * B)
     elbow_margin = rho - jnp.abs(C)
-    base = jnp.arctan2(B, A)
     cos_spread = C / rho
     inside = jnp.abs(cos_spread) < 1.0
     at_fold = jnp.where(cos_spread > 0, 0.0, jnp.pi)
     spread = jnp.where(inside, jnp.arccos(jnp.where(inside, cos_spread, 0.0)), at_fold)
+    q_c = jnp.arctan2(B, A) + elbow_sign * spread
+    # subproblem 2: X_b(q_b) u = z = X_a(-q_a) v
     v = p - c0
     wa, wb = axes[1], axes[2]
     ab = wa @ wb
     cross = jnp.cross(wa, wb)
     cross2 = cross @ cross
-    qs, margins = [], []
-    for q_c in (base + spread, base - spread):
-        x = _rotate(pc, wc, q_c, geo.tip)
-        u = x - c0
-        # subproblem 2: X_b(q_b) u = z = X_a(-q_a) v
-        alpha = (ab * (wb @ u) - wa @ v) / (ab * ab - 1.0)
-        beta = (ab * (wa @ v) - wb @ u) / (ab * ab - 1.0)
-        r2 = 0.5 * (u @ u + v @ v)  # equal at a solution; the mean is symmetric in the two
-        g2 = (r2 - alpha * alpha - beta * beta - 2.0 * alpha * beta * ab) / cross2
-        # (a zero derivative, not NaN, where the branch does not exist: the margin's jvp)
-        gamma = jnp.where(g2 > 0, jnp.sqrt(jnp.where(g2 > 0, g2, 1.0)), 0.0)
-        for sign in (1.0, -1.0):
-            z = alpha * wa + beta * wb + sign * gamma * cross
-            q_b = _rotation_angle(wb, u, z)
-            q_a = _rotation_angle(wa, z, v)
-            qs.append(jnp.stack([q_free, q_a, q_b, q_c]))
-            margins.append(jnp.minimum(elbow_margin, g2 * cross2))
-    q = jnp.stack(qs)
-    q = jnp.arctan2(jnp.sin(q), jnp.cos(q))
-    margin = jnp.stack(margins)
+    u = _rotate(pc, wc, q_c, geo.tip) - c0
+    alpha = (ab * (wb @ u) - wa @ v) / (ab * ab - 1.0)
+    beta = (ab * (wa @ v) - wb @ u) / (ab * ab - 1.0)
+    r2 = 0.5 * (u @ u + v @ v)  # equal at a solution; the mean is symmetric in the two
+    g2 = (r2 - alpha * alpha - beta * beta - 2.0 * alpha * beta * ab) / cross2
+    # (a zero derivative, not NaN, where the branch does not exist: the margin's jvp)
+    gamma = jnp.where(g2 > 0, jnp.sqrt(jnp.where(g2 > 0, g2, 1.0)), 0.0)
+    z = alpha * wa + beta * wb + shoulder_sign * gamma * cross
+    q = jnp.stack([q_free, _rotation_angle(wa, z, v), _rotation_angle(wb, u, z), q_c])
+    return jnp.arctan2(jnp.sin(q), jnp.cos(q)), jnp.minimum(elbow_margin, g2 * cross2)
+
+
+def solve(geo: Geometry, tip: jax.Array, q_free: jax.Array) -> Solutions:
+    """Every solution of the position IK ``tip(q) = tip`` (3,) m with the free joint at q_free
+    () rad: :class:`Solutions` (module docstring), the four labels of :func:`solve_label`."""
+    q, margin = jax.vmap(lambda lb: solve_label(geo, tip, q_free, lb))(jnp.arange(NUM_BRANCHES))
     return Solutions(q, margin >= 0, margin)
 
 
