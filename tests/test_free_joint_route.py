@@ -1,0 +1,172 @@
+"""The free-joint route (racjax.batch.free_joint) of best_arm_angle and measure_on_grid.
+
+Checks: against a dense reference (every branch label of the closed-form IK at thousands of
+free-joint samples, each measured) neither the best nor the worst is beaten by more than 1e-9
+relative; the reported configuration reaches the tip at the reported arm angle (racjax's
+forward kinematics and the general IK's arm-angle definition) on the reported branch label;
+with URDF limits the best feasible configuration is inside the limits (modulo 2 pi) and never
+better than the unlimited best; the route equals or beats the multi-start route
+(``method="general-multistart"``) at every tested tip; maps: every (tip, psi) configuration
+reaches the tip at psi and the best is at least the multi-start route's; on the paper arm the
+general route equals the analytic one.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from test_decomposed_ik import load, needs_data, random_tips
+
+import racjax
+from racjax.batch import free_joint as route
+from racjax.batch import general as bg
+from racjax.ik import free_joint as fj
+from racjax.ik import general as gik
+from racjax.ik.arm_angle import angle_difference
+from racjax.model.limits import urdf_limits
+
+REL = 1e-9
+
+
+def dense_reference(robot, tips, limited, samples):
+    """(best (T,), worst (T,)) mode-0 measure over every label at ``samples`` free-joint
+    angles (its range, as the route samples it), NaN where nothing is valid."""
+    dec = fj.find_decomposition(robot)
+    st = route.setup(robot, dec, limited)
+
+    @jax.jit
+    def one(tip):
+        periodic = st.span >= 2 * np.pi
+        xs = st.x0 + st.span * jnp.arange(samples) / jnp.where(periodic, samples, samples - 1)
+        q, g, _ = jax.vmap(lambda x: route._labels_at(st, tip, x))(xs)
+        m = route.measure_configurations(robot, q, g >= 0)
+        f = jnp.where(m.valid, m.measure[..., 0], jnp.nan)
+        return jnp.nanmax(f), jnp.nanmin(f)
+
+    out = [tuple(float(v) for v in one(jnp.asarray(t))) for t in tips]
+    return np.array([o[0] for o in out]), np.array([o[1] for o in out])
+
+
+def check_against_dense(robot, res, tips, limited, samples):
+    best, worst = dense_reference(robot, tips, limited, samples)
+    ours = res.best_feasible_measure if limited else res.measure
+    has = np.isfinite(best)
+    assert np.array_equal(has, np.isfinite(ours))
+    scale = np.abs(best[has])
+    assert np.all(best[has] - ours[has] <= REL * scale), np.max((best[has] - ours[has]) / scale)
+    if not limited:
+        assert np.all(res.worst_measure[has] - worst[has] <= REL * np.abs(worst[has]))
+    return has.sum()
+
+
+def check_configurations(robot, res, tips, q_field="q", psi_field="arm_angle", ok_field="valid"):
+    ok = getattr(res, ok_field)
+    q = np.nan_to_num(getattr(res, q_field)[ok])
+    tip = np.asarray(jax.vmap(lambda x: racjax.tip_position(robot, x))(jnp.asarray(q)))
+    assert np.max(np.linalg.norm(tip - tips[ok], axis=1)) < 1e-10
+    psi = np.asarray(jax.vmap(lambda x: gik.arm_angle_of(robot, x))(jnp.asarray(q)))
+    assert np.max(np.abs(angle_difference(psi - getattr(res, psi_field)[ok]))) < 1e-8
+
+
+@pytest.fixture(scope="module")
+def talos_case():
+    robot = load("talos")
+    tips, _ = random_tips(robot, 4, seed=21)
+    return robot, tips, racjax.best_arm_angle(robot, tips)
+
+
+@needs_data
+def test_best_on_every_branch_curve_against_a_dense_reference(talos_case):
+    robot, tips, res = talos_case
+    assert check_against_dense(robot, res, tips, False, 4000) == 4
+    check_configurations(robot, res, tips)
+    assert np.all(res.second_measure[res.second_valid] <= res.measure[res.second_valid])
+    assert np.all(res.worst_measure[res.valid] <= res.measure[res.valid])
+    # the branch label is the closed-form IK's: its solution at q's free joint is q
+    dec = fj.find_decomposition(robot)
+    geo = fj.geometry(robot, dec)
+    qa = res.q[:, list(dec.active)]
+    sol = jax.vmap(lambda t, x: fj.solve(geo, t, x))(jnp.asarray(tips), jnp.asarray(qa[:, 0]))
+    mine = np.asarray(sol.q)[np.arange(4), res.branch]
+    assert np.max(np.abs(angle_difference(mine - qa))) < 1e-9
+
+
+@needs_data
+@pytest.mark.slow
+@pytest.mark.parametrize("case", ["talos", "tiago"])
+@pytest.mark.parametrize("limits", [None, "urdf"])
+def test_dense_reference_many_tips(case, limits):
+    robot = load(case)
+    tips, _ = random_tips(robot, 256, seed=22)
+    res = racjax.best_arm_angle(robot, tips, limits=limits)
+    assert check_against_dense(robot, res, tips, False, 20000) > 200
+    check_configurations(robot, res, tips)
+    if limits:
+        lim = urdf_limits(robot)
+        bounded = robot.replace(lower=lim.lower, upper=lim.upper)
+        check_against_dense(bounded, res, tips, True, 20000)
+        check_configurations(robot, res, tips, "best_feasible_q", "best_feasible_arm_angle",
+                             "best_feasible_valid")  # fmt: skip
+        dec = fj.find_decomposition(robot)
+        ok = res.best_feasible_valid
+        assert route.within_limits_mod_2pi(
+            robot, dec, bounded.lower, bounded.upper, res.best_feasible_q[ok]
+        ).all()
+        assert np.all(res.best_feasible_measure[ok] <= res.measure[ok] + 1e-15)
+
+
+@needs_data
+@pytest.mark.slow
+@pytest.mark.parametrize("case", ["talos", "tiago"])
+def test_equals_or_beats_the_multistart_route(case):
+    robot = load(case)
+    tips, _ = random_tips(robot, 32, seed=23)
+    new = racjax.best_arm_angle(robot, tips)
+    old = racjax.best_arm_angle(robot, tips, method="general-multistart")
+    assert np.array_equal(new.valid, old.valid)
+    ok = new.valid
+    assert np.all(new.measure[ok] >= old.measure[ok] - REL * np.abs(old.measure[ok]))
+
+
+@needs_data
+@pytest.mark.slow
+def test_map_configurations_reach_the_tip_at_each_arm_angle():
+    robot = load("talos")
+    tips, _ = random_tips(robot, 4, seed=24)
+    psi = np.linspace(0.0, 2 * np.pi, 12, endpoint=False)
+    dec = fj.find_decomposition(robot)
+    w, _, valid, branch, q = route.grid_measure(robot, dec, tips, psi)
+    assert valid.sum() > 20 and np.all((branch >= 0) == valid)
+    tip = np.asarray(jax.vmap(lambda x: racjax.tip_position(robot, x))(jnp.asarray(q[valid])))
+    assert np.max(np.linalg.norm(tip - np.repeat(tips[:, None], 12, 1)[valid], axis=1)) < 1e-10
+    got = np.asarray(jax.vmap(lambda x: gik.arm_angle_of(robot, x))(jnp.asarray(q[valid])))
+    assert np.max(np.abs(angle_difference(got - np.broadcast_to(psi, valid.shape)[valid]))) < 1e-8
+    grid = racjax.measure_on_grid(robot, tips, psi)  # the dispatch
+    np.testing.assert_array_equal(grid.measure, w)
+
+
+@needs_data
+@pytest.mark.slow
+def test_map_equals_or_beats_the_multistart_route():
+    robot = load("talos")
+    tips, _ = random_tips(robot, 32, seed=25)
+    psi = np.linspace(0.0, 2 * np.pi, 36, endpoint=False)
+    new = racjax.measure_on_grid(robot, tips, psi)
+    old = bg.grid_chunk(robot, jnp.asarray(tips), jnp.asarray(psi))
+    old_ok = np.asarray(old.valid)
+    assert np.all(new.valid[old_ok])
+    w_new, w_old = new.measure[..., 0][old_ok], np.asarray(old.measure)[..., 0][old_ok]
+    assert np.all(w_new >= w_old - REL * np.abs(w_old))
+
+
+@pytest.mark.slow
+def test_paper_arm_general_route_equals_the_analytic_one(paper):
+    rng = np.random.default_rng(26)
+    qa = rng.uniform(-1.0, 1.0, (16, 4))
+    qa[:, 3] = rng.uniform(0.5, 2.5, 16)
+    tips = np.asarray(
+        jax.vmap(lambda x: racjax.tip_position(paper, gik.with_active(paper, x)))(jnp.asarray(qa))
+    )
+    general = racjax.best_arm_angle(paper, tips, method="general")
+    analytic = racjax.best_arm_angle(paper, tips)
+    np.testing.assert_allclose(general.measure, analytic.measure, rtol=1e-9)
