@@ -12,7 +12,9 @@ excluded (reported separately).
 
 ``--legacy`` first times the earlier configuration in the same run (forward-mode Jacobian of
 the IK residual, 40 LM steps per multi-start seed; ``jax.clear_caches()`` in between), so the
-two rates come from one machine state. The per-stage lines (branch tables alone, the per-psi
+two rates come from one machine state. ``--free-joint`` instead times the free-joint route
+(the default for TALOS) against the multi-start route, first calls and warm rates, in one run.
+The per-stage lines (branch tables alone, the per-psi
 evaluation from given tables alone) say where the time goes.
 """
 
@@ -229,6 +231,44 @@ def run_racjax(robot, tips, psi, args, label):
     return res
 
 
+def compare_free_joint(robot, tips, psi, args):
+    """The free-joint route (the default where the arm decomposes) against the multi-start LM
+    route in the same run: measure_on_grid ((tip, psi)/s) and best_arm_angle (tips/s), first
+    call (compile + run) and warm medians; the multi-start grid is ``batch.general.grid_chunk``,
+    its resolver ``best_arm_angle(..., method="general-multistart")``."""
+    tj, pj = jnp.asarray(tips), jnp.asarray(psi)
+    n = tips.shape[0] * psi.size
+    load = lambda: f"load average {os.getloadavg()[0]:.1f}"
+    rates = {}
+    for name, fn, count in (
+        ("free-joint measure_on_grid", lambda: racjax.measure_on_grid(robot, tips, psi), n),
+        (
+            "multi-start measure_on_grid",
+            lambda: jax.block_until_ready(bg.grid_chunk(robot, tj, pj)),
+            n,
+        ),
+        ("free-joint best_arm_angle", lambda: racjax.best_arm_angle(robot, tips), len(tips)),
+        (
+            "multi-start best_arm_angle",
+            lambda: racjax.best_arm_angle(robot, tips, method="general-multistart"),
+            len(tips),
+        ),
+    ):
+        t0 = time.perf_counter()
+        fn()
+        first = time.perf_counter() - t0
+        t = median_time(fn, args.repeats)
+        rates[name] = count / t
+        unit = "(tip, psi)/s" if "grid" in name else "tips/s"
+        print(
+            f"{name}: first call {first:.1f} s, warm {count / t:.3g} {unit} (median of "
+            f"{args.repeats}; {load()})"
+        )
+    for what in ("measure_on_grid", "best_arm_angle"):
+        ratio = rates[f"free-joint {what}"] / rates[f"multi-start {what}"]
+        print(f"{what}: free-joint / multi-start = {ratio:.3g}x")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tips", type=int, default=64)
@@ -238,6 +278,11 @@ def main():
     ap.add_argument("--resolver", action="store_true", help="also time best_arm_angle")
     ap.add_argument(
         "--legacy", action="store_true", help="first time the earlier configuration (see above)"
+    )
+    ap.add_argument(
+        "--free-joint",
+        action="store_true",
+        help="only compare the free-joint route with the multi-start route (same run)",
     )
     args = ap.parse_args()
     robot = talos()
@@ -249,6 +294,9 @@ def main():
         f"jax {jax.__version__}, numpy {np.__version__}, racjax {racjax.__version__}, float64; "
         f"{args.tips} tips x {args.angles} arm angles"
     )
+    if args.free_joint:
+        compare_free_joint(robot, tips, psi, args)
+        return
     if args.legacy:
         now = gik.JACOBIAN, bg.SEED_STEPS
         gik.JACOBIAN, bg.SEED_STEPS = "forward-mode", 40
