@@ -52,6 +52,9 @@ TWO_PI = 2.0 * np.pi
 NUM_SAMPLES = 48
 #: bisection steps that locate an arc end inside a sample interval (interval / 2^40)
 END_BISECTIONS = 40
+#: the margin is also evaluated at HUMP_POINTS - 1 points inside each sample interval (closed
+#: form only, no measure) to find islands
+HUMP_POINTS = 4
 #: arc ends located per tip (over the four labels); more are dropped (``Curves.overflow``)
 MAX_ENDS = 24
 #: safeguarded parabolic steps per refined extremum
@@ -182,19 +185,39 @@ def tip_curves(robot: Robot, dec: fj.Decomposition, st: Setup, tip: jax.Array) -
     ok_next = jnp.roll(ok_s, -1, axis=1)
     has_interval = periodic | (jnp.arange(S) < S - 1)
     end = (ok_s != ok_next) & has_interval[None, :]  # (4, S)
-    hump = ~ok_s & ~ok_next & (dg_s > 0) & (jnp.roll(dg_s, -1, axis=1) < 0) & has_interval
-    wanted = end | hump
-    # ends first, then the humps by the height where the tangents at their samples meet
+    # humps: the margin and its derivative at HUMP_POINTS - 1 points inside each interval
+    # too (closed-form IK only), so that a hump followed by a dip is seen
+    P = HUMP_POINTS
+    sub = xs[:, None] + h * jnp.arange(1, P, dtype=dtype) / P  # (S, P - 1)
+    g_in, dg_in = jax.vmap(
+        jax.vmap(lambda x: jax.jvp(margin_of, (x,), (jnp.ones_like(x),)))
+    )(sub)  # (S, P - 1, 4)
     g_n, dg_n = jnp.roll(g_s, -1, axis=1), jnp.roll(dg_s, -1, axis=1)
-    t_meet = (g_n - g_s - dg_n * h) / jnp.where(hump, dg_s - dg_n, 1.0)
-    height = jnp.where(hump, g_s + dg_s * jnp.clip(t_meet, 0.0, h), -jnp.inf)
-    rank = jnp.where(end, jnp.inf, height).reshape(-1)
+    g_pts = jnp.concatenate([g_s[..., None], jnp.moveaxis(g_in, 2, 0), g_n[..., None]], -1)
+    dg_pts = jnp.concatenate([dg_s[..., None], jnp.moveaxis(dg_in, 2, 0), dg_n[..., None]], -1)
+    g0, g1, d0, d1 = g_pts[..., :-1], g_pts[..., 1:], dg_pts[..., :-1], dg_pts[..., 1:]
+    up_down = (d0 > 0) & (d1 < 0)  # (4, S, P): a maximum inside sub-interval i
+    hs = h / P
+    t_meet = (g1 - g0 - d1 * hs) / jnp.where(up_down, d0 - d1, 1.0)
+    sub_height = jnp.where(up_down, g0 + d0 * jnp.clip(t_meet, 0.0, hs), -jnp.inf)
+    # an interior point already inside: a hump for sure
+    sub_height = jnp.where(jnp.maximum(g0, g1) >= 0, jnp.inf, sub_height)
+    best_sub = jnp.argmax(sub_height, axis=-1)  # (4, S)
+    height = jnp.max(sub_height, axis=-1)
+    hump = ~ok_s & ~ok_next & (height > -jnp.inf) & has_interval
+    wanted = end | hump
+    # ends first, then the humps by the height where the tangents around them meet
+    rank = jnp.where(end, jnp.inf, jnp.where(hump, height, -jnp.inf)).reshape(-1)
+    rank = jnp.where(wanted.reshape(-1), rank, -jnp.inf)
     order = jnp.argsort(-rank)[:MAX_ENDS]
     flat = wanted.reshape(-1)
     use = flat[order]
     label, j = order // S, order % S
     is_end = end.reshape(-1)[order]
-    a = xs[j]
+    # a hump: the sub-interval holding the maximum; where a point inside already has the
+    # label, the bisection on the derivative still climbs to the maximum of that sub-interval
+    a = xs[j] + jnp.where(is_end, 0, best_sub.reshape(-1)[order]) * hs
+    width = jnp.where(is_end, h, hs)
     inside_lo = ok_s[label, j]  # an end: the valid side of the interval is its start
 
     def bisect(_, ab):
@@ -208,7 +231,7 @@ def tip_curves(robot: Robot, dec: fj.Decomposition, st: Setup, tip: jax.Array) -
         move_lo = jnp.where(is_end, (gm >= 0) == inside_lo, dgm > 0)
         return jnp.where(move_lo, mid, lo), jnp.where(move_lo, hi, mid)
 
-    lo, hi = jax.lax.fori_loop(0, END_BISECTIONS, bisect, (a, a + h))
+    lo, hi = jax.lax.fori_loop(0, END_BISECTIONS, bisect, (a, a + width))
     x_odd_found = jnp.where(is_end & ~inside_lo, hi, lo)  # an end: the last valid point
     q_o, g_o, fold_o = jax.vmap(lambda m: _labels_at(st, tip, m))(x_odd_found)
     pick = jnp.arange(MAX_ENDS), label

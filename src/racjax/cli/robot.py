@@ -61,6 +61,7 @@ def describe(args: argparse.Namespace) -> dict:
     """The report as a JSON-able dict (CliError on bad input)."""
     from importlib import resources
 
+    from ..ik.free_joint import describe as describe_ik
     from ..model.structure import find_arm_structure, find_general_arm
     from ..model.tree import read_robot_file
     from ..model.urdf import paper_config, reduce_urdf
@@ -143,6 +144,7 @@ def describe(args: argparse.Namespace) -> dict:
         "general": {
             "applies": not isinstance(general, str),
             "reason": general if isinstance(general, str) else None,
+            "ik": None if isinstance(general, str) else describe_ik(robot),
         },
         "projected_gradient": {
             "applies": n_active >= 4,
@@ -221,6 +223,8 @@ def _text(report: dict) -> str:
     for key, route in report["routes"].items():
         state = "yes" if route["applies"] else f"no ({route['reason']})"
         lines.append(f"route {names[key]}: {state}")
+        if route.get("ik"):
+            lines.append(f"  IK: {route['ik']}")
     return "\n".join(lines)
 
 
