@@ -82,7 +82,8 @@ class Curves(NamedTuple):
     was found). fold: (4, 2S) the point is an arc end at a fold (two labels meet there; not
     an end of the self-motion curve). island: (4, 2S) the point is the only one of a short
     arc inside a sample interval. overflow: () more than MAX_ENDS arc ends and islands (some
-    were dropped).
+    were dropped). odd_label, odd_position, odd_ok: (MAX_ENDS,) where the odd points are (the
+    only odd positions that hold one).
     """
 
     x: jax.Array
@@ -93,6 +94,9 @@ class Curves(NamedTuple):
     fold: jax.Array
     island: jax.Array
     overflow: jax.Array
+    odd_label: jax.Array
+    odd_position: jax.Array
+    odd_ok: jax.Array
 
 
 def neighbours(curves: Curves) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
@@ -257,6 +261,9 @@ def tip_curves(robot: Robot, dec: fj.Decomposition, st: Setup, tip: jax.Array) -
         inter(no, fold),
         inter(no, island),
         jnp.sum(wanted) > MAX_ENDS,
+        label,
+        2 * j + 1,
+        ok_o,
     )
 
 
@@ -351,7 +358,17 @@ def curve_extrema(robot, dec, st, tip, primary, num_peaks: int, num_troughs: int
     (``num_troughs`` lowest), refined on their own label (:func:`_refine`)."""
     curves = tip_curves(robot, dec, st, tip)
     S2 = curves.x.shape[1]
-    ms = measure_configurations(robot, curves.q, curves.ok)
+    # measured: the samples, and the odd points where they are (not every odd position)
+    even = measure_configurations(robot, curves.q[:, ::2], curves.ok[:, ::2])
+    lb_o, pos_o = curves.odd_label, curves.odd_position
+    odd = measure_configurations(robot, curves.q[lb_o, pos_o], curves.odd_ok)
+
+    def merge(e, o):
+        full = jnp.repeat(e, 2, axis=1)  # (4, 2S, ...): odd positions filled below
+        full = full.at[:, 1::2].set(jnp.zeros_like(e) if e.dtype != bool else False)
+        return full.at[lb_o, pos_o].set(o)
+
+    ms = jax.tree.map(merge, even, odd)
     f0 = primary(ms.measure)  # (4, 2S)
     left, right, xl, xr = neighbours(curves)
     rows = jnp.arange(4)[:, None]
