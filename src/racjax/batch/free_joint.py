@@ -193,9 +193,8 @@ def tip_curves(robot: Robot, dec: fj.Decomposition, st: Setup, tip: jax.Array) -
     # too (closed-form IK only), so that a hump followed by a dip is seen
     P = HUMP_POINTS
     sub = xs[:, None] + h * jnp.arange(1, P, dtype=dtype) / P  # (S, P - 1)
-    g_in, dg_in = jax.vmap(
-        jax.vmap(lambda x: jax.jvp(margin_of, (x,), (jnp.ones_like(x),)))
-    )(sub)  # (S, P - 1, 4)
+    with_slope = lambda x: jax.jvp(margin_of, (x,), (jnp.ones_like(x),))
+    g_in, dg_in = jax.vmap(jax.vmap(with_slope))(sub)  # (S, P - 1, 4)
     g_n, dg_n = jnp.roll(g_s, -1, axis=1), jnp.roll(dg_s, -1, axis=1)
     g_pts = jnp.concatenate([g_s[..., None], jnp.moveaxis(g_in, 2, 0), g_n[..., None]], -1)
     dg_pts = jnp.concatenate([dg_s[..., None], jnp.moveaxis(dg_in, 2, 0), dg_n[..., None]], -1)
@@ -374,8 +373,8 @@ def curve_extrema(robot, dec, st, tip, primary, num_peaks: int, num_troughs: int
     rows = jnp.arange(4)[:, None]
     okl, okr = ms.valid[rows, left], ms.valid[rows, right]
     parts = []
-    for sign, count in ((1.0, num_peaks), (-1.0, num_troughs)):
-        f = jnp.where(ms.valid, sign * f0, -jnp.inf)
+    for sgn, count in ((1.0, num_peaks), (-1.0, num_troughs)):
+        f = jnp.where(ms.valid, sgn * f0, -jnp.inf)
         fl, fr = f[rows, left], f[rows, right]
         is_max = ms.valid & (f >= fl) & (f > fr)  # a plateau counts once, at its last point
         score = jnp.where(is_max, f, -jnp.inf).reshape(-1)
@@ -394,7 +393,7 @@ def curve_extrema(robot, dec, st, tip, primary, num_peaks: int, num_troughs: int
                 jnp.where(score[top] > -jnp.inf, f[lb, k], -jnp.inf),
                 jnp.where(okr[lb, k], fr[lb, k], -jnp.inf),
                 lb,
-                jnp.full(count, sign),
+                jnp.full(count, sgn),
                 curves.fold[lb, k],
             )
         )

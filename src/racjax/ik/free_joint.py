@@ -27,8 +27,8 @@ Branch labels (stable, physical): ``label = 2 * e + s`` with ``e = 0`` for the e
 ``atan2(B, A) + acos(.)`` and 1 for ``- acos(.)``, ``s = 0`` for ``+gamma`` and 1 for
 ``-gamma``: :data:`BRANCH_NAMES`. A label is a branch of the three-joint IK at fixed q_free;
 along q_free its configurations are continuous on the arcs where both discriminants are
-positive, and at a fold (a discriminant's zero) two labels meet (elbow fold: labels 2 s and
-2 s + 1 ... with e flipped; shoulder fold: s flipped).
+positive, and at a fold (a discriminant's zero) two labels meet: at an elbow fold the labels
+with e flipped (same s), at a shoulder fold those with s flipped (same e).
 
 Everything here is pure, single-configuration and jit-able (batch with ``jax.vmap`` at the call
 site, :mod:`racjax.batch.free_joint`); :func:`find_decomposition` reads the model's numbers
@@ -139,7 +139,8 @@ def find_decomposition(robot: Robot) -> Decomposition | str:
         off = x - P[3] - ((x - P[3]) @ W[3]) * W[3]
         if np.linalg.norm(off) < ON_AXIS_TOL:
             return f"{what} lies on the axis of {names[3]!r}: its angle is not determined"
-    return Decomposition(active[0], (active[1], active[2]), active[3], elbow, tuple(active))
+    a0, a1, a2, a3 = active
+    return Decomposition(a0, (a1, a2), a3, elbow, (a0, a1, a2, a3))
 
 
 def describe(robot: Robot) -> str:

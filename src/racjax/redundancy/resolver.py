@@ -108,9 +108,11 @@ class ArmAngleResult(NamedTuple):
         without limits; NaN where no feasible arm angle was found.
     best_feasible_q: (T, N) its configuration (on a joint branch inside the limits).
     best_feasible_valid: (T,) a feasible arm angle was found.
-    branch: (T,) int, the IK branch of ``q`` (the general route's branch index, see
-        :mod:`racjax.batch.general`; 0 on the analytic routes' canonical branch; -1 where not
-        valid).
+    branch: (T,) int, the IK branch of ``q``: on the general route's free-joint IK the label
+        ``2 e + s`` (e = 0 / 1 for the elbow solution + / - acos, s = 0 / 1 for the shoulder
+        solution + / - gamma, :data:`racjax.ik.free_joint.BRANCH_NAMES`; stable, physical),
+        on its multi-start route the branch slot (:mod:`racjax.batch.general`); 0 on the
+        analytic routes' canonical branch; -1 where not valid.
     """
 
     arm_angle: np.ndarray
