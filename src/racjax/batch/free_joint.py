@@ -67,7 +67,7 @@ ROOT_TOL = 1e-9
 #: sharp peak near a fold can sit between samples well below it (TIAGo), so more than the
 #: few true extrema
 NUM_PEAKS = 8
-NUM_TROUGHS = 4
+NUM_TROUGHS = 8
 _GOLDEN = 0.3819660112501051
 
 
