@@ -56,7 +56,7 @@ END_BISECTIONS = 40
 #: form only, no measure) to find islands
 HUMP_POINTS = 4
 #: arc ends located per tip (over the four labels); more are dropped (``Curves.overflow``)
-MAX_ENDS = 24
+MAX_ENDS = 40
 #: safeguarded parabolic steps per refined extremum
 REFINE_STEPS = 20
 #: bracketed Newton steps per arm-angle root of :func:`solve_at_arm_angles`
@@ -245,6 +245,8 @@ def tip_curves(robot: Robot, dec: fj.Decomposition, st: Setup, tip: jax.Array) -
     q_odd = jnp.zeros((4, S, 4), dtype).at[label, j].set(jnp.where(use[:, None], q_o, 0.0))
     ok_odd = jnp.zeros((4, S), bool).at[label, j].set(ok_o)
     pt_odd = jnp.zeros((4, S), bool).at[label, j].set(ok_o)
+    # a limited range does not wrap: an invalid point after its last sample ends every arc
+    pt_odd = pt_odd.at[:, S - 1].set(pt_odd[:, S - 1] | ~periodic)
     fold = jnp.zeros((4, S), bool).at[label, j].set(ok_o & fold_o)
     island = jnp.zeros((4, S), bool).at[label, j].set(ok_o & ~is_end)
     inter = lambda even, odd: jnp.stack([even, odd], axis=2).reshape((4, 2 * S) + even.shape[2:])
