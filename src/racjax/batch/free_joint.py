@@ -1,0 +1,718 @@
+"""The free-joint route: every IK branch of a four-joint arm by construction, searched on its own
+curve.
+
+For arms with a closed-form free-joint decomposition (:mod:`racjax.ik.free_joint`: the first
+active joint free, the axes of the second and third intersecting), the self-motion set of a tip
+is the union of the four branch labels' curves ``q_l(x)`` over the free joint's angle x. Per tip
+(:func:`tip_curves`):
+
+1. the free joint is sampled at ``NUM_SAMPLES`` angles over its range (a full turn, or with
+   limits its URDF interval) and the closed-form IK gives every label's configuration there;
+   a label *exists* at a sample where both discriminants are >= 0 (and, with limits, the other
+   joints are inside theirs, revolute ones modulo 2 pi);
+2. the ends of the arcs (folds, where a discriminant changes sign and two labels meet, and the
+   points where a joint leaves its limits) inside a sample interval are located by bisection
+   on the continuous margin (:data:`END_BISECTIONS` steps; up to :data:`MAX_ENDS` per tip);
+3. each label's curve is then the ordered sequence of its samples and arc ends, 2
+   ``NUM_SAMPLES`` points (sample j, then the end inside interval j where there is one).
+
+:func:`best_on_curves` measures every point, takes the local maxima (and minima) of each
+label's sequence, interior peaks and arc ends alike, and refines the ``num_peaks`` highest
+(``num_troughs`` lowest) on their own label by a safeguarded parabolic search in the free joint
+(:func:`_refine`, ``REFINE_STEPS`` steps, the best point kept): best, second peak and worst per
+tip, with the label as ``branch``. :func:`solve_at_arm_angles` finds, on every label's curve,
+the free-joint angles where psi(x) equals given arm angles (brackets from the sequence,
+bracketed Newton through the closed-form IK) for maps.
+
+The measure of a configuration is computed in one place, :func:`measure_configurations`
+(``modal_analysis`` + ``measure_from_factors`` through
+:func:`racjax.batch.general.measure_solution`), so a faster kernel can replace it. All kernels are
+pure single-tip functions batched with ``jax.vmap`` in the jitted entry points.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..ik import free_joint as fj
+from ..ik.arm_angle import angle_difference, wrap_arm_angle
+from ..ik.general import with_active
+from ..model.robot import Robot
+from ..rac.objectives import Objective, select, ties
+from .chunks import pad_rows
+from .general import measure_solution
+
+TWO_PI = 2.0 * np.pi
+#: free-joint samples per tip (spacing 2 pi / NUM_SAMPLES on a full turn)
+NUM_SAMPLES = 48
+#: bisection steps that locate an arc end inside a sample interval (interval / 2^40)
+END_BISECTIONS = 40
+#: the margin is also evaluated at HUMP_POINTS - 1 points inside each sample interval (closed
+#: form only, no measure) to find islands
+HUMP_POINTS = 4
+#: arc ends located per tip (over the four labels); more are dropped (``Curves.overflow``)
+MAX_ENDS = 40
+#: safeguarded parabolic steps per refined extremum
+REFINE_STEPS = 20
+#: bracketed Newton steps per arm-angle root of :func:`solve_at_arm_angles`
+ROOT_STEPS = 16
+#: a root's arm angle is accepted within this, rad
+ROOT_TOL = 1e-9
+#: local maxima (minima) of the sampled curves refined per tip, the highest (lowest) first: a
+#: sharp peak near a fold can sit between samples well below it (TIAGo), so more than the
+#: few true extrema
+NUM_PEAKS = 8
+NUM_TROUGHS = 8
+_GOLDEN = 0.3819660112501051
+
+
+class Curves(NamedTuple):
+    """The four labels' curves of one tip, 2 S points each (S = NUM_SAMPLES), in free-joint order.
+
+    x: (4, 2S) free-joint angle of each point, rad (samples at even positions, the arc end
+    inside the following interval at odd ones; unwrapped, increasing except at invalid points).
+    q: (4, 2S, 4) active joints (free, a, b, c), rad. psi: (4, 2S) arm angle, rad, in
+    [0, 2 pi). ok: (4, 2S) the point exists (and is inside the limits). point: (4, 2S) the
+    position holds a point (every sample; an odd position only where an arc end or an island
+    was found). fold: (4, 2S) the point is an arc end at a fold (two labels meet there; not
+    an end of the self-motion curve). island: (4, 2S) the point is the only one of a short
+    arc inside a sample interval. overflow: () more than MAX_ENDS arc ends and islands (some
+    were dropped). odd_label, odd_position, odd_ok: (MAX_ENDS,) where the odd points are (the
+    only odd positions that hold one).
+    """
+
+    x: jax.Array
+    q: jax.Array
+    psi: jax.Array
+    ok: jax.Array
+    point: jax.Array
+    fold: jax.Array
+    island: jax.Array
+    overflow: jax.Array
+    odd_label: jax.Array
+    odd_position: jax.Array
+    odd_ok: jax.Array
+
+
+def neighbours(curves: Curves) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """(left, right) position indices (4, 2S) of each point's neighbours on its label's
+    sequence (odd positions without an arc end are skipped) and their free-joint angles
+    (4, 2S), unwrapped across the full turn's seam."""
+    S2 = curves.x.shape[1]
+    k = jnp.arange(S2)
+    prev1, next1 = (k - 1) % S2, (k + 1) % S2
+    left = jnp.where(curves.point[:, prev1], prev1, (k - 2) % S2)
+    right = jnp.where(curves.point[:, next1], next1, (k + 2) % S2)
+    rows = jnp.arange(4)[:, None]
+    xl = curves.x[rows, left] - jnp.where(left > k, TWO_PI, 0.0)
+    xr = curves.x[rows, right] + jnp.where(right < k, TWO_PI, 0.0)
+    return left, right, xl, xr
+
+
+class Setup(NamedTuple):
+    """What the per-tip kernels need from the robot (a pytree; ``dec`` static via closure)."""
+
+    geo: fj.Geometry
+    lower: jax.Array  # (4,) active joints' limits, rad (-inf/inf: none)
+    upper: jax.Array
+    x0: jax.Array  # () first free-joint sample, rad
+    span: jax.Array  # () free-joint range covered by the samples, rad
+
+
+def setup(robot: Robot, dec: fj.Decomposition, limited: bool) -> Setup:
+    """The free-joint range (its limits when ``limited`` and finite, else a full turn) and the
+    other joints' limits (only when ``limited``)."""
+    idx = jnp.asarray(dec.active)
+    inf = jnp.full(4, jnp.inf, robot.dtype)
+    lower = robot.lower[idx] if limited else -inf
+    upper = robot.upper[idx] if limited else inf
+    lo, hi = lower[0], upper[0]
+    finite = jnp.isfinite(lo) & jnp.isfinite(hi) & (hi - lo < TWO_PI)
+    x0 = jnp.where(finite, lo, -jnp.pi)
+    span = jnp.where(finite, hi - lo, TWO_PI)
+    return Setup(fj.geometry(robot, dec), lower, upper, x0, span)
+
+
+def _limit_fit(st: Setup, q: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(margin (...) rad, q moved into the box by 2 pi where that helps) for active joints q
+    (..., 4); the free joint's own range is the sampling's, not checked here."""
+    cands = q[..., None] + TWO_PI * jnp.asarray([0.0, -1.0, 1.0])  # (..., 4, 3)
+    m = jnp.minimum(cands - st.lower[:, None], st.upper[:, None] - cands)
+    best = jnp.argmax(m, axis=-1)
+    q_in = jnp.take_along_axis(cands, best[..., None], -1)[..., 0]
+    margin = jnp.take_along_axis(m, best[..., None], -1)[..., 0]
+    return jnp.min(margin[..., 1:], axis=-1), q_in
+
+
+def _labels_at(st: Setup, tip: jax.Array, x: jax.Array):
+    """Every label at free-joint angle x (): (q (4, 4), margin (4,) >= 0 where the label
+    exists inside the limits, fold (4,) the discriminants' part of the margin is the smaller;
+    the margin mixes the discriminants' m^2 and the limits' rad: only its sign and continuity
+    matter)."""
+    sol = fj.solve(st.geo, tip, x)
+    lim, q = _limit_fit(st, sol.q)
+    q = q.at[:, 0].set(x)
+    return q, jnp.minimum(sol.margin, lim), sol.margin <= lim
+
+
+def _label_at(st: Setup, tip: jax.Array, x: jax.Array, label: jax.Array):
+    """One label () int at free-joint angle x (): (q (4,), margin ()) of :func:`_labels_at`."""
+    q, disc = fj.solve_label(st.geo, tip, x, label)
+    lim, q = _limit_fit(st, q)
+    return q.at[0].set(x), jnp.minimum(disc, lim)
+
+
+def tip_curves(robot: Robot, dec: fj.Decomposition, st: Setup, tip: jax.Array) -> Curves:
+    """The :class:`Curves` of one tip (3,) m (module docstring, steps 1-3).
+
+    An odd position holds the arc end inside its sample interval (one sample of the label
+    valid, the other not) or, where neither is valid but the margin has a local maximum
+    inside (its derivative falls from > 0 to < 0) that is >= 0, that maximum: a short arc
+    (an *island*) between two samples.
+    """
+    S = NUM_SAMPLES
+    dtype = robot.dtype
+    periodic = st.span >= TWO_PI
+    h = jnp.where(periodic, st.span / S, st.span / (S - 1))
+    xs = st.x0 + h * jnp.arange(S, dtype=dtype)
+    margin_of = lambda x: _labels_at(st, tip, x)[1]
+    q_s, g_s, _ = jax.vmap(lambda x: _labels_at(st, tip, x))(xs)  # (S, 4, 4), (S, 4)
+    dg_s = jax.vmap(lambda x: jax.jvp(margin_of, (x,), (jnp.ones_like(x),))[1])(xs).T
+    q_s, g_s, ok_s = jnp.swapaxes(q_s, 0, 1), g_s.T, (g_s >= 0).T  # (4, S, 4), (4, S)
+    # interval j: from sample j to j + 1 (the last one to sample 0 + 2 pi on a full turn,
+    # none on a limited range)
+    ok_next = jnp.roll(ok_s, -1, axis=1)
+    has_interval = periodic | (jnp.arange(S) < S - 1)
+    end = (ok_s != ok_next) & has_interval[None, :]  # (4, S)
+    # humps: the margin and its derivative at HUMP_POINTS - 1 points inside each interval
+    # too (closed-form IK only), so that a hump followed by a dip is seen
+    P = HUMP_POINTS
+    sub = xs[:, None] + h * jnp.arange(1, P, dtype=dtype) / P  # (S, P - 1)
+    with_slope = lambda x: jax.jvp(margin_of, (x,), (jnp.ones_like(x),))
+    g_in, dg_in = jax.vmap(jax.vmap(with_slope))(sub)  # (S, P - 1, 4)
+    g_n, dg_n = jnp.roll(g_s, -1, axis=1), jnp.roll(dg_s, -1, axis=1)
+    g_pts = jnp.concatenate([g_s[..., None], jnp.moveaxis(g_in, 2, 0), g_n[..., None]], -1)
+    dg_pts = jnp.concatenate([dg_s[..., None], jnp.moveaxis(dg_in, 2, 0), dg_n[..., None]], -1)
+    g0, g1, d0, d1 = g_pts[..., :-1], g_pts[..., 1:], dg_pts[..., :-1], dg_pts[..., 1:]
+    up_down = (d0 > 0) & (d1 < 0)  # (4, S, P): a maximum inside sub-interval i
+    hs = h / P
+    t_meet = (g1 - g0 - d1 * hs) / jnp.where(up_down, d0 - d1, 1.0)
+    sub_height = jnp.where(up_down, g0 + d0 * jnp.clip(t_meet, 0.0, hs), -jnp.inf)
+    # an interior point already inside: a hump for sure
+    sub_height = jnp.where(jnp.maximum(g0, g1) >= 0, jnp.inf, sub_height)
+    best_sub = jnp.argmax(sub_height, axis=-1)  # (4, S)
+    height = jnp.max(sub_height, axis=-1)
+    hump = ~ok_s & ~ok_next & (height > -jnp.inf) & has_interval
+    wanted = end | hump
+    # ends first, then the humps by the height where the tangents around them meet
+    rank = jnp.where(end, jnp.inf, jnp.where(hump, height, -jnp.inf)).reshape(-1)
+    rank = jnp.where(wanted.reshape(-1), rank, -jnp.inf)
+    order = jnp.argsort(-rank)[:MAX_ENDS]
+    flat = wanted.reshape(-1)
+    use = flat[order]
+    label, j = order // S, order % S
+    is_end = end.reshape(-1)[order]
+    # a hump: the sub-interval holding the maximum; where a point inside already has the
+    # label, the bisection on the derivative still climbs to the maximum of that sub-interval
+    a = xs[j] + jnp.where(is_end, 0, best_sub.reshape(-1)[order]) * hs
+    width = jnp.where(is_end, h, hs)
+    inside_lo = ok_s[label, j]  # an end: the valid side of the interval is its start
+
+    def bisect(_, ab):
+        lo, hi = ab
+        mid = 0.5 * (lo + hi)
+        one = lambda m, lb: jax.jvp(
+            lambda y: _label_at(st, tip, y, lb)[1], (m,), (jnp.ones_like(m),)
+        )
+        gm, dgm = jax.vmap(one)(mid, label)
+        # an end: keep the sign change; a hump: keep the derivative's sign change
+        move_lo = jnp.where(is_end, (gm >= 0) == inside_lo, dgm > 0)
+        return jnp.where(move_lo, mid, lo), jnp.where(move_lo, hi, mid)
+
+    lo, hi = jax.lax.fori_loop(0, END_BISECTIONS, bisect, (a, a + width))
+    x_odd_found = jnp.where(is_end & ~inside_lo, hi, lo)  # an end: the last valid point
+    q_o, g_o, fold_o = jax.vmap(lambda m: _labels_at(st, tip, m))(x_odd_found)
+    pick = jnp.arange(MAX_ENDS), label
+    q_o, ok_o, fold_o = q_o[pick], use & (g_o[pick] >= 0), fold_o[pick] & is_end
+    # scatter into the odd positions
+    x_odd = jnp.broadcast_to(xs + 0.5 * h, (4, S))
+    x_odd = x_odd.at[label, j].set(jnp.where(use, x_odd_found, x_odd[label, j]))
+    q_odd = jnp.zeros((4, S, 4), dtype).at[label, j].set(jnp.where(use[:, None], q_o, 0.0))
+    ok_odd = jnp.zeros((4, S), bool).at[label, j].set(ok_o)
+    pt_odd = jnp.zeros((4, S), bool).at[label, j].set(ok_o)
+    # a limited range does not wrap: an invalid point after its last sample ends every arc
+    pt_odd = pt_odd.at[:, S - 1].set(pt_odd[:, S - 1] | ~periodic)
+    fold = jnp.zeros((4, S), bool).at[label, j].set(ok_o & fold_o)
+    island = jnp.zeros((4, S), bool).at[label, j].set(ok_o & ~is_end)
+    inter = lambda even, odd: jnp.stack([even, odd], axis=2).reshape((4, 2 * S) + even.shape[2:])
+    no = jnp.zeros((4, S), bool)
+    q = inter(q_s, q_odd)
+    psi = jax.vmap(jax.vmap(lambda qa: fj.arm_angle(robot, st.geo, dec, tip, qa)))(q)
+    return Curves(
+        inter(jnp.broadcast_to(xs, (4, S)), x_odd),
+        q,
+        wrap_arm_angle(psi),
+        inter(ok_s, ok_odd),
+        inter(jnp.ones((4, S), bool), pt_odd),
+        inter(no, fold),
+        inter(no, island),
+        jnp.sum(wanted) > MAX_ENDS,
+        label,
+        2 * j + 1,
+        ok_o,
+    )
+
+
+# ------------------------------------------------------------------------------------------
+# the measure: the one place that evaluates it
+
+
+class Measured(NamedTuple):
+    """The RAC measure of configurations: measure (..., m) m/N, omega (..., m) rad/s, valid
+    (...), q (..., N) (NaN where not valid)."""
+
+    measure: jax.Array
+    omega: jax.Array
+    valid: jax.Array
+    q: jax.Array
+
+
+def measure_configurations(robot: Robot, q_active: jax.Array, ok: jax.Array) -> Measured:
+    """The measure of active-joint configurations q_active (..., 4) where ok (...): the
+    single-configuration :func:`racjax.batch.general.measure_solution`, vmapped over every
+    leading axis (not valid where singular or not ok)."""
+    shape = ok.shape
+    qa = q_active.reshape(-1, 4)
+    ev = jax.vmap(lambda a, g: measure_solution(robot, a, g))(qa, ok.reshape(-1))
+    return Measured(
+        ev.measure.reshape(shape + ev.measure.shape[1:]),
+        ev.omega.reshape(shape + ev.omega.shape[1:]),
+        ev.valid.reshape(shape),
+        ev.q.reshape(shape + ev.q.shape[1:]),
+    )
+
+
+# ------------------------------------------------------------------------------------------
+# best arm angle: extrema on each label's own curve
+
+
+def _refine(fun, a, b, c, fa, fb, fc, steps: int):
+    """Safeguarded parabolic maximisation of fun on [a, c] from a bracket a <= b <= c with
+    fb >= fa, fc (a == b or b == c at an arc end; -inf where not defined), after Brent: each
+    step the vertex of the parabola through the three points, or a golden-section step into
+    the larger side where the vertex is not strictly inside, too close to b, or not shorter
+    than half the step before the last. Returns (b, fb), the best point seen, and the final
+    bracket width c - a."""
+    tiny = 1e-10 * (c - a) + 1e-13
+
+    def step(_, s):
+        a, b, c, fa, fb, fc, d1, d2 = s
+        p = (b - a) * (fb - fc)
+        r = (b - c) * (fb - fa)
+        den = 2.0 * (p - r)
+        num = (b - a) * p - (b - c) * r
+        u = b - num / jnp.where(den != 0, den, 1.0)
+        ok = jnp.isfinite(fa) & jnp.isfinite(fc) & (den != 0) & (a < b) & (b < c)
+        ok = ok & (u > a + tiny) & (u < c - tiny) & (jnp.abs(u - b) < 0.5 * d2)
+        right = (c - b) >= (b - a)
+        gold = jnp.where(right, b + _GOLDEN * (c - b), b - _GOLDEN * (b - a))
+        u = jnp.where(ok, u, gold)
+        u = jnp.where(jnp.abs(u - b) < tiny, b + jnp.where(right, tiny, -tiny), u)
+        fu = fun(u)
+        fu = jnp.where(jnp.isnan(fu), -jnp.inf, fu)
+        up = fu > fb
+        left = u < b
+        na = jnp.where(up, jnp.where(left, a, b), jnp.where(left, u, a))
+        nfa = jnp.where(up, jnp.where(left, fa, fb), jnp.where(left, fu, fa))
+        nc = jnp.where(up, jnp.where(left, b, c), jnp.where(left, c, u))
+        nfc = jnp.where(up, jnp.where(left, fb, fc), jnp.where(left, fc, fu))
+        nb, nfb = jnp.where(up, u, b), jnp.where(up, fu, fb)
+        return na, nb, nc, nfa, nfb, nfc, jnp.abs(u - b), d1
+
+    big = jnp.full_like(a, jnp.inf)
+    out = jax.lax.fori_loop(0, steps, step, (a, b, c, fa, fb, fc, big, big))
+    a, b, c, fa, fb, fc = out[:6]
+    return b, fb, c - a
+
+
+class Candidates(NamedTuple):
+    """Per tip: the refined extrema of the measure on the labels' curves, C = P peaks then W
+    troughs. x (C,) free-joint angle, rad; label (C,); value (C,) sign * the objective's primary
+    measure (-inf: no candidate); width (C,) the final bracket, rad; fold_end (C,) the point is
+    a fold's arc end (not an extremum of the self-motion curve)."""
+
+    x: jax.Array
+    label: jax.Array
+    value: jax.Array
+    width: jax.Array
+    fold_end: jax.Array
+
+
+def curve_extrema(robot, dec, st, tip, primary, num_peaks: int, num_troughs: int):
+    """(:class:`Candidates`, overflow ()) of one tip (3,) m: the local maxima (minima) of the
+    primary measure along each label's point sequence, the ``num_peaks`` highest
+    (``num_troughs`` lowest), refined on their own label (:func:`_refine`)."""
+    curves = tip_curves(robot, dec, st, tip)
+    S2 = curves.x.shape[1]
+    # measured: the samples, and the odd points where they are (not every odd position)
+    even = measure_configurations(robot, curves.q[:, ::2], curves.ok[:, ::2])
+    lb_o, pos_o = curves.odd_label, curves.odd_position
+    odd = measure_configurations(robot, curves.q[lb_o, pos_o], curves.odd_ok)
+
+    def merge(e, o):
+        full = jnp.repeat(e, 2, axis=1)  # (4, 2S, ...): odd positions filled below
+        full = full.at[:, 1::2].set(jnp.zeros_like(e) if e.dtype != bool else False)
+        return full.at[lb_o, pos_o].set(o)
+
+    ms = jax.tree.map(merge, even, odd)
+    f0 = primary(ms.measure)  # (4, 2S)
+    left, right, xl, xr = neighbours(curves)
+    rows = jnp.arange(4)[:, None]
+    okl, okr = ms.valid[rows, left], ms.valid[rows, right]
+    parts = []
+    for sgn, count in ((1.0, num_peaks), (-1.0, num_troughs)):
+        f = jnp.where(ms.valid, sgn * f0, -jnp.inf)
+        fl, fr = f[rows, left], f[rows, right]
+        is_max = ms.valid & (f >= fl) & (f > fr)  # a plateau counts once, at its last point
+        score = jnp.where(is_max, f, -jnp.inf).reshape(-1)
+        top = jnp.argsort(-score)[:count]
+        lb, k = top // S2, top % S2
+        b = curves.x[lb, k]
+        # an island's bracket is its sample interval (the points there are not valid)
+        wide_l = okl[lb, k] | curves.island[lb, k]
+        wide_r = okr[lb, k] | curves.island[lb, k]
+        parts.append(
+            (
+                jnp.where(wide_l, xl[lb, k], b),
+                b,
+                jnp.where(wide_r, xr[lb, k], b),
+                jnp.where(okl[lb, k], fl[lb, k], -jnp.inf),
+                jnp.where(score[top] > -jnp.inf, f[lb, k], -jnp.inf),
+                jnp.where(okr[lb, k], fr[lb, k], -jnp.inf),
+                lb,
+                jnp.full(count, sgn),
+                curves.fold[lb, k],
+            )
+        )
+    a, b, c, fa, fb, fc, label, sign, fold = (jnp.concatenate(z) for z in zip(*parts, strict=True))
+
+    def value(x, lb, sg):
+        q, g = _label_at(st, tip, x, lb)
+        m = measure_configurations(robot, q, g >= 0)
+        return jnp.where(m.valid, sg * primary(m.measure), -jnp.inf)
+
+    def one(a, b, c, fa, fb, fc, lb, sg):
+        return _refine(lambda x: value(x, lb, sg), a, b, c, fa, fb, fc, REFINE_STEPS)
+
+    x, fx, width = jax.vmap(one)(a, b, c, fa, fb, fc, label, sign)
+    fx = jnp.where(fb > -jnp.inf, fx, -jnp.inf)
+    return Candidates(x, label, fx, width, fold & (x == b)), curves.overflow
+
+
+class Configuration(NamedTuple):
+    """A configuration on a label's curve: psi () rad in [0, 2 pi), q (N,), measure (m,),
+    omega (m,), valid ()."""
+
+    psi: jax.Array
+    q: jax.Array
+    measure: jax.Array
+    omega: jax.Array
+    valid: jax.Array
+
+
+def configuration_at(robot, dec, st, tip, x, label) -> Configuration:
+    """The label's configuration at free-joint angle x () rad, its arm angle and measure."""
+    qa, g = _label_at(st, tip, x, label)
+    m = measure_configurations(robot, qa, g >= 0)
+    psi = wrap_arm_angle(fj.arm_angle(robot, st.geo, dec, tip, qa))
+    nan = jnp.asarray(jnp.nan, robot.dtype)
+    full = jnp.where(m.valid, with_active(robot, qa), nan)
+    return Configuration(jnp.where(m.valid, psi, nan), full, m.measure, m.omega, m.valid)
+
+
+#: refined extrema whose final bracket is narrower than this (rad) count as converged
+CONVERGED_WIDTH = 1e-5
+
+
+@partial(jax.jit, static_argnames=("dec", "limited", "objective", "num_peaks", "num_troughs"))
+def best_chunk(
+    robot: Robot,
+    tips: jax.Array,
+    *,
+    dec: fj.Decomposition,
+    limited: bool,
+    objective: Objective,
+    num_peaks: int = NUM_PEAKS,
+    num_troughs: int = NUM_TROUGHS,
+) -> dict:
+    """tips (B, 3) m -> per tip the best, the second peak and the worst configuration on the
+    labels' curves: a dict of device arrays with leading axis B: ``best``, ``second``,
+    ``worst`` (:class:`Configuration`), ``best_label``, ``second_label``, ``worst_label``,
+    ``best_ok``, ``second_ok``, ``worst_ok``, ``converged``, ``overflow``.
+
+    The best and the second are ranked by ``objective`` among the refined peaks (the second:
+    another configuration, not a fold's arc end); the worst is the lowest primary measure
+    among the refined troughs."""
+    st = setup(robot, dec, limited)
+    P = num_peaks
+
+    def one(tip):
+        cand, overflow = curve_extrema(robot, dec, st, tip, objective.primary, P, num_troughs)
+        conf = jax.vmap(lambda x, lb: configuration_at(robot, dec, st, tip, x, lb))(
+            cand.x, cand.label
+        )
+        ok = conf.valid & (cand.value > -jnp.inf)
+        pk_ok = ok[:P]
+        i_best = select(objective, conf.measure[:P], pk_ok)
+        same = (cand.label[:P] == cand.label[i_best]) & (
+            jnp.abs(cand.x[:P] - cand.x[i_best]) < 1e-6
+        )
+        rest = pk_ok & ~same & ~cand.fold_end[:P]
+        i_second = select(objective, conf.measure[:P], rest)
+        tr_value = jnp.where(ok[P:], cand.value[P:], -jnp.inf)
+        i_worst = P + jnp.argmax(tr_value)
+        take = lambda i: jax.tree.map(lambda z: z[i], conf)
+        return {
+            "best": take(i_best),
+            "second": take(i_second),
+            "worst": take(i_worst),
+            "best_label": cand.label[i_best],
+            "second_label": cand.label[i_second],
+            "worst_label": cand.label[i_worst],
+            "best_ok": pk_ok[i_best],
+            "second_ok": rest[i_second],
+            "worst_ok": ok[i_worst],
+            "converged": cand.width[i_best] < CONVERGED_WIDTH,
+            "overflow": overflow,
+        }
+
+    return jax.vmap(one)(tips)
+
+
+# ------------------------------------------------------------------------------------------
+# maps: the configurations at given arm angles
+
+
+@partial(jax.jit, static_argnames=("dec", "limited"))
+def curves_chunk(robot: Robot, tips: jax.Array, *, dec, limited: bool):
+    """tips (T, 3) -> (x, psi, ok), each (T, 4, 2S), and the right neighbours' (x, psi, ok):
+    the labels' point sequences (:func:`tip_curves`) as the maps' root search needs them."""
+    st = setup(robot, dec, limited)
+
+    def one(tip):
+        c = tip_curves(robot, dec, st, tip)
+        _, right, _, xr = neighbours(c)
+        rows = jnp.arange(4)[:, None]
+        return c.x, c.psi, c.ok, xr, c.psi[rows, right], c.ok[rows, right]
+
+    return jax.vmap(one)(tips)
+
+
+def _root(robot, dec, st, tip, psi_k, label, a, b, fa, fb):
+    """The free-joint angle in [a, b] (rad) where the label's arm angle equals psi_k () rad,
+    from the signed differences fa, fb (opposite signs) at the ends: bracketed Newton steps
+    (the derivative by ``jax.jvp`` through the closed-form IK), a false-position step where
+    Newton leaves the bracket (the end kept has its value halved). Returns (q (4,), ok ())."""
+
+    def g(x):
+        q, _ = _label_at(st, tip, x, label)
+        return angle_difference(fj.arm_angle(robot, st.geo, dec, tip, q) - psi_k)
+
+    def step(_, s):
+        a, b, ga, gb, x, best, g_best = s
+        gx, dg = jax.jvp(g, (x,), (jnp.ones_like(x),))
+        closer = jnp.abs(gx) < g_best
+        best, g_best = jnp.where(closer, x, best), jnp.where(closer, jnp.abs(gx), g_best)
+        same = jnp.sign(gx) == jnp.sign(ga)
+        a, ga, b, gb = (
+            jnp.where(same, x, a), jnp.where(same, gx, 0.5 * ga),
+            jnp.where(same, b, x), jnp.where(same, 0.5 * gb, gx),
+        )  # fmt: skip
+        xn = x - gx / jnp.where(dg != 0, dg, 1.0)
+        inside = (dg != 0) & ((xn - jnp.minimum(a, b)) * (jnp.maximum(a, b) - xn) > 0)
+        den = jnp.where(gb != ga, gb - ga, 1.0)
+        falsi = jnp.where(gb != ga, (a * gb - b * ga) / den, 0.5 * (a + b))
+        return a, b, ga, gb, jnp.where(inside & jnp.isfinite(xn), xn, falsi), best, g_best
+
+    start = (a, b, fa, fb, 0.5 * (a + b), a, jnp.abs(fa))
+    x = jax.lax.fori_loop(0, ROOT_STEPS, step, start)[5]
+    q, margin = _label_at(st, tip, x, label)
+    psi = fj.arm_angle(robot, st.geo, dec, tip, q)
+    return q, (margin >= 0) & (jnp.abs(angle_difference(psi - psi_k)) < ROOT_TOL)
+
+
+@partial(jax.jit, static_argnames=("dec", "limited"))
+def roots_flat(robot: Robot, tips, psi, label, a, b, fa, fb, *, dec, limited: bool):
+    """:func:`_root` of a flat batch (L,) of brackets (tips (L, 3)): (q (L, 4), ok (L,))."""
+    st = setup(robot, dec, limited)
+    one = lambda *z: _root(robot, dec, st, *z)
+    return jax.vmap(one)(tips, psi, label, a, b, fa, fb)
+
+
+@jax.jit
+def measure_flat(robot: Robot, q_active: jax.Array, ok: jax.Array) -> Measured:
+    """:func:`measure_configurations` of a flat batch (L, 4), jitted: the maps' measure call."""
+    return measure_configurations(robot, q_active, ok)
+
+
+def _bucket(n: int) -> int:
+    """Padded size of a flat batch of n: a power of two (few compilations), at least 256."""
+    return max(256, 1 << max(0, (n - 1).bit_length()))
+
+
+def _padded(a: np.ndarray, n: int) -> jax.Array:
+    out = np.zeros((n,) + a.shape[1:], a.dtype)
+    out[: a.shape[0]] = a
+    if a.shape[0]:
+        out[a.shape[0] :] = a[0]
+    return jnp.asarray(out)
+
+
+def grid_measure(robot: Robot, dec, tips, arm_angles, limited: bool = False, objective=None):
+    """The best configuration per (tip, arm angle) over every label's curve: tips (T, 3) m,
+    arm_angles (K,) rad -> (measure (T, K, m), omega (T, K, m), valid (T, K), branch (T, K)
+    label, -1 where none, q (T, K, N)), NumPy.
+
+    The labels' point sequences come from :func:`curves_chunk`; the brackets (consecutive
+    existing points of a label between which the wrapped arm-angle difference changes sign,
+    not by its jump at +-pi) are collected on the host, solved flat (:func:`roots_flat`), and
+    only the configurations found are measured (:func:`measure_flat`); the best per (tip,
+    arm angle) by the objective's primary measure (default: mode 0)."""
+    tips = np.asarray(tips, robot.dtype)
+    psi_k = np.asarray(arm_angles, robot.dtype).reshape(-1)
+    T, K = tips.shape[0], psi_k.shape[0]
+    m, N = robot.num_passive, robot.num_joints
+    x, psi, ok, xr, psir, okr = (
+        np.asarray(z) for z in curves_chunk(robot, jnp.asarray(tips), dec=dec, limited=limited)
+    )
+    pair = ok & okr  # (T, 4, 2S)
+    t_i, l_i, p_i = np.nonzero(pair)
+    d0 = np.angle(np.exp(1j * (psi[t_i, l_i, p_i][:, None] - psi_k[None, :])))  # (P, K)
+    d1 = np.angle(np.exp(1j * (psir[t_i, l_i, p_i][:, None] - psi_k[None, :])))
+    change = ((np.sign(d0) != np.sign(d1)) & (np.abs(d0 - d1) < np.pi)) | (d0 == 0)
+    r_i, k_i = np.nonzero(change)
+    tt, ll, pp = t_i[r_i], l_i[r_i], p_i[r_i]
+    L = tt.size
+    n = _bucket(L)
+    q, good = roots_flat(
+        robot,
+        _padded(tips[tt], n),
+        _padded(psi_k[k_i], n),
+        _padded(ll.astype(np.int32), n),
+        _padded(x[tt, ll, pp], n),
+        _padded(xr[tt, ll, pp], n),
+        _padded(d0[r_i, k_i], n),
+        _padded(d1[r_i, k_i], n),
+        dec=dec,
+        limited=limited,
+    )
+    res = measure_flat(robot, q, good.at[L:].set(False))
+    w = np.asarray(res.measure)[:L]
+    primary = w[:, 0] if objective is None else np.asarray(objective.primary(jnp.asarray(w)))
+    primary = np.where(np.isnan(primary), -np.inf, primary)
+    # the best per (tip, angle): sort by value, keep the last per cell
+    cell = tt * K + k_i
+    order = np.lexsort((primary, cell))
+    last = np.ones(L, bool)
+    last[:-1] = cell[order][1:] != cell[order][:-1]
+    pick = order[last]
+    pick = pick[primary[pick] > -np.inf]
+    out_w = np.full((T * K, m), np.nan)
+    out_om = np.full((T * K, m), np.nan)
+    out_q = np.full((T * K, N), np.nan)
+    branch = np.full(T * K, -1, np.int32)
+    out_w[cell[pick]] = w[pick]
+    out_om[cell[pick]] = np.asarray(res.omega)[:L][pick]
+    out_q[cell[pick]] = np.asarray(res.q)[:L][pick]
+    branch[cell[pick]] = ll[pick]
+    valid = branch >= 0
+    return (
+        out_w.reshape(T, K, m),
+        out_om.reshape(T, K, m),
+        valid.reshape(T, K),
+        branch.reshape(T, K),
+        out_q.reshape(T, K, N),
+    )
+
+
+def within_limits_mod_2pi(robot: Robot, dec: fj.Decomposition, lower, upper, q) -> np.ndarray:
+    """(T,) bool: the active joints of configurations q (T, N) inside [lower, upper] (N,),
+    a revolute joint's angle modulo 2 pi (NumPy; NaN rows are False)."""
+    idx = list(dec.active)
+    qa = np.asarray(q)[:, idx]
+    lo, hi = np.asarray(lower)[idx], np.asarray(upper)[idx]
+    cands = qa[..., None] + TWO_PI * np.array([0.0, -1.0, 1.0])
+    inside = (cands >= lo[:, None]) & (cands <= hi[:, None])
+    return np.all(np.any(inside, axis=-1), axis=-1)
+
+
+def best_arm_angles(
+    robot: Robot,
+    dec: fj.Decomposition,
+    tips: np.ndarray,
+    *,
+    limited: bool,
+    objective: Objective,
+    tie_tol: float,
+    chunk: int,
+    num_peaks: int = NUM_PEAKS,
+    num_troughs: int = NUM_TROUGHS,
+    on_chunk=None,
+) -> dict:
+    """Per-tip best, second and worst of tips (T, 3) m on the free-joint route: a dict of NumPy
+    arrays named as the fields of :class:`racjax.redundancy.resolver.ArmAngleResult` (without
+    the ``best_feasible_*`` and ``best_within_limits`` fields). ``limited``: the free joint's
+    range and the other joints' arcs cut by ``robot.lower``/``robot.upper``. Chunks of
+    ``chunk`` tips (the last padded), one in flight while the previous is copied back;
+    ``on_chunk(n)`` after each."""
+    T = tips.shape[0]
+    chunk = max(1, min(chunk, 1 << max(0, (T - 1).bit_length())))
+    options = {
+        "dec": dec, "limited": limited, "objective": objective, "num_peaks": num_peaks,
+        "num_troughs": num_troughs,
+    }  # fmt: skip
+    call = lambda block: best_chunk(robot, jnp.asarray(pad_rows(block, chunk)), **options)
+    parts = []
+    starts = list(range(0, max(T, 1), chunk))
+    ahead = call(tips[:chunk] if T else np.zeros((1, 3), robot.dtype))
+    for k, s0 in enumerate(starts):
+        nxt = call(tips[starts[k + 1] : starts[k + 1] + chunk]) if k + 1 < len(starts) else None
+        n = min(chunk, T - s0) if T else 0
+        parts.append(jax.tree.map(lambda a, n=n: np.asarray(a)[:n], ahead))
+        if on_chunk is not None:
+            on_chunk(n)
+        ahead = nxt
+    out = jax.tree.map(lambda *a: np.concatenate(a), *parts)
+    nan = np.nan
+    best_ok, second_ok, worst_ok = out["best_ok"], out["second_ok"], out["worst_ok"]
+    b, s, w = out["best"], out["second"], out["worst"]
+    primary = lambda m: np.asarray(objective.primary(jnp.asarray(m)))
+    col = lambda ok: ok[:, None]
+    fields = {
+        "arm_angle": np.where(best_ok, b.psi, nan),
+        "mode_measure": np.where(col(best_ok), b.measure, nan),
+        "natural_frequency": np.where(col(best_ok), b.omega, nan),
+        "q": np.where(col(best_ok), b.q, nan),
+        "valid": best_ok,
+        "converged": best_ok & out["converged"],
+        "iterations": np.full(T, REFINE_STEPS, np.int32),
+        "second_arm_angle": np.where(second_ok, s.psi, nan),
+        "second_mode_measure": np.where(col(second_ok), s.measure, nan),
+        "second_valid": second_ok,
+        "worst_arm_angle": np.where(worst_ok, w.psi, nan),
+        "worst_measure": np.where(worst_ok, primary(w.measure), nan),
+        "branch": np.where(best_ok, out["best_label"], -1).astype(np.int32),
+        "overflow": out["overflow"],
+    }
+    fields["measure"] = primary(fields["mode_measure"])
+    fields["second_measure"] = primary(fields["second_mode_measure"])
+    fields["ambiguous"] = second_ok & np.asarray(
+        ties(objective, jnp.asarray(fields["mode_measure"]),
+             jnp.asarray(fields["second_mode_measure"]), tie_tol)
+    )  # fmt: skip
+    return fields
