@@ -138,6 +138,13 @@ def test_map_lookup_and_simulation(lift, tmp_path):
     grid = GridSpec(Axis(0.2, 0.3, 2), Axis(0.35, 0.35, 1), Axis(-0.15, -0.15, 1), num_angles=8)
     out = tmp_path / "lift.h5"
     map_workspace(lift, grid, out, progress=False, log=lambda _: None)
+    from racjax.cli.info import format_summary
+    from racjax.maps.mapfile import map_summary
+
+    info = format_summary(map_summary(out))  # racjax info: the lift's units are linear
+    (lift_name,) = [n for n, t in zip(lift.joint_names, lift.joint_types) if t == "prismatic"]
+    assert f"{lift_name} (kp " in info and "N/m, kv" in info and "N s/m, rest" in info
+    assert "N m/rad" not in info.split(f"{lift_name} (kp ")[1].split(")")[0]
     table = racjax.LookupTable.from_hdf5(out)  # rebuilt from the file's URDF text and locks
     assert table.robot.joint_types == lift.joint_types
     assert table.robot.reduction() == lift.reduction()

@@ -228,6 +228,21 @@ def test_info_names_the_base_and_the_locks():
         line
         == "reduced    from base link 'torso'; 2 joints locked; at a value: neck=0.3; at 0: wrist"
     )
+    # no --base: the chain starts at the URDF root, not at a link named ''
+    (line,) = _reduction_lines({"base": "", "locked": {"neck": 0.0}})
+    assert line == "reduced    from the URDF root link; 1 joints locked; at 0: neck"
+
+
+def test_info_prints_a_prismatic_joint_in_linear_units():
+    from racjax.cli.info import _passive_text
+
+    p = {"stiffness": 2e5, "damping": 40.0, "equilibrium": 0.15}
+    assert _passive_text("torso_lift_joint", p, True) == (
+        "torso_lift_joint (kp 200000 N/m, kv 40 N s/m, rest 0.15 m)"
+    )
+    assert _passive_text("waist", p, False) == (
+        "waist (kp 200000 N m/rad, kv 40 N m s/rad, rest 0.15 rad)"
+    )
 
 
 @pytest.mark.parametrize(

@@ -42,16 +42,25 @@ def _reduction_lines(reduction: dict) -> list[str]:
     if at_zero:
         shown = ", ".join(at_zero[:6]) + (", ..." if len(at_zero) > 6 else "")
         parts.append(f"at 0: {shown}")
-    return [f"reduced    from base link {reduction.get('base')!r}; " + "; ".join(parts)]
+    base = reduction.get("base")
+    start = f"from base link {base!r}" if base else "from the URDF root link"
+    return [f"reduced    {start}; " + "; ".join(parts)]
+
+
+def _passive_text(name: str, p: dict, prismatic: bool) -> str:
+    """``name (kp .., kv .., rest ..)`` in the joint's units (those of ``racjax robot``)."""
+    units = ("N/m", "N s/m", "m") if prismatic else ("N m/rad", "N m s/rad", "rad")
+    return (
+        f"{name} (kp {p['stiffness']:g} {units[0]}, kv {p['damping']:g} {units[1]}, "
+        f"rest {p['equilibrium']:g} {units[2]})"
+    )
 
 
 def format_summary(s: dict) -> str:
     """The text ``racjax info`` prints for a :func:`racjax.maps.mapfile.map_summary` dict."""
     a, g = s["attrs"], s["grid"]
     passive = ", ".join(
-        f"{n} (kp {p['stiffness']:g} N m/rad, kv {p['damping']:g} N m s/rad, "
-        f"rest {p['equilibrium']:g} rad)"
-        for n, p in s["passive"].items()
+        _passive_text(n, p, n in s.get("prismatic_joints", ())) for n, p in s["passive"].items()
     )
     tips = g["x"]["num"] * g["y"]["num"] * g["z"]["num"]
     K = g["num_angles"]

@@ -819,13 +819,21 @@ def _summary(f: h5py.File, path: str) -> dict:
         name: (float(lo), float(hi), _text(f[name].attrs["units"])) if hi >= lo else None
         for name, (lo, hi) in ranges.items()
     }
+    job = json.loads(attrs["job"])
+    robot = _robot_of(attrs, job)  # rebuilt as check_structure did: the joint types
+    prismatic = (
+        []
+        if isinstance(robot, str)
+        else [n for n, lin in zip(robot.joint_names, robot.prismatic, strict=True) if lin]
+    )
     return {
         "path": path,
         "attrs": attrs,
         "complete": bool(attrs.get("complete", 0)),
         "grid": json.loads(attrs["grid"]),
-        "job": json.loads(attrs["job"]),
+        "job": job,
         "passive": json.loads(attrs["passive_joints"]),
+        "prismatic_joints": prismatic,
         "joints": [_text(j) for j in f["joint"][...]],
         "chunks_done": int(done.sum()),
         "chunks_total": int(done.size),
