@@ -73,6 +73,41 @@ def test_default_grid_covers_the_reach_by_pinocchio(tmp_path):
     assert other.fingerprint != job.fingerprint
 
 
+def test_chunk_rules_are_the_ones_help_and_docs_state(tmp_path, paper):
+    """The default chunk of each route, as plan_map picks it, and as map --help and
+    docs/mapping.md state it (a general arm's is small: 4096 evaluations)."""
+    from pathlib import Path
+
+    from racjax.cli.main import build_parser
+    from racjax.maps import job as mj
+
+    g = spec.default_grid(talos(), points=5, num_angles=8)
+    assert plan_map(talos(), g, tmp_path / "t.h5").chunk == mj.GENERAL_CHUNK_EVALUATIONS // 8
+    fast = plan_map(paper, spec.default_grid(paper, points=5, num_angles=8), tmp_path / "p.h5")
+    assert fast.route == "fast" and fast.chunk == mj.DEFAULT_CHUNK_EVALUATIONS // 8
+    generic = plan_map(
+        paper,
+        spec.default_grid(paper, points=5, num_angles=8),
+        tmp_path / "p.h5",
+        custom_kernel=True,
+    )
+    assert generic.chunk == mj.SMALL_CHUNK_EVALUATIONS // 8
+    projected = plan_map(talos(), g, tmp_path / "t.h5", resolver="projected-gradient")
+    assert projected.chunk == mj.PROJECTED_CHUNK
+    (map_parser,) = [
+        a for a in build_parser()._subparsers._group_actions[0].choices.items() if a[0] == "map"
+    ]
+    chunk_help = " ".join(a.help for a in map_parser[1]._actions if "--chunk" in a.option_strings)
+    docs = (Path(__file__).parents[1] / "docs" / "mapping.md").read_text()
+    for value in (
+        mj.DEFAULT_CHUNK_EVALUATIONS,
+        mj.SMALL_CHUNK_EVALUATIONS,
+        mj.GENERAL_CHUNK_EVALUATIONS,
+    ):
+        assert f"{value} / K" in chunk_help and f"{value} / K" in " ".join(docs.split())
+    assert f"{mj.PROJECTED_CHUNK} with" in chunk_help
+
+
 def test_no_general_arm_is_refused_with_the_reasons(tmp_path, arm7):
     problem = spec.arm_angle_ik_problem(arm7)
     assert "7 active joints" in problem and "no general four-joint arm" in problem

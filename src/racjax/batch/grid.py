@@ -45,9 +45,11 @@ from .chunks import pad_rows
 from .fast_kernel import fast_chunk_jit, fast_path_reason
 from .general import grid_chunk as general_chunk
 
-#: evaluations (tips x arm angles) per jitted call when ``chunk`` is not given: large enough to
-#: amortise the call overhead, small enough that a chunk's buffers stay at a few MB.
-DEFAULT_CHUNK_EVALUATIONS = 1 << 18
+#: evaluations (tips x arm angles) per jitted call of the in-memory :func:`measure_on_grid` /
+#: :func:`measure_chunks` when ``chunk`` is not given: large enough to amortise the call
+#: overhead, small enough that a chunk's buffers stay at a few MB. (The mapper, ``racjax map``,
+#: has its own per-route budgets: :mod:`racjax.maps.job`.)
+GRID_CHUNK_EVALUATIONS = 1 << 18
 
 METHODS = ("auto", "fast", "generic", "general")
 
@@ -113,7 +115,7 @@ def resolve_method(robot: Robot, method: str = "auto") -> str:
 
 def _chunk_size(T: int, K: int, chunk: int | None) -> int:
     if chunk is None:
-        chunk = max(1, DEFAULT_CHUNK_EVALUATIONS // max(K, 1))
+        chunk = max(1, GRID_CHUNK_EVALUATIONS // max(K, 1))
     chunk = count(chunk, "chunk", 1)
     if chunk > T:
         # Round small batches up to a power of two so that grids of many sizes share a few
@@ -176,7 +178,7 @@ def measure_on_grid(
         arm_angles: (K,) arm angles psi, rad (:func:`racjax.arm_angle_ik`); a scalar: K = 1.
             A non-finite tip or arm angle gives NaN and ``valid`` False there.
         chunk: tips per jitted call, an integer >= 1 (the last chunk is padded so one
-            compilation serves all); default: about :data:`DEFAULT_CHUNK_EVALUATIONS`
+            compilation serves all); default: about :data:`GRID_CHUNK_EVALUATIONS`
             evaluations per call.
         method: ``"auto"`` (fast kernel when it applies, else generic), ``"fast"`` or
             ``"generic"`` (module docstring).

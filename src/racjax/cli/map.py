@@ -21,6 +21,7 @@ from ..maps.distributed import ClusterStartError
 from ..maps.job import (
     DEFAULT_CHUNK_EVALUATIONS,
     DEFAULT_STARTS,
+    GENERAL_CHUNK_EVALUATIONS,
     MAX_STARTS,
     PROJECTED_CHUNK,
     RESOLVERS,
@@ -95,8 +96,10 @@ def register(subparsers) -> None:
         "--chunk",
         default=None,
         metavar="N",
-        help=f"tips per chunk (default about {DEFAULT_CHUNK_EVALUATIONS} / K, or "
-        f"{SMALL_CHUNK_EVALUATIONS} / K for robots off the fast kernel)",
+        help=f"tips per chunk; default {DEFAULT_CHUNK_EVALUATIONS} / K on the fast kernel, "
+        f"{SMALL_CHUNK_EVALUATIONS} / K on the generic route, {GENERAL_CHUNK_EVALUATIONS} / K "
+        f"for a general arm (numerical IK), {PROJECTED_CHUNK} with --resolver "
+        "projected-gradient; --refine keeps its route's default",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary line")
     p.add_argument(

@@ -41,8 +41,10 @@ from .summaries import PROJECTED_SEED, REACH_TOL
 #: per-tip results reach the host (scripts/map_benchmark.py: 2**19 halves the per-chunk overhead
 #: of 2**17; the device buffers are a few (P, K) arrays of 4 MB)
 DEFAULT_CHUNK_EVALUATIONS = 2**19
-#: ... on the generic route (vmapped 5 x 5 LAPACK, ~1e5 evaluations/s), --refine and a custom
-#: kernel (full (P, K, m) arrays on the host); both keep the older, smaller chunks
+#: ... on the generic route (vmapped 5 x 5 LAPACK, ~1e5 evaluations/s) and with a custom
+#: kernel (full (P, K, m) arrays on the host): the older, smaller chunks. (--refine keeps the
+#: budget of the route its sweep takes.) The in-memory racjax.measure_on_grid has its own
+#: default, racjax.batch.grid.GRID_CHUNK_EVALUATIONS.
 SMALL_CHUNK_EVALUATIONS = 2**17
 #: ... on the general route (numerical IK per branch, :mod:`racjax.batch.general`): small
 #: chunks, so the progress bar moves and an interrupted job loses little
