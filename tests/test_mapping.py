@@ -529,23 +529,20 @@ def test_geometric_reach_count_equals_a_loop_over_every_tip(paper):
 def test_progress_bar_says_compiling_then_reports_the_rate_without_it(
     tmp_path, paper, capsys, monkeypatch
 ):
-    """A kernel whose first call takes 2 s more, reported as JAX compile time: the bar says
-    "compiling" until the first tile is in, and its final rate leaves the 2 s out."""
+    """A kernel whose first call takes 2 s more (as compilation does): the bar says
+    "compiling" until the first tile is in, and its final rate, over the later tiles, leaves
+    the 2 s out and says so."""
     import re
     import time
 
-    from racjax.util.progress import compile_seconds
-
-    calls, fake = [], [0.0]
+    calls = []
 
     def kernel(robot, tips, arm_angles, chunk=4096):
         calls.append(1)
         if len(calls) == 1:
             time.sleep(2.0)
-            fake[0] = 2.0
         return racjax.measure_on_grid(robot, tips, arm_angles, chunk=chunk)
 
-    monkeypatch.setattr(mapping, "compile_seconds", lambda: compile_seconds() + fake[0])
     map_workspace(
         paper,
         GRID,
@@ -556,19 +553,40 @@ def test_progress_bar_says_compiling_then_reports_the_rate_without_it(
     )
     err = capsys.readouterr().err
     assert "racjax map (compiling)" in err and "estimated run time" in err
+    assert "compile excluded" in err
     value, prefix = re.findall(r"([\d.]+)\s*([kM]?)eval/s", err)[-1]
     rate = float(value) * {"": 1, "k": 1e3, "M": 1e6}[prefix]
     assert rate > 108 / 2.0 * 2, err  # with the 2 s included it would be below 54 eval/s
 
 
-def test_a_one_tile_map_ends_with_a_rate(tmp_path, paper, capsys):
-    """One tile (the embedded default's case): the bar ends with the evaluation rate of that
-    tile, its compilation left out, not with tqdm's "?"."""
+def test_a_one_tile_map_ends_with_an_honest_rate(tmp_path, paper, capsys, monkeypatch):
+    """One tile (the embedded default's case): the bar ends with a rate, not tqdm's "?", and
+    one no higher than evaluations over the wall time, compilation included and said so,
+    even where JAX's compile seconds overlap the evaluation (async dispatch: the host compiles
+    while the device computes; here 1 s of kernel time that JAX would call 0.999 s of
+    compiling, which a rate with them subtracted would turn into 1000 times the true one)."""
     import re
+    import time
 
-    map_workspace(paper, GRID, tmp_path / "one.h5")
+    from racjax.util.progress import compile_seconds
+
+    fake = [0.0]
+
+    def kernel(robot, tips, arm_angles, chunk=4096):
+        time.sleep(1.0)
+        fake[0] = 0.999
+        return racjax.measure_on_grid(robot, tips, arm_angles, chunk=chunk)
+
+    monkeypatch.setattr(
+        mapping, "compile_seconds", lambda: compile_seconds() + fake[0], raising=False
+    )
+    report = map_workspace(paper, GRID, tmp_path / "one.h5", hooks=mapping.Hooks(kernel=kernel))
+    assert report.chunks_computed == 1
     err = capsys.readouterr().err
     last = err.replace("\r", "\n").strip().splitlines()
     bars = [line for line in last if "eval/s" in line]
     assert bars and "?eval/s" not in bars[-1], err
-    assert re.search(r"[\d.]+\s*[kM]?eval/s", bars[-1]), err
+    assert "rate includes compilation" in bars[-1], err
+    value, prefix = re.findall(r"([\d.]+)\s*([kM]?)eval/s", bars[-1])[-1]
+    rate = float(value) * {"": 1, "k": 1e3, "M": 1e6}[prefix]
+    assert 0 < rate <= report.evaluations / 1.0, err

@@ -49,7 +49,6 @@ from tqdm.auto import tqdm
 from ..batch.grid import GridResult
 from ..model.robot import Robot
 from ..util.files import check_replaceable
-from ..util.progress import compile_seconds
 from .job import (  # noqa: F401  (re-exported: earlier homes of these names)
     DEFAULT_CHUNK_EVALUATIONS,
     DEFAULT_STARTS,
@@ -580,12 +579,15 @@ def _store_tile(journal: Journal, assembler: Assembler, k: int, fetch: TileFetch
 
 class _Progress:
     """The tqdm bar of a job: "racjax map (compiling)" until the first tile is committed (its
-    time is mostly XLA compilation), then the rate of evaluation alone. Where this process
-    compiled (a one-process job), the seconds JAX spent compiling are measured
-    (:func:`racjax.util.progress.compile_seconds`) and the bar's clock is moved forward by
-    them, so the first tile's evaluation counts in the rate and a one-tile job ends with a rate
-    too. Where the compilation happened elsewhere (Dask workers), the clock and count restart
-    after the first tile, so rate and ETA exclude it."""
+    time is mostly XLA compilation, which cannot be told apart from the tile's evaluation: JAX
+    compiles the next programs on the host while the device evaluates, so subtracting measured
+    compile seconds from the wall time can leave almost nothing and a rate 50 times too high).
+
+    So the rate counts only what was measured honestly: after the first tile, the clock and
+    count restart, and rate and ETA are those of the later tiles (evaluation alone, compile
+    excluded, said so in the description); a job whose first tile is its last (one chunk, or
+    the last one of a resume) ends with its evaluations over the wall time since the bar
+    opened, compilation included, and says so."""
 
     def __init__(self, total: int, initial: int, enabled: bool):
         self.bar = tqdm(
@@ -600,7 +602,6 @@ class _Progress:
             smoothing=0,
         )
         self.first = True
-        self.compile0 = compile_seconds()
 
     def __enter__(self) -> _Progress:
         return self
@@ -613,15 +614,13 @@ class _Progress:
             self.bar.update(n)
             return
         self.first = False
-        compiled = compile_seconds() - self.compile0
-        now = self.bar._time()
-        if compiled > 0:  # compiled here: the first tile's own time stays in the rate
-            self.bar.start_t = min(self.bar.start_t + compiled, now - 1e-9)
-            self.bar.set_description("racjax map")
+        if self.bar.n + n >= (self.bar.total or 0):  # the only tile: wall time, compile in it
+            self.bar.set_description("racjax map (rate includes compilation)", refresh=False)
             self.bar.update(n)
             return
+        now = self.bar._time()
         self.bar.n += n
         self.bar.initial = self.bar.n  # rate = (n - initial) / (time since start_t)
         self.bar.start_t = self.bar.last_print_t = now
         self.bar.last_print_n = self.bar.n
-        self.bar.set_description("racjax map")
+        self.bar.set_description("racjax map (rate after the first chunk: compile excluded)")
