@@ -366,6 +366,7 @@ def test_cli_robot_reads_mjcf_passive_from_the_file(tmp_path, capsys):
     assert main(["robot", str(path), "--tip", "head"]) != 0
     err = capsys.readouterr().err
     assert "is a MuJoCo ball joint" in err and "Traceback" not in err and err.count("\n") == 1
+    assert "--lock neck)" in err and "locked=" not in err  # the CLI's words, not Python's
 
 
 def test_cli_map_loads_mjcf(tmp_path):

@@ -8,6 +8,8 @@ import os
 import threading
 
 import numpy as np
+from pathlib import Path
+
 import pytest
 
 import racjax
@@ -231,6 +233,21 @@ def test_info_names_the_base_and_the_locks():
     # no --base: the chain starts at the URDF root, not at a link named ''
     (line,) = _reduction_lines({"base": "", "locked": {"neck": 0.0}})
     assert line == "reduced    from the URDF root link; 1 joints locked; at 0: neck"
+
+
+def test_errors_on_the_cli_path_use_option_syntax(tmp_path, capsys):
+    """A robot file without a passive joint: the CLI names --passive NAME=KP,KV, the library
+    (parse_urdf) the passive= argument."""
+    from racjax.cli.main import main
+    from racjax.model.urdf import load_urdf
+
+    urdf = Path(__file__).parent / "data" / "arm7_base2.urdf"
+    with pytest.raises(ValueError, match=r"passive=\{'waist'"):
+        load_urdf(urdf, passive=None)
+    assert main(["map", "--robot", str(urdf), "--out", str(tmp_path / "m.h5")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("racjax: error: ") and err.count("\n") == 1
+    assert "--passive NAME=KP,KV" in err and "passive={" not in err, err
 
 
 def test_info_prints_a_prismatic_joint_in_linear_units():

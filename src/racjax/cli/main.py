@@ -48,6 +48,23 @@ class CliError(Exception):
     """A user error: printed as one line, exit code 2, nothing lost."""
 
 
+def cli_wording(exc: BaseException) -> str:
+    """The one-line message of a CliError, in command-line terms: where it was raised while
+    handling a :class:`racjax.model.errors.OptionError` (``raise CliError(str(err)) from
+    None`` keeps ``err`` as ``__context__``), that error's library wording (``passive={...}``)
+    is replaced by its CLI wording (``--passive NAME=KP,KV``)."""
+    from ..model.errors import OptionError
+
+    message = str(exc)
+    cause = exc.__cause__ or exc.__context__
+    while cause is not None:
+        if isinstance(cause, OptionError):
+            library = str(cause).splitlines()[0]
+            return message.replace(library, cause.cli) if library else message
+        cause = cause.__cause__ or cause.__context__
+    return message
+
+
 def link_name(text: str) -> str:
     """argparse type of a URDF link name option (``--tip``): refuses an empty name."""
     if not text:
@@ -232,7 +249,7 @@ def _run(parser: argparse.ArgumentParser, args: argparse.Namespace, guard: Inter
     except (CliError, OutputRefusedError) as exc:
         if guard.seen:  # an interrupt reported as an error on its way out: main says so
             raise KeyboardInterrupt from None
-        message = str(refusal(exc) if isinstance(exc, OutputRefusedError) else exc)
+        message = str(refusal(exc)) if isinstance(exc, OutputRefusedError) else cli_wording(exc)
         sys.stderr.write(f"racjax: error: {message}\n")
         return 2
     except BrokenPipeError:  # e.g. ``racjax info map.h5 | head``: the reader left early

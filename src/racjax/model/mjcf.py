@@ -54,6 +54,7 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
+from .errors import OptionError
 from .reduce import Chain, axis_angle, reduce_tree
 from .robot import Robot
 from .tree import Inertial, Joint, UrdfTree, read_robot_file, rpy_matrix, unit_axis
@@ -416,11 +417,11 @@ def _check_ball_joints(mj: MjcfModel, tip: str, base: str | None, locked) -> Non
     held = _locked_names(locked)
     for name in tree.path(start, tip) or []:
         if mj.kind.get(name) == "ball" and name not in held:
-            raise ValueError(
+            head = (
                 f"joint {name!r} on the chain from {start!r} to {tip!r} is a MuJoCo ball "
-                "joint: only hinge and slide joints can be chain joints (lock it at "
-                f"identity: locked=[{name!r}], --lock {name})"
+                "joint: only hinge and slide joints can be chain joints (lock it at identity: "
             )
+            raise OptionError(f"{head}locked=[{name!r}])", cli=f"{head}--lock {name})")
 
 
 def _check_chain(mj: MjcfModel, chain: Chain) -> None:
@@ -527,11 +528,14 @@ def load_mjcf(
     if passive is None:
         passive = {n: mj.stiff[n] for n in chain.joint_names if n in mj.stiff}
         if not passive:
-            raise ValueError(
+            head = (
                 f"{mj.source}: no joint of the chain from {chain.base!r} to {tip!r} has a "
                 "stiffness in the file: give a chain joint a stiffness, or declare the passive "
-                "joints (passive={joint: (stiffness, damping[, rest])}, --passive "
-                "NAME=KP,KV[,REST])"
+                "joints"
+            )
+            raise OptionError(
+                f"{head} (passive={{joint: (stiffness, damping[, rest])}})",
+                cli=f"{head} (--passive NAME=KP,KV[,REST])",
             )
     return parse_urdf(
         text,

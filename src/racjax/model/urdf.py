@@ -17,6 +17,7 @@ from importlib import resources
 import jax.numpy as jnp
 import numpy as np
 
+from .errors import OptionError
 from .reduce import Chain, reduce_tree
 from .robot import Robot
 from .structure import detect_arm, find_arm_structure
@@ -30,9 +31,10 @@ PassiveSpec = Mapping[str, "Sequence[float] | Mapping[str, float]"]
 def _parse_passive(passive: PassiveSpec | None):
     spec = {} if passive is None else dict(passive)
     if not spec:
-        raise ValueError(
-            "passive: at least one passive visco-elastic joint is required "
-            "(e.g. passive={'waist': (3.0e4, 2.0)})"
+        need = "at least one passive visco-elastic joint is required"
+        raise OptionError(
+            f"passive: {need} (e.g. passive={{'waist': (3.0e4, 2.0)}})",
+            cli=f"{need}: --passive NAME=KP,KV[,REST] (e.g. --passive waist=3e4,2)",
         )
     out = {}
     keys = ("stiffness", "damping", "equilibrium")
