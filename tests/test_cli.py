@@ -302,7 +302,8 @@ def test_plot_writes_a_png_of_the_nearest_slice(capsys, tmp_path, cli_map):
 
     fig, data = plot_map(cli_map, "y", 0.3)
     assert data.value == 0.3 and data.fields["best_measure"].shape == (3, 2)
-    assert [ax.get_xlabel() for ax in fig.axes[:2]] == ["x (world) (m)"] * 2
+    assert [ax.get_xlabel() for ax in fig.axes[:2]] == ["world x (m)"] * 2  # one unit, once
+    assert [ax.get_ylabel() for ax in fig.axes[:2]] == ["world z, up (m)"] * 2
     labels = [ax.get_ylabel() for ax in fig.axes[2:]]
     assert any("(m/N)" in s for s in labels) and any("(rad)" in s for s in labels)
 

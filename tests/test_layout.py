@@ -99,3 +99,20 @@ def test_the_check_sees_violations():
     ]
     assert upward_imports("from ..rbd.kinematics import tip_position\n", "racjax.rac.modal") == []
     assert upward_imports("import racjax.cli\n", "racjax.batch.grid") != []
+
+
+def test_docs_use_no_tracker_language():
+    """The docs describe the package, not the tracker it was built from ("the issue's targets",
+    "issue 22"): no page speaks of issues."""
+    import re
+
+    docs = PACKAGE.parents[1] / "docs"
+    pages = sorted(docs.rglob("*.md"))
+    assert pages, docs
+    hits = [
+        f"{p.relative_to(docs)}:{n}"
+        for p in pages
+        for n, line in enumerate(p.read_text().splitlines(), 1)
+        if re.search(r"\bissues?\b", line, re.IGNORECASE)
+    ]
+    assert not hits, hits

@@ -45,7 +45,8 @@ SCALES = ("auto", "linear", "symlog", "quantile")
 AUTO_SYMLOG_RATIO = 4.0
 
 UNREACHABLE_COLOUR = "0.78"
-AXIS_NAMES = {"x": "x (world)", "y": "y (world)", "z": "z (world, up)"}
+#: axis labels of map plots, world frame, metres (z points up)
+AXIS_NAMES = {"x": "world x (m)", "y": "world y (m)", "z": "world z, up (m)"}
 #: a best measure this close to 0 (m/N) is drawn as a RAC: |w| at rounding level
 RAC_TOL = 1e-12
 #: the two panels per map kind: (variable, label, colormap, vmin, vmax); vmax 0 for the measure:
@@ -265,8 +266,8 @@ def plot_slice(data: MapSlice, title: str | None = None, scale: str = "auto") ->
         if name == "best_arm_angle":
             bar.set_ticks(list(np.linspace(0, 2 * np.pi, 5)))
             bar.set_ticklabels(["0", r"$\pi/2$", r"$\pi$", r"$3\pi/2$", r"$2\pi$"])
-        ax.set_xlabel(f"{AXIS_NAMES[data.h]} (m)")
-        ax.set_ylabel(f"{AXIS_NAMES[data.v]} (m)")
+        ax.set_xlabel(AXIS_NAMES[data.h])
+        ax.set_ylabel(AXIS_NAMES[data.v])
         ax.set_aspect("equal")
         ax.set_title(panel_title)
         ax.legend(
@@ -425,9 +426,9 @@ def plot_map_3d(
             linewidth=0,
             antialiased=False,
         )
-    ax.set_xlabel(f"{AXIS_NAMES['x']} (m)")
-    ax.set_ylabel(f"{AXIS_NAMES['y']} (m)")
-    ax.set_zlabel(f"{AXIS_NAMES['z']} (m)")
+    ax.set_xlabel(AXIS_NAMES["x"])
+    ax.set_ylabel(AXIS_NAMES["y"])
+    ax.set_zlabel(AXIS_NAMES["z"])
     for a, setter in zip("xyz", (ax.set_xlim, ax.set_ylim, ax.set_zlim)):
         e = _edges(coords[a])
         setter(e[0], e[-1])
@@ -445,12 +446,12 @@ def plot_map_3d(
     ax1 = fig.add_subplot(grid[0, 1])
     ax1.plot(coords[axis], 100 * frac, "k.-")
     ax1.set_ylabel("reachable cells (%)")
-    ax1.set_xlabel(f"{AXIS_NAMES[axis]} (m)")
+    ax1.set_xlabel(AXIS_NAMES[axis])
     ax1.grid(alpha=0.3)
     ax2 = fig.add_subplot(grid[1, 1])
     ax2.plot(coords[axis], mean, ".-", color="tab:green")
     ax2.set_ylabel("mean best $w_1$ of the plane (m/N)")
-    ax2.set_xlabel(f"{AXIS_NAMES[axis]} (m)")
+    ax2.set_xlabel(AXIS_NAMES[axis])
     ax2.grid(alpha=0.3)
     complete = bool(attrs.get("complete", 0))
     robot = attrs.get("robot_name", "robot")
