@@ -308,6 +308,53 @@ def test_plot_writes_a_png_of_the_nearest_slice(capsys, tmp_path, cli_map):
     assert any("(m/N)" in s for s in labels) and any("(rad)" in s for s in labels)
 
 
+def test_plot_draws_the_best_inside_the_limits(capsys, tmp_path, cli_map):
+    """--variable best_feasible_measure: the panels of the best inside the joint limits (a
+    slice that holds them), and a clear refusal for a map refined without limits."""
+    from racjax.cli import plot as cli_plot
+    from racjax.maps.mapfile import MapSlice
+    from racjax.plotting import PLOT_VARIABLES, plot_slice
+
+    assert cli_plot.PLOT_VARIABLES == PLOT_VARIABLES
+    _fails(
+        capsys,
+        [
+            "plot",
+            str(cli_map),
+            "--variable",
+            "best_feasible_measure",
+            "--out",
+            str(tmp_path / "f.png"),
+        ],
+        "holds no best_feasible_measure",
+        "joint limits",
+    )
+    assert not (tmp_path / "f.png").exists()
+    w = np.array([[-0.02, np.nan], [-0.01, -0.03]])  # m/N; NaN: none inside the limits
+    psi = np.array([[1.0, np.nan], [2.0, 3.0]])
+    data = MapSlice(
+        "z",
+        0.0,
+        0.0,
+        "x",
+        "y",
+        np.array([0.0, 0.1]),
+        np.array([0.0, 0.1]),
+        {
+            "best_feasible_measure": w,
+            "best_feasible_arm_angle": psi,
+            "reachable": np.ones((2, 2), np.uint8),
+        },
+        {"best_feasible_measure": "m/N", "best_feasible_arm_angle": "rad", "reachable": "1"},
+        {"complete": 1, "robot_name": "paper"},
+    )
+    fig = plot_slice(data)
+    titles = [ax.get_title() for ax in fig.axes[:2]]
+    assert "inside the joint limits" in titles[0] and "inside the limits" in titles[1]
+    drawn = fig.axes[0].collections[0].get_array()
+    assert int(np.ma.count_masked(drawn)) == 1  # the NaN cell greyed, the others drawn
+
+
 @pytest.mark.parametrize("spec", ["w=0.1", "z", "z=abc", "z=nan"])
 def test_plot_refuses_bad_slices(capsys, tmp_path, cli_map, spec):
     _fails(

@@ -364,6 +364,25 @@ def test_map_refine_writes_refined_fields(paper, tmp_path):
     # Refined: at least as good as the best of the map's 12 arm angles.
     coarse = racjax.measure_on_grid(paper, tips, 2 * np.pi * np.arange(12) / 12).measure[..., 0]
     assert np.all(got["best_measure"] >= np.nanmax(coarse, axis=1) - 1e-15)
+    # racjax info summarises the variables --limits adds; racjax plot draws them
+    from racjax.cli.info import format_summary
+    from racjax.maps.mapfile import map_summary
+    from racjax.plotting import plot_map
+
+    summary = map_summary(out)
+    feasible = ref.best_feasible_measure[np.isfinite(ref.best_feasible_measure)]
+    lo, hi, units = summary["stats"]["best_feasible_measure"]
+    assert (lo, hi, units) == (feasible.min(), feasible.max(), "m/N")
+    within = int(np.count_nonzero(ref.valid & ref.best_within_limits))
+    assert summary["tips_best_within_limits"] == within
+    text = format_summary(summary)
+    assert "best inside the joint limits" in text and f"limits at {within} of" in text
+    fig, data = plot_map(out, "z", -0.1, variable="best_feasible_measure")
+    assert "inside the joint limits" in fig.axes[0].get_title()
+    np.testing.assert_array_equal(
+        data.fields["best_feasible_measure"],
+        got["best_feasible_measure"].reshape(4, 2, 2)[:, :, 1],
+    )
 
 
 def test_map_refine_with_an_objective(base2, tmp_path, capsys):

@@ -45,6 +45,8 @@ SCALES = ("auto", "linear", "symlog", "quantile")
 AUTO_SYMLOG_RATIO = 4.0
 
 UNREACHABLE_COLOUR = "0.78"
+#: the measures :func:`plot_map` draws (with their arm angles)
+PLOT_VARIABLES = ("best_measure", "best_feasible_measure")
 #: axis labels of map plots, world frame, metres (z points up)
 AXIS_NAMES = {"x": "world x (m)", "y": "world y (m)", "z": "world z, up (m)"}
 #: a best measure this close to 0 (m/N) is drawn as a RAC: |w| at rounding level
@@ -55,6 +57,22 @@ PANELS = {
     "arm-angle": (
         ("best_measure", "best RAC measure $w_1$ (mode 0)", "viridis", None, 0.0),
         ("best_arm_angle", r"best arm angle $\psi$", "twilight", 0.0, 2 * np.pi),
+    ),
+    "feasible": (
+        (
+            "best_feasible_measure",
+            "best RAC measure $w_1$ inside the joint limits",
+            "viridis",
+            None,
+            0.0,
+        ),
+        (
+            "best_feasible_arm_angle",
+            r"its arm angle $\psi$ (inside the limits)",
+            "twilight",
+            0.0,
+            2 * np.pi,
+        ),
     ),
     "projected-gradient": (
         ("best_measure", "best RAC measure $w_1$ (mode 0)", "viridis", None, 0.0),
@@ -228,12 +246,22 @@ def slice_outside(coords, value: float) -> bool:
 
 def plot_slice(data: MapSlice, title: str | None = None, scale: str = "auto") -> Figure:
     """Two heat maps of a :class:`~racjax.maps.runner.MapSlice` (:data:`PANELS`: best measure and
-    best arm angle, or for a projected-gradient map the lowest natural frequency at the best);
-    ``scale``: the best measure's colour scale (:func:`measure_norm`)."""
+    best arm angle, or for a projected-gradient map the lowest natural frequency at the best,
+    or where the slice holds ``best_feasible_measure`` the best inside the joint limits and its
+    arm angle); ``scale``: the measure's colour scale (:func:`measure_norm`)."""
     reach = data.fields["reachable"] == 1
     complete = bool(data.attrs.get("complete", 0))
-    kind = "projected-gradient" if "best_arm_angle" not in data.fields else "arm-angle"
-    lost = "not converged" if kind == "projected-gradient" else "unreachable"
+    kind = (
+        "feasible"
+        if "best_feasible_measure" in data.fields
+        else "projected-gradient"
+        if "best_arm_angle" not in data.fields
+        else "arm-angle"
+    )
+    lost = {
+        "projected-gradient": "not converged",
+        "feasible": "unreachable or none inside the limits",
+    }.get(kind, "unreachable")
     grey = lost if complete else f"{lost} or not yet computed"
     he, ve = _edges(data.h_values), _edges(data.v_values)
     # a bare Figure (no pyplot): no GUI backend is touched and nothing global is left open
@@ -248,11 +276,12 @@ def plot_slice(data: MapSlice, title: str | None = None, scale: str = "auto") ->
         values = np.ma.masked_where(~reach | ~np.isfinite(field), field)
         panel_title = label
         extend, norm = "neither", None
-        if name == "best_measure" and values.count() and np.ma.min(values) >= -RAC_TOL:
+        measure = name in ("best_measure", "best_feasible_measure")
+        if measure and values.count() and np.ma.min(values) >= -RAC_TOL:
             # every cell a RAC (e.g. redundancy > 1): a scale of rounding noise would mislead
             vmin = -RAC_TOL
             panel_title = f"{label}\nevery cell a RAC: |w| <= {RAC_TOL:g} m/N"
-        elif name == "best_measure":
+        elif measure:
             norm, extend, words = measure_norm(
                 values.compressed(), scale, 0.0 if vmax is None else vmax
             )
@@ -263,7 +292,7 @@ def plot_slice(data: MapSlice, title: str | None = None, scale: str = "auto") ->
             mesh = ax.pcolormesh(he, ve, values.T, cmap=cmap, norm=norm, shading="flat")
         bar = fig.colorbar(mesh, ax=ax, shrink=0.9, extend=extend)
         bar.set_label(f"{label} ({data.units[name]})")
-        if name == "best_arm_angle":
+        if name in ("best_arm_angle", "best_feasible_arm_angle"):
             bar.set_ticks(list(np.linspace(0, 2 * np.pi, 5)))
             bar.set_ticklabels(["0", r"$\pi/2$", r"$\pi$", r"$3\pi/2$", r"$2\pi$"])
         ax.set_xlabel(AXIS_NAMES[data.h])
@@ -302,6 +331,7 @@ def plot_map(
     dpi: int = 120,
     scale: str = "auto",
     overwrite: bool = False,
+    variable: str = "best_measure",
 ) -> tuple[Figure, MapSlice]:
     """Read the plane ``axis = value`` (nearest grid plane) of a map and draw it.
 
@@ -312,6 +342,9 @@ def plot_map(
             return the figure.
         scale: colour scale of the best measure (:func:`measure_norm`).
         overwrite: replace an existing ``out`` that racjax did not write (never a link).
+        variable: the measure drawn, with its arm angle: one of :data:`PLOT_VARIABLES`
+            (``best_measure``; ``best_feasible_measure``: the best inside the joint limits, of
+            a map refined with limits).
 
     Returns:
         (figure, the :class:`~racjax.maps.runner.MapSlice` drawn, whose ``value`` is the plane
@@ -319,16 +352,23 @@ def plot_map(
 
     Raises:
         ValueError: ``value`` outside the grid (more than half a spacing beyond its last plane),
-            a bad ``scale``, a file that is not a map, or an unknown format of ``out``.
+            a bad ``scale`` or ``variable``, a ``variable`` the map does not hold, a file that
+            is not a map, or an unknown format of ``out``.
         racjax.util.files.OutputRefusedError: ``out`` exists and may not be replaced (checked
             before the map is read, and again when the figure is complete).
     """
     if scale not in SCALES:
         raise ValueError(f"scale must be one of {', '.join(SCALES)}, got {scale!r}")
+    if variable not in PLOT_VARIABLES:
+        raise ValueError(f"variable must be one of {', '.join(PLOT_VARIABLES)}, got {variable!r}")
     if out is not None:
         check_figure_output(out, overwrite)
     with open_map(path) as f:
-        kind = _map_kind(f)
+        kind = _map_kind(f) if variable == "best_measure" else "feasible"
+        if variable not in f:
+            raise ValueError(
+                f"{path} holds no {variable} (only a map refined with joint limits does)"
+            )
         if value is not None and axis in ("x", "y", "z"):
             coords = f[axis][...]
             if slice_outside(coords, value):

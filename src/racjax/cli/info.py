@@ -100,6 +100,12 @@ def format_summary(s: dict) -> str:
             f"reachable  {s['tips_reachable']} of {s['tips_computed']} computed tips "
             f"({100 * frac:.1f} %)"
         )
+    within = s.get("tips_best_within_limits")
+    if within is not None:
+        lines.append(
+            f"limits     best configuration inside the joint limits at {within} of "
+            f"{s['tips_reachable']} reachable tips; best_feasible_*: the best inside them"
+        )
     kind = job_objective(s["job"])
     if kind != "lexicographic":
         lines.append(
@@ -115,6 +121,8 @@ def format_summary(s: dict) -> str:
         "best_natural_frequency": "best-config frequency (mode 0)",
         "tip_residual": "tip residual",
         "projected_gradient_norm": "projected gradient",
+        "best_feasible_measure": "best inside the joint limits",
+        "best_feasible_arm_angle": "its arm angle",
     }
     for name, label in labels.items():
         if name not in s["stats"]:  # not a field of this map's resolver

@@ -15,6 +15,8 @@ from .main import CliError, check_output_file, refusal
 #: the best measure's colour scales (racjax.plotting.SCALES; listed here so that the parser
 #: does not import Matplotlib)
 SCALES = ("auto", "linear", "symlog", "quantile")
+#: the measures it draws (racjax.plotting.PLOT_VARIABLES, likewise)
+PLOT_VARIABLES = ("best_measure", "best_feasible_measure")
 
 
 def register(subparsers) -> None:
@@ -41,6 +43,13 @@ def register(subparsers) -> None:
         help="colour scale of the best measure: auto (symlog when most cells crowd the top "
         "of a linear scale, else linear), linear, symlog (linear near 0, log beyond) or "
         "quantile (linear from the 2 %% quantile up)",
+    )
+    p.add_argument(
+        "--variable",
+        default="best_measure",
+        choices=PLOT_VARIABLES,
+        help="the measure drawn with its arm angle: best_measure, or best_feasible_measure "
+        "(the best inside the joint limits, of a map made with --refine --limits)",
     )
     p.add_argument(
         "--3d",
@@ -99,6 +108,8 @@ def run(args: argparse.Namespace) -> int:
     if args.three_d:
         if args.slice is not None:
             raise CliError("--3d draws the whole map: use --stack AXIS instead of --slice")
+        if args.variable != "best_measure":
+            raise CliError("--3d draws the best measure only: leave out --variable")
         try:
             plot_map_3d(
                 args.map, args.stack, out=args.out, scale=args.scale, overwrite=args.overwrite
@@ -112,7 +123,13 @@ def run(args: argparse.Namespace) -> int:
     axis, value = parse_slice(args.slice)
     try:
         _, data = plot_map(
-            args.map, axis, value, out=args.out, scale=args.scale, overwrite=args.overwrite
+            args.map,
+            axis,
+            value,
+            out=args.out,
+            scale=args.scale,
+            overwrite=args.overwrite,
+            variable=args.variable,
         )
     except OutputRefusedError as exc:
         raise refusal(exc) from None

@@ -795,6 +795,8 @@ _SUMMARY_STATS = (
     "best_natural_frequency",
     "tip_residual",
     "projected_gradient_norm",
+    "best_feasible_measure",
+    "best_feasible_arm_angle",
 )
 
 
@@ -803,12 +805,14 @@ def _summary(f: h5py.File, path: str) -> dict:
     attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
     variables = sorted(k for k in f if isinstance(f[k], h5py.Dataset) and k not in _COORDS)
     ranges = {n: [np.inf, -np.inf] for n in _SUMMARY_STATS if n in f}
-    n_reach = n_seen = 0
+    n_reach = n_seen = n_within = 0
     for region in x_blocks(f):
         block = read_checked(f, path, variables, region)
         reach = block["reachable"]
         n_reach += int(np.count_nonzero(reach == 1))
         n_seen += int(np.count_nonzero(reach != 255))
+        if "best_within_limits" in block:
+            n_within += int(np.count_nonzero((reach == 1) & (block["best_within_limits"] == 1)))
         for name, lo_hi in ranges.items():
             vals = block[name]
             vals = vals[..., 0] if vals.ndim == 4 else vals
@@ -839,6 +843,9 @@ def _summary(f: h5py.File, path: str) -> dict:
         "chunks_total": int(done.size),
         "tips_computed": n_seen,
         "tips_reachable": n_reach,
+        # reachable tips whose best configuration is inside the joint limits (refined maps
+        # with limits; None for others)
+        "tips_best_within_limits": n_within if "best_within_limits" in f else None,
         "variables": sorted(k for k in f if isinstance(f[k], h5py.Dataset)),
         "stats": stats,
         "size_bytes": _disk_size(path),
