@@ -81,3 +81,57 @@ def test_measure_same_on_both_branches(sweep):
     _, _, w, _, best, worst, w_other = sweep
     np.testing.assert_allclose(w_other, w, rtol=1e-9, atol=1e-15)
     assert w_other[best] > -3e-4 and w_other[worst] < -0.14
+
+
+def _fake_case(t, tip_error, max_real=-1.0):
+    from types import SimpleNamespace
+
+    err = np.linalg.norm(tip_error, axis=1)
+    return {"sim": SimpleNamespace(t=t, tip_error=tip_error), "error": err, "max_real": max_real}
+
+
+def test_fig6_tells_coinciding_error_components_apart():
+    """e_x exactly under e_y (the paper tip's case): distinct line styles and markers, the
+    legend and a note say they coincide; components apart get no note."""
+    from racjax.paper.figures import coinciding_components, fig6_error_best
+
+    t = np.linspace(0.0, 1.0, 200)
+    decay = np.exp(-5 * t)
+    e = np.stack([decay * 1e-3, decay * 1e-3, -0.5e-3 * decay * np.cos(9 * t)], axis=1)
+    assert coinciding_components(1e3 * e) == [(0, 1)]
+    assert coinciding_components(np.stack([decay, -decay, 0 * decay], 1)) == []
+    res = {"cases": {"best": _fake_case(t, e)}, "best": {"theta4": 3.58}, "tip": [0.2, 0.4, -0.2]}
+    fig = fig6_error_best(res)
+    lines = fig.axes[0].get_lines()[:3]
+    assert len({(ln.get_linestyle(), ln.get_marker()) for ln in lines}) == 3
+    labels = [ln.get_label() for ln in lines]
+    assert labels == ["e_x (= e_y)", "e_y (= e_x)", "e_z"]
+    notes = [txt.get_text() for txt in fig.axes[0].texts]
+    assert any("e_x and e_y coincide" in n for n in notes)
+
+
+def test_fig11_names_both_angle_conventions(paper):
+    """The title's θ4 (the paper's joint angle) and the panel's ψ (racjax's arm angle) are
+    named as two conventions, the worst configuration given in both."""
+    from types import SimpleNamespace
+
+    from racjax.paper.figures import fig11_worst_long
+    from racjax.paper.reproduce import configuration
+
+    tip = np.array([0.2, 0.4, -0.2])
+    worst = configuration(paper, tip, 4.702)
+    q = np.tile(np.asarray(worst["q"]), (5, 1))
+    sim = SimpleNamespace(t=np.linspace(0, 1, 5), q=q, tip_error=np.full((5, 3), 1e-4))
+    res = {
+        "long_run": sim,
+        "robot": paper,
+        "worst": worst,
+        "tip": tip,
+        "cases": {"worst": {"stable": False, "max_real": 0.3}},
+    }
+    fig = fig11_worst_long(res)
+    title = fig.get_suptitle()
+    assert f"θ4 = {worst['theta4']:.3f} rad (the paper's joint angle" in title
+    assert f"arm angle ψ = {worst['psi']:.3f} rad" in title and "ψ = 0: elbow lowest" in title
+    start = [ln.get_label() for ln in fig.axes[1].get_lines() if "start" in ln.get_label()]
+    assert start == [f"start ψ = {4.702:.3f} rad (arm angle, not θ4)"]

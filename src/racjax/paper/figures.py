@@ -233,13 +233,62 @@ def _axis_words(e: np.ndarray) -> str:
     return f"({comps}) ≈ world {sign}{names[k]}"
 
 
+#: line style and marker of the tip error components e_x, e_y, e_z (Figs. 6, 7): told apart
+#: where two curves lie on each other
+COMPONENT_STYLES = (("-", "o"), ("--", "s"), (":", "^"))
+#: two error components closer than this fraction of the largest |e| everywhere are said to
+#: coincide (closer than a line width on the plot)
+COINCIDE_FRACTION = 5e-3
+
+
+def coinciding_components(e: np.ndarray) -> list[tuple[int, int]]:
+    """Pairs (i, j), i < j, of the columns of ``e`` (T, 3) that lie on each other: max over
+    time of |e_i - e_j| below :data:`COINCIDE_FRACTION` of max |e| (and e_i not all zero)."""
+    scale = float(np.max(np.abs(e))) if e.size else 0.0
+    if not scale > 0:
+        return []
+    return [
+        (i, j)
+        for i in range(e.shape[1])
+        for j in range(i + 1, e.shape[1])
+        if np.max(np.abs(e[:, i] - e[:, j])) <= COINCIDE_FRACTION * scale
+        and np.max(np.abs(e[:, i])) > COINCIDE_FRACTION * scale
+    ]
+
+
 def _error_figure(res: dict, name: str, title: str):
     case = res["cases"][name]
     sim, err = case["sim"], case["error"]
     fig = Figure(figsize=(6.8, 6.2), layout="constrained")
     ax1, ax2 = fig.subplots(2, 1, sharex=True)
+    e = 1e3 * np.asarray(sim.tip_error)
+    same = coinciding_components(e)
+    every = max(1, len(sim.t) // 12)
     for j, lab in enumerate("xyz"):
-        ax1.plot(sim.t, 1e3 * sim.tip_error[:, j], lw=1, label=f"e_{lab}")
+        ls, marker = COMPONENT_STYLES[j]
+        twins = [f"e_{'xyz'[b if a == j else a]}" for a, b in same if j in (a, b)]
+        label = f"e_{lab}" + (f" (= {', '.join(twins)})" if twins else "")
+        ax1.plot(
+            sim.t,
+            e[:, j],
+            ls=ls,
+            marker=marker,
+            markevery=(j * every // 3, every),
+            ms=4,
+            mfc="none",
+            lw=1.2,
+            label=label,
+        )
+    if same:
+        words = "; ".join(f"e_{'xyz'[a]} and e_{'xyz'[b]}" for a, b in same)
+        ax1.text(
+            0.01,
+            0.02,
+            f"{words} coincide (within {100 * COINCIDE_FRACTION:g} % of max |e|)",
+            transform=ax1.transAxes,
+            fontsize=8,
+            va="bottom",
+        )
     ax1.set_ylabel("tip error r − r_d (mm)")
     ax1.legend(fontsize=8, ncol=3)
     ax1.grid(alpha=0.3)
@@ -435,7 +484,9 @@ def fig11_worst_long(res: dict):
     ax1.grid(alpha=0.3, which="both")
     ax1.legend(fontsize=8)
     ax2.plot(sim.t, psi, "-", color=WORST, lw=1.2, label="arm angle ψ (unwrapped)")
-    ax2.axhline(psi[0], color="0.5", ls=":", lw=1, label=f"start ψ = {psi[0]:.3f} rad")
+    ax2.axhline(
+        psi[0], color="0.5", ls=":", lw=1, label=f"start ψ = {psi[0]:.3f} rad (arm angle, not θ4)"
+    )
     ax2.set_ylabel("arm angle ψ (rad)")
     ax2.grid(alpha=0.3)
     ax2.legend(fontsize=8)
@@ -452,7 +503,9 @@ def fig11_worst_long(res: dict):
     )
     fig.suptitle(
         f"Fig. 11 (beyond the paper): worst configuration, long run\n{_tip_text(res)}, "
-        f"θ4 = {worst['theta4']:.3f} rad (paper branch)\n{story}",
+        f"θ4 = {worst['theta4']:.3f} rad (the paper's joint angle θ4, its branch), "
+        f"i.e. arm angle ψ = {worst['psi']:.3f} rad\n(racjax's elbow-circle angle, ψ = 0: "
+        f"elbow lowest); {story}",
         fontsize=11,
     )
     return fig
