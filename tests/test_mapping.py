@@ -554,6 +554,8 @@ def test_progress_bar_says_compiling_then_reports_the_rate_without_it(
     err = capsys.readouterr().err
     assert "racjax map (compiling)" in err and "estimated run time" in err
     assert "compile excluded" in err
+    # the estimate leaves compilation out and says so
+    assert "estimated run time after compiling, ~" in err and "not in it" in err
     value, prefix = re.findall(r"([\d.]+)\s*([kM]?)eval/s", err)[-1]
     rate = float(value) * {"": 1, "k": 1e3, "M": 1e6}[prefix]
     assert rate > 108 / 2.0 * 2, err  # with the 2 s included it would be below 54 eval/s

@@ -148,7 +148,9 @@ class Estimate(NamedTuple):
 
     journal_bytes: the tile files (uncompressed); output_bytes: the final file, an upper bound
     (gzip usually gives less); peak_bytes: both at once (the assembly, before the journal goes);
-    seconds: at the rough :data:`RATES`; rate_text: the rate used, in words.
+    seconds: at the rough :data:`RATES`, evaluation alone (JIT compilation, seconds to
+    minutes on a first run, is not in it; :meth:`MapJob.summary_text` says so); rate_text: the
+    rate used, in words.
     """
 
     journal_bytes: int
@@ -225,7 +227,8 @@ class MapJob:
             f"chunks; output <= {format_bytes(e.output_bytes)}, "
             f"journal {format_bytes(e.journal_bytes)} "
             f"while running (peak {format_bytes(e.peak_bytes)}{free}); estimated run time "
-            f"{_duration(e.seconds)} at {e.rate_text}"
+            f"after compiling, {_duration(e.seconds)} at {e.rate_text} (JIT compilation comes "
+            "first and is not in it: seconds to minutes, shorter with the compilation cache)"
         )
 
 
