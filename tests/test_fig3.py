@@ -97,7 +97,8 @@ def test_fig6_tells_coinciding_error_components_apart():
 
     t = np.linspace(0.0, 1.0, 200)
     decay = np.exp(-5 * t)
-    e = np.stack([decay * 1e-3, decay * 1e-3, -0.5e-3 * decay * np.cos(9 * t)], axis=1)
+    e_y = decay * 1e-3 + 1e-5 * np.sin(3 * t) ** 2 * (t > 0.5)  # 1 % of max |e| apart at most
+    e = np.stack([decay * 1e-3, e_y, -0.5e-3 * decay * np.cos(9 * t)], axis=1)
     assert coinciding_components(1e3 * e) == [(0, 1)]
     assert coinciding_components(np.stack([decay, -decay, 0 * decay], 1)) == []
     res = {"cases": {"best": _fake_case(t, e)}, "best": {"theta4": 3.58}, "tip": [0.2, 0.4, -0.2]}
@@ -105,9 +106,9 @@ def test_fig6_tells_coinciding_error_components_apart():
     lines = fig.axes[0].get_lines()[:3]
     assert len({(ln.get_linestyle(), ln.get_marker()) for ln in lines}) == 3
     labels = [ln.get_label() for ln in lines]
-    assert labels == ["e_x (= e_y)", "e_y (= e_x)", "e_z"]
+    assert labels == ["e_x (≈ e_y)", "e_y (≈ e_x)", "e_z"]
     notes = [txt.get_text() for txt in fig.axes[0].texts]
-    assert any("e_x and e_y coincide" in n for n in notes)
+    assert any("e_x and e_y lie within 0.01 mm of each other" in n for n in notes), notes
 
 
 def test_fig11_names_both_angle_conventions(paper):
@@ -132,6 +133,6 @@ def test_fig11_names_both_angle_conventions(paper):
     fig = fig11_worst_long(res)
     title = fig.get_suptitle()
     assert f"θ4 = {worst['theta4']:.3f} rad (the paper's joint angle" in title
-    assert f"arm angle ψ = {worst['psi']:.3f} rad" in title and "ψ = 0: elbow lowest" in title
+    assert f"= arm angle ψ = {worst['psi']:.3f} rad" in title and "ψ = 0: elbow lowest" in title
     start = [ln.get_label() for ln in fig.axes[1].get_lines() if "start" in ln.get_label()]
     assert start == [f"start ψ = {4.702:.3f} rad (arm angle, not θ4)"]

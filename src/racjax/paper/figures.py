@@ -237,8 +237,8 @@ def _axis_words(e: np.ndarray) -> str:
 #: where two curves lie on each other
 COMPONENT_STYLES = (("-", "o"), ("--", "s"), (":", "^"))
 #: two error components closer than this fraction of the largest |e| everywhere are said to
-#: coincide (closer than a line width on the plot)
-COINCIDE_FRACTION = 5e-3
+#: coincide (a few line widths on the plot: at the paper's tip e_x and e_y differ by 2 %)
+COINCIDE_FRACTION = 3e-2
 
 
 def coinciding_components(e: np.ndarray) -> list[tuple[int, int]]:
@@ -267,7 +267,7 @@ def _error_figure(res: dict, name: str, title: str):
     for j, lab in enumerate("xyz"):
         ls, marker = COMPONENT_STYLES[j]
         twins = [f"e_{'xyz'[b if a == j else a]}" for a, b in same if j in (a, b)]
-        label = f"e_{lab}" + (f" (= {', '.join(twins)})" if twins else "")
+        label = f"e_{lab}" + (f" (≈ {', '.join(twins)})" if twins else "")
         ax1.plot(
             sim.t,
             e[:, j],
@@ -280,14 +280,19 @@ def _error_figure(res: dict, name: str, title: str):
             label=label,
         )
     if same:
-        words = "; ".join(f"e_{'xyz'[a]} and e_{'xyz'[b]}" for a, b in same)
+        words = "; ".join(
+            f"e_{'xyz'[a]} and e_{'xyz'[b]} lie within "
+            f"{np.max(np.abs(e[:, a] - e[:, b])):.2g} mm of each other"
+            for a, b in same
+        )
         ax1.text(
-            0.01,
-            0.02,
-            f"{words} coincide (within {100 * COINCIDE_FRACTION:g} % of max |e|)",
+            0.99,
+            0.8,
+            f"{words}\n(the curves overlap)",
             transform=ax1.transAxes,
             fontsize=8,
-            va="bottom",
+            ha="right",
+            va="top",
         )
     ax1.set_ylabel("tip error r − r_d (mm)")
     ax1.legend(fontsize=8, ncol=3)
@@ -502,10 +507,10 @@ def fig11_worst_long(res: dict):
         else f"the linearised loop is stable here (max Re λ = {case['max_real']:.3g} 1/s)"
     )
     fig.suptitle(
-        f"Fig. 11 (beyond the paper): worst configuration, long run\n{_tip_text(res)}, "
-        f"θ4 = {worst['theta4']:.3f} rad (the paper's joint angle θ4, its branch), "
-        f"i.e. arm angle ψ = {worst['psi']:.3f} rad\n(racjax's elbow-circle angle, ψ = 0: "
-        f"elbow lowest); {story}",
+        f"Fig. 11 (beyond the paper): worst configuration, long run, {_tip_text(res)}\n"
+        f"θ4 = {worst['theta4']:.3f} rad (the paper's joint angle θ4, its branch)\n"
+        f"= arm angle ψ = {worst['psi']:.3f} rad (racjax's elbow-circle angle, "
+        f"ψ = 0: elbow lowest)\n{story}",
         fontsize=11,
     )
     return fig
