@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -227,6 +228,36 @@ def test_info_names_the_base_and_the_locks():
     assert (
         line
         == "reduced    from base link 'torso'; 2 joints locked; at a value: neck=0.3; at 0: wrist"
+    )
+    # no --base: the chain starts at the URDF root, not at a link named ''
+    (line,) = _reduction_lines({"base": "", "locked": {"neck": 0.0}})
+    assert line == "reduced    from the URDF root link; 1 joints locked; at 0: neck"
+
+
+def test_errors_on_the_cli_path_use_option_syntax(tmp_path, capsys):
+    """A robot file without a passive joint: the CLI names --passive NAME=KP,KV, the library
+    (parse_urdf) the passive= argument."""
+    from racjax.cli.main import main
+    from racjax.model.urdf import load_urdf
+
+    urdf = Path(__file__).parent / "data" / "arm7_base2.urdf"
+    with pytest.raises(ValueError, match=r"passive=\{'waist'"):
+        load_urdf(urdf, passive=None)
+    assert main(["map", "--robot", str(urdf), "--out", str(tmp_path / "m.h5")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("racjax: error: ") and err.count("\n") == 1
+    assert "--passive NAME=KP,KV" in err and "passive={" not in err, err
+
+
+def test_info_prints_a_prismatic_joint_in_linear_units():
+    from racjax.cli.info import _passive_text
+
+    p = {"stiffness": 2e5, "damping": 40.0, "equilibrium": 0.15}
+    assert _passive_text("torso_lift_joint", p, True) == (
+        "torso_lift_joint (kp 200000 N/m, kv 40 N s/m, rest 0.15 m)"
+    )
+    assert _passive_text("waist", p, False) == (
+        "waist (kp 200000 N m/rad, kv 40 N m s/rad, rest 0.15 rad)"
     )
 
 

@@ -795,6 +795,8 @@ _SUMMARY_STATS = (
     "best_natural_frequency",
     "tip_residual",
     "projected_gradient_norm",
+    "best_feasible_measure",
+    "best_feasible_arm_angle",
 )
 
 
@@ -803,12 +805,14 @@ def _summary(f: h5py.File, path: str) -> dict:
     attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
     variables = sorted(k for k in f if isinstance(f[k], h5py.Dataset) and k not in _COORDS)
     ranges = {n: [np.inf, -np.inf] for n in _SUMMARY_STATS if n in f}
-    n_reach = n_seen = 0
+    n_reach = n_seen = n_within = 0
     for region in x_blocks(f):
         block = read_checked(f, path, variables, region)
         reach = block["reachable"]
         n_reach += int(np.count_nonzero(reach == 1))
         n_seen += int(np.count_nonzero(reach != 255))
+        if "best_within_limits" in block:
+            n_within += int(np.count_nonzero((reach == 1) & (block["best_within_limits"] == 1)))
         for name, lo_hi in ranges.items():
             vals = block[name]
             vals = vals[..., 0] if vals.ndim == 4 else vals
@@ -819,18 +823,29 @@ def _summary(f: h5py.File, path: str) -> dict:
         name: (float(lo), float(hi), _text(f[name].attrs["units"])) if hi >= lo else None
         for name, (lo, hi) in ranges.items()
     }
+    job = json.loads(attrs["job"])
+    robot = _robot_of(attrs, job)  # rebuilt as check_structure did: the joint types
+    prismatic = (
+        []
+        if isinstance(robot, str)
+        else [n for n, lin in zip(robot.joint_names, robot.prismatic, strict=True) if lin]
+    )
     return {
         "path": path,
         "attrs": attrs,
         "complete": bool(attrs.get("complete", 0)),
         "grid": json.loads(attrs["grid"]),
-        "job": json.loads(attrs["job"]),
+        "job": job,
         "passive": json.loads(attrs["passive_joints"]),
+        "prismatic_joints": prismatic,
         "joints": [_text(j) for j in f["joint"][...]],
         "chunks_done": int(done.sum()),
         "chunks_total": int(done.size),
         "tips_computed": n_seen,
         "tips_reachable": n_reach,
+        # reachable tips whose best configuration is inside the joint limits (refined maps
+        # with limits; None for others)
+        "tips_best_within_limits": n_within if "best_within_limits" in f else None,
         "variables": sorted(k for k in f if isinstance(f[k], h5py.Dataset)),
         "stats": stats,
         "size_bytes": _disk_size(path),

@@ -233,13 +233,67 @@ def _axis_words(e: np.ndarray) -> str:
     return f"({comps}) ≈ world {sign}{names[k]}"
 
 
+#: line style and marker of the tip error components e_x, e_y, e_z (Figs. 6, 7): told apart
+#: where two curves lie on each other
+COMPONENT_STYLES = (("-", "o"), ("--", "s"), (":", "^"))
+#: two error components closer than this fraction of the largest |e| everywhere are said to
+#: coincide (a few line widths on the plot: at the paper's tip e_x and e_y differ by 2 %)
+COINCIDE_FRACTION = 3e-2
+
+
+def coinciding_components(e: np.ndarray) -> list[tuple[int, int]]:
+    """Pairs (i, j), i < j, of the columns of ``e`` (T, 3) that lie on each other: max over
+    time of |e_i - e_j| below :data:`COINCIDE_FRACTION` of max |e| (and e_i not all zero)."""
+    scale = float(np.max(np.abs(e))) if e.size else 0.0
+    if not scale > 0:
+        return []
+    return [
+        (i, j)
+        for i in range(e.shape[1])
+        for j in range(i + 1, e.shape[1])
+        if np.max(np.abs(e[:, i] - e[:, j])) <= COINCIDE_FRACTION * scale
+        and np.max(np.abs(e[:, i])) > COINCIDE_FRACTION * scale
+    ]
+
+
 def _error_figure(res: dict, name: str, title: str):
     case = res["cases"][name]
     sim, err = case["sim"], case["error"]
     fig = Figure(figsize=(6.8, 6.2), layout="constrained")
     ax1, ax2 = fig.subplots(2, 1, sharex=True)
+    e = 1e3 * np.asarray(sim.tip_error)
+    same = coinciding_components(e)
+    every = max(1, len(sim.t) // 12)
     for j, lab in enumerate("xyz"):
-        ax1.plot(sim.t, 1e3 * sim.tip_error[:, j], lw=1, label=f"e_{lab}")
+        ls, marker = COMPONENT_STYLES[j]
+        twins = [f"e_{'xyz'[b if a == j else a]}" for a, b in same if j in (a, b)]
+        label = f"e_{lab}" + (f" (≈ {', '.join(twins)})" if twins else "")
+        ax1.plot(
+            sim.t,
+            e[:, j],
+            ls=ls,
+            marker=marker,
+            markevery=(j * every // 3, every),
+            ms=4,
+            mfc="none",
+            lw=1.2,
+            label=label,
+        )
+    if same:
+        words = "; ".join(
+            f"e_{'xyz'[a]} and e_{'xyz'[b]} lie within "
+            f"{np.max(np.abs(e[:, a] - e[:, b])):.2g} mm of each other"
+            for a, b in same
+        )
+        ax1.text(
+            0.99,
+            0.8,
+            f"{words}\n(the curves overlap)",
+            transform=ax1.transAxes,
+            fontsize=8,
+            ha="right",
+            va="top",
+        )
     ax1.set_ylabel("tip error r − r_d (mm)")
     ax1.legend(fontsize=8, ncol=3)
     ax1.grid(alpha=0.3)
@@ -435,7 +489,9 @@ def fig11_worst_long(res: dict):
     ax1.grid(alpha=0.3, which="both")
     ax1.legend(fontsize=8)
     ax2.plot(sim.t, psi, "-", color=WORST, lw=1.2, label="arm angle ψ (unwrapped)")
-    ax2.axhline(psi[0], color="0.5", ls=":", lw=1, label=f"start ψ = {psi[0]:.3f} rad")
+    ax2.axhline(
+        psi[0], color="0.5", ls=":", lw=1, label=f"start ψ = {psi[0]:.3f} rad (arm angle, not θ4)"
+    )
     ax2.set_ylabel("arm angle ψ (rad)")
     ax2.grid(alpha=0.3)
     ax2.legend(fontsize=8)
@@ -451,8 +507,10 @@ def fig11_worst_long(res: dict):
         else f"the linearised loop is stable here (max Re λ = {case['max_real']:.3g} 1/s)"
     )
     fig.suptitle(
-        f"Fig. 11 (beyond the paper): worst configuration, long run\n{_tip_text(res)}, "
-        f"θ4 = {worst['theta4']:.3f} rad (paper branch)\n{story}",
+        f"Fig. 11 (beyond the paper): worst configuration, long run, {_tip_text(res)}\n"
+        f"θ4 = {worst['theta4']:.3f} rad (the paper's joint angle θ4, its branch)\n"
+        f"= arm angle ψ = {worst['psi']:.3f} rad (racjax's elbow-circle angle, "
+        f"ψ = 0: elbow lowest)\n{story}",
         fontsize=11,
     )
     return fig
