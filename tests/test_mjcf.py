@@ -37,7 +37,7 @@ import racjax
 from racjax.cli.main import CliError, main
 from racjax.cli.map import load_robot
 from racjax.model.load import load_robot_file, robot_file_format
-from racjax.model.mjcf import MujocoMissingError, rotation_rpy
+from racjax.model.mjcf import MujocoMissingError, mujoco_qpos, rotation_rpy
 from racjax.model.tree import rpy_matrix
 
 mujoco = pytest.importorskip("mujoco")
@@ -86,20 +86,6 @@ HAND = """<mujoco model="hand">
 
 
 # -- MuJoCo as the oracle -------------------------------------------------------------------
-
-
-def mujoco_qpos(model, robot, q) -> np.ndarray:
-    """MuJoCo's qpos for racjax chain coordinates q (N,): ball and free joints at qpos0,
-    hinge and slide joints at 0, the locked ones at their values, the chain at q."""
-    qpos = model.qpos0.copy()
-    values = {model.joint(j).name: 0.0 for j in range(model.njnt) if model.jnt_type[j] >= 2}
-    values |= dict(robot.locked_joints)
-    values |= dict(zip(robot.joint_names, np.asarray(q).tolist()))
-    for name, value in values.items():
-        j = model.joint(name).id
-        if model.jnt_type[j] >= 2:  # slide, hinge
-            qpos[model.jnt_qposadr[j]] = value
-    return qpos
 
 
 def mujoco_oracle(model, robot, q):

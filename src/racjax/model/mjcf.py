@@ -154,6 +154,21 @@ class MjcfModel:
     source: str
 
 
+def mujoco_qpos(model, robot, q) -> np.ndarray:
+    """(nq,) MuJoCo's qpos for racjax chain coordinates q (N,) of ``robot`` loaded from
+    ``model`` (an ``MjModel``): ball and free joints at qpos0, hinge and slide joints at 0, the
+    locked ones at their values, the chain at q (rad, m: racjax's coordinates are qpos)."""
+    qpos = model.qpos0.copy()
+    values = {model.joint(j).name: 0.0 for j in range(model.njnt) if model.jnt_type[j] >= 2}
+    values |= dict(robot.locked_joints)
+    values |= dict(zip(robot.joint_names, np.asarray(q).tolist()))
+    for name, value in values.items():
+        j = model.joint(name).id
+        if model.jnt_type[j] >= 2:  # slide, hinge
+            qpos[model.jnt_qposadr[j]] = value
+    return qpos
+
+
 def compile_mjcf(path_or_xml: Any, source: str | None = None):
     """(``mujoco.MjModel``, source name) of an MJCF file, MJCF text or an ``MjModel``.
 
