@@ -27,6 +27,7 @@ LAYERS = (
     "tracking",
     "plotting",
     "paper",
+    "mujoco_judge",
     "cli",
 )
 

@@ -34,7 +34,9 @@ from .model.mjcf import _mujoco, compile_mjcf, mujoco_qpos
 from .model.robot import Robot
 from .simulation import Simulation, gain_matrix
 
-__all__ = ["judge_model", "simulate_in_mujoco"]
+__all__ = [
+    "error_growth",
+    "error_verdict", "judge_model", "judge_release", "simulate_in_mujoco"]
 
 
 def _spec(mujoco, path_or_xml: Any):
@@ -66,8 +68,9 @@ def judge_model(robot: Robot, path_or_xml: Any, timestep: float = 1e-4):
         for joint in list(spec.joints):
             if joint.name in chain:
                 continue
-            lock = dict(robot.locked_joints).get(joint.name)
-            if lock is not None and joint.name in qpos0 and abs(lock - qpos0[joint.name]) > 0:
+            # racjax's value of an off-chain hinge or slide (mujoco_qpos): its lock, else 0
+            lock = dict(robot.locked_joints).get(joint.name, 0.0)
+            if int(joint.type) >= 2 and lock != qpos0[joint.name]:
                 raise ValueError(
                     f"joint {joint.name!r} is locked at {lock:g}, not at its reference pose "
                     f"{qpos0[joint.name]:g}: MuJoCo's judge removes off-chain joints at qpos0 only"
@@ -218,3 +221,93 @@ def simulate_in_mujoco(
         "stop_error": float(stop_error),
     }
     return Simulation(np.asarray(t), np.asarray(qs), np.asarray(qds), np.asarray(errs), stats)
+
+
+def error_growth(sim: Simulation, period: float) -> float:
+    """Exponential growth rate (1/s) of the tip error's envelope after its minimum
+    (:func:`racjax.paper.reproduce.growth_rate`, windows of ``period`` s); NaN when the error
+    only decays. A run that passed its ``stop_error`` counts as growing (+inf when no rate
+    can be fitted)."""
+    from .paper.reproduce import growth_rate
+
+    rate = growth_rate(sim.t, np.linalg.norm(sim.tip_error, axis=1), period)
+    if sim.stats["terminated"] and not rate > 0:
+        return float("inf")
+    return rate
+
+
+def error_verdict(rate: float) -> str:
+    """``"unstable"`` for a growing error (:func:`error_growth` > 0), else ``"stable"``."""
+    return "unstable" if rate > 0 else "stable"
+
+
+def judge_release(
+    robot: Robot,
+    path_or_xml: Any,
+    r_d,
+    arm_angle="best",
+    tip_offset=None,
+    duration: float = 0.5,
+    samples: int = 501,
+    Kp=8.0e4,
+    Kv=2.4e3,
+    timestep: float = 1e-4,
+    rtol: float = 1e-8,
+    atol: float = 1e-10,
+) -> dict:
+    """The release of ``racjax simulate`` at one arm angle, integrated by racjax
+    (:func:`racjax.simulation.simulate`) and by MuJoCo (:func:`simulate_in_mujoco`) at
+    ``timestep`` and ``timestep / 2``.
+
+    ``arm_angle``: "best", "worst" or rad (:func:`racjax.simulation.operating_point`);
+    ``tip_offset`` (3,) m, default 2 mm along (1, 1, -1) as ``racjax simulate``. Returns a dict:
+    arm_angle (rad), measure (m/N), linear_max_real (1/s), linear verdict ("stable" /
+    "unstable"), racjax, mujoco, mujoco_half (the :class:`Simulation` s), growth (the tip
+    error's growth rates of racjax and MuJoCo, 1/s, NaN when it decays: :func:`error_growth`),
+    verdicts (:func:`error_verdict` of racjax and MuJoCo), and the largest differences over the samples
+    both runs have: q_difference (rad), tip_difference (m), q_halving and tip_halving (MuJoCo at
+    ``timestep`` against ``timestep / 2``), max_tip_error (m, racjax's).
+    """
+    from .simulation import closed_loop_eigenvalues, operating_point, release_state, simulate
+
+    r_d = np.asarray(r_d, np.float64)
+    op = operating_point(robot, r_d, arm_angle)
+    offset = (
+        np.array([1.0, 1.0, -1.0]) * 0.002 / np.sqrt(3)
+        if tip_offset is None
+        else np.asarray(tip_offset, np.float64)
+    )
+    q0 = np.asarray(release_state(robot, op.q, offset))
+    eig = closed_loop_eigenvalues(robot, op.q, Kp, Kv)
+    ours = simulate(
+        robot, r_d, q0, duration=duration, samples=samples, Kp=Kp, Kv=Kv, rtol=rtol, atol=atol
+    )
+    runs = [
+        simulate_in_mujoco(robot, path_or_xml, r_d, q0, None, duration, samples, Kp, Kv, dt)
+        for dt in (timestep, timestep / 2)
+    ]
+    n = min(len(ours.t), len(runs[0].t), len(runs[1].t))
+    osc = eig.eigenvalues[np.argmax(np.abs(eig.eigenvalues.imag))]
+    period = 2 * np.pi / max(abs(osc.imag), 1.0)  # the envelope window, s
+    growth = (error_growth(ours, period), error_growth(runs[0], period))
+
+    def largest(a, b):
+        return float(np.abs(a[:n] - b[:n]).max())
+
+    return {
+        "arm_angle": op.arm_angle,
+        "measure": op.measure,
+        "linear_max_real": float(eig.max_real),
+        "linear": "stable" if eig.max_real < 0 else "unstable",
+        "racjax": ours,
+        "mujoco": runs[0],
+        "mujoco_half": runs[1],
+        "growth": growth,
+        "verdicts": (error_verdict(growth[0]), error_verdict(growth[1])),
+        "q_difference": largest(ours.q, runs[0].q),
+        "tip_difference": largest(ours.tip_error, runs[0].tip_error),
+        "q_halving": largest(runs[0].q, runs[1].q),
+        "tip_halving": largest(runs[0].tip_error, runs[1].tip_error),
+        "max_tip_error": float(np.linalg.norm(ours.tip_error[:n], axis=1).max()),
+        "samples_compared": n,
+    }
