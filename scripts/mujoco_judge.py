@@ -16,42 +16,19 @@ import argparse
 import numpy as np
 
 import racjax
-from racjax.mujoco_judge import judge_release
+from racjax.mujoco_judge import PAPER_ARM_MJCF, judge_release
 from racjax.plotting import save_figure
 
-#: the paper's robot (racjax.paper_robot) in MJCF: a spherical shoulder as three joints in one
-#: body, the flexible waist a stiff joint, the tip a site (docs/robots.md)
-PAPER_ARM = """<mujoco model="rac_paper_arm">
-  <compiler angle="radian"/>
-  <worldbody>
-    <body name="torso">
-      <joint name="waist" axis="0 0 1" stiffness="3e4" damping="2"/>
-      <inertial pos="0.02 0 0" mass="20" diaginertia="0.009 0.07116 0.07116"/>
-      <body name="upper_arm" pos="0.2 0 0">
-        <joint name="shoulder_x" axis="1 0 0"/>
-        <joint name="shoulder_y" axis="0 1 0"/>
-        <joint name="shoulder_rot" axis="0 0 -1"/>
-        <inertial pos="0 0 -0.15" mass="7" diaginertia="0.0541 0.0541 0.00315"/>
-        <body name="forearm" pos="0 0 -0.3">
-          <joint name="elbow" axis="0 1 0"/>
-          <inertial pos="0 0 0.125" mass="5" diaginertia="0.0272 0.0272 0.00225"/>
-          <site name="tip" pos="0 0 0.25"/>
-        </body>
-      </body>
-    </body>
-  </worldbody>
-</mujoco>
-"""
 #: the paper robot's desired tip, m (``racjax simulate``'s default)
 TARGET = (0.2, 0.4, -0.2)
 
 
 def compare(duration: float, samples: int, timestep: float) -> dict:
     """{"best": ..., "worst": ...}: :func:`racjax.mujoco_judge.judge_release` of the paper arm."""
-    robot = racjax.load_mjcf(PAPER_ARM, tip="tip")
+    robot = racjax.load_mjcf(PAPER_ARM_MJCF, tip="tip")
     return {
         choice: judge_release(
-            robot, PAPER_ARM, TARGET, choice, None, duration, samples, timestep=timestep
+            robot, PAPER_ARM_MJCF, TARGET, choice, None, duration, samples, timestep=timestep
         )
         for choice in ("best", "worst")
     }
@@ -65,9 +42,14 @@ def figure(results: dict):
 
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.4), layout="constrained")
     for ax, (choice, res) in zip(axes, results.items()):
-        for key, style, label in (("racjax", "k-", "racjax (Tsit5)"), ("mujoco", "r--", "MuJoCo (RK4)")):
+        for key, style, label in (
+            ("racjax", "k-", "racjax (Tsit5)"),
+            ("mujoco", "r--", "MuJoCo (RK4)"),
+        ):
             sim = res[key]
-            ax.semilogy(sim.t, 1e3 * np.linalg.norm(sim.tip_error, axis=1), style, lw=1, label=label)
+            ax.semilogy(
+                sim.t, 1e3 * np.linalg.norm(sim.tip_error, axis=1), style, lw=1, label=label
+            )
         ax.set_title(
             f"{choice} arm angle {res['arm_angle']:.3f} rad: linear {res['linear']}, "
             f"MuJoCo {res['verdicts'][1]}",

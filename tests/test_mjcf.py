@@ -39,6 +39,7 @@ from racjax.cli.map import load_robot
 from racjax.model.load import load_robot_file, robot_file_format
 from racjax.model.mjcf import MujocoMissingError, mujoco_qpos, rotation_rpy
 from racjax.model.tree import rpy_matrix
+from racjax.mujoco_judge import PAPER_ARM_MJCF
 
 mujoco = pytest.importorskip("mujoco")
 ROBOTS = example_robot_data()
@@ -216,29 +217,8 @@ def test_urdf_translation_rebuilds_the_robot(hand):
     assert rebuilt.locked_joints == robot.locked_joints
 
 
-#: the paper's robot (racjax.paper_robot) written in MJCF: a spherical shoulder as three
-#: joints in one body, the flexible waist as a stiff joint, the tip a site (docs/robots.md)
-PAPER_ARM = """<mujoco model="rac_paper_arm">
-  <compiler angle="radian"/>
-  <worldbody>
-    <body name="torso">
-      <joint name="waist" axis="0 0 1" stiffness="3e4" damping="2"/>
-      <inertial pos="0.02 0 0" mass="20" diaginertia="0.009 0.07116 0.07116"/>
-      <body name="upper_arm" pos="0.2 0 0">
-        <joint name="shoulder_x" axis="1 0 0"/>
-        <joint name="shoulder_y" axis="0 1 0"/>
-        <joint name="shoulder_rot" axis="0 0 -1"/>
-        <inertial pos="0 0 -0.15" mass="7" diaginertia="0.0541 0.0541 0.00315"/>
-        <body name="forearm" pos="0 0 -0.3">
-          <joint name="elbow" axis="0 1 0"/>
-          <inertial pos="0 0 0.125" mass="5" diaginertia="0.0272 0.0272 0.00225"/>
-          <site name="tip" pos="0 0 0.25"/>
-        </body>
-      </body>
-    </body>
-  </worldbody>
-</mujoco>
-"""
+#: the paper's robot in MJCF (racjax.mujoco_judge, docs/robots.md)
+PAPER_ARM = PAPER_ARM_MJCF
 
 
 def test_paper_robot_in_mjcf_is_the_paper_robot(paper):

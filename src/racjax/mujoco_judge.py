@@ -35,8 +35,39 @@ from .model.robot import Robot
 from .simulation import Simulation, gain_matrix
 
 __all__ = [
+    "PAPER_ARM_MJCF",
     "error_growth",
-    "error_verdict", "judge_model", "judge_release", "simulate_in_mujoco"]
+    "error_verdict",
+    "judge_model",
+    "judge_release",
+    "simulate_in_mujoco",
+]
+
+
+#: the paper's robot (racjax.paper_robot) in MJCF: a spherical shoulder as three joints in one
+#: body, the flexible waist a stiff joint, the tip a site (docs/robots.md); its
+#: desired tip in ``racjax simulate`` is (0.2, 0.4, -0.2) m
+PAPER_ARM_MJCF = """<mujoco model="rac_paper_arm">
+  <compiler angle="radian"/>
+  <worldbody>
+    <body name="torso">
+      <joint name="waist" axis="0 0 1" stiffness="3e4" damping="2"/>
+      <inertial pos="0.02 0 0" mass="20" diaginertia="0.009 0.07116 0.07116"/>
+      <body name="upper_arm" pos="0.2 0 0">
+        <joint name="shoulder_x" axis="1 0 0"/>
+        <joint name="shoulder_y" axis="0 1 0"/>
+        <joint name="shoulder_rot" axis="0 0 -1"/>
+        <inertial pos="0 0 -0.15" mass="7" diaginertia="0.0541 0.0541 0.00315"/>
+        <body name="forearm" pos="0 0 -0.3">
+          <joint name="elbow" axis="0 1 0"/>
+          <inertial pos="0 0 0.125" mass="5" diaginertia="0.0272 0.0272 0.00225"/>
+          <site name="tip" pos="0 0 0.25"/>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+</mujoco>
+"""
 
 
 def _spec(mujoco, path_or_xml: Any):
@@ -77,7 +108,9 @@ def judge_model(robot: Robot, path_or_xml: Any, timestep: float = 1e-4):
                 )
             spec.delete(joint)
         model = spec.compile()
-    missing = [n for n in robot.joint_names if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) < 0]
+    missing = [
+        n for n in robot.joint_names if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) < 0
+    ]
     if missing:
         raise ValueError(f"the MuJoCo model has no joint {missing[0]!r} of the robot's chain")
     model.opt.timestep = float(timestep)
@@ -264,9 +297,9 @@ def judge_release(
     arm_angle (rad), measure (m/N), linear_max_real (1/s), linear verdict ("stable" /
     "unstable"), racjax, mujoco, mujoco_half (the :class:`Simulation` s), growth (the tip
     error's growth rates of racjax and MuJoCo, 1/s, NaN when it decays: :func:`error_growth`),
-    verdicts (:func:`error_verdict` of racjax and MuJoCo), and the largest differences over the samples
-    both runs have: q_difference (rad), tip_difference (m), q_halving and tip_halving (MuJoCo at
-    ``timestep`` against ``timestep / 2``), max_tip_error (m, racjax's).
+    verdicts (:func:`error_verdict` of racjax and MuJoCo), and the largest differences over
+    the samples both runs have: q_difference (rad), tip_difference (m), q_halving and
+    tip_halving (MuJoCo at ``timestep`` against ``timestep / 2``), max_tip_error (m, racjax's).
     """
     from .simulation import closed_loop_eigenvalues, operating_point, release_state, simulate
 
