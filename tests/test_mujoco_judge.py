@@ -65,3 +65,37 @@ def test_tolerance_catches_a_wrong_spring(robot):
     ours = simulate(robot, TARGET, q0, duration=0.5, samples=501)
     theirs = simulate_in_mujoco(stiffer, PAPER_ARM_MJCF, TARGET, q0, duration=0.5, samples=501)
     assert np.abs(ours.q - theirs.q).max() > 100 * Q_TOL
+
+
+@pytest.mark.slow
+def test_talos_from_mjcf_agrees_with_racjax(tmp_path):
+    """TALOS converted to MJCF by MuJoCo's compiler (tests/test_mjcf.py), torso passive, the
+    wrist locked at 0, a general four-joint arm: racjax and MuJoCo agree to 5e-11 rad over
+    0.5 s at the best and the worst arm angle. The linearised loop is unstable at both
+    (+0.084 and +0.068 1/s: gravity on the self-motion, tests/test_simulation.py), far too
+    slowly to show in 0.5 s: both runs converge there."""
+    from oracles import example_robot_data
+    from test_mjcf import urdf_to_mjcf
+
+    from racjax.rbd.kinematics import tip_position
+
+    root = example_robot_data()
+    if root is None:
+        pytest.skip("example-robot-data is not installed")
+    _, mjcf = urdf_to_mjcf((root / "talos_data/robots/talos_reduced.urdf").read_text(), tmp_path)
+    robot = racjax.load_mjcf(
+        mjcf,
+        tip="gripper_left_base_link",
+        passive={"torso_1_joint": (4.0e4, 8.0), "torso_2_joint": (6.0e4, 12.0)},
+        locked=dict.fromkeys(("arm_left_5_joint", "arm_left_6_joint", "arm_left_7_joint"), 0.0),
+    )
+    q = np.array(robot.rest_configuration())
+    q[np.asarray(robot.active_index)] = (0.3, 0.5, -0.4, -0.9)
+    target = np.asarray(tip_position(robot, q))
+    for choice in ("best", "worst"):
+        res = judge_release(robot, mjcf, target, choice, duration=0.5, samples=501)
+        assert res["samples_compared"] == 501
+        assert res["linear"] == "unstable" and 0 < res["linear_max_real"] < 0.1
+        assert res["verdicts"] == ("stable", "stable")
+        assert res["q_difference"] < Q_TOL and res["tip_difference"] < TIP_TOL
+        assert res["q_halving"] < Q_TOL and res["tip_halving"] < TIP_TOL

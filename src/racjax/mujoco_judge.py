@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from .model.mjcf import _mujoco, compile_mjcf, mujoco_qpos
+from .model.mjcf import _mujoco, compile_mjcf
 from .model.robot import Robot
 from .simulation import Simulation, gain_matrix
 
@@ -222,7 +222,8 @@ def simulate_in_mujoco(
         d.qfrc_applied[dadr[active]] = tau_a
 
     data = mujoco.MjData(model)
-    data.qpos[:] = mujoco_qpos(model, robot, q0)
+    data.qpos[:] = model.qpos0  # (the model has the chain's joints only: judge_model)
+    data.qpos[qadr] = q0
     data.qvel[:] = 0.0
     data.qvel[dadr] = qd0
     t, qs, qds, errs = [], [], [], []
