@@ -50,6 +50,7 @@ nav:
       - Maps on several processes and machines: distributed.md
       - Lookup tables and design gradients: lookup-design.md
       - Tracking with a scheduled arm angle: tracking.md
+      - MuJoCo as a second judge: mujoco.md
       - Reproducing the paper: paper.md
       - Figure gallery: figures.md
       - Precision: precision.md
