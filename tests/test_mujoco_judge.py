@@ -99,3 +99,26 @@ def test_talos_from_mjcf_agrees_with_racjax(tmp_path):
         assert res["verdicts"] == ("stable", "stable")
         assert res["q_difference"] < Q_TOL and res["tip_difference"] < TIP_TOL
         assert res["q_halving"] < Q_TOL and res["tip_halving"] < TIP_TOL
+
+
+@pytest.mark.slow
+def test_hand_written_model_with_free_ball_ref_and_slide():
+    """tests/test_mjcf.py's hand-written MJCF: a free-joint base and a ball joint off the chain
+    (removed, welded at qpos0), joint refs, a passive slide and hinge with springref, a site
+    tip, gravity -9.5: racjax and MuJoCo agree over 0.2 s (a non-redundant 3-joint arm, the
+    release near a configuration with r_d the tip there). Measured: 2.8e-9 rad and 1.2e-10 m
+    at 1e-4 s, 1.3e-10 rad at 5e-5 s (RK4's fourth order); the joints move by 0.032 rad."""
+    from test_mjcf import HAND
+
+    from racjax.rbd.kinematics import tip_position
+
+    robot = racjax.load_mjcf(HAND, tip="tool")
+    q_d = np.asarray(robot.rest_configuration()) + np.array([0.0, 0.0, 0.3, -0.2, 0.8])
+    r_d = np.asarray(tip_position(robot, q_d))
+    q0 = np.asarray(release_state(robot, q_d, np.array([0.002, -0.001, 0.001])))
+    ours = simulate(robot, r_d, q0, duration=0.2, samples=201)
+    theirs = simulate_in_mujoco(robot, HAND, r_d, q0, duration=0.2, samples=201)
+    assert len(ours.t) == len(theirs.t) == 201
+    assert np.abs(ours.q - theirs.q).max() < Q_TOL
+    assert np.abs(ours.tip_error - theirs.tip_error).max() < TIP_TOL
+    assert np.abs(ours.q - q0).max() > 1e-3  # it moves
