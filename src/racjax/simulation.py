@@ -471,19 +471,11 @@ _SOLVERS = {
 }
 
 
-def _solve(
-    robot, y0, r_d, Kp, Kv, control, ts, stop_error, rtol, atol, solver_name: str, max_steps: int
-):
-    # ``control`` (0 or 1, traced) scales the active torque: one compilation serves both the
-    # controlled loop and the free arm.
-    N = robot.num_joints
-
-    def rhs(t, x, args):
-        return closed_loop_rhs(robot, x, r_d, Kp, Kv, control)
-
-    def too_far(t, y, args, **kwargs):
-        return jnp.linalg.norm(tip_position(robot, y[:N]) - r_d) > stop_error
-
+def integrate(rhs, too_far, y0, ts, rtol, atol, solver_name: str, max_steps: int):
+    """Integrate ``x' = rhs(t, x, args)`` from ``y0`` (2N,) over ``ts`` (S,) s with the adaptive
+    solver ``solver_name``, stopping where ``too_far(t, y, args)`` turns true (the state then
+    NaN); (ys (S, 2N), solver stats, diffrax result code). Shared by :func:`simulate` and the
+    tracking loop (:mod:`racjax.tracking`)."""
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(rhs),
         _SOLVERS[solver_name](),
@@ -498,6 +490,22 @@ def _solve(
         event=diffrax.Event(too_far),
     )
     return sol.ys, sol.stats, sol.result._value
+
+
+def _solve(
+    robot, y0, r_d, Kp, Kv, control, ts, stop_error, rtol, atol, solver_name: str, max_steps: int
+):
+    # ``control`` (0 or 1, traced) scales the active torque: one compilation serves both the
+    # controlled loop and the free arm.
+    N = robot.num_joints
+
+    def rhs(t, x, args):
+        return closed_loop_rhs(robot, x, r_d, Kp, Kv, control)
+
+    def too_far(t, y, args, **kwargs):
+        return jnp.linalg.norm(tip_position(robot, y[:N]) - r_d) > stop_error
+
+    return integrate(rhs, too_far, y0, ts, rtol, atol, solver_name, max_steps)
 
 
 _solve_jit = jax.jit(_solve, static_argnames=("solver_name", "max_steps"))

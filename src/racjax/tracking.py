@@ -46,7 +46,6 @@ import os
 from functools import partial
 from typing import NamedTuple
 
-import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -61,6 +60,7 @@ from .simulation import (
     configurations_at,
     coriolis,
     gain_matrix,
+    integrate,
     joint_gain_matrix,
     joint_torque,
     null_space_torque,
@@ -431,20 +431,7 @@ def _solve(
     def too_far(t, y, args, **kwargs):
         return jnp.linalg.norm(tip_position(robot, y[:N]) - path_at(path, t)[0]) > stop_error
 
-    sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(rhs),
-        _SOLVERS[solver_name](),
-        t0=ts[0],
-        t1=ts[-1],
-        dt0=1e-5,
-        y0=y0,
-        saveat=diffrax.SaveAt(ts=ts),
-        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
-        max_steps=max_steps,
-        throw=False,
-        event=diffrax.Event(too_far),
-    )
-    return sol.ys, sol.stats, sol.result._value
+    return integrate(rhs, too_far, y0, ts, rtol, atol, solver_name, max_steps)
 
 
 _solve_jit = jax.jit(_solve, static_argnames=("solver_name", "max_steps"))

@@ -6,12 +6,9 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 
-from defusedxml import DefusedXmlException
-from defusedxml import ElementTree as SafeET
-
 from .reduce import Chain
 from .robot import Robot
-from .tree import read_robot_file
+from .tree import parse_xml, read_robot_file
 from .urdf import PassiveSpec, parse_urdf, reduce_urdf
 
 __all__ = ["load_robot_file", "reduce_robot_file", "robot_file_format"]
@@ -22,15 +19,7 @@ FORMATS = {"robot": "urdf", "mujoco": "mjcf"}
 def robot_file_format(text: str, source: str = "robot file") -> str:
     """ "urdf" or "mjcf": the format of robot file text by its root element (ValueError for
     malformed XML, refused constructs or another root)."""
-    try:
-        root = SafeET.fromstring(text)
-    except DefusedXmlException as exc:
-        raise ValueError(
-            f"{source}: refused XML construct ({type(exc).__name__}: entity declarations and "
-            "external references are not allowed in robot files)"
-        ) from None
-    except SafeET.ParseError as exc:
-        raise ValueError(f"{source}: malformed XML: {exc}") from None
+    root = parse_xml(text, source)
     if root.tag not in FORMATS:
         raise ValueError(
             f"{source}: root element is <{root.tag}>, expected <robot> (URDF) or <mujoco> (MJCF)"

@@ -275,10 +275,11 @@ def _joint(joint, links: dict) -> Joint:
     return Joint(name, jtype, parent, child, origin, axis, lo, hi, mimic)
 
 
-def parse_tree(text: str, source: str = "URDF") -> UrdfTree:
-    """Parse URDF text into a validated :class:`UrdfTree` (ValueError naming the element)."""
+def parse_xml(text: str, source: str = "robot file"):
+    """The root element of robot file text, parsed safely (defusedxml); ValueError naming
+    ``source`` for malformed XML or a refused construct (entities, external references)."""
     try:
-        root = SafeET.fromstring(text)
+        return SafeET.fromstring(text)
     except DefusedXmlException as exc:
         raise ValueError(
             f"{source}: refused XML construct ({type(exc).__name__}: entity declarations and "
@@ -286,6 +287,11 @@ def parse_tree(text: str, source: str = "URDF") -> UrdfTree:
         ) from None
     except SafeET.ParseError as exc:
         raise ValueError(f"{source}: malformed XML: {exc}") from None
+
+
+def parse_tree(text: str, source: str = "URDF") -> UrdfTree:
+    """Parse URDF text into a validated :class:`UrdfTree` (ValueError naming the element)."""
+    root = parse_xml(text, source)
     if root.tag != "robot":
         raise ValueError(f"{source}: root element is <{root.tag}>, expected <robot>")
     links: dict = {}
