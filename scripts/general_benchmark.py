@@ -241,7 +241,11 @@ def compare_free_joint(robot, tips, psi, args):
     load = lambda: f"load average {os.getloadavg()[0]:.1f}"
     rates = {}
     for name, fn, count in (
-        ("free-joint measure_on_grid", lambda: racjax.measure_on_grid(robot, tips, psi), n),
+        (
+            "free-joint measure_on_grid",
+            lambda: racjax.measure_on_grid(robot, tips, psi, method="free-joint"),
+            n,
+        ),
         (
             "multi-start measure_on_grid",
             lambda: jax.block_until_ready(bg.grid_chunk(robot, tj, pj)),

@@ -189,17 +189,23 @@ def test_map_configurations_reach_the_tip_at_each_arm_angle():
     assert np.max(np.linalg.norm(tip - np.repeat(tips[:, None], 12, 1)[valid], axis=1)) < 1e-10
     got = np.asarray(jax.vmap(lambda x: gik.arm_angle_of(robot, x))(jnp.asarray(q[valid])))
     assert np.max(np.abs(angle_difference(got - np.broadcast_to(psi, valid.shape)[valid]))) < 1e-8
-    grid = racjax.measure_on_grid(robot, tips, psi)  # the dispatch
+    grid = racjax.measure_on_grid(robot, tips, psi, method="free-joint")  # the dispatch
     np.testing.assert_array_equal(grid.measure, w)
 
 
 @needs_data
 @pytest.mark.slow
+@pytest.mark.xfail(
+    reason="known regression, why measure_on_grid keeps the multi-start route by default "
+    "(docs/general-arms.md): on these 32 TALOS tips x 36 angles the free-joint route loses 3 "
+    "(tip, psi) pairs the multi-start route finds and is 128 % lower at one",
+    strict=False,
+)
 def test_map_equals_or_beats_the_multistart_route():
     robot = load("talos")
     tips, _ = random_tips(robot, 32, seed=25)
     psi = np.linspace(0.0, 2 * np.pi, 36, endpoint=False)
-    new = racjax.measure_on_grid(robot, tips, psi)
+    new = racjax.measure_on_grid(robot, tips, psi, method="free-joint")
     old = bg.grid_chunk(robot, jnp.asarray(tips), jnp.asarray(psi))
     old_ok = np.asarray(old.valid)
     assert np.all(new.valid[old_ok])

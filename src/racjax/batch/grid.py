@@ -14,10 +14,13 @@ grid. Two interchangeable routes (``method=``):
 
 * ``"general"``: :mod:`racjax.batch.general`, a numerical arm-angle IK (Newton steps, every IK
   branch, the best one) for any chain with four active joints, e.g. arms whose shoulder axes
-  do not intersect; the measure is that of the best branch at each (tip, psi). Where the arm
-  has a closed-form free-joint decomposition (:mod:`racjax.ik.free_joint`) the branches come
-  from :mod:`racjax.batch.free_joint` (every configuration at the arm angle on every branch's
-  curve), otherwise from the multi-start tables of :mod:`racjax.batch.general`.
+  do not intersect; the measure is that of the best branch at each (tip, psi), the branches
+  from the multi-start tables of :mod:`racjax.batch.general`.
+* ``"free-joint"`` (opt-in): for a general arm with a closed-form free-joint decomposition
+  (:mod:`racjax.ik.free_joint`), the branches from :mod:`racjax.batch.free_joint` (every
+  configuration at the arm angle on every branch's curve): 5.4x faster on TALOS, but not yet
+  the default: on 32 TALOS tips x 36 angles it lost 3 (tip, psi) pairs that the multi-start
+  route finds and was 128 % lower at one (docs/general-arms.md).
 
 ``"auto"`` (default) takes the general route for robots without a spherical shoulder (no
 ``robot.arm_joints``) and otherwise the fast route whenever
@@ -141,7 +144,11 @@ def measure_chunks(
     dtype = robot.dtype
     tips = tip_array(tips, dtype)
     psi = arm_angle_array(arm_angles)
-    route = resolve_method(robot, method)
+    free_joint = method == "free-joint"  # opt-in: see the module docstring
+    route = resolve_method(robot, "general" if free_joint else method)
+    dec = find_decomposition(robot) if free_joint else None
+    if isinstance(dec, str):
+        raise ValueError(f"method='free-joint' does not apply to robot {robot.name!r}: {dec}")
     T, K = tips.shape[0], psi.shape[0]
     B = _chunk_size(T, K, chunk)
     if T == 0 or K == 0:
@@ -151,7 +158,7 @@ def measure_chunks(
             cos_psi, sin_psi = np.cos(psi), np.sin(psi)
         cos_psi, sin_psi = jnp.asarray(cos_psi, dtype), jnp.asarray(sin_psi, dtype)
         call = lambda block: fast_chunk_jit(robot, block, cos_psi, sin_psi)
-    elif route == "general" and not isinstance(dec := find_decomposition(robot), str):
+    elif dec is not None:
         call = lambda block: free_joint_grid(robot, dec, block, psi)[:3]
     elif route == "general":
         psi_j = jnp.asarray(psi, dtype)
@@ -187,8 +194,9 @@ def measure_on_grid(
         chunk: tips per jitted call, an integer >= 1 (the last chunk is padded so one
             compilation serves all); default: about :data:`GRID_CHUNK_EVALUATIONS`
             evaluations per call.
-        method: ``"auto"`` (fast kernel when it applies, else generic), ``"fast"`` or
-            ``"generic"`` (module docstring).
+        method: ``"auto"`` (fast kernel when it applies, else generic; general arms: the
+            multi-start route), ``"fast"``, ``"generic"``, ``"general"`` or ``"free-joint"``
+            (module docstring).
 
     Returns:
         :class:`GridResult` with arrays of shape (T, K, m), (T, K, m) and (T, K); NaN (and
