@@ -45,6 +45,7 @@ from ..ik.general import with_active
 from ..model.robot import Robot
 from ..rac.objectives import Objective, select, ties
 from .chunks import pad_rows
+from . import soa
 from .general import measure_solution
 
 TWO_PI = 2.0 * np.pi
@@ -118,29 +119,35 @@ class Setup(NamedTuple):
     """What the per-tip kernels need from the robot (a pytree; ``dec`` static via closure)."""
 
     geo: fj.Geometry
-    lower: jax.Array  # (4,) active joints' limits, rad (-inf/inf: none)
-    upper: jax.Array
+    lower: jax.Array | None  # (4,) active joints' limits, rad (None: not limited)
+    upper: jax.Array | None
     x0: jax.Array  # () first free-joint sample, rad
     span: jax.Array  # () free-joint range covered by the samples, rad
 
 
 def setup(robot: Robot, dec: fj.Decomposition, limited: bool) -> Setup:
     """The free-joint range (its limits when ``limited`` and finite, else a full turn) and the
-    other joints' limits (only when ``limited``)."""
+    other joints' limits (only when ``limited``; None otherwise, so that a margin then needs
+    only the discriminants, not the joint angles)."""
+    geo = fj.geometry(robot, dec)
+    if not limited:
+        return Setup(geo, None, None, jnp.asarray(-jnp.pi, robot.dtype),
+                     jnp.asarray(TWO_PI, robot.dtype))  # fmt: skip
     idx = jnp.asarray(dec.active)
-    inf = jnp.full(4, jnp.inf, robot.dtype)
-    lower = robot.lower[idx] if limited else -inf
-    upper = robot.upper[idx] if limited else inf
+    lower, upper = robot.lower[idx], robot.upper[idx]
     lo, hi = lower[0], upper[0]
     finite = jnp.isfinite(lo) & jnp.isfinite(hi) & (hi - lo < TWO_PI)
     x0 = jnp.where(finite, lo, -jnp.pi)
     span = jnp.where(finite, hi - lo, TWO_PI)
-    return Setup(fj.geometry(robot, dec), lower, upper, x0, span)
+    return Setup(geo, lower, upper, x0, span)
 
 
 def _limit_fit(st: Setup, q: jax.Array) -> tuple[jax.Array, jax.Array]:
     """(margin (...) rad, q moved into the box by 2 pi where that helps) for active joints q
-    (..., 4); the free joint's own range is the sampling's, not checked here."""
+    (..., 4); the free joint's own range is the sampling's, not checked here. Without limits
+    (``st.lower`` None) the margin is +inf and q unchanged."""
+    if st.lower is None:
+        return jnp.full(q.shape[:-1], jnp.inf, q.dtype), q
     cands = q[..., None] + TWO_PI * jnp.asarray([0.0, -1.0, 1.0])  # (..., 4, 3)
     m = jnp.minimum(cands - st.lower[:, None], st.upper[:, None] - cands)
     best = jnp.argmax(m, axis=-1)
@@ -167,16 +174,38 @@ def _label_at(st: Setup, tip: jax.Array, x: jax.Array, label: jax.Array):
     return q.at[0].set(x), jnp.minimum(disc, lim)
 
 
-def tip_curves(robot: Robot, dec: fj.Decomposition, st: Setup, tip: jax.Array) -> Curves:
-    """The :class:`Curves` of one tip (3,) m (module docstring, steps 1-3).
+class Samples(NamedTuple):
+    """Step 1 of :func:`tip_curves` for one tip: the labels at the free-joint samples and the
+    sample intervals whose arc end (or island) is to be located (S = NUM_SAMPLES, E = MAX_ENDS).
 
-    An odd position holds the arc end inside its sample interval (one sample of the label
-    valid, the other not) or, where neither is valid but the margin has a local maximum
-    inside (its derivative falls from > 0 to < 0) that is >= 0, that maximum: a short arc
-    (an *island*) between two samples.
-    """
+    xs (S,) the samples, rad; h () their spacing, rad; periodic () a full turn; q_s (4, S, 4),
+    ok_s (4, S) the labels there. The E slots, the arc ends first, then the islands by height:
+    use (E,) the slot holds one; label, j (E,) its label and sample interval; is_end (E,) an
+    arc end (else an island); a, width (E,) the interval to search, rad; inside_lo (E,) an
+    end's valid side is the interval's start. overflow () more than E were wanted."""
+
+    xs: jax.Array
+    h: jax.Array
+    periodic: jax.Array
+    q_s: jax.Array
+    ok_s: jax.Array
+    use: jax.Array
+    label: jax.Array
+    j: jax.Array
+    is_end: jax.Array
+    a: jax.Array
+    width: jax.Array
+    inside_lo: jax.Array
+    overflow: jax.Array
+
+
+def curve_samples(st: Setup, tip: jax.Array) -> Samples:
+    """The :class:`Samples` of one tip (3,) m: every label at NUM_SAMPLES free-joint angles, and
+    the intervals holding an arc end (a label valid at one sample and not at the next) or an
+    island (neither valid, but the margin's derivative falls from > 0 to < 0 inside, at one of
+    HUMP_POINTS - 1 interior points too, and the tangents there meet above 0)."""
     S = NUM_SAMPLES
-    dtype = robot.dtype
+    dtype = st.x0.dtype
     periodic = st.span >= TWO_PI
     h = jnp.where(periodic, st.span / S, st.span / (S - 1))
     xs = st.x0 + h * jnp.arange(S, dtype=dtype)
@@ -213,59 +242,142 @@ def tip_curves(robot: Robot, dec: fj.Decomposition, st: Setup, tip: jax.Array) -
     rank = jnp.where(end, jnp.inf, jnp.where(hump, height, -jnp.inf)).reshape(-1)
     rank = jnp.where(wanted.reshape(-1), rank, -jnp.inf)
     order = jnp.argsort(-rank)[:MAX_ENDS]
-    flat = wanted.reshape(-1)
-    use = flat[order]
     label, j = order // S, order % S
     is_end = end.reshape(-1)[order]
     # a hump: the sub-interval holding the maximum; where a point inside already has the
     # label, the bisection on the derivative still climbs to the maximum of that sub-interval
     a = xs[j] + jnp.where(is_end, 0, best_sub.reshape(-1)[order]) * hs
-    width = jnp.where(is_end, h, hs)
-    inside_lo = ok_s[label, j]  # an end: the valid side of the interval is its start
+    return Samples(
+        xs, h, periodic, q_s, ok_s, wanted.reshape(-1)[order], label, j, is_end, a,
+        jnp.where(is_end, h, hs), ok_s[label, j], jnp.sum(wanted) > MAX_ENDS,
+    )  # fmt: skip
+
+
+def locate_end(st: Setup, tip: jax.Array, label, a, width, is_end, inside_lo) -> jax.Array:
+    """The free-joint angle () rad of one slot of :class:`Samples` (its fields () each): an arc
+    end, the last point where the label exists, by :data:`END_BISECTIONS` bisections of [a, a +
+    width] on the sign of the margin; an island, its highest point, by bisections on the sign of
+    the margin's derivative."""
 
     def bisect(_, ab):
         lo, hi = ab
         mid = 0.5 * (lo + hi)
-        one = lambda m, lb: jax.jvp(
-            lambda y: _label_at(st, tip, y, lb)[1], (m,), (jnp.ones_like(m),)
-        )
-        gm, dgm = jax.vmap(one)(mid, label)
+        gm, dgm = jax.jvp(lambda y: _label_at(st, tip, y, label)[1], (mid,), (jnp.ones_like(mid),))
         # an end: keep the sign change; a hump: keep the derivative's sign change
         move_lo = jnp.where(is_end, (gm >= 0) == inside_lo, dgm > 0)
         return jnp.where(move_lo, mid, lo), jnp.where(move_lo, hi, mid)
 
     lo, hi = jax.lax.fori_loop(0, END_BISECTIONS, bisect, (a, a + width))
-    x_odd_found = jnp.where(is_end & ~inside_lo, hi, lo)  # an end: the last valid point
-    q_o, g_o, fold_o = jax.vmap(lambda m: _labels_at(st, tip, m))(x_odd_found)
+    return jnp.where(is_end & ~inside_lo, hi, lo)  # an end: the last valid point
+
+
+def _slots_located(st: Setup, tip: jax.Array, sm: Samples) -> jax.Array:
+    """(E,) :func:`locate_end` of every slot of one tip's :class:`Samples`."""
+    slot = lambda *z: locate_end(st, tip, *z)
+    return jax.vmap(slot)(sm.label, sm.a, sm.width, sm.is_end, sm.inside_lo)
+
+
+def assemble_curves(robot, dec, st: Setup, tip: jax.Array, sm: Samples, x_found) -> Curves:
+    """Step 3 of :func:`tip_curves`: the :class:`Curves` of one tip from its :class:`Samples`
+    and the located slots x_found (E,) rad (any value where ``sm.use`` is False)."""
+    S = NUM_SAMPLES
+    dtype = robot.dtype
+    label, j, use, is_end = sm.label, sm.j, sm.use, sm.is_end
+    q_o, g_o, fold_o = jax.vmap(lambda m: _labels_at(st, tip, m))(x_found)
     pick = jnp.arange(MAX_ENDS), label
     q_o, ok_o, fold_o = q_o[pick], use & (g_o[pick] >= 0), fold_o[pick] & is_end
     # scatter into the odd positions
-    x_odd = jnp.broadcast_to(xs + 0.5 * h, (4, S))
-    x_odd = x_odd.at[label, j].set(jnp.where(use, x_odd_found, x_odd[label, j]))
+    x_odd = jnp.broadcast_to(sm.xs + 0.5 * sm.h, (4, S))
+    x_odd = x_odd.at[label, j].set(jnp.where(use, x_found, x_odd[label, j]))
     q_odd = jnp.zeros((4, S, 4), dtype).at[label, j].set(jnp.where(use[:, None], q_o, 0.0))
     ok_odd = jnp.zeros((4, S), bool).at[label, j].set(ok_o)
     pt_odd = jnp.zeros((4, S), bool).at[label, j].set(ok_o)
     # a limited range does not wrap: an invalid point after its last sample ends every arc
-    pt_odd = pt_odd.at[:, S - 1].set(pt_odd[:, S - 1] | ~periodic)
+    pt_odd = pt_odd.at[:, S - 1].set(pt_odd[:, S - 1] | ~sm.periodic)
     fold = jnp.zeros((4, S), bool).at[label, j].set(ok_o & fold_o)
     island = jnp.zeros((4, S), bool).at[label, j].set(ok_o & ~is_end)
     inter = lambda even, odd: jnp.stack([even, odd], axis=2).reshape((4, 2 * S) + even.shape[2:])
     no = jnp.zeros((4, S), bool)
-    q = inter(q_s, q_odd)
+    q = inter(sm.q_s, q_odd)
     psi = jax.vmap(jax.vmap(lambda qa: fj.arm_angle(robot, st.geo, dec, tip, qa)))(q)
     return Curves(
-        inter(jnp.broadcast_to(xs, (4, S)), x_odd),
+        inter(jnp.broadcast_to(sm.xs, (4, S)), x_odd),
         q,
         wrap_arm_angle(psi),
-        inter(ok_s, ok_odd),
+        inter(sm.ok_s, ok_odd),
         inter(jnp.ones((4, S), bool), pt_odd),
         inter(no, fold),
         inter(no, island),
-        jnp.sum(wanted) > MAX_ENDS,
+        sm.overflow,
         label,
         2 * j + 1,
         ok_o,
     )
+
+
+def tip_curves(robot: Robot, dec: fj.Decomposition, st: Setup, tip: jax.Array) -> Curves:
+    """The :class:`Curves` of one tip (3,) m (module docstring, steps 1-3): the single-tip
+    reference of :func:`chunk_curves` (:func:`curve_samples`, :func:`locate_end` at every slot,
+    :func:`assemble_curves`).
+
+    An odd position holds the arc end inside its sample interval (one sample of the label
+    valid, the other not) or, where neither is valid but the margin has a local maximum
+    inside (its derivative falls from > 0 to < 0) that is >= 0, that maximum: a short arc
+    (an *island*) between two samples.
+    """
+    sm = curve_samples(st, tip)
+    return assemble_curves(robot, dec, st, tip, sm, _slots_located(st, tip, sm))
+
+
+#: slots located per call of :func:`_locate_block` (the last block padded): one compiled
+#: program per robot and limits, whatever the number of tips
+LOCATE_BLOCK = 1024
+
+
+@partial(jax.jit, static_argnames=("dec", "limited"))
+def _stage_samples(robot: Robot, tips: jax.Array, *, dec, limited: bool) -> Samples:
+    st = setup(robot, dec, limited)
+    return jax.vmap(lambda tip: curve_samples(st, tip))(tips)
+
+
+@partial(jax.jit, static_argnames=("dec", "limited"))
+def _locate_block(robot: Robot, tips, label, a, width, is_end, inside_lo, *, dec, limited):
+    st = setup(robot, dec, limited)
+    return jax.vmap(lambda tip, *z: locate_end(st, tip, *z))(
+        tips, label, a, width, is_end, inside_lo
+    )
+
+
+@partial(jax.jit, static_argnames=("dec", "limited"))
+def _stage_assemble(robot: Robot, tips, sm: Samples, x_found, *, dec, limited: bool):
+    st = setup(robot, dec, limited)
+    return jax.vmap(lambda tip, s, x: assemble_curves(robot, dec, st, tip, s, x))(tips, sm, x_found)
+
+
+def chunk_curves(robot: Robot, tips: jax.Array, *, dec, limited: bool) -> Curves:
+    """:func:`tip_curves` of every tip of tips (T, 3) m (leading axis T), in three compiled
+    stages: the samples of every tip; only the slots in use (on average ~8 of the MAX_ENDS
+    slots of a TALOS tip on a full turn, ~2 with limits) located, gathered over the chunk in
+    blocks of :data:`LOCATE_BLOCK`; the curves assembled."""
+    opts = {"dec": dec, "limited": limited}
+    sm = _stage_samples(robot, tips, **opts)
+    use = np.asarray(sm.use)
+    x_found = np.array(sm.a)  # unused slots: any value (masked by use)
+    t_i, e_i = np.nonzero(use)
+    n, B = t_i.size, LOCATE_BLOCK
+    if n:
+        tips_np = np.asarray(tips)
+        fields = [np.asarray(f)[t_i, e_i] for f in (sm.label, sm.a, sm.width, sm.is_end,
+                                                      sm.inside_lo)]  # fmt: skip
+        rows = [tips_np[t_i]] + fields
+        total = -(-n // B) * B
+        padded = [np.concatenate([r, np.repeat(r[:1], total - n, axis=0)]) for r in rows]
+        found = [
+            _locate_block(robot, *(p[i : i + B] for p in padded), **opts)
+            for i in range(0, total, B)
+        ]
+        x_found[t_i, e_i] = np.concatenate([np.asarray(f) for f in found])[:n]
+    return _stage_assemble(robot, tips, sm, jnp.asarray(x_found), **opts)
 
 
 # ------------------------------------------------------------------------------------------
@@ -285,7 +397,8 @@ class Measured(NamedTuple):
 def measure_configurations(robot: Robot, q_active: jax.Array, ok: jax.Array) -> Measured:
     """The measure of active-joint configurations q_active (..., 4) where ok (...): the
     single-configuration :func:`racjax.batch.general.measure_solution`, vmapped over every
-    leading axis (not valid where singular or not ok)."""
+    leading axis (not valid where singular or not ok). The reference (traceable,
+    differentiable) of :func:`measure_blocks`."""
     shape = ok.shape
     qa = q_active.reshape(-1, 4)
     ev = jax.vmap(lambda a, g: measure_solution(robot, a, g))(qa, ok.reshape(-1))
@@ -297,88 +410,109 @@ def measure_configurations(robot: Robot, q_active: jax.Array, ok: jax.Array) -> 
     )
 
 
+#: configurations per call of the structure-of-arrays kernel in :func:`measure_blocks`: every
+#: batch is cut into blocks of this size, so the kernel compiles once per robot
+MEASURE_BLOCK = 4096
+
+
+def measure_blocks(robot: Robot, q_active, ok) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The measure of a flat batch q_active (L, 4) rad where ok (L,), on the host: (w (L, m)
+    m/N, omega (L, m) rad/s, valid (L,)), NaN where not valid.
+
+    The structure-of-arrays kernel (:func:`racjax.batch.soa.measure_batch`, equal to
+    :func:`measure_configurations` to ~1e-14 of max|w|, the same valid mask) on blocks of
+    :data:`MEASURE_BLOCK` configurations (the last one padded), with the robot's leaves folded
+    in: one compiled program per robot, whatever L."""
+    qa = np.asarray(q_active, robot.dtype).reshape(-1, 4)
+    keep = np.asarray(ok, bool).reshape(-1)
+    L, B = keep.shape[0], MEASURE_BLOCK
+    n = max(1, -(-L // B)) * B
+    qp = np.zeros((n, 4), qa.dtype)
+    qp[:L] = np.where(keep[:, None], qa, 0.0)
+    kp = np.zeros(n, bool)
+    kp[:L] = keep
+    parts = [soa.measure_batch(robot, qp[i : i + B], kp[i : i + B]) for i in range(0, n, B)]
+    w, om, valid = (np.concatenate([np.asarray(x) for x in z])[:L] for z in zip(*parts))
+    return w, om, valid
+
+
 # ------------------------------------------------------------------------------------------
-# best arm angle: extrema on each label's own curve
-
-
-def _refine(fun, a, b, c, fa, fb, fc, steps: int):
-    """Safeguarded parabolic maximisation of fun on [a, c] from a bracket a <= b <= c with
-    fb >= fa, fc (a == b or b == c at an arc end; -inf where not defined), after Brent: each
-    step the vertex of the parabola through the three points, or a golden-section step into
-    the larger side where the vertex is not strictly inside, too close to b, or not shorter
-    than half the step before the last. Returns (b, fb), the best point seen, and the final
-    bracket width c - a."""
-    tiny = 1e-10 * (c - a) + 1e-13
-
-    def step(_, s):
-        a, b, c, fa, fb, fc, d1, d2 = s
-        p = (b - a) * (fb - fc)
-        r = (b - c) * (fb - fa)
-        den = 2.0 * (p - r)
-        num = (b - a) * p - (b - c) * r
-        u = b - num / jnp.where(den != 0, den, 1.0)
-        ok = jnp.isfinite(fa) & jnp.isfinite(fc) & (den != 0) & (a < b) & (b < c)
-        ok = ok & (u > a + tiny) & (u < c - tiny) & (jnp.abs(u - b) < 0.5 * d2)
-        right = (c - b) >= (b - a)
-        gold = jnp.where(right, b + _GOLDEN * (c - b), b - _GOLDEN * (b - a))
-        u = jnp.where(ok, u, gold)
-        u = jnp.where(jnp.abs(u - b) < tiny, b + jnp.where(right, tiny, -tiny), u)
-        fu = fun(u)
-        fu = jnp.where(jnp.isnan(fu), -jnp.inf, fu)
-        up = fu > fb
-        left = u < b
-        na = jnp.where(up, jnp.where(left, a, b), jnp.where(left, u, a))
-        nfa = jnp.where(up, jnp.where(left, fa, fb), jnp.where(left, fu, fa))
-        nc = jnp.where(up, jnp.where(left, b, c), jnp.where(left, c, u))
-        nfc = jnp.where(up, jnp.where(left, fb, fc), jnp.where(left, fc, fu))
-        nb, nfb = jnp.where(up, u, b), jnp.where(up, fu, fb)
-        return na, nb, nc, nfa, nfb, nfc, jnp.abs(u - b), d1
-
-    big = jnp.full_like(a, jnp.inf)
-    out = jax.lax.fori_loop(0, steps, step, (a, b, c, fa, fb, fc, big, big))
-    a, b, c, fa, fb, fc = out[:6]
-    return b, fb, c - a
+# best arm angle: extrema on each label's own curve, in stages
+#
+# The closed-form parts (curves, brackets, the refinement's steps) are small jitted programs of
+# a chunk of tips; every measure goes through :func:`measure_blocks` between them, so the
+# measure kernel is compiled once and the refinement stops when every bracket has converged.
 
 
 class Candidates(NamedTuple):
-    """Per tip: the refined extrema of the measure on the labels' curves, C = P peaks then W
-    troughs. x (C,) free-joint angle, rad; label (C,); value (C,) sign * the objective's primary
-    measure (-inf: no candidate); width (C,) the final bracket, rad; fold_end (C,) the point is
-    a fold's arc end (not an extremum of the self-motion curve)."""
+    """Per tip: the extrema of the measure on the labels' curves to refine, C = P peaks then W
+    troughs, as brackets a <= b <= c (rad) with the signed values fa, fb, fc there (sign *
+    the objective's primary measure; -inf where not defined; a == b or b == c at an arc end).
+    label (C,); sign (C,) +1 for a peak, -1 for a trough; fold (C,) b is a fold's arc end;
+    b0, fb0 (C,) the unrefined point and its value (-inf: no candidate)."""
 
-    x: jax.Array
+    a: jax.Array
+    b: jax.Array
+    c: jax.Array
+    fa: jax.Array
+    fb: jax.Array
+    fc: jax.Array
     label: jax.Array
-    value: jax.Array
-    width: jax.Array
-    fold_end: jax.Array
+    sign: jax.Array
+    fold: jax.Array
+    b0: jax.Array
+    fb0: jax.Array
 
 
-def curve_extrema(robot, dec, st, tip, primary, num_peaks: int, num_troughs: int):
-    """(:class:`Candidates`, overflow ()) of one tip (3,) m: the local maxima (minima) of the
-    primary measure along each label's point sequence, the ``num_peaks`` highest
-    (``num_troughs`` lowest), refined on their own label (:func:`_refine`)."""
-    curves = tip_curves(robot, dec, st, tip)
+class Bracket(NamedTuple):
+    """The state of the safeguarded parabolic search (:func:`_propose`, :func:`_accept`), each
+    (T, C): the bracket a <= b <= c (rad) and its signed values, the last two step lengths
+    d1, d2 (rad) and the smallest step tiny (rad)."""
+
+    a: jax.Array
+    b: jax.Array
+    c: jax.Array
+    fa: jax.Array
+    fb: jax.Array
+    fc: jax.Array
+    d1: jax.Array
+    d2: jax.Array
+    tiny: jax.Array
+
+
+def _odd_points(curves: Curves):
+    """The points of a tip's curves that are measured: the samples (4, S) and the odd points
+    found (MAX_ENDS,), as (q (4 S + MAX_ENDS, 4), ok (4 S + MAX_ENDS,))."""
+    q_even, ok_even = curves.q[:, ::2].reshape(-1, 4), curves.ok[:, ::2].reshape(-1)
+    q_odd = curves.q[curves.odd_label, curves.odd_position]
+    return jnp.concatenate([q_even, q_odd]), jnp.concatenate([ok_even, curves.odd_ok])
+
+
+@jax.jit
+def _points_to_measure(curves: Curves):
+    return jax.vmap(_odd_points)(curves)
+
+
+def _stage_curves(robot: Robot, tips: jax.Array, *, dec, limited: bool):
+    """tips (T, 3) -> (:class:`Curves` with leading axis T, the points to measure q (T, P, 4)
+    and ok (T, P), P = 4 S + MAX_ENDS)."""
+    curves = chunk_curves(robot, tips, dec=dec, limited=limited)
+    return (curves, *_points_to_measure(curves))
+
+
+def _tip_candidates(curves: Curves, f0, valid, num_peaks: int, num_troughs: int) -> Candidates:
+    """The local maxima (minima) of one tip's primary measure f0 (4, 2S) along each label's
+    point sequence (valid (4, 2S)), the ``num_peaks`` highest (``num_troughs`` lowest), with
+    their brackets: the neighbours on the label's sequence."""
     S2 = curves.x.shape[1]
-    # measured: the samples, and the odd points where they are (not every odd position)
-    even = measure_configurations(robot, curves.q[:, ::2], curves.ok[:, ::2])
-    lb_o, pos_o = curves.odd_label, curves.odd_position
-    odd = measure_configurations(robot, curves.q[lb_o, pos_o], curves.odd_ok)
-
-    def merge(e, o):
-        full = jnp.repeat(e, 2, axis=1)  # (4, 2S, ...): odd positions filled below
-        full = full.at[:, 1::2].set(jnp.zeros_like(e) if e.dtype != bool else False)
-        return full.at[lb_o, pos_o].set(o)
-
-    ms = jax.tree.map(merge, even, odd)
-    f0 = primary(ms.measure)  # (4, 2S)
     left, right, xl, xr = neighbours(curves)
     rows = jnp.arange(4)[:, None]
-    okl, okr = ms.valid[rows, left], ms.valid[rows, right]
+    okl, okr = valid[rows, left], valid[rows, right]
     parts = []
     for sgn, count in ((1.0, num_peaks), (-1.0, num_troughs)):
-        f = jnp.where(ms.valid, sgn * f0, -jnp.inf)
+        f = jnp.where(valid, sgn * f0, -jnp.inf)
         fl, fr = f[rows, left], f[rows, right]
-        is_max = ms.valid & (f >= fl) & (f > fr)  # a plateau counts once, at its last point
+        is_max = valid & (f >= fl) & (f > fr)  # a plateau counts once, at its last point
         score = jnp.where(is_max, f, -jnp.inf).reshape(-1)
         top = jnp.argsort(-score)[:count]
         lb, k = top // S2, top % S2
@@ -386,32 +520,158 @@ def curve_extrema(robot, dec, st, tip, primary, num_peaks: int, num_troughs: int
         # an island's bracket is its sample interval (the points there are not valid)
         wide_l = okl[lb, k] | curves.island[lb, k]
         wide_r = okr[lb, k] | curves.island[lb, k]
+        fb = jnp.where(score[top] > -jnp.inf, f[lb, k], -jnp.inf)
         parts.append(
             (
                 jnp.where(wide_l, xl[lb, k], b),
                 b,
                 jnp.where(wide_r, xr[lb, k], b),
                 jnp.where(okl[lb, k], fl[lb, k], -jnp.inf),
-                jnp.where(score[top] > -jnp.inf, f[lb, k], -jnp.inf),
+                fb,
                 jnp.where(okr[lb, k], fr[lb, k], -jnp.inf),
                 lb,
                 jnp.full(count, sgn),
                 curves.fold[lb, k],
+                b,
+                fb,
             )
         )
-    a, b, c, fa, fb, fc, label, sign, fold = (jnp.concatenate(z) for z in zip(*parts, strict=True))
+    return Candidates(*(jnp.concatenate(z) for z in zip(*parts, strict=True)))
 
-    def value(x, lb, sg):
-        q, g = _label_at(st, tip, x, lb)
-        m = measure_configurations(robot, q, g >= 0)
-        return jnp.where(m.valid, sg * primary(m.measure), -jnp.inf)
 
-    def one(a, b, c, fa, fb, fc, lb, sg):
-        return _refine(lambda x: value(x, lb, sg), a, b, c, fa, fb, fc, REFINE_STEPS)
+@partial(jax.jit, static_argnames=("objective", "num_peaks", "num_troughs"))
+def _stage_candidates(curves: Curves, w, valid, *, objective, num_peaks: int, num_troughs: int):
+    """The measured points w (T, P, m), valid (T, P) of :func:`_stage_curves` -> the
+    :class:`Candidates` (T, C) and the start of their search (:class:`Bracket`)."""
+    S = curves.x.shape[2] // 2
 
-    x, fx, width = jax.vmap(one)(a, b, c, fa, fb, fc, label, sign)
-    fx = jnp.where(fb > -jnp.inf, fx, -jnp.inf)
-    return Candidates(x, label, fx, width, fold & (x == b)), curves.overflow
+    def one(c, w, valid):
+        def merge(e, o):  # samples (4, S, ...) and odd points (MAX_ENDS, ...) -> (4, 2S, ...)
+            full = jnp.repeat(e, 2, axis=1)
+            full = full.at[:, 1::2].set(jnp.zeros_like(e) if e.dtype != bool else False)
+            return full.at[c.odd_label, c.odd_position].set(o)
+
+        n = 4 * S
+        ws = merge(w[:n].reshape(4, S, -1), w[n:])
+        ok = merge(valid[:n].reshape(4, S), valid[n:])
+        return _tip_candidates(c, objective.primary(ws), ok, num_peaks, num_troughs)
+
+    cand = jax.vmap(one)(curves, w, valid)
+    big = jnp.full_like(cand.a, jnp.inf)
+    tiny = 1e-10 * (cand.c - cand.a) + 1e-13
+    return cand, Bracket(cand.a, cand.b, cand.c, cand.fa, cand.fb, cand.fc, big, big, tiny)
+
+
+def _propose(s: Bracket) -> jax.Array:
+    """The next point of the safeguarded parabolic maximisation on [a, c], after Brent: the
+    vertex of the parabola through the three points, or a golden-section step into the larger
+    side where the vertex is not strictly inside, too close to b, or not shorter than half the
+    step before the last."""
+    a, b, c, fa, fb, fc, tiny = s.a, s.b, s.c, s.fa, s.fb, s.fc, s.tiny
+    p = (b - a) * (fb - fc)
+    r = (b - c) * (fb - fa)
+    den = 2.0 * (p - r)
+    num = (b - a) * p - (b - c) * r
+    u = b - num / jnp.where(den != 0, den, 1.0)
+    ok = jnp.isfinite(fa) & jnp.isfinite(fc) & (den != 0) & (a < b) & (b < c)
+    ok = ok & (u > a + tiny) & (u < c - tiny) & (jnp.abs(u - b) < 0.5 * s.d2)
+    right = (c - b) >= (b - a)
+    gold = jnp.where(right, b + _GOLDEN * (c - b), b - _GOLDEN * (b - a))
+    u = jnp.where(ok, u, gold)
+    return jnp.where(jnp.abs(u - b) < tiny, b + jnp.where(right, tiny, -tiny), u)
+
+
+def _accept(s: Bracket, u: jax.Array, fu: jax.Array) -> Bracket:
+    """The bracket after the value fu at the proposed point u (NaN counts as -inf)."""
+    a, b, c, fa, fb, fc = s.a, s.b, s.c, s.fa, s.fb, s.fc
+    fu = jnp.where(jnp.isnan(fu), -jnp.inf, fu)
+    up = fu > fb
+    left = u < b
+    na = jnp.where(up, jnp.where(left, a, b), jnp.where(left, u, a))
+    nfa = jnp.where(up, jnp.where(left, fa, fb), jnp.where(left, fu, fa))
+    nc = jnp.where(up, jnp.where(left, b, c), jnp.where(left, c, u))
+    nfc = jnp.where(up, jnp.where(left, fb, fc), jnp.where(left, fc, fu))
+    nb, nfb = jnp.where(up, u, b), jnp.where(up, fu, fb)
+    return Bracket(na, nb, nc, nfa, nfb, nfc, jnp.abs(u - b), s.d1, s.tiny)
+
+
+def _labels_at_points(robot: Robot, dec, limited: bool, tips, x, label):
+    """Each candidate's label at free-joint angles x (T, C): (q (T, C, 4) rad, exists (T, C))."""
+    st = setup(robot, dec, limited)
+
+    def one(tip, x, label):
+        q, g = jax.vmap(lambda y, lb: _label_at(st, tip, y, lb))(x, label)
+        return q, g >= 0
+
+    return jax.vmap(one)(tips, x, label)
+
+
+@partial(jax.jit, static_argnames=("dec", "limited"))
+def _stage_propose(robot: Robot, tips, s: Bracket, label, *, dec, limited: bool):
+    """The first proposal: (u (T, C) rad, its configurations q (T, C, 4), exists (T, C))."""
+    u = _propose(s)
+    return (u, *_labels_at_points(robot, dec, limited, tips, u, label))
+
+
+@partial(jax.jit, static_argnames=("dec", "limited", "objective"))
+def _stage_step(robot: Robot, tips, s: Bracket, u, w, valid, cand, *, dec, limited, objective):
+    """One step of every candidate's search: the measure w (T, C, m), valid (T, C) at the
+    proposal u -> (the new :class:`Bracket`, the next proposal and its configurations (as
+    :func:`_stage_propose`), the largest unconverged bracket () rad)."""
+    fu = jnp.where(valid, cand.sign * objective.primary(w), -jnp.inf)
+    s = _accept(s, u, fu)
+    u = _propose(s)
+    active = cand.fb0 > -jnp.inf
+    widest = jnp.max(jnp.where(active, s.c - s.a, 0.0))
+    return (s, u, *_labels_at_points(robot, dec, limited, tips, u, cand.label), widest)
+
+
+@partial(jax.jit, static_argnames=("dec", "limited"))
+def _stage_ends(robot: Robot, tips, s: Bracket, label, *, dec, limited: bool):
+    """The configurations at the refined points b (T, C): (q (T, C, 4), exists (T, C))."""
+    return _labels_at_points(robot, dec, limited, tips, s.b, label)
+
+
+@partial(jax.jit, static_argnames=("dec", "objective", "num_peaks"))
+def _stage_select(robot: Robot, tips, cand, s: Bracket, qa, w, omega, valid, *, dec, objective,
+                  num_peaks: int) -> dict:  # fmt: skip
+    """Per tip the best, the second peak and the worst of the refined candidates: the dict of
+    :func:`best_chunk`."""
+    st = setup(robot, dec, False)
+    P = num_peaks
+    nan = jnp.asarray(jnp.nan, robot.dtype)
+
+    def one(tip, cand, s, qa, w, omega, valid):
+        value = jnp.where(cand.fb0 > -jnp.inf, s.fb, -jnp.inf)
+        fold_end = cand.fold & (s.b == cand.b0)
+        psi = jax.vmap(lambda q: wrap_arm_angle(fj.arm_angle(robot, st.geo, dec, tip, q)))(qa)
+        full = jax.vmap(lambda q: with_active(robot, q))(qa)
+        conf = Configuration(
+            jnp.where(valid, psi, nan), jnp.where(valid[:, None], full, nan), w, omega, valid
+        )
+        ok = valid & (value > -jnp.inf)
+        pk_ok = ok[:P]
+        i_best = select(objective, w[:P], pk_ok)
+        same = (cand.label[:P] == cand.label[i_best]) & (jnp.abs(s.b[:P] - s.b[i_best]) < 1e-6)
+        rest = pk_ok & ~same & ~fold_end[:P]
+        i_second = select(objective, w[:P], rest)
+        tr_value = jnp.where(ok[P:], value[P:], -jnp.inf)
+        i_worst = P + jnp.argmax(tr_value)
+        take = lambda i: jax.tree.map(lambda z: z[i], conf)
+        return {
+            "best": take(i_best),
+            "second": take(i_second),
+            "worst": take(i_worst),
+            "best_label": cand.label[i_best],
+            "second_label": cand.label[i_second],
+            "worst_label": cand.label[i_worst],
+            "best_ok": pk_ok[i_best],
+            "second_ok": rest[i_second],
+            "worst_ok": ok[i_worst],
+            "converged": (s.c - s.a)[i_best] < CONVERGED_WIDTH,
+        }
+
+    return jax.vmap(one)(tips, cand, s, qa, w, omega, valid)
 
 
 class Configuration(NamedTuple):
@@ -425,21 +685,13 @@ class Configuration(NamedTuple):
     valid: jax.Array
 
 
-def configuration_at(robot, dec, st, tip, x, label) -> Configuration:
-    """The label's configuration at free-joint angle x () rad, its arm angle and measure."""
-    qa, g = _label_at(st, tip, x, label)
-    m = measure_configurations(robot, qa, g >= 0)
-    psi = wrap_arm_angle(fj.arm_angle(robot, st.geo, dec, tip, qa))
-    nan = jnp.asarray(jnp.nan, robot.dtype)
-    full = jnp.where(m.valid, with_active(robot, qa), nan)
-    return Configuration(jnp.where(m.valid, psi, nan), full, m.measure, m.omega, m.valid)
-
-
 #: refined extrema whose final bracket is narrower than this (rad) count as converged
 CONVERGED_WIDTH = 1e-5
+#: the refinement stops early once every candidate's bracket is narrower than this, rad
+#: (the measure is flat to ~1e-20 relative there; at most REFINE_STEPS steps)
+STOP_WIDTH = 1e-10
 
 
-@partial(jax.jit, static_argnames=("dec", "limited", "objective", "num_peaks", "num_troughs"))
 def best_chunk(
     robot: Robot,
     tips: jax.Array,
@@ -451,66 +703,64 @@ def best_chunk(
     num_troughs: int = NUM_TROUGHS,
 ) -> dict:
     """tips (B, 3) m -> per tip the best, the second peak and the worst configuration on the
-    labels' curves: a dict of device arrays with leading axis B: ``best``, ``second``,
-    ``worst`` (:class:`Configuration`), ``best_label``, ``second_label``, ``worst_label``,
-    ``best_ok``, ``second_ok``, ``worst_ok``, ``converged``, ``overflow``.
+    labels' curves: a dict of arrays with leading axis B: ``best``, ``second``, ``worst``
+    (:class:`Configuration`), ``best_label``, ``second_label``, ``worst_label``, ``best_ok``,
+    ``second_ok``, ``worst_ok``, ``converged``, ``overflow``; and ``steps`` (), the
+    refinement steps taken.
 
-    The best and the second are ranked by ``objective`` among the refined peaks (the second:
-    another configuration, not a fold's arc end); the worst is the lowest primary measure
-    among the refined troughs."""
-    st = setup(robot, dec, limited)
-    P = num_peaks
-
-    def one(tip):
-        cand, overflow = curve_extrema(robot, dec, st, tip, objective.primary, P, num_troughs)
-        conf = jax.vmap(lambda x, lb: configuration_at(robot, dec, st, tip, x, lb))(
-            cand.x, cand.label
-        )
-        ok = conf.valid & (cand.value > -jnp.inf)
-        pk_ok = ok[:P]
-        i_best = select(objective, conf.measure[:P], pk_ok)
-        same = (cand.label[:P] == cand.label[i_best]) & (
-            jnp.abs(cand.x[:P] - cand.x[i_best]) < 1e-6
-        )
-        rest = pk_ok & ~same & ~cand.fold_end[:P]
-        i_second = select(objective, conf.measure[:P], rest)
-        tr_value = jnp.where(ok[P:], cand.value[P:], -jnp.inf)
-        i_worst = P + jnp.argmax(tr_value)
-        take = lambda i: jax.tree.map(lambda z: z[i], conf)
-        return {
-            "best": take(i_best),
-            "second": take(i_second),
-            "worst": take(i_worst),
-            "best_label": cand.label[i_best],
-            "second_label": cand.label[i_second],
-            "worst_label": cand.label[i_worst],
-            "best_ok": pk_ok[i_best],
-            "second_ok": rest[i_second],
-            "worst_ok": ok[i_worst],
-            "converged": cand.width[i_best] < CONVERGED_WIDTH,
-            "overflow": overflow,
-        }
-
-    return jax.vmap(one)(tips)
+    Stages: the labels' curves (:func:`tip_curves`) and the measure at their points; the local
+    maxima (``num_peaks`` highest) and minima (``num_troughs`` lowest) of each label's sequence
+    (:func:`_tip_candidates`); each refined on its own label by the safeguarded parabolic
+    search (:func:`_propose`, :func:`_accept`) for at most REFINE_STEPS steps, until every
+    bracket is narrower than STOP_WIDTH. The best and the second are ranked by ``objective``
+    among the refined peaks (the second: another configuration, not a fold's arc end); the
+    worst is the lowest primary measure among the refined troughs."""
+    opts = {"dec": dec, "limited": limited}
+    curves, q, ok = _stage_curves(robot, tips, **opts)
+    T, P = ok.shape
+    w, _, valid = measure_blocks(robot, q.reshape(-1, 4), ok.reshape(-1))
+    cand, s = _stage_candidates(
+        curves, w.reshape(T, P, -1), valid.reshape(T, P), objective=objective,
+        num_peaks=num_peaks, num_troughs=num_troughs,
+    )  # fmt: skip
+    u, qu, ex = _stage_propose(robot, tips, s, cand.label, **opts)
+    C = cand.label.shape[1]
+    steps = 0
+    for steps in range(1, REFINE_STEPS + 1):
+        w, _, valid = measure_blocks(robot, qu.reshape(-1, 4), ex.reshape(-1))
+        s, u, qu, ex, widest = _stage_step(
+            robot, tips, s, u, w.reshape(T, C, -1), valid.reshape(T, C), cand,
+            objective=objective, **opts,
+        )  # fmt: skip
+        if float(widest) < STOP_WIDTH:
+            break
+    qa, ex = _stage_ends(robot, tips, s, cand.label, **opts)
+    w, om, valid = measure_blocks(robot, qa.reshape(-1, 4), ex.reshape(-1))
+    out = _stage_select(
+        robot, tips, cand, s, qa, w.reshape(T, C, -1), om.reshape(T, C, -1),
+        valid.reshape(T, C), dec=dec, objective=objective, num_peaks=num_peaks,
+    )  # fmt: skip
+    return out | {"overflow": curves.overflow, "steps": steps}
 
 
 # ------------------------------------------------------------------------------------------
 # maps: the configurations at given arm angles
 
 
-@partial(jax.jit, static_argnames=("dec", "limited"))
-def curves_chunk(robot: Robot, tips: jax.Array, *, dec, limited: bool):
-    """tips (T, 3) -> (x, psi, ok), each (T, 4, 2S), and the right neighbours' (x, psi, ok):
-    the labels' point sequences (:func:`tip_curves`) as the maps' root search needs them."""
-    st = setup(robot, dec, limited)
-
-    def one(tip):
-        c = tip_curves(robot, dec, st, tip)
+@jax.jit
+def _with_right_neighbours(curves: Curves):
+    def one(c):
         _, right, _, xr = neighbours(c)
         rows = jnp.arange(4)[:, None]
         return c.x, c.psi, c.ok, xr, c.psi[rows, right], c.ok[rows, right]
 
-    return jax.vmap(one)(tips)
+    return jax.vmap(one)(curves)
+
+
+def curves_chunk(robot: Robot, tips: jax.Array, *, dec, limited: bool):
+    """tips (T, 3) -> (x, psi, ok), each (T, 4, 2S), and the right neighbours' (x, psi, ok):
+    the labels' point sequences (:func:`chunk_curves`) as the maps' root search needs them."""
+    return _with_right_neighbours(chunk_curves(robot, tips, dec=dec, limited=limited))
 
 
 def _root(robot, dec, st, tip, psi_k, label, a, b, fa, fb):
@@ -668,25 +918,22 @@ def best_arm_angles(
     arrays named as the fields of :class:`racjax.redundancy.resolver.ArmAngleResult` (without
     the ``best_feasible_*`` and ``best_within_limits`` fields). ``limited``: the free joint's
     range and the other joints' arcs cut by ``robot.lower``/``robot.upper``. Chunks of
-    ``chunk`` tips (the last padded), one in flight while the previous is copied back;
-    ``on_chunk(n)`` after each."""
+    ``chunk`` tips (the last padded), :func:`best_chunk` each; ``on_chunk(n)`` after each."""
     T = tips.shape[0]
     chunk = max(1, min(chunk, 1 << max(0, (T - 1).bit_length())))
     options = {
         "dec": dec, "limited": limited, "objective": objective, "num_peaks": num_peaks,
         "num_troughs": num_troughs,
     }  # fmt: skip
-    call = lambda block: best_chunk(robot, jnp.asarray(pad_rows(block, chunk)), **options)
-    parts = []
-    starts = list(range(0, max(T, 1), chunk))
-    ahead = call(tips[:chunk] if T else np.zeros((1, 3), robot.dtype))
-    for k, s0 in enumerate(starts):
-        nxt = call(tips[starts[k + 1] : starts[k + 1] + chunk]) if k + 1 < len(starts) else None
+    parts, steps = [], []
+    for s0 in range(0, max(T, 1), chunk):
+        block = tips[s0 : s0 + chunk] if T else np.zeros((1, 3), robot.dtype)
+        res = best_chunk(robot, jnp.asarray(pad_rows(block, chunk)), **options)
         n = min(chunk, T - s0) if T else 0
-        parts.append(jax.tree.map(lambda a, n=n: np.asarray(a)[:n], ahead))
+        steps.append(np.full(n, res.pop("steps"), np.int32))
+        parts.append(jax.tree.map(lambda a, n=n: np.asarray(a)[:n], res))
         if on_chunk is not None:
             on_chunk(n)
-        ahead = nxt
     out = jax.tree.map(lambda *a: np.concatenate(a), *parts)
     nan = np.nan
     best_ok, second_ok, worst_ok = out["best_ok"], out["second_ok"], out["worst_ok"]
@@ -700,7 +947,7 @@ def best_arm_angles(
         "q": np.where(col(best_ok), b.q, nan),
         "valid": best_ok,
         "converged": best_ok & out["converged"],
-        "iterations": np.full(T, REFINE_STEPS, np.int32),
+        "iterations": np.concatenate(steps),
         "second_arm_angle": np.where(second_ok, s.psi, nan),
         "second_mode_measure": np.where(col(second_ok), s.measure, nan),
         "second_valid": second_ok,

@@ -59,6 +59,9 @@ BRANCH_NAMES = ("elbow+ shoulder+", "elbow+ shoulder-", "elbow- shoulder+", "elb
 NUM_BRANCHES = 4
 
 
+TWO_PI = 2.0 * np.pi
+
+
 class Decomposition(NamedTuple):
     """Static description of the closed-form IK: joint indices into the chain.
 
@@ -193,7 +196,7 @@ def _rotation_angle(axis: jax.Array, x: jax.Array, y: jax.Array) -> jax.Array:
 class Solutions(NamedTuple):
     """The closed-form IK at one (tip, q_free), per branch label (leading axis 4, label order).
 
-    q: (4, 4) active joints (free, a, b, c), rad, wrapped into (-pi, pi] (NaN never: where a
+    q: (4, 4) active joints (free, a, b, c), rad, wrapped into [-pi, pi] (NaN never: where a
     branch does not exist its discriminant is clipped and q is the nearest fold's).
     exists: (4,) both discriminants >= 0. margin: (4,) min of the two discriminants, m^2
     (continuous in q_free; its sign is ``exists``): the function whose zeros are the folds.
@@ -204,24 +207,64 @@ class Solutions(NamedTuple):
     margin: jax.Array
 
 
+# Vectors of the closed-form IK as tuples of three scalars: under ``vmap`` every component is a
+# lane vector (structure of arrays), which XLA:CPU runs several times faster than (B, 3) arrays
+# with their length-3 reductions.
+
+
+def _vec(a: jax.Array) -> tuple:
+    return a[..., 0], a[..., 1], a[..., 2]
+
+
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _cross(a, b) -> tuple:
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _lin(*terms) -> tuple:
+    """sum of s * v over the (s, v) pairs (s a scalar, v a vector tuple)."""
+    return tuple(sum(s * v[i] for s, v in terms) for i in range(3))
+
+
+def _rotated(point, axis, c, s, x) -> tuple:
+    """x rotated about the line through point along the unit axis by the angle of cos c, sin s
+    (Rodrigues: c v + s k x v + (1 - c) (k . v) k, v = x - point)."""
+    v = _lin((1.0, x), (-1.0, point))
+    kv = _cross(axis, v)
+    return _lin((1.0, point), (c, v), (s, kv), ((1.0 - c) * _dot(axis, v), axis))
+
+
+def _angle_about(axis, x, y):
+    """The angle (rad) of the rotation about the unit axis (through the origin) taking the
+    component of x normal to the axis onto that of y (Paden-Kahan subproblem 1)."""
+    xp = _lin((1.0, x), (-_dot(axis, x), axis))
+    yp = _lin((1.0, y), (-_dot(axis, y), axis))
+    return jnp.arctan2(_dot(axis, _cross(xp, yp)), _dot(xp, yp))
+
+
 def solve_label(
     geo: Geometry, tip: jax.Array, q_free: jax.Array, label: jax.Array
 ) -> tuple[jax.Array, jax.Array]:
     """The solution of one branch label () int (traceable) at the free joint's q_free () rad:
-    (q (4,) rad wrapped into (-pi, pi], margin () m^2, >= 0 where the label exists), the
+    (q (4,) rad wrapped into [-pi, pi], margin () m^2, >= 0 where the label exists), the
     label's row of :func:`solve`."""
     elbow_sign = 1.0 - 2.0 * (label // 2)
     shoulder_sign = 1.0 - 2.0 * (label % 2)
-    points, axes, c0 = geo.points, geo.axes, geo.centre
-    p = _rotate(points[0], axes[0], -q_free, tip)
+    pts = [_vec(geo.points[k]) for k in range(4)]
+    axs = [_vec(geo.axes[k]) for k in range(4)]
+    c0, tip_home, x = _vec(geo.centre), _vec(geo.tip), _vec(tip)
+    p = _rotated(pts[0], axs[0], jnp.cos(q_free), -jnp.sin(q_free), x)
     # subproblem 3: |X_c(q_c) tip_home - c0| = |p - c0|
-    wc, pc = axes[3], points[3]
-    t, c = geo.tip - pc, c0 - pc
-    ht, hc = t @ wc, c @ wc
-    tp, cp = t - ht * wc, c - hc * wc
-    A, B = cp @ tp, cp @ jnp.cross(wc, tp)
-    delta2 = jnp.sum((p - c0) ** 2)
-    C = 0.5 * ((ht - hc) ** 2 + tp @ tp + cp @ cp - delta2)
+    wc, pc = axs[3], pts[3]
+    t, c = _lin((1.0, tip_home), (-1.0, pc)), _lin((1.0, c0), (-1.0, pc))
+    ht, hc = _dot(t, wc), _dot(c, wc)
+    tp, cp = _lin((1.0, t), (-ht, wc)), _lin((1.0, c), (-hc, wc))
+    A, B = _dot(cp, tp), _dot(cp, _cross(wc, tp))
+    pc0 = _lin((1.0, p), (-1.0, c0))
+    C = 0.5 * ((ht - hc) ** 2 + _dot(tp, tp) + _dot(cp, cp) - _dot(pc0, pc0))
     rho = jnp.sqrt(A * A + B * B)
     elbow_margin = rho - jnp.abs(C)
     cos_spread = C / rho
@@ -230,21 +273,24 @@ def solve_label(
     spread = jnp.where(inside, jnp.arccos(jnp.where(inside, cos_spread, 0.0)), at_fold)
     q_c = jnp.arctan2(B, A) + elbow_sign * spread
     # subproblem 2: X_b(q_b) u = z = X_a(-q_a) v
-    v = p - c0
-    wa, wb = axes[1], axes[2]
-    ab = wa @ wb
-    cross = jnp.cross(wa, wb)
-    cross2 = cross @ cross
-    u = _rotate(pc, wc, q_c, geo.tip) - c0
-    alpha = (ab * (wb @ u) - wa @ v) / (ab * ab - 1.0)
-    beta = (ab * (wa @ v) - wb @ u) / (ab * ab - 1.0)
-    r2 = 0.5 * (u @ u + v @ v)  # equal at a solution; the mean is symmetric in the two
+    v = pc0
+    wa, wb = axs[1], axs[2]
+    ab = _dot(wa, wb)
+    cross = _cross(wa, wb)
+    cross2 = _dot(cross, cross)
+    u = _lin((1.0, _rotated(pc, wc, jnp.cos(q_c), jnp.sin(q_c), tip_home)), (-1.0, c0))
+    wbu, wav = _dot(wb, u), _dot(wa, v)
+    alpha = (ab * wbu - wav) / (ab * ab - 1.0)
+    beta = (ab * wav - wbu) / (ab * ab - 1.0)
+    r2 = 0.5 * (_dot(u, u) + _dot(v, v))  # equal at a solution; the mean is symmetric in the two
     g2 = (r2 - alpha * alpha - beta * beta - 2.0 * alpha * beta * ab) / cross2
     # (a zero derivative, not NaN, where the branch does not exist: the margin's jvp)
     gamma = jnp.where(g2 > 0, jnp.sqrt(jnp.where(g2 > 0, g2, 1.0)), 0.0)
-    z = alpha * wa + beta * wb + shoulder_sign * gamma * cross
-    q = jnp.stack([q_free, _rotation_angle(wa, z, v), _rotation_angle(wb, u, z), q_c])
-    return jnp.arctan2(jnp.sin(q), jnp.cos(q)), jnp.minimum(elbow_margin, g2 * cross2)
+    z = _lin((alpha, wa), (beta, wb), (shoulder_sign * gamma, cross))
+    q_c = q_c - TWO_PI * jnp.round(q_c / TWO_PI)  # the others are in (-pi, pi] already
+    q_f = q_free - TWO_PI * jnp.round(q_free / TWO_PI)
+    q = jnp.stack([q_f, _angle_about(wa, z, v), _angle_about(wb, u, z), q_c])
+    return q, jnp.minimum(elbow_margin, g2 * cross2)
 
 
 def solve(geo: Geometry, tip: jax.Array, q_free: jax.Array) -> Solutions:
