@@ -44,8 +44,8 @@ from ..ik.arm_angle import angle_difference, wrap_arm_angle
 from ..ik.general import with_active
 from ..model.robot import Robot
 from ..rac.objectives import Objective, select, ties
-from .chunks import pad_rows
 from . import soa
+from .chunks import pad_rows
 from .general import measure_solution
 
 TWO_PI = 2.0 * np.pi
@@ -146,7 +146,7 @@ def _limit_fit(st: Setup, q: jax.Array) -> tuple[jax.Array, jax.Array]:
     """(margin (...) rad, q moved into the box by 2 pi where that helps) for active joints q
     (..., 4); the free joint's own range is the sampling's, not checked here. Without limits
     (``st.lower`` None) the margin is +inf and q unchanged."""
-    if st.lower is None:
+    if st.lower is None or st.upper is None:
         return jnp.full(q.shape[:-1], jnp.inf, q.dtype), q
     cands = q[..., None] + TWO_PI * jnp.asarray([0.0, -1.0, 1.0])  # (..., 4, 3)
     m = jnp.minimum(cands - st.lower[:, None], st.upper[:, None] - cands)
@@ -431,7 +431,10 @@ def measure_blocks(robot: Robot, q_active, ok) -> tuple[np.ndarray, np.ndarray, 
     qp[:L] = np.where(keep[:, None], qa, 0.0)
     kp = np.zeros(n, bool)
     kp[:L] = keep
-    parts = [soa.measure_batch(robot, qp[i : i + B], kp[i : i + B]) for i in range(0, n, B)]
+    parts = [
+        soa.measure_batch(robot, jnp.asarray(qp[i : i + B]), jnp.asarray(kp[i : i + B]))
+        for i in range(0, n, B)
+    ]
     w, om, valid = (np.concatenate([np.asarray(x) for x in z])[:L] for z in zip(*parts))
     return w, om, valid
 
@@ -715,7 +718,7 @@ def best_chunk(
     bracket is narrower than STOP_WIDTH. The best and the second are ranked by ``objective``
     among the refined peaks (the second: another configuration, not a fold's arc end); the
     worst is the lowest primary measure among the refined troughs."""
-    opts = {"dec": dec, "limited": limited}
+    opts: dict = {"dec": dec, "limited": limited}
     curves, q, ok = _stage_curves(robot, tips, **opts)
     T, P = ok.shape
     w, _, valid = measure_blocks(robot, q.reshape(-1, 4), ok.reshape(-1))
@@ -726,7 +729,8 @@ def best_chunk(
     u, qu, ex = _stage_propose(robot, tips, s, cand.label, **opts)
     C = cand.label.shape[1]
     steps = 0
-    for steps in range(1, REFINE_STEPS + 1):
+    while steps < REFINE_STEPS:
+        steps += 1
         w, _, valid = measure_blocks(robot, qu.reshape(-1, 4), ex.reshape(-1))
         s, u, qu, ex, widest = _stage_step(
             robot, tips, s, u, w.reshape(T, C, -1), valid.reshape(T, C), cand,
@@ -921,14 +925,13 @@ def best_arm_angles(
     ``chunk`` tips (the last padded), :func:`best_chunk` each; ``on_chunk(n)`` after each."""
     T = tips.shape[0]
     chunk = max(1, min(chunk, 1 << max(0, (T - 1).bit_length())))
-    options = {
-        "dec": dec, "limited": limited, "objective": objective, "num_peaks": num_peaks,
-        "num_troughs": num_troughs,
-    }  # fmt: skip
     parts, steps = [], []
     for s0 in range(0, max(T, 1), chunk):
         block = tips[s0 : s0 + chunk] if T else np.zeros((1, 3), robot.dtype)
-        res = best_chunk(robot, jnp.asarray(pad_rows(block, chunk)), **options)
+        res = best_chunk(
+            robot, jnp.asarray(pad_rows(block, chunk)), dec=dec, limited=limited,
+            objective=objective, num_peaks=num_peaks, num_troughs=num_troughs,
+        )  # fmt: skip
         n = min(chunk, T - s0) if T else 0
         steps.append(np.full(n, res.pop("steps"), np.int32))
         parts.append(jax.tree.map(lambda a, n=n: np.asarray(a)[:n], res))
