@@ -808,12 +808,6 @@ def roots_flat(robot: Robot, tips, psi, label, a, b, fa, fb, *, dec, limited: bo
     return jax.vmap(one)(tips, psi, label, a, b, fa, fb)
 
 
-@jax.jit
-def measure_flat(robot: Robot, q_active: jax.Array, ok: jax.Array) -> Measured:
-    """:func:`measure_configurations` of a flat batch (L, 4), jitted: the maps' measure call."""
-    return measure_configurations(robot, q_active, ok)
-
-
 def _bucket(n: int) -> int:
     """Padded size of a flat batch of n: a power of two (few compilations), at least 256."""
     return max(256, 1 << max(0, (n - 1).bit_length()))
@@ -835,7 +829,7 @@ def grid_measure(robot: Robot, dec, tips, arm_angles, limited: bool = False, obj
     The labels' point sequences come from :func:`curves_chunk`; the brackets (consecutive
     existing points of a label between which the wrapped arm-angle difference changes sign,
     not by its jump at +-pi) are collected on the host, solved flat (:func:`roots_flat`), and
-    only the configurations found are measured (:func:`measure_flat`); the best per (tip,
+    only the configurations found are measured (:func:`measure_blocks`); the best per (tip,
     arm angle) by the objective's primary measure (default: mode 0)."""
     tips = np.asarray(tips, robot.dtype)
     psi_k = np.asarray(arm_angles, robot.dtype).reshape(-1)
@@ -865,8 +859,10 @@ def grid_measure(robot: Robot, dec, tips, arm_angles, limited: bool = False, obj
         dec=dec,
         limited=limited,
     )
-    res = measure_flat(robot, q, good.at[L:].set(False))
-    w = np.asarray(res.measure)[:L]
+    q, good = np.asarray(q)[:L], np.asarray(good)[:L]
+    w, omega, valid = measure_blocks(robot, q, good)
+    q_full = np.where(valid[:, None], np.asarray(robot.rest_configuration()), np.nan)
+    q_full[:, list(dec.active)] = np.where(valid[:, None], q, np.nan)
     primary = w[:, 0] if objective is None else np.asarray(objective.primary(jnp.asarray(w)))
     primary = np.where(np.isnan(primary), -np.inf, primary)
     # the best per (tip, angle): sort by value, keep the last per cell
@@ -881,8 +877,8 @@ def grid_measure(robot: Robot, dec, tips, arm_angles, limited: bool = False, obj
     out_q = np.full((T * K, N), np.nan)
     branch = np.full(T * K, -1, np.int32)
     out_w[cell[pick]] = w[pick]
-    out_om[cell[pick]] = np.asarray(res.omega)[:L][pick]
-    out_q[cell[pick]] = np.asarray(res.q)[:L][pick]
+    out_om[cell[pick]] = omega[pick]
+    out_q[cell[pick]] = q_full[pick]
     branch[cell[pick]] = ll[pick]
     valid = branch >= 0
     return (
