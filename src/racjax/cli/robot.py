@@ -154,7 +154,91 @@ def describe(args: argparse.Namespace) -> dict:
         },
     }
     report["routes"] = routes
+    report["reach"] = reach_report(robot)
     return report
+
+
+def reach_report(robot) -> dict | None:
+    """Where the robot's arm reaches and what ``racjax map``'s default box costs (JSON-able;
+    None without an arm-angle route). Lengths in m (world frame), times in s.
+
+    Keys: route ("analytic": the closed-form IK's shell; "general": sampled forward
+    kinematics, :func:`racjax.maps.spec.sampled_reach`); shoulder_m (3,); inner_radius_m,
+    outer_radius_m: the shell of reachable tips about the shoulder; method: how they were
+    found; default_box: ``racjax map``'s default grid (x, y, z ranges in m, num_angles, tips,
+    evaluations); reachable: the fraction of the box's tips likely reachable (analytic: the
+    tips inside the shell, exact without joint limits; general: a NumPy IK test of sampled
+    tips, :func:`racjax.maps.spec.sampled_reachable_fraction`, with shell_fraction the tips
+    inside the sampled shell, an upper bound); estimate: the map's run time
+    (:func:`racjax.maps.job.run_time_estimate`).
+    """
+    from ..maps import spec
+    from ..maps.job import run_time_estimate
+
+    if spec.arm_angle_ik_problem(robot) is not None:
+        return None
+    general = spec.is_general_arm(robot)
+    s, r_in, r_out = spec.reach_shell(robot)
+    grid = spec.default_grid(robot)
+    inside = spec.count_geometrically_reachable(robot, grid)
+    if general:
+        sampled = spec.sampled_reach(robot)
+        method = (
+            f"forward kinematics of {sampled.samples} random configurations of the active "
+            f"joints (full turns, seed {spec.REACH_SEED}), extremes refined, margin "
+            f"{sampled.margin:.3g} m"
+        )
+        reached, tested = spec.sampled_reachable_fraction(robot, grid)
+        reachable = {
+            "fraction": reached / tested,
+            "method": "sampled tips of the box reached by a position-only IK test, no joint limits",
+            "reached": reached,
+            "tested": tested,
+            "shell_fraction": inside / grid.num_tips,
+        }
+    else:
+        method = "|l2 - l3| .. l2 + l3 of the spherical shoulder and elbow"
+        reachable = {
+            "fraction": inside / grid.num_tips,
+            "method": "tips of the box inside the reach shell (the closed-form IK's reach "
+            "without joint limits)",
+            "reached": inside,
+            "tested": grid.num_tips,
+            "shell_fraction": inside / grid.num_tips,
+        }
+    box = grid.as_dict() | {"tips": grid.num_tips, "evaluations": grid.num_evaluations}
+    return {
+        "route": "general" if general else "analytic",
+        "shoulder_m": [float(v) for v in s],
+        "inner_radius_m": float(r_in),
+        "outer_radius_m": float(r_out),
+        "method": method,
+        "default_box": box,
+        "reachable": reachable,
+        "estimate": run_time_estimate(robot, grid),
+    }
+
+
+def _reach_text(reach: dict) -> list[str]:
+    s = ", ".join(f"{v:.4g}" for v in reach["shoulder_m"])
+    box = reach["default_box"]
+    ranges = ", ".join(f"{a} {box[a]['start']:.4g}..{box[a]['stop']:.4g}" for a in "xyz")
+    points = " x ".join(str(box[a]["num"]) for a in "xyz")
+    ok = reach["reachable"]
+    lines = [
+        f"shoulder point: ({s}) m",
+        f"reach: {reach['inner_radius_m']:.4g} to {reach['outer_radius_m']:.4g} m from the "
+        f"shoulder point ({reach['method']})",
+        f"default map box: {ranges} m; {points} = {box['tips']} tips x "
+        f"{box['num_angles']} arm angles = {box['evaluations']} evaluations",
+        f"  likely reachable: {100 * ok['fraction']:.1f} % of its tips ({ok['reached']} of "
+        f"{ok['tested']} {ok['method']}",
+    ]
+    if reach["route"] == "general":
+        lines[-1] += f"; {100 * ok['shell_fraction']:.1f} % lie inside the reach shell"
+    lines[-1] += ")"
+    lines.append(f"  estimated map time: {reach['estimate']['text']}")
+    return lines
 
 
 def _text(report: dict) -> str:
@@ -225,6 +309,8 @@ def _text(report: dict) -> str:
         lines.append(f"route {names[key]}: {state}")
         if route.get("ik"):
             lines.append(f"  IK: {route['ik']}")
+    if report.get("reach"):
+        lines.extend(_reach_text(report["reach"]))
     return "\n".join(lines)
 
 

@@ -67,6 +67,14 @@ RATES = {
     "general-refine": 1e1,
     "projected-gradient": 2e2,
 }
+#: first-call JIT compilation of a plain map's tile kernel (arm-angle sweep, no --refine), s,
+#: per route: scripts/compile_times.py (a fresh process, compilation cache off, one tip x 36
+#: arm angles, minus the same map once compiled), CPU seconds of the process, rounded up; the
+#: wall time is longer on a loaded machine. The general route's is TALOS's left arm (PR2's and
+#: Alex's were within 15 % of it). The persistent compilation cache turns a later run's into
+#: seconds.
+COMPILE_SECONDS = {"fast": 6.0, "generic": 7.0, "general": 60.0}
+COMPILE_MEASURED = "shared 2-core CPU, empty compilation cache"
 #: bytes of a tile file beyond its arrays (header), an upper bound
 TILE_OVERHEAD = 2048
 
@@ -216,6 +224,13 @@ class MapJob:
         e = self.estimate
         return int(e.journal_bytes * (1.0 - min(max(held, 0.0), 1.0))) + e.output_bytes
 
+    def compile_text(self) -> str:
+        """The route's first-run compilation in words (:data:`COMPILE_SECONDS`)."""
+        seconds = COMPILE_SECONDS.get(self.route)
+        if seconds is None:  # refine and projected-gradient: not measured
+            return "seconds to minutes on a first run"
+        return f"~{seconds:.0f} s on a first run (measured on a {COMPILE_MEASURED})"
+
     def summary_text(self, free_bytes: int | None) -> str:
         """One line: evaluations, sizes, free space, estimated time."""
         e = self.estimate
@@ -228,7 +243,8 @@ class MapJob:
             f"journal {format_bytes(e.journal_bytes)} "
             f"while running (peak {format_bytes(e.peak_bytes)}{free}); estimated run time "
             f"after compiling, {_duration(e.seconds)} at {e.rate_text} (JIT compilation comes "
-            "first and is not in it: seconds to minutes, shorter with the compilation cache)"
+            f"first and is not in it: {self.compile_text()}, seconds with the compilation "
+            "cache)"
         )
 
 
@@ -399,13 +415,40 @@ def estimate(
     journal = grid.num_tips * per_tip_bytes + n_tiles * TILE_OVERHEAD
     # gzip + shuffle never grows a chunk by more than ~0.1 %; coordinates and attributes ~1 MB
     output = int(journal * 1.002) + 2**20
+    seconds, text = evaluation_seconds(grid.num_tips, per_tip, route)
+    return Estimate(journal, output, journal + output, seconds, text)
+
+
+def evaluation_seconds(num_tips: int, per_tip: int, route: str) -> tuple[float, str]:
+    """(seconds, the rate in words) of a job's evaluations at the rough :data:`RATES` (JIT
+    compilation not included: :data:`COMPILE_SECONDS`)."""
     rate = RATES[route]
     if route in ("refine", "general-refine"):
-        seconds, text = grid.num_tips / rate, f"~{rate:.0e} tips/s (refined resolver)"
-    else:
-        seconds = grid.num_tips * per_tip / rate
-        text = f"~{rate:.0e} evaluations/s ({route} route, one CPU core)"
-    return Estimate(journal, output, journal + output, seconds, text)
+        return num_tips / rate, f"~{rate:.0e} tips/s (refined resolver)"
+    return num_tips * per_tip / rate, f"~{rate:.0e} evaluations/s ({route} route, one CPU core)"
+
+
+def run_time_estimate(robot: Robot, grid: GridSpec) -> dict:
+    """The run time of a plain ``racjax map`` of ``grid`` (arm-angle sweep, no --refine), as
+    :func:`plan_map` estimates it, plus the first run's compilation (JSON-able).
+
+    Keys: route ("fast", "generic" or "general"); seconds: the evaluations at :data:`RATES`,
+    s; rate: that rate in words; compile_seconds: :data:`COMPILE_SECONDS` of the route, s (a
+    first run with an empty compilation cache; a later run loads the compiled kernel in
+    seconds); text: both in words. ValueError without an arm-angle IK.
+    """
+    require_arm_angle_ik(robot)
+    route = resolve_method(robot, "auto")
+    seconds, rate = evaluation_seconds(grid.num_tips, grid.num_angles, route)
+    compile_s = COMPILE_SECONDS[route]
+    return {
+        "route": route,
+        "seconds": seconds,
+        "rate": rate,
+        "compile_seconds": compile_s,
+        "text": f"{_duration(seconds)} after compiling ({rate}); a first run compiles for "
+        f"~{compile_s:.0f} s before that (measured on a {COMPILE_MEASURED})",
+    }
 
 
 def free_bytes(path: str) -> int | None:

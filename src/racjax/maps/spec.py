@@ -11,6 +11,7 @@ from __future__ import annotations
 import itertools
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -192,13 +193,186 @@ def general_shoulder_point(robot: Robot) -> np.ndarray:
     return p
 
 
+#: a general arm's reach by sampling (:func:`sampled_reach`): random configurations of the four
+#: active joints (fixed seed), starts and steps of the local refinement of each extreme, and the
+#: safety margin added outside every bound (a fraction of the outer radius)
+REACH_SAMPLES = 2**14
+REACH_SEED = 0
+REACH_REFINE_STARTS = 8
+REACH_REFINE_STEPS = 200
+REACH_MARGIN = 0.02
+#: travel sampled for a prismatic active joint without finite limits, m (as :func:`general_reach`)
+UNLIMITED_TRAVEL = 1.0
+
+
+class SampledReach(NamedTuple):
+    """A general arm's reachable tips, sampled (:func:`sampled_reach`); m, world frame.
+
+    shoulder: (3,) the shoulder point s (:func:`general_shoulder_point`); r_in, r_out: the
+    smallest and largest |tip - s| found, widened by the margin (r_in >= 0); lower, upper: (3,)
+    corners of the bounding box of the tips found, widened by the margin and rounded outwards
+    to 1 mm; samples: configurations sampled; margin: the margin, m; configurations: (S, 4)
+    the sampled active joints (rad; m if prismatic); tips: (S, 3) their tips, m.
+    """
+
+    shoulder: np.ndarray
+    r_in: float
+    r_out: float
+    lower: np.ndarray
+    upper: np.ndarray
+    samples: int
+    margin: float
+    configurations: np.ndarray
+    tips: np.ndarray
+
+
+def general_tips(robot: Robot, q_active: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Tip positions and tip Jacobians of a general arm in NumPy (no compilation).
+
+    q_active: (S, 4) the active joints (rad; m for a prismatic joint), the passive joints at
+    their equilibrium. Returns tips (S, 3), m, world frame, and J (S, 3, 4) = d tip / d q_active
+    (m/rad; 1 for a prismatic joint). The same kinematics as
+    :func:`racjax.rbd.kinematics.forward_kinematics`, batched over S.
+    """
+    active, _ = general_arm_joints_or_raise(robot)
+    leaves = robot.numpy()
+    q_active = np.asarray(q_active, np.float64).reshape(-1, 4)
+    S = q_active.shape[0]
+    q = np.zeros((S, robot.num_joints))
+    q[:, list(robot.passive_index)] = leaves["equilibrium"]
+    q[:, list(active)] = q_active
+    xyz, rot, axes = leaves["origin_xyz"], leaves["origin_rot"], leaves["axis"]
+    R = np.broadcast_to(np.eye(3), (S, 3, 3))
+    p = np.zeros((S, 3))
+    frames = {}
+    for i in range(robot.num_joints):
+        p = p + R @ xyz[i]
+        R = R @ rot[i]
+        a = R @ axes[i]  # (S, 3) the joint axis in the world
+        if i in active:
+            frames[i] = (p, a)
+        if robot.prismatic[i]:
+            p = p + a * q[:, i, None]
+        else:  # Rodrigues, as racjax.rbd.kinematics.axis_angle_matrix
+            x, y, z = axes[i]
+            K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+            c, sn = np.cos(q[:, i])[:, None, None], np.sin(q[:, i])[:, None, None]
+            R = R @ (c * np.eye(3) + sn * K + (1.0 - c) * np.outer(axes[i], axes[i]))
+    tip = p + R @ leaves["tip_xyz"]
+    J = np.empty((S, 3, 4))
+    for col, i in enumerate(active):
+        pi, a = frames[i]
+        J[:, :, col] = a if robot.prismatic[i] else np.cross(a, tip - pi)
+    return tip, J
+
+
+def _active_ranges(robot: Robot) -> tuple[np.ndarray, np.ndarray]:
+    """(4,) lower and upper bounds of the sampled active joints: a full turn [-pi, pi] for a
+    revolute joint (maps ignore joint limits unless --limits asks for them), the finite URDF
+    limits of a prismatic joint (+-:data:`UNLIMITED_TRAVEL` m where unlimited)."""
+    active, _ = general_arm_joints_or_raise(robot)
+    lower, upper = np.asarray(robot.lower), np.asarray(robot.upper)
+    lo, hi = np.full(4, -np.pi), np.full(4, np.pi)
+    for k, i in enumerate(active):
+        if robot.prismatic[i]:
+            lo[k] = lower[i] if np.isfinite(lower[i]) else -UNLIMITED_TRAVEL
+            hi[k] = upper[i] if np.isfinite(upper[i]) else UNLIMITED_TRAVEL
+    return lo, hi
+
+
+_REACH_CACHE: dict = {}
+
+
+def sampled_reach(
+    robot: Robot, samples: int = REACH_SAMPLES, seed: int = REACH_SEED
+) -> SampledReach:
+    """A general arm's reach, by sampling its forward kinematics in NumPy (no compilation).
+
+    ``samples`` random configurations of the active joints (uniform over
+    :func:`_active_ranges`: full turns, as maps ignore joint limits by default; generator
+    ``numpy.random.default_rng(seed)``, so the result is deterministic), the passive joints at
+    equilibrium; each of the eight extremes (min and max tip x, y, z, min and max |tip - s|)
+    is then refined by :data:`REACH_REFINE_STEPS` steps of normalised gradient ascent (analytic
+    Jacobian, step grown x1.5 on success, halved on failure) from the
+    :data:`REACH_REFINE_STARTS` best samples. Every bound is widened by the margin
+    :data:`REACH_MARGIN` r_out (about 16 mm for a 0.8 m arm), so tips the sampling missed by
+    less than that stay inside. About 0.1 s; results are cached per robot.
+    """
+    leaves = robot.numpy()
+    key = (
+        robot.joint_names,
+        robot.prismatic,
+        robot.passive_index,
+        robot.elbow_joint,
+        int(samples),
+        int(seed),
+    ) + tuple(
+        leaves[f].tobytes()
+        for f in ("origin_xyz", "origin_rot", "axis", "tip_xyz", "equilibrium", "lower", "upper")
+    )
+    if key in _REACH_CACHE:
+        return _REACH_CACHE[key]
+    s = general_shoulder_point(robot)
+    lo, hi = _active_ranges(robot)
+    rng = np.random.default_rng(seed)
+    q = lo + (hi - lo) * rng.random((int(samples), 4))
+    tips, _ = general_tips(robot, q)
+    # objectives d . tip + c |tip - s|^2, to maximise: -x, +x, -y, +y, -z, +z, -r, +r
+    d = np.zeros((8, 3))
+    d[np.arange(6), np.repeat(np.arange(3), 2)] = np.tile([-1.0, 1.0], 3)
+    c = np.array([0, 0, 0, 0, 0, 0, -1.0, 1.0])
+
+    def objective(t, dd, cc):
+        return t @ dd if cc == 0 else cc * np.sum((t - s) ** 2, axis=-1)
+
+    n = REACH_REFINE_STARTS
+    starts = [q[np.argsort(-objective(tips, d[k], c[k]))[:n]] for k in range(8)]
+    x = np.concatenate(starts)  # (8 n, 4)
+    dd, cc = np.repeat(d, n, axis=0), np.repeat(c, n)
+
+    def value_and_grad(x):
+        t, J = general_tips(robot, x)
+        f = np.sum(t * dd, -1) + cc * np.sum((t - s) ** 2, -1)
+        g = np.einsum("sij,si->sj", J, dd + 2.0 * cc[:, None] * (t - s))
+        return t, f, g
+
+    t, f, g = value_and_grad(x)
+    alpha = np.full(len(x), 0.2)
+    for _ in range(REACH_REFINE_STEPS):
+        step = alpha[:, None] * g / np.maximum(np.linalg.norm(g, axis=1), 1e-300)[:, None]
+        tn, fn, gn = value_and_grad(np.clip(x + step, lo, hi))
+        better = fn > f
+        x = np.where(better[:, None], np.clip(x + step, lo, hi), x)
+        t = np.where(better[:, None], tn, t)
+        f, g = np.where(better, fn, f), np.where(better[:, None], gn, g)
+        alpha = np.where(better, 1.5 * alpha, 0.5 * alpha)
+    found = np.concatenate([tips, t])
+    r = np.linalg.norm(found - s, axis=1)
+    margin = REACH_MARGIN * float(r.max())
+    reach = SampledReach(
+        shoulder=s,
+        r_in=max(0.0, float(r.min()) - margin),
+        r_out=float(r.max()) + margin,
+        lower=np.floor((found.min(axis=0) - margin) * 1e3) / 1e3,
+        upper=np.ceil((found.max(axis=0) + margin) * 1e3) / 1e3,
+        samples=int(samples),
+        margin=margin,
+        configurations=q,
+        tips=tips,
+    )
+    if len(_REACH_CACHE) > 64:
+        _REACH_CACHE.clear()
+    _REACH_CACHE[key] = reach
+    return reach
+
+
 def reach_shell(robot: Robot) -> tuple[np.ndarray, float, float]:
     """(shoulder point (3,) m, inner radius m, outer radius m) of the tips the arm can reach:
-    the analytic arm's |l2 - l3| .. l2 + l3 about its shoulder, or 0 .. :func:`general_reach`
-    about the general arm's shoulder point."""
+    the analytic arm's |l2 - l3| .. l2 + l3 about its shoulder, or the general arm's sampled
+    r_in .. r_out about its shoulder point (:func:`sampled_reach`, margin included)."""
     if is_general_arm(robot):
-        s = general_shoulder_point(robot)
-        return s, 0.0, general_reach(robot)
+        reach = sampled_reach(robot)
+        return reach.shoulder, reach.r_in, reach.r_out
     s = np.asarray(shoulder_frame(robot)[0], np.float64)
     l2, l3 = (float(v) for v in arm_lengths(robot))
     return s, abs(l2 - l3), l2 + l3
@@ -207,13 +381,19 @@ def reach_shell(robot: Robot) -> tuple[np.ndarray, float, float]:
 def default_grid(
     robot: Robot, points: int = DEFAULT_POINTS, num_angles: int = DEFAULT_ANGLES
 ) -> GridSpec:
-    """Cube centred on the shoulder with half-width the reach, ``points`` per axis.
+    """The default map box, ``points`` per axis.
 
-    Analytic arms: shoulder frame origin, reach l2 + l3; for the paper robot (shoulder
-    (0.2, 0, 0) m, reach 0.55 m): x -0.35..0.75, y and z -0.55..0.55, 23 points (0.05 m
-    spacing, containing the paper's r_d = (0.2, 0.4, -0.2)). General four-joint arms
-    (:func:`is_general_arm`): the first active joint's origin and :func:`general_reach`.
+    Analytic arms: the cube centred on the shoulder frame origin with half-width the reach
+    l2 + l3; for the paper robot (shoulder (0.2, 0, 0) m, reach 0.55 m): x -0.35..0.75, y and
+    z -0.55..0.55, 23 points (0.05 m spacing, containing the paper's r_d = (0.2, 0.4, -0.2)).
+    General four-joint arms (:func:`is_general_arm`): the bounding box of the tips the arm
+    reaches (:func:`sampled_reach`: sampled forward kinematics, margin included, rounded
+    outwards to 1 mm), so that its corners are not mostly out of reach.
     """
+    if is_general_arm(robot):
+        reach = sampled_reach(robot)
+        x, y, z = (Axis(float(a), float(b), points) for a, b in zip(reach.lower, reach.upper))
+        return GridSpec(x, y, z, num_angles=num_angles)
     s, _, reach = reach_shell(robot)
     x, y, z = (Axis(round(float(c) - reach, 9), round(float(c) + reach, 9), points) for c in s)
     return GridSpec(x, y, z, num_angles=num_angles)
@@ -246,7 +426,8 @@ def require_arm_angle_ik(robot: Robot) -> None:
 
 def count_geometrically_reachable(robot: Robot, grid: GridSpec) -> int:
     """Tips with r_in < |r - s| < r_out (:func:`reach_shell`: |l2 - l3| and l2 + l3 about the
-    shoulder of an analytic arm), without visiting every tip.
+    shoulder of an analytic arm, the sampled shell of a general arm), without visiting every
+    tip.
 
     The longest axis is searched (sorted squared offsets from the shoulder, ``searchsorted``)
     for every point of the other two, so the work is O(n_a n_b log n_c) with n_c the largest
@@ -272,6 +453,58 @@ def count_geometrically_reachable(robot: Robot, grid: GridSpec) -> int:
                 )
             )
     return count
+
+
+#: :func:`sampled_reachable_fraction`: tips tested, starts per tip (the sampled configurations
+#: whose tips are nearest), Levenberg-Marquardt steps, and the tip tolerance of a reached tip, m
+REACH_TEST_TIPS = 256
+REACH_TEST_STARTS = 8
+REACH_TEST_STEPS = 40
+REACH_TEST_TOL = 1e-9
+
+
+def sampled_reachable_fraction(
+    robot: Robot, grid: GridSpec, tips: int = REACH_TEST_TIPS, seed: int = REACH_SEED
+) -> tuple[int, int]:
+    """(reached, tested): how many of ``tested`` tips of a general arm's grid its active
+    joints reach, in NumPy (no compilation; about 0.5 s).
+
+    ``tips`` grid points drawn with ``numpy.random.default_rng(seed)`` (every point when the
+    grid has no more); for each, :data:`REACH_TEST_STEPS` Levenberg-Marquardt steps
+    ``(J^T J + (|r|^2 + 1e-12) I) dq = -J^T r`` on the position equations tip(q) = r (no arm
+    angle, no joint limits: what the map's route can reach at some arm angle) from the
+    :data:`REACH_TEST_STARTS` sampled configurations of :func:`sampled_reach` whose tips are
+    nearest; reached: |tip(q) - r| <= :data:`REACH_TEST_TOL` m from some start. An estimate: a
+    tip missed by every start counts as unreachable (on TALOS, TIAGo, PR2, Alex and G1 the
+    map's own route found exactly the tips a 32-start version of this test reached;
+    docs/robots.md).
+    """
+    reach = sampled_reach(robot)
+    axes = [grid.x.values(), grid.y.values(), grid.z.values()]
+    if grid.num_tips <= tips:
+        points = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    else:
+        flat = np.random.default_rng(seed).choice(grid.num_tips, int(tips), replace=False)
+        i, j, k = np.unravel_index(flat, grid.shape)
+        points = np.stack([axes[0][i], axes[1][j], axes[2][k]], -1)
+    n = REACH_TEST_STARTS
+    d2 = np.sum((points[:, None, :] - reach.tips[None, :, :]) ** 2, -1)  # (T, S)
+    near = np.argpartition(d2, n - 1, axis=1)[:, :n]
+    q = reach.configurations[near].reshape(-1, 4)
+    target = np.repeat(points, n, axis=0)
+    lo, hi = _active_ranges(robot)
+    sliding = np.array([robot.prismatic[i] for i in general_arm_joints_or_raise(robot)[0]])
+    for _ in range(REACH_TEST_STEPS):
+        t, J = general_tips(robot, q)
+        r = t - target
+        mu = np.sum(r * r, -1) + 1e-12  # J^T J (4 x 4) has rank <= 3: mu > 0 always
+        A = np.einsum("sij,sik->sjk", J, J) + mu[:, None, None] * np.eye(4)
+        dq = -np.linalg.solve(A, np.einsum("sij,si->sj", J, r)[..., None])[..., 0]
+        big = np.max(np.abs(dq), axis=1, keepdims=True)
+        q = q + dq * np.minimum(1.0, 0.5 / np.maximum(big, 1e-300))
+        q = np.where(sliding, np.clip(q, lo, hi), q)  # prismatic joints keep their travel
+    err = np.linalg.norm(general_tips(robot, q)[0] - target, axis=1).reshape(-1, n)
+    return int(np.sum(err.min(axis=1) <= REACH_TEST_TOL)), len(points)
 
 
 def tile_shape(shape: tuple[int, int, int], tips_per_chunk: int) -> tuple[int, int, int]:
