@@ -2,7 +2,7 @@
 shoulder, two passive torso joints, the wrist locked): the general route of
 :mod:`racjax.batch.general` chosen automatically.
 
-Quick tier: the plan (default grid from the reach, the job identity, the extra ``best_branch``
+Quick tier: the plan (default grid from the sampled reach, the job identity, the extra ``best_branch``
 variable) with nothing compiled; the reach checked against Pinocchio's forward kinematics.
 Slow tier: a 3 x 3 x 2 x 8 map through the CLI, the stored best measure at the stored q
 recomputed by the Pinocchio + literal state-space oracle, the stored q reaching the tip and
@@ -57,9 +57,15 @@ def test_default_grid_covers_the_reach_by_pinocchio(tmp_path):
     reach = spec.general_reach(robot)
     assert far <= reach <= 1.5 * far  # an upper bound, not a wild one
     g = spec.default_grid(robot, points=5, num_angles=8)
+    # the sampled box (tests/test_robot_report.py checks it in detail): inside the old cube
+    # of half-width general_reach widened by the margin, and the shell about s
+    margin = spec.REACH_MARGIN * reach + 1e-3
     for axis, c in zip((g.x, g.y, g.z), s):
-        assert axis.start == pytest.approx(c - reach, abs=1e-9)
-        assert axis.stop == pytest.approx(c + reach, abs=1e-9)
+        assert c - reach - margin <= axis.start < axis.stop <= c + reach + margin
+        assert axis.num == 5
+    shell_s, _, r_out = spec.reach_shell(robot)
+    np.testing.assert_allclose(shell_s, s, atol=1e-12)
+    assert far < r_out <= reach * (1 + spec.REACH_MARGIN) + 1e-12
     assert spec.arm_angle_ik_problem(robot) is None
     assert 0 < spec.count_geometrically_reachable(robot, g) < g.num_tips
     job = plan_map(robot, g, tmp_path / "talos.h5")

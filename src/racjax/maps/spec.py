@@ -280,6 +280,11 @@ def _active_ranges(robot: Robot) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
+def _sliding(robot: Robot) -> np.ndarray:
+    """(4,) True for the prismatic active joints."""
+    return np.array([robot.prismatic[i] for i in general_arm_joints_or_raise(robot)[0]])
+
+
 _REACH_CACHE: dict = {}
 
 
@@ -338,11 +343,13 @@ def sampled_reach(
 
     t, f, g = value_and_grad(x)
     alpha = np.full(len(x), 0.2)
+    sliding = _sliding(robot)
     for _ in range(REACH_REFINE_STEPS):
         step = alpha[:, None] * g / np.maximum(np.linalg.norm(g, axis=1), 1e-300)[:, None]
-        tn, fn, gn = value_and_grad(np.clip(x + step, lo, hi))
+        xn = np.where(sliding, np.clip(x + step, lo, hi), x + step)  # revolute: periodic
+        tn, fn, gn = value_and_grad(xn)
         better = fn > f
-        x = np.where(better[:, None], np.clip(x + step, lo, hi), x)
+        x = np.where(better[:, None], xn, x)
         t = np.where(better[:, None], tn, t)
         f, g = np.where(better, fn, f), np.where(better[:, None], gn, g)
         alpha = np.where(better, 1.5 * alpha, 0.5 * alpha)
@@ -493,7 +500,7 @@ def sampled_reachable_fraction(
     q = reach.configurations[near].reshape(-1, 4)
     target = np.repeat(points, n, axis=0)
     lo, hi = _active_ranges(robot)
-    sliding = np.array([robot.prismatic[i] for i in general_arm_joints_or_raise(robot)[0]])
+    sliding = _sliding(robot)
     for _ in range(REACH_TEST_STEPS):
         t, J = general_tips(robot, q)
         r = t - target
