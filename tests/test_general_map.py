@@ -2,8 +2,9 @@
 shoulder, two passive torso joints, the wrist locked): the general route of
 :mod:`racjax.batch.general` chosen automatically.
 
-Quick tier: the plan (default grid from the sampled reach, the job identity, the extra ``best_branch``
-variable) with nothing compiled; the reach checked against Pinocchio's forward kinematics.
+Quick tier: the plan (default grid from the sampled reach, the job identity, the extra
+``best_branch`` variable) with nothing compiled; the reach checked against Pinocchio's forward
+kinematics.
 Slow tier: a 3 x 3 x 2 x 8 map through the CLI, the stored best measure at the stored q
 recomputed by the Pinocchio + literal state-space oracle, the stored q reaching the tip and
 having the stored arm angle (Pinocchio placements), the stored best no worse than a sweep of
