@@ -398,8 +398,8 @@ def default_grid(
     outwards to 1 mm), so that its corners are not mostly out of reach.
     """
     if is_general_arm(robot):
-        reach = sampled_reach(robot)
-        x, y, z = (Axis(float(a), float(b), points) for a, b in zip(reach.lower, reach.upper))
+        box = sampled_reach(robot)
+        x, y, z = (Axis(float(a), float(b), points) for a, b in zip(box.lower, box.upper))
         return GridSpec(x, y, z, num_angles=num_angles)
     s, _, reach = reach_shell(robot)
     x, y, z = (Axis(round(float(c) - reach, 9), round(float(c) + reach, 9), points) for c in s)
