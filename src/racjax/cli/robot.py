@@ -184,8 +184,8 @@ def reach_report(robot) -> dict | None:
     if general:
         sampled = spec.sampled_reach(robot)
         method = (
-            f"forward kinematics of {sampled.samples} random configurations of the active "
-            f"joints (full turns, seed {spec.REACH_SEED}), extremes refined, margin "
+            f"sampled forward kinematics: {sampled.samples} random configurations of the "
+            f"active joints over full turns, seed {spec.REACH_SEED}, extremes refined, margin "
             f"{sampled.margin:.3g} m"
         )
         reached, tested = spec.sampled_reachable_fraction(robot, grid)
@@ -200,8 +200,8 @@ def reach_report(robot) -> dict | None:
         method = "|l2 - l3| .. l2 + l3 of the spherical shoulder and elbow"
         reachable = {
             "fraction": inside / grid.num_tips,
-            "method": "tips of the box inside the reach shell (the closed-form IK's reach "
-            "without joint limits)",
+            "method": "tips of the box inside the reach shell, the closed-form IK's reach "
+            "without joint limits",
             "reached": inside,
             "tested": grid.num_tips,
             "shell_fraction": inside / grid.num_tips,

@@ -67,14 +67,17 @@ RATES = {
     "general-refine": 1e1,
     "projected-gradient": 2e2,
 }
-#: first-call JIT compilation of a plain map's tile kernel (arm-angle sweep, no --refine), s,
+#: first-run JIT compilation of a plain map's tile kernel (arm-angle sweep, no --refine), s,
 #: per route: scripts/compile_times.py (a fresh process, compilation cache off, one tip x 36
-#: arm angles, minus the same map once compiled), CPU seconds of the process, rounded up; the
-#: wall time is longer on a loaded machine. The general route's is TALOS's left arm (PR2's and
-#: Alex's were within 15 % of it). The persistent compilation cache turns a later run's into
-#: seconds.
-COMPILE_SECONDS = {"fast": 6.0, "generic": 7.0, "general": 60.0}
-COMPILE_MEASURED = "shared 2-core CPU, empty compilation cache"
+#: arm angles minus the same map once compiled), CPU seconds of the process on the shared
+#: 2-core machine, the larger of two runs, rounded up (fast 5.9 and 8.0, generic 6.5 and 10.4,
+#: general 21.9 and 23.8 on TALOS's left arm, 20.6 on PR2's; load average 6-10 on 2 cores,
+#: where the wall time was 1.8-3x these: docs/robots.md). The persistent compilation cache
+#: turns a later run's into seconds.
+COMPILE_SECONDS = {"fast": 8.0, "generic": 11.0, "general": 25.0}
+COMPILE_MEASURED = (
+    "CPU time on a 2-core machine with an empty compilation cache; more wall time on a busy one"
+)
 #: bytes of a tile file beyond its arrays (header), an upper bound
 TILE_OVERHEAD = 2048
 
@@ -229,7 +232,7 @@ class MapJob:
         seconds = COMPILE_SECONDS.get(self.route)
         if seconds is None:  # refine and projected-gradient: not measured
             return "seconds to minutes on a first run"
-        return f"~{seconds:.0f} s on a first run (measured on a {COMPILE_MEASURED})"
+        return f"~{seconds:.0f} s on a first run ({COMPILE_MEASURED})"
 
     def summary_text(self, free_bytes: int | None) -> str:
         """One line: evaluations, sizes, free space, estimated time."""
@@ -446,8 +449,8 @@ def run_time_estimate(robot: Robot, grid: GridSpec) -> dict:
         "seconds": seconds,
         "rate": rate,
         "compile_seconds": compile_s,
-        "text": f"{_duration(seconds)} after compiling ({rate}); a first run compiles for "
-        f"~{compile_s:.0f} s before that (measured on a {COMPILE_MEASURED})",
+        "text": f"{_duration(seconds)} after compiling, at {rate}; a first run compiles for "
+        f"~{compile_s:.0f} s before that ({COMPILE_MEASURED})",
     }
 
 
