@@ -4,8 +4,10 @@ Prints the chain (joint, type, axis, limits, passive parameters), each chain bod
 the links lumped into it, the total mass on the chain and on the fixed side, the locked
 joints with their values, whether a shoulder-elbow (arm-angle) structure was found and if not
 why, and which evaluation routes apply: the fused fast kernel, the generic arm-angle route,
-the general (numerical IK) arm-angle route, the projected-gradient resolver. ``--json`` prints
-the same as one JSON object.
+the general (numerical IK) arm-angle route, the projected-gradient resolver; and, where an
+arm-angle route applies, the shoulder point, the reach (inner and outer radius about it),
+``racjax map``'s default box, the fraction of its tips likely reachable and the estimated map
+time (:func:`reach_report`). ``--json`` prints the same as one JSON object.
 """
 
 from __future__ import annotations
@@ -23,10 +25,12 @@ from .main import CliError, link_name
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "robot",
-        help="inspect how a URDF file is read: chain, lumped bodies, locks, routes",
+        help="inspect how a URDF file is read: chain, lumped bodies, locks, routes, reach",
         description="Load a URDF tree as racjax does (the chain of moving joints from --base "
         "to --tip, every other joint locked and its subtree lumped into the chain body it "
-        "hangs from) and print what was made of it.",
+        "hangs from) and print what was made of it; where an arm-angle route applies, also "
+        "the shoulder point, the reach (m), racjax map's default box, the fraction of its "
+        "tips likely reachable and the estimated map time (with the first run's compilation).",
     )
     p.add_argument(
         "file", metavar="FILE", help="URDF or MJCF file, by content ('paper': the paper robot)"
