@@ -452,7 +452,8 @@ class Candidates(NamedTuple):
     troughs, as brackets a <= b <= c (rad) with the signed values fa, fb, fc there (sign *
     the objective's primary measure; -inf where not defined; a == b or b == c at an arc end).
     label (C,); sign (C,) +1 for a peak, -1 for a trough; fold (C,) b is a fold's arc end;
-    b0, fb0 (C,) the unrefined point and its value (-inf: no candidate)."""
+    b0, fb0 (C,) the unrefined point and its value (-inf: no candidate); position (C,) b0's
+    index on its label's sequence."""
 
     a: jax.Array
     b: jax.Array
@@ -465,6 +466,7 @@ class Candidates(NamedTuple):
     fold: jax.Array
     b0: jax.Array
     fb0: jax.Array
+    position: jax.Array
 
 
 class Bracket(NamedTuple):
@@ -481,6 +483,16 @@ class Bracket(NamedTuple):
     d1: jax.Array
     d2: jax.Array
     tiny: jax.Array
+
+
+class AtBest(NamedTuple):
+    """What was measured at each search's best point b, (T, C, ...): w (m,) m/N, omega (m,)
+    rad/s, valid (), q (4,) rad (the active joints)."""
+
+    w: jax.Array
+    omega: jax.Array
+    valid: jax.Array
+    q: jax.Array
 
 
 def _odd_points(curves: Curves):
@@ -537,18 +549,22 @@ def _tip_candidates(curves: Curves, f0, valid, num_peaks: int, num_troughs: int)
                 curves.fold[lb, k],
                 b,
                 fb,
+                k,
             )
         )
     return Candidates(*(jnp.concatenate(z) for z in zip(*parts, strict=True)))
 
 
 @partial(jax.jit, static_argnames=("objective", "num_peaks", "num_troughs"))
-def _stage_candidates(curves: Curves, w, valid, *, objective, num_peaks: int, num_troughs: int):
-    """The measured points w (T, P, m), valid (T, P) of :func:`_stage_curves` -> the
-    :class:`Candidates` (T, C) and the start of their search (:class:`Bracket`)."""
+def _stage_candidates(
+    curves: Curves, w, omega, valid, *, objective, num_peaks: int, num_troughs: int
+):
+    """The measured points w, omega (T, P, m), valid (T, P) of :func:`_stage_curves` -> the
+    :class:`Candidates` (T, C), the start of their search (:class:`Bracket`) and what was
+    measured there (:class:`AtBest`)."""
     S = curves.x.shape[2] // 2
 
-    def one(c, w, valid):
+    def one(c, w, omega, valid):
         def merge(e, o):  # samples (4, S, ...) and odd points (MAX_ENDS, ...) -> (4, 2S, ...)
             full = jnp.repeat(e, 2, axis=1)
             full = full.at[:, 1::2].set(jnp.zeros_like(e) if e.dtype != bool else False)
@@ -556,13 +572,16 @@ def _stage_candidates(curves: Curves, w, valid, *, objective, num_peaks: int, nu
 
         n = 4 * S
         ws = merge(w[:n].reshape(4, S, -1), w[n:])
+        oms = merge(omega[:n].reshape(4, S, -1), omega[n:])
         ok = merge(valid[:n].reshape(4, S), valid[n:])
-        return _tip_candidates(c, objective.primary(ws), ok, num_peaks, num_troughs)
+        cand = _tip_candidates(c, objective.primary(ws), ok, num_peaks, num_troughs)
+        lb, k = cand.label, cand.position
+        return cand, AtBest(ws[lb, k], oms[lb, k], ok[lb, k], c.q[lb, k])
 
-    cand = jax.vmap(one)(curves, w, valid)
+    cand, at = jax.vmap(one)(curves, w, omega, valid)
     big = jnp.full_like(cand.a, jnp.inf)
     tiny = 1e-10 * (cand.c - cand.a) + 1e-13
-    return cand, Bracket(cand.a, cand.b, cand.c, cand.fa, cand.fb, cand.fc, big, big, tiny)
+    return cand, Bracket(cand.a, cand.b, cand.c, cand.fa, cand.fb, cand.fc, big, big, tiny), at
 
 
 def _propose(s: Bracket) -> jax.Array:
@@ -617,26 +636,27 @@ def _stage_propose(robot: Robot, tips, s: Bracket, label, *, dec, limited: bool)
 
 
 @partial(jax.jit, static_argnames=("dec", "limited", "objective"))
-def _stage_step(robot: Robot, tips, s: Bracket, u, w, valid, cand, *, dec, limited, objective):
-    """One step of every candidate's search: the measure w (T, C, m), valid (T, C) at the
-    proposal u -> (the new :class:`Bracket`, the next proposal and its configurations (as
-    :func:`_stage_propose`), the largest unconverged bracket () rad)."""
+def _stage_step(
+    robot: Robot, tips, s: Bracket, at: AtBest, u, qu, w, omega, valid, cand, *, dec, limited,
+    objective,
+):  # fmt: skip
+    """One step of every candidate's search: the measure w, omega (T, C, m), valid (T, C) at
+    the proposal u with configurations qu (T, C, 4) -> (the new :class:`Bracket` and
+    :class:`AtBest`, the next proposal and its configurations (as :func:`_stage_propose`), the
+    largest unconverged bracket () rad)."""
     fu = jnp.where(valid, cand.sign * objective.primary(w), -jnp.inf)
-    s = _accept(s, u, fu)
-    u = _propose(s)
+    new = _accept(s, u, fu)
+    up = new.b != s.b
+    keep = lambda x, y: jnp.where(up.reshape(up.shape + (1,) * (x.ndim - 2)), y, x)
+    at = AtBest(*(keep(x, y) for x, y in zip(at, (w, omega, valid, qu), strict=True)))
+    u = _propose(new)
     active = cand.fb0 > -jnp.inf
-    widest = jnp.max(jnp.where(active, s.c - s.a, 0.0))
-    return (s, u, *_labels_at_points(robot, dec, limited, tips, u, cand.label), widest)
-
-
-@partial(jax.jit, static_argnames=("dec", "limited"))
-def _stage_ends(robot: Robot, tips, s: Bracket, label, *, dec, limited: bool):
-    """The configurations at the refined points b (T, C): (q (T, C, 4), exists (T, C))."""
-    return _labels_at_points(robot, dec, limited, tips, s.b, label)
+    widest = jnp.max(jnp.where(active, new.c - new.a, 0.0))
+    return (new, at, u, *_labels_at_points(robot, dec, limited, tips, u, cand.label), widest)
 
 
 @partial(jax.jit, static_argnames=("dec", "objective", "num_peaks"))
-def _stage_select(robot: Robot, tips, cand, s: Bracket, qa, w, omega, valid, *, dec, objective,
+def _stage_select(robot: Robot, tips, cand, s: Bracket, at: AtBest, *, dec, objective,
                   num_peaks: int) -> dict:  # fmt: skip
     """Per tip the best, the second peak and the worst of the refined candidates: the dict of
     :func:`best_chunk`."""
@@ -644,7 +664,8 @@ def _stage_select(robot: Robot, tips, cand, s: Bracket, qa, w, omega, valid, *, 
     P = num_peaks
     nan = jnp.asarray(jnp.nan, robot.dtype)
 
-    def one(tip, cand, s, qa, w, omega, valid):
+    def one(tip, cand, s, at):
+        qa, w, omega, valid = at.q, at.w, at.omega, at.valid
         value = jnp.where(cand.fb0 > -jnp.inf, s.fb, -jnp.inf)
         fold_end = cand.fold & (s.b == cand.b0)
         psi = jax.vmap(lambda q: wrap_arm_angle(fj.arm_angle(robot, st.geo, dec, tip, q)))(qa)
@@ -674,7 +695,7 @@ def _stage_select(robot: Robot, tips, cand, s: Bracket, qa, w, omega, valid, *, 
             "converged": (s.c - s.a)[i_best] < CONVERGED_WIDTH,
         }
 
-    return jax.vmap(one)(tips, cand, s, qa, w, omega, valid)
+    return jax.vmap(one)(tips, cand, s, at)
 
 
 class Configuration(NamedTuple):
@@ -721,29 +742,24 @@ def best_chunk(
     opts: dict = {"dec": dec, "limited": limited}
     curves, q, ok = _stage_curves(robot, tips, **opts)
     T, P = ok.shape
-    w, _, valid = measure_blocks(robot, q.reshape(-1, 4), ok.reshape(-1))
-    cand, s = _stage_candidates(
-        curves, w.reshape(T, P, -1), valid.reshape(T, P), objective=objective,
-        num_peaks=num_peaks, num_troughs=num_troughs,
+    w, om, valid = measure_blocks(robot, q.reshape(-1, 4), ok.reshape(-1))
+    cand, s, at = _stage_candidates(
+        curves, w.reshape(T, P, -1), om.reshape(T, P, -1), valid.reshape(T, P),
+        objective=objective, num_peaks=num_peaks, num_troughs=num_troughs,
     )  # fmt: skip
     u, qu, ex = _stage_propose(robot, tips, s, cand.label, **opts)
     C = cand.label.shape[1]
     steps = 0
     while steps < REFINE_STEPS:
         steps += 1
-        w, _, valid = measure_blocks(robot, qu.reshape(-1, 4), ex.reshape(-1))
-        s, u, qu, ex, widest = _stage_step(
-            robot, tips, s, u, w.reshape(T, C, -1), valid.reshape(T, C), cand,
-            objective=objective, **opts,
+        w, om, valid = measure_blocks(robot, qu.reshape(-1, 4), ex.reshape(-1))
+        s, at, u, qu, ex, widest = _stage_step(
+            robot, tips, s, at, u, qu, w.reshape(T, C, -1), om.reshape(T, C, -1),
+            valid.reshape(T, C), cand, objective=objective, **opts,
         )  # fmt: skip
         if float(widest) < STOP_WIDTH:
             break
-    qa, ex = _stage_ends(robot, tips, s, cand.label, **opts)
-    w, om, valid = measure_blocks(robot, qa.reshape(-1, 4), ex.reshape(-1))
-    out = _stage_select(
-        robot, tips, cand, s, qa, w.reshape(T, C, -1), om.reshape(T, C, -1),
-        valid.reshape(T, C), dec=dec, objective=objective, num_peaks=num_peaks,
-    )  # fmt: skip
+    out = _stage_select(robot, tips, cand, s, at, dec=dec, objective=objective, num_peaks=num_peaks)
     return out | {"overflow": curves.overflow, "steps": steps}
 
 

@@ -616,8 +616,16 @@ def measure_batch(
     return _measure(chunk, robot, q, keep)
 
 
+#: leaves the kernel does not read: robots that differ only there share a compiled program
+_UNUSED_LEAVES = ("lower", "upper")
+
+
 def _robot_key(robot: Robot):
-    leaves = tuple((str(x.dtype), x.shape, x.tobytes()) for x in robot.numpy().values())
+    leaves = tuple(
+        (name, str(x.dtype), x.shape, x.tobytes())
+        for name, x in robot.numpy().items()
+        if name not in _UNUSED_LEAVES
+    )
     return jax.tree_util.tree_structure(robot), leaves  # the treedef holds the static metadata
 
 
