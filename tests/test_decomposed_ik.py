@@ -52,7 +52,7 @@ def random_tips(robot, n, seed):
 
 
 def closed_form(robot, tips, q_free):
-    dec = fj.find_decomposition(robot)
+    dec = fj.find_decomposition(robot).value
     geo = fj.geometry(robot, dec)
     sol = jax.jit(jax.vmap(lambda t, q0: fj.solve(geo, t, q0)))(
         jnp.asarray(tips), jnp.asarray(q_free)
@@ -142,7 +142,7 @@ def test_complete_against_a_brute_force_multistart(case):
 def test_paper_arm_solutions_and_arm_angle(paper):
     """The paper arm (spherical shoulder) decomposes too; the closed form contains the
     analytic IK's configuration at its own shoulder_x, with the same arm angle."""
-    dec = fj.find_decomposition(paper)
+    dec = fj.find_decomposition(paper).value
     assert not isinstance(dec, str) and dec.free == paper.arm_joints[0]
     rng = np.random.default_rng(4)
     qa = rng.uniform(-1.2, 1.2, (50, 4))
@@ -177,7 +177,7 @@ def test_structure_detection_says_why():
         locked={"head_1_joint": 0.3, "arm_5_joint": 0.0, "arm_6_joint": 0.0, "arm_7_joint": 0.0},
     )
     assert lifted.active_names[0] == "torso_lift_joint"
-    assert "prismatic" in str(fj.find_decomposition(lifted))
+    assert "prismatic" in fj.find_decomposition(lifted).reason
     # no intersecting pair: TALOS with arm_left_3 locked and the wrist's first joint active
     file, tip, passive, _ = TALOS
     offset = racjax.load_urdf(
@@ -186,6 +186,6 @@ def test_structure_detection_says_why():
         passive=passive,
         locked={"arm_left_3_joint": 0.2, "arm_left_6_joint": -0.3, "arm_left_7_joint": 0.2},
     )
-    reason = fj.find_decomposition(offset)
-    assert isinstance(reason, str) and "do not intersect" in reason
+    found = fj.find_decomposition(offset)
+    assert found.value is None and not found and "do not intersect" in found.reason
     assert "multi-start" in fj.describe(offset)

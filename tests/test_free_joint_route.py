@@ -31,7 +31,7 @@ REL = 1e-9
 def dense_reference(robot, tips, limited, samples):
     """(best (T,), worst (T,)) mode-0 measure over every label at ``samples`` free-joint
     angles (its range, as the route samples it), NaN where nothing is valid."""
-    dec = fj.find_decomposition(robot)
+    dec = fj.find_decomposition(robot).value
     st = route.setup(robot, dec, limited)
 
     @jax.jit
@@ -83,7 +83,7 @@ def test_best_on_every_branch_curve_against_a_dense_reference(talos_case):
     assert np.all(res.second_measure[res.second_valid] <= res.measure[res.second_valid])
     assert np.all(res.worst_measure[res.valid] <= res.measure[res.valid])
     # the branch label is the closed-form IK's: its solution at q's free joint is q
-    dec = fj.find_decomposition(robot)
+    dec = fj.find_decomposition(robot).value
     geo = fj.geometry(robot, dec)
     qa = res.q[:, list(dec.active)]
     sol = jax.vmap(lambda t, x: fj.solve(geo, t, x))(jnp.asarray(tips), jnp.asarray(qa[:, 0]))
@@ -141,7 +141,7 @@ def test_dense_reference_many_tips(case, limits):
         check_against_dense(bounded, res, tips, True, DENSE_SAMPLES)
         check_configurations(robot, res, tips, "best_feasible_q", "best_feasible_arm_angle",
                              "best_feasible_valid")  # fmt: skip
-        dec = fj.find_decomposition(robot)
+        dec = fj.find_decomposition(robot).value
         ok = res.best_feasible_valid
         assert route.within_limits_mod_2pi(
             robot, dec, bounded.lower, bounded.upper, res.best_feasible_q[ok]
@@ -182,7 +182,7 @@ def test_map_configurations_reach_the_tip_at_each_arm_angle():
     robot = load("talos")
     tips, _ = random_tips(robot, 4, seed=24)
     psi = np.linspace(0.0, 2 * np.pi, 12, endpoint=False)
-    dec = fj.find_decomposition(robot)
+    dec = fj.find_decomposition(robot).value
     w, _, valid, branch, q = route.grid_measure(robot, dec, tips, psi)
     assert valid.sum() > 20 and np.all((branch >= 0) == valid)
     tip = np.asarray(jax.vmap(lambda x: racjax.tip_position(robot, x))(jnp.asarray(q[valid])))

@@ -71,19 +71,20 @@ def tip_of(robot, qa):
 def test_structure_detection_and_elbow_option(arm7):
     robot = talos()
     assert robot.arm_joints == ()  # no spherical shoulder: the analytic route does not apply
-    active, elbow = find_general_arm(robot)
+    active, elbow = find_general_arm(robot).value
     assert [robot.joint_names[i] for i in active] == [f"arm_left_{k}_joint" for k in (1, 2, 3, 4)]
     assert robot.joint_names[elbow] == "arm_left_4_joint"
     assert racjax.batch.grid.resolve_method(robot) == "general"
     declared = talos(elbow="arm_left_3_joint")
-    assert declared.joint_names[find_general_arm(declared)[1]] == "arm_left_3_joint"
+    assert declared.joint_names[find_general_arm(declared).value.elbow] == "arm_left_3_joint"
     with pytest.raises(ValueError, match="elbow joint 'nope' is not a joint of the chain"):
         talos(elbow="nope")
     with pytest.raises(ValueError, match="is passive"):
         talos(elbow="torso_2_joint")
     with pytest.raises(ValueError, match="must be one of the active joints after the first"):
         gik.shoulder_point(robot.replace(elbow_joint="arm_left_1_joint"))
-    assert "7 active joints" in find_general_arm(arm7)
+    assert find_general_arm(arm7).value is None
+    assert "7 active joints" in find_general_arm(arm7).reason
     with pytest.raises(ValueError, match="7 active joints"):
         racjax.batch.grid.resolve_method(arm7)
 

@@ -102,9 +102,7 @@ def resolve_method(robot: Robot, method: str = "auto") -> str:
         or robot.joint_names.index(robot.elbow_joint) != robot.arm_joints[3]
     )  # an elbow point other than the analytic route's: its psi differs
     if method == "general" or (method == "auto" and (len(robot.arm_joints) != 4 or declared)):
-        general = find_general_arm(robot)
-        if isinstance(general, str):
-            raise ValueError(f"robot {robot.name!r} has no arm-angle IK: {general}")
+        find_general_arm(robot).get(f"robot {robot.name!r} has no arm-angle IK")
         return "general"
     if method == "generic":
         return "generic"
@@ -146,9 +144,11 @@ def measure_chunks(
     psi = arm_angle_array(arm_angles)
     free_joint = method == "free-joint"  # opt-in: see the module docstring
     route = resolve_method(robot, "general" if free_joint else method)
-    dec = find_decomposition(robot) if free_joint else None
-    if isinstance(dec, str):
-        raise ValueError(f"method='free-joint' does not apply to robot {robot.name!r}: {dec}")
+    dec = (
+        find_decomposition(robot).get(f"method='free-joint' does not apply to robot {robot.name!r}")
+        if free_joint
+        else None
+    )
     T, K = tips.shape[0], psi.shape[0]
     B = _chunk_size(T, K, chunk)
     if T == 0 or K == 0:

@@ -488,10 +488,7 @@ class Measures(NamedTuple):
 
 
 def _structure(robot: Robot):
-    found = general_arm_joints(robot)
-    if isinstance(found, str):
-        raise ValueError(f"robot {robot.name!r} has no four active joints: {found}")
-    active, _ = found
+    active, _ = general_arm_joints(robot).get(f"robot {robot.name!r} has no four active joints")
     return robot.num_joints, tuple(active), tuple(robot.passive_index), robot.prismatic
 
 

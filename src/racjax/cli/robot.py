@@ -125,12 +125,12 @@ def describe(args: argparse.Namespace) -> dict:
     from ..batch.fast_kernel import fast_path_reason
 
     found = find_arm_structure(robot)
-    if isinstance(found, str):
-        report["arm_structure"] = {"found": False, "reason": found}
+    if found.value is None:
+        report["arm_structure"] = {"found": False, "reason": found.reason}
     else:
         report["arm_structure"] = {
             "found": True,
-            "joints": [robot.joint_names[i] for i in found],
+            "joints": [robot.joint_names[i] for i in found.value],
         }
     fast = fast_path_reason(robot)
     general = find_general_arm(robot)
@@ -138,13 +138,13 @@ def describe(args: argparse.Namespace) -> dict:
     routes = {
         "fast": {"applies": fast is None, "reason": fast},
         "generic": {
-            "applies": not isinstance(found, str),
-            "reason": None if not isinstance(found, str) else "no arm-angle IK: " + found,
+            "applies": bool(found),
+            "reason": None if found else "no arm-angle IK: " + found.reason,
         },
         "general": {
-            "applies": not isinstance(general, str),
-            "reason": general if isinstance(general, str) else None,
-            "ik": None if isinstance(general, str) else describe_ik(robot),
+            "applies": bool(general),
+            "reason": None if general else general.reason,
+            "ik": describe_ik(robot) if general else None,
         },
         "projected_gradient": {
             "applies": n_active >= 4,

@@ -69,8 +69,7 @@ def angle_difference(delta):
 
 def _require_arm(robot: Robot) -> tuple[int, int, int, int]:
     if len(robot.arm_joints) != 4:
-        reason = find_arm_structure(robot)
-        why = reason if isinstance(reason, str) else "arm_joints was not set (use detect_arm)"
+        why = find_arm_structure(robot).reason or "arm_joints was not set (use detect_arm)"
         raise ValueError(
             f"robot {robot.name!r} has no arm-angle IK: {why}. Use "
             "racjax.resolve_redundancy for general redundant chains."

@@ -44,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..model.robot import Robot
-from ..model.structure import find_general_arm
+from ..model.structure import Found, find_general_arm, missing
 from ..rbd.kinematics import axis_angle_matrix, forward_kinematics
 from . import general as gik
 
@@ -109,8 +109,8 @@ def _home(robot: Robot, active) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.asarray(frames.W_p)[idx], np.asarray(frames.W_axis)[idx], np.asarray(frames.W_tip)
 
 
-def find_decomposition(robot: Robot) -> Decomposition | str:
-    """The :class:`Decomposition` of the robot's arm, or a string saying why there is none.
+def find_decomposition(robot: Robot) -> Found[Decomposition]:
+    """The :class:`Decomposition` of the robot's arm, or the reason there is none.
 
     Read from the model's numbers at the home pose (active joints at zero, passive ones at
     equilibrium), eagerly: four revolute active joints (:func:`racjax.model.structure.
@@ -119,39 +119,47 @@ def find_decomposition(robot: Robot) -> Decomposition | str:
     the fourth axis.
     """
     found = find_general_arm(robot)
-    if isinstance(found, str):
-        return found
-    active, elbow = found
+    if found.value is None:
+        return missing(found.reason)
+    active, elbow = found.value
     names = [robot.joint_names[i] for i in active]
     sliding = [n for n, i in zip(names, active, strict=True) if robot.prismatic[i]]
     if sliding:
-        return f"prismatic active joint(s) {sliding}: the closed-form IK needs four revolute joints"
+        return missing(
+            f"prismatic active joint(s) {sliding}: the closed-form IK needs four revolute joints"
+        )
     P, W, tip = _home(robot, active)
     dist, centre = _line_distance(P[1], W[1], P[2], W[2])
     if np.linalg.norm(np.cross(W[1], W[2])) < PARALLEL_TOL:
-        return f"the axes of {names[1]!r} and {names[2]!r} are parallel (no intersection point)"
+        return missing(
+            f"the axes of {names[1]!r} and {names[2]!r} are parallel (no intersection point)"
+        )
     if dist > INTERSECT_TOL:
-        return (
+        return missing(
             f"the axes of {names[1]!r} and {names[2]!r} do not intersect (distance {dist:.3g} m);"
             " the general three-joint IK (no intersecting pair) is not implemented"
         )
     for what, x in (("the tip", tip), ("the intersection point", centre)):
         off = x - P[3] - ((x - P[3]) @ W[3]) * W[3]
         if np.linalg.norm(off) < ON_AXIS_TOL:
-            return f"{what} lies on the axis of {names[3]!r}: its angle is not determined"
+            return missing(f"{what} lies on the axis of {names[3]!r}: its angle is not determined")
     a0, a1, a2, a3 = active
-    return Decomposition(a0, (a1, a2), a3, elbow, (a0, a1, a2, a3))
+    return Found(Decomposition(a0, (a1, a2), a3, elbow, (a0, a1, a2, a3)))
 
 
 def describe(robot: Robot) -> str:
     """One line for ``racjax robot``: which IK route the arm gets and why."""
-    found = find_decomposition(robot)
-    if isinstance(found, str):
-        return f"multi-start numerical IK (no closed-form free-joint decomposition: {found})"
-    n = robot.joint_names
+    return describe_decomposition(find_decomposition(robot), robot.joint_names)
+
+
+def describe_decomposition(found: Found[Decomposition], joint_names: tuple[str, ...]) -> str:
+    """The line of :func:`describe` for a decomposition already found (or its reason)."""
+    dec, n = found.value, joint_names
+    if dec is None:
+        return f"multi-start numerical IK (no closed-form free-joint decomposition: {found.reason})"
     return (
-        f"closed-form free-joint IK: {n[found.free]!r} free, the axes of {n[found.pair[0]]!r} and "
-        f"{n[found.pair[1]]!r} intersect, {n[found.last]!r} from the distance to their "
+        f"closed-form free-joint IK: {n[dec.free]!r} free, the axes of {n[dec.pair[0]]!r} and "
+        f"{n[dec.pair[1]]!r} intersect, {n[dec.last]!r} from the distance to their "
         "intersection (4 branches: elbow +-, shoulder +-)"
     )
 

@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..model.robot import Robot
-from ..model.structure import general_arm_joints
+from ..model.structure import GeneralArm, general_arm_joints
 from ..rbd.kinematics import forward_kinematics, point_jacobian
 from ..util import smallmat
 from .arm_angle import angle_difference, circle_basis, wrap_arm_angle
@@ -58,11 +58,8 @@ SEEDS = np.array(
 )
 
 
-def _structure(robot: Robot) -> tuple[tuple[int, ...], int]:
-    found = general_arm_joints(robot)
-    if isinstance(found, str):
-        raise ValueError(f"robot {robot.name!r} has no general arm-angle IK: {found}")
-    return found
+def _structure(robot: Robot) -> GeneralArm:
+    return general_arm_joints(robot).get(f"robot {robot.name!r} has no general arm-angle IK")
 
 
 def _normalise(x: jax.Array) -> jax.Array:

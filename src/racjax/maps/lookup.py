@@ -270,7 +270,7 @@ class LookupTable:
             from .spec import is_general_arm
 
             if not is_general_arm(robot):
-                why = find_arm_structure(robot)
+                why = find_arm_structure(robot).reason
                 raise ValueError(f"lookup table robot {robot.name!r} has no arm-angle IK: {why}")
             general = True
             if best_joint_angles is None:

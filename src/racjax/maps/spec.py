@@ -162,10 +162,7 @@ def general_reach(robot: Robot) -> float:
 
 
 def general_arm_joints_or_raise(robot: Robot) -> tuple[tuple[int, ...], int]:
-    found = find_general_arm(robot)
-    if isinstance(found, str):
-        raise ValueError(f"robot {robot.name!r} has no arm-angle IK: {found}")
-    return found
+    return find_general_arm(robot).get(f"robot {robot.name!r} has no arm-angle IK")
 
 
 def general_shoulder_point(robot: Robot) -> np.ndarray:
@@ -225,11 +222,10 @@ def arm_angle_ik_problem(robot: Robot) -> str | None:
     (``robot.arm_joints``) or a general four-joint arm (:func:`is_general_arm`)."""
     if len(robot.arm_joints) == 4 or is_general_arm(robot):
         return None
-    why = find_arm_structure(robot)
-    why = why if isinstance(why, str) else "arm_joints not set (load with arm='auto')"
+    why = find_arm_structure(robot).reason or "arm_joints not set (load with arm='auto')"
     general = find_general_arm(robot)
-    if isinstance(general, str):
-        why = f"{why}; no general four-joint arm either: {general}"
+    if not general:
+        why = f"{why}; no general four-joint arm either: {general.reason}"
     return f"robot {robot.name!r} has no arm-angle IK ({why})"
 
 

@@ -180,12 +180,11 @@ def _with_arm(robot: Robot, arm: str | Sequence[str] | None) -> Robot:
             f"arm must name four joints (shoulder 1-3, elbow) of the chain; "
             f"got {names!r}" + (f", unknown: {unknown}" if unknown else "")
         )
-    found = find_arm_structure(robot)
+    structure = find_arm_structure(robot)
     declared = tuple(robot.joint_names.index(n) for n in names)
-    if isinstance(found, str):
-        raise ValueError(
-            f"declared arm joints {names!r} do not form a spherical shoulder and an elbow: {found}"
-        )
+    found = structure.get(
+        f"declared arm joints {names!r} do not form a spherical shoulder and an elbow"
+    )
     if found != declared:
         raise ValueError(
             f"declared arm joints {names!r} differ from the chain's shoulder-elbow "

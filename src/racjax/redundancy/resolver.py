@@ -591,7 +591,7 @@ def best_arm_angle(
     Returns:
         :class:`ArmAngleResult` of NumPy arrays.
     """
-    if len(robot.arm_joints) != 4 and isinstance(find_general_arm(robot), str):
+    if len(robot.arm_joints) != 4 and not find_general_arm(robot):
         arm_angle_ik(robot, jnp.zeros(3), jnp.asarray(0.0))  # raises the ValueError that says why
     tip_array(tips, robot.dtype)  # the shape, before any work (ValueError naming it)
     num_bracket, num_peaks = count(num_bracket, "num_bracket", 3), count(num_peaks, "num_peaks", 1)
@@ -604,8 +604,8 @@ def best_arm_angle(
     internal = ("general-in-limits", "general-multistart")
     route = method if method in internal else resolve_method(robot, method)
     if route == "general":
-        dec = fj.find_decomposition(robot)
-        if not isinstance(dec, str):
+        dec = fj.find_decomposition(robot).value
+        if dec is not None:
             return _free_joint_route(robot, dec, tips, lim, objective, locals())
     route = "general" if route == "general-multistart" else route
     if route == "general" and lim is not None:
