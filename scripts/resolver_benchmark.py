@@ -102,11 +102,13 @@ def main(argv=None) -> int:
 
 def stages(robot, tips, repeats: int) -> None:
     """Per-stage cost of best_arm_angle's defaults on one chunk (us per tip)."""
+    from racjax.batch.route import Kernel
     from racjax.rac.objectives import as_objective
     from racjax.redundancy import resolver as rs
 
     tips = jax.numpy.asarray(tips)
-    common = {"route": "fast", "objective": as_objective(None), "xtol": 1e-7}
+    measure = rs.Measure(Kernel.FAST)
+    common = {"measure": measure, "objective": as_objective(None), "xtol": 1e-7}
     bracket = {"num_bracket": 24, "num_peaks": 4}
 
     def stage1(steps):
@@ -121,7 +123,7 @@ def stages(robot, tips, repeats: int) -> None:
         "bracket + candidates (0 steps)": timed(block(lambda: stage1(0)), repeats),
         "stage 1 with 3 steps": timed(block(lambda: stage1(3)), repeats),
         "second pass": timed(
-            block(lambda: rs._repair(robot, first, num_iter=57, **common)["search"]), repeats
+            block(lambda: rs._repair(robot, first, num_iter=57, **common).search), repeats
         ),
         "selection + IK": timed(
             block(
@@ -131,7 +133,7 @@ def stages(robot, tips, repeats: int) -> None:
                     second,
                     None,
                     None,
-                    route="fast",
+                    measure=measure,
                     objective=common["objective"],
                     tie_tol=1e-12,
                     num_boundaries=4,
@@ -141,7 +143,7 @@ def stages(robot, tips, repeats: int) -> None:
             repeats,
         ),
     }
-    pending = int(np.sum(np.asarray(first["active"] & ~first["search"].done)))
+    pending = int(np.sum(np.asarray(first.active & ~first.search.done)))
     print(
         f"stages of one chunk of {tips.shape[0]} tips ({pending} candidates left to the "
         "second pass):"

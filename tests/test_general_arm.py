@@ -16,6 +16,7 @@ from conftest import perturbed
 from oracles import PinChain, example_robot_data
 
 import racjax
+from racjax.batch.route import Kernel, route_of
 from racjax.ik import arm_angle as analytic
 from racjax.ik import general as gik
 from racjax.model.structure import find_general_arm
@@ -74,7 +75,7 @@ def test_structure_detection_and_elbow_option(arm7):
     active, elbow = find_general_arm(robot).value
     assert [robot.joint_names[i] for i in active] == [f"arm_left_{k}_joint" for k in (1, 2, 3, 4)]
     assert robot.joint_names[elbow] == "arm_left_4_joint"
-    assert racjax.batch.grid.resolve_method(robot) == "general"
+    assert route_of(robot).kernel() is Kernel.MULTISTART  # maps: the multi-start route
     declared = talos(elbow="arm_left_3_joint")
     assert declared.joint_names[find_general_arm(declared).value.elbow] == "arm_left_3_joint"
     with pytest.raises(ValueError, match="elbow joint 'nope' is not a joint of the chain"):
@@ -86,7 +87,7 @@ def test_structure_detection_and_elbow_option(arm7):
     assert find_general_arm(arm7).value is None
     assert "7 active joints" in find_general_arm(arm7).reason
     with pytest.raises(ValueError, match="7 active joints"):
-        racjax.batch.grid.resolve_method(arm7)
+        route_of(arm7).kernel()
 
 
 def test_definition_reduces_to_the_analytic_one_on_the_paper_robot(paper):
@@ -169,7 +170,8 @@ def test_resolver_stencil_derivatives_equal_nested_jvp_of_the_measure():
 
     def both(tips, psi):
         tables = bg.tables(robot, tips)
-        F = resolver._objective_of(Objective(), robot, "general", tables, sign)
+        measure = resolver.Measure(Kernel.MULTISTART)
+        F = resolver._objective_of(Objective(), robot, measure, tables, sign)
         assert isinstance(F, search.StencilObjective)
         nested = lambda p: sign * bg.measure_at(robot, tables, p)[0][..., 0]
         return search.derivatives(F, psi, 3), search.derivatives(nested, psi, 3)

@@ -15,7 +15,8 @@ import pytest
 
 import racjax
 from racjax.batch.fast_kernel import fast_path_reason
-from racjax.batch.grid import measure_chunks, resolve_method
+from racjax.batch.grid import measure_chunks
+from racjax.batch.route import Kernel, route_of
 from racjax.util.smallmat import eigh2
 
 T_PAD, K_PAD, P_PAD = 64, 8, 512
@@ -142,7 +143,7 @@ def test_modified_robot_matches_reference(modified):
 
 
 def test_two_passive_joints_match_reference(base2):
-    assert resolve_method(base2) == "fast"
+    assert route_of(base2).kernel() is Kernel.FAST
     tips = sample_tips(base2, 40, seed=2)
     got = grid(base2, tips, ANGLES)
     ref = oracle(base2, tips, ANGLES)
@@ -227,7 +228,7 @@ def test_float32(paper):
 def test_method_selection(paper):
     heavy_gimbal = paper.replace(link_mass=paper.link_mass.at[paper.arm_joints[0]].set(0.5))
     assert "gimbal" in fast_path_reason(heavy_gimbal)
-    assert resolve_method(heavy_gimbal) == "generic"
+    assert route_of(heavy_gimbal).kernel() is Kernel.GENERIC
     with pytest.raises(ValueError, match="method='fast'"):
         racjax.measure_on_grid(heavy_gimbal, np.zeros((1, 3)), [0.0], method="fast")
     with pytest.raises(ValueError, match="method must be"):

@@ -12,6 +12,7 @@ import pytest
 from scipy.optimize import minimize_scalar
 
 import racjax
+from racjax.batch.route import Kernel
 from racjax.model.limits import human_like_limits, within_limits
 from racjax.redundancy import resolver, search
 
@@ -237,7 +238,7 @@ def test_derivatives_match_jax_grad_hessian_and_fd(paper, ref_fns):
     _, single, slope = ref_fns
     tips = random_tips(paper, 3, seed=11)
     psi = np.array([[-2.0, 0.3, 1.1]] * 3)
-    m = resolver.measure_function(paper, jnp.asarray(tips), "fast")
+    m = resolver.measure_function(paper, jnp.asarray(tips), Kernel.FAST)
     F = lambda p: m(p)[0][..., 0]
     f, g, h, t = (
         np.asarray(x) for x in jax.jit(lambda p: search.derivatives(F, p, 3))(jnp.asarray(psi))
@@ -322,9 +323,9 @@ def test_human_limits_best_feasible(paper, segment, ref_fns):
 
 def test_generic_measure_route_agrees(paper, segment):
     psi = jnp.asarray(np.array([[-2.5, 0.1, 2.0]] * 4))
-    fast = resolver.measure_function(paper, jnp.asarray(segment[:4]), "fast")(psi)
+    fast = resolver.measure_function(paper, jnp.asarray(segment[:4]), Kernel.FAST)(psi)
     gen = jax.jit(
-        lambda p: resolver.measure_function(paper, jnp.asarray(segment[:4]), "generic")(p)
+        lambda p: resolver.measure_function(paper, jnp.asarray(segment[:4]), Kernel.GENERIC)(p)
     )(psi)
     np.testing.assert_allclose(np.asarray(gen[0]), np.asarray(fast[0]), rtol=1e-10)
     np.testing.assert_allclose(np.asarray(gen[1]), np.asarray(fast[1]), rtol=1e-10)

@@ -52,8 +52,8 @@ import numpy as np
 
 from .batch import general as general_batch
 from .batch.chunks import pad_rows
-from .batch.fast_kernel import fast_chunk, fast_path_reason
-from .batch.grid import resolve_method
+from .batch.fast_kernel import fast_chunk
+from .batch.route import Kernel, route_of
 from .ik import general as general_ik
 from .ik.arm_angle import angle_difference, arm_angle_ik, wrap_arm_angle
 from .model.robot import Robot
@@ -73,8 +73,8 @@ def arm_angle_objective(
 
     Differentiable in ``robot`` (every numeric leaf), ``tip`` and ``psi``. ``fast`` (static):
     use the fused kernel of :mod:`racjax.batch.fast_kernel` (pure elementwise jnp, no LAPACK calls;
-    only for robots where ``fast_path_reason(robot)`` is None, see :func:`use_fast`), else the
-    arm-angle IK + :func:`racjax.modal_analysis`.
+    only for robots whose ``route_of(robot).analytic_kernel`` is ``Kernel.FAST``,
+    :func:`racjax.batch.route.route_of`), else the arm-angle IK + :func:`racjax.modal_analysis`.
     """
     if fast:
         psi = jnp.asarray(psi, robot.dtype)
@@ -107,11 +107,6 @@ def general_arm_objective(
     modes = modal_analysis(robot, general_ik.with_active(robot, q_a))
     w = measure_from_factors(modes)[mode]
     return jnp.where(~modes.singular, w, jnp.nan)
-
-
-def use_fast(robot: Robot) -> bool:
-    """Whether :func:`arm_angle_objective` may take the fused kernel for this (concrete) robot."""
-    return fast_path_reason(robot) is None
 
 
 class OptimalMeasure(NamedTuple):
@@ -149,7 +144,7 @@ def objective_on_pairs(
     if psi.shape[0] != tips.shape[0]:
         raise ValueError(f"arm_angles has {psi.shape[0]} entries for {tips.shape[0]} tips")
     _check_mode(robot, mode)
-    fast = use_fast(robot)
+    fast = route_of(robot).analytic_kernel is Kernel.FAST
     return np.asarray(
         _in_chunks(lambda t, p: _objective_pairs(robot, t, p, mode, fast), robot, chunk, tips, psi)
     )
@@ -216,10 +211,11 @@ def optimal_measure(
     # a tip with fewer than two sampled peaks: ``largest`` still returns an index (of a sample
     # that is no peak); f0 = -inf leaves that candidate unsearched and reported absent
     f0 = np.where(np.isfinite(np.asarray(peak)), f0, -np.inf)
-    route = "fast" if use_fast(robot) else "generic"
+    # the analytic arm's kernel (without one, objective_on_pairs has raised: arm_angle_ik)
+    kernel = route_of(robot).analytic_kernel or Kernel.GENERIC
     psi, f = _in_chunks(
         lambda t, *a: refine_arm_angles(
-            robot, t, *a, 1.0, step, route=route, mode=mode, num_iter=int(newton_steps)
+            robot, t, *a, 1.0, step, kernel=kernel, mode=mode, num_iter=int(newton_steps)
         ),
         robot,
         chunk,
@@ -374,8 +370,9 @@ def optimal_measure_grad(
             raise ValueError(
                 f"arm_angles has {arm_angles.shape[0]} entries for {tips.shape[0]} tips"
             )
-    if resolve_method(robot, "auto") == "general":
-        if route == "fast":
+    r = route_of(robot)
+    if r.kernel().general:  # (a ValueError where the robot has no arm-angle IK)
+        if route == "fast":  # the option parsed: the general arm's own differentiation
             raise ValueError(
                 f"route='fast' needs the fused kernel, which robot {robot.name!r} (a general "
                 "arm without a spherical shoulder) has not; use the default route"
@@ -397,7 +394,7 @@ def optimal_measure_grad(
             ).arm_angle,
             dtype=np.float64,
         )
-    fast = resolve_method(robot, route) == "fast"
+    fast = r.kernel(route) is Kernel.FAST
     w, g = _in_chunks(
         lambda t, p: _value_and_grad(robot, t, p, mode, fast), robot, chunk, tips, arm_angles
     )

@@ -22,10 +22,12 @@ grid. Two interchangeable routes (``method=``):
   the default: on 32 TALOS tips x 36 angles it lost 3 (tip, psi) pairs that the multi-start
   route finds and was 128 % lower at one (docs/general-arms.md).
 
-``"auto"`` (default) takes the general route for robots without a spherical shoulder (no
-``robot.arm_joints``) and otherwise the fast route whenever
-:func:`racjax.batch.fast_kernel.fast_path_reason` allows it. Both agree to ~1e-13 relative
-(tests/test_grid.py) except for the singular flags:
+``"auto"`` (default) takes the robot's route, decided once by
+:func:`racjax.batch.route.route_of` (the options are mapped by
+:meth:`racjax.batch.route.Route.kernel`): the general (multi-start) route for robots without
+a spherical shoulder (no ``robot.arm_joints``) and otherwise the fast route whenever
+:func:`racjax.batch.fast_kernel.fast_path_reason` allows it. Fast and generic agree to ~1e-13
+relative (tests/test_grid.py) except for the singular flags:
 the generic route also flags the Euler gimbal lock of the shoulder joints (a coordinate
 artefact; the fast route returns the regular, continuous value there), and the two J_v
 conditioning tests differ in a thin band at the workspace boundary
@@ -42,24 +44,21 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..ik.arm_angle import arm_angle_ik
-from ..ik.free_joint import find_decomposition
 from ..model.robot import Robot
-from ..model.structure import find_general_arm
 from ..rac.measure import measure_from_factors
 from ..rac.modal import modal_analysis
 from .arguments import arm_angle_array, count, tip_array
 from .chunks import pad_rows
-from .fast_kernel import fast_chunk_jit, fast_path_reason
+from .fast_kernel import fast_chunk_jit
 from .free_joint import grid_measure as free_joint_grid
 from .general import grid_chunk as general_chunk
+from .route import Kernel, route_of
 
 #: evaluations (tips x arm angles) per jitted call of the in-memory :func:`measure_on_grid` /
 #: :func:`measure_chunks` when ``chunk`` is not given: large enough to amortise the call
 #: overhead, small enough that a chunk's buffers stay at a few MB. (The mapper, ``racjax map``,
 #: has its own per-route budgets: :mod:`racjax.maps.job`.)
 GRID_CHUNK_EVALUATIONS = 1 << 18
-
-METHODS = ("auto", "fast", "generic", "general")
 
 
 class GridResult(NamedTuple):
@@ -93,30 +92,9 @@ def generic_chunk(robot: Robot, tips: jax.Array, arm_angles: jax.Array):
 
 
 def resolve_method(robot: Robot, method: str = "auto") -> str:
-    """ "fast", "generic" or "general" for ``method`` in :data:`METHODS` (ValueError otherwise,
-    or when the route asked for does not apply to the robot)."""
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    declared = robot.elbow_joint and (
-        len(robot.arm_joints) != 4
-        or robot.joint_names.index(robot.elbow_joint) != robot.arm_joints[3]
-    )  # an elbow point other than the analytic route's: its psi differs
-    if method == "general" or (method == "auto" and (len(robot.arm_joints) != 4 or declared)):
-        find_general_arm(robot).get(f"robot {robot.name!r} has no arm-angle IK")
-        return "general"
-    if method == "generic":
-        return "generic"
-    if len(robot.arm_joints) != 4:
-        raise ValueError(
-            f"robot {robot.name!r} has no spherical shoulder and elbow (robot.arm_joints is "
-            f"not set): method={method!r} needs them; use 'auto' or 'general'"
-        )
-    reason = fast_path_reason(robot)
-    if reason is None:
-        return "fast"
-    if method == "fast":
-        raise ValueError(f"method='fast' does not apply to robot {robot.name!r}: {reason}")
-    return "generic"
+    """Transitional: the name of ``route_of(robot).kernel(method)`` (callers move onto the
+    Route)."""
+    return route_of(robot).kernel(method).value
 
 
 def _chunk_size(T: int, K: int, chunk: int | None) -> int:
@@ -142,25 +120,21 @@ def measure_chunks(
     dtype = robot.dtype
     tips = tip_array(tips, dtype)
     psi = arm_angle_array(arm_angles)
-    free_joint = method == "free-joint"  # opt-in: see the module docstring
-    route = resolve_method(robot, "general" if free_joint else method)
-    dec = (
-        find_decomposition(robot).get(f"method='free-joint' does not apply to robot {robot.name!r}")
-        if free_joint
-        else None
-    )
+    route = route_of(robot)
+    kernel = route.kernel(method)  # the free-joint route is opt-in: see the module docstring
     T, K = tips.shape[0], psi.shape[0]
     B = _chunk_size(T, K, chunk)
     if T == 0 or K == 0:
         return
-    if route == "fast":
+    if kernel is Kernel.FAST:
         with np.errstate(invalid="ignore"):  # a non-finite psi: NaN, so valid is False there
             cos_psi, sin_psi = np.cos(psi), np.sin(psi)
         cos_psi, sin_psi = jnp.asarray(cos_psi, dtype), jnp.asarray(sin_psi, dtype)
         call = lambda block: fast_chunk_jit(robot, block, cos_psi, sin_psi)
-    elif dec is not None:
+    elif kernel is Kernel.FREE_JOINT:
+        dec = route.decomposition
         call = lambda block: free_joint_grid(robot, dec, block, psi)[:3]
-    elif route == "general":
+    elif kernel is Kernel.MULTISTART:
         psi_j = jnp.asarray(psi, dtype)
         call = lambda block: tuple(general_chunk(robot, block, psi_j))[:3]
     else:
@@ -195,8 +169,9 @@ def measure_on_grid(
             compilation serves all); default: about :data:`GRID_CHUNK_EVALUATIONS`
             evaluations per call.
         method: ``"auto"`` (fast kernel when it applies, else generic; general arms: the
-            multi-start route), ``"fast"``, ``"generic"``, ``"general"`` or ``"free-joint"``
-            (module docstring).
+            multi-start route), ``"fast"``, ``"generic"``, ``"general"`` (the multi-start
+            route, also ``"general-multistart"``) or ``"free-joint"`` (module docstring;
+            :data:`racjax.batch.route.METHODS`).
 
     Returns:
         :class:`GridResult` with arrays of shape (T, K, m), (T, K, m) and (T, K); NaN (and

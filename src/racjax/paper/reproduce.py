@@ -28,7 +28,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..batch.grid import measure_on_grid
-from ..design import objective_on_pairs, use_fast
+from ..batch.route import Kernel, route_of
+from ..design import objective_on_pairs
 from ..ik.arm_angle import arm_angle_ik, elbow_position, shoulder_frame, wrap_arm_angle
 from ..model.robot import Robot
 from ..model.urdf import paper_config, paper_robot
@@ -159,7 +160,7 @@ def refine_extrema(
         robot,
         *(jnp.asarray(a) for a in (tips, fm, f0, fp, psi[i], sign)),
         h,
-        route="fast" if use_fast(robot) else "generic",
+        kernel=route_of(robot).analytic_kernel or Kernel.GENERIC,  # an analytic arm's
         num_iter=int(steps),
     )
     return wrap_arm_angle(np.asarray(x)[:, 0]), np.asarray(w)[:, 0]
@@ -646,7 +647,6 @@ def _fmt(x, digits: int = 3) -> str:
 def summary_markdown(s: dict) -> str:
     """summary.md: a paper-versus-racjax table, the segment table and the margin study."""
     p = s["paper"]
-    s["margin_study"]
     rows = [
         (
             "best theta4 (Fig. 3), rad",

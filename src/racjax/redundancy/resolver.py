@@ -33,15 +33,20 @@ jitted stages:
    bracket (located by bisection on the limit margin), and the best feasible bracket point.
    Feasible arcs narrower than the bracket spacing can be missed.
 
-The measure comes from the fused kernel of :mod:`racjax.batch.fast_kernel` (``method="fast"``, the
-default when it applies) or from :func:`racjax.arm_angle_ik` + :func:`racjax.modal_analysis`
-(``"generic"``); ``q`` always from :func:`racjax.arm_angle_ik` (canonical branch).
+The measure comes from the kernel of the robot's route (:func:`racjax.batch.route.route_of`,
+the ``method=`` option mapped by :meth:`racjax.batch.route.Route.kernel`): the fused kernel of
+:mod:`racjax.batch.fast_kernel` (``method="fast"``, the default when it applies) or
+:func:`racjax.arm_angle_ik` + :func:`racjax.modal_analysis` (``"generic"``), ``q`` then from
+:func:`racjax.arm_angle_ik` (canonical branch); on general arms the multi-start branch tables
+of :mod:`racjax.batch.general` (the stages above, the best branch at each arm angle) or the
+free-joint route of :mod:`racjax.batch.free_joint` (its own search on each branch's curve).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from functools import partial
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -52,12 +57,12 @@ from ..batch import free_joint as fjr
 from ..batch import general as gen
 from ..batch.arguments import count, tip_array, tolerance
 from ..batch.chunks import pad_rows
-from ..batch.grid import evaluate, resolve_method
+from ..batch.grid import evaluate
+from ..batch.route import Kernel, route_of
 from ..ik import free_joint as fj
 from ..ik.arm_angle import angle_difference, arm_angle_ik, other_branch, wrap_arm_angle
 from ..model.limits import JointLimits, limit_margin, resolve_limits
 from ..model.robot import Robot
-from ..model.structure import find_general_arm
 from ..rac.objectives import Objective, as_objective, select, ties
 from ..util.progress import Progress
 from .search import (
@@ -78,9 +83,6 @@ TWO_PI = 2.0 * np.pi
 SLOTS = 4
 #: candidates per call of the second pass (those not converged after ``fast_iter`` steps)
 REPAIR_BATCH = 1024
-#: the general route (:mod:`racjax.batch.general`) and its variant restricted to the branches
-#: inside ``robot.lower``/``robot.upper`` (used for the best feasible configuration)
-GENERAL_ROUTES = ("general", "general-in-limits")
 #: default step tolerance of the refinement, rad (see ``xtol`` of :func:`best_arm_angle`)
 XTOL = 1e-7
 
@@ -143,41 +145,55 @@ class ArmAngleResult(NamedTuple):
 # the measure at per-tip arm angles
 
 
-def _measure_context(robot: Robot, tips: jax.Array, route: str):
+class Measure(NamedTuple):
+    """The measure an arm-angle search evaluates (hashable: a static argument of the jitted
+    stages): ``kernel``, :attr:`~racjax.batch.route.Kernel.FAST`, ``GENERIC`` or ``MULTISTART``
+    (the free-joint route has its own search, :mod:`racjax.batch.free_joint`); ``in_limits``:
+    on the multi-start route, only the branches inside ``robot.lower``/``robot.upper`` (the
+    search for the best feasible configuration)."""
+
+    kernel: Kernel
+    in_limits: bool = False
+
+
+def _measure_context(robot: Robot, tips: jax.Array, measure: Measure):
     """What the measure at arm angles of these tips needs: a pytree with a leading tip axis
-    (per-tip coefficients of the fused kernel, or the tips themselves for the generic route),
-    so that ``jax.tree.map(lambda a: a[rows], ctx)`` selects tips."""
-    if route in GENERAL_ROUTES:
+    (per-tip coefficients of the fused kernel, the branch tables of the multi-start route, or
+    the tips themselves for the generic route), so that ``jax.tree.map(lambda a: a[rows],
+    ctx)`` selects tips."""
+    if measure.kernel is Kernel.MULTISTART:
         return gen.tables(robot, tips)
-    return fk.tip_coefficients(robot, tips) if route == "fast" else tips
+    return fk.tip_coefficients(robot, tips) if measure.kernel is Kernel.FAST else tips
 
 
-def _measure(robot: Robot, route: str, ctx, psi: jax.Array):
+def _measure(robot: Robot, measure: Measure, ctx, psi: jax.Array):
     """Measure at per-tip arm angles psi (B, Q), or (1, Q) shared by all B tips of ``ctx``.
 
     Returns (w (B, Q, m) m/N, omega (B, Q, m) rad/s, good (B, Q)), NaN where not valid.
     """
-    if route == "fast":
+    if measure.kernel is Kernel.FAST:
         return fk.psi_stage(ctx, jnp.cos(psi), jnp.sin(psi))
-    if route in GENERAL_ROUTES:
-        return gen.measure_at(robot, ctx, psi, in_limits=route == "general-in-limits")
+    if measure.kernel is Kernel.MULTISTART:
+        return gen.measure_at(robot, ctx, psi, in_limits=measure.in_limits)
     psi = jnp.broadcast_to(psi, (ctx.shape[0], psi.shape[1]))
     per = jax.vmap(jax.vmap(evaluate, in_axes=(None, None, 0)), in_axes=(None, 0, 0))
     return per(robot, ctx, psi)
 
 
-def measure_function(robot: Robot, tips: jax.Array, route: str):
+def measure_function(robot: Robot, tips: jax.Array, kernel: Kernel):
     """The measure at per-tip arm angles, the function every arm-angle search evaluates.
 
-    tips: (B, 3) m, world frame; route: ``"fast"`` (fused kernel, per-tip coefficients computed
-    here once) or ``"generic"`` (:func:`racjax.batch.grid.evaluate`), as resolved by
-    :func:`racjax.batch.grid.resolve_method`. Returns psi (B, Q) rad (or (1, Q) shared by all
-    tips) -> (w (B, Q, m) m/N, omega (B, Q, m) rad/s, good (B, Q) bool), NaN where not valid;
-    each entry depends on its own psi only (elementwise in psi: nested ``jax.jvp`` gives the
-    per-entry derivatives).
+    tips: (B, 3) m, world frame; kernel: :attr:`~racjax.batch.route.Kernel.FAST` (fused
+    kernel, per-tip coefficients computed here once), ``GENERIC``
+    (:func:`racjax.batch.grid.evaluate`) or ``MULTISTART`` (the best branch of
+    :mod:`racjax.batch.general`), e.g. ``route_of(robot).kernel()``. Returns psi (B, Q) rad
+    (or (1, Q) shared by all tips) -> (w (B, Q, m) m/N, omega (B, Q, m) rad/s, good (B, Q)
+    bool), NaN where not valid; each entry depends on its own psi only (elementwise in psi:
+    nested ``jax.jvp`` gives the per-entry derivatives).
     """
-    ctx = _measure_context(robot, tips, route)
-    return lambda psi: _measure(robot, route, ctx, psi)
+    measure = Measure(kernel)
+    ctx = _measure_context(robot, tips, measure)
+    return lambda psi: _measure(robot, measure, ctx, psi)
 
 
 def _feasibility(robot: Robot, limits: JointLimits, tips: jax.Array, psi: jax.Array):
@@ -203,7 +219,7 @@ def _take_rows(x, idx):
     return jnp.take_along_axis(x, idx, axis=1)
 
 
-@partial(jax.jit, static_argnames=("route", "mode", "num_iter"))
+@partial(jax.jit, static_argnames=("kernel", "mode", "num_iter"))
 def refine_arm_angles(
     robot: Robot,
     tips: jax.Array,
@@ -214,7 +230,7 @@ def refine_arm_angles(
     sign: jax.Array,
     h: float,
     *,
-    route: str,
+    kernel: Kernel,
     mode: int = 0,
     num_iter: int = 60,
 ) -> tuple[jax.Array, jax.Array]:
@@ -222,15 +238,15 @@ def refine_arm_angles(
 
     For callers that sample w themselves (:func:`racjax.optimal_measure`'s sweep route, the
     paper reproduction): :func:`racjax.redundancy.search.refine_samples` on F = sign * w_mode,
-    the measure of :func:`measure_function`. tips (B, 3) m; centre (B, S) rad, S sampled
-    extrema per tip with spacing h (rad) to their neighbours; fm, f0, fp (B, S): sign * w at
-    centre - h, centre, centre + h (f0 the largest of the three; not finite: not searched);
-    sign (B, S) or broadcastable: +1 for a maximum of w, -1 for a minimum. ``num_iter``: most
-    safeguarded Halley steps (step tolerance that of :func:`best_arm_angle`).
+    the measure of :func:`measure_function` (``kernel``). tips (B, 3) m; centre (B, S) rad,
+    S sampled extrema per tip with spacing h (rad) to their neighbours; fm, f0, fp (B, S):
+    sign * w at centre - h, centre, centre + h (f0 the largest of the three; not finite: not
+    searched); sign (B, S) or broadcastable: +1 for a maximum of w, -1 for a minimum.
+    ``num_iter``: most safeguarded Halley steps (step tolerance that of :func:`best_arm_angle`).
 
     Returns (psi (B, S) rad, not wrapped; w (B, S) m/N there), never worse than the sample.
     """
-    w = measure_function(robot, tips, route)
+    w = measure_function(robot, tips, kernel)
     xtol = max(XTOL, float(np.sqrt(np.finfo(robot.dtype).eps)))
     r = refine_samples(
         lambda psi: sign * w(psi)[0][..., mode], fm, f0, fp, centre, h, xtol=xtol, num_iter=num_iter
@@ -248,17 +264,17 @@ def _bracket_grid(K: int, dtype):
     return h, (-jnp.pi + h * jnp.arange(K, dtype=dtype))[None, :]
 
 
-def _objective_of(objective: Objective, robot: Robot, route: str, ctx, sign):
+def _objective_of(objective: Objective, robot: Robot, measure: Measure, ctx, sign):
     """F(psi) = sign * objective(measure(psi)), arrays (B, C).
 
-    On the general route F carries its stencil derivatives (:class:`StencilObjective`): each
-    refinement step evaluates the 7 points of :func:`racjax.batch.general.stencil_measure`
+    On the multi-start route F carries its stencil derivatives (:class:`StencilObjective`):
+    each refinement step evaluates the 7 points of :func:`racjax.batch.general.stencil_measure`
     once for F', F'' and F''' together, where nested ``jax.jvp`` of
     :func:`racjax.batch.general.measure_at` (the same stencils) would evaluate them per level.
     """
-    value = lambda psi: sign * objective.primary(_measure(robot, route, ctx, psi)[0])
-    if route in GENERAL_ROUTES:
-        in_limits = route == "general-in-limits"
+    value = lambda psi: sign * objective.primary(_measure(robot, measure, ctx, psi)[0])
+    if measure.kernel is Kernel.MULTISTART:
+        in_limits = measure.in_limits
         points = lambda psi: (
             sign * objective.primary(gen.stencil_measure(robot, ctx, psi, in_limits)[0])
         )
@@ -266,10 +282,33 @@ def _objective_of(objective: Objective, robot: Robot, route: str, ctx, sign):
     return value
 
 
+class Bracketed(NamedTuple):
+    """Stage 1's result for B tips and C = P + NW candidates (P peaks then NW troughs), device
+    arrays: what stages 2 and 3 need.
+
+    ctx: the measure's per-tip context (:func:`_measure_context`); search: the refinement
+    state (B, C); active: (B, C) the candidate exists; sign: (1, C) +1 for a peak, -1 for a
+    trough; centre: (B, C) its bracket angle, rad; f0: (B, C) sign * objective there;
+    w_c (B, C, m) m/N, om_c (B, C, m) rad/s, good_c (B, C): the measure at the bracket angle;
+    f_grid: (B, K) the objective on the bracket (-inf where not valid).
+    """
+
+    ctx: Any
+    search: SearchState
+    active: jax.Array
+    sign: jax.Array
+    centre: jax.Array
+    f0: jax.Array
+    w_c: jax.Array
+    om_c: jax.Array
+    good_c: jax.Array
+    f_grid: jax.Array
+
+
 @partial(
     jax.jit,
     static_argnames=(
-        "route",
+        "measure",
         "num_bracket",
         "num_peaks",
         "num_troughs",
@@ -283,7 +322,7 @@ def _bracket_and_refine(
     robot: Robot,
     tips: jax.Array,
     *,
-    route: str,
+    measure: Measure,
     num_bracket: int,
     num_peaks: int,
     num_troughs: int,
@@ -291,15 +330,14 @@ def _bracket_and_refine(
     xtol: float,
     num_iter: int,
     num_slots: int,
-) -> dict:
+) -> Bracketed:
     """Stage 1: bracket on K arm angles, candidates (P peaks then NW troughs, C = P + NW per
-    tip), ``num_iter`` fixed refinement steps for up to ``num_slots`` of them per tip. Returns
-    a dict of device arrays (the search state (B, C) and what stage 3 needs)."""
+    tip), ``num_iter`` fixed refinement steps for up to ``num_slots`` of them per tip."""
     dtype = robot.dtype
     K, P, NW = num_bracket, min(num_peaks, num_bracket), min(num_troughs, num_bracket)
-    ctx = _measure_context(robot, tips, route)
+    ctx = _measure_context(robot, tips, measure)
     h, grid = _bracket_grid(K, dtype)
-    w_grid, om_grid, good_grid = _measure(robot, route, ctx, grid)
+    w_grid, om_grid, good_grid = _measure(robot, measure, ctx, grid)
     f_grid = objective.primary(w_grid)
     f_grid = jnp.where(jnp.isnan(f_grid), -jnp.inf, f_grid)
     is_peak = local_maxima(f_grid)
@@ -323,26 +361,26 @@ def _bracket_and_refine(
     sub = SearchState(*(jnp.take_along_axis(a, slot, axis=1) for a in search))
     sub = sub._replace(done=sub.done | ~used)
     slot_sign = jnp.take_along_axis(jnp.broadcast_to(sign, active.shape), slot, axis=1)
-    sub = refine(_objective_of(objective, robot, route, ctx, slot_sign), sub, xtol, num_iter)
+    sub = refine(_objective_of(objective, robot, measure, ctx, slot_sign), sub, xtol, num_iter)
     rows = jnp.arange(tips.shape[0])[:, None]
     dest = jnp.where(used, slot, P + NW)  # out of range: dropped
     search = SearchState(*(a.at[rows, dest].set(b, mode="drop") for a, b in zip(search, sub)))
     take = lambda a: jnp.take_along_axis(a, idx[..., None], axis=1)
-    return {
-        "ctx": ctx,
-        "search": search,
-        "active": active,
-        "sign": sign,
-        "centre": centre,
-        "f0": f0,
-        "w_c": take(w_grid),
-        "om_c": take(om_grid),
-        "good_c": _take_rows(good_grid, idx),
-        "f_grid": f_grid,
-    }
+    return Bracketed(
+        ctx=ctx,
+        search=search,
+        active=active,
+        sign=sign,
+        centre=centre,
+        f0=f0,
+        w_c=take(w_grid),
+        om_c=take(om_grid),
+        good_c=_take_rows(good_grid, idx),
+        f_grid=f_grid,
+    )
 
 
-@partial(jax.jit, static_argnames=("route", "objective", "xtol"))
+@partial(jax.jit, static_argnames=("measure", "objective", "xtol"))
 def _continue_refinement(
     robot: Robot,
     ctx,
@@ -352,7 +390,7 @@ def _continue_refinement(
     cols,
     num_iter,
     *,
-    route: str,
+    measure: Measure,
     objective: Objective,
     xtol: float,
 ) -> SearchState:
@@ -361,22 +399,28 @@ def _continue_refinement(
     state. Repeated (row, col) pairs (padding) are allowed: they compute the same values."""
     sub_ctx = jax.tree.map(lambda a: a[rows], ctx)
     sub = SearchState(*(a[rows, cols][:, None] for a in search))
-    F = _objective_of(objective, robot, route, sub_ctx, sign[0, cols][:, None])
+    F = _objective_of(objective, robot, measure, sub_ctx, sign[0, cols][:, None])
     sub = refine(F, sub, xtol, num_iter, early_exit=True)
     return SearchState(*(a.at[rows, cols].set(b[:, 0]) for a, b in zip(search, sub)))
 
 
 def _repair(
-    robot: Robot, stage: dict, *, route: str, objective: Objective, xtol: float, num_iter: int
-) -> dict:
+    robot: Robot,
+    stage: Bracketed,
+    *,
+    measure: Measure,
+    objective: Objective,
+    xtol: float,
+    num_iter: int,
+) -> Bracketed:
     """Candidates not converged in stage 1 (those beyond the slots, and slow ones: bisection
     fallbacks mostly) get up to ``num_iter`` more steps, flattened to one candidate per row, in
     rounds of growing step budgets (4, 8, 16, ...), so that the long tail of slow candidates
     does not hold up the many that need a few steps."""
-    search = stage["search"]
+    search = stage.search
     budget = 4
     while num_iter > 0:
-        rows, cols = np.nonzero(np.asarray(stage["active"] & ~search.done))
+        rows, cols = np.nonzero(np.asarray(stage.active & ~search.done))
         if rows.size == 0:
             break
         steps = min(budget, num_iter)
@@ -389,57 +433,100 @@ def _repair(
             c = np.resize(cols[r0 : r0 + n], size)
             search = _continue_refinement(
                 robot,
-                stage["ctx"],
+                stage.ctx,
                 search,
-                stage["sign"],
+                stage.sign,
                 r,
                 c,
                 np.int32(steps),
-                route=route,
+                measure=measure,
                 objective=objective,
                 xtol=xtol,
             )
         num_iter -= steps
         budget *= 2
-    return {**stage, "search": search}
+    return stage._replace(search=search)
+
+
+class Feasible(NamedTuple):
+    """The best configuration inside the joint limits, per tip (the ``best_within_limits`` and
+    ``best_feasible_*`` fields of :class:`ArmAngleResult`): within_limits (T,) the best is
+    feasible; arm_angle (T,) rad; measure (T,) m/N; q (T, N) rad; valid (T,)."""
+
+    within_limits: Any
+    arm_angle: Any
+    measure: Any
+    q: Any
+    valid: Any
+
+
+#: the fields of :class:`ArmAngleResult` that do not depend on joint limits
+UNLIMITED_FIELDS = tuple(
+    f for f in ArmAngleResult._fields if f != "best_within_limits" and "feasible" not in f
+)
+
+
+def _with_feasible(fields, feasible: Feasible) -> ArmAngleResult:
+    """The :class:`ArmAngleResult` of the unlimited fields (a mapping by name, extra entries
+    ignored) and the limits' :class:`Feasible` part."""
+    return ArmAngleResult(
+        **{name: fields[name] for name in UNLIMITED_FIELDS},
+        best_within_limits=feasible.within_limits,
+        best_feasible_arm_angle=feasible.arm_angle,
+        best_feasible_measure=feasible.measure,
+        best_feasible_q=feasible.q,
+        best_feasible_valid=feasible.valid,
+    )
+
+
+def _unlimited(fields, ones) -> Feasible:
+    """The :class:`Feasible` part without limits: the best itself (``ones``: all True)."""
+    return Feasible(ones, fields["arm_angle"], fields["measure"], fields["q"], fields["valid"])
 
 
 @partial(
     jax.jit,
-    static_argnames=("route", "num_peaks", "objective", "tie_tol", "num_boundaries", "num_bracket"),
+    static_argnames=(
+        "measure",
+        "num_peaks",
+        "objective",
+        "tie_tol",
+        "num_boundaries",
+        "num_bracket",
+    ),
 )
 def _select(
     robot: Robot,
     tips: jax.Array,
-    stage: dict,
+    stage: Bracketed,
     lower,
     upper,
     *,
-    route: str,
+    measure: Measure,
     num_bracket: int,
     num_peaks: int,
     objective: Objective,
     tie_tol: float,
     num_boundaries: int,
-) -> dict:
-    """Stage 3: the refined candidates -> best, second, worst (and best feasible): the fields
-    of :class:`ArmAngleResult`."""
+) -> ArmAngleResult:
+    """Stage 3: the refined candidates -> best, second, worst (and best feasible): an
+    :class:`ArmAngleResult` of device arrays."""
     dtype = robot.dtype
     B, K = tips.shape[0], num_bracket
     P = min(num_peaks, K)
-    ctx, s, active, sign = stage["ctx"], stage["search"], stage["active"], stage["sign"]
-    centre, f0 = stage["centre"], stage["f0"]
+    ctx, s, active, sign = stage.ctx, stage.search, stage.active, stage.sign
+    centre, f0 = stage.centre, stage.f0
     # the last iterate, or the best point the search saw where F is not defined there
-    x, _ = result(s, sign * objective.primary(_measure(robot, route, ctx, s.x)[0]))
-    w_ref, om_ref, good_ref = _measure(robot, route, ctx, x)
+    x, _ = result(s, sign * objective.primary(_measure(robot, measure, ctx, s.x)[0]))
+    w_ref, om_ref, good_ref = _measure(robot, measure, ctx, x)
     f_ref = sign * objective.primary(w_ref)
     # Keep the bracket point if the refinement did not improve on it (never worse than the grid).
     better = jnp.isfinite(f_ref) & (f_ref >= f0)
     x = jnp.where(better, x, centre)
     f_ref = jnp.where(better, f_ref, f0)
-    w_ref = jnp.where(better[..., None], w_ref, stage["w_c"])
-    om_ref = jnp.where(better[..., None], om_ref, stage["om_c"])
-    good_ref = jnp.where(better, good_ref, stage["good_c"])
+    w_ref = jnp.where(better[..., None], w_ref, stage.w_c)
+    om_ref = jnp.where(better[..., None], om_ref, stage.om_c)
+    good_ref = jnp.where(better, good_ref, stage.good_c)
     conv = s.done & active
     psi = wrap_arm_angle(x)
     peak_ok, trough_ok = active[:, :P], active[:, P:]
@@ -476,21 +563,18 @@ def _select(
     out["measure"] = objective.primary(out["mode_measure"])
     out["second_measure"] = objective.primary(out["second_mode_measure"])
     psi_best = jnp.where(best_ok, out["arm_angle"], 0.0)
-    if route in GENERAL_ROUTES:
-        q_best, branch = gen.q_at(robot, ctx, psi_best, in_limits=route == "general-in-limits")
+    if measure.kernel is Kernel.MULTISTART:
+        q_best, branch = gen.q_at(robot, ctx, psi_best, in_limits=measure.in_limits)
     else:
         q_best = jax.vmap(lambda tip, p: arm_angle_ik(robot, tip, p)[0])(tips, psi_best)
         branch = jnp.zeros(B, jnp.int32)
     out["q"] = jnp.where(best_ok[:, None], q_best, nan)
     out["branch"] = jnp.where(best_ok, branch, -1)
     if lower is None:
-        out["best_within_limits"] = jnp.ones(B, bool)
-        for name in ("arm_angle", "measure", "q", "valid"):
-            out["best_feasible_" + name] = out[name]
-        return out
+        return _with_feasible(out, _unlimited(out, jnp.ones(B, bool)))
     limits = JointLimits(lower, upper)
     h, grid = _bracket_grid(K, dtype)
-    f_grid = stage["f_grid"]
+    f_grid = stage.f_grid
     # Candidates: refined peaks, arc boundaries, the best feasible bracket point.
     marg_pk, q_pk = _feasibility(robot, limits, tips, pk_psi)
     marg_grid, _ = _feasibility(robot, limits, tips, grid)
@@ -512,11 +596,11 @@ def _select(
     lo_b, hi_b = jax.lax.fori_loop(0, 40, bisect, (a_lo, a_lo + h))
     b_psi = wrap_arm_angle(jnp.where(inside_lo, lo_b, hi_b))  # the feasible end
     marg_b, q_b = _feasibility(robot, limits, tips, b_psi)
-    w_b, _, good_b = _measure(robot, route, ctx, b_psi)
+    w_b, _, good_b = _measure(robot, measure, ctx, b_psi)
     g_idx = jnp.argmax(jnp.where(feas_grid, f_grid, -jnp.inf), axis=1)[:, None]
     g_psi = grid[0][g_idx]
     marg_g, q_g = _feasibility(robot, limits, tips, g_psi)
-    w_g, _, good_g = _measure(robot, route, ctx, g_psi)
+    w_g, _, good_g = _measure(robot, measure, ctx, g_psi)
     cand_psi = jnp.concatenate([pk_psi, b_psi, wrap_arm_angle(g_psi)], axis=1)
     cand_w = jnp.concatenate([pk_w, w_b, w_g], axis=1)
     cand_q = jnp.concatenate([q_pk, q_b, q_g], axis=1)
@@ -525,12 +609,32 @@ def _select(
     )
     i_f = select(objective, cand_w, cand_ok)
     f_ok = _take(cand_ok, i_f)
-    out["best_within_limits"] = best_ok & _take(marg_pk >= 0, i_best)
-    out["best_feasible_arm_angle"] = jnp.where(f_ok, _take(cand_psi, i_f), nan)
-    out["best_feasible_measure"] = jnp.where(f_ok, objective.primary(_take(cand_w, i_f)), nan)
-    out["best_feasible_q"] = jnp.where(f_ok[:, None], _take(cand_q, i_f), nan)
-    out["best_feasible_valid"] = f_ok
-    return out
+    feasible = Feasible(
+        within_limits=best_ok & _take(marg_pk >= 0, i_best),
+        arm_angle=jnp.where(f_ok, _take(cand_psi, i_f), nan),
+        measure=jnp.where(f_ok, objective.primary(_take(cand_w, i_f)), nan),
+        q=jnp.where(f_ok[:, None], _take(cand_q, i_f), nan),
+        valid=f_ok,
+    )
+    return _with_feasible(out, feasible)
+
+
+@dataclass(frozen=True)
+class SearchOptions:
+    """The validated settings of one :func:`best_arm_angle` call (its arguments of the same
+    names, counts as ints and tolerances as floats), passed on to the route that runs it."""
+
+    num_bracket: int
+    num_peaks: int
+    num_troughs: int
+    objective: Objective
+    tie_tol: float
+    xtol: float
+    fast_iter: int
+    max_iter: int
+    num_boundaries: int
+    chunk: int
+    progress: bool
 
 
 def best_arm_angle(
@@ -554,7 +658,8 @@ def best_arm_angle(
     """Best, second-best and worst arm angle per tip, refined by Newton steps (eq. 23).
 
     Args:
-        robot: a model with an arm-angle IK (``robot.arm_joints``).
+        robot: a model with an arm-angle IK (``robot.arm_joints``, or a general four-joint
+            arm: :func:`racjax.batch.route.route_of`).
         tips: (T, 3) desired tip positions, world frame, m; (3,) for one tip (T = 1).
         num_bracket: K, arm angles of the coarse bracket (peaks closer than ~2 pi / K may
             merge). The counts (``num_bracket`` >= 3, ``num_peaks``, ``num_troughs``,
@@ -579,9 +684,12 @@ def best_arm_angle(
             ``fast_iter`` continue (flattened to one per row, early exit) up to this.
         num_boundaries: feasible-arc boundaries refined per tip (with limits).
         chunk: tips per jitted call (the last chunk is padded).
-        method: ``"auto"``, ``"fast"``, ``"generic"`` or ``"general"`` measure route
-            (:mod:`racjax.batch.grid`). On the general route the measure at each arm angle is
-            that of the best IK branch (default objective), ``branch`` says which, and with
+        method: the measure route (:data:`racjax.batch.route.METHODS`, mapped by
+            :meth:`racjax.batch.route.Route.kernel` with ``search=True``): ``"auto"``,
+            ``"fast"``, ``"generic"``, ``"general"`` (on a general arm the free-joint route
+            where the arm has the decomposition, else the multi-start one), ``"free-joint"``
+            or ``"general-multistart"``. On the general routes the measure at each arm angle
+            is that of the best IK branch (default objective), ``branch`` says which, and with
             limits the best feasible configuration comes from a second search over the
             branches inside the limits only.
         progress: a :class:`racjax.util.progress.Progress` bar on stderr: "compiling" with the
@@ -590,34 +698,49 @@ def best_arm_angle(
 
     Returns:
         :class:`ArmAngleResult` of NumPy arrays.
+
+    Raises:
+        ValueError: no arm-angle IK or a method that does not apply (saying why), a bad
+            argument (naming it).
     """
-    if len(robot.arm_joints) != 4 and not find_general_arm(robot):
-        arm_angle_ik(robot, jnp.zeros(3), jnp.asarray(0.0))  # raises the ValueError that says why
-    tip_array(tips, robot.dtype)  # the shape, before any work (ValueError naming it)
-    num_bracket, num_peaks = count(num_bracket, "num_bracket", 3), count(num_peaks, "num_peaks", 1)
-    num_troughs, chunk = count(num_troughs, "num_troughs", 1), count(chunk, "chunk", 1)
-    fast_iter, max_iter = count(fast_iter, "fast_iter", 0), count(max_iter, "max_iter", 0)
-    num_boundaries = count(num_boundaries, "num_boundaries", 0)
+    route = route_of(robot)
+    kernel = route.kernel(method, search=True)
+    tips = tip_array(tips, robot.dtype)  # the shape, before any work (ValueError naming it)
     xtol, tie_tol = tolerance(xtol, "xtol"), tolerance(tie_tol, "tie_tol", zero_ok=True)
-    objective = as_objective(objective)
+    options = SearchOptions(
+        num_bracket=count(num_bracket, "num_bracket", 3),
+        num_peaks=count(num_peaks, "num_peaks", 1),
+        num_troughs=count(num_troughs, "num_troughs", 1),
+        objective=as_objective(objective),
+        tie_tol=float(tie_tol),
+        xtol=float(xtol),
+        fast_iter=count(fast_iter, "fast_iter", 0),
+        max_iter=count(max_iter, "max_iter", 0),
+        num_boundaries=count(num_boundaries, "num_boundaries", 0),
+        chunk=count(chunk, "chunk", 1),
+        progress=bool(progress),
+    )
     lim = resolve_limits(robot, limits)
-    internal = ("general-in-limits", "general-multistart")
-    route = method if method in internal else resolve_method(robot, method)
-    if route == "general":
-        dec = fj.find_decomposition(robot).value
-        if dec is not None:
-            return _free_joint_route(robot, dec, tips, lim, objective, locals())
-    route = "general" if route == "general-multistart" else route
-    if route == "general" and lim is not None:
-        return _general_with_limits(robot, tips, lim, locals())
-    tips = tip_array(tips, robot.dtype)
+    if kernel is Kernel.FREE_JOINT:
+        assert route.decomposition is not None  # Route.kernel checked it
+        return _free_joint_route(robot, route.decomposition, tips, lim, options)
+    if kernel is Kernel.MULTISTART and lim is not None:
+        return _general_with_limits(robot, tips, lim, options)
+    return _search(robot, tips, lim, Measure(kernel), options)
+
+
+def _search(
+    robot: Robot, tips: np.ndarray, lim: JointLimits | None, measure: Measure, opt: SearchOptions
+) -> ArmAngleResult:
+    """best_arm_angle's three stages (module docstring) on tips (T, 3) m, chunk by chunk."""
     T = tips.shape[0]
-    chunk = max(1, min(chunk, 1 << max(0, (T - 1).bit_length())))
+    chunk = max(1, min(opt.chunk, 1 << max(0, (T - 1).bit_length())))
     lower = None if lim is None else lim.lower
     upper = None if lim is None else lim.upper
-    fast_iter = min(fast_iter, max_iter)
-    xtol = max(float(xtol), float(np.sqrt(np.finfo(robot.dtype).eps)))
-    bracket = {"num_bracket": int(num_bracket), "num_peaks": int(num_peaks)}
+    fast_iter = min(opt.fast_iter, opt.max_iter)
+    xtol = max(opt.xtol, float(np.sqrt(np.finfo(robot.dtype).eps)))
+    bracket = {"num_bracket": opt.num_bracket, "num_peaks": opt.num_peaks}
+    objective = opt.objective
 
     def dispatch(block: np.ndarray):
         """Dispatch stage 1 of one chunk (asynchronous)."""
@@ -626,20 +749,25 @@ def best_arm_angle(
         stage = _bracket_and_refine(
             robot,
             padded,
-            num_troughs=max(1, int(num_troughs)),
+            num_troughs=max(1, opt.num_troughs),
             num_iter=fast_iter,
             num_slots=SLOTS,
-            route=route,
+            measure=measure,
             objective=objective,
             xtol=xtol,
             **bracket,
         )
         return n, padded, stage
 
-    def finish(n: int, block: jax.Array, stage: dict) -> dict:
+    def finish(n: int, block: jax.Array, stage: Bracketed) -> ArmAngleResult:
         """Stages 2 and 3 of one chunk; NumPy fields of its n tips."""
         stage = _repair(
-            robot, stage, num_iter=max_iter - fast_iter, route=route, objective=objective, xtol=xtol
+            robot,
+            stage,
+            num_iter=opt.max_iter - fast_iter,
+            measure=measure,
+            objective=objective,
+            xtol=xtol,
         )
         out = _select(
             robot,
@@ -647,85 +775,73 @@ def best_arm_angle(
             stage,
             lower,
             upper,
-            route=route,
+            measure=measure,
             objective=objective,
-            tie_tol=float(tie_tol),
-            num_boundaries=int(num_boundaries),
+            tie_tol=opt.tie_tol,
+            num_boundaries=opt.num_boundaries,
             **bracket,
         )
-        return {k: np.asarray(v)[:n] for k, v in out.items()}
+        return ArmAngleResult(*(np.asarray(v)[:n] for v in out))
 
     if T == 0:
         empty = finish(*dispatch(np.zeros((1, 3), robot.dtype)))
-        return ArmAngleResult(**{name: empty[name][:0] for name in ArmAngleResult._fields})
+        return ArmAngleResult(*(v[:0] for v in empty))
     # One chunk ahead: stage 1 of chunk k + 1 runs while the host waits for chunk k.
     parts = []
-    bar = Progress(T, "best_arm_angle", "tips", enabled=bool(progress))
+    bar = Progress(T, "best_arm_angle", "tips", enabled=opt.progress)
     ahead = dispatch(tips[:chunk])
     for s0 in range(chunk, T + chunk, chunk):
         nxt = dispatch(tips[s0 : s0 + chunk]) if s0 < T else None
         parts.append(finish(*ahead))
-        bar.update(len(parts[-1]["valid"]))
+        bar.update(len(parts[-1].valid))
         ahead = nxt
     bar.close()
-    fields = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-    return ArmAngleResult(**{name: fields[name] for name in ArmAngleResult._fields})
+    return ArmAngleResult(*(np.concatenate(field) for field in zip(*parts)))
 
 
 def _free_joint_route(
-    robot: Robot, dec: fj.Decomposition, tips, lim: JointLimits | None, objective, args: dict
+    robot: Robot,
+    dec: fj.Decomposition,
+    tips: np.ndarray,
+    lim: JointLimits | None,
+    opt: SearchOptions,
 ) -> ArmAngleResult:
     """best_arm_angle on the free-joint route (:mod:`racjax.batch.free_joint`): the extrema of
     each branch label's own curve over a full turn of the free joint; with limits a second
     search over the free joint's limited range, the other joints' arcs cut at their limits,
     gives the best feasible configuration."""
-    tips = np.asarray(tips, dtype=robot.dtype)
-    if tips.ndim != 2 or tips.shape[-1] != 3:
-        raise ValueError(f"tips must have shape (T, 3), got {tips.shape}")
     T = tips.shape[0]
     runs = 1 if lim is None else 2
-    bar = Progress(T * runs, "best_arm_angle", "tips", enabled=bool(args["progress"]))
-    options = {
-        "objective": objective,
-        "tie_tol": float(args["tie_tol"]),
-        "chunk": int(args["chunk"]),
-        "num_peaks": max(fjr.NUM_PEAKS, int(args["num_peaks"])),
-        "num_troughs": max(fjr.NUM_TROUGHS, int(args["num_troughs"])),
-        "on_chunk": bar.update,
-    }
-    free = fjr.best_arm_angles(robot, dec, tips, limited=False, **options)
+    bar = Progress(T * runs, "best_arm_angle", "tips", enabled=opt.progress)
+    search = partial(
+        fjr.best_arm_angles,
+        objective=opt.objective,
+        tie_tol=opt.tie_tol,
+        chunk=opt.chunk,
+        num_peaks=max(fjr.NUM_PEAKS, opt.num_peaks),
+        num_troughs=max(fjr.NUM_TROUGHS, opt.num_troughs),
+        on_chunk=bar.update,
+    )
+    free = search(robot, dec, tips, limited=False)
     if lim is None:
         bar.close()
-        free["best_within_limits"] = np.ones(T, bool)
-        for name in ("arm_angle", "measure", "q", "valid"):
-            free["best_feasible_" + name] = free[name]
-        return ArmAngleResult(**{name: free[name] for name in ArmAngleResult._fields})
+        return _with_feasible(free, _unlimited(free, np.ones(T, bool)))
     bounded_robot = robot.replace(lower=lim.lower, upper=lim.upper)
-    bounded = fjr.best_arm_angles(bounded_robot, dec, tips, limited=True, **options)
+    bounded = search(bounded_robot, dec, tips, limited=True)
     bar.close()
     inside = fjr.within_limits_mod_2pi(robot, dec, lim.lower, lim.upper, free["q"])
-    free["best_within_limits"] = free["valid"] & inside
-    for name in ("arm_angle", "measure", "q", "valid"):
-        free["best_feasible_" + name] = bounded[name]
-    return ArmAngleResult(**{name: free[name] for name in ArmAngleResult._fields})
+    return _with_feasible(free, _unlimited(bounded, free["valid"] & inside))
 
 
-def _general_with_limits(robot: Robot, tips, lim: JointLimits, args: dict) -> ArmAngleResult:
-    """best_arm_angle on the general route with joint limits: the unlimited search for the
+def _general_with_limits(
+    robot: Robot, tips: np.ndarray, lim: JointLimits, opt: SearchOptions
+) -> ArmAngleResult:
+    """best_arm_angle on the multi-start route with joint limits: the unlimited search for the
     best, second and worst, and a search restricted to the branches inside the limits for the
     best feasible configuration."""
-    options = {
-        k: args[k]
-        for k in (
-            "num_bracket", "num_peaks", "num_troughs", "objective", "tie_tol", "xtol",
-            "fast_iter", "max_iter", "num_boundaries", "chunk", "progress",
-        )
-    }  # fmt: skip
-    free = best_arm_angle(robot, tips, limits=None, method="general-multistart", **options)
+    free = _search(robot, tips, None, Measure(Kernel.MULTISTART), opt)
     bounded_robot = robot.replace(lower=lim.lower, upper=lim.upper)
-    bounded = best_arm_angle(
-        bounded_robot, tips, limits=None, method="general-in-limits", **options
-    )
+    bounded = _search(bounded_robot, tips, None, Measure(Kernel.MULTISTART, in_limits=True), opt)
     margin = np.asarray(limit_margin(lim, jnp.asarray(free.q)))
     return free._replace(
         best_within_limits=free.valid & (np.nan_to_num(margin, nan=-1.0) >= 0),
