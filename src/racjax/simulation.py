@@ -44,6 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .batch.route import Route, route_of
 from .model.robot import Robot
 from .rbd.dynamics import gravity_torque, kinetic_energy, mass_matrix, potential_energy
 from .rbd.kinematics import tip_jacobian, tip_position
@@ -614,8 +615,9 @@ class OperatingPoint(NamedTuple):
     """Where the arm rests at a desired tip: r_d (3,) m, q (N,) rad (passive joints at
     equilibrium, r(q) = r_d), arm_angle () rad in [0, 2 pi), branch (the IK branch: the
     general route's branch index, 0 on the analytic route's canonical branch), route
-    (``"analytic"``: spherical shoulder, :func:`racjax.arm_angle_ik`; ``"general"``: the
-    numerical IK of :mod:`racjax.batch.general`), measure () the RAC measure at q (mode 0,
+    (the arm kind's family, :attr:`racjax.batch.route.ArmKind.family`: ``"analytic"``,
+    spherical shoulder, :func:`racjax.arm_angle_ik`; ``"general"``, the numerical IK of
+    :mod:`racjax.batch.general`), measure () the RAC measure at q (mode 0,
     lowest frequency), m/N, and choice ("best", "worst" or "given")."""
 
     r_d: np.ndarray
@@ -627,16 +629,14 @@ class OperatingPoint(NamedTuple):
     choice: str
 
 
-def arm_angle_route(robot: Robot) -> str:
-    """``"analytic"`` (spherical shoulder: ``robot.arm_joints``), ``"general"`` (a general
-    four-joint arm) or ValueError saying why the robot has no arm-angle IK."""
-    from .maps.spec import arm_angle_ik_problem, is_general_arm
-
-    if len(robot.arm_joints) == 4:
-        return "analytic"
-    if is_general_arm(robot):
-        return "general"
-    raise ValueError(arm_angle_ik_problem(robot) or f"robot {robot.name!r}: no arm-angle IK")
+def arm_angle_route(robot: Robot) -> Route:
+    """The robot's :class:`racjax.batch.route.Route` (``route.kind.family``: ``"analytic"``,
+    a spherical shoulder, or ``"general"``, a general four-joint arm), or ValueError saying
+    why the robot has no arm-angle IK."""
+    route = route_of(robot)
+    if route.problem is not None:
+        raise ValueError(route.problem)
+    return route
 
 
 def configurations_at(robot: Robot, tips, arm_angles) -> tuple[np.ndarray, np.ndarray]:
@@ -649,7 +649,7 @@ def configurations_at(robot: Robot, tips, arm_angles) -> tuple[np.ndarray, np.nd
 
     tips = jnp.asarray(tips, robot.dtype).reshape(-1, 3)
     psi = jnp.asarray(arm_angles, robot.dtype).reshape(-1)
-    if arm_angle_route(robot) == "general":
+    if arm_angle_route(robot).kind.general:
         q, branch = gen.q_at(robot, gen.tables(robot, tips), psi)
         return np.asarray(q), np.asarray(branch, np.int64)
     q_ik, ok_ik = jax.jit(jax.vmap(lambda t, p: arm_angle_ik(robot, t, p)))(tips, psi)
@@ -704,4 +704,5 @@ def operating_point(robot: Robot, r_d, arm_angle="best") -> OperatingPoint:
             f"r_d {tip.tolist()} is out of reach of {robot.name!r} at arm angle {psi:.6g} rad"
         )
     measure = float(np.asarray(jax.jit(rac_measure)(robot, jnp.asarray(q)))[0])
-    return OperatingPoint(tip, q, float(wrap_arm_angle(psi)), branch, route, measure, choice)
+    label = route.kind.family
+    return OperatingPoint(tip, q, float(wrap_arm_angle(psi)), branch, label, measure, choice)

@@ -469,14 +469,14 @@ def base_energy(robot: Robot, q: jax.Array, qd: jax.Array) -> jax.Array:
     return spring + 0.5 * qd[p] @ M[jnp.ix_(p, p)] @ qd[p]
 
 
-def _observables(robot: Robot, q: jax.Array, qd: jax.Array, route: str):
+def _observables(robot: Robot, q: jax.Array, qd: jax.Array, general_arm: bool):
     from .ik import arm_angle as analytic
     from .ik import general
     from .rac.measure import rac_measure
     from .simulation import controller_view
 
     seen = controller_view(robot, q)
-    psi = (general if route == "general" else analytic).arm_angle_of(robot, seen)
+    psi = (general if general_arm else analytic).arm_angle_of(robot, seen)
     return (
         tip_position(robot, q),
         base_energy(robot, q, qd),
@@ -485,9 +485,9 @@ def _observables(robot: Robot, q: jax.Array, qd: jax.Array, route: str):
     )
 
 
-@partial(jax.jit, static_argnames=("route",))
-def _observe(robot: Robot, q: jax.Array, qd: jax.Array, route: str):
-    return jax.vmap(lambda a, b: _observables(robot, a, b, route))(q, qd)
+@partial(jax.jit, static_argnames=("general_arm",))
+def _observe(robot: Robot, q: jax.Array, qd: jax.Array, general_arm: bool):
+    return jax.vmap(lambda a, b: _observables(robot, a, b, general_arm))(q, qd)
 
 
 def track(
@@ -567,8 +567,9 @@ def track(
         info.update(Kn=np.asarray(Kn_m), Dn=np.asarray(Dn_m))
     r_d = np.asarray(jax.vmap(lambda s: path_at(path, s)[0])(jnp.asarray(t_out)))
     if t_out.size:
-        route = arm_angle_route(robot)
-        tips, energy, measure, psi = (np.asarray(a) for a in _observe(robot, q, qd, route))
+        general_arm = arm_angle_route(robot).kind.general
+        observed = _observe(robot, q, qd, general_arm)
+        tips, energy, measure, psi = (np.asarray(a) for a in observed)
     else:
         tips, energy, measure, psi = np.zeros((0, 3)), np.zeros(0), np.zeros(0), np.zeros(0)
     return Tracking(t_out, q, qd, r_d, tips - r_d, energy, measure, psi, schedule, info)

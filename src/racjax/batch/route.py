@@ -95,6 +95,16 @@ class Kernel(enum.Enum):
         """A general arm's kernel (the arm angle about ``robot.elbow_joint``)."""
         return self in (Kernel.MULTISTART, Kernel.FREE_JOINT)
 
+    @property
+    def description(self) -> str:
+        """The name with what it computes, for messages (``racjax robot``)."""
+        return {
+            Kernel.FAST: "fast (fused kernel)",
+            Kernel.GENERIC: "generic (arm-angle IK + modal analysis)",
+            Kernel.MULTISTART: "general (multi-start numerical IK)",
+            Kernel.FREE_JOINT: "free-joint (closed-form free-joint IK)",
+        }[self]
+
 
 @dataclass(frozen=True)
 class Route:
@@ -143,6 +153,11 @@ class Route:
             return None
         why = f"{self.analytic_reason}; no general four-joint arm either: {self.general_reason}"
         return f"robot {self.robot_name!r} has no arm-angle IK ({why})"
+
+    def general_joints(self) -> GeneralArm:
+        """:attr:`general_arm`, or ValueError saying why the robot has none."""
+        found: Found[GeneralArm] = Found(self.general_arm, self.general_reason)
+        return found.get(f"robot {self.robot_name!r} has no arm-angle IK")
 
     def free_joint_ik(self) -> str:
         """One line for ``racjax robot``: which IK the general route takes and why."""

@@ -262,7 +262,7 @@ def _robot(args: argparse.Namespace):
         raise CliError(
             f"--robot {args.robot}: {exc}; --arm-angle cannot place the elbow".splitlines()[0]
         ) from None
-    return robot, route
+    return robot, route.kind
 
 
 def run(args: argparse.Namespace) -> int:
@@ -283,7 +283,7 @@ def run(args: argparse.Namespace) -> int:
     Kp, Kv = _gains(args)
     if args.path is not None:
         return run_tracking(args, out, png, Kp, Kv)
-    robot, route = _robot(args)
+    robot, kind = _robot(args)
     if args.target is None and args.robot != "paper":
         raise CliError(f"--robot {args.robot}: give the desired tip with --target X Y Z (m)")
     tip = np.asarray(PAPER_TARGET if args.target is None else args.target, np.float64)
@@ -298,9 +298,9 @@ def run(args: argparse.Namespace) -> int:
             ) from None
         if not math.isfinite(psi_given):
             raise CliError(f"--arm-angle {args.arm_angle!r} is not finite")
-    searching = args.arm_angle in ("best", "worst") or route == "general"
+    searching = args.arm_angle in ("best", "worst") or kind.general
     with Spinner(
-        f"{args.arm_angle} arm angle on the elbow circle ({route} route)", enabled=searching
+        f"{args.arm_angle} arm angle on the elbow circle ({kind.family} route)", enabled=searching
     ):
         try:
             op = operating_point(robot, tip, args.arm_angle)
@@ -336,7 +336,7 @@ def run(args: argparse.Namespace) -> int:
         "r_d": tip,
         "arm_angle": psi,
         "arm_angle_choice": args.arm_angle,
-        "route": route,
+        "route": kind.family,
         "branch": op.branch,
         "measure": op.measure,
         "q_d": np.asarray(q_d),
@@ -351,7 +351,7 @@ def run(args: argparse.Namespace) -> int:
         "q_p = equilibrium, y = r(q) - r_d",
     }
     paper_angle = ""
-    if route == "analytic" and robot.name == "paper_robot":
+    if kind.analytic and robot.name == "paper_robot":
         meta["theta4_paper"] = float(paper_theta4(robot, np.asarray(q_d)))
         paper_angle = f", paper theta4 = {meta['theta4_paper']:.3f} rad"
     _write(write_h5, out, sim, robot, meta, args.overwrite)
@@ -359,7 +359,7 @@ def run(args: argparse.Namespace) -> int:
     msg = (
         f"wrote {out}: arm angle psi = {psi:.3f} rad ({args.arm_angle}; in [0, 2 pi))"
         f"{paper_angle}; "
-        f"{route} route, branch {op.branch}; {sim.t.size} samples over {sim.t[-1]:.3g} s, "
+        f"{kind.family} route, branch {op.branch}; {sim.t.size} samples over {sim.t[-1]:.3g} s, "
         f"{sim.stats['num_steps']} solver steps; tip error {err[0]:.3g} m -> {err[-1]:.3g} m; "
         f"linearised max Re {eig.max_real:.3g} 1/s "
         f"({'stable' if eig.max_real < 0 else 'unstable'})"
@@ -416,7 +416,7 @@ def run_tracking(args: argparse.Namespace, out: str, png: str, Kp: float, Kv: fl
         path = tr.parse_path(args.path)
     except (ValueError, OSError) as exc:
         raise CliError(f"--path: {exc}".splitlines()[0]) from None
-    robot, route = _robot(args)
+    robot, kind = _robot(args)
     try:
         table = LookupTable.from_hdf5(args.lut, robot=robot)
     except ValueError as exc:
@@ -462,7 +462,7 @@ def run_tracking(args: argparse.Namespace, out: str, png: str, Kp: float, Kv: fl
         "mode": "tracking",
         "path": args.path,
         "lut": os.fspath(args.lut),
-        "route": route,
+        "route": kind.family,
         "Kp": Kp,
         "Kv": Kv,
         "Kn": args.kn,

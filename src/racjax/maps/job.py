@@ -19,7 +19,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..batch.grid import resolve_method
+from ..batch.route import Kernel, route_of
 from ..model.robot import Robot
 from ..rac.objectives import KINDS
 from .mapfile import LAYOUT_VERSION, PARTIAL_SUFFIX, build_layout, job_fingerprint
@@ -27,7 +27,6 @@ from .spec import (
     MAX_TIPS,
     GridSpec,
     count_geometrically_reachable,
-    is_general_arm,
     num_tiles,
     reach_shell,
     require_arm_angle_ik,
@@ -110,7 +109,7 @@ def job_description(
         "store_all": bool(store_all),
         "precision": str(np.dtype(robot.dtype)),
     }
-    if resolver is None and is_general_arm(robot):  # absent for analytic arms' older maps
+    if resolver is None and route_of(robot).kind.general:  # absent for analytic arms' maps
         description["general_arm"] = general_description(robot)
     if robot.reduction():  # a chain reduced from a URDF tree (absent for plain chains)
         description["robot_reduction"] = robot.reduction()
@@ -126,9 +125,8 @@ def general_description(robot: Robot) -> dict:
     the active and elbow joints and the search's parameters (they decide which branches are
     found, hence the stored best)."""
     from ..batch import general as bg
-    from ..ik import general as gik
 
-    active, elbow = gik._structure(robot)
+    active, elbow = route_of(robot).general_joints()
     return {
         "route": "general",
         "active_joints": [robot.joint_names[i] for i in active],
@@ -166,7 +164,9 @@ class MapJob:
 
     out, partial, lock: the output map, its journal directory and its lock file; tile: tile shape;
     chunk: tips per kernel call (before padding); per_tip: evaluations per tip (K, or S starts);
-    route: "fast", "generic", "refine" or "projected-gradient"; description, fingerprint: the
+    route: the run-time estimate's label: the sweep's :class:`racjax.batch.route.Kernel` value
+    ("fast", "generic", "general"), "refine", "general-refine" or "projected-gradient";
+    description, fingerprint: the
     job identity; layout: the file layout (:func:`racjax.maps.mapfile.build_layout`).
     """
 
@@ -333,7 +333,8 @@ def plan_map(
 
         refine_job = _refine.refine_description(robot, limits, objective)
         extra = _refine.refined_variable_names(refine_job["limits"] is not None)
-    if not projected and is_general_arm(robot):
+    general = not projected and route_of(robot).kind.general
+    if general:
         from .summaries import GENERAL_VARIABLES
 
         extra = {**(extra or {}), **GENERAL_VARIABLES}
@@ -345,23 +346,25 @@ def plan_map(
             f"({s[0]:.4g}, {s[1]:.4g}, {s[2]:.4g}) m"
         )
     per_tip = int(starts) if projected else grid.num_angles
-    kernel_route = "generic" if projected or custom_kernel else resolve_method(robot, "auto")
-    general = not projected and is_general_arm(robot)
-    if general and custom_kernel:
-        kernel_route = "general"
+    # the sweep's kernel (a custom kernel on an analytic arm: full arrays, the generic budget)
+    kernel = Kernel.GENERIC if projected or (custom_kernel and not general) else None
+    kernel = kernel or route_of(robot).kernel()
     route = (
         "projected-gradient"
         if projected
         else ("general-refine" if general else "refine")
         if refine
-        else kernel_route
+        else kernel.value
     )
     if chunk is None:
         if projected:
             chunk = PROJECTED_CHUNK
         else:
-            budget = {"fast": DEFAULT_CHUNK_EVALUATIONS, "general": GENERAL_CHUNK_EVALUATIONS}
-            chunk = max(1, budget.get(kernel_route, SMALL_CHUNK_EVALUATIONS) // per_tip)
+            budget = {
+                Kernel.FAST: DEFAULT_CHUNK_EVALUATIONS,
+                Kernel.MULTISTART: GENERAL_CHUNK_EVALUATIONS,
+            }
+            chunk = max(1, budget.get(kernel, SMALL_CHUNK_EVALUATIONS) // per_tip)
     chunk = int(chunk)
     tile = tile_shape(grid.shape, chunk)
     description = job_description(robot, grid, store_all, refine_job, resolver_job)

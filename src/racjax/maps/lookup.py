@@ -33,19 +33,20 @@ node's stored values bit for bit):
 * A taking-part corner that is unreachable, or a tip the IK cannot reach: NaN and
   :data:`FLAG_UNREACHABLE`.
 
-General four-joint arms (no spherical shoulder: :func:`racjax.maps.spec.is_general_arm`, the
-maps of :mod:`racjax.batch.general`): the table also holds the map's ``best_joint_angles`` and
-``best_branch`` per node. The arm angle is interpolated by the same rules; q comes from the
-numerical IK :func:`racjax.ik.general.solve` at (tip, psi), :data:`GENERAL_STEPS`
-Levenberg-Marquardt steps warm-started from the stored best joint angles of the nearest corner
-(so on that corner's best branch; at a node, from its own solution). Where that start does not
-converge (residual above :data:`racjax.ik.general.TIP_TOL`, m: the corner's branch does not
-reach (tip, psi)), the solution from the next heaviest corner's start is taken, else the
-converged solution from the fixed seeds of :func:`racjax.ik.general.seeds` nearest to the
-nearest corner's joint angles; such a result is flagged :data:`FLAG_BRANCH_SWITCH` (it is not
-the continuation of the nearest corner's best branch, and its measure is not known to be the
-interpolated one). All starts are solved in one vmapped program. Nothing converged: NaN and
-:data:`FLAG_UNREACHABLE`. Nodes without stored joint angles count as unreachable.
+General four-joint arms (no spherical shoulder: their route,
+:func:`racjax.batch.route.route_of`, the maps of :mod:`racjax.batch.general`): the table holds
+the map's ``best_joint_angles`` and ``best_branch`` per node. The arm angle is interpolated by
+the same rules; q comes from the numerical IK :func:`racjax.ik.general.solve` at (tip, psi),
+:data:`GENERAL_STEPS` Levenberg-Marquardt steps warm-started from the stored best joint angles
+of the nearest corner (so on that corner's best branch; at a node, from its own solution).
+Where that start does not converge (residual above :data:`racjax.ik.general.TIP_TOL`, m: the
+corner's branch does not reach (tip, psi)), the solution from the next heaviest corner's start
+is taken, else the converged solution from the fixed seeds of :func:`racjax.ik.general.seeds`
+nearest to the nearest corner's joint angles; such a result is flagged
+:data:`FLAG_BRANCH_SWITCH` (it is not the continuation of the nearest corner's best branch, and
+its measure is not known to be the interpolated one). All starts are solved in one vmapped
+program. Nothing converged: NaN and :data:`FLAG_UNREACHABLE`. Nodes without stored joint angles
+count as unreachable.
 
 Use: ``table(tips)`` (tips (T, 3) -> :class:`LookupResult`, jitted and vmapped), or the pure
 single-tip ``query(table, tip)`` inside your own jit/vmap (the table is a pytree of arrays).
@@ -96,6 +97,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..batch.route import ArmKind, route_of
 from ..ik import general as gik
 from ..ik.arm_angle import (
     ARM_ANGLE_CONVENTION,
@@ -104,7 +106,6 @@ from ..ik.arm_angle import (
     wrap_arm_angle,
 )
 from ..model.robot import Robot
-from ..model.structure import find_arm_structure
 from ..model.urdf import parse_urdf
 from ..util.files import require_regular_file
 from .mapfile import MapFileError, open_map, read_checked, values_problem
@@ -265,14 +266,12 @@ class LookupTable:
         N = robot.num_joints
         q_best = np.full(shape + (N,), np.nan)
         branch = np.full(shape, np.nan)
-        general = False
-        if len(robot.arm_joints) != 4:
-            from .spec import is_general_arm
-
-            if not is_general_arm(robot):
-                why = find_arm_structure(robot).reason
-                raise ValueError(f"lookup table robot {robot.name!r} has no arm-angle IK: {why}")
-            general = True
+        route = route_of(robot)
+        if route.kind is ArmKind.NONE:
+            why = route.analytic_reason
+            raise ValueError(f"lookup table robot {robot.name!r} has no arm-angle IK: {why}")
+        general = route.kind.general
+        if general:
             if best_joint_angles is None:
                 raise ValueError(
                     f"lookup table robot {robot.name!r} is a general four-joint arm (no "

@@ -11,6 +11,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ..batch.route import route_of
 from ..ik.arm_angle import wrap_arm_angle
 from ..model.limits import resolve_limits
 from ..model.robot import Robot
@@ -125,9 +126,7 @@ def make_refine_summary(limits=None, objective: str = "lexicographic"):
                 "best_feasible_arm_angle": to_map(res.best_feasible_arm_angle),
                 "best_feasible_measure": res.best_feasible_measure,
             }
-        from .spec import is_general_arm
-
-        if not is_general_arm(robot):
+        if not route_of(robot).kind.general:
             cls = RefinedFeasibleSummary if limits is not None else RefinedSummary
             return cls(**fields)
         # general arm: the branch of the best configuration (the map's GENERAL_VARIABLES)

@@ -14,9 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..batch.route import route_of
 from ..ik.arm_angle import arm_lengths, shoulder_frame
 from ..model.robot import Robot
-from ..model.structure import find_arm_structure, find_general_arm
 
 #: default grid: points per axis over the shoulder-centred box of half-width l2 + l3
 DEFAULT_POINTS = 23
@@ -130,17 +130,6 @@ class GridSpec:
         } | {"num_angles": self.num_angles}
 
 
-def is_general_arm(robot: Robot) -> bool:
-    """True where the robot maps through the general route (:mod:`racjax.batch.general`): no
-    spherical shoulder (``robot.arm_joints`` not set) but four active joints and an elbow."""
-    from ..batch.grid import resolve_method
-
-    try:
-        return resolve_method(robot, "auto") == "general"
-    except ValueError:
-        return False
-
-
 def general_reach(robot: Robot) -> float:
     """Reach of a general four-joint arm, m: an upper bound of |tip - s| (s: the shoulder point,
     :func:`racjax.ik.general.shoulder_point`) over every configuration of the active joints.
@@ -148,7 +137,7 @@ def general_reach(robot: Robot) -> float:
     The sum of the link lengths from the first active joint to the tip (the joint origins and
     the tip offset), plus the largest finite travel of each prismatic joint after it; a
     prismatic joint without finite limits gets 1 m (its reach is unbounded)."""
-    active, _ = general_arm_joints_or_raise(robot)
+    active, _ = route_of(robot).general_joints()
     first = active[0]
     origins = np.asarray(robot.origin_xyz)[first + 1 :]
     reach = float(np.sum(np.linalg.norm(origins, axis=-1)))
@@ -161,15 +150,11 @@ def general_reach(robot: Robot) -> float:
     return reach
 
 
-def general_arm_joints_or_raise(robot: Robot) -> tuple[tuple[int, ...], int]:
-    return find_general_arm(robot).get(f"robot {robot.name!r} has no arm-angle IK")
-
-
 def general_shoulder_point(robot: Robot) -> np.ndarray:
     """(3,) the general arm's shoulder point s, m, in NumPy (no compilation): the first active
     joint's frame origin with the joints before it at rest (the passive ones at equilibrium,
     the others at 0), as :func:`racjax.ik.general.shoulder_point`."""
-    active, _ = general_arm_joints_or_raise(robot)
+    active, _ = route_of(robot).general_joints()
     q = np.zeros(robot.num_joints)
     q[list(robot.passive_index)] = np.asarray(robot.equilibrium)
     xyz, rot = np.asarray(robot.origin_xyz, np.float64), np.asarray(robot.origin_rot, np.float64)
@@ -193,7 +178,7 @@ def reach_shell(robot: Robot) -> tuple[np.ndarray, float, float]:
     """(shoulder point (3,) m, inner radius m, outer radius m) of the tips the arm can reach:
     the analytic arm's |l2 - l3| .. l2 + l3 about its shoulder, or 0 .. :func:`general_reach`
     about the general arm's shoulder point."""
-    if is_general_arm(robot):
+    if route_of(robot).kind.general:
         s = general_shoulder_point(robot)
         return s, 0.0, general_reach(robot)
     s = np.asarray(shoulder_frame(robot)[0], np.float64)
@@ -208,8 +193,9 @@ def default_grid(
 
     Analytic arms: shoulder frame origin, reach l2 + l3; for the paper robot (shoulder
     (0.2, 0, 0) m, reach 0.55 m): x -0.35..0.75, y and z -0.55..0.55, 23 points (0.05 m
-    spacing, containing the paper's r_d = (0.2, 0.4, -0.2)). General four-joint arms
-    (:func:`is_general_arm`): the first active joint's origin and :func:`general_reach`.
+    spacing, containing the paper's r_d = (0.2, 0.4, -0.2)). General four-joint arms (their
+    route, :func:`racjax.batch.route.route_of`): the first active joint's origin and
+    :func:`general_reach`.
     """
     s, _, reach = reach_shell(robot)
     x, y, z = (Axis(round(float(c) - reach, 9), round(float(c) + reach, 9), points) for c in s)
@@ -219,14 +205,9 @@ def default_grid(
 def arm_angle_ik_problem(robot: Robot) -> str | None:
     """Why the robot has no arm-angle IK (e.g. "robot 'x' has no arm-angle IK (the chain has 7
     active joints; ...)"), or None when it has one: a spherical shoulder and elbow
-    (``robot.arm_joints``) or a general four-joint arm (:func:`is_general_arm`)."""
-    if len(robot.arm_joints) == 4 or is_general_arm(robot):
-        return None
-    why = find_arm_structure(robot).reason or "arm_joints not set (load with arm='auto')"
-    general = find_general_arm(robot)
-    if not general:
-        why = f"{why}; no general four-joint arm either: {general.reason}"
-    return f"robot {robot.name!r} has no arm-angle IK ({why})"
+    (``robot.arm_joints``) or a general four-joint arm
+    (:attr:`racjax.batch.route.Route.problem`)."""
+    return route_of(robot).problem
 
 
 def require_arm_angle_ik(robot: Robot) -> None:

@@ -25,7 +25,8 @@ import numpy as np
 
 from ..batch import general as bg
 from ..batch.fast_kernel import fast_chunk
-from ..batch.grid import GridResult, generic_chunk, measure_on_grid, resolve_method
+from ..batch.grid import GridResult, generic_chunk, measure_on_grid
+from ..batch.route import Kernel, route_of
 from ..ik.arm_angle import arm_angle_ik
 from ..model.robot import Robot
 from ..rac.modal import modal_analysis
@@ -206,9 +207,7 @@ def summarise_chunk(
     first angle). The one place to extend with other objectives (:func:`reduce_arm_angles`,
     which the mapper fuses with the kernel: see :func:`_summarise_tile`).
     """
-    from .spec import is_general_arm
-
-    reduce = _reduce_general_jit if is_general_arm(robot) else _reduce_jit
+    reduce = _reduce_general_jit if route_of(robot).kind.general else _reduce_jit
     out = reduce(
         robot,
         jnp.asarray(tips, robot.dtype),
@@ -220,14 +219,14 @@ def summarise_chunk(
     return type(out)(*(np.asarray(x) for x in out))
 
 
-@partial(jax.jit, static_argnames=("route", "store_all"))
+@partial(jax.jit, static_argnames=("kernel", "store_all"))
 def _summarise_tile(
     robot: Robot,
     tips: jax.Array,
     arm_angles: jax.Array,
     cos_psi: jax.Array,
     sin_psi: jax.Array,
-    route: str,
+    kernel: Kernel,
     store_all: bool,
 ):
     """Kernel + :func:`reduce_arm_angles` in one XLA program for one padded tile.
@@ -237,10 +236,10 @@ def _summarise_tile(
     Returns (ChunkSummary of (P, ...) arrays, measure (P, K, m) if ``store_all`` else None):
     only per-tip results leave the device unless the full measure is stored.
     """
-    if route == "general":
+    if kernel is Kernel.MULTISTART:
         ev = bg.evaluate_grid(robot, tips, arm_angles.astype(robot.dtype))
         return reduce_general(tips, arm_angles, ev), (ev.measure if store_all else None)
-    if route == "fast":
+    if kernel is Kernel.FAST:
         w, om, ok = fast_chunk(robot, tips, cos_psi, sin_psi)
     else:
         w, om, ok = generic_chunk(robot, tips, arm_angles.astype(robot.dtype))
@@ -335,14 +334,14 @@ def tile_evaluator(
             )
 
         return reference
-    route = resolve_method(robot, "auto")
+    sweep = route_of(robot).kernel()  # a map's measure: the multi-start route on general arms
     dtype = robot.dtype
     psi = np.asarray(angles, np.float64)
     args = (jnp.asarray(psi), jnp.asarray(np.cos(psi), dtype), jnp.asarray(np.sin(psi), dtype))
 
     def fused(tips: np.ndarray) -> Fetch:
         summary, measure = _summarise_tile(
-            robot, jnp.asarray(tips, dtype), *args, route=route, store_all=store_all
+            robot, jnp.asarray(tips, dtype), *args, kernel=sweep, store_all=store_all
         )
         return lambda: (
             type(summary)(*(np.asarray(x) for x in summary)),
