@@ -63,9 +63,7 @@ def describe(args: argparse.Namespace) -> dict:
     """The report as a JSON-able dict (CliError on bad input)."""
     from importlib import resources
 
-    from ..ik.free_joint import describe as describe_ik
     from ..model.load import reduce_robot_file
-    from ..model.structure import find_arm_structure, find_general_arm
     from ..model.urdf import paper_config, reduce_urdf
     from .map import load_robot, parse_lock, parse_passive
 
@@ -120,31 +118,38 @@ def describe(args: argparse.Namespace) -> dict:
     }
     if robot is None:
         report["arm_structure"] = None
+        report["kind"] = None
+        report["auto_routes"] = None
         report["routes"] = None
         return report
-    from ..batch.fast_kernel import fast_path_reason
+    from ..batch.route import route_of
 
-    found = find_arm_structure(robot)
-    if found.value is None:
-        report["arm_structure"] = {"found": False, "reason": found.reason}
+    route = route_of(robot)  # the route every command takes, and why the others do not apply
+    if route.arm_joints is None:
+        report["arm_structure"] = {"found": False, "reason": route.analytic_reason}
     else:
         report["arm_structure"] = {
             "found": True,
-            "joints": [robot.joint_names[i] for i in found.value],
+            "joints": [robot.joint_names[i] for i in route.arm_joints],
         }
-    fast = fast_path_reason(robot)
-    general = find_general_arm(robot)
+    report["kind"] = route.kind.value
+    report["auto_routes"] = (
+        None
+        if route.problem
+        else {"map": route.kernel().value, "best_arm_angle": route.kernel(search=True).value}
+    )
     n_active = len(robot.active_index)
+    analytic, general = route.arm_joints is not None, route.general_arm is not None
     routes = {
-        "fast": {"applies": fast is None, "reason": fast},
+        "fast": {"applies": not route.fast_reason, "reason": route.fast_reason or None},
         "generic": {
-            "applies": bool(found),
-            "reason": None if found else "no arm-angle IK: " + found.reason,
+            "applies": analytic,
+            "reason": None if analytic else "no arm-angle IK: " + route.analytic_reason,
         },
         "general": {
-            "applies": bool(general),
-            "reason": None if general else general.reason,
-            "ik": describe_ik(robot) if general else None,
+            "applies": general,
+            "reason": None if general else route.general_reason,
+            "ik": route.free_joint_ik() if general else None,
         },
         "projected_gradient": {
             "applies": n_active >= 4,
@@ -214,6 +219,15 @@ def _text(report: dict) -> str:
         )
     else:
         lines.append(f"arm-angle structure: none ({arm['reason']})")
+    lines.append(f"arm kind: {report['kind']}")
+    if report["auto_routes"]:
+        from ..batch.route import Kernel
+
+        grid, search = (Kernel(report["auto_routes"][k]) for k in ("map", "best_arm_angle"))
+        lines.append(
+            f"  maps take the {grid.description} route, best_arm_angle (and --refine) the "
+            f"{search.description} route"
+        )
     names = {
         "fast": "fast kernel",
         "generic": "generic arm-angle",
