@@ -163,18 +163,23 @@ def route_comparisons(source: str) -> list[int]:
     return lines
 
 
-@pytest.mark.xfail(strict=True, reason="the callers are moved onto the Route step by step")
+#: user-facing options parsed outside Route.kernel, per module: optimal_measure_grad's
+#: ``route=`` ("fast" refused on general arms, whose own IK is differentiated)
+OPTION_PARSING = {"design.py": 1}
+
+
 def test_no_module_but_the_route_module_dispatches_on_route_names():
     package = Path(racjax.__file__).parent
     assert route_comparisons('if route == "general":\n    pass\n') == [1]
     assert route_comparisons('if m in ("a", "fast"):\n    pass\n') == [1]
-    hits = [
-        f"{path.relative_to(package)}:{line}"
+    hits = {
+        rel: lines
         for path in sorted(package.rglob("*.py"))
-        if path.relative_to(package).as_posix() != "batch/route.py"
-        for line in route_comparisons(path.read_text())
-    ]
-    assert not hits, hits
+        if (rel := path.relative_to(package).as_posix()) != "batch/route.py"
+        if (lines := route_comparisons(path.read_text()))
+    }
+    too_many = {rel: n for rel, n in hits.items() if len(n) > OPTION_PARSING.get(rel, 0)}
+    assert not too_many, too_many
 
 
 def test_structure_checks_return_what_they_found_or_why_not(paper, arm7):

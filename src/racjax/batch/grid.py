@@ -91,12 +91,6 @@ def generic_chunk(robot: Robot, tips: jax.Array, arm_angles: jax.Array):
     return jax.vmap(per_angle, in_axes=(None, 0, None))(robot, tips, arm_angles)
 
 
-def resolve_method(robot: Robot, method: str = "auto") -> str:
-    """Transitional: the name of ``route_of(robot).kernel(method)`` (callers move onto the
-    Route)."""
-    return route_of(robot).kernel(method).value
-
-
 def _chunk_size(T: int, K: int, chunk: int | None) -> int:
     if chunk is None:
         chunk = max(1, GRID_CHUNK_EVALUATIONS // max(K, 1))
