@@ -2,8 +2,6 @@
 
 Side by side in one run, the same tips and starts (``random_starts``, seed 0, the map's), float64:
 
-* ``gradient-loop``: the route before the batched engine (vmapped per-start ``while_loop``
-  with an inner line search; ``resolve_redundancy(step="gradient-loop")``);
 * ``gradient``: the batched work-queue engine with Barzilai-Borwein gradient steps;
 * ``newton``: the batched engine with projected Newton steps (the default).
 
@@ -32,7 +30,7 @@ def main() -> int:
     parser.add_argument("--tips", type=int, default=64)
     parser.add_argument("--starts", type=int, default=8)
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--routes", default="gradient-loop,gradient,newton")
+    parser.add_argument("--routes", default="gradient,newton")
     args = parser.parse_args()
 
     import jax

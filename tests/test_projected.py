@@ -118,6 +118,9 @@ def test_errors(paper):
         resolve_redundancy(paper, [0.2, 0.4, -0.2], np.zeros(3))
     with pytest.raises(ValueError, match="tip"):
         resolve_redundancy(paper, np.zeros((2, 2)), np.zeros(5))
+    # the per-start loop that preceded the batched engine is gone: two step rules remain
+    with pytest.raises(ValueError, match=r"step must be one of \('newton', 'gradient'\)"):
+        resolve_redundancy(paper, [0.2, 0.4, -0.2], np.zeros(5), step="gradient-loop")
 
 
 def test_arm7_starts_that_reach_a_kink_rac_are_converged(arm7, oracle):

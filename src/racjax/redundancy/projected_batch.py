@@ -18,7 +18,7 @@ One trial per iteration, with a trust radius instead of an inner line search (un
 inner loop would run as long as the slowest lane's):
 
 1. At the current point x (on the tip): g = grad f, J the tip Jacobian of the active joints; a
-   joint at a bound that g pushes outward is fixed (active set, as in the projected module) and
+   joint at a bound that g pushes outward is fixed (active set, re-projected twice) and
    d = P g the projected gradient, P the orthogonal projector onto the null space of the free
    joints' Jacobian; |d| is the stationarity measure (converged: |d| <= gtol).
 2. Newton (``step="newton"``): H = Hess f - sum_k lambda_k Hess r_k, the Hessian of the
@@ -30,7 +30,7 @@ inner loop would run as long as the slowest lane's):
    regularisation |d| that keeps the steps bounded at degenerate maxima (arm7: the optimal
    set has dimension 2 inside the 4-D self-motion set) while they become pure Newton steps
    near convergence. Gradient (``step="gradient"``): p = alpha d with the Barzilai-Borwein
-   alpha of the previous step, as in the projected module.
+   alpha of the previous step (s.s / s.y, s the last step, y the change of -d).
 3. p is scaled to the trust radius (|p| <= delta), clipped to the box and returned onto the
    tip by ``return_iters`` Gauss-Newton steps (dq = J_f^+ (r_d - r(q))). The next iteration
    accepts the trial when its tip residual is <= ``residual_tol`` and it passes the Armijo
