@@ -67,9 +67,7 @@ def describe(args: argparse.Namespace) -> dict:
     """The report as a JSON-able dict (CliError on bad input)."""
     from importlib import resources
 
-    from ..ik.free_joint import describe as describe_ik
     from ..model.load import reduce_robot_file
-    from ..model.structure import find_arm_structure, find_general_arm
     from ..model.urdf import paper_config, reduce_urdf
     from .map import load_robot, parse_lock, parse_passive
 
@@ -124,31 +122,38 @@ def describe(args: argparse.Namespace) -> dict:
     }
     if robot is None:
         report["arm_structure"] = None
+        report["kind"] = None
+        report["auto_routes"] = None
         report["routes"] = None
         return report
-    from ..batch.fast_kernel import fast_path_reason
+    from ..batch.route import route_of
 
-    found = find_arm_structure(robot)
-    if isinstance(found, str):
-        report["arm_structure"] = {"found": False, "reason": found}
+    route = route_of(robot)  # the route every command takes, and why the others do not apply
+    if route.arm_joints is None:
+        report["arm_structure"] = {"found": False, "reason": route.analytic_reason}
     else:
         report["arm_structure"] = {
             "found": True,
-            "joints": [robot.joint_names[i] for i in found],
+            "joints": [robot.joint_names[i] for i in route.arm_joints],
         }
-    fast = fast_path_reason(robot)
-    general = find_general_arm(robot)
+    report["kind"] = route.kind.value
+    report["auto_routes"] = (
+        None
+        if route.problem
+        else {"map": route.kernel().value, "best_arm_angle": route.kernel(search=True).value}
+    )
     n_active = len(robot.active_index)
+    analytic, general = route.arm_joints is not None, route.general_arm is not None
     routes = {
-        "fast": {"applies": fast is None, "reason": fast},
+        "fast": {"applies": not route.fast_reason, "reason": route.fast_reason or None},
         "generic": {
-            "applies": not isinstance(found, str),
-            "reason": None if not isinstance(found, str) else "no arm-angle IK: " + found,
+            "applies": analytic,
+            "reason": None if analytic else "no arm-angle IK: " + route.analytic_reason,
         },
         "general": {
-            "applies": not isinstance(general, str),
-            "reason": general if isinstance(general, str) else None,
-            "ik": None if isinstance(general, str) else describe_ik(robot),
+            "applies": general,
+            "reason": None if general else route.general_reason,
+            "ik": route.free_joint_ik() if general else None,
         },
         "projected_gradient": {
             "applies": n_active >= 4,
@@ -176,12 +181,13 @@ def reach_report(robot) -> dict | None:
     inside the sampled shell, an upper bound); estimate: the map's run time
     (:func:`racjax.maps.job.run_time_estimate`).
     """
+    from ..batch.route import route_of
     from ..maps import spec
     from ..maps.job import run_time_estimate
 
     if spec.arm_angle_ik_problem(robot) is not None:
         return None
-    general = spec.is_general_arm(robot)
+    general = route_of(robot).kind.general
     s, r_in, r_out = spec.reach_shell(robot)
     grid = spec.default_grid(robot)
     inside = spec.count_geometrically_reachable(robot, grid)
@@ -302,6 +308,15 @@ def _text(report: dict) -> str:
         )
     else:
         lines.append(f"arm-angle structure: none ({arm['reason']})")
+    lines.append(f"arm kind: {report['kind']}")
+    if report["auto_routes"]:
+        from ..batch.route import Kernel
+
+        grid, search = (Kernel(report["auto_routes"][k]) for k in ("map", "best_arm_angle"))
+        lines.append(
+            f"  maps take the {grid.description} route, best_arm_angle (and --refine) the "
+            f"{search.description} route"
+        )
     names = {
         "fast": "fast kernel",
         "generic": "generic arm-angle",

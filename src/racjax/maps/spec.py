@@ -15,9 +15,9 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ..batch.route import route_of
 from ..ik.arm_angle import arm_lengths, shoulder_frame
 from ..model.robot import Robot
-from ..model.structure import find_arm_structure, find_general_arm
 
 #: default grid: points per axis over the shoulder-centred box of half-width l2 + l3
 DEFAULT_POINTS = 23
@@ -131,17 +131,6 @@ class GridSpec:
         } | {"num_angles": self.num_angles}
 
 
-def is_general_arm(robot: Robot) -> bool:
-    """True where the robot maps through the general route (:mod:`racjax.batch.general`): no
-    spherical shoulder (``robot.arm_joints`` not set) but four active joints and an elbow."""
-    from ..batch.grid import resolve_method
-
-    try:
-        return resolve_method(robot, "auto") == "general"
-    except ValueError:
-        return False
-
-
 def general_reach(robot: Robot) -> float:
     """Reach of a general four-joint arm, m: an upper bound of |tip - s| (s: the shoulder point,
     :func:`racjax.ik.general.shoulder_point`) over every configuration of the active joints.
@@ -149,7 +138,7 @@ def general_reach(robot: Robot) -> float:
     The sum of the link lengths from the first active joint to the tip (the joint origins and
     the tip offset), plus the largest finite travel of each prismatic joint after it; a
     prismatic joint without finite limits gets 1 m (its reach is unbounded)."""
-    active, _ = general_arm_joints_or_raise(robot)
+    active, _ = route_of(robot).general_joints()
     first = active[0]
     origins = np.asarray(robot.origin_xyz)[first + 1 :]
     reach = float(np.sum(np.linalg.norm(origins, axis=-1)))
@@ -162,18 +151,11 @@ def general_reach(robot: Robot) -> float:
     return reach
 
 
-def general_arm_joints_or_raise(robot: Robot) -> tuple[tuple[int, ...], int]:
-    found = find_general_arm(robot)
-    if isinstance(found, str):
-        raise ValueError(f"robot {robot.name!r} has no arm-angle IK: {found}")
-    return found
-
-
 def general_shoulder_point(robot: Robot) -> np.ndarray:
     """(3,) the general arm's shoulder point s, m, in NumPy (no compilation): the first active
     joint's frame origin with the joints before it at rest (the passive ones at equilibrium,
     the others at 0), as :func:`racjax.ik.general.shoulder_point`."""
-    active, _ = general_arm_joints_or_raise(robot)
+    active, _ = route_of(robot).general_joints()
     q = np.zeros(robot.num_joints)
     q[list(robot.passive_index)] = np.asarray(robot.equilibrium)
     xyz, rot = np.asarray(robot.origin_xyz, np.float64), np.asarray(robot.origin_rot, np.float64)
@@ -234,7 +216,7 @@ def general_tips(robot: Robot, q_active: np.ndarray) -> tuple[np.ndarray, np.nda
     (m/rad; 1 for a prismatic joint). The same kinematics as
     :func:`racjax.rbd.kinematics.forward_kinematics`, batched over S.
     """
-    active, _ = general_arm_joints_or_raise(robot)
+    active, _ = route_of(robot).general_joints()
     leaves = robot.numpy()
     q_active = np.asarray(q_active, np.float64).reshape(-1, 4)
     S = q_active.shape[0]
@@ -270,7 +252,7 @@ def _active_ranges(robot: Robot) -> tuple[np.ndarray, np.ndarray]:
     """(4,) lower and upper bounds of the sampled active joints: a full turn [-pi, pi] for a
     revolute joint (maps ignore joint limits unless --limits asks for them), the finite URDF
     limits of a prismatic joint (+-:data:`UNLIMITED_TRAVEL` m where unlimited)."""
-    active, _ = general_arm_joints_or_raise(robot)
+    active, _ = route_of(robot).general_joints()
     lower, upper = np.asarray(robot.lower), np.asarray(robot.upper)
     lo, hi = np.full(4, -np.pi), np.full(4, np.pi)
     for k, i in enumerate(active):
@@ -282,7 +264,7 @@ def _active_ranges(robot: Robot) -> tuple[np.ndarray, np.ndarray]:
 
 def _sliding(robot: Robot) -> np.ndarray:
     """(4,) True for the prismatic active joints."""
-    return np.array([robot.prismatic[i] for i in general_arm_joints_or_raise(robot)[0]])
+    return np.array([robot.prismatic[i] for i in route_of(robot).general_joints()[0]])
 
 
 _REACH_CACHE: dict = {}
@@ -377,7 +359,7 @@ def reach_shell(robot: Robot) -> tuple[np.ndarray, float, float]:
     """(shoulder point (3,) m, inner radius m, outer radius m) of the tips the arm can reach:
     the analytic arm's |l2 - l3| .. l2 + l3 about its shoulder, or the general arm's sampled
     r_in .. r_out about its shoulder point (:func:`sampled_reach`, margin included)."""
-    if is_general_arm(robot):
+    if route_of(robot).kind.general:
         reach = sampled_reach(robot)
         return reach.shoulder, reach.r_in, reach.r_out
     s = np.asarray(shoulder_frame(robot)[0], np.float64)
@@ -393,11 +375,11 @@ def default_grid(
     Analytic arms: the cube centred on the shoulder frame origin with half-width the reach
     l2 + l3; for the paper robot (shoulder (0.2, 0, 0) m, reach 0.55 m): x -0.35..0.75, y and
     z -0.55..0.55, 23 points (0.05 m spacing, containing the paper's r_d = (0.2, 0.4, -0.2)).
-    General four-joint arms (:func:`is_general_arm`): the bounding box of the tips the arm
-    reaches (:func:`sampled_reach`: sampled forward kinematics, margin included, rounded
-    outwards to 1 mm), so that its corners are not mostly out of reach.
+    General four-joint arms (their route, :func:`racjax.batch.route.route_of`): the bounding
+    box of the tips the arm reaches (:func:`sampled_reach`: sampled forward kinematics, margin
+    included, rounded outwards to 1 mm), so that its corners are not mostly out of reach.
     """
-    if is_general_arm(robot):
+    if route_of(robot).kind.general:
         box = sampled_reach(robot)
         x, y, z = (Axis(float(a), float(b), points) for a, b in zip(box.lower, box.upper))
         return GridSpec(x, y, z, num_angles=num_angles)
@@ -409,15 +391,9 @@ def default_grid(
 def arm_angle_ik_problem(robot: Robot) -> str | None:
     """Why the robot has no arm-angle IK (e.g. "robot 'x' has no arm-angle IK (the chain has 7
     active joints; ...)"), or None when it has one: a spherical shoulder and elbow
-    (``robot.arm_joints``) or a general four-joint arm (:func:`is_general_arm`)."""
-    if len(robot.arm_joints) == 4 or is_general_arm(robot):
-        return None
-    why = find_arm_structure(robot)
-    why = why if isinstance(why, str) else "arm_joints not set (load with arm='auto')"
-    general = find_general_arm(robot)
-    if isinstance(general, str):
-        why = f"{why}; no general four-joint arm either: {general}"
-    return f"robot {robot.name!r} has no arm-angle IK ({why})"
+    (``robot.arm_joints``) or a general four-joint arm
+    (:attr:`racjax.batch.route.Route.problem`)."""
+    return route_of(robot).problem
 
 
 def require_arm_angle_ik(robot: Robot) -> None:
