@@ -99,7 +99,7 @@ def reached(robot, ref, targets, cloud_q, cloud_t, starts=12, steps=50):
 def test_paper_report_fields_and_units(capsys):
     assert main(["robot", "paper", "--passive", "waist=3e4,2", "--json"]) == 0
     reach = json.loads(capsys.readouterr().out)["reach"]
-    assert reach["route"] == "analytic"
+    assert reach["general_arm"] is False
     np.testing.assert_allclose(reach["shoulder_m"], [0.2, 0.0, 0.0], atol=1e-12)
     assert reach["inner_radius_m"] == pytest.approx(0.05, abs=1e-12)
     assert reach["outer_radius_m"] == pytest.approx(0.55, abs=1e-12)
@@ -232,7 +232,7 @@ def test_general_report_fields_and_estimate(capsys, tmp_path):
     assert main(argv) == 0
     reach = json.loads(capsys.readouterr().out)["reach"]
     robot, ref = load("talos")
-    assert reach["route"] == "general"
+    assert reach["general_arm"] is True
     np.testing.assert_allclose(reach["shoulder_m"], pin_shoulder(robot, ref), atol=1e-12)
     g = spec.default_grid(robot)
     assert {a: reach["default_box"][a] for a in "xyz"} == {a: g.as_dict()[a] for a in "xyz"}

@@ -241,7 +241,7 @@ def curve_samples(st: Setup, tip: jax.Array) -> Samples:
     # ends first, then the humps by the height where the tangents around them meet
     rank = jnp.where(end, jnp.inf, jnp.where(hump, height, -jnp.inf)).reshape(-1)
     rank = jnp.where(wanted.reshape(-1), rank, -jnp.inf)
-    order = jnp.argsort(-rank)[:MAX_ENDS]
+    order = jax.lax.top_k(rank, MAX_ENDS)[1]  # descending, ties by index (a stable sort)
     label, j = order // S, order % S
     is_end = end.reshape(-1)[order]
     # a hump: the sub-interval holding the maximum; where a point inside already has the
@@ -529,7 +529,7 @@ def _tip_candidates(curves: Curves, f0, valid, num_peaks: int, num_troughs: int)
         fl, fr = f[rows, left], f[rows, right]
         is_max = valid & (f >= fl) & (f > fr)  # a plateau counts once, at its last point
         score = jnp.where(is_max, f, -jnp.inf).reshape(-1)
-        top = jnp.argsort(-score)[:count]
+        top = jax.lax.top_k(score, count)[1]
         lb, k = top // S2, top % S2
         b = curves.x[lb, k]
         # an island's bracket is its sample interval (the points there are not valid)

@@ -218,7 +218,7 @@ def reach_report(robot) -> dict | None:
         }
     box = grid.as_dict() | {"tips": grid.num_tips, "evaluations": grid.num_evaluations}
     return {
-        "route": "general" if general else "analytic",
+        "general_arm": general,
         "shoulder_m": [float(v) for v in s],
         "inner_radius_m": float(r_in),
         "outer_radius_m": float(r_out),
@@ -244,7 +244,7 @@ def _reach_text(reach: dict) -> list[str]:
         f"  likely reachable: {100 * ok['fraction']:.1f} % of its tips ({ok['reached']} of "
         f"{ok['tested']} {ok['method']}",
     ]
-    if reach["route"] == "general":
+    if reach["general_arm"]:
         lines[-1] += f"; {100 * ok['shell_fraction']:.1f} % lie inside the reach shell"
     lines[-1] += ")"
     lines.append(f"  estimated map time: {reach['estimate']['text']}")
