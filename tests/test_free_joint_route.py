@@ -224,3 +224,54 @@ def test_paper_arm_general_route_equals_the_analytic_one(paper):
     general = racjax.best_arm_angle(paper, tips, method="general")
     analytic = racjax.best_arm_angle(paper, tips)
     np.testing.assert_allclose(general.measure, analytic.measure, rtol=1e-9)
+
+
+# -- the staged route's pieces against their single-configuration references ---------------
+
+
+@needs_data
+def test_measure_blocks_equal_the_reference(monkeypatch):
+    """The structure-of-arrays kernel in blocks (several, the last one padded) equals the
+    vmapped single-configuration measure: the same valid mask, w and omega to 1e-12 of max."""
+    monkeypatch.setattr(route, "MEASURE_BLOCK", 64)
+    robot = load("talos")
+    rng = np.random.default_rng(3)
+    q = rng.uniform(-np.pi, np.pi, (150, 4))
+    ok = rng.random(150) > 0.2
+    w, omega, valid = route.measure_blocks(robot, q, ok)
+    ref = jax.jit(lambda a, b: route.measure_configurations(robot, a, b))(
+        jnp.asarray(q), jnp.asarray(ok)
+    )
+    assert np.array_equal(valid, np.asarray(ref.valid)) and not valid[~ok].any()
+    assert valid.sum() > 100
+    for got, want in ((w, ref.measure), (omega, ref.omega)):
+        want = np.asarray(want)
+        assert np.array_equal(np.isnan(got), np.isnan(want))
+        assert np.nanmax(np.abs(got - want)) <= 1e-12 * np.nanmax(np.abs(want))
+
+
+@needs_data
+@pytest.mark.slow
+@pytest.mark.parametrize("limited", [False, True])
+def test_chunk_curves_equal_the_single_tip_reference(monkeypatch, limited):
+    """The three-stage curves (samples, only the slots in use located, in several blocks;
+    assembled) equal :func:`tip_curves` of every tip."""
+    monkeypatch.setattr(route, "LOCATE_BLOCK", 4)
+    robot = load("talos")
+    tips, _ = random_tips(robot, 6, seed=5)
+    dec = fj.find_decomposition(robot).value
+    st = route.setup(robot, dec, limited)
+    ref = jax.jit(jax.vmap(lambda t: route.tip_curves(robot, dec, st, t)))(jnp.asarray(tips))
+    got = route.chunk_curves(robot, jnp.asarray(tips), dec=dec, limited=limited)
+    assert int(np.sum(np.asarray(got.odd_ok))) > 4  # more than one block of slots
+    for name, a, b in zip(route.Curves._fields, got, ref, strict=True):
+        a, b = np.asarray(a), np.asarray(b)
+        if a.dtype == bool or a.dtype.kind == "i":
+            assert np.array_equal(a, b), name
+        elif name in ("q", "psi"):
+            # samples to rounding; an arc end at a fold, where q ~ sqrt(x - x_fold), to the
+            # sqrt of the located angle's 1e-12 rad
+            d = np.abs(angle_difference(a - b))
+            assert np.max(d[:, :, ::2]) <= 1e-12 and np.max(d[:, :, 1::2]) <= 1e-5, name
+        else:
+            assert np.max(np.abs(a - b)) <= 1e-12, name
