@@ -271,6 +271,42 @@ def compare_free_joint(robot, tips, psi, args):
     for what in ("measure_on_grid", "best_arm_angle"):
         ratio = rates[f"free-joint {what}"] / rates[f"multi-start {what}"]
         print(f"{what}: free-joint / multi-start = {ratio:.3g}x")
+    from racjax.batch import soa
+
+    q = jnp.asarray(np.random.default_rng(1).uniform(-np.pi, np.pi, (4096, 4)))
+    keep = jnp.ones(4096, bool)
+    kernel = lambda: jax.block_until_ready(soa.measure_batch(robot, q, keep))
+    kernel()
+    print(
+        f"measure kernel (structure of arrays, 4096 lanes): "
+        f"{4096 / median_time(kernel, args.repeats):.3g} configurations/s ({load()})"
+    )
+    print(
+        f"peer: Pinocchio crba + joint Jacobians + tip frame Jacobian, one configuration per "
+        f"Python call: {pinocchio_loop(PinPeer(robot), 20_000, args.repeats):.3g} calls/s "
+        f"({load()})"
+    )
+
+
+def pinocchio_loop(peer, n, repeats):
+    """Calls/s of Pinocchio's C++ ``crba`` + ``computeJointJacobians`` + the tip frame's
+    Jacobian on the same reduced model, one random configuration per Python call."""
+    pin = peer.pin
+    rng = np.random.default_rng(2)
+    qs = []
+    for _ in range(n):
+        q = peer.rest.copy()
+        q[peer.active] = rng.uniform(-np.pi, np.pi, 4)
+        qs.append(peer._pq(q))
+
+    def loop():
+        for pq in qs:
+            pin.crba(peer.model, peer.data, pq)
+            pin.computeJointJacobians(peer.model, peer.data, pq)
+            pin.updateFramePlacements(peer.model, peer.data)
+            pin.getFrameJacobian(peer.model, peer.data, peer.fid, pin.LOCAL_WORLD_ALIGNED)
+
+    return n / median_time(loop, repeats)
 
 
 def main():

@@ -45,8 +45,8 @@ import numpy as np
 
 from ..model.robot import Robot
 from ..model.structure import Found, find_general_arm, missing
-from ..rbd.kinematics import axis_angle_matrix, forward_kinematics
-from . import general as gik
+from ..rbd.kinematics import forward_kinematics
+from .arm_angle import REFERENCE_DOWN, REFERENCE_FALLBACK
 
 #: two axes intersect when their distance is at most this, m (URDF numbers are given to ~1e-9)
 INTERSECT_TOL = 1e-9
@@ -188,19 +188,6 @@ def geometry(robot: Robot, dec: Decomposition) -> Geometry:
     )
 
 
-def _rotate(point: jax.Array, axis: jax.Array, angle: jax.Array, x: jax.Array) -> jax.Array:
-    """x (3,) rotated by angle (rad) about the line through point along the unit axis."""
-    return point + axis_angle_matrix(axis, angle) @ (x - point)
-
-
-def _rotation_angle(axis: jax.Array, x: jax.Array, y: jax.Array) -> jax.Array:
-    """The angle (rad) of the rotation about the unit axis (through the origin) taking the
-    component of x normal to the axis onto that of y (Paden-Kahan subproblem 1)."""
-    xp = x - (axis @ x) * axis
-    yp = y - (axis @ y) * axis
-    return jnp.arctan2(axis @ jnp.cross(xp, yp), xp @ yp)
-
-
 class Solutions(NamedTuple):
     """The closed-form IK at one (tip, q_free), per branch label (leading axis 4, label order).
 
@@ -308,22 +295,28 @@ def solve(geo: Geometry, tip: jax.Array, q_free: jax.Array) -> Solutions:
     return Solutions(q, margin >= 0, margin)
 
 
+def _elbow(geo: Geometry, dec: Decomposition, q_active: jax.Array) -> tuple:
+    x = _vec(geo.elbow)
+    for k in reversed(range(4)):
+        if dec.active[k] < dec.elbow:
+            c, s = jnp.cos(q_active[k]), jnp.sin(q_active[k])
+            x = _rotated(_vec(geo.points[k]), _vec(geo.axes[k]), c, s, x)
+    return x
+
+
 def elbow_point(geo: Geometry, dec: Decomposition, q_active: jax.Array) -> jax.Array:
     """(3,) the elbow point e of active joints q_active (4,) rad: the home elbow point moved
     by the active joints before the elbow joint (a joint does not move its own origin)."""
-    x = geo.elbow
-    for k in reversed(range(4)):
-        if dec.active[k] < dec.elbow:
-            x = _rotate(geo.points[k], geo.axes[k], q_active[k], x)
-    return x
+    return jnp.stack(_elbow(geo, dec, q_active))
 
 
 def tip_point(geo: Geometry, q_active: jax.Array) -> jax.Array:
     """(3,) the tip of active joints q_active (4,) rad by the product of exponentials."""
-    x = geo.tip
+    x = _vec(geo.tip)
     for k in reversed(range(4)):
-        x = _rotate(geo.points[k], geo.axes[k], q_active[k], x)
-    return x
+        c, s = jnp.cos(q_active[k]), jnp.sin(q_active[k])
+        x = _rotated(_vec(geo.points[k]), _vec(geo.axes[k]), c, s, x)
+    return jnp.stack(x)
 
 
 def arm_angle(
@@ -331,6 +324,20 @@ def arm_angle(
 ) -> jax.Array:
     """psi () rad, unwrapped, of a solution q_active (4,) for the desired tip (3,): the
     general IK's definition (:mod:`racjax.ik.general`, the elbow point about the line from the
-    shoulder point to the desired tip)."""
-    psi, _ = gik._arm_angle(robot, geo.shoulder, elbow_point(geo, dec, q_active), tip)
-    return psi
+    shoulder point to the desired tip; the reference direction and its fallback of
+    :func:`racjax.ik.arm_angle.circle_basis`), in component form."""
+    s = _vec(geo.shoulder)
+    d = _lin((1.0, _vec(tip)), (-1.0, s))
+    d2 = _dot(d, d)
+    n = _lin((1.0 / jnp.sqrt(jnp.where(d2 > 0, d2, 1.0)), d))
+    down, side = REFERENCE_DOWN, REFERENCE_FALLBACK
+    nd = _cross(n, down)
+    vertical = _dot(nd, nd) < 1e-12
+    g = tuple(jnp.where(vertical, side[i], down[i]) for i in range(3))
+    u = _lin((1.0, g), (-_dot(g, n), n))
+    u2 = _dot(u, u)
+    u = _lin((1.0 / jnp.sqrt(jnp.where(u2 > 0, u2, 1.0)), u))
+    v = _cross(n, u)
+    es = _lin((1.0, _elbow(geo, dec, q_active)), (-1.0, s))
+    x = _lin((1.0, es), (-_dot(es, n), n))
+    return jnp.arctan2(_dot(x, v), _dot(x, u))
