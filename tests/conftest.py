@@ -50,7 +50,6 @@ def pytest_xdist_auto_num_workers(config):
 
 
 def pytest_configure(config):
-    config.addinivalue_line("markers", "slow: oracle-heavy sweeps (run with -m slow)")
     # The quick tier (the default mark expression, 'not slow') spends most of its time
     # compiling; without LLVM's optimisation passes it needs about a quarter less CPU (measured:
     # 304 s instead of 391 s of user time on this project's 2-core machine). Results then
@@ -275,100 +274,3 @@ def cli_hooks(monkeypatch, hooks) -> None:
     monkeypatch.setattr(
         racjax.cli.map, "map_workspace", functools.partial(map_workspace, hooks=hooks)
     )
-
-
-#: The slow tier (``pytest -m slow``; CI runs it after the quick tier): oracle-heavy and
-#: compile-heavy tests, each of which costs seconds of XLA compilation on a 2-core machine. Listed
-#: here by node id (file::test, parametrisations included) so the tiers are one readable table.
-SLOW_TESTS = {
-    "test_design.py": (
-        "test_bad_input",
-        "test_per_tip_and_mean_agree",
-        "test_envelope_gradient_with_two_passive_joints",
-        "test_envelope_gradient_against_reoptimised_finite_differences",
-        "test_optimum_against_dense_sweep",
-        "test_optimum_arm_angles_in_zero_two_pi",
-    ),
-    "test_projected.py": (
-        "test_agrees_with_arm_angle_resolver",
-        "test_arm7_redundancy_four",
-        "test_human_limits_respected",
-        "test_arm7_optimum_is_a_rac_by_the_literal_oracle",
-        "test_arm7_starts_that_reach_a_kink_rac_are_converged",
-    ),
-    "test_resolver.py": (
-        "test_configuration_and_gradient_at_best",
-        "test_map_refine_with_an_objective",
-        "test_two_passive_joints_against_a_dense_generic_sweep",
-        "test_float32_converges_at_its_own_resolution",
-        "test_best_matches_dense_golden_reference",
-        "test_batching_of_the_refinement_does_not_change_results",
-        "test_map_refine_writes_refined_fields",
-        "test_generic_measure_route_agrees",
-        "test_human_limits_best_feasible",
-        "test_derivatives_match_jax_grad_hessian_and_fd",
-        "test_second_peak_and_worst_match_reference",
-        "test_reported_arm_angles_are_in_zero_two_pi",
-    ),
-    "test_map_projected.py": ("*",),
-    "test_reproduce.py": ("*",),  # test_fig3.py keeps the paper's Fig. 3 in the quick tier
-    "test_lookup.py": (
-        "test_jit_vmap_and_loop_agree",
-        "test_hdf5_round_trip_at_nodes",
-        "test_off_grid_accuracy_within_reported_error",
-        "test_hdf5_second_peaks_are_read_when_the_map_has_them",
-    ),
-    "test_map_fused.py": ("test_fused_route_equals_reference_route",),
-    "test_grid.py": ("test_two_passive_joints_match_reference",),
-    "test_simulation.py": (
-        "test_energy_of_the_free_undamped_arm_is_conserved",
-        "test_linearisation_matches_autodiff_of_the_vector_field",
-        "test_nonlinear_release_agrees_with_linearisation_to_second_order",
-    ),
-    "test_measure.py": (
-        "test_grad_wrt_robot_leaves[arm7-link_com]",
-        "test_rac_measure_nonpositive_on_robots",
-        "test_grad_wrt_q[arm7]",
-        "test_grad_wrt_robot_leaves[arm7-link_mass]",
-        "test_grad_wrt_robot_leaves[arm7-origin_xyz]",
-        "test_grad_wrt_robot_leaves[arm7-link_inertia]",
-        "test_grad_wrt_robot_leaves[arm7-stiffness]",
-    ),
-    "test_mapping.py": ("test_kill9_between_tiles_then_resume_via_cli",),
-    "test_crash.py": ("test_a_second_job_on_the_same_output_is_refused",),
-    "test_distributed_faults.py": ("*",),  # kills of Dask workers and clients
-    "test_lapack_free.py": (
-        "test_reduced_equals_former_lapack_route[paper]",
-        "test_reduced_equals_former_lapack_route[arm7]",
-        "test_vmap_grad_check_script_short",
-        "test_vmap_grad_has_no_lapack_call[arm7]",
-    ),
-    "test_prismatic.py": (
-        "test_gravity_and_gradient_by_finite_differences",
-        "test_against_pinocchio_and_literal_modes",
-    ),
-    "test_modal.py": (
-        "test_not_singular[arm7_undamped]",
-        "test_near_singular_healthy_not_flagged",
-    ),
-    "test_distributed.py": (
-        "test_ctrl_c_with_workers_closes_the_local_cluster",
-        "test_a_map_on_two_workers_is_bitwise_the_one_process_map",  # a LocalCluster
-    ),
-    # Pinocchio on a mobile manipulator (the sweep over every robot is slow too)
-    "test_robots.py": ("test_quick_agreement_with_pinocchio",),
-    "test_general_arm.py": (
-        "test_branches_solve_the_equations_by_pinocchio",
-        # 30 s of compilation: three gradients through the IK
-        "test_design_gradient_through_the_implicit_ik_against_re_solved_differences",
-        # nested forward mode through the general measure: minutes of compilation
-        "test_resolver_stencil_derivatives_equal_nested_jvp_of_the_measure",
-    ),
-}
-
-
-def pytest_collection_modifyitems(config, items):
-    for item in items:
-        names = SLOW_TESTS.get(Path(str(item.fspath)).name, ())
-        if "*" in names or item.name in names or item.originalname in names:
-            item.add_marker(pytest.mark.slow)

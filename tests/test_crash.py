@@ -256,6 +256,7 @@ def _tree_digest(path: Path) -> dict:
     }
 
 
+@pytest.mark.slow
 def test_a_second_job_on_the_same_output_is_refused(paper, clean, tmp_path, capsys):
     expected, _ = clean
     out = tmp_path / "m.h5"

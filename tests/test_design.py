@@ -35,6 +35,7 @@ def optimum(paper):
     return optimal_measure(paper, TIPS, method="sweep")
 
 
+@pytest.mark.slow
 def test_optimum_against_dense_sweep(paper, optimum):
     assert np.all(optimum.valid)
     # every tip here has a well-separated best peak (envelope theorem applies)
@@ -60,6 +61,7 @@ def test_optimum_against_dense_sweep(paper, optimum):
     assert np.all(np.abs(slope) < 1e-7)
 
 
+@pytest.mark.slow
 def test_optimum_arm_angles_in_zero_two_pi(paper, optimum):
     """Both routes report psi* (and the second peak) in [0, 2 pi), on the same circle point
     with the same measure."""
@@ -81,6 +83,7 @@ def test_optimum_arm_angles_in_zero_two_pi(paper, optimum):
     )
 
 
+@pytest.mark.slow
 def test_envelope_gradient_against_reoptimised_finite_differences(paper, optimum):
     out = optimal_measure_grad(paper, TIPS, optimum.arm_angle)
     np.testing.assert_allclose(float(out.measure), optimum.measure.mean(), rtol=1e-14)
@@ -100,6 +103,7 @@ def test_envelope_gradient_against_reoptimised_finite_differences(paper, optimum
             np.testing.assert_allclose(analytic, fd, rtol=1e-5, err_msg=f"{leaf}{index}")
 
 
+@pytest.mark.slow
 def test_envelope_gradient_with_two_passive_joints(base2):
     """m = 2 (the paper's arm on a waist + tilt base): the gradient of the lowest mode's
     optimal measure against re-optimised central differences. Unlike m = 1, w_1 depends on
@@ -124,6 +128,7 @@ def test_envelope_gradient_with_two_passive_joints(base2):
         np.testing.assert_allclose(analytic, fd, rtol=1e-4, err_msg=f"{leaf}{index}")
 
 
+@pytest.mark.slow
 def test_per_tip_and_mean_agree(paper, optimum):
     mean = optimal_measure_grad(paper, TIPS, optimum.arm_angle)
     per = optimal_measure_grad(paper, TIPS, optimum.arm_angle, reduce="none")
@@ -161,6 +166,7 @@ def test_per_tip_and_mean_agree(paper, optimum):
     assert inside.grad.joint_names == paper.joint_names  # a Robot-shaped pytree
 
 
+@pytest.mark.slow
 def test_bad_input(paper):
     with pytest.raises(ValueError, match="reduce"):
         optimal_measure_grad(paper, TIPS, np.zeros(3), reduce="sum")

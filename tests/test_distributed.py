@@ -76,6 +76,7 @@ def reference(paper, tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_a_map_on_two_workers_is_bitwise_the_one_process_map(paper, client, reference, tmp_path):
     out = tmp_path / "dask.h5"
     report = map_workspace(
@@ -185,6 +186,7 @@ def test_an_interrupted_dask_job_resumes_bitwise_in_one_process(paper, client, r
     assert_same_map(reference, again)
 
 
+@pytest.mark.slow
 def test_ctrl_c_with_workers_closes_the_local_cluster(paper, tmp_path):
     """``workers=N`` owns its cluster: an interrupt stops its worker processes."""
     out = tmp_path / "m.h5"

@@ -107,6 +107,7 @@ def test_definition_reduces_to_the_analytic_one_on_the_paper_robot(paper):
     np.testing.assert_allclose(np.asarray(sol), qa, atol=1e-9)
 
 
+@pytest.mark.slow
 @needs_data
 def test_branches_solve_the_equations_by_pinocchio():
     """Every branch find_branches returns meets tip and psi by Pinocchio's kinematics; the two
@@ -149,6 +150,7 @@ def test_closed_form_jacobian_equals_forward_mode():
     np.testing.assert_allclose(np.asarray(J), np.asarray(ad(qa, psi)), rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.slow
 @needs_data
 def test_resolver_stencil_derivatives_equal_nested_jvp_of_the_measure():
     """best_arm_angle's general route takes the first three psi-derivatives of the best-branch
@@ -180,6 +182,7 @@ def test_resolver_stencil_derivatives_equal_nested_jvp_of_the_measure():
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-12 * scale)
 
 
+@pytest.mark.slow
 @needs_data
 def test_design_gradient_through_the_implicit_ik_against_re_solved_differences():
     """design.general_arm_objective differentiates the numerical IK's solution by the

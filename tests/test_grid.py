@@ -141,6 +141,7 @@ def test_modified_robot_matches_reference(modified):
     assert_matches(grid(modified, tips, ANGLES), oracle(modified, tips, ANGLES), 1)
 
 
+@pytest.mark.slow
 def test_two_passive_joints_match_reference(base2):
     assert resolve_method(base2) == "fast"
     tips = sample_tips(base2, 40, seed=2)

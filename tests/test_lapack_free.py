@@ -174,7 +174,8 @@ modes_b = jax.jit(
 measure_b = jax.jit(jax.vmap(racjax.rac_measure, in_axes=(None, 0)))
 
 
-@pytest.mark.parametrize("name", ["paper", "arm7", pytest.param("base3", marks=pytest.mark.slow)])
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["paper", "arm7", "base3"])
 def test_reduced_equals_former_lapack_route(name, paper, arm7, base3):
     robot = {"paper": paper, "arm7": arm7, "base3": base3}[name]
     qs = _configs(robot, 16, 7)
@@ -252,7 +253,14 @@ def _assert_no_linalg(fun, *args):
     assert not [w for w in LINALG_WORDS if w in hlo]
 
 
-@pytest.mark.parametrize("name", ["paper", "arm7", pytest.param("base3", marks=pytest.mark.slow)])
+@pytest.mark.parametrize(
+    "name",
+    [
+        "paper",
+        pytest.param("arm7", marks=pytest.mark.slow),
+        pytest.param("base3", marks=pytest.mark.slow),
+    ],
+)
 def test_vmap_grad_has_no_lapack_call(name, paper, arm7, base3):
     robot = {"paper": paper, "arm7": arm7, "base3": base3}[name]
     qs = jnp.zeros((4, robot.num_joints), robot.dtype)
@@ -285,6 +293,7 @@ def test_generic_grid_chunk_has_no_lapack_call(paper):
 
 
 # -- vmap(grad) completes in a fresh process ----------------------------------------------------
+@pytest.mark.slow
 def test_vmap_grad_check_script_short():
     """scripts/vmap_grad_check.py, one run over 2000 configurations, with a timeout (the
     former LAPACK route hung here in most runs; the full check is 20 runs x 1e5)."""

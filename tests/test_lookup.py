@@ -39,6 +39,7 @@ def mapped(tmp_path_factory, paper):
     return path, LookupTable.from_hdf5(path)
 
 
+@pytest.mark.slow
 def test_hdf5_round_trip_at_nodes(mapped, paper):
     path, table = mapped
     with h5py.File(path, "r") as f:
@@ -90,6 +91,7 @@ def refined_table(paper):
     )
 
 
+@pytest.mark.slow
 def test_off_grid_accuracy_within_reported_error(refined_table, paper):
     # README, "Lookup tables and design gradients", 4 cm row (over points not flagged as peak
     # switches): median / p95 |dpsi| 1.8e-3 / 1.0e-2 rad, p95 |dw| 3.0e-3 m/N, p95 loss
@@ -282,6 +284,7 @@ def test_outside_clamp_and_unreachable(paper):
     assert int(far(np.array([0.3, 0.7, 0.0])).flags) == FLAG_UNREACHABLE
 
 
+@pytest.mark.slow
 def test_jit_vmap_and_loop_agree(refined_table):
     rng = np.random.default_rng(11)
     tips = jnp.asarray(rng.uniform(BOX[:, 0] - 0.01, BOX[:, 1] + 0.01, (12, 3)))
@@ -295,6 +298,7 @@ def test_jit_vmap_and_loop_agree(refined_table):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+@pytest.mark.slow
 def test_hdf5_second_peaks_are_read_when_the_map_has_them(mapped, tmp_path, paper):
     """A ``racjax map --refine`` file has ``second_arm_angle`` in [0, 2 pi) and
     ``second_measure``: read as stored; a map without them gives NaN."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import h5py
 import numpy as np
+import pytest
 
 from racjax.batch import grid
 from racjax.batch.chunks import pad_rows
@@ -21,6 +22,7 @@ def _map(path, robot, hooks=None) -> dict:
         return {k: f[k][...] for k in NAMES}
 
 
+@pytest.mark.slow
 def test_fused_route_equals_reference_route(tmp_path, paper):
     fused = _map(tmp_path / "fused.h5", paper)
     calls = []

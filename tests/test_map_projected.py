@@ -17,6 +17,9 @@ import racjax
 from racjax.cli.main import main
 from racjax.rac.objectives import Objective
 
+#: the whole module is in the slow tier: CLI map jobs checked by the Pinocchio/SciPy oracle
+pytestmark = pytest.mark.slow
+
 xr = pytest.importorskip("xarray")
 
 GRID = ["--x", "0.2:0.4:2", "--y", "-0.2", "--z", "1.2:6.5:2"]

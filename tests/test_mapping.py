@@ -249,6 +249,7 @@ def _tile_file(partial: str, k: int) -> str:
     return os.path.join(partial, "tiles", f"{k:08d}.tile")
 
 
+@pytest.mark.slow
 def test_kill9_between_tiles_then_resume_via_cli(tmp_path, tiny_data):
     """A process killed (os._exit, as kill -9) after two tiles; the CLI resumes the job."""
     out = tmp_path / "k.h5"

@@ -145,6 +145,7 @@ def test_cancellation_free_near_rac():
                 assert abs(naive - ref) > 8 * eps * cond * abs(ref)
 
 
+@pytest.mark.slow
 def test_rac_measure_nonpositive_on_robots(paper, arm7, paper_qs, arm7_qs):
     for robot, qs in ((paper, paper_qs), (arm7, arm7_qs)):
         w = np.asarray(w_batch(robot, qs))
@@ -164,7 +165,7 @@ def _fd(f, x, h):
     return np.stack(out, axis=-1)  # (..., x.size)
 
 
-@pytest.mark.parametrize("name", ["paper", "arm7"])
+@pytest.mark.parametrize("name", ["paper", pytest.param("arm7", marks=pytest.mark.slow)])
 def test_grad_wrt_q(name, paper, arm7, paper_qs, arm7_qs):
     robot, qs = (paper, paper_qs[:3]) if name == "paper" else (arm7, arm7_qs[:2])
     for q in qs:
@@ -184,7 +185,7 @@ def test_grad_near_rac_on_cancellation_branch(paper, paper_qs):
 
 
 @pytest.mark.parametrize("leaf", ["link_mass", "link_com", "stiffness", "origin_xyz"])
-@pytest.mark.parametrize("name", ["paper", "arm7"])
+@pytest.mark.parametrize("name", ["paper", pytest.param("arm7", marks=pytest.mark.slow)])
 def test_grad_wrt_robot_leaves(name, leaf, paper, arm7, paper_qs, arm7_qs):
     robot, q = (paper, paper_qs[1]) if name == "paper" else (arm7, arm7_qs[0])
     q = jnp.asarray(q)

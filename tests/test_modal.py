@@ -73,6 +73,12 @@ def case(request, paper, arm7):
     return request.param, robot, qs, reduced(robot, qs), state_space(robot, qs)
 
 
+# the undamped arm7 case alone is in the slow tier (indirect: the same module-scoped fixture)
+@pytest.mark.parametrize(
+    "case",
+    [c if c != "arm7_undamped" else pytest.param(c, marks=pytest.mark.slow) for c in CASES],
+    indirect=True,
+)
 def test_not_singular(case):
     _, _, _, red, ss = case
     assert not np.any(red.singular) and not np.any(ss.singular)
@@ -266,6 +272,7 @@ def _fast_route(robot, qs):
     return np.asarray(w[:, 0]), np.asarray(ok[:, 0])
 
 
+@pytest.mark.slow
 def test_near_singular_healthy_not_flagged(paper, oracle):
     """1e-3 rad from the gimbal lock, the straight elbow, or both: not flagged by either route,
     and the reduced route equals the state-space route, the fast kernel (which has no gimbal

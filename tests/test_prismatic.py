@@ -75,6 +75,7 @@ def test_structure(lift):
     np.testing.assert_allclose(lift.axis[0], [0, 0, 1])
 
 
+@pytest.mark.slow
 def test_against_pinocchio_and_literal_modes(lift, lift_urdf, oracle):
     ref = PinChain(lift_urdf, list(lift.joint_names), "tip", LOCKED)
     rng = np.random.default_rng(5)
@@ -97,6 +98,7 @@ def test_against_pinocchio_and_literal_modes(lift, lift_urdf, oracle):
     np.testing.assert_allclose(float(jnp.sum(lift.link_mass)), ref.total_mass, rtol=1e-14)
 
 
+@pytest.mark.slow
 def test_gravity_and_gradient_by_finite_differences(lift):
     q = jnp.asarray(np.random.default_rng(2).uniform(-1, 1, lift.num_joints))
     # g(q) = dV/dq: for the lift, the total weight moved (N), sign included

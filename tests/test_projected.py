@@ -41,6 +41,7 @@ def paper_tips():
     return np.linspace([0.2, 0.1, -0.1], [0.2, 0.3, -0.4], 10)
 
 
+@pytest.mark.slow
 def test_agrees_with_arm_angle_resolver(paper, paper_tips):
     res = resolve_redundancy(paper, paper_tips, arm_angle_starts(paper, paper_tips, 8))
     _check_common(paper, res, paper_tips)
@@ -59,6 +60,7 @@ def test_agrees_with_arm_angle_resolver(paper, paper_tips):
     )
 
 
+@pytest.mark.slow
 def test_human_limits_respected(paper, paper_tips):
     lim = human_like_limits(paper)
     starts = arm_angle_starts(paper, paper_tips, 8)
@@ -83,6 +85,7 @@ def arm7_case(arm7):
     return tips, starts
 
 
+@pytest.mark.slow
 def test_arm7_redundancy_four(arm7, arm7_case):
     tips, starts = arm7_case
     assert arm7.num_passive == 2 and len(arm7.active_index) - 3 == 4
@@ -98,6 +101,7 @@ def test_arm7_redundancy_four(arm7, arm7_case):
     assert np.all(res.all_measure[:, 0] >= w_start - 1e-15)
 
 
+@pytest.mark.slow
 def test_arm7_optimum_is_a_rac_by_the_literal_oracle(arm7, arm7_case, oracle):
     """With redundancy 4 the lowest mode's measure reaches its bound 0 (a RAC: the residue
     R_1 = -c b^T with c anti-parallel to b takes two conditions). Checked independently: the
@@ -120,6 +124,7 @@ def test_errors(paper):
         resolve_redundancy(paper, np.zeros((2, 2)), np.zeros(5))
 
 
+@pytest.mark.slow
 def test_arm7_starts_that_reach_a_kink_rac_are_converged(arm7, oracle):
     """Some arm7 starts ascend to a RAC where a residue factor vanishes (w_1 ~ -|c|: a kink,
     the projected gradient stays ~1e-2). The engine calls them converged once w_1 is 0 to

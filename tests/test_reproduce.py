@@ -23,6 +23,9 @@ from racjax.cli.main import main
 from racjax.paper import reproduce as rp
 from racjax.redundancy.search import local_maxima
 
+#: the whole module is in the slow tier (tests/test_fig3.py keeps the paper's Fig. 3 quick)
+pytestmark = pytest.mark.slow
+
 FIGURES = (
     "fig3_measure",
     "fig4_frequency",

@@ -112,8 +112,7 @@ def accuracy_case(paper, ref_fns):
 @pytest.fixture(scope="module")
 def paper_case(paper):
     """The quick tier's batch: the paper's tip, its segment and two unreachable tips, without
-    the reference sweep of :func:`accuracy_case` (whose tests are all in the slow tier,
-    tests/conftest.py)."""
+    the reference sweep of :func:`accuracy_case` (whose tests are all marked slow)."""
     tips = np.concatenate([[PAPER_TIP], SEGMENT, UNREACHABLE])
     res = racjax.best_arm_angle(paper, tips)
     n = len(tips) - len(UNREACHABLE)
@@ -121,6 +120,7 @@ def paper_case(paper):
     return tips[:n], split(slice(0, n)), split(slice(n, None))
 
 
+@pytest.mark.slow
 def test_reported_arm_angles_are_in_zero_two_pi(paper_case, paper, segment):
     """Every arm-angle field in [0, 2 pi) (the one convention), NaN only where documented:
     second_* where there is no second peak, all fields of an invalid (unreachable) tip."""
@@ -136,6 +136,7 @@ def test_reported_arm_angles_are_in_zero_two_pi(paper_case, paper, segment):
     assert np.all(np.isnan(unreachable.arm_angle)) and not unreachable.valid.any()
 
 
+@pytest.mark.slow
 def test_best_matches_dense_golden_reference(accuracy_case):
     tips, res, refs, _ = accuracy_case
     assert len(tips) >= 100
@@ -155,6 +156,7 @@ def test_best_matches_dense_golden_reference(accuracy_case):
     assert n_checked >= 100
 
 
+@pytest.mark.slow
 def test_batching_of_the_refinement_does_not_change_results(paper, accuracy_case, monkeypatch):
     """One refinement slot and one main-pass step send most candidates through the flattened
     second pass: the same iteration, so the same results (to rounding)."""
@@ -185,6 +187,7 @@ def prominence(vals, p1, p2):
     return min(vals[i1], vals[i2]) - max(arc1, arc2)
 
 
+@pytest.mark.slow
 def test_second_peak_and_worst_match_reference(accuracy_case, ref_fns):
     tips, res, refs, _ = accuracy_case
     psi = -np.pi + 2 * np.pi / DENSE * np.arange(DENSE)
@@ -212,6 +215,7 @@ def test_second_peak_and_worst_match_reference(accuracy_case, ref_fns):
     assert n_second >= 30  # most tips have the paper's two robustness peaks
 
 
+@pytest.mark.slow
 def test_configuration_and_gradient_at_best(paper, accuracy_case, ref_fns):
     tips, res, _, _ = accuracy_case
     fk = jax.jit(jax.vmap(lambda q: racjax.tip_position(paper, q)))
@@ -232,6 +236,7 @@ def test_configuration_and_gradient_at_best(paper, accuracy_case, ref_fns):
     assert np.min(np.abs(res.measure)) < 1e-5  # the sample does contain near-RAC peaks
 
 
+@pytest.mark.slow
 def test_derivatives_match_jax_grad_hessian_and_fd(paper, ref_fns):
     """Nested jvp == jax.grad / jax.hessian; and finite differences of the generic route."""
     _, single, slope = ref_fns
@@ -288,6 +293,7 @@ def segment():
     return SEGMENT
 
 
+@pytest.mark.slow
 def test_human_limits_best_feasible(paper, segment, ref_fns):
     dense = ref_fns[0]
     lim = human_like_limits(paper)
@@ -320,6 +326,7 @@ def test_human_limits_best_feasible(paper, segment, ref_fns):
         assert res.best_feasible_measure[i] < res.measure[i]
 
 
+@pytest.mark.slow
 def test_generic_measure_route_agrees(paper, segment):
     psi = jnp.asarray(np.array([[-2.5, 0.1, 2.0]] * 4))
     fast = resolver.measure_function(paper, jnp.asarray(segment[:4]), "fast")(psi)
@@ -330,6 +337,7 @@ def test_generic_measure_route_agrees(paper, segment):
     np.testing.assert_allclose(np.asarray(gen[1]), np.asarray(fast[1]), rtol=1e-10)
 
 
+@pytest.mark.slow
 def test_map_refine_writes_refined_fields(paper, tmp_path):
     import h5py
 
@@ -385,6 +393,7 @@ def test_map_refine_writes_refined_fields(paper, tmp_path):
     )
 
 
+@pytest.mark.slow
 def test_map_refine_with_an_objective(base2, tmp_path, capsys):
     """``racjax map --refine --objective min`` on an m = 2 robot: the map holds
     best_arm_angle's values for that objective, says so, and is another job than the
@@ -423,6 +432,7 @@ def test_map_refine_with_an_objective(base2, tmp_path, capsys):
     assert "--objective min needs --refine" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["lexicographic", "weighted", "min"])
 def test_two_passive_joints_against_a_dense_generic_sweep(base2, kind):
     """m = 2 (the paper's arm on a waist + tilt base; fused kernel with the closed-form 2 x 2
@@ -464,6 +474,7 @@ def test_two_passive_joints_against_a_dense_generic_sweep(base2, kind):
         )
 
 
+@pytest.mark.slow
 def test_float32_converges_at_its_own_resolution(paper, accuracy_case):
     """float32: the step tolerance follows the precision (sqrt(eps)), so the refinement ends
     in a few steps instead of running to max_iter on rounding noise; results close to float64."""

@@ -184,6 +184,7 @@ def quick(request, oracle):
     return compare(request.param, 3, seed=7, oracle=oracle)
 
 
+@pytest.mark.slow
 @needs_data
 def test_quick_agreement_with_pinocchio(quick):
     robot, ref, errs = quick

@@ -62,6 +62,7 @@ def test_rest_state_is_an_equilibrium(paper, q_best):
     np.testing.assert_allclose(xdot, 0.0, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_linearisation_matches_autodiff_of_the_vector_field(paper, q_best, q_worst):
     Kp, Kv, tip = sim.gain_matrix(KP), sim.gain_matrix(KV), jnp.asarray(TIP)
     jac = jax.jit(jax.jacfwd(lambda z: sim.closed_loop_rhs(paper, z, tip, Kp, Kv)))
@@ -152,6 +153,7 @@ def _linear_response(paper, q, dq, ts):
     return np.stack([scipy.linalg.expm(A * t) @ x0 for t in ts])
 
 
+@pytest.mark.slow
 def test_nonlinear_release_agrees_with_linearisation_to_second_order(paper, q_best):
     """|x_nonlinear - x_linear| = O(a^2): doubling the release amplitude quadruples it."""
     deviations = []
@@ -172,6 +174,7 @@ _energy = jax.jit(jax.vmap(sim.total_energy, in_axes=(None, 0, 0)))
 _kinetic = jax.jit(jax.vmap(racjax.kinetic_energy, in_axes=(None, 0, 0)))
 
 
+@pytest.mark.slow
 def test_energy_of_the_free_undamped_arm_is_conserved(paper, q_best):
     robot = paper.replace(damping=jnp.zeros(1))
     q0 = q_best + np.array([0.02, 0.1, -0.1, 0.2, 0.1])
