@@ -6,7 +6,7 @@ For each route ("generic": arm-angle IK + modal analysis, the default; "fast": t
 kernel) prints the first call (tracing + XLA compilation + run) and the median of later calls
 for the same tips (paper robot, float64, the default 16-tip chunks), and the largest
 difference between the two gradients outside the entries the fused kernel does not model
-(tests/test_design.py checks them at rtol 1e-8).
+(tests/test_design_gradients.py checks them at rtol 1e-8).
 """
 
 from __future__ import annotations

@@ -16,7 +16,7 @@ compiles) of:
   the second pass, selection + IK).
 
 The accuracy of the refined result against a dense sweep refined by golden section is checked
-by tests/test_resolver.py, not here.
+by tests/test_arm_angle_resolver.py, not here.
 """
 
 from __future__ import annotations

@@ -45,7 +45,7 @@ def paper_tips():
 def test_agrees_with_arm_angle_resolver(paper, paper_tips):
     res = resolve_redundancy(paper, paper_tips, arm_angle_starts(paper, paper_tips, 8))
     _check_common(paper, res, paper_tips)
-    # 128 rows: the batch size of tests/test_resolver.py, so the session compiles it once.
+    # 128 rows: the batch size of tests/test_arm_angle_resolver.py, so the session compiles it once.
     padded = np.concatenate([paper_tips, np.repeat(paper_tips[-1:], 128 - len(paper_tips), 0)])
     ref = racjax.best_arm_angle(paper, padded)
     ref = type(ref)(*(x[: len(paper_tips)] for x in ref))
