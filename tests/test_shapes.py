@@ -26,7 +26,19 @@ KERNELS = [
     racjax.arm_angle_ik,
     racjax.arm_angle_of,
     racjax.other_branch,
+    racjax.elbow_position,
+    racjax.shoulder_frame,
+    racjax.state_space_matrices,
+    racjax.transfer_matrix,
 ]
+#: kernels that need the arm-angle IK (robot.arm_joints)
+ARM_KERNELS = (
+    racjax.arm_angle_ik,
+    racjax.arm_angle_of,
+    racjax.other_branch,
+    racjax.elbow_position,
+    racjax.shoulder_frame,
+)
 
 
 def _shape(annotation, sizes: dict) -> tuple[int, ...] | None:
@@ -38,9 +50,10 @@ def _shape(annotation, sizes: dict) -> tuple[int, ...] | None:
     for token in dims.split():
         if token.isdigit():
             out.append(int(token))
-        else:  # a dimension name, possibly "N+1"
-            name, _, plus = token.partition("+")
-            out.append(sizes[name] + (int(plus) if plus else 0))
+        else:  # a dimension name or an expression of names: "N+1", "2*N"
+            value = eval(token, {"__builtins__": {}}, dict(sizes))
+            assert isinstance(value, int), token
+            out.append(value)
     return tuple(out)
 
 
@@ -52,9 +65,7 @@ def _hints(fn) -> dict:
 @pytest.mark.parametrize("fn", KERNELS, ids=lambda f: f.__name__)
 def test_annotated_shapes_hold(fn, robot_name, request):
     robot = request.getfixturevalue(robot_name)
-    if fn in (racjax.arm_angle_ik, racjax.arm_angle_of, racjax.other_branch) and not len(
-        robot.arm_joints
-    ):
+    if fn in ARM_KERNELS and not len(robot.arm_joints):
         pytest.skip("no arm-angle IK on this robot")
     sizes = {"N": robot.num_joints, "m": robot.num_passive}
     hints = _hints(fn)
@@ -85,3 +96,5 @@ def test_the_check_reads_the_annotation():
     assert _shape(hints["return"], sizes) == (3, 5)
     assert _shape(_hints(racjax.joint_positions)["return"], sizes) == (6, 3)
     assert _shape(int, sizes) is None
+    C = typing.get_args(_hints(racjax.state_space_matrices)["return"])[2]
+    assert _shape(C, sizes) == (3, 10)  # "3 2*N"

@@ -12,11 +12,13 @@ from __future__ import annotations
 
 import math
 import numbers
+from typing import SupportsFloat, cast
 
 import numpy as np
+from numpy.typing import ArrayLike, DTypeLike
 
 
-def tip_array(tips, dtype, name: str = "tips") -> np.ndarray:
+def tip_array(tips: ArrayLike, dtype: DTypeLike, name: str = "tips") -> np.ndarray:
     """(T, 3) array of ``dtype`` from tips (T, 3) m, or (3,) for one tip (then T = 1).
 
     Anything else ((3, T), (2, 6), (T, 3, 1), a scalar) is refused, not reshaped.
@@ -32,7 +34,7 @@ def tip_array(tips, dtype, name: str = "tips") -> np.ndarray:
     return array
 
 
-def arm_angle_array(arm_angles, name: str = "arm_angles") -> np.ndarray:
+def arm_angle_array(arm_angles: ArrayLike, name: str = "arm_angles") -> np.ndarray:
     """(K,) float64 array from arm angles (K,) rad, or a scalar for one angle (then K = 1)."""
     try:
         array = np.asarray(arm_angles, dtype=np.float64)
@@ -43,7 +45,7 @@ def arm_angle_array(arm_angles, name: str = "arm_angles") -> np.ndarray:
     return array.reshape(-1)
 
 
-def count(value, name: str, minimum: int) -> int:
+def count(value: object, name: str, minimum: int) -> int:
     """``value`` as an int >= ``minimum`` (an integer type: 2.0, 2.5 and True are refused)."""
     if isinstance(value, bool) or not isinstance(value, numbers.Integral):
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
@@ -52,13 +54,13 @@ def count(value, name: str, minimum: int) -> int:
     return int(value)
 
 
-def tolerance(value, name: str, *, zero_ok: bool = False) -> float:
+def tolerance(value: object, name: str, *, zero_ok: bool = False) -> float:
     """``value`` as a finite float > 0 (>= 0 with ``zero_ok``)."""
     bound = ">= 0" if zero_ok else "> 0"
     try:
         if isinstance(value, (str, bytes, bool)):
             raise TypeError
-        number = float(value)
+        number = float(cast(SupportsFloat, value))  # what float() refuses raises TypeError
     except (TypeError, ValueError):
         raise ValueError(f"{name} must be a finite number {bound}, got {value!r}") from None
     if not math.isfinite(number) or number < 0 or (number == 0 and not zero_ok):

@@ -32,12 +32,14 @@ pure single-tip functions batched with ``jax.vmap`` in the jitted entry points.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from functools import partial
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..ik import free_joint as fj
 from ..ik.arm_angle import angle_difference, wrap_arm_angle
@@ -353,7 +355,15 @@ class Candidates(NamedTuple):
     fold_end: jax.Array
 
 
-def curve_extrema(robot, dec, st, tip, primary, num_peaks: int, num_troughs: int):
+def curve_extrema(
+    robot: Robot,
+    dec: fj.Decomposition,
+    st: Setup,
+    tip: jax.Array,
+    primary: Callable[[jax.Array], jax.Array],
+    num_peaks: int,
+    num_troughs: int,
+) -> tuple[Candidates, jax.Array]:
     """(:class:`Candidates`, overflow ()) of one tip (3,) m: the local maxima (minima) of the
     primary measure along each label's point sequence, the ``num_peaks`` highest
     (``num_troughs`` lowest), refined on their own label (:func:`_refine`)."""
@@ -425,7 +435,14 @@ class Configuration(NamedTuple):
     valid: jax.Array
 
 
-def configuration_at(robot, dec, st, tip, x, label) -> Configuration:
+def configuration_at(
+    robot: Robot,
+    dec: fj.Decomposition,
+    st: Setup,
+    tip: jax.Array,
+    x: jax.Array,
+    label: jax.Array,
+) -> Configuration:
     """The label's configuration at free-joint angle x () rad, its arm angle and measure."""
     qa, g = _label_at(st, tip, x, label)
     m = measure_configurations(robot, qa, g >= 0)
@@ -499,7 +516,9 @@ def best_chunk(
 
 
 @partial(jax.jit, static_argnames=("dec", "limited"))
-def curves_chunk(robot: Robot, tips: jax.Array, *, dec, limited: bool):
+def curves_chunk(
+    robot: Robot, tips: jax.Array, *, dec: fj.Decomposition, limited: bool
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array, jax.Array, jax.Array]:
     """tips (T, 3) -> (x, psi, ok), each (T, 4, 2S), and the right neighbours' (x, psi, ok):
     the labels' point sequences (:func:`tip_curves`) as the maps' root search needs them."""
     st = setup(robot, dec, limited)
@@ -547,7 +566,19 @@ def _root(robot, dec, st, tip, psi_k, label, a, b, fa, fb):
 
 
 @partial(jax.jit, static_argnames=("dec", "limited"))
-def roots_flat(robot: Robot, tips, psi, label, a, b, fa, fb, *, dec, limited: bool):
+def roots_flat(
+    robot: Robot,
+    tips: jax.Array,
+    psi: jax.Array,
+    label: jax.Array,
+    a: jax.Array,
+    b: jax.Array,
+    fa: jax.Array,
+    fb: jax.Array,
+    *,
+    dec: fj.Decomposition,
+    limited: bool,
+) -> tuple[jax.Array, jax.Array]:
     """:func:`_root` of a flat batch (L,) of brackets (tips (L, 3)): (q (L, 4), ok (L,))."""
     st = setup(robot, dec, limited)
     one = lambda *z: _root(robot, dec, st, *z)
@@ -573,7 +604,14 @@ def _padded(a: np.ndarray, n: int) -> jax.Array:
     return jnp.asarray(out)
 
 
-def grid_measure(robot: Robot, dec, tips, arm_angles, limited: bool = False, objective=None):
+def grid_measure(
+    robot: Robot,
+    dec: fj.Decomposition,
+    tips: ArrayLike,
+    arm_angles: ArrayLike,
+    limited: bool = False,
+    objective: Objective | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The best configuration per (tip, arm angle) over every label's curve: tips (T, 3) m,
     arm_angles (K,) rad -> (measure (T, K, m), omega (T, K, m), valid (T, K), branch (T, K)
     label, -1 where none, q (T, K, N)), NumPy.
@@ -640,7 +678,9 @@ def grid_measure(robot: Robot, dec, tips, arm_angles, limited: bool = False, obj
     )
 
 
-def within_limits_mod_2pi(robot: Robot, dec: fj.Decomposition, lower, upper, q) -> np.ndarray:
+def within_limits_mod_2pi(
+    robot: Robot, dec: fj.Decomposition, lower: ArrayLike, upper: ArrayLike, q: ArrayLike
+) -> np.ndarray:
     """(T,) bool: the active joints of configurations q (T, N) inside [lower, upper] (N,),
     a revolute joint's angle modulo 2 pi (NumPy; NaN rows are False)."""
     idx = list(dec.active)
@@ -662,7 +702,7 @@ def best_arm_angles(
     chunk: int,
     num_peaks: int = NUM_PEAKS,
     num_troughs: int = NUM_TROUGHS,
-    on_chunk=None,
+    on_chunk: Callable[[int], object] | None = None,
 ) -> dict:
     """Per-tip best, second and worst of tips (T, 3) m on the free-joint route: a dict of NumPy
     arrays named as the fields of :class:`racjax.redundancy.resolver.ArmAngleResult` (without

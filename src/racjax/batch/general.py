@@ -25,6 +25,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import DTypeLike
 
 from ..ik import general as ik
 from ..model.limits import JointLimits, limit_margin
@@ -64,7 +65,7 @@ class BranchTable(NamedTuple):
     ok: jax.Array
 
 
-def table_angles(dtype=jnp.float64) -> jax.Array:
+def table_angles(dtype: DTypeLike = jnp.float64) -> jax.Array:
     """(TABLE_SIZE,) the table's arm angles, rad."""
     return jnp.arange(TABLE_SIZE, dtype=dtype) * (TWO_PI / TABLE_SIZE)
 
@@ -291,7 +292,9 @@ def search_parameters() -> dict:
 
 
 @partial(jax.jit, static_argnames=("objective",))
-def grid_chunk(robot: Robot, tips: jax.Array, arm_angles: jax.Array, objective=DEFAULT_OBJECTIVE):
+def grid_chunk(
+    robot: Robot, tips: jax.Array, arm_angles: jax.Array, objective: Objective = DEFAULT_OBJECTIVE
+) -> Evaluation:
     """tips (T, 3) x arm_angles (K,) -> :class:`Evaluation` with leading axes (T, K)."""
 
     def per_tip(tip):

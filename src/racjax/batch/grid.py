@@ -35,11 +35,12 @@ conditioning tests differ in a thin band at the workspace boundary
 from __future__ import annotations
 
 from collections.abc import Iterator
-from typing import NamedTuple
+from typing import Literal, NamedTuple, TypeAlias
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..ik.arm_angle import arm_angle_ik
 from ..ik.free_joint import find_decomposition
@@ -60,6 +61,9 @@ from .general import grid_chunk as general_chunk
 GRID_CHUNK_EVALUATIONS = 1 << 18
 
 METHODS = ("auto", "fast", "generic", "general")
+#: the ``method`` of :func:`measure_on_grid` / :func:`measure_chunks`: :data:`METHODS` and the
+#: opt-in ``"free-joint"`` route
+GridMethod: TypeAlias = Literal["auto", "fast", "generic", "general", "free-joint"]
 
 
 class GridResult(NamedTuple):
@@ -133,7 +137,12 @@ def _chunk_size(T: int, K: int, chunk: int | None) -> int:
 
 
 def measure_chunks(
-    robot: Robot, tips, arm_angles, chunk: int | None = None, *, method: str = "auto"
+    robot: Robot,
+    tips: ArrayLike,
+    arm_angles: ArrayLike,
+    chunk: int | None = None,
+    *,
+    method: GridMethod = "auto",
 ) -> Iterator[tuple[int, int, GridResult]]:
     """Yield ``(start, stop, GridResult)`` for consecutive blocks ``tips[start:stop]``.
 
@@ -180,7 +189,12 @@ def measure_chunks(
 
 
 def measure_on_grid(
-    robot: Robot, tips, arm_angles, chunk: int | None = None, *, method: str = "auto"
+    robot: Robot,
+    tips: ArrayLike,
+    arm_angles: ArrayLike,
+    chunk: int | None = None,
+    *,
+    method: GridMethod = "auto",
 ) -> GridResult:
     """RAC measure for every tip (T, 3) m times every arm angle (K,) rad.
 

@@ -54,6 +54,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import DTypeLike
 
 from ..model.robot import Robot
 from ..model.structure import general_arm_joints
@@ -225,7 +226,7 @@ def _constants(robot: Robot) -> _Constants:
     )
 
 
-def proof_threshold(dtype) -> float:
+def proof_threshold(dtype: DTypeLike) -> float:
     """Lower bound on ``4 det(R_0) / tr(R_0)^3`` that proves a lane regular (Jacobian test):
     the larger of 100 x the test's threshold on lambda_min / lambda_max of R_0 (``jac_min^2``;
     with the factor 4, a 25x margin) and 1000 eps, far above the rounding of

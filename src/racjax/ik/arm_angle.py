@@ -23,11 +23,14 @@ The other shoulder branch is ``(t1 + pi, pi - t2, t3 + pi)`` (:func:`other_branc
 
 from __future__ import annotations
 
+from typing import overload
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+from numpy.typing import ArrayLike
 
-from .._typing import Flag, JointVector, Point, Scalar
+from .._typing import Flag, JointVector, Point, Rotation, Scalar
 from ..model.robot import Robot
 from ..model.structure import find_arm_structure
 from ..rbd.kinematics import axis_angle_matrix, forward_kinematics
@@ -43,7 +46,12 @@ ARM_ANGLE_CONVENTION = (
 )
 
 
-def wrap_arm_angle(psi):
+# a jax.Array is also ArrayLike (it has __array__): the first overload wins, as at run time
+@overload
+def wrap_arm_angle(psi: jax.Array) -> jax.Array: ...  # type: ignore[overload-overlap]
+@overload
+def wrap_arm_angle(psi: ArrayLike) -> np.ndarray: ...
+def wrap_arm_angle(psi: ArrayLike | jax.Array) -> np.ndarray | jax.Array:
     """Arm angle(s) in rad wrapped into [0, 2 pi), the interval of every reported arm angle.
 
     Works on NumPy and JAX arrays (and Python floats: returns NumPy), elementwise, any shape;
@@ -56,7 +64,12 @@ def wrap_arm_angle(psi):
     return xp.where(r >= TWO_PI, xp.zeros_like(r), r)
 
 
-def angle_difference(delta):
+# a jax.Array is also ArrayLike (it has __array__): the first overload wins, as at run time
+@overload
+def angle_difference(delta: jax.Array) -> jax.Array: ...  # type: ignore[overload-overlap]
+@overload
+def angle_difference(delta: ArrayLike) -> np.ndarray: ...
+def angle_difference(delta: ArrayLike | jax.Array) -> np.ndarray | jax.Array:
     """Signed circular difference: an angle difference (rad) wrapped into [-pi, pi].
 
     For comparing or interpolating arm angles across the 0 / 2 pi seam (``angle_difference(a -
@@ -84,7 +97,7 @@ def _normalise(x: jax.Array) -> jax.Array:
     return x / jnp.sqrt(jnp.where(n2 > 0, n2, 1.0))
 
 
-def shoulder_frame(robot: Robot) -> tuple[jax.Array, jax.Array]:
+def shoulder_frame(robot: Robot) -> tuple[Point, Rotation]:
     """Shoulder centre s (3,) m and base orientation W_R_base (3, 3) at the rest passive pose."""
     s1 = _require_arm(robot)[0]
     frames = forward_kinematics(robot, robot.rest_configuration())
@@ -107,7 +120,7 @@ def circle_basis(n: jax.Array) -> tuple[jax.Array, jax.Array]:
     return u, jnp.cross(n, u)
 
 
-def elbow_position(robot: Robot, tip: jax.Array, psi: jax.Array) -> tuple[jax.Array, jax.Array]:
+def elbow_position(robot: Robot, tip: Point, psi: Scalar) -> tuple[Point, Flag]:
     """(elbow point e (3,) m, reachable ()) for a tip (3,) m and arm angle psi (rad)."""
     s, _ = shoulder_frame(robot)
     l2, l3 = arm_lengths(robot)

@@ -14,6 +14,7 @@ import numpy as np
 from ..ik.arm_angle import wrap_arm_angle
 from ..model.limits import resolve_limits
 from ..model.robot import Robot
+from ..rac.objectives import as_objective
 from ..redundancy.resolver import best_arm_angle
 from .mapfile import XYZ_VARIABLES
 
@@ -104,7 +105,9 @@ def make_refine_summary(limits=None, objective: str = "lexicographic"):
     the second peak, and with ``limits`` the best feasible configuration."""
 
     def summarise(robot: Robot, tips, arm_angles, result):
-        res = best_arm_angle(robot, np.asarray(tips), limits=limits, objective=objective)
+        res = best_arm_angle(
+            robot, np.asarray(tips), limits=limits, objective=as_objective(objective)
+        )
         to_map = wrap_arm_angle  # already in [0, 2 pi): NaN stays NaN
         ok = res.valid
         fields = {

@@ -16,11 +16,12 @@ the elbow medially, +shoulder_y) by at most 0.35 rad.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Literal, NamedTuple, TypeAlias
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .robot import Robot
 
@@ -30,6 +31,14 @@ class JointLimits(NamedTuple):
 
     lower: jax.Array
     upper: jax.Array
+
+
+#: what the public API takes as ``limits``: None or ``"none"`` (no limits), ``"urdf"`` (the
+#: file's ``<limit>`` tags), ``"human"`` (:data:`HUMAN_LIKE`), or a (lower, upper) pair of (N,)
+#: arrays, rad (a :class:`JointLimits` included)
+LimitSpec: TypeAlias = (
+    Literal["none", "urdf", "human"] | JointLimits | tuple[ArrayLike, ArrayLike] | None
+)
 
 
 #: (lower, upper) rad of the human-like preset, canonical branch of the paper robot:
@@ -68,7 +77,7 @@ def human_like_limits(robot: Robot) -> JointLimits:
     return JointLimits(jnp.asarray(lo, robot.dtype), jnp.asarray(hi, robot.dtype))
 
 
-def resolve_limits(robot: Robot, limits) -> JointLimits | None:
+def resolve_limits(robot: Robot, limits: LimitSpec) -> JointLimits | None:
     """None (no limits), ``"urdf"``, ``"human"`` or a (lower, upper) pair -> JointLimits.
 
     Returns None when no joint is limited (so callers can skip the feasibility work).

@@ -6,7 +6,7 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 
-from .reduce import Chain
+from .reduce import Chain, LockSpec
 from .robot import Robot
 from .tree import parse_xml, read_robot_file
 from .urdf import PassiveSpec, parse_urdf, reduce_urdf
@@ -32,7 +32,7 @@ def load_robot_file(
     passive: PassiveSpec | None = None,
     tip: str = "tip",
     gravity: Sequence[float] | None = None,
-    locked=None,
+    locked: LockSpec = None,
     base: str | None = None,
     elbow: str | None = None,
 ) -> Robot:
@@ -61,7 +61,7 @@ def load_robot_file(
 
 
 def reduce_robot_file(
-    path: str | os.PathLike, tip: str = "tip", locked=None, base: str | None = None
+    path: str | os.PathLike, tip: str = "tip", locked: LockSpec = None, base: str | None = None
 ) -> tuple[Chain, dict]:
     """(the reduced chain, {joint: (k_p, k_v, rest)} of its stiff MJCF joints: the passive
     joints an MJCF file declares; {} for a URDF) of a robot file, no Robot built (what

@@ -49,16 +49,24 @@ import math
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, TypeAlias
 from xml.sax.saxutils import quoteattr
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .errors import OptionError
-from .reduce import Chain, axis_angle, reduce_tree
+from .reduce import Chain, LockSpec, axis_angle, reduce_tree
 from .robot import Robot
 from .tree import Inertial, Joint, UrdfTree, read_robot_file, rpy_matrix, unit_axis
 from .urdf import PassiveSpec, parse_urdf
+
+if TYPE_CHECKING:
+    import mujoco
+
+#: what the MJCF functions take as ``path_or_xml``: a file path, MJCF text (starting with
+#: ``<``) or a compiled ``mujoco.MjModel``
+MjcfSource: TypeAlias = "str | os.PathLike[str] | mujoco.MjModel"
 
 __all__ = [
     "MjcfModel",
@@ -155,7 +163,7 @@ class MjcfModel:
     source: str
 
 
-def mujoco_qpos(model, robot, q) -> np.ndarray:
+def mujoco_qpos(model: mujoco.MjModel, robot: Robot, q: ArrayLike) -> np.ndarray:
     """(nq,) MuJoCo's qpos for racjax chain coordinates q (N,) of ``robot`` loaded from
     ``model`` (an ``MjModel``): ball and free joints at qpos0, hinge and slide joints at 0, the
     locked ones at their values, the chain at q (rad, m: racjax's coordinates are qpos)."""
@@ -170,7 +178,7 @@ def mujoco_qpos(model, robot, q) -> np.ndarray:
     return qpos
 
 
-def compile_mjcf(path_or_xml: Any, source: str | None = None):
+def compile_mjcf(path_or_xml: MjcfSource, source: str | None = None) -> tuple[mujoco.MjModel, str]:
     """(``mujoco.MjModel``, source name) of an MJCF file, MJCF text or an ``MjModel``.
 
     A path is checked as every robot file is (a regular file of at most 64 MB, UTF-8;
@@ -216,7 +224,7 @@ def _body_inertial(model, b: int, offset: np.ndarray) -> Inertial | None:
     return Inertial(mass, com, 0.5 * (inertia + inertia.T))
 
 
-def mjcf_tree(model, tip: str | None = None, source: str = "MJCF") -> MjcfModel:
+def mjcf_tree(model: mujoco.MjModel, tip: str | None = None, source: str = "MJCF") -> MjcfModel:
     """The compiled ``MjModel`` as a :class:`MjcfModel` (its tree: module docstring). ``tip``
     naming a site (and no body) adds the site as a massless link fixed to its body."""
     body_names = _names(model, _OBJ_BODY, model.nbody, "body")
@@ -409,14 +417,14 @@ def tree_urdf(tree: UrdfTree, comment: str = "") -> str:
     return "\n".join(lines) + "\n"
 
 
-def _with_locks(locked) -> dict | list | str | None:
+def _with_locks(locked: LockSpec) -> dict | list | str | None:
     """``locked`` as reduce_tree takes it (a copy)."""
     if locked is None or isinstance(locked, str):
         return locked
     return dict(locked) if isinstance(locked, Mapping) else list(locked)
 
 
-def _locked_names(locked) -> set:
+def _locked_names(locked: LockSpec) -> set:
     if locked is None:
         return set()
     if isinstance(locked, str):
@@ -424,7 +432,7 @@ def _locked_names(locked) -> set:
     return set(locked)
 
 
-def _check_ball_joints(mj: MjcfModel, tip: str, base: str | None, locked) -> None:
+def _check_ball_joints(mj: MjcfModel, tip: str, base: str | None, locked: LockSpec) -> None:
     tree = mj.tree
     start = tree.root if base is None else base
     if tip not in tree.links or start not in tree.links:
@@ -464,7 +472,9 @@ def _check_chain(mj: MjcfModel, chain: Chain) -> None:
             )
 
 
-def _prepare(path_or_xml, tip: str, locked, base: str | None, source: str | None):
+def _prepare(
+    path_or_xml: MjcfSource, tip: str, locked: LockSpec, base: str | None, source: str | None
+):
     """(MjcfModel, URDF text, Chain) of an MJCF model, checked (module docstring)."""
     mujoco = _mujoco()
     model, source = compile_mjcf(path_or_xml, source)
@@ -496,7 +506,11 @@ def _prepare(path_or_xml, tip: str, locked, base: str | None, source: str | None
 
 
 def reduce_mjcf(
-    path_or_xml, tip: str = "tip", locked=None, base: str | None = None, source=None
+    path_or_xml: MjcfSource,
+    tip: str = "tip",
+    locked: LockSpec = None,
+    base: str | None = None,
+    source: str | None = None,
 ) -> tuple[Chain, str, dict]:
     """(chain, URDF text, {passive joint: (k_p, k_v, rest)} from the file's stiff chain joints)
     of an MJCF model, no Robot built (what ``racjax robot`` shows)."""
@@ -505,12 +519,12 @@ def reduce_mjcf(
 
 
 def load_mjcf(
-    path_or_xml: Any,
+    path_or_xml: MjcfSource,
     passive: PassiveSpec | None = None,
     tip: str = "tip",
     gravity: Sequence[float] | None = None,
     arm: str | Sequence[str] | None = "auto",
-    locked=None,
+    locked: LockSpec = None,
     base: str | None = None,
     elbow: str | None = None,
     source: str | None = None,

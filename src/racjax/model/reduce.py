@@ -28,12 +28,15 @@ from __future__ import annotations
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import TypeAlias
 
 import numpy as np
 
 from .tree import Inertial, Joint, UrdfTree
 
-LockSpec = "Mapping[str, float] | Sequence[str] | None"
+#: what the loaders take as ``locked``: {joint: value} (rad or m), joint names (locked at 0;
+#: one name as a string), or None
+LockSpec: TypeAlias = Mapping[str, float] | Sequence[str] | None
 
 
 @dataclass(frozen=True)
@@ -188,7 +191,7 @@ def _check_mass_matrix(names: list, joints: list, origins: list, composite: list
             )
 
 
-def _lock_spec(tree: UrdfTree, locked) -> dict:
+def _lock_spec(tree: UrdfTree, locked: LockSpec) -> dict:
     if locked is None:
         return {}
     if isinstance(locked, str):
@@ -262,7 +265,9 @@ def _joint_values(tree: UrdfTree, chain: set, locked: dict) -> dict:
     return values
 
 
-def reduce_tree(tree: UrdfTree, tip: str, base: str | None = None, locked=None) -> Chain:
+def reduce_tree(
+    tree: UrdfTree, tip: str, base: str | None = None, locked: LockSpec = None
+) -> Chain:
     """The chain from ``base`` (default: the root link) to ``tip``; see the module docstring.
 
     Raises ValueError naming the element: unknown (or empty) tip or base, a tip not below the

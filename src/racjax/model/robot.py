@@ -23,10 +23,12 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import DTypeLike
 
 
 @dataclass(frozen=True)
@@ -133,11 +135,11 @@ class Robot:
         q = jnp.zeros(self.num_joints, self.dtype)
         return q.at[jnp.asarray(self.passive_index)].set(self.equilibrium)
 
-    def astype(self, dtype) -> Robot:
+    def astype(self, dtype: DTypeLike) -> Robot:
         """The same robot with every numeric leaf cast to ``dtype`` (e.g. ``jnp.float32``)."""
         return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), self)
 
-    def replace(self, **changes) -> Robot:
+    def replace(self, **changes: Any) -> Robot:
         """A copy with some fields replaced.
 
         Numeric leaves given as lists, floats or NumPy arrays become JAX arrays of the replaced

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .errors import OptionError
-from .reduce import Chain, reduce_tree
+from .reduce import Chain, LockSpec, reduce_tree
 from .robot import Robot
 from .structure import detect_arm, find_arm_structure
 from .tree import parse_tree, read_robot_file, rpy_matrix
@@ -81,7 +81,7 @@ def _parse_passive(passive: PassiveSpec | None):
 def reduce_urdf(
     text: str,
     tip: str = "tip",
-    locked=None,
+    locked: LockSpec = None,
     base: str | None = None,
     source: str = "URDF",
 ) -> Chain:
@@ -115,7 +115,7 @@ def parse_urdf(
     gravity: Sequence[float] = (0.0, 0.0, -9.81),
     source: str = "URDF",
     arm: str | Sequence[str] | None = "auto",
-    locked=None,
+    locked: LockSpec = None,
     base: str | None = None,
     elbow: str | None = None,
 ) -> Robot:
@@ -200,7 +200,7 @@ def load_urdf(
     tip: str = "tip",
     gravity: Sequence[float] = (0.0, 0.0, -9.81),
     arm: str | Sequence[str] | None = "auto",
-    locked=None,
+    locked: LockSpec = None,
     base: str | None = None,
     elbow: str | None = None,
 ) -> Robot:

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 from .._typing import JointVector, PerMode
 from ..model.robot import Robot
 from ..util import smallmat
-from .modal import Modes, modal_analysis, run_after
+from .modal import ModalMethod, Modes, modal_analysis, run_after
 
 
 def _safe_norm(x: jax.Array) -> jax.Array:
@@ -85,7 +85,7 @@ def measure_from_factors(modes: Modes) -> jax.Array:
 
 
 @partial(jax.jit, static_argnames=("method",))
-def rac_measure(robot: Robot, q: JointVector, method: str = "reduced") -> PerMode:
+def rac_measure(robot: Robot, q: JointVector, method: ModalMethod = "reduced") -> PerMode:
     """RAC measure w_i(q) of eq. 22 for each vibration mode, shape (m,), m/N.
 
     Modes are ordered by natural frequency. NaN at singular configurations (see

@@ -32,12 +32,20 @@ from __future__ import annotations
 
 import functools
 from functools import partial
-from typing import NamedTuple
+from typing import Literal, NamedTuple, TypeAlias
 
 import jax
 import jax.numpy as jnp
+from jax.typing import DTypeLike
 
-from .._typing import JointVector
+from .._typing import (
+    ComplexScalar,
+    InputMatrix,
+    JointVector,
+    OutputMatrix,
+    StateMatrix,
+    TransferMatrix,
+)
 from ..model.robot import Robot
 from ..rbd.dynamics import mass_matrix
 from ..rbd.kinematics import tip_jacobian
@@ -78,7 +86,11 @@ MASS_RCOND_MIN_F32 = 1e-4
 JACOBIAN_RCOND_MIN_F32 = 1e-4
 
 
-def singularity_thresholds(dtype) -> tuple[float, float]:
+#: the two routes of :func:`modal_analysis` (module docstring)
+ModalMethod: TypeAlias = Literal["reduced", "state_space"]
+
+
+def singularity_thresholds(dtype: DTypeLike) -> tuple[float, float]:
     """(mass, Jacobian) thresholds of :func:`singularity_flag` for computations in ``dtype``."""
     if jnp.finfo(dtype).eps < 1e-10:
         return MASS_RCOND_MIN, JACOBIAN_RCOND_MIN
@@ -230,7 +242,9 @@ def reduced_modes(robot: Robot, q: jax.Array) -> Modes:
 
 
 @jax.jit
-def state_space_matrices(robot: Robot, q: jax.Array):
+def state_space_matrices(
+    robot: Robot, q: JointVector
+) -> tuple[StateMatrix, InputMatrix, OutputMatrix]:
     """A (2N, 2N), B (2N, 3), C (3, 2N) of eqs. 8-10 with state x = (qd, q - q_d)."""
     M = mass_matrix(robot, q)
     J = tip_jacobian(robot, q)
@@ -277,7 +291,7 @@ def state_space_modes(robot: Robot, q: jax.Array) -> Modes:
 
 
 @partial(jax.jit, static_argnames=("method",))
-def modal_analysis(robot: Robot, q: JointVector, method: str = "reduced") -> Modes:
+def modal_analysis(robot: Robot, q: JointVector, method: ModalMethod = "reduced") -> Modes:
     """Natural frequencies, damping ratios and residues of P(s, q) (eq. 15) at one configuration.
 
     Args:
@@ -297,7 +311,7 @@ def modal_analysis(robot: Robot, q: JointVector, method: str = "reduced") -> Mod
 
 
 @jax.jit
-def transfer_matrix(robot: Robot, q: jax.Array, s: jax.Array) -> jax.Array:
+def transfer_matrix(robot: Robot, q: JointVector, s: ComplexScalar) -> TransferMatrix:
     """(3, 3) complex P(s) = C (sI - A)^-1 B of eq. 11 at one complex frequency s."""
     A, B, C = state_space_matrices(robot, q)
     eye = jnp.eye(A.shape[0], dtype=jnp.result_type(A.dtype, jnp.complex64))
@@ -305,7 +319,7 @@ def transfer_matrix(robot: Robot, q: jax.Array, s: jax.Array) -> jax.Array:
 
 
 @jax.jit
-def modal_transfer_matrix(modes: Modes, s: jax.Array) -> jax.Array:
+def modal_transfer_matrix(modes: Modes, s: ComplexScalar) -> TransferMatrix:
     """(3, 3) complex P(s) rebuilt from the modal sum of eq. 15."""
     den = s**2 + 2.0 * modes.zeta * modes.omega * s + modes.omega**2
     return modes.rigid_residue / s**2 + jnp.einsum("i,ikl->kl", 1.0 / den, modes.residues)

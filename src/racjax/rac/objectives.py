@@ -25,11 +25,14 @@ NaN measures (unreachable or singular configurations) rank below every finite va
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal, TypeAlias
 
 import jax
 import jax.numpy as jnp
 
-KINDS = ("lexicographic", "weighted", "min")
+#: the names of the three objectives (module docstring)
+ObjectiveKind: TypeAlias = Literal["lexicographic", "weighted", "min"]
+KINDS: tuple[ObjectiveKind, ...] = ("lexicographic", "weighted", "min")
 
 #: default tolerance of the lexicographic comparison and of ties, m/N
 DEFAULT_TOL = 1e-9
@@ -84,7 +87,8 @@ class Objective:
 
 
 def as_objective(objective: Objective | str | None) -> Objective:
-    """An :class:`Objective` from None (the default), a kind name or an Objective."""
+    """An :class:`Objective` from None (the default), a kind name (:data:`ObjectiveKind`; any
+    other string is a ValueError) or an Objective."""
     if objective is None:
         return Objective()
     if isinstance(objective, Objective):

@@ -30,24 +30,26 @@ described above is ``step="gradient-loop"`` (the earlier route, kept for compari
 from __future__ import annotations
 
 from functools import partial
-from typing import NamedTuple
+from typing import Literal, NamedTuple, TypeAlias
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from numpy.typing import ArrayLike
 
-from ..model.limits import JointLimits, resolve_limits
+from ..model.limits import JointLimits, LimitSpec, resolve_limits
 from ..model.robot import Robot
 from ..rac.measure import rac_measure
 from ..rac.modal import run_after
-from ..rac.objectives import Objective, as_objective, select
+from ..rac.objectives import Objective, ObjectiveKind, as_objective, select
 from ..rbd.kinematics import tip_jacobian, tip_position
 from .projected_batch import DEFAULT_LANES, solve_batch
 
 #: Gauss-Newton steps that bring each start onto its tip before the ascent
 START_RETURN_ITERS = 60
 #: the ``step`` choices of :func:`resolve_redundancy`
-STEPS = ("newton", "gradient", "gradient-loop")
+Step: TypeAlias = Literal["newton", "gradient", "gradient-loop"]
+STEPS: tuple[Step, ...] = ("newton", "gradient", "gradient-loop")
 
 
 class RedundancyResult(NamedTuple):
@@ -256,18 +258,18 @@ def _batch(
 
 def resolve_redundancy(
     robot: Robot,
-    tip,
-    q0,
+    tip: ArrayLike,
+    q0: ArrayLike,
     *,
-    objective: Objective | str | None = None,
-    limits=None,
+    objective: Objective | ObjectiveKind | None = None,
+    limits: LimitSpec = None,
     gtol: float = 1e-10,
     residual_tol: float = 1e-10,
     max_iter: int = 500,
     return_iters: int = 6,
     max_backtracks: int = 30,
     armijo: float = 1e-4,
-    step: str = "newton",
+    step: Step = "newton",
     lanes: int | None = None,
 ) -> RedundancyResult:
     """Most robust configuration on the self-motion set of each tip, by projected gradient.
@@ -352,7 +354,7 @@ def resolve_redundancy(
     return RedundancyResult(*(np.asarray(x) for x in out))
 
 
-def arm_angle_starts(robot: Robot, tips, num_starts: int) -> np.ndarray:
+def arm_angle_starts(robot: Robot, tips: ArrayLike, num_starts: int) -> np.ndarray:
     """(T, S, N) starts at S equally spaced arm angles (robots with an arm-angle IK)."""
     from ..ik.arm_angle import arm_angle_ik
 
@@ -365,7 +367,7 @@ def arm_angle_starts(robot: Robot, tips, num_starts: int) -> np.ndarray:
 
 
 def random_starts(
-    robot: Robot, num_tips: int, num_starts: int, seed: int = 0, limits=None
+    robot: Robot, num_tips: int, num_starts: int, seed: int = 0, limits: LimitSpec = None
 ) -> np.ndarray:
     """(T, S, N) random active angles (uniform in the limits, else in [-pi, pi])."""
     rng = np.random.default_rng(seed)

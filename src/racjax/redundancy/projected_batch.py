@@ -218,13 +218,13 @@ def _select_tree(mask, a, b):
 
 def solve_problems(
     kern: _Kernel,
-    tips,
-    x0,
+    tips: jax.Array,
+    x0: jax.Array,
     *,
     lanes: int,
-    gtol,
-    residual_tol,
-    armijo,
+    gtol: jax.Array,
+    residual_tol: jax.Array,
+    armijo: jax.Array,
     max_iter: int,
     return_iters: int,
     max_backtracks: int,
@@ -360,14 +360,14 @@ def solve_problems(
     ),
 )
 def solve_batch(
-    robot,
-    tips,
-    q0,
-    lower,
-    upper,
-    gtol,
-    residual_tol,
-    armijo,
+    robot: Robot,
+    tips: jax.Array,
+    q0: jax.Array,
+    lower: jax.Array,
+    upper: jax.Array,
+    gtol: jax.Array,
+    residual_tol: jax.Array,
+    armijo: jax.Array,
     *,
     objective: Objective,
     newton: bool,
@@ -376,7 +376,7 @@ def solve_batch(
     return_iters: int,
     max_backtracks: int,
     start_return_iters: int,
-):
+) -> tuple[jax.Array, ...]:
     """tips (T, 3), q0 (T, S, N) -> the fields of :class:`~racjax.RedundancyResult` (jax)."""
     T, S, N = q0.shape
     kern = _Kernel(robot, objective, lower, upper, newton)

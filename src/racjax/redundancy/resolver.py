@@ -46,6 +46,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..batch import fast_kernel as fk
 from ..batch import free_joint as fjr
@@ -55,10 +56,10 @@ from ..batch.chunks import pad_rows
 from ..batch.grid import evaluate, resolve_method
 from ..ik import free_joint as fj
 from ..ik.arm_angle import angle_difference, arm_angle_ik, other_branch, wrap_arm_angle
-from ..model.limits import JointLimits, limit_margin, resolve_limits
+from ..model.limits import JointLimits, LimitSpec, limit_margin, resolve_limits
 from ..model.robot import Robot
 from ..model.structure import find_general_arm
-from ..rac.objectives import Objective, as_objective, select, ties
+from ..rac.objectives import Objective, ObjectiveKind, as_objective, select, ties
 from ..util.progress import Progress
 from .search import (
     SearchState,
@@ -535,13 +536,13 @@ def _select(
 
 def best_arm_angle(
     robot: Robot,
-    tips,
+    tips: ArrayLike,
     *,
     num_bracket: int = 24,
     num_peaks: int = 4,
     num_troughs: int = 4,
-    objective: Objective | str | None = None,
-    limits=None,
+    objective: Objective | ObjectiveKind | None = None,
+    limits: LimitSpec = None,
     tie_tol: float = 1e-12,
     xtol: float = XTOL,
     fast_iter: int = 3,

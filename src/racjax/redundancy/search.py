@@ -41,7 +41,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.typing import ArrayLike
+from jax.typing import ArrayLike, DTypeLike
 
 #: bracket width (rad) at which a bisection-only refinement counts as converged (float64; at
 #: least 10 eps pi in lower precision, see :func:`bracket_tol`)
@@ -60,7 +60,7 @@ Objective1D = Callable[[jax.Array], jax.Array]
 EDGE_TOL = 1e-9
 
 
-def bracket_tol(dtype) -> float:
+def bracket_tol(dtype: DTypeLike) -> float:
     """:data:`BRACKET_TOL`, or the angle resolution near pi where that is coarser (float32)."""
     return max(BRACKET_TOL, 10.0 * float(jnp.finfo(dtype).eps) * np.pi)
 
