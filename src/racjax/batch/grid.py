@@ -37,11 +37,12 @@ conditioning tests differ in a thin band at the workspace boundary
 from __future__ import annotations
 
 from collections.abc import Iterator
-from typing import NamedTuple
+from typing import Literal, NamedTuple, TypeAlias
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..ik.arm_angle import arm_angle_ik
 from ..model.robot import Robot
@@ -59,6 +60,12 @@ from .route import Kernel, route_of
 #: overhead, small enough that a chunk's buffers stay at a few MB. (The mapper, ``racjax map``,
 #: has its own per-route budgets: :mod:`racjax.maps.job`.)
 GRID_CHUNK_EVALUATIONS = 1 << 18
+
+#: the ``method`` of :func:`measure_on_grid` / :func:`measure_chunks`, mapped to a kernel by
+#: :meth:`racjax.batch.route.Route.kernel`
+GridMethod: TypeAlias = Literal[
+    "auto", "fast", "generic", "general", "general-multistart", "free-joint"
+]
 
 
 class GridResult(NamedTuple):
@@ -103,7 +110,12 @@ def _chunk_size(T: int, K: int, chunk: int | None) -> int:
 
 
 def measure_chunks(
-    robot: Robot, tips, arm_angles, chunk: int | None = None, *, method: str = "auto"
+    robot: Robot,
+    tips: ArrayLike,
+    arm_angles: ArrayLike,
+    chunk: int | None = None,
+    *,
+    method: GridMethod = "auto",
 ) -> Iterator[tuple[int, int, GridResult]]:
     """Yield ``(start, stop, GridResult)`` for consecutive blocks ``tips[start:stop]``.
 
@@ -127,6 +139,7 @@ def measure_chunks(
         call = lambda block: fast_chunk_jit(robot, block, cos_psi, sin_psi)
     elif kernel is Kernel.FREE_JOINT:
         dec = route.decomposition
+        assert dec is not None  # the free-joint kernel is only given where it decomposes
         call = lambda block: free_joint_grid(robot, dec, block, psi)[:3]
     elif kernel is Kernel.MULTISTART:
         psi_j = jnp.asarray(psi, dtype)
@@ -148,7 +161,12 @@ def measure_chunks(
 
 
 def measure_on_grid(
-    robot: Robot, tips, arm_angles, chunk: int | None = None, *, method: str = "auto"
+    robot: Robot,
+    tips: ArrayLike,
+    arm_angles: ArrayLike,
+    chunk: int | None = None,
+    *,
+    method: GridMethod = "auto",
 ) -> GridResult:
     """RAC measure for every tip (T, 3) m times every arm angle (K,) rad.
 

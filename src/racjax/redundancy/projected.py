@@ -18,21 +18,23 @@ than its start.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Literal, NamedTuple, TypeAlias
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from numpy.typing import ArrayLike
 
-from ..model.limits import JointLimits, resolve_limits
+from ..model.limits import JointLimits, LimitSpec, resolve_limits
 from ..model.robot import Robot
-from ..rac.objectives import Objective, as_objective
+from ..rac.objectives import Objective, ObjectiveKind, as_objective
 from .projected_batch import DEFAULT_LANES, solve_batch
 
 #: Gauss-Newton steps that bring each start onto its tip before the ascent
 START_RETURN_ITERS = 60
 #: the ``step`` choices of :func:`resolve_redundancy`
-STEPS = ("newton", "gradient")
+Step: TypeAlias = Literal["newton", "gradient"]
+STEPS: tuple[Step, ...] = ("newton", "gradient")
 
 
 class RedundancyResult(NamedTuple):
@@ -69,18 +71,18 @@ class RedundancyResult(NamedTuple):
 
 def resolve_redundancy(
     robot: Robot,
-    tip,
-    q0,
+    tip: ArrayLike,
+    q0: ArrayLike,
     *,
-    objective: Objective | str | None = None,
-    limits=None,
+    objective: Objective | ObjectiveKind | None = None,
+    limits: LimitSpec = None,
     gtol: float = 1e-10,
     residual_tol: float = 1e-10,
     max_iter: int = 500,
     return_iters: int = 6,
     max_backtracks: int = 30,
     armijo: float = 1e-4,
-    step: str = "newton",
+    step: Step = "newton",
     lanes: int | None = None,
 ) -> RedundancyResult:
     """Most robust configuration on the self-motion set of each tip, by projected gradient.
@@ -162,7 +164,7 @@ def resolve_redundancy(
     return RedundancyResult(*(np.asarray(x) for x in out))
 
 
-def arm_angle_starts(robot: Robot, tips, num_starts: int) -> np.ndarray:
+def arm_angle_starts(robot: Robot, tips: ArrayLike, num_starts: int) -> np.ndarray:
     """(T, S, N) starts at S equally spaced arm angles (robots with an arm-angle IK)."""
     from ..ik.arm_angle import arm_angle_ik
 
@@ -175,7 +177,7 @@ def arm_angle_starts(robot: Robot, tips, num_starts: int) -> np.ndarray:
 
 
 def random_starts(
-    robot: Robot, num_tips: int, num_starts: int, seed: int = 0, limits=None
+    robot: Robot, num_tips: int, num_starts: int, seed: int = 0, limits: LimitSpec = None
 ) -> np.ndarray:
     """(T, S, N) random active angles (uniform in the limits, else in [-pi, pi])."""
     rng = np.random.default_rng(seed)
