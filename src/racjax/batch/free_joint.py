@@ -66,6 +66,8 @@ REFINE_STEPS = 20
 ROOT_STEPS = 16
 #: a root's arm angle is accepted within this, rad
 ROOT_TOL = 1e-9
+#: the Newton steps of a root stop early once its arm angle is within this, rad
+ROOT_STOP = 1e-14
 #: local maxima (minima) of the sampled curves refined per tip, the highest (lowest) first: a
 #: sharp peak near a fold can sit between samples well below it (TIAGo), so more than the
 #: few true extrema
@@ -789,14 +791,15 @@ def _root(robot, dec, st, tip, psi_k, label, a, b, fa, fb):
     """The free-joint angle in [a, b] (rad) where the label's arm angle equals psi_k () rad,
     from the signed differences fa, fb (opposite signs) at the ends: bracketed Newton steps
     (the derivative by ``jax.jvp`` through the closed-form IK), a false-position step where
-    Newton leaves the bracket (the end kept has its value halved). Returns (q (4,), ok ())."""
+    Newton leaves the bracket (the end kept has its value halved), at most ROOT_STEPS, until
+    the arm angle is within ROOT_STOP. Returns (q (4,), ok ())."""
 
     def g(x):
         q, _ = _label_at(st, tip, x, label)
         return angle_difference(fj.arm_angle(robot, st.geo, dec, tip, q) - psi_k)
 
-    def step(_, s):
-        a, b, ga, gb, x, best, g_best = s
+    def step(s):
+        a, b, ga, gb, x, best, g_best, k = s
         gx, dg = jax.jvp(g, (x,), (jnp.ones_like(x),))
         closer = jnp.abs(gx) < g_best
         best, g_best = jnp.where(closer, x, best), jnp.where(closer, jnp.abs(gx), g_best)
@@ -809,10 +812,12 @@ def _root(robot, dec, st, tip, psi_k, label, a, b, fa, fb):
         inside = (dg != 0) & ((xn - jnp.minimum(a, b)) * (jnp.maximum(a, b) - xn) > 0)
         den = jnp.where(gb != ga, gb - ga, 1.0)
         falsi = jnp.where(gb != ga, (a * gb - b * ga) / den, 0.5 * (a + b))
-        return a, b, ga, gb, jnp.where(inside & jnp.isfinite(xn), xn, falsi), best, g_best
+        x = jnp.where(inside & jnp.isfinite(xn), xn, falsi)
+        return a, b, ga, gb, x, best, g_best, k + 1
 
-    start = (a, b, fa, fb, 0.5 * (a + b), a, jnp.abs(fa))
-    x = jax.lax.fori_loop(0, ROOT_STEPS, step, start)[5]
+    start = (a, b, fa, fb, 0.5 * (a + b), a, jnp.abs(fa), 0)
+    unsolved = lambda s: (s[7] < ROOT_STEPS) & (s[6] > ROOT_STOP)
+    x = jax.lax.while_loop(unsolved, step, start)[5]
     q, margin = _label_at(st, tip, x, label)
     psi = fj.arm_angle(robot, st.geo, dec, tip, q)
     return q, (margin >= 0) & (jnp.abs(angle_difference(psi - psi_k)) < ROOT_TOL)
