@@ -10,10 +10,8 @@ excluded (reported separately).
 
     PYTHONPATH=src python scripts/general_benchmark.py --tips 64 --angles 36
 
-``--legacy`` first times the earlier configuration in the same run (forward-mode Jacobian of
-the IK residual, 40 LM steps per multi-start seed; ``jax.clear_caches()`` in between), so the
-two rates come from one machine state. ``--free-joint`` instead times the free-joint route
-(the default for TALOS) against the multi-start route, first calls and warm rates, in one run.
+``--free-joint`` instead times the free-joint route (the default for TALOS) against the
+multi-start route, first calls and warm rates, in one run.
 The per-stage lines (branch tables alone, the per-psi
 evaluation from given tables alone) say where the time goes.
 """
@@ -281,9 +279,6 @@ def main():
     ap.add_argument("--peer-evals", type=int, default=40)
     ap.add_argument("--resolver", action="store_true", help="also time best_arm_angle")
     ap.add_argument(
-        "--legacy", action="store_true", help="first time the earlier configuration (see above)"
-    )
-    ap.add_argument(
         "--free-joint",
         action="store_true",
         help="only compare the free-joint route with the multi-start route (same run)",
@@ -301,27 +296,12 @@ def main():
     if args.free_joint:
         compare_free_joint(robot, tips, psi, args)
         return
-    if args.legacy:
-        now = gik.JACOBIAN, bg.SEED_STEPS
-        gik.JACOBIAN, bg.SEED_STEPS = "forward-mode", 40
-        jax.clear_caches()
-        old = run_racjax(robot, tips, psi, args, "legacy: jacfwd, 40 seed steps")
-        gik.JACOBIAN, bg.SEED_STEPS = now
-        jax.clear_caches()
     lm, me = unit_costs(robot, 100_000, args.repeats)
     print(
         f"unit costs over 1e5 lanes: one LM step {lm:.3g} lanes/s, one modal analysis + measure "
         f"{me:.3g} configurations/s"
     )
-    res = run_racjax(robot, tips, psi, args, "current")
-    if args.legacy:
-        both = old.valid & res.valid
-        d = res.measure[..., 0][both] - old.measure[..., 0][both]
-        print(
-            f"current - legacy best-branch measure: valid differs at "
-            f"{(old.valid != res.valid).sum()} pairs; min {d.min():.3g}, max {d.max():.3g} "
-            f"m/N over {both.sum()} pairs"
-        )
+    run_racjax(robot, tips, psi, args, "current")
     peer = PinPeer(robot)
     tables = bg.tables(robot, jnp.asarray(tips[:1]))
     k = 0

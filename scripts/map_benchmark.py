@@ -49,7 +49,7 @@ import time
 
 import numpy as np
 
-#: the default workspace box of the paper robot (racjax.maps.runner.default_grid), m
+#: the default workspace box of the paper robot (racjax.maps.spec.default_grid), m
 BOX = {"x": (-0.35, 0.75), "y": (-0.55, 0.55), "z": (-0.55, 0.55)}
 
 
@@ -128,7 +128,8 @@ def inprocess_benchmark(
 ) -> list:
     import racjax  # noqa: F401  (float64)
     from racjax.maps import mapfile
-    from racjax.maps.runner import GridSpec, map_workspace, parse_axis
+    from racjax.maps.runner import map_workspace
+    from racjax.maps.spec import GridSpec, parse_axis
     from racjax.model.urdf import paper_robot
 
     robot = paper_robot()
@@ -321,7 +322,8 @@ def workers_benchmark(args) -> int:
 
     import racjax
     from racjax.maps import distributed
-    from racjax.maps.runner import GridSpec, map_workspace, parse_axis
+    from racjax.maps.runner import map_workspace
+    from racjax.maps.spec import GridSpec, parse_axis
     from racjax.model.urdf import load_urdf, paper_robot
 
     n = args.workers

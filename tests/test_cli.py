@@ -476,7 +476,10 @@ def test_measure_norm_chooses_a_scale_for_the_data():
         measure_norm(skewed, "log")
 
 
-def test_a_job_being_written_by_another_process_is_left_alone(capsys, tmp_path):
+def test_an_hdf5_file_being_written_at_the_journal_name_is_left_alone(capsys, tmp_path):
+    """An HDF5 file held open for writing at ``OUT.partial`` (racjax before the journal kept an
+    unfinished job that way): ``map`` refuses it as a regular file that is not a journal and
+    ``info`` as made by another version of racjax; neither touches it."""
     import subprocess
     import sys
 
@@ -491,10 +494,11 @@ def test_a_job_being_written_by_another_process_is_left_alone(capsys, tmp_path):
     try:
         assert holder.stdout.readline().strip() == "ready"
         out = str(tmp_path / "busy.h5")
-        for extra in ([], ["--overwrite"]):
-            _fails(capsys, ["map", *GRID, *extra, "--out", out], "another process")
-            assert partial.exists()
-        _fails(capsys, ["info", out], "another process")
+        before = partial.stat()
+        _fails(capsys, ["map", *GRID, "--out", out], "regular file, not a racjax job journal")
+        _fails(capsys, ["info", out], "made by another version of racjax")
+        after = partial.stat()
+        assert (after.st_ino, after.st_mtime_ns) == (before.st_ino, before.st_mtime_ns)
     finally:
         holder.kill()
         holder.wait()

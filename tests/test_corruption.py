@@ -33,7 +33,8 @@ from racjax.maps.mapfile import (
     map_summary,
     read_slice,
 )
-from racjax.maps.runner import Axis, GridSpec, map_workspace
+from racjax.maps.runner import map_workspace
+from racjax.maps.spec import Axis, GridSpec
 
 GRID = GridSpec(Axis(0.0, 0.4, 3), Axis(0.1, 0.5, 3), Axis(-0.3, 0.1, 2), num_angles=6)
 #: the reads compared (every variable of the middle z plane, and of the first x plane)

@@ -34,7 +34,8 @@ import h5py
 import pytest
 
 from racjax.maps.mapfile import MapFileError, MapInUseError
-from racjax.maps.runner import Axis, GridSpec, Hooks, MapDiskFullError, map_workspace
+from racjax.maps.runner import Hooks, MapDiskFullError, map_workspace
+from racjax.maps.spec import Axis, GridSpec
 from racjax.maps.store import IOEvent
 
 #: the tiny job of tests/test_mapping.py (one compilation per session): 6 tiles, --store-all

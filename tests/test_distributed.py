@@ -19,7 +19,8 @@ pytest.importorskip("distributed")
 
 from racjax.cli.main import main
 from racjax.maps import distributed as dist
-from racjax.maps.runner import Axis, GridSpec, Hooks, map_workspace
+from racjax.maps.runner import Hooks, map_workspace
+from racjax.maps.spec import Axis, GridSpec
 
 #: 6 tiles of 4 tips (the last one short), 6 arm angles, --store-all
 GRID = GridSpec(Axis(0.0, 0.4, 3), Axis(0.1, 0.5, 3), Axis(-0.3, 0.1, 2), num_angles=6)

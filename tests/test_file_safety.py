@@ -32,8 +32,10 @@ import pytest
 import racjax.maps.runner as runner
 from racjax.cli.main import main
 from racjax.maps import store
+from racjax.maps.job import plan_map
 from racjax.maps.mapfile import MapConflictError, MapFileError
-from racjax.maps.runner import Axis, GridSpec, Hooks, MapDiskFullError, map_workspace, plan_map
+from racjax.maps.runner import Hooks, MapDiskFullError, map_workspace
+from racjax.maps.spec import Axis, GridSpec
 from racjax.maps.store import IOEvent, JobLock
 from racjax.util.files import OutputRefusedError
 

@@ -19,7 +19,8 @@ from racjax.maps.lookup import (
     query,
 )
 from racjax.maps.mapfile import MapFileError
-from racjax.maps.runner import GridSpec, map_workspace, parse_axis
+from racjax.maps.runner import map_workspace
+from racjax.maps.spec import GridSpec, parse_axis
 
 # the tip grid of the mapped file: 3 x 3 x 3 nodes, 4 cm apart, around r_d = [0.2, 0.4, -0.2]
 MAP_AXES = ("0.16:0.24:3", "0.36:0.44:3", "-0.24:-0.16:3")

@@ -8,11 +8,13 @@ import numpy as np
 
 from racjax.batch import grid
 from racjax.batch.chunks import pad_rows
-from racjax.maps import runner as mapping
-from racjax.maps.runner import Axis, GridSpec, Hooks, map_workspace
+from racjax.maps import spec, summaries
+from racjax.maps.mapfile import XYZ_VARIABLES
+from racjax.maps.runner import Hooks, map_workspace
+from racjax.maps.spec import Axis, GridSpec
 
 GRID = GridSpec(Axis(0.0, 0.4, 3), Axis(0.1, 0.5, 3), Axis(-0.3, 0.1, 2), num_angles=6)
-NAMES = mapping.XYZ_VARIABLES + ("measure",)
+NAMES = XYZ_VARIABLES + ("measure",)
 
 
 def _map(path, robot, hooks=None) -> dict:
@@ -37,10 +39,10 @@ def test_fused_route_equals_reference_route(tmp_path, paper):
 
 
 def test_padded_tips():
-    assert mapping.padded_tips(1280, 1310) == 1310  # large tiles: the fixed chunk
-    assert mapping.padded_tips(1400, 1310) == 1400  # a resumed file's larger tile
-    assert mapping.padded_tips(18, 21845) == 32  # small grids: next power of two
-    assert mapping.padded_tips(1, 5) == 1
+    assert summaries.padded_tips(1280, 1310) == 1310  # large tiles: the fixed chunk
+    assert summaries.padded_tips(1400, 1310) == 1400  # a resumed file's larger tile
+    assert summaries.padded_tips(18, 21845) == 32  # small grids: next power of two
+    assert summaries.padded_tips(1, 5) == 1
     a = np.arange(6.0).reshape(3, 2)
     np.testing.assert_array_equal(pad_rows(a, 5), [[0, 1], [2, 3], [4, 5], [4, 5], [4, 5]])
     assert pad_rows(a, 3) is a
@@ -49,15 +51,15 @@ def test_padded_tips():
 def test_custom_summarise_gets_the_chunks_grid_result(paper):
     """A post-processing ``summarise`` (signature of summarise_chunk) sees the GridResult."""
     angles = GRID.arm_angles()
-    tips = pad_rows(mapping.tile_tips(GRID, mapping.tiles(GRID.shape, (1, 2, 2))[0]), 4)
+    tips = pad_rows(spec.tile_tips(GRID, spec.tiles(GRID.shape, (1, 2, 2))[0]), 4)
     seen = []
 
     def summarise(robot, tips, arm_angles, result):
         seen.append(result.measure.shape)
-        return mapping.summarise_chunk(robot, tips, arm_angles, result)
+        return summaries.summarise_chunk(robot, tips, arm_angles, result)
 
-    custom, _ = mapping.tile_evaluator(paper, angles, 4, False, summarise)(tips)()
-    fused, _ = mapping.tile_evaluator(paper, angles, 4, False)(tips)()
+    custom, _ = summaries.tile_evaluator(paper, angles, 4, False, summarise)(tips)()
+    fused, _ = summaries.tile_evaluator(paper, angles, 4, False)(tips)()
     assert seen == [(4, 6, 1)]
     for a, b in zip(custom, fused):
         np.testing.assert_array_equal(a, b)

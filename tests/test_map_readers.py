@@ -14,7 +14,8 @@ import pytest
 
 from racjax.cli.main import main
 from racjax.maps.mapfile import MapFileError, map_summary, open_map, read_slice
-from racjax.maps.runner import Axis, GridSpec, map_workspace
+from racjax.maps.runner import map_workspace
+from racjax.maps.spec import Axis, GridSpec
 
 GRID = GridSpec(Axis(0.0, 0.4, 3), Axis(0.1, 0.5, 3), Axis(-0.3, 0.1, 2), num_angles=6)
 
@@ -151,6 +152,23 @@ def test_damaged_journals_are_read_or_refused(good, paper, tmp_path, capsys):
     assert main(["info", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "job journal" in err[0]
+
+
+def test_a_map_file_at_the_journal_name_is_another_versions(good, tmp_path, capsys):
+    """A complete, intact map copied to ``OUT.partial`` (as racjax before the journal kept an
+    unfinished job: one HDF5 file) is not read: every reader says it was made by another
+    version of racjax, named or found as the unfinished job of ``OUT``."""
+    out = tmp_path / "old.h5"
+    partial = tmp_path / "old.h5.partial"
+    shutil.copyfile(good, partial)
+    for path in (out, partial):
+        for read in (open_map, map_summary, lambda p: read_slice(p, "z")):
+            with pytest.raises(MapFileError, match="made by another version of racjax"):
+                read(path)
+        assert main(["info", str(path)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "made by another version of racjax" in err[0], err
+    assert partial.read_bytes() == good.read_bytes()
 
 
 def test_extra_variables_are_those_the_writers_add():

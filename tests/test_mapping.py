@@ -23,9 +23,11 @@ import pytest
 from conftest import stop_hooks
 
 import racjax
+from racjax.maps import job, spec, summaries
 from racjax.maps import runner as mapping
-from racjax.maps.mapfile import MapFileError
-from racjax.maps.runner import Axis, GridSpec, map_workspace
+from racjax.maps.mapfile import MapFileError, map_summary
+from racjax.maps.runner import map_workspace
+from racjax.maps.spec import Axis, GridSpec
 
 GRID = GridSpec(Axis(0.0, 0.4, 3), Axis(0.1, 0.5, 3), Axis(-0.3, 0.1, 2), num_angles=6)
 CHUNK = 4  # tips per chunk -> tiles (1, 2, 2): 6 chunks
@@ -208,7 +210,8 @@ def test_summarise_chunk_on_constructed_results(paper):
     valid = np.array([[1, 1, 1, 1], [1, 0, 1, 1], [1, 1, 0, 0], [0, 0, 0, 0]], bool)
     w[2, 2] = -9.0  # invalid entries carry numbers here on purpose: valid must win
     omega = 100.0 + 10.0 * np.arange(16.0).reshape(4, 4, 1)
-    s = mapping.summarise_chunk(paper, tips, angles, racjax.GridResult(w[..., None], omega, valid))
+    result = racjax.GridResult(w[..., None], omega, valid)
+    s = summaries.summarise_chunk(paper, tips, angles, result)
     nan = np.nan
     np.testing.assert_array_equal(s.best_arm_angle, [1.0, 0.0, 0.0, nan])
     np.testing.assert_array_equal(s.best_measure, [-1.0, -1.0, -0.5, nan])
@@ -235,7 +238,7 @@ def test_interrupted_then_resumed_equals_uninterrupted(tmp_path, paper, tiny_dat
         "00000001.tile",
     ]
     assert not os.path.exists(str(out) + ".lock")  # released
-    summary = mapping.map_summary(out)  # readers find the unfinished job and say so
+    summary = map_summary(out)  # readers find the unfinished job and say so
     assert not summary["complete"] and summary["chunks_done"] == 2
     report = map_workspace(paper, GRID, out, store_all=True, chunk=CHUNK, progress=False)
     assert (report.chunks_computed, report.chunks_reused) == (4, 2)
@@ -254,7 +257,8 @@ def test_kill9_between_tiles_then_resume_via_cli(tmp_path, tiny_data):
     out = tmp_path / "k.h5"
     code = (
         "import sys; sys.path.insert(0, sys.argv[2]); import racjax; from conftest import "
-        "stop_hooks; from racjax.maps.runner import Axis, GridSpec, map_workspace; "
+        "stop_hooks; from racjax.maps.runner import map_workspace; "
+        "from racjax.maps.spec import Axis, GridSpec; "
         "g = GridSpec(Axis(0.0, 0.4, 3), Axis(0.1, 0.5, 3), Axis(-0.3, 0.1, 2), 6); "
         "map_workspace(racjax.paper_robot(), g, sys.argv[1], store_all=True, chunk=4, "
         "progress=False, hooks=stop_hooks(2, 'exit'))"
@@ -323,8 +327,8 @@ def test_damaged_journal_is_repaired_with_a_message(tmp_path, paper, tiny_data):
 
 
 def _raw_tile_file(k: int, fingerprint: str, arrays: dict) -> bytes:
-    """A tile file as earlier journal versions wrote it (raw arrays; the format written out
-    here, independently of racjax.maps.store)."""
+    """A tile file as an earlier version of racjax's journal wrote it (``RACJAXT1``: raw arrays;
+    the format written out here, independently of racjax.maps.store)."""
     import hashlib
     import struct
 
@@ -346,9 +350,9 @@ def _raw_tile_file(k: int, fingerprint: str, arrays: dict) -> bytes:
     return b"".join([head, hashlib.sha256(head).digest(), *blobs])
 
 
-def test_raw_tiles_of_an_earlier_journal_version_resume(tmp_path, paper, tiny_data):
-    """Tile files of an earlier journal version (raw arrays) are verified, re-encoded and
-    reused; one whose data does not match its checksum is recomputed."""
+def test_tiles_of_another_racjax_version_are_recomputed(tmp_path, paper, tiny_data):
+    """Tile files of another version of racjax's journal (raw arrays, RACJAXT1) are not read:
+    each is named as such in a note and recomputed, and the map is the same."""
     from racjax.maps.store import decode_tile
 
     out = tmp_path / "r.h5"
@@ -360,16 +364,16 @@ def test_raw_tiles_of_an_earlier_journal_version_resume(tmp_path, paper, tiny_da
     fp = json.loads(Path(partial, "job.json").read_text())["fingerprint"]
     for k in range(3):
         arrays = decode_tile(Path(_tile_file(partial, k)).read_bytes(), k, fp).arrays()
-        raw = bytearray(_raw_tile_file(k, fp, arrays))
-        if k == 2:
-            raw[-1] ^= 0x01  # the last byte of the last array
-        Path(_tile_file(partial, k)).write_bytes(bytes(raw))
+        Path(_tile_file(partial, k)).write_bytes(_raw_tile_file(k, fp, arrays))
     notes: list[str] = []
     report = map_workspace(
         paper, GRID, out, store_all=True, chunk=CHUNK, progress=False, log=notes.append
     )
-    assert (report.chunks_reused, report.chunks_computed) == (2, 4)
-    assert len(notes) == 1 and "tile 2" in notes[0] and "checksum" in notes[0], notes
+    assert (report.chunks_reused, report.chunks_computed) == (0, 6)
+    assert len(notes) == 3, notes
+    for k, note in enumerate(notes):
+        assert f"tile {k}" in note and "made by another version of racjax" in note, note
+        assert "RACJAXT1" in note and "recomputing" in note, note
     _assert_same(_read_all(out), tiny_data)
 
 
@@ -455,7 +459,7 @@ def test_memory_stays_bounded_by_one_chunk(tmp_path, paper):
     )
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
-    per_chunk = mapping.DEFAULT_CHUNK_EVALUATIONS // 200
+    per_chunk = job.DEFAULT_CHUNK_EVALUATIONS // 200
     assert report.evaluations == 2_764_800 and max(calls) <= per_chunk
     assert peak < 12e6, peak
     with h5py.File(tmp_path / "big.h5", "r") as f:
@@ -482,26 +486,26 @@ def test_memory_stays_bounded_by_one_chunk(tmp_path, paper):
 )
 def test_parse_axis_refuses(text):
     with pytest.raises(ValueError, match="--x"):
-        mapping.parse_axis(text, "--x")
+        spec.parse_axis(text, "--x")
 
 
 def test_parse_axis_accepts():
-    assert mapping.parse_axis("-0.35:0.75:23", "x") == Axis(-0.35, 0.75, 23)
-    assert mapping.parse_axis("-0.2", "z") == Axis(-0.2, -0.2, 1)
-    assert mapping.parse_axis("0.1:0.1:1", "z").values().tolist() == [0.1]
+    assert spec.parse_axis("-0.35:0.75:23", "x") == Axis(-0.35, 0.75, 23)
+    assert spec.parse_axis("-0.2", "z") == Axis(-0.2, -0.2, 1)
+    assert spec.parse_axis("0.1:0.1:1", "z").values().tolist() == [0.1]
 
 
 def test_default_grid_and_tiles(paper):
-    g = mapping.default_grid(paper)
+    g = spec.default_grid(paper)
     assert (g.x, g.y, g.z) == (Axis(-0.35, 0.75, 23), Axis(-0.55, 0.55, 23), Axis(-0.55, 0.55, 23))
     assert g.num_angles == 36 and g.num_evaluations == 438_012
     np.testing.assert_allclose(g.y.values()[19], 0.4, atol=1e-12)  # the paper's r_d is on it
     shape = (5, 4, 3)
     for n in (1, 2, 5, 12, 13, 60, 1000):
-        tile = mapping.tile_shape(shape, n)
+        tile = spec.tile_shape(shape, n)
         assert np.prod(tile) <= max(n, 1)
         covered = np.zeros(shape, int)
-        for sl in mapping.tiles(shape, tile):
+        for sl in spec.tiles(shape, tile):
             covered[sl] += 1
         assert (covered == 1).all()
 
@@ -509,7 +513,7 @@ def test_default_grid_and_tiles(paper):
 def test_geometric_reach_count(paper):
     g = GridSpec(Axis(0.2, 0.2, 1), Axis(0.0, 0.0, 1), Axis(-0.6, 0.6, 13), 1)
     # |z| from the shoulder (0.2, 0, 0): reachable strictly between 0.05 and 0.55 m
-    assert mapping.count_geometrically_reachable(paper, g) == 10
+    assert spec.count_geometrically_reachable(paper, g) == 10
 
 
 def test_geometric_reach_count_equals_a_loop_over_every_tip(paper):
@@ -519,10 +523,10 @@ def test_geometric_reach_count_equals_a_loop_over_every_tip(paper):
     for nx, ny, nz in ((7, 11, 5), (13, 3, 9), (4, 4, 17)):
         lo, hi = np.sort(rng.uniform(-0.8, 0.9, (3, 2)), axis=1).T
         g = GridSpec(*(Axis(a, b, n) for a, b, n in zip(lo, hi, (nx, ny, nz))), 1)
-        tips = mapping.tile_tips(g, tuple(slice(0, n) for n in g.shape))
+        tips = spec.tile_tips(g, tuple(slice(0, n) for n in g.shape))
         dist = np.linalg.norm(tips - s, axis=1)
         expected = int(np.count_nonzero((dist > 0.05) & (dist < 0.55)))
-        assert mapping.count_geometrically_reachable(paper, g) == expected
+        assert spec.count_geometrically_reachable(paper, g) == expected
 
 
 # -- progress -----------------------------------------------------------------------------------

@@ -16,7 +16,8 @@ from oracles import PinChain
 
 import racjax
 from racjax.batch.fast_kernel import fast_path_reason
-from racjax.maps.runner import Axis, GridSpec, map_workspace
+from racjax.maps.runner import map_workspace
+from racjax.maps.spec import Axis, GridSpec
 
 LIFT = """<joint name="lift" type="prismatic">
     <parent link="world"/>

@@ -333,7 +333,8 @@ def test_generic_measure_route_agrees(paper, segment):
 def test_map_refine_writes_refined_fields(paper, tmp_path):
     import h5py
 
-    from racjax.maps.runner import Axis, GridSpec, map_workspace
+    from racjax.maps.runner import map_workspace
+    from racjax.maps.spec import Axis, GridSpec
 
     grid = GridSpec(Axis(0.15, 0.3, 4), Axis(0.1, 0.4, 2), Axis(-0.3, -0.1, 2), 12)
     out = tmp_path / "refined.h5"
@@ -392,7 +393,8 @@ def test_map_refine_with_an_objective(base2, tmp_path, capsys):
     import h5py
 
     from racjax.cli.main import main
-    from racjax.maps.runner import Axis, GridSpec, map_workspace
+    from racjax.maps.runner import map_workspace
+    from racjax.maps.spec import Axis, GridSpec
 
     s = np.asarray(racjax.shoulder_frame(base2)[0])
     grid = GridSpec(

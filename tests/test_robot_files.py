@@ -13,7 +13,8 @@ import pytest
 
 import racjax
 from racjax.cli.main import main
-from racjax.maps.runner import Axis, GridSpec, job_description
+from racjax.maps.job import job_description
+from racjax.maps.spec import Axis, GridSpec
 from racjax.model.tree import MAX_FILE_BYTES, parse_tree
 
 MINI = """<?xml version="1.0"?>

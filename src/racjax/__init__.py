@@ -18,7 +18,10 @@ from .ik.arm_angle import (
     shoulder_frame,
 )
 from .maps.lookup import LookupResult, LookupTable
-from .maps.runner import GridSpec, map_summary, map_workspace, read_slice, summarise_chunk
+from .maps.mapfile import map_summary, read_slice
+from .maps.runner import map_workspace
+from .maps.spec import GridSpec
+from .maps.summaries import summarise_chunk
 from .model.limits import JointLimits, human_like_limits, urdf_limits, within_limits
 from .model.mjcf import load_mjcf
 from .model.robot import Robot

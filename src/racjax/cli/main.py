@@ -181,13 +181,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"racjax {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name in COMMANDS:
-        try:
-            module = importlib.import_module(f"racjax.cli.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"racjax.cli.{name}":
-                continue  # command not built yet
-            raise
-        module.register(sub)
+        importlib.import_module(f"racjax.cli.{name}").register(sub)
     return parser
 
 

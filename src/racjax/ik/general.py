@@ -40,10 +40,6 @@ from ..rbd.kinematics import forward_kinematics, point_jacobian
 from ..util import smallmat
 from .arm_angle import angle_difference, circle_basis, wrap_arm_angle
 
-#: the Jacobian of :func:`solve`'s steps: "closed-form" (:func:`residual_and_jacobian`, one FK
-#: pass) or "forward-mode" (``jax.jacfwd`` of :func:`residual`, the earlier route; kept for
-#: scripts/general_benchmark.py's side-by-side timing). Read when a program is traced.
-JACOBIAN = "closed-form"
 #: largest joint step per iteration, rad (m for a prismatic joint)
 MAX_STEP = 0.5
 #: a solution is converged when |tip error| <= TIP_TOL m and the arm-angle error times the
@@ -151,14 +147,9 @@ def solve(
     dtype = robot.dtype
     tip = jnp.asarray(tip, dtype)
     psi = jnp.asarray(psi, dtype)
-    if JACOBIAN == "forward-mode":
-        g = lambda qa: residual(robot, qa, tip, psi)
-        f = lambda qa: (g(qa), jax.jacfwd(g)(qa))
-    else:
-        f = lambda qa: residual_and_jacobian(robot, qa, tip, psi)
 
     def step(_, qa):
-        r, J = f(qa)
+        r, J = residual_and_jacobian(robot, qa, tip, psi)
         mu = r @ r
         A = J.T @ J + mu * jnp.eye(4, dtype=dtype)
         dq = -smallmat.spd_solve(A, J.T @ r)

@@ -328,7 +328,7 @@ class LookupTable:
         robot: Robot | None = None,
         switch_threshold: float = DEFAULT_SWITCH_THRESHOLD,
     ) -> LookupTable:
-        """A table from a complete ``racjax map`` HDF5 file (layout of :mod:`racjax.maps.runner`).
+        """A table from a complete ``racjax map`` HDF5 file (layout of :mod:`racjax.maps.mapfile`).
 
         Reads ``x``, ``y``, ``z``, ``best_arm_angle``, ``best_measure``, ``reachable`` (and
         ``second_arm_angle``, ``second_measure`` where the map was refined: ``racjax map

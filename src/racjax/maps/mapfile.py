@@ -7,13 +7,15 @@
   dimension scales, so the file opens with xarray (engine h5netcdf) as a labelled dataset;
 * the (x, y, z[, joint | mode]) variables of :data:`XYZ_VARIABLES` and, with ``store_all``,
   ``measure`` (x, y, z, arm_angle, mode); every variable carries ``units`` and ``long_name``;
-  HDF5 chunks are the job's tiles (:func:`tile_shape`, :func:`tiles`), gzip + shuffle;
+  HDF5 chunks are the job's tiles (:func:`racjax.maps.spec.tile_shape`,
+  :func:`racjax.maps.spec.tiles`), gzip + shuffle;
 * ``progress/done`` (one flag per tile) and the root attributes (racjax version, command line,
   robot URDF and passive parameters, precision, grid, job fingerprint, ``complete``);
 * readers (:func:`open_map`, :func:`map_summary`, :func:`read_slice`) that accept complete maps
   and unfinished jobs (``FILE.h5.partial``: a journal directory, shown through an in-memory
-  view of its finished tiles; or an HDF5 partial file of racjax before the journal) with
-  bounded memory, and refuse anything else with a :class:`MapFileError` naming the file;
+  view of its finished tiles) with bounded memory, and refuse anything else with a
+  :class:`MapFileError` naming the file (a regular file at ``FILE.h5.partial``: made by another
+  version of racjax);
 * the checks every reader makes (docs/troubleshooting.md): :func:`check_structure` (attributes,
   fingerprint, robot, coordinates, variables' dtypes, shapes and chunks, the
   :data:`LAYOUT_SHA256` digest that :func:`write_layout` stores) when a map is opened, and
@@ -40,7 +42,7 @@ import numpy as np
 from ..ik.arm_angle import ARM_ANGLE_CONVENTION
 from ..model.robot import Robot
 from ..util.files import require_regular_file
-from .spec import GridSpec, num_tiles, tile_shape, tiles  # noqa: F401  (re-exported)
+from .spec import GridSpec, num_tiles
 
 #: gzip level of the map's datasets (with shuffle). Measured (scripts/map_benchmark.py, 40^3 tips
 #: x 100 angles, --store-all, 51 MB of float64 measure): level 1 -> 19.3 MB, 0.74 s CPU; level 4
@@ -412,11 +414,12 @@ def resolve_map_path(path: str | os.PathLike) -> str:
 
 
 def open_map(path: str | os.PathLike) -> h5py.File:
-    """Open a map read-only: a complete map, an HDF5 partial file, or an unfinished job's
-    journal (an in-memory HDF5 view of its finished tiles, :func:`racjax.maps.store.journal_view`).
+    """Open a map read-only: a complete map or an unfinished job's journal (an in-memory HDF5
+    view of its finished tiles, :func:`racjax.maps.store.journal_view`).
 
     Raises MapFileError (one line naming the file) when it is missing, not HDF5, truncated, not
-    a racjax map, or its essential attributes and coordinates are malformed.
+    a racjax map, its essential attributes and coordinates are malformed, or it is a
+    ``.partial`` that is not a journal folder (racjax writes no map of that name).
     """
     path = resolve_map_path(path)
     if os.path.isdir(path):
@@ -429,6 +432,11 @@ def open_map(path: str | os.PathLike) -> h5py.File:
             view.close()
             raise
         return view
+    if path.endswith(PARTIAL_SUFFIX):
+        raise MapFileError(
+            f"{path} is not a racjax job journal (a file, not a folder): an unfinished map made "
+            "by another version of racjax, which this version does not read"
+        )
     try:
         f = _open_h5(path, "r")
     except MapFileError:

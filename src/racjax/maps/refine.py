@@ -45,7 +45,7 @@ FEASIBLE_VARIABLES = {
 
 def _summary_type(name: str, extra: dict, doc: str):
     """A NamedTuple of (T, ...) arrays: the map's per-tip fields (mapfile.XYZ_VARIABLES, the
-    fields of racjax.maps.runner.ChunkSummary) followed by ``extra``'s names."""
+    fields of racjax.maps.summaries.ChunkSummary) followed by ``extra``'s names."""
     # the fields come from XYZ_VARIABLES at import: a functional NamedTuple mypy cannot check
     cls = NamedTuple(name, [(n, np.ndarray) for n in (*XYZ_VARIABLES, *extra)])  # type: ignore[misc]
     cls.__doc__ = doc
@@ -55,7 +55,7 @@ def _summary_type(name: str, extra: dict, doc: str):
 RefinedSummary = _summary_type(
     "RefinedSummary",
     REFINED_VARIABLES,
-    "The mapper's per-tip fields (racjax.maps.runner.ChunkSummary) refined by best_arm_angle, "
+    "The mapper's per-tip fields (racjax.maps.summaries.ChunkSummary) refined by best_arm_angle, "
     "plus the second peak.",
 )
 RefinedFeasibleSummary = _summary_type(

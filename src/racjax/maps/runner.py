@@ -49,53 +49,14 @@ from tqdm.auto import tqdm
 from ..batch.grid import GridResult
 from ..model.robot import Robot
 from ..util.files import check_replaceable
-from .job import (  # noqa: F401  (re-exported: earlier homes of these names)
-    DEFAULT_CHUNK_EVALUATIONS,
-    DEFAULT_STARTS,
-    PROJECTED_CHUNK,
-    RESOLVERS,
-    SMALL_CHUNK_EVALUATIONS,
-    MapJob,
-    differences,
-    format_bytes,
-    free_bytes,
-    job_description,
-    plan_map,
-    projected_description,
-)
-from .mapfile import (  # noqa: F401  (re-exported: the file layout and readers live there)
-    ARM_ANGLE_CONVENTION,
-    LAYOUT_VERSION,
-    PARTIAL_SUFFIX,
-    PROJECTED_VARIABLES,
-    XYZ_VARIABLES,
+from .job import DEFAULT_STARTS, MapJob, differences, format_bytes, free_bytes, plan_map
+from .mapfile import (
     MapConflictError,
     MapFileError,
-    MapInUseError,
-    MapSlice,
-    iter_blocks,
-    job_fingerprint,
-    map_summary,
-    open_map,
     read_fingerprint,
-    read_slice,
-    resolve_map_path,
     verify_complete_map,
 )
-from .spec import (  # noqa: F401  (re-exported)
-    DEFAULT_ANGLES,
-    DEFAULT_POINTS,
-    Axis,
-    GridSpec,
-    count_geometrically_reachable,
-    default_grid,
-    parse_axis,
-    require_arm_angle_ik,
-    tile_shape,
-    tile_size,
-    tile_tips,
-    tiles,
-)
+from .spec import GridSpec, tile_size
 from .store import (
     ASSEMBLY,
     TILE_NAME,
@@ -110,17 +71,6 @@ from .store import (
     publish,
     remove_journal,
     remove_partial,
-)
-from .summaries import (  # noqa: F401  (re-exported)
-    ChunkSummary,
-    Fetch,
-    ProjectedSummary,
-    padded_tips,
-    projected_tile_evaluator,
-    reduce_arm_angles,
-    summarise_chunk,
-    summarise_projected,
-    tile_evaluator,
 )
 from .tiles import InProcessTiles, TileFetch, TileSource
 
@@ -220,9 +170,9 @@ def map_workspace(
         MapFileError: ``out`` or its journal holds a different job (and not ``overwrite``),
             ``out`` exists and is not a readable racjax map, the job cannot fit in the free
             disk space (:class:`MapDiskFullError` when the disk fills up while it runs), or
-            another job holds ``out`` (:class:`MapInUseError`), or ``out.lock`` /
-            ``out.partial`` is something racjax did not make (a link, a foreign file or folder;
-            never written or deleted).
+            another job holds ``out`` (:class:`racjax.maps.mapfile.MapInUseError`), or
+            ``out.lock`` / ``out.partial`` is something racjax did not make (a link, a foreign
+            file or folder; never written or deleted).
         racjax.util.files.OutputRefusedError: ``out`` is a link, a FIFO or a device (never
             replaced), or became one, or a foreign file, while the job ran.
         ValueError: bad options, no arm-angle IK, absurd grid, bad output path, or no tip of
@@ -476,7 +426,7 @@ def _open_journal(
     What else is at ``OUT.partial`` (:func:`racjax.maps.store.inspect_partial`): racjax's
     debris of a journal (its creation interrupted) is removed; a journal of another job or
     journal version, a damaged journal (job.json racjax began but cannot read), or a regular
-    file (unless an HDF5 writer holds it: MapInUseError) is removed only with ``overwrite``
+    file is removed only with ``overwrite``
     (MapConflictError otherwise); anything else (a link, a folder that is not a racjax journal,
     a journal holding other files) is refused, ``overwrite`` or not (MapFileError), and nothing
     is deleted."""
@@ -507,15 +457,8 @@ def _open_journal(
         )
     elif state.kind == "damaged" and not overwrite:
         raise MapConflictError(f"{path} is a damaged racjax job journal ({state.reason})")
-    elif state.kind == "file":
-        try:
-            read_fingerprint(path)  # MapInUseError: an HDF5 writer holds it (an old racjax)
-        except MapInUseError:
-            raise
-        except MapFileError:
-            pass
-        if not overwrite:
-            raise MapConflictError(f"{path} exists and is a regular file, not a racjax job journal")
+    elif state.kind == "file" and not overwrite:
+        raise MapConflictError(f"{path} exists and is a regular file, not a racjax job journal")
     if state.kind != "absent":
         remove_partial(path)
     meta = {

@@ -89,10 +89,9 @@ LOCK_SUFFIX = ".lock"
 JOB_FILE = "job.json"
 TILES_DIR = "tiles"
 ASSEMBLY = "assembled.h5"
-#: tile files: arrays stored as compressed HDF5 chunks (TILE_MAGIC) or, as earlier versions of the
-#: journal wrote them, raw (TILE_MAGIC_RAW; still read, and converted when resumed)
+#: tile files: arrays stored as compressed HDF5 chunks; a file beginning with another
+#: ``RACJAXT`` magic was made by another version of racjax (not read: its tile is recomputed)
 TILE_MAGIC = b"RACJAXT2"
-TILE_MAGIC_RAW = b"RACJAXT1"
 #: the filter pipeline of a stored chunk, as the map's datasets declare it (mapfile.write_layout)
 FILTERS = "shuffle+deflate"
 _TMP = ".tmp"
@@ -451,10 +450,12 @@ def decode_tile(data: bytes, k: int, fingerprint: str, check: bool = True) -> Ti
     """The :class:`Tile` of tile file bytes (:func:`encode_tile`); TileError unless every
     checksum, the tile index and the job fingerprint match. ``check=False`` skips the stored
     chunks' checksums (not the header's): for a caller that compares them itself later
-    (:func:`verify`). A raw tile file of an earlier journal version: :func:`decode_raw_tile`."""
-    if data[:8] == TILE_MAGIC_RAW:
+    (:func:`verify`). A tile file of another racjax version (another magic) is a TileError
+    that says so."""
+    if data[:7] == TILE_MAGIC[:7] and data[:8] != TILE_MAGIC:
         raise TileError(
-            "a raw tile file (an earlier journal version): read it with decode_raw_tile"
+            f"a tile file made by another version of racjax ({data[:8].decode(errors='replace')}"
+            f", this version reads {TILE_MAGIC.decode()})"
         )
     header, pos = _split(data, k, fingerprint, TILE_MAGIC)
     if header.get("filters") != FILTERS:
@@ -469,22 +470,6 @@ def decode_tile(data: bytes, k: int, fingerprint: str, check: bool = True) -> Ti
     if pos != len(data):
         raise TileError("trailing bytes")
     return Tile(k, header["arrays"], chunks, data)
-
-
-def decode_raw_tile(data: bytes, k: int, fingerprint: str) -> dict[str, np.ndarray]:
-    """The arrays of a raw tile file (``TILE_MAGIC_RAW``, earlier journal versions), every checksum
-    checked; TileError otherwise."""
-    header, pos = _split(data, k, fingerprint, TILE_MAGIC_RAW)
-    arrays = {}
-    for e in header["arrays"]:
-        blob = data[pos : pos + e["nbytes"]]
-        pos += e["nbytes"]
-        if len(blob) != e["nbytes"] or _sha(blob) != e["sha256"]:
-            raise TileError(f"variable {e['name']}: checksum mismatch")
-        arrays[e["name"]] = np.frombuffer(blob, np.dtype(e["dtype"])).reshape(e["shape"])
-    if pos != len(data):
-        raise TileError("trailing bytes")
-    return arrays
 
 
 def tile_file(
@@ -568,8 +553,7 @@ class Journal:
 
     def read_tile(self, k: int, check: bool = True) -> Tile:
         """Tile k (:class:`Tile`); TileError if missing, damaged or not as expected
-        (``check=False``: the stored chunks' checksums are left to the caller). A raw tile file
-        of an earlier journal version is checked in full and re-encoded (in memory)."""
+        (``check=False``: the stored chunks' checksums are left to the caller)."""
         try:
             with os.fdopen(open_no_follow(self.tile_path(k)), "rb") as fh:
                 data = fh.read()
@@ -579,10 +563,6 @@ class Journal:
 
     def _checked(self, k: int, data: bytes, check: bool) -> Tile:
         try:
-            if data[:8] == TILE_MAGIC_RAW:
-                arrays = decode_raw_tile(data, k, self.fingerprint)
-                self._check_arrays(k, {n: (a.shape, a.dtype) for n, a in arrays.items()})
-                data = encode_tile(k, self.fingerprint, arrays, self.tile)
             tile = decode_tile(data, k, self.fingerprint, check)
         except (ValueError, KeyError, TypeError) as exc:
             raise TileError(str(exc)) from None
@@ -606,11 +586,6 @@ class Journal:
         tile = self._checked(k, data, True)
         atomic_write(self.tile_path(k), tile.data, self.hook)
         return tile
-
-    def write_tile(self, k: int, arrays: dict[str, np.ndarray]) -> Tile:
-        """Commit tile k from its arrays (cast to the layout's dtypes, :func:`tile_file`)."""
-        layout = self.meta["layout"]
-        return self.commit(k, tile_file(k, self.fingerprint, layout, self.tile, arrays))
 
     def scan(self, repair: bool = True) -> tuple[np.ndarray, list[str]]:
         """(done mask over the tiles, notes): every tile file is read and verified; with
