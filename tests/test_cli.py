@@ -312,7 +312,7 @@ def test_plot_draws_the_best_inside_the_limits(capsys, tmp_path, cli_map):
     """--variable best_feasible_measure: the panels of the best inside the joint limits (a
     slice that holds them), and a clear refusal for a map refined without limits."""
     from racjax.cli import plot as cli_plot
-    from racjax.maps.mapfile import MapSlice
+    from racjax.maps.readers import MapSlice
     from racjax.plotting import PLOT_VARIABLES, plot_slice
 
     assert cli_plot.PLOT_VARIABLES == PLOT_VARIABLES

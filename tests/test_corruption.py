@@ -26,13 +26,8 @@ import pytest
 from racjax.cli.info import format_summary
 from racjax.cli.main import main
 from racjax.maps.lookup import LookupTable
-from racjax.maps.mapfile import (
-    LAYOUT_SHA256,
-    MapConflictError,
-    MapFileError,
-    map_summary,
-    read_slice,
-)
+from racjax.maps.mapfile import LAYOUT_SHA256, MapConflictError, MapFileError
+from racjax.maps.readers import map_summary, read_slice
 from racjax.maps.runner import map_workspace
 from racjax.maps.spec import Axis, GridSpec
 
@@ -397,7 +392,8 @@ def test_plot_refuses_damaged_chunks_and_values(intact, tmp_path, capsys, view):
 _READ_FIFO = """
 import sys
 from racjax.maps.lookup import LookupTable
-from racjax.maps.mapfile import MapFileError, map_summary, read_slice
+from racjax.maps.mapfile import MapFileError
+from racjax.maps.readers import map_summary, read_slice
 for read in (LookupTable.from_hdf5, LookupTable.from_npz, map_summary, read_slice):
     try:
         read(sys.argv[1])

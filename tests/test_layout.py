@@ -103,6 +103,103 @@ def test_the_check_sees_violations():
     assert upward_imports("import racjax.cli\n", "racjax.batch.grid") != []
 
 
+def module_names() -> set[str]:
+    """Dotted names of every module of racjax (a package by its own name, not ``__init__``)."""
+    names = set()
+    for _, module in _modules():
+        names.add(module.removesuffix(".__init__"))
+    return names
+
+
+def import_graph(sources: dict[str, str]) -> dict[str, set[str]]:
+    """{module: the racjax modules it imports} from {dotted module name: source} (packages by
+    their own name), function-level imports included. ``from .pkg import name`` counts as an
+    import of ``pkg.name`` where that is a module of ``sources``, else of ``pkg``."""
+    graph = {}
+    for module, source in sources.items():
+        is_package = any(m.startswith(module + ".") for m in sources)
+        package = module.split(".") if is_package else module.split(".")[:-1]
+        targets = set()
+        for node in ast.walk(ast.parse(source)):
+            if isinstance(node, ast.ImportFrom):
+                if node.level:
+                    base = package[: len(package) - node.level + 1]
+                    target = ".".join(base + ([node.module] if node.module else []))
+                else:
+                    target = node.module or ""
+                for alias in node.names:
+                    sub = f"{target}.{alias.name}"
+                    targets.add(sub if sub in sources else target)
+            elif isinstance(node, ast.Import):
+                targets |= {alias.name for alias in node.names}
+        graph[module] = {t for t in targets if t in sources and t != module}
+    return graph
+
+
+def import_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan), each sorted."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    cycles = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                cycles.append(sorted(component))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return cycles
+
+
+def test_no_import_cycles():
+    """No two racjax modules import each other, directly or through others, counting imports
+    inside functions (which hide a cycle from Python but not from a reader)."""
+    sources = {m.removesuffix(".__init__"): path.read_text() for path, m in _modules()}
+    assert set(sources) == module_names()
+    cycles = import_cycles(import_graph(sources))
+    assert not cycles, "import cycles: " + "; ".join(" <-> ".join(c) for c in cycles)
+
+
+def test_the_cycle_check_sees_cycles():
+    lazy = {
+        "racjax": "",
+        "racjax.maps": "",
+        "racjax.maps.store": "from .mapfile import write_layout\n",
+        "racjax.maps.mapfile": "def f():\n    from .store import journal_view\n",
+        "racjax.maps.job": "from . import mapfile\n",
+    }
+    assert import_cycles(import_graph(lazy)) == [["racjax.maps.mapfile", "racjax.maps.store"]]
+    three = {
+        "racjax": "",
+        "racjax.a": "import racjax.b\n",
+        "racjax.b": "from racjax import c\n",
+        "racjax.c": "def g():\n    from .a import x\n",
+    }
+    assert import_cycles(import_graph(three)) == [["racjax.a", "racjax.b", "racjax.c"]]
+    lazy["racjax.maps.mapfile"] = "import numpy\n"
+    assert import_cycles(import_graph(lazy)) == []
+
+
 def test_docs_use_no_tracker_language():
     """The docs describe the package, not the tracker it was built from ("the issue's targets",
     "issue 22"): no page speaks of issues."""

@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from racjax.cli.main import main
-from racjax.maps.mapfile import MapFileError, map_summary, open_map, read_slice
+from racjax.maps.mapfile import MapFileError
+from racjax.maps.readers import map_summary, open_map, read_slice
 from racjax.maps.runner import map_workspace
 from racjax.maps.spec import Axis, GridSpec
 

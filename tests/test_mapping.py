@@ -25,7 +25,8 @@ from conftest import stop_hooks
 import racjax
 from racjax.maps import job, spec, summaries
 from racjax.maps import runner as mapping
-from racjax.maps.mapfile import MapFileError, map_summary
+from racjax.maps.mapfile import MapFileError
+from racjax.maps.readers import map_summary
 from racjax.maps.runner import map_workspace
 from racjax.maps.spec import Axis, GridSpec
 

@@ -140,7 +140,7 @@ def test_map_lookup_and_simulation(lift, tmp_path):
     out = tmp_path / "lift.h5"
     map_workspace(lift, grid, out, progress=False, log=lambda _: None)
     from racjax.cli.info import format_summary
-    from racjax.maps.mapfile import map_summary
+    from racjax.maps.readers import map_summary
 
     info = format_summary(map_summary(out))  # racjax info: the lift's units are linear
     (lift_name,) = [n for n, t in zip(lift.joint_names, lift.joint_types) if t == "prismatic"]

@@ -367,7 +367,7 @@ def test_map_refine_writes_refined_fields(paper, tmp_path):
     assert np.all(got["best_measure"] >= np.nanmax(coarse, axis=1) - 1e-15)
     # racjax info summarises the variables --limits adds; racjax plot draws them
     from racjax.cli.info import format_summary
-    from racjax.maps.mapfile import map_summary
+    from racjax.maps.readers import map_summary
     from racjax.plotting import plot_map
 
     summary = map_summary(out)

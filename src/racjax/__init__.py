@@ -18,7 +18,7 @@ from .ik.arm_angle import (
     shoulder_frame,
 )
 from .maps.lookup import LookupResult, LookupTable
-from .maps.mapfile import map_summary, read_slice
+from .maps.readers import map_summary, read_slice
 from .maps.runner import map_workspace
 from .maps.spec import GridSpec
 from .maps.summaries import summarise_chunk

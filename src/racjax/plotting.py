@@ -34,7 +34,8 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
 from ._version import __version__
-from .maps.mapfile import MapSlice, open_map, read_checked, read_slice
+from .maps.mapfile import read_checked
+from .maps.readers import MapSlice, open_map, read_slice
 from .util.files import atomic_output, check_replaceable
 
 #: colour scales of the best measure (:func:`measure_norm`)
@@ -244,7 +245,7 @@ def slice_outside(coords, value: float) -> bool:
 
 
 def plot_slice(data: MapSlice, title: str | None = None, scale: str = "auto") -> Figure:
-    """Two heat maps of a :class:`~racjax.maps.mapfile.MapSlice` (:data:`PANELS`: best measure and
+    """Two heat maps of a :class:`~racjax.maps.readers.MapSlice` (:data:`PANELS`: best measure and
     best arm angle, or for a projected-gradient map the lowest natural frequency at the best,
     or where the slice holds ``best_feasible_measure`` the best inside the joint limits and its
     arm angle); ``scale``: the measure's colour scale (:func:`measure_norm`)."""
@@ -346,7 +347,7 @@ def plot_map(
             a map refined with limits).
 
     Returns:
-        (figure, the :class:`~racjax.maps.mapfile.MapSlice` drawn, whose ``value`` is the plane
+        (figure, the :class:`~racjax.maps.readers.MapSlice` drawn, whose ``value`` is the plane
         taken)
 
     Raises:

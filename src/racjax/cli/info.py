@@ -1,5 +1,5 @@
 """``racjax info``: summary of a map file (robot, grid, progress, value ranges), printed only
-after the whole file has been verified (:func:`racjax.maps.mapfile.map_summary`)."""
+after the whole file has been verified (:func:`racjax.maps.readers.map_summary`)."""
 
 from __future__ import annotations
 
@@ -57,7 +57,7 @@ def _passive_text(name: str, p: dict, prismatic: bool) -> str:
 
 
 def format_summary(s: dict) -> str:
-    """The text ``racjax info`` prints for a :func:`racjax.maps.mapfile.map_summary` dict."""
+    """The text ``racjax info`` prints for a :func:`racjax.maps.readers.map_summary` dict."""
     a, g = s["attrs"], s["grid"]
     passive = ", ".join(
         _passive_text(n, p, n in s.get("prismatic_joints", ())) for n, p in s["passive"].items()
@@ -144,7 +144,7 @@ def format_summary(s: dict) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..maps.mapfile import map_summary
+    from ..maps.readers import map_summary
 
     try:
         summary = map_summary(args.map)

@@ -27,6 +27,7 @@ from .spec import (
     MAX_TIPS,
     GridSpec,
     count_geometrically_reachable,
+    general_arm_joints_or_raise,
     is_general_arm,
     num_tiles,
     reach_shell,
@@ -126,9 +127,8 @@ def general_description(robot: Robot) -> dict:
     the active and elbow joints and the search's parameters (they decide which branches are
     found, hence the stored best)."""
     from ..batch import general as bg
-    from ..ik import general as gik
 
-    active, elbow = gik._structure(robot)
+    active, elbow = general_arm_joints_or_raise(robot)
     return {
         "route": "general",
         "active_joints": [robot.joint_names[i] for i in active],

@@ -104,10 +104,11 @@ from ..ik.arm_angle import (
     wrap_arm_angle,
 )
 from ..model.robot import Robot
-from ..model.structure import find_arm_structure
+from ..model.structure import find_arm_structure, general_arm_joints
 from ..model.urdf import parse_urdf
 from ..util.files import require_regular_file
-from .mapfile import MapFileError, open_map, read_checked, values_problem
+from .mapfile import MapFileError, read_checked, values_problem
+from .readers import open_map
 
 #: query flag bits
 FLAG_OUTSIDE = 1
@@ -745,7 +746,10 @@ def _general_ik(table: LookupTable, tip, psi, ix, iy, iz, weight, unreachable, f
     ``switched``: the result is not the continuation of the heaviest corner's solution.
     ``fallback`` False: the heaviest corner's start alone."""
     robot = table.robot
-    active, _ = gik._structure(robot)
+    found = general_arm_joints(robot)  # static (joint names and types): usable when traced
+    if isinstance(found, str):  # a table of a general arm's map always has them
+        raise ValueError(f"robot {robot.name!r} has no general arm-angle IK: {found}")
+    active, _ = found
     idx = jnp.asarray(active)
     corners = table.best_joint_angles[ix, iy, iz][:, idx]  # (8, 4), NaN where unreachable
     have = jnp.all(jnp.isfinite(corners), axis=-1)

@@ -1,7 +1,8 @@
-"""The HDF5 layout of a racjax workspace map: building the file, reading it.
+"""The HDF5 layout of a racjax workspace map: building the file, checking what is read.
 
 :mod:`racjax.maps.store` runs the crash-consistent journal and assembles the final file with
-:func:`write_layout`; this module owns what a map file holds (docs/maps.md):
+:func:`write_layout`; :mod:`racjax.maps.readers` opens maps and unfinished jobs for reading;
+this module owns what a map file holds (docs/maps.md):
 
 * coordinates ``x``, ``y``, ``z`` (m), ``arm_angle`` (rad), ``mode``, ``joint`` as netCDF-4
   dimension scales, so the file opens with xarray (engine h5netcdf) as a labelled dataset;
@@ -11,16 +12,12 @@
   :func:`racjax.maps.spec.tiles`), gzip + shuffle;
 * ``progress/done`` (one flag per tile) and the root attributes (racjax version, command line,
   robot URDF and passive parameters, precision, grid, job fingerprint, ``complete``);
-* readers (:func:`open_map`, :func:`map_summary`, :func:`read_slice`) that accept complete maps
-  and unfinished jobs (``FILE.h5.partial``: a journal directory, shown through an in-memory
-  view of its finished tiles) with bounded memory, and refuse anything else with a
-  :class:`MapFileError` naming the file (a regular file at ``FILE.h5.partial``: made by another
-  version of racjax);
 * the checks every reader makes (docs/troubleshooting.md): :func:`check_structure` (attributes,
   fingerprint, robot, coordinates, variables' dtypes, shapes and chunks, the
   :data:`LAYOUT_SHA256` digest that :func:`write_layout` stores) when a map is opened, and
   :func:`read_checked` on every chunk read (present, all filters, decodes, values as the
-  layout allows); :func:`verify_map` reads a whole map that way.
+  layout allows); :func:`racjax.maps.readers.verify_map` reads a whole map that way;
+* :func:`read_fingerprint`: a map file's job identity, for the runner.
 
 Maps of ``--resolver projected-gradient`` have no ``arm_angle`` coordinate and the variables
 of :data:`PROJECTED_VARIABLES` instead (root attributes ``resolver``, ``starts``).
@@ -32,9 +29,6 @@ import datetime
 import hashlib
 import itertools
 import json
-import os
-from collections.abc import Iterator
-from typing import NamedTuple
 
 import h5py
 import numpy as np
@@ -81,10 +75,11 @@ EXTRA_VARIABLES = (
 OBJECTIVE = "best/worst: highest/lowest RAC measure of mode 0 over the K arm angles"
 
 
-#: what h5py and json raise on damaged, truncated or foreign files (json.JSONDecodeError and
-#: UnicodeError are ValueErrors; AttributeError: an attribute of an unexpected type;
-#: RecursionError, from deeply nested JSON, is a RuntimeError; OverflowError: int(inf))
-_READ_ERRORS = (
+#: what h5py and json raise on damaged, truncated or foreign files, caught by every reader
+#: (json.JSONDecodeError and UnicodeError are ValueErrors; AttributeError: an attribute of an
+#: unexpected type; RecursionError, from deeply nested JSON, is a RuntimeError; OverflowError:
+#: int(inf))
+READ_ERRORS = (
     OSError,
     KeyError,
     ValueError,
@@ -119,7 +114,7 @@ def job_fingerprint(description: dict) -> str:
 
 
 # -- file layout --------------------------------------------------------------------------------
-_COORDS = {
+COORDINATES = {
     "x": ("m", "tip position x (world frame, lateral)"),
     "y": ("m", "tip position y (world frame, forward)"),
     "z": ("m", "tip position z (world frame, up)"),
@@ -316,7 +311,7 @@ def write_layout(
                 name, data=np.asarray(values, np.int64 if name == "mode" else float)
             )
         ds.make_scale(name)
-        ds.attrs["units"], ds.attrs["long_name"] = _COORDS[name]
+        ds.attrs["units"], ds.attrs["long_name"] = COORDINATES[name]
         ds.attrs["_Netcdf4Dimid"] = np.int32(dimid)
     for name, v in layout["variables"].items():
         shape = variable_shape(layout, name)
@@ -353,7 +348,7 @@ def _now() -> str:
     return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
 
 
-def _open_h5(path: str, mode: str) -> h5py.File:
+def open_h5(path: str, mode: str) -> h5py.File:
     """h5py.File, with HDF5's lock conflict (another process writing it) as a MapFileError;
     anything but a regular file (a FIFO would block, /dev/zero never ends) is refused."""
     try:
@@ -374,9 +369,10 @@ def _open_h5(path: str, mode: str) -> h5py.File:
 def read_fingerprint(path: str) -> tuple[str, dict, bool]:
     """(fingerprint, job description, complete) of a map file; MapFileError if unreadable
     (a fingerprint that is not its job's SHA-256 is returned as stored: as another job's, it
-    is never taken for the caller's; :func:`verify_complete_map` reads a map in full)."""
+    is never taken for the caller's; :func:`racjax.maps.readers.verify_complete_map` reads a
+    map in full)."""
     try:
-        with _open_h5(path, "r") as f:
+        with open_h5(path, "r") as f:
             return (
                 str(f.attrs["job_fingerprint"]),
                 json.loads(f.attrs["job"]),
@@ -384,71 +380,10 @@ def read_fingerprint(path: str) -> tuple[str, dict, bool]:
             )
     except MapFileError:  # in use, missing, or not a regular file
         raise
-    except _READ_ERRORS as exc:  # not HDF5, truncated, or not a racjax map
+    except READ_ERRORS as exc:  # not HDF5, truncated, or not a racjax map
         raise MapFileError(
             f"{path} is not a readable racjax map ({exc.__class__.__name__}: {exc})".splitlines()[0]
         ) from None
-
-
-def verify_complete_map(path: str) -> None:
-    """Before a job says "nothing to do" for the complete map ``path`` of its own job: read it
-    all (:func:`verify_map`); a damaged one raises :class:`MapConflictError` (the caller offers
-    ``overwrite``, which recomputes it), so a rerun never keeps a damaged map as done."""
-    try:
-        verify_map(path)
-    except MapInUseError:
-        raise
-    except MapFileError as exc:
-        raise MapConflictError(f"{exc}; it holds this job's map, but damaged") from None
-
-
-# -- reading ------------------------------------------------------------------------------------
-def resolve_map_path(path: str | os.PathLike) -> str:
-    """``path``, or ``path.partial`` when only the unfinished job exists; MapFileError if none."""
-    path = os.fspath(path)
-    if os.path.exists(path):
-        return path
-    if os.path.exists(path + PARTIAL_SUFFIX):
-        return path + PARTIAL_SUFFIX
-    raise MapFileError(f"{path}: no such map file")
-
-
-def open_map(path: str | os.PathLike) -> h5py.File:
-    """Open a map read-only: a complete map or an unfinished job's journal (an in-memory HDF5
-    view of its finished tiles, :func:`racjax.maps.store.journal_view`).
-
-    Raises MapFileError (one line naming the file) when it is missing, not HDF5, truncated, not
-    a racjax map, its essential attributes and coordinates are malformed, or it is a
-    ``.partial`` that is not a journal folder (racjax writes no map of that name).
-    """
-    path = resolve_map_path(path)
-    if os.path.isdir(path):
-        from .store import journal_view  # the journal builds the view with write_layout
-
-        view = journal_view(path)
-        try:
-            check_structure(view, path)
-        except BaseException:
-            view.close()
-            raise
-        return view
-    if path.endswith(PARTIAL_SUFFIX):
-        raise MapFileError(
-            f"{path} is not a racjax job journal (a file, not a folder): an unfinished map made "
-            "by another version of racjax, which this version does not read"
-        )
-    try:
-        f = _open_h5(path, "r")
-    except MapFileError:
-        raise
-    except _READ_ERRORS as exc:
-        raise MapFileError(f"{path} is not a readable HDF5 file ({exc})") from None
-    try:
-        check_structure(f, path)
-    except BaseException:
-        f.close()
-        raise
-    return f
 
 
 def check_structure(f: h5py.File, path: str) -> None:
@@ -468,7 +403,7 @@ def check_structure(f: h5py.File, path: str) -> None:
     """
     try:
         foreign = "job_fingerprint" not in f.attrs or "best_measure" not in f
-    except _READ_ERRORS as exc:  # an object header that does not decode
+    except READ_ERRORS as exc:  # an object header that does not decode
         raise MapFileError(
             f"{path} is a damaged HDF5 file ({exc.__class__.__name__}: {exc})".splitlines()[0]
         ) from None
@@ -478,7 +413,7 @@ def check_structure(f: h5py.File, path: str) -> None:
         problem = _structure_problem(f)
     except RecursionError:
         problem = "a JSON attribute is nested too deeply"
-    except _READ_ERRORS as exc:
+    except READ_ERRORS as exc:
         problem = f"{exc.__class__.__name__}: {exc}"
     if problem:
         raise MapFileError(f"{path} is a damaged racjax map ({problem})".splitlines()[0])
@@ -574,7 +509,7 @@ def _structure_problem(f: h5py.File) -> str | None:
         return "attribute 'starts' is not a positive integer"
     if text["precision"] not in ("float64", "float32"):
         return f"precision {text['precision']!r} is not float64 or float32"
-    robot = _robot_of(text, job)
+    robot = robot_of(text, job)
     if isinstance(robot, str):
         return robot
     grid = _grid_of(recorded["grid"][0])
@@ -597,7 +532,7 @@ def _structure_problem(f: h5py.File) -> str | None:
     ):
         return "coordinate 'mode' is not 0 .. m-1 of the robot's passive joints"
     joints = f["joint"]
-    if joints.dtype.kind != "O" or [_text(j) for j in joints[...]] != list(robot.joint_names):
+    if joints.dtype.kind != "O" or [attr_text(j) for j in joints[...]] != list(robot.joint_names):
         return "coordinate 'joint' differs from the robot's joints"
     done = f["progress/done"]
     tile = tuple(int(c) for c in done.attrs["tile_shape"])
@@ -614,7 +549,7 @@ def _structure_problem(f: h5py.File) -> str | None:
     problem = _variables_problem(f, job, shape, tile, text["precision"], robot, grid)
     if problem:
         return problem
-    if LAYOUT_SHA256 in attrs and _text(attrs[LAYOUT_SHA256]) != layout_digest(f):
+    if LAYOUT_SHA256 in attrs and attr_text(attrs[LAYOUT_SHA256]) != layout_digest(f):
         return f"{LAYOUT_SHA256} differs from the layout as stored (an attribute or coordinate)"
     return None
 
@@ -623,7 +558,7 @@ def _is_int(value) -> bool:
     return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
 
 
-def _robot_of(text: dict, job: dict) -> Robot | str:
+def robot_of(text: dict, job: dict) -> Robot | str:
     """The robot rebuilt from the attributes, or what is wrong with them."""
     import warnings
 
@@ -689,7 +624,7 @@ def _variables_problem(
 ) -> str | None:
     want = expected_variables(job, robot.num_joints, robot.num_passive, grid.num_angles)
     for name in f:
-        if name in _COORDS or name == "progress" or name in want:
+        if name in COORDINATES or name == "progress" or name in want:
             continue
         if name not in EXTRA_VARIABLES:
             return f"unexpected member {name!r}"
@@ -728,7 +663,7 @@ def layout_digest(f: h5py.File) -> str:
             "filters": [obj.compression, _plain(obj.compression_opts), obj.shuffle, obj.fletcher32],
             "attrs": {k: _plain(v) for k, v in obj.attrs.items() if k not in _REFERENCE_ATTRS},
         }
-        if name in _COORDS:
+        if name in COORDINATES:
             entry["values"] = _plain(obj[...])
         doc[name] = entry
     if "progress/done" in f:
@@ -759,120 +694,8 @@ def _plain(value):
     return value
 
 
-def _text(value) -> str:
+def attr_text(value) -> str:
     return value.decode() if isinstance(value, bytes) else str(value)
-
-
-def iter_blocks(ds: h5py.Dataset, max_elements: int = 2**22) -> Iterator[np.ndarray]:
-    """Blocks of whole x planes of an (x, y, z, ...) dataset, each <= ``max_elements``."""
-    per_plane = max(1, int(np.prod(ds.shape[1:])))
-    step = max(1, max_elements // per_plane)
-    for i in range(0, ds.shape[0], step):
-        yield ds[i : i + step]
-
-
-def map_summary(path: str | os.PathLike) -> dict:
-    """Summary of a map file (streamed, bounded memory): metadata, progress, value ranges.
-
-    The file is verified first and in full (:func:`check_structure`, then every chunk of every
-    variable through :func:`read_checked`): MapFileError (one line naming the file and what is
-    wrong) on any damage, so a printed summary is one of an intact map.
-    """
-    with open_map(path) as f:
-        name = os.fspath(resolve_map_path(path))
-        try:
-            return _summary(f, name)
-        except _READ_ERRORS as exc:
-            if isinstance(exc, MapFileError):
-                raise
-            raise MapFileError(
-                f"{name} is a damaged racjax map ({exc.__class__.__name__}: {exc})"
-            ) from None
-
-
-def verify_map(path: str | os.PathLike) -> None:
-    """Read a whole map and check it (:func:`map_summary`); MapFileError if it is damaged."""
-    map_summary(path)
-
-
-#: the variables whose ranges a summary shows
-_SUMMARY_STATS = (
-    "best_measure",
-    "worst_measure",
-    "best_arm_angle",
-    "best_natural_frequency",
-    "tip_residual",
-    "projected_gradient_norm",
-    "best_feasible_measure",
-    "best_feasible_arm_angle",
-)
-
-
-def _summary(f: h5py.File, path: str) -> dict:
-    done = f["progress/done"][...].astype(bool)
-    attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
-    variables = sorted(k for k in f if isinstance(f[k], h5py.Dataset) and k not in _COORDS)
-    ranges = {n: [np.inf, -np.inf] for n in _SUMMARY_STATS if n in f}
-    n_reach = n_seen = n_within = 0
-    for region in x_blocks(f):
-        block = read_checked(f, path, variables, region)
-        reach = block["reachable"]
-        n_reach += int(np.count_nonzero(reach == 1))
-        n_seen += int(np.count_nonzero(reach != 255))
-        if "best_within_limits" in block:
-            n_within += int(np.count_nonzero((reach == 1) & (block["best_within_limits"] == 1)))
-        for name, lo_hi in ranges.items():
-            vals = block[name]
-            vals = vals[..., 0] if vals.ndim == 4 else vals
-            vals = vals[np.isfinite(vals)]
-            if vals.size:
-                lo_hi[0], lo_hi[1] = min(lo_hi[0], vals.min()), max(lo_hi[1], vals.max())
-    stats = {
-        name: (float(lo), float(hi), _text(f[name].attrs["units"])) if hi >= lo else None
-        for name, (lo, hi) in ranges.items()
-    }
-    job = json.loads(attrs["job"])
-    robot = _robot_of(attrs, job)  # rebuilt as check_structure did: the joint types
-    prismatic = (
-        []
-        if isinstance(robot, str)
-        else [n for n, lin in zip(robot.joint_names, robot.prismatic, strict=True) if lin]
-    )
-    return {
-        "path": path,
-        "attrs": attrs,
-        "complete": bool(attrs.get("complete", 0)),
-        "grid": json.loads(attrs["grid"]),
-        "job": job,
-        "passive": json.loads(attrs["passive_joints"]),
-        "prismatic_joints": prismatic,
-        "joints": [_text(j) for j in f["joint"][...]],
-        "chunks_done": int(done.sum()),
-        "chunks_total": int(done.size),
-        "tips_computed": n_seen,
-        "tips_reachable": n_reach,
-        # reachable tips whose best configuration is inside the joint limits (refined maps
-        # with limits; None for others)
-        "tips_best_within_limits": n_within if "best_within_limits" in f else None,
-        "variables": sorted(k for k in f if isinstance(f[k], h5py.Dataset)),
-        "stats": stats,
-        "size_bytes": _disk_size(path),
-    }
-
-
-def x_blocks(f: h5py.File, max_elements: int = 2**21) -> Iterator[tuple[slice, slice, slice]]:
-    """(x, y, z) regions of whole x planes, whole tiles along x, each holding at most about
-    ``max_elements`` values of the map's largest variable (bounded memory)."""
-    shape = f["best_measure"].shape[:3]
-    tile_x = int(f["progress/done"].attrs["tile_shape"][0])
-    per_plane = max(
-        int(np.prod(f[n].shape[1:]))
-        for n in f
-        if isinstance(f[n], h5py.Dataset) and n not in _COORDS
-    )
-    step = tile_x * max(1, max_elements // max(1, per_plane * tile_x))
-    for i in range(0, shape[0], step):
-        yield (slice(i, min(i + step, shape[0])), slice(None), slice(None))
 
 
 #: variables holding RAC measures (m/N) or objectives of them, and arm angles (rad)
@@ -894,29 +717,30 @@ def read_checked(
     region: tuple[slice, slice, slice] = (slice(None),) * 3,
 ) -> dict[str, np.ndarray]:
     """{name: values in ``region`` (x, y, z slices)} of variables of a map opened by
-    :func:`open_map`, checked: each chunk read is in the file where its tile is done and stored
-    with every filter of its dataset (HDF5's deflate verifies each chunk's zlib Adler-32 as it
-    decodes: a failure is damage), and the values are what the layout allows (flags 0 or 1,
-    255 only in tiles not done; no infinite measure or angle; RAC measures <= 0; arm angles in
-    [0, 2 pi]; in arm-angle maps best_measure finite exactly where reachable is 1).
+    :func:`racjax.maps.readers.open_map`, checked: each chunk read is in the file where its tile
+    is done and stored with every filter of its dataset (HDF5's deflate verifies each chunk's
+    zlib Adler-32 as it decodes: a failure is damage), and the values are what the layout
+    allows (flags 0 or 1, 255 only in tiles not done; no infinite measure or angle; RAC
+    measures <= 0; arm angles in [0, 2 pi]; in arm-angle maps best_measure finite exactly where
+    reachable is 1).
     MapFileError naming the file, the variable and what is wrong otherwise."""
     shape = f["best_measure"].shape[:3]
     bounds = tuple(slice(*s.indices(n)) for s, n in zip(region, shape))
     done_mask = _done_mask(f, shape, bounds)
-    objective = job_objective(json.loads(_text(f.attrs["job"])))
+    objective = job_objective(json.loads(attr_text(f.attrs["job"])))
     out = {}
     for name in names:
         if name not in f:  # e.g. best_arm_angle of a projected-gradient map
             raise MapFileError(
                 f"{path} has no variable {name} (a "
-                f"{_text(f.attrs.get('resolver', 'arm-angle'))} map)"
+                f"{attr_text(f.attrs.get('resolver', 'arm-angle'))} map)"
             )
         ds = f[name]
         problem = _chunk_problem(f, ds, shape, bounds)
         if problem is None:
             try:
                 values = ds[bounds]
-            except _READ_ERRORS as exc:
+            except READ_ERRORS as exc:
                 problem = f"does not decode ({exc.__class__.__name__}: {exc})"
             else:
                 problem = values_problem(name, values, done_mask, objective)
@@ -997,77 +821,3 @@ def values_problem(name: str, values: np.ndarray, done: np.ndarray, objective: s
     if name in _ARM_ANGLES and np.any((finite < -1e-9) | (finite > 2 * np.pi + 1e-9)):
         return "arm angles outside [0, 2 pi]"
     return None
-
-
-def _disk_size(path: str) -> int:
-    """Bytes of a map file, or of every file of a journal directory."""
-    if not os.path.isdir(path):
-        return os.path.getsize(path)
-    return sum(
-        os.path.getsize(os.path.join(root, n)) for root, _, names in os.walk(path) for n in names
-    )
-
-
-class MapSlice(NamedTuple):
-    """One plane of a map: ``axis`` fixed at ``value`` (the nearest grid value to ``requested``).
-
-    h, v: names of the plane's horizontal and vertical axes; h_values (H,), v_values (V,) m;
-    fields: name -> (H, V) array (NaN where unreachable or not yet computed); units: name -> str.
-    """
-
-    axis: str
-    value: float
-    requested: float
-    h: str
-    v: str
-    h_values: np.ndarray
-    v_values: np.ndarray
-    fields: dict
-    units: dict
-    attrs: dict
-
-
-def read_slice(
-    path: str | os.PathLike,
-    axis: str = "z",
-    value: float | None = None,
-    names: tuple[str, ...] = ("best_measure", "best_arm_angle", "reachable"),
-) -> MapSlice:
-    """The plane ``axis = value`` (nearest grid value; the middle one when value is None)."""
-    if axis not in ("x", "y", "z"):
-        raise ValueError(f"slice axis must be x, y or z, got {axis!r}")
-    with open_map(path) as f:
-        try:
-            return _slice(f, os.fspath(resolve_map_path(path)), axis, value, names)
-        except _READ_ERRORS as exc:
-            if isinstance(exc, MapFileError):
-                raise
-            raise MapFileError(
-                f"{resolve_map_path(path)} is a damaged racjax map "
-                f"({exc.__class__.__name__}: {exc})"
-            ) from None
-
-
-def _slice(
-    f: h5py.File, path: str, axis: str, value: float | None, names: tuple[str, ...]
-) -> MapSlice:
-    coords = f[axis][...]
-    k = len(coords) // 2 if value is None else int(np.argmin(np.abs(coords - value)))
-    others = [a for a in "xyz" if a != axis]
-    index = tuple(0 if a == axis else slice(None) for a in "xyz")
-    sx, sy, sz = (slice(k, k + 1) if a == axis else slice(None) for a in "xyz")
-    read = read_checked(f, path, names, (sx, sy, sz))
-    fields = {n: v[index] for n, v in read.items()}
-    attrs = {k2: (v.decode() if isinstance(v, bytes) else v) for k2, v in f.attrs.items()}
-    return MapSlice(
-        axis,
-        float(coords[k]),
-        float(coords[k] if value is None else value),
-        others[0],
-        others[1],
-        f[others[0]][...],
-        f[others[1]][...],
-        fields,
-        {n: _text(f[n].attrs["units"]) for n in names},
-        attrs,
-    )

@@ -54,8 +54,8 @@ from .mapfile import (
     MapConflictError,
     MapFileError,
     read_fingerprint,
-    verify_complete_map,
 )
+from .readers import verify_complete_map
 from .spec import GridSpec, tile_size
 from .store import (
     ASSEMBLY,

@@ -74,7 +74,7 @@ from ..util.files import (
 )
 from . import mapfile
 from .mapfile import (
-    _READ_ERRORS,
+    READ_ERRORS,
     MapFileError,
     MapInUseError,
     check_structure,
@@ -533,7 +533,7 @@ class Journal:
             )
         try:
             return cls(path, meta, hook)
-        except _READ_ERRORS as exc:
+        except READ_ERRORS as exc:
             raise MapFileError(
                 f"{path} is not a readable racjax job journal ({exc.__class__.__name__}: {exc})"
             ) from None
@@ -644,7 +644,7 @@ def read_job_file(path: str) -> dict:
             raise ValueError("its fingerprint is not its job description's")
     except FileNotFoundError:
         raise MapFileError(f"{path} is not a racjax job journal (it has no {JOB_FILE})") from None
-    except (*_READ_ERRORS, RecursionError) as exc:
+    except (*READ_ERRORS, RecursionError) as exc:
         raise MapFileError(
             f"{path} is not a readable racjax job journal ({name}: "
             f"{exc.__class__.__name__}: {str(exc).splitlines()[0] if str(exc) else ''})"
@@ -905,7 +905,7 @@ def verify(path: str, journal: Journal, sums: list[dict]) -> None:
                             "from its checksum in the journal; the journal is kept: run the "
                             "same job again (it verifies every tile and recomputes damaged ones)"
                         )
-    except _READ_ERRORS as exc:
+    except READ_ERRORS as exc:
         if isinstance(exc, MapFileError):
             raise
         raise MapFileError(f"{path} does not read back ({exc})") from None

@@ -19,7 +19,16 @@ from matplotlib.figure import Figure
 from matplotlib.layout_engine import ConstrainedLayoutEngine
 
 from ..plotting import save_figure
-from .reproduce import is_paper_tip
+
+#: the tip of the paper's Fig. 3 (m): the tip of Figs. 3-7, 10 and 11 unless another is given;
+#: the paper's reference values apply only there (:func:`is_paper_tip`)
+FIG3_TIP = (0.2, 0.4, -0.2)
+
+
+def is_paper_tip(tip) -> bool:
+    """Whether ``tip`` (3,) m is the paper's Fig. 3 tip :data:`FIG3_TIP` (its values apply)."""
+    return bool(np.allclose(np.asarray(tip, np.float64), FIG3_TIP, rtol=0, atol=1e-12))
+
 
 BEST, WORST = "tab:blue", "tab:red"
 TORSO = "0.35"

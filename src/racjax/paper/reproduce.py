@@ -32,6 +32,7 @@ from ..design import objective_on_pairs, use_fast
 from ..ik.arm_angle import arm_angle_ik, elbow_position, shoulder_frame, wrap_arm_angle
 from ..model.robot import Robot
 from ..model.urdf import paper_config, paper_robot
+from ..plotting import check_figure_output
 from ..rac.measure import rac_measure
 from ..rbd.kinematics import joint_positions
 from ..redundancy.resolver import refine_arm_angles
@@ -44,8 +45,9 @@ from ..simulation import (
     stability_margin,
 )
 from ..util.files import atomic_output, check_replaceable
+from . import figures as paper_figures
+from .figures import FIG3_TIP, is_paper_tip
 
-FIG3_TIP = (0.2, 0.4, -0.2)
 SEGMENT_START = (0.2, 0.1, -0.1)
 SEGMENT_STOP = (0.2, 0.3, -0.4)
 #: the paper's two robustness-peak ranges of Fig. 9 (paper theta4, rad)
@@ -372,11 +374,6 @@ def segment_tips(points: int = 10) -> np.ndarray:
 def _log(progress, msg: str) -> None:
     if progress:
         progress(msg)
-
-
-def is_paper_tip(tip) -> bool:
-    """Whether ``tip`` (3,) m is the paper's Fig. 3 tip :data:`FIG3_TIP` (its values apply)."""
-    return bool(np.allclose(np.asarray(tip, np.float64), FIG3_TIP, rtol=0, atol=1e-12))
 
 
 def analyse(
@@ -879,9 +876,6 @@ def reproduce(
     :class:`racjax.util.files.OutputRefusedError`, raised before any computation for every name
     and again at each rename.
     """
-    from ..plotting import check_figure_output
-    from . import figures as paper_figures
-
     out_dir = os.fspath(out_dir)
     os.makedirs(out_dir, exist_ok=True)
     names = paper_figures.figure_names(formats, settings.long_duration > 0)
