@@ -557,8 +557,8 @@ def test_progress_bar_says_compiling_then_reports_the_rate_without_it(
         hooks=mapping.Hooks(kernel=kernel),
     )
     err = capsys.readouterr().err
-    assert "racjax map (compiling)" in err and "estimated run time" in err
-    assert "compile excluded" in err
+    assert "racjax map: compiling" in err and "estimated run time" in err
+    assert "eval/s (compile excluded)" in err
     # the estimate leaves compilation out and says so
     assert "estimated run time after compiling, ~" in err and "not in it" in err
     value, prefix = re.findall(r"([\d.]+)\s*([kM]?)eval/s", err)[-1]
@@ -567,15 +567,17 @@ def test_progress_bar_says_compiling_then_reports_the_rate_without_it(
 
 
 def test_a_one_tile_map_ends_with_an_honest_rate(tmp_path, paper, capsys, monkeypatch):
-    """One tile (the embedded default's case): the bar ends with a rate, not tqdm's "?", and
-    one no higher than evaluations over the wall time, compilation included and said so,
-    even where JAX's compile seconds overlap the evaluation (async dispatch: the host compiles
-    while the device computes; here 1 s of kernel time that JAX would call 0.999 s of
-    compiling, which a rate with them subtracted would turn into 1000 times the true one)."""
+    """One tile (the embedded default's case): the bar ends with a rate, and one no higher
+    than evaluations over the wall time, compilation included and said so, even where JAX's
+    compile seconds overlap the evaluation (async dispatch: the host compiles while the device
+    computes; here 1 s of kernel time that JAX would call 0.999 s of compiling, which a rate
+    with them subtracted would turn into 1000 times the true one)."""
     import re
     import time
 
-    from racjax.util.progress import compile_seconds
+    from racjax.util import progress as pg
+
+    compile_seconds = pg.compile_seconds
 
     fake = [0.0]
 
@@ -584,15 +586,13 @@ def test_a_one_tile_map_ends_with_an_honest_rate(tmp_path, paper, capsys, monkey
         fake[0] = 0.999
         return racjax.measure_on_grid(robot, tips, arm_angles, chunk=chunk)
 
-    monkeypatch.setattr(
-        mapping, "compile_seconds", lambda: compile_seconds() + fake[0], raising=False
-    )
+    monkeypatch.setattr(pg, "compile_seconds", lambda: compile_seconds() + fake[0])
     report = map_workspace(paper, GRID, tmp_path / "one.h5", hooks=mapping.Hooks(kernel=kernel))
     assert report.chunks_computed == 1
     err = capsys.readouterr().err
     last = err.replace("\r", "\n").strip().splitlines()
     bars = [line for line in last if "eval/s" in line]
-    assert bars and "?eval/s" not in bars[-1], err
+    assert bars and "100 %" in bars[-1], err
     assert "rate includes compilation" in bars[-1], err
     value, prefix = re.findall(r"([\d.]+)\s*([kM]?)eval/s", bars[-1])[-1]
     rate = float(value) * {"": 1, "k": 1e3, "M": 1e6}[prefix]

@@ -44,11 +44,11 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from ..batch.grid import GridResult
 from ..model.robot import Robot
 from ..util.files import check_replaceable
+from ..util.progress import Progress
 from .job import DEFAULT_STARTS, MapJob, differences, format_bytes, free_bytes, plan_map
 from .mapfile import (
     MapConflictError,
@@ -141,7 +141,8 @@ def map_workspace(
         chunk: tips per chunk (default: about 524288 / K on the fast route, 131072 / K
             otherwise; at least 1).
         overwrite: replace an existing map or unfinished job of another grid/robot.
-        progress: tqdm bar on stderr (evaluations, rate, ETA) and the job's size estimate.
+        progress: a progress bar on stderr (:class:`racjax.util.progress.Progress`:
+            evaluations, rate, ETA) and the job's size estimate.
         command: the command line, stored as the ``command`` attribute.
         log: where notes go (default: stderr).
         refine: best / worst refined by :func:`racjax.best_arm_angle` (Newton on psi, not the
@@ -492,7 +493,13 @@ def _run_tiles(
     pending_tiles = set(todo)
     done_evals = sum(tile_size(sl) for k, sl in enumerate(slices) if k not in pending_tiles)
     with (
-        _Progress(job.grid.num_tips * job.per_tip, done_evals * job.per_tip, progress) as bar,
+        Progress(
+            job.grid.num_tips * job.per_tip,
+            "racjax map",
+            "eval",
+            enabled=progress,
+            initial=done_evals * job.per_tip,
+        ) as bar,
         ThreadPoolExecutor(max_workers=1) as writer,
     ):
         pending: list = []  # the tile being committed: (future, evaluations)
@@ -518,52 +525,3 @@ def _store_tile(journal: Journal, assembler: Assembler, k: int, fetch: TileFetch
     """Fetch tile k's file (encoded and compressed where it was computed), commit it to the
     journal, then copy its chunks into the final file."""
     assembler.add(journal.commit(k, fetch()))
-
-
-class _Progress:
-    """The tqdm bar of a job: "racjax map (compiling)" until the first tile is committed (its
-    time is mostly XLA compilation, which cannot be told apart from the tile's evaluation: JAX
-    compiles the next programs on the host while the device evaluates, so subtracting measured
-    compile seconds from the wall time can leave almost nothing and a rate 50 times too high).
-
-    So the rate counts only what was measured honestly: after the first tile, the clock and
-    count restart, and rate and ETA are those of the later tiles (evaluation alone, compile
-    excluded, said so in the description); a job whose first tile is its last (one chunk, or
-    the last one of a resume) ends with its evaluations over the wall time since the bar
-    opened, compilation included, and says so."""
-
-    def __init__(self, total: int, initial: int, enabled: bool):
-        self.bar = tqdm(
-            total=total,
-            initial=initial,
-            unit="eval",
-            unit_scale=True,
-            disable=not enabled,
-            desc="racjax map (compiling)",
-            file=sys.stderr,
-            dynamic_ncols=True,
-            smoothing=0,
-        )
-        self.first = True
-
-    def __enter__(self) -> _Progress:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.bar.close()
-
-    def update(self, n: int) -> None:
-        if not self.first or self.bar.disable:
-            self.bar.update(n)
-            return
-        self.first = False
-        if self.bar.n + n >= (self.bar.total or 0):  # the only tile: wall time, compile in it
-            self.bar.set_description("racjax map (rate includes compilation)", refresh=False)
-            self.bar.update(n)
-            return
-        now = self.bar._time()
-        self.bar.n += n
-        self.bar.initial = self.bar.n  # rate = (n - initial) / (time since start_t)
-        self.bar.start_t = self.bar.last_print_t = now
-        self.bar.last_print_n = self.bar.n
-        self.bar.set_description("racjax map (rate after the first chunk: compile excluded)")

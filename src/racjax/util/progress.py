@@ -1,11 +1,23 @@
-"""Progress on stderr that tells compilation from evaluation.
+"""Progress on stderr that tells compilation from evaluation: the one progress display of racjax
+(``racjax map``, ``best_arm_angle(progress=True)``, ``racjax simulate``, ``racjax reproduce``).
 
 JAX compiles a jitted program on its first call, which often takes longer than the work itself.
-:class:`Progress` shows ``compiling`` with the elapsed time until the first unit of work is
-reported, then a bar whose rate counts evaluation alone: the seconds JAX spends tracing,
-lowering and compiling (or loading from the persistent cache) while the bar is open are measured
-through :mod:`jax.monitoring` and left out of the rate. :class:`Spinner` is the same display for
-work without a count (elapsed time only).
+:class:`Progress` shows ``compiling`` with the elapsed time until the first update (the first
+block of work reported done), then a bar whose rate is honest:
+
+* the rate counts the units done after the first update over the time since it: the first
+  block's time is mostly compilation, and it cannot be told apart from that block's
+  evaluation (with asynchronous dispatch JAX compiles the next programs on the host while the
+  device evaluates, so subtracting the compile seconds JAX reports from the wall time can
+  leave almost nothing and give a rate many times too high); the line says "compile
+  excluded". Compilation after the first update (a program of another shape) stays in it, so
+  the rate is never higher than the true one;
+* work done in a single update (one block) ends with its units over the whole wall time,
+  compilation included, and the line says so;
+* the seconds JAX spends tracing, lowering and compiling (or loading from the persistent
+  cache) while the bar is open, measured through :mod:`jax.monitoring`, are shown beside it.
+
+:class:`Spinner` is the same display for work without a count (elapsed time only).
 
 Use::
 
@@ -68,6 +80,16 @@ def _rate(value: float, unit: str) -> str:
     return f"{value:.3g} {unit}/s"
 
 
+def _count(value: int) -> str:
+    """A count as written in the bar: exact below 100 000, else 3 digits and k / M / G."""
+    if value < 100_000:
+        return str(value)
+    for scale, prefix in ((1e9, "G"), (1e6, "M"), (1e3, "k")):
+        if value >= scale:
+            return f"{value / scale:.3g}{prefix}"
+    return str(value)
+
+
 class Progress:
     """A progress bar for ``total`` units (module docstring); a context manager.
 
@@ -83,8 +105,9 @@ class Progress:
             bar and the percentage, not in the rate.
 
     Attributes after :meth:`close`: ``elapsed`` (s, all), ``compile_time`` (s of JAX
-    compilation while open), ``rate`` (units per second of evaluation, compile time excluded;
-    NaN before the first update).
+    compilation while open), ``rate`` (units per second: after the first update, compile
+    excluded; over the whole wall time when everything came in one update, then
+    ``rate_includes_compilation`` is True; NaN without an update).
     """
 
     _SPIN = "|/-\\"
@@ -113,6 +136,8 @@ class Progress:
         self._compile0 = compile_seconds()
         self._t0 = time.perf_counter()
         self._first: float | None = None  # time of the first update
+        self._after_first = 0  # units done at the first update (the rate counts from there)
+        self._updates = 0
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread = None
@@ -121,48 +146,61 @@ class Progress:
         self.elapsed = 0.0
         self.compile_time = 0.0
         self.rate = float("nan")
+        self.rate_includes_compilation = False
         if self.enabled and self.tty:
             self._thread = threading.Thread(target=self._loop, daemon=True)
             self._thread.start()
         elif self.enabled and total is not None:
-            self._write(f"{desc + ': ' if desc else ''}compiling ({total} {unit} to do)")
+            todo = _count(max(total - self.initial, 0))
+            self._write(f"{desc + ': ' if desc else ''}compiling ({todo} {unit} to do)")
 
     # -- counting ---------------------------------------------------------------------------
     def update(self, n: int = 1) -> None:
         """``n`` more units are done (the first call ends the compiling phase)."""
         with self._lock:
             first = self._first is None
+            self.done += int(n)
+            self._updates += 1
             if first:
                 self._first = time.perf_counter()
-            self.done += int(n)
+                self._after_first = self.done
         if first and self.enabled and not self.tty:
             self._write(self._line(), final=True)
 
-    def _stats(self, now: float):
+    def _stats(self, now: float, final: bool = False):
+        """(elapsed s, compile s, rate units/s or NaN, rate includes compilation)."""
         compile_time = compile_seconds() - self._compile0
         elapsed = now - self._t0
-        busy = max(elapsed - compile_time, 1e-9)
-        rate = (self.done - self.initial) / busy if self._first is not None else float("nan")
-        return elapsed, compile_time, rate
+        if self._first is None:
+            return elapsed, compile_time, float("nan"), False
+        if self._updates > 1:  # the units after the first update over the time since it
+            since = max(now - self._first, 1e-9)
+            return elapsed, compile_time, (self.done - self._after_first) / since, False
+        if final:  # everything in one update: over the wall time, compilation included
+            return elapsed, compile_time, (self.done - self.initial) / max(elapsed, 1e-9), True
+        return elapsed, compile_time, float("nan"), False
 
     def _line(self, now: float | None = None, final: bool = False) -> str:
         now = time.perf_counter() if now is None else now
-        elapsed, compile_time, rate = self._stats(now)
+        elapsed, compile_time, rate, with_compile = self._stats(now, final)
         head = f"{self.desc}: " if self.desc else ""
         if self._first is None and not final:
             spin = self._SPIN[int(elapsed / self.interval) % 4] if self.tty else ""
             return f"{head}compiling {spin} {_duration(elapsed)}".replace("  ", " ")
         parts = []
+        done = _count(self.done)
         if self.total:
             frac = min(self.done / self.total, 1.0)
             bar = "#" * int(20 * frac)
-            parts.append(f"[{bar:<20}] {100 * frac:3.0f} % {self.done}/{self.total} {self.unit}")
+            total = _count(self.total)
+            parts.append(f"[{bar:<20}] {100 * frac:3.0f} % {done}/{total} {self.unit}")
         else:
-            parts.append(f"{self.done} {self.unit}")
-        if self._first is not None and math.isfinite(rate):
-            parts.append(_rate(rate, self.unit))
+            parts.append(f"{done} {self.unit}")
+        if math.isfinite(rate):
+            basis = "rate includes compilation" if with_compile else "compile excluded"
+            parts.append(f"{_rate(rate, self.unit)} ({basis})")
         if compile_time > 0.05:
-            parts.append(f"compile {_duration(compile_time)} (not in the rate)")
+            parts.append(f"compile {_duration(compile_time)}")
         parts.append(f"{_duration(elapsed)}")
         if self.total and not final and math.isfinite(rate) and rate > 0 and self.done < self.total:
             parts.append(f"ETA {_duration((self.total - self.done) / rate)}")
@@ -206,7 +244,8 @@ class Progress:
         if self._thread is not None:
             self._thread.join()
         now = time.perf_counter()
-        self.elapsed, self.compile_time, self.rate = self._stats(now)
+        stats = self._stats(now, final=True)
+        self.elapsed, self.compile_time, self.rate, self.rate_includes_compilation = stats
         if self.enabled:
             self._write(self._line(now, final=True), final=True)
 
@@ -235,7 +274,7 @@ class Spinner(Progress):
 
     def _line(self, now: float | None = None, final: bool = False) -> str:
         now = time.perf_counter() if now is None else now
-        elapsed, compile_time, _ = self._stats(now)
+        elapsed, compile_time, _, _ = self._stats(now)
         extra = f" (compile {_duration(compile_time)})" if compile_time > 0.05 else ""
         if final:
             return f"{self.desc}: done in {_duration(elapsed)}{extra}"
