@@ -78,20 +78,21 @@ def test_chunk_rules_are_the_ones_help_and_docs_state(tmp_path, paper):
     docs/mapping.md state it (a general arm's is small: 4096 evaluations)."""
     from pathlib import Path
 
+    from racjax.batch import grid as bgrid
     from racjax.cli.main import build_parser
     from racjax.maps import job as mj
 
     g = spec.default_grid(talos(), points=5, num_angles=8)
-    assert plan_map(talos(), g, tmp_path / "t.h5").chunk == mj.GENERAL_CHUNK_EVALUATIONS // 8
+    assert plan_map(talos(), g, tmp_path / "t.h5").chunk == bgrid.MAP_GENERAL_CHUNK_EVALUATIONS // 8
     fast = plan_map(paper, spec.default_grid(paper, points=5, num_angles=8), tmp_path / "p.h5")
-    assert fast.route == "fast" and fast.chunk == mj.DEFAULT_CHUNK_EVALUATIONS // 8
+    assert fast.route == "fast" and fast.chunk == bgrid.MAP_FAST_CHUNK_EVALUATIONS // 8
     generic = plan_map(
         paper,
         spec.default_grid(paper, points=5, num_angles=8),
         tmp_path / "p.h5",
         custom_kernel=True,
     )
-    assert generic.chunk == mj.SMALL_CHUNK_EVALUATIONS // 8
+    assert generic.chunk == bgrid.MAP_CHUNK_EVALUATIONS // 8
     projected = plan_map(talos(), g, tmp_path / "t.h5", resolver="projected-gradient")
     assert projected.chunk == mj.PROJECTED_CHUNK
     (map_parser,) = [
@@ -100,9 +101,9 @@ def test_chunk_rules_are_the_ones_help_and_docs_state(tmp_path, paper):
     chunk_help = " ".join(a.help for a in map_parser[1]._actions if "--chunk" in a.option_strings)
     docs = (Path(__file__).parents[1] / "docs" / "mapping.md").read_text()
     for value in (
-        mj.DEFAULT_CHUNK_EVALUATIONS,
-        mj.SMALL_CHUNK_EVALUATIONS,
-        mj.GENERAL_CHUNK_EVALUATIONS,
+        bgrid.MAP_FAST_CHUNK_EVALUATIONS,
+        bgrid.MAP_CHUNK_EVALUATIONS,
+        bgrid.MAP_GENERAL_CHUNK_EVALUATIONS,
     ):
         assert f"{value} / K" in chunk_help and f"{value} / K" in " ".join(docs.split())
     assert f"{mj.PROJECTED_CHUNK} with" in chunk_help

@@ -172,13 +172,52 @@ def test_a_map_file_at_the_journal_name_is_another_versions(good, tmp_path, caps
     assert partial.read_bytes() == good.read_bytes()
 
 
-def test_extra_variables_are_those_the_writers_add():
-    """mapfile.EXTRA_VARIABLES (what a reader accepts beyond the base layout) lists exactly the
-    fields of --refine, --limits and general arms."""
-    from racjax.maps.mapfile import EXTRA_VARIABLES
-    from racjax.maps.refine import FEASIBLE_VARIABLES, REFINED_VARIABLES
-    from racjax.maps.summaries import GENERAL_VARIABLES
+def test_each_job_gets_the_variables_docs_maps_md_lists(paper, tmp_path):
+    """The (x, y, z) variables of each kind of job, in file order, as plan_map lays them out
+    from mapfile's one declaration (ChunkSummary's fields): the seven of every arm-angle map,
+    --refine's three, --limits' three, a general arm's best_branch; EXTRA_VARIABLES (what a
+    reader accepts beyond the base layout) are exactly the optional ones."""
+    from racjax.maps.job import plan_map
+    from racjax.maps.mapfile import EXTRA_VARIABLES, job_variables
 
-    assert set(EXTRA_VARIABLES) == (
-        set(REFINED_VARIABLES) | set(FEASIBLE_VARIABLES) | set(GENERAL_VARIABLES)
-    )
+    base = [
+        "best_arm_angle",
+        "best_measure",
+        "worst_arm_angle",
+        "worst_measure",
+        "best_joint_angles",
+        "best_natural_frequency",
+        "reachable",
+    ]
+    refined = ["second_arm_angle", "second_measure", "ambiguous"]
+    feasible = ["best_within_limits", "best_feasible_arm_angle", "best_feasible_measure"]
+    out = tmp_path / "m.h5"
+
+    def variables(**kw):
+        return list(plan_map(paper, GRID, out, **kw).layout["variables"])
+
+    assert variables() == base
+    assert variables(store_all=True) == ["measure", *base]
+    assert variables(refine=True) == [*base, *refined]
+    assert variables(refine=True, limits="human") == [*base, *refined, *feasible]
+    job = plan_map(paper, GRID, out, refine=True, limits="human").description
+    general = dict(job, general_arm={"route": "general"})
+    assert list(job_variables(general, False)) == [*base, *refined, *feasible, "best_branch"]
+    assert list(EXTRA_VARIABLES) == [*refined, *feasible, "best_branch"]
+    layout = plan_map(paper, GRID, out, refine=True, limits="human").layout["variables"]
+    flags = sorted(n for n, v in layout.items() if v["dtype"] == "uint8")
+    assert flags == ["reachable"] and all(v["dims"][:3] == list("xyz") for v in layout.values())
+    projected = plan_map(paper, GRID, out, resolver="projected-gradient").layout["variables"]
+    assert list(projected) == [
+        "best_measure",
+        "best_joint_angles",
+        "best_natural_frequency",
+        "reachable",
+        "converged",
+        "tip_residual",
+        "projected_gradient_norm",
+    ]
+    assert sorted(n for n, v in projected.items() if v["dtype"] == "uint8") == [
+        "converged",
+        "reachable",
+    ]

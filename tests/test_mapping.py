@@ -23,8 +23,9 @@ import pytest
 from conftest import stop_hooks
 
 import racjax
-from racjax.maps import job, spec, summaries
+from racjax.batch.grid import MAP_FAST_CHUNK_EVALUATIONS
 from racjax.maps import runner as mapping
+from racjax.maps import spec, summaries
 from racjax.maps.mapfile import MapFileError
 from racjax.maps.readers import map_summary
 from racjax.maps.runner import map_workspace
@@ -460,7 +461,7 @@ def test_memory_stays_bounded_by_one_chunk(tmp_path, paper):
     )
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
-    per_chunk = job.DEFAULT_CHUNK_EVALUATIONS // 200
+    per_chunk = MAP_FAST_CHUNK_EVALUATIONS // 200
     assert report.evaluations == 2_764_800 and max(calls) <= per_chunk
     assert peak < 12e6, peak
     with h5py.File(tmp_path / "big.h5", "r") as f:

@@ -53,11 +53,39 @@ from .fast_kernel import fast_chunk_jit, fast_path_reason
 from .free_joint import grid_measure as free_joint_grid
 from .general import grid_chunk as general_chunk
 
-#: evaluations (tips x arm angles) per jitted call of the in-memory :func:`measure_on_grid` /
-#: :func:`measure_chunks` when ``chunk`` is not given: large enough to amortise the call
-#: overhead, small enough that a chunk's buffers stay at a few MB. (The mapper, ``racjax map``,
-#: has its own per-route budgets: :mod:`racjax.maps.job`.)
+# -- the chunk budgets of racjax, in evaluations (tips x arm angles) per jitted call: tips per
+# call :func:`tips_per_call`, a smaller batch padded to :func:`call_rows` ----------------------
+#: the in-memory :func:`measure_on_grid` / :func:`measure_chunks` when ``chunk`` is not given
+#: (any route; the full (T, K, m) results reach the host): large enough to amortise the call
+#: overhead, small enough that a chunk's buffers stay at a few MB
 GRID_CHUNK_EVALUATIONS = 1 << 18
+#: ``racjax map`` on the fused fast route, where only per-tip results reach the host
+#: (scripts/map_benchmark.py: 2**19 halves the per-chunk overhead of 2**17; the device buffers
+#: are a few (P, K) arrays of 4 MB)
+MAP_FAST_CHUNK_EVALUATIONS = 1 << 19
+#: ``racjax map`` on the generic route (vmapped 5 x 5 LAPACK, ~1e5 evaluations/s) and with a
+#: custom kernel (full (P, K, m) arrays on the host); --refine keeps the budget of the route
+#: its sweep takes
+MAP_CHUNK_EVALUATIONS = 1 << 17
+#: ``racjax map`` on the general route (numerical IK per branch, :mod:`racjax.batch.general`):
+#: small chunks, so the progress bar moves and an interrupted job loses little
+MAP_GENERAL_CHUNK_EVALUATIONS = 1 << 12
+
+
+def tips_per_call(evaluations: int, per_tip: int) -> int:
+    """Tips per jitted call for a budget of ``evaluations`` and ``per_tip`` evaluations per tip
+    (K arm angles): ``evaluations // per_tip``, at least 1."""
+    return max(1, evaluations // max(per_tip, 1))
+
+
+def call_rows(rows: int, chunk: int | None = None) -> int:
+    """Rows per jitted call for a batch of ``rows`` cut into chunks of ``chunk`` rows: the next
+    power of two >= ``rows``, at most ``chunk`` (so that batches of many sizes share a few
+    compilations; the padding costs at most a factor two on an already small batch), at least
+    1; ``chunk`` None: no upper bound. (A batch of ``chunk`` rows or more: ``chunk``.)"""
+    pow2 = 1 << max(0, (rows - 1).bit_length())
+    return max(1, pow2 if chunk is None else min(chunk, pow2))
+
 
 METHODS = ("auto", "fast", "generic", "general")
 
@@ -123,13 +151,8 @@ def resolve_method(robot: Robot, method: str = "auto") -> str:
 
 def _chunk_size(T: int, K: int, chunk: int | None) -> int:
     if chunk is None:
-        chunk = max(1, GRID_CHUNK_EVALUATIONS // max(K, 1))
-    chunk = count(chunk, "chunk", 1)
-    if chunk > T:
-        # Round small batches up to a power of two so that grids of many sizes share a few
-        # compilations (the padding costs at most a factor two on an already small job).
-        chunk = min(chunk, 1 << max(0, (T - 1).bit_length()))
-    return max(1, chunk)
+        chunk = tips_per_call(GRID_CHUNK_EVALUATIONS, K)
+    return call_rows(T, count(chunk, "chunk", 1))
 
 
 def measure_chunks(

@@ -17,17 +17,13 @@ import re
 import shlex
 
 from .._config import enable_compilation_cache
-from ..maps.distributed import ClusterStartError
-from ..maps.job import (
-    DEFAULT_CHUNK_EVALUATIONS,
-    DEFAULT_STARTS,
-    GENERAL_CHUNK_EVALUATIONS,
-    MAX_STARTS,
-    PROJECTED_CHUNK,
-    RESOLVERS,
-    SMALL_CHUNK_EVALUATIONS,
-    validate_output,
+from ..batch.grid import (
+    MAP_CHUNK_EVALUATIONS,
+    MAP_FAST_CHUNK_EVALUATIONS,
+    MAP_GENERAL_CHUNK_EVALUATIONS,
 )
+from ..maps.distributed import ClusterStartError
+from ..maps.job import DEFAULT_STARTS, MAX_STARTS, PROJECTED_CHUNK, RESOLVERS, validate_output
 from ..maps.mapfile import MapConflictError
 from ..maps.runner import map_workspace
 from ..maps.spec import (
@@ -80,8 +76,8 @@ def register(subparsers) -> None:
         "--chunk",
         default=None,
         metavar="N",
-        help=f"tips per chunk; default {DEFAULT_CHUNK_EVALUATIONS} / K on the fast kernel, "
-        f"{SMALL_CHUNK_EVALUATIONS} / K on the generic route, {GENERAL_CHUNK_EVALUATIONS} / K "
+        help=f"tips per chunk; default {MAP_FAST_CHUNK_EVALUATIONS} / K on the fast kernel, "
+        f"{MAP_CHUNK_EVALUATIONS} / K on the generic route, {MAP_GENERAL_CHUNK_EVALUATIONS} / K "
         f"for a general arm (numerical IK), {PROJECTED_CHUNK} with --resolver "
         "projected-gradient; --refine keeps its route's default",
     )

@@ -19,7 +19,13 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..batch.grid import resolve_method
+from ..batch.grid import (
+    MAP_CHUNK_EVALUATIONS,
+    MAP_FAST_CHUNK_EVALUATIONS,
+    MAP_GENERAL_CHUNK_EVALUATIONS,
+    resolve_method,
+    tips_per_call,
+)
 from ..model.robot import Robot
 from ..rac.objectives import KINDS
 from .mapfile import LAYOUT_VERSION, PARTIAL_SUFFIX, build_layout, job_fingerprint
@@ -38,18 +44,6 @@ from .spec import (
 from .store import LOCK_SUFFIX
 from .summaries import PROJECTED_SEED, REACH_TOL
 
-#: default evaluations (tips x arm angles) per chunk on the fused fast route, where only
-#: per-tip results reach the host (scripts/map_benchmark.py: 2**19 halves the per-chunk overhead
-#: of 2**17; the device buffers are a few (P, K) arrays of 4 MB)
-DEFAULT_CHUNK_EVALUATIONS = 2**19
-#: ... on the generic route (vmapped 5 x 5 LAPACK, ~1e5 evaluations/s) and with a custom
-#: kernel (full (P, K, m) arrays on the host): the older, smaller chunks. (--refine keeps the
-#: budget of the route its sweep takes.) The in-memory racjax.measure_on_grid has its own
-#: default, racjax.batch.grid.GRID_CHUNK_EVALUATIONS.
-SMALL_CHUNK_EVALUATIONS = 2**17
-#: ... on the general route (numerical IK per branch, :mod:`racjax.batch.general`): small
-#: chunks, so the progress bar moves and an interrupted job loses little
-GENERAL_CHUNK_EVALUATIONS = 2**12
 #: the mapper's redundancy resolvers: K-angle sweep (robots with an arm-angle IK) or
 #: :func:`racjax.resolve_redundancy` from S starts per tip (any redundant chain)
 RESOLVERS = ("arm-angle", "projected-gradient")
@@ -327,16 +321,11 @@ def plan_map(
     if chunk is not None and int(chunk) < 1:
         raise ValueError(f"chunk = {chunk}: need at least 1 tip per chunk")
     resolver_job = projected_description(starts, objective=objective) if projected else None
-    refine_job = extra = None
+    refine_job = None
     if refine:
         from . import refine as _refine  # lazy: imports the resolver, which compiles
 
         refine_job = _refine.refine_description(robot, limits, objective)
-        extra = _refine.refined_variable_names(refine_job["limits"] is not None)
-    if not projected and is_general_arm(robot):
-        from .summaries import GENERAL_VARIABLES
-
-        extra = {**(extra or {}), **GENERAL_VARIABLES}
     if not projected and count_geometrically_reachable(robot, grid) == 0:
         s, r_in, r_out = reach_shell(robot)
         raise ValueError(
@@ -360,12 +349,13 @@ def plan_map(
         if projected:
             chunk = PROJECTED_CHUNK
         else:
-            budget = {"fast": DEFAULT_CHUNK_EVALUATIONS, "general": GENERAL_CHUNK_EVALUATIONS}
-            chunk = max(1, budget.get(kernel_route, SMALL_CHUNK_EVALUATIONS) // per_tip)
+            # the chunk budgets: racjax.batch.grid (one table for racjax)
+            budget = {"fast": MAP_FAST_CHUNK_EVALUATIONS, "general": MAP_GENERAL_CHUNK_EVALUATIONS}
+            chunk = tips_per_call(budget.get(kernel_route, MAP_CHUNK_EVALUATIONS), per_tip)
     chunk = int(chunk)
     tile = tile_shape(grid.shape, chunk)
     description = job_description(robot, grid, store_all, refine_job, resolver_job)
-    layout = build_layout(robot, grid, store_all, description, command, extra)
+    layout = build_layout(robot, grid, store_all, description, command)
     return MapJob(
         robot=robot,
         grid=grid,

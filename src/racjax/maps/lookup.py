@@ -96,6 +96,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..batch.grid import call_rows
 from ..ik import general as gik
 from ..ik.arm_angle import (
     ARM_ANGLE_CONVENTION,
@@ -486,7 +487,7 @@ class LookupTable:
     def _batch(self, tips: jax.Array, clamp: bool, fallback: bool) -> LookupResult:
         # pad the batch to a power of two (>= 64): one compilation serves many batch sizes
         T = tips.shape[0]
-        size = max(64, 1 << max(T - 1, 0).bit_length())
+        size = call_rows(max(T, 64))
         if size != T:
             tips = jnp.concatenate(
                 [

@@ -29,8 +29,10 @@ import datetime
 import hashlib
 import itertools
 import json
+from typing import Annotated, NamedTuple, get_type_hints
 
 import h5py
+import jax
 import numpy as np
 
 from ..ik.arm_angle import ARM_ANGLE_CONVENTION
@@ -52,26 +54,6 @@ PARTIAL_SUFFIX = ".partial"
 #: reader detects a changed attribute or coordinate; maps written before it was added lack it
 LAYOUT_SHA256 = "layout_sha256"
 
-XYZ_VARIABLES = (
-    "best_arm_angle",
-    "best_measure",
-    "worst_arm_angle",
-    "worst_measure",
-    "best_joint_angles",
-    "best_natural_frequency",
-    "reachable",
-)
-#: further (x, y, z) variables of a map: --refine (second peak, ambiguous), --limits
-#: (best_within_limits, best_feasible_*), general four-joint arms (best_branch)
-EXTRA_VARIABLES = (
-    "second_arm_angle",
-    "second_measure",
-    "ambiguous",
-    "best_within_limits",
-    "best_feasible_arm_angle",
-    "best_feasible_measure",
-    "best_branch",
-)
 OBJECTIVE = "best/worst: highest/lowest RAC measure of mode 0 over the K arm angles"
 
 
@@ -122,78 +104,235 @@ COORDINATES = {
     "mode": ("1", "vibration mode index (0: lowest natural frequency)"),
     "joint": ("1", "joint name, chain order"),
 }
-_VARIABLES = {  # name: (dims, units, long_name)
-    "measure": (
-        ("x", "y", "z", "arm_angle", "mode"),
-        "m/N",
-        "RAC measure w_i (eq. 22); NaN where unreachable or singular",
-    ),
-    "best_arm_angle": (("x", "y", "z"), "rad", "arm angle of the highest mode-0 RAC measure"),
-    "best_measure": (("x", "y", "z"), "m/N", "highest mode-0 RAC measure over the arm angles"),
-    "worst_arm_angle": (("x", "y", "z"), "rad", "arm angle of the lowest mode-0 RAC measure"),
-    "worst_measure": (("x", "y", "z"), "m/N", "lowest mode-0 RAC measure over the arm angles"),
-    "best_joint_angles": (
-        ("x", "y", "z", "joint"),
-        "rad",
-        ("joint angles at the best arm angle (canonical branch, passive joints at equilibrium)"),
-    ),
-    "best_natural_frequency": (
-        ("x", "y", "z", "mode"),
-        "rad/s",
-        "natural frequencies at the best arm angle",
-    ),
-    "reachable": (
-        ("x", "y", "z"),
-        "1",
-        "1 where some arm angle is reachable and non-singular, else 0",
-    ),
-}
+#: numpy arrays on the host, jax arrays inside a fused program
+Arrays = np.ndarray | jax.Array
+#: the grid dimensions every per-tip variable starts with
+XYZ = ("x", "y", "z")
 
 
-#: variables of a ``--resolver projected-gradient`` map (no arm_angle coordinate): per tip, the
-#: best of S starts of :func:`racjax.resolve_redundancy` (name: (dims, units, long_name))
-PROJECTED_VARIABLES = {
-    "best_measure": (
-        ("x", "y", "z"),
-        "m/N",
-        (
-            "objective (lowest-frequency-first: mode-0 RAC measure) of the best "
-            "configuration found by projected gradient ascent"
+class Variable(NamedTuple):
+    """How one variable is stored in a map file: ``dims`` (x, y, z, then ``joint``, ``mode`` or
+    ``arm_angle`` and ``mode``), ``units``, ``long_name`` (the HDF5 attributes), ``flag``
+    (uint8 0/1, 255 where not computed; otherwise the robot's float dtype, NaN where not
+    computed) and ``job``: the option that adds it ("" always, "refine", "limits" with
+    --refine and joint limits, "general" on general four-joint arms)."""
+
+    dims: tuple[str, ...]
+    units: str
+    long_name: str
+    flag: bool = False
+    job: str = ""
+
+
+class ChunkSummary(NamedTuple):
+    """Per-tip fields of an arm-angle map for a chunk of T tips: the file's (x, y, z)
+    variables, flattened (T, ...). This class is their one declaration: each field's
+    annotation holds its :class:`Variable` (the file layout, :func:`build_layout`, is read from
+    it); the fields of another ``job`` than "" are None where the job does not make them.
+
+    best_arm_angle, worst_arm_angle: (T,) rad; best_measure, worst_measure: (T,) m/N (mode 0;
+    with --refine the job's objective); best_joint_angles: (T, N) rad; best_natural_frequency:
+    (T, m) rad/s; reachable: (T,) uint8. The rest (T,): see their long names. All NaN where
+    ``reachable`` is 0.
+    """
+
+    best_arm_angle: Annotated[
+        Arrays, Variable(XYZ, "rad", "arm angle of the highest mode-0 RAC measure")
+    ]
+    best_measure: Annotated[
+        Arrays, Variable(XYZ, "m/N", "highest mode-0 RAC measure over the arm angles")
+    ]
+    worst_arm_angle: Annotated[
+        Arrays, Variable(XYZ, "rad", "arm angle of the lowest mode-0 RAC measure")
+    ]
+    worst_measure: Annotated[
+        Arrays, Variable(XYZ, "m/N", "lowest mode-0 RAC measure over the arm angles")
+    ]
+    best_joint_angles: Annotated[
+        Arrays,
+        Variable(
+            (*XYZ, "joint"),
+            "rad",
+            "joint angles at the best arm angle (canonical branch, passive joints at equilibrium)",
         ),
-    ),
-    "best_joint_angles": (
-        ("x", "y", "z", "joint"),
-        "rad",
-        ("joint angles of the best configuration (passive joints at equilibrium)"),
-    ),
-    "best_natural_frequency": (
-        ("x", "y", "z", "mode"),
-        "rad/s",
-        "natural frequencies at the best configuration",
-    ),
-    "reachable": (
-        ("x", "y", "z"),
-        "1",
-        "1 where the resolver converged with tip residual <= 1e-8 m, else 0",
-    ),
-    "converged": (
-        ("x", "y", "z"),
-        "1",
-        "1 where the chosen start converged (projected gradient below tolerance, or the "
-        "objective at its bound 0: a RAC)",
-    ),
-    "tip_residual": (("x", "y", "z"), "m", "|r(q) - r_d| of the chosen start"),
-    "projected_gradient_norm": (
-        ("x", "y", "z"),
-        "m/N/rad",
-        "norm of the projected gradient at the chosen start",
-    ),
-}
+    ]
+    best_natural_frequency: Annotated[
+        Arrays, Variable((*XYZ, "mode"), "rad/s", "natural frequencies at the best arm angle")
+    ]
+    reachable: Annotated[
+        Arrays,
+        Variable(XYZ, "1", "1 where some arm angle is reachable and non-singular, else 0", True),
+    ]
+    second_arm_angle: Annotated[
+        Arrays | None,
+        Variable(
+            XYZ,
+            "rad",
+            "arm angle of the second robustness peak (refined), in [0, 2 pi); NaN: no second peak",
+            job="refine",
+        ),
+    ] = None
+    second_measure: Annotated[
+        Arrays | None,
+        Variable(
+            XYZ,
+            "m/N",
+            "objective at the second robustness peak (refined); NaN: no second peak",
+            job="refine",
+        ),
+    ] = None
+    ambiguous: Annotated[
+        Arrays | None,
+        Variable(
+            XYZ,
+            "1",
+            "1 where best and second peak are equal within the tie tolerance",
+            job="refine",
+        ),
+    ] = None
+    best_within_limits: Annotated[
+        Arrays | None,
+        Variable(
+            XYZ, "1", "1 where the best configuration is inside the joint limits", job="limits"
+        ),
+    ] = None
+    best_feasible_arm_angle: Annotated[
+        Arrays | None,
+        Variable(
+            XYZ,
+            "rad",
+            "arm angle of the best configuration inside the limits, in [0, 2 pi); NaN: none found",
+            job="limits",
+        ),
+    ] = None
+    best_feasible_measure: Annotated[
+        Arrays | None,
+        Variable(
+            XYZ,
+            "m/N",
+            "objective of the best configuration inside the limits; NaN: none found",
+            job="limits",
+        ),
+    ] = None
+    best_branch: Annotated[
+        Arrays | None,
+        Variable(
+            XYZ,
+            "1",
+            "IK branch index of best_joint_angles (general route: the slot of the tip's branch "
+            "table, racjax.batch.general); NaN where not reachable",
+            job="general",
+        ),
+    ] = None
+
+
+class ProjectedSummary(NamedTuple):
+    """Per-tip fields of a ``--resolver projected-gradient`` map (no arm_angle coordinate) for a
+    chunk of T tips, the best of S starts of :func:`racjax.resolve_redundancy`; their one
+    declaration, as :class:`ChunkSummary`'s.
+
+    best_measure: (T,) objective, m/N; best_joint_angles: (T, N) rad;
+    best_natural_frequency: (T, m) rad/s (the three NaN where ``reachable`` is 0);
+    reachable, converged: (T,) uint8; tip_residual: (T,) m; projected_gradient_norm: (T,)
+    m/N/rad (the last three kept for every tip, as diagnostics).
+    """
+
+    best_measure: Annotated[
+        Arrays,
+        Variable(
+            XYZ,
+            "m/N",
+            "objective (lowest-frequency-first: mode-0 RAC measure) of the best "
+            "configuration found by projected gradient ascent",
+        ),
+    ]
+    best_joint_angles: Annotated[
+        Arrays,
+        Variable(
+            (*XYZ, "joint"),
+            "rad",
+            "joint angles of the best configuration (passive joints at equilibrium)",
+        ),
+    ]
+    best_natural_frequency: Annotated[
+        Arrays,
+        Variable((*XYZ, "mode"), "rad/s", "natural frequencies at the best configuration"),
+    ]
+    reachable: Annotated[
+        Arrays,
+        Variable(
+            XYZ, "1", "1 where the resolver converged with tip residual <= 1e-8 m, else 0", True
+        ),
+    ]
+    converged: Annotated[
+        Arrays,
+        Variable(
+            XYZ,
+            "1",
+            "1 where the chosen start converged, as racjax.resolve_redundancy means it: "
+            "projected gradient norm <= gtol or the objective at its global maximum 0 (a RAC), "
+            "with the tip residual <= residual_tol and the joints within their limits; else 0",
+            True,
+        ),
+    ]
+    tip_residual: Annotated[Arrays, Variable(XYZ, "m", "|r(q) - r_d| of the chosen start")]
+    projected_gradient_norm: Annotated[
+        Arrays, Variable(XYZ, "m/N/rad", "norm of the projected gradient at the chosen start")
+    ]
+
+
+def variables_of(summary: type[ChunkSummary] | type[ProjectedSummary]) -> dict[str, Variable]:
+    """{field: :class:`Variable`} of a summary NamedTuple (:class:`ChunkSummary`,
+    :class:`ProjectedSummary`), in field order: the metadata of the fields' annotations."""
+    hints = get_type_hints(summary, include_extras=True)
+    return {name: hints[name].__metadata__[0] for name in summary._fields}
+
+
+#: the full measure of a ``store_all`` arm-angle map
+MEASURE = Variable(
+    (*XYZ, "arm_angle", "mode"),
+    "m/N",
+    "RAC measure w_i (eq. 22); NaN where unreachable or singular",
+)
+#: every variable an arm-angle map may hold (name: Variable), in file order
+ARM_ANGLE_VARIABLES = {"measure": MEASURE, **variables_of(ChunkSummary)}
+#: the (x, y, z) variables every arm-angle map holds
+XYZ_VARIABLES = tuple(n for n, v in variables_of(ChunkSummary).items() if not v.job)
+#: further (x, y, z) variables of an arm-angle map: --refine (second peak, ambiguous), --limits
+#: (best_within_limits, best_feasible_*), general four-joint arms (best_branch)
+EXTRA_VARIABLES = tuple(n for n, v in variables_of(ChunkSummary).items() if v.job)
+#: the variables of a ``--resolver projected-gradient`` map (name: Variable)
+PROJECTED_VARIABLES = variables_of(ProjectedSummary)
+#: the uint8 flags
+_FLAGS = frozenset(n for n, v in {**ARM_ANGLE_VARIABLES, **PROJECTED_VARIABLES}.items() if v.flag)
+
+
+def job_variables(description: dict, store_all: bool) -> dict[str, Variable]:
+    """The variables (name: :class:`Variable`, file order) of a map of the job
+    ``description`` (:func:`racjax.maps.job.job_description`): the projected-gradient ones, or
+    the arm-angle ones of the jobs it is (``measure`` with ``store_all``; --refine's, with
+    limits theirs too, a general arm's)."""
+    if job_resolver(description) == "projected-gradient":
+        return dict(PROJECTED_VARIABLES)
+    refine = description.get("refine")
+    jobs = {""}
+    if refine is not None:
+        jobs.add("refine")
+        if refine.get("limits") is not None:
+            jobs.add("limits")
+    if "general_arm" in description:
+        jobs.add("general")
+    return {
+        name: v
+        for name, v in ARM_ANGLE_VARIABLES.items()
+        if v.job in jobs and (name != "measure" or store_all)
+    }
+
+
 PROJECTED_OBJECTIVE = (
     "best: highest objective (lowest-frequency-first) over S seeded random "
     "starts of projected gradient ascent on the self-motion set"
 )
-_FLAGS = ("reachable", "converged")
 
 
 def job_resolver(description: dict) -> str:
@@ -214,13 +353,12 @@ def build_layout(
     store_all: bool,
     description: dict,
     command: str,
-    extra_variables: dict | None = None,
 ) -> dict:
-    """The JSON-able layout of a map: coordinates, variables and root attributes.
+    """The JSON-able layout of a map: coordinates, variables (:func:`job_variables` of the job
+    ``description``) and root attributes.
 
-    ``extra_variables``: {name: (units, long_name)} of further (x, y, z) variables of the
-    robot's dtype (--refine's fields). The journal stores this dict (job.json), so a map file
-    (or an in-memory view of an unfinished job) is built from it without the robot.
+    The journal stores this dict (job.json), so a map file (or an in-memory view of an
+    unfinished job) is built from it without the robot.
     Returns {"coords": {name: [values]}, "variables": {name: {"dims", "dtype", "units",
     "long_name"}}, "attrs": {name: value}}.
     """
@@ -236,25 +374,15 @@ def build_layout(
     if projected:
         del coords["arm_angle"]
     dtype = str(np.dtype(robot.dtype))
-    variables = {}
-    for name, (dims, units, long_name) in (
-        PROJECTED_VARIABLES if projected else _VARIABLES
-    ).items():
-        if name == "measure" and not store_all:
-            continue
-        variables[name] = {
-            "dims": list(dims),
-            "dtype": "uint8" if name in _FLAGS else dtype,
-            "units": units,
-            "long_name": long_name,
+    variables = {
+        name: {
+            "dims": list(v.dims),
+            "dtype": "uint8" if v.flag else dtype,
+            "units": v.units,
+            "long_name": v.long_name,
         }
-    for name, (units, long_name) in (extra_variables or {}).items():
-        variables[name] = {
-            "dims": ["x", "y", "z"],
-            "dtype": dtype,
-            "units": units,
-            "long_name": long_name,
-        }
+        for name, v in job_variables(description, store_all).items()
+    }
     from .._version import __version__
 
     attrs = {
@@ -604,11 +732,12 @@ def expected_variables(job: dict, num_joints: int, num_modes: int, num_angles: i
     if job_resolver(job) == "projected-gradient":
         names = list(PROJECTED_VARIABLES)
     else:
-        names = [n for n in _VARIABLES if n != "measure" or job.get("store_all")]
+        names = [n for n in ARM_ANGLE_VARIABLES if n not in EXTRA_VARIABLES]
+        names = [n for n in names if n != "measure" or job.get("store_all")]
     trailing = {"joint": (num_joints,), "mode": (num_modes,)}
     out = {}
     for n in names:
-        dims = (PROJECTED_VARIABLES.get(n) or _VARIABLES[n])[0][3:]
+        dims = (PROJECTED_VARIABLES.get(n) or ARM_ANGLE_VARIABLES[n]).dims[3:]
         out[n] = sum((trailing.get(d, (num_angles,)) for d in dims), ())
     return out
 

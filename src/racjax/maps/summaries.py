@@ -5,19 +5,21 @@
   :func:`reduce_arm_angles` is fused with the kernel and the IK of the best configuration into
   one XLA program, :func:`_summarise_tile`, so only per-tip results reach the host);
 * projected gradient (robots without an arm-angle IK): :func:`racjax.resolve_redundancy` from
-  S seeded starts per tip (:func:`summarise_projected`, :class:`ProjectedSummary`).
+  S seeded starts per tip (:func:`summarise_projected`).
 
 :func:`tile_evaluator` and :func:`projected_tile_evaluator` turn a tile's padded tips into a
 ``fetch`` callable (the runner's writer thread calls it, so the device keeps computing the next
 tile meanwhile). Every tile is padded to one shape (:func:`pad_rows`) so one compilation serves
-all tiles.
+all tiles. The summaries' fields, and how the file stores them, are declared once in
+:mod:`racjax.maps.mapfile` (:class:`~racjax.maps.mapfile.ChunkSummary`,
+:class:`~racjax.maps.mapfile.ProjectedSummary`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from functools import partial
-from typing import NamedTuple
+from typing import TypeVar
 
 import jax
 import jax.numpy as jnp
@@ -25,50 +27,45 @@ import numpy as np
 
 from ..batch import general as bg
 from ..batch.fast_kernel import fast_chunk
-from ..batch.grid import GridResult, generic_chunk, measure_on_grid, resolve_method
+from ..batch.grid import GridResult, call_rows, generic_chunk, measure_on_grid, resolve_method
 from ..ik.arm_angle import arm_angle_ik
 from ..model.robot import Robot
 from ..rac.modal import modal_analysis
+from .mapfile import ChunkSummary, ProjectedSummary
 
 #: projected-gradient maps: seed of the starts and the tip residual (m) below which a tip counts
 #: as reached
 PROJECTED_SEED = 0
 REACH_TOL = 1e-8
 
-#: numpy arrays on the host, jax arrays inside the fused program
-Arrays = np.ndarray | jax.Array
+#: a tile's per-tip fields (:mod:`racjax.maps.mapfile` declares them and how they are stored)
+Summary = ChunkSummary | ProjectedSummary
 #: what a tile evaluator's ``fetch()`` returns: (summary of P rows, measure (P, K, m) or None)
-Fetch = Callable[[], tuple[NamedTuple, "np.ndarray | None"]]
+Fetch = Callable[[], tuple[Summary, "np.ndarray | None"]]
 
 
 def padded_tips(tile_tips: int, chunk: int) -> int:
     """Tips per kernel call P >= ``tile_tips``: the fixed ``chunk`` for tiles of more than half
     a chunk (every large grid with the same K and chunk shares one compilation, also across
-    runs through the persistent cache), else the next power of two (small grids stay cheap)."""
+    runs through the persistent cache), else :func:`racjax.batch.grid.call_rows`: the next
+    power of two (small grids stay cheap)."""
     if 2 * tile_tips > chunk:
         return max(tile_tips, chunk)
-    return 1 << max(0, (tile_tips - 1).bit_length())
+    return call_rows(tile_tips, chunk)
+
+
+_S = TypeVar("_S", ChunkSummary, ProjectedSummary)
+
+
+def on_host(summary: _S) -> _S:
+    """``summary`` with every field as a numpy array (the fields a job does not make stay
+    None)."""
+    return summary._replace(
+        **{k: np.asarray(v) for k, v in summary._asdict().items() if v is not None}
+    )
 
 
 # -- arm-angle sweep ----------------------------------------------------------------------------
-class ChunkSummary(NamedTuple):
-    """Per-tip fields of one chunk of T tips (the file's (x, y, z) variables, flattened).
-
-    best_arm_angle, worst_arm_angle: (T,) rad; best_measure, worst_measure: (T,) m/N (mode 0);
-    best_joint_angles: (T, N) rad, canonical branch; best_natural_frequency: (T, m) rad/s;
-    reachable: (T,) uint8, 1 where some arm angle is reachable and non-singular.
-    All NaN where ``reachable`` is 0.
-    """
-
-    best_arm_angle: Arrays
-    best_measure: Arrays
-    worst_arm_angle: Arrays
-    worst_measure: Arrays
-    best_joint_angles: Arrays
-    best_natural_frequency: Arrays
-    reachable: Arrays
-
-
 def _at(x: jax.Array, i: jax.Array) -> jax.Array:
     """x[t, i[t]] for x (T, K) or (T, K, ...) and indices i (T,)."""
     idx = i.reshape(i.shape + (1,) * (x.ndim - 1))
@@ -99,7 +96,8 @@ def reduce_arm_angles(
     """Pure-jnp core of :func:`summarise_chunk` (jit-able, fused into the mapper's kernel).
 
     Args: tips (T, 3) m; arm_angles (K,) rad; measure, omega (T, K, m); valid (T, K) bool.
-    Returns a :class:`ChunkSummary` of jax arrays (fields and shapes as documented there).
+    Returns a :class:`racjax.maps.mapfile.ChunkSummary` of jax arrays (its seven fields of
+    every map; shapes as documented there).
     """
     ib, iw, reachable = _best_and_worst(measure, valid)
     w0 = measure[..., 0]
@@ -141,43 +139,18 @@ def _reduce_general_jit(robot, tips, arm_angles, measure, omega, valid):
     return reduce_general(tips, arm_angles, ev)
 
 
-#: the extra (x, y, z) variable of a general-arm map (:mod:`racjax.batch.general`)
-GENERAL_VARIABLES = {
-    "best_branch": (
-        "1",
-        "IK branch index of best_joint_angles (general route: the slot of the tip's branch "
-        "table, racjax.batch.general); NaN where not reachable",
-    )
-}
-
-
-class GeneralChunkSummary(NamedTuple):
-    """:class:`ChunkSummary` of a general four-joint arm plus ``best_branch`` (T,) (float, the
-    branch index of ``best_joint_angles``; NaN where not reachable). best_joint_angles is the
-    general IK's solution of the best branch at the best arm angle (not a closed form)."""
-
-    best_arm_angle: Arrays
-    best_measure: Arrays
-    worst_arm_angle: Arrays
-    worst_measure: Arrays
-    best_joint_angles: Arrays
-    best_natural_frequency: Arrays
-    reachable: Arrays
-    best_branch: Arrays
-
-
-def reduce_general(
-    tips: jax.Array, arm_angles: jax.Array, ev: bg.Evaluation
-) -> GeneralChunkSummary:
+def reduce_general(tips: jax.Array, arm_angles: jax.Array, ev: bg.Evaluation) -> ChunkSummary:
     """:func:`reduce_arm_angles` for the general route: ``ev`` is
     :func:`racjax.batch.general.grid_chunk`'s (T, K) evaluation (the best branch per (tip,
     psi), with its q and branch index), so the best configuration is ``ev.q`` at the best angle,
-    no second IK. Same best/worst rule: highest/lowest mode-0 measure, first on ties."""
+    no second IK (the general IK's solution of the best branch, not a closed form), and
+    ``best_branch`` (T,) its branch index (float; NaN where not reachable). Same best/worst
+    rule: highest/lowest mode-0 measure, first on ties."""
     ib, iw, reachable = _best_and_worst(ev.measure, ev.valid)
     w0 = ev.measure[..., 0]
     dtype = ev.measure.dtype
     nan = jnp.asarray(jnp.nan, dtype)
-    return GeneralChunkSummary(
+    return ChunkSummary(
         best_arm_angle=jnp.where(reachable, arm_angles[ib], jnp.nan),
         best_measure=jnp.where(reachable, _at(w0, ib), nan),
         worst_arm_angle=jnp.where(reachable, arm_angles[iw], jnp.nan),
@@ -200,7 +173,8 @@ def summarise_chunk(
         result: :class:`racjax.GridResult` of ``measure_on_grid(robot, tips, arm_angles)``.
 
     Returns:
-        :class:`ChunkSummary` of numpy arrays.
+        :class:`racjax.maps.mapfile.ChunkSummary` of numpy arrays (with ``best_branch`` on a
+        general four-joint arm).
 
     "Best" is the highest mode-0 measure over the valid angles, "worst" the lowest (ties: the
     first angle). The one place to extend with other objectives (:func:`reduce_arm_angles`,
@@ -217,7 +191,7 @@ def summarise_chunk(
         jnp.asarray(result.omega),
         jnp.asarray(result.valid, bool),
     )
-    return type(out)(*(np.asarray(x) for x in out))
+    return on_host(out)
 
 
 @partial(jax.jit, static_argnames=("route", "store_all"))
@@ -248,25 +222,6 @@ def _summarise_tile(
 
 
 # -- projected gradient -----------------------------------------------------------------------
-class ProjectedSummary(NamedTuple):
-    """Per-tip fields of a projected-gradient map (:data:`racjax.maps.mapfile.PROJECTED_VARIABLES`).
-
-    best_measure: (T,) objective (lowest-frequency-first: mode-0 RAC measure), m/N;
-    best_joint_angles: (T, N) rad; best_natural_frequency: (T, m) rad/s; reachable: (T,) uint8,
-    1 where the chosen start converged with tip residual <= :data:`REACH_TOL` (the three best_*
-    fields are NaN where it is 0); converged: (T,) uint8; tip_residual: (T,) m;
-    projected_gradient_norm: (T,) m/N/rad (the last three kept for every tip, as diagnostics).
-    """
-
-    best_measure: np.ndarray
-    best_joint_angles: np.ndarray
-    best_natural_frequency: np.ndarray
-    reachable: np.ndarray
-    converged: np.ndarray
-    tip_residual: np.ndarray
-    projected_gradient_norm: np.ndarray
-
-
 _omega_batch = jax.jit(jax.vmap(lambda robot, q: modal_analysis(robot, q).omega, in_axes=(None, 0)))
 
 
@@ -274,7 +229,8 @@ def summarise_projected(
     robot: Robot, tips: np.ndarray, starts: np.ndarray, job: dict
 ) -> ProjectedSummary:
     """:func:`racjax.resolve_redundancy` of tips (T, 3) m from the shared starts (S, N) rad,
-    reduced to the map's per-tip fields (:class:`ProjectedSummary`, numpy arrays).
+    reduced to the map's per-tip fields (:class:`racjax.maps.mapfile.ProjectedSummary`, numpy
+    arrays; ``reachable``: converged with tip residual <= :data:`REACH_TOL`).
 
     All T x S (tip, start) problems run in one compiled program (the batched engine of
     :mod:`racjax.redundancy.projected_batch`, projected Newton steps); the runner pads every
@@ -308,7 +264,7 @@ def tile_evaluator(
     angles: np.ndarray,
     padded: int,
     store_all: bool,
-    summarise: Callable[..., NamedTuple] | None = None,
+    summarise: Callable[..., Summary] | None = None,
     kernel: Callable[..., GridResult] | None = None,
 ) -> Callable[[np.ndarray], Fetch]:
     """``evaluate(tips (P, 3)) -> fetch``; ``fetch()`` gives (summary, measure or None) as
@@ -344,10 +300,7 @@ def tile_evaluator(
         summary, measure = _summarise_tile(
             robot, jnp.asarray(tips, dtype), *args, route=route, store_all=store_all
         )
-        return lambda: (
-            type(summary)(*(np.asarray(x) for x in summary)),
-            None if measure is None else np.asarray(measure),
-        )
+        return lambda: (on_host(summary), None if measure is None else np.asarray(measure))
 
     return fused
 

@@ -55,6 +55,7 @@ def tile_arrays(sl: tuple[slice, ...], fetch: Fetch) -> dict[str, np.ndarray]:
     arrays = {
         name: np.asarray(values)[:n].reshape(shape + np.shape(values)[1:])
         for name, values in summary._asdict().items()
+        if values is not None  # a field this job does not make
     }
     if measure is not None:
         arrays["measure"] = measure[:n].reshape(shape + measure.shape[1:])
