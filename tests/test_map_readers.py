@@ -13,8 +13,10 @@ import numpy as np
 import pytest
 
 from racjax.cli.main import main
-from racjax.maps.mapfile import MapFileError, map_summary, open_map, read_slice
-from racjax.maps.runner import Axis, GridSpec, map_workspace
+from racjax.maps.mapfile import MapFileError
+from racjax.maps.readers import map_summary, open_map, read_slice
+from racjax.maps.runner import map_workspace
+from racjax.maps.spec import Axis, GridSpec
 
 GRID = GridSpec(Axis(0.0, 0.4, 3), Axis(0.1, 0.5, 3), Axis(-0.3, 0.1, 2), num_angles=6)
 
@@ -153,13 +155,69 @@ def test_damaged_journals_are_read_or_refused(good, paper, tmp_path, capsys):
     assert len(err) == 1 and "job journal" in err[0]
 
 
-def test_extra_variables_are_those_the_writers_add():
-    """mapfile.EXTRA_VARIABLES (what a reader accepts beyond the base layout) lists exactly the
-    fields of --refine, --limits and general arms."""
-    from racjax.maps.mapfile import EXTRA_VARIABLES
-    from racjax.maps.refine import FEASIBLE_VARIABLES, REFINED_VARIABLES
-    from racjax.maps.summaries import GENERAL_VARIABLES
+def test_a_map_file_at_the_journal_name_is_another_versions(good, tmp_path, capsys):
+    """A complete, intact map copied to ``OUT.partial`` (as racjax before the journal kept an
+    unfinished job: one HDF5 file) is not read: every reader says it was made by another
+    version of racjax, named or found as the unfinished job of ``OUT``."""
+    out = tmp_path / "old.h5"
+    partial = tmp_path / "old.h5.partial"
+    shutil.copyfile(good, partial)
+    for path in (out, partial):
+        for read in (open_map, map_summary, lambda p: read_slice(p, "z")):
+            with pytest.raises(MapFileError, match="made by another version of racjax"):
+                read(path)
+        assert main(["info", str(path)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "made by another version of racjax" in err[0], err
+    assert partial.read_bytes() == good.read_bytes()
 
-    assert set(EXTRA_VARIABLES) == (
-        set(REFINED_VARIABLES) | set(FEASIBLE_VARIABLES) | set(GENERAL_VARIABLES)
-    )
+
+def test_each_job_gets_the_variables_docs_maps_md_lists(paper, tmp_path):
+    """The (x, y, z) variables of each kind of job, in file order, as plan_map lays them out
+    from mapfile's one declaration (ChunkSummary's fields): the seven of every arm-angle map,
+    --refine's three, --limits' three, a general arm's best_branch; EXTRA_VARIABLES (what a
+    reader accepts beyond the base layout) are exactly the optional ones."""
+    from racjax.maps.job import plan_map
+    from racjax.maps.mapfile import EXTRA_VARIABLES, job_variables
+
+    base = [
+        "best_arm_angle",
+        "best_measure",
+        "worst_arm_angle",
+        "worst_measure",
+        "best_joint_angles",
+        "best_natural_frequency",
+        "reachable",
+    ]
+    refined = ["second_arm_angle", "second_measure", "ambiguous"]
+    feasible = ["best_within_limits", "best_feasible_arm_angle", "best_feasible_measure"]
+    out = tmp_path / "m.h5"
+
+    def variables(**kw):
+        return list(plan_map(paper, GRID, out, **kw).layout["variables"])
+
+    assert variables() == base
+    assert variables(store_all=True) == ["measure", *base]
+    assert variables(refine=True) == [*base, *refined]
+    assert variables(refine=True, limits="human") == [*base, *refined, *feasible]
+    job = plan_map(paper, GRID, out, refine=True, limits="human").description
+    general = dict(job, general_arm={"route": "general"})
+    assert list(job_variables(general, False)) == [*base, *refined, *feasible, "best_branch"]
+    assert list(EXTRA_VARIABLES) == [*refined, *feasible, "best_branch"]
+    layout = plan_map(paper, GRID, out, refine=True, limits="human").layout["variables"]
+    flags = sorted(n for n, v in layout.items() if v["dtype"] == "uint8")
+    assert flags == ["reachable"] and all(v["dims"][:3] == list("xyz") for v in layout.values())
+    projected = plan_map(paper, GRID, out, resolver="projected-gradient").layout["variables"]
+    assert list(projected) == [
+        "best_measure",
+        "best_joint_angles",
+        "best_natural_frequency",
+        "reachable",
+        "converged",
+        "tip_residual",
+        "projected_gradient_norm",
+    ]
+    assert sorted(n for n, v in projected.items() if v["dtype"] == "uint8") == [
+        "converged",
+        "reachable",
+    ]

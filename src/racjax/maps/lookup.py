@@ -97,6 +97,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..batch.grid import call_rows
 from ..batch.route import ArmKind, route_of
 from ..ik import general as gik
 from ..ik.arm_angle import (
@@ -106,9 +107,11 @@ from ..ik.arm_angle import (
     wrap_arm_angle,
 )
 from ..model.robot import Robot
+from ..model.structure import general_arm_joints
 from ..model.urdf import parse_urdf
 from ..util.files import require_regular_file
-from .mapfile import MapFileError, open_map, read_checked, values_problem
+from .mapfile import MapFileError, read_checked, values_problem
+from .readers import open_map
 
 #: query flag bits
 FLAG_OUTSIDE = 1
@@ -327,7 +330,7 @@ class LookupTable:
         robot: Robot | None = None,
         switch_threshold: float = DEFAULT_SWITCH_THRESHOLD,
     ) -> LookupTable:
-        """A table from a complete ``racjax map`` HDF5 file (layout of :mod:`racjax.maps.runner`).
+        """A table from a complete ``racjax map`` HDF5 file (layout of :mod:`racjax.maps.mapfile`).
 
         Reads ``x``, ``y``, ``z``, ``best_arm_angle``, ``best_measure``, ``reachable`` (and
         ``second_arm_angle``, ``second_measure`` where the map was refined: ``racjax map
@@ -484,7 +487,7 @@ class LookupTable:
     def _batch(self, tips: jax.Array, clamp: bool, fallback: bool) -> LookupResult:
         # pad the batch to a power of two (>= 64): one compilation serves many batch sizes
         T = tips.shape[0]
-        size = max(64, 1 << max(T - 1, 0).bit_length())
+        size = call_rows(max(T, 64))
         if size != T:
             tips = jnp.concatenate(
                 [
@@ -744,7 +747,8 @@ def _general_ik(table: LookupTable, tip, psi, ix, iy, iz, weight, unreachable, f
     ``switched``: the result is not the continuation of the heaviest corner's solution.
     ``fallback`` False: the heaviest corner's start alone."""
     robot = table.robot
-    active, _ = gik._structure(robot)
+    # static (joint names and types): usable when traced; a general arm's table has them
+    active, _ = general_arm_joints(robot).get(f"robot {robot.name!r} has no general arm-angle IK")
     idx = jnp.asarray(active)
     corners = table.best_joint_angles[ix, iy, iz][:, idx]  # (8, 4), NaN where unreachable
     have = jnp.all(jnp.isfinite(corners), axis=-1)

@@ -1,24 +1,23 @@
-"""The HDF5 layout of a racjax workspace map: building the file, reading it.
+"""The HDF5 layout of a racjax workspace map: building the file, checking what is read.
 
 :mod:`racjax.maps.store` runs the crash-consistent journal and assembles the final file with
-:func:`write_layout`; this module owns what a map file holds (docs/maps.md):
+:func:`write_layout`; :mod:`racjax.maps.readers` opens maps and unfinished jobs for reading;
+this module owns what a map file holds (docs/maps.md):
 
 * coordinates ``x``, ``y``, ``z`` (m), ``arm_angle`` (rad), ``mode``, ``joint`` as netCDF-4
   dimension scales, so the file opens with xarray (engine h5netcdf) as a labelled dataset;
 * the (x, y, z[, joint | mode]) variables of :data:`XYZ_VARIABLES` and, with ``store_all``,
   ``measure`` (x, y, z, arm_angle, mode); every variable carries ``units`` and ``long_name``;
-  HDF5 chunks are the job's tiles (:func:`tile_shape`, :func:`tiles`), gzip + shuffle;
+  HDF5 chunks are the job's tiles (:func:`racjax.maps.spec.tile_shape`,
+  :func:`racjax.maps.spec.tiles`), gzip + shuffle;
 * ``progress/done`` (one flag per tile) and the root attributes (racjax version, command line,
   robot URDF and passive parameters, precision, grid, job fingerprint, ``complete``);
-* readers (:func:`open_map`, :func:`map_summary`, :func:`read_slice`) that accept complete maps
-  and unfinished jobs (``FILE.h5.partial``: a journal directory, shown through an in-memory
-  view of its finished tiles; or an HDF5 partial file of racjax before the journal) with
-  bounded memory, and refuse anything else with a :class:`MapFileError` naming the file;
 * the checks every reader makes (docs/troubleshooting.md): :func:`check_structure` (attributes,
   fingerprint, robot, coordinates, variables' dtypes, shapes and chunks, the
   :data:`LAYOUT_SHA256` digest that :func:`write_layout` stores) when a map is opened, and
   :func:`read_checked` on every chunk read (present, all filters, decodes, values as the
-  layout allows); :func:`verify_map` reads a whole map that way.
+  layout allows); :func:`racjax.maps.readers.verify_map` reads a whole map that way;
+* :func:`read_fingerprint`: a map file's job identity, for the runner.
 
 Maps of ``--resolver projected-gradient`` have no ``arm_angle`` coordinate and the variables
 of :data:`PROJECTED_VARIABLES` instead (root attributes ``resolver``, ``starts``).
@@ -30,17 +29,16 @@ import datetime
 import hashlib
 import itertools
 import json
-import os
-from collections.abc import Iterator
-from typing import NamedTuple
+from typing import Annotated, NamedTuple, get_type_hints
 
 import h5py
+import jax
 import numpy as np
 
 from ..ik.arm_angle import ARM_ANGLE_CONVENTION
 from ..model.robot import Robot
 from ..util.files import require_regular_file
-from .spec import GridSpec, num_tiles, tile_shape, tiles  # noqa: F401  (re-exported)
+from .spec import GridSpec, num_tiles
 
 #: gzip level of the map's datasets (with shuffle). Measured (scripts/map_benchmark.py, 40^3 tips
 #: x 100 angles, --store-all, 51 MB of float64 measure): level 1 -> 19.3 MB, 0.74 s CPU; level 4
@@ -56,33 +54,14 @@ PARTIAL_SUFFIX = ".partial"
 #: reader detects a changed attribute or coordinate; maps written before it was added lack it
 LAYOUT_SHA256 = "layout_sha256"
 
-XYZ_VARIABLES = (
-    "best_arm_angle",
-    "best_measure",
-    "worst_arm_angle",
-    "worst_measure",
-    "best_joint_angles",
-    "best_natural_frequency",
-    "reachable",
-)
-#: further (x, y, z) variables of a map: --refine (second peak, ambiguous), --limits
-#: (best_within_limits, best_feasible_*), general four-joint arms (best_branch)
-EXTRA_VARIABLES = (
-    "second_arm_angle",
-    "second_measure",
-    "ambiguous",
-    "best_within_limits",
-    "best_feasible_arm_angle",
-    "best_feasible_measure",
-    "best_branch",
-)
 OBJECTIVE = "best/worst: highest/lowest RAC measure of mode 0 over the K arm angles"
 
 
-#: what h5py and json raise on damaged, truncated or foreign files (json.JSONDecodeError and
-#: UnicodeError are ValueErrors; AttributeError: an attribute of an unexpected type;
-#: RecursionError, from deeply nested JSON, is a RuntimeError; OverflowError: int(inf))
-_READ_ERRORS = (
+#: what h5py and json raise on damaged, truncated or foreign files, caught by every reader
+#: (json.JSONDecodeError and UnicodeError are ValueErrors; AttributeError: an attribute of an
+#: unexpected type; RecursionError, from deeply nested JSON, is a RuntimeError; OverflowError:
+#: int(inf))
+READ_ERRORS = (
     OSError,
     KeyError,
     ValueError,
@@ -117,7 +96,7 @@ def job_fingerprint(description: dict) -> str:
 
 
 # -- file layout --------------------------------------------------------------------------------
-_COORDS = {
+COORDINATES = {
     "x": ("m", "tip position x (world frame, lateral)"),
     "y": ("m", "tip position y (world frame, forward)"),
     "z": ("m", "tip position z (world frame, up)"),
@@ -125,78 +104,235 @@ _COORDS = {
     "mode": ("1", "vibration mode index (0: lowest natural frequency)"),
     "joint": ("1", "joint name, chain order"),
 }
-_VARIABLES = {  # name: (dims, units, long_name)
-    "measure": (
-        ("x", "y", "z", "arm_angle", "mode"),
-        "m/N",
-        "RAC measure w_i (eq. 22); NaN where unreachable or singular",
-    ),
-    "best_arm_angle": (("x", "y", "z"), "rad", "arm angle of the highest mode-0 RAC measure"),
-    "best_measure": (("x", "y", "z"), "m/N", "highest mode-0 RAC measure over the arm angles"),
-    "worst_arm_angle": (("x", "y", "z"), "rad", "arm angle of the lowest mode-0 RAC measure"),
-    "worst_measure": (("x", "y", "z"), "m/N", "lowest mode-0 RAC measure over the arm angles"),
-    "best_joint_angles": (
-        ("x", "y", "z", "joint"),
-        "rad",
-        ("joint angles at the best arm angle (canonical branch, passive joints at equilibrium)"),
-    ),
-    "best_natural_frequency": (
-        ("x", "y", "z", "mode"),
-        "rad/s",
-        "natural frequencies at the best arm angle",
-    ),
-    "reachable": (
-        ("x", "y", "z"),
-        "1",
-        "1 where some arm angle is reachable and non-singular, else 0",
-    ),
-}
+#: numpy arrays on the host, jax arrays inside a fused program
+Arrays = np.ndarray | jax.Array
+#: the grid dimensions every per-tip variable starts with
+XYZ = ("x", "y", "z")
 
 
-#: variables of a ``--resolver projected-gradient`` map (no arm_angle coordinate): per tip, the
-#: best of S starts of :func:`racjax.resolve_redundancy` (name: (dims, units, long_name))
-PROJECTED_VARIABLES = {
-    "best_measure": (
-        ("x", "y", "z"),
-        "m/N",
-        (
-            "objective (lowest-frequency-first: mode-0 RAC measure) of the best "
-            "configuration found by projected gradient ascent"
+class Variable(NamedTuple):
+    """How one variable is stored in a map file: ``dims`` (x, y, z, then ``joint``, ``mode`` or
+    ``arm_angle`` and ``mode``), ``units``, ``long_name`` (the HDF5 attributes), ``flag``
+    (uint8 0/1, 255 where not computed; otherwise the robot's float dtype, NaN where not
+    computed) and ``job``: the option that adds it ("" always, "refine", "limits" with
+    --refine and joint limits, "general" on general four-joint arms)."""
+
+    dims: tuple[str, ...]
+    units: str
+    long_name: str
+    flag: bool = False
+    job: str = ""
+
+
+class ChunkSummary(NamedTuple):
+    """Per-tip fields of an arm-angle map for a chunk of T tips: the file's (x, y, z)
+    variables, flattened (T, ...). This class is their one declaration: each field's
+    annotation holds its :class:`Variable` (the file layout, :func:`build_layout`, is read from
+    it); the fields of another ``job`` than "" are None where the job does not make them.
+
+    best_arm_angle, worst_arm_angle: (T,) rad; best_measure, worst_measure: (T,) m/N (mode 0;
+    with --refine the job's objective); best_joint_angles: (T, N) rad; best_natural_frequency:
+    (T, m) rad/s; reachable: (T,) uint8. The rest (T,): see their long names. All NaN where
+    ``reachable`` is 0.
+    """
+
+    best_arm_angle: Annotated[
+        Arrays, Variable(XYZ, "rad", "arm angle of the highest mode-0 RAC measure")
+    ]
+    best_measure: Annotated[
+        Arrays, Variable(XYZ, "m/N", "highest mode-0 RAC measure over the arm angles")
+    ]
+    worst_arm_angle: Annotated[
+        Arrays, Variable(XYZ, "rad", "arm angle of the lowest mode-0 RAC measure")
+    ]
+    worst_measure: Annotated[
+        Arrays, Variable(XYZ, "m/N", "lowest mode-0 RAC measure over the arm angles")
+    ]
+    best_joint_angles: Annotated[
+        Arrays,
+        Variable(
+            (*XYZ, "joint"),
+            "rad",
+            "joint angles at the best arm angle (canonical branch, passive joints at equilibrium)",
         ),
-    ),
-    "best_joint_angles": (
-        ("x", "y", "z", "joint"),
-        "rad",
-        ("joint angles of the best configuration (passive joints at equilibrium)"),
-    ),
-    "best_natural_frequency": (
-        ("x", "y", "z", "mode"),
-        "rad/s",
-        "natural frequencies at the best configuration",
-    ),
-    "reachable": (
-        ("x", "y", "z"),
-        "1",
-        "1 where the resolver converged with tip residual <= 1e-8 m, else 0",
-    ),
-    "converged": (
-        ("x", "y", "z"),
-        "1",
-        "1 where the chosen start converged (projected gradient below tolerance, or the "
-        "objective at its bound 0: a RAC)",
-    ),
-    "tip_residual": (("x", "y", "z"), "m", "|r(q) - r_d| of the chosen start"),
-    "projected_gradient_norm": (
-        ("x", "y", "z"),
-        "m/N/rad",
-        "norm of the projected gradient at the chosen start",
-    ),
-}
+    ]
+    best_natural_frequency: Annotated[
+        Arrays, Variable((*XYZ, "mode"), "rad/s", "natural frequencies at the best arm angle")
+    ]
+    reachable: Annotated[
+        Arrays,
+        Variable(XYZ, "1", "1 where some arm angle is reachable and non-singular, else 0", True),
+    ]
+    second_arm_angle: Annotated[
+        Arrays | None,
+        Variable(
+            XYZ,
+            "rad",
+            "arm angle of the second robustness peak (refined), in [0, 2 pi); NaN: no second peak",
+            job="refine",
+        ),
+    ] = None
+    second_measure: Annotated[
+        Arrays | None,
+        Variable(
+            XYZ,
+            "m/N",
+            "objective at the second robustness peak (refined); NaN: no second peak",
+            job="refine",
+        ),
+    ] = None
+    ambiguous: Annotated[
+        Arrays | None,
+        Variable(
+            XYZ,
+            "1",
+            "1 where best and second peak are equal within the tie tolerance",
+            job="refine",
+        ),
+    ] = None
+    best_within_limits: Annotated[
+        Arrays | None,
+        Variable(
+            XYZ, "1", "1 where the best configuration is inside the joint limits", job="limits"
+        ),
+    ] = None
+    best_feasible_arm_angle: Annotated[
+        Arrays | None,
+        Variable(
+            XYZ,
+            "rad",
+            "arm angle of the best configuration inside the limits, in [0, 2 pi); NaN: none found",
+            job="limits",
+        ),
+    ] = None
+    best_feasible_measure: Annotated[
+        Arrays | None,
+        Variable(
+            XYZ,
+            "m/N",
+            "objective of the best configuration inside the limits; NaN: none found",
+            job="limits",
+        ),
+    ] = None
+    best_branch: Annotated[
+        Arrays | None,
+        Variable(
+            XYZ,
+            "1",
+            "IK branch index of best_joint_angles (general route: the slot of the tip's branch "
+            "table, racjax.batch.general); NaN where not reachable",
+            job="general",
+        ),
+    ] = None
+
+
+class ProjectedSummary(NamedTuple):
+    """Per-tip fields of a ``--resolver projected-gradient`` map (no arm_angle coordinate) for a
+    chunk of T tips, the best of S starts of :func:`racjax.resolve_redundancy`; their one
+    declaration, as :class:`ChunkSummary`'s.
+
+    best_measure: (T,) objective, m/N; best_joint_angles: (T, N) rad;
+    best_natural_frequency: (T, m) rad/s (the three NaN where ``reachable`` is 0);
+    reachable, converged: (T,) uint8; tip_residual: (T,) m; projected_gradient_norm: (T,)
+    m/N/rad (the last three kept for every tip, as diagnostics).
+    """
+
+    best_measure: Annotated[
+        Arrays,
+        Variable(
+            XYZ,
+            "m/N",
+            "objective (lowest-frequency-first: mode-0 RAC measure) of the best "
+            "configuration found by projected gradient ascent",
+        ),
+    ]
+    best_joint_angles: Annotated[
+        Arrays,
+        Variable(
+            (*XYZ, "joint"),
+            "rad",
+            "joint angles of the best configuration (passive joints at equilibrium)",
+        ),
+    ]
+    best_natural_frequency: Annotated[
+        Arrays,
+        Variable((*XYZ, "mode"), "rad/s", "natural frequencies at the best configuration"),
+    ]
+    reachable: Annotated[
+        Arrays,
+        Variable(
+            XYZ, "1", "1 where the resolver converged with tip residual <= 1e-8 m, else 0", True
+        ),
+    ]
+    converged: Annotated[
+        Arrays,
+        Variable(
+            XYZ,
+            "1",
+            "1 where the chosen start converged, as racjax.resolve_redundancy means it: "
+            "projected gradient norm <= gtol or the objective at its global maximum 0 (a RAC), "
+            "with the tip residual <= residual_tol and the joints within their limits; else 0",
+            True,
+        ),
+    ]
+    tip_residual: Annotated[Arrays, Variable(XYZ, "m", "|r(q) - r_d| of the chosen start")]
+    projected_gradient_norm: Annotated[
+        Arrays, Variable(XYZ, "m/N/rad", "norm of the projected gradient at the chosen start")
+    ]
+
+
+def variables_of(summary: type[ChunkSummary] | type[ProjectedSummary]) -> dict[str, Variable]:
+    """{field: :class:`Variable`} of a summary NamedTuple (:class:`ChunkSummary`,
+    :class:`ProjectedSummary`), in field order: the metadata of the fields' annotations."""
+    hints = get_type_hints(summary, include_extras=True)
+    return {name: hints[name].__metadata__[0] for name in summary._fields}
+
+
+#: the full measure of a ``store_all`` arm-angle map
+MEASURE = Variable(
+    (*XYZ, "arm_angle", "mode"),
+    "m/N",
+    "RAC measure w_i (eq. 22); NaN where unreachable or singular",
+)
+#: every variable an arm-angle map may hold (name: Variable), in file order
+ARM_ANGLE_VARIABLES = {"measure": MEASURE, **variables_of(ChunkSummary)}
+#: the (x, y, z) variables every arm-angle map holds
+XYZ_VARIABLES = tuple(n for n, v in variables_of(ChunkSummary).items() if not v.job)
+#: further (x, y, z) variables of an arm-angle map: --refine (second peak, ambiguous), --limits
+#: (best_within_limits, best_feasible_*), general four-joint arms (best_branch)
+EXTRA_VARIABLES = tuple(n for n, v in variables_of(ChunkSummary).items() if v.job)
+#: the variables of a ``--resolver projected-gradient`` map (name: Variable)
+PROJECTED_VARIABLES = variables_of(ProjectedSummary)
+#: the uint8 flags
+_FLAGS = frozenset(n for n, v in {**ARM_ANGLE_VARIABLES, **PROJECTED_VARIABLES}.items() if v.flag)
+
+
+def job_variables(description: dict, store_all: bool) -> dict[str, Variable]:
+    """The variables (name: :class:`Variable`, file order) of a map of the job
+    ``description`` (:func:`racjax.maps.job.job_description`): the projected-gradient ones, or
+    the arm-angle ones of the jobs it is (``measure`` with ``store_all``; --refine's, with
+    limits theirs too, a general arm's)."""
+    if job_resolver(description) == "projected-gradient":
+        return dict(PROJECTED_VARIABLES)
+    refine = description.get("refine")
+    jobs = {""}
+    if refine is not None:
+        jobs.add("refine")
+        if refine.get("limits") is not None:
+            jobs.add("limits")
+    if "general_arm" in description:
+        jobs.add("general")
+    return {
+        name: v
+        for name, v in ARM_ANGLE_VARIABLES.items()
+        if v.job in jobs and (name != "measure" or store_all)
+    }
+
+
 PROJECTED_OBJECTIVE = (
     "best: highest objective (lowest-frequency-first) over S seeded random "
     "starts of projected gradient ascent on the self-motion set"
 )
-_FLAGS = ("reachable", "converged")
 
 
 def job_resolver(description: dict) -> str:
@@ -217,13 +353,12 @@ def build_layout(
     store_all: bool,
     description: dict,
     command: str,
-    extra_variables: dict | None = None,
 ) -> dict:
-    """The JSON-able layout of a map: coordinates, variables and root attributes.
+    """The JSON-able layout of a map: coordinates, variables (:func:`job_variables` of the job
+    ``description``) and root attributes.
 
-    ``extra_variables``: {name: (units, long_name)} of further (x, y, z) variables of the
-    robot's dtype (--refine's fields). The journal stores this dict (job.json), so a map file
-    (or an in-memory view of an unfinished job) is built from it without the robot.
+    The journal stores this dict (job.json), so a map file (or an in-memory view of an
+    unfinished job) is built from it without the robot.
     Returns {"coords": {name: [values]}, "variables": {name: {"dims", "dtype", "units",
     "long_name"}}, "attrs": {name: value}}.
     """
@@ -239,25 +374,15 @@ def build_layout(
     if projected:
         del coords["arm_angle"]
     dtype = str(np.dtype(robot.dtype))
-    variables = {}
-    for name, (dims, units, long_name) in (
-        PROJECTED_VARIABLES if projected else _VARIABLES
-    ).items():
-        if name == "measure" and not store_all:
-            continue
-        variables[name] = {
-            "dims": list(dims),
-            "dtype": "uint8" if name in _FLAGS else dtype,
-            "units": units,
-            "long_name": long_name,
+    variables = {
+        name: {
+            "dims": list(v.dims),
+            "dtype": "uint8" if v.flag else dtype,
+            "units": v.units,
+            "long_name": v.long_name,
         }
-    for name, (units, long_name) in (extra_variables or {}).items():
-        variables[name] = {
-            "dims": ["x", "y", "z"],
-            "dtype": dtype,
-            "units": units,
-            "long_name": long_name,
-        }
+        for name, v in job_variables(description, store_all).items()
+    }
     from .._version import __version__
 
     attrs = {
@@ -314,7 +439,7 @@ def write_layout(
                 name, data=np.asarray(values, np.int64 if name == "mode" else float)
             )
         ds.make_scale(name)
-        ds.attrs["units"], ds.attrs["long_name"] = _COORDS[name]
+        ds.attrs["units"], ds.attrs["long_name"] = COORDINATES[name]
         ds.attrs["_Netcdf4Dimid"] = np.int32(dimid)
     for name, v in layout["variables"].items():
         shape = variable_shape(layout, name)
@@ -351,7 +476,7 @@ def _now() -> str:
     return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
 
 
-def _open_h5(path: str, mode: str) -> h5py.File:
+def open_h5(path: str, mode: str) -> h5py.File:
     """h5py.File, with HDF5's lock conflict (another process writing it) as a MapFileError;
     anything but a regular file (a FIFO would block, /dev/zero never ends) is refused."""
     try:
@@ -372,9 +497,10 @@ def _open_h5(path: str, mode: str) -> h5py.File:
 def read_fingerprint(path: str) -> tuple[str, dict, bool]:
     """(fingerprint, job description, complete) of a map file; MapFileError if unreadable
     (a fingerprint that is not its job's SHA-256 is returned as stored: as another job's, it
-    is never taken for the caller's; :func:`verify_complete_map` reads a map in full)."""
+    is never taken for the caller's; :func:`racjax.maps.readers.verify_complete_map` reads a
+    map in full)."""
     try:
-        with _open_h5(path, "r") as f:
+        with open_h5(path, "r") as f:
             return (
                 str(f.attrs["job_fingerprint"]),
                 json.loads(f.attrs["job"]),
@@ -382,65 +508,10 @@ def read_fingerprint(path: str) -> tuple[str, dict, bool]:
             )
     except MapFileError:  # in use, missing, or not a regular file
         raise
-    except _READ_ERRORS as exc:  # not HDF5, truncated, or not a racjax map
+    except READ_ERRORS as exc:  # not HDF5, truncated, or not a racjax map
         raise MapFileError(
             f"{path} is not a readable racjax map ({exc.__class__.__name__}: {exc})".splitlines()[0]
         ) from None
-
-
-def verify_complete_map(path: str) -> None:
-    """Before a job says "nothing to do" for the complete map ``path`` of its own job: read it
-    all (:func:`verify_map`); a damaged one raises :class:`MapConflictError` (the caller offers
-    ``overwrite``, which recomputes it), so a rerun never keeps a damaged map as done."""
-    try:
-        verify_map(path)
-    except MapInUseError:
-        raise
-    except MapFileError as exc:
-        raise MapConflictError(f"{exc}; it holds this job's map, but damaged") from None
-
-
-# -- reading ------------------------------------------------------------------------------------
-def resolve_map_path(path: str | os.PathLike) -> str:
-    """``path``, or ``path.partial`` when only the unfinished job exists; MapFileError if none."""
-    path = os.fspath(path)
-    if os.path.exists(path):
-        return path
-    if os.path.exists(path + PARTIAL_SUFFIX):
-        return path + PARTIAL_SUFFIX
-    raise MapFileError(f"{path}: no such map file")
-
-
-def open_map(path: str | os.PathLike) -> h5py.File:
-    """Open a map read-only: a complete map, an HDF5 partial file, or an unfinished job's
-    journal (an in-memory HDF5 view of its finished tiles, :func:`racjax.maps.store.journal_view`).
-
-    Raises MapFileError (one line naming the file) when it is missing, not HDF5, truncated, not
-    a racjax map, or its essential attributes and coordinates are malformed.
-    """
-    path = resolve_map_path(path)
-    if os.path.isdir(path):
-        from .store import journal_view  # the journal builds the view with write_layout
-
-        view = journal_view(path)
-        try:
-            check_structure(view, path)
-        except BaseException:
-            view.close()
-            raise
-        return view
-    try:
-        f = _open_h5(path, "r")
-    except MapFileError:
-        raise
-    except _READ_ERRORS as exc:
-        raise MapFileError(f"{path} is not a readable HDF5 file ({exc})") from None
-    try:
-        check_structure(f, path)
-    except BaseException:
-        f.close()
-        raise
-    return f
 
 
 def check_structure(f: h5py.File, path: str) -> None:
@@ -460,7 +531,7 @@ def check_structure(f: h5py.File, path: str) -> None:
     """
     try:
         foreign = "job_fingerprint" not in f.attrs or "best_measure" not in f
-    except _READ_ERRORS as exc:  # an object header that does not decode
+    except READ_ERRORS as exc:  # an object header that does not decode
         raise MapFileError(
             f"{path} is a damaged HDF5 file ({exc.__class__.__name__}: {exc})".splitlines()[0]
         ) from None
@@ -470,7 +541,7 @@ def check_structure(f: h5py.File, path: str) -> None:
         problem = _structure_problem(f)
     except RecursionError:
         problem = "a JSON attribute is nested too deeply"
-    except _READ_ERRORS as exc:
+    except READ_ERRORS as exc:
         problem = f"{exc.__class__.__name__}: {exc}"
     if problem:
         raise MapFileError(f"{path} is a damaged racjax map ({problem})".splitlines()[0])
@@ -566,7 +637,7 @@ def _structure_problem(f: h5py.File) -> str | None:
         return "attribute 'starts' is not a positive integer"
     if text["precision"] not in ("float64", "float32"):
         return f"precision {text['precision']!r} is not float64 or float32"
-    robot = _robot_of(text, job)
+    robot = robot_of(text, job)
     if isinstance(robot, str):
         return robot
     grid = _grid_of(recorded["grid"][0])
@@ -589,7 +660,7 @@ def _structure_problem(f: h5py.File) -> str | None:
     ):
         return "coordinate 'mode' is not 0 .. m-1 of the robot's passive joints"
     joints = f["joint"]
-    if joints.dtype.kind != "O" or [_text(j) for j in joints[...]] != list(robot.joint_names):
+    if joints.dtype.kind != "O" or [attr_text(j) for j in joints[...]] != list(robot.joint_names):
         return "coordinate 'joint' differs from the robot's joints"
     done = f["progress/done"]
     tile = tuple(int(c) for c in done.attrs["tile_shape"])
@@ -606,7 +677,7 @@ def _structure_problem(f: h5py.File) -> str | None:
     problem = _variables_problem(f, job, shape, tile, text["precision"], robot, grid)
     if problem:
         return problem
-    if LAYOUT_SHA256 in attrs and _text(attrs[LAYOUT_SHA256]) != layout_digest(f):
+    if LAYOUT_SHA256 in attrs and attr_text(attrs[LAYOUT_SHA256]) != layout_digest(f):
         return f"{LAYOUT_SHA256} differs from the layout as stored (an attribute or coordinate)"
     return None
 
@@ -615,7 +686,7 @@ def _is_int(value) -> bool:
     return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
 
 
-def _robot_of(text: dict, job: dict) -> Robot | str:
+def robot_of(text: dict, job: dict) -> Robot | str:
     """The robot rebuilt from the attributes, or what is wrong with them."""
     import warnings
 
@@ -661,11 +732,12 @@ def expected_variables(job: dict, num_joints: int, num_modes: int, num_angles: i
     if job_resolver(job) == "projected-gradient":
         names = list(PROJECTED_VARIABLES)
     else:
-        names = [n for n in _VARIABLES if n != "measure" or job.get("store_all")]
+        names = [n for n in ARM_ANGLE_VARIABLES if n not in EXTRA_VARIABLES]
+        names = [n for n in names if n != "measure" or job.get("store_all")]
     trailing = {"joint": (num_joints,), "mode": (num_modes,)}
     out = {}
     for n in names:
-        dims = (PROJECTED_VARIABLES.get(n) or _VARIABLES[n])[0][3:]
+        dims = (PROJECTED_VARIABLES.get(n) or ARM_ANGLE_VARIABLES[n]).dims[3:]
         out[n] = sum((trailing.get(d, (num_angles,)) for d in dims), ())
     return out
 
@@ -681,7 +753,7 @@ def _variables_problem(
 ) -> str | None:
     want = expected_variables(job, robot.num_joints, robot.num_passive, grid.num_angles)
     for name in f:
-        if name in _COORDS or name == "progress" or name in want:
+        if name in COORDINATES or name == "progress" or name in want:
             continue
         if name not in EXTRA_VARIABLES:
             return f"unexpected member {name!r}"
@@ -720,7 +792,7 @@ def layout_digest(f: h5py.File) -> str:
             "filters": [obj.compression, _plain(obj.compression_opts), obj.shuffle, obj.fletcher32],
             "attrs": {k: _plain(v) for k, v in obj.attrs.items() if k not in _REFERENCE_ATTRS},
         }
-        if name in _COORDS:
+        if name in COORDINATES:
             entry["values"] = _plain(obj[...])
         doc[name] = entry
     if "progress/done" in f:
@@ -751,120 +823,8 @@ def _plain(value):
     return value
 
 
-def _text(value) -> str:
+def attr_text(value) -> str:
     return value.decode() if isinstance(value, bytes) else str(value)
-
-
-def iter_blocks(ds: h5py.Dataset, max_elements: int = 2**22) -> Iterator[np.ndarray]:
-    """Blocks of whole x planes of an (x, y, z, ...) dataset, each <= ``max_elements``."""
-    per_plane = max(1, int(np.prod(ds.shape[1:])))
-    step = max(1, max_elements // per_plane)
-    for i in range(0, ds.shape[0], step):
-        yield ds[i : i + step]
-
-
-def map_summary(path: str | os.PathLike) -> dict:
-    """Summary of a map file (streamed, bounded memory): metadata, progress, value ranges.
-
-    The file is verified first and in full (:func:`check_structure`, then every chunk of every
-    variable through :func:`read_checked`): MapFileError (one line naming the file and what is
-    wrong) on any damage, so a printed summary is one of an intact map.
-    """
-    with open_map(path) as f:
-        name = os.fspath(resolve_map_path(path))
-        try:
-            return _summary(f, name)
-        except _READ_ERRORS as exc:
-            if isinstance(exc, MapFileError):
-                raise
-            raise MapFileError(
-                f"{name} is a damaged racjax map ({exc.__class__.__name__}: {exc})"
-            ) from None
-
-
-def verify_map(path: str | os.PathLike) -> None:
-    """Read a whole map and check it (:func:`map_summary`); MapFileError if it is damaged."""
-    map_summary(path)
-
-
-#: the variables whose ranges a summary shows
-_SUMMARY_STATS = (
-    "best_measure",
-    "worst_measure",
-    "best_arm_angle",
-    "best_natural_frequency",
-    "tip_residual",
-    "projected_gradient_norm",
-    "best_feasible_measure",
-    "best_feasible_arm_angle",
-)
-
-
-def _summary(f: h5py.File, path: str) -> dict:
-    done = f["progress/done"][...].astype(bool)
-    attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
-    variables = sorted(k for k in f if isinstance(f[k], h5py.Dataset) and k not in _COORDS)
-    ranges = {n: [np.inf, -np.inf] for n in _SUMMARY_STATS if n in f}
-    n_reach = n_seen = n_within = 0
-    for region in x_blocks(f):
-        block = read_checked(f, path, variables, region)
-        reach = block["reachable"]
-        n_reach += int(np.count_nonzero(reach == 1))
-        n_seen += int(np.count_nonzero(reach != 255))
-        if "best_within_limits" in block:
-            n_within += int(np.count_nonzero((reach == 1) & (block["best_within_limits"] == 1)))
-        for name, lo_hi in ranges.items():
-            vals = block[name]
-            vals = vals[..., 0] if vals.ndim == 4 else vals
-            vals = vals[np.isfinite(vals)]
-            if vals.size:
-                lo_hi[0], lo_hi[1] = min(lo_hi[0], vals.min()), max(lo_hi[1], vals.max())
-    stats = {
-        name: (float(lo), float(hi), _text(f[name].attrs["units"])) if hi >= lo else None
-        for name, (lo, hi) in ranges.items()
-    }
-    job = json.loads(attrs["job"])
-    robot = _robot_of(attrs, job)  # rebuilt as check_structure did: the joint types
-    prismatic = (
-        []
-        if isinstance(robot, str)
-        else [n for n, lin in zip(robot.joint_names, robot.prismatic, strict=True) if lin]
-    )
-    return {
-        "path": path,
-        "attrs": attrs,
-        "complete": bool(attrs.get("complete", 0)),
-        "grid": json.loads(attrs["grid"]),
-        "job": job,
-        "passive": json.loads(attrs["passive_joints"]),
-        "prismatic_joints": prismatic,
-        "joints": [_text(j) for j in f["joint"][...]],
-        "chunks_done": int(done.sum()),
-        "chunks_total": int(done.size),
-        "tips_computed": n_seen,
-        "tips_reachable": n_reach,
-        # reachable tips whose best configuration is inside the joint limits (refined maps
-        # with limits; None for others)
-        "tips_best_within_limits": n_within if "best_within_limits" in f else None,
-        "variables": sorted(k for k in f if isinstance(f[k], h5py.Dataset)),
-        "stats": stats,
-        "size_bytes": _disk_size(path),
-    }
-
-
-def x_blocks(f: h5py.File, max_elements: int = 2**21) -> Iterator[tuple[slice, slice, slice]]:
-    """(x, y, z) regions of whole x planes, whole tiles along x, each holding at most about
-    ``max_elements`` values of the map's largest variable (bounded memory)."""
-    shape = f["best_measure"].shape[:3]
-    tile_x = int(f["progress/done"].attrs["tile_shape"][0])
-    per_plane = max(
-        int(np.prod(f[n].shape[1:]))
-        for n in f
-        if isinstance(f[n], h5py.Dataset) and n not in _COORDS
-    )
-    step = tile_x * max(1, max_elements // max(1, per_plane * tile_x))
-    for i in range(0, shape[0], step):
-        yield (slice(i, min(i + step, shape[0])), slice(None), slice(None))
 
 
 #: variables holding RAC measures (m/N) or objectives of them, and arm angles (rad)
@@ -886,29 +846,30 @@ def read_checked(
     region: tuple[slice, slice, slice] = (slice(None),) * 3,
 ) -> dict[str, np.ndarray]:
     """{name: values in ``region`` (x, y, z slices)} of variables of a map opened by
-    :func:`open_map`, checked: each chunk read is in the file where its tile is done and stored
-    with every filter of its dataset (HDF5's deflate verifies each chunk's zlib Adler-32 as it
-    decodes: a failure is damage), and the values are what the layout allows (flags 0 or 1,
-    255 only in tiles not done; no infinite measure or angle; RAC measures <= 0; arm angles in
-    [0, 2 pi]; in arm-angle maps best_measure finite exactly where reachable is 1).
+    :func:`racjax.maps.readers.open_map`, checked: each chunk read is in the file where its tile
+    is done and stored with every filter of its dataset (HDF5's deflate verifies each chunk's
+    zlib Adler-32 as it decodes: a failure is damage), and the values are what the layout
+    allows (flags 0 or 1, 255 only in tiles not done; no infinite measure or angle; RAC
+    measures <= 0; arm angles in [0, 2 pi]; in arm-angle maps best_measure finite exactly where
+    reachable is 1).
     MapFileError naming the file, the variable and what is wrong otherwise."""
     shape = f["best_measure"].shape[:3]
     bounds = tuple(slice(*s.indices(n)) for s, n in zip(region, shape))
     done_mask = _done_mask(f, shape, bounds)
-    objective = job_objective(json.loads(_text(f.attrs["job"])))
+    objective = job_objective(json.loads(attr_text(f.attrs["job"])))
     out = {}
     for name in names:
         if name not in f:  # e.g. best_arm_angle of a projected-gradient map
             raise MapFileError(
                 f"{path} has no variable {name} (a "
-                f"{_text(f.attrs.get('resolver', 'arm-angle'))} map)"
+                f"{attr_text(f.attrs.get('resolver', 'arm-angle'))} map)"
             )
         ds = f[name]
         problem = _chunk_problem(f, ds, shape, bounds)
         if problem is None:
             try:
                 values = ds[bounds]
-            except _READ_ERRORS as exc:
+            except READ_ERRORS as exc:
                 problem = f"does not decode ({exc.__class__.__name__}: {exc})"
             else:
                 problem = values_problem(name, values, done_mask, objective)
@@ -989,77 +950,3 @@ def values_problem(name: str, values: np.ndarray, done: np.ndarray, objective: s
     if name in _ARM_ANGLES and np.any((finite < -1e-9) | (finite > 2 * np.pi + 1e-9)):
         return "arm angles outside [0, 2 pi]"
     return None
-
-
-def _disk_size(path: str) -> int:
-    """Bytes of a map file, or of every file of a journal directory."""
-    if not os.path.isdir(path):
-        return os.path.getsize(path)
-    return sum(
-        os.path.getsize(os.path.join(root, n)) for root, _, names in os.walk(path) for n in names
-    )
-
-
-class MapSlice(NamedTuple):
-    """One plane of a map: ``axis`` fixed at ``value`` (the nearest grid value to ``requested``).
-
-    h, v: names of the plane's horizontal and vertical axes; h_values (H,), v_values (V,) m;
-    fields: name -> (H, V) array (NaN where unreachable or not yet computed); units: name -> str.
-    """
-
-    axis: str
-    value: float
-    requested: float
-    h: str
-    v: str
-    h_values: np.ndarray
-    v_values: np.ndarray
-    fields: dict
-    units: dict
-    attrs: dict
-
-
-def read_slice(
-    path: str | os.PathLike,
-    axis: str = "z",
-    value: float | None = None,
-    names: tuple[str, ...] = ("best_measure", "best_arm_angle", "reachable"),
-) -> MapSlice:
-    """The plane ``axis = value`` (nearest grid value; the middle one when value is None)."""
-    if axis not in ("x", "y", "z"):
-        raise ValueError(f"slice axis must be x, y or z, got {axis!r}")
-    with open_map(path) as f:
-        try:
-            return _slice(f, os.fspath(resolve_map_path(path)), axis, value, names)
-        except _READ_ERRORS as exc:
-            if isinstance(exc, MapFileError):
-                raise
-            raise MapFileError(
-                f"{resolve_map_path(path)} is a damaged racjax map "
-                f"({exc.__class__.__name__}: {exc})"
-            ) from None
-
-
-def _slice(
-    f: h5py.File, path: str, axis: str, value: float | None, names: tuple[str, ...]
-) -> MapSlice:
-    coords = f[axis][...]
-    k = len(coords) // 2 if value is None else int(np.argmin(np.abs(coords - value)))
-    others = [a for a in "xyz" if a != axis]
-    index = tuple(0 if a == axis else slice(None) for a in "xyz")
-    sx, sy, sz = (slice(k, k + 1) if a == axis else slice(None) for a in "xyz")
-    read = read_checked(f, path, names, (sx, sy, sz))
-    fields = {n: v[index] for n, v in read.items()}
-    attrs = {k2: (v.decode() if isinstance(v, bytes) else v) for k2, v in f.attrs.items()}
-    return MapSlice(
-        axis,
-        float(coords[k]),
-        float(coords[k] if value is None else value),
-        others[0],
-        others[1],
-        f[others[0]][...],
-        f[others[1]][...],
-        fields,
-        {n: _text(f[n].attrs["units"]) for n in names},
-        attrs,
-    )

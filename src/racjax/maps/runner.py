@@ -44,58 +44,19 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from ..batch.grid import GridResult
 from ..model.robot import Robot
 from ..util.files import check_replaceable
-from .job import (  # noqa: F401  (re-exported: earlier homes of these names)
-    DEFAULT_CHUNK_EVALUATIONS,
-    DEFAULT_STARTS,
-    PROJECTED_CHUNK,
-    RESOLVERS,
-    SMALL_CHUNK_EVALUATIONS,
-    MapJob,
-    differences,
-    format_bytes,
-    free_bytes,
-    job_description,
-    plan_map,
-    projected_description,
-)
-from .mapfile import (  # noqa: F401  (re-exported: the file layout and readers live there)
-    ARM_ANGLE_CONVENTION,
-    LAYOUT_VERSION,
-    PARTIAL_SUFFIX,
-    PROJECTED_VARIABLES,
-    XYZ_VARIABLES,
+from ..util.progress import Progress
+from .job import DEFAULT_STARTS, MapJob, differences, format_bytes, free_bytes, plan_map
+from .mapfile import (
     MapConflictError,
     MapFileError,
-    MapInUseError,
-    MapSlice,
-    iter_blocks,
-    job_fingerprint,
-    map_summary,
-    open_map,
     read_fingerprint,
-    read_slice,
-    resolve_map_path,
-    verify_complete_map,
 )
-from .spec import (  # noqa: F401  (re-exported)
-    DEFAULT_ANGLES,
-    DEFAULT_POINTS,
-    Axis,
-    GridSpec,
-    count_geometrically_reachable,
-    default_grid,
-    parse_axis,
-    require_arm_angle_ik,
-    tile_shape,
-    tile_size,
-    tile_tips,
-    tiles,
-)
+from .readers import verify_complete_map
+from .spec import GridSpec, tile_size
 from .store import (
     ASSEMBLY,
     TILE_NAME,
@@ -110,17 +71,6 @@ from .store import (
     publish,
     remove_journal,
     remove_partial,
-)
-from .summaries import (  # noqa: F401  (re-exported)
-    ChunkSummary,
-    Fetch,
-    ProjectedSummary,
-    padded_tips,
-    projected_tile_evaluator,
-    reduce_arm_angles,
-    summarise_chunk,
-    summarise_projected,
-    tile_evaluator,
 )
 from .tiles import InProcessTiles, TileFetch, TileSource
 
@@ -191,7 +141,8 @@ def map_workspace(
         chunk: tips per chunk (default: about 524288 / K on the fast route, 131072 / K
             otherwise; at least 1).
         overwrite: replace an existing map or unfinished job of another grid/robot.
-        progress: tqdm bar on stderr (evaluations, rate, ETA) and the job's size estimate.
+        progress: a progress bar on stderr (:class:`racjax.util.progress.Progress`:
+            evaluations, rate, ETA) and the job's size estimate.
         command: the command line, stored as the ``command`` attribute.
         log: where notes go (default: stderr).
         refine: best / worst refined by :func:`racjax.best_arm_angle` (Newton on psi, not the
@@ -220,9 +171,9 @@ def map_workspace(
         MapFileError: ``out`` or its journal holds a different job (and not ``overwrite``),
             ``out`` exists and is not a readable racjax map, the job cannot fit in the free
             disk space (:class:`MapDiskFullError` when the disk fills up while it runs), or
-            another job holds ``out`` (:class:`MapInUseError`), or ``out.lock`` /
-            ``out.partial`` is something racjax did not make (a link, a foreign file or folder;
-            never written or deleted).
+            another job holds ``out`` (:class:`racjax.maps.mapfile.MapInUseError`), or
+            ``out.lock`` / ``out.partial`` is something racjax did not make (a link, a foreign
+            file or folder; never written or deleted).
         racjax.util.files.OutputRefusedError: ``out`` is a link, a FIFO or a device (never
             replaced), or became one, or a foreign file, while the job ran.
         ValueError: bad options, no arm-angle IK, absurd grid, bad output path, or no tip of
@@ -476,7 +427,7 @@ def _open_journal(
     What else is at ``OUT.partial`` (:func:`racjax.maps.store.inspect_partial`): racjax's
     debris of a journal (its creation interrupted) is removed; a journal of another job or
     journal version, a damaged journal (job.json racjax began but cannot read), or a regular
-    file (unless an HDF5 writer holds it: MapInUseError) is removed only with ``overwrite``
+    file is removed only with ``overwrite``
     (MapConflictError otherwise); anything else (a link, a folder that is not a racjax journal,
     a journal holding other files) is refused, ``overwrite`` or not (MapFileError), and nothing
     is deleted."""
@@ -507,15 +458,8 @@ def _open_journal(
         )
     elif state.kind == "damaged" and not overwrite:
         raise MapConflictError(f"{path} is a damaged racjax job journal ({state.reason})")
-    elif state.kind == "file":
-        try:
-            read_fingerprint(path)  # MapInUseError: an HDF5 writer holds it (an old racjax)
-        except MapInUseError:
-            raise
-        except MapFileError:
-            pass
-        if not overwrite:
-            raise MapConflictError(f"{path} exists and is a regular file, not a racjax job journal")
+    elif state.kind == "file" and not overwrite:
+        raise MapConflictError(f"{path} exists and is a regular file, not a racjax job journal")
     if state.kind != "absent":
         remove_partial(path)
     meta = {
@@ -549,7 +493,13 @@ def _run_tiles(
     pending_tiles = set(todo)
     done_evals = sum(tile_size(sl) for k, sl in enumerate(slices) if k not in pending_tiles)
     with (
-        _Progress(job.grid.num_tips * job.per_tip, done_evals * job.per_tip, progress) as bar,
+        Progress(
+            job.grid.num_tips * job.per_tip,
+            "racjax map",
+            "eval",
+            enabled=progress,
+            initial=done_evals * job.per_tip,
+        ) as bar,
         ThreadPoolExecutor(max_workers=1) as writer,
     ):
         pending: list = []  # the tile being committed: (future, evaluations)
@@ -575,52 +525,3 @@ def _store_tile(journal: Journal, assembler: Assembler, k: int, fetch: TileFetch
     """Fetch tile k's file (encoded and compressed where it was computed), commit it to the
     journal, then copy its chunks into the final file."""
     assembler.add(journal.commit(k, fetch()))
-
-
-class _Progress:
-    """The tqdm bar of a job: "racjax map (compiling)" until the first tile is committed (its
-    time is mostly XLA compilation, which cannot be told apart from the tile's evaluation: JAX
-    compiles the next programs on the host while the device evaluates, so subtracting measured
-    compile seconds from the wall time can leave almost nothing and a rate 50 times too high).
-
-    So the rate counts only what was measured honestly: after the first tile, the clock and
-    count restart, and rate and ETA are those of the later tiles (evaluation alone, compile
-    excluded, said so in the description); a job whose first tile is its last (one chunk, or
-    the last one of a resume) ends with its evaluations over the wall time since the bar
-    opened, compilation included, and says so."""
-
-    def __init__(self, total: int, initial: int, enabled: bool):
-        self.bar = tqdm(
-            total=total,
-            initial=initial,
-            unit="eval",
-            unit_scale=True,
-            disable=not enabled,
-            desc="racjax map (compiling)",
-            file=sys.stderr,
-            dynamic_ncols=True,
-            smoothing=0,
-        )
-        self.first = True
-
-    def __enter__(self) -> _Progress:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.bar.close()
-
-    def update(self, n: int) -> None:
-        if not self.first or self.bar.disable:
-            self.bar.update(n)
-            return
-        self.first = False
-        if self.bar.n + n >= (self.bar.total or 0):  # the only tile: wall time, compile in it
-            self.bar.set_description("racjax map (rate includes compilation)", refresh=False)
-            self.bar.update(n)
-            return
-        now = self.bar._time()
-        self.bar.n += n
-        self.bar.initial = self.bar.n  # rate = (n - initial) / (time since start_t)
-        self.bar.start_t = self.bar.last_print_t = now
-        self.bar.last_print_n = self.bar.n
-        self.bar.set_description("racjax map (rate after the first chunk: compile excluded)")
