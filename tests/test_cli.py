@@ -78,6 +78,41 @@ def test_map_refuses_bad_ranges(capsys, tmp_path, option, value, needle):
     assert not out.exists() and not (tmp_path / "m.h5.partial").exists()
 
 
+@pytest.mark.parametrize(
+    ("extra", "line"),
+    [
+        (
+            ["--resolver", "projected-gradient", "--refine"],
+            "--refine, --limits and --store-all apply to --resolver arm-angle only",
+        ),
+        (
+            ["--resolver", "projected-gradient", "--store-all"],
+            "--refine, --limits and --store-all apply to --resolver arm-angle only",
+        ),
+        (["--limits", "urdf"], "--limits needs --refine"),
+        (
+            ["--objective", "weighted"],
+            "--objective weighted needs --refine or --resolver projected-gradient (the plain "
+            "sweep keeps the mode-0 best)",
+        ),
+        (["--starts", "20000"], "--starts 20000: at most 10000 starts per tip"),
+        (
+            ["--x", "0:1:2000", "--y", "0:1:1000", "--z", "0:1:1000"],
+            "--x/--y/--z: 2000 x 1000 x 1000 = 2e+09 tips; at most 1e+09 per map (split the "
+            "workspace)",
+        ),
+    ],
+)
+def test_map_reports_the_plans_refusals_in_cli_terms(capsys, tmp_path, extra, line):
+    """The job is validated once, by plan_map; the CLI reports its refusals as one line in
+    its own words (OptionError), before anything is written."""
+    out = tmp_path / "m.h5"
+    argv = ["map", *GRID, *extra, "--out", str(out)]
+    assert main(argv) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [f"racjax: error: {line}"]
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_map_refuses_a_grid_out_of_reach(capsys, tmp_path):
     out = tmp_path / "far.h5"
     _fails(

@@ -67,7 +67,7 @@ def test_default_grid_covers_the_reach_by_pinocchio(tmp_path):
     general = job.description["general_arm"]
     assert general["active_joints"] == [f"arm_left_{k}_joint" for k in (1, 2, 3, 4)]
     assert general["elbow_joint"] == "arm_left_4_joint"
-    assert job.layout["variables"]["best_branch"]["dims"] == ["x", "y", "z"]
+    assert job.layout.variables["best_branch"]["dims"] == ["x", "y", "z"]
     # another elbow point is another arm angle: another job
     other = plan_map(talos(elbow="arm_left_3_joint"), g, tmp_path / "talos.h5")
     assert other.fingerprint != job.fingerprint

@@ -194,7 +194,7 @@ def test_each_job_gets_the_variables_docs_maps_md_lists(paper, tmp_path):
     out = tmp_path / "m.h5"
 
     def variables(**kw):
-        return list(plan_map(paper, GRID, out, **kw).layout["variables"])
+        return list(plan_map(paper, GRID, out, **kw).layout.variables)
 
     assert variables() == base
     assert variables(store_all=True) == ["measure", *base]
@@ -204,10 +204,10 @@ def test_each_job_gets_the_variables_docs_maps_md_lists(paper, tmp_path):
     general = dict(job, general_arm={"route": "general"})
     assert list(job_variables(general, False)) == [*base, *refined, *feasible, "best_branch"]
     assert list(EXTRA_VARIABLES) == [*refined, *feasible, "best_branch"]
-    layout = plan_map(paper, GRID, out, refine=True, limits="human").layout["variables"]
+    layout = plan_map(paper, GRID, out, refine=True, limits="human").layout.variables
     flags = sorted(n for n, v in layout.items() if v["dtype"] == "uint8")
     assert flags == ["reachable"] and all(v["dims"][:3] == list("xyz") for v in layout.values())
-    projected = plan_map(paper, GRID, out, resolver="projected-gradient").layout["variables"]
+    projected = plan_map(paper, GRID, out, resolver="projected-gradient").layout.variables
     assert list(projected) == [
         "best_measure",
         "best_joint_angles",

@@ -254,6 +254,99 @@ def _tile_file(partial: str, k: int) -> str:
     return os.path.join(partial, "tiles", f"{k:08d}.tile")
 
 
+#: journals of unfinished jobs (3 of GRID's 6 tiles, chunk 4) written by racjax 0.1.0 before a
+#: map job's parts became typed (RefineJob, ProjectedJob, Layout): a plain sweep, --refine with
+#: the human-like limits, the projected-gradient resolver with 2 starts. Their job.json holds
+#: the identity that racjax built then; a job planned now must have it, or its resume would
+#: refuse them as another job.
+JOURNALS = Path(__file__).parent / "data" / "journals"
+JOURNAL_JOBS = {
+    "sweep": {},
+    "refine": {"refine": True, "limits": "human"},
+    "projected": {"resolver": "projected-gradient", "starts": 2},
+}
+
+
+@pytest.mark.parametrize("kind", sorted(JOURNAL_JOBS))
+def test_jobs_keep_the_identity_of_earlier_journals(paper, tmp_path, kind):
+    from racjax.maps.job import plan_map
+
+    meta = json.loads((JOURNALS / f"{kind}.h5.partial" / "job.json").read_text())
+    job = plan_map(paper, GRID, tmp_path / f"{kind}.h5", chunk=4, **JOURNAL_JOBS[kind])
+    assert job.description == meta["description"]
+    assert job.fingerprint == meta["fingerprint"]
+    assert list(job.layout.variables) == list(meta["layout"]["variables"])
+    assert list(job.tile) == meta["tile"]
+
+
+def _resume_earlier_journal(paper, tmp_path, kind: str) -> None:
+    """Resume a journal of :data:`JOURNALS`: its 3 tiles reused bitwise, 3 computed, and the
+    computed ones equal to a map computed now from the start."""
+    from racjax.maps.store import decode_tile
+
+    out = tmp_path / f"{kind}.h5"
+    shutil.copytree(JOURNALS / f"{kind}.h5.partial", str(out) + ".partial")
+    meta = json.loads((JOURNALS / f"{kind}.h5.partial" / "job.json").read_text())
+    report = map_workspace(paper, GRID, out, chunk=4, progress=False, **JOURNAL_JOBS[kind])
+    assert (report.chunks_reused, report.chunks_computed) == (3, 3)
+    fresh = tmp_path / "fresh.h5"
+    map_workspace(paper, GRID, fresh, chunk=4, progress=False, **JOURNAL_JOBS[kind])
+    slices = spec.tiles(GRID.shape, tuple(meta["tile"]))
+    with h5py.File(out, "r") as f, h5py.File(fresh, "r") as g:
+        assert f.attrs["job_fingerprint"] == meta["fingerprint"] and f.attrs["complete"] == 1
+        names = list(meta["layout"]["variables"])
+        for k in range(3):
+            path = JOURNALS / f"{kind}.h5.partial" / "tiles" / f"{k:08d}.tile"
+            arrays = decode_tile(path.read_bytes(), k, meta["fingerprint"]).arrays()
+            for name in names:
+                np.testing.assert_array_equal(f[name][slices[k]], arrays[name], err_msg=name)
+        for k in range(3, 6):
+            for name in names:
+                np.testing.assert_array_equal(f[name][slices[k]], g[name][slices[k]])
+
+
+def test_a_journal_of_the_earlier_job_format_resumes(paper, tmp_path):
+    _resume_earlier_journal(paper, tmp_path, "sweep")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["refine", "projected"])
+def test_refined_and_projected_journals_of_the_earlier_job_format_resume(paper, tmp_path, kind):
+    _resume_earlier_journal(paper, tmp_path, kind)
+
+
+def test_limits_need_refine(paper, tmp_path, capsys):
+    """Joint limits without --refine are refused (the plain sweep would ignore them), in the
+    library and, in its own words, in the CLI; "none" is no limits."""
+    from racjax.cli.main import main
+    from racjax.maps.job import plan_map
+
+    for limits in ("urdf", "human", (-np.ones(paper.num_joints), np.ones(paper.num_joints))):
+        with pytest.raises(ValueError, match="needs refine=True"):
+            plan_map(paper, GRID, tmp_path / "m.h5", limits=limits)
+    plain = plan_map(paper, GRID, tmp_path / "m.h5")
+    assert plan_map(paper, GRID, tmp_path / "m.h5", limits="none").fingerprint == plain.fingerprint
+    argv = ["map", "--x=0:0.4:3", "--y=0.1:0.5:3", "--z=-0.3:0.1:2", "--angles", "6"]
+    assert main([*argv, "--limits", "human", "--out", str(tmp_path / "m.h5")]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "racjax: error: --limits needs --refine"
+    ]
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_the_distribution_options_are_checked_once(paper, tmp_path, monkeypatch):
+    calls = []
+    check = mapping._check_distribution
+    monkeypatch.setattr(mapping, "_check_distribution", lambda *a: calls.append(a) or check(*a))
+    map_workspace(paper, GRID, tmp_path / "m.h5", chunk=CHUNK, store_all=True, progress=False)
+    assert calls == [(None, None, None)]
+    from racjax.maps.job import plan_map
+
+    job = plan_map(paper, GRID, tmp_path / "n.h5", chunk=CHUNK, store_all=True)
+    mapping.run_job(job, progress=False)
+    assert len(calls) == 2
+
+
 def test_kill9_between_tiles_then_resume_via_cli(tmp_path, tiny_data):
     """A process killed (os._exit, as kill -9) after two tiles; the CLI resumes the job."""
     out = tmp_path / "k.h5"

@@ -22,17 +22,15 @@ from ..batch.grid import (
     MAP_FAST_CHUNK_EVALUATIONS,
     MAP_GENERAL_CHUNK_EVALUATIONS,
 )
-from ..maps.distributed import ClusterStartError
-from ..maps.job import DEFAULT_STARTS, MAX_STARTS, PROJECTED_CHUNK, RESOLVERS, validate_output
+from ..maps.distributed import ClusterStartError, DistributedUnavailable
+from ..maps.job import DEFAULT_STARTS, PROJECTED_CHUNK, RESOLVERS, validate_output
 from ..maps.mapfile import MapConflictError
 from ..maps.runner import map_workspace
 from ..maps.spec import (
     DEFAULT_ANGLES,
     DEFAULT_POINTS,
     MAX_ANGLES,
-    MAX_TIPS,
     GridSpec,
-    arm_angle_ik_problem,
     default_grid,
     parse_axis,
 )
@@ -238,6 +236,7 @@ def grid_from_args(robot: Robot, args: argparse.Namespace) -> GridSpec:
         raise CliError(f"--angles {angles}: need at least 1 arm angle")
     if angles > MAX_ANGLES:
         raise CliError(f"--angles {angles}: at most {MAX_ANGLES} arm angles per tip")
+    base = None
     if getattr(args, "resolver", "arm-angle") == "projected-gradient":
         missing = [f"--{a}" for a in "xyz" if getattr(args, a) is None]
         if missing:  # the default box is built around the shoulder of an arm-angle arm
@@ -246,9 +245,11 @@ def grid_from_args(robot: Robot, args: argparse.Namespace) -> GridSpec:
                 f"(missing {', '.join(missing)})"
             )
         angles = 1  # no arm-angle coordinate
-        base = None
-    else:
-        base = default_grid(robot, num_angles=angles)
+    elif any(getattr(args, a) is None for a in "xyz"):
+        try:  # around the arm-angle shoulder (a robot without one: plan_map's own error)
+            base = default_grid(robot, num_angles=angles)
+        except ValueError as exc:
+            raise CliError(str(exc).splitlines()[0]) from None
     try:
         axes = {
             a: parse_axis(getattr(args, a), f"--{a}")
@@ -258,12 +259,6 @@ def grid_from_args(robot: Robot, args: argparse.Namespace) -> GridSpec:
         }
     except ValueError as exc:
         raise CliError(str(exc)) from None
-    tips = axes["x"].num * axes["y"].num * axes["z"].num
-    if tips > MAX_TIPS:
-        raise CliError(
-            f"--x/--y/--z: {axes['x'].num} x {axes['y'].num} x {axes['z'].num} = {tips:.3g} "
-            f"tips; at most {MAX_TIPS:.0e} per map (split the workspace)"
-        )
     return GridSpec(**axes, num_angles=angles)
 
 
@@ -327,26 +322,21 @@ def _positive_int(text: str, message: str) -> int:
 
 
 def distribution_from_args(args: argparse.Namespace) -> tuple[int | None, str | None]:
-    """``--workers N`` / ``--scheduler ADDRESS`` checked (CliError: a bad count or address, or
-    dask.distributed missing) before any work."""
+    """``--workers N`` / ``--scheduler ADDRESS`` parsed (CliError: not a count >= 1, not an
+    address); whether dask.distributed is installed, map_workspace checks."""
     workers = getattr(args, "workers", None)
     scheduler = getattr(args, "scheduler", None)
     if workers is not None:
         workers = _positive_int(workers, f"--workers {workers!r}: expected an integer N >= 1")
     if scheduler is not None and not re.match(r"^[a-z][a-z0-9+.-]*://\S+$", scheduler):
         raise CliError(f"--scheduler {scheduler!r}: expected an address like tcp://HOST:PORT")
-    if workers is not None or scheduler is not None:
-        from ..maps.distributed import DistributedUnavailable, require_distributed
-
-        try:
-            require_distributed()
-        except DistributedUnavailable as exc:
-            raise CliError(str(exc)) from None
     return workers, scheduler
 
 
 def run(args: argparse.Namespace) -> int:
-    check_output(args.out)
+    """Parse the options, map (the job is validated once, by racjax.maps.job.plan_map, whose
+    errors are reported here in CLI terms), report."""
+    check_output(args.out)  # plan_map's rule, applied first: before the robot is even read
     enable_compilation_cache()  # before anything compiles
     chunk = (
         None
@@ -359,29 +349,11 @@ def run(args: argparse.Namespace) -> int:
     robot = load_robot(
         args.robot, args.passive, args.tip, args.lock, args.base, getattr(args, "elbow", None)
     )
-    projected = args.resolver == "projected-gradient"
     starts = _positive_int(
         args.starts, f"--starts {args.starts!r}: expected an integer S >= 1 (starts per tip)"
     )
-    if starts > MAX_STARTS:
-        raise CliError(f"--starts {starts}: at most {MAX_STARTS} starts per tip")
-    if projected and (args.refine or args.limits or args.store_all):
-        raise CliError("--refine, --limits and --store-all apply to --resolver arm-angle only")
-    problem = None if projected else arm_angle_ik_problem(robot)
-    if problem is not None:
-        raise CliError(
-            f"{problem}; arm-angle maps need one. For a general redundant chain use "
-            "--resolver projected-gradient --starts S with explicit --x/--y/--z"
-        )
     grid = grid_from_args(robot, args)
     try:
-        if args.limits and not args.refine:
-            raise CliError("--limits needs --refine")
-        if args.objective != "lexicographic" and not (args.refine or projected):
-            raise CliError(
-                f"--objective {args.objective} needs --refine or --resolver "
-                "projected-gradient (the plain sweep keeps the mode-0 best)"
-            )
         report = map_workspace(
             robot,
             grid,
@@ -408,7 +380,9 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"{exc.subject}; {advice}choose another --out") from None
     except ClusterStartError as exc:  # --workers: the local Dask cluster did not start
         raise CliError(str(exc).splitlines()[0]) from None
-    except ValueError as exc:  # MapFileError (in use, disk full, foreign files), bad grid
+    except DistributedUnavailable as exc:  # --workers / --scheduler without dask.distributed
+        raise CliError(str(exc)) from None
+    except ValueError as exc:  # plan_map's refusals (OptionError: in CLI terms), MapFileError
         raise CliError(str(exc).splitlines()[0]) from None
     except OSError as exc:  # cannot create or write the files (finished tiles are kept)
         raise CliError(f"--out {args.out}: {exc}".splitlines()[0]) from None

@@ -26,9 +26,11 @@ from ..batch.grid import (
     resolve_method,
     tips_per_call,
 )
+from ..model.errors import OptionError
+from ..model.limits import resolve_limits
 from ..model.robot import Robot
 from ..rac.objectives import KINDS
-from .mapfile import LAYOUT_VERSION, PARTIAL_SUFFIX, build_layout, job_fingerprint
+from .mapfile import LAYOUT_VERSION, PARTIAL_SUFFIX, Layout, build_layout, job_fingerprint
 from .spec import (
     MAX_TIPS,
     GridSpec,
@@ -42,7 +44,6 @@ from .spec import (
     tiles,
 )
 from .store import LOCK_SUFFIX
-from .summaries import PROJECTED_SEED, REACH_TOL
 
 #: the mapper's redundancy resolvers: K-angle sweep (robots with an arm-angle IK) or
 #: :func:`racjax.resolve_redundancy` from S starts per tip (any redundant chain)
@@ -64,36 +65,75 @@ RATES = {
 }
 #: bytes of a tile file beyond its arrays (header), an upper bound
 TILE_OVERHEAD = 2048
+#: projected-gradient maps: seed of the starts, and the tip residual (m) below which a tip
+#: counts as reached
+PROJECTED_SEED = 0
+REACH_TOL = 1e-8
+#: how the projected-gradient starts are drawn (part of the job's identity)
+START_DISTRIBUTION = "racjax.redundancy.projected.random_starts (uniform in [-pi, pi])"
 
 
-def projected_description(
-    starts: int, seed: int = PROJECTED_SEED, objective: str = "lexicographic"
-) -> dict:
-    """JSON-able identity of a projected-gradient job (part of the map's job fingerprint)."""
-    return {
-        "name": "projected-gradient",
-        "starts": int(starts),
-        "seed": int(seed),
-        "start_distribution": "racjax.redundancy.projected.random_starts (uniform in [-pi, pi])",
-        "objective": objective,
-        "gtol": 1e-10,
-        "residual_tol": 1e-10,
-        "reach_tol": REACH_TOL,
-        "max_iter": 500,
-    }
+@dataclass(frozen=True)
+class RefineJob:
+    """The --refine part of a map job: best / worst refined by :func:`racjax.best_arm_angle`
+    under ``objective`` (:mod:`racjax.rac.objectives`); ``bounds``: the joint limits resolved
+    (:func:`racjax.model.limits.resolve_limits`: (lower, upper) in rad or m, None where a
+    joint is unlimited) or None when no joint is limited."""
+
+    objective: str = "lexicographic"
+    bounds: tuple[tuple[float | None, ...], tuple[float | None, ...]] | None = None
+
+    @classmethod
+    def of(cls, robot: Robot, limits=None, objective: str = "lexicographic") -> RefineJob:
+        """The refine job of ``limits`` (None, "urdf", "human" or (lower, upper)) on ``robot``."""
+        lim = resolve_limits(robot, limits)
+        if lim is None:
+            return cls(objective)
+        lower, upper = (
+            tuple(float(v) if np.isfinite(v) else None for v in np.asarray(b).tolist())
+            for b in (lim.lower, lim.upper)
+        )
+        return cls(objective, (lower, upper))
+
+
+@dataclass(frozen=True)
+class ProjectedSolver:
+    """The solver configuration of a projected-gradient map (the arguments of
+    :func:`racjax.resolve_redundancy`, and the residual below which a tip counts as reached):
+    ``gtol`` (projected gradient norm, m/N/rad), ``residual_tol`` (m), ``reach_tol`` (m),
+    ``max_iter``."""
+
+    gtol: float = 1e-10
+    residual_tol: float = 1e-10
+    reach_tol: float = REACH_TOL
+    max_iter: int = 500
+
+
+@dataclass(frozen=True)
+class ProjectedJob:
+    """The projected-gradient part of a map job: :func:`racjax.resolve_redundancy` per tip from
+    ``starts`` seeded random starts (``seed``), best under ``objective``, solved as ``solver``
+    says."""
+
+    starts: int
+    seed: int = PROJECTED_SEED
+    objective: str = "lexicographic"
+    solver: ProjectedSolver = ProjectedSolver()
 
 
 def job_description(
     robot: Robot,
     grid: GridSpec,
     store_all: bool,
-    refine: dict | None = None,
-    resolver: dict | None = None,
+    refine: RefineJob | None = None,
+    resolver: ProjectedJob | None = None,
 ) -> dict:
-    """Everything that determines the map's data (JSON-able); its hash is the fingerprint.
-    ``refine``: :func:`racjax.maps.refine.refine_description` of a --refine job (else absent);
-    ``resolver``: :func:`projected_description` of a projected-gradient job (absent: the
-    arm-angle sweep, so older arm-angle maps keep their fingerprints)."""
+    """Everything that determines the map's data (JSON-able): the job's identity, built here
+    and only here from the robot, the grid and the job's parts; its hash is the fingerprint
+    (:func:`racjax.maps.mapfile.job_fingerprint`). It is written down, never read back as
+    configuration (the parts are). ``refine``: a --refine job (the entry is absent
+    otherwise); ``resolver``: a projected-gradient job (absent: the arm-angle sweep, so older
+    arm-angle maps keep their fingerprints)."""
     description = {
         "layout_version": LAYOUT_VERSION,
         "robot_urdf_sha256": hashlib.sha256(robot.urdf.encode()).hexdigest(),
@@ -110,9 +150,24 @@ def job_description(
     if robot.reduction():  # a chain reduced from a URDF tree (absent for plain chains)
         description["robot_reduction"] = robot.reduction()
     if refine is not None:
-        description["refine"] = refine
+        description["refine"] = {
+            "resolver": "arm-angle",
+            "objective": refine.objective,
+            "limits": None if refine.bounds is None else [list(b) for b in refine.bounds],
+        }
     if resolver is not None:
-        description["resolver"] = resolver
+        solver = resolver.solver
+        description["resolver"] = {
+            "name": "projected-gradient",
+            "starts": int(resolver.starts),
+            "seed": int(resolver.seed),
+            "start_distribution": START_DISTRIBUTION,
+            "objective": resolver.objective,
+            "gtol": float(solver.gtol),
+            "residual_tol": float(solver.residual_tol),
+            "reach_tol": float(solver.reach_tol),
+            "max_iter": int(solver.max_iter),
+        }
     return description
 
 
@@ -158,18 +213,22 @@ class Estimate(NamedTuple):
 class MapJob:
     """A planned map job (:func:`plan_map`): everything :func:`racjax.maps.runner.run_job` needs.
 
-    out, partial, lock: the output map, its journal directory and its lock file; tile: tile shape;
-    chunk: tips per kernel call (before padding); per_tip: evaluations per tip (K, or S starts);
-    route: "fast", "generic", "refine" or "projected-gradient"; description, fingerprint: the
-    job identity; layout: the file layout (:func:`racjax.maps.mapfile.build_layout`).
+    out, partial, lock: the output map, its journal directory and its lock file; refine: the
+    --refine part (:class:`RefineJob`) or None; resolver: the projected-gradient part
+    (:class:`ProjectedJob`) or None (the arm-angle sweep); limits: the joint limits as given
+    (what --refine's resolver is called with); tile: tile shape; chunk: tips per kernel call
+    (before padding); per_tip: evaluations per tip (K, or S starts); route: "fast", "generic",
+    "refine" or "projected-gradient"; description, fingerprint: the job's identity
+    (:func:`job_description` of the parts; never read back as configuration); layout: the file
+    layout (:class:`racjax.maps.mapfile.Layout`).
     """
 
     robot: Robot
     grid: GridSpec
     out: str
     store_all: bool
-    refine: dict | None
-    resolver: dict | None
+    refine: RefineJob | None
+    resolver: ProjectedJob | None
     limits: object
     objective: str
     chunk: int
@@ -178,7 +237,7 @@ class MapJob:
     route: str
     description: dict
     fingerprint: str
-    layout: dict
+    layout: Layout
     estimate: Estimate
 
     @property
@@ -287,45 +346,67 @@ def plan_map(
     """Validate and plan a map job (arguments as :func:`racjax.map_workspace`); reads nothing
     from and writes nothing to the disk but the output directory's existence.
 
-    Raises ValueError: unknown resolver or objective, starts < 1 or > :data:`MAX_STARTS`,
-    chunk < 1, options that do not combine, no arm-angle IK, more than :data:`MAX_TIPS` tips,
-    a bad output path, or no tip of the grid within the arm's reach.
+    The one place where a map's options are checked: ``racjax map`` parses its arguments and
+    reports these errors (each a :class:`racjax.model.errors.OptionError` where an option is
+    at fault, so the CLI words it in its own terms).
+
+    Raises ValueError: a bad output path, unknown resolver or objective, more than
+    :data:`MAX_TIPS` tips, options that do not combine (store_all, refine or limits with the
+    projected-gradient resolver; limits without refine; an objective other than
+    lexicographic on the plain sweep), starts < 1 or > :data:`MAX_STARTS`, chunk < 1, no
+    arm-angle IK, or no tip of the grid within the arm's reach.
     """
     out = validate_output(out)
     if resolver not in RESOLVERS:
         raise ValueError(f"resolver {resolver!r}: expected one of {', '.join(RESOLVERS)}")
     projected = resolver == "projected-gradient"
     if grid.num_tips > MAX_TIPS:
-        raise ValueError(
-            f"the grid has {grid.num_tips:.3g} tips ({grid.x.num} x {grid.y.num} x "
-            f"{grid.z.num}); at most {MAX_TIPS:.0e} per map (split the workspace)"
+        nx, ny, nz = grid.shape
+        raise OptionError(
+            f"the grid has {grid.num_tips:.3g} tips ({nx} x {ny} x {nz}); at most "
+            f"{MAX_TIPS:.0e} per map (split the workspace)",
+            cli=f"--x/--y/--z: {nx} x {ny} x {nz} = {grid.num_tips:.3g} tips; at most "
+            f"{MAX_TIPS:.0e} per map (split the workspace)",
         )
-    if projected:
-        if store_all or refine or limits is not None:
-            raise ValueError(
-                "store_all, refine and limits apply to the arm-angle resolver only, not to "
-                "the projected-gradient resolver"
-            )
-        if not 1 <= int(starts) <= MAX_STARTS:
-            raise ValueError(f"starts = {starts}: need 1 to {MAX_STARTS} starts per tip")
-        grid = GridSpec(grid.x, grid.y, grid.z, num_angles=1)
-    else:
-        require_arm_angle_ik(robot)
+    if projected and (store_all or refine or limits is not None):
+        raise OptionError(
+            "store_all, refine and limits apply to the arm-angle resolver only, not to "
+            "the projected-gradient resolver",
+            cli="--refine, --limits and --store-all apply to --resolver arm-angle only",
+        )
+    if not (limits is None or (isinstance(limits, str) and limits == "none")) and not refine:
+        raise OptionError(
+            f"limits={limits!r} needs refine=True (the plain sweep does not look at joint "
+            "limits: it would ignore them)",
+            cli="--limits needs --refine",
+        )
     if objective not in KINDS:
         raise ValueError(f"objective must be one of {KINDS}, got {objective!r}")
     if objective != "lexicographic" and not (refine or projected):
-        raise ValueError(
+        raise OptionError(
             "an objective other than lexicographic needs refine=True or the "
-            "projected-gradient resolver (the plain sweep keeps the mode-0 best)"
+            "projected-gradient resolver (the plain sweep keeps the mode-0 best)",
+            cli=f"--objective {objective} needs --refine or --resolver projected-gradient "
+            "(the plain sweep keeps the mode-0 best)",
+        )
+    if not 1 <= int(starts) <= MAX_STARTS:
+        raise OptionError(
+            f"starts = {starts}: need 1 to {MAX_STARTS} starts per tip",
+            cli=f"--starts {starts}: at most {MAX_STARTS} starts per tip"
+            if int(starts) > MAX_STARTS
+            else f"--starts {starts}: expected an integer S >= 1 (starts per tip)",
         )
     if chunk is not None and int(chunk) < 1:
-        raise ValueError(f"chunk = {chunk}: need at least 1 tip per chunk")
-    resolver_job = projected_description(starts, objective=objective) if projected else None
-    refine_job = None
-    if refine:
-        from . import refine as _refine  # lazy: imports the resolver, which compiles
-
-        refine_job = _refine.refine_description(robot, limits, objective)
+        raise OptionError(
+            f"chunk = {chunk}: need at least 1 tip per chunk",
+            cli=f"--chunk {chunk}: expected an integer >= 1 (tips per chunk)",
+        )
+    if projected:
+        grid = GridSpec(grid.x, grid.y, grid.z, num_angles=1)
+    else:
+        require_arm_angle_ik(robot)
+    resolver_job = ProjectedJob(int(starts), objective=objective) if projected else None
+    refine_job = RefineJob.of(robot, limits, objective) if refine else None
     if not projected and count_geometrically_reachable(robot, grid) == 0:
         s, r_in, r_out = reach_shell(robot)
         raise ValueError(
@@ -377,12 +458,12 @@ def plan_map(
 
 
 def estimate(
-    layout: dict, grid: GridSpec, tile: tuple[int, int, int], per_tip: int, route: str
+    layout: Layout, grid: GridSpec, tile: tuple[int, int, int], per_tip: int, route: str
 ) -> Estimate:
     """Sizes and run time of a job (see :class:`Estimate`)."""
-    sizes = {a: len(layout["coords"][a]) for a in layout["coords"]}
+    sizes = {a: len(layout.coords[a]) for a in layout.coords}
     per_tip_bytes = 0
-    for v in layout["variables"].values():
+    for v in layout.variables.values():
         cells = math.prod(sizes[d] for d in v["dims"][3:])
         per_tip_bytes += cells * np.dtype(v["dtype"]).itemsize
     n_tiles = num_tiles(grid.shape, tile)

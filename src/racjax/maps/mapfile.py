@@ -29,7 +29,8 @@ import datetime
 import hashlib
 import itertools
 import json
-from typing import Annotated, NamedTuple, get_type_hints
+from dataclasses import dataclass
+from typing import Annotated, Any, NamedTuple, get_type_hints
 
 import h5py
 import jax
@@ -347,21 +348,41 @@ def job_objective(description: dict) -> str:
     return job.get("objective", "lexicographic")
 
 
+@dataclass(frozen=True)
+class Layout:
+    """The layout of a map file (:func:`build_layout`): ``coords`` {name: [values]},
+    ``variables`` {name: {"dims", "dtype", "units", "long_name"}} (file order), ``attrs``
+    {name: value} (the root attributes). JSON-able (:meth:`as_dict`; a journal's job.json
+    holds it, :meth:`from_dict` reads it back), so a map file, or an in-memory view of an
+    unfinished job, is built from it without the robot."""
+
+    coords: dict[str, list]
+    variables: dict[str, dict[str, Any]]
+    attrs: dict[str, Any]
+
+    def as_dict(self) -> dict:
+        """{"coords": ..., "variables": ..., "attrs": ...}."""
+        return {"coords": self.coords, "variables": self.variables, "attrs": self.attrs}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Layout:
+        """The layout of :meth:`as_dict` (KeyError or TypeError if ``d`` is not one)."""
+        return cls(dict(d["coords"]), dict(d["variables"]), dict(d["attrs"]))
+
+    def shape(self, name: str) -> tuple[int, ...]:
+        """Shape of the variable ``name``."""
+        return tuple(len(self.coords[d]) for d in self.variables[name]["dims"])
+
+
 def build_layout(
     robot: Robot,
     grid: GridSpec,
     store_all: bool,
     description: dict,
     command: str,
-) -> dict:
-    """The JSON-able layout of a map: coordinates, variables (:func:`job_variables` of the job
-    ``description``) and root attributes.
-
-    The journal stores this dict (job.json), so a map file (or an in-memory view of an
-    unfinished job) is built from it without the robot.
-    Returns {"coords": {name: [values]}, "variables": {name: {"dims", "dtype", "units",
-    "long_name"}}, "attrs": {name: value}}.
-    """
+) -> Layout:
+    """The :class:`Layout` of a map: coordinates, variables (:func:`job_variables` of the job
+    ``description``) and root attributes."""
     projected = job_resolver(description) == "projected-gradient"
     coords = {
         "x": grid.x.values().tolist(),
@@ -414,12 +435,7 @@ def build_layout(
             f"{attrs['objective']}; objective {kind!r} over the modes "
             "(racjax.rac.objectives), not lowest-frequency-first"
         )
-    return {"coords": coords, "variables": variables, "attrs": attrs}
-
-
-def variable_shape(layout: dict, name: str) -> tuple[int, ...]:
-    """Shape of a variable of ``layout`` (:func:`build_layout`)."""
-    return tuple(len(layout["coords"][d]) for d in layout["variables"][name]["dims"])
+    return Layout(coords, variables, attrs)
 
 
 #: root attributes stored with a fixed integer type (the rest: str or int64)
@@ -427,11 +443,11 @@ _INT_ATTRS = {"complete": np.int8, "starts": np.int64}
 
 
 def write_layout(
-    f: h5py.File, layout: dict, tile: tuple[int, int, int], done: np.ndarray, complete: bool
+    f: h5py.File, layout: Layout, tile: tuple[int, int, int], done: np.ndarray, complete: bool
 ) -> None:
     """Create the coordinates, the (empty, fill-valued) variables, ``progress/done`` (= ``done``)
     and the root attributes of ``layout`` in the empty file ``f``."""
-    for dimid, (name, values) in enumerate(layout["coords"].items()):
+    for dimid, (name, values) in enumerate(layout.coords.items()):
         if name == "joint":
             ds = f.create_dataset(name, data=np.array(values, object), dtype=h5py.string_dtype())
         else:
@@ -441,8 +457,8 @@ def write_layout(
         ds.make_scale(name)
         ds.attrs["units"], ds.attrs["long_name"] = COORDINATES[name]
         ds.attrs["_Netcdf4Dimid"] = np.int32(dimid)
-    for name, v in layout["variables"].items():
-        shape = variable_shape(layout, name)
+    for name, v in layout.variables.items():
+        shape = layout.shape(name)
         flag = v["dtype"] == "uint8"
         ds = f.create_dataset(
             name,
@@ -462,7 +478,7 @@ def write_layout(
             ds.attrs["flag_meanings"] = (
                 "unreachable reachable" if name == "reachable" else "not_converged converged"
             )
-    attrs = dict(layout["attrs"], complete=int(complete))
+    attrs = dict(layout.attrs, complete=int(complete))
     f.attrs.update({k: _INT_ATTRS[k](v) if k in _INT_ATTRS else v for k, v in attrs.items()})
     progress = f.create_group("progress")
     ds = progress.create_dataset("done", data=np.asarray(done, np.uint8))

@@ -10,25 +10,9 @@ from __future__ import annotations
 import numpy as np
 
 from ..ik.arm_angle import wrap_arm_angle
-from ..model.limits import resolve_limits
 from ..model.robot import Robot
 from ..redundancy.resolver import best_arm_angle
 from .mapfile import ChunkSummary
-
-
-def refine_description(robot: Robot, limits=None, objective: str = "lexicographic") -> dict:
-    """JSON-able identity of a --refine job (part of the map's job fingerprint)."""
-    lim = resolve_limits(robot, limits)
-    return {
-        "resolver": "arm-angle",
-        "objective": objective,
-        "limits": None
-        if lim is None
-        else [
-            [v if np.isfinite(v) else None for v in np.asarray(b).tolist()]
-            for b in (lim.lower, lim.upper)
-        ],
-    }
 
 
 def make_refine_summary(limits=None, objective: str = "lexicographic"):

@@ -147,13 +147,15 @@ def map_workspace(
         log: where notes go (default: stderr).
         refine: best / worst refined by :func:`racjax.best_arm_angle` (Newton on psi, not the
             nearest of the K angles), plus ``second_arm_angle`` / ``second_measure`` /
-            ``ambiguous``; with ``limits`` (None, "urdf", "human" or (lower, upper)) also
-            ``best_within_limits`` and ``best_feasible_arm_angle`` / ``_measure``.
+            ``ambiguous``; with ``limits`` (None, "urdf", "human" or (lower, upper); refused
+            without ``refine``) also ``best_within_limits`` and ``best_feasible_arm_angle`` /
+            ``_measure``.
         resolver: "arm-angle" (the K-angle sweep above) or "projected-gradient":
             :func:`racjax.resolve_redundancy` per tip from ``starts`` seeded random starts
             (any redundant chain, no arm-angle IK needed; ``grid.num_angles`` is ignored, there
-            is no arm_angle coordinate; fields :class:`ProjectedSummary`; not with
-            ``store_all``, ``refine`` or ``limits``; default chunk :data:`PROJECTED_CHUNK`).
+            is no arm_angle coordinate; fields :class:`racjax.maps.mapfile.ProjectedSummary`;
+            not with ``store_all``, ``refine`` or ``limits``; default chunk
+            :data:`racjax.maps.job.PROJECTED_CHUNK`).
         objective: mode priority for m > 1 (:mod:`racjax.rac.objectives`: "lexicographic",
             the default, lowest frequency first; "weighted"; "min") of the refined or
             projected-gradient best and worst (then ``best_measure`` / ``worst_measure`` hold
@@ -199,16 +201,7 @@ def map_workspace(
         objective=objective,
         custom_kernel=hooks.kernel is not None,
     )
-    return run_job(
-        job,
-        overwrite=overwrite,
-        progress=progress,
-        log=log,
-        hooks=hooks,
-        workers=workers,
-        scheduler=scheduler,
-        client=client,
-    )
+    return _run_job(job, overwrite, progress, log, hooks, workers, scheduler, client)
 
 
 def run_job(
@@ -224,8 +217,23 @@ def run_job(
 ) -> MapReport:
     """Run (or resume) a planned job; see the module docstring for the steps and
     :func:`map_workspace` for the errors and the Dask options."""
-    hooks = hooks or Hooks()
     _check_distribution(workers, scheduler, client)
+    return _run_job(job, overwrite, progress, log, hooks, workers, scheduler, client)
+
+
+def _run_job(
+    job: MapJob,
+    overwrite: bool,
+    progress: bool,
+    log: Callable[[str], None] | None,
+    hooks: Hooks | None,
+    workers: int | None,
+    scheduler: str | None,
+    client: Any,
+) -> MapReport:
+    """:func:`run_job` once the Dask options are checked (:func:`_check_distribution`, by
+    :func:`run_job` or :func:`map_workspace`: once per job)."""
+    hooks = hooks or Hooks()
     log = log or (lambda msg: print(msg, file=sys.stderr))
     out, partial = job.out, job.partial
     check_replaceable(out, overwrite=True)  # a link, FIFO or device at out: never, overwrite or not
@@ -465,7 +473,7 @@ def _open_journal(
     meta = {
         "fingerprint": job.fingerprint,
         "description": job.description,
-        "layout": job.layout,
+        "layout": job.layout.as_dict(),
         "tile": list(job.tile),
     }
     journal = Journal.create(path, meta, hook)

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..ik.arm_angle import arm_lengths, shoulder_frame
+from ..model.errors import OptionError
 from ..model.robot import Robot
 from ..model.structure import find_arm_structure, find_general_arm
 
@@ -213,7 +214,10 @@ def default_grid(
     (0.2, 0, 0) m, reach 0.55 m): x -0.35..0.75, y and z -0.55..0.55, 23 points (0.05 m
     spacing, containing the paper's r_d = (0.2, 0.4, -0.2)). General four-joint arms
     (:func:`is_general_arm`): the first active joint's origin and :func:`general_reach`.
+    Robots without an arm-angle IK have no shoulder to centre it on
+    (:func:`require_arm_angle_ik`'s error).
     """
+    require_arm_angle_ik(robot)
     s, _, reach = reach_shell(robot)
     x, y, z = (Axis(round(float(c) - reach, 9), round(float(c) + reach, 9), points) for c in s)
     return GridSpec(x, y, z, num_angles=num_angles)
@@ -234,13 +238,16 @@ def arm_angle_ik_problem(robot: Robot) -> str | None:
 
 
 def require_arm_angle_ik(robot: Robot) -> None:
-    """ValueError (saying why, and what to use instead) unless the robot has an arm-angle IK."""
+    """:class:`racjax.model.errors.OptionError` (a ValueError saying why, and what to use
+    instead, in library and in CLI terms) unless the robot has an arm-angle IK."""
     problem = arm_angle_ik_problem(robot)
     if problem is not None:
-        raise ValueError(
+        raise OptionError(
             f"{problem}; arm-angle maps need one. For a general redundant chain use the "
             "projected-gradient resolver (racjax.resolve_redundancy; "
-            "map_workspace(resolver='projected-gradient') with an explicit grid)"
+            "map_workspace(resolver='projected-gradient') with an explicit grid)",
+            cli=f"{problem}; arm-angle maps need one. For a general redundant chain use "
+            "--resolver projected-gradient --starts S with explicit --x/--y/--z",
         )
 
 

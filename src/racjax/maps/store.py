@@ -75,11 +75,11 @@ from ..util.files import (
 from . import mapfile
 from .mapfile import (
     READ_ERRORS,
+    Layout,
     MapFileError,
     MapInUseError,
     check_structure,
     job_fingerprint,
-    variable_shape,
     write_layout,
 )
 from .spec import tiles
@@ -475,15 +475,15 @@ def decode_tile(data: bytes, k: int, fingerprint: str, check: bool = True) -> Ti
 def tile_file(
     k: int,
     fingerprint: str,
-    layout: dict,
+    layout: Layout,
     tile: tuple[int, int, int],
     arrays: dict[str, np.ndarray],
     level: int | None = None,
 ) -> bytes:
-    """Tile file k of a job (``layout``: :func:`racjax.maps.mapfile.build_layout`; ``tile``: its
+    """Tile file k of a job (``layout``: its :class:`racjax.maps.mapfile.Layout`; ``tile``: its
     tile shape) from the tile's arrays, cast to the layout's dtypes (:func:`encode_tile`): what a
     worker returns and the writer commits."""
-    variables = layout["variables"]
+    variables = layout.variables
     cast = {n: np.ascontiguousarray(arrays[n], variables[n]["dtype"]) for n in variables}
     return encode_tile(k, fingerprint, cast, tile, level)
 
@@ -497,7 +497,8 @@ class Journal:
 
     def __init__(self, path: str, meta: dict, hook: IOHook | None = None):
         self.path, self.meta, self.hook = path, meta, hook
-        nx, ny, nz = (len(meta["layout"]["coords"][a]) for a in "xyz")
+        self.layout = Layout.from_dict(meta["layout"])
+        nx, ny, nz = (len(self.layout.coords[a]) for a in "xyz")
         cx, cy, cz = (int(c) for c in meta["tile"])
         self.tile = (cx, cy, cz)
         self.slices = tiles((nx, ny, nz), self.tile)
@@ -547,9 +548,8 @@ class Journal:
 
     def expected_shapes(self, k: int) -> dict[str, tuple[int, ...]]:
         """{variable: shape} of tile k's arrays."""
-        layout, sl = self.meta["layout"], self.slices[k]
-        head = tuple(s.stop - s.start for s in sl)
-        return {n: head + variable_shape(layout, n)[3:] for n in layout["variables"]}
+        head = tuple(s.stop - s.start for s in self.slices[k])
+        return {n: head + self.layout.shape(n)[3:] for n in self.layout.variables}
 
     def read_tile(self, k: int, check: bool = True) -> Tile:
         """Tile k (:class:`Tile`); TileError if missing, damaged or not as expected
@@ -576,8 +576,8 @@ class Journal:
     def _check_arrays(self, k: int, got: dict[str, tuple[tuple[int, ...], np.dtype]]) -> None:
         if {n: shape for n, (shape, _) in got.items()} != self.expected_shapes(k):
             raise TileError("variables or shapes differ from the job's layout")
-        layout = self.meta["layout"]["variables"]
-        if any(dtype != np.dtype(layout[n]["dtype"]) for n, (_, dtype) in got.items()):
+        variables = self.layout.variables
+        if any(dtype != np.dtype(variables[n]["dtype"]) for n, (_, dtype) in got.items()):
             raise TileError("dtypes differ from the job's layout")
 
     def commit(self, k: int, data: bytes) -> Tile:
@@ -800,7 +800,7 @@ class Assembler:
             if not stat.S_ISREG(st.st_mode):
                 raise MapFileError(f"{self.path} is {kind_of(st.st_mode)}; not replacing it")
             os.unlink(self.path)
-        layout, tile = journal.meta["layout"], tuple(journal.meta["tile"])
+        layout, tile = journal.layout, tuple(journal.meta["tile"])
         # "w-": created exclusively (O_EXCL: never an existing file, never through a link)
         self.f: h5py.File | None = h5py.File(self.path, "w-", locking=False)
         try:
@@ -880,18 +880,18 @@ def verify(path: str, journal: Journal, sums: list[dict]) -> None:
     index points, with no filter skipped), equal to its SHA-256 in the journal (whose chunks were
     checked to decode to the tile's data when they were made, :func:`encode_tile`);
     MapFileError (naming tile and variable) on any difference."""
-    layout = journal.meta["layout"]
+    layout = journal.layout
     try:
         with h5py.File(path, "r", locking=False) as f:
             check_structure(f, path)
             if not f.attrs["complete"] == 1 or f.attrs["job_fingerprint"] != journal.fingerprint:
                 raise MapFileError(f"{path}: wrong attributes after writing")
-            extra = {k for k in f if isinstance(f[k], h5py.Dataset)} - set(layout["variables"])
-            if extra != set(layout["coords"]):
+            extra = {k for k in f if isinstance(f[k], h5py.Dataset)} - set(layout.variables)
+            if extra != set(layout.coords):
                 raise MapFileError(f"{path}: unexpected datasets {sorted(extra)}")
-            datasets = {name: f[name] for name in layout["variables"]}
+            datasets = {name: f[name] for name in layout.variables}
             for name, ds in datasets.items():
-                want = variable_shape(layout, name)
+                want = layout.shape(name)
                 if ds.shape != want or ds.chunks != journal.tile + want[3:]:
                     raise MapFileError(f"{path}: variable {name} has another shape or chunking")
             for k, sl in enumerate(journal.slices):
@@ -958,7 +958,7 @@ def journal_view(path: str) -> h5py.File:
         f"{path} (view {id(journal):x})", "w", driver="core", backing_store=False, locking=False
     )
     try:
-        write_layout(f, journal.meta["layout"], tuple(journal.meta["tile"]), done, complete=False)
+        write_layout(f, journal.layout, tuple(journal.meta["tile"]), done, complete=False)
         for k in np.flatnonzero(done):
             try:
                 tile = journal.read_tile(int(k))

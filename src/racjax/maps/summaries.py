@@ -31,12 +31,8 @@ from ..batch.grid import GridResult, call_rows, generic_chunk, measure_on_grid, 
 from ..ik.arm_angle import arm_angle_ik
 from ..model.robot import Robot
 from ..rac.modal import modal_analysis
+from .job import ProjectedJob
 from .mapfile import ChunkSummary, ProjectedSummary
-
-#: projected-gradient maps: seed of the starts and the tip residual (m) below which a tip counts
-#: as reached
-PROJECTED_SEED = 0
-REACH_TOL = 1e-8
 
 #: a tile's per-tip fields (:mod:`racjax.maps.mapfile` declares them and how they are stored)
 Summary = ChunkSummary | ProjectedSummary
@@ -226,27 +222,29 @@ _omega_batch = jax.jit(jax.vmap(lambda robot, q: modal_analysis(robot, q).omega,
 
 
 def summarise_projected(
-    robot: Robot, tips: np.ndarray, starts: np.ndarray, job: dict
+    robot: Robot, tips: np.ndarray, starts: np.ndarray, job: ProjectedJob
 ) -> ProjectedSummary:
-    """:func:`racjax.resolve_redundancy` of tips (T, 3) m from the shared starts (S, N) rad,
-    reduced to the map's per-tip fields (:class:`racjax.maps.mapfile.ProjectedSummary`, numpy
-    arrays; ``reachable``: converged with tip residual <= :data:`REACH_TOL`).
+    """:func:`racjax.resolve_redundancy` of tips (T, 3) m from the shared starts (S, N) rad, as
+    ``job`` configures it (objective, ``job.solver``), reduced to the map's per-tip fields
+    (:class:`racjax.maps.mapfile.ProjectedSummary`, numpy arrays; ``reachable``: converged with
+    tip residual <= ``job.solver.reach_tol``).
 
     All T x S (tip, start) problems run in one compiled program (the batched engine of
     :mod:`racjax.redundancy.projected_batch`, projected Newton steps); the runner pads every
     tile to one T with :func:`pad_rows`, so a job compiles it once (persistent cache after)."""
     from ..redundancy.projected import resolve_redundancy
 
+    solver = job.solver
     res = resolve_redundancy(
         robot,
         tips,
         starts,
-        objective=job["objective"],
-        gtol=job["gtol"],
-        residual_tol=job["residual_tol"],
-        max_iter=job["max_iter"],
+        objective=job.objective,
+        gtol=solver.gtol,
+        residual_tol=solver.residual_tol,
+        max_iter=solver.max_iter,
     )
-    ok = res.converged & (res.residual <= job["reach_tol"]) & np.isfinite(res.measure)
+    ok = res.converged & (res.residual <= solver.reach_tol) & np.isfinite(res.measure)
     omega = np.asarray(_omega_batch(robot, jnp.asarray(res.q, robot.dtype)))
     return ProjectedSummary(
         best_measure=np.where(ok, res.measure, np.nan),
@@ -305,12 +303,12 @@ def tile_evaluator(
     return fused
 
 
-def projected_tile_evaluator(robot: Robot, job: dict) -> Callable[[np.ndarray], Fetch]:
+def projected_tile_evaluator(robot: Robot, job: ProjectedJob) -> Callable[[np.ndarray], Fetch]:
     """``evaluate(tips (P, 3)) -> fetch`` for projected-gradient maps: every tip starts from the
     same S seeded starts, so a tip's result does not depend on the tiling (resume-safe)."""
     from ..redundancy.projected import random_starts
 
-    starts = random_starts(robot, 1, job["starts"], seed=job["seed"])[0]
+    starts = random_starts(robot, 1, job.starts, seed=job.seed)[0]
 
     def evaluate(tips: np.ndarray) -> Fetch:
         summary = summarise_projected(robot, tips, starts, job)
