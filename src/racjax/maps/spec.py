@@ -17,6 +17,7 @@ import numpy as np
 
 from ..batch.route import route_of
 from ..ik.arm_angle import arm_lengths, shoulder_frame
+from ..model.errors import OptionError
 from ..model.robot import Robot
 
 #: default grid: points per axis over the shoulder-centred box of half-width l2 + l3
@@ -378,7 +379,10 @@ def default_grid(
     General four-joint arms (their route, :func:`racjax.batch.route.route_of`): the bounding
     box of the tips the arm reaches (:func:`sampled_reach`: sampled forward kinematics, margin
     included, rounded outwards to 1 mm), so that its corners are not mostly out of reach.
+    Robots without an arm-angle IK have no shoulder to centre it on
+    (:func:`require_arm_angle_ik`'s error).
     """
+    require_arm_angle_ik(robot)
     if route_of(robot).kind.general:
         box = sampled_reach(robot)
         x, y, z = (Axis(float(a), float(b), points) for a, b in zip(box.lower, box.upper))
@@ -397,13 +401,16 @@ def arm_angle_ik_problem(robot: Robot) -> str | None:
 
 
 def require_arm_angle_ik(robot: Robot) -> None:
-    """ValueError (saying why, and what to use instead) unless the robot has an arm-angle IK."""
+    """:class:`racjax.model.errors.OptionError` (a ValueError saying why, and what to use
+    instead, in library and in CLI terms) unless the robot has an arm-angle IK."""
     problem = arm_angle_ik_problem(robot)
     if problem is not None:
-        raise ValueError(
+        raise OptionError(
             f"{problem}; arm-angle maps need one. For a general redundant chain use the "
             "projected-gradient resolver (racjax.resolve_redundancy; "
-            "map_workspace(resolver='projected-gradient') with an explicit grid)"
+            "map_workspace(resolver='projected-gradient') with an explicit grid)",
+            cli=f"{problem}; arm-angle maps need one. For a general redundant chain use "
+            "--resolver projected-gradient --starts S with explicit --x/--y/--z",
         )
 
 
