@@ -4,7 +4,9 @@ The oracle builds M and J with Pinocchio from the same URDF text and evaluates e
 the paper literally with NumPy/SciPy (no racjax code involved).
 """
 
+import atexit
 import os
+import shutil
 import tempfile
 from pathlib import Path
 from types import SimpleNamespace
@@ -19,8 +21,16 @@ if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (
         os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false"
     ).strip()
-# tests never write the user's persistent compilation cache
-os.environ.setdefault("RACJAX_JAX_CACHE", "off")
+# One persistent compilation cache per test run, never the user's: a fresh directory made by
+# the first pytest process (the xdist controller, or the only process with -n 0) and inherited
+# through the environment by its workers and by the subprocesses that tests start (CLI runs,
+# Dask workers), so that a program one of them compiled is loaded, not compiled again, by the
+# others (loaded programs are the compiled ones: results are bitwise the same). The process
+# that made it removes it at exit. A RACJAX_JAX_CACHE already set (e.g. "off") is kept.
+if "RACJAX_JAX_CACHE" not in os.environ:
+    _RUN_CACHE = tempfile.mkdtemp(prefix="racjax-test-xla-cache-")
+    os.environ["RACJAX_JAX_CACHE"] = _RUN_CACHE
+    atexit.register(shutil.rmtree, _RUN_CACHE, True)
 
 import jax
 import numpy as np

@@ -11,6 +11,8 @@ reaches the tip at psi and the best is at least the multi-start route's; on the 
 general route equals the analytic one.
 """
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -20,6 +22,7 @@ from test_decomposed_ik import load, needs_data, random_tips
 import racjax
 from racjax.batch import free_joint as route
 from racjax.batch import general as bg
+from racjax.batch.chunks import pad_rows
 from racjax.ik import free_joint as fj
 from racjax.ik import general as gik
 from racjax.ik.arm_angle import angle_difference
@@ -28,23 +31,40 @@ from racjax.model.limits import urdf_limits
 REL = 1e-9
 
 
+@partial(jax.jit, static_argnames="samples")
+def _dense_one(robot, st, tip, samples):
+    """(best (), worst ()) of one tip (3,): the robot and its free-joint setup are arguments, so
+    one compiled program serves a robot with and without limits (the same shapes)."""
+    periodic = st.span >= 2 * np.pi
+    xs = st.x0 + st.span * jnp.arange(samples) / jnp.where(periodic, samples, samples - 1)
+    q, g, _ = jax.vmap(lambda x: route._labels_at(st, tip, x))(xs)
+    m = route.measure_configurations(robot, q, g >= 0)
+    f = jnp.where(m.valid, m.measure[..., 0], jnp.nan)
+    return jnp.nanmax(f), jnp.nanmin(f)
+
+
+#: dense references already computed in this session, by robot, limits, tips and samples
+#: (the parametrised cases share the unlimited one)
+_DENSE: dict = {}
+
+
 def dense_reference(robot, tips, limited, samples):
     """(best (T,), worst (T,)) mode-0 measure over every label at ``samples`` free-joint
     angles (its range, as the route samples it), NaN where nothing is valid."""
-    dec = fj.find_decomposition(robot)
-    st = route.setup(robot, dec, limited)
-
-    @jax.jit
-    def one(tip):
-        periodic = st.span >= 2 * np.pi
-        xs = st.x0 + st.span * jnp.arange(samples) / jnp.where(periodic, samples, samples - 1)
-        q, g, _ = jax.vmap(lambda x: route._labels_at(st, tip, x))(xs)
-        m = route.measure_configurations(robot, q, g >= 0)
-        f = jnp.where(m.valid, m.measure[..., 0], jnp.nan)
-        return jnp.nanmax(f), jnp.nanmin(f)
-
-    out = [tuple(float(v) for v in one(jnp.asarray(t))) for t in tips]
-    return np.array([o[0] for o in out]), np.array([o[1] for o in out])
+    tips = np.asarray(tips)
+    leaves, treedef = jax.tree_util.tree_flatten(robot)
+    key = (
+        str(treedef),
+        tuple(np.asarray(x).tobytes() for x in leaves),
+        limited,
+        samples,
+        tips.tobytes(),
+    )
+    if key not in _DENSE:
+        st = route.setup(robot, fj.find_decomposition(robot), limited)
+        out = [_dense_one(robot, st, jnp.asarray(t), samples) for t in tips]
+        _DENSE[key] = tuple(np.array([float(o[i]) for o in out]) for i in (0, 1))
+    return _DENSE[key]
 
 
 def check_against_dense(robot, res, tips, limited, samples):
@@ -89,6 +109,11 @@ def test_best_on_every_branch_curve_against_a_dense_reference(talos_case):
     sol = jax.vmap(lambda t, x: fj.solve(geo, t, x))(jnp.asarray(tips), jnp.asarray(qa[:, 0]))
     mine = np.asarray(sol.q)[np.arange(4), res.branch]
     assert np.max(np.abs(angle_difference(mine - qa))) < 1e-9
+
+
+def _first_rows(result, n):
+    """The result (a NamedTuple of per-tip arrays) of the first n tips."""
+    return type(result)(*(np.asarray(x)[:n] for x in result))
 
 
 #: the slow tier's dense comparison: tips per robot and free-joint samples of the reference
@@ -169,7 +194,10 @@ def test_dense_reference_many_tips(case, limits):
 def test_equals_or_beats_the_multistart_route(case):
     robot = load(case)
     tips, _ = random_tips(robot, 32, seed=23)
-    new = racjax.best_arm_angle(robot, tips)
+    # the route on a batch of DENSE_TIPS rows (the tips, then the last repeated), as in the dense
+    # comparison above, so that its compiled program serves here too; each tip's result is
+    # computed on its own (vmapped), the padded rows are dropped
+    new = _first_rows(racjax.best_arm_angle(robot, pad_rows(tips, DENSE_TIPS)), len(tips))
     old = racjax.best_arm_angle(robot, tips, method="general-multistart")
     assert np.array_equal(new.valid, old.valid)
     ok = new.valid

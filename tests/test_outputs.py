@@ -362,7 +362,9 @@ def _interrupt_simulate(
     out = tmp_path / f"{tag}.h5"
     argv = [sys.executable, "-m", "racjax", *SIM[:1], "--arm-angle", arm_angle, *SIM[3:]]
     argv += ["--plot", "--out", str(out)]
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
+    # compiling, not loading from the test run's compilation cache: the delays are calibrated to
+    # a run that compiles (about 8 s)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path), RACJAX_JAX_CACHE="off")
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
     assert proc.stderr is not None
     first = proc.stderr.readline()  # "best arm angle on the elbow circle ..." or "simulating"
@@ -417,7 +419,8 @@ def test_sigint_at_random_moments_of_the_simulate_command(tmp_path, seed):
 def test_sigint_to_the_reproduce_command(tmp_path, delay):
     """``racjax reproduce --quick`` interrupted at a few moments of its analysis: 130, the one
     line, and every file under an output name complete (or absent)."""
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
+    # compiling (as _interrupt_simulate): the delays are moments of a run that compiles
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path), RACJAX_JAX_CACHE="off")
     argv = [sys.executable, "-m", "racjax", "reproduce", "--quick", "--out", str(tmp_path)]
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
     assert proc.stderr is not None
