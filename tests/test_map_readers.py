@@ -172,6 +172,31 @@ def test_a_map_file_at_the_journal_name_is_another_versions(good, tmp_path, caps
     assert partial.read_bytes() == good.read_bytes()
 
 
+def test_maps_and_journals_of_another_layout_are_named_so(good, paper, tmp_path, capsys):
+    """A map of another layout version, a journal of another journal version: every reader
+    says they were made by another version of racjax (one line, nothing changed)."""
+    from conftest import stop_hooks
+
+    other = tmp_path / "v2.h5"
+    shutil.copyfile(good, other)
+    _set_attr(other, "layout_version", np.int64(2))
+    with pytest.raises(MapFileError, match=r"made by another version of racjax .*layout version 2"):
+        open_map(other)
+    out = tmp_path / "j.h5"
+    with pytest.raises(KeyboardInterrupt):
+        map_workspace(
+            paper, GRID, out, store_all=True, chunk=4, progress=False, hooks=stop_hooks(2)
+        )
+    job = Path(str(out) + ".partial") / "job.json"
+    meta = json.loads(job.read_text())
+    job.write_text(json.dumps({**meta, "journal_version": 7}))
+    for path in (other, out):
+        assert main(["info", str(path)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "made by another version of racjax" in err[0], err
+    assert json.loads(job.read_text())["journal_version"] == 7
+
+
 def test_each_job_gets_the_variables_docs_maps_md_lists(paper, tmp_path):
     """The (x, y, z) variables of each kind of job, in file order, as plan_map lays them out
     from mapfile's one declaration (ChunkSummary's fields): the seven of every arm-angle map,

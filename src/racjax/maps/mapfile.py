@@ -553,6 +553,12 @@ def check_structure(f: h5py.File, path: str) -> None:
         ) from None
     if foreign:
         raise MapFileError(f"{path} is not a racjax map (no job_fingerprint / best_measure)")
+    version = f.attrs.get("layout_version")
+    if _is_int(version) and int(version) not in KNOWN_LAYOUT_VERSIONS:
+        raise MapFileError(
+            f"{path} is a map made by another version of racjax (layout version "
+            f"{int(version)}; this version reads {', '.join(map(str, KNOWN_LAYOUT_VERSIONS))})"
+        )
     try:
         problem = _structure_problem(f)
     except RecursionError:

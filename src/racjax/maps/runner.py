@@ -461,8 +461,8 @@ def _open_journal(
     elif state.kind == "other-version" and not overwrite:
         version = (state.meta or {}).get("journal_version")
         raise MapConflictError(
-            f"{path} holds an unfinished job of another racjax version (journal version "
-            f"{version!r}), which this version does not resume"
+            f"{path} holds an unfinished job made by another version of racjax (journal "
+            f"version {version!r}), which this version does not resume"
         )
     elif state.kind == "damaged" and not overwrite:
         raise MapConflictError(f"{path} is a damaged racjax job journal ({state.reason})")

@@ -529,8 +529,8 @@ class Journal:
         meta = read_job_file(path)
         if meta.get("journal_version") != JOURNAL_VERSION:
             raise MapFileError(
-                f"{path} is a racjax job journal of another version "
-                f"({meta.get('journal_version')!r}, this racjax reads {JOURNAL_VERSION})"
+                f"{path} is a job journal made by another version of racjax (journal version "
+                f"{meta.get('journal_version')!r}; this version reads {JOURNAL_VERSION})"
             )
         try:
             return cls(path, meta, hook)
