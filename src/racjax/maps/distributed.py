@@ -33,6 +33,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import uuid
 import warnings
 from collections.abc import Callable, Iterator
 from typing import Any
@@ -207,7 +208,9 @@ class DaskTiles:
         # (not with every task)
         payload = (job, kernel, mapfile.GZIP_LEVEL)
         [self.payload] = client.scatter([payload], broadcast=True, hash=False)
-        self.key = f"racjax-tile-{job.fingerprint[:12]}"
+        # the job and this run: the cancellations of an earlier, interrupted run of the same
+        # job on the same cluster (asynchronous) must not reach this run's tasks
+        self.key = f"racjax-tile-{job.fingerprint[:12]}-{uuid.uuid4().hex[:8]}"
 
     def run(self, todo: list[int]) -> Iterator[tuple[int, TileFetch]]:
         distributed = require_distributed()
