@@ -61,102 +61,24 @@ from ..model.structure import general_arm_joints
 from ..rac.measure import measure_from_factors
 from ..rac.modal import modal_analysis, singularity_thresholds
 from ..util import smallmat
+from ..util.lanes import add as _add
+from ..util.lanes import const as _const
+from ..util.lanes import cos as _cos
+from ..util.lanes import cross as _cross
+from ..util.lanes import dot as _dot
+from ..util.lanes import matmul as _matmul
+from ..util.lanes import matvec as _matvec
+from ..util.lanes import mul as _mul
+from ..util.lanes import neg as _neg
+from ..util.lanes import sin as _sin
+from ..util.lanes import sub as _sub
+from ..util.lanes import total as _sum
+from ..util.lanes import vadd as _vadd
+from ..util.lanes import vscale as _vscale
+from ..util.lanes import vsub as _vsub
 
 #: lanes per ``lax.map`` step (the stored intermediates of one chunk stay in L2)
 CHUNK = 1024
-
-# ------------------------------------------------------------------------------------------
-# scalar algebra with constant folding: a scalar is a Python float (a constant known when the
-# kernel is traced) or an array (a (C,) lane vector, or a 0-d traced constant)
-
-
-def _const(x) -> bool:
-    return isinstance(x, float)
-
-
-def _mul(a, b):
-    if _const(a):
-        if a == 0.0:
-            return 0.0
-        if a == 1.0:
-            return b
-        if a == -1.0:
-            return _neg(b)
-        if _const(b):
-            return a * b
-    if _const(b):
-        if b == 0.0:
-            return 0.0
-        if b == 1.0:
-            return a
-        if b == -1.0:
-            return -a
-    return a * b
-
-
-def _neg(a):
-    return -a
-
-
-def _add(a, b):
-    if _const(a) and a == 0.0:
-        return b
-    if _const(b) and b == 0.0:
-        return a
-    return a + b
-
-
-def _sub(a, b):
-    if _const(b) and b == 0.0:
-        return a
-    if _const(a) and a == 0.0:
-        return _neg(b)
-    return a - b
-
-
-def _sum(xs):
-    return functools.reduce(_add, xs, 0.0)
-
-
-def _dot(x, y):
-    return _sum([_mul(a, b) for a, b in zip(x, y)])
-
-
-def _cross(x, y):
-    return (
-        _sub(_mul(x[1], y[2]), _mul(x[2], y[1])),
-        _sub(_mul(x[2], y[0]), _mul(x[0], y[2])),
-        _sub(_mul(x[0], y[1]), _mul(x[1], y[0])),
-    )
-
-
-def _vadd(x, y):
-    return tuple(_add(a, b) for a, b in zip(x, y))
-
-
-def _vsub(x, y):
-    return tuple(_sub(a, b) for a, b in zip(x, y))
-
-
-def _vscale(s, x):
-    return tuple(_mul(s, a) for a in x)
-
-
-def _matvec(A, x):
-    return tuple(_dot(row, x) for row in A)
-
-
-def _matmul(A, B):
-    cols = list(zip(*B))
-    return tuple(tuple(_dot(row, col) for col in cols) for row in A)
-
-
-def _cos(x):
-    return math.cos(x) if _const(x) else jnp.cos(x)
-
-
-def _sin(x):
-    return math.sin(x) if _const(x) else jnp.sin(x)
 
 
 def _stored(x, ones):

@@ -46,6 +46,7 @@ import numpy as np
 from ..model.robot import Robot
 from ..model.structure import Found, find_general_arm, missing
 from ..rbd.kinematics import forward_kinematics
+from ..util.lanes import cross, dot, vadd, vscale, vsub
 from .arm_angle import REFERENCE_DOWN, REFERENCE_FALLBACK
 
 #: two axes intersect when their distance is at most this, m (URDF numbers are given to ~1e-9)
@@ -202,42 +203,29 @@ class Solutions(NamedTuple):
     margin: jax.Array
 
 
-# Vectors of the closed-form IK as tuples of three scalars: under ``vmap`` every component is a
-# lane vector (structure of arrays), which XLA:CPU runs several times faster than (B, 3) arrays
-# with their length-3 reductions.
+# Vectors of the closed-form IK as tuples of three scalars (:mod:`racjax.util.lanes`): under
+# ``vmap`` every component is a lane vector (structure of arrays), which XLA:CPU runs several
+# times faster than (B, 3) arrays with their length-3 reductions.
 
 
 def _vec(a: jax.Array) -> tuple:
     return a[..., 0], a[..., 1], a[..., 2]
 
 
-def _dot(a, b):
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-
-def _cross(a, b) -> tuple:
-    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
-
-
-def _lin(*terms) -> tuple:
-    """sum of s * v over the (s, v) pairs (s a scalar, v a vector tuple)."""
-    return tuple(sum(s * v[i] for s, v in terms) for i in range(3))
-
-
 def _rotated(point, axis, c, s, x) -> tuple:
     """x rotated about the line through point along the unit axis by the angle of cos c, sin s
     (Rodrigues: c v + s k x v + (1 - c) (k . v) k, v = x - point)."""
-    v = _lin((1.0, x), (-1.0, point))
-    kv = _cross(axis, v)
-    return _lin((1.0, point), (c, v), (s, kv), ((1.0 - c) * _dot(axis, v), axis))
+    v = vsub(x, point)
+    turned = vadd(vadd(point, vscale(c, v)), vscale(s, cross(axis, v)))
+    return vadd(turned, vscale((1.0 - c) * dot(axis, v), axis))
 
 
 def _angle_about(axis, x, y):
     """The angle (rad) of the rotation about the unit axis (through the origin) taking the
     component of x normal to the axis onto that of y (Paden-Kahan subproblem 1)."""
-    xp = _lin((1.0, x), (-_dot(axis, x), axis))
-    yp = _lin((1.0, y), (-_dot(axis, y), axis))
-    return jnp.arctan2(_dot(axis, _cross(xp, yp)), _dot(xp, yp))
+    xp = vsub(x, vscale(dot(axis, x), axis))
+    yp = vsub(y, vscale(dot(axis, y), axis))
+    return jnp.arctan2(dot(axis, cross(xp, yp)), dot(xp, yp))
 
 
 def solve_label(
@@ -254,12 +242,12 @@ def solve_label(
     p = _rotated(pts[0], axs[0], jnp.cos(q_free), -jnp.sin(q_free), x)
     # subproblem 3: |X_c(q_c) tip_home - c0| = |p - c0|
     wc, pc = axs[3], pts[3]
-    t, c = _lin((1.0, tip_home), (-1.0, pc)), _lin((1.0, c0), (-1.0, pc))
-    ht, hc = _dot(t, wc), _dot(c, wc)
-    tp, cp = _lin((1.0, t), (-ht, wc)), _lin((1.0, c), (-hc, wc))
-    A, B = _dot(cp, tp), _dot(cp, _cross(wc, tp))
-    pc0 = _lin((1.0, p), (-1.0, c0))
-    C = 0.5 * ((ht - hc) ** 2 + _dot(tp, tp) + _dot(cp, cp) - _dot(pc0, pc0))
+    t, c = vsub(tip_home, pc), vsub(c0, pc)
+    ht, hc = dot(t, wc), dot(c, wc)
+    tp, cp = vsub(t, vscale(ht, wc)), vsub(c, vscale(hc, wc))
+    A, B = dot(cp, tp), dot(cp, cross(wc, tp))
+    pc0 = vsub(p, c0)
+    C = 0.5 * ((ht - hc) ** 2 + dot(tp, tp) + dot(cp, cp) - dot(pc0, pc0))
     rho = jnp.sqrt(A * A + B * B)
     elbow_margin = rho - jnp.abs(C)
     cos_spread = C / rho
@@ -270,18 +258,18 @@ def solve_label(
     # subproblem 2: X_b(q_b) u = z = X_a(-q_a) v
     v = pc0
     wa, wb = axs[1], axs[2]
-    ab = _dot(wa, wb)
-    cross = _cross(wa, wb)
-    cross2 = _dot(cross, cross)
-    u = _lin((1.0, _rotated(pc, wc, jnp.cos(q_c), jnp.sin(q_c), tip_home)), (-1.0, c0))
-    wbu, wav = _dot(wb, u), _dot(wa, v)
+    ab = dot(wa, wb)
+    normal = cross(wa, wb)
+    cross2 = dot(normal, normal)
+    u = vsub(_rotated(pc, wc, jnp.cos(q_c), jnp.sin(q_c), tip_home), c0)
+    wbu, wav = dot(wb, u), dot(wa, v)
     alpha = (ab * wbu - wav) / (ab * ab - 1.0)
     beta = (ab * wav - wbu) / (ab * ab - 1.0)
-    r2 = 0.5 * (_dot(u, u) + _dot(v, v))  # equal at a solution; the mean is symmetric in the two
+    r2 = 0.5 * (dot(u, u) + dot(v, v))  # equal at a solution; the mean is symmetric in the two
     g2 = (r2 - alpha * alpha - beta * beta - 2.0 * alpha * beta * ab) / cross2
     # (a zero derivative, not NaN, where the branch does not exist: the margin's jvp)
     gamma = jnp.where(g2 > 0, jnp.sqrt(jnp.where(g2 > 0, g2, 1.0)), 0.0)
-    z = _lin((alpha, wa), (beta, wb), (shoulder_sign * gamma, cross))
+    z = vadd(vadd(vscale(alpha, wa), vscale(beta, wb)), vscale(shoulder_sign * gamma, normal))
     q_c = q_c - TWO_PI * jnp.round(q_c / TWO_PI)  # the others are in (-pi, pi] already
     q_f = q_free - TWO_PI * jnp.round(q_free / TWO_PI)
     q = jnp.stack([q_f, _angle_about(wa, z, v), _angle_about(wb, u, z), q_c])
@@ -327,17 +315,17 @@ def arm_angle(
     shoulder point to the desired tip; the reference direction and its fallback of
     :func:`racjax.ik.arm_angle.circle_basis`), in component form."""
     s = _vec(geo.shoulder)
-    d = _lin((1.0, _vec(tip)), (-1.0, s))
-    d2 = _dot(d, d)
-    n = _lin((1.0 / jnp.sqrt(jnp.where(d2 > 0, d2, 1.0)), d))
+    d = vsub(_vec(tip), s)
+    d2 = dot(d, d)
+    n = vscale(1.0 / jnp.sqrt(jnp.where(d2 > 0, d2, 1.0)), d)
     down, side = REFERENCE_DOWN, REFERENCE_FALLBACK
-    nd = _cross(n, down)
-    vertical = _dot(nd, nd) < 1e-12
+    nd = cross(n, down)
+    vertical = dot(nd, nd) < 1e-12
     g = tuple(jnp.where(vertical, side[i], down[i]) for i in range(3))
-    u = _lin((1.0, g), (-_dot(g, n), n))
-    u2 = _dot(u, u)
-    u = _lin((1.0 / jnp.sqrt(jnp.where(u2 > 0, u2, 1.0)), u))
-    v = _cross(n, u)
-    es = _lin((1.0, _elbow(geo, dec, q_active)), (-1.0, s))
-    x = _lin((1.0, es), (-_dot(es, n), n))
-    return jnp.arctan2(_dot(x, v), _dot(x, u))
+    u = vsub(g, vscale(dot(g, n), n))
+    u2 = dot(u, u)
+    u = vscale(1.0 / jnp.sqrt(jnp.where(u2 > 0, u2, 1.0)), u)
+    v = cross(n, u)
+    es = vsub(_elbow(geo, dec, q_active), s)
+    x = vsub(es, vscale(dot(es, n), n))
+    return jnp.arctan2(dot(x, v), dot(x, u))
