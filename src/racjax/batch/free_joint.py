@@ -47,7 +47,7 @@ from ..ik.general import with_active
 from ..model.robot import Robot
 from ..rac.objectives import Objective, select, ties
 from . import soa
-from .chunks import pad_rows
+from .chunks import call_rows, in_blocks, pad_rows
 from .general import measure_solution
 
 TWO_PI = 2.0 * np.pi
@@ -368,19 +368,12 @@ def chunk_curves(robot: Robot, tips: jax.Array, *, dec, limited: bool) -> Curves
     use = np.asarray(sm.use)
     x_found = np.array(sm.a)  # unused slots: any value (masked by use)
     t_i, e_i = np.nonzero(use)
-    n, B = t_i.size, LOCATE_BLOCK
-    if n:
-        tips_np = np.asarray(tips)
-        fields = [np.asarray(f)[t_i, e_i] for f in (sm.label, sm.a, sm.width, sm.is_end,
-                                                      sm.inside_lo)]  # fmt: skip
-        rows = [tips_np[t_i]] + fields
-        total = -(-n // B) * B
-        padded = [np.concatenate([r, np.repeat(r[:1], total - n, axis=0)]) for r in rows]
-        found = [
-            _locate_block(robot, *(p[i : i + B] for p in padded), **opts)
-            for i in range(0, total, B)
-        ]
-        x_found[t_i, e_i] = np.concatenate([np.asarray(f) for f in found])[:n]
+    if t_i.size:
+        slots = [np.asarray(f)[t_i, e_i] for f in (sm.label, sm.a, sm.width, sm.is_end,
+                                                     sm.inside_lo)]  # fmt: skip
+        locate = lambda *z: (_locate_block(robot, *z, **opts),)
+        (found,) = in_blocks(locate, [np.asarray(tips)[t_i], *slots], LOCATE_BLOCK)
+        x_found[t_i, e_i] = found
     return _stage_assemble(robot, tips, sm, jnp.asarray(x_found), **opts)
 
 
@@ -425,21 +418,12 @@ def measure_blocks(robot: Robot, q_active, ok) -> tuple[np.ndarray, np.ndarray, 
 
     The structure-of-arrays kernel (:func:`racjax.batch.soa.measure_batch`, equal to
     :func:`measure_configurations` to ~1e-14 of max|w|, the same valid mask) on blocks of
-    :data:`MEASURE_BLOCK` configurations (the last one padded), with the robot's leaves folded
-    in: one compiled program per robot, whatever L."""
-    qa = np.asarray(q_active, robot.dtype).reshape(-1, 4)
+    :data:`MEASURE_BLOCK` configurations (:func:`racjax.batch.chunks.in_blocks`), with the
+    robot's leaves folded in: one compiled program per robot, whatever L."""
     keep = np.asarray(ok, bool).reshape(-1)
-    L, B = keep.shape[0], MEASURE_BLOCK
-    n = max(1, -(-L // B)) * B
-    qp = np.zeros((n, 4), qa.dtype)
-    qp[:L] = np.where(keep[:, None], qa, 0.0)
-    kp = np.zeros(n, bool)
-    kp[:L] = keep
-    parts = [
-        soa.measure_batch(robot, jnp.asarray(qp[i : i + B]), jnp.asarray(kp[i : i + B]))
-        for i in range(0, n, B)
-    ]
-    w, om, valid = (np.concatenate([np.asarray(x) for x in z])[:L] for z in zip(*parts))
+    qa = np.where(keep[:, None], np.asarray(q_active, robot.dtype).reshape(-1, 4), 0.0)
+    kernel = lambda q, k: tuple(soa.measure_batch(robot, jnp.asarray(q), jnp.asarray(k)))
+    w, om, valid = in_blocks(kernel, [qa, keep], MEASURE_BLOCK)
     return w, om, valid
 
 
@@ -453,18 +437,11 @@ def measure_blocks(robot: Robot, q_active, ok) -> tuple[np.ndarray, np.ndarray, 
 
 class Candidates(NamedTuple):
     """Per tip: the extrema of the measure on the labels' curves to refine, C = P peaks then W
-    troughs, as brackets a <= b <= c (rad) with the signed values fa, fb, fc there (sign *
-    the objective's primary measure; -inf where not defined; a == b or b == c at an arc end).
-    label (C,); sign (C,) +1 for a peak, -1 for a trough; fold (C,) b is a fold's arc end;
-    b0, fb0 (C,) the unrefined point and its value (-inf: no candidate); position (C,) b0's
-    index on its label's sequence."""
+    troughs (their searches start from the :class:`Bracket` of :func:`_tip_candidates`).
+    label (C,); sign (C,) +1 for a peak, -1 for a trough; fold (C,) b0 is a fold's arc end;
+    b0, fb0 (C,) the unrefined point, rad, and its signed value (sign * the objective's
+    primary measure; -inf: no candidate); position (C,) b0's index on its label's sequence."""
 
-    a: jax.Array
-    b: jax.Array
-    c: jax.Array
-    fa: jax.Array
-    fb: jax.Array
-    fc: jax.Array
     label: jax.Array
     sign: jax.Array
     fold: jax.Array
@@ -519,10 +496,14 @@ def _stage_curves(robot: Robot, tips: jax.Array, *, dec, limited: bool):
     return (curves, *_points_to_measure(curves))
 
 
-def _tip_candidates(curves: Curves, f0, valid, num_peaks: int, num_troughs: int) -> Candidates:
+def _tip_candidates(
+    curves: Curves, f0, valid, num_peaks: int, num_troughs: int
+) -> tuple[Candidates, Bracket]:
     """The local maxima (minima) of one tip's primary measure f0 (4, 2S) along each label's
-    point sequence (valid (4, 2S)), the ``num_peaks`` highest (``num_troughs`` lowest), with
-    their brackets: the neighbours on the label's sequence."""
+    point sequence (valid (4, 2S)), the ``num_peaks`` highest (``num_troughs`` lowest), and the
+    start of their searches: brackets a <= b0 <= c, the neighbours on the label's sequence
+    (a == b0 or b0 == c at an arc end), with the signed values there (-inf where not
+    defined)."""
     S2 = curves.x.shape[1]
     left, right, xl, xr = neighbours(curves)
     rows = jnp.arange(4)[:, None]
@@ -551,12 +532,15 @@ def _tip_candidates(curves: Curves, f0, valid, num_peaks: int, num_troughs: int)
                 lb,
                 jnp.full(count, sgn),
                 curves.fold[lb, k],
-                b,
-                fb,
                 k,
             )
         )
-    return Candidates(*(jnp.concatenate(z) for z in zip(*parts, strict=True)))
+    a, b, c, fa, fb, fc, label, sign, fold, k = (
+        jnp.concatenate(z) for z in zip(*parts, strict=True)
+    )
+    big = jnp.full_like(a, jnp.inf)
+    tiny = 1e-10 * (c - a) + 1e-13
+    return Candidates(label, sign, fold, b, fb, k), Bracket(a, b, c, fa, fb, fc, big, big, tiny)
 
 
 @partial(jax.jit, static_argnames=("objective", "num_peaks", "num_troughs"))
@@ -578,14 +562,11 @@ def _stage_candidates(
         ws = merge(w[:n].reshape(4, S, -1), w[n:])
         oms = merge(omega[:n].reshape(4, S, -1), omega[n:])
         ok = merge(valid[:n].reshape(4, S), valid[n:])
-        cand = _tip_candidates(c, objective.primary(ws), ok, num_peaks, num_troughs)
+        cand, start = _tip_candidates(c, objective.primary(ws), ok, num_peaks, num_troughs)
         lb, k = cand.label, cand.position
-        return cand, AtBest(ws[lb, k], oms[lb, k], ok[lb, k], c.q[lb, k])
+        return cand, start, AtBest(ws[lb, k], oms[lb, k], ok[lb, k], c.q[lb, k])
 
-    cand, at = jax.vmap(one)(curves, w, omega, valid)
-    big = jnp.full_like(cand.a, jnp.inf)
-    tiny = 1e-10 * (cand.c - cand.a) + 1e-13
-    return cand, Bracket(cand.a, cand.b, cand.c, cand.fa, cand.fb, cand.fc, big, big, tiny), at
+    return jax.vmap(one)(curves, w, omega, valid)
 
 
 def _propose(s: Bracket) -> jax.Array:
@@ -664,7 +645,7 @@ def _stage_select(robot: Robot, tips, cand, s: Bracket, at: AtBest, *, dec, obje
                   num_peaks: int) -> dict:  # fmt: skip
     """Per tip the best, the second peak and the worst of the refined candidates: the dict of
     :func:`best_chunk`."""
-    st = setup(robot, dec, False)
+    geo = fj.geometry(robot, dec)
     P = num_peaks
     nan = jnp.asarray(jnp.nan, robot.dtype)
 
@@ -672,7 +653,7 @@ def _stage_select(robot: Robot, tips, cand, s: Bracket, at: AtBest, *, dec, obje
         qa, w, omega, valid = at.q, at.w, at.omega, at.valid
         value = jnp.where(cand.fb0 > -jnp.inf, s.fb, -jnp.inf)
         fold_end = cand.fold & (s.b == cand.b0)
-        psi = jax.vmap(lambda q: wrap_arm_angle(fj.arm_angle(robot, st.geo, dec, tip, q)))(qa)
+        psi = jax.vmap(lambda q: wrap_arm_angle(fj.arm_angle(robot, geo, dec, tip, q)))(qa)
         full = jax.vmap(lambda q: with_active(robot, q))(qa)
         conf = Configuration(
             jnp.where(valid, psi, nan), jnp.where(valid[:, None], full, nan), w, omega, valid
@@ -845,7 +826,7 @@ def roots_flat(
 
 def _bucket(n: int) -> int:
     """Padded size of a flat batch of n: a power of two (few compilations), at least 256."""
-    return max(256, 1 << max(0, (n - 1).bit_length()))
+    return call_rows(max(n, 256))
 
 
 def _padded(a: np.ndarray, n: int) -> jax.Array:
@@ -964,7 +945,7 @@ def best_arm_angles(
     range and the other joints' arcs cut by ``robot.lower``/``robot.upper``. Chunks of
     ``chunk`` tips (the last padded), :func:`best_chunk` each; ``on_chunk(n)`` after each."""
     T = tips.shape[0]
-    chunk = max(1, min(chunk, 1 << max(0, (T - 1).bit_length())))
+    chunk = call_rows(T, chunk)
     parts, steps = [], []
     for s0 in range(0, max(T, 1), chunk):
         block = tips[s0 : s0 + chunk] if T else np.zeros((1, 3), robot.dtype)

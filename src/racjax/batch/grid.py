@@ -49,14 +49,14 @@ from ..model.robot import Robot
 from ..rac.measure import measure_from_factors
 from ..rac.modal import modal_analysis
 from .arguments import arm_angle_array, count, tip_array
-from .chunks import pad_rows
+from .chunks import call_rows, pad_rows
 from .fast_kernel import fast_chunk_jit
 from .free_joint import grid_measure as free_joint_grid
 from .general import grid_chunk as general_chunk
 from .route import Kernel, route_of
 
 # -- the chunk budgets of racjax, in evaluations (tips x arm angles) per jitted call: tips per
-# call :func:`tips_per_call`, a smaller batch padded to :func:`call_rows` ----------------------
+# call :func:`tips_per_call`, a smaller batch padded to :func:`.chunks.call_rows` ---------------
 #: the in-memory :func:`measure_on_grid` / :func:`measure_chunks` when ``chunk`` is not given
 #: (any route; the full (T, K, m) results reach the host): large enough to amortise the call
 #: overhead, small enough that a chunk's buffers stay at a few MB
@@ -78,15 +78,6 @@ def tips_per_call(evaluations: int, per_tip: int) -> int:
     """Tips per jitted call for a budget of ``evaluations`` and ``per_tip`` evaluations per tip
     (K arm angles): ``evaluations // per_tip``, at least 1."""
     return max(1, evaluations // max(per_tip, 1))
-
-
-def call_rows(rows: int, chunk: int | None = None) -> int:
-    """Rows per jitted call for a batch of ``rows`` cut into chunks of ``chunk`` rows: the next
-    power of two >= ``rows``, at most ``chunk`` (so that batches of many sizes share a few
-    compilations; the padding costs at most a factor two on an already small batch), at least
-    1; ``chunk`` None: no upper bound. (A batch of ``chunk`` rows or more: ``chunk``.)"""
-    pow2 = 1 << max(0, (rows - 1).bit_length())
-    return max(1, pow2 if chunk is None else min(chunk, pow2))
 
 
 #: the ``method`` of :func:`measure_on_grid` / :func:`measure_chunks`, mapped to a kernel by

@@ -97,7 +97,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..batch.grid import call_rows
+from ..batch.chunks import call_rows
 from ..batch.route import ArmKind, route_of
 from ..ik import general as gik
 from ..ik.arm_angle import (

@@ -26,8 +26,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..batch import general as bg
+from ..batch.chunks import call_rows
 from ..batch.fast_kernel import fast_chunk
-from ..batch.grid import GridResult, call_rows, generic_chunk, measure_on_grid
+from ..batch.grid import GridResult, generic_chunk, measure_on_grid
 from ..batch.route import Kernel, route_of
 from ..ik.arm_angle import arm_angle_ik
 from ..model.robot import Robot
@@ -44,7 +45,7 @@ Fetch = Callable[[], tuple[Summary, "np.ndarray | None"]]
 def padded_tips(tile_tips: int, chunk: int) -> int:
     """Tips per kernel call P >= ``tile_tips``: the fixed ``chunk`` for tiles of more than half
     a chunk (every large grid with the same K and chunk shares one compilation, also across
-    runs through the persistent cache), else :func:`racjax.batch.grid.call_rows`: the next
+    runs through the persistent cache), else :func:`racjax.batch.chunks.call_rows`: the next
     power of two (small grids stay cheap)."""
     if 2 * tile_tips > chunk:
         return max(tile_tips, chunk)

@@ -57,7 +57,7 @@ from ..batch import fast_kernel as fk
 from ..batch import free_joint as fjr
 from ..batch import general as gen
 from ..batch.arguments import count, tip_array, tolerance
-from ..batch.chunks import pad_rows
+from ..batch.chunks import call_rows, pad_rows
 from ..batch.grid import evaluate
 from ..batch.route import Kernel, route_of
 from ..ik import free_joint as fj
@@ -735,7 +735,7 @@ def _search(
 ) -> ArmAngleResult:
     """best_arm_angle's three stages (module docstring) on tips (T, 3) m, chunk by chunk."""
     T = tips.shape[0]
-    chunk = max(1, min(opt.chunk, 1 << max(0, (T - 1).bit_length())))
+    chunk = call_rows(T, opt.chunk)
     lower = None if lim is None else lim.lower
     upper = None if lim is None else lim.upper
     fast_iter = min(opt.fast_iter, opt.max_iter)
